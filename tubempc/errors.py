@@ -1,0 +1,64 @@
+"""Exceptions of tubempc, in one place.
+
+Every error the library raises on purpose is a :class:`TubeMPCError`; each one also
+subclasses the builtin a caller would expect (``ValueError`` for bad input,
+``RuntimeError`` for a computation that failed), so ``except ValueError`` still works.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "TubeMPCError",
+    "DimensionError",
+    "EmptySetError",
+    "DesignError",
+    "ArtefactError",
+    "MessageError",
+    "ScenarioError",
+    "RecordingError",
+    "SolverError",
+]
+
+
+class TubeMPCError(Exception):
+    """Base class of all tubempc errors."""
+
+
+class DimensionError(TubeMPCError, ValueError):
+    """An array has the wrong shape; the message names the argument."""
+
+
+class EmptySetError(TubeMPCError, ValueError):
+    """A set that must not be empty is empty (for example a tightened constraint set)."""
+
+
+class DesignError(TubeMPCError, RuntimeError):
+    """The offline design failed: an infeasible LMI, a failed verification, an empty Omega."""
+
+
+class SolverError(TubeMPCError, RuntimeError):
+    """A numerical solver could not be used (missing, or it returned garbage)."""
+
+
+class ArtefactError(TubeMPCError, ValueError):
+    """A design artefact is missing, corrupt, or does not match the expected hash/version."""
+
+
+class MessageError(TubeMPCError, ValueError):
+    """A wire message failed validation. ``field`` names the offending field."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message if field is None else f"{field}: {message}")
+        self.field = field
+
+
+class ScenarioError(TubeMPCError, ValueError):
+    """A scenario or configuration file is invalid. ``field`` names the offending field."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message if field is None else f"{field}: {message}")
+        self.field = field
+
+
+class RecordingError(TubeMPCError, OSError):
+    """An MCAP recording cannot be read or written."""
