@@ -1,0 +1,174 @@
+"""The control law (5) closed around the error system (32): constraints hold, QP stays feasible."""
+
+import numpy as np
+import pytest
+
+from tubempc.artefact import DesignProblem, compute_design
+from tubempc.controller import OfflineTubeMPC, OnlineTubeMPC, TubeMPCConfig
+from tubempc.robot.error import A_matrix, A_vertices, B_matrix
+from tubempc.robot.inputs import design_input_set
+from tubempc.sets import Polytope
+from tubempc.tube import TubeW, offline_tube, variation_vertices
+
+TS = 0.35
+W_HALF = np.array([0.0035, 0.0035, np.deg2rad(0.25)])
+E_HALF = np.array([0.5, 0.5, np.deg2rad(20.0)])
+Q = np.diag([1.0, 1.0, 1e-4])
+
+
+@pytest.fixture(scope="module")
+def design():
+    X = Polytope.from_box(-E_HALF, E_HALF)
+    W = Polytope.from_box(-W_HALF, W_HALF)
+    problem = DesignProblem(
+        A_vertices(), B_matrix(TS), Q, np.eye(2), Q, np.eye(2), X, W, design_input_set()
+    )
+    return compute_design(problem)
+
+
+def make_config(design, N, nominal="measured", formulation="sparse"):
+    U = design.problem.U
+    X = design.problem.X
+    return TubeMPCConfig(
+        B=design.problem.B,
+        P=design.P,
+        R=design.problem.R,
+        Phi=design.problem.Phi,
+        Lambda=design.problem.Lambda,
+        P_f=design.P_terminal,
+        H_x=X.A,
+        h_x=X.b,
+        H_u=U.A,
+        H_f=design.Omega.A,
+        h_f=design.Omega.b,
+        W=TubeW.box(-W_HALF, W_HALF),
+        N=N,
+        nominal=nominal,
+        formulation=formulation,
+    )
+
+
+def random_A_sequence(rng, T):
+    """A_k over 𝒜: reference track velocities wandering inside Γ = [0.1, 1.4]², nominal slip."""
+    v = np.empty((T, 2))
+    v[0] = rng.uniform(0.1, 1.4, 2)
+    for k in range(1, T):
+        v[k] = np.clip(v[k - 1] + rng.normal(0, 0.15, 2), 0.1, 1.4)
+    return A_matrix(v[:, 0], v[:, 1], np.array([0.1, 0.1]), TS, 0.5)
+
+
+def closed_loop(ctrl, rng, T, N, x0, U):
+    A_all = random_A_sequence(rng, T + N)
+    B = B_matrix(TS)
+    corners = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T * W_HALF
+    hu_seq = np.tile(U.b, (N, 1))
+    x = np.array(x0, float)
+    xs, us, statuses = [], [], []
+    for k in range(T):
+        res = ctrl.step(x, A_all[k : k + N], hu_seq)
+        xs.append(x)
+        us.append(res.u)
+        statuses.append(res.status)
+        w = corners[rng.integers(len(corners))]  # disturbances at the vertices of W
+        x = A_all[k] @ x + B @ res.u + w  # eq. (32)
+    return np.array(xs), np.array(us), statuses
+
+
+@pytest.mark.parametrize("nominal", ["measured", "propagate"])
+def test_10000_steps_no_violation_and_always_feasible(design, nominal):
+    rng = np.random.default_rng(2024)
+    N = 5
+    ctrl = OnlineTubeMPC(make_config(design, N, nominal))
+    U, X = design.problem.U, design.problem.X
+    xs, us, statuses = closed_loop(ctrl, rng, 10_000, N, [0.2, -0.2, 0.1], U)
+    assert np.all(X.contains(xs, tol=1e-9)), "state constraint (2) violated"
+    assert np.all(U.contains(us, tol=1e-7)), "input constraint (2) violated"
+    assert statuses.count("ok") == len(statuses), {s: statuses.count(s) for s in set(statuses)}
+    # and the error is regulated: the tube keeps it near the disturbance level
+    assert np.abs(xs[-1000:, :2]).max() < 0.05
+
+
+def test_propagate_mode_applies_control_law_5(design):
+    """u_k = K_k x̄_k + g_k with x̄_k = x_k - x̃_k, x̃ advanced by the nominal model (3)."""
+    rng = np.random.default_rng(5)
+    N = 4
+    ctrl = OnlineTubeMPC(make_config(design, N, "propagate"))
+    A_all = random_A_sequence(rng, 20)
+    hu = np.tile(design.problem.U.b, (N, 1))
+    x = np.array([0.1, 0.05, 0.02])
+    r0 = ctrl.step(x, A_all[0:N], hu)
+    assert r0.status == "ok"
+    np.testing.assert_allclose(r0.u, r0.g)  # x̃_0 = x_0 at the first step, x̄ = 0
+    x_nom_next = A_all[0] @ r0.x_nominal + B_matrix(TS) @ r0.g
+    x1 = x + np.array([0.003, -0.002, 0.001])
+    r1 = ctrl.step(x1, A_all[1 : 1 + N], hu)
+    np.testing.assert_allclose(r1.x_nominal, x_nom_next, atol=1e-9)
+    np.testing.assert_allclose(r1.u, r1.K @ (x1 - x_nom_next) + r1.g, atol=1e-12)
+
+
+def test_infeasible_start_uses_fallbacks_and_respects_U(design):
+    rng = np.random.default_rng(9)
+    N = 3
+    ctrl = OnlineTubeMPC(make_config(design, N))
+    U = design.problem.U
+    A_all = random_A_sequence(rng, 10)
+    hu = np.tile(U.b, (N, 1))
+    # far outside the feasible region: the QP cannot reach Ω ⊖ R_N in 3 steps
+    res = ctrl.step(np.array([0.49, 0.49, 0.34]), A_all[:N], hu)
+    assert res.status == "local_gain" and not res.qp.ok
+    assert U.contains(res.u, tol=1e-9)
+    # a NaN measurement does not raise either
+    res = ctrl.step(np.array([np.nan, 0, 0]), A_all[:N], hu)
+    assert res.status == "local_gain" and np.all(res.u == 0)
+    assert ctrl.counters["infeasible"] == 2
+
+
+def test_shifted_plan_fallback(design):
+    rng = np.random.default_rng(11)
+    N = 5
+    ctrl = OnlineTubeMPC(make_config(design, N))
+    U = design.problem.U
+    A_all = random_A_sequence(rng, 10)
+    hu = np.tile(U.b, (N, 1))
+    r0 = ctrl.step(np.array([0.05, 0.0, 0.0]), A_all[:N], hu)
+    assert r0.status == "ok"
+    # an impossible input set at the next step makes the QP infeasible: the shifted plan is used
+    r1 = ctrl.step(np.array([0.05, 0.0, 0.0]), A_all[1 : 1 + N], hu - 10.0)
+    assert r1.status == "shifted"
+    np.testing.assert_allclose(r1.g, r0.qp.g[1])
+
+
+def test_sparse_and_condensed_controllers_agree(design):
+    rng = np.random.default_rng(1)
+    N = 6
+    a = OnlineTubeMPC(make_config(design, N, formulation="sparse"))
+    b = OnlineTubeMPC(make_config(design, N, formulation="condensed"))
+    A_all = random_A_sequence(rng, 10)
+    hu = np.tile(design.problem.U.b, (N, 1))
+    x = np.array([0.1, -0.1, 0.05])
+    ra, rb = a.step(x, A_all[:N], hu), b.step(x, A_all[:N], hu)
+    np.testing.assert_allclose(ra.u, rb.u, atol=1e-6)
+
+
+def test_offline_tube_is_larger_than_online(design):
+    """The offline tube bounds the variation too: its tightened sets are never larger."""
+    N = 3
+    cfg = make_config(design, N)
+    Av = design.problem.A_vertices
+    A_c = Av.mean(axis=0)
+    L = OnlineTubeMPC(cfg)._L
+    S = Polytope.from_box(-E_HALF / 4, E_HALF / 4)
+    D = variation_vertices(Av, A_c, S.vertices())
+    tube = offline_tube(A_c, cfg.B, L @ A_c, cfg.W, D, N)
+    off = OfflineTubeMPC(cfg, tube)
+    on = OnlineTubeMPC(cfg)
+    rng = np.random.default_rng(3)
+    A_seq = random_A_sequence(rng, N)
+    hu = np.tile(design.problem.U.b, (N, 1))
+    _, hx_on, hu_on, hf_on, *_ = on._offsets(A_seq, hu, None)
+    _, hx_off, hu_off, hf_off, *_ = off._offsets(A_seq, hu, None)
+    assert np.all(hx_off <= hx_on + 1e-12) and np.all(hf_off <= hf_on + 1e-12)
+    # the offline tube contains the variation: exactly W ⊕ D at the first step
+    np.testing.assert_allclose(
+        tube.support(1, np.eye(3)), np.abs(W_HALF) + (D @ np.eye(3)).max(axis=0), rtol=1e-12
+    )

@@ -1,0 +1,311 @@
+"""The online robust tube MPC of the paper, for a generic LTV system (1): the control law (5).
+
+One step at time k, given the measured state ``x_k`` and the predicted ``A_{k..k+N-1}`` and input
+set offsets over the horizon:
+
+1. gains ``K_{k+i}`` (23) and reachable sets ``R_i`` (24) from ``R_0 = {0}`` — :mod:`tubempc.tube`;
+2. tightened sets (26), (27) and terminal set ``Ω ⊖ R_N`` (31) — exact support-function offsets;
+3. the nominal QP (28)-(31) — :class:`tubempc.mpc.NominalMPC`;
+4. ``u_k = K_k x̄_k + g_k`` (5) with ``x̄_k = x_k - x̃_k`` (4); the nominal state is advanced by (3).
+
+Nominal state. ``nominal="measured"`` (default) re-initialises ``x̃_k = x_k`` at every step, as the
+paper's ``R_k = {0}`` states (Chisci et al. 2001): then ``x̄_k = 0`` and ``u_k = g_k``.
+``nominal="propagate"`` keeps ``x̃_{k+1} = A_k x̃_k + B g_k`` between steps; the known error
+``x̄_k`` then enters the tube as the point ``Φ_i x̄_k`` (an exact offset of every constraint), so the
+guarantees are the same.
+
+Fallback (``step`` never raises in operation). When the QP is not solved:
+
+1. ``"reinit"`` — (propagate mode only) re-initialise ``x̃_k = x_k`` and solve again;
+2. ``"shifted"`` — apply the previous plan shifted by one step, ``u = K_k x̄_k + g_{k|k-1}``, while
+   it lasts (the recursive-feasibility candidate of the tube MPC);
+3. ``"local_gain"`` — ``u = K_k x_k`` alone.
+
+Whatever the source, the applied ``u`` is finally scaled towards 0 so that it lies in
+``U_k`` (``0 ∈ U_k`` is checked): the input constraint is never broken by a fallback.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import DimensionError
+from .mpc import MPCSolution, NominalMPC
+from .tube import Tube, TubeW, gain_operator, reachable_tube, tightened_offsets
+
+__all__ = ["TubeMPCConfig", "StepResult", "OnlineTubeMPC", "OfflineTubeMPC"]
+
+
+@dataclass(frozen=True)
+class TubeMPCConfig:
+    """Everything the online controller needs, fixed offline.
+
+    B (n, m); P (n, n) from the LMI (18); R (m, m); Phi, Lambda, P_f the MPC weights and terminal
+    cost Υ; H_x, h_x the state set X; H_u (r_u, m) the (constant) rows of U; H_f, h_f the
+    terminal set Ω; W the additive uncertainty; N the horizon.
+    """
+
+    B: np.ndarray
+    P: np.ndarray
+    R: np.ndarray
+    Phi: np.ndarray
+    Lambda: np.ndarray
+    P_f: np.ndarray
+    H_x: np.ndarray
+    h_x: np.ndarray
+    H_u: np.ndarray
+    H_f: np.ndarray
+    h_f: np.ndarray
+    W: TubeW
+    N: int
+    nominal: str = "measured"
+    formulation: str = "sparse"
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """The outcome of one controller step.
+
+    u : (m,) applied input (5); g : (m,) nominal input; K : (m, n) gain K_k (23);
+    x_nominal : (n,) nominal state x̃_k used; status : "ok" or the fallback used;
+    qp : the QP result; hx, hu, hf : tightened offsets (26), (27), (31);
+    times in seconds.
+    """
+
+    u: np.ndarray
+    g: np.ndarray
+    K: np.ndarray
+    x_nominal: np.ndarray
+    status: str
+    qp: MPCSolution
+    hx: np.ndarray
+    hu: np.ndarray
+    hf: np.ndarray
+    tube_time_s: float
+    qp_time_s: float
+    total_time_s: float
+    counters: dict = field(default_factory=dict)
+
+
+class OnlineTubeMPC:
+    """The paper's controller for ``x_{k+1} = A_k x_k + B u_k + w_k`` (1)."""
+
+    def __init__(self, config: TubeMPCConfig):
+        if config.nominal not in ("measured", "propagate"):
+            raise ValueError(f"nominal must be 'measured' or 'propagate', not {config.nominal!r}")
+        self.cfg = config
+        B = np.asarray(config.B, float)
+        self.n, self.m = B.shape
+        self.N = int(config.N)
+        self.B = B
+        self._L = gain_operator(B, config.P, config.R)  # K_k = L A_k, eq. (23)
+        self.H_x = np.asarray(config.H_x, float)
+        self.h_x = np.asarray(config.h_x, float)
+        self.H_u = np.asarray(config.H_u, float)
+        self.H_f = np.asarray(config.H_f, float)
+        self.h_f = np.asarray(config.h_f, float)
+        if config.W.dim != self.n:
+            raise DimensionError(f"W has dimension {config.W.dim}, the system {self.n}")
+        self.qp = NominalMPC(
+            B,
+            config.Phi,
+            config.Lambda,
+            config.P_f,
+            self.H_x,
+            self.H_u,
+            self.H_f,
+            self.N,
+            formulation=config.formulation,
+        )
+        self.counters = {"steps": 0, "infeasible": 0, "reinit": 0, "shifted": 0, "local_gain": 0}
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the nominal state and the previous plan."""
+        self._x_nom: np.ndarray | None = None
+        self._plan: np.ndarray | None = None  # (j, m) remaining shifted nominal inputs
+        self._plan_x: np.ndarray | None = None  # (j+1, n) their nominal states
+
+    def _gain(self, A_seq: np.ndarray) -> np.ndarray:
+        """K_k of (23) for the first step."""
+        return self._L @ A_seq[0]
+
+    def _offsets(self, A_seq, hu_seq, xbar):
+        t0 = time.perf_counter()
+        tube = reachable_tube(A_seq, self.B, self._L, self.cfg.W)
+        hx, hu, hf = tightened_offsets(
+            tube, self.H_x, self.h_x, self.H_u, hu_seq, self.H_f, self.h_f
+        )
+        cx = cu = None
+        if xbar is not None and np.any(xbar):
+            # Known error part Φ_i x̄_k of the error trajectory (propagate mode).
+            cx = np.empty((self.N + 1, self.n))
+            cx[0] = xbar
+            for i in range(self.N):
+                cx[i + 1] = tube.A_cl[i] @ cx[i]
+            cu = np.einsum("imn,in->im", tube.K, cx[: self.N])
+        return tube, hx, hu, hf, cx, cu, time.perf_counter() - t0
+
+    def step(self, x: np.ndarray, A_seq: np.ndarray, hu_seq: np.ndarray) -> StepResult:
+        """One control step.
+
+        Parameters
+        ----------
+        x : (n,) measured state x_k.
+        A_seq : (N, n, n) system matrices A_{k..k+N-1}.
+        hu_seq : (N, r_u) offsets of the input sets U_{k..k+N-1} (rows ``H_u``).
+        """
+        t_start = time.perf_counter()
+        self.counters["steps"] += 1
+        x = np.asarray(x, float)
+        A_seq = np.asarray(A_seq, float)
+        hu_seq = np.asarray(hu_seq, float)
+        if x.shape != (self.n,) or A_seq.shape != (self.N, self.n, self.n):
+            raise DimensionError(
+                f"x must be ({self.n},) and A_seq ({self.N}, {self.n}, {self.n}); "
+                f"got {x.shape} and {A_seq.shape}"
+            )
+        if hu_seq.shape != (self.N, self.H_u.shape[0]):
+            raise DimensionError(
+                f"hu_seq must be ({self.N}, {self.H_u.shape[0]}), got {hu_seq.shape}"
+            )
+        K0 = self._gain(A_seq)
+        if not (
+            np.all(np.isfinite(x)) and np.all(np.isfinite(A_seq)) and np.all(np.isfinite(hu_seq))
+        ):
+            return self._fallback_zero(x, A_seq, hu_seq, K0, t_start)
+
+        propagate = self.cfg.nominal == "propagate" and self._x_nom is not None
+        x_nom = self._x_nom if propagate else x
+        xbar = x - x_nom
+        tube, hx, hu, hf, cx, cu, t_tube = self._offsets(A_seq, hu_seq, xbar if propagate else None)
+        sol = self.qp.solve(x_nom, A_seq, hx, hu, hf, cx, cu)
+        t_qp = sol.solve_time_s
+        status = "ok"
+        if not sol.ok and propagate:
+            self.counters["reinit"] += 1
+            status = "reinit"
+            x_nom, xbar = x, np.zeros_like(x)
+            tube, hx, hu, hf, _, _, dt = self._offsets(A_seq, hu_seq, None)
+            t_tube += dt
+            sol = self.qp.solve(x_nom, A_seq, hx, hu, hf)
+            t_qp += sol.solve_time_s
+        if sol.ok:
+            g = sol.g[0]
+            u = K0 @ xbar + g  # eq. (5)
+            self._x_nom = sol.x[1]  # eq. (3): x̃_{k+1} = A_k x̃_k + B g_k
+            self._plan = sol.g[1:]
+            self._plan_x = sol.x[1:]
+        else:
+            self.counters["infeasible"] += 1
+            if self._plan is not None and len(self._plan) > 0:
+                status = "shifted"
+                self.counters["shifted"] += 1
+                g = self._plan[0]
+                x_nom = self._plan_x[0]
+                u = K0 @ (x - x_nom) + g
+                self._x_nom = A_seq[0] @ x_nom + self.B @ g
+                self._plan = self._plan[1:]
+                self._plan_x = self._plan_x[1:]
+            else:
+                status = "local_gain"
+                self.counters["local_gain"] += 1
+                g = np.zeros(self.m)
+                u = K0 @ x
+                self._x_nom = None
+                self._plan = None
+        u = self._into_input_set(u, hu_seq[0])
+        return StepResult(
+            u=u,
+            g=g,
+            K=K0,
+            x_nominal=x_nom,
+            status=status,
+            qp=sol,
+            hx=hx,
+            hu=hu,
+            hf=hf,
+            tube_time_s=t_tube,
+            qp_time_s=t_qp,
+            total_time_s=time.perf_counter() - t_start,
+            counters=dict(self.counters),
+        )
+
+    def _into_input_set(self, u: np.ndarray, h_u: np.ndarray) -> np.ndarray:
+        """Scale ``u`` towards 0 until ``H_u u <= h_u`` (needs ``0 ∈ U``; else return 0)."""
+        if not np.all(np.isfinite(u)):
+            return np.zeros(self.m)
+        a = self.H_u @ u
+        if np.all(a <= h_u + 1e-12):
+            return u
+        if np.any(h_u < 0):
+            return np.zeros(self.m)
+        pos = a > 0
+        t = float(np.min(h_u[pos] / a[pos]))
+        return u * max(0.0, min(1.0, t))
+
+    def _fallback_zero(self, x, A_seq, hu_seq, K0, t_start) -> StepResult:
+        """Non-finite input data: command zero, count it, keep running."""
+        self.counters["infeasible"] += 1
+        self.counters["local_gain"] += 1
+        self.reset()
+        u = np.zeros(self.m)
+        sol = self.qp._failed("invalid_input")
+        empty = np.empty(0)
+        return StepResult(
+            u,
+            u.copy(),
+            K0,
+            np.asarray(x, float),
+            "local_gain",
+            sol,
+            empty,
+            empty,
+            empty,
+            0.0,
+            0.0,
+            time.perf_counter() - t_start,
+            dict(self.counters),
+        )
+
+
+class OfflineTubeMPC(OnlineTubeMPC):
+    """The comparison controller: the same QP, but a tube computed once, offline.
+
+    ``tube`` is built by :func:`tubempc.tube.offline_tube` with a fixed gain ``K`` and the
+    variation set ``D``; the tightened offsets of X and Ω and the input reductions
+    ``h_{K R_i}(H_u)`` are computed here once, so a step costs only the QP.
+    """
+
+    def __init__(self, config: TubeMPCConfig, tube: Tube):
+        super().__init__(config)
+        if tube.horizon != self.N:
+            raise DimensionError(f"offline tube horizon {tube.horizon} != N = {self.N}")
+        self.tube = tube
+        zeros_u = np.zeros((self.N, self.H_u.shape[0]))
+        self._hx, du, self._hf = tightened_offsets(
+            tube, self.H_x, self.h_x, self.H_u, zeros_u, self.H_f, self.h_f
+        )
+        self._du = du  # (N, r_u) = -h_{K R_i}(H_u rows)
+        self._K = tube.K[0]
+
+    def _gain(self, A_seq: np.ndarray) -> np.ndarray:
+        return self._K
+
+    def _offsets(self, A_seq, hu_seq, xbar):
+        cx = cu = None
+        if xbar is not None and np.any(xbar):
+            cx = np.empty((self.N + 1, self.n))
+            cx[0] = xbar
+            for i in range(self.N):
+                cx[i + 1] = self.tube.A_cl[i] @ cx[i]
+            cu = cx[: self.N] @ self._K.T
+        return self.tube, self._hx, hu_seq + self._du, self._hf, cx, cu, 0.0
+
+    @property
+    def feasible_sets(self) -> bool:
+        """False when a tightened state or terminal set is empty for every nominal state."""
+        return bool(np.all(self._hx[1:] > 0) and np.all(self._hf > -1e-12))

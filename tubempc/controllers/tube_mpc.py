@@ -1,0 +1,203 @@
+"""The two robust tube MPCs applied to the tracked robot: online (the paper's) and offline.
+
+Both wrap the generic controllers of :mod:`tubempc.controller` with the robot's model:
+
+- the error ``e_k`` (32) from the measured pose and the reference pose;
+- ``A_{k+i}`` (33) from the reference track velocities over the horizon and the slip estimate
+  (the latest slip measurement, held over the horizon);
+- ``U_{k+i}`` in ``(u1, u2)`` from :mod:`tubempc.robot.inputs` (four half-planes with constant
+  normals: of the eight returned there, each normal appears twice and the smaller offset binds);
+- the slip-compensated track set-points from ``u_k`` (:func:`tubempc.robot.error.tracks_from_u`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..artefact import DesignArtefact
+from ..controller import OfflineTubeMPC, OnlineTubeMPC, StepResult, TubeMPCConfig
+from ..robot.error import A_matrix, tracking_error, tracks_from_u
+from ..robot.inputs import input_set_normals, input_set_offsets
+from ..scenario import Scenario
+from ..sets import Polytope
+from ..tube import TubeW, gain_operator, offline_tube, variation_vertices
+from .base import Command, Observation
+
+__all__ = [
+    "tube_config",
+    "OnlineTubeController",
+    "OfflineTubeController",
+    "offline_bounding_set",
+]
+
+
+def tube_config(
+    scenario: Scenario,
+    artefact: DesignArtefact,
+    N: int | None = None,
+    *,
+    nominal: str = "measured",
+    formulation: str = "sparse",
+) -> TubeMPCConfig:
+    """The generic controller's configuration for the robot of ``scenario``."""
+    p = artefact.problem
+    E = scenario.E_half
+    H_x = np.vstack([np.eye(3), -np.eye(3)])
+    return TubeMPCConfig(
+        B=p.B,
+        P=artefact.P,
+        R=p.R,
+        Phi=p.Phi,
+        Lambda=p.Lambda,
+        P_f=artefact.P_terminal,
+        H_x=H_x,
+        h_x=np.concatenate([E, E]),
+        H_u=input_set_normals(scenario.robot.b)[:4],
+        H_f=artefact.Omega.A,
+        h_f=artefact.Omega.b,
+        W=TubeW.box(-scenario.W_half, scenario.W_half),
+        N=int(N if N is not None else scenario.horizon),
+        nominal=nominal,
+        formulation=formulation,
+    )
+
+
+class _RobotTubeController:
+    """Shared robot plumbing of the two tube controllers."""
+
+    name = "tube"
+
+    def __init__(self, scenario: Scenario, core: OnlineTubeMPC):
+        self.scenario = scenario
+        self.core = core
+        self.horizon = core.N
+        r = scenario.robot
+        self._Ts, self._b, self._vmax = r.Ts, r.b, r.v_track_max
+        self._theta_max = float(scenario.E_half[2])
+
+    def reset(self) -> None:
+        self.core.reset()
+
+    def input_offsets(self, v_r: np.ndarray, v_l: np.ndarray, slip: np.ndarray) -> np.ndarray:
+        """(N, 4) offsets of ``U_{k+i}`` for the 4 constant normals."""
+        off = input_set_offsets(v_r, v_l, slip, self._b, self._vmax, self._theta_max)
+        return np.minimum(off[..., :4], off[..., 4:])
+
+    def step(self, obs: Observation) -> Command:
+        t0 = time.perf_counter()
+        N = self.horizon
+        ref = obs.ref
+        slip = np.clip(np.asarray(obs.slip_measured, float), 0.0, 0.9)
+        e = tracking_error(obs.pose, ref.pose[0])
+        v_r, v_l = ref.v_r[:N], ref.v_l[:N]
+        A_seq = A_matrix(v_r, v_l, slip, self._Ts, self._b)  # eq. (33) over the horizon
+        hu = self.input_offsets(v_r, v_l, slip)
+        res: StepResult = self.core.step(e, A_seq, hu)
+        V = tracks_from_u(res.u, e[2], ref.v_r[0], ref.v_l[0], slip, self._b)
+        diag = {
+            "qp_status": res.qp.status,
+            "qp_iterations": res.qp.iterations,
+            "qp_time_ms": res.qp_time_s * 1e3,
+            "tube_time_ms": res.tube_time_s * 1e3,
+            "nominal_state": res.x_nominal,
+            # E ⊖ R_N (26) and U_{N-1} ⊖ K R_{N-1} (27): the sets of the paper's figures 5 and 9
+            "tightened_x_b": res.hx[-1] if res.hx.size else np.empty(0),
+            "tightened_u_b": res.hu[-1] if res.hu.size else np.empty(0),
+            "tube_support": (self.core.h_x - res.hx[-1]) if res.hx.size else np.empty(0),
+        }
+        return Command(
+            k=obs.k,
+            V=np.asarray(V, float),
+            u=res.u,
+            e=e,
+            status=res.status,
+            step_time_s=time.perf_counter() - t0,
+            diag=diag,
+        )
+
+
+class OnlineTubeController(_RobotTubeController):
+    """The paper's online robust tube MPC for the robot (name ``"online"``)."""
+
+    name = "online"
+
+    def __init__(self, scenario: Scenario, artefact: DesignArtefact, N: int | None = None, **kw):
+        super().__init__(scenario, OnlineTubeMPC(tube_config(scenario, artefact, N, **kw)))
+
+
+def offline_bounding_set(
+    scenario: Scenario,
+    artefact: DesignArtefact,
+    N: int,
+    bound: str | float = "fixed_point",
+    max_iter: int = 100,
+) -> tuple[np.ndarray, bool]:
+    """Half-widths ``(3,)`` of the box ``S`` over which the variation set ``D`` is bounded.
+
+    ``bound="fixed_point"`` (default): the smallest box ``S`` found by iterating
+    ``S ← box(∪_{i<=N} R_i(S))`` from ``S = W`` — the set the error provably stays in over the
+    horizon, since ``x̄ ∈ S`` makes ``(A_k - A_c) x̄ ∈ D(S)``. Returns ``(half_widths, True)``,
+    or ``(E, False)`` if the iteration leaves ``E`` (no self-consistent bound: infeasible).
+    A number ``f`` gives ``S = f·E`` (the reference notes' sweep).
+    """
+    E = scenario.E_half
+    if not isinstance(bound, str):
+        return float(bound) * E, True
+    if bound != "fixed_point":
+        raise ValueError(f"bound must be 'fixed_point' or a fraction of E, not {bound!r}")
+    cfg = tube_config(scenario, artefact, N)
+    Av = artefact.problem.A_vertices
+    A_c = Av.mean(axis=0)
+    K = gain_operator(cfg.B, cfg.P, cfg.R) @ A_c
+    half = scenario.W_half.copy()
+    eye = np.vstack([np.eye(3), -np.eye(3)])
+    for _ in range(max_iter):
+        S = Polytope.from_box(-half, half)
+        tube = offline_tube(A_c, cfg.B, K, cfg.W, variation_vertices(Av, A_c, S.vertices()), N)
+        sup = np.max([tube.support(i, eye) for i in range(N + 1)], axis=0)
+        new = np.maximum(sup[:3], sup[3:])
+        if np.any(new > E):
+            return E.copy(), False
+        if np.all(new <= half * (1 + 1e-9)):
+            return half, True
+        half = np.maximum(half, new)
+    return half, True
+
+
+class OfflineTubeController(_RobotTubeController):
+    """Offline robust tube MPC (name ``"offline"``), the paper's comparison controller.
+
+    Construction (the paper gives only "a bounding set for the system variation and one for the
+    additive uncertainty"; reference notes §5): a fixed gain ``K = L A_c`` with ``A_c`` the centre
+    of 𝒜 and ``L`` of (23); the variation set ``D = conv{(A^j - A_c) x : j, x ∈ vert(S)}`` with
+    ``S`` from :func:`offline_bounding_set`; ``R_{i+1} = (A_c + B K) R_i ⊕ D ⊕ W`` once. The
+    nominal QP still uses the known ``A_{k+i}`` (Assumption 2.1).
+
+    The default ``bound=0.08`` (``S = 0.08·E``): the self-consistent bound (``"fixed_point"``)
+    exists only for N = 1 with the robot's large variation of ``ε``, so ``S`` is a design choice;
+    0.08·E keeps the offline controller feasible up to N = 5, the horizons the paper ran it at.
+    ``docs/results.md`` shows the sweep over fractions and horizons.
+    """
+
+    name = "offline"
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        artefact: DesignArtefact,
+        N: int | None = None,
+        *,
+        bound: str | float = 0.08,
+        **kw,
+    ):
+        cfg = tube_config(scenario, artefact, N, **kw)
+        Av = artefact.problem.A_vertices
+        A_c = Av.mean(axis=0)
+        K = gain_operator(cfg.B, cfg.P, cfg.R) @ A_c
+        half, self.bound_consistent = offline_bounding_set(scenario, artefact, cfg.N, bound)
+        self.bound_half = half
+        S = Polytope.from_box(-half, half)
+        tube = offline_tube(A_c, cfg.B, K, cfg.W, variation_vertices(Av, A_c, S.vertices()), cfg.N)
+        super().__init__(scenario, OfflineTubeMPC(cfg, tube))

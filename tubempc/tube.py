@@ -1,0 +1,308 @@
+"""The online tube: adaptive gain (23), reachable sets (24), tightened sets (26), (27), (31).
+
+Everything here is exact and needs no vertex enumeration. The reachable set of the error
+system (6) started at ``R_0 = {0}`` is a sum of linear images of ``W``::
+
+    R_i = ⊕_{j<i} Φ_{i,j} W,      Φ_{i,j} = A_cl[i-1] ... A_cl[j+1]   (Φ_{i,i-1} = I)
+
+so its support function is ``h_{R_i}(a) = Σ_j h_W(Φ_{i,j}ᵀ a)``, and the Pontryagin difference
+of a polytope ``{x : H x <= h}`` by ``R_i`` is exactly ``{x : H x <= h - h_{R_i}(Hᵀ)}``
+(one support value per row). Two representations of ``W`` are supported:
+
+- a **zonotope** (a box is one): ``W = c + G ξ, |ξ|_∞ <= 1``. Then ``R_i`` is the zonotope with
+  centre ``c_i`` and generators ``G_i = [A_cl[i-1] G_{i-1}, G]`` and
+  ``h_{R_i}(a) = aᵀ c_i + |aᵀ G_i| 1`` — the fast path;
+- any **polytope** given by its vertices ``V (q, n)``: ``h_W(d) = max_v vᵀ d``, and the images
+  ``V Φ_{i,j}ᵀ`` are stacked per term.
+
+The cost of one tube of horizon N is O(N² n² p) flops for ``p`` generators of ``W``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DimensionError
+
+__all__ = [
+    "adaptive_gain",
+    "gain_operator",
+    "TubeW",
+    "Tube",
+    "reachable_tube",
+    "tightened_offsets",
+    "variation_vertices",
+    "offline_tube",
+]
+
+
+def _check(M: np.ndarray, shape: tuple, name: str) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    if M.ndim != len(shape) or any(s is not None and d != s for d, s in zip(M.shape, shape)):
+        raise DimensionError(f"{name} must have shape {shape}, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise DimensionError(f"{name} must be finite")
+    return M
+
+
+def gain_operator(B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The constant factor ``L = -(R + BᵀPB)⁻¹ BᵀP`` of eq. (23), shape ``(m, n)``.
+
+    ``K_k = L A_k``: with ``P`` fixed offline, the adaptive gain is one matrix product online.
+    """
+    B = np.asarray(B, dtype=float)
+    n, m = B.shape
+    P = _check(P, (n, n), "P")
+    R = _check(R, (m, m), "R")
+    BtP = B.T @ P
+    return -np.linalg.solve(R + BtP @ B, BtP)
+
+
+def adaptive_gain(A: np.ndarray, B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Adaptive local gain, eq. (23): ``K_k = -(R + BᵀPB)⁻¹ BᵀP A_k``.
+
+    Parameters
+    ----------
+    A : (n, n) or (N, n, n) system matrix (or matrices over the horizon).
+    B : (n, m) input matrix; P : (n, n) Lyapunov matrix of (18); R : (m, m) input weight.
+
+    Returns
+    -------
+    (m, n) or (N, m, n) gains. Exact (closed form of the convex problem (19)).
+    """
+    B = np.asarray(B, dtype=float)
+    if B.ndim != 2:
+        raise DimensionError(f"B must be 2-D, got shape {B.shape}")
+    n = B.shape[0]
+    A = np.asarray(A, dtype=float)
+    if A.shape[-2:] != (n, n) or A.ndim not in (2, 3):
+        raise DimensionError(f"A must have shape (n, n) or (N, n, n) with n={n}, got {A.shape}")
+    return gain_operator(B, P, R) @ A
+
+
+@dataclass(frozen=True, slots=True)
+class TubeW:
+    """The additive uncertainty set ``W`` in the form the tube needs.
+
+    Exactly one of two forms is used:
+    ``generators (n, p)`` and ``center (n,)`` for a zonotope (a box: ``G = diag(half-widths)``),
+    or ``vertices (q, n)`` for a general polytope.
+    """
+
+    center: np.ndarray
+    generators: np.ndarray | None = None
+    vertices: np.ndarray | None = None
+
+    @property
+    def dim(self) -> int:
+        return self.center.shape[0]
+
+    @property
+    def is_zonotope(self) -> bool:
+        return self.generators is not None
+
+    @classmethod
+    def box(cls, lower, upper) -> TubeW:
+        """A box ``[lower, upper]`` as a zonotope (the fast path)."""
+        lo = np.asarray(lower, dtype=float).ravel()
+        hi = np.asarray(upper, dtype=float).ravel()
+        if lo.shape != hi.shape or np.any(hi < lo) or not np.all(np.isfinite(lo + hi)):
+            raise DimensionError(
+                "W box: lower and upper must be finite, same shape, lower <= upper"
+            )
+        half = (hi - lo) / 2.0
+        keep = half > 0
+        return cls(center=(hi + lo) / 2.0, generators=np.diag(half)[:, keep])
+
+    @classmethod
+    def from_polytope(cls, poly) -> TubeW:
+        """Any bounded polytope (a :class:`tubempc.sets.Polytope`): the vertex form.
+
+        A polytope that is an axis-aligned box is recognised and given the zonotope form.
+        """
+        V = np.asarray(poly.vertices(), dtype=float)
+        lo, hi = V.min(axis=0), V.max(axis=0)
+        box_support = np.concatenate([hi, -lo])
+        eye = np.eye(V.shape[1])
+        if np.allclose(poly.support(np.vstack([eye, -eye])), box_support) and np.allclose(
+            len(V), 2 ** np.count_nonzero(hi > lo)
+        ):
+            return cls.box(lo, hi)
+        return cls(center=np.zeros(V.shape[1]), vertices=V)
+
+    def support(self, D: np.ndarray) -> np.ndarray:
+        """``h_W`` for directions ``D (k, n)`` → ``(k,)``. Exact."""
+        if self.is_zonotope:
+            return D @ self.center + np.abs(D @ self.generators).sum(axis=1)
+        return (D @ self.vertices.T).max(axis=1)
+
+
+@dataclass(frozen=True, slots=True)
+class Tube:
+    """The reachable sets ``R_0 = {0}, R_1, ..., R_N`` of (24) over one horizon.
+
+    K : (N, m, n) adaptive gains (23) at steps k..k+N-1.
+    A_cl : (N, n, n) closed-loop matrices ``A_{k+i} + B K_{k+i}``.
+    centers : (N+1, n) centres of the ``R_i`` (zero when ``W`` is centred).
+    generators : zonotope form: (N+1, n, N·p) array, ``R_i`` uses the first ``i·p`` columns.
+    images : polytope form: (N+1, N, q, n); ``R_i = Σ_{j<i} conv(images[i, j])``.
+    """
+
+    K: np.ndarray
+    A_cl: np.ndarray
+    centers: np.ndarray
+    p: int
+    generators: np.ndarray | None = None
+    images: np.ndarray | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.A_cl.shape[0]
+
+    def support(self, i: int, D: np.ndarray) -> np.ndarray:
+        """``h_{R_i}(d)`` for the rows ``d`` of ``D (k, n)`` → ``(k,)``. Exact."""
+        D = np.atleast_2d(np.asarray(D, dtype=float))
+        base = D @ self.centers[i]
+        if i == 0:
+            return base
+        if self.generators is not None:
+            return base + np.abs(D @ self.generators[i, :, : i * self.p]).sum(axis=1)
+        # (i, q, n) images; max over vertices, sum over terms
+        return base + np.einsum("jqn,kn->jqk", self.images[i, :i], D).max(axis=1).sum(axis=0)
+
+
+def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W: TubeW) -> Tube:
+    """Gains (23) and reachable sets (24) over a horizon, from ``R_0 = {0}``.
+
+    Parameters
+    ----------
+    A_seq : (N, n, n) predicted system matrices ``A_{k..k+N-1}`` (Assumption 2.1).
+    B : (n, m); L : (m, n) the factor of :func:`gain_operator`; W : the uncertainty set.
+    """
+    A_seq = np.asarray(A_seq, dtype=float)
+    N, n, _ = A_seq.shape
+    K = L @ A_seq  # (N, m, n), eq. (23)
+    A_cl = A_seq + B @ K  # (N, n, n), eq. (6)
+    centers = np.zeros((N + 1, n))
+    for i in range(N):
+        centers[i + 1] = A_cl[i] @ centers[i] + W.center
+    if W.is_zonotope:
+        G = W.generators
+        p = G.shape[1]
+        gens = np.zeros((N + 1, n, max(N * p, 1)))
+        for i in range(N):
+            # R_{i+1} = A_cl[i] R_i ⊕ W: old generators mapped, W's appended (eq. (24))
+            gens[i + 1, :, : i * p] = A_cl[i] @ gens[i, :, : i * p]
+            gens[i + 1, :, i * p : (i + 1) * p] = G
+        return Tube(K=K, A_cl=A_cl, centers=centers, p=p, generators=gens)
+    V = W.vertices - W.center  # centred vertices; the centre is carried by `centers`
+    q = V.shape[0]
+    imgs = np.zeros((N + 1, max(N, 1), q, n))
+    for i in range(N):
+        imgs[i + 1, :i] = imgs[i, :i] @ A_cl[i].T
+        imgs[i + 1, i] = V
+    return Tube(K=K, A_cl=A_cl, centers=centers, p=q, images=imgs)
+
+
+def tightened_offsets(
+    tube: Tube,
+    H_x: np.ndarray,
+    h_x: np.ndarray,
+    H_u: np.ndarray,
+    h_u: np.ndarray,
+    H_f: np.ndarray,
+    h_f: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Right-hand sides of the tightened sets (26), (27) and the terminal set (31).
+
+    Parameters
+    ----------
+    H_x, h_x : (r_x, n), (r_x,) the state set ``X``.
+    H_u, h_u : (r_u, m), (N, r_u) the input sets ``U_{k+i}`` (constant rows, offsets per step).
+    H_f, h_f : (r_f, n), (r_f,) the terminal set ``Ω``.
+
+    Returns
+    -------
+    hx_t : (N+1, r_x) with row ``i`` the offsets of ``X̃_i = X ⊖ R_i`` (26), i = 0..N.
+    hu_t : (N, r_u) with row ``i`` the offsets of ``Ũ_i = U_i ⊖ K_i R_i`` (27).
+    hf_t : (r_f,) the offsets of ``Ω ⊖ R_N`` (31).
+    All exact (support functions of the exact reachable sets).
+    """
+    N = tube.horizon
+    HuK = H_u @ tube.K  # (N, r_u, n): h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a)
+    if tube.generators is not None:
+        # Zero-padded generator columns add nothing, so every stage is one batched product.
+        G = tube.generators  # (N+1, n, N·p)
+        hx_t = h_x - tube.centers @ H_x.T - np.abs(np.einsum("rn,inp->irp", H_x, G)).sum(axis=2)
+        c_u = np.einsum("irn,in->ir", HuK, tube.centers[:N])
+        hu_t = h_u - c_u - np.abs(np.einsum("irn,inp->irp", HuK, G[:N])).sum(axis=2)
+        hf_t = h_f - tube.support(N, H_f)
+        return hx_t, hu_t, hf_t
+    hx_t = np.empty((N + 1, H_x.shape[0]))
+    hu_t = np.empty((N, H_u.shape[0]))
+    for i in range(N + 1):
+        hx_t[i] = h_x - tube.support(i, H_x)
+    for i in range(N):
+        hu_t[i] = h_u[i] - tube.support(i, HuK[i])
+    hf_t = h_f - tube.support(N, H_f)
+    return hx_t, hu_t, hf_t
+
+
+def variation_vertices(
+    A_vertices: np.ndarray, A_c: np.ndarray, S_vertices: np.ndarray
+) -> np.ndarray:
+    """Vertices of the system-variation set ``D = conv{(A^j - A_c) x : j, x ∈ vert(S)}``.
+
+    A_vertices (J, n, n); A_c (n, n) the nominal (centre) matrix; S_vertices (s, n) the
+    vertices of a set ``S`` bounding the error. Returns (J·s, n) (a superset of the vertices of
+    D: the support function of the point set equals that of D exactly).
+    """
+    dA = np.asarray(A_vertices, float) - np.asarray(A_c, float)  # (J, n, n)
+    return np.einsum("jab,sb->jsa", dA, np.asarray(S_vertices, float)).reshape(-1, dA.shape[1])
+
+
+def offline_tube(
+    A_c: np.ndarray,
+    B: np.ndarray,
+    K: np.ndarray,
+    W: TubeW,
+    D_vertices: np.ndarray,
+    N: int,
+) -> Tube:
+    """The offline comparison tube: ``R_{i+1} = (A_c + B K) R_i ⊕ D ⊕ W`` with a fixed ``K``.
+
+    ``D ⊕ W`` enters as the point set of pairwise sums of ``D_vertices (d, n)`` and the vertices
+    of ``W`` (their support functions add, so the tube is exact for the set it bounds).
+    """
+    A_c = np.asarray(A_c, float)
+    n = A_c.shape[0]
+    if W.is_zonotope:
+        signs = (
+            np.array(np.meshgrid(*[[-1.0, 1.0]] * W.generators.shape[1]))
+            .reshape(W.generators.shape[1], -1)
+            .T
+        )
+        W_pts = W.center + signs @ W.generators.T
+    else:
+        W_pts = W.vertices
+    pts = (np.asarray(D_vertices, float)[:, None, :] + W_pts[None, :, :]).reshape(-1, n)
+    combined = TubeW(center=np.zeros(n), vertices=pts)
+    # With A_seq = A_c everywhere and L chosen so that L A_c = K, reachable_tube builds
+    # exactly this recursion; K is passed through L = K A_c⁺ only when A_c is invertible,
+    # so build directly instead.
+    A_cl = A_c + np.asarray(B, float) @ np.asarray(K, float)
+    q = pts.shape[0]
+    imgs = np.zeros((N + 1, max(N, 1), q, n))
+    for i in range(N):
+        imgs[i + 1, :i] = imgs[i, :i] @ A_cl.T
+        imgs[i + 1, i] = combined.vertices
+    K_seq = np.broadcast_to(np.asarray(K, float), (N,) + np.shape(K)).copy()
+    return Tube(
+        K=K_seq,
+        A_cl=np.broadcast_to(A_cl, (N, n, n)).copy(),
+        centers=np.zeros((N + 1, n)),
+        p=q,
+        images=imgs,
+    )
