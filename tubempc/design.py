@@ -1,0 +1,583 @@
+"""Offline design: the Lyapunov LMI (17)-(18) and the maximal robust invariant set (25).
+
+Everything here is generic linear-algebra over a matrix polytope
+``conv{A^1, ..., A^J}`` with a common input matrix ``B``; nothing is robot-specific
+(the robot's vertex matrices are built in :mod:`tubempc.robot`).
+
+- :func:`lyapunov_lmi` solves (18) subject to (17) at every vertex and verifies (15)
+  on the solution with plain numpy, independently of the solver.
+- :func:`terminal_cost` is the same LMI with the MPC weights ``(Phi, Lambda)``: the
+  terminal cost ``Upsilon(x) = x^T P x`` of section 3.3.
+- :func:`explicit_vertex_gains` evaluates the explicit gain (23) at the vertices.
+- :func:`maximal_rpi` runs the one-step-operator iteration (25) of section 3.3.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from tubempc.errors import DesignError, DimensionError, EmptySetError
+from tubempc.sets import Polytope
+
+__all__ = [
+    "LMIResult",
+    "RPIResult",
+    "lyapunov_lmi",
+    "terminal_cost",
+    "explicit_vertex_gains",
+    "maximal_rpi",
+]
+
+# Clarabel's defaults (1e-8) leave about 1e-7 relative error in P against the Riccati
+# solution on the robot's badly scaled Q = diag(1, 1, 1e-4); 1e-10 brings it to ~1e-9
+# and costs a few more interior-point iterations (the problem is tiny).
+_CLARABEL_SETTINGS = {
+    "tol_gap_abs": 1e-10,
+    "tol_gap_rel": 1e-10,
+    "tol_feas": 1e-10,
+    "tol_ktratio": 1e-8,
+    "max_iter": 500,
+}
+_SCS_SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000}
+_SOLVER_SETTINGS = {"CLARABEL": _CLARABEL_SETTINGS, "SCS": _SCS_SETTINGS}
+_DEFAULT_SOLVERS = ("CLARABEL", "SCS")
+# HiGHS feasibility tolerances for the support LPs (defaults 1e-7 are too loose for tol=1e-9).
+_HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
+# cvxpy status -> accepted? "optimal_inaccurate" is accepted because the solution is
+# verified against (15) afterwards anyway; anything else is a failed design.
+_ACCEPTED_STATUS = {"optimal": True, "optimal_inaccurate": True}
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class LMIResult:
+    """Solution of the LMI (17)-(18).
+
+    Attributes
+    ----------
+    P : ndarray (n, n)
+        Lyapunov matrix ``P = S^{-1}`` (symmetrised).
+    S : ndarray (n, n)
+        The LMI variable ``S = P^{-1}``.
+    Y : ndarray (J, m, n)
+        The LMI variables ``Y^j = kappa^j S``.
+    gains : ndarray (J, m, n)
+        Vertex gains ``kappa^j = Y^j S^{-1}``.
+    objective : float
+        ``tr(P)`` of the returned ``P`` (the objective of (18)).
+    status : str
+        cvxpy status of the accepted solve (``"optimal"`` or ``"optimal_inaccurate"``).
+    solver : str
+        Solver that produced the solution.
+    max_violation : float
+        ``max_j lambda_max(L^j)`` with ``L^j`` the left side of (15) moved to one side,
+        ``L^j = A_cl^jT P A_cl^j - P + Q + kappa^jT R kappa^j`` (must be <= 0 up to the
+        verification tolerance).
+    solve_time_s : float
+        Wall time of the solver call(s), seconds.
+    """
+
+    P: np.ndarray
+    S: np.ndarray
+    Y: np.ndarray
+    gains: np.ndarray
+    objective: float
+    status: str
+    solver: str
+    max_violation: float
+    solve_time_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class RPIResult:
+    """Result of the iteration (25).
+
+    Attributes
+    ----------
+    set : Polytope
+        The last iterate: the maximal robust invariant set when ``status == "converged"``,
+        an outer approximation of it (not invariant) when ``"max_iter"``, and an empty
+        polytope when ``"empty"``.
+    converged : bool
+        ``Omega_{k+1} = Omega_k`` was reached.
+    empty : bool
+        An iterate was empty (so the maximal RPI set is empty).
+    iterations : int
+        Number of one-step updates computed, including the last one (which showed no
+        change when converged).
+    status : str
+        ``"converged"``, ``"empty"`` or ``"max_iter"``.
+    facet_counts : tuple of int
+        Facets of ``Omega_0, Omega_1, ...`` after redundancy removal (an empty iterate
+        counts as 0).
+    """
+
+    set: Polytope
+    converged: bool
+    empty: bool
+    iterations: int
+    status: str
+    facet_counts: tuple
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _as_matrix(x, name: str, shape: tuple) -> np.ndarray:
+    """Return ``x`` as a float array of ``shape`` (``None`` entries are free)."""
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise DimensionError(f"{name}: not a numeric array") from e
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+        raise DimensionError(f"{name}: expected shape {want}, got {a.shape}")
+    if a.size == 0:
+        raise DimensionError(f"{name}: empty array {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise DimensionError(f"{name}: contains non-finite values")
+    return a
+
+
+def _check_vertices(A_vertices) -> np.ndarray:
+    try:
+        A = np.asarray(A_vertices, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise DimensionError("A_vertices: not a numeric array") from e
+    if A.ndim == 2:  # a single matrix is a one-vertex polytope
+        A = A[None]
+    A = _as_matrix(A, "A_vertices", (None, None, None))
+    if A.shape[1] != A.shape[2]:
+        raise DimensionError(f"A_vertices: expected shape (J, n, n), got {A.shape}")
+    return A
+
+
+def _check_weight(M, name: str, k: int, *, definite: bool) -> np.ndarray:
+    """Symmetric positive (semi)definite weight of size ``(k, k)``."""
+    M = _as_matrix(M, name, (k, k))
+    scale = max(1.0, float(np.abs(M).max()))
+    if np.abs(M - M.T).max() > 1e-12 * scale:
+        raise DimensionError(f"{name}: must be symmetric")
+    M = (M + M.T) / 2
+    lam = np.linalg.eigvalsh(M).min()
+    if definite and lam <= 0:
+        raise DimensionError(f"{name}: must be positive definite (min eigenvalue {lam:.3g})")
+    if not definite and lam < -1e-12 * scale:
+        raise DimensionError(f"{name}: must be positive semidefinite (min eigenvalue {lam:.3g})")
+    return M
+
+
+def _psd_sqrt(M: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a symmetric PSD matrix (eigenvalues clipped at 0)."""
+    lam, V = np.linalg.eigh(M)
+    return (V * np.sqrt(np.clip(lam, 0.0, None))) @ V.T
+
+
+# --------------------------------------------------------------------------- LMI
+
+
+def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps: float):
+    import cvxpy as cp
+
+    J, n, _ = A.shape
+    m = B.shape[1]
+    Qh, Rh = _psd_sqrt(Q), _psd_sqrt(R)
+    I_n, I_m = np.eye(n), np.eye(m)
+    S = cp.Variable((n, n), symmetric=True, name="S")
+    Z = cp.Variable((n, n), symmetric=True, name="Z")
+    Y = [cp.Variable((m, n), name=f"Y{j}") for j in range(J)]
+    # Epigraph of tr(S^{-1}): [[Z, I], [I, S]] >= 0  <=>  Z >= S^{-1} (Schur, S > 0).
+    epi = cp.bmat([[Z, I_n], [I_n, S]])
+    cons = [S >> eps * I_n, (epi + epi.T) / 2 >> 0]
+    Znn, Znm, Zmn = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
+    for j in range(J):
+        AS = A[j] @ S + B @ Y[j]
+        M = cp.bmat(
+            [
+                [S, AS.T, S @ Qh, Y[j].T @ Rh],
+                [AS, S, Znn, Znm],
+                [Qh @ S, Znn, I_n, Znm],
+                [Rh @ Y[j], Zmn, Zmn, I_m],
+            ]
+        )
+        # (17); cvxpy wants a visibly symmetric expression for ">>".
+        cons.append((M + M.T) / 2 >> 0)
+    return cp.Problem(cp.Minimize(cp.trace(Z)), cons), S, Y
+
+
+def _solve_once(problem, name: str) -> str:
+    """One solver call; returns the cvxpy status or raises DesignError."""
+    import cvxpy as cp
+
+    try:
+        with warnings.catch_warnings():
+            # cvxpy warns on "optimal_inaccurate"; the solution is verified against (15).
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=name, **_SOLVER_SETTINGS.get(name, {}))
+    except cp.error.SolverError as e:
+        raise DesignError(str(e)) from e
+    if not _ACCEPTED_STATUS.get(problem.status, False):
+        raise DesignError(f"status {problem.status}")
+    return problem.status
+
+
+def _verify_15(A, B, Q, R, P, K) -> np.ndarray:
+    """``lambda_max`` of ``A_cl^T P A_cl - P + Q + K^T R K`` at every vertex, (15)."""
+    Acl = A + B @ K  # (J, n, n)
+    L = np.swapaxes(Acl, 1, 2) @ P @ Acl - P + Q + np.swapaxes(K, 1, 2) @ R @ K
+    L = (L + np.swapaxes(L, 1, 2)) / 2
+    return np.linalg.eigvalsh(L)[:, -1]
+
+
+def _extract(A, B, Q, R, S_var, Y_var, verify_tol: float):
+    """P, S, Y, kappa from the solved variables, and the verified lambda_max of (15)."""
+    if S_var.value is None:
+        raise DesignError("no solution returned")
+    S = (S_var.value + S_var.value.T) / 2
+    if np.linalg.eigvalsh(S).min() <= 0:
+        raise DesignError("the returned S is not positive definite")
+    P = np.linalg.inv(S)
+    P = (P + P.T) / 2
+    Y = np.stack([y.value for y in Y_var])
+    # kappa^j = Y^j S^{-1}: solve with S rather than multiply by its inverse.
+    K = np.linalg.solve(S, np.swapaxes(Y, 1, 2)).swapaxes(1, 2)
+    lam = _verify_15(A, B, Q, R, P, K)
+    bound = verify_tol * max(1.0, float(np.linalg.norm(P, 2)))
+    worst = int(np.argmax(lam))
+    if lam[worst] > bound:
+        raise DesignError(
+            f"solution violates (15) at vertex {worst}: lambda_max = {lam[worst]:.3e} > {bound:.3e}"
+        )
+    return P, S, Y, K, lam
+
+
+def lyapunov_lmi(
+    A_vertices,
+    B,
+    Q,
+    R,
+    *,
+    solver: str | None = None,
+    verify_tol: float = 1e-6,
+    eps: float = 1e-9,
+) -> LMIResult:
+    """Common Lyapunov matrix and vertex gains, eqs. (17)-(18) of the paper.
+
+    Solves
+
+    .. math::
+        \\min_{S, Y^j} \\operatorname{tr}(S^{-1}) \\quad \\text{s.t. (17) at every vertex } j,
+
+    with ``S = P^{-1}`` and ``Y^j = kappa^j S``. The objective ``tr(P) = tr(S^{-1})`` is
+    convex but not linear in ``S``; it is written as its epigraph: an auxiliary
+    symmetric ``Z`` with ``[[Z, I], [I, S]] >= 0``, which for ``S > 0`` is equivalent
+    to ``Z >= S^{-1}`` (Schur complement), and ``tr(Z)`` is minimised. ``S >= eps I``
+    keeps ``S`` away from singular.
+
+    After the solve, (15) is checked with numpy at every vertex:
+    ``lambda_max(A_cl^jT P A_cl^j - P + Q + kappa^jT R kappa^j) <= verify_tol * max(1, ||P||_2)``
+    with ``A_cl^j = A^j + B kappa^j``.
+
+    Parameters
+    ----------
+    A_vertices : array_like (J, n, n)
+        Vertices ``A^j`` of the matrix polytope (a single ``(n, n)`` matrix is one vertex).
+    B : array_like (n, m)
+        Input matrix (common to all vertices).
+    Q : array_like (n, n)
+        State weight, symmetric positive semidefinite (positive definite in the paper).
+    R : array_like (m, m)
+        Input weight, symmetric positive definite.
+    solver : str, optional
+        cvxpy solver name. By default Clarabel, then SCS if Clarabel fails to solve or
+        its solution fails the check of (15).
+    verify_tol : float
+        Relative tolerance of the check of (15).
+    eps : float
+        Lower bound ``S >= eps I``.
+
+    Returns
+    -------
+    LMIResult
+
+    Raises
+    ------
+    DimensionError
+        Inconsistent shapes, non-symmetric or indefinite weights.
+    DesignError
+        The LMI is infeasible or the solvers fail, or the solution violates (15).
+
+    Notes
+    -----
+    With one vertex the optimum is the stabilising solution of the discrete algebraic
+    Riccati equation and ``kappa`` the LQR gain (the tests check this).
+    """
+    A = _check_vertices(A_vertices)
+    J, n, _ = A.shape
+    B = _as_matrix(B, "B", (n, None))
+    m = B.shape[1]
+    Q = _check_weight(Q, "Q", n, definite=False)
+    R = _check_weight(R, "R", m, definite=True)
+    if not verify_tol > 0:
+        raise DimensionError("verify_tol: must be positive")
+    solvers = _DEFAULT_SOLVERS if solver is None else (str(solver).upper(),)
+
+    problem, S_var, Y_var = _lmi_problem(A, B, Q, R, eps)
+    failures = []
+    t0 = time.perf_counter()
+    # The fallback solver is tried when the first one fails to solve OR its solution
+    # fails the independent check of (15).
+    for name in solvers:
+        try:
+            status = _solve_once(problem, name)
+            P, S, Y, K, lam = _extract(A, B, Q, R, S_var, Y_var, verify_tol)
+        except DesignError as e:
+            failures.append(f"{name}: {e}")
+            continue
+        break
+    else:
+        raise DesignError("LMI (17)-(18) failed: " + "; ".join(failures))
+    elapsed = time.perf_counter() - t0
+    worst = int(np.argmax(lam))
+    return LMIResult(
+        P=_readonly(P),
+        S=_readonly(S),
+        Y=_readonly(Y),
+        gains=_readonly(K),
+        objective=float(np.trace(P)),
+        status=status,
+        solver=name,
+        max_violation=float(lam[worst]),
+        solve_time_s=elapsed,
+    )
+
+
+def terminal_cost(A_vertices, B, Phi, Lambda, **kwargs) -> LMIResult:
+    """Terminal cost ``Upsilon(x) = x^T P x`` of section 3.3.
+
+    The paper follows "a similar procedure to (18)" for the nominal system with the MPC
+    weights: this is :func:`lyapunov_lmi` with ``Q = Phi`` and ``R = Lambda``. The
+    returned ``P`` is ``P_Upsilon``; ``gains`` are the corresponding vertex gains.
+
+    Parameters
+    ----------
+    A_vertices : array_like (J, n, n)
+    B : array_like (n, m)
+    Phi : array_like (n, n)
+        MPC state weight of (28), symmetric positive semidefinite.
+    Lambda : array_like (m, m)
+        MPC input weight of (28), symmetric positive definite.
+    **kwargs
+        Passed to :func:`lyapunov_lmi` (``solver``, ``verify_tol``, ``eps``).
+
+    Returns
+    -------
+    LMIResult
+    """
+    return lyapunov_lmi(A_vertices, B, Phi, Lambda, **kwargs)
+
+
+def explicit_vertex_gains(A_vertices, B, P, R) -> np.ndarray:
+    """Explicit gain (23) at every vertex, ``K^j = -(R + B^T P B)^{-1} B^T P A^j``.
+
+    Parameters
+    ----------
+    A_vertices : array_like (J, n, n)
+    B : array_like (n, m)
+    P : array_like (n, n)
+        Lyapunov matrix from :func:`lyapunov_lmi`.
+    R : array_like (m, m)
+
+    Returns
+    -------
+    ndarray (J, m, n)
+    """
+    A = _check_vertices(A_vertices)
+    n = A.shape[1]
+    B = _as_matrix(B, "B", (n, None))
+    P = _check_weight(P, "P", n, definite=True)
+    R = _check_weight(R, "R", B.shape[1], definite=True)
+    return -np.linalg.solve(R + B.T @ P @ B, B.T @ P) @ A
+
+
+# --------------------------------------------------------------------------- RPI
+
+
+def _check_polytope(S, name: str, dim: int) -> Polytope:
+    if not isinstance(S, Polytope):
+        raise DimensionError(f"{name}: expected a Polytope, got {type(S).__name__}")
+    if S.A.shape[1] != dim:
+        raise DimensionError(f"{name}: expected dimension {dim}, got {S.A.shape[1]}")
+    return S
+
+
+def _support_lp(P: Polytope, D: np.ndarray) -> np.ndarray:
+    """``h_P(d)`` for the rows of ``D (k, n)``, one HiGHS LP each (``+inf`` if unbounded).
+
+    LPs rather than :meth:`Polytope.support`, which enumerates vertices (float cdd) for a
+    bounded set: the convergence test must not depend on a vertex enumeration.
+    """
+    from scipy.optimize import linprog
+
+    h = np.empty(D.shape[0])
+    for i, d in enumerate(D):
+        res = linprog(-d, A_ub=P.A, b_ub=P.b, bounds=(None, None), method="highs", options=_HIGHS)
+        if res.status == 3:
+            h[i] = np.inf
+        elif res.status == 0:
+            h[i] = -res.fun
+        else:
+            raise DesignError(f"support LP of the convergence test failed: {res.message}")
+    return h
+
+
+def _minimal_or_none(P: Polytope) -> Polytope | None:
+    """Redundancy-free ``P``, or ``None`` if ``P`` is empty."""
+    try:
+        if P.is_empty():
+            return None
+        M = P.minimal()
+    except EmptySetError:
+        return None
+    return None if M.is_empty() else M
+
+
+def maximal_rpi(
+    A_vertices,
+    X: Polytope,
+    W: Polytope | None = None,
+    *,
+    B=None,
+    gains=None,
+    U: Polytope | None = None,
+    max_iter: int = 50,
+    tol: float = 1e-9,
+    progress: Callable[[int, int], None] | None = None,
+) -> RPIResult:
+    """Maximal robust positively invariant set by the one-step operator (25).
+
+    Closed loop at the vertices ``A_cl^j = A^j + B kappa^j`` (``A^j`` alone when ``B``
+    and ``gains`` are omitted: the autonomous case). Section 3.3:
+
+    1. ``Omega_0 = X ∩ {x : kappa^j x ∈ U for all j}`` (``X`` alone without ``U``);
+    2. ``Omega_{k+1} = Omega_k ∩ (⋂_j Q^j(Omega_k))`` with the one-step operator (25)
+       ``Q^j(Omega) = {x ∈ X : kappa^j x ∈ U, A_cl^j x + w ∈ Omega for all w ∈ W}``;
+    3. stop when ``Omega_{k+1} = Omega_k`` or ``Omega_{k+1} = ∅``.
+
+    In H-representation, with ``Omega = {x : H x <= h}``,
+    ``{x : A_cl^j x + w ∈ Omega ∀ w ∈ W} = {x : H A_cl^j x <= h - h_W(H)}``, exactly
+    (``h_W`` the support function of ``W``, row by row). The ``X`` and ``U`` parts of
+    ``Q^j`` are already rows of ``Omega_k ⊆ Omega_0`` and are not repeated.
+
+    Each iterate is made redundancy-free and tested for emptiness (an undetected empty
+    set shows as facet counts exploding). Convergence ``Omega_{k+1} = Omega_k`` is
+    tested as ``Omega_k ⊆ Omega_{k+1}`` (the other inclusion holds by construction):
+    ``h_{Omega_k}(a_i) <= b_i + tol ||a_i||`` for every row ``(a_i, b_i)`` of
+    ``Omega_{k+1}``.
+
+    Parameters
+    ----------
+    A_vertices : array_like (J, n, n)
+        Vertices ``A^j`` of the matrix polytope.
+    X : Polytope (dim n)
+        State constraint set.
+    W : Polytope (dim n), optional
+        Additive disturbance set, bounded and non-empty. None means no disturbance.
+    B : array_like (n, m), optional
+        Input matrix; required with ``gains``.
+    gains : array_like (J, m, n), optional
+        Vertex gains ``kappa^j`` (from :func:`lyapunov_lmi` or
+        :func:`explicit_vertex_gains`); required with ``B``.
+    U : Polytope (dim m), optional
+        Input constraint set; requires ``gains``.
+    max_iter : int
+        Maximum number of one-step updates.
+    tol : float
+        Absolute tolerance (in the units of the normalised rows) of the convergence test.
+    progress : callable(iteration, n_facets), optional
+        Called after ``Omega_0`` (iteration 0) and after every update.
+
+    Returns
+    -------
+    RPIResult
+
+    Raises
+    ------
+    DimensionError
+        Inconsistent shapes or arguments, an empty or unbounded ``W``.
+    """
+    A = _check_vertices(A_vertices)
+    J, n, _ = A.shape
+    _check_polytope(X, "X", n)
+    if (B is None) != (gains is None):
+        raise DimensionError("B, gains: give both (closed loop) or neither (autonomous)")
+    if B is not None:
+        B = _as_matrix(B, "B", (n, None))
+        m = B.shape[1]
+        K = np.asarray(gains, dtype=float)
+        if K.ndim == 2 and J == 1:
+            K = K[None]
+        K = _as_matrix(K, "gains", (J, m, n))
+        Acl = A + B @ K
+    else:
+        K = None
+        Acl = A
+    if U is not None:
+        if K is None:
+            raise DimensionError("U: input constraints need B and gains")
+        _check_polytope(U, "U", K.shape[1])
+    if W is not None:
+        _check_polytope(W, "W", n)
+        if W.is_empty():
+            raise DimensionError("W: must be non-empty")
+        if not W.is_bounded():
+            raise DimensionError("W: must be bounded")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
+        raise DimensionError("max_iter: must be a non-negative integer")
+    if not tol > 0:
+        raise DimensionError("tol: must be positive")
+
+    def report(k: int, n_facets: int) -> None:
+        if progress is not None:
+            progress(k, n_facets)
+
+    # Omega_0 = X ∩ {x : kappa^j x ∈ U ∀ j}.
+    H0, h0 = [X.A], [X.b]
+    if U is not None:
+        for j in range(J):
+            H0.append(U.A @ K[j])
+            h0.append(U.b)
+    omega = _minimal_or_none(Polytope(np.vstack(H0), np.concatenate(h0)))
+    counts = [0 if omega is None else omega.A.shape[0]]
+    report(0, counts[0])
+    if omega is None:
+        return RPIResult(Polytope.empty(n), False, True, 0, "empty", tuple(counts))
+
+    for k in range(1, max_iter + 1):
+        H, h = omega.A, omega.b
+        h_pd = h - (W.support(H) if W is not None else 0.0)  # rows of Omega ⊖ W
+        cand = Polytope(
+            np.vstack([H] + [H @ Acl[j] for j in range(J)]),
+            np.concatenate([h] + [h_pd] * J),
+        )
+        new = _minimal_or_none(cand)
+        counts.append(0 if new is None else new.A.shape[0])
+        report(k, counts[-1])
+        if new is None:
+            return RPIResult(Polytope.empty(n), False, True, k, "empty", tuple(counts))
+        # Omega_k ⊆ Omega_{k+1}? (Omega_{k+1} ⊆ Omega_k by construction.)
+        norms = np.linalg.norm(new.A, axis=1)
+        if np.all(_support_lp(omega, new.A) <= new.b + tol * norms):
+            return RPIResult(new, True, False, k, "converged", tuple(counts))
+        omega = new
+    return RPIResult(omega, False, False, max_iter, "max_iter", tuple(counts))
