@@ -1,0 +1,267 @@
+"""The Zenoh adapter: configuration, sessions, the QoS of each key, liveliness, stop signals.
+
+The only module of the project that imports ``zenoh``. Thin on purpose: key expressions come
+from :mod:`tubempc.keys`, payloads from :mod:`tubempc.messages`; the QoS table below is
+explained in ``docs/wire.md``.
+
+Rule of the table: every publication uses congestion control ``DROP``. With ``BLOCK`` a
+subscriber that cannot keep up (a slow recorder) back-pressures the router and, after
+``congestion_control/block/wait_before_close``, gets its transport closed; either way one slow
+reader would slow or break the control loop. Rare announcements (design info, run info) are
+re-published by their owners instead, and the design artefact itself travels by query.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import zenoh
+
+from tubempc import keys
+from tubempc import messages as m
+
+__all__ = [
+    "QoS",
+    "QOS",
+    "MSGPACK",
+    "make_config",
+    "open_session",
+    "declare_publisher",
+    "state_publisher",
+    "command_publisher",
+    "diagnostics_publisher",
+    "design_info_publisher",
+    "events_publisher",
+    "run_info_publisher",
+    "put_message",
+    "latest_channel",
+    "subscribe_latest",
+    "declare_alive",
+    "watch_alive",
+    "sample_time_ns",
+    "install_stop_handler",
+]
+
+MSGPACK = "application/msgpack"
+"""Zenoh encoding of every tubempc payload (informational; the payload carries its type)."""
+
+
+@dataclass(frozen=True)
+class QoS:
+    """Quality of service of one kind of key."""
+
+    priority: zenoh.Priority
+    congestion_control: zenoh.CongestionControl
+    express: bool
+
+
+_DROP = zenoh.CongestionControl.DROP
+
+QOS: dict[str, QoS] = {
+    # The control loop: highest priority, never blocks, not batched.
+    "state": QoS(zenoh.Priority.REAL_TIME, _DROP, express=True),
+    "cmd": QoS(zenoh.Priority.REAL_TIME, _DROP, express=True),
+    # Observability: below the loop, batched for throughput, dropped under congestion.
+    "diag": QoS(zenoh.Priority.DATA, _DROP, express=False),
+    "events": QoS(zenoh.Priority.DATA, _DROP, express=False),
+    # Rare announcements, re-published by their owner; above bulk data.
+    "design_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
+    "run_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
+    # Replies of the design queryable (used by Query.reply and Session.get).
+    "design": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
+}
+"""QoS per key kind (:func:`tubempc.keys.kind_of`); see ``docs/wire.md``."""
+
+
+def make_config(
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | None = None,
+    multicast: bool | None = None,
+    *,
+    timestamping: bool | None = None,
+    lease_ms: int | None = None,
+    retry_max_ms: int = 1000,
+    real_time_queue: int | None = 16,
+) -> zenoh.Config:
+    """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
+
+    mode : "peer" | "client" | "router"; ``None`` keeps the file's mode (else "peer").
+    connect, listen : endpoints such as ``tcp/127.0.0.1:7447``.
+    multicast : UDP multicast scouting; ``None`` keeps the file's setting, and without a file
+        means off (explicit endpoints only: containers and CI have no multicast).
+    timestamping : ``timestamping/enabled`` (so samples carry a timestamp in peer mode).
+    lease_ms : ``transport/link/tx/lease`` (how soon a silent peer counts as lost).
+
+    real_time_queue : batches in the REAL_TIME transmit queue (``transport/link/tx/queue/
+        size/real_time``, Zenoh's default 2, maximum 16). An express message is a batch of its
+        own, so with 2 a burst (one plant publishing the states of many robots in one tick)
+        overflows the queue and DROP loses messages: measured on 127.0.0.1, 2000 express
+        messages at ~10 kHz lost 20-60 through a router with the default, none with 16 on
+        every node. An external router (zenohd) needs the same setting. ``None`` keeps the
+        file's/default value.
+
+    With ``connect`` endpoints, ``connect/timeout_ms`` is ``-1`` and ``exit_on_failure`` is
+    false, and the retry period is capped at ``retry_max_ms``: services can start in any order.
+    Checked with zenoh 1.10.2: a client's ``open()`` then waits until the router appears
+    (with the default ``timeout_ms: 0`` it raises "Unable to connect" at once); a peer's
+    ``open()`` returns and connects in the background (with ``timeout_ms: 0`` it gave up).
+    """
+    if mode not in (None, "peer", "client", "router"):
+        raise ValueError(f"mode must be peer, client or router, got {mode!r}")
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+
+    def put(key: str, value: object) -> None:
+        conf.insert_json5(key, json.dumps(value))
+
+    if mode is not None or not config_file:
+        put("mode", mode or "peer")
+    if multicast is not None or not config_file:
+        put("scouting/multicast/enabled", bool(multicast))
+    if listen:
+        put("listen/endpoints", list(listen))
+    if connect:
+        put("connect/endpoints", list(connect))
+        put("connect/timeout_ms", -1)
+        put("connect/exit_on_failure", False)
+        put(
+            "connect/retry",
+            {
+                "period_init_ms": 100,
+                "period_max_ms": int(retry_max_ms),
+                "period_increase_factor": 2,
+            },
+        )
+    if real_time_queue is not None:
+        put("transport/link/tx/queue/size/real_time", int(real_time_queue))
+    if timestamping is not None:
+        put("timestamping/enabled", bool(timestamping))
+    if lease_ms is not None:
+        put("transport/link/tx/lease", int(lease_ms))
+    return conf
+
+
+@contextmanager
+def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
+    """``with open_session(conf) as session:`` — the session is always closed (a session left
+    open with a callback subscriber hangs the interpreter at exit)."""
+    session = zenoh.open(conf)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher on a concrete tubempc key with the QoS of its kind."""
+    qos = QOS[keys.kind_of(key)]
+    return session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding(MSGPACK),
+        priority=qos.priority,
+        congestion_control=qos.congestion_control,
+        express=qos.express,
+    )
+
+
+def state_publisher(session: zenoh.Session, robot: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.state(robot))
+
+
+def command_publisher(session: zenoh.Session, robot: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.cmd(robot))
+
+
+def diagnostics_publisher(session: zenoh.Session, robot: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.diag(robot))
+
+
+def design_info_publisher(session: zenoh.Session) -> zenoh.Publisher:
+    return declare_publisher(session, keys.DESIGN_INFO)
+
+
+def events_publisher(session: zenoh.Session, service: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.events(service))
+
+
+def run_info_publisher(session: zenoh.Session) -> zenoh.Publisher:
+    return declare_publisher(session, keys.RUN_INFO)
+
+
+def put_message(publisher: zenoh.Publisher, msg: m.Message) -> None:
+    """Encode and publish one message."""
+    publisher.put(m.encode(msg))
+
+
+def latest_channel() -> zenoh.handlers.RingChannel:
+    """A handler that keeps only the newest sample (``RingChannel(1)``): "latest state"."""
+    return zenoh.handlers.RingChannel(1)
+
+
+def subscribe_latest(session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
+    """A subscriber whose ``try_recv()`` / ``recv()`` give the newest sample only."""
+    return session.declare_subscriber(key_expr, latest_channel())
+
+
+def declare_alive(session: zenoh.Session, service: str) -> zenoh.LivelinessToken:
+    """Declare ``tubempc/alive/<service>``; it disappears when the session ends or dies."""
+    return session.liveliness().declare_token(keys.alive(service))
+
+
+def watch_alive(
+    session: zenoh.Session,
+    pattern: str | None,
+    on_change: Callable[[str, bool], None],
+    *,
+    history: bool = True,
+) -> zenoh.Subscriber:
+    """Call ``on_change(service, alive)`` when a liveliness token matching ``pattern``
+    (default ``tubempc/alive/*``) appears (True) or goes away (False). With ``history`` the
+    tokens already present are reported at once. The callback runs on a Zenoh thread: keep
+    it short (set an Event, put on a queue)."""
+
+    def callback(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            name = keys.service_of(key)
+        except m.MessageError:
+            name = key
+        on_change(name, sample.kind == zenoh.SampleKind.PUT)
+
+    return session.liveliness().declare_subscriber(
+        pattern or keys.all_alive(), callback, history=history
+    )
+
+
+def sample_time_ns(sample: zenoh.Sample) -> int | None:
+    """The sample's Zenoh timestamp as Unix-epoch ns, or ``None`` if it has none (peer mode
+    without timestamping; a router stamps the samples it routes)."""
+    ts = sample.timestamp
+    if ts is None:
+        return None
+    return int(ts.get_time_as_ntp64().as_nanos())
+
+
+def install_stop_handler(
+    signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM),
+) -> threading.Event:
+    """Return an Event set on SIGINT/SIGTERM, so a service finishes its files and closes its
+    session instead of dying (Python's default SIGTERM exits without cleanup).
+
+    Call it from the main thread, after the session is open: a client's ``open()`` may wait
+    for the router, and until then the default handlers let a stop signal end the process.
+    """
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    for sig in signals:
+        signal.signal(sig, handler)
+    return stop

@@ -1,0 +1,405 @@
+"""The recorder service: everything on ``tubempc/**`` into MCAP, without ever slowing the bus.
+
+Recipe
+    1. The Zenoh callback only enqueues ``(key, payload bytes, zenoh timestamp, receive ns)``
+       into a bounded queue; a full queue drops the sample and counts it.
+    2. A writer thread validates each payload (:func:`tubempc.messages.decode` with the type
+       its key implies, and the robot/service in the payload must match the key) and writes it
+       with :class:`tubempc.recording.RotatingRecorder`: one channel per key, message encoding
+       ``msgpack``, log time = receive time, publish time = the Zenoh timestamp if the sample
+       has one, else the payload's ``stamp_ns``. A refused sample is kept on the ``/_invalid``
+       channel (its key, the reason, its first 64 KiB) and counted.
+    3. The open chunk is flushed to the OS every ``flush_interval_s``: a SIGKILL loses at most
+       that much. SIGINT/SIGTERM (or ``stop_event``) drain the queue and finish the file; the
+       counts go to an ``Event`` on ``tubempc/events/<service>`` and to ``<stem>.stats.json``
+       beside the first file.
+
+:func:`main` takes a ``zenoh.Config`` and keyword arguments; the ``tubempc`` CLI parses its
+command line with :func:`add_arguments` / :func:`from_args`. ``python -m services.recorder`` is
+a minimal stand-alone entry point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services import bus
+from tubempc import keys
+from tubempc import messages as m
+from tubempc import recording as rec
+from tubempc.errors import MessageError, RecordingError
+
+__all__ = ["RecorderStats", "main", "add_arguments", "from_args", "stats_path_for"]
+
+SERVICE = "recorder"
+_STOP = object()
+
+
+@dataclasses.dataclass
+class RecorderStats:
+    """What one recorder run saw. ``received`` = samples the callback got; ``dropped`` = lost
+    to a full queue; ``written`` = messages in the files (valid + invalid + own events);
+    ``seq_gaps`` = missing sequence numbers per key (lost before reaching the recorder);
+    ``seq_regressions`` = duplicated or reordered samples."""
+
+    paths: list[str]
+    received: int = 0
+    dropped: int = 0
+    deletes: int = 0
+    written: int = 0
+    invalid: int = 0
+    channels: dict[str, int] = dataclasses.field(default_factory=dict)
+    seq_gaps: dict[str, int] = dataclasses.field(default_factory=dict)
+    seq_regressions: int = 0
+    started_ns: int = 0
+    stopped_ns: int = 0
+    flush_interval_s: float = 0.0
+    queue_max: int = 0
+    clean: bool = False
+    error: str | None = None
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+
+def stats_path_for(recording: str | os.PathLike) -> Path:
+    """``run.mcap`` → ``run.stats.json``."""
+    path = Path(recording)
+    return path.with_name(f"{path.stem}.stats.json")
+
+
+class _Intake:
+    """The subscriber callback: hand over and return. Never blocks, never raises."""
+
+    def __init__(self, queue_max: int):
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_max)
+        self._lock = threading.Lock()
+        self.received = 0
+        self.dropped = 0
+        self.deletes = 0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        if sample.kind != zenoh.SampleKind.PUT:
+            with self._lock:
+                self.deletes += 1
+            return
+        item = (str(sample.key_expr), sample.payload.to_bytes(), sample.timestamp, recv_ns)
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            with self._lock:
+                self.received += 1
+                self.dropped += 1
+            return
+        with self._lock:
+            self.received += 1
+
+
+class _Writer(threading.Thread):
+    """Drains the queue into the recording; flushes on time when idle."""
+
+    def __init__(self, intake: _Intake, recorder: rec.RotatingRecorder, tick_s: float):
+        super().__init__(name="recorder-writer", daemon=True)
+        self.intake = intake
+        self.recorder = recorder
+        self.tick_s = tick_s
+        self.invalid = 0
+        self.seq_last: dict[str, int] = {}
+        self.seq_gaps: Counter[str] = Counter()
+        self.seq_regressions = 0
+        self.error: BaseException | None = None
+        self._design_hash: str | None = None
+        self._run_info_seen = False
+
+    def run(self) -> None:
+        try:
+            while True:
+                try:
+                    item = self.intake.queue.get(timeout=self.tick_s)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    return
+                if item is not None:
+                    self.process(*item)
+                self.recorder.maybe_flush()
+        except (RecordingError, OSError, ValueError) as exc:  # disk full, file gone...
+            self.error = exc
+
+    def process(self, key: str, payload: bytes, timestamp: Any, recv_ns: int) -> None:
+        ts_ns = int(timestamp.get_time_as_ntp64().as_nanos()) if timestamp is not None else None
+        try:
+            msg = self._validate(key, payload)
+        except MessageError as exc:
+            self.invalid += 1
+            self.recorder.write(
+                rec.INVALID_TOPIC,
+                rec.encode_invalid(key, str(exc), payload),
+                recv_ns,
+                ts_ns if ts_ns is not None else recv_ns,
+                self.invalid,
+            )
+            return
+        self._track_seq(key, msg.seq)
+        publish_ns = ts_ns if ts_ns is not None else msg.stamp_ns
+        self.recorder.write(key, payload, recv_ns, publish_ns, msg.seq)
+        if isinstance(msg, m.RunInfo) and not self._run_info_seen:
+            self._run_info_seen = True
+            self.recorder.add_metadata(
+                "tubempc.run_info",
+                {
+                    "scenario": json.dumps(msg.scenario, sort_keys=True),
+                    "robots": json.dumps(list(msg.robots)),
+                    "clock": msg.clock,
+                },
+            )
+        elif isinstance(msg, m.DesignInfo) and msg.design_hash != self._design_hash:
+            self._design_hash = msg.design_hash
+            self.recorder.add_metadata(
+                "tubempc.design_info",
+                {
+                    "design_hash": msg.design_hash,
+                    "problem_hash": msg.problem_hash,
+                    "schema_version": str(msg.schema_version),
+                    "path": msg.path,
+                    "n_facets": str(msg.n_facets),
+                },
+            )
+
+    @staticmethod
+    def _validate(key: str, payload: bytes) -> m.Message:
+        cls = keys.message_type_for_key(key)
+        if cls is None:
+            raise MessageError("no message is published on this key", field="key")
+        msg = m.decode(payload, expected_type=cls)
+        kind = keys.kind_of(key)
+        if kind in keys.ROBOT_KINDS and msg.robot != keys.robot_of(key):
+            raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
+        if kind == "events" and msg.service != keys.service_of(key):
+            raise MessageError(f"service {msg.service!r} published on {key!r}", field="service")
+        return msg
+
+    def _track_seq(self, key: str, seq: int) -> None:
+        last = self.seq_last.get(key)
+        if last is not None:
+            if seq > last + 1:
+                self.seq_gaps[key] += seq - last - 1
+            elif seq <= last:
+                self.seq_regressions += 1
+                return
+        self.seq_last[key] = seq
+
+
+def main(
+    conf: zenoh.Config,
+    out_path: str | os.PathLike,
+    *,
+    rotate_bytes: int | None = None,
+    rotate_seconds: float | None = None,
+    flush_interval_s: float = 0.5,
+    queue_max: int = 100_000,
+    stop_event: threading.Event | None = None,
+    ready_event: threading.Event | None = None,
+    key_expr: str = keys.ALL,
+    service: str = SERVICE,
+    compression: str = "zstd",
+    chunk_size: int = 256 * 1024,
+    switch_interval_s: float | None = 0.0002,
+) -> RecorderStats:
+    """Record ``key_expr`` until ``stop_event`` is set (or SIGINT/SIGTERM if it is ``None``).
+
+    Writes ``out_path`` (or, if it exists or rotation is on, ``<stem>-NNNN.mcap`` parts, never
+    overwriting), then ``<stem>.stats.json`` beside the first file. ``ready_event`` is set once
+    the subscriber is declared. Returns the :class:`RecorderStats`; raises
+    :class:`~tubempc.errors.RecordingError` if the file cannot be written.
+
+    ``switch_interval_s`` shortens the interpreter's GIL switch interval while recording
+    (restored on return), so the Zenoh callback thread is not kept waiting ~5 ms behind the
+    writer thread; with the default, bursts into the recorder overflowed the router's queue.
+    """
+    service = m.check_name(service, "service", reserved=False)
+    previous_switch = sys.getswitchinterval()
+    if switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
+    try:
+        return _record(
+            conf,
+            out_path,
+            rotate_bytes=rotate_bytes,
+            rotate_seconds=rotate_seconds,
+            flush_interval_s=flush_interval_s,
+            queue_max=queue_max,
+            stop_event=stop_event,
+            ready_event=ready_event,
+            key_expr=key_expr,
+            service=service,
+            compression=compression,
+            chunk_size=chunk_size,
+        )
+    finally:
+        sys.setswitchinterval(previous_switch)
+
+
+def _record(
+    conf: zenoh.Config,
+    out_path: str | os.PathLike,
+    *,
+    rotate_bytes: int | None,
+    rotate_seconds: float | None,
+    flush_interval_s: float,
+    queue_max: int,
+    stop_event: threading.Event | None,
+    ready_event: threading.Event | None,
+    key_expr: str,
+    service: str,
+    compression: str,
+    chunk_size: int,
+) -> RecorderStats:
+    with bus.open_session(conf) as session:
+        stop = stop_event if stop_event is not None else bus.install_stop_handler()
+        recorder = rec.RotatingRecorder(
+            out_path,
+            rotate_bytes=rotate_bytes,
+            rotate_seconds=rotate_seconds,
+            metadata={"service": service, "key_expr": key_expr},
+            flush_interval_s=flush_interval_s,
+            compression=compression,
+            chunk_size=chunk_size,
+        )
+        recorder.start()
+        stats = RecorderStats(
+            paths=[str(recorder.paths[0])],
+            started_ns=time.time_ns(),
+            flush_interval_s=flush_interval_s,
+            queue_max=queue_max,
+        )
+        intake = _Intake(queue_max)
+        writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4))
+        writer.start()
+        events = bus.events_publisher(session, service)
+        seq = iter(range(2**62))
+
+        def event(kind: str, text: str) -> m.Event:
+            return m.Event(
+                seq=next(seq),
+                stamp_ns=time.time_ns(),
+                service=service,
+                kind=kind,
+                text=text[: m.MAX_TEXT_LEN],
+            )
+
+        subscriber = session.declare_subscriber(key_expr, intake)
+        token = bus.declare_alive(session, service)
+        try:
+            bus.put_message(events, event("started", f"recording {key_expr} to {stats.paths[0]}"))
+            if ready_event is not None:
+                ready_event.set()
+            reported_drops = 0
+            while not stop.wait(0.2):
+                if not writer.is_alive():
+                    break
+                if intake.dropped > reported_drops:
+                    n, reported_drops = intake.dropped - reported_drops, intake.dropped
+                    bus.put_message(events, event("dropped", f"{n} samples dropped (queue full)"))
+        finally:
+            subscriber.undeclare()
+            stats.received, stats.dropped = intake.received, intake.dropped
+            stats.deletes = intake.deletes
+            if writer.is_alive():
+                # The last record of the file: the intake counts (the subscriber is gone).
+                counts = {"received": stats.received, "dropped": stats.dropped}
+                last = event("stopping", json.dumps(counts, sort_keys=True))
+                intake.queue.put((keys.events(service), m.encode(last), None, time.time_ns()))
+                intake.queue.put(_STOP)
+                writer.join(timeout=120.0)
+            try:
+                recorder.finish()
+            finally:
+                stats.stopped_ns = time.time_ns()
+                stats.paths = [str(p) for p in recorder.paths]
+                stats.written = recorder.messages_written
+                stats.channels = dict(recorder.channel_counts)
+                stats.invalid = writer.invalid
+                stats.seq_gaps = dict(writer.seq_gaps)
+                stats.seq_regressions = writer.seq_regressions
+                stats.error = None if writer.error is None else str(writer.error)
+                stats.clean = writer.error is None and not writer.is_alive()
+                _write_stats(stats)
+                text = json.dumps(
+                    {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
+                )
+                bus.put_message(events, event("stopped" if stats.clean else "error", text))
+                token.undeclare()
+    if writer.error is not None:
+        raise RecordingError(f"recorder failed: {writer.error}") from writer.error
+    return stats
+
+
+def _write_stats(stats: RecorderStats) -> None:
+    path = stats_path_for(stats.paths[0])
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(stats.to_json() + "\n")
+    os.replace(tmp, path)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The recorder's own options (not the Zenoh ones, which the CLI adds for every service)."""
+    parser.add_argument("--out", required=True, help="MCAP file to write (never overwritten)")
+    parser.add_argument(
+        "--rotate-bytes", type=int, default=None, help="start a new part at N bytes"
+    )
+    parser.add_argument(
+        "--rotate-seconds", type=float, default=None, help="start a new part after S seconds"
+    )
+    parser.add_argument(
+        "--flush-interval", type=float, default=0.5, help="seconds between chunk flushes"
+    )
+    parser.add_argument("--queue-max", type=int, default=100_000, help="intake queue bound")
+    parser.add_argument("--key-expr", default=keys.ALL, help="what to record")
+
+
+def from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of :func:`main` (besides ``conf``) from :func:`add_arguments`."""
+    return {
+        "out_path": args.out,
+        "rotate_bytes": args.rotate_bytes,
+        "rotate_seconds": args.rotate_seconds,
+        "flush_interval_s": args.flush_interval,
+        "queue_max": args.queue_max,
+        "key_expr": args.key_expr,
+    }
+
+
+def _standalone(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__)
+    parser.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 config")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    conf = bus.make_config(args.mode, args.connect, args.listen, args.config)
+    try:
+        stats = main(conf, **from_args(args))
+    except RecordingError as exc:
+        print(f"recorder: {exc}", file=sys.stderr)
+        return 1
+    print(stats.to_json())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_standalone())

@@ -1,0 +1,136 @@
+"""tubempc.keys: build/parse round trips, refusal of bad ids and foreign keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.errors import MessageError
+
+
+@pytest.mark.parametrize("robot", ["r1", "robot_07", "A-b_c", "x" * 64, "0"])
+@pytest.mark.parametrize(
+    "build, kind, cls",
+    [
+        (keys.state, "state", m.State),
+        (keys.cmd, "cmd", m.Command),
+        (keys.diag, "diag", m.Diagnostics),
+    ],
+)
+def test_robot_keys_round_trip(robot, build, kind, cls):
+    key = build(robot)
+    assert key == f"tubempc/{robot}/{kind}"
+    assert keys.robot_of(key) == robot
+    assert keys.kind_of(key) == kind
+    assert keys.message_type_for_key(key) is cls
+
+
+@pytest.mark.parametrize(
+    "key, kind, cls",
+    [
+        (keys.DESIGN, "design", None),
+        (keys.DESIGN_INFO, "design_info", m.DesignInfo),
+        (keys.RUN_INFO, "run_info", m.RunInfo),
+        (keys.events("plant"), "events", m.Event),
+        (keys.alive("controller-2"), "alive", None),
+    ],
+)
+def test_fixed_keys(key, kind, cls):
+    assert keys.kind_of(key) == kind
+    assert keys.message_type_for_key(key) is cls
+    with pytest.raises(MessageError, match="not a per-robot key"):
+        keys.robot_of(key)
+
+
+def test_constants_and_wildcards():
+    assert keys.DESIGN == "tubempc/design/artefact"
+    assert keys.DESIGN_INFO == "tubempc/design/info"
+    assert keys.RUN_INFO == "tubempc/run/info"
+    assert keys.ALL == "tubempc/**"
+    assert keys.all_states() == "tubempc/*/state"
+    assert keys.all_cmds("fleetA") == "tubempc/fleetA$*/cmd"
+    assert keys.all_diags() == "tubempc/*/diag"
+    assert keys.all_alive() == "tubempc/alive/*"
+    assert keys.all_events() == "tubempc/events/*"
+    assert keys.service_of(keys.events("recorder")) == "recorder"
+    assert keys.service_of(keys.alive("plant")) == "plant"
+
+
+def test_wildcards_match_with_zenoh():
+    # The library never imports zenoh; the test checks the expressions with the real parser.
+    zenoh = pytest.importorskip("zenoh")
+    ke = zenoh.KeyExpr
+    assert ke(keys.all_states()).intersects(ke(keys.state("r1")))
+    assert not ke(keys.all_states()).intersects(ke(keys.cmd("r1")))
+    assert ke(keys.all_states("fleetA")).intersects(ke(keys.state("fleetA-07")))
+    assert not ke(keys.all_states("fleetA")).intersects(ke(keys.state("fleetB-07")))
+    assert ke(keys.ALL).includes(ke(keys.DESIGN))
+    for key in (keys.state("a"), keys.events("x"), keys.alive("y"), keys.DESIGN_INFO):
+        assert str(ke(key)) == key  # already canonical
+
+
+BAD_ROBOTS = [
+    ("", "must match"),
+    ("a/b", "must match"),
+    ("a b", "must match"),
+    ("*", "must match"),
+    ("**", "must match"),
+    ("a$*", "must match"),
+    ("é", "must match"),
+    ("x" * 65, "must match"),
+    ("design", "reserved"),
+    ("events", "reserved"),
+    ("alive", "reserved"),
+    ("run", "reserved"),
+    (None, "must be a string"),
+    (7, "must be a string"),
+]
+
+
+@pytest.mark.parametrize("robot, match", BAD_ROBOTS)
+def test_bad_robot_ids(robot, match):
+    for build in (keys.state, keys.cmd, keys.diag):
+        with pytest.raises(MessageError, match=match) as info:
+            build(robot)
+        assert info.value.field == "robot"
+
+
+@pytest.mark.parametrize("service", ["", "a/b", "*", None])
+def test_bad_service_names(service):
+    with pytest.raises(MessageError):
+        keys.events(service)
+    with pytest.raises(MessageError):
+        keys.alive(service)
+
+
+def test_bad_fleet_prefix():
+    with pytest.raises(MessageError) as info:
+        keys.all_states("a/b")
+    assert info.value.field == "fleet_prefix"
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "tubempc",
+        "tubempc/r1",
+        "tubempc/r1/state/extra",
+        "other/r1/state",
+        "tubempc/r1/odometry",
+        "tubempc/*/state",
+        "tubempc/design/state",
+        "tubempc/design/other",
+        "tubempc/run/other",
+        "tubempc/events/a b",
+        "tubempc//state",
+        "",
+        42,
+    ],
+)
+def test_foreign_keys_refused(key):
+    with pytest.raises(MessageError) as info:
+        keys.kind_of(key)
+    assert info.value.field == "key"
+    with pytest.raises(MessageError):
+        keys.message_type_for_key(key)

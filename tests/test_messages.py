@@ -1,0 +1,340 @@
+"""tubempc.messages: round trips, strict validation, and fuzzing of decode."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tubempc import messages as m
+from tubempc.errors import MessageError
+
+
+def _state(**over):
+    kw = dict(
+        robot="r1",
+        seq=3,
+        stamp_ns=1_700_000_000_000_000_000,
+        k=3,
+        t=0.3,
+        pose=[1.0, -2.0, 0.5],
+        slip_measured=[0.1, 0.0],
+        V_applied=[0.2, 0.25],
+        status="ok",
+    )
+    kw.update(over)
+    return m.State(**kw)
+
+
+SAMPLES = {
+    "State": _state(),
+    "Command": m.Command(
+        robot="robot_7",
+        seq=0,
+        stamp_ns=0,
+        k=12,
+        V=[0.3, -0.1],
+        u=[0.01, 0.02],
+        e=[0.0, 0.1, -0.05],
+        status="shifted",
+        step_time_ms=1.25,
+        design_hash="sha256:0123abcd",
+    ),
+    "Diagnostics": m.Diagnostics(
+        robot="r-2",
+        seq=5,
+        stamp_ns=10,
+        k=5,
+        qp_status="solved",
+        qp_iterations=7,
+        qp_time_ms=0.4,
+        tube_time_ms=0.1,
+        fallback="none",
+        tube_support=np.linspace(0, 1, 17),
+        tightened_x_b=[],
+        tightened_u_b=[0.5, 0.5, 0.5, 0.5],
+        nominal_state=[0.0, 0.0, 0.0],
+    ),
+    "DesignInfo": m.DesignInfo(
+        seq=1,
+        stamp_ns=2,
+        design_hash="abc",
+        problem_hash="def",
+        schema_version=1,
+        path="out/design.npz",
+        n_facets=42,
+    ),
+    "Event": m.Event(seq=0, stamp_ns=1, service="plant", kind="started", text="hello ✓"),
+    "RunInfo": m.RunInfo(
+        seq=0,
+        stamp_ns=1,
+        scenario={"name": "s", "Ts": 0.1, "robots": 2, "slip": [0.1, None, True], "x": {}},
+        robots=["r1", "r2"],
+        clock="lockstep",
+    ),
+}
+
+
+def test_registry_covers_every_type():
+    assert set(m.MESSAGE_TYPES) == {f"tubempc.{name}" for name in SAMPLES}
+    assert m.SCHEMA_VERSION == 1
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_round_trip(name):
+    msg = SAMPLES[name]
+    data = m.encode(msg)
+    assert isinstance(data, bytes)
+    back = m.decode(data)
+    assert type(back) is type(msg)
+    assert back == msg
+    assert m.decode(data, expected_type=type(msg)) == msg
+    assert m.peek_type(data) is type(msg)
+    # same bytes again: the codec is deterministic
+    assert m.encode(back) == data
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_payload_layout(name):
+    obj = msgpack.unpackb(m.encode(SAMPLES[name]))
+    assert obj["_t"] == f"tubempc.{name}"
+    assert obj["_v"] == 1
+    assert isinstance(obj["seq"], int) and isinstance(obj["stamp_ns"], int)
+
+
+def test_arrays_are_read_only_float64():
+    s = _state(pose=np.array([1, 2, 3]))
+    assert s.pose.dtype == np.float64 and s.pose.shape == (3,)
+    with pytest.raises(ValueError):
+        s.pose[0] = 5.0
+
+
+def test_messages_are_frozen():
+    s = _state()
+    with pytest.raises(AttributeError):
+        s.seq = 4  # type: ignore[misc]
+
+
+def test_expected_type_mismatch():
+    with pytest.raises(MessageError, match="expected tubempc.Command") as info:
+        m.decode(m.encode(_state()), expected_type=m.Command)
+    assert info.value.field == "_t"
+
+
+def _payload(**over):
+    obj = SAMPLES["State"].to_dict()
+    for key, value in over.items():
+        if value is _DELETE:
+            del obj[key]
+        else:
+            obj[key] = value
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+_DELETE = object()
+
+BAD = [
+    # (payload, field, match)
+    ("not bytes", "payload", "must be bytes"),
+    (b"\xc1", "payload", "not a msgpack"),
+    (b"\x93\x01\x02\x03", "payload", "must be a msgpack map"),
+    (msgpack.packb({"_t": "tubempc.Nope", "_v": 1}), "_t", "unknown message type"),
+    (msgpack.packb({"_v": 1}), "_t", "unknown message type"),
+    (_payload(_v=2), "_v", "unsupported schema version"),
+    (_payload(_v=True), "_v", "unsupported schema version"),
+    (_payload(pose=_DELETE), "pose", "missing"),
+    (_payload(extra=1), "extra", "unexpected field"),
+    (_payload(seq=True), "seq", "must be an int"),
+    (_payload(seq=-1), "seq", r"must be in \[0"),
+    (_payload(seq=1.0), "seq", "must be an int"),
+    (_payload(stamp_ns=2**63), "stamp_ns", r"must be in \[0"),
+    (_payload(k="3"), "k", "must be an int"),
+    (_payload(t=float("nan")), "t", "must be finite"),
+    (_payload(t=float("inf")), "t", "must be finite"),
+    (_payload(t=False), "t", "must be a number"),
+    (_payload(pose=[0.0, 0.0]), "pose", r"shape \(3,\)"),
+    (_payload(pose=[0.0, float("nan"), 0.0]), "pose", "finite"),
+    (_payload(pose=[0.0, float("-inf"), 0.0]), "pose", "finite"),
+    (_payload(pose=[0.0, True, 0.0]), "pose", "element 1 must be a number"),
+    (_payload(pose=[[0.0], [0.0], [0.0]]), "pose", "element 0 must be a number"),
+    (_payload(pose="abc"), "pose", "must be a list"),
+    (_payload(slip_measured=[0.1, 1.0]), "slip_measured", "must be in"),
+    (_payload(slip_measured=[-0.1, 0.0]), "slip_measured", "must be in"),
+    (_payload(V_applied=[0.0, 1e3]), "V_applied", "must be in"),
+    (_payload(status="flying"), "status", "must be one of"),
+    (_payload(robot="bad id"), "robot", "must match"),
+    (_payload(robot="x" * 65), "robot", "must match"),
+    (_payload(robot="design"), "robot", "reserved"),
+    (_payload(robot=7), "robot", "must be a string"),
+    (b"\x00" * (m.MAX_PAYLOAD_BYTES + 1), "payload", "larger than"),
+]
+
+
+@pytest.mark.parametrize("data, field, match", BAD)
+def test_decode_rejects(data, field, match):
+    with pytest.raises(MessageError, match=match) as info:
+        m.decode(data)
+    assert info.value.field == field
+
+
+def test_huge_variable_array_rejected_before_conversion():
+    diag = SAMPLES["Diagnostics"].to_dict()
+    diag["tube_support"] = [0.0] * (m.MAX_ARRAY_LEN + 1)
+    with pytest.raises(MessageError) as info:
+        m.decode(msgpack.packb(diag))
+    # msgpack's own max_array_len stops it while parsing
+    assert info.value.field == "payload"
+    with pytest.raises(MessageError, match="longer than") as info:
+        m.Diagnostics(**{**_fields(SAMPLES["Diagnostics"]), "tube_support": [0.0] * 5000})
+    assert info.value.field == "tube_support"
+
+
+def _fields(msg):
+    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+
+
+CONSTRUCT_BAD = [
+    ("Command", {"V": [101.0, 0.0]}, "V", "must be in"),
+    ("Command", {"step_time_ms": -1.0}, "step_time_ms", "must be in"),
+    ("Command", {"status": "Not-A-Token"}, "status", "must match"),
+    ("Command", {"design_hash": "a b"}, "design_hash", "must match"),
+    ("Diagnostics", {"qp_iterations": np.int64(-1)}, "qp_iterations", "must be in"),
+    ("Diagnostics", {"nominal_state": np.zeros((3, 1))}, "nominal_state", "1-D"),
+    ("Event", {"text": "x" * (m.MAX_TEXT_LEN + 1)}, "text", "longer than"),
+    ("Event", {"text": "\ud800"}, "text", "UTF-8"),
+    ("Event", {"service": "a/b"}, "service", "must match"),
+    ("RunInfo", {"robots": ["r1", "r1"]}, "robots", "unique"),
+    ("RunInfo", {"robots": ["ok", "no/slash"]}, "robots[1]", "must match"),
+    ("RunInfo", {"scenario": {"x": float("nan")}}, "scenario.x", "finite"),
+    ("RunInfo", {"scenario": {"x": object()}}, "scenario.x", "JSON-able"),
+    ("RunInfo", {"scenario": {"x": "y" * 70_000}}, "scenario", "larger than"),
+    ("RunInfo", {"scenario": [1]}, "scenario", "must be a map"),
+    ("DesignInfo", {"n_facets": 2**40}, "n_facets", "must be in"),
+]
+
+
+@pytest.mark.parametrize("name, over, field, match", CONSTRUCT_BAD)
+def test_construction_validates(name, over, field, match):
+    msg = SAMPLES[name]
+    with pytest.raises(MessageError, match=match) as info:
+        type(msg)(**{**_fields(msg), **over})
+    assert info.value.field == field
+
+
+def test_bool_is_not_int_even_in_process():
+    with pytest.raises(MessageError, match="must be an int"):
+        _state(k=True)
+    with pytest.raises(MessageError, match="must be a number"):
+        _state(t=np.bool_(True))
+
+
+def test_numpy_scalars_accepted_in_process():
+    s = _state(k=np.int64(4), t=np.float32(0.5))
+    assert s.k == 4 and type(s.k) is int and s.t == 0.5
+
+
+def test_encode_refuses_non_messages():
+    with pytest.raises(MessageError):
+        m.encode({"_t": "tubempc.State"})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_schema_json(name):
+    cls = type(SAMPLES[name])
+    schema = m.schema_json(cls)
+    obj = SAMPLES[name].to_dict()
+    assert schema["title"] == cls.SCHEMA
+    assert schema["additionalProperties"] is False
+    assert set(schema["required"]) == set(obj)
+    assert set(schema["properties"]) == set(obj)
+    # A minimal independent check of the schema against the sample's map.
+    for key, value in obj.items():
+        prop = schema["properties"][key]
+        if "const" in prop:
+            assert value == prop["const"]
+        elif prop["type"] == "array":
+            assert isinstance(value, list)
+            assert len(value) <= prop["maxItems"]
+            assert len(value) >= prop.get("minItems", 0)
+        elif prop["type"] == "integer":
+            assert isinstance(value, int) and prop["minimum"] <= value <= prop["maximum"]
+        elif prop["type"] == "number":
+            assert math.isfinite(value)
+        elif prop["type"] == "string":
+            assert isinstance(value, str)
+        elif prop["type"] == "object":
+            assert isinstance(value, dict)
+
+
+# ----- fuzzing: only MessageError, ever -----------------------------------------------------
+
+_FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20)
+    | st.binary(max_size=20)
+)
+_values = st.recursive(
+    _scalars,
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5)
+    ),
+    max_leaves=20,
+)
+
+
+@_FUZZ
+@given(st.binary(max_size=512))
+def test_fuzz_random_bytes(data):
+    try:
+        m.decode(data)
+    except MessageError:
+        pass
+
+
+@_FUZZ
+@given(_values)
+def test_fuzz_random_msgpack(value):
+    try:
+        m.decode(msgpack.packb(value, use_bin_type=True))
+    except MessageError:
+        pass
+
+
+_field_names = st.sampled_from(sorted({f for s in SAMPLES.values() for f in s.to_dict()}))
+
+
+@_FUZZ
+@given(st.sampled_from(sorted(SAMPLES)), st.dictionaries(_field_names, _values, max_size=4))
+def test_fuzz_mutated_messages(name, changes):
+    obj = SAMPLES[name].to_dict()
+    obj.update(changes)
+    try:
+        back = m.decode(msgpack.packb(obj, use_bin_type=True))
+    except MessageError:
+        return
+    assert type(back) is type(SAMPLES[name])
+    m.encode(back)  # anything accepted can be sent again
+
+
+@_FUZZ
+@given(
+    st.sampled_from(sorted(SAMPLES)), st.integers(min_value=0, max_value=400), st.binary(max_size=4)
+)
+def test_fuzz_corrupted_bytes(name, pos, junk):
+    data = bytearray(m.encode(SAMPLES[name]))
+    pos = pos % (len(data) + 1)
+    data[pos : pos + len(junk)] = junk
+    try:
+        m.decode(bytes(data))
+    except MessageError:
+        pass

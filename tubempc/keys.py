@@ -1,0 +1,198 @@
+"""Every Zenoh key expression of tubempc, built and parsed in one place (see ``docs/wire.md``).
+
+Plain strings only: this module does not import Zenoh. The key space is::
+
+    tubempc/<robot>/state | cmd | diag     per-robot control loop
+    tubempc/design/artefact                queryable: the design artefact bytes
+    tubempc/design/info                    DesignInfo announcement
+    tubempc/events/<service>               Event
+    tubempc/run/info                       RunInfo
+    tubempc/alive/<service>                liveliness tokens (no payload)
+
+Robot ids and service names match :data:`tubempc.messages.ROBOT_ID_PATTERN`; robot ids may not
+be one of :data:`tubempc.messages.RESERVED_NAMES` (``design``, ``events``, ``run``, ``alive``),
+so a robot key never collides with tubempc's own keys.
+"""
+
+from __future__ import annotations
+
+import re
+
+from tubempc import messages as m
+from tubempc.errors import MessageError
+
+__all__ = [
+    "PREFIX",
+    "ALL",
+    "DESIGN",
+    "DESIGN_INFO",
+    "RUN_INFO",
+    "ROBOT_KINDS",
+    "KINDS",
+    "state",
+    "cmd",
+    "diag",
+    "events",
+    "alive",
+    "all_states",
+    "all_cmds",
+    "all_diags",
+    "all_events",
+    "all_alive",
+    "robot_of",
+    "kind_of",
+    "service_of",
+    "message_type_for_key",
+    "check_robot",
+]
+
+PREFIX = "tubempc"
+ALL = f"{PREFIX}/**"
+DESIGN = f"{PREFIX}/design/artefact"
+DESIGN_INFO = f"{PREFIX}/design/info"
+RUN_INFO = f"{PREFIX}/run/info"
+
+ROBOT_KINDS = ("state", "cmd", "diag")
+"""Kinds of the per-robot keys ``tubempc/<robot>/<kind>``."""
+
+KINDS = (*ROBOT_KINDS, "design", "design_info", "events", "run_info", "alive")
+"""Every value :func:`kind_of` can return."""
+
+_PREFIX_RE = re.compile(r"[A-Za-z0-9_-]{1,63}")
+
+_TYPE_OF_KIND: dict[str, type[m.Message] | None] = {
+    "state": m.State,
+    "cmd": m.Command,
+    "diag": m.Diagnostics,
+    "design": None,  # the artefact's own format (tubempc.artefact), served by a queryable
+    "design_info": m.DesignInfo,
+    "events": m.Event,
+    "run_info": m.RunInfo,
+    "alive": None,  # liveliness tokens carry no payload
+}
+
+
+def check_robot(robot: str) -> str:
+    """Return ``robot`` if it is a valid robot id, else raise :class:`MessageError`."""
+    return m.check_name(robot, "robot")
+
+
+def _robot_key(robot: str, kind: str) -> str:
+    return f"{PREFIX}/{check_robot(robot)}/{kind}"
+
+
+def state(robot: str) -> str:
+    """``tubempc/<robot>/state`` (:class:`~tubempc.messages.State`, plant → controller)."""
+    return _robot_key(robot, "state")
+
+
+def cmd(robot: str) -> str:
+    """``tubempc/<robot>/cmd`` (:class:`~tubempc.messages.Command`, controller → plant)."""
+    return _robot_key(robot, "cmd")
+
+
+def diag(robot: str) -> str:
+    """``tubempc/<robot>/diag`` (:class:`~tubempc.messages.Diagnostics`, controller → recorder)."""
+    return _robot_key(robot, "diag")
+
+
+def events(service: str) -> str:
+    """``tubempc/events/<service>`` (:class:`~tubempc.messages.Event`)."""
+    return f"{PREFIX}/events/{m.check_name(service, 'service', reserved=False)}"
+
+
+def alive(service: str) -> str:
+    """``tubempc/alive/<service>``: the liveliness token of a service instance."""
+    return f"{PREFIX}/alive/{m.check_name(service, 'service', reserved=False)}"
+
+
+def _all_robot(kind: str, fleet_prefix: str | None) -> str:
+    if fleet_prefix is None:
+        return f"{PREFIX}/*/{kind}"
+    if not isinstance(fleet_prefix, str) or _PREFIX_RE.fullmatch(fleet_prefix) is None:
+        raise MessageError(
+            f"must match {_PREFIX_RE.pattern}, got {fleet_prefix!r:.80}", field="fleet_prefix"
+        )
+    # `$*` matches any characters inside one chunk: robots whose id starts with the prefix.
+    return f"{PREFIX}/{fleet_prefix}$*/{kind}"
+
+
+def all_states(fleet_prefix: str | None = None) -> str:
+    """``tubempc/*/state``, or ``tubempc/<prefix>$*/state`` for the robots whose id starts
+    with ``fleet_prefix`` (how several controller processes split a fleet)."""
+    return _all_robot("state", fleet_prefix)
+
+
+def all_cmds(fleet_prefix: str | None = None) -> str:
+    """``tubempc/*/cmd`` (see :func:`all_states`)."""
+    return _all_robot("cmd", fleet_prefix)
+
+
+def all_diags(fleet_prefix: str | None = None) -> str:
+    """``tubempc/*/diag`` (see :func:`all_states`)."""
+    return _all_robot("diag", fleet_prefix)
+
+
+def all_events() -> str:
+    """``tubempc/events/*``."""
+    return f"{PREFIX}/events/*"
+
+
+def all_alive() -> str:
+    """``tubempc/alive/*``: every service's liveliness token."""
+    return f"{PREFIX}/alive/*"
+
+
+def _parse(key: str) -> tuple[str, str | None]:
+    """(kind, name) of a concrete tubempc key; ``name`` is the robot or service, if any."""
+    if not isinstance(key, str):
+        raise MessageError(f"must be a string, got {type(key).__name__}", field="key")
+    parts = key.split("/")
+    if len(parts) != 3 or parts[0] != PREFIX:
+        raise MessageError(f"not a tubempc key: {key[:120]!r}", field="key")
+    _, second, third = parts
+    if second == "design":
+        if third == "artefact":
+            return "design", None
+        if third == "info":
+            return "design_info", None
+    elif second == "run":
+        if third == "info":
+            return "run_info", None
+    elif second in ("events", "alive"):
+        m.check_name(third, "key", reserved=False)
+        return second, third
+    elif third in ROBOT_KINDS:
+        m.check_name(second, "key")
+        return third, second
+    raise MessageError(f"not a tubempc key: {key[:120]!r}", field="key")
+
+
+def kind_of(key: str) -> str:
+    """The kind of a concrete key, one of :data:`KINDS`; :class:`MessageError` otherwise."""
+    return _parse(key)[0]
+
+
+def robot_of(key: str) -> str:
+    """The robot id of ``tubempc/<robot>/state|cmd|diag``; :class:`MessageError` otherwise."""
+    kind, name = _parse(key)
+    if kind not in ROBOT_KINDS:
+        raise MessageError(f"not a per-robot key: {key[:120]!r}", field="key")
+    return str(name)
+
+
+def service_of(key: str) -> str:
+    """The service name of ``tubempc/events/<service>`` or ``tubempc/alive/<service>``."""
+    kind, name = _parse(key)
+    if kind not in ("events", "alive"):
+        raise MessageError(f"not a per-service key: {key[:120]!r}", field="key")
+    return str(name)
+
+
+def message_type_for_key(key: str) -> type[m.Message] | None:
+    """The message class published on a concrete key, or ``None`` for keys that carry no
+    :mod:`tubempc.messages` payload (the design artefact, liveliness tokens).
+
+    Raises :class:`MessageError` for a key outside the tubempc key space.
+    """
+    return _TYPE_OF_KIND[kind_of(key)]

@@ -1,0 +1,641 @@
+"""Every wire message of tubempc, and the one codec that turns them into bytes and back.
+
+The same bytes go to Zenoh and into the MCAP recording. A payload is a msgpack map::
+
+    {"_t": "tubempc.State", "_v": 1, "robot": "r1", "seq": 7, "stamp_ns": ..., ...}
+
+``_t`` is the message's :attr:`SCHEMA` name, ``_v`` the :data:`SCHEMA_VERSION`; arrays travel as
+lists of floats. :func:`decode` trusts nothing: any process on the bus may send any bytes on any
+key, so every field is checked (type, shape, finiteness, range, size) and every failure raises one
+:class:`~tubempc.errors.MessageError` whose ``field`` names the offending field. Constructing a
+message in process runs the same checks, so an invalid message cannot exist.
+
+Times are integer nanoseconds (``stamp_ns``, int64, ``>= 0``); ``seq`` is a per-publisher counter
+(``0 <= seq < 2**63``). Bools are never accepted where an int or a float is expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from tubempc.errors import MessageError
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_ARRAY_LEN",
+    "MAX_TEXT_LEN",
+    "ROBOT_ID_PATTERN",
+    "RESERVED_NAMES",
+    "STATE_STATUSES",
+    "Message",
+    "State",
+    "Command",
+    "Diagnostics",
+    "DesignInfo",
+    "Event",
+    "RunInfo",
+    "MESSAGE_TYPES",
+    "encode",
+    "decode",
+    "peek_type",
+    "schema_json",
+    "check_name",
+]
+
+SCHEMA_VERSION = 1
+"""Version of every message layout below; bumped on any incompatible change."""
+
+MAX_PAYLOAD_BYTES = 1 << 20
+"""Largest payload :func:`decode` looks at (1 MiB); larger ones are refused unread."""
+
+MAX_ARRAY_LEN = 4096
+"""Longest variable-length array (tube supports, tightened bounds) and longest list."""
+
+MAX_TEXT_LEN = 4096
+"""Longest free text (``Event.text``, ``DesignInfo.path``)."""
+
+MAX_TOKEN_LEN = 64
+MAX_HASH_LEN = 128
+MAX_ROBOTS = 1024
+MAX_SCENARIO_BYTES = 64 * 1024
+MAX_SCENARIO_DEPTH = 16
+MAX_SET_POINT = 100.0  # |V| sanity bound [m/s]
+INT64_MAX = 2**63 - 1
+
+ROBOT_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
+"""Robot ids and service names: one key-expression chunk, no wildcard characters."""
+
+RESERVED_NAMES = frozenset({"design", "events", "run", "alive"})
+"""Second-level key chunks used by tubempc itself (``tubempc/design/...``): not robot ids."""
+
+STATE_STATUSES = ("ok", "safe_stop", "done")
+
+_NAME_RE = re.compile(ROBOT_ID_PATTERN)
+_TOKEN_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
+_HASH_RE = re.compile(r"[A-Za-z0-9:._-]{0,128}")
+
+_TAG = "_t"
+_VERSION = "_v"
+
+
+# --------------------------------------------------------------------------------------------
+# Field checks. Each returns the normalised value or raises MessageError naming the field.
+# --------------------------------------------------------------------------------------------
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value: Any) -> bool:
+    return _is_int(value) or (isinstance(value, (float, np.floating)))
+
+
+def check_name(value: Any, name: str, *, reserved: bool = True) -> str:
+    """Check a robot id or service name against :data:`ROBOT_ID_PATTERN`.
+
+    ``reserved=True`` also refuses the names in :data:`RESERVED_NAMES`, which would make
+    ``tubempc/<robot>/...`` collide with tubempc's own keys.
+    """
+    if not isinstance(value, str):
+        raise MessageError(f"must be a string, got {type(value).__name__}", field=name)
+    if _NAME_RE.fullmatch(value) is None:
+        raise MessageError(f"must match {ROBOT_ID_PATTERN}, got {value[:80]!r}", field=name)
+    if reserved and value in RESERVED_NAMES:
+        raise MessageError(f"{value!r} is reserved", field=name)
+    return value
+
+
+def _check_int(value: Any, name: str, lo: int = 0, hi: int = INT64_MAX) -> int:
+    if not _is_int(value):
+        raise MessageError(f"must be an int, got {type(value).__name__}", field=name)
+    value = int(value)
+    if not lo <= value <= hi:
+        raise MessageError(f"must be in [{lo}, {hi}], got {value}", field=name)
+    return value
+
+
+def _check_float(
+    value: Any, name: str, lo: float = -math.inf, hi: float = math.inf, *, hi_open: bool = False
+) -> float:
+    if not _is_real(value):
+        raise MessageError(f"must be a number, got {type(value).__name__}", field=name)
+    try:
+        value = float(value)
+    except OverflowError as exc:
+        raise MessageError("too large for a float", field=name) from exc
+    if not math.isfinite(value):
+        raise MessageError(f"must be finite, got {value}", field=name)
+    if value < lo or value > hi or (hi_open and value >= hi):
+        bracket = ")" if hi_open else "]"
+        raise MessageError(f"must be in [{lo}, {hi}{bracket}, got {value}", field=name)
+    return value
+
+
+def _check_str(value: Any, name: str, max_len: int, pattern: re.Pattern | None = None) -> str:
+    if not isinstance(value, str):
+        raise MessageError(f"must be a string, got {type(value).__name__}", field=name)
+    if len(value) > max_len:
+        raise MessageError(f"longer than {max_len} characters ({len(value)})", field=name)
+    if pattern is not None and pattern.fullmatch(value) is None:
+        raise MessageError(f"must match {pattern.pattern}, got {value[:80]!r}", field=name)
+    _check_utf8(value, name)
+    return value
+
+
+def _check_utf8(value: str, name: str) -> None:
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise MessageError("not valid UTF-8 text", field=name) from exc
+
+
+def _check_array(
+    value: Any,
+    name: str,
+    *,
+    length: int | None = None,
+    max_len: int = MAX_ARRAY_LEN,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    hi_open: bool = False,
+) -> np.ndarray:
+    """A 1-D float64 array, read-only; a fixed ``length`` or at most ``max_len`` elements."""
+    if isinstance(value, np.ndarray):
+        if value.ndim != 1:
+            raise MessageError(f"must be 1-D, got shape {value.shape}", field=name)
+        if value.dtype.kind not in "iuf":
+            raise MessageError(f"must hold numbers, got dtype {value.dtype}", field=name)
+        n = value.shape[0]
+    elif isinstance(value, (list, tuple)):
+        n = len(value)
+    else:
+        raise MessageError(f"must be a list of numbers, got {type(value).__name__}", field=name)
+    # Sizes are checked before anything is converted.
+    if length is not None and n != length:
+        raise MessageError(f"must have shape ({length},), got ({n},)", field=name)
+    if n > max_len:
+        raise MessageError(f"longer than {max_len} elements ({n})", field=name)
+    if not isinstance(value, np.ndarray):
+        for i, item in enumerate(value):
+            if not _is_real(item):
+                raise MessageError(
+                    f"element {i} must be a number, got {type(item).__name__}", field=name
+                )
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (OverflowError, ValueError, TypeError) as exc:
+        raise MessageError(f"not convertible to float64: {exc}", field=name) from exc
+    if not np.all(np.isfinite(arr)):
+        raise MessageError("must be finite (no NaN or inf)", field=name)
+    if n and (arr.min() < lo or arr.max() > hi or (hi_open and arr.max() >= hi)):
+        bracket = ")" if hi_open else "]"
+        raise MessageError(f"elements must be in [{lo}, {hi}{bracket}", field=name)
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_json(value: Any, name: str, depth: int = 0) -> Any:
+    """A JSON-able value: None, bool, int (int64), finite float, str, list, str-keyed dict."""
+    if depth > MAX_SCENARIO_DEPTH:
+        raise MessageError(f"nested deeper than {MAX_SCENARIO_DEPTH}", field=name)
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, str):
+        _check_utf8(value, name)
+        return value
+    if _is_int(value):
+        return _check_int(value, name, -(2**63), INT64_MAX)
+    if isinstance(value, (float, np.floating)):
+        return _check_float(value, name)
+    if isinstance(value, (list, tuple)):
+        if len(value) > MAX_ARRAY_LEN:
+            raise MessageError(f"list longer than {MAX_ARRAY_LEN}", field=name)
+        return [_check_json(v, f"{name}[{i}]", depth + 1) for i, v in enumerate(value)]
+    if isinstance(value, Mapping):
+        if len(value) > MAX_ARRAY_LEN:
+            raise MessageError(f"map larger than {MAX_ARRAY_LEN}", field=name)
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise MessageError(f"keys must be strings, got {type(k).__name__}", field=name)
+            out[k] = _check_json(v, f"{name}.{k}", depth + 1)
+        return out
+    raise MessageError(f"must be JSON-able, got {type(value).__name__}", field=name)
+
+
+# --------------------------------------------------------------------------------------------
+# Field kinds: each carries its check and its JSON Schema.
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Kind:
+    check: Any  # (value, name) -> normalised value
+    schema: dict
+    is_array: bool = False
+
+
+def _k_int(lo: int = 0, hi: int = INT64_MAX) -> _Kind:
+    return _Kind(
+        lambda v, n: _check_int(v, n, lo, hi), {"type": "integer", "minimum": lo, "maximum": hi}
+    )
+
+
+def _k_float(lo: float = -math.inf, hi: float = math.inf, *, hi_open: bool = False) -> _Kind:
+    schema: dict = {"type": "number"}
+    if math.isfinite(lo):
+        schema["minimum"] = lo
+    if math.isfinite(hi):
+        schema["exclusiveMaximum" if hi_open else "maximum"] = hi
+    return _Kind(lambda v, n: _check_float(v, n, lo, hi, hi_open=hi_open), schema)
+
+
+def _k_array(
+    length: int | None = None,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    *,
+    hi_open: bool = False,
+    max_len: int = MAX_ARRAY_LEN,
+) -> _Kind:
+    items: dict = {"type": "number"}
+    if math.isfinite(lo):
+        items["minimum"] = lo
+    if math.isfinite(hi):
+        items["exclusiveMaximum" if hi_open else "maximum"] = hi
+    schema: dict = {"type": "array", "items": items}
+    if length is not None:
+        schema.update(minItems=length, maxItems=length)
+    else:
+        schema["maxItems"] = max_len
+    return _Kind(
+        lambda v, n: _check_array(
+            v, n, length=length, max_len=max_len, lo=lo, hi=hi, hi_open=hi_open
+        ),
+        schema,
+        is_array=True,
+    )
+
+
+def _k_str(max_len: int, pattern: re.Pattern | None = None) -> _Kind:
+    schema: dict = {"type": "string", "maxLength": max_len}
+    if pattern is not None:
+        schema["pattern"] = f"^{pattern.pattern}$"
+    return _Kind(lambda v, n: _check_str(v, n, max_len, pattern), schema)
+
+
+def _k_enum(choices: Sequence[str]) -> _Kind:
+    def check(v: Any, n: str) -> str:
+        if not isinstance(v, str) or v not in choices:
+            raise MessageError(f"must be one of {list(choices)}, got {v!r:.80}", field=n)
+        return v
+
+    return _Kind(check, {"type": "string", "enum": list(choices)})
+
+
+_K_NAME = _Kind(
+    lambda v, n: check_name(v, n), {"type": "string", "pattern": f"^{ROBOT_ID_PATTERN}$"}
+)
+_K_SEQ = _k_int()
+_K_STAMP = _k_int()
+_K_TOKEN = _k_str(MAX_TOKEN_LEN, _TOKEN_RE)
+_K_HASH = _k_str(MAX_HASH_LEN, _HASH_RE)
+_K_MS = _k_float(0.0)
+
+
+def _check_robots(value: Any, name: str) -> tuple[str, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise MessageError(f"must be a list of robot ids, got {type(value).__name__}", field=name)
+    if len(value) > MAX_ROBOTS:
+        raise MessageError(f"more than {MAX_ROBOTS} robots ({len(value)})", field=name)
+    out = tuple(check_name(v, f"{name}[{i}]") for i, v in enumerate(value))
+    if len(set(out)) != len(out):
+        raise MessageError("robot ids must be unique", field=name)
+    return out
+
+
+def _check_scenario(value: Any, name: str) -> dict:
+    if not isinstance(value, Mapping):
+        raise MessageError(f"must be a map, got {type(value).__name__}", field=name)
+    out = _check_json(value, name)
+    size = len(msgpack.packb(out, use_bin_type=True))
+    if size > MAX_SCENARIO_BYTES:
+        raise MessageError(f"larger than {MAX_SCENARIO_BYTES} bytes encoded ({size})", field=name)
+    return out
+
+
+_K_ROBOTS = _Kind(
+    _check_robots,
+    {
+        "type": "array",
+        "items": {"type": "string", "pattern": f"^{ROBOT_ID_PATTERN}$"},
+        "maxItems": MAX_ROBOTS,
+        "uniqueItems": True,
+    },
+)
+_K_SCENARIO = _Kind(_check_scenario, {"type": "object"})
+
+
+def _f(kind: _Kind, doc: str) -> Any:
+    return field(metadata={"kind": kind, "doc": doc})
+
+
+# --------------------------------------------------------------------------------------------
+# Messages
+# --------------------------------------------------------------------------------------------
+
+
+class Message:
+    """Base of every wire message: validation on construction and value equality."""
+
+    __slots__ = ()
+    SCHEMA: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            kind: _Kind = f.metadata["kind"]
+            object.__setattr__(self, f.name, kind.check(getattr(self, f.name), f.name))
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray):
+                if not np.array_equal(a, b):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def to_dict(self) -> dict:
+        """The payload map (arrays as lists of floats), tag and version included."""
+        out: dict[str, Any] = {_TAG: self.SCHEMA, _VERSION: SCHEMA_VERSION}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                value = value.tolist()
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class State(Message):
+    """The plant's state of one robot at step k (published by the plant).
+
+    robot : robot id. seq : publisher counter. stamp_ns : wall time of publication [ns].
+    k : step index. t : time of step k [s].
+    pose : (3,) measured pose (x, y, θ) [m, m, rad].
+    slip_measured : (2,) measured slip (i_R, i_L), each in [0, 1).
+    V_applied : (2,) track set-points (V_R, V_L) [m/s] the plant applied in the last step,
+        after clipping.
+    status : "ok" | "safe_stop" | "done".
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.State"
+
+    robot: str = _f(_K_NAME, "robot id")
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    k: int = _f(_k_int(), "step index")
+    t: float = _f(_k_float(0.0), "time of step k [s]")
+    pose: np.ndarray = _f(_k_array(3), "(3,) measured pose (x, y, theta) [m, m, rad]")
+    slip_measured: np.ndarray = _f(
+        _k_array(2, 0.0, 1.0, hi_open=True), "(2,) measured slip (i_R, i_L) in [0, 1)"
+    )
+    V_applied: np.ndarray = _f(
+        _k_array(2, -MAX_SET_POINT, MAX_SET_POINT),
+        "(2,) set-points (V_R, V_L) applied in the last step, after clipping [m/s]",
+    )
+    status: str = _f(_k_enum(STATE_STATUSES), "ok | safe_stop | done")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Command(Message):
+    """A controller's command for one robot, answering the state of step k.
+
+    V : (2,) requested track set-points (V_R, V_L) [m/s], |V| <= 100 (sanity bound only; the
+        plant clips to its own limits). u : (2,) error-system input (u1, u2). e : (3,) tracking
+        error (e_x, e_y, e_θ) [m, m, rad]. status : "ok" or the fallback used.
+    step_time_ms : controller computation time [ms]. design_hash : content hash of the design
+        artefact that produced the command.
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.Command"
+
+    robot: str = _f(_K_NAME, "robot id")
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    k: int = _f(_k_int(), "step index of the state this command answers")
+    V: np.ndarray = _f(
+        _k_array(2, -MAX_SET_POINT, MAX_SET_POINT), "(2,) requested set-points (V_R, V_L) [m/s]"
+    )
+    u: np.ndarray = _f(_k_array(2), "(2,) error-system input (u1, u2)")
+    e: np.ndarray = _f(_k_array(3), "(3,) tracking error (e_x, e_y, e_theta) [m, m, rad]")
+    status: str = _f(_K_TOKEN, "ok, or the name of the fallback used")
+    step_time_ms: float = _f(_K_MS, "controller step time [ms]")
+    design_hash: str = _f(_K_HASH, "content hash of the design artefact")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Diagnostics(Message):
+    """Per-step diagnostics of the controller for one robot (step k).
+
+    qp_status : solver status name. qp_iterations : solver iterations. qp_time_ms,
+    tube_time_ms : timings [ms]. fallback : "none" or the fallback used.
+    tube_support : (p,) support values of the tube, p <= MAX_ARRAY_LEN.
+    tightened_x_b : (m_x,) tightened state-constraint offsets. tightened_u_b : (m_u,) tightened
+    input-constraint offsets. nominal_state : (3,) nominal error state z [m, m, rad].
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.Diagnostics"
+
+    robot: str = _f(_K_NAME, "robot id")
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    k: int = _f(_k_int(), "step index")
+    qp_status: str = _f(_K_TOKEN, "QP solver status")
+    qp_iterations: int = _f(_k_int(), "QP iterations")
+    qp_time_ms: float = _f(_K_MS, "QP solve time [ms]")
+    tube_time_ms: float = _f(_K_MS, "tube update time [ms]")
+    fallback: str = _f(_K_TOKEN, "none, or the fallback used")
+    tube_support: np.ndarray = _f(_k_array(), "(p,) tube support values")
+    tightened_x_b: np.ndarray = _f(_k_array(), "(m_x,) tightened state-constraint offsets")
+    tightened_u_b: np.ndarray = _f(_k_array(), "(m_u,) tightened input-constraint offsets")
+    nominal_state: np.ndarray = _f(_k_array(3), "(3,) nominal error state [m, m, rad]")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class DesignInfo(Message):
+    """Announcement of the design artefact served on ``tubempc/design/artefact``.
+
+    design_hash : content hash of the artefact. problem_hash : hash of the design problem (the
+    cache key). schema_version : the artefact's own schema version. path : where the design
+    service saved it. n_facets : number of facets of Omega.
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.DesignInfo"
+
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    design_hash: str = _f(_K_HASH, "content hash of the artefact")
+    problem_hash: str = _f(_K_HASH, "hash of the design problem")
+    schema_version: int = _f(_k_int(0, 2**31 - 1), "artefact schema version")
+    path: str = _f(_k_str(MAX_TEXT_LEN), "where the artefact was saved")
+    n_facets: int = _f(_k_int(0, 2**31 - 1), "facets of Omega")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Event(Message):
+    """Something a service wants on the record: started, stopped, restart, peer_lost, error...
+
+    service : name of the service. kind : lower-case token. text : free text, at most
+    MAX_TEXT_LEN characters.
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.Event"
+
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    service: str = _f(_K_NAME, "service name")
+    kind: str = _f(_K_TOKEN, "started | stopped | restart | peer_lost | error | ...")
+    text: str = _f(_k_str(MAX_TEXT_LEN), "free text")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class RunInfo(Message):
+    """Published once at the start of a run, so that a recording describes itself.
+
+    scenario : the scenario as a JSON-able map (at most 64 KiB encoded). robots : robot ids.
+    clock : "lockstep" | "realtime" (free token).
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.RunInfo"
+
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    scenario: dict = _f(_K_SCENARIO, "scenario (JSON-able map)")
+    robots: tuple = _f(_K_ROBOTS, "robot ids")
+    clock: str = _f(_K_TOKEN, "lockstep | realtime")
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.SCHEMA: cls for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo)
+}
+"""Schema name → message class."""
+
+
+# --------------------------------------------------------------------------------------------
+# Codec
+# --------------------------------------------------------------------------------------------
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message as a msgpack map (see the module docstring)."""
+    if not isinstance(msg, Message) or type(msg).SCHEMA not in MESSAGE_TYPES:
+        raise MessageError(f"not a tubempc message: {type(msg).__name__}", field="_t")
+    return msgpack.packb(msg.to_dict(), use_bin_type=True)
+
+
+def _unpack(data: Any) -> dict:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"payload must be bytes, got {type(data).__name__}", field="payload")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise MessageError(
+            f"payload larger than {MAX_PAYLOAD_BYTES} bytes ({len(data)})", field="payload"
+        )
+    try:
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=MAX_PAYLOAD_BYTES,
+            max_bin_len=MAX_PAYLOAD_BYTES,
+            max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_ARRAY_LEN,
+            max_ext_len=0,
+        )
+    except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:
+        raise MessageError(f"not a msgpack document: {exc}", field="payload") from exc
+    if not isinstance(obj, dict):
+        raise MessageError(f"must be a msgpack map, got {type(obj).__name__}", field="payload")
+    return obj
+
+
+def _type_of(obj: dict) -> type[Message]:
+    tag = obj.get(_TAG)
+    if not isinstance(tag, str) or tag not in MESSAGE_TYPES:
+        raise MessageError(f"unknown message type {tag!r:.80}", field=_TAG)
+    return MESSAGE_TYPES[tag]
+
+
+def peek_type(data: Any) -> type[Message]:
+    """The message class named by a payload's tag, without validating its fields."""
+    return _type_of(_unpack(data))
+
+
+def decode(data: Any, expected_type: type[Message] | None = None) -> Message:
+    """Decode and validate a payload; raise :class:`MessageError` naming the field on any fault.
+
+    ``expected_type``, if given, is the only class accepted (``field="_t"`` otherwise).
+    """
+    obj = _unpack(data)
+    cls = _type_of(obj)
+    if expected_type is not None and cls is not expected_type:
+        raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
+    version = obj.get(_VERSION)
+    if not _is_int(version) or version != SCHEMA_VERSION:
+        raise MessageError(
+            f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
+            field=_VERSION,
+        )
+    names = [f.name for f in dataclasses.fields(cls)]
+    for name in names:
+        if name not in obj:
+            raise MessageError("missing", field=name)
+    extra = sorted(set(obj) - set(names) - {_TAG, _VERSION})
+    if extra:
+        raise MessageError(f"unexpected field in {cls.SCHEMA}", field=str(extra[0])[:64])
+    return cls(**{name: obj[name] for name in names})
+
+
+def schema_json(cls: type[Message]) -> dict:
+    """The JSON Schema (draft 2020-12) of a message class's payload map.
+
+    Used as the MCAP schema record (encoding ``jsonschema``). It describes the map that msgpack
+    carries; numeric bounds are included, finiteness is implied (msgpack floats may be NaN,
+    JSON numbers cannot).
+    """
+    if not (isinstance(cls, type) and cls.SCHEMA in MESSAGE_TYPES):
+        raise MessageError(f"not a tubempc message class: {cls!r}", field="_t")
+    props: dict[str, Any] = {
+        _TAG: {"const": cls.SCHEMA},
+        _VERSION: {"const": SCHEMA_VERSION},
+    }
+    for f in dataclasses.fields(cls):
+        props[f.name] = dict(f.metadata["kind"].schema, description=f.metadata["doc"])
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"urn:tubempc:{cls.SCHEMA}:v{SCHEMA_VERSION}",
+        "title": cls.SCHEMA,
+        "description": (cls.__doc__ or "").strip().splitlines()[0],
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+        "additionalProperties": False,
+    }
