@@ -1,0 +1,7 @@
+"""``python -m services COMMAND ...`` is the ``tubempc`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

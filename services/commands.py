@@ -1,0 +1,199 @@
+"""Command-line wiring of the services: argument parsing here, the work in each ``main``."""
+
+from __future__ import annotations
+
+import json
+
+from .common import add_zenoh_arguments, config_from_args
+
+__all__ = ["add_subcommands"]
+
+
+def _scenario(args):
+    import dataclasses
+
+    from tubempc.scenario import load_scenario
+
+    s = load_scenario(args.scenario)
+    if getattr(args, "seed", None) is not None:
+        s = dataclasses.replace(s, seed=int(args.seed))
+    if getattr(args, "horizon", None) is not None:
+        s = dataclasses.replace(s, controller=dataclasses.replace(s.controller, N=args.horizon))
+    return s
+
+
+def _scenario_args(p) -> None:
+    p.add_argument("--scenario", default="challenging", help="scenario name or TOML file")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--horizon", type=int, help="override the scenario's horizon N")
+
+
+def cmd_router(args) -> int:
+    from . import router
+
+    return router.main(config_from_args(args))
+
+
+def cmd_design(args) -> int:
+    from . import design
+
+    scenario = _scenario(args)
+    if args.once:
+        art, cached = design.compute_once(scenario, args.out, args.cache_dir)
+        info = {
+            "path": args.out,
+            "content_hash": art.content_hash,
+            "problem_hash": art.problem_hash,
+            "from_cache": cached,
+            "omega_facets": int(art.Omega.A.shape[0]),
+            "omega_iterations": art.rpi_iterations,
+        }
+        print(
+            json.dumps(info, indent=2)
+            if args.json
+            else f"design {art.content_hash[:12]} "
+            f"({'cache' if cached else 'computed'}), Omega {info['omega_facets']} facets"
+        )
+        return 0
+    design.main(config_from_args(args), scenario, out=args.out, cache_dir=args.cache_dir)
+    return 0
+
+
+def cmd_plant(args) -> int:
+    from . import plant
+
+    stats = plant.main(
+        config_from_args(args),
+        _scenario(args),
+        robots=args.robots,
+        clock=args.clock,
+        speed=args.speed,
+        step_timeout_s=args.step_timeout,
+        watchdog_periods=args.watchdog,
+        require=tuple(x for x in args.require.split(",") if x),
+        wait_peers_s=args.wait_peers,
+        max_steps=args.max_steps,
+    )
+    print(json.dumps(stats.__dict__))
+    return 0
+
+
+def cmd_controller(args) -> int:
+    from . import controller
+
+    stats = controller.main(
+        config_from_args(args),
+        _scenario(args),
+        controller=args.controller,
+        fleet_prefix=args.fleet_prefix,
+        robots=[r for r in (args.robots or "").split(",") if r] or None,
+        artefact_cache=args.artefact,
+        design_timeout_s=args.design_timeout,
+        name=args.name,
+    )
+    print(json.dumps(stats.__dict__))
+    return 0
+
+
+def cmd_recorder(args) -> int:
+    from . import recorder
+
+    stats = recorder.main(config_from_args(args), **recorder.from_args(args))
+    print(stats.to_json())
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from . import launcher
+
+    result = launcher.run_demo(launcher.DemoOptions.from_args(args))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(launcher.summary(result))
+    return 0 if result.get("ok") else 1
+
+
+def add_subcommands(sub) -> None:
+    p = sub.add_parser("router", help="service: a Zenoh router (routes, applies ACL/auth/TLS)")
+    add_zenoh_arguments(p, default_mode="router")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("design", help="service: compute/cache the design and serve it")
+    _scenario_args(p)
+    p.add_argument("--out", help="where to write the artefact (JSON)")
+    p.add_argument("--cache-dir", help="design cache directory (default ~/.cache/tubempc)")
+    p.add_argument("--once", action="store_true", help="compute, write --out and exit (no bus)")
+    p.add_argument("--json", action="store_true", help="with --once: print a JSON summary")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("plant", help="service: the robot simulator(s)")
+    _scenario_args(p)
+    p.add_argument("--robots", type=int, default=1, help="number of robots r0..r{M-1}")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
+    p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=5.0,
+        help="lockstep: seconds to wait for a command before the safe stop",
+    )
+    p.add_argument(
+        "--watchdog", type=int, default=3, help="realtime: missed periods before the safe stop"
+    )
+    p.add_argument(
+        "--require", default="controller", help="comma-separated services to wait for before step 0"
+    )
+    p.add_argument("--wait-peers", type=float, default=60.0, help="seconds to wait for them")
+    p.add_argument("--max-steps", type=int, help="stop after this many steps")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("controller", help="service: the tube MPC (or LF) for a fleet")
+    _scenario_args(p)
+    p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    p.add_argument("--fleet-prefix", help="serve only robots whose id starts with this")
+    p.add_argument("--robots", help="serve exactly these robots (comma-separated ids)")
+    p.add_argument("--artefact", help="cached design artefact (used if the service is down)")
+    p.add_argument("--design-timeout", type=float, default=60.0)
+    p.add_argument("--name", help="service name (liveliness and events)")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_controller)
+
+    from . import recorder
+
+    p = sub.add_parser("recorder", help="service: record every message to MCAP")
+    recorder.add_arguments(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_recorder)
+
+    p = sub.add_parser(
+        "demo",
+        help="the distributed demo: router, design, recorder, controller(s), plant",
+        description="Start every service as its own process on an embedded Zenoh router, run "
+        "the scenario to its end, stop them, and leave the recording, the design artefact, "
+        "the metrics and the report figures in --out.",
+    )
+    _scenario_args(p)
+    p.add_argument("--robots", type=int, default=1)
+    p.add_argument("--controllers", type=int, default=1, help="controller processes")
+    p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="extra endpoint of the embedded router, for outside clients",
+    )
+    p.add_argument(
+        "--connect", metavar="ENDPOINT", help="use this external router instead of the embedded one"
+    )
+    p.add_argument("--max-steps", type=int, help="stop after this many steps")
+    p.add_argument("--timeout", type=float, default=900.0, help="give up after this many s")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--no-report", action="store_true", help="skip the report figures")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)

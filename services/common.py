@@ -1,0 +1,98 @@
+"""Small pieces every service shares: an event publisher with its own sequence, waiting for
+peers by liveliness, and the Zenoh options of the command line."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from collections.abc import Iterable
+
+from tubempc import messages as m
+
+from . import bus
+
+__all__ = ["EventLog", "wait_for_services", "add_zenoh_arguments", "config_from_args"]
+
+
+class EventLog:
+    """Publishes :class:`~tubempc.messages.Event` records of one service, in sequence."""
+
+    def __init__(self, session, service: str):
+        self.service = service
+        self._pub = bus.events_publisher(session, service)
+        self._seq = 0
+
+    def __call__(self, kind: str, text: str = "") -> None:
+        msg = m.Event(
+            seq=self._seq,
+            stamp_ns=time.time_ns(),
+            service=self.service,
+            kind=kind,
+            text=text[: m.MAX_TEXT_LEN],
+        )
+        self._seq += 1
+        try:
+            bus.put_message(self._pub, msg)
+        except Exception:  # noqa: BLE001 - an event must never take the service down
+            pass
+
+
+def wait_for_services(
+    session, names: Iterable[str], timeout_s: float, stop: threading.Event | None = None
+) -> set[str]:
+    """Wait until a liveliness token ``tubempc/alive/<name>*`` is seen for every prefix in
+    ``names``; return the prefixes still missing when ``timeout_s`` ran out (empty: all seen)."""
+    wanted = set(names)
+    seen: set[str] = set()
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def on_change(service: str, alive: bool) -> None:
+        with lock:
+            for w in wanted:
+                if alive and service.startswith(w):
+                    seen.add(w)
+            if seen >= wanted:
+                done.set()
+
+    if not wanted:
+        return set()
+    sub = bus.watch_alive(session, None, on_change, history=True)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not done.wait(0.05):
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                break
+    finally:
+        sub.undeclare()
+    with lock:
+        return wanted - seen
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client") -> None:
+    """``--connect``, ``--listen``, ``--config``, ``--mode`` for every service."""
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="router or peer to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    g.add_argument("--config", metavar="FILE", help="Zenoh configuration file (JSON5)")
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help=f"Zenoh mode (default: the config file's, else {default_mode})",
+    )
+    p.set_defaults(_default_mode=default_mode)
+
+
+def config_from_args(args):
+    mode = args.mode or (None if args.config else args._default_mode)
+    return bus.make_config(mode, args.connect, args.listen, args.config)

@@ -1,0 +1,267 @@
+"""The controller service: states in, commands out, for every robot whose key it serves.
+
+Fetches the design artefact from the design service (or loads a cached file when the service is
+down), refuses one whose problem hash does not match its own scenario's, then answers each
+``State`` with a ``Command`` and a ``Diagnostics`` computed by the core controller
+(:func:`tubempc.controllers.make_controller`). One process serves many robots; several processes
+share a fleet by serving different key expressions (``fleet_prefix``).
+
+The Zenoh callback only enqueues; the loop takes, per robot, the newest state it has not
+answered yet (older, duplicated or reordered states are skipped and counted).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.artefact import DesignArtefact, from_bytes, load
+from tubempc.controllers import make_controller
+from tubempc.controllers.base import Observation
+from tubempc.errors import ArtefactError
+from tubempc.robot.design import design_problem
+from tubempc.scenario import Scenario, build_reference
+
+from . import bus
+from .common import EventLog
+
+__all__ = ["ControllerStats", "fetch_artefact", "main"]
+
+SERVICE = "controller"
+
+
+@dataclass
+class ControllerStats:
+    commands: int = 0
+    invalid_states: int = 0
+    skipped_states: int = 0
+    errors: int = 0
+    design_hash: str = ""
+
+
+def fetch_artefact(
+    session,
+    scenario: Scenario,
+    *,
+    cache: str | Path | None = None,
+    timeout_s: float = 60.0,
+    stop: threading.Event | None = None,
+    log=None,
+) -> DesignArtefact:
+    """The design artefact for ``scenario``: from the design service, else from ``cache``.
+
+    The design service is asked every second until ``timeout_s``; a reply whose problem hash is
+    not this scenario's is refused (:class:`ArtefactError`). A cached file is used at once when
+    the service does not answer within a few seconds, and is refreshed by the service's copy.
+    """
+    want = design_problem(scenario).problem_hash()
+    cached = None
+    if cache is not None and Path(cache).exists():
+        cached = load(cache)  # ArtefactError on a corrupt file
+        if cached.problem_hash != want:
+            raise ArtefactError(
+                f"cached artefact {cache} is for problem {cached.problem_hash[:12]}, "
+                f"this scenario needs {want[:12]}"
+            )
+    deadline = time.monotonic() + (min(timeout_s, 3.0) if cached is not None else timeout_s)
+    last_error = "no reply"
+    while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+        for reply in session.get(keys.DESIGN, timeout=2.0):
+            if reply.ok is None:
+                last_error = str(reply.err.payload.to_string()) if reply.err else "error reply"
+                continue
+            art = from_bytes(bytes(reply.ok.payload))  # verifies the content hash
+            if art.problem_hash != want:
+                raise ArtefactError(
+                    f"the design service serves problem {art.problem_hash[:12]}, this "
+                    f"scenario needs {want[:12]}: start it with the same scenario"
+                )
+            if cache is not None:
+                from tubempc.artefact import save
+
+                try:
+                    save(art, cache)
+                except OSError:
+                    pass
+            return art
+        time.sleep(0.5)
+    if cached is not None:
+        if log is not None:
+            log("design_cached", f"design service silent ({last_error}); using {cache}")
+        return cached
+    raise ArtefactError(
+        f"no design artefact: the design service did not answer within {timeout_s} s "
+        "and no cached artefact was given (--artefact FILE)"
+    )
+
+
+def main(
+    conf,
+    scenario: Scenario,
+    *,
+    controller: str = "online",
+    fleet_prefix: str | None = None,
+    robots: list[str] | None = None,
+    artefact_cache: str | Path | None = None,
+    design_timeout_s: float = 60.0,
+    name: str | None = None,
+    stop_event: threading.Event | None = None,
+    ready_event: threading.Event | None = None,
+) -> ControllerStats:
+    """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped."""
+    service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
+    stats = ControllerStats()
+    ref = build_reference(scenario)
+    with bus.open_session(conf) as session:
+        stop = stop_event if stop_event is not None else bus.install_stop_handler()
+        log = EventLog(session, service)
+        artefact = None
+        if controller != "lf":
+            artefact = fetch_artefact(
+                session,
+                scenario,
+                cache=artefact_cache,
+                timeout_s=design_timeout_s,
+                stop=stop,
+                log=log,
+            )
+            stats.design_hash = artefact.content_hash
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+
+        def on_state(sample) -> None:
+            inbox.put((str(sample.key_expr), bytes(sample.payload)))
+
+        if robots:
+            subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
+        else:
+            subs = [session.declare_subscriber(keys.all_states(fleet_prefix), on_state)]
+        token = bus.declare_alive(session, service)
+        log(
+            "started",
+            json.dumps(
+                {
+                    "controller": controller,
+                    "design_hash": stats.design_hash,
+                    "horizon": 0 if controller == "lf" else scenario.horizon,
+                }
+            ),
+        )
+        if ready_event is not None:
+            ready_event.set()
+        ctrls: dict = {}
+        pubs: dict = {}
+        last_k: dict[str, int] = {}
+        seqs: dict[str, int] = {}
+        try:
+            while not stop.is_set():
+                try:
+                    first = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                batch = [first]
+                while True:  # drain: answer only the newest state of each robot
+                    try:
+                        batch.append(inbox.get_nowait())
+                    except queue.Empty:
+                        break
+                newest: dict[str, m.State] = {}
+                for key, payload in batch:
+                    try:
+                        robot = keys.robot_of(key)
+                        st = m.decode(payload, m.State)
+                        if st.robot != robot:
+                            raise m.MessageError("robot id does not match the key", "robot")
+                    except (m.MessageError, ValueError):
+                        stats.invalid_states += 1
+                        continue
+                    if st.status == "done":
+                        continue
+                    if st.k <= last_k.get(robot, -1):
+                        stats.skipped_states += 1  # duplicate or reordered
+                        continue
+                    if robot in newest:
+                        stats.skipped_states += 1
+                    if robot not in newest or st.k > newest[robot].k:
+                        newest[robot] = st
+                for robot, st in newest.items():
+                    if robot not in ctrls:
+                        ctrls[robot] = make_controller(controller, scenario, artefact)
+                        pubs[robot] = (
+                            bus.command_publisher(session, robot),
+                            bus.diagnostics_publisher(session, robot),
+                        )
+                        seqs[robot] = 0
+                    ctrl = ctrls[robot]
+                    if st.k != last_k.get(robot, -1) + 1:
+                        ctrl.reset()  # a gap: the nominal state no longer follows
+                    last_k[robot] = st.k
+                    obs = Observation(
+                        k=st.k,
+                        t=st.t,
+                        pose=st.pose,
+                        slip_measured=st.slip_measured,
+                        ref=ref.window(st.k, ctrl.horizon),
+                    )
+                    try:
+                        cmd = ctrl.step(obs)
+                        V = np.asarray(cmd.V, float)
+                        if not np.all(np.isfinite(V)):
+                            raise FloatingPointError("non-finite command")
+                    except Exception as e:  # noqa: BLE001 - never crash the loop
+                        stats.errors += 1
+                        log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
+                        continue
+                    cmd_pub, diag_pub = pubs[robot]
+                    seq = seqs[robot]
+                    seqs[robot] += 1
+                    now = time.time_ns()
+                    bus.put_message(
+                        cmd_pub,
+                        m.Command(
+                            robot=robot,
+                            seq=seq,
+                            stamp_ns=now,
+                            k=st.k,
+                            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
+                            u=cmd.u,
+                            e=cmd.e,
+                            status=cmd.status,
+                            step_time_ms=cmd.step_time_s * 1e3,
+                            design_hash=stats.design_hash,
+                        ),
+                    )
+                    stats.commands += 1
+                    d = cmd.diag
+                    bus.put_message(
+                        diag_pub,
+                        m.Diagnostics(
+                            robot=robot,
+                            seq=seq,
+                            stamp_ns=now,
+                            k=st.k,
+                            qp_status=str(d.get("qp_status", "none") or "none"),
+                            qp_iterations=int(d.get("qp_iterations", 0)),
+                            qp_time_ms=float(d.get("qp_time_ms", 0.0)),
+                            tube_time_ms=float(d.get("tube_time_ms", 0.0)),
+                            fallback="none" if cmd.status == "ok" else cmd.status,
+                            tube_support=np.asarray(d.get("tube_support", []), float),
+                            tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
+                            tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
+                            nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
+                        ),
+                    )
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            log("stopped", str(stats.__dict__))
+            token.undeclare()
+            time.sleep(0.05)
+    return stats
