@@ -180,12 +180,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
-    try:
-        from services import commands
-    except ImportError:  # pragma: no cover - the services need zenoh
-        commands = None
-    if commands is not None:
-        commands.add_subcommands(sub)
+    from services import commands
+
+    commands.add_subcommands(sub)
+    try:  # analyze / report / replay / export
+        from services import analysis_commands
+    except ImportError:
+        analysis_commands = None
+    if analysis_commands is not None:
+        analysis_commands.add_subcommands(sub)
     return p
 
 

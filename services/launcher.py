@@ -195,7 +195,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 "--speed",
                 str(opt.speed),
                 "--require",
-                "controller,recorder,design",
+                ",".join([*ctrl_names, "recorder", "designer"]),
                 *opt.extra_plant_args,
             ]
             if opt.max_steps is not None:

@@ -1,0 +1,138 @@
+"""The distributed demo: real processes on a real (embedded) Zenoh router on 127.0.0.1."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from services.launcher import DemoOptions, free_port, run_demo, service_argv
+from tubempc.analysis.load import load
+from tubempc.scenario import load_scenario
+from tubempc.sim import simulate
+
+pytestmark = pytest.mark.network
+
+
+@pytest.fixture(scope="module")
+def smoke_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    result = run_demo(DemoOptions(scenario="smoke", out=str(out), timeout_s=120, report=False))
+    return out, result
+
+
+def test_demo_runs_and_records_every_message(smoke_demo):
+    out, result = smoke_demo
+    assert result["ok"], result
+    run = load(out / "run.mcap")
+    assert run.report.complete
+    r0 = run.robots["r0"]
+    steps = result["metrics"]["steps"]
+    assert steps == len(r0.commands) == len(r0.diags) == len(r0.states) - 1  # + the final state
+    assert r0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
+    assert result["recorder"]["dropped"] == 0
+
+
+def test_lockstep_demo_gives_the_in_process_commands_bit_for_bit(smoke_demo):
+    out, result = smoke_demo
+    scenario = load_scenario("smoke")
+    sim = simulate(scenario, "online")
+    run = load(out / "run.mcap")
+    r0 = run.robots["r0"]
+    # msgpack carries float64 exactly and both runs execute the same code on the same numbers
+    assert np.array_equal(r0.V_req, sim.V_req)
+    assert np.array_equal(r0.e, sim.e)
+    m_demo, m_sim = result["metrics"], sim.metrics(scenario)
+    for key in ("steps", "max_abs_error", "rms_error", "constraint_violations", "infeasible_steps"):
+        assert m_demo[key] == m_sim[key], key
+
+
+def test_analyze_reproduces_demo_metrics(smoke_demo):
+    out, result = smoke_demo
+    assert load(out / "run.mcap").metrics() == result["metrics"]
+
+
+def test_two_robots_two_controller_processes(tmp_path):
+    result = run_demo(
+        DemoOptions(
+            scenario="smoke",
+            robots=2,
+            controllers=2,
+            out=str(tmp_path),
+            timeout_s=120,
+            report=False,
+        )
+    )
+    assert result["ok"], result
+    assert set(result["metrics"]["robots"]) == {"r0", "r1"}
+    for m in result["metrics"]["robots"].values():
+        assert m["steps"] == 19 and m["infeasible_steps"] == 0
+
+
+def test_services_start_in_any_order(tmp_path):
+    """Plant first, then controller, design, recorder, and the router last of all."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--connect", ep, "--scenario", "smoke"]
+    procs = []
+    try:
+        procs.append(
+            subprocess.Popen(
+                service_argv(
+                    "plant",
+                    *common,
+                    "--require",
+                    "controller,recorder,designer",
+                    "--wait-peers",
+                    "60",
+                )
+            )
+        )
+        time.sleep(0.5)
+        procs.append(subprocess.Popen(service_argv("controller", *common)))
+        procs.append(subprocess.Popen(service_argv("design", *common)))
+        procs.append(
+            subprocess.Popen(
+                service_argv("recorder", "--connect", ep, "--out", str(tmp_path / "r.mcap"))
+            )
+        )
+        time.sleep(1.0)
+        router = subprocess.Popen(service_argv("router", "--listen", ep))
+        procs.append(router)
+        assert procs[0].wait(timeout=90) == 0
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    run = load(tmp_path / "r.mcap")
+    assert run.report.complete
+    assert len(run.robots["r0"].commands) == 19
+
+
+def test_demo_cli_json(tmp_path):
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services",
+            "demo",
+            "--scenario",
+            "smoke",
+            "--out",
+            str(tmp_path),
+            "--json",
+            "--no-report",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stderr
+    import json
+
+    obj = json.loads(out.stdout)
+    assert obj["recording"].endswith("run.mcap") and obj["metrics"]["steps"] == 19
