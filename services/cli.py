@@ -109,7 +109,9 @@ def cmd_compare(args) -> int:
     from tubempc import studies
 
     scenario = _with_overrides(_scenario(args), args)
-    result = studies.compare(scenario, args.out)
+    result = studies.compare(
+        scenario, args.out, progress=None if args.json else studies.tqdm_progress()
+    )
     if args.json:
         _print_json(result)
     else:
@@ -120,7 +122,7 @@ def cmd_compare(args) -> int:
 def cmd_results(args) -> int:
     from tubempc import studies
 
-    studies.write_results_md(args.out, quick=args.quick)
+    studies.write_results_md(args.out, quick=args.quick, progress=studies.tqdm_progress())
     print(f"results written to {args.out}")
     return 0
 

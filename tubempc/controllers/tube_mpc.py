@@ -106,6 +106,7 @@ class _RobotTubeController:
             "tightened_x_b": res.hx[-1] if res.hx.size else np.empty(0),
             "tightened_u_b": res.hu[-1] if res.hu.size else np.empty(0),
             "tube_support": (self.core.h_x - res.hx[-1]) if res.hx.size else np.empty(0),
+            "tightened_f_b": res.hf,  # Ω ⊖ R_N (31)
         }
         return Command(
             k=obs.k,
@@ -177,7 +178,7 @@ class OfflineTubeController(_RobotTubeController):
 
     The default ``bound=0.08`` (``S = 0.08·E``): the self-consistent bound (``"fixed_point"``)
     exists only for N = 1 with the robot's large variation of ``ε``, so ``S`` is a design choice;
-    0.08·E keeps the offline controller feasible up to N = 5, the horizons the paper ran it at.
+    0.08·E keeps the offline controller feasible at the paper's horizons (measured: up to N = 8).
     ``docs/results.md`` shows the sweep over fractions and horizons.
     """
 
