@@ -8,10 +8,9 @@ can drive a progress bar per ``label`` (:func:`tqdm_progress` makes one with tqd
 :func:`write_results_md` is the one command behind ``docs/results.md``
 (``tubempc results --out DIR [--quick]``).
 
-Scenario used by every study: :func:`paper_scenario` — the shipped scenario with the design
-input set over slip estimates ``[0, 0.1]`` (over ``[0, 0.2]`` the terminal set Ω of (25) is
-empty for the robot; over ``[0, 0.1]`` it converges in 4 iterations). It is one line to remove
-once the shipped scenarios carry that range.
+Scenario used by every study: :func:`paper_scenario` — the shipped scenario, whose design
+input set covers slip estimates ``[0, 0.1]`` (over ``[0, 0.2]`` the terminal set Ω of (25) is
+empty for the robot; over ``[0, 0.1]`` it converges in 4 iterations).
 
 Monte-Carlo plant (:class:`DisturbedPlant`): the plant of :mod:`tubempc.sim`, with the true slip
 profile of the run's own seed and kind, and after every step an additive pose disturbance at a
@@ -941,8 +940,8 @@ def _results_markdown(data: dict, root: Path) -> str:  # noqa: C901 (a report)
     w(f"- Simulation 1: {data['sim1']['facts']}.")
     w(f"- Simulation 2: {data['sim2']['facts']}.")
     w(
-        "- Design input set over slip estimates [0, 0.1] (`tubempc.studies.paper_scenario`): over "
-        "the shipped [0, 0.2] the terminal set Ω is empty for this robot.\n"
+        "- Design input set over slip estimates [0, 0.1] (`sets.design_slip_range`): "
+        "over [0, 0.2] the terminal set Ω is empty for this robot.\n"
         "- Offline tube MPC: fixed gain at the centre of 𝒜, variation set D bounded over "
         "S = 0.08·E (`OfflineTubeController`, default `bound=0.08`); the sweep below shows "
         "what other bounds give.\n"
