@@ -16,6 +16,13 @@ solver is set up once and updated in place (PIQP's allocation-free ``update``).
 Two formulations, same optimum (tested against each other):
 
 - ``"sparse"``: states and inputs are variables, dynamics are equalities; ``SparseSolver``.
+  Rows of ``H_x`` / ``H_f`` with one nonzero (the box ``E``) are PIQP variable bounds
+  ``x_l <= z <= x_u``, rows whose negative is also a row are one two-sided row
+  ``h_l <= G z <= h_u`` (same feasible set, fewer KKT rows). Per step only the values of the
+  ``A_i`` blocks (same matrix object, same pattern), ``b``, the bounds and the row offsets are
+  written into buffers allocated at set-up — one gather from the offsets — and handed to
+  ``update``; crossed bounds (an empty tightened set) are reported infeasible without a solve.
+  The Ruiz scaling of the first problem is reused on update. The default of the fast path.
 - ``"condensed"``: inputs only, states eliminated in Python each step; ``DenseSolver``.
 
 PIQP is an interior-point method: its Python interface takes no primal starting point, so the
@@ -25,6 +32,7 @@ The shifted previous solution is kept by the controller as its fallback plan.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -85,6 +93,11 @@ class NominalMPC:
     offsets change every step). N : horizon. formulation : "sparse" or "condensed".
     """
 
+    #: Variable order: all states then all inputs (False, the default: measured 8-14 % faster
+    #: with PIQP's sparse_ldlt at N = 30-50), or stage-interleaved (True: needed only by
+    #: PIQP's sparse_multistage, which is slower here either way; docs/performance.md).
+    _interleaved = False
+
     def __init__(
         self,
         B,
@@ -99,6 +112,7 @@ class NominalMPC:
         formulation: str = "sparse",
         eps: float = 1e-9,
         max_iter: int = 200,
+        kkt_solver: str | None = None,
     ):
         if formulation not in ("sparse", "condensed"):
             raise ValueError(f"formulation must be 'sparse' or 'condensed', not {formulation!r}")
@@ -126,133 +140,250 @@ class NominalMPC:
         self.formulation = formulation
         self._eps = eps
         self._max_iter = max_iter
+        self._kkt_solver = kkt_solver
         self._solver = None
         if formulation == "sparse":
             self._build_sparse()
+        else:
+            self._build_condensed()
 
     # ------------------------------------------------------------------ sparse
     def _build_sparse(self) -> None:
+        """Set up the sparse QP once; per step only values are written into fixed buffers.
+
+        Rows of ``H_x`` (and of ``H_f`` on ``x_N``) with one nonzero entry — a box such as
+        ``E`` — become PIQP's variable bounds ``x_l <= z <= x_u`` (no rows in ``G``, cheaper
+        KKT). Of the remaining rows, a row whose negative is also a row becomes one two-sided
+        row ``h_l <= G z <= h_u``. Same feasible set, same optimum.
+        """
         n, m, N = self.n, self.m, self.N
-        nx, nu = N * n, N * m
-        self._nz = nx + nu
-        # Hessian: x_1..x_{N-1} weighted by Φ, x_N by P_f, g_0..g_{N-1} by Λ (×2: PIQP's ½).
-        blocks = [self.Phi] * (N - 1) + [self.P_f] + [self.Lambda] * N
-        self._P = sp.csc_matrix(2.0 * sp.block_diag(blocks, format="csc"))
-        # Equalities x_{i+1} - A_i x_i - B g_i = 0 (i = 0 has A_0 x_0 on the right). The A_i
-        # blocks are stored dense, explicit zeros kept, so the pattern never changes and each
-        # step only rewrites `data`.
+        nz = N * (n + m)
+        self._nz = nz
+        # Variable ordering: z = (x_1..x_N, g_0..g_{N-1}), or stage-interleaved
+        # z = (g_0, x_1, g_1, x_2, ..., g_{N-1}, x_N) (a KKT matrix banded by stage).
+        if self._interleaved:
+            stage = np.arange(N)[:, None] * (n + m)
+            self._ig = stage + np.arange(m)  # (N, m) columns of g_i
+            self._ix = stage + m + np.arange(n)  # (N, n) columns of x_{i+1}
+        else:  # all states, then all inputs
+            self._ix = np.arange(N * n).reshape(N, n)
+            self._ig = N * n + np.arange(N * m).reshape(N, m)
+        # Hessian: x_1..x_{N-1} weighted by Φ, x_N by P_f, g_i by Λ (×2: PIQP's ½).
         rows, cols, vals = [], [], []
         for i in range(N):
-            r0 = i * n
-            rows += list(range(r0, r0 + n))
-            cols += list(range(r0, r0 + n))
-            vals += [1.0] * n
-            if i > 0:
-                c0 = (i - 1) * n
-                for a in range(n):
+            for idx, M in (
+                (self._ig[i], self.Lambda),
+                (self._ix[i], self.P_f if i == N - 1 else self.Phi),
+            ):
+                rr, cc = np.meshgrid(idx, idx, indexing="ij")
+                rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(2.0 * M.ravel())
+        P = sp.coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nz, nz)
+        ).tocsc()
+        P.eliminate_zeros()
+        self._P = P
+        # Equalities x_{i+1} - A_i x_i - B g_i = 0 (i = 0: A_0 x_0 on the right). The A_i
+        # blocks are stored dense, explicit zeros kept, so the pattern never changes and each
+        # step rewrites `data` of the same matrix object in place.
+        rows, cols, vals, slot = [], [], [], []
+        for i in range(N):
+            for a in range(n):
+                r = i * n + a
+                rows.append(r), cols.append(self._ix[i, a]), vals.append(1.0), slot.append(-1)
+                if i > 0:
                     for b in range(n):
-                        rows.append(r0 + a)
-                        cols.append(c0 + b)
-                        vals.append(np.nan)  # placeholder for -A_i[a, b]
-            c0 = nx + i * m
-            for a in range(n):
+                        rows.append(r), cols.append(self._ix[i - 1, b]), vals.append(0.0)
+                        slot.append(((i - 1) * n + a) * n + b)  # index into A_seq[1:].ravel()
                 for b in range(m):
-                    rows.append(r0 + a)
-                    cols.append(c0 + b)
-                    vals.append(-self.B[a, b])
-        # Build CSC by hand to keep explicit zeros and know where each A_i entry lands.
-        order = np.lexsort((np.asarray(rows), np.asarray(cols)))
-        rows_s = np.asarray(rows)[order]
-        cols_s = np.asarray(cols)[order]
-        vals_s = np.asarray(vals, dtype=float)[order]
-        indptr = np.searchsorted(cols_s, np.arange(self._nz + 1))
-        self._Aeq_indices = rows_s.astype(np.int32)
-        self._Aeq_indptr = indptr.astype(np.int32)
-        self._Aeq_data = vals_s
-        # Position of every placeholder, ordered as -A_seq[1:].ravel() (block i, row a, col b).
-        place = np.flatnonzero(np.isnan(vals_s))
-        keys = rows_s[place] * self._nz + cols_s[place]
-        want = []
-        for i in range(1, N):
-            for a in range(n):
-                for b in range(n):
-                    want.append((i * n + a) * self._nz + (i - 1) * n + b)
-        pos = {k: p for k, p in zip(keys.tolist(), place.tolist())}
-        self._Aeq_slots = np.array([pos[k] for k in want], dtype=np.int64)
-        self._Aeq_data[self._Aeq_slots] = 0.0
-        # Inequalities: H_x x_i (i=1..N), H_u g_i (i=0..N-1), H_f x_N.
-        Gx = sp.kron(sp.eye(N), self.H_x)
-        Gu = sp.kron(sp.eye(N), self.H_u)
-        Gf = sp.hstack([sp.csc_matrix((self.H_f.shape[0], (N - 1) * n)), self.H_f])
-        self._G = sp.csc_matrix(
-            sp.vstack(
-                [
-                    sp.hstack([Gx, sp.csc_matrix((Gx.shape[0], nu))]),
-                    sp.hstack([sp.csc_matrix((Gu.shape[0], nx)), Gu]),
-                    sp.hstack([Gf, sp.csc_matrix((Gf.shape[0], nu))]),
-                ]
-            )
+                    rows.append(r), cols.append(self._ig[i, b]), vals.append(-self.B[a, b])
+                    slot.append(-1)
+        self._Aeq, pos = _csc_keep_pattern(rows, cols, vals, (N * n, nz), slot)
+        self._Aeq_slots = pos
+        self._beq = np.zeros(N * n)
+        # Box rows → bounds on the states; the other rows → G, ± pairs as two-sided rows.
+        bx, bf = _BoxRows(self.H_x), _BoxRows(self.H_f)
+        gx = _PairedRows(self.H_x, exclude=bx.rows)
+        gu = _PairedRows(self.H_u)
+        gf = _PairedRows(self.H_f, exclude=bf.rows)
+        rows, cols, vals = [], [], []
+        r0 = 0
+        for grp, idx in ((gx, self._ix), (gu, self._ig)):
+            rr, cc = np.nonzero(grp.H)
+            for i in range(N):
+                rows.append(r0 + rr), cols.append(idx[i][cc]), vals.append(grp.H[rr, cc])
+                r0 += grp.H.shape[0]
+        rr, cc = np.nonzero(gf.H)
+        rows.append(r0 + rr), cols.append(self._ix[N - 1][cc]), vals.append(gf.H[rr, cc])
+        r0 += gf.H.shape[0]
+        self._nG = r0
+        self._G = (
+            sp.coo_matrix(
+                (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                shape=(r0, nz),
+            ).tocsc()
+            if r0
+            else None
         )
-        self._c = np.zeros(self._nz)
+        # One buffer per side, [x (nz) | G rows (nG)], so one comparison finds crossed bounds.
+        self._lo = np.full(nz + r0, -np.inf)
+        self._up = np.full(nz + r0, np.inf)
+        self._x_l, self._h_l = self._lo[:nz], self._lo[nz:]
+        self._x_u, self._h_u = self._up[:nz], self._up[nz:]
+        # The gather plan: every bound and row offset is ``scale * src[index]`` of the vector
+        # src = (hx[1:].ravel(), hu.ravel(), hf) — one take and one product per step.
+        r_x, r_u = self.H_x.shape[0], self.H_u.shape[0]
+        off_u, off_f = N * r_x, N * (r_x + r_u)
+        stages = np.arange(N)
+
+        def bounds(side):
+            dest, idx, scale = [], [], []
+            for r, k, inv in zip(*bx.side(side)):
+                dest.append(self._ix[:, k]), idx.append(stages * r_x + r)
+                scale.append(np.full(N, inv))
+            for r, k, inv in zip(*bf.side(side)):
+                dest.append([self._ix[N - 1, k]]), idx.append([off_f + r]), scale.append([inv])
+            if not dest:
+                return np.zeros(0, int), np.zeros(0, int), np.zeros(0), None
+            dest, idx, scale = (np.concatenate(v) for v in (dest, idx, scale))
+            order = np.argsort(dest, kind="stable")
+            dest, idx, scale = dest[order], idx[order], scale[order]
+            first = np.flatnonzero(np.r_[True, dest[1:] != dest[:-1]])
+            starts = None if first.size == dest.size else first  # duplicates: reduce
+            return dest[first], idx, scale, starts
+
+        self._ub_dest, ub_idx, ub_scale, self._ub_starts = bounds(+1)
+        self._lb_dest, lb_idx, lb_scale, self._lb_starts = bounds(-1)
+        hu_idx, hl_idx, hl_dest = [], [], []
+        r0 = 0
+        for grp, base, width, count in ((gx, 0, r_x, N), (gu, off_u, r_u, N), (gf, off_f, 0, 1)):
+            k = grp.up.size
+            for i in range(count):
+                hu_idx.append(base + i * width + grp.up)
+                hl_idx.append(base + i * width + grp.lo_rows)
+                hl_dest.append(r0 + grp.has_lo)
+                r0 += k
+        hu_idx, hl_idx = np.concatenate(hu_idx), np.concatenate(hl_idx)
+        self._hl_dest = np.concatenate(hl_dest)
+        self._gather = np.concatenate([ub_idx, lb_idx, hu_idx, hl_idx]).astype(np.intp)
+        self._scale = np.concatenate(
+            [ub_scale, lb_scale, np.ones(hu_idx.size), -np.ones(hl_idx.size)]
+        )
+        c1 = ub_idx.size
+        c2 = c1 + lb_idx.size
+        c3 = c2 + hu_idx.size
+        self._cuts = (c1, c2, c3)
+        self._c = np.zeros(nz)
+
+    def _fill_sparse(self, x0, A_seq, hx, hu, hf) -> str | None:
+        """Write this step's numbers into the set-up buffers.
+
+        Returns None, or the status without a solve: "invalid_input" for a NaN offset,
+        "infeasible" for an empty tightened set (an offset of -inf, or crossed bounds).
+        """
+        n = self.n
+        src = np.concatenate((hx.ravel(), hu.ravel(), hf))
+        total = _total(src)
+        if not math.isfinite(total):  # +inf offsets (no constraint) are passed on as they are
+            if math.isnan(total) and np.isnan(src).any():
+                return "invalid_input"
+            if np.isneginf(src).any():
+                return "infeasible"
+        self._Aeq.data[self._Aeq_slots] = -A_seq[1:].ravel()
+        self._beq[:n] = A_seq[0] @ x0
+        v = src.take(self._gather)
+        v *= self._scale
+        c1, c2, c3 = self._cuts
+        if self._ub_starts is None:
+            self._x_u[self._ub_dest] = v[:c1]
+        else:
+            self._x_u[self._ub_dest] = np.minimum.reduceat(v[:c1], self._ub_starts)
+        if self._lb_starts is None:
+            self._x_l[self._lb_dest] = v[c1:c2]
+        else:
+            self._x_l[self._lb_dest] = np.maximum.reduceat(v[c1:c2], self._lb_starts)
+        self._h_u[:] = v[c2:c3]
+        self._h_l[self._hl_dest] = v[c3:]
+        return "infeasible" if (self._lo > self._up).any() else None
 
     def _sparse_solve(self, x0, A_seq, hx, hu, hf):
-        piqp = _piqp()
-        n, N = self.n, self.N
-        self._Aeq_data[self._Aeq_slots] = -A_seq[1:].ravel()
-        Aeq = sp.csc_matrix(
-            (self._Aeq_data, self._Aeq_indices, self._Aeq_indptr), shape=(N * n, self._nz)
-        )
-        beq = np.zeros(N * n)
-        beq[:n] = A_seq[0] @ x0
-        h = np.concatenate([hx.ravel(), hu.ravel(), hf])
+        N, n = self.N, self.n
+        early = self._fill_sparse(x0, A_seq, hx, hu, hf)
+        if early is not None:
+            return early, None, None, None
         if self._solver is None:
+            piqp = _piqp()
             s = piqp.SparseSolver()
             self._settings(s)
-            s.setup(self._P, self._c, Aeq, beq, self._G, None, h)
+            h_l, h_u = (self._h_l, self._h_u) if self._G is not None else (None, None)
+            s.setup(self._P, self._c, self._Aeq, self._beq, self._G, h_l, h_u, self._x_l, self._x_u)
             self._solver = s
+        elif self._G is not None:
+            self._solver.update(
+                A=self._Aeq, b=self._beq, h_l=self._h_l, h_u=self._h_u, x_l=self._x_l, x_u=self._x_u
+            )
         else:
-            self._solver.update(A=Aeq, b=beq, h_u=h)
+            self._solver.update(A=self._Aeq, b=self._beq, x_l=self._x_l, x_u=self._x_u)
         status = self._solver.solve()
-        z = self._solver.result.x
+        res = self._solver.result
+        z = res.x
         x = np.empty((N + 1, n))
         x[0] = x0
-        x[1:] = z[: N * n].reshape(N, n)
-        g = z[N * n :].reshape(N, self.m).copy()
-        return status, x, g
+        if self._interleaved:
+            x[1:] = z[self._ix]
+            g = z[self._ig]
+        else:
+            x[1:] = z[: N * n].reshape(N, n)
+            g = z[N * n :].reshape(N, self.m).copy()
+        return status, x, g, res.info
 
     # ------------------------------------------------------------------ condensed
+    def _build_condensed(self) -> None:
+        """Constants of the condensed QP (weights and constraint rows over the horizon)."""
+        n, m, N = self.n, self.m, self.N
+        self._Qbar = sp.block_diag([self.Phi] * (N - 1) + [self.P_f]).toarray()
+        self._Lbar = np.kron(np.eye(N), self.Lambda)
+        self._Hxbar = np.kron(np.eye(N), self.H_x)
+        self._Hubar = np.kron(np.eye(N), self.H_u)
+        self._Gam = np.zeros(((N + 1) * n, N * m))
+        self._M = np.empty((N + 1, n, n))
+        self._M[0] = np.eye(n)
+        self._Gcond = np.zeros(
+            (N * self.H_x.shape[0] + N * self.H_u.shape[0] + self.H_f.shape[0], N * m)
+        )
+        self._Gcond[N * self.H_x.shape[0] : N * (self.H_x.shape[0] + self.H_u.shape[0])] = (
+            self._Hubar
+        )
+        self._hcond = np.empty(self._Gcond.shape[0])
+
     def _condense(self, x0, A_seq):
         """x = M x0 + Γ g over the horizon: M (N+1, n, n), Γ ((N+1)·n, N·m)."""
         n, m, N = self.n, self.m, self.N
-        M = np.empty((N + 1, n, n))
-        M[0] = np.eye(n)
-        Gam = np.zeros(((N + 1) * n, N * m))
+        M, Gam = self._M, self._Gam
         for i in range(N):
-            M[i + 1] = A_seq[i] @ M[i]
+            np.matmul(A_seq[i], M[i], out=M[i + 1])
             r, rp = (i + 1) * n, i * n
-            Gam[r : r + n, : i * m] = A_seq[i] @ Gam[rp : rp + n, : i * m]
+            np.matmul(A_seq[i], Gam[rp : rp + n, : i * m], out=Gam[r : r + n, : i * m])
             Gam[r : r + n, i * m : (i + 1) * m] = self.B
         return M, Gam
 
     def _condensed_solve(self, x0, A_seq, hx, hu, hf):
-        piqp = _piqp()
         n, m, N = self.n, self.m, self.N
+        rx, ru = N * self.H_x.shape[0], N * self.H_u.shape[0]
         M, Gam = self._condense(x0, A_seq)
         free = M @ x0  # (N+1, n)
         Gx = Gam[n:]  # rows of x_1..x_N
-        Qbar = sp.block_diag([self.Phi] * (N - 1) + [self.P_f]).toarray()
-        H = 2.0 * (Gx.T @ Qbar @ Gx + np.kron(np.eye(N), self.Lambda))
-        f = 2.0 * Gx.T @ (Qbar @ free[1:].ravel())
-        Hx = np.kron(np.eye(N), self.H_x)
-        G = np.vstack([Hx @ Gx, np.kron(np.eye(N), self.H_u), self.H_f @ Gam[N * n : (N + 1) * n]])
-        h = np.concatenate(
-            [
-                (hx - free[1:] @ self.H_x.T).ravel(),
-                hu.ravel(),
-                hf - self.H_f @ free[N],
-            ]
-        )
+        QG = self._Qbar @ Gx
+        H = 2.0 * (Gx.T @ QG + self._Lbar)
+        f = 2.0 * (QG.T @ free[1:].ravel())
+        G = self._Gcond
+        np.matmul(self._Hxbar, Gx, out=G[:rx])
+        np.matmul(self.H_f, Gam[N * n :], out=G[rx + ru :])
+        h = self._hcond
+        h[:rx] = (hx - free[1:] @ self.H_x.T).ravel()
+        h[rx : rx + ru] = hu.ravel()
+        h[rx + ru :] = hf - self.H_f @ free[N]
         if self._solver is None:
+            piqp = _piqp()
             s = piqp.DenseSolver()
             self._settings(s)
             s.setup(H, f, None, None, G, None, h)
@@ -260,15 +391,22 @@ class NominalMPC:
         else:
             self._solver.update(P=H, c=f, G=G, h_u=h)
         status = self._solver.solve()
-        g = self._solver.result.x.reshape(N, m).copy()
+        res = self._solver.result
+        g = res.x.reshape(N, m).copy()
         x = free + (Gam @ g.ravel()).reshape(N + 1, n)
-        return status, x, g
+        return status, x, g, res.info
 
     def _settings(self, s) -> None:
         s.settings.eps_abs = self._eps
         s.settings.eps_rel = self._eps
         s.settings.max_iter = self._max_iter
         s.settings.verbose = False
+        # The diagonal (Ruiz) scaling of the first problem is kept on update: the data change
+        # little between steps, and re-equilibrating costs more than the rest of the update.
+        # Scaling changes conditioning only, not the solution.
+        s.settings.preconditioner_reuse_on_update = True
+        if self.formulation == "sparse" and self._kkt_solver is not None:
+            s.settings.kkt_solver = getattr(_piqp().KKTSolver, self._kkt_solver)
 
     # ------------------------------------------------------------------ public
     def solve(self, x0, A_seq, hx, hu, hf, cx=None, cu=None) -> MPCSolution:
@@ -296,24 +434,97 @@ class NominalMPC:
             hf = hf - self.H_f @ np.asarray(cx)[N]
         if cu is not None:
             hu = hu - np.asarray(cu) @ self.H_u.T
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(A_seq))):
+        # One reduction each: a NaN or inf anywhere makes the sum non-finite.
+        if not math.isfinite(_total(x0) + _total(A_seq)):
             return self._failed("invalid_input")
-        # An offset of -inf (an empty tightened set) makes the problem infeasible outright.
-        if np.any(np.isnan(hx)) or np.any(np.isnan(hu)) or np.any(np.isnan(hf)):
-            return self._failed("invalid_input")
+        # (the sparse path checks the offsets itself, on the vector it gathers from)
+        if self.formulation != "sparse" and math.isnan(_total(hx) + _total(hu) + _total(hf)):
+            if np.any(np.isnan(hx)) or np.any(np.isnan(hu)) or np.any(np.isnan(hf)):
+                return self._failed("invalid_input")
         t0 = time.perf_counter()
         if self.formulation == "sparse":
-            status, x, g = self._sparse_solve(x0, A_seq, hx, hu, hf)
+            status, x, g, info = self._sparse_solve(x0, A_seq, hx, hu, hf)
         else:
-            status, x, g = self._condensed_solve(x0, A_seq, hx, hu, hf)
+            status, x, g, info = self._condensed_solve(x0, A_seq, hx, hu, hf)
         dt = time.perf_counter() - t0
-        info = self._solver.result.info
-        name = QP_STATUS.get(getattr(status, "name", str(status)), "unsolved")
-        if name == "solved" and not (np.all(np.isfinite(g)) and np.all(np.isfinite(x))):
+        if isinstance(status, str):  # decided without a solve (see _fill_sparse)
+            return self._failed(status, dt)
+        name = QP_STATUS.get(status.name, "unsolved")
+        if name == "solved" and not math.isfinite(_total(x) + _total(g)):
             name = "numerics"
         obj = float(info.primal_obj) if name == "solved" else float("inf")
         return MPCSolution(name, g, x, int(info.iter), dt, obj)
 
-    def _failed(self, status: str) -> MPCSolution:
+    def _failed(self, status: str, solve_time_s: float = 0.0) -> MPCSolution:
         nan = np.full((self.N, self.m), np.nan)
-        return MPCSolution(status, nan, np.full((self.N + 1, self.n), np.nan), 0, 0.0, np.inf)
+        return MPCSolution(
+            status, nan, np.full((self.N + 1, self.n), np.nan), 0, solve_time_s, np.inf
+        )
+
+
+def _total(a: np.ndarray) -> float:
+    """Sum of all entries (non-finite iff some entry is, barring overflow): a cheap check."""
+    return float(np.add.reduce(a, axis=None))
+
+
+# ---------------------------------------------------------------------- set-up helpers
+def _csc_keep_pattern(rows, cols, vals, shape, slot):
+    """CSC matrix with explicit zeros kept; also the data index of every ``slot >= 0`` entry,
+    ordered by slot number."""
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    order = np.lexsort((rows, cols))
+    data = np.asarray(vals, dtype=float)[order]
+    indptr = np.searchsorted(cols[order], np.arange(shape[1] + 1))
+    M = sp.csc_matrix((data, rows[order].astype(np.int32), indptr.astype(np.int32)), shape=shape)
+    slot = np.asarray(slot)[order]
+    pos = np.flatnonzero(slot >= 0)
+    return M, pos[np.argsort(slot[pos])]
+
+
+class _BoxRows:
+    """Rows ``c x_k <= h`` of a constraint matrix with a single nonzero ``c``: variable bounds."""
+
+    def __init__(self, H: np.ndarray):
+        nnz = np.count_nonzero(H, axis=1)
+        self.rows = np.flatnonzero(nnz == 1)
+        k = np.argmax(H[self.rows] != 0, axis=1)
+        c = H[self.rows, k]
+        self.up_r, self.up_k, self.up_inv = self.rows[c > 0], k[c > 0], 1.0 / c[c > 0]
+        self.lo_r, self.lo_k, self.lo_inv = self.rows[c < 0], k[c < 0], 1.0 / c[c < 0]
+
+    def side(self, sign: int):
+        """(rows, variable indices, 1/c) of the upper (``sign > 0``) or lower bounds."""
+        return (
+            (self.up_r, self.up_k, self.up_inv) if sign > 0 else (self.lo_r, self.lo_k, self.lo_inv)
+        )
+
+
+class _PairedRows:
+    """The rows of ``H`` not in ``exclude``, a row and its negative merged: ``h_l <= H z <= h_u``.
+
+    ``up`` are the rows kept (their offsets are ``h_u``); ``lo[j]`` is the row equal to
+    ``-H[up[j]]`` (its offset gives ``h_l = -h``) or -1 (``h_l = -inf``).
+    """
+
+    def __init__(self, H: np.ndarray, exclude=()):
+        excl = set(np.asarray(exclude, dtype=int).tolist())
+        left = [r for r in range(H.shape[0]) if r not in excl]
+        up, lo, used = [], [], set()
+        for r in left:
+            if r in used:
+                continue
+            used.add(r)
+            partner = -1
+            for q in left:
+                if q not in used and np.array_equal(H[q], -H[r]):
+                    partner = q
+                    used.add(q)
+                    break
+            up.append(r)
+            lo.append(partner)
+        self.up = np.asarray(up, dtype=int)
+        lo = np.asarray(lo, dtype=int)
+        self.has_lo = np.flatnonzero(lo >= 0)
+        self.lo_rows = lo[self.has_lo]
+        self.H = H[self.up] if self.up.size else np.zeros((0, H.shape[1]))

@@ -184,18 +184,19 @@ def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W: TubeW) ->
     A_seq = np.asarray(A_seq, dtype=float)
     N, n, _ = A_seq.shape
     K = L @ A_seq  # (N, m, n), eq. (23)
-    A_cl = A_seq + B @ K  # (N, n, n), eq. (6)
+    A_cl = B @ K
+    A_cl += A_seq  # (N, n, n), eq. (6)
     centers = np.zeros((N + 1, n))
-    for i in range(N):
-        centers[i + 1] = A_cl[i] @ centers[i] + W.center
+    if np.count_nonzero(W.center):
+        for i in range(N):
+            centers[i + 1] = A_cl[i] @ centers[i] + W.center
     if W.is_zonotope:
         G = W.generators
         p = G.shape[1]
-        gens = np.zeros((N + 1, n, max(N * p, 1)))
-        for i in range(N):
-            # R_{i+1} = A_cl[i] R_i ⊕ W: old generators mapped, W's appended (eq. (24))
-            gens[i + 1, :, : i * p] = A_cl[i] @ gens[i, :, : i * p]
-            gens[i + 1, :, i * p : (i + 1) * p] = G
+        gens = _generator_template(N, G)  # W's generators G as block i of row i + 1
+        # R_{i+1} = A_cl[i] R_i ⊕ W (eq. (24)): the older blocks are row i mapped by A_cl[i].
+        for i in range(1, N):
+            np.matmul(A_cl[i], gens[i, :, : i * p], out=gens[i + 1, :, : i * p])
         return Tube(K=K, A_cl=A_cl, centers=centers, p=p, generators=gens)
     V = W.vertices - W.center  # centred vertices; the centre is carried by `centers`
     q = V.shape[0]
@@ -204,6 +205,62 @@ def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W: TubeW) ->
         imgs[i + 1, :i] = imgs[i, :i] @ A_cl[i].T
         imgs[i + 1, i] = V
     return Tube(K=K, A_cl=A_cl, centers=centers, p=q, images=imgs)
+
+
+_TEMPLATES: dict = {}
+
+
+def _generator_template(N: int, G: np.ndarray) -> np.ndarray:
+    """A fresh ``(N+1, n, max(N·p, 1))`` array, zero except ``G`` in block ``i`` of row ``i+1``
+    (the generators W contributes to ``R_{i+1}``); copied from a cache keyed by content."""
+    n, p = G.shape
+    key = (N, G.shape, G.tobytes())
+    t = _TEMPLATES.get(key)
+    if t is None:
+        t = np.zeros((N + 1, n, max(N * p, 1)))
+        if N and p:
+            blocks = t[:, :, : N * p].reshape(N + 1, n, N, p)
+            blocks[np.arange(1, N + 1), :, np.arange(N), :] = G
+        if len(_TEMPLATES) > 64:
+            _TEMPLATES.clear()
+        _TEMPLATES[key] = t
+    return t.copy()
+
+
+# Row structure of constraint matrices, by content: a matrix whose rows come in ± pairs (a box,
+# the robot's input normals) needs |aᵀ G| for one row of each pair only. Small and bounded.
+_ROW_CACHE: dict = {}
+
+
+def _sign_classes(H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(H_kept, inverse)`` with ``|H a| = |H_kept a|[inverse]`` for every ``a`` when some row of
+    ``H`` is exactly ± another; ``None`` when no row can be dropped."""
+    key = (H.shape, H.tobytes())
+    hit = _ROW_CACHE.get(key, False)
+    if hit is not False:
+        return hit
+    keep, inverse = [], np.empty(H.shape[0], dtype=np.intp)
+    for r in range(H.shape[0]):
+        for j, q in enumerate(keep):
+            if np.array_equal(H[r], -H[q]) or np.array_equal(H[r], H[q]):
+                inverse[r] = j
+                break
+        else:
+            inverse[r] = len(keep)
+            keep.append(r)
+    keep = np.asarray(keep, dtype=np.intp)
+    out = None if len(keep) == H.shape[0] else (H[keep].copy(), inverse)
+    if len(_ROW_CACHE) > 64:
+        _ROW_CACHE.clear()
+    _ROW_CACHE[key] = out
+    return out
+
+
+def _abs_row_sums(H: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``|H G| 1`` for ``H (..., r, n)`` and ``G (..., n, c)`` → ``(..., r)``. Exact."""
+    M = np.matmul(H, G)
+    np.abs(M, out=M)
+    return np.add.reduce(M, axis=-1)
 
 
 def tightened_offsets(
@@ -231,15 +288,30 @@ def tightened_offsets(
     All exact (support functions of the exact reachable sets).
     """
     N = tube.horizon
-    HuK = H_u @ tube.K  # (N, r_u, n): h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a)
     if tube.generators is not None:
-        # Zero-padded generator columns add nothing, so every stage is one batched product.
+        # Zero-padded generator columns add nothing, so every stage is one batched product;
+        # rows that are ± another row (a box, the robot's input normals) are computed once.
         G = tube.generators  # (N+1, n, N·p)
-        hx_t = h_x - tube.centers @ H_x.T - np.abs(np.einsum("rn,inp->irp", H_x, G)).sum(axis=2)
-        c_u = np.einsum("irn,in->ir", HuK, tube.centers[:N])
-        hu_t = h_u - c_u - np.abs(np.einsum("irn,inp->irp", HuK, G[:N])).sum(axis=2)
-        hf_t = h_f - tube.support(N, H_f)
+        H_x = np.asarray(H_x, dtype=float)
+        H_u = np.asarray(H_u, dtype=float)
+        H_f = np.asarray(H_f, dtype=float)
+        cx, cu = _sign_classes(H_x), _sign_classes(H_u)
+        if cx is None:
+            hx_t = h_x - _abs_row_sums(H_x, G)
+        else:
+            hx_t = h_x - _abs_row_sums(cx[0], G)[:, cx[1]]
+        hf_t = h_f - _abs_row_sums(H_f, G[N])
+        # h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a); ± pairs in H_u stay ± pairs in H_u K_i.
+        if cu is None:
+            hu_t = h_u - _abs_row_sums(H_u @ tube.K, G[:N])
+        else:
+            hu_t = h_u - _abs_row_sums(cu[0] @ tube.K, G[:N])[:, cu[1]]
+        if np.count_nonzero(tube.centers):
+            hx_t -= tube.centers @ H_x.T
+            hf_t -= H_f @ tube.centers[N]
+            hu_t -= np.einsum("irn,in->ir", H_u @ tube.K, tube.centers[:N])
         return hx_t, hu_t, hf_t
+    HuK = H_u @ tube.K  # (N, r_u, n): h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a)
     hx_t = np.empty((N + 1, H_x.shape[0]))
     hu_t = np.empty((N, H_u.shape[0]))
     for i in range(N + 1):

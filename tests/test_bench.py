@@ -1,0 +1,98 @@
+"""The benchmark runs end to end in a tiny mode and reports what it promises.
+
+Never a wall-clock time or a ratio threshold here: the machine is shared and noisy. The
+numbers themselves are in docs/performance.md.
+"""
+
+import json
+import math
+
+import pytest
+
+from tubempc import bench
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("design-cache")
+    messages = []
+    out = bench.run_bench(
+        quick=True,
+        horizons=(3,),
+        progress=messages.append,
+        steps=12,
+        tube_reps=10,
+        qp_samples=3,
+        polytope_budget_s=5.0,
+        design_reps=1,
+        cache_dir=cache,
+    )
+    out["_messages"] = messages
+    return out
+
+
+def _positive_finite(x) -> bool:
+    return isinstance(x, float) and math.isfinite(x) and x > 0
+
+
+def test_keys_and_json(result):
+    for key in (
+        "online_step_ms",
+        "tube_ms",
+        "polytope_ms",
+        "tube_ratio_vs_polytope",
+        "hull_ms",
+        "tube_ratio_vs_hull",
+        "qp_ms",
+        "qp_condensed_vs_sparse",
+        "qp_osqp_vs_piqp",
+        "qp_clarabel_vs_piqp",
+        "qp_max_diff",
+        "design_ms",
+        "machine",
+    ):
+        assert key in result, key
+    json.dumps({k: v for k, v in result.items() if k != "_messages"}, allow_nan=False)
+    assert result["_messages"], "progress was never called"
+
+
+def test_online_step_quantiles(result):
+    q = result["online_step_ms"]["3"]
+    assert _positive_finite(q["median"]) and _positive_finite(q["p99"])
+    assert q["p99"] >= q["median"]
+    assert result["online_ok_fraction"]["3"] > 0
+
+
+def test_ratios_are_positive_finite(result):
+    for key in (
+        "tube_ratio_vs_polytope",
+        "tube_ratio_vs_hull",
+        "qp_condensed_vs_sparse",
+        "qp_osqp_vs_piqp",
+        "qp_clarabel_vs_piqp",
+    ):
+        assert _positive_finite(result[key]["3"]), key
+    assert _positive_finite(result["tube_ms"]["3"])
+    assert _positive_finite(result["design_ms"]["lmi"])
+    assert _positive_finite(result["design_ms"]["omega"])
+
+
+def test_routes_and_solvers_agree(result):
+    # the three tube routes compute the same sets; the four QP routes the same inputs
+    assert result["hull_max_diff"]["3"] < 1e-9
+    assert result["polytope_max_diff"]["3"] < 1e-7
+    diffs = result["qp_max_diff"]["3"]
+    assert set(diffs) == {"piqp_sparse", "piqp_condensed", "osqp", "clarabel"}
+    assert max(diffs.values()) <= bench.QP_AGREEMENT_TOL
+    assert not any(result["qp_failed"]["3"].values())
+
+
+def test_machine_is_read_at_run_time(result):
+    m = result["machine"]
+    assert m["cores"] and m["python"] and m["numpy"] and m["piqp"]
+
+
+def test_table_mentions_every_horizon(result):
+    text = bench.format_table(result)
+    assert "step med ms" in text
+    assert any(line.split()[:1] == ["3"] for line in text.splitlines())
