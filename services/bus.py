@@ -63,8 +63,12 @@ class QoS:
 _DROP = zenoh.CongestionControl.DROP
 
 QOS: dict[str, QoS] = {
-    # The control loop: highest priority, never blocks, not batched.
-    "state": QoS(zenoh.Priority.REAL_TIME, _DROP, express=True),
+    # The control loop: highest priority, never blocks. States leave the plant as one burst per
+    # tick (every robot), so they are batched: an express message takes a whole slot of the
+    # 16-batch REAL_TIME queue and a burst of more than ~16-28 robots was dropped (measured:
+    # 200 robots × 10 ticks lost 29 of 2000 express, none batched). Commands leave one by one
+    # as each is computed: express.
+    "state": QoS(zenoh.Priority.REAL_TIME, _DROP, express=False),
     "cmd": QoS(zenoh.Priority.REAL_TIME, _DROP, express=True),
     # Observability: below the loop, batched for throughput, dropped under congestion.
     "diag": QoS(zenoh.Priority.DATA, _DROP, express=False),

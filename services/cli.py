@@ -132,10 +132,25 @@ def cmd_bench(args) -> int:
     from tubempc import bench
 
     result = bench.run_bench(quick=args.quick)
+    net = None
+    if args.network:
+        from services import netbench
+
+        net = netbench.run_network_bench(
+            quick=args.quick,
+            progress=None if args.json else (lambda s: print(s, file=sys.stderr)),
+        )
+        result["loop_latency_ms"] = net["loop_latency_ms"]
+        result["fleet"] = net["fleet"]
+        result["network"] = {
+            k: net[k] for k in ("loop_latency", "machine", "options", "scenario", "wall_time_s")
+        }
     if args.json:
         _print_json(result)
     else:
         print(bench.format_table(result))
+        if net is not None:
+            print("\n" + netbench.format_network_table(net))
     return 0
 
 
@@ -179,6 +194,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="time the online step against the polytopic route")
     b.add_argument("--quick", action="store_true", help="finish within a minute")
+    b.add_argument(
+        "--network",
+        action="store_true",
+        help="also measure the Zenoh loop latency and the fleet size "
+        "(starts processes on 127.0.0.1; about 3 min, --quick about 1 min)",
+    )
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 

@@ -1,0 +1,957 @@
+"""Network benchmarks of ``tubempc bench`` (issue 7, items 4 and 5): the control loop over Zenoh.
+
+Everything runs on 127.0.0.1, with the real services as separate processes (``tubempc
+controller``, ``tubempc recorder``) and this process standing in for the plant.
+
+4. **Loop latency** (:func:`measure_loop`): a light "plant" publishes a ``State`` of robot
+   ``r0`` (a pose on the scenario's reference plus noise, so the online tube MPC does its full
+   work) and times the arrival of the ``Command`` answering it; the next state follows
+   ``gap_s`` after the answer. Two topologies:
+
+   - ``router``: a router-mode session in this process (the embedded router, as ``tubempc demo``
+     runs it) and the plant as a client session beside it, so a state goes plant → router →
+     controller and the command comes back the same way, exactly as in the demo;
+   - ``peer``: the plant is a peer listening on its own endpoint, the controller (and the
+     recorder) peers connecting to it directly: no router.
+
+   Each with and without ``tubempc recorder`` subscribed to ``tubempc/**``. Beside the loop,
+   the raw transport round trip of the same topology (64 B ping-pong with an echo process,
+   REAL_TIME / DROP / express like the loop's keys) is the baseline, and the controller's own
+   compute time (``Command.step_time_ms``) is reported, so ``loop - step`` is what the bus and
+   the services' Python cost.
+5. **Fleet** (:func:`measure_fleet`): a synthetic plant publishes the states of ``M`` robots at
+   every tick of ``Ts`` (realtime) through the embedded router, with the recorder on;
+   ``P`` controller processes share the fleet (``--robots`` round robin, as the launcher
+   splits it). The latency of each robot's loop is measured from its own state's publication
+   to its command's arrival; a command that does not come counts as infinitely late. ``M`` is
+   ramped (doubling, then bisection between the last size that met the criterion and the first
+   that did not); the criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4.
+
+Percentiles are nearest-rank (a missing command, +inf, ranks last). No wall-clock threshold is
+asserted anywhere: the numbers are reported, and judged in ``docs/performance-network.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import functools
+import json
+import math
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from tubempc import keys
+from tubempc import messages as m
+
+from . import bus
+from .common import wait_for_services
+from .launcher import free_port, service_argv
+
+__all__ = [
+    "NetBenchOptions",
+    "run_network_bench",
+    "format_network_table",
+    "measure_ping",
+    "measure_loop",
+    "measure_fleet",
+]
+
+PING_KEY = "tubempc/netbench/ping"
+PONG_KEY = "tubempc/netbench/pong"
+PING_BYTES = 64
+ECHO_SERVICE = "netbench-echo"
+BENCH_DISTANCE_M = 700.0
+"""Length of the benchmark's reference (the shipped 70 m run has only 276 steps)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NetBenchOptions:
+    """Counts and bounds of one network benchmark run (``quick`` and the tests lower them).
+
+    pings, loops : round trips per case (ping-pong; state → command of one robot).
+    gap_s : pause after each answer before the next request.
+    fleet_sizes : robot counts of the ramp (doubling); ``refine`` bisection steps follow.
+    fleet_processes : controller process counts to measure.
+    fleet_periods : measured periods per point (``fleet_warmup`` more at most, until every robot
+        has been answered once: the controllers build a robot's MPC at its first state).
+    fleet_recorder : run the recorder during the fleet points (the deployment does).
+    time_budget_s : a ramp stops starting new points once the run is this old.
+    """
+
+    scenario: str = "challenging"
+    pings: int = 2000
+    loops: int = 1000
+    gap_s: float = 0.002
+    fleet_sizes: tuple[int, ...] = (25, 50, 100, 200, 400, 800)
+    fleet_processes: tuple[int, ...] = (1, 2, 4)
+    fleet_periods: int = 20
+    fleet_warmup: int = 8
+    refine: int = 3
+    fleet_recorder: bool = True
+    latency_fraction: float = 0.10
+    time_budget_s: float = 900.0
+    start_timeout_s: float = 60.0
+
+    @classmethod
+    def for_mode(cls, quick: bool) -> NetBenchOptions:
+        if not quick:
+            return cls()
+        return cls(
+            pings=300,
+            loops=200,
+            fleet_sizes=(25, 50, 100, 200),
+            fleet_processes=(1, 2),
+            fleet_periods=8,
+            fleet_warmup=6,
+            refine=1,
+            time_budget_s=120.0,
+        )
+
+
+# --------------------------------------------------------------------------- statistics
+def _rank(values, q: float) -> float:
+    """Nearest-rank percentile ``q`` in [0, 100] (+inf entries rank last)."""
+    a = np.sort(np.asarray(values, float))
+    if a.size == 0:
+        return math.nan
+    i = min(a.size - 1, max(0, math.ceil(q / 100.0 * a.size) - 1))
+    return float(a[i])
+
+
+def _summary(values_ms, *, lost: int = 0) -> dict:
+    """``{p50, p99, max, n, lost}`` of finite samples in ms (``None`` where not finite)."""
+    v = np.asarray(values_ms, float)
+
+    def clean(x: float) -> float | None:
+        return round(x, 4) if math.isfinite(x) else None
+
+    return {
+        "p50": clean(_rank(v, 50)),
+        "p99": clean(_rank(v, 99)),
+        "max": clean(float(v.max()) if v.size else math.nan),
+        "n": int(v.size),
+        "lost": int(lost),
+    }
+
+
+# --------------------------------------------------------------------------- processes
+class _Child:
+    """A service process started by the benchmark; stopped with SIGTERM (then SIGKILL)."""
+
+    def __init__(self, name: str, argv: list[str], log_dir: Path):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return int(self.proc.returncode)
+
+    def tail(self, chars: int = 800) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return ""
+
+
+class _Topology:
+    """The bench's sessions and the arguments that connect a child process to them.
+
+    ``router``: an embedded router session listening on 127.0.0.1 and the plant as a client of
+    it (what ``tubempc demo`` does). ``peer``: the plant is a peer listening on 127.0.0.1; each
+    child is a peer that listens on its own 127.0.0.1 port and connects to the plant.
+    """
+
+    def __init__(self, kind: str, stack: contextlib.ExitStack):
+        if kind not in ("router", "peer"):
+            raise ValueError(f"topology must be router or peer, got {kind!r}")
+        self.kind = kind
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        if kind == "router":
+            stack.enter_context(bus.open_session(bus.make_config("router", listen=[self.endpoint])))
+            conf = bus.make_config("client", connect=[self.endpoint])
+        else:
+            conf = bus.make_config("peer", listen=[self.endpoint])
+        self.session = stack.enter_context(bus.open_session(conf))
+
+    def child_args(self) -> list[str]:
+        if self.kind == "router":
+            return ["--connect", self.endpoint]
+        own = f"tcp/127.0.0.1:{free_port()}"
+        return ["--mode", "peer", "--connect", self.endpoint, "--listen", own]
+
+    def wait_for(self, names: list[str], timeout_s: float, children: list[_Child]) -> None:
+        missing = wait_for_services(self.session, names, timeout_s)
+        if missing:
+            dead = {c.name: c.tail() for c in children if not c.alive()}
+            raise TimeoutError(f"netbench: {sorted(missing)} not seen within {timeout_s} s {dead}")
+
+
+# --------------------------------------------------------------------------- the plant's states
+class _Fleet:
+    """Synthetic states: the reference at each robot's own step ``k`` plus noise, so the MPC
+    sees a realistic tracking error and does its full online work.
+
+    Robot ``j`` starts at a step of its own (spread over the reference) and advances by one
+    per state; counters start afresh for a new set of controller processes (``restart``).
+    """
+
+    NOISE = np.array([0.01, 0.01, math.radians(0.5)])  # m, m, rad
+
+    def __init__(self, scenario, seed: int = 7):
+        from tubempc.scenario import build_reference, build_slip
+
+        self.ref = build_reference(scenario)
+        self.slip = build_slip(scenario, len(self.ref))
+        self.Ts = float(scenario.robot.Ts)
+        self.rng = np.random.default_rng(seed)
+        self.k: dict[str, int] = {}
+        self.seq: dict[str, int] = {}
+        self.spread = max(1, len(self.ref) // 2)
+
+    def restart(self) -> None:
+        self.k.clear()
+
+    def state(self, robot: str, index: int) -> m.State:
+        k = self.k.get(robot)
+        k = (index * 37) % self.spread if k is None else k + 1
+        self.k[robot] = k
+        seq = self.seq.get(robot, 0)
+        self.seq[robot] = seq + 1
+        i = min(k, len(self.ref) - 1)
+        pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
+        slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
+        return m.State(
+            robot=robot,
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            k=k,
+            t=k * self.Ts,
+            pose=pose,
+            slip_measured=slip,
+            V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]),
+            status="ok",
+        )
+
+
+class _Inbox:
+    """Zenoh callback target: the arrival time and the raw bytes, nothing else (decoded later,
+    outside the measured path)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._items: list[tuple[int, str, bytes]] = []
+        self.event = threading.Event()
+
+    def __call__(self, sample) -> None:
+        t = time.perf_counter_ns()
+        item = (t, str(sample.key_expr), bytes(sample.payload))
+        with self._lock:
+            self._items.append(item)
+        self.event.set()
+
+    def take(self) -> list[tuple[int, str, bytes]]:
+        with self._lock:
+            items, self._items = self._items, []
+            self.event.clear()
+        return items
+
+
+# --------------------------------------------------------------------------- 4: ping-pong
+def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
+    """64 B round trips to the echo process: ``{p50, p99, max, n, lost}`` [ms]."""
+    qos = bus.QOS["state"]
+    pub = session.declare_publisher(
+        PING_KEY,
+        priority=qos.priority,
+        congestion_control=qos.congestion_control,
+        express=qos.express,
+    )
+    inbox = _Inbox()
+    sub = session.declare_subscriber(PONG_KEY, inbox)
+    rtt: list[float] = []
+    lost = 0
+    try:
+        # warm up until the echo answers (subscriptions propagate asynchronously)
+        for i in range(200):
+            pub.put(i.to_bytes(8, "little") + bytes(PING_BYTES - 8))
+            if inbox.event.wait(0.05):
+                break
+        time.sleep(0.05)
+        inbox.take()
+        for i in range(n):
+            if time.monotonic() > deadline:
+                break
+            seq = (1 << 32) + i
+            payload = seq.to_bytes(8, "little") + bytes(PING_BYTES - 8)
+            t0 = time.perf_counter_ns()
+            pub.put(payload)
+            got = None
+            wait_until = time.monotonic() + 0.5
+            while got is None and time.monotonic() < wait_until:
+                if not inbox.event.wait(0.05):
+                    continue
+                for t, _, data in inbox.take():
+                    if int.from_bytes(data[:8], "little") == seq:
+                        got = t
+            if got is None:
+                lost += 1
+            else:
+                rtt.append((got - t0) * 1e-6)
+            time.sleep(gap_s)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    return _summary(rtt, lost=lost)
+
+
+# --------------------------------------------------------------------------- 4: the loop
+def measure_loop(session, fleet: _Fleet, robot: str, n: int, gap_s: float, deadline: float) -> dict:
+    """State of ``robot`` published → its command received, ``n`` times, one at a time.
+
+    Returns ``{"loop_ms", "step_ms", "loop_minus_step_ms"}`` summaries.
+    """
+    pub = bus.state_publisher(session, robot)
+    inbox = _Inbox()
+    sub = session.declare_subscriber(keys.cmd(robot), inbox)
+    loop: list[float] = []
+    step: list[float] = []
+    lost = 0
+
+    def exchange(timeout_s: float) -> tuple[float, float] | None:
+        st = fleet.state(robot, 0)
+        payload = m.encode(st)
+        t0 = time.perf_counter_ns()
+        pub.put(payload)
+        wait_until = time.monotonic() + timeout_s
+        while time.monotonic() < wait_until:
+            if not inbox.event.wait(0.05):
+                continue
+            for t, _, data in inbox.take():
+                cmd = m.decode(data, m.Command)
+                if cmd.k == st.k:
+                    return (t - t0) * 1e-6, float(cmd.step_time_ms)
+        return None
+
+    try:
+        for _ in range(100):  # warm up: the first answer builds the robot's MPC
+            if exchange(0.2) is not None:
+                break
+        for _ in range(5):
+            exchange(1.0)
+        for _ in range(n):
+            if time.monotonic() > deadline:
+                break
+            got = exchange(1.0)
+            if got is None:
+                lost += 1
+            else:
+                loop.append(got[0])
+                step.append(got[1])
+            time.sleep(gap_s)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    diff = np.asarray(loop) - np.asarray(step)
+    return {
+        "loop_ms": _summary(loop, lost=lost),
+        "step_ms": _summary(step),
+        "loop_minus_step_ms": _summary(diff),
+    }
+
+
+# --------------------------------------------------------------------------- 5: the fleet
+def _fleet_point(
+    session,
+    fleet: _Fleet,
+    pubs: dict,
+    inbox: _Inbox,
+    robots: list[str],
+    opt: NetBenchOptions,
+    snap: Callable[[], dict] | None = None,
+) -> dict:
+    """One fleet size: warm-up periods (until one period is answered in full, at most
+    ``fleet_warmup``), then ``fleet_periods`` measured periods at ``Ts``. ``snap()`` gives the
+    CPU times of the processes involved, read around the measured periods."""
+    Ts = fleet.Ts
+    limit_ms = opt.latency_fraction * Ts * 1e3
+    sent: dict[tuple[str, int], int] = {}
+    tick_of: dict[tuple[str, int], int] = {}
+    arrived: dict[tuple[str, int], tuple[int, float]] = {}
+    burst_ms: list[float] = []
+    measured: list[tuple[str, int]] = []
+
+    def collect() -> None:
+        for t, _key, data in inbox.take():
+            try:
+                cmd = m.decode(data, m.Command)
+            except m.MessageError:
+                continue
+            arrived.setdefault((cmd.robot, cmd.k), (t, float(cmd.step_time_ms)))
+
+    inbox.take()
+    payloads = [(r, fleet.state(r, i)) for i, r in enumerate(robots)]
+    next_tick = time.monotonic() + 0.05
+    warm, period, measuring = 0, 0, False
+    cpu0 = None
+    while period < opt.fleet_periods:
+        time.sleep(max(0.0, next_tick - time.monotonic()))
+        if measuring and cpu0 is None and snap is not None:
+            cpu0 = (time.monotonic(), snap())
+        t_tick = time.perf_counter_ns()
+        batch = []
+        for r, st in payloads:
+            data = m.encode(st)
+            t = time.perf_counter_ns()
+            pubs[r].put(data)
+            batch.append((r, st.k))
+            sent[(r, st.k)] = t
+            tick_of[(r, st.k)] = t_tick
+        burst_ms.append((time.perf_counter_ns() - t_tick) * 1e-6)
+        # the plant's own work (next states) after the latency window, like the plant service
+        time.sleep(max(0.0, next_tick + 0.5 * Ts - time.monotonic()))
+        collect()
+        if measuring:
+            measured.extend(batch)
+            period += 1
+        else:
+            warm += 1
+            measuring = warm >= opt.fleet_warmup or all(key in arrived for key in batch)
+        payloads = [(r, fleet.state(r, i)) for i, r in enumerate(robots)]
+        next_tick += Ts
+    time.sleep(max(0.0, next_tick - time.monotonic()))
+    collect()
+    cpu = {}
+    if cpu0 is not None and snap is not None:
+        cpu = _cpu_diff(cpu0[1], snap(), time.monotonic() - cpu0[0], len(measured))
+    lat, from_tick, steps = [], [], []
+    missed = 0
+    for key in measured:
+        got = arrived.get(key)
+        if got is None:
+            missed += 1
+            lat.append(math.inf)
+            from_tick.append(math.inf)
+            continue
+        lat.append((got[0] - sent[key]) * 1e-6)
+        from_tick.append((got[0] - tick_of[key]) * 1e-6)
+        steps.append(got[1])
+    p99 = _rank(lat, 99)
+    return {
+        "robots": len(robots),
+        "latency_ms": _summary(lat),
+        "from_tick_ms": _summary(from_tick),
+        "step_ms": _summary(steps),
+        "burst_publish_ms": _summary(burst_ms),
+        "missed": missed,
+        "samples": len(measured),
+        "warmup_periods": warm,
+        "states_published": len(sent),
+        "cpu_ms_per_state": cpu,
+        "ok": bool(p99 <= limit_ms),
+    }
+
+
+def _cpu_s(pid: int) -> float | None:
+    """CPU time (user + system) of process ``pid`` so far [s], from ``/proc`` (Linux)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _cpu_snapshot(pids: dict[str, list[int]]) -> dict[str, float | None]:
+    """CPU seconds of each group of processes; ``bench`` is this process (the plant, the
+    embedded router and the measurement)."""
+    out: dict[str, float | None] = {"bench": time.process_time()}
+    for group, ids in pids.items():
+        vals = [_cpu_s(i) for i in ids]
+        out[group] = None if any(v is None for v in vals) else sum(vals)
+    return out
+
+
+def _cpu_diff(c0: dict, c1: dict, wall_s: float, states: int) -> dict:
+    """CPU ms per published state of each group, and the share of all cores used."""
+    per_state: dict = {}
+    total = 0.0
+    for g in c0:
+        if c0[g] is None or c1.get(g) is None:
+            continue
+        per_state[g] = round((c1[g] - c0[g]) * 1e3 / max(1, states), 4)
+        total += c1[g] - c0[g]
+    per_state["utilisation_of_all_cores"] = round(
+        total / max(wall_s, 1e-9) / (os.cpu_count() or 1), 3
+    )
+    return per_state
+
+
+def measure_fleet(
+    topo: _Topology,
+    fleet: _Fleet,
+    processes: int,
+    ctrl_argv: Callable[[str, list[str]], list[str]],
+    log_dir: Path,
+    opt: NetBenchOptions,
+    t_start: float,
+    progress: Callable[[str], None],
+    recorder_pid: int | None = None,
+) -> dict:
+    """Ramp the fleet served by ``processes`` controller processes; see the module docstring."""
+    sizes = sorted({int(s) for s in opt.fleet_sizes if s > 0})
+    names = [f"r{j}" for j in range(max(sizes))]
+    fleet.restart()
+    children: list[_Child] = []
+    inbox = _Inbox()
+    session = topo.session
+    sub = session.declare_subscriber(keys.all_cmds(), inbox)
+    pubs = {r: bus.state_publisher(session, r) for r in names}
+    points: list[dict] = []
+    try:
+        ctl_names = []
+        for i in range(processes):
+            mine = names[i::processes]
+            name = f"nbfleet{processes}x{i}"
+            children.append(_Child(name, ctrl_argv(name, mine), log_dir))
+            ctl_names.append(name)
+        topo.wait_for(ctl_names, opt.start_timeout_s, children)
+
+        def run(M: int) -> dict:
+            progress(f"fleet: {processes} controller process(es), {M} robots")
+            pids = {"controllers": [c.proc.pid for c in children]}
+            if recorder_pid is not None:
+                pids["recorder"] = [recorder_pid]
+            point = _fleet_point(
+                session, fleet, pubs, inbox, names[:M], opt, lambda: _cpu_snapshot(pids)
+            )
+            point["controllers_alive"] = all(c.alive() for c in children)
+            points.append(point)
+            time.sleep(fleet.Ts)  # let a saturated controller drain
+            return point
+
+        def in_budget() -> bool:
+            return time.monotonic() - t_start < opt.time_budget_s
+
+        good, bad = 0, None
+        for M in sizes:
+            if not in_budget():
+                break
+            if run(M)["ok"]:
+                good = M
+            else:
+                bad = M
+                break
+        for _ in range(opt.refine if bad is not None else 0):
+            mid = (good + bad) // 2
+            if mid <= good or mid >= bad or not in_budget():
+                break
+            if run(mid)["ok"]:
+                good = mid
+            else:
+                bad = mid
+    finally:
+        for c in children:
+            c.stop()
+        sub.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+    return {
+        "max_robots": good,
+        "first_failing": bad,
+        "bounded_by_ramp": bad is None,
+        "points": sorted(points, key=lambda p: p["robots"]),
+    }
+
+
+# --------------------------------------------------------------------------- set-up
+def _toml_value(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return json.dumps(v)  # numbers, bools and plain strings are the same in TOML
+
+
+def _bench_scenario(opt: NetBenchOptions, work: Path):
+    """The scenario with a long reference, written to TOML for the controller processes
+    (the design problem, hence the artefact, does not depend on the reference's length)."""
+    from tubempc.scenario import load_scenario
+
+    base = load_scenario(opt.scenario)
+    scenario = dataclasses.replace(
+        base, trajectory=dataclasses.replace(base.trajectory, distance_m=BENCH_DISTANCE_M)
+    )
+    lines = []
+    for section, values in scenario.to_dict().items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    path = work / "netbench.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    loaded = load_scenario(path)
+    return loaded, path
+
+
+def _machine() -> dict:
+    from importlib import metadata
+
+    info: dict = {
+        "cpu": platform.machine(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(terse=True),
+    }
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    try:
+        info["load_average"] = [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):  # pragma: no cover
+        pass
+    for dist in ("eclipse-zenoh", "piqp", "msgpack"):
+        try:
+            info[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:  # pragma: no cover
+            pass
+    return info
+
+
+def _recorder_view(path: Path) -> dict | None:
+    """State stamp → command log time at the recorder (``RobotLog.loop_latency_ms``), r0."""
+    if not path.exists():
+        return None
+    from tubempc.analysis.load import load
+
+    try:
+        run = load(path)
+    except Exception:  # noqa: BLE001 - a cross-check must not lose the measured numbers
+        return None
+    robot = run.robots.get("r0")
+    if robot is None:
+        return None
+    return _summary(robot.loop_latency_ms())
+
+
+def _recorder_stats(path: Path) -> dict | None:
+    stats = path.with_name(f"{path.stem}.stats.json")
+    if not stats.exists():
+        return None
+    s = json.loads(stats.read_text())
+    out = {k: s.get(k) for k in ("received", "dropped", "written", "invalid")}
+    gaps = s.get("seq_gaps") or {}
+    # samples lost before reaching the recorder (DROP under a burst), per kind of key
+    out["seq_gaps"] = {
+        kind: sum(v for k, v in gaps.items() if k.endswith(f"/{kind}"))
+        for kind in ("state", "cmd", "diag")
+    }
+    return out
+
+
+def _controller_argv(
+    topo: _Topology, scenario_path: Path, art_path: Path, name: str, robots: list[str]
+) -> list[str]:
+    """``tubempc controller`` serving exactly ``robots``, connected to ``topo``."""
+    return service_argv(
+        "controller",
+        *topo.child_args(),
+        "--scenario",
+        str(scenario_path),
+        "--artefact",
+        str(art_path),
+        "--robots",
+        ",".join(robots),
+        "--name",
+        name,
+    )
+
+
+@contextlib.contextmanager
+def _started(children: list[_Child]) -> Iterator[list[_Child]]:
+    try:
+        yield children
+    finally:
+        for c in reversed(children):
+            c.stop()
+
+
+# --------------------------------------------------------------------------- the run
+def run_network_bench(
+    quick: bool = False,
+    progress: Callable[[str], None] | None = None,
+    *,
+    options: NetBenchOptions | None = None,
+) -> dict:
+    """Run items 4 and 5; returns one JSON-able dict.
+
+    Keys: ``loop_latency_ms`` ``{p50, p99}`` (embedded router, recorder on: the headline),
+    ``loop_latency`` (every case: ``loop_ms``, ``ping_ms``, ``step_ms``,
+    ``loop_minus_step_ms``, the recorder's view and counts), ``fleet``
+    (``robots_per_process``, ``by_processes``, ``criterion_ms``, ...), ``machine``,
+    ``options``, ``wall_time_s``.
+    """
+    opt = options or NetBenchOptions.for_mode(quick)
+
+    def say(msg: str) -> None:
+        if progress is not None:
+            progress(msg)
+
+    t_start = time.monotonic()
+    deadline = t_start + opt.time_budget_s + 120.0  # hard bound of every loop below
+    out: dict = {"quick": bool(quick), "machine": _machine(), "options": dataclasses.asdict(opt)}
+    with tempfile.TemporaryDirectory(prefix="tubempc-netbench-") as tmp:
+        work = Path(tmp)
+        logs = work / "logs"
+        logs.mkdir()
+        scenario, scenario_path = _bench_scenario(opt, work)
+        from tubempc.artefact import save, to_bytes
+        from tubempc.robot.design import design_for
+
+        say("design (cached if possible)")
+        artefact, _ = design_for(scenario)
+        art_path = work / "design.json"
+        save(artefact, art_path)
+        art_bytes = to_bytes(artefact)
+        fleet = _Fleet(scenario)
+        Ts = fleet.Ts
+        out["scenario"] = (
+            f"{opt.scenario} (reference {BENCH_DISTANCE_M:g} m), N = {scenario.horizon}"
+        )
+        cases: dict = {}
+        fleet_out: dict = {}
+        fleet_out_rec = None
+        for kind in ("router", "peer"):
+            with contextlib.ExitStack() as stack:
+                topo = _Topology(kind, stack)
+                # the design service's queryable, so controllers start at once
+                q = topo.session.declare_queryable(
+                    keys.DESIGN, lambda query: query.reply(keys.DESIGN, art_bytes)
+                )
+                stack.callback(q.undeclare)
+
+                ctrl_argv = functools.partial(_controller_argv, topo, scenario_path, art_path)
+
+                say(f"{kind}: starting the echo and the controller")
+                fleet.restart()
+                echo = _Child(
+                    f"echo-{kind}",
+                    [sys.executable, "-m", "services.netbench", "echo", *topo.child_args()],
+                    logs,
+                )
+                ctl = _Child(f"controller-{kind}", ctrl_argv(f"nbctl-{kind}", ["r0"]), logs)
+                with _started([echo, ctl]) as children:
+                    topo.wait_for([ECHO_SERVICE, f"nbctl-{kind}"], opt.start_timeout_s, children)
+                    for with_rec in (False, True):
+                        case = f"{kind}{'+recorder' if with_rec else ''}"
+                        rec_path = work / f"rec-{kind}.mcap"
+                        recs = []
+                        if with_rec:
+                            recs = [
+                                _Child(
+                                    f"recorder-{kind}",
+                                    service_argv(
+                                        "recorder", *topo.child_args(), "--out", str(rec_path)
+                                    ),
+                                    logs,
+                                )
+                            ]
+                        with _started(recs):
+                            if recs:
+                                topo.wait_for(["recorder"], opt.start_timeout_s, recs)
+                                time.sleep(0.3)  # its subscription reaches every node
+                            say(f"{case}: ping-pong x{opt.pings}")
+                            ping = measure_ping(topo.session, opt.pings, opt.gap_s, deadline)
+                            say(f"{case}: loop latency x{opt.loops}")
+                            res = measure_loop(
+                                topo.session, fleet, "r0", opt.loops, opt.gap_s, deadline
+                            )
+                        res["ping_ms"] = ping
+                        if with_rec:
+                            res["recorder"] = _recorder_stats(rec_path)
+                            res["recorder_view_loop_ms"] = _recorder_view(rec_path)
+                        cases[case] = res
+                if kind == "router":
+                    if opt.fleet_recorder:
+                        fleet_rec = [
+                            _Child(
+                                "recorder-fleet",
+                                service_argv(
+                                    "recorder",
+                                    *topo.child_args(),
+                                    "--out",
+                                    str(work / "rec-fleet.mcap"),
+                                ),
+                                logs,
+                            )
+                        ]
+                    else:
+                        fleet_rec = []
+                    with _started(fleet_rec):
+                        if fleet_rec:
+                            topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
+                        for P in opt.fleet_processes:
+                            fleet_out[str(P)] = measure_fleet(
+                                topo,
+                                fleet,
+                                P,
+                                ctrl_argv,
+                                logs,
+                                opt,
+                                t_start,
+                                say,
+                                recorder_pid=fleet_rec[0].proc.pid if fleet_rec else None,
+                            )
+                    if fleet_rec:
+                        fleet_out_rec = _recorder_stats(work / "rec-fleet.mcap")
+                    else:
+                        fleet_out_rec = None
+    head = cases["router+recorder"]["loop_ms"]
+    out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
+    out["loop_latency"] = cases
+    one = fleet_out.get("1", {})
+    out["fleet"] = {
+        "robots_per_process": int(one.get("max_robots", 0)),
+        "Ts_s": Ts,
+        "criterion_ms": round(opt.latency_fraction * Ts * 1e3, 3),
+        "recorder": bool(opt.fleet_recorder),
+        "recorder_counts": fleet_out_rec,
+        "by_processes": {P: r["max_robots"] for P, r in fleet_out.items()},
+        "throughput_estimate": _throughput(fleet_out, Ts, opt.latency_fraction * Ts * 1e3),
+        "details": fleet_out,
+    }
+    out["wall_time_s"] = round(time.monotonic() - t_start, 1)
+    return out
+
+
+def _throughput(fleet_out: dict, Ts: float, limit_ms: float) -> dict:
+    """What bounds one process, from its largest fleet point: the controller's CPU time per
+    answered state, and the robots that would fit in the latency limit and in one period if
+    it had a core to itself and robots were served back to back."""
+    one = fleet_out.get("1")
+    if not one or not one["points"]:
+        return {}
+    p = max(one["points"], key=lambda x: x["robots"])
+    out: dict = {"from_point": p["robots"]}
+    cpu = p.get("cpu_ms_per_state", {})
+    c = cpu.get("controllers")
+    if c:
+        out["controller_cpu_ms_per_state"] = c
+        out["robots_in_limit_one_core"] = int(limit_ms / c)
+        out["robots_in_period_one_core"] = int(Ts * 1e3 / c)
+    for g in ("recorder", "bench"):
+        if cpu.get(g) is not None:
+            out[f"{g}_cpu_ms_per_state"] = cpu[g]
+    last = p["from_tick_ms"]["max"]
+    if last is not None and p["missed"] == 0:
+        out["wall_ms_per_robot"] = round(last / p["robots"], 4)
+    return out
+
+
+# --------------------------------------------------------------------------- table
+def format_network_table(result: dict) -> str:
+    """A Markdown table of :func:`run_network_bench`'s result."""
+
+    def f(x) -> str:
+        return "—" if x is None else f"{x:.3f}"
+
+    lines = [
+        "| case | ping 64 B p50 / p99 [ms] | loop p50 / p99 [ms] | controller step p50 / p99 "
+        "[ms] | loop − step p50 / p99 [ms] | lost |",
+        "|---|---|---|---|---|---|",
+    ]
+    for case, r in result["loop_latency"].items():
+        pg, lp, st, df = r["ping_ms"], r["loop_ms"], r["step_ms"], r["loop_minus_step_ms"]
+        lines.append(
+            f"| {case} | {f(pg['p50'])} / {f(pg['p99'])} | {f(lp['p50'])} / {f(lp['p99'])} | "
+            f"{f(st['p50'])} / {f(st['p99'])} | {f(df['p50'])} / {f(df['p99'])} | "
+            f"{pg['lost']} / {lp['lost']} |"
+        )
+    fl = result["fleet"]
+    lines += [
+        "",
+        f"Fleet at Ts = {fl['Ts_s']} s, criterion p99 ≤ {fl['criterion_ms']} ms "
+        f"(recorder {'on' if fl['recorder'] else 'off'}): "
+        f"**{fl['robots_per_process']} robots per process**.",
+        "",
+        "| processes | max robots | first failing | robots: latency p50 / p99 [ms], missed |",
+        "|---|---|---|---|",
+    ]
+    for P, r in fl["details"].items():
+        pts = ", ".join(
+            f"{p['robots']}: {f(p['latency_ms']['p50'])} / {f(p['latency_ms']['p99'])}"
+            f"{', ' + str(p['missed']) if p['missed'] else ''}"
+            for p in r["points"]
+        )
+        first = r["first_failing"] if r["first_failing"] is not None else "— (ramp end)"
+        lines.append(f"| {P} | {r['max_robots']} | {first} | {pts} |")
+    te = fl.get("throughput_estimate") or {}
+    if "controller_cpu_ms_per_state" in te:
+        lines.append(
+            f"\nCPU per answered state at {te['from_point']} robots: controller "
+            f"{te['controller_cpu_ms_per_state']:.3f} ms, recorder "
+            f"{f(te.get('recorder_cpu_ms_per_state'))} ms, plant + router "
+            f"{f(te.get('bench_cpu_ms_per_state'))} ms. One core per controller would serve "
+            f"{te['robots_in_limit_one_core']} robots within {fl['criterion_ms']} ms and "
+            f"{te['robots_in_period_one_core']} within one period."
+        )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- echo process
+def _echo(argv: list[str] | None = None) -> int:
+    """``python -m services.netbench echo --connect EP``: answer every ping with a pong."""
+    p = argparse.ArgumentParser(prog="python -m services.netbench echo")
+    p.add_argument("role", choices=("echo",))
+    p.add_argument("--mode", choices=("peer", "client"), default="client")
+    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--listen", action="append", default=[])
+    p.add_argument("--max-life", type=float, default=1800.0, help="exit after this many s")
+    a = p.parse_args(argv)
+    conf = bus.make_config(a.mode, a.connect, a.listen)
+    qos = bus.QOS["state"]
+    with bus.open_session(conf) as session:
+        stop = bus.install_stop_handler()
+        pong = session.declare_publisher(
+            PONG_KEY,
+            priority=qos.priority,
+            congestion_control=qos.congestion_control,
+            express=qos.express,
+        )
+        sub = session.declare_subscriber(PING_KEY, lambda s: pong.put(bytes(s.payload)))
+        token = bus.declare_alive(session, ECHO_SERVICE)
+        try:
+            stop.wait(a.max_life)
+        finally:
+            sub.undeclare()
+            token.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_echo())

@@ -1,0 +1,99 @@
+"""The network benchmark (services.netbench) in a tiny mode: it runs end to end on 127.0.0.1
+with the real controller and recorder processes, and reports the keys ``tubempc bench`` needs.
+
+No time or ratio is asserted (shared, noisy machine): only that the numbers exist, are finite
+and positive, and that the bookkeeping is consistent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from services import netbench
+
+TINY = netbench.NetBenchOptions(
+    pings=100,
+    loops=60,
+    fleet_sizes=(2, 4),
+    fleet_processes=(1, 2),
+    fleet_periods=3,
+    fleet_warmup=4,
+    refine=0,
+    time_budget_s=40.0,
+    start_timeout_s=30.0,
+)
+
+
+def _positive_finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def result() -> dict:
+    return netbench.run_network_bench(options=TINY)
+
+
+@pytest.mark.network
+def test_headline_keys(result):
+    lat = result["loop_latency_ms"]
+    assert set(lat) == {"p50", "p99"}
+    assert _positive_finite(lat["p50"]) and _positive_finite(lat["p99"])
+    assert lat["p50"] <= lat["p99"]
+    fleet = result["fleet"]
+    assert isinstance(fleet["robots_per_process"], int) and fleet["robots_per_process"] >= 0
+    assert fleet["criterion_ms"] == pytest.approx(0.1 * fleet["Ts_s"] * 1e3)
+    json.dumps(result, allow_nan=False)  # the --json output is strict JSON
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("case", ["router", "router+recorder", "peer", "peer+recorder"])
+def test_every_case_measured(result, case):
+    r = result["loop_latency"][case]
+    for part in ("ping_ms", "loop_ms", "step_ms"):
+        s = r[part]
+        assert s["n"] > 0, part
+        assert _positive_finite(s["p50"]) and _positive_finite(s["p99"]), part
+        assert s["p50"] <= s["p99"] <= s["max"], part
+    assert r["ping_ms"]["n"] + r["ping_ms"]["lost"] <= TINY.pings
+    assert r["loop_ms"]["n"] + r["loop_ms"]["lost"] <= TINY.loops
+    if case.endswith("+recorder"):
+        assert r["recorder"] is not None and r["recorder"]["received"] > 0
+
+
+@pytest.mark.network
+def test_fleet_points(result):
+    by = result["fleet"]["by_processes"]
+    assert set(by) == {str(p) for p in TINY.fleet_processes}
+    for P, detail in result["fleet"]["details"].items():
+        assert detail["max_robots"] == by[P]
+        assert detail["points"], P
+        for p in detail["points"]:
+            assert p["robots"] in TINY.fleet_sizes
+            assert p["samples"] == p["robots"] * TINY.fleet_periods
+            assert p["controllers_alive"]
+            if p["missed"] == 0:
+                assert _positive_finite(p["latency_ms"]["p99"])
+            if p["ok"]:
+                assert p["latency_ms"]["p99"] <= result["fleet"]["criterion_ms"]
+
+
+@pytest.mark.network
+def test_table(result):
+    text = netbench.format_network_table(result)
+    assert "router+recorder" in text and "robots per process" in text
+
+
+@pytest.mark.parametrize(
+    "values, q, expected",
+    [([1.0, 2.0, 3.0, 4.0], 50, 2.0), ([1.0, 2.0, 3.0, 4.0], 99, 4.0), ([5.0], 99, 5.0)],
+)
+def test_rank_is_nearest_rank(values, q, expected):
+    assert netbench._rank(values, q) == expected
+
+
+def test_missing_ranks_last_and_is_reported_as_none():
+    s = netbench._summary([1.0] * 98 + [math.inf, math.inf])
+    assert s["p50"] == 1.0 and s["p99"] is None and s["max"] is None and s["n"] == 100
