@@ -40,7 +40,6 @@ import functools
 import json
 import math
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -615,27 +614,13 @@ def _bench_scenario(opt: NetBenchOptions, work: Path):
 
 
 def _machine() -> dict:
+    """The core benchmark's machine facts plus the network stack's versions."""
     from importlib import metadata
 
-    info: dict = {
-        "cpu": platform.machine(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "platform": platform.platform(terse=True),
-    }
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    info["cpu"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:  # pragma: no cover - not Linux
-        pass
-    try:
-        info["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    except (AttributeError, OSError):  # pragma: no cover
-        pass
-    for dist in ("eclipse-zenoh", "piqp", "msgpack"):
+    from tubempc.bench import machine_info
+
+    info = machine_info()
+    for dist in ("eclipse-zenoh", "msgpack"):
         try:
             info[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:  # pragma: no cover
