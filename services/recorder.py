@@ -270,6 +270,7 @@ def _record(
 ) -> RecorderStats:
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
+        Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
         recorder = rec.RotatingRecorder(
             out_path,
             rotate_bytes=rotate_bytes,

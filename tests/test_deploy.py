@@ -1,0 +1,493 @@
+"""The deployment files (deploy/, docker/): what can be checked without a Docker engine.
+
+- every Zenoh JSON5 file parses with ``zenoh.Config.from_file``; a router opens with
+  ``deploy/zenoh/router.json5`` (listen endpoint moved to a free 127.0.0.1 port);
+- ``deploy/docker-compose.yml`` is well-formed YAML (PyYAML if installed, else a strict parser
+  of the subset the file uses) with the expected services; every ``command`` is a ``tubempc``
+  sub-command with options the CLI's parser accepts; every healthcheck names a service's
+  liveliness name; every mounted file exists; every ``${VAR}`` has a default and is
+  documented; the Dockerfile's sources exist in the build context;
+- the compose demo as local processes: the same command lines (router replaced by
+  ``tubempc router --config deploy/zenoh/router.json5`` on 127.0.0.1, container paths by
+  temporary directories), started in ``depends_on`` order with the healthchecks as gates, on
+  the smoke scenario: the plant finishes and the recording holds every command.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from services.cli import build_parser
+from services.launcher import free_port, service_argv
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+DOCKER = ROOT / "docker"
+COMPOSE = DEPLOY / "docker-compose.yml"
+ROUTER_JSON5 = DEPLOY / "zenoh" / "router.json5"
+CLIENT_JSON5 = DEPLOY / "zenoh" / "client.json5"
+DOCS = ROOT / "docs" / "deployment.md"
+
+TUBEMPC_SERVICES = {"design", "recorder", "controller", "plant"}
+ROUTER_ENDPOINT = "tcp/router:7447"  # the router's name on the compose network
+
+
+# --------------------------------------------------------------------------- YAML
+def _strip_comment(line: str) -> str:
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            if ch == "\\" and quote == '"':
+                continue
+            if ch == quote:
+                quote = None
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i]
+    return line
+
+
+_KEY = re.compile(r"([A-Za-z0-9_.-]+):(?:[ ]+(.*))?")
+
+
+def _scalar(text: str, where: str):
+    if text.startswith('"'):
+        value, end = json.JSONDecoder().raw_decode(text)
+        if text[end:].strip():
+            raise ValueError(f"{where}: text after a quoted string")
+        return value
+    if text.startswith("'"):
+        if not text.endswith("'") or len(text) < 2:
+            raise ValueError(f"{where}: unterminated single-quoted string")
+        return text[1:-1].replace("''", "'")
+    if text.startswith("["):
+        value = json.loads(text)  # flow sequences: JSON arrays of double-quoted strings only
+        if not all(isinstance(v, str) for v in value):
+            raise ValueError(f"{where}: flow sequence of non-strings")
+        return value
+    if text == "{}":
+        return {}
+    if text[0] in "&*!|>%@`{":
+        raise ValueError(f"{where}: YAML feature outside the supported subset: {text!r}")
+    if re.fullmatch(r"-?[0-9]+", text):
+        return int(text)
+    if text in ("true", "false"):
+        return text == "true"
+    if text in ("yes", "no", "on", "off", "null", "~"):
+        raise ValueError(f"{where}: ambiguous plain scalar {text!r}: quote it")
+    return text
+
+
+def parse_yaml_subset(text: str):
+    """A strict parser of the YAML the compose file uses: block mappings and sequences by
+    indentation, JSON-style flow sequences, quoted and plain scalars, comments. Anything
+    else (tabs, anchors, block scalars, duplicate keys, bad indentation) raises ValueError."""
+    lines = []
+    for n, raw in enumerate(text.splitlines(), 1):
+        if "\t" in raw:
+            raise ValueError(f"line {n}: tab character")
+        s = _strip_comment(raw).rstrip()
+        if s.strip() in ("---", "..."):
+            raise ValueError(f"line {n}: document markers are not supported")
+        if s.strip():
+            lines.append((n, len(s) - len(s.lstrip(" ")), s.strip()))
+    if not lines:
+        return None
+
+    def block(i: int, indent: int):
+        if lines[i][2].startswith("-"):
+            seq = []
+            while i < len(lines) and lines[i][1] == indent:
+                n, _, s = lines[i]
+                if not s.startswith("- "):
+                    raise ValueError(f"line {n}: expected a sequence item")
+                item = s[2:].strip()
+                if _KEY.fullmatch(item) and not item.startswith(('"', "'")):
+                    raise ValueError(f"line {n}: mappings inside sequences are not supported")
+                seq.append(_scalar(item, f"line {n}"))
+                i += 1
+            if i < len(lines) and lines[i][1] > indent:
+                raise ValueError(f"line {lines[i][0]}: bad indentation")
+            return seq, i
+        mapping: dict = {}
+        while i < len(lines) and lines[i][1] == indent:
+            n, _, s = lines[i]
+            m = _KEY.fullmatch(s)
+            if m is None:
+                raise ValueError(f"line {n}: expected 'key: value', got {s!r}")
+            key, rest = m.group(1), m.group(2)
+            if key in mapping:
+                raise ValueError(f"line {n}: duplicate key {key!r}")
+            i += 1
+            if rest:
+                mapping[key] = _scalar(rest, f"line {n}")
+            elif i < len(lines) and lines[i][1] > indent:
+                mapping[key], i = block(i, lines[i][1])
+            else:
+                mapping[key] = None
+        if i < len(lines) and lines[i][1] > indent:
+            raise ValueError(f"line {lines[i][0]}: bad indentation")
+        return mapping, i
+
+    value, i = block(0, lines[0][1])
+    if i != len(lines):
+        raise ValueError(f"line {lines[i][0]}: unexpected dedent")
+    return value
+
+
+def load_compose() -> dict:
+    return parse_yaml_subset(COMPOSE.read_text())
+
+
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(:?-)?([^}]*)\}")
+
+
+def interpolate(value: str, env: dict[str, str]) -> str:
+    """Compose's ``${VAR:-default}`` interpolation (the only form the file may use)."""
+
+    def sub(m: re.Match) -> str:
+        name, op, default = m.groups()
+        if op != ":-":
+            raise ValueError(f"${{{name}}} without a ':-' default")
+        return env.get(name) or default
+
+    return _VAR.sub(sub, value)
+
+
+def _commands(compose: dict) -> dict[str, list[str]]:
+    return {name: svc["command"] for name, svc in compose["services"].items()}
+
+
+# --------------------------------------------------------------------------- Zenoh configs
+def test_every_zenoh_json5_file_parses():
+    files = sorted(DEPLOY.rglob("*.json5"))
+    assert ROUTER_JSON5 in files and CLIENT_JSON5 in files
+    for f in files:
+        conf = zenoh.Config.from_file(str(f))
+        assert json.loads(conf.get_json("mode")) in ("router", "client"), f
+
+
+def test_router_json5_settings():
+    conf = zenoh.Config.from_file(str(ROUTER_JSON5))
+    get = lambda key: json.loads(conf.get_json(key))  # noqa: E731
+    assert get("mode") == "router"
+    assert get("listen/endpoints") == ["tcp/0.0.0.0:7447"]
+    assert get("scouting/multicast/enabled") is False
+    assert get("timestamping/enabled") is True
+    assert get("transport/link/tx/queue/size/real_time") == 16  # as services/bus.py sets it
+
+
+def test_client_json5_settings():
+    conf = zenoh.Config.from_file(str(CLIENT_JSON5))
+    get = lambda key: json.loads(conf.get_json(key))  # noqa: E731
+    assert get("mode") == "client"
+    assert get("connect/endpoints") == [ROUTER_ENDPOINT]
+    assert get("connect/timeout_ms") == -1  # wait for the router: any start order
+    assert get("scouting/multicast/enabled") is False
+    assert get("transport/link/tx/queue/size/real_time") == 16
+
+
+@pytest.mark.network
+def test_a_router_opens_with_router_json5_and_routes():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config.from_file(str(ROUTER_JSON5))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    client = zenoh.Config.from_file(str(CLIENT_JSON5))
+    client.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    client.insert_json5("connect/timeout_ms", "5000")
+    got = []
+    with zenoh.open(conf), zenoh.open(client) as a, zenoh.open(client) as b:
+        sub = b.declare_subscriber("tubempc/test/ping", lambda s: got.append(s))
+        pub = a.declare_publisher("tubempc/test/ping")
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            pub.put(b"ping")
+            time.sleep(0.05)
+        sub.undeclare()
+    assert got, "no sample through the router of router.json5"
+    assert got[0].timestamp is not None  # timestamping: the router stamps what it routes
+
+
+# --------------------------------------------------------------------------- compose file
+def test_yaml_subset_parser_is_strict():
+    assert parse_yaml_subset('a:\n  b: ["x", "y"]\n  c: 3 # note\n') == {
+        "a": {"b": ["x", "y"], "c": 3}
+    }
+    for bad in ("a: &x 1\n", "a:\n\tb: 1\n", "a: 1\na: 2\n", "a:\n  b: 1\n c: 2\n", "a: no\n"):
+        with pytest.raises(ValueError):
+            parse_yaml_subset(bad)
+
+
+def test_compose_file_is_well_formed_yaml():
+    compose = load_compose()
+    try:
+        import yaml
+    except ImportError:
+        yaml = None
+    if yaml is not None:  # the real parser agrees with the subset parser
+        assert yaml.safe_load(COMPOSE.read_text()) == compose
+    assert set(compose["services"]) == {"router", *TUBEMPC_SERVICES}
+    assert set(compose["volumes"]) == {"recordings", "design"}
+
+
+def test_router_is_the_official_image_pinned_to_the_python_minor_version():
+    router = load_compose()["services"]["router"]
+    image, _, tag = router["image"].partition(":")
+    assert image == "eclipse/zenoh"
+    major_minor = ".".join(importlib.metadata.version("eclipse-zenoh").split(".")[:2])
+    assert tag.split(".")[:2] == major_minor.split("."), (tag, major_minor)
+    assert router["command"][0] in ("-c", "--config")
+    mounted = {v.split(":")[1]: v.split(":")[0] for v in router["volumes"]}
+    assert (DEPLOY / mounted[router["command"][1]]).resolve() == ROUTER_JSON5
+
+
+def test_every_command_is_a_tubempc_subcommand_the_cli_accepts():
+    compose = load_compose()
+    parser = build_parser()
+    for name in TUBEMPC_SERVICES:
+        svc = compose["services"][name]
+        cmd = [interpolate(a, {}) for a in svc["command"]]
+        assert cmd[0] == "tubempc", name
+        try:
+            args = parser.parse_args(cmd[1:])
+        except SystemExit as e:  # argparse exits on an unknown option
+            pytest.fail(f"{name}: the CLI refuses {cmd[1:]} ({e})")
+        assert args.command == name
+        assert args.connect == [ROUTER_ENDPOINT], f"{name}: explicit endpoint expected"
+        assert args.mode is None and args.config == "/etc/tubempc/zenoh/client.json5"
+        assert svc["image"] == "tubempc:latest"
+        assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}
+        assert svc.get("init") is True, f"{name}: PID 1 must forward SIGTERM"
+
+
+def test_every_healthcheck_names_the_liveliness_of_its_service():
+    spec = importlib.util.spec_from_file_location("tubempc_healthcheck", DOCKER / "healthcheck.py")
+    health = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(health)
+    from services import controller, design, plant, recorder
+
+    alive_name = {
+        "design": design.SERVICE,
+        "controller": controller.SERVICE,
+        "plant": plant.SERVICE,
+        "recorder": recorder.SERVICE,
+    }
+    compose = load_compose()
+    for name in TUBEMPC_SERVICES:
+        test = compose["services"][name]["healthcheck"]["test"]
+        assert test[:2] == ["CMD", "tubempc-healthcheck"], name
+        args = health.build_parser().parse_args(test[2:])
+        assert args.service == alive_name[name]
+        command = [interpolate(a, {}) for a in compose["services"][name]["command"]]
+        cmd = build_parser().parse_args(command[1:])
+        assert args.connect == cmd.connect and args.config == cmd.config
+
+
+def test_depends_on_conditions_are_satisfiable_and_acyclic():
+    services = load_compose()["services"]
+    for name, svc in services.items():
+        for dep, cond in (svc.get("depends_on") or {}).items():
+            assert dep in services, (name, dep)
+            assert cond["condition"] in ("service_started", "service_healthy")
+            if cond["condition"] == "service_healthy":
+                assert "healthcheck" in services[dep], (name, dep)
+    _start_order(services)  # raises on a cycle
+
+
+def test_every_mounted_file_and_config_exists():
+    compose = load_compose()
+    named = set(compose["volumes"])
+    for name, svc in compose["services"].items():
+        targets = []
+        for vol in svc.get("volumes", []):
+            src, dst, *mode = vol.split(":")
+            targets.append(dst)
+            if src.startswith("."):
+                assert (DEPLOY / src).exists(), f"{name}: {src} does not exist"
+                assert mode == ["ro"], f"{name}: configuration mounted writable"
+            else:
+                assert src in named, f"{name}: undeclared volume {src}"
+        for i, arg in enumerate(svc["command"][:-1]):
+            if arg in ("--config", "-c"):
+                path = svc["command"][i + 1]
+                assert path in targets, f"{name}: {path} is not mounted"
+
+
+def test_every_variable_has_a_default_and_is_documented():
+    text = COMPOSE.read_text()
+    docs = DOCS.read_text()
+    names = set()
+    for m in _VAR.finditer(text):
+        name, op, _ = m.groups()
+        assert op == ":-", f"${{{name}}} needs a default"
+        names.add(name)
+    assert {"TUBEMPC_SCENARIO", "TUBEMPC_ROBOTS", "TUBEMPC_CLOCK"} <= names
+    for name in names:
+        assert name in docs, f"{name} is not documented in docs/deployment.md"
+    assert "$" not in _VAR.sub("", text), "a variable not in ${VAR:-default} form"
+
+
+def test_dockerfile_sources_exist_in_the_build_context():
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    context = (DEPLOY / "..").resolve()
+    assert context == ROOT
+    froms = re.findall(r"^FROM\s+(\S+)", dockerfile, re.M)
+    assert froms and all(f in ("${PYTHON_IMAGE}",) for f in froms)
+    assert re.search(r"^ARG PYTHON_IMAGE=python:3\.11-slim$", dockerfile, re.M)
+    assert "build-essential" in dockerfile
+    users = re.findall(r"^USER\s+(\S+)", dockerfile, re.M)
+    assert users and users[-1] not in ("root", "0")
+    for line in re.findall(r"^COPY\s+(?!--from)(.+)$", dockerfile, re.M):
+        *sources, _dest = line.split()
+        for src in sources:
+            assert (context / src).exists(), f"COPY {src}: not in the build context"
+    assert "/usr/local/bin/tubempc-healthcheck" in dockerfile
+
+
+# --------------------------------------------------------------------------- local run
+def _start_order(services: dict) -> list[str]:
+    order: list[str] = []
+    visiting: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name in order:
+            return
+        if name in visiting:
+            raise ValueError(f"depends_on cycle through {name}")
+        visiting.add(name)
+        for dep in services[name].get("depends_on") or {}:
+            visit(dep)
+        visiting.discard(name)
+        order.append(name)
+
+    for name in services:
+        visit(name)
+    return order
+
+
+class _LocalCompose:
+    """The compose services as local processes on 127.0.0.1 (no Docker)."""
+
+    def __init__(self, compose: dict, tmp: Path, env: dict[str, str]):
+        self.services = compose["services"]
+        self.tmp, self.env = tmp, env
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.volumes = {v: tmp / "volumes" / v for v in compose["volumes"]}
+        for path in self.volumes.values():
+            path.mkdir(parents=True)
+
+    def mounts(self, name: str) -> list[tuple[str, Path]]:
+        out = []
+        for vol in self.services[name].get("volumes", []):
+            src, dst = vol.split(":")[:2]
+            host = (DEPLOY / src).resolve() if src.startswith(".") else self.volumes[src]
+            out.append((dst, host))
+        return sorted(out, key=lambda m: -len(m[0]))
+
+    def local(self, name: str, argv: list[str]) -> list[str]:
+        out = []
+        for arg in argv:
+            arg = interpolate(arg, self.env).replace(ROUTER_ENDPOINT, self.endpoint)
+            for dst, host in self.mounts(name):
+                if arg == dst or arg.startswith(dst + "/"):
+                    arg = str(host) + arg[len(dst) :]
+                    break
+            out.append(arg)
+        return out
+
+    def start(self, name: str) -> None:
+        if name == "router":
+            argv = service_argv("router", "--config", str(ROUTER_JSON5), "--listen", self.endpoint)
+        else:
+            cmd = self.local(name, self.services[name]["command"])
+            argv = service_argv(cmd[1], *cmd[2:])
+        log = open(self.tmp / f"{name}.log", "wb")
+        out = subprocess.PIPE if name == "plant" else log
+        self.procs[name] = subprocess.Popen(
+            argv, stdout=out, stderr=log, stdin=subprocess.DEVNULL, text=name == "plant"
+        )
+        log.close()
+
+    def healthy(self, name: str) -> bool:
+        test = self.local(name, self.services[name]["healthcheck"]["test"])
+        argv = [sys.executable, str(DOCKER / "healthcheck.py"), *test[2:], "--timeout", "2"]
+        return subprocess.run(argv, capture_output=True, timeout=30).returncode == 0
+
+    def wait_healthy(self, name: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.procs[name].poll() is not None:
+                pytest.fail(f"{name} exited with {self.procs[name].returncode}: {self.log(name)}")
+            if self.healthy(name):
+                return
+            time.sleep(0.2)
+        pytest.fail(f"{name} not healthy within {timeout_s} s: {self.log(name)}")
+
+    def log(self, name: str) -> str:
+        path = self.tmp / f"{name}.log"
+        return path.read_text(errors="replace")[-2000:] if path.exists() else ""
+
+    def stop(self) -> dict[str, int | None]:
+        codes = {}
+        for name, proc in reversed(list(self.procs.items())):
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(5)
+            codes[name] = proc.returncode
+        return codes
+
+
+@pytest.mark.network
+def test_compose_demo_as_local_processes(tmp_path):
+    from tubempc.analysis.load import load
+
+    compose = load_compose()
+    env = {"TUBEMPC_SCENARIO": "smoke"}
+    local = _LocalCompose(compose, tmp_path, env)
+    codes: dict = {}
+    try:
+        for name in _start_order(compose["services"]):
+            for dep, cond in (compose["services"][name].get("depends_on") or {}).items():
+                if cond["condition"] == "service_healthy":
+                    local.wait_healthy(dep, timeout_s=90)
+            local.start(name)
+        plant = local.procs["plant"]
+        try:
+            out, _ = plant.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the plant did not finish: {local.log('plant')}")
+        assert plant.returncode == 0, local.log("plant")
+        stats = json.loads(out.strip().splitlines()[-1])
+        time.sleep(0.3)  # the recorder receives the last messages
+    finally:
+        codes = local.stop()
+    assert all(codes[n] == 0 for n in ("design", "controller", "recorder")), {
+        n: (codes[n], local.log(n)) for n in codes
+    }
+    assert stats["safe_stops"] == 0
+    recording = local.volumes["recordings"] / "run.mcap"
+    run = load(recording)
+    assert run.report.complete
+    r0 = run.robots["r0"]
+    assert stats["steps"] == stats["commands_applied"] == len(r0.commands) > 0
+    assert len(r0.states) == len(r0.commands) + 1  # + the final state
+    assert r0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
+    assert (local.volumes["design"] / "design.json").exists()
+    assert sorted(os.listdir(local.volumes["recordings"])) == ["run.mcap", "run.stats.json"]

@@ -1,0 +1,487 @@
+"""The secured deployment (deploy/security/) against a real Zenoh router on 127.0.0.1.
+
+The router runs in this process (a zenoh session in router mode: it applies authentication,
+access control and TLS exactly as zenohd does) with the committed configurations; only the
+listen endpoint and the secret paths are moved to the test's temporary directory. The
+secrets are made at run time by the committed scripts (``make-credentials.sh``,
+``make-certs.sh``, which needs ``openssl``): no password or private key is in the repository.
+
+1. Authentication: no credentials, a wrong password, an unknown user: the link is refused.
+2. Access control: an authenticated user without the right (``intruder``, the recorder, the
+   controller for states) publishes commands and states that reach nobody, while the
+   controller's commands and the plant's states do arrive; the real services run the smoke
+   scenario through the secured router with their per-role configurations.
+3. TLS: a client that trusts the CA connects and exchanges messages, one that does not is
+   refused; with mTLS a client without a certificate is refused, and the certificate's CN is
+   the identity the access control checks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.launcher import free_port, service_argv
+from tubempc import messages as m
+
+pytestmark = pytest.mark.network
+
+ROOT = Path(__file__).resolve().parents[1]
+SECURITY = ROOT / "deploy" / "security"
+SECRETS_IN_CONFIGS = "/etc/tubempc/secrets"  # where the committed configs expect secrets
+ROLES = ("plant", "controller", "designer", "recorder")
+WAIT_S = 0.5  # how long a message that should not arrive is waited for
+
+
+# --------------------------------------------------------------------------- secrets
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory) -> Path:
+    """credentials.txt + clients/*.json5 from make-credentials.sh, plus a user ``intruder``
+    who authenticates but has no role."""
+    out = tmp_path_factory.mktemp("secrets")
+    subprocess.run(
+        ["sh", str(SECURITY / "make-credentials.sh"), str(out)],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
+    with open(out / "credentials.txt", "a") as f:
+        f.write("intruder:intruder-password\n")
+    return out
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the test certificates")
+    out = tmp_path_factory.mktemp("certs")
+    env = dict(os.environ, CLIENTS="plant controller designer recorder", DAYS="2")
+    subprocess.run(
+        ["sh", str(SECURITY / "make-certs.sh"), str(out), "127.0.0.1", "localhost"],
+        check=True,
+        capture_output=True,
+        timeout=60,
+        env=env,
+    )
+    return out
+
+
+def _password(secrets: Path, user: str) -> str:
+    for line in (secrets / "credentials.txt").read_text().splitlines():
+        name, _, pw = line.partition(":")
+        if name == user:
+            return pw
+    raise KeyError(user)
+
+
+def _put(conf: zenoh.Config, key: str, value) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def _retarget(conf: zenoh.Config, key: str, secrets: Path, certs: Path | None) -> None:
+    """Point a path of the committed configuration at the test's secrets."""
+    value = json.loads(conf.get_json(key))
+    if value is None:
+        return
+    if value.startswith(f"{SECRETS_IN_CONFIGS}/certs/"):
+        assert certs is not None
+        _put(conf, key, str(certs / value.rsplit("/", 1)[1]))
+    else:
+        assert value.startswith(f"{SECRETS_IN_CONFIGS}/"), value
+        _put(conf, key, str(secrets / value[len(SECRETS_IN_CONFIGS) + 1 :]))
+
+
+_TLS_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key")
+_TLS_CLIENT_KEYS = ("root_ca_certificate", "connect_certificate", "connect_private_key")
+
+
+def router_config(variant: str, port: int, secrets: Path, certs: Path | None) -> zenoh.Config:
+    """deploy/security/router-<variant>.json5 on 127.0.0.1:<port> with the test's secrets."""
+    conf = zenoh.Config.from_file(str(SECURITY / f"router-{variant}.json5"))
+    proto = json.loads(conf.get_json("listen/endpoints"))[0].split("/")[0]
+    _put(conf, "listen/endpoints", [f"{proto}/127.0.0.1:{port}"])
+    _retarget(conf, "transport/auth/usrpwd/dictionary_file", secrets, certs)
+    for key in _TLS_KEYS:
+        _retarget(conf, f"transport/link/tls/{key}", secrets, certs)
+    return conf
+
+
+def client_config(
+    role: str, variant: str, port: int, secrets: Path, certs: Path | None = None
+) -> zenoh.Config:
+    """The generated clients/<role>[-variant].json5 of ``secrets``, aimed at 127.0.0.1:<port>,
+    with a bounded connection timeout (the committed one waits forever)."""
+    suffix = "" if variant == "auth" else f"-{variant}"
+    conf = zenoh.Config.from_file(str(secrets / "clients" / f"{role}{suffix}.json5"))
+    proto = json.loads(conf.get_json("connect/endpoints"))[0].split("/")[0]
+    _put(conf, "connect/endpoints", [f"{proto}/127.0.0.1:{port}"])
+    _put(conf, "connect/timeout_ms", 3000)
+    for key in _TLS_CLIENT_KEYS:
+        _retarget(conf, f"transport/link/tls/{key}", secrets, certs)
+    return conf
+
+
+def anonymous_config(port: int, proto: str = "tcp", **tls) -> zenoh.Config:
+    conf = zenoh.Config()
+    _put(conf, "mode", "client")
+    _put(conf, "scouting/multicast/enabled", False)
+    _put(conf, "connect/endpoints", [f"{proto}/127.0.0.1:{port}"])
+    _put(conf, "connect/timeout_ms", 1000)
+    for key, value in tls.items():
+        _put(conf, f"transport/link/tls/{key}", value)
+    return conf
+
+
+@contextmanager
+def router(variant: str, secrets: Path, certs: Path | None = None) -> Iterator[int]:
+    port = free_port()
+    with zenoh.open(router_config(variant, port, secrets, certs)):
+        yield port
+
+
+@pytest.fixture(scope="module")
+def auth_router(secrets) -> Iterator[int]:
+    with router("auth", secrets) as port:
+        yield port
+
+
+# --------------------------------------------------------------------------- messages
+def _command(seq: int) -> bytes:
+    return m.encode(
+        m.Command(
+            robot="r0",
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            k=seq,
+            V=np.array([0.5, 0.5]),
+            u=np.zeros(2),
+            e=np.zeros(3),
+            status="ok",
+            step_time_ms=1.0,
+            design_hash="0" * 64,
+        )
+    )
+
+
+def _state(seq: int) -> bytes:
+    return m.encode(
+        m.State(
+            robot="r0",
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            k=seq,
+            t=0.1 * seq,
+            pose=np.zeros(3),
+            slip_measured=np.zeros(2),
+            V_applied=np.zeros(2),
+            status="ok",
+        )
+    )
+
+
+class Inbox:
+    """Counts the samples of a subscriber by the publisher's tag (the attachment)."""
+
+    def __init__(self):
+        self.by_sender: dict[str, int] = {}
+
+    def __call__(self, sample) -> None:
+        tag = sample.attachment.to_string() if sample.attachment is not None else "?"
+        self.by_sender[tag] = self.by_sender.get(tag, 0) + 1
+
+    def count(self, sender: str) -> int:
+        return self.by_sender.get(sender, 0)
+
+    def wait_for(self, sender: str, timeout_s: float = 5.0) -> int:
+        deadline = time.monotonic() + timeout_s
+        while self.count(sender) == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return self.count(sender)
+
+
+def _publish(session: zenoh.Session, key: str, tag: str, payload, n: int = 5) -> None:
+    pub = session.declare_publisher(key)
+    time.sleep(0.05)  # let the declaration reach the router
+    for i in range(n):
+        pub.put(payload(i), attachment=tag)
+    pub.undeclare()
+
+
+# --------------------------------------------------------------------------- 1. auth
+def test_a_session_without_credentials_cannot_connect(auth_router):
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(anonymous_config(auth_router))
+
+
+@pytest.mark.parametrize("user, password", [("plant", "wrong"), ("nobody", "whatever")])
+def test_a_wrong_password_or_unknown_user_is_refused(auth_router, user, password):
+    conf = anonymous_config(auth_router)
+    _put(conf, "transport/auth/usrpwd", {"user": user, "password": password})
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf)
+
+
+def test_a_peer_without_credentials_opens_but_is_never_connected(auth_router):
+    conf = anonymous_config(auth_router)
+    _put(conf, "mode", "peer")
+    with zenoh.open(conf) as s:
+        time.sleep(0.3)
+        assert list(s.info.routers_zid()) == [] and list(s.info.peers_zid()) == []
+
+
+def test_every_role_authenticates(auth_router, secrets):
+    for role in ROLES:
+        with zenoh.open(client_config(role, "auth", auth_router, secrets)) as s:
+            assert len(list(s.info.routers_zid())) == 1, role
+
+
+# --------------------------------------------------------------------------- 2. ACL
+def _intruder(port: int, secrets: Path) -> zenoh.Config:
+    conf = anonymous_config(port)
+    _put(conf, "transport/auth/usrpwd", {"user": "intruder", "password": "intruder-password"})
+    return conf
+
+
+def test_only_the_controller_commands_the_plant(auth_router, secrets):
+    port = auth_router
+    with ExitStack() as stack:
+        opened = {
+            role: stack.enter_context(zenoh.open(client_config(role, "auth", port, secrets)))
+            for role in ("plant", "controller", "recorder", "designer")
+        }
+        intruder = stack.enter_context(zenoh.open(_intruder(port, secrets)))
+        inbox = Inbox()
+        opened["plant"].declare_subscriber("tubempc/*/cmd", inbox)
+        time.sleep(0.2)
+        # An intruder's publisher is told that nobody listens...
+        probe = intruder.declare_publisher("tubempc/r0/cmd")
+        time.sleep(0.2)
+        assert probe.matching_status.matching is False
+        probe.undeclare()
+        # ... and nothing it, the recorder or the designer sends reaches the plant,
+        for name, session in [("intruder", intruder)] + [
+            (r, opened[r]) for r in ("recorder", "designer")
+        ]:
+            _publish(session, "tubempc/r0/cmd", name, _command)
+        # while the controller's commands (sent after them) do arrive.
+        _publish(opened["controller"], "tubempc/r0/cmd", "controller", _command)
+        assert inbox.wait_for("controller") > 0
+        time.sleep(WAIT_S)
+    assert inbox.count("controller") == 5
+    assert inbox.count("intruder") == inbox.count("recorder") == inbox.count("designer") == 0
+
+
+def test_only_the_plant_publishes_states(auth_router, secrets):
+    port = auth_router
+    with ExitStack() as stack:
+
+        def open_role(role: str) -> zenoh.Session:
+            return stack.enter_context(zenoh.open(client_config(role, "auth", port, secrets)))
+
+        controller = open_role("controller")
+        other_controller = open_role("controller")  # the same user, another process
+        plant, recorder = open_role("plant"), open_role("recorder")
+        intruder = stack.enter_context(zenoh.open(_intruder(port, secrets)))
+        inbox = Inbox()
+        controller.declare_subscriber("tubempc/*/state", inbox)
+        time.sleep(0.2)
+        for name, session in [
+            ("intruder", intruder),
+            ("recorder", recorder),
+            ("controller", other_controller),
+        ]:
+            _publish(session, "tubempc/r0/state", name, _state)
+        _publish(plant, "tubempc/r0/state", "plant", _state)
+        assert inbox.wait_for("plant") > 0
+        time.sleep(WAIT_S)
+    assert inbox.count("plant") == 5
+    assert inbox.count("intruder") == inbox.count("recorder") == inbox.count("controller") == 0
+
+
+def test_an_intruder_reads_nothing_and_gets_no_design(auth_router, secrets):
+    port = auth_router
+    with ExitStack() as stack:
+        plant = stack.enter_context(zenoh.open(client_config("plant", "auth", port, secrets)))
+        designer = stack.enter_context(zenoh.open(client_config("designer", "auth", port, secrets)))
+        controller = stack.enter_context(
+            zenoh.open(client_config("controller", "auth", port, secrets))
+        )
+        intruder = stack.enter_context(zenoh.open(_intruder(port, secrets)))
+        spy = Inbox()
+        intruder.declare_subscriber("tubempc/**", spy)
+        designer.declare_queryable(
+            "tubempc/design/artefact", lambda q: q.reply("tubempc/design/artefact", b"artefact")
+        )
+        witness = Inbox()
+        controller.declare_subscriber("tubempc/*/state", witness)
+        time.sleep(0.2)
+        _publish(plant, "tubempc/r0/state", "plant", _state)
+        assert witness.wait_for("plant") > 0
+        time.sleep(WAIT_S)
+        assert spy.by_sender == {}
+        ok = lambda session: [  # noqa: E731
+            r for r in session.get("tubempc/design/artefact", timeout=1.0) if r.ok is not None
+        ]
+        assert len(ok(controller)) == 1
+        assert ok(intruder) == []
+
+
+def test_the_services_run_through_the_secured_router(tmp_path, secrets):
+    """The smoke scenario: real processes, each with its role's configuration: the ACL gives
+    every service what it needs (states, commands, design query, events, liveliness)."""
+    from tubempc.analysis.load import load
+
+    with router("auth", secrets) as port:
+        ep = f"tcp/127.0.0.1:{port}"
+        common = ["--connect", ep, "--scenario", "smoke"]
+
+        def cfg(role: str) -> list[str]:
+            return ["--config", str(secrets / "clients" / f"{role}.json5")]
+
+        logs = tmp_path / "logs"
+        logs.mkdir()
+
+        def start(name: str, argv: list[str], **kw) -> subprocess.Popen:
+            with open(logs / f"{name}.log", "wb") as log:
+                return subprocess.Popen(argv, stderr=log, stdin=subprocess.DEVNULL, **kw)
+
+        procs = [
+            start("recorder", service_argv("recorder", *cfg("recorder"), *common[:2], "--out",
+                                           str(tmp_path / "run.mcap")), stdout=subprocess.DEVNULL),
+            start("design", service_argv("design", *cfg("designer"), *common, "--out",
+                                         str(tmp_path / "design.json")), stdout=subprocess.DEVNULL),
+            start("controller", service_argv("controller", *cfg("controller"), *common),
+                  stdout=subprocess.DEVNULL),
+        ]  # fmt: skip
+        plant = start(
+            "plant",
+            service_argv(
+                "plant", *cfg("plant"), *common, "--require", "controller,recorder,designer",
+                "--wait-peers", "40",
+            ),
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        try:
+            out, _ = plant.communicate(timeout=60)
+        finally:
+            if plant.poll() is None:
+                plant.kill()
+            time.sleep(0.3)
+            for p in procs:
+                p.terminate()
+            codes = [p.wait(20) for p in procs]
+    tails = {f.stem: f.read_text(errors="replace")[-1500:] for f in logs.iterdir()}
+    assert plant.returncode == 0, tails
+    assert codes == [0, 0, 0], tails
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["steps"] == stats["commands_applied"] > 0 and stats["safe_stops"] == 0
+    run = load(tmp_path / "run.mcap")
+    r0 = run.robots["r0"]
+    assert len(r0.commands) == stats["steps"] and len(r0.states) == stats["steps"] + 1
+    assert r0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
+    channels = json.loads((tmp_path / "run.stats.json").read_text())["channels"]
+    for key in ("tubempc/design/info", "tubempc/run/info", "tubempc/r0/diag"):
+        assert channels.get(key, 0) > 0, key
+    for service in ("plant", "controller", "designer", "recorder"):
+        assert channels.get(f"tubempc/events/{service}", 0) > 0, service
+
+
+# --------------------------------------------------------------------------- 3. TLS
+def _exchange(a: zenoh.Session, b: zenoh.Session, key: str, tag: str, payload) -> int:
+    inbox = Inbox()
+    b.declare_subscriber(key, inbox)
+    time.sleep(0.2)
+    _publish(a, key, tag, payload)
+    return inbox.wait_for(tag)
+
+
+def test_tls_client_with_the_ca_connects_and_exchanges(secrets, certs):
+    with router("tls", secrets, certs) as port:
+        with (
+            zenoh.open(client_config("controller", "tls", port, secrets, certs)) as controller,
+            zenoh.open(client_config("plant", "tls", port, secrets, certs)) as plant,
+        ):
+            assert _exchange(controller, plant, "tubempc/r0/cmd", "controller", _command) > 0
+        # a client that does not trust the private CA refuses the router's certificate
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(anonymous_config(port, "tls"))
+        # TLS does not replace the passwords: a client with the CA but no credentials
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(anonymous_config(port, "tls", root_ca_certificate=str(certs / "ca.pem")))
+
+
+def test_mtls_refuses_a_client_without_certificate_and_checks_the_cn(secrets, certs):
+    with router("mtls", secrets, certs) as port:
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(
+                anonymous_config(
+                    port, "tls", root_ca_certificate=str(certs / "ca.pem"), enable_mtls=True
+                )
+            )
+        with (
+            zenoh.open(client_config("controller", "mtls", port, secrets, certs)) as controller,
+            zenoh.open(client_config("plant", "mtls", port, secrets, certs)) as plant,
+            zenoh.open(client_config("recorder", "mtls", port, secrets, certs)) as recorder,
+        ):
+            inbox = Inbox()
+            plant.declare_subscriber("tubempc/*/cmd", inbox)
+            time.sleep(0.2)
+            _publish(recorder, "tubempc/r0/cmd", "recorder", _command)  # CN=recorder: no right
+            _publish(controller, "tubempc/r0/cmd", "controller", _command)
+            assert inbox.wait_for("controller") > 0
+            time.sleep(WAIT_S)
+        assert inbox.count("recorder") == 0
+
+
+# --------------------------------------------------------------------------- the files
+def test_the_three_router_variants_share_one_access_control():
+    confs = {
+        v: zenoh.Config.from_file(str(SECURITY / f"router-{v}.json5"))
+        for v in ("auth", "tls", "mtls")
+    }
+    acl = {v: json.loads(c.get_json("access_control")) for v, c in confs.items()}
+    assert acl["auth"] == acl["tls"]
+    assert acl["auth"]["rules"] == acl["mtls"]["rules"]
+    assert acl["auth"]["policies"] == acl["mtls"]["policies"]
+    for v in acl:
+        assert acl[v]["enabled"] is True and acl[v]["default_permission"] == "deny"
+    assert [s["cert_common_names"] for s in acl["mtls"]["subjects"]] == [[r] for r in ROLES]
+    assert [s["usernames"] for s in acl["auth"]["subjects"]] == [[r] for r in ROLES]
+    assert json.loads(confs["mtls"].get_json("transport/link/tls/enable_mtls")) is True
+
+
+def test_no_secret_is_committed():
+    for path in SECURITY.rglob("*"):
+        if path.is_file():
+            text = path.read_text(errors="replace")
+            assert "PRIVATE KEY-----" not in text, path
+            assert path.suffix not in (".key", ".pem", ".txt") or path.name.endswith(
+                ".example.txt"
+            ), path
+    for role in ROLES:
+        for variant in ("", "-tls"):
+            conf = zenoh.Config.from_file(str(SECURITY / "clients" / f"{role}{variant}.json5"))
+            usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
+            assert usrpwd["user"] == role and usrpwd["password"] == f"CHANGE-ME-{role}"
+
+
+def test_make_credentials_writes_fresh_passwords(secrets):
+    lines = (secrets / "credentials.txt").read_text().splitlines()
+    users = [line.split(":")[0] for line in lines]
+    assert users[: len(ROLES)] == list(ROLES)
+    passwords = [line.split(":")[1] for line in lines[: len(ROLES)]]
+    assert len(set(passwords)) == len(ROLES) and all(len(p) >= 32 for p in passwords)
+    assert (secrets / "credentials.txt").stat().st_mode & 0o077 == 0
+    conf = zenoh.Config.from_file(str(secrets / "clients" / "plant.json5"))
+    assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == passwords[0]
