@@ -4,11 +4,15 @@
 >>> run.robots["r0"].e.shape, run.metrics()     # doctest: +SKIP
 
 A damaged or truncated file is read up to its last complete chunk; ``run.report`` says what
-was read and what was lost.
+was read and what was lost. :meth:`RunLog.summary` gathers what ``tubempc analyze`` prints: the
+metrics (the keys of ``simulate --json``), loop latency, compute time, message counts, sequence
+gaps, infeasible and fallback steps, events and the completeness of the file.
 """
 
 from __future__ import annotations
 
+import ast
+import fnmatch
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +25,18 @@ from ..recording import ReadReport, read_decoded
 from ..scenario import Scenario, build_reference, scenario_from_dict
 from .metrics import RunArrays, compute_metrics
 
-__all__ = ["RobotLog", "RunLog", "load"]
+__all__ = [
+    "RobotLog",
+    "RunLog",
+    "load",
+    "topic_matches",
+    "percentiles",
+    "check_recording",
+    "MCAP_MAGIC",
+]
+
+
+_DIAG_ARRAYS = ("tube_support", "tightened_x_b", "tightened_u_b", "nominal_state")
 
 
 @dataclass
@@ -106,6 +121,135 @@ class RobotLog:
                 out.append((t - st[c.k]) * 1e-6)
         return np.array(out, float)
 
+    def loop_latency_by_step(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(k, latency_ms)`` of every command whose state was recorded (as
+        :meth:`loop_latency_ms`, with the step each value belongs to)."""
+        st: dict[int, int] = {}
+        for s in self.states:
+            st.setdefault(s.k, s.stamp_ns)
+        pairs = [(c.k, (t - st[c.k]) * 1e-6) for c, t in zip(self.commands, self.command_log_ns)
+                 if c.k in st]  # fmt: skip
+        if not pairs:
+            return np.zeros(0, int), np.zeros(0, float)
+        k, ms = zip(*pairs)
+        return np.array(k, int), np.array(ms, float)
+
+    # Arrays for figures and tables -------------------------------------------------------
+    def _state_by_k(self) -> dict:
+        st: dict[int, m.State] = {}
+        for s in self.states:
+            st.setdefault(s.k, s)
+        return st
+
+    def _diag_by_k(self) -> dict:
+        by_k: dict[int, m.Diagnostics] = {}
+        for d in self.diags:
+            by_k.setdefault(d.k, d)
+        return by_k
+
+    @property
+    def t(self) -> np.ndarray:
+        """(T,) time [s] of each commanded step (its state's ``t``; NaN if the state is lost)."""
+        st = self._state_by_k()
+        return np.array([st[k].t if k in st else np.nan for k in self.k], float)
+
+    @property
+    def state_k(self) -> np.ndarray:
+        """(S,) steps of the recorded states, sorted (the final "done" state included)."""
+        return np.array(sorted(self._state_by_k()), int)
+
+    @property
+    def state_t(self) -> np.ndarray:
+        """(S,) times [s] of the recorded states, by step."""
+        st = self._state_by_k()
+        return np.array([st[k].t for k in sorted(st)], float)
+
+    @property
+    def V_applied(self) -> np.ndarray:
+        """(S, 2) set-points the plant applied in the step before each state [m/s]."""
+        st = self._state_by_k()
+        return np.array([st[k].V_applied for k in sorted(st)], float).reshape(-1, 2)
+
+    def diag_field(self, name: str) -> np.ndarray:
+        """A Diagnostics field per commanded step: ``(T,)`` for scalars, ``(T, p)`` for arrays
+        (padded to the longest with NaN); NaN where the step's Diagnostics is missing."""
+        by_k = self._diag_by_k()
+        rows = [getattr(by_k[k], name) if k in by_k else None for k in self.k]
+        if name in ("qp_status", "fallback"):
+            return np.array(["" if r is None else r for r in rows], dtype=str)
+        if name in _DIAG_ARRAYS:
+            width = max((np.size(r) for r in rows if r is not None), default=0)
+            out = np.full((len(rows), width), np.nan)
+            for i, r in enumerate(rows):
+                if r is not None:
+                    out[i, : np.size(r)] = r
+            return out
+        return np.array([np.nan if r is None else float(r) for r in rows], float)
+
+    def unanswered_steps(self) -> list[int]:
+        """Steps whose state was recorded but no command for it was (status not "done")."""
+        answered = {c.k for c in self.commands}
+        return [k for k, s in sorted(self._state_by_k().items()) if s.status != "done"
+                and k not in answered]  # fmt: skip
+
+    def infeasible_steps(self) -> list[int]:
+        """Steps whose QP status is neither "solved" nor absent."""
+        return [int(k) for k, q in zip(self.k, self.qp_status) if q not in ("", "solved")]
+
+    def fallback_steps(self) -> dict[int, str]:
+        """Steps whose command status is not "ok": step → the fallback used."""
+        return {int(k): str(s) for k, s in zip(self.k, self.status) if s != "ok"}
+
+    def safe_stop_steps(self) -> list[int]:
+        """Steps at whose start the plant reported ``safe_stop`` in its state."""
+        return [k for k, s in sorted(self._state_by_k().items()) if s.status == "safe_stop"]
+
+
+def percentiles(x) -> dict:
+    """``{"n", "p50", "p99", "max", "mean"}`` of a sample (zeros for an empty one)."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"n": 0, "p50": 0.0, "p99": 0.0, "max": 0.0, "mean": 0.0}
+    return {
+        "n": int(x.size),
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+        "mean": float(x.mean()),
+    }
+
+
+def _argmax_step(k: np.ndarray, values: np.ndarray) -> int | None:
+    return int(k[int(np.argmax(values))]) if values.size else None
+
+
+def topic_matches(topic: str, patterns) -> bool:
+    """Whether ``topic`` matches any of ``patterns`` (Zenoh-style key expressions).
+
+    ``*`` is one chunk (``tubempc/*/state``), ``**`` any number of chunks (``tubempc/**``),
+    and ``$*`` or ``*`` inside a chunk any characters of that chunk (``tubempc/r$*/cmd``).
+    No pattern (``None`` or empty) matches every topic.
+    """
+    if not patterns:
+        return True
+    if isinstance(patterns, str):
+        patterns = [patterns]
+    return any(_ke_match(topic.split("/"), p.split("/")) for p in patterns)
+
+
+def _ke_match(chunks: list[str], pattern: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head, rest = pattern[0], pattern[1:]
+    if head == "**":
+        return any(_ke_match(chunks[i:], rest) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    glob = head.replace("$*", "*")
+    ok = chunks[0] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[0], glob))
+    return ok and _ke_match(chunks[1:], rest)
+
 
 def _qp_name(status: str) -> str:
     return "" if status in ("none", "") else status
@@ -124,6 +268,8 @@ class RunLog:
     controller: str
     horizon: int
     counts: dict
+    event_log_ns: list = field(default_factory=list)
+    design_infos: list = field(default_factory=list)
 
     def distance_m(self, robot: str) -> np.ndarray:
         if self.scenario is None:
@@ -163,12 +309,142 @@ class RunLog:
             return self.robot_metrics(names[0])
         return {"robots": {r: self.robot_metrics(r) for r in names}}
 
+    # What ``tubempc analyze`` reports ------------------------------------------------------
+    @property
+    def t0_ns(self) -> int:
+        """Log time of the first message [ns] (0 for an empty recording)."""
+        return int(self.report.first_log_time_ns or 0)
+
+    @property
+    def duration_s(self) -> float:
+        """Log time spanned by the messages read [s]."""
+        rep = self.report
+        if rep.first_log_time_ns is None or rep.last_log_time_ns is None:
+            return 0.0
+        return (rep.last_log_time_ns - rep.first_log_time_ns) * 1e-9
+
+    @property
+    def design_hash(self) -> str:
+        for r in self.robots.values():
+            for c in r.commands:
+                if c.design_hash:
+                    return c.design_hash
+        return self.design_infos[0].design_hash if self.design_infos else ""
+
+    def event_rows(self) -> list[dict]:
+        """Every event: ``t_s`` (log time since the first message), service, kind, text."""
+        t0 = self.t0_ns
+        return [
+            {"t_s": (t - t0) * 1e-9, "service": e.service, "kind": e.kind, "text": e.text}
+            for e, t in zip(self.events, self.event_log_ns or [t0] * len(self.events))
+        ]
+
+    def plant_stats(self) -> dict | None:
+        """The plant's closing statistics (its "finished" event), if recorded."""
+        for e in reversed(self.events):
+            if e.service.startswith("plant") and e.kind == "finished":
+                try:
+                    value = ast.literal_eval(e.text)
+                except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+                    return None
+                return value if isinstance(value, dict) else None
+        return None
+
+    def recording_summary(self) -> dict:
+        """Completeness of the file: what was read and, for a damaged file, what was lost."""
+        rep = self.report
+        writer = rep.metadata.get("tubempc.recording", {}).get("writer", "")
+        return {
+            "path": self.path,
+            "complete": rep.complete,
+            "messages": rep.messages,
+            "expected_messages": rep.expected_messages,
+            "error": rep.error,
+            "file_bytes": rep.file_bytes,
+            "good_bytes": rep.good_bytes,
+            "trailing_bytes": rep.trailing_bytes,
+            "loss_bound_s": rep.loss_bound_s,
+            "duration_s": self.duration_s,
+            "invalid": rep.invalid,
+            "decode_errors": rep.decode_errors,
+            "orphans": rep.orphans,
+            "writer": writer or "unknown (not written by tubempc)",
+            "text": rep.summary(),
+        }
+
+    def robot_summary(self, robot: str) -> dict:
+        """Latency, compute time, gaps and the steps that did not go as planned, of one robot."""
+        r = self.robots[robot]
+        return {
+            "steps": int(len(r.k)),
+            "states": len(r.states),
+            "commands": len(r.commands),
+            "duplicate_commands": len(r.commands) - len(r.k),
+            "diagnostics": len(r.diags),
+            "loop_latency_ms": percentiles(r.loop_latency_ms()),
+            "loop_latency_max_step": _argmax_step(*r.loop_latency_by_step()),
+            "compute_time_ms": {
+                "step": percentiles(r.step_time_s * 1e3),
+                "qp": percentiles(r.diag_field("qp_time_ms")),
+                "tube": percentiles(r.diag_field("tube_time_ms")),
+            },
+            "qp_iterations": percentiles(r.diag_field("qp_iterations")),
+            "seq_gaps": r.seq_gaps(),
+            "infeasible_steps": r.infeasible_steps(),
+            "fallback_steps": {str(k): v for k, v in r.fallback_steps().items()},
+            "unanswered_steps": r.unanswered_steps(),
+            "safe_stop_steps": r.safe_stop_steps(),
+        }
+
+    def event_summary(self) -> dict:
+        kinds: dict[str, int] = {}
+        for e in self.events:
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+        plant = self.plant_stats() or {}
+        return {
+            "counts": dict(sorted(kinds.items())),
+            "restarts": kinds.get("restart", 0),
+            "services_died": kinds.get("service_died", 0),
+            "safe_stops": int(plant.get("safe_stops", kinds.get("safe_stop", 0)) or 0),
+            "errors": kinds.get("error", 0),
+            "peers_lost": kinds.get("peer_lost", 0),
+            "plant": plant or None,
+            "list": self.event_rows(),
+        }
+
+    def summary(self) -> dict:
+        """Everything ``tubempc analyze --json`` prints (JSON-able).
+
+        ``metrics`` is :meth:`metrics` (``None`` when the recording has no run info, hence no
+        scenario); ``per_robot`` holds :meth:`robot_summary`; ``channels`` the message count
+        per topic; ``events`` :meth:`event_summary`; ``recording`` :meth:`recording_summary`.
+        """
+        names = sorted(self.robots)
+        info = self.run_info
+        return {
+            "recording": self.recording_summary(),
+            "run": {
+                "scenario": self.scenario.name if self.scenario is not None else None,
+                "controller": self.controller,
+                "horizon": self.horizon,
+                "clock": info.clock if info is not None else None,
+                "robots": list(info.robots) if info is not None else names,
+                "design_hash": self.design_hash,
+            },
+            "metrics": self.metrics() if self.scenario is not None else None,
+            "per_robot": {r: self.robot_summary(r) for r in names},
+            "channels": dict(sorted(self.report.channels.items())),
+            "events": self.event_summary(),
+        }
+
 
 def load(path: str | Path) -> RunLog:
     """Read the recording at ``path`` (finished, unfinished or truncated)."""
     it = read_decoded(path)
     robots: dict[str, RobotLog] = {}
     events = []
+    event_log_ns: list[int] = []
+    design_infos: list = []
     run_info = None
     counts: dict[str, int] = {}
     controller, horizon = "unknown", 0
@@ -187,14 +463,17 @@ def load(path: str | Path) -> RunLog:
                 r.diags.append(msg)
         elif isinstance(msg, m.RunInfo):
             run_info = run_info or msg
+        elif isinstance(msg, m.DesignInfo):
+            design_infos.append(msg)
         elif isinstance(msg, m.Event):
             events.append(msg)
+            event_log_ns.append(log_ns)
             if msg.kind == "started" and msg.service.startswith("controller"):
                 try:
                     info = json.loads(msg.text)
                     controller = str(info.get("controller", controller))
                     horizon = int(info.get("horizon", horizon))
-                except (ValueError, TypeError):
+                except (ValueError, TypeError, AttributeError):
                     pass
     scenario = None
     if run_info is not None:
@@ -212,4 +491,31 @@ def load(path: str | Path) -> RunLog:
         controller=controller,
         horizon=horizon,
         counts=counts,
+        event_log_ns=event_log_ns,
+        design_infos=design_infos,
     )
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_recording(path: str | Path) -> Path:
+    """``path`` if it is a file that starts like an MCAP file; :class:`RecordingError` (with a
+    message for a person) if it is missing, unreadable, empty or not MCAP."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"no such file: {path}")
+    if not path.is_file():
+        raise RecordingError(f"not a file: {path}")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from exc
+    if not head:
+        raise RecordingError(f"{path} is empty: not an MCAP recording")
+    if head == MCAP_MAGIC[: len(head)] and len(head) < len(MCAP_MAGIC):
+        raise RecordingError(f"{path} is {len(head)} bytes long: too short for an MCAP recording")
+    if head != MCAP_MAGIC:
+        raise RecordingError(f"{path} is not an MCAP file (it does not start with the MCAP magic)")
+    return path

@@ -1,0 +1,202 @@
+"""Command-line wiring of ``analyze``, ``report``, ``replay`` and ``export`` (argument parsing
+only: the work is in :mod:`tubempc.analysis` and :mod:`services.replay`).
+
+A missing, empty or non-MCAP file is an error (exit 1, one line on stderr); a truncated or
+damaged recording is read up to its last complete chunk, with a warning on stderr saying what was
+read and what was lost, and exit 0.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from .common import add_zenoh_arguments, config_from_args
+
+__all__ = ["add_subcommands"]
+
+
+def _warn(command: str, text: str) -> None:
+    print(f"tubempc {command}: warning: {text}", file=sys.stderr)
+
+
+def _load(args):
+    """Load the recording named by ``args.recording``, warning about damage and missing info."""
+    from tubempc.analysis.load import check_recording, load
+
+    run = load(check_recording(args.recording))
+    rep = run.report
+    if not rep.complete:
+        lost = f"{rep.trailing_bytes} bytes after the last complete chunk are unreadable"
+        if rep.loss_bound_s is not None:
+            lost += f", at most the last {rep.loss_bound_s:g} s of messages"
+        _warn(
+            args.command,
+            f"{args.recording} is incomplete ({rep.error or 'no footer'}): read "
+            f"{rep.messages} messages spanning {run.duration_s:.3f} s, up to the last complete "
+            f"chunk; lost: {lost}",
+        )
+    if getattr(args, "scenario", None) and run.scenario is None:
+        from tubempc.scenario import load_scenario
+
+        run.scenario = load_scenario(args.scenario)
+    if run.scenario is None:
+        _warn(args.command, "no run info in the recording: metrics need its scenario "
+              "(give --scenario NAME)")  # fmt: skip
+    return run
+
+
+def cmd_analyze(args) -> int:
+    from pathlib import Path
+
+    run = _load(args)
+    summary = run.summary()
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "analysis.json").write_text(json.dumps(summary, indent=2))
+        (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=2))
+        from tubempc.analysis import report
+
+        summary["figures"] = [str(p) for p in report.figures(run, out)]
+    if args.report:
+        from tubempc.analysis import report
+
+        summary["report"] = str(report.write_report(run, args.report, summary))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        from tubempc.analysis.report import text_report
+
+        print(text_report(summary))
+        for key in ("report",):
+            if key in summary:
+                print(f"\n{key}: {summary[key]}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from tubempc.analysis import report
+
+    run = _load(args)
+    path = report.write_report(run, args.output)
+    print(f"report written to {path}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    if args.check:
+        from . import replay
+
+        result = replay.check(args.recording, artefact=args.artefact, controller=args.controller)
+        if not result["complete"]:
+            _warn("replay", f"{args.recording} is incomplete: checked the steps it holds")
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print(
+                f"{result['controller']} on '{result['scenario']}' rerun offline "
+                f"(design: {result['artefact']}"
+                f"{'' if result['design_hash_matches'] else ', NOT the recorded hash'})"
+            )
+            for r, d in result["robots"].items():
+                print(
+                    f"  {r}: {d['steps']} steps, max |ΔV| {d['max_abs_diff_V']:.3g} m/s, "
+                    f"max |Δu| {d['max_abs_diff_u']:.3g}, max |Δe| {d['max_abs_diff_e']:.3g}"
+                    + (f", resets at {d['resets']}" if d["resets"] else "")
+                )
+            print(f"largest difference from the recorded commands: {result['max_abs_diff']!r}")
+        return 0
+    if not args.connect and not args.config and not args.listen:
+        print("tubempc replay: error: give --connect ENDPOINT (or --check)", file=sys.stderr)
+        return 2
+    from . import replay
+
+    stats = replay.main(
+        config_from_args(args),
+        args.recording,
+        speed=args.speed,
+        fast=args.fast,
+        topics=args.topics or None,
+        wait_subscribers_s=args.wait_subscribers,
+    )
+    if not stats.complete:
+        _warn("replay", f"{args.recording} is incomplete ({stats.read_error}): replayed what "
+              "it holds")  # fmt: skip
+    if stats.skipped_topics:
+        _warn("replay", f"not replayed (no tubempc key): {', '.join(stats.skipped_topics)}")
+    if stats.published and not stats.matched:
+        _warn("replay", f"no subscriber matched within {args.wait_subscribers} s")
+    print(json.dumps(stats.__dict__) if args.json else
+          f"replayed {stats.published} messages on {len(stats.channels)} channels in "
+          f"{stats.duration_s:.2f} s (recorded span {stats.recorded_span_s:.2f} s)")  # fmt: skip
+    return 0
+
+
+def cmd_export(args) -> int:
+    from tubempc.analysis import export
+
+    if args.format == "foxglove":
+        result = export.export_foxglove(args.recording, args.out, topics=args.topics or None)
+    else:
+        result = export.export_csv(args.recording, args.out, topics=args.topics or None)
+    if not result.source.complete:
+        _warn("export", f"{args.recording} is incomplete ({result.source.error}): exported "
+              f"{result.messages} messages up to its last complete chunk")  # fmt: skip
+    if result.skipped:
+        _warn("export", f"{result.skipped} messages did not decode and were left out")
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    else:
+        where = (
+            args.out if args.format == "foxglove" else f"{len(result.paths)} files in {args.out}"
+        )
+        print(f"exported {result.messages} messages ({args.format}) to {where}")
+    return 0
+
+
+def _topics(p) -> None:
+    p.add_argument("--topics", nargs="+", metavar="PATTERN", default=[],
+                   help="key expressions of the channels to use, e.g. 'tubempc/*/state' "
+                   "(* one chunk, ** any, $* inside a chunk); default: all")  # fmt: skip
+
+
+def add_subcommands(sub) -> None:
+    p = sub.add_parser("analyze", help="metrics, latency, gaps and events of a recording")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", metavar="DIR", help="write analysis.json, metrics.json and figures")
+    p.add_argument("--report", metavar="FILE", help="also write the HTML report")
+    p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("report", help="one self-contained HTML page about a recording")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.html")
+    p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("replay", help="publish a recording onto Zenoh, or --check it offline")
+    p.add_argument("recording", metavar="RUN.mcap")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="pace factor (2 = twice as fast)")
+    pace.add_argument("--fast", action="store_true", help="publish as fast as possible")
+    _topics(p)
+    p.add_argument("--wait-subscribers", type=float, default=2.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before publishing")  # fmt: skip
+    p.add_argument("--check", action="store_true",
+                   help="no Zenoh: rerun the controller on the recorded states and report the "
+                   "largest difference from the recorded commands")  # fmt: skip
+    p.add_argument("--artefact", metavar="FILE", help="with --check: the design artefact")
+    p.add_argument("--controller", help="with --check: override the recorded controller name")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("export", help="export a recording for Foxglove (JSON MCAP) or as CSV")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("--format", choices=("foxglove", "csv"), required=True)
+    p.add_argument("--out", required=True, metavar="PATH", help="MCAP file, or CSV directory")
+    _topics(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)

@@ -1,0 +1,244 @@
+"""Replay a recording: publish it back onto Zenoh, or rerun its controller offline (``--check``).
+
+Publishing sends each recorded payload, byte for byte, on its original key with that key's QoS
+(:func:`services.bus.declare_publisher`), at the recorded pace (log times relative to the first
+message, divided by ``speed``) or as fast as possible. ``topics`` (key-expression patterns)
+selects channels: ``--topics 'tubempc/*/state'`` replays only the plant's states, so a
+controller started against the same router (with ``--artefact design.json``: the design
+queryable is not in a recording) answers them again.
+
+``check`` needs no Zenoh: it rebuilds the controller the run used (the scenario from the
+recorded RunInfo, the controller name from the controller's "started" event, the design from
+the artefact file next to the recording when its hash matches the commands', else
+:func:`tubempc.robot.design.design_for`) and steps it on the recorded states as the controller
+service did (a fresh controller per robot, reset where steps were skipped or the service
+restarted), then reports the largest difference from the recorded commands. For a lockstep run
+on the same code it is 0.0: the commands are reproduced bit for bit.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
+from tubempc.errors import ArtefactError, MessageError, RecordingError
+from tubempc.recording import INVALID_TOPIC, read_messages
+
+__all__ = ["ReplayStats", "check", "main", "select_messages"]
+
+
+@dataclass
+class ReplayStats:
+    published: int = 0
+    skipped_topics: list = field(default_factory=list)
+    channels: dict = field(default_factory=dict)
+    duration_s: float = 0.0
+    recorded_span_s: float = 0.0
+    max_lag_ms: float = 0.0
+    matched: bool = False
+    complete: bool = True
+    read_error: str | None = None
+
+
+def select_messages(path, topics=None) -> tuple[list, list[str], object]:
+    """The recorded messages to publish (file order), the topics left out, and the read report.
+
+    Left out: topics not matching ``topics``, the ``/_invalid`` channel and topics that are
+    not tubempc keys with a QoS (nothing may be published there).
+    """
+    it = read_messages(check_recording(path))
+    chosen, skipped = [], set()
+    for rec in it:
+        if not topic_matches(rec.topic, topics):
+            continue
+        if rec.topic == INVALID_TOPIC:
+            skipped.add(rec.topic)
+            continue
+        try:
+            keys.kind_of(rec.topic)
+        except MessageError:
+            skipped.add(rec.topic)
+            continue
+        chosen.append(rec)
+    return chosen, sorted(skipped), it.report
+
+
+def main(
+    conf,
+    path,
+    *,
+    speed: float = 1.0,
+    fast: bool = False,
+    topics=None,
+    wait_subscribers_s: float = 2.0,
+    stop_event: threading.Event | None = None,
+) -> ReplayStats:
+    """Publish the recording at ``path`` onto the Zenoh session opened from ``conf``.
+
+    Waits up to ``wait_subscribers_s`` for a subscriber to match one of the publishers (a
+    publication with nobody listening is lost), then publishes with the recorded timing
+    (``speed`` times faster) or, with ``fast``, without waiting.
+    """
+    from . import bus
+
+    if not fast and not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed!r}")
+    msgs, skipped, report = select_messages(path, topics)
+    stats = ReplayStats(skipped_topics=skipped, complete=report.complete, read_error=report.error)
+    if not msgs:
+        return stats
+    t_first = msgs[0].log_time_ns
+    stats.recorded_span_s = (max(r.log_time_ns for r in msgs) - t_first) * 1e-9
+    with bus.open_session(conf) as session:
+        stop = stop_event if stop_event is not None else bus.install_stop_handler()
+        pubs = {}
+        for rec in msgs:
+            if rec.topic not in pubs:
+                pubs[rec.topic] = bus.declare_publisher(session, rec.topic)
+        deadline = time.monotonic() + max(0.0, wait_subscribers_s)
+        while not stop.is_set() and time.monotonic() < deadline:
+            if any(_matching(p) for p in pubs.values()):
+                stats.matched = True
+                stop.wait(0.05)  # let the routes settle
+                break
+            stop.wait(0.02)
+        t0 = time.monotonic()
+        for rec in msgs:
+            if stop.is_set():
+                break
+            if not fast:
+                due = t0 + max(0, rec.log_time_ns - t_first) * 1e-9 / speed
+                delay = due - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    stats.max_lag_ms = max(stats.max_lag_ms, -delay * 1e3)
+            pubs[rec.topic].put(rec.data)
+            stats.published += 1
+            stats.channels[rec.topic] = stats.channels.get(rec.topic, 0) + 1
+        stats.duration_s = time.monotonic() - t0
+        time.sleep(0.1)  # let the last samples leave before the session closes
+        for p in pubs.values():
+            p.undeclare()
+    return stats
+
+
+def _matching(publisher) -> bool:
+    try:
+        return bool(publisher.matching_status.matching)
+    except (AttributeError, RuntimeError):  # an older zenoh without matching status
+        return True
+
+
+# ---------------------------------------------------------------------------------------------
+# --check: rerun the controller offline
+
+
+def _artefact_for(run: RunLog, artefact_path=None):
+    """The design artefact the run used: ``(artefact, where it came from)``."""
+    from tubempc.artefact import load as load_artefact
+    from tubempc.robot.design import design_for
+
+    want = run.design_hash
+    candidates = [Path(artefact_path)] if artefact_path else []
+    candidates.append(Path(run.path).with_name("design.json"))
+    for p in candidates:
+        if not p.is_file():
+            continue
+        try:
+            art = load_artefact(p)
+        except (ArtefactError, OSError, ValueError) as exc:
+            if artefact_path and p == Path(artefact_path):
+                raise RecordingError(f"cannot use the artefact {p}: {exc}") from exc
+            continue
+        if not want or art.content_hash == want or (artefact_path and p == Path(artefact_path)):
+            return art, str(p)
+    art, _cached = design_for(run.scenario)
+    return art, "design_for(scenario)"
+
+
+def check(path, *, artefact: str | None = None, controller: str | None = None) -> dict:
+    """Rerun the recorded run's controller on its recorded states; compare with its commands.
+
+    Returns a JSON-able dict: ``max_abs_diff`` (the largest absolute difference over V, u and e
+    of every robot and step), per robot ``max_abs_diff_V``, ``_u``, ``_e``, ``steps``, the step
+    of the largest difference and the steps where the controller was reset; plus the
+    controller name, the artefact used and whether its hash is the one in the commands.
+    """
+    from tubempc.controllers import NAMES, make_controller
+    from tubempc.controllers.base import Observation
+    from tubempc.scenario import build_reference
+
+    run = load(check_recording(path))
+    if run.scenario is None:
+        raise RecordingError(f"{path}: no run info, so the scenario to rerun is unknown")
+    name = controller or run.controller
+    if name not in NAMES:
+        raise RecordingError(
+            f"{path}: the controller's 'started' event is missing (controller {name!r}); "
+            f"give --controller {{{','.join(NAMES)}}}"
+        )
+    art, source = (None, "none (lf)") if name == "lf" else _artefact_for(run, artefact)
+    ref = build_reference(run.scenario)
+    out: dict = {
+        "recording": str(path),
+        "complete": run.report.complete,
+        "controller": name,
+        "scenario": run.scenario.name,
+        "artefact": source,
+        "design_hash_matches": art is None or not run.design_hash
+        or art.content_hash == run.design_hash,
+        "robots": {},
+    }  # fmt: skip
+    worst = 0.0
+    for robot in sorted(run.robots):
+        log = run.robots[robot]
+        states = {}
+        for s in log.states:
+            states.setdefault(s.k, s)
+        cmds = {}
+        for c in log.commands:
+            cmds.setdefault(c.k, c)
+        ctrl = make_controller(name, run.scenario, art)
+        last, resets, n = -1, [], 0
+        dV = du = de = 0.0
+        worst_k = None
+        for k in sorted(cmds):
+            st, rec = states.get(k), cmds[k]
+            if st is None:
+                continue  # the state was lost on the way to the recorder
+            if last >= 0 and (k != last + 1 or rec.seq == 0):
+                ctrl.reset()  # the service skipped steps, or restarted (its seq began anew)
+                resets.append(k)
+            last = k
+            obs = Observation(k=st.k, t=st.t, pose=st.pose, slip_measured=st.slip_measured,
+                              ref=ref.window(st.k, ctrl.horizon))  # fmt: skip
+            cmd = ctrl.step(obs)
+            V = np.clip(np.asarray(cmd.V, float), -m.MAX_SET_POINT, m.MAX_SET_POINT)
+            diffs = (
+                float(np.max(np.abs(V - rec.V))),
+                float(np.max(np.abs(np.asarray(cmd.u, float) - rec.u))),
+                float(np.max(np.abs(np.asarray(cmd.e, float) - rec.e))),
+            )
+            if max(diffs) > max(dV, du, de):
+                worst_k = k
+            dV, du, de = max(dV, diffs[0]), max(du, diffs[1]), max(de, diffs[2])
+            n += 1
+        out["robots"][robot] = {
+            "steps": n,
+            "max_abs_diff_V": dV,
+            "max_abs_diff_u": du,
+            "max_abs_diff_e": de,
+            "worst_step": worst_k,
+            "resets": resets,
+        }
+        worst = max(worst, dV, du, de)
+    out["max_abs_diff"] = worst
+    return out

@@ -1,0 +1,260 @@
+"""Recorded-run analysis: ``analyze`` and ``report`` on a real demo recording, truncated copies,
+non-MCAP files and a file written by another MCAP writer."""
+
+import base64
+import json
+import re
+import subprocess
+import sys
+import time
+
+import pytest
+
+from services import analysis_commands
+from services.launcher import DemoOptions, run_demo
+from tubempc import messages as m
+from tubempc.analysis import load
+from tubempc.analysis.load import check_recording, topic_matches
+from tubempc.analysis.report import render_html, text_report, write_report
+from tubempc.errors import RecordingError
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run(
+        [sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("analysis_demo")
+    result = run_demo(DemoOptions(scenario="smoke", out=str(out), timeout_s=120, report=False))
+    assert result["ok"], result
+    return out / "run.mcap", result
+
+
+def _truncated(src, dst, fraction=0.5):
+    data = src.read_bytes()
+    dst.write_bytes(data[: int(len(data) * fraction)])
+    return dst
+
+
+@pytest.mark.network
+def test_analyze_json_reproduces_the_demo_metrics_exactly(demo):
+    path, result = demo
+    out = _cli("analyze", str(path), "--json")
+    assert out.returncode == 0, out.stderr
+    obj = json.loads(out.stdout)
+    assert obj["metrics"] == result["metrics"]  # the same numbers, bit for bit through JSON
+    r0 = obj["per_robot"]["r0"]
+    assert r0["steps"] == result["metrics"]["steps"] == 19
+    assert r0["seq_gaps"] == {"state": 0, "cmd": 0, "diag": 0}
+    lat = r0["loop_latency_ms"]
+    assert lat["n"] == 19 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert r0["compute_time_ms"]["step"]["max"] == pytest.approx(
+        result["metrics"]["step_time_ms"]["max"]
+    )
+    assert obj["channels"]["tubempc/r0/state"] == 20
+    assert obj["recording"]["complete"] is True
+    assert obj["events"]["restarts"] == 0 and obj["events"]["safe_stops"] == 0
+
+
+@pytest.mark.network
+def test_analyze_table_and_out_dir(demo, tmp_path):
+    path, result = demo
+    out = _cli("analyze", str(path), "--out", str(tmp_path / "a"))
+    assert out.returncode == 0, out.stderr
+    assert "Metrics (as simulate --json)" in out.stdout and "loop latency" in out.stdout
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text()) == result["metrics"]
+    assert sorted(p.name for p in (tmp_path / "a").glob("report_*.png"))
+
+
+@pytest.mark.network
+def test_truncated_recording_reads_partially_and_says_what_was_lost(demo, tmp_path):
+    path, _ = demo
+    cut = _truncated(path, tmp_path / "half.mcap")
+    run = load(cut)
+    full = load(path)
+    assert not run.report.complete
+    assert 0 < run.report.messages < full.report.messages
+    assert run.report.error  # what stopped the reader
+    summary = run.summary()
+    assert summary["recording"]["complete"] is False
+    out = _cli("analyze", str(cut))
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "incomplete" in out.stderr and "lost" in out.stderr
+    assert re.search(r"read \d+ messages", out.stderr)
+    out = _cli("report", str(cut), "-o", str(tmp_path / "half.html"))
+    assert out.returncode == 0, out.stderr
+    assert "Incomplete recording" in (tmp_path / "half.html").read_text()
+
+
+@pytest.mark.parametrize("fraction", [0.02, 0.1, 0.3, 0.7, 0.95, 0.999])
+@pytest.mark.network
+def test_truncated_anywhere_never_raises(demo, tmp_path, fraction):
+    path, _ = demo
+    cut = _truncated(path, tmp_path / f"cut{fraction}.mcap", fraction)
+    run = load(cut)
+    assert not run.report.complete
+    text_report(run.summary())  # a table for any prefix of the file
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (None, "no such file"),
+        (b"", "empty"),
+        (b"hello, not a recording\n", "not an MCAP file"),
+        (b"\x89MCA", "too short"),
+    ],
+)
+def test_missing_or_non_mcap_file_is_a_clear_error(tmp_path, content, match):
+    path = tmp_path / "x.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(RecordingError, match=match):
+        check_recording(path)
+    out = _cli("analyze", str(path), timeout=60)
+    assert out.returncode == 1
+    assert "Traceback" not in out.stderr and match in out.stderr
+
+
+def test_a_file_from_another_mcap_writer_is_read(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    states = [
+        m.State(
+            robot="r0",
+            seq=i,
+            stamp_ns=1_000_000 * i,
+            k=i,
+            t=0.35 * i,
+            pose=[0.1 * i, 0.0, 0.0],
+            slip_measured=[0.1, 0.2],
+            V_applied=[0.5, 0.5],
+            status="ok",
+        )  # fmt: skip
+        for i in range(5)
+    ]
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("tubempc.State", "jsonschema", json.dumps(
+            m.schema_json(m.State)).encode())  # fmt: skip
+        cid = w.register_channel("tubempc/r0/state", "msgpack", sid)
+        for s in states:
+            w.add_message(cid, log_time=s.stamp_ns + 10, data=m.encode(s),
+                          publish_time=s.stamp_ns)  # fmt: skip
+        w.finish()
+    run = load(path)
+    assert run.report.complete and run.report.messages == 5
+    assert run.robots["r0"].pose.shape == (5, 3)
+    assert run.robots["r0"].pose[4, 0] == pytest.approx(0.4)
+    assert run.scenario is None  # no run info: the file does not describe its scenario
+    summary = run.summary()
+    assert summary["metrics"] is None and summary["recording"]["writer"].startswith("unknown")
+    out = _cli("analyze", str(path), timeout=60)
+    assert out.returncode == 0 and "no run info" in out.stderr
+    out = _cli("analyze", str(path), "--json", "--scenario", "smoke", timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["metrics"]["steps"] == 0  # states only, no commands
+
+
+@pytest.mark.network
+def test_report_is_one_self_contained_page(demo, tmp_path):
+    path, _ = demo
+    out = _cli("report", str(path), "-o", str(tmp_path / "r.html"))
+    assert out.returncode == 0, out.stderr
+    text = (tmp_path / "r.html").read_text()
+    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
+    assert len(images) >= 8
+    assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
+    for heading in ("Trajectory", "Tracking errors", "Track commands", "Slip", "Tube size",
+                    "Tightened sets", "Solver", "Loop latency", "Messages per channel",
+                    "Events", "Recording"):  # fmt: skip
+        assert f">{heading}</h2>" in text, heading
+    assert "not drawn" not in text  # every figure was drawn
+    # nothing outside the page: no script, no external stylesheet or image
+    assert "<script" not in text.lower()
+    assert not re.search(r'(src|href)="(https?:)?//', text)
+    assert "<link" not in text.lower()
+
+
+@pytest.mark.network
+def test_analyze_report_flag_and_python_api(demo, tmp_path):
+    path, result = demo
+    out = _cli("analyze", str(path), "--report", str(tmp_path / "a.html"), "--json")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "a.html").stat().st_size > 10_000
+    run = load(path)
+    assert run.metrics() == result["metrics"]
+    assert render_html(run).startswith("<!DOCTYPE html>")
+    assert write_report(run, tmp_path / "b.html").exists()
+
+
+def test_multi_robot_summary_and_figures_from_a_synthetic_recording(tmp_path):
+    """Several robots, a skipped step and a fallback: the summary reports them."""
+    from tubempc.recording import RecordingWriter
+    from tubempc.scenario import load_scenario
+
+    scenario = load_scenario("smoke")
+    path = tmp_path / "syn.mcap"
+    t0 = time.time_ns()
+    with RecordingWriter(path) as w:
+        info = m.RunInfo(seq=0, stamp_ns=t0, scenario=scenario.to_dict(), robots=("a", "b"),
+                         clock="lockstep")  # fmt: skip
+        w.write("tubempc/run/info", m.encode(info), t0)
+        for r in ("a", "b"):
+            for k in range(6):
+                st = m.State(robot=r, seq=k, stamp_ns=t0 + k * 10**6, k=k, t=0.35 * k,
+                             pose=[0.01 * k, 0.0, 0.0], slip_measured=[0.1, 0.1],
+                             V_applied=[0.5, 0.5], status="ok")  # fmt: skip
+                w.write(f"tubempc/{r}/state", m.encode(st), st.stamp_ns + 1000)
+                if r == "b" and k == 3:
+                    continue  # a step without a command
+                cmd = m.Command(robot=r, seq=k, stamp_ns=st.stamp_ns + 2000, k=k, V=[0.6, 0.6],
+                                u=[0.0, 0.0], e=[0.001, 0.0, 0.0],
+                                status="shifted" if k == 4 else "ok", step_time_ms=0.5,
+                                design_hash="")  # fmt: skip
+                w.write(f"tubempc/{r}/cmd", m.encode(cmd), st.stamp_ns + 3_000_000)
+    run = load(path)
+    s = run.summary()
+    assert set(s["metrics"]["robots"]) == {"a", "b"}
+    assert s["per_robot"]["b"]["unanswered_steps"] == [3]
+    assert s["per_robot"]["a"]["fallback_steps"] == {"4": "shifted"}
+    assert s["per_robot"]["b"]["seq_gaps"]["cmd"] == 1
+    assert s["per_robot"]["a"]["loop_latency_ms"]["p50"] == pytest.approx(3.0)
+    html = render_html(run)  # no diagnostics: those figures say so instead of failing
+    assert "not drawn" not in html  # figures without diagnostics say so instead
+    assert html.count("data:image/png;base64,") == 8
+
+
+@pytest.mark.parametrize(
+    "topic, pattern, ok",
+    [
+        ("tubempc/r0/state", "tubempc/*/state", True),
+        ("tubempc/r0/cmd", "tubempc/*/state", False),
+        ("tubempc/r0/cmd", "tubempc/**", True),
+        ("tubempc/r12/cmd", "tubempc/r1$*/cmd", True),
+        ("tubempc/x1/cmd", "tubempc/r$*/cmd", False),
+        ("tubempc/events/plant", "tubempc/events/plant", True),
+        ("tubempc/a/b/c", "tubempc/*", False),
+    ],
+)
+def test_topic_patterns(topic, pattern, ok):
+    assert topic_matches(topic, [pattern]) is ok
+    assert topic_matches(topic, None)
+
+
+def test_cli_wiring_is_present():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="command")
+    analysis_commands.add_subcommands(sub)
+    a = p.parse_args(["replay", "x.mcap", "--fast", "--topics", "tubempc/*/state"])
+    assert a.fast and a.topics == ["tubempc/*/state"]
+    with pytest.raises(SystemExit):
+        p.parse_args(["replay", "x.mcap", "--fast", "--speed", "2"])

@@ -1,0 +1,96 @@
+"""The ``tubempc`` command line: help, JSON output, errors that name the field, no tracebacks."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.cli import build_parser, main
+
+SIMULATE_KEYS = {
+    "controller",
+    "horizon",
+    "steps",
+    "distance_m",
+    "max_abs_error",
+    "rms_error",
+    "constraint_violations",
+    "infeasible_steps",
+    "step_time_ms",
+}
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "services", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_every_subcommand_has_help(capsys):
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    names = set(sub.choices)
+    expected = {"simulate", "compare", "results", "bench", "demo", "router", "design", "plant",
+                "controller", "recorder"}
+    assert expected <= names
+    for name in sorted(names):
+        with pytest.raises(SystemExit) as e:
+            main([name, "--help"])
+        assert e.value.code == 0
+        assert "usage: tubempc " + name in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("controller", ["online", "offline", "lf"])
+def test_simulate_json_has_the_documented_keys(controller, capsys):
+    assert main(["simulate", "--scenario", "smoke", "--controller", controller, "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert SIMULATE_KEYS <= set(m)
+    assert m["controller"] == controller and m["steps"] == 19
+    assert set(m["max_abs_error"]) == {"longitudinal_m", "lateral_m", "orientation_deg"}
+    assert set(m["step_time_ms"]) == {"median", "p99", "max"}
+    assert m["constraint_violations"]["any"] == 0
+
+
+def test_simulate_horizon_and_seed_overrides(capsys):
+    assert main(["simulate", "--scenario", "smoke", "--horizon", "7", "--seed", "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["horizon"] == 7
+
+
+def test_simulate_out_writes_data_and_figures(tmp_path, capsys):
+    assert main(["simulate", "--scenario", "smoke", "--out", str(tmp_path), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert (tmp_path / "smoke-online.npz").stat().st_size > 0
+    assert json.loads((tmp_path / "metrics.json").read_text())["steps"] == 19
+    pngs = list(tmp_path.glob("*.png"))
+    assert pngs and all(p.stat().st_size > 5000 for p in pngs)
+    assert len(m["figures"]) == len(pngs)
+
+
+def test_compare_writes_a_table_of_three_controllers(tmp_path):
+    out = run_cli("compare", "--scenario", "smoke", "--out", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    table = (tmp_path / "metrics.md").read_text()
+    for name in ("online", "offline", "lf"):
+        assert name in table
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["simulate", "--scenario", "no-such-scenario"], "unknown scenario"),
+        (["simulate", "--scenario", "{path}"], "controller.N"),
+    ],
+)
+def test_bad_scenario_gives_a_clear_error_and_no_traceback(tmp_path, args, message):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[controller]\nN = "three"\n')
+    args = [a.replace("{path}", str(bad)) for a in args]
+    out = run_cli(*args)
+    assert out.returncode == 1
+    assert message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_no_command_prints_help():
+    out = run_cli()
+    assert out.returncode == 2 and "COMMAND" in out.stdout

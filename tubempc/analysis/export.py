@@ -1,0 +1,263 @@
+"""Export a recording for other tools: Foxglove / mcap CLI (JSON messages) or CSV.
+
+Recordings carry msgpack payloads, which neither Foxglove nor the mcap CLI decode. They do decode
+``json`` messages with ``jsonschema`` schemas, so :func:`export_foxglove` rewrites every message as
+the JSON of its payload map (:meth:`tubempc.messages.Message.to_dict`; the same fields, arrays as
+lists) under the schema of :func:`tubempc.messages.schema_json`, keeping topics, log and publish
+times, sequence numbers and metadata records. :func:`export_csv` writes one file per channel,
+arrays flattened into columns (``pose_0, pose_1, pose_2``).
+
+Both read the source linearly (:func:`tubempc.recording.read_messages`), so a truncated recording
+exports up to its last complete chunk; the returned :class:`ExportResult` carries the read report.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from .. import __version__
+from .. import messages as m
+from ..errors import MessageError, RecordingError
+from ..recording import INVALID_SCHEMA, INVALID_TOPIC, ReadReport, decode_invalid, read_messages
+from .load import check_recording, topic_matches
+
+__all__ = [
+    "ExportResult",
+    "export_foxglove",
+    "export_csv",
+    "to_json_object",
+    "csv_name",
+    "INVALID_JSON_SCHEMA",
+]
+
+JSON_ENCODING = "json"
+JSONSCHEMA = "jsonschema"
+
+INVALID_JSON_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": INVALID_SCHEMA,
+    "description": "A sample the recorder refused, kept for forensics (payload in base64).",
+    "type": "object",
+    "properties": {
+        "_t": {"const": INVALID_SCHEMA},
+        "_v": {"const": m.SCHEMA_VERSION},
+        "key": {"type": "string", "description": "the Zenoh key it arrived on"},
+        "reason": {"type": "string", "description": "why it was refused"},
+        "size": {"type": "integer", "minimum": 0, "description": "original size [bytes]"},
+        "payload_base64": {"type": "string", "description": "the kept bytes, base64"},
+    },
+    "required": ["_t", "_v", "key", "reason", "size", "payload_base64"],
+    "additionalProperties": False,
+}
+"""JSON Schema of the ``/_invalid`` records in an export (the bytes become base64 text)."""
+
+
+@dataclasses.dataclass
+class ExportResult:
+    """What an export wrote.
+
+    paths : files written. messages : messages exported. skipped : messages left out because
+    their payload did not decode (counted, never fatal). channels : topic → messages exported.
+    source : the :class:`~tubempc.recording.ReadReport` of the recording read.
+    """
+
+    paths: list[Path]
+    messages: int
+    skipped: int
+    channels: dict[str, int]
+    source: ReadReport
+
+    def to_dict(self) -> dict:
+        return {
+            "paths": [str(p) for p in self.paths],
+            "messages": self.messages,
+            "skipped": self.skipped,
+            "channels": dict(self.channels),
+            "source_complete": self.source.complete,
+            "source_messages": self.source.messages,
+            "source_error": self.source.error,
+        }
+
+
+def to_json_object(topic: str, data: bytes) -> tuple[str, dict]:
+    """``(schema name, JSON-able payload map)`` of one recorded message.
+
+    Raises :class:`~tubempc.errors.MessageError` if the payload does not decode.
+    """
+    if topic == INVALID_TOPIC:
+        rec = decode_invalid(data)
+        return INVALID_SCHEMA, {
+            "_t": INVALID_SCHEMA,
+            "_v": m.SCHEMA_VERSION,
+            "key": str(rec.get("key", "")),
+            "reason": str(rec.get("reason", "")),
+            "size": int(rec.get("size", 0)),
+            "payload_base64": base64.b64encode(bytes(rec.get("payload", b""))).decode("ascii"),
+        }
+    msg = m.decode(data)
+    return msg.SCHEMA, msg.to_dict()
+
+
+def _schema_bytes(name: str) -> bytes:
+    schema = INVALID_JSON_SCHEMA if name == INVALID_SCHEMA else m.schema_json(m.MESSAGE_TYPES[name])
+    return json.dumps(schema, sort_keys=True).encode()
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def export_foxglove(
+    path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    topics=None,
+    compression: str = "zstd",
+) -> ExportResult:
+    """Write ``out``: an MCAP of ``json`` messages with ``jsonschema`` schemas (for Foxglove).
+
+    Topics, log/publish times, sequence numbers and metadata records are kept; ``topics``
+    (key-expression patterns, :func:`~tubempc.analysis.load.topic_matches`) selects channels.
+    The file is written beside ``out`` and renamed when finished, so ``out`` is never partial.
+    """
+    src = check_recording(path)
+    out = Path(out)
+    if _same_file(src, out):
+        raise RecordingError(f"refusing to overwrite the source recording {src}")
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    if compression not in comp:
+        raise RecordingError(f"compression must be one of {sorted(comp)}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial")
+    it = read_messages(src)
+    schemas: dict[str, int] = {}
+    channels: dict[str, int] = {}
+    counts: dict[str, int] = {}
+    skipped = 0
+    try:
+        with open(tmp, "wb") as f:
+            w = Writer(f, compression=comp[compression])
+            w.start(profile="", library=f"tubempc/{__version__} export")
+            for topic, log_ns, pub_ns, data in it:
+                if not topic_matches(topic, topics):
+                    continue
+                try:
+                    name, obj = to_json_object(topic, data)
+                except MessageError:
+                    skipped += 1
+                    continue
+                if name not in schemas:
+                    schemas[name] = w.register_schema(name, JSONSCHEMA, _schema_bytes(name))
+                if topic not in channels:
+                    channels[topic] = w.register_channel(topic, JSON_ENCODING, schemas[name])
+                w.add_message(
+                    channel_id=channels[topic],
+                    log_time=log_ns,
+                    publish_time=pub_ns,
+                    data=json.dumps(obj, separators=(",", ":"), allow_nan=False).encode(),
+                    sequence=int(obj.get("seq", 0)) & 0xFFFFFFFF,
+                )
+                counts[topic] = counts.get(topic, 0) + 1
+            for name, meta in it.report.metadata.items():
+                w.add_metadata(name, meta)
+            w.add_metadata(
+                "tubempc.export",
+                {
+                    "format": "foxglove",
+                    "source": src.name,
+                    "source_complete": str(it.report.complete).lower(),
+                    "source_messages": str(it.report.messages),
+                    "skipped": str(skipped),
+                },
+            )
+            w.finish()
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return ExportResult([out], sum(counts.values()), skipped, counts, it.report)
+
+
+def csv_name(topic: str) -> str:
+    """File name of a channel's CSV: the topic with ``/`` as ``.`` (``tubempc.r0.state.csv``)."""
+    safe = "".join(c if c.isalnum() or c in "-_" else "." for c in topic.strip("/"))
+    return f"{safe or 'channel'}.csv"
+
+
+def _cell(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)  # shortest text that reads back to the same float
+    if isinstance(value, (dict, list, tuple)):
+        return json.dumps(value, separators=(",", ":"))
+    return str(value)
+
+
+def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike, *, topics=None) -> ExportResult:
+    """Write one CSV per channel into ``out_dir`` (``tubempc.r0.state.csv``, ...).
+
+    Columns: ``log_time_ns``, ``publish_time_ns``, then the payload's fields in their order;
+    a numeric array becomes one column per element (``pose_0, pose_1, pose_2``; a variable-length
+    array such as ``tube_support`` as many as its longest value, empty cells where shorter);
+    maps and lists of text (``scenario``, ``robots``) are JSON text. Floats are written so they
+    read back exactly.
+    """
+    src = check_recording(path)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RecordingError(f"{out} exists and is not a directory")
+    it = read_messages(src)
+    rows: dict[str, list[tuple[int, int, dict]]] = {}
+    skipped = 0
+    for topic, log_ns, pub_ns, data in it:
+        if not topic_matches(topic, topics):
+            continue
+        try:
+            _name, obj = to_json_object(topic, data)
+        except MessageError:
+            skipped += 1
+            continue
+        obj.pop("_t", None)
+        obj.pop("_v", None)
+        rows.setdefault(topic, []).append((log_ns, pub_ns, obj))
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for topic, items in rows.items():
+        fields: dict[str, int] = {}  # name → array width (0: one scalar or JSON column)
+        for _l, _p, obj in items:
+            for k, v in obj.items():
+                numeric = isinstance(v, list) and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+                )
+                fields[k] = max(fields.get(k, 0), len(v)) if numeric else fields.get(k, 0)
+        head = ["log_time_ns", "publish_time_ns"]
+        for k, w in fields.items():
+            head += [f"{k}_{i}" for i in range(w)] if w else [k]
+        p = out / csv_name(topic)
+        with open(p, "w", newline="", encoding="utf-8") as f:
+            wr = csv.writer(f)
+            wr.writerow(head)
+            for log_ns, pub_ns, obj in items:
+                row = [str(log_ns), str(pub_ns)]
+                for k, w in fields.items():
+                    v = obj.get(k, "")
+                    if w:
+                        vals = list(v) if isinstance(v, list) else []
+                        row += [_cell(float(x)) for x in vals[:w]] + [""] * (w - len(vals[:w]))
+                    else:
+                        row.append(_cell(v))
+                wr.writerow(row)
+        paths.append(p)
+    counts = {t: len(v) for t, v in rows.items()}
+    return ExportResult(paths, sum(counts.values()), skipped, counts, it.report)
