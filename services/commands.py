@@ -22,6 +22,13 @@ def _scenario(args):
     return s
 
 
+def _fault(text: str):
+    """``--fault SERVICE@SECONDS[:SIGNAL]`` (argparse reports a ValueError as a usage error)."""
+    from .launcher import parse_fault
+
+    return parse_fault(text)
+
+
 def _scenario_args(p) -> None:
     p.add_argument("--scenario", default="challenging", help="scenario name or TOML file")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
@@ -195,5 +202,20 @@ def add_subcommands(sub) -> None:
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many s")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--no-report", action="store_true", help="skip the report figures")
+    p.add_argument(
+        "--router",
+        choices=("embedded", "process"),
+        default="embedded",
+        help="the router in the launcher's process, or a supervised `tubempc router` child",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        type=_fault,
+        metavar="SERVICE@SECONDS[:SIGNAL]",
+        help="fault injection: signal a service (default SIGKILL) this long after the plant "
+        "started, e.g. controller@3 (repeatable; see docs/reliability.md)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

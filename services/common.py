@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterable
 
 from tubempc import messages as m
+from tubempc.errors import ScenarioError
 
 from . import bus
 
@@ -94,5 +95,17 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
 
 
 def config_from_args(args):
+    """The ``zenoh.Config`` of a service's command line. A configuration Zenoh refuses (a file
+    that is missing or not JSON5, a wrong type, a malformed endpoint) raises
+    :class:`~tubempc.errors.ScenarioError` naming the option, so the CLI prints one line and
+    exits with 1 instead of a traceback."""
     mode = args.mode or (None if args.config else args._default_mode)
-    return bus.make_config(mode, args.connect, args.listen, args.config)
+    try:
+        return bus.make_config(mode, args.connect, args.listen, args.config)
+    except ValueError:
+        raise
+    except Exception as e:  # zenoh.ZError: only bus.py may import zenoh
+        option = "--config" if args.config else "--connect/--listen"
+        detail = " ".join(str(e).split(" at /")[0].split())[:400]
+        where = f" {args.config}" if args.config else ""
+        raise ScenarioError(f"invalid Zenoh configuration{where}: {detail}", field=option) from e

@@ -7,12 +7,17 @@ down), refuses one whose problem hash does not match its own scenario's, then an
 share a fleet by serving different key expressions (``fleet_prefix``).
 
 The Zenoh callback only enqueues; the loop takes, per robot, the newest state it has not
-answered yet (older, duplicated or reordered states are skipped and counted).
+answered yet (older, duplicated or reordered states are skipped and counted). Payloads that
+fail validation (states, design info) are counted in :class:`ControllerStats`, logged, and
+reported in a ``rejected`` Event (at most one per :data:`REPORT_S`); nothing is answered for
+them. The per-robot controllers of a known fleet (``robots``) are built before the service
+announces itself; a new process starts every robot with a fresh nominal state.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import threading
 import time
@@ -36,15 +41,31 @@ from .common import EventLog
 __all__ = ["ControllerStats", "fetch_artefact", "main"]
 
 SERVICE = "controller"
+_log = logging.getLogger("tubempc.controller")
+REPORT_S = 0.5
+"""Shortest interval between two ``rejected`` Events / log lines [s]."""
 
 
 @dataclass
 class ControllerStats:
+    """What one controller run did. ``invalid_states`` / ``invalid_design_info``: payloads
+    refused by validation (each counted, logged, reported in a ``rejected`` Event);
+    ``skipped_states``: valid states not answered (duplicated, reordered, or superseded by a
+    newer one of the same robot); ``resets``: nominal states re-initialised after a gap;
+    ``robots_started``: per-robot controllers created (new, so a restarted process starts
+    every robot afresh); ``errors``: steps that raised (logged, no command sent)."""
+
     commands: int = 0
     invalid_states: int = 0
+    invalid_design_info: int = 0
     skipped_states: int = 0
+    resets: int = 0
+    robots_started: int = 0
     errors: int = 0
+    rejected_events: int = 0
+    bad_design_replies: int = 0
     design_hash: str = ""
+    design_source: str = ""
 
 
 def fetch_artefact(
@@ -55,12 +76,15 @@ def fetch_artefact(
     timeout_s: float = 60.0,
     stop: threading.Event | None = None,
     log=None,
+    stats: ControllerStats | None = None,
 ) -> DesignArtefact:
     """The design artefact for ``scenario``: from the design service, else from ``cache``.
 
     The design service is asked every second until ``timeout_s``; a reply whose problem hash is
     not this scenario's is refused (:class:`ArtefactError`). A cached file is used at once when
     the service does not answer within a few seconds, and is refreshed by the service's copy.
+    A reply that is not a valid artefact (any process may answer on the key) is skipped,
+    counted in ``stats.bad_design_replies`` and logged; the other replies are still read.
     """
     want = design_problem(scenario).problem_hash()
     cached = None
@@ -74,16 +98,23 @@ def fetch_artefact(
     deadline = time.monotonic() + (min(timeout_s, 3.0) if cached is not None else timeout_s)
     last_error = "no reply"
     while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+        mismatch = None
         for reply in session.get(keys.DESIGN, timeout=2.0):
             if reply.ok is None:
                 last_error = str(reply.err.payload.to_string()) if reply.err else "error reply"
                 continue
-            art = from_bytes(bytes(reply.ok.payload))  # verifies the content hash
+            try:
+                art = from_bytes(bytes(reply.ok.payload))  # verifies the content hash
+            except (ArtefactError, ValueError) as e:  # any process may answer: skip garbage
+                last_error = f"refused a reply: {e}"[:300]
+                if stats is not None:
+                    stats.bad_design_replies += 1
+                if log is not None:
+                    log("rejected", f"design reply refused: {e}"[:1000])
+                continue
             if art.problem_hash != want:
-                raise ArtefactError(
-                    f"the design service serves problem {art.problem_hash[:12]}, this "
-                    f"scenario needs {want[:12]}: start it with the same scenario"
-                )
+                mismatch = art.problem_hash
+                continue
             if cache is not None:
                 from tubempc.artefact import save
 
@@ -91,11 +122,20 @@ def fetch_artefact(
                     save(art, cache)
                 except OSError:
                     pass
+            if stats is not None:
+                stats.design_source = "service"
             return art
+        if mismatch is not None:
+            raise ArtefactError(
+                f"the design service serves problem {mismatch[:12]}, this "
+                f"scenario needs {want[:12]}: start it with the same scenario"
+            )
         time.sleep(0.5)
     if cached is not None:
         if log is not None:
             log("design_cached", f"design service silent ({last_error}); using {cache}")
+        if stats is not None:
+            stats.design_source = "cache"
         return cached
     raise ArtefactError(
         f"no design artefact: the design service did not answer within {timeout_s} s "
@@ -132,6 +172,7 @@ def main(
                 timeout_s=design_timeout_s,
                 stop=stop,
                 log=log,
+                stats=stats,
             )
             stats.design_hash = artefact.content_hash
         inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -143,6 +184,10 @@ def main(
             subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
         else:
             subs = [session.declare_subscriber(keys.all_states(fleet_prefix), on_state)]
+        subs.append(session.declare_subscriber(keys.DESIGN_INFO, on_state))
+        # A known fleet gets its per-robot controllers before the plant can see this service
+        # (building one takes ~25 ms: 100 of them at the first state would miss periods).
+        ready_made = {r: make_controller(controller, scenario, artefact) for r in robots or ()}
         token = bus.declare_alive(session, service)
         log(
             "started",
@@ -150,6 +195,7 @@ def main(
                 {
                     "controller": controller,
                     "design_hash": stats.design_hash,
+                    "design_source": stats.design_source,
                     "horizon": 0 if controller == "lf" else scenario.horizon,
                 }
             ),
@@ -160,27 +206,79 @@ def main(
         pubs: dict = {}
         last_k: dict[str, int] = {}
         seqs: dict[str, int] = {}
+        reported = [0, 0]  # invalid states, invalid design info already reported
+        last_error = [""]
+        foreign_designs: set[str] = set()
+
+        def refuse(key: str, err: Exception) -> None:
+            last_error[0] = f"{key[:100]}: {err}"[:500]
+
+        last_report = [0.0]
+
+        def report_rejections(force: bool = False) -> None:
+            """At most one ``rejected`` Event and log line per ``REPORT_S`` (a flood of bad
+            input must not become a flood of events)."""
+            now = [stats.invalid_states, stats.invalid_design_info]
+            if now == reported or (not force and time.monotonic() - last_report[0] < REPORT_S):
+                return
+            last_report[0] = time.monotonic()
+            n = sum(now) - sum(reported)
+            reported[:] = now
+            stats.rejected_events += 1
+            log(
+                "rejected",
+                json.dumps(
+                    {
+                        "invalid_states": now[0],
+                        "invalid_design_info": now[1],
+                        "last": last_error[0],
+                    }
+                ),
+            )
+            _log.warning("%s: %d message(s) refused (%s)", service, n, last_error[0])
+
+        def on_design_info(payload: bytes) -> None:
+            try:
+                info = m.decode(payload, m.DesignInfo)
+            except m.MessageError as e:
+                stats.invalid_design_info += 1
+                refuse(keys.DESIGN_INFO, e)
+                return
+            if artefact is not None and info.design_hash != stats.design_hash:
+                if info.design_hash not in foreign_designs:  # report each foreign design once
+                    foreign_designs.add(info.design_hash)
+                    log(
+                        "design_mismatch",
+                        f"design {info.design_hash[:12]} announced; serving "
+                        f"{stats.design_hash[:12]} (unchanged)",
+                    )
+
         try:
             while not stop.is_set():
+                report_rejections()
                 try:
                     first = inbox.get(timeout=0.1)
                 except queue.Empty:
                     continue
                 batch = [first]
-                while True:  # drain: answer only the newest state of each robot
+                while len(batch) < 100_000:  # drain: answer only the newest state of each robot
                     try:
                         batch.append(inbox.get_nowait())
                     except queue.Empty:
                         break
                 newest: dict[str, m.State] = {}
                 for key, payload in batch:
+                    if key == keys.DESIGN_INFO:
+                        on_design_info(payload)
+                        continue
                     try:
                         robot = keys.robot_of(key)
                         st = m.decode(payload, m.State)
                         if st.robot != robot:
                             raise m.MessageError("robot id does not match the key", "robot")
-                    except (m.MessageError, ValueError):
+                    except (m.MessageError, ValueError) as e:
                         stats.invalid_states += 1
+                        refuse(key, e)
                         continue
                     if st.status == "done":
                         continue
@@ -192,16 +290,21 @@ def main(
                     if robot not in newest or st.k > newest[robot].k:
                         newest[robot] = st
                 for robot, st in newest.items():
-                    if robot not in ctrls:
-                        ctrls[robot] = make_controller(controller, scenario, artefact)
+                    if robot not in ctrls:  # a new nominal state: nothing carried over
+                        ctrls[robot] = ready_made.pop(robot, None) or make_controller(
+                            controller, scenario, artefact
+                        )
                         pubs[robot] = (
                             bus.command_publisher(session, robot),
                             bus.diagnostics_publisher(session, robot),
                         )
                         seqs[robot] = 0
+                        stats.robots_started += 1
+                        log("serving", json.dumps({"robot": robot, "k": st.k}))
                     ctrl = ctrls[robot]
-                    if st.k != last_k.get(robot, -1) + 1:
+                    if robot in last_k and st.k != last_k[robot] + 1:
                         ctrl.reset()  # a gap: the nominal state no longer follows
+                        stats.resets += 1
                     last_k[robot] = st.k
                     obs = Observation(
                         k=st.k,
@@ -261,7 +364,8 @@ def main(
         finally:
             for sub in subs:
                 sub.undeclare()
-            log("stopped", str(stats.__dict__))
+            report_rejections(force=True)
+            log("stopped", json.dumps(stats.__dict__))
             token.undeclare()
             time.sleep(0.05)
     return stats

@@ -11,6 +11,7 @@ SIGTERM, and analyses the recording. Everything lands in the output directory.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -18,14 +19,59 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tubempc import keys
+from tubempc import messages as m
+
 from . import bus
 from .common import EventLog
 
-__all__ = ["DemoOptions", "run_demo", "summary", "free_port", "service_argv"]
+__all__ = [
+    "DemoOptions",
+    "Fault",
+    "parse_fault",
+    "run_demo",
+    "summary",
+    "free_port",
+    "service_argv",
+    "recording_parts",
+]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Send ``signal`` (a name: ``SIGKILL``, ``SIGTERM``, ``SIGSTOP``...) to the service
+    ``service`` (``recorder``, ``design``, ``controller``, ``router`` with ``router="process"``)
+    ``after_s`` seconds after the plant announced its start (its ``started`` Event)."""
+
+    after_s: float
+    service: str
+    signal: str = "SIGKILL"
+
+
+def parse_fault(text: str) -> Fault:
+    """``"SERVICE@SECONDS[:SIGNAL]"`` → :class:`Fault`, e.g. ``controller@3:SIGKILL``."""
+    try:
+        service, rest = text.split("@", 1)
+        when, _, sig = rest.partition(":")
+        fault = Fault(float(when), service.strip(), (sig or "SIGKILL").strip().upper())
+    except ValueError as e:
+        raise ValueError(f"--fault must be SERVICE@SECONDS[:SIGNAL], got {text!r}") from e
+    if not hasattr(signal, fault.signal) or fault.after_s < 0:
+        raise ValueError(f"--fault: unknown signal or negative time in {text!r}")
+    return fault
+
+
+def recording_parts(recording: str | Path) -> list[Path]:
+    """``run.mcap`` and the parts a restarted recorder continued in (``run-0001.mcap``...),
+    in order."""
+    recording = Path(recording)
+    parts = sorted(recording.parent.glob(f"{recording.stem}-[0-9][0-9][0-9][0-9].mcap"))
+    return ([recording] if recording.exists() else []) + parts
 
 
 @dataclass
@@ -46,6 +92,10 @@ class DemoOptions:
     report: bool = True
     restart: bool = True
     extra_plant_args: list = field(default_factory=list)
+    extra_args: dict = field(default_factory=dict)
+    router: str = "embedded"
+    faults: list = field(default_factory=list)
+    restart_backoff_s: float = 0.5
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -64,6 +114,11 @@ class DemoOptions:
             timeout_s=a.timeout,
             out=a.out,
             report=not a.no_report,
+            router=getattr(a, "router", "embedded"),
+            faults=[
+                f if isinstance(f, Fault) else parse_fault(f)
+                for f in getattr(a, "fault", None) or []
+            ],
         )
 
 
@@ -88,8 +143,10 @@ def service_argv(command: str, *args: str) -> list[str]:
 class _Child:
     """A supervised service process."""
 
-    def __init__(self, name: str, argv: list[str], log_dir: Path, restart: bool):
-        self.name, self.argv, self.restart = name, argv, restart
+    def __init__(
+        self, name: str, argv: list[str], log_dir: Path, restart: bool, backoff_s: float = 0.5
+    ):
+        self.name, self.argv, self.restart, self.backoff_s = name, argv, restart, backoff_s
         self.log_path = log_dir / f"{name}.log"
         self.restarts = 0
         self.proc: subprocess.Popen | None = None
@@ -119,22 +176,35 @@ class _Child:
 
 
 def run_demo(opt: DemoOptions) -> dict:
-    """Run the distributed demo; returns the result dict (``recording``, ``metrics``, ...)."""
+    """Run the distributed demo; returns the result dict (``recording``, ``metrics``, ...).
+
+    Supervision: a service other than the plant that exits is restarted after a backoff
+    (``restart_backoff_s`` doubling per restart, at most 8 s), with ``service_died`` and
+    ``restart`` Events. ``router="process"`` runs the router as a supervised
+    ``tubempc router`` child instead of in this process. ``faults`` (:class:`Fault`) send
+    signals to services at given times after the plant started; each is an Event and is
+    listed in ``result["faults"]`` with its wall time.
+    """
+    if opt.router not in ("embedded", "process"):
+        raise ValueError(f"router must be embedded or process, not {opt.router!r}")
+    faults = sorted(
+        (f if isinstance(f, Fault) else Fault(*f) for f in opt.faults), key=lambda f: f.after_s
+    )
     out = Path(opt.out)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     recording = out / "run.mcap"
-    for stale in (recording, out / "run.stats.json"):
-        if stale.exists():
-            stale.unlink()
+    for stale in [*recording_parts(recording), *out.glob("run*.stats.json")]:
+        stale.unlink()
     artefact = out / "design.json"
+    router_conf = None
     if opt.connect:
         endpoint = opt.connect
-        router_conf = None
     else:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        router_conf = bus.make_config("router", listen=[endpoint, *opt.listen])
+        if opt.router == "embedded":
+            router_conf = bus.make_config("router", listen=[endpoint, *opt.listen])
     common = ["--connect", endpoint, "--scenario", opt.scenario]
     if opt.seed is not None:
         common += ["--seed", str(opt.seed)]
@@ -146,93 +216,179 @@ def run_demo(opt: DemoOptions) -> dict:
         "artefact": str(artefact),
         "endpoint": endpoint,
         "services": {},
+        "faults": [],
+        "events": [],
     }
+    extra = {k: list(v) for k, v in (opt.extra_args or {}).items()}
     t0 = time.monotonic()
+    children: dict[str, _Child] = {}
+
+    def child(name: str, argv: list[str], restart: bool) -> _Child:
+        children[name] = _Child(name, argv, logs, restart, opt.restart_backoff_s)
+        return children[name]
+
+    if opt.router == "process" and not opt.connect:
+        listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
+        child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
+    plant_started = threading.Event()
+    plant_started_at = [0.0]
+    invalid_events = [0]
+
+    def on_plant_event(sample) -> None:  # a Zenoh thread: decode, note, return
+        try:
+            ev = m.decode(bytes(sample.payload), m.Event)
+        except m.MessageError:
+            invalid_events[0] += 1
+            return
+        if ev.kind == "started" and not plant_started.is_set():
+            plant_started_at[0] = time.monotonic()
+            plant_started.set()
+
     with contextlib.ExitStack() as stack:
         if router_conf is not None:
             stack.enter_context(bus.open_session(router_conf))  # the embedded router
         session = stack.enter_context(
             bus.open_session(bus.make_config("client", connect=[endpoint]))
         )
-        if True:
-            log = EventLog(session, "launcher")
-            children: dict[str, _Child] = {}
-            children["recorder"] = _Child(
+        events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
+        stack.callback(events_sub.undeclare)
+        _log = EventLog(session, "launcher")
+
+        def log(kind: str, text: str = "") -> None:
+            result["events"].append(
+                {"t_s": round(time.monotonic() - t0, 3), "kind": kind, "text": text[:500]}
+            )
+            _log(kind, text)
+
+        child(
+            "recorder",
+            service_argv(
                 "recorder",
-                service_argv("recorder", "--connect", endpoint, "--out", str(recording)),
-                logs,
-                opt.restart,
-            )
-            children["design"] = _Child(
-                "design",
-                service_argv("design", *common, "--out", str(artefact)),
-                logs,
-                opt.restart,
-            )
-            ctrl_names = []
-            for i in range(opt.controllers):
-                name = "controller" if opt.controllers == 1 else f"controller{i}"
-                args = [
-                    *common,
-                    "--controller",
-                    opt.controller,
-                    "--name",
-                    name,
-                    "--artefact",
-                    str(artefact),
-                ]
-                if opt.controllers > 1:  # share the fleet round robin
-                    mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
-                    args += ["--robots", ",".join(mine)]
-                children[name] = _Child(name, service_argv("controller", *args), logs, opt.restart)
-                ctrl_names.append(name)
-            plant_args = [
+                "--connect",
+                endpoint,
+                "--out",
+                str(recording),
+                *extra.get("recorder", []),
+            ),
+            opt.restart,
+        )
+        child(
+            "design",
+            service_argv("design", *common, "--out", str(artefact), *extra.get("design", [])),
+            opt.restart,
+        )
+        ctrl_names = []
+        for i in range(opt.controllers):
+            name = "controller" if opt.controllers == 1 else f"controller{i}"
+            args = [
                 *common,
-                "--robots",
-                str(opt.robots),
-                "--clock",
-                opt.clock,
-                "--speed",
-                str(opt.speed),
-                "--require",
-                ",".join([*ctrl_names, "recorder", "designer"]),
-                *opt.extra_plant_args,
+                "--controller",
+                opt.controller,
+                "--name",
+                name,
+                "--artefact",
+                str(artefact),
+                *extra.get("controller", []),
             ]
-            if opt.max_steps is not None:
-                plant_args += ["--max-steps", str(opt.max_steps)]
-            children["plant"] = _Child("plant", service_argv("plant", *plant_args), logs, False)
-            log("started", json.dumps({k: c.argv for k, c in children.items()}))
-            plant = children["plant"]
-            while plant.poll() is None:
-                if time.monotonic() - t0 > opt.timeout_s:
-                    log("error", f"timeout after {opt.timeout_s} s")
-                    result["error"] = f"timeout after {opt.timeout_s} s"
-                    plant.stop()
-                    break
-                for name, c in children.items():
-                    if name == "plant" or not c.restart or c.poll() is None:
-                        continue
-                    now = time.monotonic()
-                    if c.next_start == 0.0:
-                        c.next_start = now + min(8.0, 0.5 * 2**c.restarts)
-                        log("service_died", f"{name} exited with {c.poll()}")
-                    elif now >= c.next_start:
-                        c.restarts += 1
-                        c.next_start = 0.0
-                        log("restart", f"{name} restart #{c.restarts}")
-                        c.start()
-                time.sleep(0.1)
-            result["services"]["plant"] = {"exit": plant.poll()}
-            # the plant published "done"; give the recorder a moment to receive everything
-            time.sleep(0.3)
-            for name in [*ctrl_names, "design", "recorder"]:
-                code = children[name].stop()
-                result["services"][name] = {"exit": code, "restarts": children[name].restarts}
-            log("stopped", json.dumps(result["services"]))
+            # share the fleet round robin; a controller that knows its robots builds their
+            # controllers before it announces itself
+            mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
+            args += ["--robots", ",".join(mine)]
+            child(name, service_argv("controller", *args), opt.restart)
+            ctrl_names.append(name)
+        plant_args = [
+            *common,
+            "--robots",
+            str(opt.robots),
+            "--clock",
+            opt.clock,
+            "--speed",
+            str(opt.speed),
+            "--require",
+            ",".join([*ctrl_names, "recorder", "designer"]),
+            *opt.extra_plant_args,
+            *extra.get("plant", []),
+        ]
+        if opt.max_steps is not None:
+            plant_args += ["--max-steps", str(opt.max_steps)]
+        plant = child("plant", service_argv("plant", *plant_args), False)
+        log("started", json.dumps({k: c.argv for k, c in children.items()}))
+        pending = list(faults)
+        while plant.poll() is None:
+            now = time.monotonic()
+            if now - t0 > opt.timeout_s:
+                log("error", f"timeout after {opt.timeout_s} s")
+                result["error"] = f"timeout after {opt.timeout_s} s"
+                plant.stop()
+                break
+            while (
+                pending
+                and plant_started.is_set()
+                and (now >= plant_started_at[0] + pending[0].after_s)
+            ):
+                f = pending.pop(0)
+                c = children.get(f.service)
+                if c is None or c.proc is None or c.poll() is not None:
+                    log("error", f"fault {f}: no running service {f.service!r}")
+                    continue
+                c.proc.send_signal(getattr(signal, f.signal))
+                result["faults"].append(
+                    {
+                        "service": f.service,
+                        "signal": f.signal,
+                        "pid": c.proc.pid,
+                        "after_s": f.after_s,
+                        "wall_ns": time.time_ns(),
+                    }
+                )
+                log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+            for name, c in children.items():
+                if name == "plant" or not c.restart or c.poll() is None:
+                    continue
+                if c.next_start == 0.0:
+                    c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
+                    log("service_died", f"{name} exited with {c.poll()}")
+                elif now >= c.next_start:
+                    c.restarts += 1
+                    c.next_start = 0.0
+                    c.start()
+                    log("restart", f"{name} restart #{c.restarts} (pid {c.proc.pid})")
+            time.sleep(0.05)
+        result["services"]["plant"] = {"exit": plant.poll()}
+        for f in pending:
+            log("error", f"fault {f} not injected: the plant finished first")
+        result["faults_not_injected"] = [dataclasses.asdict(f) for f in pending]
+        log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
+        # the plant published "done"; give the recorder a moment to receive everything
+        time.sleep(0.3)
+        for name in [*ctrl_names, "design", "recorder"]:
+            code = children[name].stop()
+            result["services"][name] = {"exit": code, "restarts": children[name].restarts}
+        log("stopped", json.dumps(result["services"]))
+    if "router" in children:
+        code = children["router"].stop()
+        result["services"]["router"] = {"exit": code, "restarts": children["router"].restarts}
+    result["invalid_events"] = invalid_events[0]
     result["wall_time_s"] = time.monotonic() - t0
-    stats_file = out / "run.stats.json"
-    if stats_file.exists():
-        result["recorder"] = json.loads(stats_file.read_text())
+    parts = recording_parts(recording)
+    if parts:
+        from tubempc.recording import scan
+
+        from .recorder import stats_path_for
+
+        reports = [scan(pt) for pt in parts]
+        result["recordings"] = [
+            {
+                "path": str(pt),
+                "complete": r.complete,
+                "messages": r.messages,
+                "loss_bound_s": r.loss_bound_s,
+            }
+            for pt, r in zip(parts, reports)
+        ]
+        stats_file = stats_path_for(parts[-1])
+        if stats_file.exists():
+            result["recorder"] = json.loads(stats_file.read_text())
     if recording.exists():
         from tubempc.analysis.load import load
 
@@ -243,7 +399,8 @@ def run_demo(opt: DemoOptions) -> dict:
         if opt.report:
             result["figures"] = _figures(run, out)
         plant_ok = result["services"]["plant"]["exit"] == 0
-        result["ok"] = bool(plant_ok and run.report.complete and "error" not in result)
+        # a killed recorder leaves an incomplete part; the one that finished the run is last
+        result["ok"] = bool(plant_ok and reports[-1].complete and "error" not in result)
     else:
         result["error"] = result.get("error", "no recording was written")
     (out / "demo.json").write_text(json.dumps(result, indent=2))

@@ -12,12 +12,18 @@ Clocks:
   held, and after ``watchdog_periods`` missed periods in a row the robot is stopped (V = 0)
   until valid commands return.
 
-A command is applied only if its step ``k`` is the one the plant is at: duplicated, reordered
-or late commands are never applied (counted as ``stale``).
+A command is applied only if its step ``k`` is the one the plant is at and not decided yet:
+duplicated, reordered or late commands are never applied (counted as ``stale``), commands for
+a step not yet published are refused (``future``), payloads that fail validation are refused
+(``invalid``). Every refusal is counted in :class:`PlantStats`, logged, and reported in a
+``rejected`` Event (at most one per step). A robot in safe stop publishes its states with
+status ``safe_stop`` until a valid command returns.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +41,9 @@ from .common import EventLog, wait_for_services
 __all__ = ["PlantStats", "main", "robot_names"]
 
 SERVICE = "plant"
+_log = logging.getLogger("tubempc.plant")
+REPORT_S = 0.5
+"""Shortest interval between two ``rejected`` Events / log lines [s]."""
 
 
 def robot_names(n: int, prefix: str = "r") -> list[str]:
@@ -44,61 +53,95 @@ def robot_names(n: int, prefix: str = "r") -> list[str]:
 
 @dataclass
 class PlantStats:
+    """What one plant run did. ``stale_commands``: duplicated, reordered or late commands
+    (their step was already decided); ``future_commands``: commands for a step the plant has
+    not published (impossible from a controller: refused); ``invalid_commands``: payloads
+    that failed validation. None of these is ever applied. ``holds``: robot-steps that kept
+    the last set-points (realtime, within the watchdog); ``safe_stops``: robot-steps at V = 0
+    because no valid command came."""
+
     steps: int = 0
     states_published: int = 0
     commands_applied: int = 0
     safe_stops: int = 0
+    holds: int = 0
     stale_commands: int = 0
+    future_commands: int = 0
     invalid_commands: int = 0
+    rejected_events: int = 0
+    peers_lost: int = 0
+    last_rejection: str = ""
     per_robot_safe_stops: dict = field(default_factory=dict)
 
 
 class _Inbox:
-    """Zenoh callback target: the newest valid command of each robot (validated here: cheap)."""
+    """Zenoh callback target: per robot, the one valid command answering the step the plant
+    is at (validated here: cheap). Everything else is counted and dropped on arrival:
+
+    - invalid: not a ``Command`` for this key's robot (bad bytes, types, NaN, schema ...);
+    - stale: its step is already decided (a duplicate, a reordered or a late command);
+    - future: its step has not been published yet (no controller can answer it).
+    """
 
     def __init__(self, robots: list[str]):
         self._lock = threading.Lock()
-        self._cmd: dict[str, m.Command] = {}
-        self._robots = set(robots)
-        self.invalid = 0
         self.arrived = threading.Condition(self._lock)
+        self._robots = set(robots)
+        self._cmd: dict[str, m.Command] = {}
+        self._step = 0
+        self._closed: dict[str, int] = {r: -1 for r in robots}
+        self.invalid = 0
+        self.stale = 0
+        self.future = 0
+        self.last_error = ""
 
     def __call__(self, sample) -> None:
+        key = str(sample.key_expr)
         try:
-            robot = keys.robot_of(str(sample.key_expr))
+            robot = keys.robot_of(key)
             cmd = m.decode(bytes(sample.payload), m.Command)
             if cmd.robot != robot or robot not in self._robots:
                 raise m.MessageError("robot id does not match the key", field="robot")
-        except (m.MessageError, ValueError):
+        except (m.MessageError, ValueError) as e:
             with self._lock:
                 self.invalid += 1
+                self.last_error = f"{key[:100]}: {e}"[:500]
             return
         with self.arrived:
-            self._cmd[robot] = cmd
-            self.arrived.notify_all()
+            if cmd.k <= self._closed[robot]:
+                self.stale += 1
+            elif cmd.k > self._step:
+                self.future += 1
+                self.last_error = f"{key}: command for step {cmd.k}, plant at {self._step}"
+            elif robot in self._cmd:
+                self.stale += 1  # a duplicate of the command already waiting: keep the first
+            else:
+                self._cmd[robot] = cmd
+                self.arrived.notify_all()
 
-    def take(self, robot: str, k: int) -> tuple[m.Command | None, bool]:
-        """(the command answering step k, whether a command for another step was there)."""
+    def begin(self, k: int) -> None:
+        """The plant is about to publish the states of step ``k``."""
         with self._lock:
-            cmd = self._cmd.get(robot)
-            if cmd is None:
-                return None, False
-            if cmd.k == k:
-                del self._cmd[robot]
-                return cmd, False
-            if cmd.k < k:
-                del self._cmd[robot]
-            return None, True
+            self._step = k
+
+    def take(self, robot: str, k: int) -> m.Command | None:
+        """Decide step ``k`` of ``robot``: its command, or ``None``; later ones are stale."""
+        with self._lock:
+            self._closed[robot] = k
+            cmd = self._cmd.pop(robot, None)
+            return cmd if cmd is not None and cmd.k == k else None
 
     def wait_all(self, robots: list[str], k: int, deadline: float) -> None:
         with self.arrived:
-            while True:
-                if all(self._cmd.get(r) is not None and self._cmd[r].k >= k for r in robots):
-                    return
+            while not all(r in self._cmd for r in robots):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return
                 self.arrived.wait(left)
+
+    def counts(self) -> tuple[int, int, int, str]:
+        with self._lock:
+            return self.invalid, self.stale, self.future, self.last_error
 
 
 def main(
@@ -176,44 +219,81 @@ def main(
             bus.put_message(bus.run_info_publisher(session), run_info)
             log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
             missed = {r: 0 for r in names}
+            stopped = {r: False for r in names}
+            reported = (0, 0, 0)
             period = Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
+
+            last_report = 0.0
+
+            def report_rejections(force: bool = False) -> None:
+                """At most one ``rejected`` Event and log line per ``REPORT_S``."""
+                nonlocal reported, last_report
+                invalid, stale, future, last = inbox.counts()
+                if (invalid, stale, future) == reported or (
+                    not force and time.monotonic() - last_report < REPORT_S
+                ):
+                    return
+                last_report = time.monotonic()
+                new_bad = invalid + future - reported[0] - reported[2]
+                reported = (invalid, stale, future)
+                stats.last_rejection = last
+                stats.rejected_events += 1
+                text = json.dumps(
+                    {"invalid": invalid, "stale": stale, "future": future, "last": last}
+                )
+                log("rejected", text)
+                if new_bad:
+                    _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
+
             for k in range(steps):
                 if stop.is_set():
                     log("stopped", f"stopped by signal at step {k}")
                     break
+                inbox.begin(k)
                 for r in names:
-                    publish(r)
+                    publish(r, "safe_stop" if stopped[r] else "ok")
                 if clock == "lockstep":
                     inbox.wait_all(names, k, time.monotonic() + step_timeout_s)
                 else:
                     next_tick += period
+                    late = time.monotonic() - next_tick
+                    if late > period:  # overran by more than a period: do not try to catch up
+                        next_tick = time.monotonic()
                     stop.wait(max(0.0, next_tick - time.monotonic()))
                 for r in names:
-                    cmd, stale = inbox.take(r, k)
-                    stats.stale_commands += int(stale)
+                    cmd = inbox.take(r, k)
                     p = plants[r]
                     if cmd is not None:
                         missed[r] = 0
+                        stopped[r] = False
                         p.apply(cmd.V)
                         stats.commands_applied += 1
                         continue
                     missed[r] += 1
-                    hold = clock == "realtime" and missed[r] < watchdog_periods
-                    if not hold:
-                        stats.safe_stops += 1
-                        stats.per_robot_safe_stops[r] += 1
-                        if missed[r] == (1 if clock == "lockstep" else watchdog_periods):
-                            log("safe_stop", f"{r}: no command for step {k}")
-                    p.apply(p.V_applied if hold else np.zeros(2))
+                    hold = clock == "realtime" and missed[r] < watchdog_periods and not stopped[r]
+                    if hold:
+                        stats.holds += 1
+                        p.apply(p.V_applied)
+                        continue
+                    stats.safe_stops += 1
+                    stats.per_robot_safe_stops[r] += 1
+                    if not stopped[r]:
+                        log("safe_stop", f"{r}: no command for step {k} ({missed[r]} missed)")
+                    stopped[r] = True
+                    p.apply(np.zeros(2))
                 stats.steps = k + 1
+                report_rejections()
                 if peer_lost.is_set():
+                    stats.peers_lost += 1
                     log("peer_lost", f"a controller went away before step {k + 1}")
                     peer_lost.clear()
             for r in names:
                 publish(r, "done")
-            stats.invalid_commands = inbox.invalid
-            log("finished", str(stats.__dict__))
+            time.sleep(0.05)
+            report_rejections(force=True)
+            stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = inbox.counts()
+            log("finished", json.dumps(stats.__dict__))
         finally:
             watcher.undeclare()
             for s in subs:
