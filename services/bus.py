@@ -29,6 +29,7 @@ __all__ = [
     "QoS",
     "QOS",
     "MSGPACK",
+    "ZenohError",
     "make_config",
     "open_session",
     "declare_publisher",
@@ -46,6 +47,10 @@ __all__ = [
     "sample_time_ns",
     "install_stop_handler",
 ]
+
+ZenohError = zenoh.ZError
+"""What Zenoh raises (a refused configuration, a session that cannot open): callers outside
+this module catch it by this name."""
 
 MSGPACK = "application/msgpack"
 """Zenoh encoding of every tubempc payload (informational; the payload carries its type)."""

@@ -229,6 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, TimeoutError, ConnectionError) as e:
         print(f"tubempc {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except Exception as e:  # noqa: BLE001 - a Zenoh error when a session opens (e.g. TLS files)
+        from services.bus import ZenohError
+
+        if not isinstance(e, ZenohError):
+            raise
+        print(f"tubempc {args.command}: error: zenoh: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

@@ -104,7 +104,7 @@ def config_from_args(args):
         return bus.make_config(mode, args.connect, args.listen, args.config)
     except ValueError:
         raise
-    except Exception as e:  # zenoh.ZError: only bus.py may import zenoh
+    except bus.ZenohError as e:
         option = "--config" if args.config else "--connect/--listen"
         detail = " ".join(str(e).split(" at /")[0].split())[:400]
         where = f" {args.config}" if args.config else ""

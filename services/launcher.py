@@ -398,6 +398,7 @@ def run_demo(opt: DemoOptions) -> dict:
         (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
         if opt.report:
             result["figures"] = _figures(run, out)
+            result["report"] = _html_report(run, out / "report.html")
         plant_ok = result["services"]["plant"]["exit"] == 0
         # a killed recorder leaves an incomplete part; the one that finished the run is last
         result["ok"] = bool(plant_ok and reports[-1].complete and "error" not in result)
@@ -408,18 +409,28 @@ def run_demo(opt: DemoOptions) -> dict:
 
 
 def _figures(run, out: Path) -> list[str]:
-    try:
-        from tubempc.analysis import report
-    except ImportError:
-        return []
+    from tubempc.analysis import report
+
     try:
         return [str(p) for p in report.figures(run, out)]
     except Exception as e:  # noqa: BLE001 - a figure must not lose the run's results
         return [f"figures failed: {type(e).__name__}: {e}"]
 
 
+def _html_report(run, path: Path) -> str | None:
+    """The self-contained HTML report of the run (``tubempc report``), or None if it failed."""
+    from tubempc.analysis import report
+
+    try:
+        return str(report.write_report(run, path))
+    except Exception:  # noqa: BLE001 - a report must not lose the run's results
+        return None
+
+
 def summary(result: dict) -> str:
     lines = [f"recording: {result['recording']}", f"artefact:  {result['artefact']}"]
+    if result.get("report"):
+        lines.append(f"report:    {result['report']}")
     met = result.get("metrics") or {}
     robots = met.get("robots", {"r0": met} if met else {})
     for r, mm in robots.items():
