@@ -31,8 +31,18 @@ def test_every_subcommand_has_help(capsys):
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     names = set(sub.choices)
-    expected = {"simulate", "compare", "results", "bench", "demo", "router", "design", "plant",
-                "controller", "recorder"}
+    expected = {
+        "simulate",
+        "compare",
+        "results",
+        "bench",
+        "demo",
+        "router",
+        "design",
+        "plant",
+        "controller",
+        "recorder",
+    }
     assert expected <= names
     for name in sorted(names):
         with pytest.raises(SystemExit) as e:

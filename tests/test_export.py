@@ -70,7 +70,8 @@ def test_foxglove_export_round_trips(recording, tmp_path):
 
 
 def test_foxglove_messages_validate_against_their_schemas(recording, tmp_path):
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema
+
     out = tmp_path / "fox.mcap"
     export_foxglove(recording, out)
     seen = set()

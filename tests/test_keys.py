@@ -59,7 +59,8 @@ def test_constants_and_wildcards():
 
 def test_wildcards_match_with_zenoh():
     # The library never imports zenoh; the test checks the expressions with the real parser.
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
+
     ke = zenoh.KeyExpr
     assert ke(keys.all_states()).intersects(ke(keys.state("r1")))
     assert not ke(keys.all_states()).intersects(ke(keys.cmd("r1")))

@@ -52,7 +52,6 @@ def test_membership_matches_brute_force(rng, v_r, v_l, slip):
 
 
 def test_polytope_version(rng):
-    pytest.importorskip("tubempc.sets")
     P = input_set(0.5, 1.2, np.array([0.1, 0.15]), B, VMAX, TH)
     A, b = input_set_arrays(np.array([0.5]), np.array([1.2]), np.array([0.1, 0.15]), B, VMAX, TH)
     np.testing.assert_array_equal(P.A, A[0])
@@ -101,7 +100,6 @@ def test_design_set_is_the_intersection(rng):
 
 
 def test_design_set_polytope_and_wider_slip_range_is_smaller():
-    pytest.importorskip("tubempc.sets")
     P = design_input_set(0.1, 1.4, (0.0, 0.2), B, VMAX, TH)
     _, b02 = design_input_set_arrays(0.1, 1.4, (0.0, 0.2), B, VMAX, TH)
     _, b03 = design_input_set_arrays(0.1, 1.4, (0.0, 0.3), B, VMAX, TH)
