@@ -248,7 +248,7 @@ def test_design_down_cached_artefact_starts_missing_one_fails_clearly(router, tm
     info = json.loads(next(e for e in started if e.kind == "started").text)
     assert info["design_source"] == "cache" and info["design_hash"]
 
-    t0 = time.monotonic()
+    # bounded by subprocess's timeout: a controller that waited forever would fail the test
     out = subprocess.run(
         service_argv("controller", *common, "--design-timeout", "2"),
         capture_output=True,
@@ -258,7 +258,6 @@ def test_design_down_cached_artefact_starts_missing_one_fails_clearly(router, tm
     assert out.returncode == 1
     assert "no design artefact" in out.stderr and "--artefact" in out.stderr
     assert "Traceback" not in out.stderr
-    assert time.monotonic() - t0 < 30
 
 
 # ------------------------------------------------------------------------------------ 5
