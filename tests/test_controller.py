@@ -172,3 +172,79 @@ def test_offline_tube_is_larger_than_online(design):
     np.testing.assert_allclose(
         tube.support(1, np.eye(3)), np.abs(W_HALF) + (D @ np.eye(3)).max(axis=0), rtol=1e-12
     )
+
+
+def make_config_U(design, N, U, **kw):
+    import dataclasses
+
+    return dataclasses.replace(make_config(design, N, **kw), H_u=U.A)
+
+
+def test_solved_input_is_kept_when_zero_is_outside_U(design):
+    """0 ∉ U_k (high slip at full speed): a solved QP's input is applied, not zeroed."""
+    from tubempc.robot.inputs import input_set_normals
+
+    N = 3
+    U = Polytope(input_set_normals(0.5)[:4], np.ones(4))
+    hu = np.tile([2.62763114, -0.1, 2.72763114, 0.8], (N, 1))  # row 2 excludes u = 0
+    ctrl = OnlineTubeMPC(make_config_U(design, N, U))
+    A_all = random_A_sequence(np.random.default_rng(7), N + 1)
+    Uk = Polytope(U.A, hu[0])
+    zeroed = 0
+    for s in range(200):
+        ctrl.reset()
+        x = np.random.default_rng(s).uniform(-0.05, 0.05, 3)
+        r = ctrl.step(x, A_all[:N], hu)
+        assert Uk.contains(r.u, tol=1e-7), (s, r.status, r.u)
+        if r.status == "ok":
+            np.testing.assert_allclose(r.u, r.g, atol=1e-12)  # the QP's own input (x̄ = 0)
+            zeroed += int(np.allclose(r.u, 0.0))
+    assert zeroed == 0
+
+
+def test_fallback_input_lies_in_U_even_when_zero_does_not(design):
+    from tubempc.robot.inputs import input_set_normals
+
+    N = 3
+    U = Polytope(input_set_normals(0.5)[:4], np.ones(4))
+    hu = np.tile([2.62763114, -0.1, 2.72763114, 0.8], (N, 1))
+    ctrl = OnlineTubeMPC(make_config_U(design, N, U))
+    A_all = random_A_sequence(np.random.default_rng(1), N)
+    res = ctrl.step(np.array([0.49, 0.49, 0.34]), A_all, hu)  # infeasible: local gain
+    assert res.status == "local_gain"
+    assert Polytope(U.A, hu[0]).contains(res.u, tol=1e-9)
+    assert ctrl.counters["clamped"] >= 1
+
+
+def test_shifted_fallback_keeps_the_propagated_nominal_state(design):
+    """Consecutive shifted steps follow x̃_{k+1} = A_k x̃_k + B g_k (3), whatever the plan said."""
+    N = 4
+    ctrl = OnlineTubeMPC(make_config(design, N, "propagate"))
+    A1 = random_A_sequence(np.random.default_rng(0), N + 3)
+    hu = np.tile(design.problem.U.b, (N, 1))
+    x = np.array([0.05, 0.02, 0.01])
+    assert ctrl.step(x, A1[:N], hu).status == "ok"
+    A2 = A1[1 : N + 1].copy()
+    A2[:, 0, 1] += 0.05  # a new prediction of A (a new slip estimate, say)
+    A2[:, 1, 0] -= 0.05
+    bad = -np.ones_like(hu)  # an empty input set: the QP fails
+    r2 = ctrl.step(x, A2, bad)
+    assert r2.status == "shifted"
+    propagated = ctrl._x_nom.copy()
+    r3 = ctrl.step(x, A2[[1, 2, 3, 3]], bad)
+    assert r3.status == "shifted"
+    np.testing.assert_allclose(r3.x_nominal, propagated, atol=1e-15)
+
+
+@pytest.mark.parametrize("formulation", ["sparse", "condensed"])
+def test_one_bad_step_does_not_poison_the_solver(design, formulation):
+    N = 4
+    ctrl = OnlineTubeMPC(make_config(design, N, formulation=formulation))
+    A = random_A_sequence(np.random.default_rng(5), N)
+    hu = np.tile(design.problem.U.b, (N, 1))
+    x = np.array([0.05, 0.02, 0.01])
+    ctrl.step(x, A * 1e3, hu)  # far outside 𝒜: fails or is meaningless
+    ctrl.step(x, A, hu * 1e30)  # absurd offsets
+    for _ in range(3):
+        r = ctrl.step(x, A, hu)
+        assert r.status == "ok" and r.qp.ok, r.qp.status

@@ -545,3 +545,11 @@ def test_thin_sets_keep_their_vertices(thickness):
     D = directions(np.random.default_rng(6), 3, 100)
     np.testing.assert_allclose(Bf.support(D), B.support(D), atol=1e-12, rtol=0)
     assert Bf.volume() == pytest.approx(thickness, rel=1e-6)
+
+
+def test_polytope_pickles_through_its_constructor():
+    import pickle
+
+    P = Polytope.from_vertices(np.random.default_rng(3).normal(size=(9, 3)))
+    Q = pickle.loads(pickle.dumps(P))
+    assert Q.equals(P) and np.array_equal(Q.A, P.A) and np.array_equal(Q.b, P.b)

@@ -193,3 +193,18 @@ def test_every_tightened_set_lies_inside_X_minus_W(rng, P_robot):
     h_W = np.abs(X.A) @ W_HALF
     assert np.all(hx[1:] <= X.b - h_W + 1e-15)
     assert np.all(hu[1:] <= 1.0 + 1e-15)
+
+
+def test_only_a_real_box_gets_the_zonotope_form():
+    box = Polytope.from_box([-1, -2, -3], [1, 2, 3])
+    assert TubeW.from_polytope(box).is_zonotope
+    # eight vertices but not a box: must keep the exact vertex form
+    V = np.array(
+        [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
+         [0.5, 0.5, 0.5], [-0.5, -0.5, -0.5]]
+    )  # fmt: skip
+    P = Polytope.from_vertices(V)
+    W = TubeW.from_polytope(P)
+    assert not W.is_zonotope
+    D = np.random.default_rng(0).normal(size=(20, 3))
+    np.testing.assert_allclose(W.support(D), P.support(D), atol=1e-12)

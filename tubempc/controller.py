@@ -21,8 +21,9 @@ Fallback (``step`` never raises in operation). When the QP is not solved:
    it lasts (the recursive-feasibility candidate of the tube MPC);
 3. ``"local_gain"`` — ``u = K_k x_k`` alone.
 
-Whatever the source, the applied ``u`` is finally scaled towards 0 so that it lies in
-``U_k`` (``0 ∈ U_k`` is checked): the input constraint is never broken by a fallback.
+Whatever the source, an applied ``u`` outside ``U_k`` is moved back along the segment towards
+the Chebyshev centre of ``U_k`` (counted as ``clamped``): the input constraint is never broken
+by a fallback. Only an empty ``U_k`` leaves a violation, the least one possible.
 """
 
 from __future__ import annotations
@@ -120,7 +121,14 @@ class OnlineTubeMPC:
             self.N,
             formulation=config.formulation,
         )
-        self.counters = {"steps": 0, "infeasible": 0, "reinit": 0, "shifted": 0, "local_gain": 0}
+        self.counters = {
+            "steps": 0,
+            "infeasible": 0,
+            "reinit": 0,
+            "shifted": 0,
+            "local_gain": 0,
+            "clamped": 0,
+        }
         self.reset()
 
     def reset(self) -> None:
@@ -205,7 +213,9 @@ class OnlineTubeMPC:
                 status = "shifted"
                 self.counters["shifted"] += 1
                 g = self._plan[0]
-                x_nom = self._plan_x[0]
+                # the nominal state advanced by (3) at the last step (the plan's own state
+                # was predicted with older A matrices)
+                x_nom = self._x_nom if self._x_nom is not None else self._plan_x[0]
                 u = K0 @ (x - x_nom) + g
                 self._x_nom = A_seq[0] @ x_nom + self.B @ g
                 self._plan = self._plan[1:]
@@ -222,7 +232,7 @@ class OnlineTubeMPC:
             u=u,
             g=g,
             K=K0,
-            x_nominal=x_nom,
+            x_nominal=np.array(x_nom),
             status=status,
             qp=sol,
             hx=hx,
@@ -235,24 +245,32 @@ class OnlineTubeMPC:
         )
 
     def _into_input_set(self, u: np.ndarray, h_u: np.ndarray) -> np.ndarray:
-        """Scale ``u`` towards 0 until ``H_u u <= h_u`` (needs ``0 ∈ U``; else return 0)."""
-        if not np.all(np.isfinite(u)):
-            return np.zeros(self.m)
-        a = self.H_u @ u
-        if np.all(a <= h_u + 1e-12):
+        """``u`` itself if it lies in ``U_k = {H_u u <= h_u}`` (to the solver's tolerance);
+        otherwise the point where the segment from the Chebyshev centre of ``U_k`` to ``u``
+        leaves ``U_k``; for an empty ``U_k``, the point of least (normalised) violation."""
+        a = self.H_u @ u if np.all(np.isfinite(u)) else None
+        if a is not None and np.all(a <= h_u + 1e-7 * np.maximum(1.0, np.abs(h_u))):
             return u
-        if np.any(h_u < 0):
-            return np.zeros(self.m)
-        pos = a > 0
-        t = float(np.min(h_u[pos] / a[pos]))
-        return u * max(0.0, min(1.0, t))
+        self.counters["clamped"] += 1
+        c, r = _chebyshev(self.H_u, h_u)
+        if a is None or r <= 0.0:
+            return c
+        d = self.H_u @ (u - c)
+        pos = d > 0
+        t = float(np.min((h_u[pos] - self.H_u[pos] @ c) / d[pos])) if np.any(pos) else 1.0
+        return c + max(0.0, min(1.0, t)) * (u - c)
 
     def _fallback_zero(self, x, A_seq, hu_seq, K0, t_start) -> StepResult:
         """Non-finite input data: command zero, count it, keep running."""
         self.counters["infeasible"] += 1
         self.counters["local_gain"] += 1
         self.reset()
-        u = np.zeros(self.m)
+        h0 = hu_seq[0]
+        u = (
+            self._into_input_set(np.zeros(self.m), h0)
+            if np.all(np.isfinite(h0))
+            else np.zeros(self.m)
+        )
         sol = self.qp._failed("invalid_input")
         empty = np.empty(0)
         return StepResult(
@@ -303,9 +321,28 @@ class OfflineTubeMPC(OnlineTubeMPC):
             for i in range(self.N):
                 cx[i + 1] = self.tube.A_cl[i] @ cx[i]
             cu = cx[: self.N] @ self._K.T
-        return self.tube, self._hx, hu_seq + self._du, self._hf, cx, cu, 0.0
+        return self.tube, self._hx.copy(), hu_seq + self._du, self._hf.copy(), cx, cu, 0.0
 
     @property
     def feasible_sets(self) -> bool:
         """False when a tightened state or terminal set is empty for every nominal state."""
         return bool(np.all(self._hx[1:] > 0) and np.all(self._hf > -1e-12))
+
+
+def _chebyshev(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of the largest ball in ``{u : H u <= h}``; a negative radius means the
+    set is empty and the centre is the point of least normalised violation. One small LP."""
+    from scipy.optimize import linprog
+
+    norms = np.linalg.norm(H, axis=1)
+    m = H.shape[1]
+    res = linprog(
+        np.r_[np.zeros(m), -1.0],
+        A_ub=np.c_[H, norms],
+        b_ub=h,
+        bounds=[(None, None)] * m + [(None, 1e6)],
+        method="highs",
+    )
+    if res.status != 0 or res.x is None:
+        return np.zeros(m), -np.inf
+    return res.x[:m], float(res.x[m])

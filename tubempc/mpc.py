@@ -288,6 +288,10 @@ class NominalMPC:
                 return "invalid_input"
             if np.isneginf(src).any():
                 return "infeasible"
+            # a huge finite bound is as good as none and keeps PIQP's numbers sane
+            np.clip(src, -_BIG, _BIG, out=src)
+        elif np.abs(src).max(initial=0.0) > _BIG:
+            np.clip(src, -_BIG, _BIG, out=src)
         self._Aeq.data[self._Aeq_slots] = -A_seq[1:].ravel()
         self._beq[:n] = A_seq[0] @ x0
         v = src.take(self._gather)
@@ -438,9 +442,14 @@ class NominalMPC:
         if not math.isfinite(_total(x0) + _total(A_seq)):
             return self._failed("invalid_input")
         # (the sparse path checks the offsets itself, on the vector it gathers from)
-        if self.formulation != "sparse" and math.isnan(_total(hx) + _total(hu) + _total(hf)):
-            if np.any(np.isnan(hx)) or np.any(np.isnan(hu)) or np.any(np.isnan(hf)):
-                return self._failed("invalid_input")
+        if self.formulation != "sparse":
+            total = _total(hx) + _total(hu) + _total(hf)
+            if not math.isfinite(total):
+                if np.any(np.isnan(hx)) or np.any(np.isnan(hu)) or np.any(np.isnan(hf)):
+                    return self._failed("invalid_input")
+                if np.isneginf(hx).any() or np.isneginf(hu).any() or np.isneginf(hf).any():
+                    return self._failed("infeasible")  # an empty tightened set
+            hx, hu, hf = (np.clip(a, -_BIG, _BIG) for a in (hx, hu, hf))
         t0 = time.perf_counter()
         if self.formulation == "sparse":
             status, x, g, info = self._sparse_solve(x0, A_seq, hx, hu, hf)
@@ -452,6 +461,10 @@ class NominalMPC:
         name = QP_STATUS.get(status.name, "unsolved")
         if name == "solved" and not math.isfinite(_total(x) + _total(g)):
             name = "numerics"
+        if name != "solved":
+            # A failed solve can leave PIQP's internal state (scaling, factorisation) unusable
+            # for every later update: set up afresh at the next step.
+            self._solver = None
         obj = float(info.primal_obj) if name == "solved" else float("inf")
         return MPCSolution(name, g, x, int(info.iter), dt, obj)
 
@@ -460,6 +473,10 @@ class NominalMPC:
         return MPCSolution(
             status, nan, np.full((self.N + 1, self.n), np.nan), 0, solve_time_s, np.inf
         )
+
+
+_BIG = 1e20
+"""Offsets beyond this magnitude are clipped to it (no constraint in practice)."""
 
 
 def _total(a: np.ndarray) -> float:

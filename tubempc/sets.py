@@ -250,6 +250,10 @@ class Polytope:
     def __setattr__(self, name, value):
         raise AttributeError("Polytope is immutable")
 
+    def __reduce__(self):
+        # pickle through the constructor (worker processes, caches); the cache is rebuilt
+        return (type(self), (self._A, self._b))
+
     # -- constructors ---------------------------------------------------------------------------
 
     @classmethod

@@ -124,11 +124,9 @@ class TubeW:
         """
         V = np.asarray(poly.vertices(), dtype=float)
         lo, hi = V.min(axis=0), V.max(axis=0)
-        box_support = np.concatenate([hi, -lo])
-        eye = np.eye(V.shape[1])
-        if np.allclose(poly.support(np.vstack([eye, -eye])), box_support) and np.allclose(
-            len(V), 2 ** np.count_nonzero(hi > lo)
-        ):
+        # a box iff every corner of the bounding box belongs to the polytope
+        corners = np.array(np.meshgrid(*np.stack([lo, hi], axis=1))).reshape(len(lo), -1).T
+        if np.all(poly.contains(corners, tol=1e-9 * max(1.0, float(np.abs(V).max())))):
             return cls.box(lo, hi)
         return cls(center=np.zeros(V.shape[1]), vertices=V)
 
