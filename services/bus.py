@@ -13,7 +13,9 @@ re-published by their owners instead, and the design artefact itself travels by 
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import re
 import signal
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -24,6 +26,7 @@ import zenoh
 
 from tubempc import keys
 from tubempc import messages as m
+from tubempc.errors import ScenarioError
 
 __all__ = [
     "QoS",
@@ -31,6 +34,7 @@ __all__ = [
     "MSGPACK",
     "ZenohError",
     "make_config",
+    "check_endpoint",
     "open_session",
     "declare_publisher",
     "state_publisher",
@@ -87,6 +91,80 @@ QOS: dict[str, QoS] = {
 """QoS per key kind (:func:`tubempc.keys.kind_of`); see ``docs/wire.md``."""
 
 
+PROTOCOLS = frozenset(
+    {"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock"}
+)
+"""Link protocols of zenoh 1.10 an endpoint may name."""
+_HOST_PORT_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+_LABEL = r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+_HOST_NAME = re.compile(rf"^(?=.{{1,253}}$){_LABEL}(?:\.{_LABEL})*\.?$")
+_NUMERIC_HOST = re.compile(r"^[0-9.]+$")
+
+
+def check_endpoint(endpoint: str, *, listen: bool = False) -> str:
+    """Check one Zenoh endpoint ``<proto>/<address>[?<metadata>][#<config>]`` and return it
+    unchanged; raise :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
+
+    Zenoh's configuration accepts endpoints it can never connect to (with
+    ``connect/timeout_ms: -1`` a service would then wait forever): an unknown protocol, a
+    missing or out-of-range port, a host that does not resolve. For tcp/udp/tls/quic/ws the
+    address is ``host:port`` (IPv6 in brackets), port 1..65535 (0 only to listen on any).
+    """
+    option = "--listen" if listen else "--connect"
+
+    def bad(why: str) -> ScenarioError:
+        return ScenarioError(f"invalid endpoint {str(endpoint)[:200]!r}: {why}", field=option)
+
+    if not isinstance(endpoint, str) or not endpoint.strip():
+        raise bad("empty")
+    if any(c.isspace() for c in endpoint):
+        raise bad("contains white space")
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    proto, sep, address = locator.partition("/")
+    if not sep or not proto:
+        raise bad("expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    if proto not in PROTOCOLS:
+        raise bad(f"unknown protocol {proto!r} (known: {', '.join(sorted(PROTOCOLS))})")
+    if not address:
+        raise bad("no address after the protocol")
+    if proto not in _HOST_PORT_PROTOCOLS:
+        return endpoint
+    if address.startswith("["):
+        host, bracket, rest = address[1:].partition("]")
+        if not bracket or not rest.startswith(":"):
+            raise bad("an IPv6 address needs brackets and a port, e.g. tcp/[::1]:7447")
+        port_text = rest[1:]
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            raise bad(f"{host!r} is not an IPv6 address") from None
+    else:
+        host, colon, port_text = address.rpartition(":")
+        if not colon:
+            raise bad("no port: expected host:port, e.g. tcp/127.0.0.1:7447")
+        if not host:
+            raise bad("no host before the port")
+        if ":" in host:
+            raise bad("an IPv6 address needs brackets, e.g. tcp/[::1]:7447")
+        if _NUMERIC_HOST.match(host):
+            try:
+                ipaddress.IPv4Address(host)
+            except ValueError:
+                raise bad(f"{host!r} is not an IPv4 address") from None
+    if not port_text.isdigit() or not port_text.isascii():
+        raise bad(f"port {port_text!r} is not a number")
+    port = int(port_text)
+    if not (0 if listen else 1) <= port <= 65535:
+        raise bad(f"port {port} out of range {0 if listen else 1}..65535")
+    # A name is checked for its form only, not resolved: in a container network (or before a
+    # DNS entry exists) the router's name may resolve only later, and services must be able to
+    # start in any order and wait for it.
+    if not address.startswith("[") and not _NUMERIC_HOST.match(host):
+        if not _HOST_NAME.match(host):
+            raise bad(f"{host!r} is not a host name")
+    return endpoint
+
+
 def make_config(
     mode: str | None = None,
     connect: Sequence[str] = (),
@@ -116,6 +194,9 @@ def make_config(
         every node. An external router (zenohd) needs the same setting. ``None`` keeps the
         file's/default value.
 
+    Every endpoint is checked first (:func:`check_endpoint`): a malformed one raises
+    :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
+
     With ``connect`` endpoints, ``connect/timeout_ms`` is ``-1`` and ``exit_on_failure`` is
     false, and the retry period is capped at ``retry_max_ms``: services can start in any order.
     Checked with zenoh 1.10.2: a client's ``open()`` then waits until the router appears
@@ -124,6 +205,10 @@ def make_config(
     """
     if mode not in (None, "peer", "client", "router"):
         raise ValueError(f"mode must be peer, client or router, got {mode!r}")
+    for endpoint in listen:
+        check_endpoint(endpoint, listen=True)
+    for endpoint in connect:
+        check_endpoint(endpoint)
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
 
     def put(key: str, value: object) -> None:

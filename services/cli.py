@@ -226,8 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     except TubeMPCError as e:
         print(f"tubempc {args.command}: error: {e}", file=sys.stderr)
         return 1
-    except (FileNotFoundError, TimeoutError, ConnectionError) as e:
-        print(f"tubempc {args.command}: error: {e}", file=sys.stderr)
+    except OSError as e:  # a missing file, a directory given as a file, no permission, ...
+        text = " ".join(str(e).split()) or type(e).__name__
+        print(f"tubempc {args.command}: error: {text}", file=sys.stderr)
         return 1
     except Exception as e:  # noqa: BLE001 - a Zenoh error when a session opens (e.g. TLS files)
         from services.bus import ZenohError

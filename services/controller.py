@@ -41,6 +41,8 @@ from .common import EventLog
 __all__ = ["ControllerStats", "fetch_artefact", "main"]
 
 SERVICE = "controller"
+PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
+"""The liveliness tokens of the plant(s) this controller watches (``peer_lost`` Events)."""
 _log = logging.getLogger("tubempc.controller")
 REPORT_S = 0.5
 """Shortest interval between two ``rejected`` Events / log lines [s]."""
@@ -51,7 +53,9 @@ class ControllerStats:
     """What one controller run did. ``invalid_states`` / ``invalid_design_info``: payloads
     refused by validation (each counted, logged, reported in a ``rejected`` Event);
     ``skipped_states``: valid states not answered (duplicated, reordered, or superseded by a
-    newer one of the same robot); ``resets``: nominal states re-initialised after a gap;
+    newer one of the same robot); ``resets``: nominal states re-initialised after a gap, or
+    fresh controllers built for a robot whose plant started a new run (its ``k`` and ``seq``
+    back at 0); ``plant_lost``: plant liveliness tokens seen going away;
     ``robots_started``: per-robot controllers created (new, so a restarted process starts
     every robot afresh); ``errors``: steps that raised (logged, no command sent)."""
 
@@ -64,6 +68,7 @@ class ControllerStats:
     errors: int = 0
     rejected_events: int = 0
     bad_design_replies: int = 0
+    plant_lost: int = 0
     design_hash: str = ""
     design_source: str = ""
 
@@ -188,6 +193,13 @@ def main(
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: make_controller(controller, scenario, artefact) for r in robots or ()}
+        lost_plants: queue.SimpleQueue = queue.SimpleQueue()
+
+        def on_plant_alive(svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
+            if not alive:
+                lost_plants.put(svc)
+
+        plant_watch = bus.watch_alive(session, PLANT_ALIVE, on_plant_alive, history=False)
         token = bus.declare_alive(session, service)
         log(
             "started",
@@ -205,6 +217,7 @@ def main(
         ctrls: dict = {}
         pubs: dict = {}
         last_k: dict[str, int] = {}
+        last_seen: dict[str, tuple[int, int]] = {}  # robot -> (seq, stamp_ns) of its last state
         seqs: dict[str, int] = {}
         reported = [0, 0]  # invalid states, invalid design info already reported
         last_error = [""]
@@ -253,9 +266,30 @@ def main(
                         f"{stats.design_hash[:12]} (unchanged)",
                     )
 
+        def report_lost_plants() -> None:
+            while True:
+                try:
+                    svc = lost_plants.get_nowait()
+                except queue.Empty:
+                    return
+                stats.plant_lost += 1
+                _log.warning("%s: plant %s went away", service, svc)
+                log("peer_lost", json.dumps({"peer": svc}))
+
+        def new_run(robot: str, st: m.State) -> bool:
+            """Is ``st`` the state of a new plant run for a robot already served? A new run
+            starts again at k = 0 and seq = 0 (a reordered or delayed state of the same run has
+            a lower seq but is not a new run: it is skipped as stale)."""
+            prev = last_seen.get(robot)
+            last_seen[robot] = (st.seq, st.stamp_ns)
+            if robot not in ctrls or prev is None:
+                return False
+            return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
+
         try:
             while not stop.is_set():
                 report_rejections()
+                report_lost_plants()
                 try:
                     first = inbox.get(timeout=0.1)
                 except queue.Empty:
@@ -276,10 +310,17 @@ def main(
                         st = m.decode(payload, m.State)
                         if st.robot != robot:
                             raise m.MessageError("robot id does not match the key", "robot")
-                    except (m.MessageError, ValueError) as e:
+                    except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
                         stats.invalid_states += 1
                         refuse(key, e)
                         continue
+                    if new_run(robot, st):
+                        # A new plant run restarts at k = 0: nothing of the old one is kept.
+                        last_k.pop(robot, None)
+                        newest.pop(robot, None)
+                        ctrls[robot] = make_controller(controller, scenario, artefact)
+                        stats.resets += 1
+                        log("new_run", json.dumps({"robot": robot, "k": st.k, "seq": st.seq}))
                     if st.status == "done":
                         continue
                     if st.k <= last_k.get(robot, -1):
@@ -362,8 +403,10 @@ def main(
                         ),
                     )
         finally:
+            plant_watch.undeclare()
             for sub in subs:
                 sub.undeclare()
+            report_lost_plants()
             report_rejections(force=True)
             log("stopped", json.dumps(stats.__dict__))
             token.undeclare()

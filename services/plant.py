@@ -102,7 +102,7 @@ class _Inbox:
             cmd = m.decode(bytes(sample.payload), m.Command)
             if cmd.robot != robot or robot not in self._robots:
                 raise m.MessageError("robot id does not match the key", field="robot")
-        except (m.MessageError, ValueError) as e:
+        except Exception as e:  # noqa: BLE001 - a Zenoh callback must never raise
             with self._lock:
                 self.invalid += 1
                 self.last_error = f"{key[:100]}: {e}"[:500]
@@ -131,13 +131,21 @@ class _Inbox:
             cmd = self._cmd.pop(robot, None)
             return cmd if cmd is not None and cmd.k == k else None
 
-    def wait_all(self, robots: list[str], k: int, deadline: float) -> None:
+    def wait_all(
+        self,
+        robots: list[str],
+        k: int,
+        deadline: float,
+        stop: threading.Event | None = None,
+        poll_s: float = 0.05,
+    ) -> None:
+        """Wait until every robot's command is in, ``deadline`` passes or ``stop`` is set."""
         with self.arrived:
             while not all(r in self._cmd for r in robots):
                 left = deadline - time.monotonic()
-                if left <= 0:
+                if left <= 0 or (stop is not None and stop.is_set()):
                     return
-                self.arrived.wait(left)
+                self.arrived.wait(left if stop is None else min(left, poll_s))
 
     def counts(self) -> tuple[int, int, int, str]:
         with self._lock:
@@ -204,6 +212,9 @@ def main(
 
         try:
             missing = wait_for_services(session, require, wait_peers_s, stop)
+            if stop.is_set():
+                log("stopped", f"stopped by signal while waiting for {sorted(require)}")
+                return stats
             if missing:
                 log("error", f"peers not seen within {wait_peers_s} s: {sorted(missing)}")
                 raise TimeoutError(
@@ -254,7 +265,7 @@ def main(
                 for r in names:
                     publish(r, "safe_stop" if stopped[r] else "ok")
                 if clock == "lockstep":
-                    inbox.wait_all(names, k, time.monotonic() + step_timeout_s)
+                    inbox.wait_all(names, k, time.monotonic() + step_timeout_s, stop)
                 else:
                     next_tick += period
                     late = time.monotonic() - next_tick

@@ -121,6 +121,8 @@ class _Writer(threading.Thread):
         self.seq_gaps: Counter[str] = Counter()
         self.seq_regressions = 0
         self.error: BaseException | None = None
+        self.consumed_stop = False
+        """True once the stop sentinel was taken: the queue was drained to the end."""
         self._design_hash: str | None = None
         self._run_info_seen = False
 
@@ -132,12 +134,35 @@ class _Writer(threading.Thread):
                 except queue.Empty:
                     item = None
                 if item is _STOP:
+                    self.consumed_stop = True
                     return
                 if item is not None:
-                    self.process(*item)
+                    try:
+                        self.process(*item)
+                    except Exception as exc:  # noqa: BLE001 - one bad sample must not stop us
+                        self._refuse(item, exc)
                 self.recorder.maybe_flush()
-        except (RecordingError, OSError, ValueError) as exc:  # disk full, file gone...
+        except Exception as exc:  # noqa: BLE001 - disk full, file gone...: the writer stops
             self.error = exc
+
+    def _refuse(self, item: Any, exc: Exception) -> None:
+        """Count ``item`` as invalid and keep it on the invalid channel. Raises only if that
+        write fails too (then the recording itself is broken)."""
+        self.invalid += 1
+        key, payload, recv_ns = "?", b"", time.time_ns()
+        try:
+            key, payload, _, recv_ns = item
+            key, payload, recv_ns = str(key), bytes(payload), int(recv_ns)
+        except Exception:  # noqa: BLE001 - keep whatever could be read
+            pass
+        reason = exc if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
+        self.recorder.write(
+            rec.INVALID_TOPIC,
+            rec.encode_invalid(key, str(reason), payload),
+            recv_ns,
+            recv_ns,
+            self.invalid,
+        )
 
     def process(self, key: str, payload: bytes, timestamp: Any, recv_ns: int) -> None:
         ts_ns = int(timestamp.get_time_as_ntp64().as_nanos()) if timestamp is not None else None
@@ -231,6 +256,11 @@ def main(
     writer thread; with the default, bursts into the recorder overflowed the router's queue.
     """
     service = m.check_name(service, "service", reserved=False)
+    if Path(out_path).is_dir():
+        raise RecordingError(
+            f"--out {str(out_path)[:200]} is a directory: give the MCAP file to write, "
+            "e.g. DIR/run.mcap"
+        )
     previous_switch = sys.getswitchinterval()
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
@@ -271,23 +301,30 @@ def _record(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
-        recorder = rec.RotatingRecorder(
-            out_path,
-            rotate_bytes=rotate_bytes,
-            rotate_seconds=rotate_seconds,
-            metadata={"service": service, "key_expr": key_expr},
-            flush_interval_s=flush_interval_s,
-            compression=compression,
-            chunk_size=chunk_size,
-        )
-        recorder.start()
+        intake = _Intake(queue_max)
+        # Declared before the file is started: a key expression Zenoh refuses leaves no
+        # unfinished MCAP behind. Samples wait in the queue until the writer runs.
+        subscriber = session.declare_subscriber(key_expr, intake)
+        try:
+            recorder = rec.RotatingRecorder(
+                out_path,
+                rotate_bytes=rotate_bytes,
+                rotate_seconds=rotate_seconds,
+                metadata={"service": service, "key_expr": key_expr},
+                flush_interval_s=flush_interval_s,
+                compression=compression,
+                chunk_size=chunk_size,
+            )
+            recorder.start()
+        except BaseException:
+            subscriber.undeclare()
+            raise
         stats = RecorderStats(
             paths=[str(recorder.paths[0])],
             started_ns=time.time_ns(),
             flush_interval_s=flush_interval_s,
             queue_max=queue_max,
         )
-        intake = _Intake(queue_max)
         writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4))
         writer.start()
         events = bus.events_publisher(session, service)
@@ -302,9 +339,9 @@ def _record(
                 text=text[: m.MAX_TEXT_LEN],
             )
 
-        subscriber = session.declare_subscriber(key_expr, intake)
-        token = bus.declare_alive(session, service)
+        token = None
         try:
+            token = bus.declare_alive(session, service)
             bus.put_message(events, event("started", f"recording {key_expr} to {stats.paths[0]}"))
             if ready_event is not None:
                 ready_event.set()
@@ -337,13 +374,18 @@ def _record(
                 stats.seq_gaps = dict(writer.seq_gaps)
                 stats.seq_regressions = writer.seq_regressions
                 stats.error = None if writer.error is None else str(writer.error)
-                stats.clean = writer.error is None and not writer.is_alive()
+                stats.clean = (
+                    writer.error is None and writer.consumed_stop and not writer.is_alive()
+                )
                 _write_stats(stats)
                 text = json.dumps(
                     {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
                 )
-                bus.put_message(events, event("stopped" if stats.clean else "error", text))
-                token.undeclare()
+                try:
+                    bus.put_message(events, event("stopped" if stats.clean else "error", text))
+                finally:
+                    if token is not None:
+                        token.undeclare()
     if writer.error is not None:
         raise RecordingError(f"recorder failed: {writer.error}") from writer.error
     return stats

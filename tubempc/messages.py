@@ -593,8 +593,27 @@ def decode(data: Any, expected_type: type[Message] | None = None) -> Message:
     """Decode and validate a payload; raise :class:`MessageError` naming the field on any fault.
 
     ``expected_type``, if given, is the only class accepted (``field="_t"`` otherwise).
+    Any malformed input raises :class:`MessageError` only: an unexpected exception of a field
+    check is wrapped (its cause kept).
     """
+    try:
+        return _decode(data, expected_type)
+    except MessageError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - callers rely on MessageError only
+        raise MessageError(
+            f"malformed payload: {type(exc).__name__}: {exc}"[:300], field="payload"
+        ) from exc
+
+
+def _decode(data: Any, expected_type: type[Message] | None) -> Message:
     obj = _unpack(data)
+    for key in obj:
+        if not isinstance(key, str):
+            raise MessageError(
+                f"map keys must be strings, got {type(key).__name__} {key!r:.40}",
+                field=f"key {key!r:.40}",
+            )
     cls = _type_of(obj)
     if expected_type is not None and cls is not expected_type:
         raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
