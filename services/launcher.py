@@ -156,8 +156,15 @@ class _Child:
     def start(self) -> None:
         log = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # a session of its own: a Ctrl-C on the terminal reaches the launcher only, which
+        # then stops every service cleanly (the recorder finishes its file)
         self.proc = subprocess.Popen(
-            self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            self.argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
         )
         log.close()
 
@@ -168,11 +175,44 @@ class _Child:
         if self.proc is None or self.proc.poll() is not None:
             return None if self.proc is None else self.proc.returncode
         self.proc.send_signal(signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):
+            self.proc.send_signal(signal.SIGCONT)  # a SIGSTOPped service handles it at once
         try:
             return self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             return self.proc.wait(5)
+
+
+def _install_stop_handler(flag: threading.Event):
+    """Make SIGTERM set ``flag``; the previous handler (to restore), or None if no handler
+    could be installed (not the main thread: ``signal.signal`` works only there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_sigterm(signum, frame) -> None:
+        flag.set()
+
+    try:
+        previous = signal.signal(signal.SIGTERM, on_sigterm)
+    except ValueError:
+        return None
+    return signal.SIG_DFL if previous is None else previous
+
+
+def _stop_children(children: dict[str, _Child], timeout_s: float = 10.0) -> None:
+    """Stop every child still running: the plant first, the recorder and the router last
+    (SIGTERM, then SIGKILL after ``timeout_s``)."""
+    last = ["recorder", "router"]
+    order = ["plant", *(n for n in children if n not in ("plant", *last)), *last]
+    for name in order:
+        c = children.get(name)
+        if c is None:
+            continue
+        try:
+            c.stop(timeout_s)
+        except (subprocess.TimeoutExpired, OSError):
+            pass  # unkillable (uninterruptible sleep): nothing more a launcher can do
 
 
 def run_demo(opt: DemoOptions) -> dict:
@@ -184,6 +224,14 @@ def run_demo(opt: DemoOptions) -> dict:
     ``tubempc router`` child instead of in this process. ``faults`` (:class:`Fault`) send
     signals to services at given times after the plant started; each is an Event and is
     listed in ``result["faults"]`` with its wall time.
+
+    SIGTERM to the launcher (from the main thread, where a handler can be installed) ends
+    the run early: every service is stopped, the recording is finished and analysed, and the
+    result has ``ok: False``, ``error: "stopped by signal"``. Whatever ends the run (an
+    exception, KeyboardInterrupt) no service is left running. A recording in several parts (a
+    restarted recorder) is analysed whole: ``result["recordings"]`` lists the parts and
+    ``recording_complete`` says whether the run's recording is complete (a part cut short by
+    a killed recorder before the last is expected; ``incomplete_parts`` names it).
     """
     if opt.router not in ("embedded", "process"):
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
@@ -227,181 +275,193 @@ def run_demo(opt: DemoOptions) -> dict:
         children[name] = _Child(name, argv, logs, restart, opt.restart_backoff_s)
         return children[name]
 
-    if opt.router == "process" and not opt.connect:
-        listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
-        child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
-    plant_started = threading.Event()
-    plant_started_at = [0.0]
-    invalid_events = [0]
+    stop_requested = threading.Event()
+    previous_handler = _install_stop_handler(stop_requested)
+    try:
+        if opt.router == "process" and not opt.connect:
+            listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
+            child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
+        plant_started = threading.Event()
+        plant_started_at = [0.0]
+        invalid_events = [0]
 
-    def on_plant_event(sample) -> None:  # a Zenoh thread: decode, note, return
-        try:
-            ev = m.decode(bytes(sample.payload), m.Event)
-        except m.MessageError:
-            invalid_events[0] += 1
-            return
-        if ev.kind == "started" and not plant_started.is_set():
-            plant_started_at[0] = time.monotonic()
-            plant_started.set()
+        def on_plant_event(sample) -> None:  # a Zenoh thread: decode, note, return
+            try:
+                ev = m.decode(bytes(sample.payload), m.Event)
+            except m.MessageError:
+                invalid_events[0] += 1
+                return
+            if ev.kind == "started" and not plant_started.is_set():
+                plant_started_at[0] = time.monotonic()
+                plant_started.set()
 
-    with contextlib.ExitStack() as stack:
-        if router_conf is not None:
-            stack.enter_context(bus.open_session(router_conf))  # the embedded router
-        session = stack.enter_context(
-            bus.open_session(bus.make_config("client", connect=[endpoint]))
-        )
-        events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
-        stack.callback(events_sub.undeclare)
-        _log = EventLog(session, "launcher")
-
-        def log(kind: str, text: str = "") -> None:
-            result["events"].append(
-                {"t_s": round(time.monotonic() - t0, 3), "kind": kind, "text": text[:500]}
+        with contextlib.ExitStack() as stack:
+            if router_conf is not None:
+                stack.enter_context(bus.open_session(router_conf))  # the embedded router
+            session = stack.enter_context(
+                bus.open_session(bus.make_config("client", connect=[endpoint]))
             )
-            _log(kind, text)
+            events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
+            stack.callback(events_sub.undeclare)
+            _log = EventLog(session, "launcher")
 
-        child(
-            "recorder",
-            service_argv(
-                "recorder",
-                "--connect",
-                endpoint,
-                "--out",
-                str(recording),
-                *extra.get("recorder", []),
-            ),
-            opt.restart,
-        )
-        child(
-            "design",
-            service_argv("design", *common, "--out", str(artefact), *extra.get("design", [])),
-            opt.restart,
-        )
-        ctrl_names = []
-        for i in range(opt.controllers):
-            name = "controller" if opt.controllers == 1 else f"controller{i}"
-            args = [
-                *common,
-                "--controller",
-                opt.controller,
-                "--name",
-                name,
-                "--artefact",
-                str(artefact),
-                *extra.get("controller", []),
-            ]
-            # share the fleet round robin; a controller that knows its robots builds their
-            # controllers before it announces itself
-            mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
-            args += ["--robots", ",".join(mine)]
-            child(name, service_argv("controller", *args), opt.restart)
-            ctrl_names.append(name)
-        plant_args = [
-            *common,
-            "--robots",
-            str(opt.robots),
-            "--clock",
-            opt.clock,
-            "--speed",
-            str(opt.speed),
-            "--require",
-            ",".join([*ctrl_names, "recorder", "designer"]),
-            *opt.extra_plant_args,
-            *extra.get("plant", []),
-        ]
-        if opt.max_steps is not None:
-            plant_args += ["--max-steps", str(opt.max_steps)]
-        plant = child("plant", service_argv("plant", *plant_args), False)
-        log("started", json.dumps({k: c.argv for k, c in children.items()}))
-        pending = list(faults)
-        while plant.poll() is None:
-            now = time.monotonic()
-            if now - t0 > opt.timeout_s:
-                log("error", f"timeout after {opt.timeout_s} s")
-                result["error"] = f"timeout after {opt.timeout_s} s"
-                plant.stop()
-                break
-            while (
-                pending
-                and plant_started.is_set()
-                and (now >= plant_started_at[0] + pending[0].after_s)
-            ):
-                f = pending.pop(0)
-                c = children.get(f.service)
-                if c is None or c.proc is None or c.poll() is not None:
-                    log("error", f"fault {f}: no running service {f.service!r}")
-                    continue
-                c.proc.send_signal(getattr(signal, f.signal))
-                result["faults"].append(
-                    {
-                        "service": f.service,
-                        "signal": f.signal,
-                        "pid": c.proc.pid,
-                        "after_s": f.after_s,
-                        "wall_ns": time.time_ns(),
-                    }
+            def log(kind: str, text: str = "") -> None:
+                result["events"].append(
+                    {"t_s": round(time.monotonic() - t0, 3), "kind": kind, "text": text[:500]}
                 )
-                log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
-            for name, c in children.items():
-                if name == "plant" or not c.restart or c.poll() is None:
-                    continue
-                if c.next_start == 0.0:
-                    c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
-                    log("service_died", f"{name} exited with {c.poll()}")
-                elif now >= c.next_start:
-                    c.restarts += 1
-                    c.next_start = 0.0
-                    c.start()
-                    log("restart", f"{name} restart #{c.restarts} (pid {c.proc.pid})")
-            time.sleep(0.05)
-        result["services"]["plant"] = {"exit": plant.poll()}
-        for f in pending:
-            log("error", f"fault {f} not injected: the plant finished first")
-        result["faults_not_injected"] = [dataclasses.asdict(f) for f in pending]
-        log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
-        # the plant published "done"; give the recorder a moment to receive everything
-        time.sleep(0.3)
-        for name in [*ctrl_names, "design", "recorder"]:
-            code = children[name].stop()
-            result["services"][name] = {"exit": code, "restarts": children[name].restarts}
-        log("stopped", json.dumps(result["services"]))
-    if "router" in children:
-        code = children["router"].stop()
-        result["services"]["router"] = {"exit": code, "restarts": children["router"].restarts}
+                _log(kind, text)
+
+            child(
+                "recorder",
+                service_argv(
+                    "recorder",
+                    "--connect",
+                    endpoint,
+                    "--out",
+                    str(recording),
+                    *extra.get("recorder", []),
+                ),
+                opt.restart,
+            )
+            child(
+                "design",
+                service_argv("design", *common, "--out", str(artefact), *extra.get("design", [])),
+                opt.restart,
+            )
+            ctrl_names = []
+            for i in range(opt.controllers):
+                name = "controller" if opt.controllers == 1 else f"controller{i}"
+                args = [
+                    *common,
+                    "--controller",
+                    opt.controller,
+                    "--name",
+                    name,
+                    "--artefact",
+                    str(artefact),
+                    *extra.get("controller", []),
+                ]
+                # share the fleet round robin; a controller that knows its robots builds their
+                # controllers before it announces itself
+                mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
+                args += ["--robots", ",".join(mine)]
+                child(name, service_argv("controller", *args), opt.restart)
+                ctrl_names.append(name)
+            plant_args = [
+                *common,
+                "--robots",
+                str(opt.robots),
+                "--clock",
+                opt.clock,
+                "--speed",
+                str(opt.speed),
+                "--require",
+                ",".join([*ctrl_names, "recorder", "designer"]),
+                *opt.extra_plant_args,
+                *extra.get("plant", []),
+            ]
+            if opt.max_steps is not None:
+                plant_args += ["--max-steps", str(opt.max_steps)]
+            plant = child("plant", service_argv("plant", *plant_args), False)
+            log("started", json.dumps({k: c.argv for k, c in children.items()}))
+            pending = list(faults)
+            while plant.poll() is None:
+                now = time.monotonic()
+                if stop_requested.is_set():
+                    log("error", "stopped by signal")
+                    result["error"] = "stopped by signal"
+                    plant.stop()
+                    break
+                if now - t0 > opt.timeout_s:
+                    log("error", f"timeout after {opt.timeout_s} s")
+                    result["error"] = f"timeout after {opt.timeout_s} s"
+                    plant.stop()
+                    break
+                while (
+                    pending
+                    and plant_started.is_set()
+                    and (now >= plant_started_at[0] + pending[0].after_s)
+                ):
+                    f = pending.pop(0)
+                    c = children.get(f.service)
+                    if c is None or c.proc is None or c.poll() is not None:
+                        log("error", f"fault {f}: no running service {f.service!r}")
+                        continue
+                    c.proc.send_signal(getattr(signal, f.signal))
+                    result["faults"].append(
+                        {
+                            "service": f.service,
+                            "signal": f.signal,
+                            "pid": c.proc.pid,
+                            "after_s": f.after_s,
+                            "wall_ns": time.time_ns(),
+                        }
+                    )
+                    log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+                for name, c in children.items():
+                    if name == "plant" or not c.restart or c.poll() is None:
+                        continue
+                    if c.next_start == 0.0:
+                        c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
+                        log("service_died", f"{name} exited with {c.poll()}")
+                    elif now >= c.next_start:
+                        c.restarts += 1
+                        c.next_start = 0.0
+                        c.start()
+                        log("restart", f"{name} restart #{c.restarts} (pid {c.proc.pid})")
+                time.sleep(0.05)
+            result["services"]["plant"] = {"exit": plant.poll()}
+            for f in pending:
+                log("error", f"fault {f} not injected: the plant finished first")
+            result["faults_not_injected"] = [dataclasses.asdict(f) for f in pending]
+            log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
+            # the plant published "done"; give the recorder a moment to receive everything
+            time.sleep(0.3)
+            for name in [*ctrl_names, "design", "recorder"]:
+                code = children[name].stop()
+                result["services"][name] = {"exit": code, "restarts": children[name].restarts}
+            log("stopped", json.dumps(result["services"]))
+        if "router" in children:
+            code = children["router"].stop()
+            result["services"]["router"] = {"exit": code, "restarts": children["router"].restarts}
+    finally:
+        _stop_children(children)
+        if previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
     result["invalid_events"] = invalid_events[0]
     result["wall_time_s"] = time.monotonic() - t0
     parts = recording_parts(recording)
     if parts:
-        from tubempc.recording import scan
+        from tubempc.analysis.load import load
 
         from .recorder import stats_path_for
 
-        reports = [scan(pt) for pt in parts]
+        run = load(parts)  # every part, in order: a restarted recorder continued in the next
+        reports = run.report.parts
         result["recordings"] = [
             {
                 "path": str(pt),
                 "complete": r.complete,
                 "messages": r.messages,
                 "loss_bound_s": r.loss_bound_s,
+                "error": r.error,
             }
             for pt, r in zip(parts, reports)
         ]
+        result["recording_parts"] = len(parts)
+        result["incomplete_parts"] = run.report.incomplete_parts
+        result["recording_complete"] = run.report.complete
         stats_file = stats_path_for(parts[-1])
         if stats_file.exists():
             result["recorder"] = json.loads(stats_file.read_text())
-    if recording.exists():
-        from tubempc.analysis.load import load
-
-        run = load(recording)
         result["metrics"] = run.metrics() if run.scenario is not None else {}
-        result["recording_complete"] = run.report.complete
         (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
         if opt.report:
             result["figures"] = _figures(run, out)
             result["report"] = _html_report(run, out / "report.html")
-        plant_ok = result["services"]["plant"]["exit"] == 0
-        # a killed recorder leaves an incomplete part; the one that finished the run is last
-        result["ok"] = bool(plant_ok and reports[-1].complete and "error" not in result)
+        plant_ok = result["services"].get("plant", {}).get("exit") == 0
+        # a killed recorder leaves a part cut short; the one that finished the run is last
+        result["ok"] = bool(plant_ok and run.report.complete and "error" not in result)
     else:
         result["error"] = result.get("error", "no recording was written")
     (out / "demo.json").write_text(json.dumps(result, indent=2))

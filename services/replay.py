@@ -9,6 +9,7 @@ queryable is not in a recording) answers them again.
 
 ``check`` needs no Zenoh: it rebuilds the controller the run used (the scenario from the
 recorded RunInfo, the controller name from the controller's "started" event, the design from
+the artefact given (``--artefact``; an error if it is not a readable artefact file), else
 the artefact file next to the recording when its hash matches the commands', else
 :func:`tubempc.robot.design.design_for`) and steps it on the recorded states as the controller
 service did (a fresh controller per robot, reset where steps were skipped or the service
@@ -141,24 +142,42 @@ def _matching(publisher) -> bool:
 # --check: rerun the controller offline
 
 
+def _given_artefact(artefact_path):
+    """The artefact at ``artefact_path`` (given with ``--artefact``): :class:`ArtefactError`
+    if it is not a readable artefact file (missing, a directory, unreadable or invalid)."""
+    from tubempc.artefact import load as load_artefact
+
+    p = Path(artefact_path)
+    if not p.exists():
+        raise ArtefactError(f"--artefact {p}: no such file")
+    if not p.is_file():
+        raise ArtefactError(f"--artefact {p}: not a file")
+    try:
+        return load_artefact(p)
+    except (ArtefactError, OSError, ValueError) as exc:
+        raise ArtefactError(f"cannot use the artefact {p}: {exc}") from exc
+
+
 def _artefact_for(run: RunLog, artefact_path=None):
-    """The design artefact the run used: ``(artefact, where it came from)``."""
+    """The design artefact the run used: ``(artefact, where it came from)``.
+
+    A given ``artefact_path`` is used as it is (:class:`ArtefactError` if it is not a readable
+    artefact file); else the ``design.json`` beside the recording if its hash is the
+    commands', else :func:`tubempc.robot.design.design_for`.
+    """
     from tubempc.artefact import load as load_artefact
     from tubempc.robot.design import design_for
 
+    if artefact_path:
+        return _given_artefact(artefact_path), str(artefact_path)
     want = run.design_hash
-    candidates = [Path(artefact_path)] if artefact_path else []
-    candidates.append(Path(run.path).with_name("design.json"))
-    for p in candidates:
-        if not p.is_file():
-            continue
+    p = Path(run.path).with_name("design.json")
+    if p.is_file():
         try:
             art = load_artefact(p)
-        except (ArtefactError, OSError, ValueError) as exc:
-            if artefact_path and p == Path(artefact_path):
-                raise RecordingError(f"cannot use the artefact {p}: {exc}") from exc
-            continue
-        if not want or art.content_hash == want or (artefact_path and p == Path(artefact_path)):
+        except (ArtefactError, OSError, ValueError):
+            art = None
+        if art is not None and (not want or art.content_hash == want):
             return art, str(p)
     art, _cached = design_for(run.scenario)
     return art, "design_for(scenario)"
@@ -176,6 +195,8 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
     from tubempc.controllers.base import Observation
     from tubempc.scenario import build_reference
 
+    # a bad --artefact is an error (never silently replaced), whichever controller runs
+    given = _given_artefact(artefact) if artefact else None
     run = load(check_recording(path))
     if run.scenario is None:
         raise RecordingError(f"{path}: no run info, so the scenario to rerun is unknown")
@@ -185,7 +206,12 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
             f"{path}: the controller's 'started' event is missing (controller {name!r}); "
             f"give --controller {{{','.join(NAMES)}}}"
         )
-    art, source = (None, "none (lf)") if name == "lf" else _artefact_for(run, artefact)
+    if name == "lf":
+        art, source = None, "none (lf)"
+    elif given is not None:
+        art, source = given, str(artefact)
+    else:
+        art, source = _artefact_for(run)
     ref = build_reference(run.scenario)
     out: dict = {
         "recording": str(path),

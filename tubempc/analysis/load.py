@@ -2,9 +2,12 @@
 
 >>> run = load("runs/demo/run.mcap")            # doctest: +SKIP
 >>> run.robots["r0"].e.shape, run.metrics()     # doctest: +SKIP
+>>> run = load(["runs/demo/run.mcap", "runs/demo/run-0001.mcap"])  # doctest: +SKIP
 
-A damaged or truncated file is read up to its last complete chunk; ``run.report`` says what
-was read and what was lost. :meth:`RunLog.summary` gathers what ``tubempc analyze`` prints: the
+A damaged or truncated file is read up to its last complete chunk; ``run.report`` (a
+:class:`RunReport`) says what was read and what was lost. A run recorded in several parts (a
+restarted or rotating recorder) loads as one: give the parts in order.
+:meth:`RunLog.summary` gathers what ``tubempc analyze`` prints: the
 metrics (the keys of ``simulate --json``), loop latency, compute time, message counts, sequence
 gaps, infeasible and fallback steps, events and the completeness of the file.
 """
@@ -14,6 +17,8 @@ from __future__ import annotations
 import ast
 import fnmatch
 import json
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +33,7 @@ from .metrics import RunArrays, compute_metrics
 __all__ = [
     "RobotLog",
     "RunLog",
+    "RunReport",
     "load",
     "topic_matches",
     "percentiles",
@@ -255,6 +261,100 @@ def _qp_name(status: str) -> str:
     return "" if status in ("none", "") else status
 
 
+# The ReadReport errors of a file whose writer stopped without finishing it (a SIGKILL, a power
+# cut): it ends before its footer, at a record boundary or inside the last record.
+_CUT_ERRORS = ("file ends before its footer", "truncated: ")
+
+
+def _cut_short(rep: ReadReport) -> bool:
+    """Whether ``rep`` is of a file that was cut short (its writer killed), not damaged."""
+    return not rep.complete and any((rep.error or "").startswith(e) for e in _CUT_ERRORS)
+
+
+@dataclass
+class RunReport(ReadReport):
+    """The :class:`ReadReport` of a whole run, read from one or more parts (files).
+
+    ``parts`` holds the report of each part, in order. The counts (``messages``, ``channels``,
+    ``file_bytes``, ``good_bytes``, ``invalid``, ``decode_errors``, ``orphans``,
+    ``expected_messages`` when every part has it) are sums over the parts, the log-time span
+    covers them all, ``metadata`` is the first part's (with names only later parts carry), and
+    ``path`` is the first part's. ``complete``: every part is complete, except that a part
+    before the last may be cut short (its recorder was killed and a restarted one continued in
+    the next part: the loss is bounded by its flush interval); ``error`` lists what made the
+    run incomplete (``None`` if it is complete). For one part every field is that part's.
+    """
+
+    parts: list = field(default_factory=list)
+
+    @classmethod
+    def from_parts(cls, reports: Sequence[ReadReport]) -> RunReport:
+        if not reports:
+            raise RecordingError("a run needs at least one recording part")
+        first, last = reports[0], len(reports) - 1
+        channels: dict[str, int] = {}
+        metadata = {name: dict(v) for name, v in first.metadata.items()}
+        for rep in reports:
+            for topic, n in rep.channels.items():
+                channels[topic] = channels.get(topic, 0) + n
+            for name, v in rep.metadata.items():
+                metadata.setdefault(name, dict(v))
+        errors = []
+        for i, rep in enumerate(reports):
+            if rep.complete or (i < last and _cut_short(rep)):
+                continue
+            reason = rep.error or "incomplete"
+            errors.append(reason if len(reports) == 1 else f"{Path(rep.path).name}: {reason}")
+        firsts = [r.first_log_time_ns for r in reports if r.first_log_time_ns is not None]
+        lasts = [r.last_log_time_ns for r in reports if r.last_log_time_ns is not None]
+        flush = [r.flush_interval_s for r in reports if r.flush_interval_s is not None]
+        expected = [r.expected_messages for r in reports]
+        return cls(
+            path=first.path,
+            complete=not errors,
+            messages=sum(r.messages for r in reports),
+            channels=channels,
+            error="; ".join(errors) if errors else None,
+            file_bytes=sum(r.file_bytes for r in reports),
+            good_bytes=sum(r.good_bytes for r in reports),
+            first_log_time_ns=min(firsts) if firsts else None,
+            last_log_time_ns=max(lasts) if lasts else None,
+            metadata=metadata,
+            flush_interval_s=max(flush) if flush else None,
+            expected_messages=None if None in expected else sum(expected),
+            invalid=sum(r.invalid for r in reports),
+            decode_errors=sum(r.decode_errors for r in reports),
+            orphans=sum(r.orphans for r in reports),
+            parts=list(reports),
+        )
+
+    @property
+    def paths(self) -> list[str]:
+        return [r.path for r in self.parts]
+
+    @property
+    def incomplete_parts(self) -> list[str]:
+        """Paths of the parts that are not complete (cut short or damaged)."""
+        return [r.path for r in self.parts if not r.complete]
+
+    @property
+    def all_parts_complete(self) -> bool:
+        return all(r.complete for r in self.parts)
+
+    def summary(self) -> str:
+        if len(self.parts) <= 1:
+            return super().summary()
+        state = "complete" if self.complete else "INCOMPLETE"
+        text = f"{len(self.parts)} parts: {state}, {self.messages} messages"
+        text += f" on {len(self.channels)} channels"
+        return text + "".join(f"; {r.summary()}" for r in self.parts)
+
+    def to_dict(self) -> dict:
+        out = super().to_dict()
+        out["parts"] = [r.to_dict() for r in self.parts]
+        return out
+
+
 @dataclass
 class RunLog:
     """A whole recorded run."""
@@ -270,6 +370,7 @@ class RunLog:
     counts: dict
     event_log_ns: list = field(default_factory=list)
     design_infos: list = field(default_factory=list)
+    paths: list = field(default_factory=list)
 
     def distance_m(self, robot: str) -> np.ndarray:
         if self.scenario is None:
@@ -370,6 +471,7 @@ class RunLog:
             "orphans": rep.orphans,
             "writer": writer or "unknown (not written by tubempc)",
             "text": rep.summary(),
+            **({"parts": [_part_summary(r) for r in rep.parts]} if len(self.paths) > 1 else {}),
         }
 
     def robot_summary(self, robot: str) -> dict:
@@ -438,9 +540,29 @@ class RunLog:
         }
 
 
-def load(path: str | Path) -> RunLog:
-    """Read the recording at ``path`` (finished, unfinished or truncated)."""
-    it = read_decoded(path)
+def _part_summary(rep: ReadReport) -> dict:
+    return {
+        "path": rep.path,
+        "complete": rep.complete,
+        "messages": rep.messages,
+        "error": rep.error,
+        "loss_bound_s": rep.loss_bound_s,
+    }
+
+
+def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
+    """Read the recording at ``path`` (finished, unfinished or truncated).
+
+    ``path`` may also be a sequence of paths: the parts of one run, in order (``run.mcap``,
+    ``run-0001.mcap``... of a restarted or rotating recorder). Their messages are taken in
+    part order as if they were one file; ``report`` is the :class:`RunReport` of the whole.
+    """
+    if isinstance(path, (str, os.PathLike)):
+        paths = [path]
+    else:
+        paths = list(path)
+        if not paths:
+            raise RecordingError("no recording parts given")
     robots: dict[str, RobotLog] = {}
     events = []
     event_log_ns: list[int] = []
@@ -448,33 +570,37 @@ def load(path: str | Path) -> RunLog:
     run_info = None
     counts: dict[str, int] = {}
     controller, horizon = "unknown", 0
-    for _topic, log_ns, _pub_ns, msg in it:
-        kind = type(msg).__name__
-        counts[kind] = counts.get(kind, 0) + 1
-        if isinstance(msg, (m.State, m.Command, m.Diagnostics)):
-            r = robots.setdefault(msg.robot, RobotLog(msg.robot))
-            if isinstance(msg, m.State):
-                r.states.append(msg)
-                r.state_log_ns.append(log_ns)
-            elif isinstance(msg, m.Command):
-                r.commands.append(msg)
-                r.command_log_ns.append(log_ns)
-            else:
-                r.diags.append(msg)
-        elif isinstance(msg, m.RunInfo):
-            run_info = run_info or msg
-        elif isinstance(msg, m.DesignInfo):
-            design_infos.append(msg)
-        elif isinstance(msg, m.Event):
-            events.append(msg)
-            event_log_ns.append(log_ns)
-            if msg.kind == "started" and msg.service.startswith("controller"):
-                try:
-                    info = json.loads(msg.text)
-                    controller = str(info.get("controller", controller))
-                    horizon = int(info.get("horizon", horizon))
-                except (ValueError, TypeError, AttributeError):
-                    pass
+    reports: list[ReadReport] = []
+    for part in paths:
+        it = read_decoded(part)
+        for _topic, log_ns, _pub_ns, msg in it:
+            kind = type(msg).__name__
+            counts[kind] = counts.get(kind, 0) + 1
+            if isinstance(msg, (m.State, m.Command, m.Diagnostics)):
+                r = robots.setdefault(msg.robot, RobotLog(msg.robot))
+                if isinstance(msg, m.State):
+                    r.states.append(msg)
+                    r.state_log_ns.append(log_ns)
+                elif isinstance(msg, m.Command):
+                    r.commands.append(msg)
+                    r.command_log_ns.append(log_ns)
+                else:
+                    r.diags.append(msg)
+            elif isinstance(msg, m.RunInfo):
+                run_info = run_info or msg
+            elif isinstance(msg, m.DesignInfo):
+                design_infos.append(msg)
+            elif isinstance(msg, m.Event):
+                events.append(msg)
+                event_log_ns.append(log_ns)
+                if msg.kind == "started" and msg.service.startswith("controller"):
+                    try:
+                        info = json.loads(msg.text)
+                        controller = str(info.get("controller", controller))
+                        horizon = int(info.get("horizon", horizon))
+                    except (ValueError, TypeError, AttributeError):
+                        pass
+        reports.append(it.report)
     scenario = None
     if run_info is not None:
         try:
@@ -482,8 +608,8 @@ def load(path: str | Path) -> RunLog:
         except ScenarioError:
             scenario = None
     return RunLog(
-        path=str(path),
-        report=it.report,
+        path=str(paths[0]),
+        report=RunReport.from_parts(reports),
         scenario=scenario,
         run_info=run_info,
         robots=robots,
@@ -493,6 +619,7 @@ def load(path: str | Path) -> RunLog:
         counts=counts,
         event_log_ns=event_log_ns,
         design_infos=design_infos,
+        paths=[str(p) for p in paths],
     )
 
 

@@ -1,0 +1,250 @@
+"""The launcher: a run recorded in several parts is analysed whole, SIGTERM stops every
+service cleanly, and ``replay --check --artefact`` rejects what is not an artefact file."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services import replay
+from services.launcher import DemoOptions, Fault, recording_parts, run_demo, service_argv
+from tubempc import keys
+from tubempc import messages as m
+from tubempc import recording as rec
+from tubempc.analysis.load import load
+from tubempc.errors import ArtefactError
+from tubempc.recording import RecordingWriter
+from tubempc.scenario import load_scenario
+
+# ------------------------------------------------------------------------ synthetic parts
+
+
+def _write_part(path: Path, ks, *, t0: int, run_info: bool = False) -> Path:
+    """A recording part holding the states and commands of robot r0 for the steps ``ks``."""
+    scenario = load_scenario("smoke")
+    with RecordingWriter(path) as w:
+        if run_info:
+            info = m.RunInfo(seq=0, stamp_ns=t0, scenario=scenario.to_dict(), robots=("r0",),
+                             clock="lockstep")  # fmt: skip
+            w.write(keys.RUN_INFO, m.encode(info), t0)
+            started = m.Event(seq=0, stamp_ns=t0, service="controller", kind="started",
+                              text=json.dumps({"controller": "online", "horizon": 3}))  # fmt: skip
+            w.write(keys.events("controller"), m.encode(started), t0)
+        for k in ks:
+            stamp = t0 + (k + 1) * 10**6
+            st = m.State(robot="r0", seq=k, stamp_ns=stamp, k=k, t=0.35 * k,
+                         pose=[0.01 * k, 0.0, 0.0], slip_measured=[0.1, 0.1],
+                         V_applied=[0.5, 0.5], status="ok")  # fmt: skip
+            w.write(keys.state("r0"), m.encode(st), stamp + 1000)
+            cmd = m.Command(robot="r0", seq=k, stamp_ns=stamp + 2000, k=k, V=[0.6, 0.6],
+                            u=[0.0, 0.0], e=[0.001 * k, 0.0, 0.0], status="ok",
+                            step_time_ms=0.5, design_hash="")  # fmt: skip
+            w.write(keys.cmd("r0"), m.encode(cmd), stamp + 3000)
+    return path
+
+
+def _cut(path: Path, n_bytes: int = 20) -> Path:
+    """``path`` without its last ``n_bytes`` (a writer killed before it finished)."""
+    data = path.read_bytes()
+    path.write_bytes(data[:-n_bytes])
+    return path
+
+
+def test_load_merges_the_parts_of_one_run(tmp_path):
+    t0 = time.time_ns()
+    first = _cut(_write_part(tmp_path / "run.mcap", range(0, 3), t0=t0, run_info=True))
+    second = _write_part(tmp_path / "run-0001.mcap", range(5, 9), t0=t0 + 10**8)
+    assert not rec.scan(first).complete and rec.scan(second).complete
+    run = load([first, second])
+    assert list(run.robots["r0"].k) == [0, 1, 2, 5, 6, 7, 8]  # both parts, in order
+    assert run.metrics()["steps"] == 7 > load(first).metrics()["steps"]
+    assert run.scenario is not None and run.controller == "online"
+    rep = run.report
+    assert [r.path for r in rep.parts] == [str(first), str(second)]
+    assert rep.messages == rec.scan(first).messages + rec.scan(second).messages
+    # the earlier part cut short by a killed recorder is expected: the run is complete
+    assert rep.complete and rep.error is None and not rep.all_parts_complete
+    assert rep.incomplete_parts == [str(first)]
+    assert len(run.summary()["recording"]["parts"]) == 2
+    json.dumps(rep.to_dict())
+    # a cut last part is not
+    cut_last = load([second, _cut(_write_part(tmp_path / "c.mcap", [9], t0=t0 + 10**9))])
+    assert not cut_last.report.complete and "c.mcap" in cut_last.report.error
+
+
+def test_load_of_one_path_is_that_file(tmp_path):
+    path = _write_part(tmp_path / "run.mcap", range(4), t0=time.time_ns(), run_info=True)
+    one, listed = load(path), load([path])
+    assert one.metrics() == listed.metrics()
+    scanned = rec.scan(path)
+    assert one.report.complete and one.report.messages == scanned.messages
+    assert one.report.parts[0].messages == scanned.messages and len(one.report.parts) == 1
+    assert one.report.summary() == scanned.summary()
+    assert "parts" not in one.summary()["recording"]
+
+
+# ------------------------------------------------------------------------ replay --artefact
+
+
+@pytest.fixture
+def synthetic_run(tmp_path):
+    return _write_part(tmp_path / "run.mcap", range(4), t0=time.time_ns(), run_info=True)
+
+
+@pytest.mark.parametrize("which", ["directory", "missing", "garbage"])
+def test_replay_check_rejects_an_artefact_that_is_not_an_artefact_file(
+    synthetic_run, tmp_path, which
+):
+    bad = {
+        "directory": tmp_path / "adir",
+        "missing": tmp_path / "nope.json",
+        "garbage": tmp_path / "garbage.json",
+    }[which]
+    if which == "directory":
+        bad.mkdir()
+    elif which == "garbage":
+        bad.write_text("{not json")
+    with pytest.raises(ArtefactError):
+        replay.check(synthetic_run, artefact=str(bad))
+    out = subprocess.run(
+        [sys.executable, "-m", "services", "replay", str(synthetic_run), "--check",
+         "--artefact", str(bad)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 1, (out.stdout, out.stderr)
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0] and "artefact" in lines[0], out.stderr
+
+
+# ------------------------------------------------------------------------ recorder restart
+
+
+@pytest.mark.network
+def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
+    """SIGKILL the recorder early: the restarted recorder writes ``run-0001.mcap`` and the
+    demo's metrics count every command in any part (those published while no recorder ran
+    are lost), not just the first part's."""
+    result = run_demo(
+        DemoOptions(
+            scenario="smoke",
+            clock="realtime",
+            out=str(tmp_path / "out"),
+            timeout_s=120,
+            report=False,
+            faults=[Fault(0.8, "recorder", "SIGKILL")],
+            restart_backoff_s=0.2,
+            extra_args={"recorder": ["--flush-interval", "0.2"]},
+        )
+    )
+    assert result["ok"], result
+    parts = recording_parts(result["recording"])
+    assert [p.name for p in parts] == ["run.mcap", "run-0001.mcap"]
+    per_part = [{c.k for c in load(p).robots.get("r0", _NoRobot()).commands} for p in parts]
+    every = set().union(*per_part)
+    assert result["metrics"]["steps"] == len(every) > len(per_part[0])
+    assert 0 < len(per_part[1]) and result["metrics"]["steps"] <= 19
+    assert result["recording_parts"] == 2 and result["recording_complete"] is True
+    assert [r["complete"] for r in result["recordings"]] == [False, True]
+    assert result["incomplete_parts"] == [str(parts[0])]
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text()) == result["metrics"]
+    assert load(parts).metrics() == result["metrics"]
+
+
+class _NoRobot:
+    commands: list = []
+
+
+# ------------------------------------------------------------------------ SIGTERM
+
+
+def _proc_table() -> dict[int, tuple[int, str, str]]:
+    """pid → (parent pid, state, command line) of every process visible in /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        table[int(entry.name)] = (int(fields[1]), fields[0], cmdline)
+    return table
+
+
+def _descendants(pid: int) -> set[int]:
+    table = _proc_table()
+    out, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        for p, (ppid, _state, _cmd) in table.items():
+            if ppid == parent and p not in out:
+                out.add(p)
+                todo.append(p)
+    return out
+
+
+def _alive(table, pids=None, text=None) -> list[str]:
+    return [
+        f"{p}: {cmd}"
+        for p, (_ppid, state, cmd) in table.items()
+        if state != "Z" and ((pids is not None and p in pids) or (text and text in cmd))
+    ]
+
+
+@pytest.mark.network
+def test_sigterm_to_the_launcher_stops_every_service_and_finishes_the_recording(tmp_path):
+    out = tmp_path / "sigterm-demo"
+    argv = service_argv(
+        "demo", "--scenario", "smoke", "--clock", "realtime", "--speed", "0.2",
+        "--out", str(out), "--no-report", "--timeout", "120",
+    )  # fmt: skip
+    launcher = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL
+    )
+    services: set[int] = set()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and launcher.poll() is None:
+            services |= _descendants(launcher.pid)
+            table = _proc_table()
+            plant_up = any(" plant " in table.get(p, (0, "", ""))[2] for p in services)
+            if plant_up and (out / "run.mcap").exists():
+                break
+            time.sleep(0.2)
+        assert launcher.poll() is None, launcher.communicate()
+        assert plant_up, "the plant did not start within 60 s"
+        time.sleep(2.0)  # a few steps on the record
+        services |= _descendants(launcher.pid)
+        assert len(services) >= 4  # recorder, design, controller, plant
+        launcher.send_signal(signal.SIGTERM)
+        stdout, stderr = launcher.communicate(timeout=90)
+        assert launcher.returncode == 1, (stdout, stderr)
+        time.sleep(0.5)
+        table = _proc_table()
+        assert not _alive(table, pids=services), _alive(table, pids=services)
+        assert not _alive(table, text=str(out)), _alive(table, text=str(out))
+        result = json.loads((out / "demo.json").read_text())
+        assert result["ok"] is False and result["error"] == "stopped by signal"
+        parts = recording_parts(out / "run.mcap")
+        assert parts and all(rec.scan(p).complete for p in parts)
+        assert result["recording_complete"] is True
+        assert len(load(parts).robots["r0"].states) > 0
+    finally:  # never leave a service of this test running, even when it fails
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(10)
+        for pid in services:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                if _proc_table().get(pid, (0, "Z", ""))[1] != "Z":
+                    os.kill(pid, signal.SIGKILL)
