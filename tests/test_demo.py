@@ -136,3 +136,28 @@ def test_demo_cli_json(tmp_path):
 
     obj = json.loads(out.stdout)
     assert obj["recording"].endswith("run.mcap") and obj["metrics"]["steps"] == 19
+
+
+@pytest.mark.parametrize("name", ["challenging", "agriculture"])
+def test_each_simulation_distributed_equals_in_process(name, tmp_path):
+    """Issue 4: the lockstep distributed run of each simulation gives the in-process commands."""
+    result = run_demo(DemoOptions(scenario=name, out=str(tmp_path), timeout_s=300, report=False))
+    assert result["ok"], result
+    r0 = load(tmp_path / "run.mcap").robots["r0"]
+    sim = simulate(load_scenario(name), "online")
+    assert r0.V_req.shape == sim.V_req.shape
+    assert np.array_equal(r0.V_req, sim.V_req)
+
+
+def test_twenty_robot_demo_loses_nothing(tmp_path):
+    result = run_demo(
+        DemoOptions(scenario="smoke", robots=20, controllers=2, out=str(tmp_path), timeout_s=180,
+                    report=False)  # fmt: skip
+    )
+    assert result["ok"], result
+    assert result["recorder"]["dropped"] == 0
+    run = load(tmp_path / "run.mcap")
+    assert len(run.robots) == 20
+    for r in run.robots.values():
+        assert len(r.commands) == 19 and len(r.states) == 20
+        assert r.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
