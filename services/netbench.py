@@ -16,7 +16,7 @@ controller``, ``tubempc recorder``) and this process standing in for the plant.
 
    Each with and without ``tubempc recorder`` subscribed to ``tubempc/**``. Beside the loop,
    the raw transport round trip of the same topology (64 B ping-pong with an echo process,
-   REAL_TIME / DROP / express like the loop's keys) is the baseline, and the controller's own
+   REAL_TIME / DROP, the QoS of ``state``) is the baseline, and the controller's own
    compute time (``Command.step_time_ms``) is reported, so ``loop - step`` is what the bus and
    the services' Python cost.
 5. **Fleet** (:func:`measure_fleet`): a synthetic plant publishes the states of ``M`` robots at

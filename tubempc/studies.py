@@ -941,7 +941,8 @@ def _results_markdown(data: dict, root: Path) -> str:  # noqa: C901 (a report)
     w(f"- Simulation 2: {data['sim2']['facts']}.")
     w(
         "- Design input set over slip estimates [0, 0.1] (`sets.design_slip_range`): "
-        "over [0, 0.2] the terminal set Ω is empty for this robot.\n"
+        "over [0, 0.2] the terminal set Ω is empty for this robot (found at iteration 58; the "
+        "default cap of 50 iterations stops before, as not converged).\n"
         "- Offline tube MPC: fixed gain at the centre of 𝒜, variation set D bounded over "
         "S = 0.08·E (`OfflineTubeController`, default `bound=0.08`); the sweep below shows "
         "what other bounds give.\n"
@@ -1053,7 +1054,8 @@ def _results_markdown(data: dict, root: Path) -> str:  # noqa: C901 (a report)
         f"{max_off:.0f} ms, LF {max_lf:.0f} ms — the LF solves nothing, so single-step maxima of "
         f"that size are the machine's scheduling stalls, not the controller | "
         f"{_verdict(p99_on < Ts * 1e3 and single_max < Ts * 1e3)} (Ts = {Ts * 1e3:.0f} ms)"
-        f"{'' if slower else '; online not slower in the median on both simulations'} |"
+        f"{'' if slower else '; online not slower in the median on both simulations'}"
+        " (medians within tenths of a millisecond: which is faster varies between runs) |"
     )
     mc_ok = all(
         data[k]["monte_carlo"]["summary"][c]["violations"]["any"] == 0
