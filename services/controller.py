@@ -16,9 +16,11 @@ announces itself; a new process starts every robot with a fresh nominal state.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -148,6 +150,16 @@ def fetch_artefact(
     )
 
 
+@contextlib.contextmanager
+def _switch_interval(seconds: float):
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
+
+
 def main(
     conf,
     scenario: Scenario,
@@ -160,12 +172,15 @@ def main(
     name: str | None = None,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
+    switch_interval_s: float = 0.0005,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped."""
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
     ref = build_reference(scenario)
-    with bus.open_session(conf) as session:
+    # Hand the interpreter lock over faster between Zenoh's callback thread and this loop:
+    # the default 5 ms switch interval shows in the loop latency's tail.
+    with _switch_interval(switch_interval_s), bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, service)
         artefact = None
