@@ -51,6 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from tubempc.errors import DimensionError
+from tubempc.robot.model import _last_axis
 
 __all__ = [
     "wrap_angle",
@@ -69,13 +70,6 @@ def wrap_angle(a):
     """Wrap angles [rad] to (-π, π]."""
     a = np.asarray(a, dtype=float)
     return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
-def _last_axis(x, n: int, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=float)
-    if arr.ndim == 0 or arr.shape[-1] != n:
-        raise DimensionError(f"{name} must have shape (..., {n}), got {arr.shape}")
-    return arr
 
 
 def tracking_error(pose, ref_pose) -> np.ndarray:
