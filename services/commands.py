@@ -97,6 +97,7 @@ def cmd_controller(args) -> int:
         artefact_cache=args.artefact,
         design_timeout_s=args.design_timeout,
         name=args.name,
+        min_batch=args.min_batch,
     )
     print(json.dumps(stats.__dict__))
     return 0
@@ -165,6 +166,13 @@ def add_subcommands(sub) -> None:
     p.add_argument("--artefact", help="cached design artefact (used if the service is down)")
     p.add_argument("--design-timeout", type=float, default=60.0)
     p.add_argument("--name", help="service name (liveliness and events)")
+    p.add_argument(
+        "--min-batch",
+        type=int,
+        default=4,
+        help="robots whose states arrive together are stepped as one batch (one tube "
+        "computation, one block-diagonal QP) from this many on; 0 turns batching off",
+    )
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_controller)
 

@@ -33,6 +33,7 @@ from tubempc import messages as m
 from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers import make_controller
 from tubempc.controllers.base import Observation
+from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.robot.design import design_problem
 from tubempc.scenario import Scenario, build_reference
@@ -173,8 +174,13 @@ def main(
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
     switch_interval_s: float = 0.0005,
+    min_batch: int = 4,
 ) -> ControllerStats:
-    """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped."""
+    """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
+
+    States that arrive together are answered together: from ``min_batch`` robots on, the
+    online tube MPCs are stepped as one batch (:class:`tubempc.controllers.fleet.FleetStepper`;
+    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own."""
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
     ref = build_reference(scenario)
@@ -301,6 +307,49 @@ def main(
                 return False
             return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
 
+        stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
+
+        def publish(robot: str, st: m.State, cmd, V: np.ndarray) -> None:
+            cmd_pub, diag_pub = pubs[robot]
+            seq = seqs[robot]
+            seqs[robot] += 1
+            now = time.time_ns()
+            bus.put_message(
+                cmd_pub,
+                m.Command(
+                    robot=robot,
+                    seq=seq,
+                    stamp_ns=now,
+                    k=st.k,
+                    V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
+                    u=cmd.u,
+                    e=cmd.e,
+                    status=cmd.status,
+                    step_time_ms=cmd.step_time_s * 1e3,
+                    design_hash=stats.design_hash,
+                ),
+            )
+            stats.commands += 1
+            d = cmd.diag
+            bus.put_message(
+                diag_pub,
+                m.Diagnostics(
+                    robot=robot,
+                    seq=seq,
+                    stamp_ns=now,
+                    k=st.k,
+                    qp_status=str(d.get("qp_status", "none") or "none"),
+                    qp_iterations=int(d.get("qp_iterations", 0)),
+                    qp_time_ms=float(d.get("qp_time_ms", 0.0)),
+                    tube_time_ms=float(d.get("tube_time_ms", 0.0)),
+                    fallback="none" if cmd.status == "ok" else cmd.status,
+                    tube_support=np.asarray(d.get("tube_support", []), float),
+                    tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
+                    tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
+                    nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
+                ),
+            )
+
         try:
             while not stop.is_set():
                 report_rejections()
@@ -345,6 +394,7 @@ def main(
                         stats.skipped_states += 1
                     if robot not in newest or st.k > newest[robot].k:
                         newest[robot] = st
+                todo = []  # (robot, state, controller, observation)
                 for robot, st in newest.items():
                     if robot not in ctrls:  # a new nominal state: nothing carried over
                         ctrls[robot] = ready_made.pop(robot, None) or make_controller(
@@ -369,8 +419,17 @@ def main(
                         slip_measured=st.slip_measured,
                         ref=ref.window(st.k, ctrl.horizon),
                     )
+                    todo.append((robot, st, ctrl, obs))
+                if not todo:
+                    continue
+                try:
+                    answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
+                except Exception as e:  # noqa: BLE001 - never crash the loop
+                    answers = [e] * len(todo)
+                for (robot, st, _, _), cmd in zip(todo, answers):
                     try:
-                        cmd = ctrl.step(obs)
+                        if isinstance(cmd, Exception):
+                            raise cmd
                         V = np.asarray(cmd.V, float)
                         if not np.all(np.isfinite(V)):
                             raise FloatingPointError("non-finite command")
@@ -378,45 +437,7 @@ def main(
                         stats.errors += 1
                         log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
                         continue
-                    cmd_pub, diag_pub = pubs[robot]
-                    seq = seqs[robot]
-                    seqs[robot] += 1
-                    now = time.time_ns()
-                    bus.put_message(
-                        cmd_pub,
-                        m.Command(
-                            robot=robot,
-                            seq=seq,
-                            stamp_ns=now,
-                            k=st.k,
-                            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
-                            u=cmd.u,
-                            e=cmd.e,
-                            status=cmd.status,
-                            step_time_ms=cmd.step_time_s * 1e3,
-                            design_hash=stats.design_hash,
-                        ),
-                    )
-                    stats.commands += 1
-                    d = cmd.diag
-                    bus.put_message(
-                        diag_pub,
-                        m.Diagnostics(
-                            robot=robot,
-                            seq=seq,
-                            stamp_ns=now,
-                            k=st.k,
-                            qp_status=str(d.get("qp_status", "none") or "none"),
-                            qp_iterations=int(d.get("qp_iterations", 0)),
-                            qp_time_ms=float(d.get("qp_time_ms", 0.0)),
-                            tube_time_ms=float(d.get("tube_time_ms", 0.0)),
-                            fallback="none" if cmd.status == "ok" else cmd.status,
-                            tube_support=np.asarray(d.get("tube_support", []), float),
-                            tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
-                            tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
-                            nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
-                        ),
-                    )
+                    publish(robot, st, cmd, V)
         finally:
             plant_watch.undeclare()
             for sub in subs:

@@ -25,6 +25,7 @@ def result(tmp_path_factory):
         qp_samples=3,
         polytope_budget_s=5.0,
         design_reps=1,
+        fleet_sizes=(1, 5),
         cache_dir=cache,
     )
     out["_messages"] = messages
@@ -49,6 +50,7 @@ def test_keys_and_json(result):
         "qp_clarabel_vs_piqp",
         "qp_max_diff",
         "design_ms",
+        "fleet_step_us",
         "machine",
     ):
         assert key in result, key
@@ -96,3 +98,14 @@ def test_table_mentions_every_horizon(result):
     text = bench.format_table(result)
     assert "step med ms" in text
     assert any(line.split()[:1] == ["3"] for line in text.splitlines())
+
+
+def test_fleet_batch_agrees_with_one_by_one(result):
+    for N in ("3", "10"):
+        by_m = result["fleet_step_us"][N]
+        assert set(by_m) == {"1", "5"}
+        for v in by_m.values():
+            assert _positive_finite(v["single_us"]) and _positive_finite(v["batch_us"])
+            assert _positive_finite(v["ratio"])
+            assert v["max_dV"] < 1e-6  # the same commands
+    assert "fleet step" in bench.format_table(result)

@@ -17,8 +17,12 @@ box ``E``, the designed ``Ω``, and ``U_k`` from :mod:`tubempc.robot.inputs` wit
 5. ``qp_ms`` and ratios: PIQP sparse (what the controller uses) against PIQP condensed, OSQP and
    Clarabel on the same QPs (set up once and updated in place), with the largest difference of
    their solutions (``qp_max_diff``; the run fails if any exceeds 1e-4).
-6. ``design_ms``: the offline LMI (18) and the terminal set Ω (25).
-7. ``machine``: read at run time.
+6. ``fleet_step_us``: per-robot µs of stepping ``M`` robots' online controllers one by one
+   against one batch (:func:`tubempc.controllers.tube_mpc.step_online_batch`: one tube
+   computation and one block-diagonal QP), at N = 3 and 10, with the ratio and ``max_dV``,
+   the largest difference of their commands.
+7. ``design_ms``: the offline LMI (18) and the terminal set Ω (25).
+8. ``machine``: read at run time.
 
 Ratios are always ``other / ours`` measured in the same run, so they survive a noisy machine
 better than the absolute times. All times are medians over repetitions unless marked p99.
@@ -468,6 +472,52 @@ def _design_times(scenario, reps: int) -> dict:
 
 
 # --------------------------------------------------------------------------- run
+def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict:
+    """Per-robot cost of stepping ``M`` robots: one by one against one batch (same run).
+
+    The robot controllers of :func:`tubempc.controllers.tube_mpc.step_online_batch`, fed the
+    same observations (``M`` robots at random points of the reference), interleaved rep by
+    rep; ``max_dV`` is the largest difference of the commands.
+    """
+    from .controller import BatchTubeMPC
+    from .controllers.base import Observation
+    from .controllers.tube_mpc import OnlineTubeController, step_online_batch
+    from .scenario import build_reference
+
+    ref = build_reference(scenario)
+    T = ref.pose.shape[0] - N - 1
+    out = {}
+    for M in sizes:
+        one = [OnlineTubeController(scenario, artefact, N) for _ in range(M)]
+        many = [OnlineTubeController(scenario, artefact, N) for _ in range(M)]
+        batch = BatchTubeMPC(many[0].core.cfg)
+        t1, t2, dV = [], [], 0.0
+        for r in range(reps + 1):
+            obs = []
+            for _ in range(M):
+                k = int(rng.integers(0, T))
+                w = ref.window(k, N)
+                pose = w.pose[0] + rng.normal(0.0, [0.01, 0.01, 0.01])
+                obs.append(Observation(k, k * scenario.robot.Ts, pose, np.array([0.15, 0.17]), w))
+            a = time.perf_counter()
+            c1 = [c.step(o) for c, o in zip(one, obs)]
+            b = time.perf_counter()
+            c2 = step_online_batch(batch, many, obs)
+            c = time.perf_counter()
+            if r:  # the first round sets the solvers up
+                t1.append((b - a) / M)
+                t2.append((c - b) / M)
+            dV = max(dV, max(float(np.max(np.abs(x.V - y.V))) for x, y in zip(c1, c2)))
+        single, batched = float(np.median(t1)) * 1e6, float(np.median(t2)) * 1e6
+        out[str(M)] = {
+            "single_us": single,
+            "batch_us": batched,
+            "ratio": single / batched,
+            "max_dV": dV,
+        }
+    return out
+
+
 def run_bench(
     quick: bool = False,
     horizons=(3, 5, 10, 20, 30, 50),
@@ -478,6 +528,7 @@ def run_bench(
     qp_samples: int | None = None,
     polytope_budget_s: float | None = None,
     design_reps: int | None = None,
+    fleet_sizes: tuple[int, ...] | None = None,
     cache_dir=None,
     seed: int = 7,
 ) -> dict:
@@ -622,6 +673,14 @@ def run_bench(
                     f"N={N}: QP solvers disagree by {worst:.2e} > {QP_AGREEMENT_TOL:g}: {diffs}"
                 )
 
+    say("fleet: robots stepped one by one and as one batch")
+    fleet_sizes = fleet_sizes or ((1, 10, 100) if quick else (1, 10, 100, 500))
+    out["fleet_step_us"] = {
+        str(N): _fleet_step_times(
+            scenario, artefact, N, fleet_sizes, 3 if quick else 7, np.random.default_rng(seed)
+        )
+        for N in (3, 10)
+    }
     say("offline design (LMI, Omega)")
     out["design_ms"] = _design_times(scenario, design_reps)
     out["machine"] = machine_info()
@@ -661,8 +720,18 @@ def format_table(result: dict) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     d = result["design_ms"]
     m = result["machine"]
+    fleet = result.get("fleet_step_us", {})
     lines += [
         "",
+        "fleet step, µs per robot (one by one → one batch, ×):",
+        *(
+            f"  N={N}: "
+            + ", ".join(
+                f"M={M}: {_fmt(v['single_us'])} → {_fmt(v['batch_us'])} ({_fmt(v['ratio'])}×)"
+                for M, v in by_m.items()
+            )
+            for N, by_m in fleet.items()
+        ),
         f"offline design: LMI (18) {_fmt(d['lmi'])} ms, Omega (25) {_fmt(d['omega'])} ms",
         "QP max |Δg| vs PIQP sparse: "
         + ", ".join(

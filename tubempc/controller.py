@@ -28,16 +28,19 @@ by a fallback. Only an empty ``U_k`` leaves a violation, the least one possible.
 
 from __future__ import annotations
 
+import hashlib
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import DimensionError
-from .mpc import MPCSolution, NominalMPC
-from .tube import Tube, TubeW, gain_operator, reachable_tube, tightened_offsets
+from .mpc import BatchNominalMPC, MPCSolution, NominalMPC
+from .tube import Tube, TubeW, batch_offsets, gain_operator, reachable_tube, tightened_offsets
 
-__all__ = ["TubeMPCConfig", "StepResult", "OnlineTubeMPC", "OfflineTubeMPC"]
+__all__ = ["TubeMPCConfig", "StepResult", "OnlineTubeMPC", "OfflineTubeMPC", "BatchTubeMPC"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +124,7 @@ class OnlineTubeMPC:
             self.N,
             formulation=config.formulation,
         )
+        self.batch_key = _config_key(config)
         self.counters = {
             "steps": 0,
             "infeasible": 0,
@@ -191,6 +195,15 @@ class OnlineTubeMPC:
         xbar = x - x_nom
         tube, hx, hu, hf, cx, cu, t_tube = self._offsets(A_seq, hu_seq, xbar if propagate else None)
         sol = self.qp.solve(x_nom, A_seq, hx, hu, hf, cx, cu)
+        return self._conclude(
+            x, A_seq, hu_seq, K0, propagate, x_nom, xbar, (hx, hu, hf), sol, t_tube, t_start
+        )
+
+    def _conclude(
+        self, x, A_seq, hu_seq, K0, propagate, x_nom, xbar, offsets, sol, t_tube, t_start
+    ) -> StepResult:
+        """After the QP: the control law (5) and the nominal update (3), or the fallbacks."""
+        hx, hu, hf = offsets
         t_qp = sol.solve_time_s
         status = "ok"
         if not sol.ok and propagate:
@@ -248,8 +261,8 @@ class OnlineTubeMPC:
         """``u`` itself if it lies in ``U_k = {H_u u <= h_u}`` (to the solver's tolerance);
         otherwise the point where the segment from the Chebyshev centre of ``U_k`` to ``u``
         leaves ``U_k``; for an empty ``U_k``, the point of least (normalised) violation."""
-        a = self.H_u @ u if np.all(np.isfinite(u)) else None
-        if a is not None and np.all(a <= h_u + 1e-7 * np.maximum(1.0, np.abs(h_u))):
+        a = self.H_u @ u if math.isfinite(float(np.add.reduce(u))) else None
+        if a is not None and (a <= h_u + 1e-7 * np.maximum(1.0, np.abs(h_u))).all():
             return u
         self.counters["clamped"] += 1
         c, r = _chebyshev(self.H_u, h_u)
@@ -327,6 +340,190 @@ class OfflineTubeMPC(OnlineTubeMPC):
     def feasible_sets(self) -> bool:
         """False when a tightened state or terminal set is empty for every nominal state."""
         return bool(np.all(self._hx[1:] > 0) and np.all(self._hf > -1e-12))
+
+
+def _config_key(cfg: TubeMPCConfig) -> str:
+    """What must be equal for two controllers' QPs and tubes to share one batch."""
+    h = hashlib.sha256()
+    for a in (cfg.B, cfg.P, cfg.R, cfg.Phi, cfg.Lambda, cfg.P_f, cfg.H_x, cfg.h_x, cfg.H_u):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes() + b"|")
+    for a in (cfg.H_f, cfg.h_f, cfg.W.center, cfg.W.generators, cfg.W.vertices):
+        h.update(b"-" if a is None else np.ascontiguousarray(a, dtype=float).tobytes() + b"|")
+    h.update(f"{int(cfg.N)}|{cfg.formulation}".encode())
+    return h.hexdigest()
+
+
+class BatchTubeMPC:
+    """Steps many :class:`OnlineTubeMPC` of one configuration at once (a fleet's controllers).
+
+    Each controller keeps its own state (nominal state, plan, counters) and fallbacks; what is
+    shared is the work: the gains (23), tubes (24) and offsets (26), (27), (31) of all robots in
+    one set of numpy calls (:func:`tubempc.tube.batch_offsets`) and their QPs as one
+    block-diagonal PIQP solve (:class:`tubempc.mpc.BatchNominalMPC`). The result for each
+    controller is what its own :meth:`OnlineTubeMPC.step` returns for the same inputs (to the
+    QP tolerance; tested), including every fallback: a system whose QP the stack did not solve
+    is solved again alone, then follows the single-robot path. ``tube_time_s`` and
+    ``qp_time_s`` of a result are its share of the batch's time.
+    """
+
+    #: Stack sizes are rounded up to powers of two (unused blocks are dummies), so a fleet
+    #: whose batches vary in size sets up only a few solvers.
+    def __init__(self, config: TubeMPCConfig):
+        if config.formulation != "sparse":
+            raise ValueError("BatchTubeMPC needs the sparse formulation")
+        self.cfg = config
+        self.key = _config_key(config)
+        B = np.asarray(config.B, float)
+        self.B, self.N = B, int(config.N)
+        self.n, self.m = B.shape
+        self._L = gain_operator(B, config.P, config.R)
+        self._H_x = np.asarray(config.H_x, float)
+        self._h_x = np.asarray(config.h_x, float)
+        self._H_u = np.asarray(config.H_u, float)
+        self._H_f = np.asarray(config.H_f, float)
+        self._h_f = np.asarray(config.h_f, float)
+        self._template = NominalMPC(
+            B, config.Phi, config.Lambda, config.P_f, self._H_x, self._H_u, self._H_f, self.N
+        )
+        self._stacks: dict[int, BatchNominalMPC] = {}
+
+    def _stack(self, c: int) -> BatchNominalMPC:
+        cap = 1 << max(0, (c - 1).bit_length())
+        st = self._stacks.get(cap)
+        if st is None:
+            st = self._stacks[cap] = BatchNominalMPC(self._template, cap)
+        return st
+
+    def step(
+        self,
+        ctrls: Sequence[OnlineTubeMPC],
+        xs: np.ndarray,
+        A_seqs: np.ndarray,
+        hu_seqs: np.ndarray,
+    ) -> list[StepResult | Exception]:
+        """One step of every controller in ``ctrls``.
+
+        xs : (M, n) measured states; A_seqs : (M, N, n, n); hu_seqs : (M, N, r_u) — row ``j``
+        for ``ctrls[j]``, as :meth:`OnlineTubeMPC.step` takes them. Every controller must be
+        an :class:`OnlineTubeMPC` of this configuration (``batch_key``). A controller whose own
+        step raised gets the exception in its place (the others are unaffected); errors of the
+        arguments raise before any controller changes.
+        """
+        t_start = time.perf_counter()
+        M, N, n = len(ctrls), self.N, self.n
+        xs = np.asarray(xs, float)
+        A_seqs = np.asarray(A_seqs, float)
+        hu_seqs = np.asarray(hu_seqs, float)
+        r_u = self._H_u.shape[0]
+        if xs.shape != (M, n) or A_seqs.shape != (M, N, n, n) or hu_seqs.shape != (M, N, r_u):
+            raise DimensionError(
+                f"xs must be ({M}, {n}), A_seqs ({M}, {N}, {n}, {n}), hu_seqs ({M}, {N}, "
+                f"{r_u}); got {xs.shape}, {A_seqs.shape}, {hu_seqs.shape}"
+            )
+        for c in ctrls:
+            if type(c) is not OnlineTubeMPC or c.batch_key != self.key:
+                raise ValueError("BatchTubeMPC steps OnlineTubeMPC of its own configuration only")
+        out: list[StepResult | None] = [None] * M
+        K0s = self._L @ A_seqs[:, 0]
+        finite = np.isfinite(
+            np.add.reduce(xs, axis=1)
+            + np.add.reduce(A_seqs.reshape(M, -1), axis=1)
+            + np.add.reduce(hu_seqs.reshape(M, -1), axis=1)
+        )
+        for j in np.flatnonzero(~finite):  # non-finite data: the single path's safe stop
+            out[j] = _guarded(ctrls[j].step, xs[j], A_seqs[j], hu_seqs[j])
+        idx = np.flatnonzero(finite)
+        if idx.size:
+            self._step_finite(ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start)
+        return out  # type: ignore[return-value]
+
+    def _step_finite(self, ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start) -> None:
+        N, n, c = self.N, self.n, idx.size
+        x, A, hus = xs[idx], A_seqs[idx], hu_seqs[idx]
+        prop = np.array(
+            [ctrls[j].cfg.nominal == "propagate" and ctrls[j]._x_nom is not None for j in idx]
+        )
+        x_nom = x.copy()
+        for q in np.flatnonzero(prop):
+            x_nom[q] = ctrls[idx[q]]._x_nom
+        xbar = x - x_nom
+        t0 = time.perf_counter()
+        _, A_cl, hx, hu, hf = batch_offsets(
+            A,
+            self.B,
+            self._L,
+            self.cfg.W,
+            self._H_x,
+            self._h_x,
+            self._H_u,
+            hus,
+            self._H_f,
+            self._h_f,
+        )
+        t_tube = (time.perf_counter() - t0) / c
+        qhx, qhu, qhf = hx, hu, hf
+        known = prop & np.any(xbar != 0.0, axis=1)
+        cxs = cus = None
+        if known.any():  # propagate mode: the known error Φ_i x̄_k offsets every constraint
+            cxs = np.zeros((c, N + 1, n))
+            cxs[:, 0] = np.where(known[:, None], xbar, 0.0)
+            for i in range(N):
+                cxs[:, i + 1] = np.einsum("jab,jb->ja", A_cl[:, i], cxs[:, i])
+            Ks = self._L @ A
+            cus = np.einsum("jimn,jin->jim", Ks, cxs[:, :N])
+            qhx = hx - cxs @ self._H_x.T
+            qhu = hu - cus @ self._H_u.T
+            qhf = hf - cxs[:, N] @ self._H_f.T
+        sols = self._stack(c).solve(x_nom, A, qhx, qhu, qhf)
+        for q, j in enumerate(idx):
+            out[j] = _guarded(
+                self._conclude_one,
+                ctrls[j],
+                q,
+                sols[q],
+                x,
+                A,
+                hus,
+                K0s[j],
+                prop,
+                x_nom,
+                xbar,
+                (hx, hu, hf),
+                (cxs, cus, known),
+                t_tube,
+                t_start,
+            )
+
+    @staticmethod
+    def _conclude_one(ctrl, q, sol, x, A, hus, K0, prop, x_nom, xbar, offs, known, t_tube, t0):
+        ctrl.counters["steps"] += 1
+        hx, hu, hf = offs
+        if sol is None:  # the stack was not solved: this system alone
+            cxs, cus, mask = known
+            cx = cxs[q] if cxs is not None and mask[q] else None
+            cu = cus[q] if cus is not None and mask[q] else None
+            sol = ctrl.qp.solve(x_nom[q], A[q], hx[q], hu[q], hf[q], cx, cu)
+        return ctrl._conclude(
+            x[q],
+            A[q],
+            hus[q],
+            K0,
+            bool(prop[q]),
+            x_nom[q],
+            xbar[q],
+            (hx[q], hu[q], hf[q]),
+            sol,
+            t_tube,
+            t0,
+        )
+
+
+def _guarded(fn, *args):
+    """``fn(*args)``, or the exception it raised (one robot's failure is its own)."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - reported per robot by the caller
+        return e
 
 
 def _chebyshev(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, float]:

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 
 from .errors import DimensionError, SolverError
 
-__all__ = ["MPCSolution", "NominalMPC", "QP_STATUS"]
+__all__ = ["MPCSolution", "NominalMPC", "BatchNominalMPC", "QP_STATUS"]
 
 # PIQP's status codes mapped once to our own names.
 QP_STATUS = {
@@ -473,6 +473,185 @@ class NominalMPC:
         return MPCSolution(
             status, nan, np.full((self.N + 1, self.n), np.nan), 0, solve_time_s, np.inf
         )
+
+
+class BatchNominalMPC:
+    """``capacity`` copies of one sparse :class:`NominalMPC` solved as one block-diagonal QP.
+
+    The QPs of a fleet (same ``B``, weights and constraint rows; each robot its own ``A_i``,
+    ``x̃_0`` and offsets) are independent, so their block-diagonal stack has the same minimiser
+    per block. One PIQP call then replaces ``M`` calls and their Python around the solver; the
+    per-block work in PIQP's sparse LDLᵀ is the same. Blocks left unused in a call (fewer
+    systems than ``capacity``, or a system decided without a solve) get a trivially feasible
+    problem (``x̃_0 = 0``, bounds ±1) whose solution is zero, so the pattern never changes.
+
+    The stopping tolerance is PIQP's over the whole stack, hence at least as tight per block.
+    When the stack is not solved (one block infeasible makes the whole stack so), nothing is
+    guessed: :meth:`solve` returns ``None`` for those systems, and the caller solves them one
+    by one with their own :class:`NominalMPC` (which names the culprit).
+    """
+
+    def __init__(self, template: NominalMPC, capacity: int):
+        if template.formulation != "sparse" or template._interleaved:
+            raise ValueError("BatchNominalMPC needs the sparse, state-then-input formulation")
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        t = self.t = template
+        M = self.capacity = int(capacity)
+        self._P = sp.block_diag([t._P] * M, format="csc")
+        self._Aeq = sp.block_diag([t._Aeq] * M, format="csc")
+        nnz = t._Aeq.nnz
+        # Block j's entries are data[j·nnz:(j+1)·nnz], in the template's order (both CSC,
+        # sorted): the template's value slots index every block.
+        if self._Aeq.nnz != M * nnz or not np.array_equal(
+            self._Aeq.indices.reshape(M, nnz) - (np.arange(M) * (t.N * t.n))[:, None],
+            np.broadcast_to(t._Aeq.indices, (M, nnz)),
+        ):  # pragma: no cover - scipy's block_diag layout
+            raise SolverError("unexpected block-diagonal layout")
+        self._Adata = self._Aeq.data.reshape(M, nnz)
+        self._G = sp.block_diag([t._G] * M, format="csc") if t._G is not None else None
+        nz, nG = t._nz, t._nG
+        self._beq = np.zeros((M, t.N * t.n))
+        self._xl = np.full((M, nz), -np.inf)
+        self._xu = np.full((M, nz), np.inf)
+        self._hl = np.full((M, nG), -np.inf)
+        self._hu = np.full((M, nG), np.inf)
+        self._c = np.zeros(M * nz)
+        self._Phalf = 0.5 * t._P.toarray()  # PIQP's objective ½ zᵀ P z, per block
+        self._solver = None
+
+    def _dummy(self, j) -> None:
+        """Block(s) ``j``: ``x̃_0 = 0``, ``A_i = I``, all bounds ±1 — feasible, solution 0."""
+        t = self.t
+        j = np.arange(self.capacity)[j]
+        self._Adata[np.ix_(j, t._Aeq_slots)] = np.tile(-np.eye(t.n).ravel(), t.N - 1)
+        self._beq[j] = 0.0
+        self._xl[j], self._xu[j] = -1.0, 1.0
+        self._hl[j], self._hu[j] = -1.0, 1.0
+
+    def solve(self, x0, A_seqs, hx, hu, hf) -> list[MPCSolution | None]:
+        """Solve the QPs of ``c <= capacity`` systems; offsets already include any ``cx, cu``.
+
+        x0 : (c, n); A_seqs : (c, N, n, n); hx : (c, N+1, r_x) (row 0 unused);
+        hu : (c, N, r_u); hf : (c, r_f). Returns one :class:`MPCSolution` per system, or
+        ``None`` where the stack was not solved (solve that system alone).
+        """
+        t = self.t
+        N, n, m, nz = t.N, t.n, t.m, t._nz
+        x0 = np.asarray(x0, float)
+        A_seqs = np.asarray(A_seqs, float)
+        c = x0.shape[0]
+        if c > self.capacity or c == 0:
+            raise DimensionError(f"1..{self.capacity} systems per call, got {c}")
+        if x0.shape != (c, n) or A_seqs.shape != (c, N, n, n):
+            raise DimensionError(f"x0 must be ({c}, {n}) and A_seqs ({c}, {N}, {n}, {n})")
+        t0 = time.perf_counter()
+        src = np.concatenate(
+            (
+                np.asarray(hx, float)[:, 1:].reshape(c, -1),
+                np.asarray(hu, float).reshape(c, -1),
+                np.asarray(hf, float).reshape(c, -1),
+            ),
+            axis=1,
+        )
+        early: list[str | None] = [None] * c
+        bad_in = ~np.isfinite(
+            np.add.reduce(x0, axis=1) + np.add.reduce(A_seqs.reshape(c, -1), axis=1)
+        )
+        tot = np.add.reduce(src, axis=1)
+        for j in np.flatnonzero(bad_in | ~np.isfinite(tot)):
+            if bad_in[j] or np.isnan(src[j]).any():
+                early[j] = "invalid_input"
+            elif np.isneginf(src[j]).any():
+                early[j] = "infeasible"  # an empty tightened set
+        np.clip(src, -_BIG, _BIG, out=src)  # +inf (no constraint) and huge offsets alike
+        self._Adata[:c, t._Aeq_slots] = -A_seqs[:, 1:].reshape(c, -1)
+        np.einsum("jab,jb->ja", A_seqs[:, 0], x0, out=self._beq[:c, :n])
+        v = src.take(t._gather, axis=1)
+        v *= t._scale
+        c1, c2, c3 = t._cuts
+        if t._ub_starts is None:
+            self._xu[:c, t._ub_dest] = v[:, :c1]
+        else:
+            self._xu[:c, t._ub_dest] = np.minimum.reduceat(v[:, :c1], t._ub_starts, axis=1)
+        if t._lb_starts is None:
+            self._xl[:c, t._lb_dest] = v[:, c1:c2]
+        else:
+            self._xl[:c, t._lb_dest] = np.maximum.reduceat(v[:, c1:c2], t._lb_starts, axis=1)
+        self._hu[:c] = v[:, c2:c3]
+        self._hl[:c, t._hl_dest] = v[:, c3:]
+        crossed = (self._xl[:c] > self._xu[:c]).any(axis=1) | (self._hl[:c] > self._hu[:c]).any(
+            axis=1
+        )
+        for j in np.flatnonzero(crossed):
+            early[j] = early[j] or "infeasible"
+        skip = [j for j in range(c) if early[j] is not None]
+        if skip:
+            self._dummy(skip)
+        if c < self.capacity:
+            self._dummy(slice(c, None))
+        if len(skip) == c:
+            status = None
+        else:
+            status = self._run()
+        dt = time.perf_counter() - t0
+        share = dt / max(1, c - len(skip))
+        out: list[MPCSolution | None] = []
+        if status == "solved":
+            res = self._solver.result
+            z = res.x.reshape(self.capacity, nz)[:c]
+            xs = np.empty((c, N + 1, n))
+            xs[:, 0] = x0
+            xs[:, 1:] = z[:, : N * n].reshape(c, N, n)
+            gs = z[:, N * n :].reshape(c, N, m).copy()
+            objs = np.einsum("ja,ab,jb->j", z, self._Phalf, z)
+            finite = np.isfinite(np.add.reduce(z, axis=1))
+            iters = int(res.info.iter)
+        for j in range(c):
+            if early[j] is not None:
+                out.append(t._failed(early[j]))
+            elif status != "solved" or not finite[j]:
+                out.append(None)
+            else:
+                out.append(MPCSolution("solved", gs[j], xs[j], iters, share, float(objs[j])))
+        return out
+
+    def _run(self) -> str:
+        """One PIQP solve of the whole stack; a failure sets up afresh next time."""
+        t = self.t
+        h = (self._hl.ravel(), self._hu.ravel()) if self._G is not None else (None, None)
+        if self._solver is None:
+            s = _piqp().SparseSolver()
+            t._settings(s)
+            s.setup(
+                self._P,
+                self._c,
+                self._Aeq,
+                self._beq.ravel(),
+                self._G,
+                h[0],
+                h[1],
+                self._xl.ravel(),
+                self._xu.ravel(),
+            )
+            self._solver = s
+        elif self._G is not None:
+            self._solver.update(
+                A=self._Aeq,
+                b=self._beq.ravel(),
+                h_l=h[0],
+                h_u=h[1],
+                x_l=self._xl.ravel(),
+                x_u=self._xu.ravel(),
+            )
+        else:
+            self._solver.update(
+                A=self._Aeq, b=self._beq.ravel(), x_l=self._xl.ravel(), x_u=self._xu.ravel()
+            )
+        status = QP_STATUS.get(self._solver.solve().name, "unsolved")
+        if status != "solved":
+            self._solver = None
+        return status
 
 
 _BIG = 1e20

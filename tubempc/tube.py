@@ -33,6 +33,7 @@ __all__ = [
     "Tube",
     "reachable_tube",
     "tightened_offsets",
+    "batch_offsets",
     "variation_vertices",
     "offline_tube",
 ]
@@ -318,6 +319,79 @@ def tightened_offsets(
         hu_t[i] = h_u[i] - tube.support(i, HuK[i])
     hf_t = h_f - tube.support(N, H_f)
     return hx_t, hu_t, hf_t
+
+
+def batch_offsets(
+    A_seqs: np.ndarray,
+    B: np.ndarray,
+    L: np.ndarray,
+    W: TubeW,
+    H_x: np.ndarray,
+    h_x: np.ndarray,
+    H_u: np.ndarray,
+    h_us: np.ndarray,
+    H_f: np.ndarray,
+    h_f: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gains (23), tubes (24) and tightened offsets (26), (27), (31) of ``M`` systems at once.
+
+    The same arithmetic as :func:`reachable_tube` + :func:`tightened_offsets`, with a leading
+    axis over the systems (a fleet of robots sharing ``B``, ``P``, ``W`` and the constraint
+    rows): every numpy call covers all ``M`` tubes, so the Python cost is paid once per batch,
+    not once per robot. Zonotope ``W`` only (the vertex form loops over the systems).
+
+    Parameters
+    ----------
+    A_seqs : (M, N, n, n) system matrices of each system over the horizon.
+    h_us : (M, N, r_u) input set offsets of each system.
+    The other arguments as in :func:`tightened_offsets` (shared by all systems).
+
+    Returns
+    -------
+    K : (M, N, m, n) gains; A_cl : (M, N, n, n);
+    hx_t : (M, N+1, r_x); hu_t : (M, N, r_u); hf_t : (M, r_f) — exact, as for one system.
+    """
+    A_seqs = np.asarray(A_seqs, dtype=float)
+    h_us = np.asarray(h_us, dtype=float)
+    M, N, n, _ = A_seqs.shape
+    if not W.is_zonotope:
+        outs = [
+            tightened_offsets(reachable_tube(A, B, L, W), H_x, h_x, H_u, hu, H_f, h_f)
+            for A, hu in zip(A_seqs, h_us)
+        ]
+        K = L @ A_seqs
+        A_cl = A_seqs + B @ K
+        return K, A_cl, *(np.stack([o[j] for o in outs]) for j in range(3))
+    K = L @ A_seqs  # (M, N, m, n), eq. (23)
+    A_cl = B @ K
+    A_cl += A_seqs
+    G = W.generators
+    p = G.shape[1]
+    gens = np.empty((M, N + 1, n, max(N * p, 1)))
+    gens[:] = _generator_template(N, G)
+    for i in range(1, N):  # eq. (24), all systems per stage
+        np.matmul(A_cl[:, i], gens[:, i, :, : i * p], out=gens[:, i + 1, :, : i * p])
+    H_x = np.asarray(H_x, dtype=float)
+    H_u = np.asarray(H_u, dtype=float)
+    H_f = np.asarray(H_f, dtype=float)
+    cx, cu = _sign_classes(H_x), _sign_classes(H_u)
+    if cx is None:
+        hx_t = h_x - _abs_row_sums(H_x, gens)
+    else:
+        hx_t = h_x - _abs_row_sums(cx[0], gens)[..., cx[1]]
+    hf_t = h_f - _abs_row_sums(H_f, gens[:, N])
+    if cu is None:
+        hu_t = h_us - _abs_row_sums(H_u @ K, gens[:, :N])
+    else:
+        hu_t = h_us - _abs_row_sums(cu[0] @ K, gens[:, :N])[..., cu[1]]
+    if np.count_nonzero(W.center):
+        centers = np.zeros((M, N + 1, n))
+        for i in range(N):
+            centers[:, i + 1] = np.einsum("mab,mb->ma", A_cl[:, i], centers[:, i]) + W.center
+        hx_t -= centers @ H_x.T
+        hf_t -= centers[:, N] @ H_f.T
+        hu_t -= np.einsum("mirn,min->mir", H_u @ K, centers[:, :N])
+    return K, A_cl, hx_t, hu_t, hf_t
 
 
 def variation_vertices(

@@ -17,7 +17,13 @@ import time
 import numpy as np
 
 from ..artefact import DesignArtefact
-from ..controller import OfflineTubeMPC, OnlineTubeMPC, StepResult, TubeMPCConfig
+from ..controller import (
+    BatchTubeMPC,
+    OfflineTubeMPC,
+    OnlineTubeMPC,
+    StepResult,
+    TubeMPCConfig,
+)
 from ..robot.error import A_matrix, tracking_error, tracks_from_u
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import Scenario
@@ -30,6 +36,7 @@ __all__ = [
     "OnlineTubeController",
     "OfflineTubeController",
     "offline_bounding_set",
+    "step_online_batch",
 ]
 
 
@@ -96,6 +103,9 @@ class _RobotTubeController:
         hu = self.input_offsets(v_r, v_l, slip)
         res: StepResult = self.core.step(e, A_seq, hu)
         V = tracks_from_u(res.u, e[2], ref.v_r[0], ref.v_l[0], slip, self._b)
+        return self._command(obs, e, V, res, time.perf_counter() - t0)
+
+    def _command(self, obs: Observation, e, V, res: StepResult, step_time_s: float) -> Command:
         diag = {
             "qp_status": res.qp.status,
             "qp_iterations": res.qp.iterations,
@@ -114,9 +124,50 @@ class _RobotTubeController:
             u=res.u,
             e=e,
             status=res.status,
-            step_time_s=time.perf_counter() - t0,
+            step_time_s=step_time_s,
             diag=diag,
         )
+
+
+def step_online_batch(
+    batch: BatchTubeMPC, ctrls: list[OnlineTubeController], observations: list[Observation]
+) -> list[Command | Exception]:
+    """One step of many robots' online tube MPCs at once (see :class:`BatchTubeMPC`).
+
+    The same commands as ``[c.step(o) for c, o in zip(ctrls, observations)]`` (to the QP
+    tolerance): the robot's maps (32), (33), ``U_k`` and the track set-points are evaluated
+    for all robots in one go, the tubes and QPs by ``batch``. ``step_time_s`` of each command
+    is the batch's wall time (what the robot waited for); its diagnostics' tube and QP times
+    are its share. A robot whose own conclusion
+    raised gets the exception in its place; an exception before any robot's state changed
+    (e.g. a malformed reference window) is raised.
+    """
+    t0 = time.perf_counter()
+    M, N = len(ctrls), batch.N
+    c0 = ctrls[0]
+    Ts, b = c0._Ts, c0._b
+    poses = np.array([o.pose for o in observations], float)
+    ref0 = np.array([o.ref.pose[0] for o in observations], float)
+    v_r = np.array([o.ref.v_r[: N + 1] for o in observations], float)  # (M, N+1)
+    v_l = np.array([o.ref.v_l[: N + 1] for o in observations], float)
+    if v_r.shape != (M, N + 1) or v_l.shape != (M, N + 1):
+        raise ValueError(f"every reference window must cover the horizon N = {N}")
+    slip = np.clip(np.array([o.slip_measured for o in observations], float), 0.0, 0.9)
+    e = tracking_error(poses, ref0)  # (M, 3), eq. (32)
+    slip_h = np.repeat(slip, N, axis=0)  # the latest slip, held over the horizon
+    vr, vl = v_r[:, :N].ravel(), v_l[:, :N].ravel()
+    A = A_matrix(vr, vl, slip_h, Ts, b).reshape(M, N, 3, 3)  # eq. (33)
+    off = input_set_offsets(vr, vl, slip_h, b, c0._vmax, c0._theta_max).reshape(M, N, 8)
+    results = batch.step([c.core for c in ctrls], e, A, np.minimum(off[..., :4], off[..., 4:]))
+    ok = [j for j, r in enumerate(results) if isinstance(r, StepResult)]
+    out: list[Command | Exception] = list(results)
+    if ok:
+        U = np.array([results[j].u for j in ok])
+        V = tracks_from_u(U, e[ok, 2], v_r[ok, 0], v_l[ok, 0], slip[ok], b)
+        wall = time.perf_counter() - t0  # each robot waited for the whole batch
+        for q, j in enumerate(ok):
+            out[j] = ctrls[j]._command(observations[j], e[j], V[q], results[j], wall)
+    return out
 
 
 class OnlineTubeController(_RobotTubeController):

@@ -1,0 +1,228 @@
+"""Many robots stepped at once: the batch paths against the single-robot ones (the oracle).
+
+Every batched quantity — tubes and offsets (23)-(27), (31), the QP (28)-(31), the control law
+(5) with its fallbacks, the robot's commands — must equal what the per-robot code computes for
+the same inputs (to the QP tolerance), including the robots that fail.
+"""
+
+import numpy as np
+import pytest
+
+from tubempc.controller import BatchTubeMPC, OnlineTubeMPC
+from tubempc.controllers import make_controller
+from tubempc.controllers.base import Observation
+from tubempc.controllers.fleet import FleetStepper
+from tubempc.controllers.tube_mpc import OnlineTubeController, step_online_batch, tube_config
+from tubempc.errors import DimensionError
+from tubempc.mpc import BatchNominalMPC, NominalMPC
+from tubempc.robot.design import design_for
+from tubempc.robot.error import A_matrix
+from tubempc.scenario import build_reference, load_scenario
+from tubempc.sets import Polytope
+from tubempc.tube import TubeW, batch_offsets, gain_operator, reachable_tube, tightened_offsets
+
+
+@pytest.fixture(scope="module")
+def robot():
+    sc = load_scenario("challenging")
+    art = design_for(sc)[0]
+    return sc, art
+
+
+def _inputs(robot, rng, M, N=3):
+    """Per-robot (x, A_seq, hu_seq) of the challenging robot at random points of Γ."""
+    sc, art = robot
+    helper = OnlineTubeController(sc, art, N)
+    vr = rng.uniform(0.1, 1.4, (M, N))
+    vl = rng.uniform(0.1, 1.4, (M, N))
+    slip = rng.uniform(0.0, 0.1, (M, 2))
+    A = np.stack([A_matrix(vr[j], vl[j], slip[j], sc.robot.Ts, sc.robot.b) for j in range(M)])
+    hu = np.stack([helper.input_offsets(vr[j], vl[j], slip[j]) for j in range(M)])
+    x = rng.uniform(-1, 1, (M, 3)) * np.array([0.05, 0.05, 0.05])
+    return x, A, hu
+
+
+@pytest.mark.parametrize("centred", [True, False])
+def test_batch_offsets_equal_the_single_tube(robot, rng, centred):
+    sc, art = robot
+    cfg = tube_config(sc, art, 6)
+    W = (
+        cfg.W
+        if centred
+        else TubeW(center=np.array([1e-3, -2e-3, 1e-3]), generators=cfg.W.generators)
+    )
+    L = gain_operator(cfg.B, cfg.P, cfg.R)
+    _, A, hu = _inputs(robot, rng, 9, 6)
+    K, A_cl, hx_b, hu_b, hf_b = batch_offsets(
+        A, cfg.B, L, W, cfg.H_x, cfg.h_x, cfg.H_u, hu, cfg.H_f, cfg.h_f
+    )
+    for j in range(9):
+        tube = reachable_tube(A[j], cfg.B, L, W)
+        hx, huj, hf = tightened_offsets(tube, cfg.H_x, cfg.h_x, cfg.H_u, hu[j], cfg.H_f, cfg.h_f)
+        np.testing.assert_allclose(K[j], tube.K, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(A_cl[j], tube.A_cl, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(hx_b[j], hx, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(hu_b[j], huj, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(hf_b[j], hf, rtol=0, atol=1e-13)
+
+
+def test_batch_offsets_vertex_form(robot, rng):
+    sc, art = robot
+    cfg = tube_config(sc, art, 4)
+    tri = Polytope.from_vertices(
+        np.array([[0.003, 0, 0], [-0.003, 0.002, 0.001], [0, -0.003, -0.004], [0, 0, 0.004]])
+    )
+    W = TubeW.from_polytope(tri)
+    assert not W.is_zonotope
+    L = gain_operator(cfg.B, cfg.P, cfg.R)
+    _, A, hu = _inputs(robot, rng, 3, 4)
+    _, _, hx_b, hu_b, hf_b = batch_offsets(
+        A, cfg.B, L, W, cfg.H_x, cfg.h_x, cfg.H_u, hu, cfg.H_f, cfg.h_f
+    )
+    for j in range(3):
+        hx, huj, hf = tightened_offsets(
+            reachable_tube(A[j], cfg.B, L, W), cfg.H_x, cfg.h_x, cfg.H_u, hu[j], cfg.H_f, cfg.h_f
+        )
+        np.testing.assert_allclose(hx_b[j], hx, atol=1e-13)
+        np.testing.assert_allclose(hu_b[j], huj, atol=1e-13)
+        np.testing.assert_allclose(hf_b[j], hf, atol=1e-13)
+
+
+def _qp_data(robot, rng, M, N=3):
+    sc, art = robot
+    cfg = tube_config(sc, art, N)
+    L = gain_operator(cfg.B, cfg.P, cfg.R)
+    x, A, hu = _inputs(robot, rng, M, N)
+    _, _, hx, hu_t, hf = batch_offsets(
+        A, cfg.B, L, cfg.W, cfg.H_x, cfg.h_x, cfg.H_u, hu, cfg.H_f, cfg.h_f
+    )
+    single = NominalMPC(cfg.B, cfg.Phi, cfg.Lambda, cfg.P_f, cfg.H_x, cfg.H_u, cfg.H_f, N)
+    return cfg, single, x, A, hx, hu_t, hf
+
+
+def test_block_diagonal_qp_equals_each_qp(robot, rng):
+    cfg, single, x, A, hx, hu, hf = _qp_data(robot, rng, 11)
+    stack = BatchNominalMPC(single, 16)  # 5 unused blocks: dummies
+    hx[3, 2] = -np.inf  # an empty tightened set: decided without a solve
+    hu[5, 1, 0] = np.nan  # a NaN offset
+    for _ in range(2):  # set up, then updated in place
+        sols = stack.solve(x, A, hx, hu, hf)
+        for j, sol in enumerate(sols):
+            ref = single.solve(x[j], A[j], hx[j], hu[j], hf[j])
+            assert sol is not None and sol.status == ref.status
+            if ref.ok:
+                np.testing.assert_allclose(sol.g, ref.g, atol=1e-7)
+                np.testing.assert_allclose(sol.x, ref.x, atol=1e-7)
+                assert sol.objective == pytest.approx(ref.objective, rel=1e-6, abs=1e-9)
+        assert [s.status for s in sols].count("solved") == 9
+        x = x + 0.01
+
+
+def test_an_infeasible_block_is_left_to_the_single_solver(robot, rng):
+    cfg, single, x, A, hx, hu, hf = _qp_data(robot, rng, 4)
+    x[2] = [0.499, 0.0, 0.0]  # x̃_1 = A x̃_0 + B g cannot reach the tightened box from here
+    hx[2, 1:, 0] = 0.0
+    stack = BatchNominalMPC(single, 4)
+    sols = stack.solve(x, A, hx, hu, hf)
+    assert single.solve(x[2], A[2], hx[2], hu[2], hf[2]).status == "infeasible"
+    assert all(s is None for s in sols)  # nothing guessed for the others either
+    # the stack recovers at the next call
+    hx[2, 1:, 0] = 0.5
+    x[2] = 0.0
+    assert all(s is not None and s.ok for s in stack.solve(x, A, hx, hu, hf))
+
+
+@pytest.mark.parametrize("nominal", ["measured", "propagate"])
+def test_batch_controller_equals_single_controllers_in_closed_loop(robot, rng, nominal):
+    sc, art = robot
+    cfg = tube_config(sc, art, nominal=nominal)
+    M = 24
+    singles = [OnlineTubeMPC(cfg) for _ in range(M)]
+    batched = [OnlineTubeMPC(cfg) for _ in range(M)]
+    batch = BatchTubeMPC(cfg)
+    statuses = set()
+    for k in range(25):
+        x, A, hu = _inputs(robot, rng, M)
+        if k == 4:
+            x[3] = np.nan  # non-finite measurement: the safe stop
+        if k == 9:
+            x[5] = [0.49, 0.49, 0.3]  # infeasible QP: fallbacks
+        r1 = [s.step(x[j], A[j], hu[j]) for j, s in enumerate(singles)]
+        r2 = batch.step(batched, x, A, hu[:, :, :])
+        for a, b in zip(r1, r2):
+            statuses.add(b.status)
+            assert a.status == b.status and a.qp.status == b.qp.status
+            np.testing.assert_allclose(b.u, a.u, atol=1e-7)
+            np.testing.assert_allclose(b.x_nominal, a.x_nominal, atol=1e-7)
+            assert a.counters == b.counters
+    assert "ok" in statuses and len(statuses) > 1  # fallbacks were exercised
+
+
+def test_batch_refuses_foreign_controllers_and_bad_shapes(robot, rng):
+    sc, art = robot
+    batch = BatchTubeMPC(tube_config(sc, art))
+    other = OnlineTubeMPC(tube_config(sc, art, 5))
+    x, A, hu = _inputs(robot, rng, 1)
+    with pytest.raises(ValueError):
+        batch.step([other], x, A, hu)
+    with pytest.raises(DimensionError):
+        batch.step([OnlineTubeMPC(tube_config(sc, art))], x[:, :2], A, hu)
+
+
+def _observations(sc, rng, M, N):
+    ref = build_reference(sc)
+    out = []
+    for _ in range(M):
+        k = int(rng.integers(0, 150))
+        w = ref.window(k, N)
+        pose = w.pose[0] + rng.normal(0, [0.02, 0.02, 0.02])
+        out.append(Observation(k, k * sc.robot.Ts, pose, rng.uniform(0.1, 0.2, 2), w))
+    return out
+
+
+def test_robot_batch_commands_equal_single_commands(robot, rng):
+    sc, art = robot
+    M = 12
+    a = [OnlineTubeController(sc, art) for _ in range(M)]
+    b = [OnlineTubeController(sc, art) for _ in range(M)]
+    batch = BatchTubeMPC(a[0].core.cfg)
+    for _ in range(5):
+        obs = _observations(sc, rng, M, 3)
+        c1 = [c.step(o) for c, o in zip(a, obs)]
+        c2 = step_online_batch(batch, b, obs)
+        for x, y in zip(c1, c2):
+            assert x.k == y.k and x.status == y.status
+            np.testing.assert_allclose(y.V, x.V, atol=1e-7)
+            np.testing.assert_allclose(y.e, x.e, atol=1e-15)
+            for key in ("tightened_x_b", "tightened_u_b", "tube_support", "tightened_f_b"):
+                np.testing.assert_allclose(y.diag[key], x.diag[key], atol=1e-12)
+            assert y.diag["qp_status"] == x.diag["qp_status"]
+
+
+def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
+    sc, art = robot
+    kinds = ["online"] * 6 + ["lf", "offline"]
+    ctrls = [make_controller(k, sc, art) for k in kinds]
+    twins = [make_controller(k, sc, art) for k in kinds]
+    stepper = FleetStepper(min_batch=4)
+    obs = _observations(sc, rng, len(ctrls), 3)
+    out = stepper.step(ctrls, obs)
+    ref = [c.step(o) for c, o in zip(twins, obs)]
+    assert stepper.batches == 1 and stepper.batched == 6 and stepper.single == 2
+    for x, y in zip(ref, out):
+        np.testing.assert_allclose(y.V, x.V, atol=1e-7)
+    # a malformed window breaks the batch before any state changed: robot by robot instead,
+    # and only the robot with the bad window fails
+    bad = list(_observations(sc, rng, len(ctrls), 3))
+    w = bad[1].ref
+    bad[1] = Observation(
+        bad[1].k,
+        bad[1].t,
+        bad[1].pose,
+        bad[1].slip_measured,
+        type(w)(w.pose[:2], w.v_r[:2], w.v_l[:2]),
+    )
+    out = stepper.step(ctrls, bad)
+    assert stepper.batch_errors == 1
+    assert isinstance(out[1], Exception)
+    assert all(not isinstance(r, Exception) for j, r in enumerate(out) if j != 1)

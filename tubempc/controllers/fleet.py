@@ -1,0 +1,84 @@
+"""Many robots' controllers stepped together: what a fleet controller process runs.
+
+:class:`FleetStepper` takes the controllers and observations of the robots whose states
+arrived together and answers each. Online tube MPCs of one configuration are stepped as one
+batch (:func:`tubempc.controllers.tube_mpc.step_online_batch`: one tube computation and one
+block-diagonal QP for all of them); every other controller, and every robot of a group smaller
+than ``min_batch``, is stepped on its own. The answers are the same either way (to the QP
+tolerance), so batching is a matter of cost only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from ..controller import BatchTubeMPC, OnlineTubeMPC
+from .base import Command, Controller, Observation
+from .tube_mpc import OnlineTubeController, step_online_batch
+
+__all__ = ["FleetStepper"]
+
+
+class FleetStepper:
+    """Steps a fleet's controllers, batching those that can share work.
+
+    ``min_batch``: the smallest group stepped as a batch (below it the per-robot path is
+    cheaper: a stack's fixed cost is about one robot's step). ``batches``/``batched``/
+    ``single`` count what was done; ``batch_errors`` counts batches that raised as a whole and
+    were stepped robot by robot instead.
+    """
+
+    def __init__(self, min_batch: int = 4):
+        self.min_batch = max(2, int(min_batch))
+        self._batchers: dict[str, BatchTubeMPC] = {}
+        self.batches = self.batched = self.single = self.batch_errors = 0
+
+    def _batcher(self, ctrl: OnlineTubeController) -> BatchTubeMPC:
+        key = ctrl.core.batch_key
+        b = self._batchers.get(key)
+        if b is None:
+            if len(self._batchers) >= 16:  # configurations come and go only with scenarios
+                self._batchers.clear()
+            b = self._batchers[key] = BatchTubeMPC(ctrl.core.cfg)
+        return b
+
+    def step(
+        self, ctrls: Sequence[Controller], observations: Sequence[Observation]
+    ) -> list[Command | Exception]:
+        """One command per robot (``ctrls[j]`` answers ``observations[j]``), or the exception
+        its step raised: one robot's failure never stops another's command."""
+        if len(ctrls) != len(observations):
+            raise ValueError("one observation per controller")
+        out: list[Command | Exception | None] = [None] * len(ctrls)
+        groups: dict[str, list[int]] = {}
+        for j, c in enumerate(ctrls):
+            if (
+                isinstance(c, OnlineTubeController)
+                and type(c.core) is OnlineTubeMPC
+                and c.core.cfg.formulation == "sparse"
+            ):
+                groups.setdefault(c.core.batch_key, []).append(j)
+        alone = set(range(len(ctrls)))
+        for idx in groups.values():
+            if len(idx) < self.min_batch:
+                continue
+            batch = self._batcher(ctrls[idx[0]])
+            try:
+                res = step_online_batch(
+                    batch, [ctrls[j] for j in idx], [observations[j] for j in idx]
+                )
+            except Exception:  # noqa: BLE001 - before any state changed: robot by robot
+                self.batch_errors += 1
+                continue
+            self.batches += 1
+            self.batched += len(idx)
+            for j, r in zip(idx, res):
+                out[j] = r
+                alone.discard(j)
+        for j in sorted(alone):
+            self.single += 1
+            try:
+                out[j] = ctrls[j].step(observations[j])
+            except Exception as e:  # noqa: BLE001 - reported per robot by the caller
+                out[j] = e
+        return out  # type: ignore[return-value]
