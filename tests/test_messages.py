@@ -271,6 +271,120 @@ def test_schema_json(name):
             assert isinstance(value, dict)
 
 
+# ----- wire format and the checks' fast paths -----------------------------------------------
+
+# Bytes of the implementation before the codec got its fast paths: the wire format must not drift.
+GOLDEN = {
+    "State": (
+        dict(robot="r1", seq=3, stamp_ns=1_700_000_000_000_000_000, k=3, t=0.3,
+             pose=[1.0, -2.0, 0.5], slip_measured=[0.1, 0.0], V_applied=[0.2, -0.25],
+             status="ok"),
+        "8ba25f74ad747562656d70632e5374617465a25f7601a5726f626f74a27231a373657103a87374616d705f6e"
+        "73cf17979cfe362a0000a16b03a174cb3fd3333333333333a4706f736593cb3ff0000000000000cbc0000000"
+        "00000000cb3fe0000000000000ad736c69705f6d6561737572656492cb3fb999999999999acb000000000000"
+        "0000a9565f6170706c69656492cb3fc999999999999acbbfd0000000000000a6737461747573a26f6b"
+    ),
+    "Command": (
+        dict(robot="robot_7", seq=9, stamp_ns=1_700_000_000_350_000_000, k=12, V=[0.3, -0.1],
+             u=[0.01, 0.02], e=[0.0, 0.1, -0.05], status="shifted", step_time_ms=1.25,
+             design_hash="sha256:0123abcd"),
+        "8ca25f74af747562656d70632e436f6d6d616e64a25f7601a5726f626f74a7726f626f745f37a373657109a8"
+        "7374616d705f6e73cf17979cfe4b069380a16b0ca15692cb3fd3333333333333cbbfb999999999999aa17592"
+        "cb3f847ae147ae147bcb3f947ae147ae147ba16593cb0000000000000000cb3fb999999999999acbbfa99999"
+        "9999999aa6737461747573a773686966746564ac737465705f74696d655f6d73cb3ff4000000000000ab6465"
+        "7369676e5f68617368af7368613235363a3031323361626364"
+    ),
+    "Diagnostics": (
+        dict(robot="r-2", seq=5, stamp_ns=10, k=5, qp_status="solved", qp_iterations=7,
+             qp_time_ms=0.4, tube_time_ms=0.1, fallback="none", tube_support=[0.0, 0.25, 1.5],
+             tightened_x_b=[], tightened_u_b=[0.5, 0.5], nominal_state=[0.0, -0.0, 1e-3]),
+        "8fa25f74b3747562656d70632e446961676e6f7374696373a25f7601a5726f626f74a3722d32a373657105a8"
+        "7374616d705f6e730aa16b05a971705f737461747573a6736f6c766564ad71705f697465726174696f6e7307"
+        "aa71705f74696d655f6d73cb3fd999999999999aac747562655f74696d655f6d73cb3fb999999999999aa866"
+        "616c6c6261636ba46e6f6e65ac747562655f737570706f727493cb0000000000000000cb3fd0000000000000"
+        "cb3ff8000000000000ad7469676874656e65645f785f6290ad7469676874656e65645f755f6292cb3fe00000"
+        "00000000cb3fe0000000000000ad6e6f6d696e616c5f737461746593cb0000000000000000cb800000000000"
+        "0000cb3f50624dd2f1a9fc"
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+@pytest.mark.parametrize("as_arrays", [False, True])
+def test_golden_bytes(name, as_arrays):
+    kw, hex_bytes = GOLDEN[name]
+    if as_arrays:  # ndarray fields in process take a different fast path than lists
+        kw = {k: np.array(v) if isinstance(v, list) else v for k, v in kw.items()}
+    msg = getattr(m, name)(**kw)
+    data = m.encode(msg)
+    assert data == bytes.fromhex(hex_bytes)
+    assert msgpack.packb(msg.to_dict(), use_bin_type=True) == data
+    assert m.decode(data, getattr(m, name)) == msg
+
+
+# Values the array fast path declines or that sit on its edges; the full check decides them.
+ARRAY_EDGES = [
+    # (field of a State, value, accepted)
+    ("pose", [1e308, 1e308, 0.0], True),  # the sum overflows, every element is finite
+    ("pose", np.array([1e308, 1e308, -1e308]), True),
+    ("pose", [1, 2, 3], True),  # ints: full path
+    ("pose", (1.0, 2.0, 3.0), True),
+    ("pose", [np.float64(1.0), np.float32(2.0), np.int64(3)], True),
+    ("pose", np.arange(3, dtype=np.int64), True),
+    ("pose", np.arange(3, dtype=">f8"), True),
+    ("pose", np.arange(6.0)[::-2], True),  # non-contiguous view
+    ("pose", np.arange(3, dtype=np.float32), True),
+    ("pose", np.array([0.0, math.nan, 0.0]), False),
+    ("pose", [0.0, 0.0, -math.inf], False),
+    ("pose", np.array([True, False, True]), False),
+    ("pose", np.array([1j, 0, 0]), False),
+    ("pose", [0.0, 0.0, 10**400], False),
+    ("slip_measured", [0.0, -0.0], True),
+    ("slip_measured", [0.0, 1 - 2**-53], True),
+    ("slip_measured", np.array([0.0, 1.0]), False),  # open upper bound
+    ("slip_measured", [0.0, -5e-324], False),
+    ("V_applied", [100.0, -100.0], True),
+    ("V_applied", np.array([100.00000000000001, 0.0]), False),
+]
+
+
+@pytest.mark.parametrize("field, value, accepted", ARRAY_EDGES)
+def test_array_edges(field, value, accepted):
+    if not accepted:
+        with pytest.raises(MessageError) as info:
+            _state(**{field: value})
+        assert info.value.field == field
+        return
+    s = _state(**{field: value})
+    arr = getattr(s, field)
+    assert type(arr) is np.ndarray and arr.dtype == np.float64 and not arr.flags.writeable
+    assert np.array_equal(arr, np.array(value, dtype=np.float64))
+    assert np.array_equal(np.signbit(arr), np.signbit(np.array(value, dtype=np.float64)))
+    assert m.decode(m.encode(s)) == s
+
+
+def test_arrays_are_copies():
+    pose = np.array([1.0, 2.0, 3.0])
+    s = _state(pose=pose)
+    pose[0] = 9.0
+    assert s.pose[0] == 1.0
+
+
+def test_subclass_fields_are_checked():
+    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+    class Tagged(m.State):
+        tag: str = m._f(m._K_TOKEN, "extra token")
+
+    kw = _fields(_state())
+    assert Tagged(**kw, tag="fine").tag == "fine"
+    with pytest.raises(MessageError) as info:
+        Tagged(**kw, tag="Not A Token")
+    assert info.value.field == "tag"
+    with pytest.raises(MessageError) as info:
+        Tagged(**{**kw, "seq": -1}, tag="fine")
+    assert info.value.field == "seq"
+
+
 # ----- fuzzing: only MessageError, ever -----------------------------------------------------
 
 _FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

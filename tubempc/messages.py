@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -92,6 +92,11 @@ _VERSION = "_v"
 # --------------------------------------------------------------------------------------------
 
 
+# Largest array the fast path of the array checks takes (see _array_check).
+_SMALL_ARRAY = 64
+_FLOATS = frozenset((float,))  # exact type: np.float64 etc. (subclasses) take the full path
+
+
 def _is_int(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
@@ -148,7 +153,8 @@ def _check_str(value: Any, name: str, max_len: int, pattern: re.Pattern | None =
         raise MessageError(f"longer than {max_len} characters ({len(value)})", field=name)
     if pattern is not None and pattern.fullmatch(value) is None:
         raise MessageError(f"must match {pattern.pattern}, got {value[:80]!r}", field=name)
-    _check_utf8(value, name)
+    if not value.isascii():  # ASCII is always valid UTF-8; isascii() is O(1)
+        _check_utf8(value, name)
     return value
 
 
@@ -204,6 +210,50 @@ def _check_array(
     return arr
 
 
+def _array_check(
+    length: int | None, max_len: int, lo: float, hi: float, hi_open: bool
+) -> Callable[[Any, str], np.ndarray]:
+    """The check of one array kind: :func:`_check_array`, with a fast path in front.
+
+    The fast path only accepts, and only what :func:`_check_array` accepts, returning the same
+    fresh read-only float64 copy: a list of exact floats (what msgpack yields) or a 1-D numeric
+    ndarray, small enough that Python comparisons beat numpy reductions (~1 µs each), all
+    finite, in bounds. Anything else, including every invalid value, takes the full check,
+    which words the error.
+    """
+    n_min = 0 if length is None else length
+    n_max = min(max_len if length is None else length, _SMALL_ARRAY)
+    bounded = lo != -math.inf or hi != math.inf
+    kwargs = dict(length=length, max_len=max_len, lo=lo, hi=hi, hi_open=hi_open)
+
+    def check(value: Any, name: str) -> np.ndarray:
+        tv = type(value)
+        if tv is list and n_min <= len(value) <= n_max and _FLOATS.issuperset(map(type, value)):
+            arr = np.array(value, dtype=np.float64)
+        elif (
+            tv is np.ndarray
+            and value.ndim == 1
+            and n_min <= len(value) <= n_max
+            and value.dtype.kind in "iuf"
+        ):
+            arr = value.astype(np.float64)  # always a copy, native float64
+        else:
+            return _check_array(value, name, **kwargs)
+        # Check the copy that the message keeps, as Python floats (the same float64 values).
+        vals = arr.tolist()
+        # A sum of floats is finite only if every term is (inf and NaN propagate).
+        if not math.isfinite(sum(vals)):
+            return _check_array(value, name, **kwargs)
+        if bounded:
+            for x in vals:
+                if x < lo or x > hi or (hi_open and x >= hi):
+                    return _check_array(value, name, **kwargs)
+        arr.setflags(write=False)
+        return arr
+
+    return check
+
+
 def _check_json(value: Any, name: str, depth: int = 0) -> Any:
     """A JSON-able value: None, bool, int (int64), finite float, str, list, str-keyed dict."""
     if depth > MAX_SCENARIO_DEPTH:
@@ -245,10 +295,18 @@ class _Kind:
     is_array: bool = False
 
 
+# The per-kind checks below accept the common case (a plain value of the exact type, in range)
+# inline and hand everything else to the general check, which accepts or refuses exactly as
+# before and words the error.
+
+
 def _k_int(lo: int = 0, hi: int = INT64_MAX) -> _Kind:
-    return _Kind(
-        lambda v, n: _check_int(v, n, lo, hi), {"type": "integer", "minimum": lo, "maximum": hi}
-    )
+    def check(v: Any, n: str) -> int:
+        if type(v) is int and lo <= v <= hi:  # type(True) is bool: bools take the slow path
+            return v
+        return _check_int(v, n, lo, hi)
+
+    return _Kind(check, {"type": "integer", "minimum": lo, "maximum": hi})
 
 
 def _k_float(lo: float = -math.inf, hi: float = math.inf, *, hi_open: bool = False) -> _Kind:
@@ -257,7 +315,13 @@ def _k_float(lo: float = -math.inf, hi: float = math.inf, *, hi_open: bool = Fal
         schema["minimum"] = lo
     if math.isfinite(hi):
         schema["exclusiveMaximum" if hi_open else "maximum"] = hi
-    return _Kind(lambda v, n: _check_float(v, n, lo, hi, hi_open=hi_open), schema)
+
+    def check(v: Any, n: str) -> float:
+        if type(v) is float and lo <= v <= hi and math.isfinite(v) and not (hi_open and v >= hi):
+            return v
+        return _check_float(v, n, lo, hi, hi_open=hi_open)
+
+    return _Kind(check, schema)
 
 
 def _k_array(
@@ -278,13 +342,7 @@ def _k_array(
         schema.update(minItems=length, maxItems=length)
     else:
         schema["maxItems"] = max_len
-    return _Kind(
-        lambda v, n: _check_array(
-            v, n, length=length, max_len=max_len, lo=lo, hi=hi, hi_open=hi_open
-        ),
-        schema,
-        is_array=True,
-    )
+    return _Kind(_array_check(length, max_len, lo, hi, hi_open), schema, is_array=True)
 
 
 def _k_str(max_len: int, pattern: re.Pattern | None = None) -> _Kind:
@@ -303,9 +361,7 @@ def _k_enum(choices: Sequence[str]) -> _Kind:
     return _Kind(check, {"type": "string", "enum": list(choices)})
 
 
-_K_NAME = _Kind(
-    lambda v, n: check_name(v, n), {"type": "string", "pattern": f"^{ROBOT_ID_PATTERN}$"}
-)
+_K_NAME = _Kind(check_name, {"type": "string", "pattern": f"^{ROBOT_ID_PATTERN}$"})
 _K_SEQ = _k_int()
 _K_STAMP = _k_int()
 _K_TOKEN = _k_str(MAX_TOKEN_LEN, _TOKEN_RE)
@@ -362,15 +418,15 @@ class Message:
     SCHEMA: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            kind: _Kind = f.metadata["kind"]
-            object.__setattr__(self, f.name, kind.check(getattr(self, f.name), f.name))
+        setattr_ = object.__setattr__
+        for name, check, _ in _table(type(self)):
+            setattr_(self, name, check(getattr(self, name), name))
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        for f in dataclasses.fields(self):
-            a, b = getattr(self, f.name), getattr(other, f.name)
+        for name, _, _ in _table(type(self)):
+            a, b = getattr(self, name), getattr(other, name)
             if isinstance(a, np.ndarray):
                 if not np.array_equal(a, b):
                     return False
@@ -383,14 +439,32 @@ class Message:
     def to_dict(self) -> dict:
         """The payload map (arrays as lists of floats), tag and version included."""
         out: dict[str, Any] = {_TAG: self.SCHEMA, _VERSION: SCHEMA_VERSION}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
+        for name, _, _ in _table(type(self)):
+            value = getattr(self, name)
             if isinstance(value, np.ndarray):
                 value = value.tolist()
             elif isinstance(value, tuple):
                 value = list(value)
-            out[f.name] = value
+            out[name] = value
         return out
+
+
+_TABLES: dict[type, tuple[tuple[str, Any, bool], ...]] = {}
+
+
+def _table(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """``(name, check, is_array)`` per field of ``cls``, in order; computed once per class
+    (``dataclasses.fields`` costs a few µs per call)."""
+    try:
+        return _TABLES[cls]
+    except KeyError:
+        pass
+    table = tuple(
+        (f.name, f.metadata["kind"].check, f.metadata["kind"].is_array)
+        for f in dataclasses.fields(cls)
+    )
+    _TABLES[cls] = table
+    return table
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -539,6 +613,34 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 """Schema name → message class."""
 
 
+def _compile_post_init(cls: type[Message]) -> Callable[[Message], None]:
+    """``Message.__post_init__`` unrolled for ``cls``: the same checks in the same order, minus
+    the loop's per-field overhead (~0.15 µs a field, 2 µs for a Diagnostics). A subclass of
+    ``cls`` may have more fields: it gets the generic loop."""
+    ns: dict[str, Any] = {
+        "_set": object.__setattr__,
+        "_cls": cls,
+        "_generic": Message.__post_init__,
+    }
+    lines = [
+        "def __post_init__(self):",
+        "    if type(self) is not _cls:",
+        "        return _generic(self)",
+    ]
+    for i, (name, check, _) in enumerate(_table(cls)):
+        ns[f"_check{i}"] = check
+        lines.append(f"    _set(self, {name!r}, _check{i}(self.{name}, {name!r}))")
+    exec("\n".join(lines), ns)  # the text is built from the class's field names only
+    fn = ns["__post_init__"]
+    fn.__qualname__ = f"{cls.__qualname__}.__post_init__"
+    return fn
+
+
+for _cls in MESSAGE_TYPES.values():
+    _cls.__post_init__ = _compile_post_init(_cls)  # type: ignore[method-assign]
+del _cls
+
+
 # --------------------------------------------------------------------------------------------
 # Codec
 # --------------------------------------------------------------------------------------------
@@ -546,9 +648,33 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 
 def encode(msg: Message) -> bytes:
     """Encode a message as a msgpack map (see the module docstring)."""
-    if not isinstance(msg, Message) or type(msg).SCHEMA not in MESSAGE_TYPES:
-        raise MessageError(f"not a tubempc message: {type(msg).__name__}", field="_t")
-    return msgpack.packb(msg.to_dict(), use_bin_type=True)
+    cls = type(msg)
+    if cls not in _ENCODE_TABLES:  # not one of ours exactly: the general path
+        if not isinstance(msg, Message) or cls.SCHEMA not in MESSAGE_TYPES:
+            raise MessageError(f"not a tubempc message: {cls.__name__}", field="_t")
+        return msgpack.packb(msg.to_dict(), use_bin_type=True)
+    # Same map as ``to_dict`` (same key order, so the same bytes), from a precomputed table.
+    # The fields were validated on construction and are immutable: nothing to re-check.
+    out: dict[str, Any] = {_TAG: cls.SCHEMA, _VERSION: SCHEMA_VERSION}
+    for name, is_array in _ENCODE_TABLES[cls]:
+        value = getattr(msg, name)
+        out[name] = value.tolist() if is_array else value
+    return msgpack.packb(out, use_bin_type=True)
+
+
+# For the exact message classes: (name, is_array) per field, where every value of an is_array
+# field is an ndarray (the checks make sure). RunInfo.robots (a tuple) keeps the general path.
+_ENCODE_TABLES: dict[type, tuple[tuple[str, bool], ...]] = {
+    cls: tuple((name, is_array) for name, _, is_array in _table(cls))
+    for cls in MESSAGE_TYPES.values()
+    if cls is not RunInfo
+}
+
+# Exact key set of each message's payload map, for decode's fast path.
+_PAYLOAD_KEYS: dict[type, frozenset[str]] = {
+    cls: frozenset((_TAG, _VERSION, *(name for name, _, _ in _table(cls))))
+    for cls in MESSAGE_TYPES.values()
+}
 
 
 def _unpack(data: Any) -> dict:
@@ -608,6 +734,22 @@ def decode(data: Any, expected_type: type[Message] | None = None) -> Message:
 
 def _decode(data: Any, expected_type: type[Message] | None) -> Message:
     obj = _unpack(data)
+    tag = obj.get(_TAG)
+    cls = MESSAGE_TYPES.get(tag) if type(tag) is str else None
+    if cls is not None and obj.keys() == _PAYLOAD_KEYS[cls]:
+        # Fast path: exactly the expected keys (so all are str, none missing, none extra); the
+        # remaining checks run in the same order as below.
+        if expected_type is not None and cls is not expected_type:
+            raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
+        version = obj.pop(_VERSION)
+        # msgpack yields only exact ints (never bools or subclasses), so this is _is_int().
+        if type(version) is not int or version != SCHEMA_VERSION:
+            raise MessageError(
+                f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
+                field=_VERSION,
+            )
+        del obj[_TAG]
+        return cls(**obj)
     for key in obj:
         if not isinstance(key, str):
             raise MessageError(
