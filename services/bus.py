@@ -75,10 +75,10 @@ QOS: dict[str, QoS] = {
     # The control loop: highest priority, never blocks. States leave the plant as one burst per
     # tick (every robot), so they are batched: an express message takes a whole slot of the
     # 16-batch REAL_TIME queue and a burst of more than ~16-28 robots was dropped (measured:
-    # 200 robots × 10 ticks lost 29 of 2000 express, none batched). Commands leave one by one
-    # as each is computed: express.
+    # 200 robots × 10 ticks lost 29 of 2000 express, none batched). A fleet controller answers
+    # a tick's states as one batch, so its commands leave as a burst too: batched as well.
     "state": QoS(zenoh.Priority.REAL_TIME, _DROP, express=False),
-    "cmd": QoS(zenoh.Priority.REAL_TIME, _DROP, express=True),
+    "cmd": QoS(zenoh.Priority.REAL_TIME, _DROP, express=False),
     # Observability: below the loop, batched for throughput, dropped under congestion.
     "diag": QoS(zenoh.Priority.DATA, _DROP, express=False),
     "events": QoS(zenoh.Priority.DATA, _DROP, express=False),

@@ -175,12 +175,17 @@ def main(
     ready_event: threading.Event | None = None,
     switch_interval_s: float = 0.0005,
     min_batch: int = 4,
+    gather_s: float = 0.0003,
+    gather_max_s: float = 0.003,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
     States that arrive together are answered together: from ``min_batch`` robots on, the
     online tube MPCs are stepped as one batch (:class:`tubempc.controllers.fleet.FleetStepper`;
-    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own."""
+    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. A
+    controller serving more than one robot waits, after a state, for ``gather_s`` without a
+    new one (at most ``gather_max_s``) before it steps what it has: a tick's burst is then one
+    batch. One robot is answered at once."""
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
     ref = build_reference(scenario)
@@ -309,13 +314,12 @@ def main(
 
         stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
 
-        def publish(robot: str, st: m.State, cmd, V: np.ndarray) -> None:
-            cmd_pub, diag_pub = pubs[robot]
+        def publish_command(robot: str, st: m.State, cmd, V: np.ndarray) -> tuple[int, int]:
             seq = seqs[robot]
             seqs[robot] += 1
             now = time.time_ns()
             bus.put_message(
-                cmd_pub,
+                pubs[robot][0],
                 m.Command(
                     robot=robot,
                     seq=seq,
@@ -330,9 +334,12 @@ def main(
                 ),
             )
             stats.commands += 1
+            return seq, now
+
+        def publish_diagnostics(robot: str, st: m.State, cmd, seq: int, now: int) -> None:
             d = cmd.diag
             bus.put_message(
-                diag_pub,
+                pubs[robot][1],
                 m.Diagnostics(
                     robot=robot,
                     seq=seq,
@@ -359,11 +366,19 @@ def main(
                 except queue.Empty:
                     continue
                 batch = [first]
-                while len(batch) < 100_000:  # drain: answer only the newest state of each robot
+                # Drain (answer only the newest state of each robot). Serving a fleet, a burst of
+                # states (one tick of every robot) trickles in over a millisecond or so: wait
+                # for a quiet gap of `gather_s` (at most `gather_max_s` in all) so that the
+                # burst is stepped as one batch rather than as a first slice and the rest.
+                wait = gather_s if len(ctrls) + len(ready_made) > 1 else 0.0
+                t_first = time.monotonic()
+                while len(batch) < 100_000:
                     try:
-                        batch.append(inbox.get_nowait())
+                        batch.append(inbox.get(timeout=wait) if wait else inbox.get_nowait())
                     except queue.Empty:
                         break
+                    if wait and time.monotonic() - t_first > gather_max_s:
+                        wait = 0.0
                 newest: dict[str, m.State] = {}
                 for key, payload in batch:
                     if key == keys.DESIGN_INFO:
@@ -426,6 +441,7 @@ def main(
                     answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
                 except Exception as e:  # noqa: BLE001 - never crash the loop
                     answers = [e] * len(todo)
+                sent = []  # every command first (the robots wait for them), then diagnostics
                 for (robot, st, _, _), cmd in zip(todo, answers):
                     try:
                         if isinstance(cmd, Exception):
@@ -437,7 +453,9 @@ def main(
                         stats.errors += 1
                         log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
                         continue
-                    publish(robot, st, cmd, V)
+                    sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
+                for robot, st, cmd, seq, now in sent:
+                    publish_diagnostics(robot, st, cmd, seq, now)
         finally:
             plant_watch.undeclare()
             for sub in subs:

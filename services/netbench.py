@@ -25,7 +25,10 @@ controller``, ``tubempc recorder``) and this process standing in for the plant.
    splits it). The latency of each robot's loop is measured from its own state's publication
    to its command's arrival; a command that does not come counts as infinitely late. ``M`` is
    ramped (doubling, then bisection between the last size that met the criterion and the first
-   that did not); the criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4.
+   that did not); the criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4,
+   and for two timings of the robots' sampling instants: ``synchronous`` (every state at the
+   tick, one burst: the headline, the worst case) and ``phased`` (robot ``j`` of ``M`` at
+   ``j·Ts/M``, as robots with clocks of their own sample).
 
 Percentiles are nearest-rank (a missing command, +inf, ranks last). No wall-clock threshold is
 asserted anywhere: the numbers are reported, and judged in ``docs/performance-network.md``.
@@ -86,6 +89,9 @@ class NetBenchOptions:
     fleet_periods : measured periods per point (``fleet_warmup`` more at most, until every robot
         has been answered once: the controllers build a robot's MPC at its first state).
     fleet_recorder : run the recorder during the fleet points (the deployment does).
+    fleet_timings : how the robots' sampling instants lie in a period: ``"synchronous"`` (all
+        at the tick, one burst: the worst case) and/or ``"phased"`` (robot ``j`` of ``M`` at
+        ``j·Ts/M``: robots with clocks of their own).
     time_budget_s : a ramp stops starting new points once the run is this old.
     """
 
@@ -99,6 +105,7 @@ class NetBenchOptions:
     fleet_warmup: int = 8
     refine: int = 3
     fleet_recorder: bool = True
+    fleet_timings: tuple[str, ...] = ("synchronous", "phased")
     latency_fraction: float = 0.10
     time_budget_s: float = 900.0
     start_timeout_s: float = 60.0
@@ -393,10 +400,16 @@ def _fleet_point(
     robots: list[str],
     opt: NetBenchOptions,
     snap: Callable[[], dict] | None = None,
+    timing: str = "synchronous",
 ) -> dict:
     """One fleet size: warm-up periods (until one period is answered in full, at most
     ``fleet_warmup``), then ``fleet_periods`` measured periods at ``Ts``. ``snap()`` gives the
-    CPU times of the processes involved, read around the measured periods."""
+    CPU times of the processes involved, read around the measured periods. ``timing``: every
+    state at the tick (``"synchronous"``), or robot ``j`` at ``j·Ts/M`` after it
+    (``"phased"``)."""
+    if timing not in ("synchronous", "phased"):
+        raise ValueError(f"timing must be 'synchronous' or 'phased', not {timing!r}")
+    phased = timing == "phased"
     Ts = fleet.Ts
     limit_ms = opt.latency_fraction * Ts * 1e3
     sent: dict[tuple[str, int], int] = {}
@@ -424,16 +437,20 @@ def _fleet_point(
             cpu0 = (time.monotonic(), snap())
         t_tick = time.perf_counter_ns()
         batch = []
-        for r, st in payloads:
+        slot = Ts / len(robots)
+        for j, (r, st) in enumerate(payloads):
+            if phased:
+                time.sleep(max(0.0, next_tick + j * slot - time.monotonic()))
             data = m.encode(st)
             t = time.perf_counter_ns()
             pubs[r].put(data)
             batch.append((r, st.k))
             sent[(r, st.k)] = t
-            tick_of[(r, st.k)] = t_tick
+            tick_of[(r, st.k)] = t if phased else t_tick
         burst_ms.append((time.perf_counter_ns() - t_tick) * 1e-6)
         # the plant's own work (next states) after the latency window, like the plant service
-        time.sleep(max(0.0, next_tick + 0.5 * Ts - time.monotonic()))
+        if not phased:
+            time.sleep(max(0.0, next_tick + 0.5 * Ts - time.monotonic()))
         collect()
         if measuring:
             measured.extend(batch)
@@ -463,6 +480,7 @@ def _fleet_point(
     p99 = _rank(lat, 99)
     return {
         "robots": len(robots),
+        "timing": timing,
         "latency_ms": _summary(lat),
         "from_tick_ms": _summary(from_tick),
         "step_ms": _summary(steps),
@@ -520,6 +538,7 @@ def measure_fleet(
     t_start: float,
     progress: Callable[[str], None],
     recorder_pid: int | None = None,
+    timing: str = "synchronous",
 ) -> dict:
     """Ramp the fleet served by ``processes`` controller processes; see the module docstring."""
     sizes = sorted({int(s) for s in opt.fleet_sizes if s > 0})
@@ -541,12 +560,12 @@ def measure_fleet(
         topo.wait_for(ctl_names, opt.start_timeout_s, children)
 
         def run(M: int) -> dict:
-            progress(f"fleet: {processes} controller process(es), {M} robots")
+            progress(f"fleet ({timing}): {processes} controller process(es), {M} robots")
             pids = {"controllers": [c.proc.pid for c in children]}
             if recorder_pid is not None:
                 pids["recorder"] = [recorder_pid]
             point = _fleet_point(
-                session, fleet, pubs, inbox, names[:M], opt, lambda: _cpu_snapshot(pids)
+                session, fleet, pubs, inbox, names[:M], opt, lambda: _cpu_snapshot(pids), timing
             )
             point["controllers_alive"] = all(c.alive() for c in children)
             points.append(point)
@@ -800,18 +819,22 @@ def run_network_bench(
                     with _started(fleet_rec):
                         if fleet_rec:
                             topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
-                        for P in opt.fleet_processes:
-                            fleet_out[str(P)] = measure_fleet(
-                                topo,
-                                fleet,
-                                P,
-                                ctrl_argv,
-                                logs,
-                                opt,
-                                t_start,
-                                say,
-                                recorder_pid=fleet_rec[0].proc.pid if fleet_rec else None,
-                            )
+                        for timing in opt.fleet_timings:
+                            fleet_out[timing] = {
+                                str(P): measure_fleet(
+                                    topo,
+                                    fleet,
+                                    P,
+                                    ctrl_argv,
+                                    logs,
+                                    opt,
+                                    t_start,
+                                    say,
+                                    recorder_pid=fleet_rec[0].proc.pid if fleet_rec else None,
+                                    timing=timing,
+                                )
+                                for P in opt.fleet_processes
+                            }
                     if fleet_rec:
                         fleet_out_rec = _recorder_stats(work / "rec-fleet.mcap")
                     else:
@@ -819,16 +842,32 @@ def run_network_bench(
     head = cases["router+recorder"]["loop_ms"]
     out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
     out["loop_latency"] = cases
-    one = fleet_out.get("1", {})
+    limit = opt.latency_fraction * Ts * 1e3
+    timings = {
+        timing: {
+            "robots_per_process": int(by_p.get("1", {}).get("max_robots", 0)),
+            "by_processes": {P: r["max_robots"] for P, r in by_p.items()},
+            "throughput_estimate": _throughput(by_p, Ts, limit),
+            "details": by_p,
+        }
+        for timing, by_p in fleet_out.items()
+    }
+    # the headline is the first timing measured (by default the synchronous burst, the
+    # worst case); every timing is under "timings"
+    head_timing = opt.fleet_timings[0] if opt.fleet_timings else None
+    head = timings.get(head_timing, {"robots_per_process": 0, "by_processes": {}, "details": {}})
     out["fleet"] = {
-        "robots_per_process": int(one.get("max_robots", 0)),
+        "robots_per_process": head["robots_per_process"],
+        "timing": head_timing,
         "Ts_s": Ts,
-        "criterion_ms": round(opt.latency_fraction * Ts * 1e3, 3),
+        "criterion_ms": round(limit, 3),
         "recorder": bool(opt.fleet_recorder),
         "recorder_counts": fleet_out_rec,
-        "by_processes": {P: r["max_robots"] for P, r in fleet_out.items()},
-        "throughput_estimate": _throughput(fleet_out, Ts, opt.latency_fraction * Ts * 1e3),
-        "details": fleet_out,
+        "by_processes": head["by_processes"],
+        "throughput_estimate": head.get("throughput_estimate", {}),
+        "details": head["details"],
+        "timings": {t: {k: v for k, v in d.items() if k != "details"} for t, d in timings.items()},
+        "details_by_timing": {t: d["details"] for t, d in timings.items()},
     }
     out["wall_time_s"] = round(time.monotonic() - t_start, 1)
     return out
@@ -882,29 +921,37 @@ def format_network_table(result: dict) -> str:
         "",
         f"Fleet at Ts = {fl['Ts_s']} s, criterion p99 ≤ {fl['criterion_ms']} ms "
         f"(recorder {'on' if fl['recorder'] else 'off'}): "
-        f"**{fl['robots_per_process']} robots per process**.",
+        f"**{fl['robots_per_process']} robots per process** ({fl['timing']} sampling"
+        + "".join(
+            f"; {t['robots_per_process']} {name}"
+            for name, t in fl.get("timings", {}).items()
+            if name != fl["timing"]
+        )
+        + ").",
         "",
-        "| processes | max robots | first failing | robots: latency p50 / p99 [ms], missed |",
-        "|---|---|---|---|",
+        "| sampling | processes | max robots | first failing | robots: latency p50 / p99 [ms], "
+        "missed |",
+        "|---|---|---|---|---|",
     ]
-    for P, r in fl["details"].items():
-        pts = ", ".join(
-            f"{p['robots']}: {f(p['latency_ms']['p50'])} / {f(p['latency_ms']['p99'])}"
-            f"{', ' + str(p['missed']) if p['missed'] else ''}"
-            for p in r["points"]
-        )
-        first = r["first_failing"] if r["first_failing"] is not None else "— (ramp end)"
-        lines.append(f"| {P} | {r['max_robots']} | {first} | {pts} |")
-    te = fl.get("throughput_estimate") or {}
-    if "controller_cpu_ms_per_state" in te:
-        lines.append(
-            f"\nCPU per answered state at {te['from_point']} robots: controller "
-            f"{te['controller_cpu_ms_per_state']:.3f} ms, recorder "
-            f"{f(te.get('recorder_cpu_ms_per_state'))} ms, plant + router "
-            f"{f(te.get('bench_cpu_ms_per_state'))} ms. One core per controller would serve "
-            f"{te['robots_in_limit_one_core']} robots within {fl['criterion_ms']} ms and "
-            f"{te['robots_in_period_one_core']} within one period."
-        )
+    by_timing = fl.get("details_by_timing") or {fl["timing"]: fl["details"]}
+    for name, details in by_timing.items():
+        for P, r in details.items():
+            pts = ", ".join(
+                f"{p['robots']}: {f(p['latency_ms']['p50'])} / {f(p['latency_ms']['p99'])}"
+                f"{', ' + str(p['missed']) if p['missed'] else ''}"
+                for p in r["points"]
+            )
+            first = r["first_failing"] if r["first_failing"] is not None else "— (ramp end)"
+            lines.append(f"| {name} | {P} | {r['max_robots']} | {first} | {pts} |")
+    for name, t in fl.get("timings", {}).items():
+        te = t.get("throughput_estimate") or {}
+        if "controller_cpu_ms_per_state" in te:
+            lines.append(
+                f"\n{name}: CPU per answered state at {te['from_point']} robots: controller "
+                f"{te['controller_cpu_ms_per_state']:.3f} ms, recorder "
+                f"{f(te.get('recorder_cpu_ms_per_state'))} ms, plant + router "
+                f"{f(te.get('bench_cpu_ms_per_state'))} ms."
+            )
     return "\n".join(lines)
 
 

@@ -81,6 +81,24 @@ def test_fleet_points(result):
 
 
 @pytest.mark.network
+def test_every_sampling_timing_is_measured(result):
+    fl = result["fleet"]
+    assert fl["timing"] == "synchronous"
+    assert set(fl["timings"]) == {"synchronous", "phased"}
+    assert fl["timings"]["synchronous"]["robots_per_process"] == fl["robots_per_process"]
+    for name, details in fl["details_by_timing"].items():
+        assert set(details) == {str(p) for p in TINY.fleet_processes}
+        for detail in details.values():
+            assert all(p["timing"] == name for p in detail["points"])
+            assert all(p["samples"] == p["robots"] * TINY.fleet_periods for p in detail["points"])
+
+
+def test_an_unknown_timing_is_refused():
+    with pytest.raises(ValueError, match="timing"):
+        netbench._fleet_point(None, None, {}, None, ["r0"], TINY, timing="sometimes")
+
+
+@pytest.mark.network
 def test_table(result):
     text = netbench.format_network_table(result)
     assert "router+recorder" in text and "robots per process" in text

@@ -366,8 +366,12 @@ class BatchTubeMPC:
     ``qp_time_s`` of a result are its share of the batch's time.
     """
 
-    #: Stack sizes are rounded up to powers of two (unused blocks are dummies), so a fleet
-    #: whose batches vary in size sets up only a few solvers.
+    #: Stack sizes are rounded up to a multiple of ``STACK_STEP`` (the unused blocks are
+    #: dummies, a few % of the work) and the ``MAX_STACKS`` last used are kept: a fleet's
+    #: batches are mostly the whole fleet, and a new size costs one PIQP set-up.
+    STACK_STEP = 4
+    MAX_STACKS = 8
+
     def __init__(self, config: TubeMPCConfig):
         if config.formulation != "sparse":
             raise ValueError("BatchTubeMPC needs the sparse formulation")
@@ -388,10 +392,13 @@ class BatchTubeMPC:
         self._stacks: dict[int, BatchNominalMPC] = {}
 
     def _stack(self, c: int) -> BatchNominalMPC:
-        cap = 1 << max(0, (c - 1).bit_length())
-        st = self._stacks.get(cap)
+        cap = -(-c // self.STACK_STEP) * self.STACK_STEP
+        st = self._stacks.pop(cap, None)
         if st is None:
-            st = self._stacks[cap] = BatchNominalMPC(self._template, cap)
+            st = BatchNominalMPC(self._template, cap)
+            if len(self._stacks) >= self.MAX_STACKS:  # the least recently used goes
+                self._stacks.pop(next(iter(self._stacks)))
+        self._stacks[cap] = st  # most recently used last
         return st
 
     def step(
