@@ -20,15 +20,16 @@ controller``, ``tubempc recorder``) and this process standing in for the plant.
    compute time (``Command.step_time_ms``) is reported, so ``loop - step`` is what the bus and
    the services' Python cost.
 5. **Fleet** (:func:`measure_fleet`): a synthetic plant publishes the states of ``M`` robots at
-   every tick of ``Ts`` (realtime) through the embedded router, with the recorder on;
-   ``P`` controller processes share the fleet (``--robots`` round robin, as the launcher
-   splits it). The latency of each robot's loop is measured from its own state's publication
-   to its command's arrival; a command that does not come counts as infinitely late. ``M`` is
-   ramped (doubling, then bisection between the last size that met the criterion and the first
-   that did not); the criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4,
-   and for two timings of the robots' sampling instants: ``synchronous`` (every state at the
-   tick, one burst: the headline, the worst case) and ``phased`` (robot ``j`` of ``M`` at
-   ``j·Ts/M``, as robots with clocks of their own sample).
+   every tick of ``Ts`` (realtime) through the embedded router; ``P`` controller processes
+   share the fleet (``--robots`` round robin, as the launcher splits it). The latency of
+   each robot's loop is measured from its own state's publication to its command's arrival;
+   a command that does not come counts as infinitely late. ``M`` is ramped (doubling, then
+   bisection between the last size that met the criterion and the first that did not); the
+   criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4, for each case of
+   :data:`FLEET_CASES`: the timing of the robots' sampling instants (``synchronous``: every
+   state at the tick, one burst, the worst case; ``phased``: robot ``j`` of ``M`` at
+   ``j·Ts/M``, as robots with clocks of their own sample) and whether the recorder runs. The
+   headline is ``synchronous`` with the recorder.
 
 Percentiles are nearest-rank (a missing command, +inf, ranks last). No wall-clock threshold is
 asserted anywhere: the numbers are reported, and judged in ``docs/performance-network.md``.
@@ -78,6 +79,15 @@ BENCH_DISTANCE_M = 700.0
 """Length of the benchmark's reference (the shipped 70 m run has only 276 steps)."""
 
 
+FLEET_CASES: dict[str, tuple[str, bool]] = {
+    "synchronous": ("synchronous", True),
+    "phased": ("phased", True),
+    "synchronous-no-recorder": ("synchronous", False),
+    "phased-no-recorder": ("phased", False),
+}
+"""Fleet case name → (timing of the robots' sampling instants, recorder running)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class NetBenchOptions:
     """Counts and bounds of one network benchmark run (``quick`` and the tests lower them).
@@ -88,10 +98,10 @@ class NetBenchOptions:
     fleet_processes : controller process counts to measure.
     fleet_periods : measured periods per point (``fleet_warmup`` more at most, until every robot
         has been answered once: the controllers build a robot's MPC at its first state).
-    fleet_recorder : run the recorder during the fleet points (the deployment does).
-    fleet_timings : how the robots' sampling instants lie in a period: ``"synchronous"`` (all
-        at the tick, one burst: the worst case) and/or ``"phased"`` (robot ``j`` of ``M`` at
-        ``j·Ts/M``: robots with clocks of their own).
+    fleet_cases : the fleet cases to measure (:data:`FLEET_CASES`), the first one the headline:
+        how the robots' sampling instants lie in a period — ``synchronous`` (all at the tick,
+        one burst: the worst case) or ``phased`` (robot ``j`` of ``M`` at ``j·Ts/M``: robots
+        with clocks of their own) — and whether the recorder runs (the deployment has one).
     time_budget_s : a ramp stops starting new points once the run is this old.
     """
 
@@ -104,8 +114,7 @@ class NetBenchOptions:
     fleet_periods: int = 20
     fleet_warmup: int = 8
     refine: int = 3
-    fleet_recorder: bool = True
-    fleet_timings: tuple[str, ...] = ("synchronous", "phased")
+    fleet_cases: tuple[str, ...] = ("synchronous", "phased", "phased-no-recorder")
     latency_fraction: float = 0.10
     time_budget_s: float = 900.0
     start_timeout_s: float = 60.0
@@ -721,6 +730,9 @@ def run_network_bench(
     ``options``, ``wall_time_s``.
     """
     opt = options or NetBenchOptions.for_mode(quick)
+    for name in opt.fleet_cases:
+        if name not in FLEET_CASES:
+            raise ValueError(f"unknown fleet case {name!r}: {list(FLEET_CASES)}")
 
     def say(msg: str) -> None:
         if progress is not None:
@@ -749,7 +761,7 @@ def run_network_bench(
         )
         cases: dict = {}
         fleet_out: dict = {}
-        fleet_out_rec = None
+        fleet_recs: dict = {}
         for kind in ("router", "peer"):
             with contextlib.ExitStack() as stack:
                 topo = _Topology(kind, stack)
@@ -801,26 +813,19 @@ def run_network_bench(
                             res["recorder_view_loop_ms"] = _recorder_view(rec_path)
                         cases[case] = res
                 if kind == "router":
-                    if opt.fleet_recorder:
-                        fleet_rec = [
-                            _Child(
-                                "recorder-fleet",
-                                service_argv(
-                                    "recorder",
-                                    *topo.child_args(),
-                                    "--out",
-                                    str(work / "rec-fleet.mcap"),
-                                ),
-                                logs,
-                            )
-                        ]
-                    else:
+                    for name in opt.fleet_cases:
+                        timing, with_rec = FLEET_CASES[name]
+                        rec_path = work / f"rec-fleet-{name}.mcap"
                         fleet_rec = []
-                    with _started(fleet_rec):
-                        if fleet_rec:
-                            topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
-                        for timing in opt.fleet_timings:
-                            fleet_out[timing] = {
+                        if with_rec:
+                            argv = service_argv(
+                                "recorder", *topo.child_args(), "--out", str(rec_path)
+                            )
+                            fleet_rec = [_Child(f"recorder-fleet-{name}", argv, logs)]
+                        with _started(fleet_rec):
+                            if fleet_rec:
+                                topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
+                            fleet_out[name] = {
                                 str(P): measure_fleet(
                                     topo,
                                     fleet,
@@ -835,39 +840,40 @@ def run_network_bench(
                                 )
                                 for P in opt.fleet_processes
                             }
-                    if fleet_rec:
-                        fleet_out_rec = _recorder_stats(work / "rec-fleet.mcap")
-                    else:
-                        fleet_out_rec = None
+                        fleet_recs[name] = _recorder_stats(rec_path) if with_rec else None
     head = cases["router+recorder"]["loop_ms"]
     out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
     out["loop_latency"] = cases
     limit = opt.latency_fraction * Ts * 1e3
-    timings = {
-        timing: {
+    by_case = {
+        name: {
+            "timing": FLEET_CASES[name][0],
+            "recorder": FLEET_CASES[name][1],
             "robots_per_process": int(by_p.get("1", {}).get("max_robots", 0)),
             "by_processes": {P: r["max_robots"] for P, r in by_p.items()},
             "throughput_estimate": _throughput(by_p, Ts, limit),
+            "recorder_counts": fleet_recs.get(name),
             "details": by_p,
         }
-        for timing, by_p in fleet_out.items()
+        for name, by_p in fleet_out.items()
     }
-    # the headline is the first timing measured (by default the synchronous burst, the
-    # worst case); every timing is under "timings"
-    head_timing = opt.fleet_timings[0] if opt.fleet_timings else None
-    head = timings.get(head_timing, {"robots_per_process": 0, "by_processes": {}, "details": {}})
+    # the headline is the first case (by default the synchronous burst with the recorder, the
+    # worst case); every case is under "cases"
+    head_case = opt.fleet_cases[0] if opt.fleet_cases else None
+    head = by_case.get(head_case, {"robots_per_process": 0, "by_processes": {}, "details": {}})
     out["fleet"] = {
         "robots_per_process": head["robots_per_process"],
-        "timing": head_timing,
+        "case": head_case,
+        "timing": head.get("timing"),
+        "recorder": head.get("recorder"),
         "Ts_s": Ts,
         "criterion_ms": round(limit, 3),
-        "recorder": bool(opt.fleet_recorder),
-        "recorder_counts": fleet_out_rec,
+        "recorder_counts": head.get("recorder_counts"),
         "by_processes": head["by_processes"],
         "throughput_estimate": head.get("throughput_estimate", {}),
         "details": head["details"],
-        "timings": {t: {k: v for k, v in d.items() if k != "details"} for t, d in timings.items()},
-        "details_by_timing": {t: d["details"] for t, d in timings.items()},
+        "cases": {n: {k: v for k, v in d.items() if k != "details"} for n, d in by_case.items()},
+        "details_by_case": {n: d["details"] for n, d in by_case.items()},
     }
     out["wall_time_s"] = round(time.monotonic() - t_start, 1)
     return out
@@ -920,21 +926,20 @@ def format_network_table(result: dict) -> str:
     lines += [
         "",
         f"Fleet at Ts = {fl['Ts_s']} s, criterion p99 ≤ {fl['criterion_ms']} ms "
-        f"(recorder {'on' if fl['recorder'] else 'off'}): "
-        f"**{fl['robots_per_process']} robots per process** ({fl['timing']} sampling"
+        f"({fl['case']}): **{fl['robots_per_process']} robots per process**"
         + "".join(
             f"; {t['robots_per_process']} {name}"
-            for name, t in fl.get("timings", {}).items()
-            if name != fl["timing"]
+            for name, t in fl.get("cases", {}).items()
+            if name != fl["case"]
         )
-        + ").",
+        + ".",
         "",
-        "| sampling | processes | max robots | first failing | robots: latency p50 / p99 [ms], "
+        "| case | processes | max robots | first failing | robots: latency p50 / p99 [ms], "
         "missed |",
         "|---|---|---|---|---|",
     ]
-    by_timing = fl.get("details_by_timing") or {fl["timing"]: fl["details"]}
-    for name, details in by_timing.items():
+    by_case = fl.get("details_by_case") or {fl["case"]: fl["details"]}
+    for name, details in by_case.items():
         for P, r in details.items():
             pts = ", ".join(
                 f"{p['robots']}: {f(p['latency_ms']['p50'])} / {f(p['latency_ms']['p99'])}"
@@ -943,7 +948,7 @@ def format_network_table(result: dict) -> str:
             )
             first = r["first_failing"] if r["first_failing"] is not None else "— (ramp end)"
             lines.append(f"| {name} | {P} | {r['max_robots']} | {first} | {pts} |")
-    for name, t in fl.get("timings", {}).items():
+    for name, t in fl.get("cases", {}).items():
         te = t.get("throughput_estimate") or {}
         if "controller_cpu_ms_per_state" in te:
             lines.append(

@@ -4,11 +4,11 @@ Recipe
     1. The Zenoh callback only enqueues ``(key, payload bytes, zenoh timestamp, receive ns)``
        into a bounded queue; a full queue drops the sample and counts it.
     2. A writer thread validates each payload (:func:`tubempc.messages.decode` with the type
-       its key implies, and the robot/service in the payload must match the key) and writes it
-       with :class:`tubempc.recording.RotatingRecorder`: one channel per key, message encoding
-       ``msgpack``, log time = receive time, publish time = the Zenoh timestamp if the sample
-       has one, else the payload's ``stamp_ns``. A refused sample is kept on the ``/_invalid``
-       channel (its key, the reason, its first 64 KiB) and counted.
+       its key implies, and the robot/service in the payload must match the key) and
+       writes it with :class:`tubempc.recording.RotatingRecorder`: one channel per key,
+       message encoding ``msgpack``, log time = receive time, publish time = the Zenoh
+       timestamp if the sample has one, else the payload's ``stamp_ns``. A refused sample is
+       kept on the ``/_invalid`` channel (its key, the reason, its first 64 KiB) and counted.
     3. The open chunk is flushed to the OS every ``flush_interval_s``: a SIGKILL loses at most
        that much. SIGINT/SIGTERM (or ``stop_event``) drain the queue and finish the file; the
        counts go to an ``Event`` on ``tubempc/events/<service>`` and to ``<stem>.stats.json``
@@ -45,6 +45,7 @@ __all__ = ["RecorderStats", "main", "add_arguments", "from_args", "stats_path_fo
 
 SERVICE = "recorder"
 _STOP = object()
+_PUT = zenoh.SampleKind.PUT
 
 
 @dataclasses.dataclass
@@ -80,11 +81,47 @@ def stats_path_for(recording: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}.stats.json")
 
 
+_KEY_CACHE_MAX = 1 << 16
+"""Keys parsed once and kept (a fleet has a few keys per robot); any further ones every time."""
+
+
+class _KeyInfo:
+    """What a concrete key implies (:func:`_key_info`)."""
+
+    __slots__ = ("cls", "kind", "owner")
+
+    def __init__(self, key: str):
+        self.cls = keys.message_type_for_key(key)  # MessageError for a foreign key
+        self.kind = keys.kind_of(key)
+        self.owner: str | None = None
+        if self.kind in keys.ROBOT_KINDS:
+            self.owner = keys.robot_of(key)
+        elif self.kind == "events":
+            self.owner = keys.service_of(key)
+
+
+_KEYS: dict[str, _KeyInfo] = {}
+
+
+def _key_info(key: str) -> _KeyInfo:
+    """The parsed key; raises MessageError for a key outside tubempc's. Parsed once per key
+    (for the first ``_KEY_CACHE_MAX`` valid keys; any further ones every time)."""
+    info = _KEYS.get(key)
+    if info is None:
+        info = _KeyInfo(key)
+        if len(_KEYS) < _KEY_CACHE_MAX:
+            _KEYS[key] = info
+    return info
+
+
 class _Intake:
     """The subscriber callback: hand over and return. Never blocks, never raises."""
 
     def __init__(self, queue_max: int):
-        self.queue: queue.Queue = queue.Queue(maxsize=queue_max)
+        # SimpleQueue (C, unbounded, never blocks) with the bound kept here, under the lock
+        # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue_max = queue_max
         self._lock = threading.Lock()
         self.received = 0
         self.dropped = 0
@@ -92,20 +129,17 @@ class _Intake:
 
     def __call__(self, sample: zenoh.Sample) -> None:
         recv_ns = time.time_ns()
-        if sample.kind != zenoh.SampleKind.PUT:
+        if sample.kind != _PUT:
             with self._lock:
                 self.deletes += 1
             return
         item = (str(sample.key_expr), sample.payload.to_bytes(), sample.timestamp, recv_ns)
-        try:
-            self.queue.put_nowait(item)
-        except queue.Full:
-            with self._lock:
-                self.received += 1
-                self.dropped += 1
-            return
         with self._lock:
             self.received += 1
+            if 0 < self.queue_max <= self.queue.qsize():
+                self.dropped += 1
+            else:
+                self.queue.put(item)
 
 
 class _Writer(threading.Thread):
@@ -136,12 +170,13 @@ class _Writer(threading.Thread):
                 if item is _STOP:
                     self.consumed_stop = True
                     return
-                if item is not None:
-                    try:
-                        self.process(*item)
-                    except Exception as exc:  # noqa: BLE001 - one bad sample must not stop us
-                        self._refuse(item, exc)
-                self.recorder.maybe_flush()
+                if item is None:
+                    self.recorder.maybe_flush()  # (each write checks the flush itself)
+                    continue
+                try:
+                    self.process(*item)
+                except Exception as exc:  # noqa: BLE001 - one bad sample must not stop us
+                    self._refuse(item, exc)
         except Exception as exc:  # noqa: BLE001 - disk full, file gone...: the writer stops
             self.error = exc
 
@@ -206,14 +241,15 @@ class _Writer(threading.Thread):
 
     @staticmethod
     def _validate(key: str, payload: bytes) -> m.Message:
-        cls = keys.message_type_for_key(key)
-        if cls is None:
+        """Raise :class:`MessageError` unless ``payload`` is a valid message of the type ``key``
+        implies, from the robot/service it names; returns the decoded message."""
+        info = _key_info(key)
+        if info.cls is None:
             raise MessageError("no message is published on this key", field="key")
-        msg = m.decode(payload, expected_type=cls)
-        kind = keys.kind_of(key)
-        if kind in keys.ROBOT_KINDS and msg.robot != keys.robot_of(key):
+        msg = m.decode(payload, expected_type=info.cls)
+        if info.kind in keys.ROBOT_KINDS and msg.robot != info.owner:
             raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
-        if kind == "events" and msg.service != keys.service_of(key):
+        if info.kind == "events" and msg.service != info.owner:
             raise MessageError(f"service {msg.service!r} published on {key!r}", field="service")
         return msg
 

@@ -226,3 +226,22 @@ def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
     assert stepper.batch_errors == 1
     assert isinstance(out[1], Exception)
     assert all(not isinstance(r, Exception) for j, r in enumerate(out) if j != 1)
+
+
+def test_large_and_varying_batches_use_a_bounded_set_of_stacks(robot, rng):
+    sc, art = robot
+    cfg = tube_config(sc, art)
+    batch = BatchTubeMPC(cfg)
+    M = 150  # three stacks: 64 + 64 + 22 (rounded to 24)
+    singles = [OnlineTubeMPC(cfg) for _ in range(M)]
+    batched = [OnlineTubeMPC(cfg) for _ in range(M)]
+    x, A, hu = _inputs(robot, rng, M)
+    for a, b in zip([s.step(x[j], A[j], hu[j]) for j, s in enumerate(singles)],
+                    batch.step(batched, x, A, hu)):  # fmt: skip
+        assert a.status == b.status
+        np.testing.assert_allclose(b.u, a.u, atol=1e-7)
+    for size in rng.integers(1, M, 40):  # a loaded controller drains queues of any length
+        x, A, hu = _inputs(robot, rng, int(size))
+        assert all(r.status == "ok" for r in batch.step(batched[:size], x, A, hu))
+    assert len(batch._stacks) <= BatchTubeMPC.STACK_MAX // BatchTubeMPC.STACK_STEP
+    assert max(batch._stacks) == BatchTubeMPC.STACK_MAX

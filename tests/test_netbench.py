@@ -7,6 +7,7 @@ and positive, and that the bookkeeping is consistent.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -81,16 +82,27 @@ def test_fleet_points(result):
 
 
 @pytest.mark.network
-def test_every_sampling_timing_is_measured(result):
+def test_every_fleet_case_is_measured(result):
     fl = result["fleet"]
-    assert fl["timing"] == "synchronous"
-    assert set(fl["timings"]) == {"synchronous", "phased"}
-    assert fl["timings"]["synchronous"]["robots_per_process"] == fl["robots_per_process"]
-    for name, details in fl["details_by_timing"].items():
+    assert fl["case"] == "synchronous" and fl["timing"] == "synchronous" and fl["recorder"]
+    assert set(fl["cases"]) == set(TINY.fleet_cases)
+    assert fl["cases"]["synchronous"]["robots_per_process"] == fl["robots_per_process"]
+    for name, details in fl["details_by_case"].items():
+        timing, with_rec = netbench.FLEET_CASES[name]
+        assert fl["cases"][name]["recorder"] == with_rec
+        assert (fl["cases"][name]["recorder_counts"] is not None) == with_rec
         assert set(details) == {str(p) for p in TINY.fleet_processes}
         for detail in details.values():
-            assert all(p["timing"] == name for p in detail["points"])
+            assert all(p["timing"] == timing for p in detail["points"])
             assert all(p["samples"] == p["robots"] * TINY.fleet_periods for p in detail["points"])
+            for p in detail["points"]:
+                assert ("recorder" in p["cpu_ms_per_state"]) == with_rec
+
+
+def test_an_unknown_fleet_case_is_refused(tmp_path):
+    opt = dataclasses.replace(TINY, fleet_cases=("sometimes",))
+    with pytest.raises(ValueError, match="fleet case"):
+        netbench.run_network_bench(options=opt)
 
 
 def test_an_unknown_timing_is_refused():

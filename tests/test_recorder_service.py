@@ -1,8 +1,10 @@
-"""The recorder service against a real Zenoh router on 127.0.0.1 (separate processes)."""
+"""The recorder service: against a real Zenoh router on 127.0.0.1 (separate processes), and its
+writer path in process (key cache, intake queue, records against plain validation)."""
 
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import socket
 import subprocess
@@ -11,15 +13,17 @@ import threading
 import time
 from collections import Counter
 
+import msgpack
 import pytest
+import zenoh
+from mcap.stream_reader import StreamReader
 
 from services import bus
 from services import recorder as recorder_service
 from tubempc import keys
 from tubempc import messages as m
 from tubempc import recording as rec
-
-pytestmark = pytest.mark.network
+from tubempc.errors import MessageError
 
 
 def _free_port() -> int:
@@ -133,6 +137,7 @@ def _publishers(session):
     return pubs
 
 
+@pytest.mark.network
 def test_sigterm_records_everything(router, client, tmp_path):
     out = tmp_path / "run.mcap"
     proc = _start_recorder(router, out, 0.2, tmp_path)
@@ -188,6 +193,7 @@ def test_sigterm_records_everything(router, client, tmp_path):
     assert any("payload" in r for r in reasons) and any("robot" in r for r in reasons)
 
 
+@pytest.mark.network
 def test_sigkill_loses_at_most_the_flush_interval(router, client, tmp_path):
     out = tmp_path / "killed.mcap"
     flush_s = 0.2
@@ -224,6 +230,7 @@ def test_sigkill_loses_at_most_the_flush_interval(router, client, tmp_path):
     assert len(seqs) <= len(sent_at)
 
 
+@pytest.mark.network
 def test_drops_are_counted_and_reported(router, client, tmp_path, monkeypatch):
     """A writer that cannot keep up: the intake drops, counts, and says so in an Event."""
     original = rec.RotatingRecorder.write
@@ -269,3 +276,249 @@ def test_drops_are_counted_and_reported(router, client, tmp_path, monkeypatch):
     assert 500 - stats.dropped <= stats.channels[keys.state("r1")] < 500
     assert any(e.kind == "stopped" and '"dropped": ' in e.text for e in events)
     assert rec.scan(out).complete
+
+
+# --------------------------------------------------------------- the writer path, in process
+def _full_validation(key, payload):
+    """Plain validation, as the recorder did before its key cache: the payload decoded with
+    the type of the key, from the robot/service the key names."""
+    cls = keys.message_type_for_key(key)
+    if cls is None:
+        raise MessageError("no message is published on this key", field="key")
+    msg = m.decode(payload, expected_type=cls)
+    kind = keys.kind_of(key)
+    if kind in keys.ROBOT_KINDS and msg.robot != keys.robot_of(key):
+        raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
+    if kind == "events" and msg.service != keys.service_of(key):
+        raise MessageError(f"service {msg.service!r} published on {key!r}", field="service")
+    return msg
+
+
+def _random_messages(rng, n):
+    """n valid ``(key, message)`` (State, Command, Diagnostics, Event), random contents."""
+    out = []
+    for i in range(n):
+        robot = f"r{int(rng.integers(0, 4))}"
+        head = dict(seq=int(rng.integers(0, 2**63)), stamp_ns=int(rng.integers(0, 2**63)))
+        k = int(rng.integers(0, 2**40))
+        if i % 4 == 0:
+            msg = m.State(
+                robot=robot, k=k, t=float(rng.uniform(0, 1e6)), pose=rng.normal(size=3) * 10,
+                slip_measured=rng.uniform(0, 1, 2), V_applied=rng.uniform(-100, 100, 2),
+                status=str(rng.choice(m.STATE_STATUSES)), **head,
+            )  # fmt: skip
+            key = keys.state(robot)
+        elif i % 4 == 1:
+            msg = m.Command(
+                robot=robot, k=k, V=rng.uniform(-100, 100, 2), u=rng.normal(size=2),
+                e=rng.normal(size=3), status=str(rng.choice(["ok", "safe_stop", "hold_last"])),
+                step_time_ms=float(rng.exponential(2)), design_hash="sha256:ab.CD-9", **head,
+            )  # fmt: skip
+            key = keys.cmd(robot)
+        elif i % 4 == 2:
+            sizes = rng.integers(0, 12, 3)
+            msg = m.Diagnostics(
+                robot=robot, k=k, qp_status="solved", qp_iterations=int(rng.integers(0, 99)),
+                qp_time_ms=float(rng.exponential(2)), tube_time_ms=0.0, fallback="none",
+                tube_support=rng.normal(size=sizes[0]), tightened_x_b=rng.normal(size=sizes[1]),
+                tightened_u_b=rng.normal(size=sizes[2]), nominal_state=rng.normal(size=3),
+                **head,
+            )  # fmt: skip
+            key = keys.diag(robot)
+        else:
+            service = f"svc-{robot}"
+            text = str(rng.choice(["", "plain", "naïve ✓ ünïcode", "x" * 4096]))
+            msg = m.Event(service=service, kind="started", text=text, **head)
+            key = keys.events(service)
+        out.append((key, msg))
+    return out
+
+
+_ODD_VALUES = [
+    None, True, False, 0, -1, 2**63, 1.5, -0.0, float("nan"), float("inf"), "", "x" * 300,
+    "r 1", b"bytes", [], {}, [1.0, 2.0], [1.0, float("nan"), 2.0], ["a", "b"], {"a": 1},
+]  # fmt: skip
+
+
+def _mutations(rng, obj):
+    """Variants of a payload map (as bytes), mostly invalid, some valid."""
+    names = list(obj)
+    for _ in range(24):
+        bad = dict(obj)
+        for _ in range(int(rng.integers(1, 3))):
+            bad[names[int(rng.integers(len(names)))]] = _ODD_VALUES[
+                int(rng.integers(len(_ODD_VALUES)))
+            ]
+        yield msgpack.packb(bad, use_bin_type=True)
+    for name in names:
+        yield msgpack.packb({k: v for k, v in obj.items() if k != name}, use_bin_type=True)
+    for extra in ("extra", b"robot", b"_t"):
+        yield msgpack.packb({**obj, extra: 1}, use_bin_type=True)
+    for version in (True, 1.0, 2, "1"):
+        yield msgpack.packb({**obj, "_v": version}, use_bin_type=True)
+    for tag in m.MESSAGE_TYPES:
+        yield msgpack.packb({**obj, "_t": tag}, use_bin_type=True)
+    yield msgpack.packb({**obj, "_t": obj["_t"].encode()}, use_bin_type=True)
+    yield msgpack.packb(obj, use_bin_type=True, use_single_float=True)  # float32 on the wire
+    yield msgpack.packb(obj, use_bin_type=False)  # strings as raw bytes
+    yield msgpack.packb(list(obj.values()), use_bin_type=True)
+    good = msgpack.packb(obj, use_bin_type=True)
+    yield good + b"\x00"
+    for _ in range(8):
+        data = bytearray(good)
+        data[int(rng.integers(len(data)))] = int(rng.integers(256))
+        yield bytes(data)
+        yield good[: int(rng.integers(len(good)))]
+
+
+class _Timestamp:
+    def __init__(self, ns):
+        self.ns = ns
+
+    def get_time_as_ntp64(self):
+        return self
+
+    def as_nanos(self):
+        return self.ns
+
+
+_reserved_service_event = msgpack.packb(  # a valid key, but "run" is no service name
+    {"_t": "tubempc.Event", "_v": 1, "seq": 0, "stamp_ns": 1, "service": "run", "kind": "x",
+     "text": ""},
+)  # fmt: skip
+
+
+def _writer_items(rng):
+    """A stream as the writer gets it: valid messages of every type (with sequence gaps and
+    regressions), fuzzed and spoofed payloads, foreign keys; some with a Zenoh timestamp."""
+    items, seqs = [], Counter()
+    messages = _random_messages(rng, 300)
+    for i, (key, msg) in enumerate(messages):
+        seqs[key] += 1 + (i % 37 == 0)  # a gap now and then
+        seq = seqs[key] - 2 * (i % 53 == 0)  # and a regression
+        payload = msgpack.packb({**msg.to_dict(), "seq": max(seq, 0)}, use_bin_type=True)
+        ts = _Timestamp(10**18 + i) if i % 3 else None
+        items.append((key, payload, ts, 10**18 + 1000 + i))
+        if i % 5 == 0:
+            bad = list(_mutations(rng, msg.to_dict()))
+            for j in rng.integers(0, len(bad), 3):
+                items.append((key, bad[j], ts, 10**18 + 2000 + i))
+    items += [
+        (keys.state("r1"), b"\xc1garbage", None, 5),
+        (keys.cmd("r1"), m.encode(_state("r1", 0)), None, 6),
+        (keys.state("r2"), m.encode(_state("r1", 0)), None, 7),
+        ("tubempc/r1/odometry", m.encode(_state("r1", 0)), None, 8),
+        (keys.DESIGN, b"artefact bytes", None, 9),
+        (keys.events("run"), _reserved_service_event, None, 10),
+        (keys.RUN_INFO, m.encode(m.RunInfo(seq=0, stamp_ns=1, scenario={"a": [1, 2.5]},
+                                           robots=("r1", "r2"), clock="lockstep")), None, 11),
+    ]  # fmt: skip
+    for i, design_hash in enumerate(("h1", "h1", "h2")):
+        info = m.DesignInfo(
+            seq=i, stamp_ns=1, design_hash=design_hash, problem_hash="p", schema_version=1,
+            path="/d.json", n_facets=8,
+        )  # fmt: skip
+        items.append((keys.DESIGN_INFO, m.encode(info), _Timestamp(7), 12 + i))
+    return items
+
+
+def _run_writer(path, items):
+    recorder = rec.RotatingRecorder(path, flush_interval_s=0.05, chunk_size=4096)
+    recorder.start()
+    intake = recorder_service._Intake(10)  # the writer's own puts ignore the bound
+    writer = recorder_service._Writer(intake, recorder, tick_s=0.01)
+    writer.start()
+    for item in items:
+        intake.queue.put(item)
+    intake.queue.put(recorder_service._STOP)
+    writer.join(timeout=60)
+    recorder.finish()
+    assert writer.error is None and writer.consumed_stop
+    return writer, recorder
+
+
+def _all_records(path):
+    """(topic, log time, publish time, sequence, data) of every message, in file order."""
+    out, channels = [], {}
+    with open(path, "rb") as f:
+        for record in StreamReader(f).records:
+            if type(record).__name__ == "Channel":
+                channels[record.id] = record.topic
+            elif type(record).__name__ == "Message":
+                out.append(
+                    (
+                        channels[record.channel_id],
+                        record.log_time,
+                        record.publish_time,
+                        record.sequence,
+                        record.data,
+                    )
+                )
+    return out
+
+
+def test_writer_records_exactly_what_full_validation_alone_records(tmp_path, rng, monkeypatch):
+    """The writer (with its key cache) against the plain per-sample validation, on a mix of
+    valid messages, foreign robots, garbage, gaps and regressions."""
+    items = _writer_items(rng)
+    fast_writer, fast_rec = _run_writer(tmp_path / "fast.mcap", items)
+    monkeypatch.setattr(recorder_service, "_KEY_CACHE_MAX", 0)  # no key cached
+    monkeypatch.setattr(recorder_service, "_KEYS", {})
+    monkeypatch.setattr(recorder_service._Writer, "_validate", staticmethod(_full_validation))
+    full_writer, full_rec = _run_writer(tmp_path / "full.mcap", items)
+
+    got, want = _all_records(tmp_path / "fast.mcap"), _all_records(tmp_path / "full.mcap")
+    assert len(got) == len(items) and got == want  # same records, reasons, times, sequences
+    assert fast_writer.invalid == full_writer.invalid > 50
+    assert fast_writer.seq_gaps == full_writer.seq_gaps and sum(fast_writer.seq_gaps.values())
+    assert fast_writer.seq_regressions == full_writer.seq_regressions > 0
+    assert fast_rec.channel_counts == full_rec.channel_counts
+    meta = [rec.scan(tmp_path / n).metadata for n in ("fast.mcap", "full.mcap")]
+    for name in ("tubempc.run_info", "tubempc.design_info"):
+        assert meta[0][name] == meta[1][name]
+    assert meta[0]["tubempc.design_info"]["design_hash"] == "h2"
+    reasons = [rec.decode_invalid(r[4])["reason"] for r in got if r[0] == rec.INVALID_TOPIC]
+    assert any("robot" in r for r in reasons) and any("payload" in r for r in reasons)
+    # and what the readers make of it
+    decoded = rec.read_decoded(tmp_path / "fast.mcap")
+    assert sum(1 for _ in decoded) == len(items) - fast_writer.invalid
+    assert decoded.report.complete and decoded.report.decode_errors == 0
+
+
+class _Sample:
+    def __init__(self, key, payload=b"x", kind=None):
+        self.kind = zenoh.SampleKind.PUT if kind is None else kind
+        self.key_expr = key
+        self.payload = zenoh.ZBytes(payload)
+        self.timestamp = None
+
+
+def test_intake_bounds_counts_and_keeps_order():
+    intake = recorder_service._Intake(3)
+    for i in range(5):
+        intake(_Sample(keys.state("r1"), bytes([i])))
+    intake(_Sample(keys.state("r1"), kind=zenoh.SampleKind.DELETE))
+    assert (intake.received, intake.dropped, intake.deletes) == (5, 2, 1)
+    intake.queue.put(recorder_service._STOP)  # past the bound: the stop sentinel gets in
+    got = [intake.queue.get(timeout=0.01) for _ in range(4)]
+    assert [g[1] for g in got[:3]] == [b"\x00", b"\x01", b"\x02"]
+    assert got[3] is recorder_service._STOP
+    assert all(g[0] == keys.state("r1") and g[3] > 0 for g in got[:3])
+    with pytest.raises(queue.Empty):
+        intake.queue.get(timeout=0.01)
+    unbounded = recorder_service._Intake(0)  # as queue.Queue(maxsize=0)
+    for i in range(1000):
+        unbounded(_Sample(keys.state("r1"), bytes([i % 256])))
+    assert unbounded.dropped == 0 and unbounded.queue.qsize() == 1000
+
+
+def test_key_cache_is_bounded(monkeypatch):
+    monkeypatch.setattr(recorder_service, "_KEYS", {})
+    monkeypatch.setattr(recorder_service, "_KEY_CACHE_MAX", 5)
+    for i in range(20):
+        info = recorder_service._key_info(keys.state(f"k{i}"))
+        assert info.owner == f"k{i}" and info.cls is m.State
+    assert len(recorder_service._KEYS) == 5
+    with pytest.raises(MessageError):
+        recorder_service._key_info("tubempc/r1/odometry")
+    assert "tubempc/r1/odometry" not in recorder_service._KEYS

@@ -384,3 +384,12 @@ def test_report_to_dict_is_json(tmp_path):
     text = json.dumps(report.to_dict())
     assert '"complete": true' in text
     assert np.isclose(report.loss_bound_s, 0.0)
+
+
+def test_write_takes_any_bytes_like(tmp_path):
+    path = tmp_path / "b.mcap"
+    with rec.RecordingWriter(path) as w:
+        w.write("/x", bytearray(b"ab"), 1)
+        w.write("/x", memoryview(b"cd"), 2)
+        w.write("/x", b"ef", 3)
+    assert [g.data for g in rec.read_messages(path)] == [b"ab", b"cd", b"ef"]

@@ -366,11 +366,13 @@ class BatchTubeMPC:
     ``qp_time_s`` of a result are its share of the batch's time.
     """
 
-    #: Stack sizes are rounded up to a multiple of ``STACK_STEP`` (the unused blocks are
-    #: dummies, a few % of the work) and the ``MAX_STACKS`` last used are kept: a fleet's
-    #: batches are mostly the whole fleet, and a new size costs one PIQP set-up.
+    #: The QPs of a batch are solved in stacks of at most ``STACK_MAX`` systems, each rounded
+    #: up to a multiple of ``STACK_STEP`` (unused blocks are dummies): so at most
+    #: ``STACK_MAX / STACK_STEP`` stacks ever exist, each set up once. (A stack per batch size
+    #: would set up PIQP afresh whenever the size changes — exactly when a loaded controller
+    #: drains queues of varying length.) PIQP's work per block is the same in any stack.
     STACK_STEP = 4
-    MAX_STACKS = 8
+    STACK_MAX = 64
 
     def __init__(self, config: TubeMPCConfig):
         if config.formulation != "sparse":
@@ -393,13 +395,20 @@ class BatchTubeMPC:
 
     def _stack(self, c: int) -> BatchNominalMPC:
         cap = -(-c // self.STACK_STEP) * self.STACK_STEP
-        st = self._stacks.pop(cap, None)
+        st = self._stacks.get(cap)
         if st is None:
-            st = BatchNominalMPC(self._template, cap)
-            if len(self._stacks) >= self.MAX_STACKS:  # the least recently used goes
-                self._stacks.pop(next(iter(self._stacks)))
-        self._stacks[cap] = st  # most recently used last
+            st = self._stacks[cap] = BatchNominalMPC(self._template, cap)
         return st
+
+    def _solve(self, x_nom, A, hx, hu, hf) -> list:
+        """The QPs of ``len(x_nom)`` systems, in stacks of at most ``STACK_MAX``."""
+        out: list = []
+        for lo in range(0, len(x_nom), self.STACK_MAX):
+            hi = lo + self.STACK_MAX
+            out += self._stack(len(x_nom[lo:hi])).solve(
+                x_nom[lo:hi], A[lo:hi], hx[lo:hi], hu[lo:hi], hf[lo:hi]
+            )
+        return out
 
     def step(
         self,
@@ -481,7 +490,7 @@ class BatchTubeMPC:
             qhx = hx - cxs @ self._H_x.T
             qhu = hu - cus @ self._H_u.T
             qhf = hf - cxs[:, N] @ self._H_f.T
-        sols = self._stack(c).solve(x_nom, A, qhx, qhu, qhf)
+        sols = self._solve(x_nom, A, qhx, qhu, qhf)
         for q, j in enumerate(idx):
             out[j] = _guarded(
                 self._conclude_one,

@@ -342,8 +342,12 @@ class RecordingWriter:
     ) -> None:
         """Append one message. Times in integer ns (``publish_time_ns`` defaults to the log
         time); ``sequence`` is stored modulo 2**32 (MCAP's field is uint32)."""
-        writer = self._require_open()
-        channel = self.channel_id(topic, schema)
+        writer = self._writer
+        if writer is None or self._finished:
+            writer = self._require_open()  # raises
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self.channel_id(topic, schema)
         log_time_ns = int(log_time_ns)
         publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
         if log_time_ns < 0 or publish_time_ns < 0:
@@ -351,7 +355,7 @@ class RecordingWriter:
         writer.add_message(
             channel_id=channel,
             log_time=log_time_ns,
-            data=bytes(data),
+            data=data if type(data) is bytes else bytes(data),
             publish_time=publish_time_ns,
             sequence=int(sequence) & 0xFFFFFFFF,
         )
@@ -495,10 +499,14 @@ class RotatingRecorder:
         schema: str | None = None,
     ) -> None:
         """As :meth:`RecordingWriter.write`, then rotate if the part is full or old."""
-        self.current.write(topic, data, log_time_ns, publish_time_ns, sequence, schema=schema)
+        current = self._current
+        if current is None:
+            current = self.current  # raises
+        current.write(topic, data, log_time_ns, publish_time_ns, sequence, schema=schema)
         self.messages_written += 1
         self.channel_counts[topic] += 1
-        self._rotate_if_due()
+        if self.rotate_bytes is not None or self.rotate_seconds is not None:
+            self._rotate_if_due()
 
     def add_metadata(self, name: str, data: Mapping[str, str], *, sticky: bool = True) -> None:
         """Write a metadata record now and (if ``sticky``) into every later part."""
