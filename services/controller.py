@@ -60,7 +60,8 @@ class ControllerStats:
     fresh controllers built for a robot whose plant started a new run (its ``k`` and ``seq``
     back at 0); ``plant_lost``: plant liveliness tokens seen going away;
     ``robots_started``: per-robot controllers created (new, so a restarted process starts
-    every robot afresh); ``errors``: steps that raised (logged, no command sent)."""
+    every robot afresh); ``errors``: steps that raised (logged, no command sent);
+    ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them."""
 
     commands: int = 0
     invalid_states: int = 0
@@ -69,6 +70,8 @@ class ControllerStats:
     resets: int = 0
     robots_started: int = 0
     errors: int = 0
+    batches: int = 0
+    batched_steps: int = 0
     rejected_events: int = 0
     bad_design_replies: int = 0
     plant_lost: int = 0
@@ -182,10 +185,10 @@ def main(
 
     States that arrive together are answered together: from ``min_batch`` robots on, the
     online tube MPCs are stepped as one batch (:class:`tubempc.controllers.fleet.FleetStepper`;
-    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. A
-    controller serving more than one robot waits, after a state, for ``gather_s`` without a
-    new one (at most ``gather_max_s``) before it steps what it has: a tick's burst is then one
-    batch. One robot is answered at once."""
+    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
+    online controller that batches and serves more than one robot waits, after a state, for
+    ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
+    tick's burst is then one batch. Otherwise a state is answered at once."""
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
     ref = build_reference(scenario)
@@ -313,6 +316,7 @@ def main(
             return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
 
         stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
+        batching = controller == "online" and min_batch > 0  # only then is a burst gathered
 
         def publish_command(robot: str, st: m.State, cmd, V: np.ndarray) -> tuple[int, int]:
             seq = seqs[robot]
@@ -370,7 +374,7 @@ def main(
                 # states (one tick of every robot) trickles in over a millisecond or so: wait
                 # for a quiet gap of `gather_s` (at most `gather_max_s` in all) so that the
                 # burst is stepped as one batch rather than as a first slice and the rest.
-                wait = gather_s if len(ctrls) + len(ready_made) > 1 else 0.0
+                wait = gather_s if batching and len(ctrls) + len(ready_made) > 1 else 0.0
                 t_first = time.monotonic()
                 while len(batch) < 100_000:
                     try:
@@ -441,6 +445,7 @@ def main(
                     answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
                 except Exception as e:  # noqa: BLE001 - never crash the loop
                     answers = [e] * len(todo)
+                stats.batches, stats.batched_steps = stepper.batches, stepper.batched
                 sent = []  # every command first (the robots wait for them), then diagnostics
                 for (robot, st, _, _), cmd in zip(todo, answers):
                     try:
@@ -453,9 +458,17 @@ def main(
                         stats.errors += 1
                         log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
                         continue
-                    sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
+                    try:
+                        sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
+                    except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
+                        stats.errors += 1
+                        log("error", f"{robot} command {st.k}: {type(e).__name__}: {e}")
                 for robot, st, cmd, seq, now in sent:
-                    publish_diagnostics(robot, st, cmd, seq, now)
+                    try:
+                        publish_diagnostics(robot, st, cmd, seq, now)
+                    except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
+                        stats.errors += 1
+                        log("error", f"{robot} diagnostics {st.k}: {type(e).__name__}: {e}")
         finally:
             plant_watch.undeclare()
             for sub in subs:

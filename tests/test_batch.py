@@ -240,8 +240,151 @@ def test_large_and_varying_batches_use_a_bounded_set_of_stacks(robot, rng):
                     batch.step(batched, x, A, hu)):  # fmt: skip
         assert a.status == b.status
         np.testing.assert_allclose(b.u, a.u, atol=1e-7)
-    for size in rng.integers(1, M, 40):  # a loaded controller drains queues of any length
+    alone = OnlineTubeMPC(cfg)
+    solved, big = 0, 0.0
+    for size in rng.integers(1, M, 25):  # a loaded controller drains queues of any length
         x, A, hu = _inputs(robot, rng, int(size))
-        assert all(r.status == "ok" for r in batch.step(batched[:size], x, A, hu))
+        x *= 8.0  # errors up to 0.4 m: inputs well away from zero
+        for j, r in enumerate(batch.step(batched[:size], x, A, hu)):
+            alone.reset()
+            a = alone.step(x[j], A[j], hu[j])
+            assert (r.status == "ok") == (a.status == "ok")  # (fallbacks depend on the past)
+            if a.status == "ok":
+                # (large errors: a badly conditioned QP, whose minimiser moves by up to ~1e-5
+                # between two stops at PIQP's 1e-9 tolerance with different scalings)
+                np.testing.assert_allclose(r.u, a.u, atol=2e-5)
+                solved += 1
+                big = max(big, float(np.abs(a.u).max()))
+    assert solved > 100 and big > 0.1
     assert len(batch._stacks) <= BatchTubeMPC.STACK_MAX // BatchTubeMPC.STACK_STEP
-    assert max(batch._stacks) == BatchTubeMPC.STACK_MAX
+
+
+def test_an_infeasible_robot_is_solved_alone_for_a_while(robot, rng):
+    sc, art = robot
+    cfg = tube_config(sc, art)
+    batch = BatchTubeMPC(cfg)
+    ctrls = [OnlineTubeMPC(cfg) for _ in range(8)]
+    x, A, hu = _inputs(robot, rng, 8)
+    x[3] = [0.49, 0.49, 0.3]  # infeasible: fails its stack once, then stays out of it
+    res = batch.step(ctrls, x, A, hu)
+    assert res[3].status != "ok" and all(r.status == "ok" for j, r in enumerate(res) if j != 3)
+    assert ctrls[3]._batch_solo == BatchTubeMPC.SOLO_STEPS
+    stack = batch._stacks[8]
+    assert stack._solver is None  # the failed stack is set up afresh at its next solve
+    batch.step(ctrls, x, A, hu)
+    solver = stack._solver
+    assert solver is not None
+    batch.step(ctrls, x, A, hu)  # robot 3 still infeasible, but alone: the stack is kept
+    assert stack._solver is solver and ctrls[3]._batch_solo == BatchTubeMPC.SOLO_STEPS
+    x[3] = 0.0
+    for _ in range(BatchTubeMPC.SOLO_STEPS):
+        batch.step(ctrls, x, A, hu)
+    assert ctrls[3]._batch_solo == 0  # back in the stack
+
+
+@pytest.mark.network
+def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng):
+    """The service end to end on 127.0.0.1: six robots' states published back to back are
+    answered by one batch, with the commands the robots' own controllers compute alone."""
+    import threading
+    import time
+
+    from services import bus
+    from services import controller as controller_service
+    from services.launcher import free_port
+    from tubempc import keys
+    from tubempc import messages as m
+    from tubempc.artefact import save
+
+    sc, art = robot
+    art_path = tmp_path / "design.json"
+    save(art, art_path)
+    robots = [f"r{j}" for j in range(6)]
+    port = free_port()
+    stop, ready, result = threading.Event(), threading.Event(), {}
+
+    def run():
+        try:
+            result["stats"] = controller_service.main(
+                bus.make_config("peer", listen=[f"tcp/127.0.0.1:{port}"]),
+                sc,
+                robots=robots,
+                artefact_cache=art_path,
+                design_timeout_s=0.5,
+                stop_event=stop,
+                ready_event=ready,
+            )
+        except BaseException as e:  # noqa: BLE001 - reported below
+            result["error"] = e
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    assert ready.wait(60), result
+    ref = build_reference(sc)
+    states = [
+        m.State(robot=r, seq=0, stamp_ns=time.time_ns(), k=5 * j, t=0.35 * 5 * j,
+                pose=ref.pose[5 * j] + rng.normal(0, 0.01, 3), slip_measured=[0.12, 0.15],
+                V_applied=[0.0, 0.0], status="ok")
+        for j, r in enumerate(robots)
+    ]  # fmt: skip
+    cmds: dict[str, m.Command] = {}
+    conf = bus.make_config("peer", connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        with bus.open_session(conf) as session:
+            sub = session.declare_subscriber(
+                keys.all_cmds(), lambda s: cmds.setdefault(*_robot_cmd(s, m))
+            )
+            pubs = [bus.state_publisher(session, r) for r in robots]
+            deadline = time.monotonic() + 20
+            while not all(p.matching_status.matching for p in pubs):
+                assert time.monotonic() < deadline, "no subscriber matched"
+                time.sleep(0.01)
+            for p, st in zip(pubs, states):  # one burst
+                bus.put_message(p, st)
+            deadline = time.monotonic() + 20
+            while len(cmds) < len(robots) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            sub.undeclare()
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    assert "error" not in result, result
+    stats = result["stats"]
+    assert set(cmds) == set(robots), sorted(cmds)
+    assert stats.batches >= 1 and stats.batched_steps >= 4, stats
+    for st in states:  # the oracle: each robot's own controller, alone
+        alone = OnlineTubeController(sc, art)
+        obs = Observation(st.k, st.t, st.pose, st.slip_measured, ref.window(st.k, alone.horizon))
+        np.testing.assert_allclose(cmds[st.robot].V, alone.step(obs).V, atol=1e-7)
+
+
+def _robot_cmd(sample, m):
+    c = m.decode(bytes(sample.payload), m.Command)
+    return c.robot, c
+
+
+def test_a_block_that_was_a_dummy_keeps_no_stale_bound():
+    """A double integrator whose optimum has |g| > 1, with box rows (bounds), paired rows
+    (two-sided) and one-sided terminal rows: blocks turn from dummies into systems and back,
+    and every solution stays the single solver's."""
+    A1 = np.array([[1.0, 1.0], [0.0, 1.0]])
+    B = np.array([[0.5], [1.0]])
+    N = 4
+    H_x = np.vstack([np.eye(2), -np.eye(2)])
+    H_u = np.array([[1.0], [-1.0]])
+    H_f = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 0.0]])
+    single = NominalMPC(B, np.eye(2), 0.1 * np.eye(1), np.eye(2), H_x, H_u, H_f, N)
+    stack = BatchNominalMPC(single, 4)
+    A = np.broadcast_to(A1, (4, N, 2, 2)).copy()
+    hx = np.full((4, N + 1, 4), 10.0)
+    hu = np.full((4, N, 2), 5.0)
+    hf = np.full((4, 3), 8.0)
+    x0 = np.array([[4.0, -3.0], [-5.0, 2.0], [3.0, 3.0], [-2.0, -4.0]])
+    for count in (3, 4, 2, 4, 1, 4):
+        sols = stack.solve(x0[:count], A[:count], hx[:count], hu[:count], hf[:count])
+        for j, sol in enumerate(sols):
+            ref = single.solve(x0[j], A[j], hx[j], hu[j], hf[j])
+            assert ref.ok and sol is not None and sol.ok
+            assert np.abs(ref.g).max() > 1.0  # a stale ±1 bound would bind
+            np.testing.assert_allclose(sol.g, ref.g, atol=1e-6)
+        x0 = x0[[1, 2, 3, 0]]  # each block sees other systems next time

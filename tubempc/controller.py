@@ -125,6 +125,7 @@ class OnlineTubeMPC:
             formulation=config.formulation,
         )
         self.batch_key = _config_key(config)
+        self._batch_solo = 0  # steps left to solve alone in a batch (BatchTubeMPC.SOLO_STEPS)
         self.counters = {
             "steps": 0,
             "infeasible": 0,
@@ -345,10 +346,13 @@ class OfflineTubeMPC(OnlineTubeMPC):
 def _config_key(cfg: TubeMPCConfig) -> str:
     """What must be equal for two controllers' QPs and tubes to share one batch."""
     h = hashlib.sha256()
-    for a in (cfg.B, cfg.P, cfg.R, cfg.Phi, cfg.Lambda, cfg.P_f, cfg.H_x, cfg.h_x, cfg.H_u):
-        h.update(np.ascontiguousarray(a, dtype=float).tobytes() + b"|")
-    for a in (cfg.H_f, cfg.h_f, cfg.W.center, cfg.W.generators, cfg.W.vertices):
-        h.update(b"-" if a is None else np.ascontiguousarray(a, dtype=float).tobytes() + b"|")
+    arrays = (cfg.B, cfg.P, cfg.R, cfg.Phi, cfg.Lambda, cfg.P_f, cfg.H_x, cfg.h_x, cfg.H_u)
+    for a in arrays + (cfg.H_f, cfg.h_f, cfg.W.center, cfg.W.generators, cfg.W.vertices):
+        if a is None:
+            h.update(b"-|")
+            continue
+        a = np.ascontiguousarray(a, dtype=float)
+        h.update(repr(a.shape).encode() + a.tobytes() + b"|")
     h.update(f"{int(cfg.N)}|{cfg.formulation}".encode())
     return h.hexdigest()
 
@@ -361,18 +365,23 @@ class BatchTubeMPC:
     one set of numpy calls (:func:`tubempc.tube.batch_offsets`) and their QPs as one
     block-diagonal PIQP solve (:class:`tubempc.mpc.BatchNominalMPC`). The result for each
     controller is what its own :meth:`OnlineTubeMPC.step` returns for the same inputs (to the
-    QP tolerance; tested), including every fallback: a system whose QP the stack did not solve
-    is solved again alone, then follows the single-robot path. ``tube_time_s`` and
-    ``qp_time_s`` of a result are its share of the batch's time.
+    QP tolerance: ~1e-9, up to ~1e-5 on badly conditioned steps; tested), including every
+    fallback: a system whose QP the stack did not solve is solved again alone, then follows
+    the single-robot path. ``tube_time_s`` and
+    ``qp_time_s`` of a result are its share of the batch's time; ``qp.iterations`` the stack's.
     """
 
     #: The QPs of a batch are solved in stacks of at most ``STACK_MAX`` systems, each rounded
     #: up to a multiple of ``STACK_STEP`` (unused blocks are dummies): so at most
-    #: ``STACK_MAX / STACK_STEP`` stacks ever exist, each set up once. (A stack per batch size
-    #: would set up PIQP afresh whenever the size changes — exactly when a loaded controller
-    #: drains queues of varying length.) PIQP's work per block is the same in any stack.
+    #: ``STACK_MAX / STACK_STEP`` stacks ever exist, set up once and again only after a failed
+    #: solve. (A stack per batch size would set up PIQP afresh whenever the size changes —
+    #: exactly when a loaded controller drains queues of varying length.) The interior-point
+    #: iterations of a stack are shared, so every block pays for the slowest.
     STACK_STEP = 4
     STACK_MAX = 64
+    #: A system whose QP failed (infeasible, ...) makes its whole stack fail; it is solved on
+    #: its own for its next ``SOLO_STEPS`` successful steps instead of spoiling the stack again.
+    SOLO_STEPS = 5
 
     def __init__(self, config: TubeMPCConfig):
         if config.formulation != "sparse":
@@ -439,6 +448,8 @@ class BatchTubeMPC:
         for c in ctrls:
             if type(c) is not OnlineTubeMPC or c.batch_key != self.key:
                 raise ValueError("BatchTubeMPC steps OnlineTubeMPC of its own configuration only")
+        if len({id(c) for c in ctrls}) != M:
+            raise ValueError("a controller appears twice in one batch")
         out: list[StepResult | None] = [None] * M
         K0s = self._L @ A_seqs[:, 0]
         finite = np.isfinite(
@@ -446,11 +457,11 @@ class BatchTubeMPC:
             + np.add.reduce(A_seqs.reshape(M, -1), axis=1)
             + np.add.reduce(hu_seqs.reshape(M, -1), axis=1)
         )
+        idx = np.flatnonzero(finite)
+        if idx.size:  # (first: what raises here raises before any controller changed)
+            self._step_finite(ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start)
         for j in np.flatnonzero(~finite):  # non-finite data: the single path's safe stop
             out[j] = _guarded(ctrls[j].step, xs[j], A_seqs[j], hu_seqs[j])
-        idx = np.flatnonzero(finite)
-        if idx.size:
-            self._step_finite(ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start)
         return out  # type: ignore[return-value]
 
     def _step_finite(self, ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start) -> None:
@@ -490,7 +501,12 @@ class BatchTubeMPC:
             qhx = hx - cxs @ self._H_x.T
             qhu = hu - cus @ self._H_u.T
             qhf = hf - cxs[:, N] @ self._H_f.T
-        sols = self._solve(x_nom, A, qhx, qhu, qhf)
+        sols: list = [None] * c  # None: solve alone
+        stacked = np.flatnonzero([ctrls[j]._batch_solo == 0 for j in idx])
+        if stacked.size:
+            s = stacked
+            for q, sol in zip(s, self._solve(x_nom[s], A[s], qhx[s], qhu[s], qhf[s])):
+                sols[q] = sol
         for q, j in enumerate(idx):
             out[j] = _guarded(
                 self._conclude_one,
@@ -510,15 +526,17 @@ class BatchTubeMPC:
                 t_start,
             )
 
-    @staticmethod
-    def _conclude_one(ctrl, q, sol, x, A, hus, K0, prop, x_nom, xbar, offs, known, t_tube, t0):
+    def _conclude_one(
+        self, ctrl, q, sol, x, A, hus, K0, prop, x_nom, xbar, offs, known, t_tube, t0
+    ):
         ctrl.counters["steps"] += 1
         hx, hu, hf = offs
-        if sol is None:  # the stack was not solved: this system alone
+        if sol is None:  # not stacked, or the stack was not solved: this system alone
             cxs, cus, mask = known
             cx = cxs[q] if cxs is not None and mask[q] else None
             cu = cus[q] if cus is not None and mask[q] else None
             sol = ctrl.qp.solve(x_nom[q], A[q], hx[q], hu[q], hf[q], cx, cu)
+            ctrl._batch_solo = self.SOLO_STEPS if not sol.ok else max(0, ctrl._batch_solo - 1)
         return ctrl._conclude(
             x[q],
             A[q],

@@ -483,12 +483,18 @@ class BatchNominalMPC:
     per block. One PIQP call then replaces ``M`` calls and their Python around the solver; the
     per-block work in PIQP's sparse LDLᵀ is the same. Blocks left unused in a call (fewer
     systems than ``capacity``, or a system decided without a solve) get a trivially feasible
-    problem (``x̃_0 = 0``, bounds ±1) whose solution is zero, so the pattern never changes.
+    problem (``x̃_0 = 0``, finite bounds ±1) whose solution is zero, so neither the sparsity
+    pattern nor which bounds are finite ever changes.
 
-    The stopping tolerance is PIQP's over the whole stack, hence at least as tight per block.
-    When the stack is not solved (one block infeasible makes the whole stack so), nothing is
-    guessed: :meth:`solve` returns ``None`` for those systems, and the caller solves them one
-    by one with their own :class:`NominalMPC` (which names the culprit).
+    PIQP's stopping test is over the whole stack: its absolute part is at least as tight per
+    block, its relative part scales with the stack's largest norms. Measured agreement with a
+    single solve: ~1e-9 typically, up to ~1e-5 in the input on badly conditioned steps (large
+    errors), where two stops at the tolerance with other scalings differ that much (tested).
+    The interior-point iterations are
+    shared: every block pays for the slowest one. When the stack is not solved (one block
+    infeasible makes the whole stack so), nothing is guessed: :meth:`solve` returns ``None``
+    for those systems, and the caller solves them one by one with their own
+    :class:`NominalMPC` (which names the culprit).
     """
 
     def __init__(self, template: NominalMPC, capacity: int):
@@ -521,13 +527,17 @@ class BatchNominalMPC:
         self._solver = None
 
     def _dummy(self, j) -> None:
-        """Block(s) ``j``: ``x̃_0 = 0``, ``A_i = I``, all bounds ±1 — feasible, solution 0."""
+        """Block(s) ``j``: ``x̃_0 = 0``, ``A_i = I``, every finite bound ±1 — feasible, solution
+        0. Only the entries a real block writes are touched: which bounds are finite never
+        changes, so a dummy block later holding a system carries no stale bound."""
         t = self.t
-        j = np.arange(self.capacity)[j]
-        self._Adata[np.ix_(j, t._Aeq_slots)] = np.tile(-np.eye(t.n).ravel(), t.N - 1)
-        self._beq[j] = 0.0
-        self._xl[j], self._xu[j] = -1.0, 1.0
-        self._hl[j], self._hu[j] = -1.0, 1.0
+        j = np.arange(self.capacity)[j][:, None]
+        self._Adata[j, t._Aeq_slots] = np.tile(-np.eye(t.n).ravel(), t.N - 1)
+        self._beq[j[:, 0]] = 0.0
+        self._xl[j, t._lb_dest] = -1.0
+        self._xu[j, t._ub_dest] = 1.0
+        self._hl[j, t._hl_dest] = -1.0
+        self._hu[j[:, 0]] = 1.0
 
     def solve(self, x0, A_seqs, hx, hu, hf) -> list[MPCSolution | None]:
         """Solve the QPs of ``c <= capacity`` systems; offsets already include any ``cx, cu``.

@@ -139,8 +139,8 @@ def step_online_batch(
     for all robots in one go, the tubes and QPs by ``batch``. ``step_time_s`` of each command
     is the batch's wall time (what the robot waited for); its diagnostics' tube and QP times
     are its share. A robot whose own conclusion
-    raised gets the exception in its place; an exception before any robot's state changed
-    (e.g. a malformed reference window) is raised.
+    raised gets the exception in its place; an exception is raised only before any robot's
+    state changed (e.g. a malformed reference window).
     """
     t0 = time.perf_counter()
     M, N = len(ctrls), batch.N
@@ -161,12 +161,22 @@ def step_online_batch(
     results = batch.step([c.core for c in ctrls], e, A, np.minimum(off[..., :4], off[..., 4:]))
     ok = [j for j, r in enumerate(results) if isinstance(r, StepResult)]
     out: list[Command | Exception] = list(results)
-    if ok:
+    if not ok:
+        return out
+    # The controllers have stepped: from here on a failure is reported per robot, never raised.
+    try:
         U = np.array([results[j].u for j in ok])
         V = tracks_from_u(U, e[ok, 2], v_r[ok, 0], v_l[ok, 0], slip[ok], b)
-        wall = time.perf_counter() - t0  # each robot waited for the whole batch
-        for q, j in enumerate(ok):
+    except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
+        for j in ok:
+            out[j] = exc
+        return out
+    wall = time.perf_counter() - t0  # each robot waited for the whole batch
+    for q, j in enumerate(ok):
+        try:
             out[j] = ctrls[j]._command(observations[j], e[j], V[q], results[j], wall)
+        except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
+            out[j] = exc
     return out
 
 
