@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--network",
         action="store_true",
         help="also measure the Zenoh loop latency and the fleet size "
-        "(starts processes on 127.0.0.1; about 3 min, --quick about 1 min)",
+        "(starts processes on 127.0.0.1; about 12 min, --quick about 4 min)",
     )
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)

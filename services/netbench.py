@@ -131,7 +131,7 @@ class NetBenchOptions:
             fleet_periods=8,
             fleet_warmup=6,
             refine=1,
-            time_budget_s=120.0,
+            time_budget_s=300.0,
         )
 
 
