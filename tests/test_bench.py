@@ -109,3 +109,13 @@ def test_fleet_batch_agrees_with_one_by_one(result):
             assert _positive_finite(v["ratio"])
             assert v["max_dV"] < 1e-6  # the same commands
     assert "fleet step" in bench.format_table(result)
+
+
+def test_peer_route_agrees_or_is_reported_missing(result):
+    if bench._ampyc() is None:  # (scripts/setup installs it; a bare `pip install .` does not)
+        assert result["peer_ms"] == "not installed"
+        assert "not installed" in bench.format_table(result)
+        return
+    assert _positive_finite(result["peer_ms"]["3"])
+    assert _positive_finite(result["tube_ratio_vs_peer"]["3"])
+    assert result["peer_max_diff"]["3"] < 1e-6  # the same set, built the polytopic way

@@ -14,6 +14,10 @@ box ``E``, the designed ``Ω``, and ``U_k`` from :mod:`tubempc.robot.inputs` wit
    horizon exceeds it the larger ones are recorded as ``"skipped"`` (absent from the ratios).
 4. ``hull_ms`` / ``tube_ratio_vs_hull``: the fastest polytopic route we can write: vertex sums,
    pruned to the hull with qhull at every step, then support values in the constraint rows.
+4b. ``peer_ms`` / ``tube_ratio_vs_peer`` / ``peer_max_diff``: a peer library's tube, ampyc's
+   (``compute_drs`` + Pontryagin differences, its constraint-tightening robust MPC), for the
+   time-invariant case it handles (``A`` the centre of 𝒜), against ours on the same data;
+   ``peer_ms == "not installed"`` without ampyc; same budget and skipping as the polytopic route.
 5. ``qp_ms`` and ratios: PIQP sparse (what the controller uses) against PIQP condensed, OSQP and
    Clarabel on the same QPs (set up once and updated in place), with the largest difference of
    their solutions (``qp_max_diff``; the run fails if any exceeds 1e-4).
@@ -242,6 +246,54 @@ def _polytope_tube(cfg, L, A_seq, hu, budget_s: float):
             return None
     Om.pontryagin_difference(R)  # (31)
     return time.perf_counter() - t0, R.support(cfg.H_f)
+
+
+# --------------------------------------------------------------------------- 3b. a peer
+def _ampyc():
+    """ampyc's tube routines (``compute_drs`` and its Polytope), or None if not installed.
+    Its polytope backend announces a missing optional LP solver on import: kept quiet."""
+    import contextlib
+    import io
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            from ampyc.utils import Polytope, compute_drs
+            from ampyc.utils.polytope.polytope import _support
+    except Exception:  # noqa: BLE001 - ImportError, or a broken install: no peer
+        return None
+    return Polytope, compute_drs, _support
+
+
+def _peer_tube(cfg, L, A_c, hu0, budget_s: float):
+    """The time-invariant tube as ampyc builds it for its constraint-tightening robust MPC
+    (``ConstraintTighteningRMPC``): ``F = compute_drs(A + B K, W, N)``, then ``X ⊖ F_i``,
+    ``U ⊖ K F_i`` and ``X_f ⊖ F_N``, with ``A = A_c`` (the centre of 𝒜) and ``K = L A_c``.
+
+    Returns (seconds, support of F_N in the rows of Ω), or None past the budget (checked
+    between stages: one stage can overrun it). Needs ampyc (:func:`_ampyc`).
+    """
+    Poly, compute_drs, support = _ampyc()
+    N = cfg.N
+    K = L @ A_c
+    A_cl = A_c + cfg.B @ K
+    Wh = np.max(np.abs(cfg.W.generators), axis=1)
+    box = np.vstack([np.eye(len(Wh)), -np.eye(len(Wh))])
+    W = Poly(A=box, b=np.r_[cfg.W.center + Wh, Wh - cfg.W.center].reshape(-1, 1))
+    X = Poly(A=cfg.H_x, b=np.asarray(cfg.h_x).reshape(-1, 1))
+    U = Poly(A=cfg.H_u, b=np.asarray(hu0).reshape(-1, 1))
+    Xf = Poly(A=cfg.H_f, b=np.asarray(cfg.h_f).reshape(-1, 1))
+    t0 = time.perf_counter()
+    F = compute_drs(A_cl, W, N)
+    if time.perf_counter() - t0 > budget_s:
+        return None
+    for i in range(1, N):
+        _ = X - F[i], U - K @ F[i]
+        if time.perf_counter() - t0 > budget_s:
+            return None
+    _ = Xf - F[-1]
+    dt = time.perf_counter() - t0
+    sup = np.array([float(np.ravel(support(F[-1], d.reshape(-1, 1)))[0]) for d in cfg.H_f])
+    return dt, sup
 
 
 # --------------------------------------------------------------------------- 4. qhull
@@ -574,6 +626,9 @@ def run_bench(
         "hull_ms": {},
         "tube_ratio_vs_hull": {},
         "hull_max_diff": {},
+        "peer_ms": {},
+        "tube_ratio_vs_peer": {},
+        "peer_max_diff": {},
         "qp_ms": {},
         "qp_condensed_vs_sparse": {},
         "qp_osqp_vs_piqp": {},
@@ -607,7 +662,10 @@ def run_bench(
         out["qp_iterations"][key] = float(np.median(lp.iters))
         out["tube_ms"][key] = float(np.median(tube_times[N])) * 1e3
 
-    polytope_over = False
+    polytope_over = peer_over = False
+    have_peer = _ampyc() is not None
+    if not have_peer:
+        out["peer_ms"] = "not installed"
     warm_cfg = None
     for N in horizons:
         key, lp = str(N), loops[N]
@@ -646,6 +704,29 @@ def run_bench(
                 out["polytope_ms"][key] = t_poly * 1e3
                 out["tube_ratio_vs_polytope"][key] = t_poly / t_ours
                 out["polytope_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf) - sup)))
+
+        if not have_peer:
+            pass
+        elif peer_over:
+            out["peer_ms"][key] = "skipped"
+        else:
+            say(f"N={N}: peer (ampyc) route (budget {budget:g} s)")
+            A_c = artefact.problem.A_vertices.mean(axis=0)
+            hu0 = hu_all[0][0]
+            res = _peer_tube(cfg, L, A_c, hu0, budget)
+            if res is None:
+                peer_over = True
+                out["peer_ms"][key] = "skipped"
+            else:
+                t_peer, sup = res
+                # our tube on the same, time-invariant data
+                A_ti = np.broadcast_to(A_c, (N,) + A_c.shape).copy()
+                hu_ti = np.broadcast_to(hu0, (N,) + hu0.shape).copy()
+                _, (_, _, hf_ti) = ours(A_ti, hu_ti)
+                t_ti = float(np.median(_time_tube(ours, A_ti[None], hu_ti[None], 200)))
+                out["peer_ms"][key] = t_peer * 1e3
+                out["tube_ratio_vs_peer"][key] = t_peer / t_ti
+                out["peer_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf_ti) - sup)))
 
         say(f"N={N}: QP solvers")
         samples = lp.samples[:qp_samples]
@@ -697,6 +778,14 @@ def _fmt(v, unit: str = "", digits: int = 3) -> str:
     return f"{v:.{digits}g}{unit}"
 
 
+def _peer(result: dict, key: str, N: str):
+    """A per-horizon peer figure, or why there is none."""
+    if isinstance(result.get("peer_ms"), str):
+        return result["peer_ms"]
+    v = result.get(key, {}).get(N)
+    return v if v is not None else result.get("peer_ms", {}).get(N)
+
+
 def format_table(result: dict) -> str:
     """The benchmark as a plain-text table for people."""
     hs = [str(N) for N in result["horizons"]]
@@ -710,6 +799,7 @@ def format_table(result: dict) -> str:
         ("×poly", lambda k: _fmt(result["tube_ratio_vs_polytope"].get(k), "×")),
         ("hull ms", lambda k: _fmt(result["hull_ms"][k])),
         ("×hull", lambda k: _fmt(result["tube_ratio_vs_hull"][k], "×")),
+        ("×ampyc", lambda k: _fmt(_peer(result, "tube_ratio_vs_peer", k), "×")),
         ("cond/sparse", lambda k: _fmt(result["qp_condensed_vs_sparse"].get(k), "×")),
         ("osqp/piqp", lambda k: _fmt(result["qp_osqp_vs_piqp"].get(k), "×")),
         ("clarabel/piqp", lambda k: _fmt(result["qp_clarabel_vs_piqp"].get(k), "×")),
