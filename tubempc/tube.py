@@ -262,6 +262,36 @@ def _abs_row_sums(H: np.ndarray, G: np.ndarray) -> np.ndarray:
     return np.add.reduce(M, axis=-1)
 
 
+def _zonotope_offsets(G, K, centers, H_x, h_x, H_u, h_u, H_f, h_f):
+    """(26), (27), (31) from zonotope tubes, for one tube or a leading axis of them.
+
+    G (..., N+1, n, N·p) generators, K (..., N, m, n) gains, centers (..., N+1, n) or None
+    (zero), h_u (..., N, r_u). Zero-padded generator columns add nothing, so every stage is one
+    batched product; rows that are ± another row (a box, the robot's input normals) are
+    computed once (``|aᵀG|`` is the same for both).
+    """
+    N = K.shape[-3]
+    H_x = np.asarray(H_x, dtype=float)
+    H_u = np.asarray(H_u, dtype=float)
+    H_f = np.asarray(H_f, dtype=float)
+    cx, cu = _sign_classes(H_x), _sign_classes(H_u)
+    if cx is None:
+        hx_t = h_x - _abs_row_sums(H_x, G)
+    else:
+        hx_t = h_x - _abs_row_sums(cx[0], G)[..., cx[1]]
+    hf_t = h_f - _abs_row_sums(H_f, G[..., N, :, :])
+    # h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a); ± pairs in H_u stay ± pairs in H_u K_i.
+    if cu is None:
+        hu_t = h_u - _abs_row_sums(H_u @ K, G[..., :N, :, :])
+    else:
+        hu_t = h_u - _abs_row_sums(cu[0] @ K, G[..., :N, :, :])[..., cu[1]]
+    if centers is not None and np.count_nonzero(centers):
+        hx_t -= centers @ H_x.T
+        hf_t -= centers[..., N, :] @ H_f.T
+        hu_t -= np.einsum("...irn,...in->...ir", H_u @ K, centers[..., :N, :])
+    return hx_t, hu_t, hf_t
+
+
 def tightened_offsets(
     tube: Tube,
     H_x: np.ndarray,
@@ -288,28 +318,9 @@ def tightened_offsets(
     """
     N = tube.horizon
     if tube.generators is not None:
-        # Zero-padded generator columns add nothing, so every stage is one batched product;
-        # rows that are ± another row (a box, the robot's input normals) are computed once.
-        G = tube.generators  # (N+1, n, N·p)
-        H_x = np.asarray(H_x, dtype=float)
-        H_u = np.asarray(H_u, dtype=float)
-        H_f = np.asarray(H_f, dtype=float)
-        cx, cu = _sign_classes(H_x), _sign_classes(H_u)
-        if cx is None:
-            hx_t = h_x - _abs_row_sums(H_x, G)
-        else:
-            hx_t = h_x - _abs_row_sums(cx[0], G)[:, cx[1]]
-        hf_t = h_f - _abs_row_sums(H_f, G[N])
-        # h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a); ± pairs in H_u stay ± pairs in H_u K_i.
-        if cu is None:
-            hu_t = h_u - _abs_row_sums(H_u @ tube.K, G[:N])
-        else:
-            hu_t = h_u - _abs_row_sums(cu[0] @ tube.K, G[:N])[:, cu[1]]
-        if np.count_nonzero(tube.centers):
-            hx_t -= tube.centers @ H_x.T
-            hf_t -= H_f @ tube.centers[N]
-            hu_t -= np.einsum("irn,in->ir", H_u @ tube.K, tube.centers[:N])
-        return hx_t, hu_t, hf_t
+        return _zonotope_offsets(
+            tube.generators, tube.K, tube.centers, H_x, h_x, H_u, h_u, H_f, h_f
+        )
     HuK = H_u @ tube.K  # (N, r_u, n): h_{K_i R_i}(a) = h_{R_i}(K_iᵀ a)
     hx_t = np.empty((N + 1, H_x.shape[0]))
     hu_t = np.empty((N, H_u.shape[0]))
@@ -371,26 +382,12 @@ def batch_offsets(
     gens[:] = _generator_template(N, G)
     for i in range(1, N):  # eq. (24), all systems per stage
         np.matmul(A_cl[:, i], gens[:, i, :, : i * p], out=gens[:, i + 1, :, : i * p])
-    H_x = np.asarray(H_x, dtype=float)
-    H_u = np.asarray(H_u, dtype=float)
-    H_f = np.asarray(H_f, dtype=float)
-    cx, cu = _sign_classes(H_x), _sign_classes(H_u)
-    if cx is None:
-        hx_t = h_x - _abs_row_sums(H_x, gens)
-    else:
-        hx_t = h_x - _abs_row_sums(cx[0], gens)[..., cx[1]]
-    hf_t = h_f - _abs_row_sums(H_f, gens[:, N])
-    if cu is None:
-        hu_t = h_us - _abs_row_sums(H_u @ K, gens[:, :N])
-    else:
-        hu_t = h_us - _abs_row_sums(cu[0] @ K, gens[:, :N])[..., cu[1]]
+    centers = None
     if np.count_nonzero(W.center):
         centers = np.zeros((M, N + 1, n))
         for i in range(N):
             centers[:, i + 1] = np.einsum("mab,mb->ma", A_cl[:, i], centers[:, i]) + W.center
-        hx_t -= centers @ H_x.T
-        hf_t -= centers[:, N] @ H_f.T
-        hu_t -= np.einsum("mirn,min->mir", H_u @ K, centers[:, :N])
+    hx_t, hu_t, hf_t = _zonotope_offsets(gens, K, centers, H_x, h_x, H_u, h_us, H_f, h_f)
     return K, A_cl, hx_t, hu_t, hf_t
 
 
