@@ -29,6 +29,14 @@ def _fault(text: str):
     return parse_fault(text)
 
 
+def _milliseconds(text: str) -> float:
+    """A duration in ms, finite and >= 0 (argparse reports the ValueError as a usage error)."""
+    value = float(text)
+    if not 0.0 <= value < 1e6:
+        raise ValueError(f"{text!r} is not a duration in [0, 1e6) ms")
+    return value
+
+
 def _scenario_args(p) -> None:
     p.add_argument("--scenario", default="challenging", help="scenario name or TOML file")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
@@ -98,6 +106,8 @@ def cmd_controller(args) -> int:
         design_timeout_s=args.design_timeout,
         name=args.name,
         min_batch=args.min_batch,
+        gather_s=args.gather_ms * 1e-3,
+        gather_max_s=args.gather_max_ms * 1e-3,
     )
     print(json.dumps(stats.__dict__))
     return 0
@@ -172,6 +182,19 @@ def add_subcommands(sub) -> None:
         default=4,
         help="robots whose states arrive together are stepped as one batch (one tube "
         "computation, one block-diagonal QP) from this many on; 0 turns batching off",
+    )
+    p.add_argument(
+        "--gather-ms",
+        type=_milliseconds,
+        default=0.3,
+        help="batching: after a state, wait until none came for this long before stepping "
+        "[ms] (longer: bigger batches, less CPU, more latency)",
+    )
+    p.add_argument(
+        "--gather-max-ms",
+        type=_milliseconds,
+        default=3.0,
+        help="batching: wait at most this long [ms]",
     )
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_controller)

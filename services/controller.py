@@ -189,6 +189,10 @@ def main(
     online controller that batches and serves more than one robot waits, after a state, for
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
     tick's burst is then one batch. Otherwise a state is answered at once."""
+    if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
+        raise ValueError(
+            f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
+        )
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
     ref = build_reference(scenario)

@@ -104,3 +104,18 @@ def test_bad_scenario_gives_a_clear_error_and_no_traceback(tmp_path, args, messa
 def test_no_command_prints_help():
     out = run_cli()
     assert out.returncode == 2 and "COMMAND" in out.stdout
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "inf", "soon"])
+def test_controller_refuses_a_bad_gather_time(value, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["controller", "--gather-ms", value])
+    assert e.value.code == 2
+    assert "--gather-ms" in capsys.readouterr().err
+
+
+def test_controller_parses_the_batching_options():
+    args = build_parser().parse_args(
+        ["controller", "--min-batch", "0", "--gather-ms", "1.5", "--gather-max-ms", "4"]
+    )
+    assert (args.min_batch, args.gather_ms, args.gather_max_ms) == (0, 1.5, 4.0)
