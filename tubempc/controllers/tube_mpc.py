@@ -138,9 +138,9 @@ def step_online_batch(
     tolerance): the robot's maps (32), (33), ``U_k`` and the track set-points are evaluated
     for all robots in one go, the tubes and QPs by ``batch``. ``step_time_s`` of each command
     is the batch's wall time (what the robot waited for); its diagnostics' tube and QP times
-    are its share. A robot whose own conclusion
-    raised gets the exception in its place; an exception is raised only before any robot's
-    state changed (e.g. a malformed reference window).
+    are its share. A robot whose own conclusion raised gets the exception in its place; an
+    exception is raised only before any robot's state changed (e.g. a malformed reference
+    window).
     """
     t0 = time.perf_counter()
     M, N = len(ctrls), batch.N
@@ -157,8 +157,8 @@ def step_online_batch(
     slip_h = np.repeat(slip, N, axis=0)  # the latest slip, held over the horizon
     vr, vl = v_r[:, :N].ravel(), v_l[:, :N].ravel()
     A = A_matrix(vr, vl, slip_h, Ts, b).reshape(M, N, 3, 3)  # eq. (33)
-    off = input_set_offsets(vr, vl, slip_h, b, c0._vmax, c0._theta_max).reshape(M, N, 8)
-    results = batch.step([c.core for c in ctrls], e, A, np.minimum(off[..., :4], off[..., 4:]))
+    hu = c0.input_offsets(vr, vl, slip_h).reshape(M, N, -1)  # U_k over every horizon
+    results = batch.step([c.core for c in ctrls], e, A, hu)
     ok = [j for j, r in enumerate(results) if isinstance(r, StepResult)]
     out: list[Command | Exception] = list(results)
     if not ok:
