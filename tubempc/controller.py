@@ -387,19 +387,15 @@ class BatchTubeMPC:
         if config.formulation != "sparse":
             raise ValueError("BatchTubeMPC needs the sparse formulation")
         self.cfg = config
-        self.key = _config_key(config)
-        B = np.asarray(config.B, float)
-        self.B, self.N = B, int(config.N)
-        self.n, self.m = B.shape
-        self._L = gain_operator(B, config.P, config.R)
-        self._H_x = np.asarray(config.H_x, float)
-        self._h_x = np.asarray(config.h_x, float)
-        self._H_u = np.asarray(config.H_u, float)
-        self._H_f = np.asarray(config.H_f, float)
-        self._h_f = np.asarray(config.h_f, float)
-        self._template = NominalMPC(
-            B, config.Phi, config.Lambda, config.P_f, self._H_x, self._H_u, self._H_f, self.N
-        )
+        # One controller of this configuration: its checked arrays, gain factor L of (23) and
+        # set-up QP (the template every stack copies) serve the whole batch.
+        proto = OnlineTubeMPC(config)
+        self.key = proto.batch_key
+        self.B, self.N, self.n, self.m = proto.B, proto.N, proto.n, proto.m
+        self._L = proto._L
+        self._H_x, self._h_x, self._H_u = proto.H_x, proto.h_x, proto.H_u
+        self._H_f, self._h_f = proto.H_f, proto.h_f
+        self._template = proto.qp
         self._stacks: dict[int, BatchNominalMPC] = {}
 
     def _stack(self, c: int) -> BatchNominalMPC:
