@@ -10,8 +10,9 @@ The Zenoh callback only enqueues; the loop takes, per robot, the newest state it
 answered yet (older, duplicated or reordered states are skipped and counted). Payloads that
 fail validation (states, design info) are counted in :class:`ControllerStats`, logged, and
 reported in a ``rejected`` Event (at most one per :data:`REPORT_S`); nothing is answered for
-them. The per-robot controllers of a known fleet (``robots``) are built before the service
-announces itself; a new process starts every robot with a fresh nominal state.
+them. The per-robot controllers of a known fleet (``robots``), and the batch solvers they will
+use, are built before the service announces itself; a new process starts every robot with a
+fresh nominal state.
 """
 
 from __future__ import annotations
@@ -226,6 +227,8 @@ def main(
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: make_controller(controller, scenario, artefact) for r in robots or ()}
+        stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
+        stepper.prepare(list(ready_made.values()))  # its solvers set up now, not mid-run
         lost_plants: queue.SimpleQueue = queue.SimpleQueue()
 
         def on_plant_alive(svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
@@ -319,7 +322,6 @@ def main(
                 return False
             return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
 
-        stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
         batching = controller == "online" and min_batch > 0  # only then is a burst gathered
 
         def publish_command(robot: str, st: m.State, cmd, V: np.ndarray) -> tuple[int, int]:

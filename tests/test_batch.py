@@ -259,6 +259,34 @@ def test_large_and_varying_batches_use_a_bounded_set_of_stacks(robot, rng):
     assert len(batch._stacks) <= BatchTubeMPC.STACK_MAX // BatchTubeMPC.STACK_STEP
 
 
+def test_a_prepared_fleet_sets_up_nothing_while_it_serves(robot, rng):
+    """FleetStepper.prepare sets up every stack bursts of the fleet can use (split in any two
+    parts): serving then creates no stack and no PIQP solver (memory stays flat), and the
+    commands are still the single path's."""
+    sc, art = robot
+    M = 70  # stacks 4 .. 64
+    ctrls = [make_controller("online", sc, art) for _ in range(M)]
+    twins = [make_controller("online", sc, art) for _ in range(M)]
+    lf = [make_controller("lf", sc, art) for _ in range(5)]  # nothing to prepare for these
+    stepper = FleetStepper(min_batch=4)
+    stepper.prepare(ctrls + lf)
+    (batch,) = stepper._batchers.values()
+    solvers = {cap: st._solver for cap, st in batch._stacks.items()}
+    assert sorted(solvers) == list(range(4, 65, 4)) and all(solvers.values())
+    for _ in range(6):
+        cut = int(rng.integers(4, M - 4))
+        for part, ref in ((ctrls[:cut], twins[:cut]), (ctrls[cut:], twins[cut:])):
+            obs = _observations(sc, rng, len(part), 3)
+            for x, y in zip([c.step(o) for c, o in zip(ref, obs)], stepper.step(part, obs)):
+                assert x.status == y.status
+                np.testing.assert_allclose(y.V, x.V, atol=1e-7)
+    assert stepper.batches == 12
+    assert {cap: st._solver for cap, st in batch._stacks.items()} == solvers  # same objects
+    small = FleetStepper(min_batch=4)
+    small.prepare(ctrls[:9])  # a fleet of 9: stacks 4, 8, 12 only
+    assert sorted(next(iter(small._batchers.values()))._stacks) == [4, 8, 12]
+
+
 def test_an_infeasible_robot_is_solved_alone_for_a_while(robot, rng):
     sc, art = robot
     cfg = tube_config(sc, art)

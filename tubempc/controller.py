@@ -405,6 +405,14 @@ class BatchTubeMPC:
             st = self._stacks[cap] = BatchNominalMPC(self._template, cap)
         return st
 
+    def prepare(self, systems: int) -> None:
+        """Build and set up now every stack a batch of up to ``systems`` systems can use (a
+        tick's burst may arrive split in any two parts), so that serving a fleet of that size
+        sets up no solver and allocates nothing more: ~6 ms per stack."""
+        top = min(-(-int(systems) // self.STACK_STEP) * self.STACK_STEP, self.STACK_MAX)
+        for cap in range(self.STACK_STEP, top + 1, self.STACK_STEP):
+            self._stack(cap).prepare()
+
     def _solve(self, x_nom, A, hx, hu, hf) -> list:
         """The QPs of ``len(x_nom)`` systems, in stacks of at most ``STACK_MAX``."""
         out: list = []

@@ -526,6 +526,13 @@ class BatchNominalMPC:
         self._Phalf = 0.5 * t._P.toarray()  # PIQP's objective ½ zᵀ P z, per block
         self._solver = None
 
+    def prepare(self) -> None:
+        """Set PIQP up now, on a stack of dummies, unless it is already: the first real solve
+        then neither waits for the set-up nor allocates (a running service's memory stays flat)."""
+        if self._solver is None:
+            self._dummy(slice(None))
+            self._run()
+
     def _dummy(self, j) -> None:
         """Block(s) ``j``: ``x̃_0 = 0``, ``A_i = I``, every finite bound ±1 — feasible, solution
         0. Only the entries a real block writes are touched: which bounds are finite never

@@ -42,14 +42,9 @@ class FleetStepper:
             b = self._batchers[key] = BatchTubeMPC(ctrl.core.cfg)
         return b
 
-    def step(
-        self, ctrls: Sequence[Controller], observations: Sequence[Observation]
-    ) -> list[Command | Exception]:
-        """One command per robot (``ctrls[j]`` answers ``observations[j]``), or the exception
-        its step raised: one robot's failure never stops another's command."""
-        if len(ctrls) != len(observations):
-            raise ValueError("one observation per controller")
-        out: list[Command | Exception | None] = [None] * len(ctrls)
+    def _groups(self, ctrls: Sequence[Controller]) -> list[list[int]]:
+        """Indices of the controllers that can be stepped as one batch, per configuration
+        (groups smaller than ``min_batch`` are left out)."""
         groups: dict[str, list[int]] = {}
         for j, c in enumerate(ctrls):
             if (
@@ -58,10 +53,25 @@ class FleetStepper:
                 and c.core.cfg.formulation == "sparse"
             ):
                 groups.setdefault(c.core.batch_key, []).append(j)
+        return [idx for idx in groups.values() if len(idx) >= self.min_batch]
+
+    def prepare(self, ctrls: Sequence[Controller]) -> None:
+        """Set up now what stepping this fleet (or any part of it) as batches will use: a
+        service serving a known fleet calls it before its first state, so that no solver is set
+        up and nothing more is allocated while it serves (~0.1 s for a stepper's 16 stacks)."""
+        for idx in self._groups(ctrls):
+            self._batcher(ctrls[idx[0]]).prepare(len(idx))
+
+    def step(
+        self, ctrls: Sequence[Controller], observations: Sequence[Observation]
+    ) -> list[Command | Exception]:
+        """One command per robot (``ctrls[j]`` answers ``observations[j]``), or the exception
+        its step raised: one robot's failure never stops another's command."""
+        if len(ctrls) != len(observations):
+            raise ValueError("one observation per controller")
+        out: list[Command | Exception | None] = [None] * len(ctrls)
         alone = set(range(len(ctrls)))
-        for idx in groups.values():
-            if len(idx) < self.min_batch:
-                continue
+        for idx in self._groups(ctrls):
             batch = self._batcher(ctrls[idx[0]])
             try:
                 res = step_online_batch(
