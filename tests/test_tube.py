@@ -9,7 +9,14 @@ from scipy.optimize import minimize
 
 from tubempc.errors import DimensionError
 from tubempc.sets import Polytope
-from tubempc.tube import TubeW, adaptive_gain, gain_operator, reachable_tube, tightened_offsets
+from tubempc.tube import (
+    TubeW,
+    adaptive_gain,
+    gain_operator,
+    known_error,
+    reachable_tube,
+    tightened_offsets,
+)
 
 TS, BW = 0.35, 0.5
 W_HALF = np.array([0.0035, 0.0035, np.deg2rad(0.25)])
@@ -208,3 +215,24 @@ def test_only_a_real_box_gets_the_zonotope_form():
     assert not W.is_zonotope
     D = np.random.default_rng(0).normal(size=(20, 3))
     np.testing.assert_allclose(W.support(D), P.support(D), atol=1e-12)
+
+
+def test_known_error_is_the_transition_matrix_products(rng):
+    """cx_i = Φ_i x̄ with Φ_i = A_cl[i-1] ⋯ A_cl[0] (explicit products), cu_i = K_i cx_i; the
+    same per system with leading batch axes."""
+    M, N, n, m = 5, 4, 3, 2
+    A_cl = rng.normal(size=(M, N, n, n))
+    K = rng.normal(size=(M, N, m, n))
+    xbar = rng.normal(size=(M, n))
+    cx, cu = known_error(A_cl, K, xbar)
+    assert cx.shape == (M, N + 1, n) and cu.shape == (M, N, m)
+    for j in range(M):
+        Phi = np.eye(n)
+        for i in range(N + 1):
+            np.testing.assert_allclose(cx[j, i], Phi @ xbar[j], atol=1e-12)
+            if i < N:
+                np.testing.assert_allclose(cu[j, i], K[j, i] @ Phi @ xbar[j], atol=1e-12)
+                Phi = A_cl[j, i] @ Phi
+        one_x, one_u = known_error(A_cl[j], K[j], xbar[j])  # no batch axis
+        np.testing.assert_allclose(one_x, cx[j], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(one_u, cu[j], rtol=0, atol=1e-14)

@@ -38,7 +38,15 @@ import numpy as np
 
 from .errors import DimensionError
 from .mpc import BatchNominalMPC, MPCSolution, NominalMPC
-from .tube import Tube, TubeW, batch_offsets, gain_operator, reachable_tube, tightened_offsets
+from .tube import (
+    Tube,
+    TubeW,
+    batch_offsets,
+    gain_operator,
+    known_error,
+    reachable_tube,
+    tightened_offsets,
+)
 
 __all__ = ["TubeMPCConfig", "StepResult", "OnlineTubeMPC", "OfflineTubeMPC", "BatchTubeMPC"]
 
@@ -153,13 +161,8 @@ class OnlineTubeMPC:
             tube, self.H_x, self.h_x, self.H_u, hu_seq, self.H_f, self.h_f
         )
         cx = cu = None
-        if xbar is not None and np.any(xbar):
-            # Known error part Φ_i x̄_k of the error trajectory (propagate mode).
-            cx = np.empty((self.N + 1, self.n))
-            cx[0] = xbar
-            for i in range(self.N):
-                cx[i + 1] = tube.A_cl[i] @ cx[i]
-            cu = np.einsum("imn,in->im", tube.K, cx[: self.N])
+        if xbar is not None and np.any(xbar):  # propagate mode
+            cx, cu = known_error(tube.A_cl, tube.K, xbar)
         return tube, hx, hu, hf, cx, cu, time.perf_counter() - t0
 
     def step(self, x: np.ndarray, A_seq: np.ndarray, hu_seq: np.ndarray) -> StepResult:
@@ -329,12 +332,8 @@ class OfflineTubeMPC(OnlineTubeMPC):
 
     def _offsets(self, A_seq, hu_seq, xbar):
         cx = cu = None
-        if xbar is not None and np.any(xbar):
-            cx = np.empty((self.N + 1, self.n))
-            cx[0] = xbar
-            for i in range(self.N):
-                cx[i + 1] = self.tube.A_cl[i] @ cx[i]
-            cu = cx[: self.N] @ self._K.T
+        if xbar is not None and np.any(xbar):  # propagate mode
+            cx, cu = known_error(self.tube.A_cl, self.tube.K, xbar)
         return self.tube, self._hx.copy(), hu_seq + self._du, self._hf.copy(), cx, cu, 0.0
 
     @property
@@ -469,7 +468,7 @@ class BatchTubeMPC:
         return out  # type: ignore[return-value]
 
     def _step_finite(self, ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start) -> None:
-        N, n, c = self.N, self.n, idx.size
+        N, c = self.N, idx.size
         x, A, hus = xs[idx], A_seqs[idx], hu_seqs[idx]
         prop = np.array(
             [ctrls[j].cfg.nominal == "propagate" and ctrls[j]._x_nom is not None for j in idx]
@@ -479,7 +478,7 @@ class BatchTubeMPC:
             x_nom[q] = ctrls[idx[q]]._x_nom
         xbar = x - x_nom
         t0 = time.perf_counter()
-        _, A_cl, hx, hu, hf = batch_offsets(
+        K, A_cl, hx, hu, hf = batch_offsets(
             A,
             self.B,
             self._L,
@@ -496,12 +495,7 @@ class BatchTubeMPC:
         known = prop & np.any(xbar != 0.0, axis=1)
         cxs = cus = None
         if known.any():  # propagate mode: the known error Φ_i x̄_k offsets every constraint
-            cxs = np.zeros((c, N + 1, n))
-            cxs[:, 0] = np.where(known[:, None], xbar, 0.0)
-            for i in range(N):
-                cxs[:, i + 1] = np.einsum("jab,jb->ja", A_cl[:, i], cxs[:, i])
-            Ks = self._L @ A
-            cus = np.einsum("jimn,jin->jim", Ks, cxs[:, :N])
+            cxs, cus = known_error(A_cl, K, np.where(known[:, None], xbar, 0.0))
             qhx = hx - cxs @ self._H_x.T
             qhu = hu - cus @ self._H_u.T
             qhf = hf - cxs[:, N] @ self._H_f.T

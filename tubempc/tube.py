@@ -34,6 +34,7 @@ __all__ = [
     "reachable_tube",
     "tightened_offsets",
     "batch_offsets",
+    "known_error",
     "variation_vertices",
     "offline_tube",
 ]
@@ -389,6 +390,23 @@ def batch_offsets(
             centers[:, i + 1] = np.einsum("mab,mb->ma", A_cl[:, i], centers[:, i]) + W.center
     hx_t, hu_t, hf_t = _zonotope_offsets(gens, K, centers, H_x, h_x, H_u, h_us, H_f, h_f)
     return K, A_cl, hx_t, hu_t, hf_t
+
+
+def known_error(A_cl: np.ndarray, K: np.ndarray, xbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The known part of the error trajectory from a known error ``x̄_k`` (propagate mode).
+
+    ``x̄_{k+i} = Φ_i x̄_k`` with ``Φ_i = A_cl[i-1] ⋯ A_cl[0]``, and the inputs ``K_{k+i} x̄_{k+i}``
+    it calls for: they shift every tightened constraint (see :mod:`tubempc.mpc`). Any leading
+    axes are systems of a batch: A_cl (..., N, n, n); K (..., N, m, n); xbar (..., n). Returns
+    cx (..., N+1, n), cu (..., N, m).
+    """
+    N, n = A_cl.shape[-3], A_cl.shape[-1]
+    cx = np.empty(xbar.shape[:-1] + (N + 1, n))
+    cx[..., 0, :] = xbar
+    for i in range(N):
+        cx[..., i + 1, :] = (A_cl[..., i, :, :] @ cx[..., i, :, None])[..., 0]
+    cu = (K @ cx[..., :N, :, None])[..., 0]
+    return cx, cu
 
 
 def variation_vertices(
