@@ -282,32 +282,35 @@ class NominalMPC:
         """
         n = self.n
         src = np.concatenate((hx.ravel(), hu.ravel(), hf))
-        total = _total(src)
-        if not math.isfinite(total):  # +inf offsets (no constraint) are passed on as they are
-            if math.isnan(total) and np.isnan(src).any():
-                return "invalid_input"
-            if np.isneginf(src).any():
-                return "infeasible"
-            # a huge finite bound is as good as none and keeps PIQP's numbers sane
+        if not math.isfinite(_total(src)):
+            early = _offsets_status(src)
+            if early is not None:
+                return early
             np.clip(src, -_BIG, _BIG, out=src)
         elif np.abs(src).max(initial=0.0) > _BIG:
             np.clip(src, -_BIG, _BIG, out=src)
         self._Aeq.data[self._Aeq_slots] = -A_seq[1:].ravel()
         self._beq[:n] = A_seq[0] @ x0
-        v = src.take(self._gather)
+        self._write_bounds(src, self._x_l, self._x_u, self._h_l, self._h_u)
+        return "infeasible" if (self._lo > self._up).any() else None
+
+    def _write_bounds(self, src, x_l, x_u, h_l, h_u) -> None:
+        """Gather the offsets ``src`` (..., len) — hx rows 1..N, hu, hf, raveled — into the
+        variable bounds ``x_l, x_u`` (..., nz) and the inequality bounds ``h_l, h_u``
+        (..., nG): this QP's buffers, or a stack's with its leading axis over the blocks."""
+        v = src.take(self._gather, axis=-1)
         v *= self._scale
         c1, c2, c3 = self._cuts
         if self._ub_starts is None:
-            self._x_u[self._ub_dest] = v[:c1]
+            x_u[..., self._ub_dest] = v[..., :c1]
         else:
-            self._x_u[self._ub_dest] = np.minimum.reduceat(v[:c1], self._ub_starts)
+            x_u[..., self._ub_dest] = np.minimum.reduceat(v[..., :c1], self._ub_starts, axis=-1)
         if self._lb_starts is None:
-            self._x_l[self._lb_dest] = v[c1:c2]
+            x_l[..., self._lb_dest] = v[..., c1:c2]
         else:
-            self._x_l[self._lb_dest] = np.maximum.reduceat(v[c1:c2], self._lb_starts)
-        self._h_u[:] = v[c2:c3]
-        self._h_l[self._hl_dest] = v[c3:]
-        return "infeasible" if (self._lo > self._up).any() else None
+            x_l[..., self._lb_dest] = np.maximum.reduceat(v[..., c1:c2], self._lb_starts, axis=-1)
+        h_u[...] = v[..., c2:c3]
+        h_l[..., self._hl_dest] = v[..., c3:]
 
     def _sparse_solve(self, x0, A_seq, hx, hu, hf):
         N, n = self.N, self.n
@@ -577,26 +580,11 @@ class BatchNominalMPC:
         )
         tot = np.add.reduce(src, axis=1)
         for j in np.flatnonzero(bad_in | ~np.isfinite(tot)):
-            if bad_in[j] or np.isnan(src[j]).any():
-                early[j] = "invalid_input"
-            elif np.isneginf(src[j]).any():
-                early[j] = "infeasible"  # an empty tightened set
+            early[j] = "invalid_input" if bad_in[j] else _offsets_status(src[j])
         np.clip(src, -_BIG, _BIG, out=src)  # +inf (no constraint) and huge offsets alike
         self._Adata[:c, t._Aeq_slots] = -A_seqs[:, 1:].reshape(c, -1)
         np.einsum("jab,jb->ja", A_seqs[:, 0], x0, out=self._beq[:c, :n])
-        v = src.take(t._gather, axis=1)
-        v *= t._scale
-        c1, c2, c3 = t._cuts
-        if t._ub_starts is None:
-            self._xu[:c, t._ub_dest] = v[:, :c1]
-        else:
-            self._xu[:c, t._ub_dest] = np.minimum.reduceat(v[:, :c1], t._ub_starts, axis=1)
-        if t._lb_starts is None:
-            self._xl[:c, t._lb_dest] = v[:, c1:c2]
-        else:
-            self._xl[:c, t._lb_dest] = np.maximum.reduceat(v[:, c1:c2], t._lb_starts, axis=1)
-        self._hu[:c] = v[:, c2:c3]
-        self._hl[:c, t._hl_dest] = v[:, c3:]
+        t._write_bounds(src, self._xl[:c], self._xu[:c], self._hl[:c], self._hu[:c])
         crossed = (self._xl[:c] > self._xu[:c]).any(axis=1) | (self._hl[:c] > self._hu[:c]).any(
             axis=1
         )
@@ -673,6 +661,17 @@ class BatchNominalMPC:
 
 _BIG = 1e20
 """Offsets beyond this magnitude are clipped to it (no constraint in practice)."""
+
+
+def _offsets_status(src: np.ndarray) -> str | None:
+    """What offsets that are not all finite decide without a solve: a NaN is invalid input, a
+    -inf an empty tightened set (infeasible); +inf only (no constraint): None, solve (after
+    clipping at ``_BIG``: a huge finite bound is as good as none and keeps PIQP's numbers sane)."""
+    if np.isnan(src).any():
+        return "invalid_input"
+    if np.isneginf(src).any():
+        return "infeasible"
+    return None
 
 
 def _total(a: np.ndarray) -> float:
