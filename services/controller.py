@@ -62,7 +62,9 @@ class ControllerStats:
     back at 0); ``plant_lost``: plant liveliness tokens seen going away;
     ``robots_started``: per-robot controllers created (new, so a restarted process starts
     every robot afresh); ``errors``: steps that raised (logged, no command sent);
-    ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them."""
+    ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them;
+    ``solver_setups``: PIQP set-ups of their stacks (done when the fleet is known or grows, and
+    again after a failed solve: not per step)."""
 
     commands: int = 0
     invalid_states: int = 0
@@ -73,6 +75,7 @@ class ControllerStats:
     errors: int = 0
     batches: int = 0
     batched_steps: int = 0
+    solver_setups: int = 0
     rejected_events: int = 0
     bad_design_replies: int = 0
     plant_lost: int = 0
@@ -228,7 +231,17 @@ def main(
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: make_controller(controller, scenario, artefact) for r in robots or ()}
         stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
-        stepper.prepare(list(ready_made.values()))  # its solvers set up now, not mid-run
+
+        def prepare(fleet) -> None:
+            """Set up the batch solvers this fleet's bursts can use now, not while serving (a
+            failure only costs the set-ups later: it is logged, never raised)."""
+            try:
+                stepper.prepare(fleet)
+            except Exception as e:  # noqa: BLE001 - an optimisation must not stop the service
+                stats.errors += 1
+                log("error", f"preparing the batch solvers: {type(e).__name__}: {e}")
+
+        prepare(list(ready_made.values()))
         lost_plants: queue.SimpleQueue = queue.SimpleQueue()
 
         def on_plant_alive(svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
@@ -420,6 +433,7 @@ def main(
                     if robot not in newest or st.k > newest[robot].k:
                         newest[robot] = st
                 todo = []  # (robot, state, controller, observation)
+                started = stats.robots_started
                 for robot, st in newest.items():
                     if robot not in ctrls:  # a new nominal state: nothing carried over
                         ctrls[robot] = ready_made.pop(robot, None) or make_controller(
@@ -445,6 +459,10 @@ def main(
                         ref=ref.window(st.k, ctrl.horizon),
                     )
                     todo.append((robot, st, ctrl, obs))
+                if stats.robots_started != started and batching:
+                    # New robots (a fleet found by prefix): the stacks the grown fleet's bursts
+                    # can use are set up now, at its start, not one by one while it runs.
+                    prepare(list(ctrls.values()))
                 if not todo:
                     continue
                 try:
@@ -452,6 +470,7 @@ def main(
                 except Exception as e:  # noqa: BLE001 - never crash the loop
                     answers = [e] * len(todo)
                 stats.batches, stats.batched_steps = stepper.batches, stepper.batched
+                stats.solver_setups = stepper.setups
                 sent = []  # every command first (the robots wait for them), then diagnostics
                 for (robot, st, _, _), cmd in zip(todo, answers):
                     try:

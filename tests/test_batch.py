@@ -311,9 +311,12 @@ def test_an_infeasible_robot_is_solved_alone_for_a_while(robot, rng):
 
 
 @pytest.mark.network
-def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng):
+@pytest.mark.parametrize("known", [True, False], ids=["robots", "prefix"])
+def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, known):
     """The service end to end on 127.0.0.1: six robots' states published back to back are
-    answered by one batch, with the commands the robots' own controllers compute alone."""
+    answered by one batch, with the commands the robots' own controllers compute alone. The
+    stacks six robots can use (4 and 8 blocks) are set up once: at the start for a known fleet,
+    when the robots appear for one found by prefix."""
     import threading
     import time
 
@@ -336,7 +339,8 @@ def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng):
             result["stats"] = controller_service.main(
                 bus.make_config("peer", listen=[f"tcp/127.0.0.1:{port}"]),
                 sc,
-                robots=robots,
+                robots=robots if known else None,
+                fleet_prefix=None if known else "r",
                 artefact_cache=art_path,
                 design_timeout_s=0.5,
                 stop_event=stop,
@@ -380,6 +384,7 @@ def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng):
     stats = result["stats"]
     assert set(cmds) == set(robots), sorted(cmds)
     assert stats.batches >= 1 and stats.batched_steps >= 4, stats
+    assert stats.solver_setups == 2, stats
     for st in states:  # the oracle: each robot's own controller, alone
         alone = OnlineTubeController(sc, art)
         obs = Observation(st.k, st.t, st.pose, st.slip_measured, ref.window(st.k, alone.horizon))

@@ -412,6 +412,11 @@ class BatchTubeMPC:
         for cap in range(self.STACK_STEP, top + 1, self.STACK_STEP):
             self._stack(cap).prepare()
 
+    @property
+    def setups(self) -> int:
+        """PIQP set-ups of this batch's stacks so far."""
+        return sum(st.setups for st in self._stacks.values())
+
     def _solve(self, x_nom, A, hx, hu, hf) -> list:
         """The QPs of ``len(x_nom)`` systems, in stacks of at most ``STACK_MAX``."""
         out: list = []

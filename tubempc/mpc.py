@@ -528,6 +528,7 @@ class BatchNominalMPC:
         self._c = np.zeros(M * nz)
         self._Phalf = 0.5 * t._P.toarray()  # PIQP's objective ½ zᵀ P z, per block
         self._solver = None
+        self.setups = 0  # PIQP set-ups so far (the first, and one after each failed solve)
 
     def prepare(self) -> None:
         """Set PIQP up now, on a stack of dummies, unless it is already: the first real solve
@@ -627,6 +628,7 @@ class BatchNominalMPC:
         h = (self._hl.ravel(), self._hu.ravel()) if self._G is not None else (None, None)
         if self._solver is None:
             s = _piqp().SparseSolver()
+            self.setups += 1
             t._settings(s)
             s.setup(
                 self._P,

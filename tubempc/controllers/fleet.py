@@ -25,7 +25,7 @@ class FleetStepper:
     ``min_batch``: the smallest group stepped as a batch (below it the per-robot path is
     cheaper: a stack's fixed cost is about one robot's step). ``batches``/``batched``/
     ``single`` count what was done; ``batch_errors`` counts batches that raised as a whole and
-    were stepped robot by robot instead.
+    were stepped robot by robot instead; ``setups`` the PIQP set-ups of the batch stacks.
     """
 
     def __init__(self, min_batch: int = 4):
@@ -41,6 +41,10 @@ class FleetStepper:
                 self._batchers.clear()
             b = self._batchers[key] = BatchTubeMPC(ctrl.core.cfg)
         return b
+
+    @property
+    def setups(self) -> int:
+        return sum(b.setups for b in self._batchers.values())
 
     def _groups(self, ctrls: Sequence[Controller]) -> list[list[int]]:
         """Indices of the controllers that can be stepped as one batch, per configuration
