@@ -19,7 +19,7 @@ import re
 import signal
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 
 import zenoh
@@ -47,6 +47,7 @@ __all__ = [
     "latest_channel",
     "subscribe_latest",
     "declare_alive",
+    "alive_services",
     "watch_alive",
     "sample_time_ns",
     "install_stop_handler",
@@ -306,6 +307,18 @@ def subscribe_latest(session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
 def declare_alive(session: zenoh.Session, service: str) -> zenoh.LivelinessToken:
     """Declare ``tubempc/alive/<service>``; it disappears when the session ends or dies."""
     return session.liveliness().declare_token(keys.alive(service))
+
+
+def alive_services(session: zenoh.Session, timeout_s: float = 1.0) -> set[str]:
+    """The services whose ``tubempc/alive/<service>`` token is declared right now (a liveliness
+    query: blocks for up to ``timeout_s``; to confirm what :func:`watch_alive` reported, not
+    for a hot loop). Empty also when this session reaches no router."""
+    out = set()
+    for reply in session.liveliness().get(keys.all_alive(), timeout=timeout_s):
+        if reply.ok is not None:
+            with suppress(m.MessageError):
+                out.add(keys.service_of(str(reply.ok.key_expr)))
+    return out
 
 
 def watch_alive(

@@ -29,11 +29,12 @@ def _fault(text: str):
     return parse_fault(text)
 
 
-def _milliseconds(text: str) -> float:
-    """A duration in ms, finite and >= 0 (argparse reports the ValueError as a usage error)."""
+def _duration(text: str) -> float:
+    """A duration (in the option's unit), finite and >= 0 (argparse reports the ValueError as a
+    usage error)."""
     value = float(text)
     if not 0.0 <= value < 1e6:
-        raise ValueError(f"{text!r} is not a duration in [0, 1e6) ms")
+        raise ValueError(f"{text!r} is not a duration in [0, 1e6)")
     return value
 
 
@@ -185,14 +186,14 @@ def add_subcommands(sub) -> None:
     )
     p.add_argument(
         "--gather-ms",
-        type=_milliseconds,
+        type=_duration,
         default=0.3,
         help="batching: after a state, wait until none came for this long before stepping "
         "[ms] (longer: bigger batches, less CPU, more latency)",
     )
     p.add_argument(
         "--gather-max-ms",
-        type=_milliseconds,
+        type=_duration,
         default=3.0,
         help="batching: wait at most this long [ms]",
     )
@@ -247,6 +248,15 @@ def add_subcommands(sub) -> None:
         metavar="SERVICE@SECONDS[:SIGNAL]",
         help="fault injection: signal a service (default SIGKILL) this long after the plant "
         "started, e.g. controller@3 (repeatable; see docs/reliability.md)",
+    )
+    p.add_argument(
+        "--hung-after",
+        type=_duration,
+        default=2.0,
+        metavar="SECONDS",
+        help="kill (then restart) a service whose liveliness token has been gone this long "
+        "while its process runs (frozen, or cut off; Zenoh drops a silent service's token "
+        "after its lease, 10 s by default); 0: never (default: %(default)s)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

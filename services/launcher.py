@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import queue
 import shutil
 import signal
 import socket
@@ -96,6 +97,7 @@ class DemoOptions:
     router: str = "embedded"
     faults: list = field(default_factory=list)
     restart_backoff_s: float = 0.5
+    hung_after_s: float = 2.0
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -115,6 +117,7 @@ class DemoOptions:
             out=a.out,
             report=not a.no_report,
             router=getattr(a, "router", "embedded"),
+            hung_after_s=getattr(a, "hung_after", 2.0),
             faults=[
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
@@ -144,9 +147,16 @@ class _Child:
     """A supervised service process."""
 
     def __init__(
-        self, name: str, argv: list[str], log_dir: Path, restart: bool, backoff_s: float = 0.5
+        self,
+        name: str,
+        argv: list[str],
+        log_dir: Path,
+        restart: bool,
+        backoff_s: float = 0.5,
+        token: str | None = None,
     ):
         self.name, self.argv, self.restart, self.backoff_s = name, argv, restart, backoff_s
+        self.token = token  # the service name of its liveliness token
         self.log_path = log_dir / f"{name}.log"
         self.restarts = 0
         self.proc: subprocess.Popen | None = None
@@ -154,6 +164,8 @@ class _Child:
         self.start()
 
     def start(self) -> None:
+        # its token: seen since this start? since when (monotonic s)? gone since when?
+        self.seen_alive, self.alive_since, self.lost_at = False, 0.0, None
         log = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         # a session of its own: a Ctrl-C on the terminal reaches the launcher only, which
@@ -215,13 +227,69 @@ def _stop_children(children: dict[str, _Child], timeout_s: float = 10.0) -> None
             pass  # unkillable (uninterruptible sleep): nothing more a launcher can do
 
 
+def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) -> None:
+    """SIGKILL a service whose process runs but whose liveliness token has been gone for
+    ``hung_after_s`` (frozen: SIGSTOPped, swapped out, cut off from the router; Zenoh drops
+    its token after the service's lease, 10 s by default). The restart rules then apply as to
+    any exit. The loss is confirmed by a liveliness query, and only acted on while another
+    service's token has stayed declared since before it: when every token went away at once
+    (this launcher cut off, a router restarting or hung), killing services would not help, and
+    each service gets ``hung_after_s`` more from then to be back."""
+    by_token = {c.token: c for c in children.values()}
+    while True:
+        try:
+            svc, alive, t = liveliness.get_nowait()
+        except queue.Empty:
+            break
+        c = by_token.get(svc)
+        if c is None:
+            continue
+        if alive:
+            c.seen_alive, c.alive_since, c.lost_at = True, t, None
+        elif c.seen_alive and c.lost_at is None:
+            c.lost_at = t
+    suspects = [
+        c
+        for c in children.values()
+        if c.lost_at is not None and now - c.lost_at >= hung_after_s and c.poll() is None
+    ]
+    if not suspects:
+        return
+    present = bus.alive_services(session)
+    for c in suspects:
+        if c.token in present:  # back (its token's return is on its way)
+            c.lost_at = None
+            continue
+        witness = any(
+            o is not c and o.seen_alive and o.lost_at is None and o.alive_since < c.lost_at
+            for o in children.values()
+            if o.token in present
+        )
+        if not witness:  # everyone went away together: count from now
+            c.lost_at = now
+            continue
+        lost_s = now - c.lost_at
+        c.proc.kill()
+        c.lost_at, c.seen_alive = None, False
+        result.setdefault("hung", []).append(
+            {"service": c.name, "pid": c.proc.pid, "lost_s": round(lost_s, 2)}
+        )
+        log(
+            "service_hung",
+            f"{c.name} (pid {c.proc.pid}): its liveliness token gone {lost_s:.1f} s while the "
+            "process runs; killed",
+        )
+
+
 def run_demo(opt: DemoOptions) -> dict:
     """Run the distributed demo; returns the result dict (``recording``, ``metrics``, ...).
 
     Supervision: a service other than the plant that exits is restarted after a backoff
     (``restart_backoff_s`` doubling per restart, at most 8 s), with ``service_died`` and
-    ``restart`` Events. ``router="process"`` runs the router as a supervised
-    ``tubempc router`` child instead of in this process. ``faults`` (:class:`Fault`) send
+    ``restart`` Events. A service that hangs — its process runs, its liveliness token has been
+    gone for ``hung_after_s`` (0: never) — is killed first (a ``service_hung`` Event, listed in
+    ``result["hung"]``); a hung plant ends the run. ``router="process"`` runs the router as a
+    supervised ``tubempc router`` child instead of in this process. ``faults`` (:class:`Fault`) send
     signals to services at given times after the plant started; each is an Event and is
     listed in ``result["faults"]`` with its wall time.
 
@@ -235,6 +303,8 @@ def run_demo(opt: DemoOptions) -> dict:
     """
     if opt.router not in ("embedded", "process"):
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
+    if not opt.hung_after_s >= 0:  # (also refuses NaN)
+        raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
     faults = sorted(
         (f if isinstance(f, Fault) else Fault(*f) for f in opt.faults), key=lambda f: f.after_s
     )
@@ -271,8 +341,8 @@ def run_demo(opt: DemoOptions) -> dict:
     t0 = time.monotonic()
     children: dict[str, _Child] = {}
 
-    def child(name: str, argv: list[str], restart: bool) -> _Child:
-        children[name] = _Child(name, argv, logs, restart, opt.restart_backoff_s)
+    def child(name: str, argv: list[str], restart: bool, token: str | None = None) -> _Child:
+        children[name] = _Child(name, argv, logs, restart, opt.restart_backoff_s, token or name)
         return children[name]
 
     stop_requested = threading.Event()
@@ -304,6 +374,11 @@ def run_demo(opt: DemoOptions) -> dict:
             events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
             stack.callback(events_sub.undeclare)
             _log = EventLog(session, "launcher")
+            liveliness: queue.SimpleQueue = queue.SimpleQueue()  # (service, alive, monotonic s)
+            alive_watch = bus.watch_alive(
+                session, None, lambda svc, alive: liveliness.put((svc, alive, time.monotonic()))
+            )
+            stack.callback(alive_watch.undeclare)
 
             def log(kind: str, text: str = "") -> None:
                 result["events"].append(
@@ -327,6 +402,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 "design",
                 service_argv("design", *common, "--out", str(artefact), *extra.get("design", [])),
                 opt.restart,
+                token="designer",
             )
             ctrl_names = []
             for i in range(opt.controllers):
@@ -398,6 +474,8 @@ def run_demo(opt: DemoOptions) -> dict:
                         }
                     )
                     log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+                if opt.hung_after_s > 0:
+                    _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
                 for name, c in children.items():
                     if name == "plant" or not c.restart or c.poll() is None:
                         continue

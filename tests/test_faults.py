@@ -126,6 +126,52 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
     )
 
 
+# ----------------------------------------------------------------------------------- 1b
+def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
+    """SIGSTOP the controller (frozen: its process runs, its Zenoh session is silent). The
+    router drops its liveliness token after its lease (1 s here, by its own Zenoh config
+    file); the launcher confirms the loss, kills it ``hung_after_s`` later (a ``service_hung``
+    Event) and restarts it; the plant safe-stops meanwhile, and the run completes."""
+    config = tmp_path / "controller.json5"
+    config.write_text('{mode: "client", transport: {link: {tx: {lease: 1000}}}}')
+    hung_after = 0.5
+    result = run_demo(
+        DemoOptions(
+            scenario=str(scenario_file(tmp_path, 60)),
+            out=str(tmp_path / "out"),
+            clock="realtime",
+            speed=2.0,
+            timeout_s=120,
+            report=False,
+            faults=[Fault(2.0, "controller", "SIGSTOP")],
+            restart_backoff_s=0.2,
+            hung_after_s=hung_after,
+            extra_args={
+                "plant": ["--watchdog", str(WATCHDOG)],
+                "controller": ["--config", str(config)],
+            },
+        )
+    )
+    assert result["ok"], result
+    (hung,) = result["hung"]
+    assert hung["service"] == "controller" and hung["pid"] == result["faults"][0]["pid"]
+    assert hung_after <= hung["lost_s"] < hung_after + 1.0
+    assert result["services"]["controller"]["restarts"] == 1
+    run = load(result["recording"])
+    (ev,) = _events(run, "service_hung", "launcher")
+    stop_ns = result["faults"][0]["wall_ns"]
+    frozen_s = (ev.stamp_ns - stop_ns) * 1e-9
+    assert 1.0 <= frozen_s < 6.0  # the lease (1 s) + hung_after, with slack for a busy machine
+    states = _states(run)
+    assert len(states) == 60 and states[-1].status == "done"
+    _assert_track_limits(states)
+    assert any(s.status == "safe_stop" for s in states)  # while it was frozen
+    assert len(_events(run, "started", "controller")) == 2
+    answered = {c.k for c in run.robots["r0"].commands}
+    assert max(answered) >= 55  # served again after the restart
+    print(f"\nfrozen controller killed {frozen_s:.2f} s after SIGSTOP, restarted")
+
+
 # ------------------------------------------------------------------------------------ 2
 def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
     """SIGKILL the recorder: its file reads up to the last flushed chunk (loss bounded by the

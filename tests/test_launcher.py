@@ -248,3 +248,66 @@ def test_sigterm_to_the_launcher_stops_every_service_and_finishes_the_recording(
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 if _proc_table().get(pid, (0, "Z", ""))[1] != "Z":
                     os.kill(pid, signal.SIGKILL)
+
+
+class _FakeProc:
+    def __init__(self, pid):
+        self.pid, self.killed = pid, False
+
+    def poll(self):
+        return -9 if self.killed else None
+
+    def kill(self):
+        self.killed = True
+
+
+def _fake_child(name, alive_since, lost_at):
+    import types
+
+    c = types.SimpleNamespace(name=name, token=name, seen_alive=True, alive_since=alive_since,
+                              lost_at=lost_at, proc=_FakeProc(len(name)))  # fmt: skip
+    c.poll = c.proc.poll
+    return c
+
+
+@pytest.mark.parametrize(
+    "present, a_since, killed",
+    [
+        ({"a"}, 1.0, True),  # a stayed declared since before b went away: b is hung
+        (set(), 1.0, False),  # the query sees nobody: this launcher is cut off
+        ({"a"}, 3.0, False),  # a came back after b went away: everyone went together
+        ({"a", "b"}, 1.0, False),  # b is back
+    ],
+)
+def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, present, a_since,
+                                                                 killed):  # fmt: skip
+    import queue
+
+    from services import launcher
+
+    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: set(present))
+    a, b = _fake_child("a", a_since, None), _fake_child("b", 0.5, 2.0)
+    result, events = {}, []
+    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+                        lambda kind, text: events.append(kind), result)  # fmt: skip
+    assert b.proc.killed is killed and not a.proc.killed
+    assert (result.get("hung") == [{"service": "b", "pid": 1, "lost_s": 1.5}]) is killed
+    assert events == (["service_hung"] if killed else [])
+    if not killed:
+        assert b.lost_at == (None if "b" in present else 3.5)  # look again later
+
+
+def test_liveliness_events_mark_the_children(monkeypatch):
+    import queue
+
+    from services import launcher
+
+    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: pytest.fail("no query"))
+    a = _fake_child("a", 0.0, None)
+    a.seen_alive = False
+    q = queue.SimpleQueue()
+    for ev in [("a", False, 0.5), ("a", True, 1.0), ("x", False, 1.1), ("a", False, 2.0)]:
+        q.put(ev)
+    launcher._kill_hung(None, {"a": a}, q, 5.0, 2.5, lambda *_: None, {})
+    # a loss before the first sighting is ignored; the later loss is noted, not yet acted on
+    assert a.seen_alive and a.alive_since == 1.0 and a.lost_at == 2.0 and not a.proc.killed
