@@ -11,6 +11,7 @@ __all__ = [
     "TubeMPCError",
     "DimensionError",
     "EmptySetError",
+    "UnboundedSetError",
     "DesignError",
     "ArtefactError",
     "MessageError",
@@ -30,6 +31,10 @@ class DimensionError(TubeMPCError, ValueError):
 
 class EmptySetError(TubeMPCError, ValueError):
     """A set that must not be empty is empty (for example a tightened constraint set)."""
+
+
+class UnboundedSetError(TubeMPCError, ValueError):
+    """An operation that needs a bounded set (vertices, Minkowski sum, ...) got an unbounded one."""
 
 
 class DesignError(TubeMPCError, RuntimeError):

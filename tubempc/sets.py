@@ -59,7 +59,7 @@ import math
 
 import numpy as np
 
-from tubempc.errors import DimensionError, EmptySetError, SolverError, TubeMPCError
+from tubempc.errors import DimensionError, EmptySetError, SolverError, UnboundedSetError
 
 __all__ = ["Polytope", "Zonotope", "UnboundedSetError"]
 
@@ -71,10 +71,6 @@ _HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1
 _RANK_RTOL = 1e-10
 #: Largest number of generator subsets enumerated by :meth:`Zonotope.to_polytope`.
 _MAX_ZONO_SUBSETS = 200_000
-
-
-class UnboundedSetError(TubeMPCError, ValueError):
-    """An operation that needs a bounded set (vertices, Minkowski sum, ...) got an unbounded one."""
 
 
 # ----------------------------------------------------------------------------------------------
