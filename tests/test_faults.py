@@ -129,11 +129,11 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
 # ----------------------------------------------------------------------------------- 1b
 def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     """SIGSTOP the controller (frozen: its process runs, its Zenoh session is silent). The
-    router drops its liveliness token after its lease (1 s here, by its own Zenoh config
+    router drops its liveliness token after its lease (2 s here, by its own Zenoh config
     file); the launcher confirms the loss, kills it ``hung_after_s`` later (a ``service_hung``
     Event) and restarts it; the plant safe-stops meanwhile, and the run completes."""
     config = tmp_path / "controller.json5"
-    config.write_text('{mode: "client", transport: {link: {tx: {lease: 1000}}}}')
+    config.write_text('{mode: "client", transport: {link: {tx: {lease: 2000}}}}')
     hung_after = 0.5
     result = run_demo(
         DemoOptions(
@@ -161,7 +161,7 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     (ev,) = _events(run, "service_hung", "launcher")
     stop_ns = result["faults"][0]["wall_ns"]
     frozen_s = (ev.stamp_ns - stop_ns) * 1e-9
-    assert 1.0 <= frozen_s < 6.0  # the lease (1 s) + hung_after, with slack for a busy machine
+    assert 2.0 <= frozen_s < 7.0  # the lease (2 s) + hung_after, with slack for a busy machine
     states = _states(run)
     assert len(states) == 60 and states[-1].status == "done"
     _assert_track_limits(states)
