@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 from .common import add_zenoh_arguments, config_from_args
@@ -22,16 +23,36 @@ def _scenario(args):
     return s
 
 
+def _argument(parse):
+    """An argparse ``type`` from a parser that raises ValueError: its message becomes the usage
+    error (argparse would print only "invalid <name> value")."""
+
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from e
+
+    convert.__name__ = parse.__name__
+    return convert
+
+
 def _fault(text: str):
-    """``--fault SERVICE@SECONDS[:SIGNAL]`` (argparse reports a ValueError as a usage error)."""
+    """``--fault SERVICE@SECONDS[:SIGNAL]``."""
     from .launcher import parse_fault
 
     return parse_fault(text)
 
 
+def _role_config(text: str):
+    """``--role-config ROLE=FILE``."""
+    from .launcher import parse_role_config
+
+    return parse_role_config(text)
+
+
 def _duration(text: str) -> float:
-    """A duration (in the option's unit), finite and >= 0 (argparse reports the ValueError as a
-    usage error)."""
+    """A duration (in the option's unit), finite and >= 0."""
     value = float(text)
     if not 0.0 <= value < 1e6:
         raise ValueError(f"{text!r} is not a duration in [0, 1e6)")
@@ -186,14 +207,14 @@ def add_subcommands(sub) -> None:
     )
     p.add_argument(
         "--gather-ms",
-        type=_duration,
+        type=_argument(_duration),
         default=0.3,
         help="batching: after a state, wait until none came for this long before stepping "
         "[ms] (longer: bigger batches, less CPU, more latency)",
     )
     p.add_argument(
         "--gather-max-ms",
-        type=_duration,
+        type=_argument(_duration),
         default=3.0,
         help="batching: wait at most this long [ms]",
     )
@@ -244,14 +265,24 @@ def add_subcommands(sub) -> None:
         "--fault",
         action="append",
         default=[],
-        type=_fault,
+        type=_argument(_fault),
         metavar="SERVICE@SECONDS[:SIGNAL]",
         help="fault injection: signal a service (default SIGKILL) this long after the plant "
         "started, e.g. controller@3 (repeatable; see docs/reliability.md)",
     )
     p.add_argument(
+        "--role-config",
+        action="append",
+        default=[],
+        type=_argument(_role_config),
+        metavar="ROLE=FILE",
+        help="the Zenoh configuration of one role (launcher, plant, controller, designer, "
+        "recorder), e.g. its credentials for a secured --connect router (repeatable; see "
+        "docs/security.md)",
+    )
+    p.add_argument(
         "--hung-after",
-        type=_duration,
+        type=_argument(_duration),
         default=2.0,
         metavar="SECONDS",
         help="kill (then restart) a service whose liveliness token has been gone this long "

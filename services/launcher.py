@@ -40,6 +40,8 @@ __all__ = [
     "free_port",
     "service_argv",
     "recording_parts",
+    "parse_role_config",
+    "ROLES",
 ]
 
 
@@ -98,6 +100,7 @@ class DemoOptions:
     faults: list = field(default_factory=list)
     restart_backoff_s: float = 0.5
     hung_after_s: float = 2.0
+    role_configs: dict = field(default_factory=dict)
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -118,11 +121,28 @@ class DemoOptions:
             report=not a.no_report,
             router=getattr(a, "router", "embedded"),
             hung_after_s=getattr(a, "hung_after", 2.0),
+            role_configs=dict(getattr(a, "role_config", None) or []),
             faults=[
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
             ],
         )
+
+
+#: The roles a demo's sessions take (the access-control subjects of deploy/security/).
+ROLES = ("launcher", "plant", "controller", "designer", "recorder")
+
+
+def parse_role_config(text: str) -> tuple[str, str]:
+    """``"ROLE=FILE"`` → ``(role, file)``: the Zenoh configuration file of one role (its
+    credentials for a secured router)."""
+    role, sep, path = text.partition("=")
+    role = role.strip()
+    if not sep or role not in ROLES or not path:
+        raise ValueError(f"--role-config must be ROLE=FILE with ROLE in {', '.join(ROLES)}")
+    if not Path(path).is_file():
+        raise ValueError(f"--role-config {role}: no such file {path!r}")
+    return role, path
 
 
 def free_port() -> int:
@@ -305,6 +325,12 @@ def run_demo(opt: DemoOptions) -> dict:
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
+    role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+
+    def role(name: str) -> list[str]:
+        """A service's ``--config`` for its role, if one was given."""
+        return ["--config", role_configs[name]] if name in role_configs else []
+
     faults = sorted(
         (f if isinstance(f, Fault) else Fault(*f) for f in opt.faults), key=lambda f: f.after_s
     )
@@ -368,8 +394,11 @@ def run_demo(opt: DemoOptions) -> dict:
         with contextlib.ExitStack() as stack:
             if router_conf is not None:
                 stack.enter_context(bus.open_session(router_conf))  # the embedded router
+            own = role_configs.get("launcher")  # (a file keeps its own mode: client)
             session = stack.enter_context(
-                bus.open_session(bus.make_config("client", connect=[endpoint]))
+                bus.open_session(
+                    bus.make_config(None if own else "client", connect=[endpoint], config_file=own)
+                )
             )
             events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
             stack.callback(events_sub.undeclare)
@@ -390,6 +419,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 "recorder",
                 service_argv(
                     "recorder",
+                    *role("recorder"),
                     "--connect",
                     endpoint,
                     "--out",
@@ -400,7 +430,14 @@ def run_demo(opt: DemoOptions) -> dict:
             )
             child(
                 "design",
-                service_argv("design", *common, "--out", str(artefact), *extra.get("design", [])),
+                service_argv(
+                    "design",
+                    *role("designer"),
+                    *common,
+                    "--out",
+                    str(artefact),
+                    *extra.get("design", []),
+                ),
                 opt.restart,
                 token="designer",
             )
@@ -408,6 +445,7 @@ def run_demo(opt: DemoOptions) -> dict:
             for i in range(opt.controllers):
                 name = "controller" if opt.controllers == 1 else f"controller{i}"
                 args = [
+                    *role("controller"),
                     *common,
                     "--controller",
                     opt.controller,
@@ -424,6 +462,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 child(name, service_argv("controller", *args), opt.restart)
                 ctrl_names.append(name)
             plant_args = [
+                *role("plant"),
                 *common,
                 "--robots",
                 str(opt.robots),

@@ -119,3 +119,30 @@ def test_controller_parses_the_batching_options():
         ["controller", "--min-batch", "0", "--gather-ms", "1.5", "--gather-max-ms", "4"]
     )
     assert (args.min_batch, args.gather_ms, args.gather_max_ms) == (0, 1.5, 4.0)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--role-config", "pilot=x.json5"], "ROLE=FILE with ROLE in launcher"),
+        (["--role-config", "plant=/nonexistent/plant.json5"], "no such file"),
+        (["--hung-after", "-1"], "not a duration"),
+        (["--fault", "controller"], "SERVICE@SECONDS"),
+    ],
+)
+def test_demo_usage_errors_say_what_is_wrong(args, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["demo", *args])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert args[0] in err and message in err, err
+
+
+def test_demo_parses_role_configs_and_the_hung_time(tmp_path):
+    f = tmp_path / "plant.json5"
+    f.write_text("{}")
+    from services.launcher import DemoOptions
+
+    args = build_parser().parse_args(["demo", "--role-config", f"plant={f}", "--hung-after", "0"])
+    opt = DemoOptions.from_args(args)
+    assert opt.role_configs == {"plant": str(f)} and opt.hung_after_s == 0.0

@@ -39,7 +39,7 @@ pytestmark = pytest.mark.network
 ROOT = Path(__file__).resolve().parents[1]
 SECURITY = ROOT / "deploy" / "security"
 SECRETS_IN_CONFIGS = "/etc/tubempc/secrets"  # where the committed configs expect secrets
-ROLES = ("plant", "controller", "designer", "recorder")
+ROLES = ("plant", "controller", "designer", "recorder", "launcher")
 WAIT_S = 0.5  # how long a message that should not arrive is waited for
 
 
@@ -65,7 +65,7 @@ def certs(tmp_path_factory) -> Path:
     if shutil.which("openssl") is None:
         pytest.skip("openssl is needed to make the test certificates")
     out = tmp_path_factory.mktemp("certs")
-    env = dict(os.environ, CLIENTS="plant controller designer recorder", DAYS="2")
+    env = dict(os.environ, CLIENTS="plant controller designer recorder launcher", DAYS="2")
     subprocess.run(
         ["sh", str(SECURITY / "make-certs.sh"), str(out), "127.0.0.1", "localhost"],
         check=True,
@@ -257,7 +257,7 @@ def test_only_the_controller_commands_the_plant(auth_router, secrets):
     with ExitStack() as stack:
         opened = {
             role: stack.enter_context(zenoh.open(client_config(role, "auth", port, secrets)))
-            for role in ("plant", "controller", "recorder", "designer")
+            for role in ("plant", "controller", "recorder", "designer", "launcher")
         }
         intruder = stack.enter_context(zenoh.open(_intruder(port, secrets)))
         inbox = Inbox()
@@ -268,9 +268,9 @@ def test_only_the_controller_commands_the_plant(auth_router, secrets):
         time.sleep(0.2)
         assert probe.matching_status.matching is False
         probe.undeclare()
-        # ... and nothing it, the recorder or the designer sends reaches the plant,
+        # ... and nothing it, the recorder, the designer or the launcher sends reaches the plant,
         for name, session in [("intruder", intruder)] + [
-            (r, opened[r]) for r in ("recorder", "designer")
+            (r, opened[r]) for r in ("recorder", "designer", "launcher")
         ]:
             _publish(session, "tubempc/r0/cmd", name, _command)
         # while the controller's commands (sent after them) do arrive.
@@ -279,6 +279,7 @@ def test_only_the_controller_commands_the_plant(auth_router, secrets):
         time.sleep(WAIT_S)
     assert inbox.count("controller") == 5
     assert inbox.count("intruder") == inbox.count("recorder") == inbox.count("designer") == 0
+    assert inbox.count("launcher") == 0
 
 
 def test_only_the_plant_publishes_states(auth_router, secrets):
@@ -395,6 +396,47 @@ def test_the_services_run_through_the_secured_router(tmp_path, secrets):
         assert channels.get(key, 0) > 0, key
     for service in ("plant", "controller", "designer", "recorder"):
         assert channels.get(f"tubempc/events/{service}", 0) > 0, service
+
+
+def test_the_demo_runs_through_the_secured_router_with_a_config_per_role(tmp_path, secrets):
+    """``tubempc demo --connect`` to the secured router, ``--role-config`` for each role (the
+    launcher is a role of its own): every service and the launcher get what they need."""
+    from services.launcher import DemoOptions, run_demo
+
+    with router("auth", secrets) as port:
+        result = run_demo(
+            DemoOptions(
+                scenario="smoke",
+                robots=2,
+                connect=f"tcp/127.0.0.1:{port}",
+                out=str(tmp_path / "out"),
+                timeout_s=120,
+                report=False,
+                role_configs={r: str(secrets / "clients" / f"{r}.json5") for r in ROLES},
+            )
+        )
+    assert result["ok"], {k: result.get(k) for k in ("error", "services", "events")}
+    channels = result["recorder"]["channels"]
+    for service in ("plant", "controller", "designer", "recorder", "launcher"):
+        assert channels.get(f"tubempc/events/{service}", 0) > 0, service
+    from tubempc.analysis.load import load
+
+    run = load(result["recording"])
+    assert sorted(run.robots) == ["r0", "r1"]
+    for r in run.robots.values():  # every step answered, in order
+        assert [c.k for c in r.commands] == list(range(len(r.states) - 1)), r.robot
+        assert len(r.states) > 10
+
+
+def test_a_role_config_must_name_a_role_and_a_file(tmp_path):
+    from services.launcher import parse_role_config
+
+    f = tmp_path / "c.json5"
+    f.write_text("{}")
+    assert parse_role_config(f"plant={f}") == ("plant", str(f))
+    for bad in (f"pilot={f}", "plant", f"plant={tmp_path / 'missing.json5'}", "plant="):
+        with pytest.raises(ValueError, match="role-config"):
+            parse_role_config(bad)
 
 
 # --------------------------------------------------------------------------- 3. TLS

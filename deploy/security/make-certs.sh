@@ -8,7 +8,7 @@
 # rustls checks the endpoint's host against the certificate's subjectAltName (the CN is not
 # used). Default: router localhost 127.0.0.1.
 #
-# Environment: CLIENTS (default "plant controller designer recorder"): the client
+# Environment: CLIENTS (default "plant controller designer recorder launcher"): the client
 # certificates to make; each gets CN=<name>, which an mTLS router can match in ACL subjects
 # (`cert_common_names`). DAYS (default 365): validity.
 #
@@ -24,7 +24,7 @@ fi
 out=$1
 shift
 [ "$#" -gt 0 ] || set -- router localhost 127.0.0.1
-clients=${CLIENTS:-plant controller designer recorder}
+clients=${CLIENTS:-plant controller designer recorder launcher}
 days=${DAYS:-365}
 
 command -v openssl >/dev/null 2>&1 || { echo "$0: openssl not found" >&2; exit 1; }
