@@ -59,6 +59,22 @@ def _events(run, kind, service=None):
     return [e for e in run.events if e.kind == kind and (service is None or e.service == service)]
 
 
+def _fault_demo(tmp_path: Path, fault: Fault, *, steps: int = 60, **options) -> dict:
+    """A realtime demo of the smoke scenario with one injected fault (restart backoff 0.2 s)."""
+    return run_demo(
+        DemoOptions(
+            scenario=str(scenario_file(tmp_path, steps)),
+            out=str(tmp_path / "out"),
+            clock="realtime",
+            timeout_s=120,
+            report=False,
+            faults=[fault],
+            restart_backoff_s=0.2,
+            **options,
+        )
+    )
+
+
 def _stop(proc, timeout_s=15.0):
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -75,18 +91,11 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
     """SIGKILL the controller mid-run (realtime): V = 0 within the watchdog periods, the
     launcher restarts it (a ``restart`` Event), the new process fetches the artefact, starts
     fresh per-robot controllers, and the run completes."""
-    result = run_demo(
-        DemoOptions(
-            scenario=str(scenario_file(tmp_path, 60)),
-            out=str(tmp_path / "out"),
-            clock="realtime",
-            speed=2.0,
-            timeout_s=120,
-            report=False,
-            faults=[Fault(3.0, "controller", "SIGKILL")],
-            restart_backoff_s=0.2,
-            extra_args={"plant": ["--watchdog", str(WATCHDOG)]},
-        )
+    result = _fault_demo(
+        tmp_path,
+        Fault(3.0, "controller", "SIGKILL"),
+        speed=2.0,
+        extra_args={"plant": ["--watchdog", str(WATCHDOG)]},
     )
     assert result["ok"], result
     assert result["services"]["controller"]["restarts"] == 1
@@ -135,22 +144,15 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     config = tmp_path / "controller.json5"
     config.write_text('{mode: "client", transport: {link: {tx: {lease: 2000}}}}')
     hung_after = 0.5
-    result = run_demo(
-        DemoOptions(
-            scenario=str(scenario_file(tmp_path, 60)),
-            out=str(tmp_path / "out"),
-            clock="realtime",
-            speed=2.0,
-            timeout_s=120,
-            report=False,
-            faults=[Fault(2.0, "controller", "SIGSTOP")],
-            restart_backoff_s=0.2,
-            hung_after_s=hung_after,
-            extra_args={
-                "plant": ["--watchdog", str(WATCHDOG)],
-                "controller": ["--config", str(config)],
-            },
-        )
+    result = _fault_demo(
+        tmp_path,
+        Fault(2.0, "controller", "SIGSTOP"),
+        speed=2.0,
+        hung_after_s=hung_after,
+        extra_args={
+            "plant": ["--watchdog", str(WATCHDOG)],
+            "controller": ["--config", str(config)],
+        },
     )
     assert result["ok"], result
     (hung,) = result["hung"]
@@ -178,18 +180,11 @@ def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
     flush interval and reported), the restarted recorder writes a new part, and the SIGTERM
     at the end of the run finishes that part cleanly."""
     flush_s = 0.2
-    result = run_demo(
-        DemoOptions(
-            scenario=str(scenario_file(tmp_path, 60)),
-            out=str(tmp_path / "out"),
-            clock="realtime",
-            speed=4.0,
-            timeout_s=120,
-            report=False,
-            faults=[Fault(1.5, "recorder", "SIGKILL")],
-            restart_backoff_s=0.2,
-            extra_args={"recorder": ["--flush-interval", str(flush_s)]},
-        )
+    result = _fault_demo(
+        tmp_path,
+        Fault(1.5, "recorder", "SIGKILL"),
+        speed=4.0,
+        extra_args={"recorder": ["--flush-interval", str(flush_s)]},
     )
     assert result["ok"], result
     assert result["services"]["recorder"]["restarts"] == 1
@@ -214,18 +209,8 @@ def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
 def test_router_restart_every_service_reconnects(tmp_path):
     """Kill the router (a supervised ``tubempc router`` process): the launcher restarts it on
     the same endpoint, every service reconnects, and the run resumes and completes."""
-    result = run_demo(
-        DemoOptions(
-            scenario=str(scenario_file(tmp_path, 80)),
-            out=str(tmp_path / "out"),
-            clock="realtime",
-            speed=2.0,
-            timeout_s=120,
-            report=False,
-            router="process",
-            faults=[Fault(2.5, "router", "SIGKILL")],
-            restart_backoff_s=0.2,
-        )
+    result = _fault_demo(
+        tmp_path, Fault(2.5, "router", "SIGKILL"), steps=80, speed=2.0, router="process"
     )
     assert result["services"]["plant"]["exit"] == 0, result
     assert result["services"]["router"]["restarts"] == 1
