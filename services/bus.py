@@ -177,6 +177,7 @@ def make_config(
     lease_ms: int | None = None,
     retry_max_ms: int = 1000,
     real_time_queue: int | None = 16,
+    connect_timeout_ms: int = -1,
 ) -> zenoh.Config:
     """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
 
@@ -198,8 +199,9 @@ def make_config(
     Every endpoint is checked first (:func:`check_endpoint`): a malformed one raises
     :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
 
-    With ``connect`` endpoints, ``connect/timeout_ms`` is ``-1`` and ``exit_on_failure`` is
-    false, and the retry period is capped at ``retry_max_ms``: services can start in any order.
+    With ``connect`` endpoints, ``connect/timeout_ms`` is ``connect_timeout_ms`` (default
+    ``-1``: forever) and ``exit_on_failure`` is false, and the retry period is capped at
+    ``retry_max_ms``: services can start in any order.
     Checked with zenoh 1.10.2: a client's ``open()`` then waits until the router appears
     (with the default ``timeout_ms: 0`` it raises "Unable to connect" at once); a peer's
     ``open()`` returns and connects in the background (with ``timeout_ms: 0`` it gave up).
@@ -223,7 +225,7 @@ def make_config(
         put("listen/endpoints", list(listen))
     if connect:
         put("connect/endpoints", list(connect))
-        put("connect/timeout_ms", -1)
+        put("connect/timeout_ms", int(connect_timeout_ms))
         put("connect/exit_on_failure", False)
         put(
             "connect/retry",

@@ -395,11 +395,21 @@ def run_demo(opt: DemoOptions) -> dict:
             if router_conf is not None:
                 stack.enter_context(bus.open_session(router_conf))  # the embedded router
             own = role_configs.get("launcher")  # (a file keeps its own mode: client)
-            session = stack.enter_context(
-                bus.open_session(
-                    bus.make_config(None if own else "client", connect=[endpoint], config_file=own)
-                )
+            wait_s = min(30.0, opt.timeout_s)  # the router is up (or embedded) by now
+            conf = bus.make_config(
+                None if own else "client",
+                connect=[endpoint],
+                config_file=own,
+                connect_timeout_ms=int(wait_s * 1000),
             )
+            try:
+                session = stack.enter_context(bus.open_session(conf))
+            except bus.ZenohError as e:
+                raise ConnectionError(
+                    f"the launcher could not connect to {endpoint} within {wait_s:g} s (is the "
+                    "router up? a secured router refuses a launcher without credentials: "
+                    f"--role-config launcher=FILE): {' '.join(str(e).split())[:300]}"
+                ) from e
             events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
             stack.callback(events_sub.undeclare)
             _log = EventLog(session, "launcher")

@@ -428,6 +428,26 @@ def test_the_demo_runs_through_the_secured_router_with_a_config_per_role(tmp_pat
         assert len(r.states) > 10
 
 
+def test_the_demo_without_the_launcher_credentials_fails_clearly(auth_router, tmp_path):
+    """No hang: the launcher's own session gives up after its wait (here the run's 3 s
+    timeout) and says what to give; no service was started."""
+    from services.launcher import DemoOptions, run_demo
+
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="--role-config launcher=FILE"):
+        run_demo(
+            DemoOptions(
+                scenario="smoke",
+                connect=f"tcp/127.0.0.1:{auth_router}",
+                out=str(tmp_path / "out"),
+                timeout_s=3,
+                report=False,
+            )
+        )
+    assert time.monotonic() - t0 < 30
+    assert not list((tmp_path / "out" / "logs").iterdir())  # nothing was started
+
+
 def test_a_role_config_must_name_a_role_and_a_file(tmp_path):
     from services.launcher import parse_role_config
 
