@@ -614,12 +614,31 @@ def _html_report(run, path: Path) -> str | None:
         return None
 
 
+#: Up to this many robots the demo's summary has a line per robot, beyond it one fleet line.
+SUMMARY_ROBOTS = 12
+
+
 def summary(result: dict) -> str:
     lines = [f"recording: {result['recording']}", f"artefact:  {result['artefact']}"]
     if result.get("report"):
         lines.append(f"report:    {result['report']}")
     met = result.get("metrics") or {}
     robots = met.get("robots", {"r0": met} if met else {})
+    robots = {r: robots[r] for r in sorted(robots, key=keys.robot_order)}
+    if len(robots) > SUMMARY_ROBOTS:  # a fleet: one line, with the robot of each worst error
+        ms = list(robots.values())
+        worst = []
+        for key, fmt, unit in (("longitudinal_m", ".4f", " m"), ("lateral_m", ".4f", " m"),
+                               ("orientation_deg", ".3f", "°")):  # fmt: skip
+            r = max(robots, key=lambda q, key=key: robots[q]["max_abs_error"][key])
+            worst.append(f"{robots[r]['max_abs_error'][key]:{fmt}}{unit} ({r})")
+        lines.append(
+            f"{len(robots)} robots: {ms[0]['controller']} N={ms[0]['horizon']}, "
+            f"{sum(m['steps'] for m in ms)} steps, max |e| {' '.join(worst)}, violations "
+            f"{sum(m['constraint_violations']['any'] for m in ms)}, infeasible "
+            f"{sum(m['infeasible_steps'] for m in ms)} (per robot: metrics.json)"
+        )
+        robots = {}
     for r, mm in robots.items():
         mx = mm["max_abs_error"]
         lines.append(

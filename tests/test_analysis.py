@@ -258,3 +258,56 @@ def test_cli_wiring_is_present():
     assert a.fast and a.topics == ["tubempc/*/state"]
     with pytest.raises(SystemExit):
         p.parse_args(["replay", "x.mcap", "--fast", "--speed", "2"])
+
+
+def _fleet_recording(path, robots, worst, steps=6):
+    """A synthetic recording of ``robots`` (no diagnostics); ``worst`` tracks 20x worse."""
+    from tubempc.recording import RecordingWriter
+    from tubempc.scenario import load_scenario
+
+    scenario = load_scenario("smoke")
+    t0 = time.time_ns()
+    with RecordingWriter(path) as w:
+        info = m.RunInfo(seq=0, stamp_ns=t0, scenario=scenario.to_dict(), robots=tuple(robots),
+                         clock="realtime")  # fmt: skip
+        w.write("tubempc/run/info", m.encode(info), t0)
+        for j, r in enumerate(robots):
+            for k in range(steps):
+                st = m.State(robot=r, seq=k, stamp_ns=t0 + k * 10**6, k=k, t=0.35 * k,
+                             pose=[0.01 * k, 0.001 * j, 0.0], slip_measured=[0.1, 0.1],
+                             V_applied=[0.5, 0.5], status="ok")  # fmt: skip
+                w.write(f"tubempc/{r}/state", m.encode(st), st.stamp_ns + 1000)
+                e = 0.02 if r == worst else 0.001
+                cmd = m.Command(robot=r, seq=k, stamp_ns=st.stamp_ns + 2000, k=k, V=[0.6, 0.6],
+                                u=[0.0, 0.0], e=[e, -e, 0.0], status="ok", step_time_ms=0.5,
+                                design_hash="")  # fmt: skip
+                w.write(f"tubempc/{r}/cmd", m.encode(cmd), st.stamp_ns + (2 + j) * 10**6)
+    return load(path)
+
+
+def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path):
+    """Beyond the palette (7 robots) the figures draw every robot grey under one legend entry
+    and the worst-tracking robot in colour; the tables get one row per robot; robots are in
+    natural order (r2 before r10)."""
+    from tubempc.analysis import report
+
+    robots = [f"r{j}" for j in range(12)]
+    run = _fleet_recording(tmp_path / "fleet.mcap", robots, worst="r10")
+    pen = report._Pens(run)
+    assert pen.fleet and pen.worst == "r10"
+    assert pen.robots == robots  # natural order
+    legend = [t.get_text() for t in report.fig_errors(run).axes[0].get_legend().get_texts()]
+    assert legend == ["other robots (11)", "r10 (largest error)"]
+    lat = report.fig_latency(run).axes[0].get_legend().get_texts()
+    assert [t.get_text().split(":")[0] for t in lat] == ["12 robots", "worst robot r11"]
+    head, rows = report._fleet_table(*report._metric_rows(run.summary()))
+    assert head[0] == "robot" and [r[0] for r in rows] == robots
+    text = text_report(run.summary())
+    assert "r10 " in text and "robot  steps" in text
+    html = render_html(run)
+    assert "not drawn" not in html and html.count("data:image/png;base64,") == 8
+    # a small fleet keeps one colour and one legend entry per robot
+    few = _fleet_recording(tmp_path / "few.mcap", ["b", "a"], worst="b")
+    assert not report._Pens(few).fleet
+    legend = [t.get_text() for t in report.fig_errors(few).axes[0].get_legend().get_texts()]
+    assert legend == ["a", "b"]

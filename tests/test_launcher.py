@@ -311,3 +311,24 @@ def test_liveliness_events_mark_the_children(monkeypatch):
     launcher._kill_hung(None, {"a": a}, q, 5.0, 2.5, lambda *_: None, {})
     # a loss before the first sighting is ignored; the later loss is noted, not yet acted on
     assert a.seen_alive and a.alive_since == 1.0 and a.lost_at == 2.0 and not a.proc.killed
+
+
+def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():
+    from services.launcher import SUMMARY_ROBOTS, summary
+
+    def metrics(j):
+        return {"controller": "online", "horizon": 3, "steps": 10,
+                "max_abs_error": {"longitudinal_m": 0.001 * j, "lateral_m": 0.01 - 0.0001 * j,
+                                  "orientation_deg": 0.1},
+                "constraint_violations": {"any": int(j == 4)}, "infeasible_steps": 0}  # fmt: skip
+
+    n = SUMMARY_ROBOTS + 1
+    result = {"recording": "run.mcap", "artefact": "design.json", "ok": True,
+              "metrics": {"robots": {f"r{j}": metrics(j) for j in range(n)}}}  # fmt: skip
+    lines = summary(result).splitlines()
+    (fleet,) = [ln for ln in lines if "robots:" in ln]
+    assert fleet.startswith(f"{n} robots: online N=3, {10 * n} steps")
+    assert f"{0.001 * (n - 1):.4f} m (r{n - 1})" in fleet and "0.0100 m (r0)" in fleet
+    assert "violations 1" in fleet and lines[-1] == "ok"
+    few = dict(result, metrics={"robots": {f"r{j}": metrics(j) for j in (10, 2)}})
+    assert [ln.split(":")[0] for ln in summary(few).splitlines()[2:4]] == ["r2", "r10"]

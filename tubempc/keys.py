@@ -22,6 +22,7 @@ from tubempc import messages as m
 from tubempc.errors import MessageError
 
 __all__ = [
+    "robot_order",
     "PREFIX",
     "ALL",
     "DESIGN",
@@ -75,6 +76,12 @@ _TYPE_OF_KIND: dict[str, type[m.Message] | None] = {
 def check_robot(robot: str) -> str:
     """Return ``robot`` if it is a valid robot id, else raise :class:`MessageError`."""
     return m.check_name(robot, "robot")
+
+
+def robot_order(robot: str) -> list:
+    """Sort key of robot ids in natural order (``r2`` before ``r10``):
+    ``sorted(robots, key=robot_order)``."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", robot)]
 
 
 def _robot_key(robot: str, kind: str) -> str:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ScenarioError
+from ..keys import robot_order
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import build_reference
 from ..sets import Polytope
@@ -64,12 +65,70 @@ def _png(fig) -> bytes:
 
 
 def _colour(run: RunLog, robot: str) -> str:
-    return ROBOT_COLOURS[sorted(run.robots).index(robot) % len(ROBOT_COLOURS)]
+    return ROBOT_COLOURS[sorted(run.robots, key=robot_order).index(robot) % len(ROBOT_COLOURS)]
 
 
 def _label(run: RunLog, robot: str, what: str = "") -> str:
     base = robot if len(run.robots) > 1 else run.controller
     return f"{base} {what}".strip()
+
+
+_GREY = "0.62"
+
+
+class _Pens:
+    """How each robot of a run is drawn. Up to ``len(ROBOT_COLOURS)`` robots: each in its
+    colour, with its name in the legend. A larger fleet: every robot thin and grey under one
+    legend entry, and the robot that tracked worst (largest error relative to E) in colour,
+    on top — a legend of a hundred robots would be longer than the figure, and their colours
+    would repeat."""
+
+    def __init__(self, run: RunLog):
+        self.run = run
+        self.robots = _robots(run)
+        self.fleet = len(self.robots) > len(ROBOT_COLOURS)
+        self.worst = _worst_robot(run, self.robots) if self.fleet else None
+        self._grey = next((r for r in self.robots if r != self.worst), None)
+
+    def shown(self, robot: str) -> bool:
+        """Are the robot's secondary curves drawn (means, applied set-points, ...)?"""
+        return not self.fleet or robot == self.worst
+
+    def __call__(self, robot: str, what: str = "", lw: float = 1.5) -> dict:
+        """``color``, ``lw``, ``label``, ``alpha`` and ``zorder`` of one robot's curve."""
+        if not self.fleet:
+            return {
+                "color": _colour(self.run, robot),
+                "lw": lw,
+                "label": _label(self.run, robot, what),
+            }
+        if robot == self.worst:
+            return {"color": ROBOT_COLOURS[0], "lw": lw, "zorder": 5,
+                    "label": f"{robot} {what} (largest error)".replace("  ", " ")}  # fmt: skip
+        label = None
+        if robot == self._grey:
+            label = f"other robots ({len(self.robots) - 1}) {what}".strip()
+        return {"color": _GREY, "lw": min(lw, 0.7), "alpha": 0.55, "zorder": 1, "label": label}
+
+    def mark(self, robot: str, text: str, total: int, first: bool) -> str | None:
+        """Legend label of a marker (a fallback, a missed step...): per robot, or for a fleet
+        once, with the fleet's ``total``."""
+        if not self.fleet:
+            return f"{robot}: {text} ({total})"
+        return f"{text} ({total} robot-steps)" if first else None
+
+
+def _worst_robot(run: RunLog, robots: list[str]) -> str | None:
+    """The robot whose largest tracking error is the largest share of E's half-widths (of the
+    raw error when the scenario is unknown)."""
+    E = run.scenario.E_half if run.scenario is not None else None
+    scale = 1.0 / np.asarray(E, float) if E is not None else np.ones(3)
+
+    def peak(r: str) -> float:
+        e = run.robots[r].e
+        return float(np.nanmax(np.abs(e) * scale, initial=-1.0)) if e.size else -1.0
+
+    return max(robots, key=peak) if robots else None
 
 
 def _reference(run: RunLog):
@@ -88,7 +147,9 @@ def _title(run: RunLog, what: str) -> str:
 
 
 def _robots(run: RunLog) -> list[str]:
-    return [r for r in sorted(run.robots) if len(run.robots[r].k) or len(run.robots[r].states)]
+    """The robots with data, in natural order."""
+    return [r for r in sorted(run.robots, key=robot_order)
+            if len(run.robots[r].k) or len(run.robots[r].states)]  # fmt: skip
 
 
 def _distance(run: RunLog, robot: str) -> np.ndarray:
@@ -122,10 +183,10 @@ def fig_trajectory(run: RunLog):
         ax.plot(ref.pose[:, 0], ref.pose[:, 1], **_REF, zorder=3)
         ax.plot(*ref.pose[0, :2], "o", ms=8, mfc="w", mec="k", label="start", zorder=4)
         ax.plot(*ref.pose[-1, :2], "s", ms=7, mfc="k", mec="k", label="end", zorder=4)
-    for r in _robots(run):
+    pen = _Pens(run)
+    for r in pen.robots:
         pose = run.robots[r].pose
-        ax.plot(pose[:, 0], pose[:, 1], color=_colour(run, r), lw=2.2, alpha=0.85, zorder=2,
-                label=_label(run, r, "measured"))  # fmt: skip
+        ax.plot(pose[:, 0], pose[:, 1], **{"alpha": 0.85, "zorder": 2, **pen(r, "measured", 2.2)})
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -143,13 +204,14 @@ def fig_errors(run: RunLog):
     labels = ("longitudinal e_x [m]", "lateral e_y [m]", "orientation e_θ [deg]")
     scale = (1.0, 1.0, _DEG)
     E = run.scenario.E_half if run.scenario is not None else None
+    pen = _Pens(run)
     for i, ax in enumerate(axes):
         peak = 0.0
-        for r in _robots(run):
+        for r in pen.robots:
             log = run.robots[r]
             y = log.e[:, i] * scale[i]
             peak = max(peak, float(np.max(np.abs(y), initial=0.0)))
-            ax.plot(_distance(run, r), y, color=_colour(run, r), lw=1.5, label=_label(run, r))
+            ax.plot(_distance(run, r), y, **pen(r))
         ax.axhline(0.0, color="k", lw=0.6)
         if E is not None:
             bound = float(E[i]) * scale[i]
@@ -166,7 +228,9 @@ def fig_errors(run: RunLog):
         ax.set_ylabel(labels[i])
         ax.grid(True, alpha=0.3)
     if len(run.robots) > 1:
-        axes[0].legend(loc="upper left", fontsize=8, ncol=min(len(run.robots), 6))
+        axes[0].legend(
+            loc="upper left", fontsize=8, ncol=2 if pen.fleet else min(len(run.robots), 6)
+        )
     axes[-1].set_xlabel("travelled distance along the reference [m]")
     fig.suptitle(_title(run, "Tracking errors"), fontsize=10)
     fig.subplots_adjust(left=0.1, right=0.98, top=0.93, bottom=0.08, hspace=0.18)
@@ -180,29 +244,38 @@ def fig_tracks(run: RunLog):
     v_max = run.scenario.robot.v_track_max if run.scenario is not None else None
     ref = _reference(run)
     lo, hi = 0.0, 0.0
+    pen = _Pens(run)
+    missed = {r: run.robots[r].unanswered_steps() for r in pen.robots}
+    n_missed = sum(len(v) for v in missed.values())
+    beyond = {
+        r: np.abs(run.robots[r].V_req) > v_max + 1e-9 if v_max is not None else None
+        for r in pen.robots
+    }
     for j, (ax, side) in enumerate(zip(axes, ("right track V_R", "left track V_L"))):
-        for r in _robots(run):
+        first_miss = first_bad = True
+        n_bad = sum(int(b[:, j].sum()) for b in beyond.values() if b is not None)
+        for r in pen.robots:
             log = run.robots[r]
-            c = _colour(run, r)
             V = log.V_req[:, j]
-            ax.step(log.t, V, where="post", color=c, lw=1.6, label=_label(run, r, "requested"))
+            ax.step(log.t, V, where="post", **pen(r, "requested", 1.6))
             Va, ts = log.V_applied, log.state_t
-            if len(ts) > 1:
+            if len(ts) > 1 and pen.shown(r):
                 ax.step(ts[:-1], Va[1:, j], where="post", color="0.35", lw=0.8, alpha=0.9,
                         label=_label(run, r, "applied (plant)"))  # fmt: skip
             Ts = run.scenario.robot.Ts if run.scenario is not None else 0.0
-            missed = log.unanswered_steps()
             tk = dict(zip(log.state_k.tolist(), ts.tolist()))
-            for n, kk in enumerate(missed):
+            total = n_missed if pen.fleet else len(missed[r])
+            for kk in missed[r]:
                 t_miss = tk.get(kk, kk * Ts)
-                text = f"{r}: no command ({len(missed)} steps)" if n == 0 else None
                 ax.axvspan(t_miss, t_miss + max(Ts, 1e-3), color="#d62728", alpha=0.25, lw=0,
-                           label=text)  # fmt: skip
-            if v_max is not None:
-                bad = np.abs(V) > v_max + 1e-9
-                if np.any(bad):
-                    ax.plot(log.t[bad], V[bad], "x", color="#d62728", ms=6, mew=1.5,
-                            label=f"{r}: beyond ±v_max ({int(bad.sum())} steps)")  # fmt: skip
+                           label=pen.mark(r, "no command", total, first_miss))  # fmt: skip
+                first_miss = False
+            bad = beyond[r][:, j] if beyond[r] is not None else None
+            if bad is not None and np.any(bad):
+                total = n_bad if pen.fleet else int(bad.sum())
+                ax.plot(log.t[bad], V[bad], "x", color="#d62728", ms=6, mew=1.5,
+                        label=pen.mark(r, "beyond ±v_max", total, first_bad))  # fmt: skip
+                first_bad = False
             lo, hi = min(lo, float(np.min(V, initial=0))), max(hi, float(np.max(V, initial=0)))
         if ref is not None:
             Ts = run.scenario.robot.Ts
@@ -228,13 +301,13 @@ def fig_slip(run: RunLog):
     """The slip of both tracks as measured in the recorded states [%], against time."""
     fig = _new_figure((9.5, 4.6))
     axes = fig.subplots(2, 1, sharex=True)
+    pen = _Pens(run)
     for j, (ax, side) in enumerate(zip(axes, ("right", "left"))):
-        for r in _robots(run):
+        for r in pen.robots:
             log = run.robots[r]
             s = 100.0 * log.slip_measured[:, j]
-            ax.plot(log.state_t, s, ".-", ms=3, lw=0.8, color=_colour(run, r),
-                    label=_label(run, r, "measured"))  # fmt: skip
-            if s.size:
+            ax.plot(log.state_t, s, ".-", ms=3 if pen.shown(r) else 0, **pen(r, "measured", 0.8))
+            if s.size and pen.shown(r):
                 ax.axhline(float(s.mean()), color=_colour(run, r), lw=0.8, ls=":",
                            label=f"mean {float(s.mean()):.1f} %")  # fmt: skip
         ax.set_ylabel(f"slip {side} [%]")
@@ -274,26 +347,27 @@ def fig_tube(run: RunLog):
     names = ("e_x [m]", "e_y [m]", "e_θ [deg]")
     scale = (1.0, 1.0, _DEG)
     ref = _reference(run)
+    pen = _Pens(run)
     for r in robots:
         log = run.robots[r]
-        c = _colour(run, r)
+        c = pen(r)["color"]
         h = log.diag_field("tube_support")
         t = log.t
         for i in range(3):
             up, down = h[:, i] * scale[i], h[:, i + 3] * scale[i]
             if np.allclose(up, down, rtol=1e-9, atol=1e-15, equal_nan=True):
-                axes[i].plot(t, up, color=c, lw=1.6, label=_label(run, r, "h_R(±e)"))
+                axes[i].plot(t, up, **pen(r, "h_R(±e)", 1.6))
             else:
-                axes[i].plot(t, up, color=c, lw=1.6, label=_label(run, r, "h_R(+e)"))
-                axes[i].plot(t, down, color=c, lw=1.2, ls="--", label=_label(run, r, "h_R(−e)"))
+                axes[i].plot(t, up, **pen(r, "h_R(+e)", 1.6))
+                axes[i].plot(t, down, ls="--", **pen(r, "h_R(−e)", 1.2))
         hu = log.diag_field("tightened_u_b")
-        if hu.shape[1] == 4 and ref is not None:
+        if hu.shape[1] == 4 and ref is not None and pen.shown(r):
             U = np.array([_input_offsets(run, r, int(k), ref) for k in log.k], dtype=object)
             ok = np.array([u is not None for u in U])
             if ok.any():
                 shrink = np.vstack(U[ok]).astype(float) - hu[ok]
                 who = ""  # the colour names the robot (the panels above have its legend)
-                first = r == robots[0]
+                first = r == next(q for q in robots if pen.shown(q))
                 for q, ls in ((0, "-"), (2, "-.")):
                     side = "V_R" if q == 0 else "V_L"
                     if np.allclose(shrink[:, q], shrink[:, q + 1], rtol=1e-9, atol=1e-15):
@@ -369,7 +443,8 @@ def fig_sets(run: RunLog):
     fig = _new_figure((13.0, 8.6))
     if not robots or run.scenario is None:
         return _no_data(fig, "no tightened sets in this recording (no tube MPC or no run info)")
-    r = robots[0]
+    worst = _Pens(run).worst  # a fleet's: the robot that tracked worst
+    r = worst if worst in robots else robots[0]
     log = run.robots[r]
     c = _colour(run, r)
     E = run.scenario.E_half
@@ -457,29 +532,36 @@ def fig_solver(run: RunLog):
     fig = _new_figure((9.5, 5.8))
     axes = fig.subplots(2, 1, sharex=True)
     any_qp = False
-    for r in _robots(run):
+    pen = _Pens(run)
+    bads = {r: np.array([s not in ("", "solved") for s in run.robots[r].qp_status], bool)
+            for r in pen.robots}  # fmt: skip
+    fbs = {r: np.array([s != "ok" for s in run.robots[r].status], bool) for r in pen.robots}
+    first_bad = first_fb = True
+    for r in pen.robots:
         log = run.robots[r]
-        c = _colour(run, r)
         it = log.diag_field("qp_iterations")
         if it.size and np.isfinite(it).any():
             any_qp = True
-            axes[0].step(log.k, it, where="mid", color=c, lw=1.2, label=_label(run, r))
-        bad = np.array([s not in ("", "solved") for s in log.qp_status], bool)
+            axes[0].step(log.k, it, where="mid", **pen(r, "", 1.2))
+        bad = bads[r]
         if bad.any():
+            total = sum(int(b.sum()) for b in bads.values()) if pen.fleet else int(bad.sum())
             axes[0].plot(log.k[bad], np.nan_to_num(it[bad]), "x", color="#d62728", ms=7,
-                         mew=1.5, label=f"{r}: QP not solved ({int(bad.sum())})")  # fmt: skip
-        axes[1].plot(log.k, log.step_time_s * 1e3, color=c, lw=1.4,
-                     label=_label(run, r, "controller step"))  # fmt: skip
+                         mew=1.5, label=pen.mark(r, "QP not solved", total, first_bad))  # fmt: skip
+            first_bad = False
+        axes[1].plot(log.k, log.step_time_s * 1e3, **pen(r, "controller step", 1.4))
         qp = log.diag_field("qp_time_ms")
         tube = log.diag_field("tube_time_ms")
-        if qp.size and np.isfinite(qp).any():
-            axes[1].plot(log.k, qp, color=c, lw=0.9, ls="--", label=_label(run, r, "QP solve"))
-        if tube.size and np.isfinite(tube).any():
-            axes[1].plot(log.k, tube, color=c, lw=0.9, ls=":", label=_label(run, r, "tube update"))
-        fb = np.array([s != "ok" for s in log.status], bool)
+        if qp.size and np.isfinite(qp).any() and pen.shown(r):
+            axes[1].plot(log.k, qp, ls="--", **pen(r, "QP solve", 0.9))
+        if tube.size and np.isfinite(tube).any() and pen.shown(r):
+            axes[1].plot(log.k, tube, ls=":", **pen(r, "tube update", 0.9))
+        fb = fbs[r]
         if fb.any():
+            total = sum(int(b.sum()) for b in fbs.values()) if pen.fleet else int(fb.sum())
             axes[1].plot(log.k[fb], log.step_time_s[fb] * 1e3, "v", color="#d62728", ms=5,
-                         label=f"{r}: fallback ({int(fb.sum())})")  # fmt: skip
+                         label=pen.mark(r, "fallback", total, first_fb))  # fmt: skip
+            first_fb = False
     axes[0].set_ylabel("QP iterations")
     from matplotlib.ticker import MaxNLocator
 
@@ -504,16 +586,38 @@ def fig_solver(run: RunLog):
     return fig
 
 
+def _fleet_latency(ax, run: RunLog, data: dict, allv: np.ndarray, bins: np.ndarray) -> None:
+    p50, p99 = np.percentile(allv, [50, 99])
+    ax.hist(allv, bins=bins, color=ROBOT_COLOURS[0], alpha=0.75,
+            label=f"{len(data)} robots: p50 {p50:.2f} ms, p99 {p99:.2f} ms, max "
+            f"{allv.max():.2f} ms (n = {allv.size})")  # fmt: skip
+    ax.axvline(p50, color=ROBOT_COLOURS[0], lw=1.0, ls="--")
+    ax.axvline(p99, color=ROBOT_COLOURS[0], lw=1.0, ls=":")
+    p99s = {r: float(np.percentile(v[np.isfinite(v)], 99)) for r, v in data.items()
+            if np.isfinite(v).any()}  # fmt: skip
+    if p99s:
+        r = max(p99s, key=p99s.get)
+        ks, ms = run.robots[r].loop_latency_by_step()
+        j = int(np.argmax(ms))
+        ax.axvline(p99s[r], color="#d62728", lw=1.0, ls=":",
+                   label=f"worst robot {r}: p99 {p99s[r]:.2f} ms, max {ms[j]:.2f} ms "
+                   f"(step {int(ks[j])})")  # fmt: skip
+
+
 def fig_latency(run: RunLog):
     """Histogram of the loop latency (state published → command at the recorder) [ms]."""
     fig = _new_figure((9.5, 4.2))
     ax = fig.add_subplot(1, 1, 1)
-    data = {r: run.robots[r].loop_latency_ms() for r in _robots(run)}
+    pen = _Pens(run)
+    data = {r: run.robots[r].loop_latency_ms() for r in pen.robots}
     allv = np.concatenate([v for v in data.values() if v.size] or [np.zeros(0)])
     allv = allv[np.isfinite(allv) & (allv > 0)]
     if allv.size == 0:
         return _no_data(fig, "no state → command pairs in this recording")
     bins = np.geomspace(max(allv.min() * 0.9, 1e-3), allv.max() * 1.1, 50)
+    if pen.fleet:  # one histogram of the whole fleet, and the robot with the worst p99
+        _fleet_latency(ax, run, data, allv, bins)
+        data = {}
     for r, v in data.items():
         v = v[np.isfinite(v) & (v > 0)]
         if not v.size:
@@ -611,6 +715,18 @@ def _steps_text(steps, limit: int = 12) -> str:
     return f"{len(steps)}: {text}{', …' if len(steps) > limit else ''}"
 
 
+def _by_robot(head: list[str], rows: list[list[str]]) -> tuple[list[str], list[list[str]]]:
+    """A table of robots as columns turned into one row per robot (for a fleet: a hundred
+    columns would not fit a page)."""
+    return ["robot", *(r[0] for r in rows)], [
+        [robot, *(r[i + 1] for r in rows)] for i, robot in enumerate(head[1:])
+    ]
+
+
+def _fleet_table(head: list[str], rows: list[list[str]]):
+    return _by_robot(head, rows) if len(head) - 1 > len(ROBOT_COLOURS) else (head, rows)
+
+
 def _metric_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     met = summary.get("metrics")
     if not met:
@@ -618,6 +734,7 @@ def _metric_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     robots = met["robots"] if "robots" in met else {next(iter(summary["per_robot"]), "r0"): met}
     if not robots:
         return [], []
+    robots = {r: robots[r] for r in sorted(robots, key=robot_order)}
     head = ["metric", *robots]
 
     def row(name, get):
@@ -649,7 +766,7 @@ def _pct(d: dict, digits: int = 3) -> str:
 
 
 def _robot_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
-    per = summary["per_robot"]
+    per = {r: summary["per_robot"][r] for r in sorted(summary["per_robot"], key=robot_order)}
     head = ["", *per]
 
     def row(name, get):
@@ -737,13 +854,13 @@ def text_report(summary: dict) -> str:
     """The human-readable tables of ``tubempc analyze`` (from :meth:`RunLog.summary`)."""
     parts = ["Recording", _plain_table([], _recording_rows(summary)), "", "Run",
              _plain_table([], _run_rows(summary))]  # fmt: skip
-    head, rows = _metric_rows(summary)
+    head, rows = _fleet_table(*_metric_rows(summary))
     if rows:
         parts += ["", "Metrics (as simulate --json)", _plain_table(head, rows)]
     else:
         parts += ["", "Metrics: not available (the recording has no run info, so no scenario)"]
     if summary["per_robot"]:
-        head, rows = _robot_rows(summary)
+        head, rows = _fleet_table(*_robot_rows(summary))
         parts += ["", "Loop, compute time and steps",
                   _plain_table(head, rows, text_cols=tuple(range(len(head))))]  # fmt: skip
     chans = summary["channels"]
@@ -847,7 +964,7 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
             '<a href="#events">Events</a>', '<a href="#recording">Recording</a>']  # fmt: skip
     body.append("<nav>" + "".join(nav) + "</nav>")
     body.append('<h2 id="summary">Summary</h2><div class="grid">')
-    head, rows = _metric_rows(summary)
+    head, rows = _fleet_table(*_metric_rows(summary))
     if rows:
         body.append("<div><h3>Metrics</h3>" + _html_table(head, rows) + "</div>")
     body.append("<div><h3>Run</h3>" + _html_table([], _run_rows(summary)) + "</div></div>")
@@ -859,7 +976,7 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
         )
     body.append('<h2 id="loop">Loop, compute time and steps</h2>')
     if summary["per_robot"]:
-        head, rows = _robot_rows(summary)
+        head, rows = _fleet_table(*_robot_rows(summary))
         body.append(_html_table(head, rows, text_cols=tuple(range(1, len(head)))))
     body.append('<h2 id="messages">Messages per channel</h2>')
     body.append(_html_table(["channel", "messages"],
