@@ -186,6 +186,7 @@ class _Child:
     def start(self) -> None:
         # its token: seen since this start? since when (monotonic s)? gone since when?
         self.seen_alive, self.alive_since, self.lost_at = False, 0.0, None
+        self.ending = False  # it announced its end (its token goes away on purpose)
         log = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         # a session of its own: a Ctrl-C on the terminal reaches the launcher only, which
@@ -247,6 +248,11 @@ def _stop_children(children: dict[str, _Child], timeout_s: float = 10.0) -> None
             pass  # unkillable (uninterruptible sleep): nothing more a launcher can do
 
 
+#: After every service's token went away together (a router restart), how much longer each
+#: one has to come back before it may count as hung (on top of ``hung_after_s``).
+REJOIN_S = 5.0
+
+
 def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) -> None:
     """SIGKILL a service whose process runs but whose liveliness token has been gone for
     ``hung_after_s`` (frozen: SIGSTOPped, swapped out, cut off from the router; Zenoh drops
@@ -254,7 +260,8 @@ def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) ->
     any exit. The loss is confirmed by a liveliness query, and only acted on while another
     service's token has stayed declared since before it: when every token went away at once
     (this launcher cut off, a router restarting or hung), killing services would not help, and
-    each service gets ``hung_after_s`` more from then to be back."""
+    each service gets ``REJOIN_S`` more from then to be back. A service that announced its end
+    (the plant's ``finished``) is left to exit."""
     by_token = {c.token: c for c in children.values()}
     while True:
         try:
@@ -271,22 +278,31 @@ def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) ->
     suspects = [
         c
         for c in children.values()
-        if c.lost_at is not None and now - c.lost_at >= hung_after_s and c.poll() is None
+        if c.lost_at is not None
+        and now - c.lost_at >= hung_after_s
+        and not c.ending
+        and c.poll() is None
     ]
     if not suspects:
         return
-    present = bus.alive_services(session)
+    try:
+        present = bus.alive_services(session)
+    except Exception as e:  # noqa: BLE001 - supervision must not end the run: look again later
+        log("error", f"liveliness query failed: {type(e).__name__}: {e}")
+        present = set()
+    # Witnesses: services whose token stayed declared all along (not suspects of this round,
+    # not back from a loss: a returning token's continuity is unknown).
+    witnesses = [
+        o
+        for o in children.values()
+        if o.token in present and o.seen_alive and o.lost_at is None and o not in suspects
+    ]
     for c in suspects:
         if c.token in present:  # back (its token's return is on its way)
-            c.lost_at = None
+            c.lost_at, c.alive_since = None, now
             continue
-        witness = any(
-            o is not c and o.seen_alive and o.lost_at is None and o.alive_since < c.lost_at
-            for o in children.values()
-            if o.token in present
-        )
-        if not witness:  # everyone went away together: count from now
-            c.lost_at = now
+        if not any(o.alive_since < c.lost_at for o in witnesses):
+            c.lost_at = now + REJOIN_S  # everyone went away together: time to reconnect
             continue
         lost_s = now - c.lost_at
         c.proc.kill()
@@ -378,6 +394,7 @@ def run_demo(opt: DemoOptions) -> dict:
             listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
             child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
         plant_started = threading.Event()
+        plant_ending = threading.Event()  # its token goes away on purpose from then on
         plant_started_at = [0.0]
         invalid_events = [0]
 
@@ -390,6 +407,8 @@ def run_demo(opt: DemoOptions) -> dict:
             if ev.kind == "started" and not plant_started.is_set():
                 plant_started_at[0] = time.monotonic()
                 plant_started.set()
+            elif ev.kind in ("finished", "stopped"):
+                plant_ending.set()
 
         with contextlib.ExitStack() as stack:
             if router_conf is not None:
@@ -523,6 +542,7 @@ def run_demo(opt: DemoOptions) -> dict:
                         }
                     )
                     log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+                plant.ending = plant_ending.is_set()
                 if opt.hung_after_s > 0:
                     _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
                 for name, c in children.items():

@@ -260,8 +260,9 @@ def test_cli_wiring_is_present():
         p.parse_args(["replay", "x.mcap", "--fast", "--speed", "2"])
 
 
-def _fleet_recording(path, robots, worst, steps=6):
-    """A synthetic recording of ``robots`` (no diagnostics); ``worst`` tracks 20x worse."""
+def _fleet_recording(path, robots, worst, steps=6, unanswered=()):
+    """A synthetic recording of ``robots`` (no diagnostics); ``worst`` tracks 20x worse; the
+    steps ``unanswered`` of every robot get no command."""
     from tubempc.recording import RecordingWriter
     from tubempc.scenario import load_scenario
 
@@ -277,6 +278,8 @@ def _fleet_recording(path, robots, worst, steps=6):
                              pose=[0.01 * k, 0.001 * j, 0.0], slip_measured=[0.1, 0.1],
                              V_applied=[0.5, 0.5], status="ok")  # fmt: skip
                 w.write(f"tubempc/{r}/state", m.encode(st), st.stamp_ns + 1000)
+                if k in unanswered:
+                    continue
                 e = 0.02 if r == worst else 0.001
                 cmd = m.Command(robot=r, seq=k, stamp_ns=st.stamp_ns + 2000, k=k, V=[0.6, 0.6],
                                 u=[0.0, 0.0], e=[e, -e, 0.0], status="ok", step_time_ms=0.5,
@@ -306,8 +309,14 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
     assert "r10 " in text and "robot  steps" in text
     html = render_html(run)
     assert "not drawn" not in html and html.count("data:image/png;base64,") == 8
-    # a small fleet keeps one colour and one legend entry per robot
-    few = _fleet_recording(tmp_path / "few.mcap", ["b", "a"], worst="b")
+    # a small fleet keeps one colour and one legend entry per robot (and per kind of mark)
+    few = _fleet_recording(tmp_path / "few.mcap", ["b", "a"], worst="b", steps=8,
+                           unanswered=(2, 3, 5))  # fmt: skip
     assert not report._Pens(few).fleet
     legend = [t.get_text() for t in report.fig_errors(few).axes[0].get_legend().get_texts()]
     assert legend == ["a", "b"]
+    tracks = [t.get_text() for t in report.fig_tracks(few).axes[0].get_legend().get_texts()]
+    assert [t for t in tracks if "no command" in t] == ["a: no command (3)", "b: no command (3)"]
+    many = _fleet_recording(tmp_path / "many.mcap", robots, worst="r3", unanswered=(2,))
+    tracks = [t.get_text() for t in report.fig_tracks(many).axes[0].get_legend().get_texts()]
+    assert [t for t in tracks if "no command" in t] == ["no command (12 robot-steps)"]

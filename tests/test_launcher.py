@@ -265,36 +265,70 @@ def _fake_child(name, alive_since, lost_at):
     import types
 
     c = types.SimpleNamespace(name=name, token=name, seen_alive=True, alive_since=alive_since,
-                              lost_at=lost_at, proc=_FakeProc(len(name)))  # fmt: skip
+                              lost_at=lost_at, ending=False, proc=_FakeProc(len(name)))  # fmt: skip
     c.poll = c.proc.poll
     return c
 
 
 @pytest.mark.parametrize(
-    "present, a_since, killed",
+    "present, a_since, a_lost, killed",
     [
-        ({"a"}, 1.0, True),  # a stayed declared since before b went away: b is hung
-        (set(), 1.0, False),  # the query sees nobody: this launcher is cut off
-        ({"a"}, 3.0, False),  # a came back after b went away: everyone went together
-        ({"a", "b"}, 1.0, False),  # b is back
+        ({"a"}, 1.0, None, True),  # a stayed declared since before b went away: b is hung
+        (set(), 1.0, None, False),  # the query sees nobody: this launcher is cut off
+        ({"a"}, 3.0, None, False),  # a came back after b went away: everyone went together
+        ({"a", "b"}, 1.0, None, False),  # b is back
+        ({"a"}, 1.0, 2.0, False),  # a is back from the same loss: no witness (router restart)
     ],
 )
 def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, present, a_since,
-                                                                 killed):  # fmt: skip
+                                                                 a_lost, killed):  # fmt: skip
     import queue
 
     from services import launcher
 
     monkeypatch.setattr(launcher.bus, "alive_services", lambda session: set(present))
-    a, b = _fake_child("a", a_since, None), _fake_child("b", 0.5, 2.0)
+    a, b = _fake_child("a", a_since, a_lost), _fake_child("b", 0.5, 2.0)
     result, events = {}, []
     launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
                         lambda kind, text: events.append(kind), result)  # fmt: skip
     assert b.proc.killed is killed and not a.proc.killed
     assert (result.get("hung") == [{"service": "b", "pid": 1, "lost_s": 1.5}]) is killed
     assert events == (["service_hung"] if killed else [])
-    if not killed:
-        assert b.lost_at == (None if "b" in present else 3.5)  # look again later
+    if not killed and "b" in present:
+        assert b.lost_at is None and b.alive_since == 3.5  # back: continuity unknown from now
+    elif not killed:
+        assert b.lost_at == 3.5 + launcher.REJOIN_S  # time to reconnect, then look again
+    if a_lost is not None:
+        assert a.lost_at is None and a.alive_since == 3.5
+
+
+def test_a_service_that_announced_its_end_is_not_killed(monkeypatch):
+    import queue
+
+    from services import launcher
+
+    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: pytest.fail("no query"))
+    a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
+    b.ending = True  # b (the plant) said "finished": its token goes on purpose
+    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+                        lambda *_: None, {})  # fmt: skip
+    assert not b.proc.killed
+
+
+def test_a_failing_liveliness_query_is_logged_not_raised(monkeypatch):
+    import queue
+
+    from services import launcher
+
+    def boom(session):
+        raise RuntimeError("no router")
+
+    monkeypatch.setattr(launcher.bus, "alive_services", boom)
+    a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
+    events = []
+    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+                        lambda kind, text: events.append((kind, text)), {})  # fmt: skip
+    assert not b.proc.killed and events[0][0] == "error" and "no router" in events[0][1]
 
 
 def test_liveliness_events_mark_the_children(monkeypatch):

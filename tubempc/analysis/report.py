@@ -110,12 +110,18 @@ class _Pens:
             label = f"other robots ({len(self.robots) - 1}) {what}".strip()
         return {"color": _GREY, "lw": min(lw, 0.7), "alpha": 0.55, "zorder": 1, "label": label}
 
-    def mark(self, robot: str, text: str, total: int, first: bool) -> str | None:
-        """Legend label of a marker (a fallback, a missed step...): per robot, or for a fleet
-        once, with the fleet's ``total``."""
-        if not self.fleet:
-            return f"{robot}: {text} ({total})"
-        return f"{text} ({total} robot-steps)" if first else None
+    def mark(self, robot: str, text: str, total: int, labelled: set) -> str | None:
+        """Legend label of a marker (a fallback, a missed step...) the first time it is drawn
+        in an axes (``labelled``: what that axes already has): per robot with its ``total``,
+        or for a fleet once, with the fleet's ``total``."""
+        key = text if self.fleet else (robot, text)
+        if key in labelled:
+            return None
+        labelled.add(key)
+        return f"{text} ({total} robot-steps)" if self.fleet else f"{robot}: {text} ({total})"
+
+    def colour(self, robot: str) -> str:
+        return self(robot)["color"]
 
 
 def _worst_robot(run: RunLog, robots: list[str]) -> str | None:
@@ -252,7 +258,7 @@ def fig_tracks(run: RunLog):
         for r in pen.robots
     }
     for j, (ax, side) in enumerate(zip(axes, ("right track V_R", "left track V_L"))):
-        first_miss = first_bad = True
+        labelled: set = set()
         n_bad = sum(int(b[:, j].sum()) for b in beyond.values() if b is not None)
         for r in pen.robots:
             log = run.robots[r]
@@ -268,14 +274,12 @@ def fig_tracks(run: RunLog):
             for kk in missed[r]:
                 t_miss = tk.get(kk, kk * Ts)
                 ax.axvspan(t_miss, t_miss + max(Ts, 1e-3), color="#d62728", alpha=0.25, lw=0,
-                           label=pen.mark(r, "no command", total, first_miss))  # fmt: skip
-                first_miss = False
+                           label=pen.mark(r, "no command", total, labelled))  # fmt: skip
             bad = beyond[r][:, j] if beyond[r] is not None else None
             if bad is not None and np.any(bad):
                 total = n_bad if pen.fleet else int(bad.sum())
                 ax.plot(log.t[bad], V[bad], "x", color="#d62728", ms=6, mew=1.5,
-                        label=pen.mark(r, "beyond ±v_max", total, first_bad))  # fmt: skip
-                first_bad = False
+                        label=pen.mark(r, "beyond ±v_max", total, labelled))  # fmt: skip
             lo, hi = min(lo, float(np.min(V, initial=0))), max(hi, float(np.max(V, initial=0)))
         if ref is not None:
             Ts = run.scenario.robot.Ts
@@ -308,7 +312,7 @@ def fig_slip(run: RunLog):
             s = 100.0 * log.slip_measured[:, j]
             ax.plot(log.state_t, s, ".-", ms=3 if pen.shown(r) else 0, **pen(r, "measured", 0.8))
             if s.size and pen.shown(r):
-                ax.axhline(float(s.mean()), color=_colour(run, r), lw=0.8, ls=":",
+                ax.axhline(float(s.mean()), color=pen.colour(r), lw=0.8, ls=":",
                            label=f"mean {float(s.mean()):.1f} %")  # fmt: skip
         ax.set_ylabel(f"slip {side} [%]")
         ax.grid(True, alpha=0.3)
@@ -350,7 +354,7 @@ def fig_tube(run: RunLog):
     pen = _Pens(run)
     for r in robots:
         log = run.robots[r]
-        c = pen(r)["color"]
+        c = pen.colour(r)
         h = log.diag_field("tube_support")
         t = log.t
         for i in range(3):
@@ -443,10 +447,10 @@ def fig_sets(run: RunLog):
     fig = _new_figure((13.0, 8.6))
     if not robots or run.scenario is None:
         return _no_data(fig, "no tightened sets in this recording (no tube MPC or no run info)")
-    worst = _Pens(run).worst  # a fleet's: the robot that tracked worst
-    r = worst if worst in robots else robots[0]
+    pen = _Pens(run)
+    r = pen.worst if pen.worst in robots else robots[0]  # a fleet's: the one that tracked worst
     log = run.robots[r]
-    c = _colour(run, r)
+    c = pen.colour(r)
     E = run.scenario.E_half
     sc3 = np.array([1.0, 1.0, _DEG])
     b = log.diag_field("tightened_x_b")
@@ -536,7 +540,7 @@ def fig_solver(run: RunLog):
     bads = {r: np.array([s not in ("", "solved") for s in run.robots[r].qp_status], bool)
             for r in pen.robots}  # fmt: skip
     fbs = {r: np.array([s != "ok" for s in run.robots[r].status], bool) for r in pen.robots}
-    first_bad = first_fb = True
+    labelled: set = set()
     for r in pen.robots:
         log = run.robots[r]
         it = log.diag_field("qp_iterations")
@@ -547,8 +551,7 @@ def fig_solver(run: RunLog):
         if bad.any():
             total = sum(int(b.sum()) for b in bads.values()) if pen.fleet else int(bad.sum())
             axes[0].plot(log.k[bad], np.nan_to_num(it[bad]), "x", color="#d62728", ms=7,
-                         mew=1.5, label=pen.mark(r, "QP not solved", total, first_bad))  # fmt: skip
-            first_bad = False
+                         mew=1.5, label=pen.mark(r, "QP not solved", total, labelled))  # fmt: skip
         axes[1].plot(log.k, log.step_time_s * 1e3, **pen(r, "controller step", 1.4))
         qp = log.diag_field("qp_time_ms")
         tube = log.diag_field("tube_time_ms")
@@ -560,8 +563,7 @@ def fig_solver(run: RunLog):
         if fb.any():
             total = sum(int(b.sum()) for b in fbs.values()) if pen.fleet else int(fb.sum())
             axes[1].plot(log.k[fb], log.step_time_s[fb] * 1e3, "v", color="#d62728", ms=5,
-                         label=pen.mark(r, "fallback", total, first_fb))  # fmt: skip
-            first_fb = False
+                         label=pen.mark(r, "fallback", total, labelled))  # fmt: skip
     axes[0].set_ylabel("QP iterations")
     from matplotlib.ticker import MaxNLocator
 

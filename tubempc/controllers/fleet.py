@@ -31,6 +31,7 @@ class FleetStepper:
     def __init__(self, min_batch: int = 4):
         self.min_batch = max(2, int(min_batch))
         self._batchers: dict[str, BatchTubeMPC] = {}
+        self._setups_before = 0  # of batchers dropped since
         self.batches = self.batched = self.single = self.batch_errors = 0
 
     def _batcher(self, ctrl: OnlineTubeController) -> BatchTubeMPC:
@@ -38,13 +39,14 @@ class FleetStepper:
         b = self._batchers.get(key)
         if b is None:
             if len(self._batchers) >= 16:  # configurations come and go only with scenarios
+                self._setups_before += sum(b.setups for b in self._batchers.values())
                 self._batchers.clear()
             b = self._batchers[key] = BatchTubeMPC(ctrl.core.cfg)
         return b
 
     @property
     def setups(self) -> int:
-        return sum(b.setups for b in self._batchers.values())
+        return self._setups_before + sum(b.setups for b in self._batchers.values())
 
     def _groups(self, ctrls: Sequence[Controller]) -> list[list[int]]:
         """Indices of the controllers that can be stepped as one batch, per configuration
