@@ -119,3 +119,22 @@ def test_peer_route_agrees_or_is_reported_missing(result):
     assert _positive_finite(result["peer_ms"]["3"])
     assert _positive_finite(result["tube_ratio_vs_peer"]["3"])
     assert result["peer_max_diff"]["3"] < 1e-6  # the same set, built the polytopic way
+
+
+def test_the_peer_worker_bounds_a_hanging_call_and_passes_errors_on():
+    """The peer's solves have no time bound of ours: a call that overruns is cut off (the
+    worker is killed and replaced by the next call), an exception reaches the caller."""
+    import time
+
+    worker = bench._PeerWorker(timeout_s=0.5, fn=time.sleep)
+    try:
+        t0 = time.monotonic()
+        assert worker(30) == "timeout"
+        assert time.monotonic() - t0 < 10
+        assert worker(0) is None  # a fresh worker after the kill
+        worker.fn = math.sqrt
+        assert worker(4.0) == 2.0
+        with pytest.raises(ValueError):
+            worker(-1.0)
+    finally:
+        worker.close()

@@ -296,6 +296,39 @@ def _peer_tube(cfg, L, A_c, hu0, budget_s: float):
     return dt, sup
 
 
+class _PeerWorker:
+    """Runs :func:`_peer_tube` in one worker process, each call bounded by ``timeout_s``.
+
+    The peer's own solves (cvxpy LPs inside ampyc) have no time bound of ours: one stage can
+    overrun the budget without end, or raise. In a worker a call that hangs is cut off (the
+    worker is then killed: ``"timeout"``), and an exception reaches the caller. One worker
+    serves every N, so its imports and solver warm-up are paid once, as in one process."""
+
+    def __init__(self, timeout_s: float, fn: Callable = None):
+        self.timeout_s = float(timeout_s)
+        self.fn = fn or _peer_tube  # (a module-level function: the worker imports it)
+        self._pool = None
+
+    def __call__(self, *args):
+        """``fn(*args)`` in the worker: its result, ``"timeout"``, or its exception raised."""
+        import multiprocessing
+
+        if self._pool is None:
+            self._pool = multiprocessing.get_context("spawn").Pool(1)
+        job = self._pool.apply_async(self.fn, args)
+        try:
+            return job.get(self.timeout_s)
+        except multiprocessing.TimeoutError:
+            self.close()
+            return "timeout"
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+
 # --------------------------------------------------------------------------- 4. qhull
 def _hull_tube(cfg, L):
     """Vertex sums pruned with qhull at every step, then support values (the fastest hull way)."""
@@ -666,6 +699,7 @@ def run_bench(
     have_peer = _ampyc() is not None
     if not have_peer:
         out["peer_ms"] = "not installed"
+    peer = _PeerWorker(timeout_s=max(10.0, 5.0 * budget)) if have_peer else None
     warm_cfg = None
     for N in horizons:
         key, lp = str(N), loops[N]
@@ -713,10 +747,15 @@ def run_bench(
             say(f"N={N}: peer (ampyc) route (budget {budget:g} s)")
             A_c = artefact.problem.A_vertices.mean(axis=0)
             hu0 = hu_all[0][0]
-            res = _peer_tube(cfg, L, A_c, hu0, budget)
-            if res is None:
-                peer_over = True
+            try:
+                res = peer(cfg, L, A_c, hu0, budget)
+            except Exception as e:  # noqa: BLE001 - the peer's own failure: said, not fatal
+                res = f"failed: {type(e).__name__}: {e}"[:200]
+            if res is None or res == "timeout":
+                peer_over = True  # (larger N take longer still)
                 out["peer_ms"][key] = "skipped"
+            elif isinstance(res, str):
+                out["peer_ms"][key] = res
             else:
                 t_peer, sup = res
                 # our tube on the same, time-invariant data
@@ -754,6 +793,8 @@ def run_bench(
                     f"N={N}: QP solvers disagree by {worst:.2e} > {QP_AGREEMENT_TOL:g}: {diffs}"
                 )
 
+    if peer is not None:
+        peer.close()
     say("fleet: robots stepped one by one and as one batch")
     fleet_sizes = fleet_sizes or ((1, 10, 100) if quick else (1, 10, 100, 500))
     out["fleet_step_us"] = {
@@ -783,7 +824,8 @@ def _peer(result: dict, key: str, N: str):
     if isinstance(result.get("peer_ms"), str):
         return result["peer_ms"]
     v = result.get(key, {}).get(N)
-    return v if v is not None else result.get("peer_ms", {}).get(N)
+    v = v if v is not None else result.get("peer_ms", {}).get(N)
+    return "failed" if isinstance(v, str) and v.startswith("failed") else v  # (JSON: why)
 
 
 def format_table(result: dict) -> str:
