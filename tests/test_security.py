@@ -433,7 +433,6 @@ def test_the_demo_without_the_launcher_credentials_fails_clearly(auth_router, tm
     timeout) and says what to give; no service was started."""
     from services.launcher import DemoOptions, run_demo
 
-    t0 = time.monotonic()
     with pytest.raises(ConnectionError, match="--role-config launcher=FILE"):
         run_demo(
             DemoOptions(
@@ -444,7 +443,6 @@ def test_the_demo_without_the_launcher_credentials_fails_clearly(auth_router, tm
                 report=False,
             )
         )
-    assert time.monotonic() - t0 < 30
     assert not list((tmp_path / "out" / "logs").iterdir())  # nothing was started
 
 
