@@ -304,7 +304,7 @@ class _PeerWorker:
     worker is then killed: ``"timeout"``), and an exception reaches the caller. One worker
     serves every N, so its imports and solver warm-up are paid once, as in one process."""
 
-    def __init__(self, timeout_s: float, fn: Callable = None):
+    def __init__(self, timeout_s: float, fn: Callable | None = None):
         self.timeout_s = float(timeout_s)
         self.fn = fn or _peer_tube  # (a module-level function: the worker imports it)
         self._pool = None
