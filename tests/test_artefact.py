@@ -292,3 +292,54 @@ def test_to_bytes_rejects_other_objects():
 def test_design_problem_bad_input(over, match):
     with pytest.raises(DimensionError, match=match):
         robot_problem(**over)
+
+
+# --------------------------------------------------------------------------- solver options
+
+
+def lpv_problem(**over) -> DesignProblem:
+    A = np.stack([np.array([[1.0, 0.1], [0.0, 1.0 - 0.1 * th]]) for th in (0.1, 10.0)])
+    kw = dict(
+        A_vertices=A,
+        B=np.array([[0.0], [0.0787]]),
+        Q=np.eye(2),
+        R=np.eye(1),
+        Phi=np.eye(2),
+        Lambda=np.eye(1),
+        X=Polytope.from_box([-3, -5], [3, 5]),
+        W=Polytope.from_box([-0.01, -0.01], [0.01, 0.01]),
+        U=Polytope.from_box([-2], [2]),
+    )
+    kw.update(over)
+    return DesignProblem(**kw)
+
+
+def test_badly_scaled_problem_designs_with_the_defaults():
+    a = compute_design(lpv_problem())
+    assert a.rpi_status == "converged"
+    assert np.trace(a.P) == pytest.approx(218.46, rel=1e-3)
+
+
+def test_solver_options_reach_the_lmi_and_stay_out_of_the_hash():
+    p = lpv_problem(scaling="none", solver="CLARABEL")
+    with pytest.raises(DesignError, match="solved only inaccurately"):
+        compute_design(p)
+    assert p.problem_hash() == lpv_problem().problem_hash()
+    # written only when not the default, and read back
+    assert "scaling" in p.to_json() and "scaling" not in lpv_problem().to_json()
+    q = DesignProblem.from_json(p.to_json())
+    assert (q.scaling, q.solver, q.verify_tol) == ("none", "CLARABEL", 1e-6)
+
+
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        ({"scaling": "maybe"}, "scaling"),
+        ({"verify_tol": 0.0}, "verify_tol"),
+        ({"verify_tol": "1e-6"}, "verify_tol"),
+        ({"solver": ""}, "solver"),
+    ],
+)
+def test_bad_solver_options_are_named(over, match):
+    with pytest.raises(DimensionError, match=match):
+        lpv_problem(**over)

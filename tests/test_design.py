@@ -21,7 +21,12 @@ from tubempc.design import (
     maximal_rpi,
     terminal_cost,
 )
-from tubempc.errors import DesignError, DimensionError
+from tubempc.errors import (
+    DesignError,
+    DesignInaccurateError,
+    DesignInfeasibleError,
+    DimensionError,
+)
 from tubempc.sets import Polytope
 
 # --------------------------------------------------------------------------- the robot (paper 4)
@@ -421,3 +426,83 @@ U1 = Polytope.from_box([-1], [1])
 def test_maximal_rpi_bad_input(args, kwargs, match):
     with pytest.raises(DimensionError, match=match):
         maximal_rpi(*args, **kwargs)
+
+
+# --------------------------------------------------------------------------- conditioning
+
+# The 2-state LPV system of the "new user" report: x+ = A(theta) x + B u + w,
+# A(theta) = [[1, 0.1], [0, 1 - 0.1 theta]], theta in [0.1, 10]; P spans two orders of magnitude
+# and the LMI as given is solved only inaccurately.
+A_LPV = np.stack([np.array([[1.0, 0.1], [0.0, 1.0 - 0.1 * th]]) for th in (0.1, 10.0)])
+B_LPV = np.array([[0.0], [0.0787]])
+
+
+def _lq_gains(A, B, P, R):
+    return -np.linalg.solve(R + B.T @ P @ B, B.T @ P) @ A
+
+
+def _lambda_15(A, B, Q, R, P, K):
+    Acl = A + B @ K
+    L = np.swapaxes(Acl, 1, 2) @ P @ Acl - P + Q + np.swapaxes(K, 1, 2) @ R @ K
+    return np.linalg.eigvalsh((L + np.swapaxes(L, 1, 2)) / 2)[:, -1]
+
+
+def test_badly_scaled_lpv_designs_with_the_defaults():
+    Q, R = np.eye(2), np.eye(1)
+    res = lyapunov_lmi(A_LPV, B_LPV, Q, R)
+    # (15) at both vertices, checked here with plain numpy
+    assert np.all(_lambda_15(A_LPV, B_LPV, Q, R, res.P, res.gains) <= 1e-6 * np.linalg.norm(res.P))
+    # lower bound: any P satisfying (15) at vertex j dominates that vertex's DARE solution
+    for Aj in A_LPV:
+        P_j = sla.solve_discrete_are(Aj, B_LPV, Q, R)
+        assert np.linalg.eigvalsh(res.P - P_j).min() >= -1e-6 * np.abs(P_j).max()
+    # upper bound: the common P of the report is feasible with the vertex LQ gains, so the
+    # minimum of tr(P) is below its trace
+    P_report = np.array([[1.09e4, 1.63e3], [1.63e3, 324.0]])
+    K_report = _lq_gains(A_LPV, B_LPV, P_report, R)
+    assert np.all(_lambda_15(A_LPV, B_LPV, Q, R, P_report, K_report) <= 0)
+    assert res.objective <= np.trace(P_report)
+    # a second solver agrees on the optimum
+    scs = lyapunov_lmi(A_LPV, B_LPV, Q, R, solver="SCS")
+    assert abs(scs.objective - res.objective) <= 1e-5 * res.objective
+    np.testing.assert_allclose(scs.P, res.P, rtol=1e-4)
+
+
+def test_lpv_as_given_is_only_inaccurate():
+    # The failure of the report, kept as evidence that the conditioning does the work.
+    with pytest.raises(DesignInaccurateError, match="solved only inaccurately") as info:
+        lyapunov_lmi(A_LPV, B_LPV, np.eye(2), np.eye(1), scaling="none", solver="CLARABEL")
+    assert info.value.margin > info.value.bound > 0
+
+
+def test_conditioning_keeps_the_dare_answer_for_one_vertex():
+    # DARE oracle on a badly scaled single vertex (the problem as given is inaccurate here)
+    A, B = A_LPV[1], B_LPV
+    Q, R = np.diag([1.0, 1e-3]), np.array([[1e-2]])
+    res = lyapunov_lmi(A, B, Q, R)
+    P = sla.solve_discrete_are(A, B, Q, R)
+    np.testing.assert_allclose(res.P, P, rtol=1e-6)
+
+
+def test_no_common_lyapunov_function_is_infeasible_with_a_certificate():
+    # Each vertex is stable (nilpotent), but A1 A2 = diag(4, 0): no common quadratic
+    # Lyapunov function, and B = 0 cannot help. No PBH certificate exists here.
+    A = np.stack([[[0.0, 2.0], [0.0, 0.0]], [[0.0, 0.0], [2.0, 0.0]]])
+    with pytest.raises(DesignInfeasibleError, match="infeasible") as info:
+        lyapunov_lmi(A, np.zeros((2, 1)), np.eye(2), np.eye(1))
+    assert info.value.certificate["test"] == "homogeneous stabilisation LMI"
+    assert info.value.certificate["status"] == "infeasible"
+
+
+def test_unstabilisable_vertex_is_infeasible_with_its_mode():
+    A = np.stack([np.eye(2) * 0.5, np.diag([1.2, 0.5])])
+    B = np.array([[0.0], [1.0]])  # the mode 1.2 of vertex 1 is not reachable
+    with pytest.raises(DesignInfeasibleError, match="vertex 1 has the mode") as info:
+        lyapunov_lmi(A, B, np.eye(2), np.eye(1))
+    assert info.value.certificate["vertex"] == 1
+    assert info.value.certificate["eigenvalue"][0] == pytest.approx(1.2)
+
+
+def test_bad_scaling_option_is_named():
+    with pytest.raises(DimensionError, match="scaling"):
+        lyapunov_lmi(A_LPV, B_LPV, np.eye(2), np.eye(1), scaling="yes")

@@ -53,6 +53,8 @@ __all__ = [
 ARTEFACT_VERSION = 1
 _KIND = "tubempc.design-artefact"
 _OMEGA_GAINS = ("lmi", "explicit")
+_SCALINGS = ("auto", "none")
+_OPTION_DEFAULTS = {"solver": None, "verify_tol": 1e-6, "scaling": "auto"}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -134,6 +136,16 @@ class DesignProblem:
         Cap on the iterations of (25).
     meta : dict
         Free JSON-able metadata (scenario name, ...). Not part of :meth:`problem_hash`.
+    solver : str or None
+        cvxpy solver of both LMIs; None (default): Clarabel, then SCS.
+    verify_tol : float
+        Relative tolerance of the independent check of (15) (default ``1e-6``).
+    scaling : str
+        ``"auto"`` (default): the LMIs are conditioned when the problem as given is solved
+        only inaccurately (:func:`tubempc.design.lyapunov_lmi`); ``"none"``: as given.
+
+    The solver options are not part of :meth:`problem_hash` (they do not change the
+    mathematics) and are written to the JSON only when they differ from the defaults.
     """
 
     A_vertices: np.ndarray
@@ -148,6 +160,9 @@ class DesignProblem:
     omega_gains: str = "lmi"
     max_iter: int = 50
     meta: dict = field(default_factory=dict)
+    solver: str | None = None
+    verify_tol: float = 1e-6
+    scaling: str = "auto"
 
     def __post_init__(self):
         A = _array(self.A_vertices, "A_vertices", 3)
@@ -173,9 +188,18 @@ class DesignProblem:
             raise DimensionError("max_iter: expected an integer")
         if self.max_iter < 1:
             raise DimensionError("max_iter: must be >= 1")
+        if self.solver is not None and not (isinstance(self.solver, str) and self.solver):
+            raise DimensionError("solver: expected a cvxpy solver name or None")
+        if isinstance(self.verify_tol, bool) or not (
+            isinstance(self.verify_tol, (int, float)) and 0 < self.verify_tol < 1
+        ):
+            raise DimensionError("verify_tol: expected a number in (0, 1)")
+        if self.scaling not in _SCALINGS:
+            raise DimensionError(f"scaling: expected one of {_SCALINGS}, got {self.scaling!r}")
         for name, a in arrays.items():
             object.__setattr__(self, name, a)
         object.__setattr__(self, "max_iter", int(self.max_iter))
+        object.__setattr__(self, "verify_tol", float(self.verify_tol))
         object.__setattr__(self, "meta", _check_json_meta(self.meta))
 
     @property
@@ -199,17 +223,25 @@ class DesignProblem:
             "max_iter": self.max_iter,
         }
 
+    def solver_options(self) -> dict:
+        """The keyword arguments of :func:`tubempc.design.lyapunov_lmi` this problem sets."""
+        return {"solver": self.solver, "verify_tol": self.verify_tol, "scaling": self.scaling}
+
     def to_json(self) -> dict:
-        """JSON-able dict of all fields (``meta`` included)."""
-        return {**self._maths_json(), "meta": self.meta}
+        """JSON-able dict of all fields (``meta`` included; the solver options only where
+        they differ from the defaults, so older files keep their hashes)."""
+        opts = {k: v for k, v in self.solver_options().items() if v != _OPTION_DEFAULTS[k]}
+        return {**self._maths_json(), "meta": self.meta, **opts}
 
     @classmethod
     def from_json(cls, d: dict) -> DesignProblem:
         """Inverse of :meth:`to_json`."""
         keys = set(cls.__dataclass_fields__)
-        if not isinstance(d, dict) or set(d) != keys:
-            raise ArtefactError(f"problem: expected keys {sorted(keys)}")
-        kw = {k: d[k] for k in keys}
+        required = keys - set(_OPTION_DEFAULTS)
+        if not isinstance(d, dict) or not required <= set(d) or not set(d) <= keys:
+            raise ArtefactError(f"problem: expected keys {sorted(required)} (and optionally "
+                                f"{sorted(_OPTION_DEFAULTS)})")
+        kw = {k: d[k] for k in keys if k in d}
         for k in ("X", "W", "U"):
             kw[k] = _polytope_from(d[k], f"problem.{k}")
         return cls(**kw)
@@ -368,12 +400,18 @@ def compute_design(
 
     Raises
     ------
+    DesignInfeasibleError
+        An LMI has no solution (with the evidence).
+    DesignInaccurateError
+        An LMI was solved only inaccurately (with the margin).
     DesignError
-        An LMI fails, or ``Omega`` is empty or did not converge within ``max_iter``.
+        An LMI fails otherwise, or ``Omega`` is empty or did not converge within
+        ``max_iter``.
     """
     p = problem
-    lmi = lyapunov_lmi(p.A_vertices, p.B, p.Q, p.R)
-    term = terminal_cost(p.A_vertices, p.B, p.Phi, p.Lambda)
+    opts = p.solver_options()
+    lmi = lyapunov_lmi(p.A_vertices, p.B, p.Q, p.R, **opts)
+    term = terminal_cost(p.A_vertices, p.B, p.Phi, p.Lambda, **opts)
     if p.omega_gains == "lmi":
         k_omega = term.gains
     else:

@@ -21,7 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tubempc.errors import DesignError, DimensionError, EmptySetError
+from tubempc.errors import (
+    DesignError,
+    DesignInaccurateError,
+    DesignInfeasibleError,
+    DimensionError,
+    EmptySetError,
+)
 from tubempc.sets import Polytope
 
 __all__ = [
@@ -48,9 +54,6 @@ _SOLVER_SETTINGS = {"CLARABEL": _CLARABEL_SETTINGS, "SCS": _SCS_SETTINGS}
 _DEFAULT_SOLVERS = ("CLARABEL", "SCS")
 # HiGHS feasibility tolerances for the support LPs (defaults 1e-7 are too loose for tol=1e-9).
 _HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
-# cvxpy status -> accepted? "optimal_inaccurate" is accepted because the solution is
-# verified against (15) afterwards anyway; anything else is a failed design.
-_ACCEPTED_STATUS = {"optimal": True, "optimal_inaccurate": True}
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -186,7 +189,10 @@ def _psd_sqrt(M: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- LMI
 
 
-def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps: float):
+def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps: float,
+                 weight: np.ndarray | None = None):
+    """The LMI (17)-(18) in the coordinates it is given; ``weight`` is the objective's
+    ``tr(weight Z)`` (the identity: the paper's ``tr(P)``)."""
     import cvxpy as cp
 
     J, n, _ = A.shape
@@ -212,11 +218,13 @@ def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps
         )
         # (17); cvxpy wants a visibly symmetric expression for ">>".
         cons.append((M + M.T) / 2 >> 0)
-    return cp.Problem(cp.Minimize(cp.trace(Z)), cons), S, Y
+    objective = cp.trace(Z) if weight is None else cp.trace(weight @ Z)
+    return cp.Problem(cp.Minimize(objective), cons), S, Y
 
 
 def _solve_once(problem, name: str) -> str:
-    """One solver call; returns the cvxpy status or raises DesignError."""
+    """One solver call; returns the cvxpy status (any) or raises DesignError if the solver
+    itself failed."""
     import cvxpy as cp
 
     try:
@@ -226,8 +234,6 @@ def _solve_once(problem, name: str) -> str:
             problem.solve(solver=name, **_SOLVER_SETTINGS.get(name, {}))
     except cp.error.SolverError as e:
         raise DesignError(str(e)) from e
-    if not _ACCEPTED_STATUS.get(problem.status, False):
-        raise DesignError(f"status {problem.status}")
     return problem.status
 
 
@@ -239,26 +245,90 @@ def _verify_15(A, B, Q, R, P, K) -> np.ndarray:
     return np.linalg.eigvalsh(L)[:, -1]
 
 
-def _extract(A, B, Q, R, S_var, Y_var, verify_tol: float):
-    """P, S, Y, kappa from the solved variables, and the verified lambda_max of (15)."""
-    if S_var.value is None:
-        raise DesignError("no solution returned")
-    S = (S_var.value + S_var.value.T) / 2
-    if np.linalg.eigvalsh(S).min() <= 0:
-        raise DesignError("the returned S is not positive definite")
+def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray) -> tuple[int, complex] | None:
+    """A vertex with a mode ``|lambda| >= 1`` that ``B`` cannot move (PBH test), or None.
+
+    (17) at vertex ``j`` makes ``A^j + B kappa^j`` Schur stable, so such a mode is a
+    certificate that the LMI is infeasible.
+    """
+    J, n, _ = A.shape
+    for j in range(J):
+        for lam in np.linalg.eigvals(A[j]):
+            if abs(lam) < 1.0 - 1e-9:
+                continue
+            M = np.hstack([lam * np.eye(n) - A[j], B.astype(complex)])
+            if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
+                return j, complex(lam)
+    return None
+
+
+def _scaling_guess(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A guess of ``P``'s diagonal for the state scaling: the largest diagonal of the vertex
+    Riccati solutions (ones where no vertex has one)."""
+    from scipy.linalg import solve_discrete_are
+
+    Qr = Q + 1e-9 * max(1.0, float(np.abs(Q).max())) * np.eye(Q.shape[0])
+    diags = []
+    for Aj in A:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                Pj = solve_discrete_are(Aj, B, Qr, R)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        d = np.diag(Pj)
+        if np.all(np.isfinite(d)) and np.all(d > 0):
+            diags.append(d)
+    return np.max(diags, axis=0) if diags else np.ones(A.shape[1])
+
+
+def _scalings(d_P: np.ndarray, B: np.ndarray, R: np.ndarray, P_diag_B: np.ndarray):
+    """State scaling ``T`` (``x = T z``, unit diagonal of ``P`` in ``z``) and input scaling
+    ``D`` (``u = D v``, unit diagonal of ``R + B^T P B`` in ``v``), both diagonal."""
+    T = 1.0 / np.sqrt(d_P)
+    D = 1.0 / np.sqrt(np.diag(R) + P_diag_B)
+    return T, D
+
+
+def _solve_scaled(A, B, Q, R, eps, name, T, D):
+    """Solve (17)-(18) in the scaled coordinates ``x = T z``, ``u = D v``; return the
+    status and ``(S, Y)`` mapped back to the original coordinates (or None).
+
+    In ``z``: ``A_z = T^-1 A T``, ``B_z = T^-1 B D``, ``Q_z = T Q T``, ``R_z = D R D``, and
+    ``P = T^-1 P_z T^-1``, so ``tr(P) = tr(T^-2 P_z)``: the objective ``tr(T^-2 Z)`` (scaled
+    by a positive constant) has the same minimiser as the paper's ``tr(P)``.
+    """
+    Ti = 1.0 / T
+    Az = Ti[None, :, None] * A * T[None, None, :]
+    Bz = Ti[:, None] * B * D[None, :]
+    Qz = T[:, None] * Q * T[None, :]
+    Rz = D[:, None] * R * D[None, :]
+    weight = np.diag(Ti**2 / np.sum(Ti**2))
+    problem, S_var, Y_var = _lmi_problem(Az, Bz, Qz, Rz, eps, weight)
+    status = _solve_once(problem, name)
+    if S_var.value is None or any(y.value is None for y in Y_var):
+        return status, None
+    Sz = (S_var.value + S_var.value.T) / 2
+    S = T[:, None] * Sz * T[None, :]  # S = P^-1 = T S_z T
+    Y = np.stack([D[:, None] * y.value * T[None, :] for y in Y_var])  # Y = kappa S
+    return status, (S, Y)
+
+
+def _candidate(A, B, Q, R, S, Y):
+    """P, kappa and the lambda_max of (15) of a returned ``(S, Y)``; None if ``S`` is not
+    positive definite."""
+    S = (S + S.T) / 2
+    if not np.all(np.isfinite(S)) or np.linalg.eigvalsh(S).min() <= 0:
+        return None
     P = np.linalg.inv(S)
     P = (P + P.T) / 2
-    Y = np.stack([y.value for y in Y_var])
     # kappa^j = Y^j S^{-1}: solve with S rather than multiply by its inverse.
     K = np.linalg.solve(S, np.swapaxes(Y, 1, 2)).swapaxes(1, 2)
-    lam = _verify_15(A, B, Q, R, P, K)
-    bound = verify_tol * max(1.0, float(np.linalg.norm(P, 2)))
-    worst = int(np.argmax(lam))
-    if lam[worst] > bound:
-        raise DesignError(
-            f"solution violates (15) at vertex {worst}: lambda_max = {lam[worst]:.3e} > {bound:.3e}"
-        )
-    return P, S, Y, K, lam
+    return S, P, K, _verify_15(A, B, Q, R, P, K)
+
+
+_INFEASIBLE = ("infeasible", "infeasible_inaccurate")
+_SCALINGS = ("auto", "none")
 
 
 def lyapunov_lmi(
@@ -270,6 +340,8 @@ def lyapunov_lmi(
     solver: str | None = None,
     verify_tol: float = 1e-6,
     eps: float = 1e-9,
+    scaling: str = "auto",
+    rescale: int = 2,
 ) -> LMIResult:
     """Common Lyapunov matrix and vertex gains, eqs. (17)-(18) of the paper.
 
@@ -284,7 +356,18 @@ def lyapunov_lmi(
     to ``Z >= S^{-1}`` (Schur complement), and ``tr(Z)`` is minimised. ``S >= eps I``
     keeps ``S`` away from singular.
 
-    After the solve, (15) is checked with numpy at every vertex:
+    Conditioning (``scaling="auto"``). The problem is solved as given first; when the solver
+    reports anything but ``"optimal"`` for it, or its answer fails the check of (15), it is
+    solved again in scaled coordinates ``x = T z``, ``u = D v``: diagonal ``T`` chosen so
+    that ``P`` has a unit diagonal in ``z`` (first guess: the largest diagonal of the vertex
+    Riccati solutions) and ``D`` so that ``R + B^T P B`` has one in ``v``. The objective
+    becomes ``tr(T^-2 Z)``, whose minimiser is the same ``P`` (see ``docs/design.md``). If
+    that answer fails the check too, the scaling is taken afresh from the returned ``P``
+    (at most ``rescale`` times) before the next solver is tried. An infeasibility status is
+    believed only on the conditioned problem. ``scaling="none"`` solves the problem as
+    given, once per solver.
+
+    After the solve, (15) is checked with numpy at every vertex, on the unscaled answer:
     ``lambda_max(A_cl^jT P A_cl^j - P + Q + kappa^jT R kappa^j) <= verify_tol * max(1, ||P||_2)``
     with ``A_cl^j = A^j + B kappa^j``.
 
@@ -304,7 +387,11 @@ def lyapunov_lmi(
     verify_tol : float
         Relative tolerance of the check of (15).
     eps : float
-        Lower bound ``S >= eps I``.
+        Lower bound ``S >= eps I`` (in the scaled coordinates).
+    scaling : {"auto", "none"}
+        Conditioning of the LMI (above).
+    rescale : int
+        Rescaling rounds after a failed check, per solver (``scaling="auto"`` only).
 
     Returns
     -------
@@ -313,9 +400,15 @@ def lyapunov_lmi(
     Raises
     ------
     DimensionError
-        Inconsistent shapes, non-symmetric or indefinite weights.
+        Inconsistent shapes, non-symmetric or indefinite weights, a bad option.
+    DesignInfeasibleError
+        The LMI has no solution: a vertex with an unstabilisable mode (PBH test), or the
+        solver's infeasibility status on the conditioned problem.
+    DesignInaccurateError
+        The solvers returned an answer, but none passes the check of (15); the error
+        carries the smallest ``lambda_max`` found (``margin``) and the bound.
     DesignError
-        The LMI is infeasible or the solvers fail, or the solution violates (15).
+        Both of the above subclass it; also raised when the solvers themselves fail.
 
     Notes
     -----
@@ -330,36 +423,144 @@ def lyapunov_lmi(
     R = _check_weight(R, "R", m, definite=True)
     if not verify_tol > 0:
         raise DimensionError("verify_tol: must be positive")
+    if scaling not in _SCALINGS:
+        raise DimensionError(f"scaling: expected one of {_SCALINGS}, got {scaling!r}")
+    if isinstance(rescale, bool) or not isinstance(rescale, (int, np.integer)) or rescale < 0:
+        raise DimensionError("rescale: must be a non-negative integer")
     solvers = _DEFAULT_SOLVERS if solver is None else (str(solver).upper(),)
 
-    problem, S_var, Y_var = _lmi_problem(A, B, Q, R, eps)
-    failures = []
+    bad = _unstabilisable_vertex(A, B)
+    if bad is not None:
+        j, lam = bad
+        raise DesignInfeasibleError(
+            f"LMI (17)-(18) is infeasible: vertex {j} has the mode lambda = {lam:.4g} "
+            f"(|lambda| = {abs(lam):.4g} >= 1) that B cannot move (PBH test), so no gain "
+            "kappa^j makes A^j + B kappa^j stable",
+            certificate={"vertex": j, "eigenvalue": [lam.real, lam.imag]},
+        )
+
+    guess = None
+    if scaling == "auto":
+        d_P = _scaling_guess(A, B, Q, R)
+        guess = _scalings(d_P, B, R, np.einsum("im,i,im->m", B, d_P, B))
+    unit = (np.ones(n), np.ones(m))
+    failures, infeasible, best = [], [], None
     t0 = time.perf_counter()
-    # The fallback solver is tried when the first one fails to solve OR its solution
-    # fails the independent check of (15).
+
+    def result(name, status, S, Y, P, K, lam) -> LMIResult:
+        return LMIResult(
+            P=_readonly(P),
+            S=_readonly(S),
+            Y=_readonly(Y),
+            gains=_readonly(K),
+            objective=float(np.trace(P)),
+            status=status,
+            solver=name,
+            max_violation=float(lam.max()),
+            solve_time_s=time.perf_counter() - t0,
+        )
+
+    for name in solvers:
+        # Attempts: the problem as given; with "auto", then the conditioned problem (first
+        # scaling from the vertex Riccati solutions, then from each returned P).
+        scalings = [unit] + ([guess] if guess is not None else [])
+        rounds = len(scalings) + (rescale if guess is not None else 0)
+        accepted = None  # a verified answer whose status is only "optimal_inaccurate"
+        for attempt in range(rounds):
+            T, D = scalings[min(attempt, len(scalings) - 1)]
+            conditioned = attempt > 0
+            try:
+                status, sol = _solve_scaled(A, B, Q, R, eps, name, T, D)
+            except DesignError as e:
+                failures.append(f"{name}: {e}")
+                if conditioned or guess is None:
+                    break
+                continue
+            if status in _INFEASIBLE:
+                if conditioned or guess is None:
+                    infeasible.append(f"{name}: {status}")
+                    break
+                continue  # not trusted on the problem as given: condition it first
+            cand = None if sol is None else _candidate(A, B, Q, R, *sol)
+            if cand is None:
+                failures.append(f"{name}: status {status}, no positive definite S returned")
+                continue
+            S, P, K, lam = cand
+            bound = verify_tol * max(1.0, float(np.linalg.norm(P, 2)))
+            worst = int(np.argmax(lam))
+            if lam[worst] <= bound:
+                if status == "optimal":
+                    return result(name, status, S, np.asarray(sol[1]), P, K, lam)
+                accepted = accepted or (name, status, S, np.asarray(sol[1]), P, K, lam)
+            else:
+                failures.append(
+                    f"{name}: solution violates (15) at vertex {worst}: "
+                    f"lambda_max = {lam[worst]:.3e} > {bound:.3e} (status {status})"
+                )
+                if best is None or lam[worst] / bound < best[0] / best[1]:
+                    best = (float(lam[worst]), bound)
+            if conditioned:  # the next round rescales from this answer
+                scalings.append(_scalings(np.diag(P), B, R, np.einsum("im,ij,jm->m", B, P, B)))
+        if accepted is not None:
+            return result(*accepted)
+    # No verified answer. Infeasible, or only solved inaccurately? Ask a question that is
+    # scale-free: the homogeneous stabilisation LMI, a necessary condition of (17).
+    witness = _stabilisation_lmi(A, B, solvers, *(guess or unit))
+    if witness in _INFEASIBLE:
+        raise DesignInfeasibleError(
+            "LMI (17)-(18) is infeasible: no S >= I and Y^j make "
+            "[[S, (A^j S + B Y^j)^T], [A^j S + B Y^j, S]] >= 0 at every vertex (the solver "
+            f"reports {witness} for this necessary condition of (17): no common quadratic "
+            "Lyapunov function of the vertex closed loops exists)"
+            + ("; the design LMI: " + "; ".join(failures + infeasible) if failures or infeasible
+               else ""),
+            certificate={"test": "homogeneous stabilisation LMI", "status": witness,
+                         "solver_status": infeasible},
+        )
+    if best is not None:
+        raise DesignInaccurateError(
+            "LMI (17)-(18) solved only inaccurately: " + "; ".join(failures + infeasible)
+            + f"; best margin lambda_max = {best[0]:.3e} against the bound {best[1]:.3e} "
+            "(try another solver, or a larger verify_tol if the margin is acceptable)",
+            margin=best[0],
+            bound=best[1],
+        )
+    raise DesignError(
+        "LMI (17)-(18) failed: " + "; ".join(failures + infeasible)
+        + f" (the homogeneous stabilisation LMI, a necessary condition, is {witness})"
+    )
+
+
+def _stabilisation_lmi(A, B, solvers, T, D) -> str:
+    """Status of ``S >= I``, ``[[S, (A^j S + B Y^j)^T], [A^j S + B Y^j, S]] >= 0`` for all j.
+
+    (17) implies it (drop the ``Q`` and ``R`` blocks and scale ``S``), and it is homogeneous
+    in ``(S, Y)``, so its infeasibility is a certificate that (17) is infeasible. Solved in
+    the scaled coordinates; the first solver that answers decides.
+    """
+    import cvxpy as cp
+
+    Ti = 1.0 / T
+    Az = Ti[None, :, None] * A * T[None, None, :]
+    Bz = Ti[:, None] * B * D[None, :]
+    J, n, _ = Az.shape
+    S = cp.Variable((n, n), symmetric=True)
+    cons = [S >> np.eye(n)]
+    for j in range(J):
+        Yj = cp.Variable((Bz.shape[1], n))
+        AS = Az[j] @ S + Bz @ Yj
+        M = cp.bmat([[S, AS.T], [AS, S]])
+        cons.append((M + M.T) / 2 >> 0)
+    problem = cp.Problem(cp.Minimize(0), cons)
+    status = "not solved"
     for name in solvers:
         try:
             status = _solve_once(problem, name)
-            P, S, Y, K, lam = _extract(A, B, Q, R, S_var, Y_var, verify_tol)
-        except DesignError as e:
-            failures.append(f"{name}: {e}")
+        except DesignError:
             continue
-        break
-    else:
-        raise DesignError("LMI (17)-(18) failed: " + "; ".join(failures))
-    elapsed = time.perf_counter() - t0
-    worst = int(np.argmax(lam))
-    return LMIResult(
-        P=_readonly(P),
-        S=_readonly(S),
-        Y=_readonly(Y),
-        gains=_readonly(K),
-        objective=float(np.trace(P)),
-        status=status,
-        solver=name,
-        max_violation=float(lam[worst]),
-        solve_time_s=elapsed,
-    )
+        if status in ("optimal", "optimal_inaccurate") or status in _INFEASIBLE:
+            return status
+    return status
 
 
 def terminal_cost(A_vertices, B, Phi, Lambda, **kwargs) -> LMIResult:
@@ -378,7 +579,7 @@ def terminal_cost(A_vertices, B, Phi, Lambda, **kwargs) -> LMIResult:
     Lambda : array_like (m, m)
         MPC input weight of (28), symmetric positive definite.
     **kwargs
-        Passed to :func:`lyapunov_lmi` (``solver``, ``verify_tol``, ``eps``).
+        Passed to :func:`lyapunov_lmi` (``solver``, ``verify_tol``, ``eps``, ``scaling``).
 
     Returns
     -------

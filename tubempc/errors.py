@@ -13,6 +13,8 @@ __all__ = [
     "EmptySetError",
     "UnboundedSetError",
     "DesignError",
+    "DesignInfeasibleError",
+    "DesignInaccurateError",
     "ArtefactError",
     "MessageError",
     "ScenarioError",
@@ -39,6 +41,25 @@ class UnboundedSetError(TubeMPCError, ValueError):
 
 class DesignError(TubeMPCError, RuntimeError):
     """The offline design failed: an infeasible LMI, a failed verification, an empty Omega."""
+
+
+class DesignInfeasibleError(DesignError):
+    """The design problem has no solution. ``certificate`` holds the evidence (a vertex
+    with an unstabilisable mode, or the solvers' infeasibility status)."""
+
+    def __init__(self, message: str, certificate: dict | None = None):
+        super().__init__(message)
+        self.certificate = dict(certificate or {})
+
+
+class DesignInaccurateError(DesignError):
+    """A solver returned an answer that fails the independent check. ``margin`` is the
+    smallest violation found (``lambda_max`` of (15)), ``bound`` the tolerance it exceeds."""
+
+    def __init__(self, message: str, margin: float = float("nan"), bound: float = float("nan")):
+        super().__init__(message)
+        self.margin = float(margin)
+        self.bound = float(bound)
 
 
 class SolverError(TubeMPCError, RuntimeError):
