@@ -119,8 +119,8 @@ def test_infeasible_start_uses_fallbacks_and_respects_U(design):
     assert U.contains(res.u, tol=1e-9)
     # a NaN measurement does not raise either
     res = ctrl.step(np.array([np.nan, 0, 0]), A_all[:N], hu)
-    assert res.status == "local_gain" and np.all(res.u == 0)
-    assert ctrl.counters["infeasible"] == 2
+    assert res.status == "bad_measurement" and np.all(res.u == 0)
+    assert ctrl.counters["infeasible"] == 1 and ctrl.counters["bad_measurement"] == 1
 
 
 def test_shifted_plan_fallback(design):
@@ -248,3 +248,100 @@ def test_one_bad_step_does_not_poison_the_solver(design, formulation):
     for _ in range(3):
         r = ctrl.step(x, A, hu)
         assert r.status == "ok" and r.qp.ok, r.qp.status
+
+
+# --------------------------------------------------------------------------- one way in
+
+
+@pytest.fixture(scope="module")
+def lpv_design():
+    from tubempc.artefact import DesignProblem, compute_design
+    from tubempc.sets import Polytope
+
+    A = np.stack([np.array([[1.0, 0.1], [0.0, 1.0 - 0.1 * th]]) for th in (0.1, 10.0)])
+    return compute_design(
+        DesignProblem(
+            A,
+            np.array([[0.0], [0.0787]]),
+            np.eye(2),
+            np.eye(1),
+            np.eye(2),
+            np.eye(1),
+            Polytope.from_box([-3, -5], [3, 5]),
+            Polytope.from_box([-0.01, -0.01], [0.01, 0.01]),
+            Polytope.from_box([-2], [2]),
+        )
+    )
+
+
+def test_from_design_takes_everything_from_the_artefact(lpv_design):
+    cfg = TubeMPCConfig.from_design(lpv_design, N=5)
+    assert cfg.W.is_zonotope  # the design's box W, on the fast path
+    np.testing.assert_array_equal(cfg.h_f, lpv_design.Omega.b)
+    ctrl = OnlineTubeMPC(cfg)
+    A = lpv_design.problem.A_vertices
+    hu = np.tile(lpv_design.problem.U.b, (5, 1))
+    res = ctrl.step(np.array([0.5, 0.2]), np.stack([A.mean(axis=0)] * 5), hu)
+    assert res.status == "ok" and res.flags == ()
+    assert lpv_design.problem.U.contains(res.u, tol=1e-9)
+
+
+def test_w_as_a_polytope_is_the_same_controller(lpv_design):
+    from tubempc.sets import Polytope
+
+    tri = Polytope.from_vertices([[-0.01, -0.01], [0.01, -0.01], [0.0, 0.01]])
+    a = OnlineTubeMPC(TubeMPCConfig.from_design(lpv_design, N=4, W=tri))
+    W_vertices = TubeW(center=np.zeros(2), vertices=tri.vertices())
+    b = OnlineTubeMPC(TubeMPCConfig.from_design(lpv_design, N=4, W=W_vertices))
+    A = np.stack([lpv_design.problem.A_vertices[0]] * 4)
+    hu = np.tile(lpv_design.problem.U.b, (4, 1))
+    x = np.array([0.3, -0.1])
+    ra, rb = a.step(x, A, hu), b.step(x, A, hu)
+    np.testing.assert_allclose(ra.hx, rb.hx, atol=1e-12)
+    np.testing.assert_allclose(ra.u, rb.u, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("h_x", np.ones(3), r"h_x: expected shape \(4,\)"),
+        ("H_u", np.ones((2, 3)), "H_u: expected shape"),
+        ("P", np.eye(3), "P: expected shape"),
+        ("W", "box", "W: expected a TubeW or a Polytope"),
+        ("N", 0, "N: expected a positive integer"),
+        ("nominal", "guess", "nominal"),
+        ("h_f", [np.nan] * 4, "h_f: contains non-finite"),
+    ],
+)
+def test_bad_config_names_the_argument(lpv_design, field, value, match):
+    import dataclasses
+
+    from tubempc.errors import DimensionError
+
+    cfg = TubeMPCConfig.from_design(lpv_design, N=3)
+    kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    kw[field] = value
+    if field == "h_f":
+        kw["H_f"] = np.vstack([np.eye(2), -np.eye(2)])
+    with pytest.raises(DimensionError, match=match):
+        TubeMPCConfig(**kw)
+
+
+def test_run_time_flags_are_counted(lpv_design):
+    ctrl = OnlineTubeMPC(TubeMPCConfig.from_design(lpv_design, N=3))
+    A = lpv_design.problem.A_vertices
+    U = lpv_design.problem.U
+    hu = np.tile(U.b, (3, 1))
+    x = np.array([0.2, 0.1])
+    # theta = 12 is beyond the design's [0.1, 10]
+    A_out = np.array([[1.0, 0.1], [0.0, 1.0 - 1.2]])
+    res = ctrl.step(x, np.stack([A[0], A_out, A_out]), hu)
+    assert res.flags == ("outside_hull",) and ctrl.counters["outside_hull"] == 1
+    res = ctrl.step(x, np.stack([A[1]] * 3), hu * 1.5)
+    assert res.flags == ("wide_inputs",) and ctrl.counters["wide_inputs"] == 1
+    # inside: a convex combination of the vertices, offsets as designed
+    res = ctrl.step(x, np.stack([0.3 * A[0] + 0.7 * A[1]] * 3), hu)
+    assert res.flags == () and res.status == "ok"
+    res = ctrl.step(np.array([np.inf, 0.0]), np.stack([A[0]] * 3), hu)
+    assert res.status == "bad_measurement" and ctrl.counters["bad_measurement"] == 1
+    assert U.contains(res.u, tol=1e-12)

@@ -36,8 +36,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import check_array
 from .errors import DimensionError
 from .mpc import BatchNominalMPC, MPCSolution, NominalMPC
+from .sets import Polytope
 from .tube import (
     Tube,
     TubeW,
@@ -57,7 +59,17 @@ class TubeMPCConfig:
 
     B (n, m); P (n, n) from the LMI (18); R (m, m); Phi, Lambda, P_f the MPC weights and terminal
     cost Υ; H_x, h_x the state set X; H_u (r_u, m) the (constant) rows of U; H_f, h_f the
-    terminal set Ω; W the additive uncertainty; N the horizon.
+    terminal set Ω; W the additive uncertainty (a :class:`~tubempc.tube.TubeW` or a bounded
+    :class:`~tubempc.sets.Polytope`, turned into the zonotope form when it is a box); N the
+    horizon.
+
+    Optional run-time checks (set by :meth:`from_design`): ``A_vertices (J, n, n)`` the
+    design's vertices: an ``A_k`` farther than ``hull_tol`` (relative) from their convex hull is
+    flagged ``outside_hull``; ``hu_max (r_u,)`` the design's input offsets: a step's
+    ``hu_seq`` above them is flagged ``wide_inputs``. Both void the guarantee; the step is
+    still taken, and counted.
+
+    Every array is checked at construction; an error names the argument.
     """
 
     B: np.ndarray
@@ -75,6 +87,98 @@ class TubeMPCConfig:
     N: int
     nominal: str = "measured"
     formulation: str = "sparse"
+    A_vertices: np.ndarray | None = None
+    hu_max: np.ndarray | None = None
+    hull_tol: float = 1e-9
+
+    def __post_init__(self):
+        B = check_array(self.B, "B", (None, None))
+        n, m = B.shape
+        shapes = {
+            "P": (n, n),
+            "R": (m, m),
+            "Phi": (n, n),
+            "Lambda": (m, m),
+            "P_f": (n, n),
+            "H_x": (None, n),
+            "H_u": (None, m),
+            "H_f": (None, n),
+        }
+        checked = {"B": B}
+        for name, shape in shapes.items():
+            checked[name] = check_array(getattr(self, name), name, shape)
+        checked["h_x"] = check_array(self.h_x, "h_x", (checked["H_x"].shape[0],))
+        checked["h_f"] = check_array(self.h_f, "h_f", (checked["H_f"].shape[0],))
+        if self.A_vertices is not None:
+            checked["A_vertices"] = check_array(self.A_vertices, "A_vertices", (None, n, n))
+        if self.hu_max is not None:
+            checked["hu_max"] = check_array(self.hu_max, "hu_max", (checked["H_u"].shape[0],))
+        W = self.W
+        if isinstance(W, Polytope):
+            if W.dim != n:
+                raise DimensionError(f"W: expected dimension {n}, got {W.dim}")
+            W = TubeW.from_polytope(W)
+        elif not isinstance(W, TubeW):
+            raise DimensionError(f"W: expected a TubeW or a Polytope, got {type(W).__name__}")
+        if W.dim != n:
+            raise DimensionError(f"W: expected dimension {n}, got {W.dim}")
+        if isinstance(self.N, bool) or not isinstance(self.N, (int, np.integer)) or self.N < 1:
+            raise DimensionError(f"N: expected a positive integer, got {self.N!r}")
+        if self.nominal not in ("measured", "propagate"):
+            raise DimensionError(
+                f"nominal: expected 'measured' or 'propagate', got {self.nominal!r}"
+            )
+        if self.formulation not in ("sparse", "condensed"):
+            raise DimensionError(
+                f"formulation: expected 'sparse' or 'condensed', got {self.formulation!r}"
+            )
+        if not (isinstance(self.hull_tol, (int, float)) and self.hull_tol >= 0):
+            raise DimensionError("hull_tol: expected a non-negative number")
+        for name, a in checked.items():
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "W", W)
+        object.__setattr__(self, "N", int(self.N))
+
+    @classmethod
+    def from_design(
+        cls,
+        design,
+        N: int,
+        *,
+        W=None,
+        nominal: str = "measured",
+        formulation: str = "sparse",
+        hull_tol: float = 1e-9,
+    ) -> TubeMPCConfig:
+        """The configuration of a design artefact (:func:`tubempc.artefact.compute_design`).
+
+        Takes ``B, R, Phi, Lambda, X, U, W`` and the vertices from ``design.problem`` and
+        ``P``, ``P_terminal``, ``Omega`` from the solution; ``W`` may be given to override the
+        design's (a ``Polytope`` or a ``TubeW``). The input rows are those of ``U``, so a step's
+        ``hu_seq`` is ``(N, len(U.b))`` (``np.tile(U.b, (N, 1))`` for a constant ``U``), and
+        offsets above ``U.b`` are flagged, as is an ``A_k`` outside the vertex hull.
+        """
+        p = design.problem
+        return cls(
+            B=p.B,
+            P=design.P,
+            R=p.R,
+            Phi=p.Phi,
+            Lambda=p.Lambda,
+            P_f=design.P_terminal,
+            H_x=p.X.A,
+            h_x=p.X.b,
+            H_u=p.U.A,
+            H_f=design.Omega.A,
+            h_f=design.Omega.b,
+            W=p.W if W is None else W,
+            N=N,
+            nominal=nominal,
+            formulation=formulation,
+            A_vertices=p.A_vertices,
+            hu_max=p.U.b,
+            hull_tol=hull_tol,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,7 +188,9 @@ class StepResult:
     u : (m,) applied input (5); g : (m,) nominal input; K : (m, n) gain K_k (23);
     x_nominal : (n,) nominal state x̃_k used; status : "ok" or the fallback used;
     qp : the QP result; hx, hu, hf : tightened offsets (26), (27), (31);
-    times in seconds.
+    times in seconds; flags : what voids the guarantee at this step (``"outside_hull"``: an
+    ``A_k`` outside the design's vertex hull; ``"wide_inputs"``: input offsets above the
+    design's ``U``), empty normally.
     """
 
     u: np.ndarray
@@ -100,6 +206,7 @@ class StepResult:
     qp_time_s: float
     total_time_s: float
     counters: dict = field(default_factory=dict)
+    flags: tuple = ()
 
 
 class OnlineTubeMPC:
@@ -141,7 +248,18 @@ class OnlineTubeMPC:
             "shifted": 0,
             "local_gain": 0,
             "clamped": 0,
+            "bad_measurement": 0,
+            "outside_hull": 0,
+            "wide_inputs": 0,
         }
+        self._hull = None
+        if config.A_vertices is not None:
+            V = np.asarray(config.A_vertices, float)
+            scale = max(1.0, float(np.abs(V).max()))
+            # [vec(A^j); 1] as columns: A in the hull iff an l >= 0 meets M l = [vec(A); 1]
+            M = np.vstack([V.reshape(len(V), -1).T, np.ones(len(V))])
+            self._hull = (M, config.hull_tol * scale)
+        self._hu_max = None if config.hu_max is None else np.asarray(config.hu_max, float)
         self.reset()
 
     def reset(self) -> None:
@@ -208,6 +326,7 @@ class OnlineTubeMPC:
     ) -> StepResult:
         """After the QP: the control law (5) and the nominal update (3), or the fallbacks."""
         hx, hu, hf = offsets
+        flags = self._flags(A_seq, hu_seq)
         t_qp = sol.solve_time_s
         status = "ok"
         if not sol.ok and propagate:
@@ -259,7 +378,29 @@ class OnlineTubeMPC:
             qp_time_s=t_qp,
             total_time_s=time.perf_counter() - t_start,
             counters=dict(self.counters),
+            flags=flags,
         )
+
+    def _flags(self, A_seq: np.ndarray, hu_seq: np.ndarray) -> tuple:
+        """What voids the guarantee at this step (see :class:`StepResult`), counted."""
+        flags = []
+        if self._hull is not None and not all(self._in_hull(A) for A in _distinct(A_seq)):
+            flags.append("outside_hull")
+        if self._hu_max is not None:
+            lim = self._hu_max + 1e-9 * np.maximum(1.0, np.abs(self._hu_max))
+            if np.any(hu_seq > lim):
+                flags.append("wide_inputs")
+        for f in flags:
+            self.counters[f] += 1
+        return tuple(flags)
+
+    def _in_hull(self, A: np.ndarray) -> bool:
+        """``A`` within ``hull_tol`` of the convex hull of the design's vertices (one NNLS)."""
+        from scipy.optimize import nnls
+
+        M, tol = self._hull
+        _, resid = nnls(M, np.append(A.ravel(), 1.0))
+        return resid <= tol
 
     def _into_input_set(self, u: np.ndarray, h_u: np.ndarray) -> np.ndarray:
         """``u`` itself if it lies in ``U_k = {H_u u <= h_u}`` (to the solver's tolerance);
@@ -278,9 +419,10 @@ class OnlineTubeMPC:
         return c + max(0.0, min(1.0, t)) * (u - c)
 
     def _fallback_zero(self, x, A_seq, hu_seq, K0, t_start) -> StepResult:
-        """Non-finite input data: command zero, count it, keep running."""
-        self.counters["infeasible"] += 1
-        self.counters["local_gain"] += 1
+        """Non-finite data (a measurement, a parameter preview): no step is taken on it; the
+        zero input (moved into ``U_k``) is returned with the status ``bad_measurement``,
+        counted, and the nominal state and plan are forgotten."""
+        self.counters["bad_measurement"] += 1
         self.reset()
         h0 = hu_seq[0]
         u = (
@@ -295,7 +437,7 @@ class OnlineTubeMPC:
             u.copy(),
             K0,
             np.asarray(x, float),
-            "local_gain",
+            "bad_measurement",
             sol,
             empty,
             empty,
@@ -305,6 +447,15 @@ class OnlineTubeMPC:
             time.perf_counter() - t_start,
             dict(self.counters),
         )
+
+
+def _distinct(A_seq: np.ndarray):
+    """The matrices of a sequence, consecutive repeats once (a held preview: one)."""
+    last = None
+    for A in A_seq:
+        if last is None or not np.array_equal(A, last):
+            yield A
+        last = A
 
 
 class OfflineTubeMPC(OnlineTubeMPC):

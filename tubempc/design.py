@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tubempc._checks import check_array
 from tubempc.errors import (
     DesignError,
     DesignInaccurateError,
@@ -136,22 +137,6 @@ class RPIResult:
 # --------------------------------------------------------------------------- checks
 
 
-def _as_matrix(x, name: str, shape: tuple) -> np.ndarray:
-    """Return ``x`` as a float array of ``shape`` (``None`` entries are free)."""
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise DimensionError(f"{name}: not a numeric array") from e
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
-        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
-        raise DimensionError(f"{name}: expected shape {want}, got {a.shape}")
-    if a.size == 0:
-        raise DimensionError(f"{name}: empty array {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise DimensionError(f"{name}: contains non-finite values")
-    return a
-
-
 def _check_vertices(A_vertices) -> np.ndarray:
     try:
         A = np.asarray(A_vertices, dtype=float)
@@ -159,7 +144,7 @@ def _check_vertices(A_vertices) -> np.ndarray:
         raise DimensionError("A_vertices: not a numeric array") from e
     if A.ndim == 2:  # a single matrix is a one-vertex polytope
         A = A[None]
-    A = _as_matrix(A, "A_vertices", (None, None, None))
+    A = check_array(A, "A_vertices", (None, None, None))
     if A.shape[1] != A.shape[2]:
         raise DimensionError(f"A_vertices: expected shape (J, n, n), got {A.shape}")
     return A
@@ -167,7 +152,7 @@ def _check_vertices(A_vertices) -> np.ndarray:
 
 def _check_weight(M, name: str, k: int, *, definite: bool) -> np.ndarray:
     """Symmetric positive (semi)definite weight of size ``(k, k)``."""
-    M = _as_matrix(M, name, (k, k))
+    M = check_array(M, name, (k, k))
     scale = max(1.0, float(np.abs(M).max()))
     if np.abs(M - M.T).max() > 1e-12 * scale:
         raise DimensionError(f"{name}: must be symmetric")
@@ -417,7 +402,7 @@ def lyapunov_lmi(
     """
     A = _check_vertices(A_vertices)
     J, n, _ = A.shape
-    B = _as_matrix(B, "B", (n, None))
+    B = check_array(B, "B", (n, None))
     m = B.shape[1]
     Q = _check_weight(Q, "Q", n, definite=False)
     R = _check_weight(R, "R", m, definite=True)
@@ -605,7 +590,7 @@ def explicit_vertex_gains(A_vertices, B, P, R) -> np.ndarray:
     """
     A = _check_vertices(A_vertices)
     n = A.shape[1]
-    B = _as_matrix(B, "B", (n, None))
+    B = check_array(B, "B", (n, None))
     P = _check_weight(P, "P", n, definite=True)
     R = _check_weight(R, "R", B.shape[1], definite=True)
     return -np.linalg.solve(R + B.T @ P @ B, B.T @ P) @ A
@@ -723,12 +708,12 @@ def maximal_rpi(
     if (B is None) != (gains is None):
         raise DimensionError("B, gains: give both (closed loop) or neither (autonomous)")
     if B is not None:
-        B = _as_matrix(B, "B", (n, None))
+        B = check_array(B, "B", (n, None))
         m = B.shape[1]
         K = np.asarray(gains, dtype=float)
         if K.ndim == 2 and J == 1:
             K = K[None]
-        K = _as_matrix(K, "gains", (J, m, n))
+        K = check_array(K, "gains", (J, m, n))
         Acl = A + B @ K
     else:
         K = None

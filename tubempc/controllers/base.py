@@ -57,7 +57,8 @@ class Command:
     V : (2,) requested track set-points (V_R, V_L) [m/s], before any clipping by the plant.
     u : (2,) the error-system input (u1, u2) that produced V (eq. (5) for tube MPC).
     e : (3,) the tracking error (e_x, e_y, e_θ) the controller computed from the observation.
-    status : "ok", or the name of the fallback that was used ("reinit", "shifted", "local_gain").
+    status : "ok", or the name of the fallback that was used ("reinit", "shifted", "local_gain"),
+        or "bad_measurement" (non-finite data: no step taken on it).
     diag : free-form numeric diagnostics (QP iterations, timings, tube support values, ...).
     """
 
