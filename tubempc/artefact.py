@@ -44,6 +44,8 @@ __all__ = [
     "DesignProblem",
     "DesignArtefact",
     "compute_design",
+    "cached_design",
+    "default_cache_dir",
     "save",
     "load",
     "to_bytes",
@@ -446,6 +448,41 @@ def compute_design(
         rpi_status=rpi.status,
         rpi_iterations=rpi.iterations,
     )
+
+
+def default_cache_dir() -> Path:
+    """``$TUBEMPC_CACHE`` or ``~/.cache/tubempc``."""
+    env = os.environ.get("TUBEMPC_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "tubempc"
+
+
+def cached_design(
+    problem: DesignProblem,
+    cache_dir: str | Path | None = None,
+    *,
+    use_cache: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[DesignArtefact, bool]:
+    """The artefact of ``problem``: from ``cache_dir/design-<problem_hash[:16]>.json`` or
+    computed (and saved there). Returns ``(artefact, from_cache)``. A corrupt or foreign cache
+    entry is recomputed and overwritten; a read-only cache is not an error."""
+    h = problem.problem_hash()
+    path = Path(cache_dir or default_cache_dir()) / f"design-{h[:16]}.json"
+    if use_cache and path.exists():
+        try:
+            art = load(path)
+            if art.problem_hash == h:
+                return art, True
+        except ArtefactError:
+            pass
+    art = compute_design(problem, progress=progress)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save(art, path)
+        except OSError:
+            pass  # the design is in memory
+    return art, False
 
 
 # --------------------------------------------------------------------------- I/O

@@ -18,6 +18,7 @@ __all__ = [
     "ArtefactError",
     "MessageError",
     "ScenarioError",
+    "SystemFileError",
     "RecordingError",
     "SolverError",
 ]
@@ -84,6 +85,10 @@ class ScenarioError(TubeMPCError, ValueError):
     def __init__(self, message: str, field: str | None = None):
         super().__init__(message if field is None else f"{field}: {message}")
         self.field = field
+
+
+class SystemFileError(ScenarioError):
+    """A system file (or ``module:function``) is invalid. ``field`` names the offending field."""
 
 
 class RecordingError(TubeMPCError, OSError):

@@ -8,11 +8,9 @@ artefact or loads it from a cache directory keyed by the problem's hash.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from ..artefact import DesignArtefact, DesignProblem, compute_design, load, save
-from ..errors import ArtefactError
+from ..artefact import DesignProblem, cached_design, default_cache_dir
 from ..sets import Polytope
 from .error import A_vertices, B_matrix
 from .inputs import design_input_set
@@ -41,32 +39,9 @@ def design_problem(scenario) -> DesignProblem:
     )
 
 
-def default_cache_dir() -> Path:
-    """``$TUBEMPC_CACHE`` or ``~/.cache/tubempc``."""
-    env = os.environ.get("TUBEMPC_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "tubempc"
-
-
 def design_for(scenario, cache_dir: str | Path | None = None, *, use_cache: bool = True):
     """The design artefact of ``scenario``: from ``cache_dir/<problem_hash>.json`` or computed.
 
-    Returns ``(artefact, from_cache)``. A corrupt cache entry is recomputed and overwritten.
+    Returns ``(artefact, from_cache)``; see :func:`tubempc.artefact.cached_design`.
     """
-    problem = design_problem(scenario)
-    h = problem.problem_hash()
-    path = Path(cache_dir or default_cache_dir()) / f"design-{h[:16]}.json"
-    if use_cache and path.exists():
-        try:
-            art = load(path)
-            if art.problem_hash == h:
-                return art, True
-        except ArtefactError:
-            pass
-    art: DesignArtefact = compute_design(problem)
-    if use_cache:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            save(art, path)
-        except OSError:
-            pass  # a read-only cache is not an error: the design is in memory
-    return art, False
+    return cached_design(design_problem(scenario), cache_dir, use_cache=use_cache)

@@ -1,0 +1,195 @@
+"""The online tube MPC on a system's own plant, in one process.
+
+The plant is the system's model with its true parameter schedule and a disturbance drawn in
+``W`` (uniformly in a box; for an H-representation, a random convex combination of its
+vertices), ``x_{k+1} = A(theta_k) x_k + B u_k + w_k``; the controller measures ``x_k`` and
+``theta_k`` exactly and predicts ``theta`` over the horizon as the system says (``schedule`` or
+``hold``). A seed makes a run repeatable.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..artefact import DesignArtefact, cached_design
+from ..controller import OnlineTubeMPC, TubeMPCConfig
+from ..feasibility import is_feasible
+from ..tube import TubeW
+from .description import System
+
+__all__ = ["SystemRun", "system_controller", "simulate_system", "StartOutsideWarning"]
+
+
+class StartOutsideWarning(UserWarning):
+    """The initial state lies outside the feasible set of the nominal MPC (28)-(31)."""
+
+
+@dataclass(frozen=True, eq=False)
+class SystemRun:
+    """One simulated run of a system (arrays over steps ``k = 0..T``).
+
+    x : (T+1, n) states; u : (T, m) applied inputs; theta : (T, p) true parameters;
+    x_ref : (T+1, n), u_ref : (T, m) (zeros without a reference); status, qp_status : (T,);
+    flags : (T,) comma-joined run-time flags ("" normally); step_time_s : (T,);
+    tightening : (T, r_x) ``h_x - hx_N``, what the tube takes from X at the horizon's end;
+    feasible_start : the nominal MPC was feasible from ``x_0``; seed.
+    """
+
+    system: System
+    horizon: int
+    seed: int
+    x: np.ndarray
+    u: np.ndarray
+    theta: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    status: np.ndarray
+    qp_status: np.ndarray
+    flags: np.ndarray
+    step_time_s: np.ndarray
+    tightening: np.ndarray
+    feasible_start: bool
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.arange(self.x.shape[0]) * self.system.Ts
+
+    def metrics(self, tol: float = 1e-9) -> dict:
+        """The run's metrics: the robot's ``simulate --json`` keys that apply to any system,
+        and ``max_abs_state``, ``max_abs_input``.
+
+        ``constraint_violations`` counts steps whose state deviation ``x_k - x_ref(k)``
+        (``k >= 1``) leaves ``X`` (``state``), whose input deviation leaves ``U``
+        (``input``), and either (``any``, counted per step ``k = 1..T``).
+        """
+        S = self.system
+        dx = self.x - self.x_ref
+        du = self.u - self.u_ref
+        T = du.shape[0]
+        state_bad = ~np.asarray(S.X.contains(dx[1:], tol=tol), bool).reshape(T)
+        input_bad = ~np.asarray(S.U.contains(du, tol=tol), bool).reshape(T)
+        t_ms = self.step_time_s * 1e3
+        flags = [f for fs in self.flags for f in fs.split(",") if f]
+        return {
+            "system": S.name,
+            "controller": "online",
+            "horizon": int(self.horizon),
+            "steps": int(T),
+            "seed": int(self.seed),
+            "constraint_violations": {
+                "state": int(state_bad.sum()),
+                "input": int(input_bad.sum()),
+                "any": int((state_bad | input_bad).sum()),
+            },
+            "infeasible_steps": int(np.sum((self.qp_status != "solved") & (self.qp_status != ""))),
+            "fallback_steps": int(np.sum(self.status != "ok")),
+            "flagged_steps": {f: flags.count(f) for f in ("outside_hull", "wide_inputs")},
+            "feasible_start": bool(self.feasible_start),
+            "max_abs_state": np.abs(self.x).max(axis=0).tolist(),
+            "max_abs_input": np.abs(self.u).max(axis=0).tolist() if T else [0.0] * S.m,
+            "step_time_ms": {
+                "median": float(np.median(t_ms)) if T else 0.0,
+                "p99": float(np.percentile(t_ms, 99)) if T else 0.0,
+                "max": float(t_ms.max()) if T else 0.0,
+            },
+        }
+
+
+def system_controller(system: System, design: DesignArtefact, horizon: int | None = None):
+    """The online tube MPC of ``system`` with its design (:meth:`TubeMPCConfig.from_design`)."""
+    N = system.horizon if horizon is None else int(horizon)
+    return OnlineTubeMPC(TubeMPCConfig.from_design(design, N, nominal=system.nominal))
+
+
+def _disturbance_sampler(W, rng):
+    """Uniform in a box (on the zonotope form the tube uses for it); for another polytope, a
+    random convex combination of its vertices."""
+    tw = TubeW.from_polytope(W)
+    if tw.is_zonotope:  # a box: its generators are axis-aligned half-widths
+        G = tw.generators
+        return lambda: tw.center + G @ rng.uniform(-1.0, 1.0, G.shape[1])
+    V = tw.vertices
+    return lambda: rng.dirichlet(np.ones(len(V))) @ V
+
+
+def simulate_system(
+    system: System,
+    *,
+    design: DesignArtefact | None = None,
+    horizon: int | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    cache_dir=None,
+    progress=None,
+) -> SystemRun:
+    """Run the online tube MPC on the system's plant for ``steps`` steps.
+
+    Warns :class:`StartOutsideWarning` at step 0 when ``x_0`` lies outside the nominal MPC's
+    feasible set (the controller then starts on its fallbacks).
+    """
+    S = system
+    if design is None:
+        design, _ = cached_design(S.design_problem(), cache_dir)
+    N = S.horizon if horizon is None else int(horizon)
+    T = S.steps if steps is None else int(steps)
+    ctrl = system_controller(S, design, N)
+    rng = np.random.default_rng(seed)
+    draw_w = _disturbance_sampler(S.W, rng)
+    n, m = S.n, S.m
+    b_u = S.U.b
+    x = np.empty((T + 1, n))
+    x[0] = S.x0
+    u = np.empty((T, m))
+    status, qp_status, flags = [], [], []
+    times = np.empty(T)
+    tight = np.empty((T, S.X.A.shape[0]))
+    theta = S.schedule.at(np.arange(T))
+    x_ref, u_ref = S.reference(np.arange(T + 1))
+    u_ref = u_ref[:T]
+    feasible_start = True
+    for k in range(T):
+        th_prev = S.theta_preview(k, theta[k], N)
+        A_seq = S.A(th_prev)
+        # X and U bound the deviation from the reference (the origin without one)
+        hu_seq = np.broadcast_to(b_u, (N, b_u.size))
+        dx = x[k] - x_ref[k]
+        if k == 0:
+            feasible_start = is_feasible(ctrl, dx, A_seq, hu_seq)
+            if not feasible_start:
+                warnings.warn(
+                    f"{S.name}: the initial state {np.round(S.x0, 6).tolist()} lies outside the "
+                    f"feasible set of the nominal MPC (N = {N}); the controller starts on its "
+                    "fallbacks",
+                    StartOutsideWarning,
+                    stacklevel=2,
+                )
+        res = ctrl.step(dx, A_seq, hu_seq)
+        u[k] = u_ref[k] + res.u
+        status.append(res.status)
+        qp_status.append(res.qp.status if res.qp is not None else "")
+        flags.append(",".join(res.flags))
+        times[k] = res.total_time_s
+        hx = res.hx
+        tight[k] = S.X.b - hx[-1] if hx.size else np.nan
+        x[k + 1] = S.A(theta[k]) @ x[k] + S.B @ u[k] + draw_w()
+        if progress is not None:
+            progress(k + 1, T)
+    return SystemRun(
+        system=S,
+        horizon=N,
+        seed=int(seed),
+        x=x,
+        u=u,
+        theta=theta,
+        x_ref=x_ref,
+        u_ref=u_ref,
+        status=np.array(status, dtype=str),
+        qp_status=np.array(qp_status, dtype=str),
+        flags=np.array(flags, dtype=str),
+        step_time_s=times,
+        tightening=tight,
+        feasible_start=feasible_start,
+    )
