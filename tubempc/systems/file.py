@@ -200,6 +200,15 @@ def _csv_columns(path: Path, columns, field: str) -> Schedule:
 def system_from_dict(data: dict, *, base_dir=".", default_name: str = "system",
                      origin: str = "") -> System:
     """Validate the TOML structure of a system file (``docs/systems.md``)."""
+    try:
+        return _system_from_dict(data, Path(base_dir), default_name, origin)
+    except SystemFileError:
+        raise
+    except ScenarioError as e:  # a shared field reader's error: the same field, our type
+        raise _err(e.args[0].split(": ", 1)[-1], e.field) from None
+
+
+def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str) -> System:
     if not isinstance(data, dict):
         raise _err("must be a table", "system")
     unknown = sorted(set(data) - set(_SECTIONS))
@@ -208,7 +217,6 @@ def system_from_dict(data: dict, *, base_dir=".", default_name: str = "system",
     for name in _REQUIRED:
         if name not in data:
             raise _err("missing section", name)
-    base_dir = Path(base_dir)
     s_sys = _section(data, "system")
     name = s_sys.string("name", default_name) or default_name
     Ts = _number_(s_sys.data["Ts"], "system.Ts") if s_sys.has("Ts") else None
@@ -265,13 +273,10 @@ def system_from_dict(data: dict, *, base_dir=".", default_name: str = "system",
     preview = s_par.string("preview", "schedule", ("schedule", "hold"))
 
     s_con = _section(data, "controller")
-    try:
-        N = s_con.integer("N", 10, 1, 500)
-        nominal = s_con.string("nominal", "measured", ("measured", "propagate"))
-        s_sim = _section(data, "simulation")
-        steps = s_sim.integer("steps", 200, 1, 10**6)
-    except ScenarioError as e:
-        raise _err(e.args[0].split(": ", 1)[1], e.field) from None
+    N = s_con.integer("N", 10, 1, 500)
+    nominal = s_con.string("nominal", "measured", ("measured", "propagate"))
+    s_sim = _section(data, "simulation")
+    steps = s_sim.integer("steps", 200, 1, 10**6)
     x0 = _vector(s_sim.data["x0"], "simulation.x0", n) if s_sim.has("x0") else np.zeros(n)
     length = steps + N + 1
 
