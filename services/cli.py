@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from tubempc.errors import TubeMPCError
 
 __all__ = ["main", "build_parser"]
@@ -49,10 +51,16 @@ def _print_json(obj) -> None:
 
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(args) -> int:
+    if args.system is not None:
+        return cmd_simulate_system(args)
+    if args.steps is not None or args.runs != 1:
+        raise TubeMPCError("--steps and --runs are options of --system runs")
     from tubempc.controllers import make_controller
     from tubempc.robot.design import design_for
     from tubempc.sim import Plant, run_loop
 
+    if args.scenario is None:
+        args.scenario = "challenging"
     scenario = _with_overrides(_scenario(args), args)
     artefact = None
     if args.controller != "lf":
@@ -79,6 +87,94 @@ def cmd_simulate(args) -> int:
     else:
         _print_summary(metrics)
     return 0
+
+
+def cmd_simulate_system(args) -> int:
+    """``simulate --system FILE``: the online tube MPC on the system's own plant."""
+    import warnings
+
+    from tubempc.artefact import cached_design
+    from tubempc.systems import StartOutsideWarning, load_system, simulate_system
+
+    if args.scenario is not None:
+        raise TubeMPCError("give either --system or --scenario, not both")
+    if args.controller != "online":
+        raise TubeMPCError(f"--controller {args.controller} is the robot's; a system runs "
+                           "the online tube MPC")
+    if args.runs < 1 or (args.steps is not None and args.steps < 1):
+        raise TubeMPCError("--runs and --steps must be positive")
+    system = load_system(args.system)
+    design, cached = cached_design(system.design_problem())
+    seed0 = int(args.seed or 0)
+    runs, warned = [], []
+    total = args.runs * (args.steps or system.steps)
+    with _progress_bar(total, system.name, not args.json) as bar:
+        for r in range(args.runs):
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", StartOutsideWarning)
+                run = simulate_system(system, design=design, horizon=args.horizon,
+                                      steps=args.steps, seed=seed0 + r,
+                                      progress=lambda k, T: bar.update(1))
+            warned += [str(w.message) for w in caught if w.category is StartOutsideWarning]
+            runs.append(run)
+    metrics = runs[0].metrics()
+    metrics["design"] = {
+        "problem_hash": design.problem_hash,
+        "omega_facets": int(design.Omega.A.shape[0]),
+        "from_cache": bool(cached),
+    }
+    if args.runs > 1:
+        metrics["runs"] = _aggregate(runs, seed0)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / f"{system.name}.npz", t=runs[0].t, x=runs[0].x, u=runs[0].u,
+                            theta=runs[0].theta, status=runs[0].status)
+        design.save(out / "design.json")
+        from tubempc.analysis.system_figures import plot_system_run
+
+        metrics["figures"] = [str(p) for p in plot_system_run(runs[0], design, out)]
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    for w in dict.fromkeys(warned):
+        print(f"tubempc simulate: warning: {w}", file=sys.stderr)
+    if args.json:
+        _print_json(metrics)
+    else:
+        _print_system_summary(metrics)
+    return 0
+
+
+def _aggregate(runs, seed0: int) -> dict:
+    """Over seeded runs: steps with violations, infeasible QPs and fallbacks, in total."""
+    ms = [r.metrics() for r in runs]
+    return {
+        "count": len(runs),
+        "seeds": [seed0, seed0 + len(runs) - 1],
+        "constraint_violations": {
+            k: sum(m["constraint_violations"][k] for m in ms) for k in ("state", "input", "any")
+        },
+        "runs_with_violations": sum(m["constraint_violations"]["any"] > 0 for m in ms),
+        "infeasible_steps": sum(m["infeasible_steps"] for m in ms),
+        "fallback_steps": sum(m["fallback_steps"] for m in ms),
+        "step_time_ms_median": float(np.median(np.concatenate([r.step_time_s for r in runs]))
+                                     * 1e3),
+    }
+
+
+def _print_system_summary(m: dict) -> None:
+    cv, t = m["constraint_violations"], m["step_time_ms"]
+    print(f"online on {m['system']}: N={m['horizon']}, {m['steps']} steps, seed {m['seed']}, "
+          f"Omega {m['design']['omega_facets']} facets")
+    print("  max |x|: " + ", ".join(f"{v:.4g}" for v in m["max_abs_state"])
+          + "; max |u|: " + ", ".join(f"{v:.4g}" for v in m["max_abs_input"]))
+    print(f"  violations: state {cv['state']}, input {cv['input']}; "
+          f"infeasible QPs {m['infeasible_steps']}, fallbacks {m['fallback_steps']}")
+    print(f"  step time: median {t['median']:.3f} ms, p99 {t['p99']:.3f} ms, max {t['max']:.3f} ms")
+    if "runs" in m:
+        r = m["runs"]
+        print(f"  {r['count']} runs (seeds {r['seeds'][0]}..{r['seeds'][1]}): "
+              f"{r['constraint_violations']['any']} steps with violations in "
+              f"{r['runs_with_violations']} runs, {r['infeasible_steps']} infeasible QPs")
 
 
 def _print_summary(m: dict) -> None:
@@ -170,11 +266,28 @@ def build_parser() -> argparse.ArgumentParser:
             help="shipped scenario name (challenging, agriculture, smoke) or a TOML file path",
         )
 
-    s = sub.add_parser("simulate", help="run one controller on one scenario, in one process")
-    scenario_arg(s)
+    s = sub.add_parser(
+        "simulate",
+        help="run one controller on the robot's scenario or on a system of yours, in one process",
+        description="Run one controller in one process: the robot on a scenario (--scenario, "
+        "default challenging), or the online tube MPC on any LTV system described in a TOML "
+        "file (--system FILE, a shipped name such as lpv2 or vehicle, or module:function; "
+        "docs/systems.md).",
+    )
+    s.add_argument(
+        "--scenario",
+        default=None,
+        help="shipped scenario name (challenging, agriculture, smoke) or a TOML file path "
+        "(default challenging)",
+    )
+    s.add_argument("--system", help="a system file, a shipped system name, or module:function")
     s.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
-    s.add_argument("--horizon", type=int, help="prediction horizon N (default: the scenario's)")
-    s.add_argument("--seed", type=int, help="seed of the reference, slip and noise")
+    s.add_argument("--horizon", type=int, help="prediction horizon N (default: the file's)")
+    s.add_argument("--seed", type=int, help="seed of the reference, slip and noise (robot), "
+                   "of the disturbance (system; default 0)")
+    s.add_argument("--steps", type=int, help="steps to simulate (system; default: the file's)")
+    s.add_argument("--runs", type=int, default=1,
+                   help="seeded runs from --seed on, aggregated in the output (system)")
     s.add_argument("--out", help="directory for the run's data file, metrics and figures")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)

@@ -146,3 +146,94 @@ def test_demo_parses_role_configs_and_the_hung_time(tmp_path):
     args = build_parser().parse_args(["demo", "--role-config", f"plant={f}", "--hung-after", "0"])
     opt = DemoOptions.from_args(args)
     assert opt.role_configs == {"plant": str(f)} and opt.hung_after_s == 0.0
+
+
+# --------------------------------------------------------------------------- any system
+SYSTEM_FILE = """
+[system]
+name = "double_integrator"
+Ts = 0.1
+[model]
+A0 = [[1.0, 0.1], [0.0, 1.0]]
+A = [[[0.0, 0.0], [0.0, -0.05]]]
+B = [[0.005], [0.1]]
+[parameters]
+names = ["friction"]
+lower = [0.0]
+upper = [1.0]
+preview = "hold"
+schedule = ["0.5 + 0.5 * sin(0.01 * k)"]
+[weights]
+Q = [1.0, 1.0]
+R = [0.1]
+[sets]
+X = { lower = [-5.0, -2.0], upper = [5.0, 2.0] }
+U = { lower = [-1.0], upper = [1.0] }
+W = { lower = [-0.01, -0.01], upper = [0.01, 0.01] }
+[controller]
+N = 10
+[simulation]
+steps = 200
+x0 = [1.0, 0.0]
+"""
+
+
+def test_simulate_a_system_file_json(tmp_path, capsys):
+    path = tmp_path / "di.toml"
+    path.write_text(SYSTEM_FILE)
+    assert main(["simulate", "--system", str(path), "--json", "--seed", "4"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    for key in ("controller", "horizon", "steps", "constraint_violations", "infeasible_steps",
+                "fallback_steps", "step_time_ms", "max_abs_state", "max_abs_input"):
+        assert key in m, key
+    assert m["steps"] == 200 and m["seed"] == 4 and m["horizon"] == 10
+    assert m["constraint_violations"] == {"state": 0, "input": 0, "any": 0}
+    assert m["infeasible_steps"] == 0 and m["fallback_steps"] == 0
+    assert len(m["max_abs_state"]) == 2 and m["max_abs_input"][0] <= 1.0 + 1e-9
+
+
+def test_simulate_a_system_with_runs_steps_horizon_and_figures(tmp_path, capsys):
+    path = tmp_path / "di.toml"
+    path.write_text(SYSTEM_FILE)
+    out = tmp_path / "out"
+    argv = ["simulate", "--system", str(path), "--runs", "3", "--steps", "40", "--horizon", "6",
+            "--out", str(out), "--json"]
+    assert main(argv) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["steps"] == 40 and m["horizon"] == 6 and m["runs"]["count"] == 3
+    for name in ("states", "inputs", "parameters", "tube", "sets"):
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((out / "metrics.json").read_text())["runs"]["seeds"] == [0, 2]
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (("R = [0.1]", "R = [-0.1]"), "weights.R: must be positive definite"),
+        (("[sets]", "[set]"), "set: unknown section"),
+        # no common quadratic Lyapunov function: the vertices of B-less switching
+        (("A0 = [[1.0, 0.1], [0.0, 1.0]]\nA = [[[0.0, 0.0], [0.0, -0.05]]]\nB = [[0.005], [0.1]]",
+          "vertices = [[[0.0, 2.0], [0.0, 0.0]], [[0.0, 0.0], [2.0, 0.0]]]\nB = [[0.0], [0.0]]"),
+         "infeasible"),
+    ],
+)
+def test_bad_or_infeasible_system_gets_one_clear_message(tmp_path, edit, message):
+    text = SYSTEM_FILE.replace(*edit)
+    if "vertices" in edit[1]:
+        text = text.replace('names = ["friction"]\nlower = [0.0]\nupper = [1.0]\n',
+                            'names = ["a", "b"]\n')
+        text = text.replace('schedule = ["0.5 + 0.5 * sin(0.01 * k)"]',
+                            'schedule = ["0.5", "0.5"]')
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = subprocess.run([sys.executable, "-m", "services", "simulate", "--system", str(path)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1
+    assert message in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_system_options_are_checked(capsys):
+    assert main(["simulate", "--system", "lpv2", "--controller", "lf"]) == 1
+    assert "robot's" in capsys.readouterr().err
+    assert main(["simulate", "--steps", "5"]) == 1
+    assert "--system" in capsys.readouterr().err

@@ -1,0 +1,166 @@
+"""Figures of a system's run (:class:`tubempc.systems.SystemRun`): what a control engineer looks
+at first.
+
+- ``states.png``: each state (its deviation from the reference) against the bounds of ``X``;
+- ``inputs.png``: each input against the bounds of ``U``;
+- ``parameters.png``: the true ``theta`` over time, within its range;
+- ``tube.png``: how much the tube takes from each bound of ``X`` at the horizon's end;
+- ``sets.png``: in the plane of the first two states, ``X``, the tightened ``X ⊖ R_N`` and the
+  feasible set of the nominal MPC at step 0 (its exact supporting lines and the hull of the
+  touching points), ``Omega``, and the run's trajectory.
+
+Projections of polytopes onto a plane are drawn from support LPs (exact in each direction).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..feasibility import feasible_set
+from .figures import _new_figure, _save
+
+__all__ = ["plot_system_run", "bounds_along_axes", "projection_points"]
+
+
+def bounds_along_axes(P) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` of a polytope along each axis (its support in ``-e_i``, ``e_i``)."""
+    n = P.A.shape[1]
+    I = np.eye(n)
+    return -P.support(-I), P.support(I)
+
+
+def projection_points(A, b, plane=(0, 1), n_directions: int = 72) -> np.ndarray:
+    """Boundary points of the projection of ``{x : A x <= b}`` onto ``plane``: one LP per
+    direction (the point of the set that maximises it), in angular order."""
+    from scipy.optimize import linprog
+
+    n = A.shape[1]
+    pts = []
+    for a in np.linspace(0, 2 * np.pi, n_directions, endpoint=False):
+        d = np.zeros(n)
+        d[plane[0]], d[plane[1]] = np.cos(a), np.sin(a)
+        res = linprog(-d, A_ub=A, b_ub=b, bounds=(None, None), method="highs")
+        if res.status != 0:
+            return np.empty((0, 2))
+        pts.append(res.x[list(plane)])
+    return np.array(pts)
+
+
+def _limits(ax, lo, hi, t):
+    for v in (lo, hi):
+        if np.isfinite(v):
+            ax.axhline(v, color="tab:red", lw=1.0, ls="--")
+    ax.set_xlim(t[0], t[-1])
+
+
+def plot_system_run(run, design, out_dir) -> list[Path]:
+    """Write the figures of ``run`` (designed by ``design``) to ``out_dir``; their paths."""
+    S = run.system
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = run.t
+    paths = []
+    dx = run.x - run.x_ref
+    du = run.u - run.u_ref
+    xlo, xhi = bounds_along_axes(S.X)
+    ulo, uhi = bounds_along_axes(S.U)
+    dev = " − ref" if S.x_ref is not None else ""
+
+    fig = _new_figure((8, 1.8 * S.n + 0.6))
+    for i in range(S.n):
+        ax = fig.add_subplot(S.n, 1, i + 1)
+        ax.plot(t, dx[:, i], lw=1.2, color="tab:blue")
+        _limits(ax, xlo[i], xhi[i], t)
+        ax.set_ylabel(f"x{i + 1}{dev}")
+        ax.grid(alpha=0.3)
+    ax.set_xlabel("time [s]")
+    fig.suptitle(f"{S.name}: states against X (dashed)")
+    paths.append(_save(fig, out / "states.png"))
+
+    fig = _new_figure((8, 1.8 * S.m + 0.6))
+    for j in range(S.m):
+        ax = fig.add_subplot(S.m, 1, j + 1)
+        ax.step(t[:-1], du[:, j], where="post", lw=1.2, color="tab:green")
+        _limits(ax, ulo[j], uhi[j], t[:-1])
+        ax.set_ylabel(f"u{j + 1}" + (" − ref" if S.u_ref is not None else ""))
+        ax.grid(alpha=0.3)
+    ax.set_xlabel("time [s]")
+    fig.suptitle(f"{S.name}: inputs against U (dashed)")
+    paths.append(_save(fig, out / "inputs.png"))
+
+    if S.p:
+        fig = _new_figure((8, 1.6 * S.p + 0.6))
+        names = S.parameter_names or tuple(f"theta{i}" for i in range(S.p))
+        for i in range(S.p):
+            ax = fig.add_subplot(S.p, 1, i + 1)
+            ax.plot(t[:-1], run.theta[:, i], lw=1.2, color="tab:purple")
+            _limits(ax, S.theta_lower[i], S.theta_upper[i], t[:-1])
+            ax.set_ylabel(names[i])
+            ax.grid(alpha=0.3)
+        ax.set_xlabel("time [s]")
+        fig.suptitle(f"{S.name}: parameters (preview: {S.preview})")
+        paths.append(_save(fig, out / "parameters.png"))
+
+    fig = _new_figure((8, 3.2))
+    ax = fig.add_subplot(1, 1, 1)
+    rel = run.tightening / np.maximum(np.abs(S.X.b), 1e-12)
+    for r in range(rel.shape[1]):
+        ax.plot(t[:-1], 100 * rel[:, r], lw=1.0, label=f"row {r + 1} of X")
+    ax.set_ylabel("h_R_N / h_X  [%]")
+    ax.set_xlabel("time [s]")
+    ax.set_title(f"{S.name}: the tube's share of each bound of X at the horizon's end")
+    ax.grid(alpha=0.3)
+    if rel.shape[1] <= 8:
+        ax.legend(fontsize=7, ncol=4)
+    paths.append(_save(fig, out / "tube.png"))
+
+    paths.append(_plot_sets(run, design, out / "sets.png"))
+    return paths
+
+
+def _plot_sets(run, design, path) -> Path:
+    from matplotlib.patches import Polygon as MplPolygon
+
+    from ..systems.run import system_controller
+
+    S = run.system
+    ctrl = system_controller(S, design, run.horizon)
+    th = S.theta_preview(0, run.theta[0], run.horizon)
+    A_seq = S.A(th)
+    hu = np.tile(S.U.b, (run.horizon, 1))
+    hx, _, _ = ctrl.tightened(A_seq, hu)
+    plane = (0, 1)
+    fig = _new_figure((6.4, 5.6))
+    ax = fig.add_subplot(1, 1, 1)
+
+    def poly(A, b, **kw):
+        pts = projection_points(A, b, plane)
+        if len(pts):
+            ax.add_patch(MplPolygon(pts, closed=True, **kw))
+        return pts
+
+    pts = poly(S.X.A, S.X.b, fill=False, ec="tab:red", lw=1.5, ls="--", label="X")
+    poly(S.X.A, hx[-1], fc="tab:orange", alpha=0.25, ec="tab:orange", label="X ⊖ R_N (k = 0)")
+    poly(design.Omega.A, design.Omega.b, fc="tab:green", alpha=0.3, ec="tab:green", label="Ω")
+    if S.n == 2:
+        F = feasible_set(ctrl, A_seq, hu, n_directions=72)
+        if len(F.inner):
+            ax.add_patch(MplPolygon(F.inner, closed=True, fill=False, ec="tab:blue", lw=1.5,
+                                    label=f"feasible set (N = {run.horizon}, k = 0)"))
+    dx = run.x - run.x_ref
+    ax.plot(dx[:, plane[0]], dx[:, plane[1]], color="k", lw=1.0, label="trajectory")
+    ax.plot(dx[0, plane[0]], dx[0, plane[1]], "ko", ms=4)
+    allpts = np.vstack([pts, dx[:, list(plane)]]) if len(pts) else dx[:, list(plane)]
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    pad = 0.08 * (hi - lo + 1e-9)
+    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    ax.set_xlabel(f"x{plane[0] + 1}")
+    ax.set_ylabel(f"x{plane[1] + 1}")
+    title = "sets" if S.n == 2 else f"sets, projected on (x{plane[0] + 1}, x{plane[1] + 1})"
+    ax.set_title(f"{S.name}: {title}")
+    ax.legend(fontsize=8, loc="best")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
