@@ -280,3 +280,32 @@ def test_explicit_vertices(tmp_path):
     path.write_text(text.replace('"0.5 - 0.5 * sin(0.1 * k)"', '"0.2"'))
     with pytest.raises(SystemFileError, match="sum to 1"):
         load_system(path)
+
+
+def test_lpv2_tightened_sets_match_the_peer_for_a_frozen_theta():
+    # Peer: ampyc's disturbance reachable sets (compute_drs) and Pontryagin differences, for the
+    # time-invariant system at theta = 5 with our gain (23); its support values in the rows of
+    # X against our exact offsets (26).
+    from tubempc.bench import _ampyc
+
+    peer = _ampyc()
+    assert peer is not None, "ampyc is installed by scripts/setup"
+    Poly, compute_drs, support = peer
+    S = load_system("lpv2")
+    design = compute_design(S.design_problem())
+    N = 6
+    ctrl = system_controller(S, design, N)
+    A = S.A(np.array([5.0]))
+    A_seq = np.stack([A] * N)
+    hu = np.tile(S.U.b, (N, 1))
+    hx, _, _ = ctrl.tightened(A_seq, hu)
+    K = ctrl._L @ A
+    W = Poly(A=S.W.A, b=S.W.b.reshape(-1, 1))
+    F = compute_drs(A + S.B @ K, W, N)
+    for i in range(1, N + 1):
+        h_peer = np.array([float(np.ravel(support(F[i], d.reshape(-1, 1)))[0]) for d in S.X.A])
+        np.testing.assert_allclose(S.X.b - hx[i], h_peer, atol=1e-8)
+        # the peer's own Pontryagin difference X ⊖ F_i has the same box
+        D = Poly(A=S.X.A, b=S.X.b.reshape(-1, 1)) - F[i]
+        lo_hi = np.array([float(np.ravel(support(D, d.reshape(-1, 1)))[0]) for d in S.X.A])
+        np.testing.assert_allclose(lo_hi, hx[i], atol=1e-8)
