@@ -1,6 +1,7 @@
 """The ``tubempc`` command line: help, JSON output, errors that name the field, no tracebacks."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -210,6 +211,9 @@ def test_simulate_a_system_with_runs_steps_horizon_and_figures(tmp_path, capsys)
     "edit, message",
     [
         (("R = [0.1]", "R = [-0.1]"), "weights.R: must be positive definite"),
+        # the badly scaled LMI as given, on one solver: only inaccurate, with its margin
+        (("[controller]", '[design]\nscaling = "none"\nsolver = "CLARABEL"\n[controller]'),
+         "solved only inaccurately"),
         (("[sets]", "[set]"), "set: unknown section"),
         # no common quadratic Lyapunov function: the vertices of B-less switching
         (("A0 = [[1.0, 0.1], [0.0, 1.0]]\nA = [[[0.0, 0.0], [0.0, -0.05]]]\nB = [[0.005], [0.1]]",
@@ -218,7 +222,13 @@ def test_simulate_a_system_with_runs_steps_horizon_and_figures(tmp_path, capsys)
     ],
 )
 def test_bad_or_infeasible_system_gets_one_clear_message(tmp_path, edit, message):
-    text = SYSTEM_FILE.replace(*edit)
+    base = SYSTEM_FILE
+    if "scaling" in edit[1]:  # the shipped badly scaled system
+        from importlib import resources
+
+        base = (resources.files("tubempc") / "systems" / "lpv2.toml").read_text()
+    assert edit[0] in base
+    text = base.replace(*edit)
     if "vertices" in edit[1]:
         text = text.replace('names = ["friction"]\nlower = [0.0]\nupper = [1.0]\n',
                             'names = ["a", "b"]\n')
@@ -226,8 +236,9 @@ def test_bad_or_infeasible_system_gets_one_clear_message(tmp_path, edit, message
                             'schedule = ["0.5", "0.5"]')
     path = tmp_path / "bad.toml"
     path.write_text(text)
+    env = {**os.environ, "TUBEMPC_CACHE": str(tmp_path / "cache")}  # a design of its own
     out = subprocess.run([sys.executable, "-m", "services", "simulate", "--system", str(path)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 1
     assert message in out.stderr and "Traceback" not in out.stderr, out.stderr
 
