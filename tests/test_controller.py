@@ -310,7 +310,7 @@ def test_w_as_a_polytope_is_the_same_controller(lpv_design):
         ("W", "box", "W: expected a TubeW or a Polytope"),
         ("N", 0, "N: expected a positive integer"),
         ("nominal", "guess", "nominal"),
-        ("h_f", [np.nan] * 4, "h_f: contains non-finite"),
+        ("h_f", [np.nan] * 4, "h_f: contains NaN or inf"),
     ],
 )
 def test_bad_config_names_the_argument(lpv_design, field, value, match):

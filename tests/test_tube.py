@@ -78,10 +78,10 @@ def test_adaptive_gain_vectorised_over_horizon(rng, P_robot):
 @pytest.mark.parametrize(
     "A, B, P, R, match",
     [
-        (np.eye(2), B_ROBOT, np.eye(3), np.eye(2), "A must have shape"),
-        (np.eye(3), np.ones(3), np.eye(3), np.eye(2), "B must be 2-D"),
-        (np.eye(3), B_ROBOT, np.eye(2), np.eye(2), "P must have shape"),
-        (np.eye(3), B_ROBOT, np.full((3, 3), np.nan), np.eye(2), "P must be finite"),
+        (np.eye(2), B_ROBOT, np.eye(3), np.eye(2), r"A: expected shape \(3, 3\)"),
+        (np.eye(3), np.ones(3), np.eye(3), np.eye(2), r"B: expected shape \(\?, \?\)"),
+        (np.eye(3), B_ROBOT, np.eye(2), np.eye(2), "P: expected shape"),
+        (np.eye(3), B_ROBOT, np.full((3, 3), np.nan), np.eye(2), "P: contains NaN or inf"),
     ],
 )
 def test_adaptive_gain_bad_input(A, B, P, R, match):

@@ -13,18 +13,41 @@ from .errors import DimensionError
 __all__ = ["check_array"]
 
 
-def check_array(x, name: str, shape: tuple) -> np.ndarray:
-    """``x`` as a finite float array of ``shape`` (``None`` entries are free)."""
+def _shape_text(shape: tuple) -> str:
+    parts = ["..." if s is Ellipsis else "?" if s is None else str(s) for s in shape]
+    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
+
+
+def check_array(
+    x,
+    name: str,
+    shape: tuple,
+    *,
+    finite: bool = True,
+    nonempty: bool = False,
+    copy: bool = False,
+) -> np.ndarray:
+    """``x`` as a float array of ``shape``.
+
+    ``shape`` entries are sizes, ``None`` (any size), or a leading ``...`` (any number of
+    leading axes, at least none: ``(..., 3)``). ``finite``: refuse NaN and inf;
+    ``nonempty``: refuse a zero-size array; ``copy``: always return a fresh array.
+    """
     try:
-        a = np.asarray(x, dtype=float)
+        a = np.array(x, dtype=float) if copy else np.asarray(x, dtype=float)
     except (TypeError, ValueError) as e:
         raise DimensionError(f"{name}: not a numeric array") from e
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
-        parts = ["?" if s is None else str(s) for s in shape]
-        want = "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
-        raise DimensionError(f"{name}: expected shape {want}, got {a.shape}")
-    if a.size == 0:
+    if shape and shape[0] is Ellipsis:
+        tail = shape[1:]
+        ok = a.ndim >= len(tail) and all(
+            s is None or s == d for s, d in zip(tail, a.shape[a.ndim - len(tail) :])
+        )
+    else:
+        ok = a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
+    if not ok:
+        raise DimensionError(f"{name}: expected shape {_shape_text(shape)}, got {a.shape}")
+    if nonempty and a.size == 0:
         raise DimensionError(f"{name}: empty array {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise DimensionError(f"{name}: contains non-finite values")
+    if finite and not np.all(np.isfinite(a)):
+        raise DimensionError(f"{name}: contains NaN or inf")
     return a

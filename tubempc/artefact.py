@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tubempc._checks import check_array
 from tubempc.design import explicit_vertex_gains, lyapunov_lmi, maximal_rpi, terminal_cost
 from tubempc.errors import ArtefactError, DesignError, DimensionError
 from tubempc.sets import Polytope
@@ -63,14 +64,8 @@ _OPTION_DEFAULTS = {"solver": None, "verify_tol": 1e-6, "scaling": "auto"}
 
 
 def _array(x, name: str, ndim: int) -> np.ndarray:
-    try:
-        a = np.array(x, dtype=float, copy=True)
-    except (TypeError, ValueError) as e:
-        raise DimensionError(f"{name}: not a numeric array") from e
-    if a.ndim != ndim or a.size == 0:
-        raise DimensionError(f"{name}: expected a non-empty {ndim}-d array, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise DimensionError(f"{name}: contains non-finite values")
+    """A read-only, finite, non-empty float copy with ``ndim`` axes."""
+    a = check_array(x, name, (None,) * ndim, copy=True, nonempty=True)
     a.setflags(write=False)
     return a
 

@@ -144,7 +144,7 @@ def _check_vertices(A_vertices) -> np.ndarray:
         raise DimensionError("A_vertices: not a numeric array") from e
     if A.ndim == 2:  # a single matrix is a one-vertex polytope
         A = A[None]
-    A = check_array(A, "A_vertices", (None, None, None))
+    A = check_array(A, "A_vertices", (None, None, None), nonempty=True)
     if A.shape[1] != A.shape[2]:
         raise DimensionError(f"A_vertices: expected shape (J, n, n), got {A.shape}")
     return A
@@ -152,7 +152,7 @@ def _check_vertices(A_vertices) -> np.ndarray:
 
 def _check_weight(M, name: str, k: int, *, definite: bool) -> np.ndarray:
     """Symmetric positive (semi)definite weight of size ``(k, k)``."""
-    M = check_array(M, name, (k, k))
+    M = check_array(M, name, (k, k), nonempty=True)
     scale = max(1.0, float(np.abs(M).max()))
     if np.abs(M - M.T).max() > 1e-12 * scale:
         raise DimensionError(f"{name}: must be symmetric")
@@ -231,7 +231,7 @@ def _verify_15(A, B, Q, R, P, K) -> np.ndarray:
 
 
 def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray) -> tuple[int, complex] | None:
-    """A vertex with a mode ``|lambda| >= 1`` that ``B`` cannot move (PBH test), or None.
+    """A vertex with a mode ``|lambda| > 1`` that ``B`` cannot move (PBH test), or None.
 
     (17) at vertex ``j`` makes ``A^j + B kappa^j`` Schur stable, so such a mode is a
     certificate that the LMI is infeasible.
@@ -239,7 +239,9 @@ def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray) -> tuple[int, complex] 
     J, n, _ = A.shape
     for j in range(J):
         for lam in np.linalg.eigvals(A[j]):
-            if abs(lam) < 1.0 - 1e-9:
+            # strictly unstable only: a marginal mode (|lambda| = 1) may satisfy (15) with
+            # equality where Q is singular
+            if abs(lam) <= 1.0 + 1e-9:
                 continue
             M = np.hstack([lam * np.eye(n) - A[j], B.astype(complex)])
             if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
@@ -402,7 +404,7 @@ def lyapunov_lmi(
     """
     A = _check_vertices(A_vertices)
     J, n, _ = A.shape
-    B = check_array(B, "B", (n, None))
+    B = check_array(B, "B", (n, None), nonempty=True)
     m = B.shape[1]
     Q = _check_weight(Q, "Q", n, definite=False)
     R = _check_weight(R, "R", m, definite=True)
@@ -419,7 +421,7 @@ def lyapunov_lmi(
         j, lam = bad
         raise DesignInfeasibleError(
             f"LMI (17)-(18) is infeasible: vertex {j} has the mode lambda = {lam:.4g} "
-            f"(|lambda| = {abs(lam):.4g} >= 1) that B cannot move (PBH test), so no gain "
+            f"(|lambda| = {abs(lam):.4g} > 1) that B cannot move (PBH test), so no gain "
             "kappa^j makes A^j + B kappa^j stable",
             certificate={"vertex": j, "eigenvalue": [lam.real, lam.imag]},
         )
@@ -452,7 +454,9 @@ def lyapunov_lmi(
         rounds = len(scalings) + (rescale if guess is not None else 0)
         accepted = None  # a verified answer whose status is only "optimal_inaccurate"
         for attempt in range(rounds):
-            T, D = scalings[min(attempt, len(scalings) - 1)]
+            if attempt >= len(scalings):  # no answer to rescale from
+                break
+            T, D = scalings[attempt]
             conditioned = attempt > 0
             try:
                 status, sol = _solve_scaled(A, B, Q, R, eps, name, T, D)
@@ -590,7 +594,7 @@ def explicit_vertex_gains(A_vertices, B, P, R) -> np.ndarray:
     """
     A = _check_vertices(A_vertices)
     n = A.shape[1]
-    B = check_array(B, "B", (n, None))
+    B = check_array(B, "B", (n, None), nonempty=True)
     P = _check_weight(P, "P", n, definite=True)
     R = _check_weight(R, "R", B.shape[1], definite=True)
     return -np.linalg.solve(R + B.T @ P @ B, B.T @ P) @ A
@@ -708,12 +712,12 @@ def maximal_rpi(
     if (B is None) != (gains is None):
         raise DimensionError("B, gains: give both (closed loop) or neither (autonomous)")
     if B is not None:
-        B = check_array(B, "B", (n, None))
+        B = check_array(B, "B", (n, None), nonempty=True)
         m = B.shape[1]
         K = np.asarray(gains, dtype=float)
         if K.ndim == 2 and J == 1:
             K = K[None]
-        K = check_array(K, "gains", (J, m, n))
+        K = check_array(K, "gains", (J, m, n), nonempty=True)
         Acl = A + B @ K
     else:
         K = None

@@ -59,6 +59,7 @@ import math
 
 import numpy as np
 
+from tubempc._checks import check_array
 from tubempc.errors import DimensionError, EmptySetError, SolverError, UnboundedSetError
 
 __all__ = ["Polytope", "Zonotope", "UnboundedSetError"]
@@ -78,15 +79,8 @@ _MAX_ZONO_SUBSETS = 200_000
 
 
 def _as_array(x, name: str, ndim: int) -> np.ndarray:
-    try:
-        a = np.array(x, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise DimensionError(f"{name}: not a numeric array") from e
-    if a.ndim != ndim:
-        raise DimensionError(f"{name}: expected a {ndim}-D array, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise DimensionError(f"{name}: contains NaN or inf")
-    return a
+    """A finite float copy of ``x`` with ``ndim`` axes (:func:`tubempc._checks.check_array`)."""
+    return check_array(x, name, (None,) * ndim, copy=True)
 
 
 def _points(x, n: int, name: str) -> tuple[np.ndarray, bool]:

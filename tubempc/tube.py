@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._checks import check_array
 from .errors import DimensionError
 
 __all__ = [
@@ -40,15 +41,6 @@ __all__ = [
 ]
 
 
-def _check(M: np.ndarray, shape: tuple, name: str) -> np.ndarray:
-    M = np.asarray(M, dtype=float)
-    if M.ndim != len(shape) or any(s is not None and d != s for d, s in zip(M.shape, shape)):
-        raise DimensionError(f"{name} must have shape {shape}, got {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise DimensionError(f"{name} must be finite")
-    return M
-
-
 def gain_operator(B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
     """The constant factor ``L = -(R + BᵀPB)⁻¹ BᵀP`` of eq. (23), shape ``(m, n)``.
 
@@ -56,8 +48,8 @@ def gain_operator(B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
     """
     B = np.asarray(B, dtype=float)
     n, m = B.shape
-    P = _check(P, (n, n), "P")
-    R = _check(R, (m, m), "R")
+    P = check_array(P, "P", (n, n))
+    R = check_array(R, "R", (m, m))
     BtP = B.T @ P
     return -np.linalg.solve(R + BtP @ B, BtP)
 
@@ -74,13 +66,10 @@ def adaptive_gain(A: np.ndarray, B: np.ndarray, P: np.ndarray, R: np.ndarray) ->
     -------
     (m, n) or (N, m, n) gains. Exact (closed form of the convex problem (19)).
     """
-    B = np.asarray(B, dtype=float)
-    if B.ndim != 2:
-        raise DimensionError(f"B must be 2-D, got shape {B.shape}")
+    B = check_array(B, "B", (None, None))
     n = B.shape[0]
     A = np.asarray(A, dtype=float)
-    if A.shape[-2:] != (n, n) or A.ndim not in (2, 3):
-        raise DimensionError(f"A must have shape (n, n) or (N, n, n) with n={n}, got {A.shape}")
+    A = check_array(A, "A", (n, n) if A.ndim == 2 else (None, n, n))
     return gain_operator(B, P, R) @ A
 
 

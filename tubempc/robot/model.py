@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tubempc.errors import DimensionError
+from tubempc._checks import check_array
 
 __all__ = [
     "RobotParams",
@@ -61,10 +61,9 @@ class RobotParams:
 
 
 def _last_axis(x, n: int, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=float)
-    if arr.ndim == 0 or arr.shape[-1] != n:
-        raise DimensionError(f"{name} must have shape (..., {n}), got {arr.shape}")
-    return arr
+    """``x`` with a last axis of ``n`` (any leading axes; non-finite values pass: the plant and
+    the error model propagate them, the controller refuses them)."""
+    return check_array(x, name, (..., n), finite=False)
 
 
 def body_velocity(V, slip, b: float) -> tuple[np.ndarray, np.ndarray]:
