@@ -5,10 +5,18 @@
 #
 #   docker compose -f deploy/docker-compose.yml up --build --abort-on-container-exit --exit-code-from plant
 #
+# Needs Docker Engine 20.10 or later and Docker Compose v2 (`docker compose`; the Python
+# docker-compose 1.x is not supported). Nothing here needs a newer engine: no
+# healthcheck.start_interval (Engine 25), so the healthchecks probe every 5 s from the start.
+#
 # The plant runs the scenario to its end and exits; --abort-on-container-exit then stops the
 # others (SIGTERM: the recorder finishes its MCAP file). The recording and the design
 # artefact stay in the named volumes `recordings` and `design`:
 #   docker compose -f deploy/docker-compose.yml cp recorder:/data/runs/run.mcap runs/compose/
+#
+# Without Docker Hub: build a base image (docker/build-base-image), the wheels
+# (docker/build-wheelhouse) and add the override deploy/docker-compose.tubempc-router.yml
+# (the router from the project's own image); docs/deployment.md has the recipe.
 #
 # Environment overrides (shell or deploy/.env), each with its default:
 #   TUBEMPC_SCENARIO     challenging  scenario name (challenging, agriculture, smoke) or a
@@ -21,6 +29,9 @@
 #   TUBEMPC_ROUTER_BIND  127.0.0.1    host address the router's port is published on
 #   TUBEMPC_ROUTER_PORT  7447         host port of the router (outside clients, tubempc CLI)
 #   RUST_LOG             info         zenohd log level
+#   TUBEMPC_IMAGE        tubempc:latest   tag of the services image (built here)
+#   TUBEMPC_PYTHON_IMAGE python:3.11-slim base image of the build (PYTHON_IMAGE build argument)
+#   TUBEMPC_WHEELHOUSE   (empty)      1: install from docker/wheelhouse/ only, no package index
 # docs/deployment.md explains all of it, and how to run the same as local processes.
 
 name: tubempc
@@ -49,10 +60,13 @@ services:
     restart: unless-stopped
 
   design:
-    image: "tubempc:latest"
+    image: "${TUBEMPC_IMAGE:-tubempc:latest}"
     build:
       context: ".."
       dockerfile: "docker/Dockerfile"
+      args:
+        PYTHON_IMAGE: "${TUBEMPC_PYTHON_IMAGE:-python:3.11-slim}"
+        TUBEMPC_WHEELHOUSE: "${TUBEMPC_WHEELHOUSE:-}"
     init: true
     command: ["tubempc", "design", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--scenario", "${TUBEMPC_SCENARIO:-challenging}", "--out", "/data/design/design.json", "--cache-dir", "/data/design/cache"]
     volumes:
@@ -65,18 +79,20 @@ services:
       # Healthy once the token tubempc/alive/designer is on the bus: the artefact is
       # computed (or loaded from the cache volume) and served.
       test: ["CMD", "tubempc-healthcheck", "designer", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
-      interval: 15s
+      interval: 5s
       timeout: 10s
       retries: 3
       start_period: 600s
-      start_interval: 2s
     restart: on-failure
 
   recorder:
-    image: "tubempc:latest"
+    image: "${TUBEMPC_IMAGE:-tubempc:latest}"
     build:
       context: ".."
       dockerfile: "docker/Dockerfile"
+      args:
+        PYTHON_IMAGE: "${TUBEMPC_PYTHON_IMAGE:-python:3.11-slim}"
+        TUBEMPC_WHEELHOUSE: "${TUBEMPC_WHEELHOUSE:-}"
     init: true
     command: ["tubempc", "recorder", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--out", "/data/runs/run.mcap", "--flush-interval", "0.5"]
     volumes:
@@ -87,20 +103,22 @@ services:
         condition: service_started
     healthcheck:
       test: ["CMD", "tubempc-healthcheck", "recorder", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
-      interval: 15s
+      interval: 5s
       timeout: 10s
       retries: 3
       start_period: 60s
-      start_interval: 2s
     # SIGTERM drains the queue and finishes the MCAP file: give it time before SIGKILL.
     stop_grace_period: 30s
     restart: on-failure
 
   controller:
-    image: "tubempc:latest"
+    image: "${TUBEMPC_IMAGE:-tubempc:latest}"
     build:
       context: ".."
       dockerfile: "docker/Dockerfile"
+      args:
+        PYTHON_IMAGE: "${TUBEMPC_PYTHON_IMAGE:-python:3.11-slim}"
+        TUBEMPC_WHEELHOUSE: "${TUBEMPC_WHEELHOUSE:-}"
     init: true
     command: ["tubempc", "controller", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--scenario", "${TUBEMPC_SCENARIO:-challenging}", "--controller", "${TUBEMPC_CONTROLLER:-online}", "--artefact", "/data/design/controller-artefact.json", "--design-timeout", "600"]
     volumes:
@@ -115,18 +133,20 @@ services:
       # Healthy once tubempc/alive/controller is declared: the artefact is fetched (its
       # hash checked) and the state subscriber is in place.
       test: ["CMD", "tubempc-healthcheck", "controller", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
-      interval: 15s
+      interval: 5s
       timeout: 10s
       retries: 3
       start_period: 120s
-      start_interval: 2s
     restart: on-failure
 
   plant:
-    image: "tubempc:latest"
+    image: "${TUBEMPC_IMAGE:-tubempc:latest}"
     build:
       context: ".."
       dockerfile: "docker/Dockerfile"
+      args:
+        PYTHON_IMAGE: "${TUBEMPC_PYTHON_IMAGE:-python:3.11-slim}"
+        TUBEMPC_WHEELHOUSE: "${TUBEMPC_WHEELHOUSE:-}"
     init: true
     command: ["tubempc", "plant", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--scenario", "${TUBEMPC_SCENARIO:-challenging}", "--robots", "${TUBEMPC_ROBOTS:-1}", "--clock", "${TUBEMPC_CLOCK:-lockstep}", "--speed", "${TUBEMPC_SPEED:-1.0}", "--require", "controller,recorder,designer", "--wait-peers", "600"]
     volumes:
@@ -140,7 +160,7 @@ services:
         condition: service_healthy
     healthcheck:
       test: ["CMD", "tubempc-healthcheck", "plant", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
-      interval: 15s
+      interval: 5s
       timeout: 10s
       retries: 3
       start_period: 30s

@@ -35,12 +35,25 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 DOCKER = ROOT / "docker"
 COMPOSE = DEPLOY / "docker-compose.yml"
+ROUTER_OVERRIDE = DEPLOY / "docker-compose.tubempc-router.yml"
 ROUTER_JSON5 = DEPLOY / "zenoh" / "router.json5"
 CLIENT_JSON5 = DEPLOY / "zenoh" / "client.json5"
 DOCS = ROOT / "docs" / "deployment.md"
 
 TUBEMPC_SERVICES = {"design", "recorder", "controller", "plant"}
 ROUTER_ENDPOINT = "tcp/router:7447"  # the router's name on the compose network
+IMAGE = "${TUBEMPC_IMAGE:-tubempc:latest}"
+BUILD = {
+    "context": "..",
+    "dockerfile": "docker/Dockerfile",
+    "args": {
+        "PYTHON_IMAGE": "${TUBEMPC_PYTHON_IMAGE:-python:3.11-slim}",
+        "TUBEMPC_WHEELHOUSE": "${TUBEMPC_WHEELHOUSE:-}",
+    },
+}
+# The healthcheck keys of Docker Engine 20.10 (start_interval needs Engine 25, and compose v2
+# refuses to create the container on an older engine).
+HEALTHCHECK_KEYS_ENGINE_20_10 = {"test", "interval", "timeout", "retries", "start_period"}
 
 
 # --------------------------------------------------------------------------- YAML
@@ -147,8 +160,8 @@ def parse_yaml_subset(text: str):
     return value
 
 
-def load_compose() -> dict:
-    return parse_yaml_subset(COMPOSE.read_text())
+def load_compose(path: Path = COMPOSE) -> dict:
+    return parse_yaml_subset(path.read_text())
 
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(:?-)?([^}]*)\}")
@@ -267,8 +280,8 @@ def test_every_command_is_a_tubempc_subcommand_the_cli_accepts():
         assert args.command == name
         assert args.connect == [ROUTER_ENDPOINT], f"{name}: explicit endpoint expected"
         assert args.mode is None and args.config == "/etc/tubempc/zenoh/client.json5"
-        assert svc["image"] == "tubempc:latest"
-        assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}
+        assert svc["image"] == IMAGE
+        assert svc["build"] == BUILD
         assert svc.get("init") is True, f"{name}: PID 1 must forward SIGTERM"
 
 
@@ -326,7 +339,7 @@ def test_every_mounted_file_and_config_exists():
 
 
 def test_every_variable_has_a_default_and_is_documented():
-    text = COMPOSE.read_text()
+    text = COMPOSE.read_text() + ROUTER_OVERRIDE.read_text()
     docs = DOCS.read_text()
     names = set()
     for m in _VAR.finditer(text):
@@ -354,6 +367,61 @@ def test_dockerfile_sources_exist_in_the_build_context():
         for src in sources:
             assert (context / src).exists(), f"COPY {src}: not in the build context"
     assert "/usr/local/bin/tubempc-healthcheck" in dockerfile
+
+
+def test_build_arguments_are_the_dockerfiles():
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    args = dict(re.findall(r"^ARG\s+([A-Z_]+)=?(\S*)$", dockerfile, re.M))
+    assert set(BUILD["args"]) <= set(args), set(BUILD["args"]) - set(args)
+    # the compose default is the Dockerfile's default: `docker build` and `compose up` agree
+    default = interpolate(BUILD["args"]["PYTHON_IMAGE"], {})
+    assert default == args["PYTHON_IMAGE"] == "python:3.11-slim"
+    assert interpolate(BUILD["args"]["TUBEMPC_WHEELHOUSE"], {}) == args["TUBEMPC_WHEELHOUSE"] == ""
+    assert "--no-index --find-links /src/wheelhouse" in dockerfile  # the wheelhouse route
+    assert (DOCKER / "wheelhouse" / ".gitignore").exists()  # a built wheel is never committed
+
+
+def test_compose_files_need_no_engine_newer_than_20_10():
+    """Docker Engine 20.10 (Debian 12's docker.io) with compose v2: no healthcheck key that
+    it lacks (compose refuses start_interval below Engine 25), and a Dockerfile that the classic
+    builder and the engine's own BuildKit build without fetching a frontend image."""
+    for path in (COMPOSE, ROUTER_OVERRIDE):
+        for name, svc in load_compose(path)["services"].items():
+            keys = set(svc.get("healthcheck") or {})
+            assert keys <= HEALTHCHECK_KEYS_ENGINE_20_10, (path.name, name, keys)
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    assert not re.search(r"^#\s*syntax\s*=", dockerfile, re.M), "a BuildKit frontend to pull"
+    for flag in ("--mount", "--link", "--chmod", "--network", "--security", "<<"):
+        assert not re.search(rf"^(RUN|COPY|ADD)\s.*{flag}", dockerfile, re.M), flag
+
+
+def test_router_override_runs_tubempc_router_on_router_json5():
+    base = load_compose()
+    text = ROUTER_OVERRIDE.read_text()
+    override = parse_yaml_subset(text)
+    try:
+        import yaml
+    except ImportError:
+        yaml = None
+    if yaml is not None:
+        assert yaml.safe_load(text) == override
+    assert set(override) == {"services"} and set(override["services"]) == {"router"}
+    router = override["services"]["router"]
+    assert router["image"] == IMAGE and router["build"] == BUILD  # the services' own image
+    assert router["command"][:2] == ["tubempc", "router"]
+    args = build_parser().parse_args(router["command"][1:])
+    assert args.command == "router" and not args.listen  # router.json5's listen endpoint
+    mounted = {v.split(":")[1]: v.split(":")[0] for v in base["services"]["router"]["volumes"]}
+    assert (DEPLOY / mounted[args.config]).resolve() == ROUTER_JSON5
+    spec = importlib.util.spec_from_file_location("tubempc_healthcheck", DOCKER / "healthcheck.py")
+    health = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(health)
+    test = router["healthcheck"]["test"]
+    assert test[:2] == ["CMD", "tubempc-healthcheck"]
+    hc = health.build_parser().parse_args(test[2:])
+    assert hc.service == "router"  # services/router.py declares tubempc/alive/router
+    published = base["services"]["router"]["ports"][0].rsplit(":", 1)[1]
+    assert hc.connect == [f"tcp/127.0.0.1:{published.split('/')[0]}"]
 
 
 # --------------------------------------------------------------------------- local run
