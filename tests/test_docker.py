@@ -175,7 +175,11 @@ def _numerics_override(tmp: Path) -> list[str]:
     return ["-f", str(path)]
 
 
-def test_compose_demo_on_docker_gives_the_in_process_metrics(tmp_path):
+def test_compose_demo_on_docker_gives_the_in_process_metrics(tmp_path, monkeypatch):
+    # The design container computes its artefact afresh (a new volume); so does the in-process
+    # run it is compared with: an artefact cached by other code with the same problem hash
+    # (~/.cache/tubempc) would differ in its last digits.
+    monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path / "design-cache"))
     docker, engine = find_docker()
     compose_cmd, compose_version = find_compose(docker)
     base = base_image(docker)
