@@ -16,16 +16,20 @@ a display. Only this module of the package imports matplotlib.
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.patches import Polygon, Rectangle
 
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..sets import Polytope
+from .drawing import (
+    box_volumes,
+    draw_box,
+    draw_polygon,
+    new_figure,
+    representative_step,
+    save_png,
+)
 
 __all__ = [
     "STYLE",
@@ -82,26 +86,12 @@ def _labels(results: dict, field: str) -> dict:
     return out
 
 
-def _new_figure(figsize) -> Figure:
-    fig = Figure(figsize=figsize, dpi=DPI)
-    FigureCanvasAgg(fig)
-    return fig
+def _new_figure(figsize):
+    return new_figure(figsize, DPI)
 
 
-def _save(fig: Figure, path) -> Path:
-    """Write ``fig`` as a PNG with an adaptive 256-colour palette (a third of the RGBA size)."""
-    from PIL import Image
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=DPI, format="png")
-    buf.seek(0)
-    with Image.open(buf) as img:
-        img.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(
-            path, format="PNG", optimize=True
-        )
-    return path
+def _save(fig, path) -> Path:
+    return save_png(fig, path, DPI)
 
 
 def _title(results: dict, what: str) -> str:
@@ -268,36 +258,9 @@ def plot_tracks(results: dict, path, v_max: float, t_max: float | None = None) -
 # figures 5 / 9
 
 
-def box_volumes(tightened_x_b: np.ndarray) -> np.ndarray:
-    """Volumes ``(T,)`` of the boxes ``{e : [I; -I] e <= b}``, offsets ``(T, 2n)`` (0 if empty)."""
-    b = np.atleast_2d(np.asarray(tightened_x_b, float))
-    n = b.shape[1] // 2
-    return np.prod(np.clip(b[:, :n] + b[:, n:], 0.0, None), axis=1)
-
-
 def polygon_areas(H: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Areas ``(T,)`` of the polygons ``{u : H u <= b_k}`` for offsets ``(T, r)`` (exact)."""
     return np.array([Polytope(H, b).volume() for b in np.atleast_2d(offsets)])
-
-
-def representative_step(tightened_x_b: np.ndarray) -> int:
-    """The step whose ``Ẽ_N`` volume is the median of the run (the paper shows one step)."""
-    vol = box_volumes(tightened_x_b)
-    return int(np.argsort(vol, kind="stable")[len(vol) // 2])
-
-
-def _box(ax, lo, hi, **kw):
-    ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], **kw))
-
-
-def _polygon(ax, H, b, **kw) -> bool:
-    V = Polytope(H, b).vertices()
-    if len(V) < 3:
-        return False
-    c = V.mean(axis=0)
-    V = V[np.argsort(np.arctan2(V[:, 1] - c[1], V[:, 0] - c[0]))]
-    ax.add_patch(Polygon(V, closed=True, **kw))
-    return True
 
 
 def original_input_offsets(result, scenario, k: int) -> np.ndarray:
@@ -328,19 +291,19 @@ def _plot_sets(tube_results: dict, scenario, path) -> Path:
     projections = ((0, 1, "e_x [m]", "e_y [m]"), (0, 2, "e_x [m]", "e_θ [deg]"))
     for ax, (i, j, xl, yl) in zip(axes[:2], projections):
         sc = deg[[i, j]]
-        _box(ax, -E[[i, j]] * sc, E[[i, j]] * sc, fill=False, ec="k", lw=1.6, label="E")
+        draw_box(ax, -E[[i, j]] * sc, E[[i, j]] * sc, fill=False, ec="k", lw=1.6, label="E")
         for name in names:
             r = tube_results[name]
             st = _style(name)
             b = r.tightened_x_b
             up, low = b[:, :3], -b[:, 3:]
-            _box(ax, low[k, [i, j]] * sc, up[k, [i, j]] * sc, fc=st["color"], alpha=0.22,
+            draw_box(ax, low[k, [i, j]] * sc, up[k, [i, j]] * sc, fc=st["color"], alpha=0.22,
                  ec=st["color"], lw=1.4, label=f"{st['label']}: Ẽ_N at step {k}")  # fmt: skip
             inner_hi, inner_lo = up.min(axis=0), low.max(axis=0)
             outer_hi, outer_lo = up.max(axis=0), low.min(axis=0)
-            _box(ax, inner_lo[[i, j]] * sc, inner_hi[[i, j]] * sc, fill=False, ec=st["color"],
+            draw_box(ax, inner_lo[[i, j]] * sc, inner_hi[[i, j]] * sc, fill=False, ec=st["color"],
                  ls="--", lw=0.9, label=f"{st['label']}: min/max over the run")  # fmt: skip
-            _box(ax, outer_lo[[i, j]] * sc, outer_hi[[i, j]] * sc, fill=False, ec=st["color"],
+            draw_box(ax, outer_lo[[i, j]] * sc, outer_hi[[i, j]] * sc, fill=False, ec=st["color"],
                  ls=":", lw=0.9)  # fmt: skip
         pad = 1.08
         ax.set_xlim(-E[i] * sc[0] * pad, E[i] * sc[0] * pad)
@@ -354,12 +317,12 @@ def _plot_sets(tube_results: dict, scenario, path) -> Path:
 
     ax = axes[2]
     U_b = original_input_offsets(tube_results[ref_name], scenario, k)
-    _polygon(ax, H_u, U_b, fill=False, ec="k", lw=1.6, label=f"U at step {k}")
+    draw_polygon(ax, H_u, U_b, fill=False, ec="k", lw=1.6, label=f"U at step {k}")
     for name in names:
         r = tube_results[name]
         st = _style(name)
-        _polygon(ax, H_u, r.tightened_u_b[k], fc=st["color"], alpha=0.22, ec=st["color"], lw=1.4,
-                 label=f"{st['label']}: Ũ at step {k}")  # fmt: skip
+        draw_polygon(ax, H_u, r.tightened_u_b[k], fc=st["color"], alpha=0.22, ec=st["color"],
+                     lw=1.4, label=f"{st['label']}: Ũ at step {k}")  # fmt: skip
     V = Polytope(H_u, U_b).vertices()
     if len(V):
         span = V.max(axis=0) - V.min(axis=0)

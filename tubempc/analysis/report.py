@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from ..errors import ScenarioError
 from ..keys import robot_order
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import build_reference
-from ..sets import Polytope
+from .drawing import draw_box, draw_polygon, new_figure, png_bytes, representative_step
 from .load import RunLog
 
 __all__ = ["FIGURES", "figures", "render_figures", "render_html", "write_report", "text_report"]
@@ -50,18 +49,11 @@ _AXES = ("e_x", "e_y", "e_θ")
 
 
 def _new_figure(figsize):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, dpi=DPI)
-    FigureCanvasAgg(fig)
-    return fig
+    return new_figure(figsize, DPI)
 
 
 def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
-    return buf.getvalue()
+    return png_bytes(fig, DPI)
 
 
 def _colour(run: RunLog, robot: str) -> str:
@@ -399,35 +391,6 @@ def fig_tube(run: RunLog):
     return fig
 
 
-def representative_step(tightened_x_b: np.ndarray) -> int:
-    """Index of the step whose ``Ẽ_N`` box volume is the median of the run."""
-    b = np.nan_to_num(np.atleast_2d(tightened_x_b), nan=0.0)
-    n = b.shape[1] // 2
-    vol = np.prod(np.clip(b[:, :n] + b[:, n:], 0.0, None), axis=1)
-    return int(np.argsort(vol, kind="stable")[len(vol) // 2])
-
-
-def _box(ax, lo, hi, **kw):
-    from matplotlib.patches import Rectangle
-
-    ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], **kw))
-
-
-def _polygon(ax, H, b, **kw):
-    from matplotlib.patches import Polygon
-
-    try:
-        V = Polytope(H, b).vertices()
-    except Exception:  # noqa: BLE001 - an empty or degenerate set is simply not drawn
-        return None
-    if len(V) < 3:
-        return None
-    c = V.mean(axis=0)
-    V = V[np.argsort(np.arctan2(V[:, 1] - c[1], V[:, 0] - c[0]))]
-    ax.add_patch(Polygon(V, closed=True, **kw))
-    return V
-
-
 def _zoom_box(ax, corner: np.ndarray, margin: np.ndarray) -> None:
     """Limit ``ax`` to the neighbourhood of ``corner`` (2,) that shows ``margin`` (2,)."""
     from matplotlib.ticker import MaxNLocator
@@ -465,10 +428,10 @@ def fig_sets(run: RunLog):
         sc = sc3[[i, j]]
         for row in (0, 1):
             ax = fig.add_subplot(gs[row, col])
-            _box(ax, -E[[i, j]] * sc, E[[i, j]] * sc, fill=False, ec="k", lw=1.6, label="E")
-            _box(ax, low[idx, [i, j]] * sc, up[idx, [i, j]] * sc, fc=c, alpha=0.2, ec=c, lw=1.4,
+            draw_box(ax, -E[[i, j]] * sc, E[[i, j]] * sc, fill=False, ec="k", lw=1.6, label="E")
+            draw_box(ax, low[idx, [i, j]] * sc, up[idx, [i, j]] * sc, fc=c, alpha=0.2, ec=c, lw=1.4,
                  label=f"Ẽ_N at step {k}")  # fmt: skip
-            _box(ax, inner_lo[[i, j]] * sc, inner_hi[[i, j]] * sc, fill=False, ec=c, ls="--",
+            draw_box(ax, inner_lo[[i, j]] * sc, inner_hi[[i, j]] * sc, fill=False, ec=c, ls="--",
                  lw=0.9, label="smallest Ẽ_N of the run")  # fmt: skip
             ax.plot(e[~outside, i] * sc[0], e[~outside, j] * sc[1], ".", ms=3, color="0.25",
                     label="recorded e_k")  # fmt: skip
@@ -499,9 +462,11 @@ def fig_sets(run: RunLog):
         ax = fig.add_subplot(gs[row, 2])
         V = Vt = None
         if U_b is not None:
-            V = _polygon(ax, H_u, U_b, fill=False, ec="k", lw=1.6, label=f"U_{{N-1}} at step {k}")
+            V = draw_polygon(ax, H_u, U_b, fill=False, ec="k", lw=1.6,
+                             label=f"U_{{N-1}} at step {k}")
         if hu.shape[1] == 4:
-            Vt = _polygon(ax, H_u, hu[idx], fc=c, alpha=0.2, ec=c, lw=1.4, label=f"Ũ at step {k}")
+            Vt = draw_polygon(ax, H_u, hu[idx], fc=c, alpha=0.2, ec=c, lw=1.4,
+                              label=f"Ũ at step {k}")
         ax.plot(u[:, 0], u[:, 1], ".", ms=3, color="0.25", label="recorded u_k")
         V = V if V is not None else Vt
         if V is not None and row == 0:

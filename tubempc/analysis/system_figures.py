@@ -19,9 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from ..feasibility import feasible_set
-from .figures import _new_figure, _save
+from .drawing import new_figure, save_png
 
 __all__ = ["plot_system_run", "bounds_along_axes", "projection_points"]
+
+DPI = 120
 
 
 def bounds_along_axes(P) -> tuple[np.ndarray, np.ndarray]:
@@ -68,7 +70,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     ulo, uhi = bounds_along_axes(S.U)
     dev = " − ref" if S.x_ref is not None else ""
 
-    fig = _new_figure((8, 1.8 * S.n + 0.6))
+    fig = new_figure((8, 1.8 * S.n + 0.6), DPI)
     for i in range(S.n):
         ax = fig.add_subplot(S.n, 1, i + 1)
         ax.plot(t, dx[:, i], lw=1.2, color="tab:blue")
@@ -77,9 +79,9 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: states against X (dashed)")
-    paths.append(_save(fig, out / "states.png"))
+    paths.append(save_png(fig, out / "states.png", DPI))
 
-    fig = _new_figure((8, 1.8 * S.m + 0.6))
+    fig = new_figure((8, 1.8 * S.m + 0.6), DPI)
     for j in range(S.m):
         ax = fig.add_subplot(S.m, 1, j + 1)
         ax.step(t[:-1], du[:, j], where="post", lw=1.2, color="tab:green")
@@ -88,10 +90,10 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: inputs against U (dashed)")
-    paths.append(_save(fig, out / "inputs.png"))
+    paths.append(save_png(fig, out / "inputs.png", DPI))
 
     if S.p:
-        fig = _new_figure((8, 1.6 * S.p + 0.6))
+        fig = new_figure((8, 1.6 * S.p + 0.6), DPI)
         names = S.parameter_names or tuple(f"theta{i}" for i in range(S.p))
         for i in range(S.p):
             ax = fig.add_subplot(S.p, 1, i + 1)
@@ -101,9 +103,9 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
             ax.grid(alpha=0.3)
         ax.set_xlabel("time [s]")
         fig.suptitle(f"{S.name}: parameters (preview: {S.preview})")
-        paths.append(_save(fig, out / "parameters.png"))
+        paths.append(save_png(fig, out / "parameters.png", DPI))
 
-    fig = _new_figure((8, 3.2))
+    fig = new_figure((8, 3.2), DPI)
     ax = fig.add_subplot(1, 1, 1)
     rel = run.tightening / np.maximum(np.abs(S.X.b), 1e-12)
     for r in range(rel.shape[1]):
@@ -114,7 +116,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     ax.grid(alpha=0.3)
     if rel.shape[1] <= 8:
         ax.legend(fontsize=7, ncol=4)
-    paths.append(_save(fig, out / "tube.png"))
+    paths.append(save_png(fig, out / "tube.png", DPI))
 
     paths.append(_plot_sets(run, design, out / "sets.png"))
     return paths
@@ -132,7 +134,7 @@ def _plot_sets(run, design, path) -> Path:
     hu = np.tile(S.U.b, (run.horizon, 1))
     hx, _, _ = ctrl.tightened(A_seq, hu)
     plane = (0, 1)
-    fig = _new_figure((6.4, 5.6))
+    fig = new_figure((6.4, 5.6), DPI)
     ax = fig.add_subplot(1, 1, 1)
 
     def poly(A, b, **kw):
@@ -163,4 +165,4 @@ def _plot_sets(run, design, path) -> Path:
     ax.set_title(f"{S.name}: {title}")
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_png(fig, path, DPI)
