@@ -12,26 +12,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ..robot.trajectories import ReferenceWindow
+
 __all__ = ["ReferenceWindow", "Observation", "Command", "Controller"]
-
-
-@dataclass(frozen=True, slots=True)
-class ReferenceWindow:
-    """The reference from step k to k+N (inclusive), known a priori (Assumption 2.1).
-
-    Attributes
-    ----------
-    pose : (N+1, 3) reference poses (x_r, y_r, θ_r) [m, m, rad] at steps k..k+N.
-    v_r, v_l : (N+1,) reference track velocities [m/s] at steps k..k+N.
-    """
-
-    pose: np.ndarray
-    v_r: np.ndarray
-    v_l: np.ndarray
-
-    @property
-    def horizon(self) -> int:
-        return self.pose.shape[0] - 1
 
 
 @dataclass(frozen=True, slots=True)

@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.controllers.base import ReferenceWindow
 from tubempc.errors import DimensionError, ScenarioError
 from tubempc.robot.error import wrap_angle
 from tubempc.robot.model import unicycle_arc
@@ -36,6 +35,7 @@ __all__ = [
     "V_MIN",
     "V_MAX",
     "Reference",
+    "ReferenceWindow",
     "integrate_unicycle",
     "challenging",
     "agriculture",
@@ -73,6 +73,26 @@ def integrate_unicycle(v_r, v_l, Ts: float, b: float, pose0=(0.0, 0.0, 0.0)) -> 
     x = x0 + np.concatenate([[0.0], np.cumsum(steps[:, 0])])
     y = y0 + np.concatenate([[0.0], np.cumsum(steps[:, 1])])
     return np.stack([x, y, theta], axis=-1)
+
+
+
+@dataclass(frozen=True, slots=True)
+class ReferenceWindow:
+    """The reference from step k to k+N (inclusive), known a priori (Assumption 2.1).
+
+    Attributes
+    ----------
+    pose : (N+1, 3) reference poses (x_r, y_r, θ_r) [m, m, rad] at steps k..k+N.
+    v_r, v_l : (N+1,) reference track velocities [m/s] at steps k..k+N.
+    """
+
+    pose: np.ndarray
+    v_r: np.ndarray
+    v_l: np.ndarray
+
+    @property
+    def horizon(self) -> int:
+        return self.pose.shape[0] - 1
 
 
 @dataclass(frozen=True, slots=True)
