@@ -458,10 +458,50 @@ def scenario_from_dict(
     )
 
 
+def list_shipped(folder: str) -> list[str]:
+    """Names of the TOML files shipped in ``tubempc/<folder>``."""
+    root = resources.files("tubempc") / folder
+    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def read_toml(name_or_path, folder: str, what: str, error=ScenarioError, hint: str = ""):
+    """A shipped name (``tubempc/<folder>/<name>.toml``) or a path to a TOML file, parsed.
+
+    Returns ``(data, base_dir, stem, origin)``; ``base_dir`` resolves relative paths inside the
+    file. Raises ``error`` for an unknown name, a missing or unreadable file, invalid TOML;
+    ``what`` names the kind of file in the messages ("scenario", "system").
+    """
+    text_path = str(name_or_path)
+    is_path = isinstance(name_or_path, Path) or text_path.endswith(".toml") or "/" in text_path
+    if is_path:
+        path = Path(name_or_path)
+        if not path.is_file():
+            raise error(f"{what} file not found: {path}")
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise error(f"cannot read {what} file {path}: {exc}") from exc
+        base_dir, stem, origin = path.parent, path.stem, str(path)
+    else:
+        resource = resources.files("tubempc") / folder / f"{text_path}.toml"
+        if not resource.is_file():
+            raise error(
+                f"unknown {what} {text_path!r}; shipped: {', '.join(list_shipped(folder))}{hint}"
+            )
+        raw = resource.read_bytes()
+        with resources.as_file(resource) as p:
+            base_dir = Path(p).parent
+        stem, origin = text_path, f"shipped {what} {text_path!r}"
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise error(f"invalid TOML in {origin}: {exc}") from exc
+    return data, base_dir, stem, origin
+
+
 def list_scenarios() -> list[str]:
     """Names of the scenarios shipped in ``tubempc/scenarios``."""
-    root = resources.files("tubempc") / "scenarios"
-    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
+    return list_shipped("scenarios")
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -472,31 +512,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     ScenarioError
         Unknown name, missing/unreadable file, invalid TOML, or any invalid field (``field``).
     """
-    text_path = str(name_or_path)
-    is_path = isinstance(name_or_path, Path) or text_path.endswith(".toml") or "/" in text_path
-    if is_path:
-        path = Path(name_or_path)
-        if not path.is_file():
-            raise ScenarioError(f"scenario file not found: {path}")
-        try:
-            raw = path.read_bytes()
-        except OSError as exc:
-            raise ScenarioError(f"cannot read scenario file {path}: {exc}") from exc
-        base_dir, stem, origin = path.parent, path.stem, str(path)
-    else:
-        resource = resources.files("tubempc") / "scenarios" / f"{text_path}.toml"
-        if not resource.is_file():
-            raise ScenarioError(
-                f"unknown scenario {text_path!r}; shipped: {', '.join(list_scenarios())}"
-            )
-        raw = resource.read_bytes()
-        with resources.as_file(resource) as p:
-            base_dir = Path(p).parent
-        stem, origin = text_path, f"shipped scenario {text_path!r}"
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioError(f"invalid TOML in {origin}: {exc}") from exc
+    data, base_dir, stem, _ = read_toml(name_or_path, "scenarios", "scenario")
     return scenario_from_dict(data, base_dir=base_dir, default_name=stem)
 
 

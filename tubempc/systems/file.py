@@ -12,20 +12,19 @@ import csv
 import importlib
 import math
 import sys
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ScenarioError, SystemFileError
-from ..scenario import _number, _Section
+from ..scenario import _number, _Section, list_shipped, read_toml
 from ..sets import Polytope
 from .description import Schedule, System
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover
-    import tomli as tomllib
+    pass
 
 __all__ = ["load_system", "system_from_dict", "list_systems", "formula_schedule"]
 
@@ -411,8 +410,7 @@ def _check_reference(x_ref, u_ref, schedule, A0, A_terms, B, length) -> None:
 
 def list_systems() -> list[str]:
     """Names of the systems shipped in ``tubempc/systems``."""
-    root = resources.files("tubempc") / "systems"
-    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
+    return list_shipped("systems")
 
 
 def load_system(spec) -> System:
@@ -429,28 +427,10 @@ def load_system(spec) -> System:
     text = str(spec)
     if ":" in text and not text.endswith(".toml") and not Path(text).exists():
         return _from_function(text)
-    if isinstance(spec, Path) or text.endswith(".toml") or "/" in text:
-        path = Path(text)
-        if not path.is_file():
-            raise SystemFileError(f"system file not found: {path}")
-        try:
-            raw = path.read_bytes()
-        except OSError as e:
-            raise SystemFileError(f"cannot read system file {path}: {e}") from e
-        base_dir, stem, origin = path.parent, path.stem, str(path)
-    else:
-        res = resources.files("tubempc") / "systems" / f"{text}.toml"
-        if not res.is_file():
-            raise SystemFileError(f"unknown system {text!r}; shipped: {', '.join(list_systems())}"
-                                  " (or give a path to a .toml file, or module:function)")
-        raw = res.read_bytes()
-        with resources.as_file(res) as p:
-            base_dir = Path(p).parent
-        stem, origin = text, f"shipped system {text!r}"
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise SystemFileError(f"invalid TOML in {origin}: {e}") from e
+    data, base_dir, stem, origin = read_toml(
+        spec, "systems", "system", SystemFileError,
+        hint=" (or give a path to a .toml file, or module:function)",
+    )
     return system_from_dict(data, base_dir=base_dir, default_name=stem, origin=origin)
 
 
