@@ -236,3 +236,35 @@ def test_known_error_is_the_transition_matrix_products(rng):
         one_x, one_u = known_error(A_cl[j], K[j], xbar[j])  # no batch axis
         np.testing.assert_allclose(one_x, cx[j], rtol=0, atol=1e-14)
         np.testing.assert_allclose(one_u, cu[j], rtol=0, atol=1e-14)
+
+
+def test_w_as_a_polytope_everywhere(rng):
+    # A box Polytope is the zonotope TubeW.box; a triangle is the vertex form: the same tube
+    # and offsets whichever is given (reachable_tube, batch_offsets, offline_tube).
+    from tubempc.sets import Polytope
+    from tubempc.tube import TubeW, batch_offsets, offline_tube, reachable_tube
+
+    w = np.array([0.0035, 0.0035, np.deg2rad(0.25)])
+    box = Polytope.from_box(-w, w)
+    L = gain_operator(B_ROBOT, np.eye(3), np.eye(2))
+    A_seq = np.stack([np.eye(3) + 0.01 * rng.standard_normal((3, 3)) for _ in range(4)])
+    a = reachable_tube(A_seq, B_ROBOT, L, box)
+    b = reachable_tube(A_seq, B_ROBOT, L, TubeW.box(-w, w))
+    H = np.vstack([np.eye(3), -np.eye(3)])
+    for i in range(5):
+        np.testing.assert_allclose(a.support(i, H), b.support(i, H), atol=1e-15)
+    tri = Polytope.from_vertices([[0.0, 0.0, 0.0], [0.003, 0.0, 0.0], [0.0, 0.003, 0.001],
+                                  [0.0, 0.0, 0.004]])
+    c = reachable_tube(A_seq, B_ROBOT, L, tri)
+    d = reachable_tube(A_seq, B_ROBOT, L, TubeW.from_polytope(tri))
+    np.testing.assert_allclose(c.support(4, H), d.support(4, H), atol=1e-15)
+    out = batch_offsets(A_seq[None], B_ROBOT, L, box, H, np.ones(6), np.eye(2),
+                        np.ones((1, 4, 2)), H, np.ones(6))
+    ref = batch_offsets(A_seq[None], B_ROBOT, L, TubeW.box(-w, w), H, np.ones(6), np.eye(2),
+                        np.ones((1, 4, 2)), H, np.ones(6))
+    for x, y in zip(out, ref):
+        np.testing.assert_array_equal(x, y)
+    K = L @ A_seq[0]
+    t1 = offline_tube(A_seq[0], B_ROBOT, K, box, np.zeros((1, 3)), 3)
+    t2 = offline_tube(A_seq[0], B_ROBOT, K, TubeW.box(-w, w), np.zeros((1, 3)), 3)
+    np.testing.assert_allclose(t1.support(3, H), t2.support(3, H), atol=1e-15)

@@ -121,6 +121,11 @@ class TubeW:
             return cls.box(lo, hi)
         return cls(center=np.zeros(V.shape[1]), vertices=V)
 
+    @classmethod
+    def of(cls, W) -> TubeW:
+        """``W`` itself if it is a :class:`TubeW`, else :meth:`from_polytope` of the polytope."""
+        return W if isinstance(W, cls) else cls.from_polytope(W)
+
     def support(self, D: np.ndarray) -> np.ndarray:
         """``h_W`` for directions ``D (k, n)`` → ``(k,)``. Exact."""
         if self.is_zonotope:
@@ -162,14 +167,16 @@ class Tube:
         return base + np.einsum("jqn,kn->jqk", self.images[i, :i], D).max(axis=1).sum(axis=0)
 
 
-def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W: TubeW) -> Tube:
+def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W) -> Tube:
     """Gains (23) and reachable sets (24) over a horizon, from ``R_0 = {0}``.
 
     Parameters
     ----------
     A_seq : (N, n, n) predicted system matrices ``A_{k..k+N-1}`` (Assumption 2.1).
-    B : (n, m); L : (m, n) the factor of :func:`gain_operator`; W : the uncertainty set.
+    B : (n, m); L : (m, n) the factor of :func:`gain_operator`; W : the uncertainty set (a
+    :class:`TubeW`, or a bounded :class:`~tubempc.sets.Polytope`: :meth:`TubeW.of`).
     """
+    W = TubeW.of(W)
     A_seq = np.asarray(A_seq, dtype=float)
     N, n, _ = A_seq.shape
     K = L @ A_seq  # (N, m, n), eq. (23)
@@ -326,7 +333,7 @@ def batch_offsets(
     A_seqs: np.ndarray,
     B: np.ndarray,
     L: np.ndarray,
-    W: TubeW,
+    W,
     H_x: np.ndarray,
     h_x: np.ndarray,
     H_u: np.ndarray,
@@ -352,6 +359,7 @@ def batch_offsets(
     K : (M, N, m, n) gains; A_cl : (M, N, n, n);
     hx_t : (M, N+1, r_x); hu_t : (M, N, r_u); hf_t : (M, r_f) — exact, as for one system.
     """
+    W = TubeW.of(W)
     A_seqs = np.asarray(A_seqs, dtype=float)
     h_us = np.asarray(h_us, dtype=float)
     M, N, n, _ = A_seqs.shape
@@ -415,15 +423,17 @@ def offline_tube(
     A_c: np.ndarray,
     B: np.ndarray,
     K: np.ndarray,
-    W: TubeW,
+    W,
     D_vertices: np.ndarray,
     N: int,
 ) -> Tube:
     """The offline comparison tube: ``R_{i+1} = (A_c + B K) R_i ⊕ D ⊕ W`` with a fixed ``K``.
 
     ``D ⊕ W`` enters as the point set of pairwise sums of ``D_vertices (d, n)`` and the vertices
-    of ``W`` (their support functions add, so the tube is exact for the set it bounds).
+    of ``W`` (their support functions add, so the tube is exact for the set it bounds). ``W``: a
+    :class:`TubeW` or a bounded :class:`~tubempc.sets.Polytope`.
     """
+    W = TubeW.of(W)
     A_c = np.asarray(A_c, float)
     n = A_c.shape[0]
     if W.is_zonotope:
