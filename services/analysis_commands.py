@@ -8,6 +8,7 @@ read and what was lost, and exit 0.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -84,6 +85,16 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
 def cmd_replay(args) -> int:
     if args.check:
         from . import replay
@@ -106,6 +117,13 @@ def cmd_replay(args) -> int:
                     + (f", resets at {d['resets']}" if d["resets"] else "")
                 )
             print(f"largest difference from the recorded commands: {result['max_abs_diff']!r}")
+        if not result["max_abs_diff"] <= args.tolerance:  # (a NaN difference fails too)
+            print(
+                f"tubempc replay: the rerun differs from the recorded commands by "
+                f"{result['max_abs_diff']!r} > --tolerance {args.tolerance!r}",
+                file=sys.stderr,
+            )
+            return 1
         return 0
     if not args.connect and not args.config and not args.listen:
         print("tubempc replay: error: give --connect ENDPOINT (or --check)", file=sys.stderr)
@@ -189,6 +207,10 @@ def add_subcommands(sub) -> None:
                    "largest difference from the recorded commands")  # fmt: skip
     p.add_argument("--artefact", metavar="FILE", help="with --check: the design artefact")
     p.add_argument("--controller", help="with --check: override the recorded controller name")
+    p.add_argument("--tolerance", type=_non_negative, default=1e-6, metavar="TOL",
+                   help="with --check: exit 1 when a rerun command differs by more (default "
+                   "1e-6; a lockstep run of one robot reproduces exactly, a batched fleet to the "
+                   "QP tolerance, ~1e-5)")
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_replay)

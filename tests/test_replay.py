@@ -112,3 +112,14 @@ def test_replay_keeps_the_recorded_timing_and_selects_topics(demo):
             assert counts == {"tubempc/r0/state": 20}
     finally:
         close()
+
+
+def test_check_cli_exits_1_beyond_the_tolerance(demo):
+    # LF answers the recorded online run's states differently: beyond any small tolerance
+    argv = [sys.executable, "-m", "services", "replay", str(demo), "--check", "--controller", "lf"]
+    out = subprocess.run(argv + ["--tolerance", "1e-6"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 1 and "--tolerance" in out.stderr, out.stderr
+    out = subprocess.run(argv + ["--tolerance", "1e9"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
