@@ -1,7 +1,11 @@
-"""Exports: a JSON MCAP for Foxglove (jsonschema schemas) and CSV per channel, round trips."""
+"""Exports: the Foxglove MCAP (JSON channels, the 3-D scene in well-known schemas, read by the
+TypeScript reader too) and CSV per channel, round trips."""
 
 import csv
 import json
+import shutil
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,29 +48,108 @@ def _originals(path):
     return [(x.topic, x.log_time_ns, x.publish_time_ns, x.message) for x in read_decoded(path)]
 
 
+WELL_KNOWN = {"foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.PosesInFrame",
+              "foxglove.Log"}  # fmt: skip
+RECORDED = {"tubempc/run/info", "tubempc/events/plant", "tubempc/r0/state", "tubempc/r0/diag",
+            INVALID_TOPIC}  # fmt: skip
+
+
+def _read(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        got = [(ch.topic, msg.log_time, msg.publish_time, msg.data, sc)
+               for sc, ch, msg in reader.iter_messages()]  # fmt: skip
+        meta = {r.name: r.metadata for r in reader.iter_metadata()}
+    return summary, got, meta
+
+
 def test_foxglove_export_round_trips(recording, tmp_path):
     out = tmp_path / "fox.mcap"
     result = export_foxglove(recording, out)
-    assert result.messages == 2 + 24 + 1 and result.skipped == 0
-    with open(out, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
-        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-        got = [(ch.topic, msg.log_time, msg.publish_time, json.loads(msg.data), sc.name)
-               for sc, ch, msg in reader.iter_messages()]  # fmt: skip
-        meta = {r.name: r.metadata for r in reader.iter_metadata()}
+    assert result.skipped == 0
+    summary, got, meta = _read(out)
+    encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
+    assert {t for t, e in encodings.items() if e == "json"} == RECORDED | {"/foxglove/r0/bounds"}
+    assert {s.name for s in summary.schemas.values() if s.encoding == "protobuf"} == WELL_KNOWN
     assert meta["tubempc.export"]["source_complete"] == "true"
+    assert meta["tubempc.export"]["scene"] == "true"
     assert "tubempc.recording" in meta
     originals = _originals(recording)
-    decoded = [g for g in got if g[0] != INVALID_TOPIC]
+    decoded = [(t, lt, json.loads(d), sc.name) for t, lt, _p, d, sc in got
+               if t in RECORDED and t != INVALID_TOPIC]  # fmt: skip
     assert len(decoded) == len(originals)
-    for (topic, log, pub, obj, schema), (t2, l2, p2, msg) in zip(decoded, originals):
-        assert (topic, log, pub, schema) == (t2, l2, p2, msg.SCHEMA)
+    assert sum(result.channels[t] for t in RECORDED) == len(originals) + 1
+    for (topic, log, obj, schema), (t2, l2, _p2, msg) in zip(decoded, originals):
+        assert (topic, log, schema) == (t2, l2, msg.SCHEMA)
         back = type(msg)(**{k: v for k, v in obj.items() if k not in ("_t", "_v")})
-        assert back == msg  # exact: JSON keeps float64 through repr
-    invalid = [g for g in got if g[0] == INVALID_TOPIC][0]
-    assert invalid[3]["reason"] == "not msgpack" and invalid[3]["payload_base64"] == "AAE="
+        assert back == msg  # exact: JSON keeps float64 through repr (seq and stamp_ns too)
+    invalid = json.loads([g for g in got if g[0] == INVALID_TOPIC][0][3])
+    assert invalid["reason"] == "not msgpack" and invalid["payload_base64"] == "AAE="
+
+
+def _decode_protobuf(schema, data):
+    """Decode a message with the FileDescriptorSet its schema carries (as Foxglove does)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    return cls.FromString(data)
+
+
+def test_foxglove_export_draws_the_robot_its_path_and_its_tube(recording, tmp_path):
+    from tubempc.analysis.scene import _error_to_world
+    from tubempc.scenario import build_reference
+
+    out = tmp_path / "fox.mcap"
+    export_foxglove(recording, out)
+    _summary, got, _meta = _read(out)
+    states = [x.message for x in read_decoded(recording) if x.topic == "tubempc/r0/state"]
+    diags = [x.message for x in read_decoded(recording) if x.topic == "tubempc/r0/diag"]
+    tfs = [_decode_protobuf(sc, d) for t, _l, _p, d, sc in got if t == "/tf"]
+    assert len(tfs) == len(states)
+    for tf, st in zip(tfs, states):
+        robot = [x for x in tf.transforms if x.child_frame_id == "r0"][0]
+        assert robot.parent_frame_id == "world"
+        assert (robot.translation.x, robot.translation.y) == (st.pose[0], st.pose[1])
+        assert np.isclose(2 * np.arctan2(robot.rotation.z, robot.rotation.w), st.pose[2])
+        assert {x.child_frame_id for x in tf.transforms} == {"r0", "r0/reference"}
+    ref = build_reference(load_scenario("smoke")).pose
+    path = [_decode_protobuf(sc, d) for t, _l, _p, d, sc in got if t == "/foxglove/path"]
+    line = path[0].entities[0].lines[0]
+    assert path[0].entities[0].id == "reference_path"
+    assert np.allclose([(p.x, p.y) for p in line.points], ref[:, :2])
+    scenes = [_decode_protobuf(sc, d) for t, _l, _p, d, sc in got if t == "/foxglove/r0/scene"]
+    ids = [e.id for s in scenes for e in s.entities]
+    assert ids.count("body") == len(states) and ids.count("tube") == len(diags)
+    tubes = [e for s in scenes for e in s.entities if e.id == "tube"]
+    for tube, d in zip(tubes, diags):
+        # the second loop is the tightened set E ⊖ R_N around the reference pose of step k
+        st = states[d.k]
+        b = d.tightened_x_b
+        corners = np.array([[-b[3], -b[4]], [b[0], -b[4]], [b[0], b[1]], [-b[3], b[1]]])
+        want = _error_to_world(corners, ref[d.k], st.pose[2])
+        assert np.allclose([(p.x, p.y) for p in tube.lines[1].points], want)
+        # a robot whose error is a corner of the set stands at that corner
+        c, s_ = np.cos(st.pose[2]), np.sin(st.pose[2])
+        e = np.array([[c, s_], [-s_, c]]) @ (ref[d.k, :2] - want[2])
+        assert np.allclose(e, [b[0], b[1]])
+    logs = [_decode_protobuf(sc, d) for t, _l, _p, d, sc in got if t == "/foxglove/log"]
+    assert [(x.name, x.message) for x in logs] == [("plant", "started: 1 robot")]
+
+
+def test_foxglove_export_without_run_info_has_the_json_channels_only(recording, tmp_path):
+    out = tmp_path / "fox.mcap"
+    result = export_foxglove(recording, out, topics=["tubempc/r0/*"])
+    assert set(result.channels) == {"tubempc/r0/state", "tubempc/r0/diag", "/foxglove/r0/bounds"}
+    summary, got, meta = _read(out)
+    assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+    assert meta["tubempc.export"]["scene"] == "false"
+    bounds = [json.loads(d) for t, _l, _p, d, _s in got if t == "/foxglove/r0/bounds"]
+    assert "e_max" not in bounds[0] and len(bounds[1]["tightened_max"]) == 3
 
 
 def test_foxglove_messages_validate_against_their_schemas(recording, tmp_path):
@@ -77,9 +160,12 @@ def test_foxglove_messages_validate_against_their_schemas(recording, tmp_path):
     seen = set()
     with open(out, "rb") as f:
         for schema, _channel, msg in make_reader(f).iter_messages():
+            if schema.encoding != "jsonschema":
+                continue
             jsonschema.validate(json.loads(msg.data), json.loads(schema.data))
             seen.add(schema.name)
-    assert {"tubempc.State", "tubempc.Diagnostics", "tubempc.RunInfo", "tubempc.Event"} <= seen
+    assert {"tubempc.State", "tubempc.Diagnostics", "tubempc.RunInfo", "tubempc.Event",
+            "tubempc.foxglove.Bounds"} <= seen  # fmt: skip
     with pytest.raises(jsonschema.ValidationError):
         bad = m.State(robot="r0", seq=0, stamp_ns=0, k=0, t=0.0, pose=[0, 0, 0],
                       slip_measured=[0, 0], V_applied=[0, 0], status="ok").to_dict()  # fmt: skip
@@ -89,7 +175,7 @@ def test_foxglove_messages_validate_against_their_schemas(recording, tmp_path):
 
 def test_foxglove_export_selects_topics_and_reads_truncated_sources(recording, tmp_path):
     result = export_foxglove(recording, tmp_path / "s.mcap", topics=["tubempc/*/state"])
-    assert result.channels == {"tubempc/r0/state": 12}
+    assert result.channels == {"tubempc/r0/state": 12}  # no run info: no scene
     cut = tmp_path / "cut.mcap"
     data = recording.read_bytes()
     cut.write_bytes(data[: len(data) * 2 // 3])
@@ -97,6 +183,39 @@ def test_foxglove_export_selects_topics_and_reads_truncated_sources(recording, t
     assert not result.source.complete
     with open(tmp_path / "c.mcap", "rb") as f:
         assert sum(1 for _ in make_reader(f).iter_messages()) == result.messages
+
+
+JS = Path(__file__).parent / "js"
+
+
+def test_the_typescript_reader_sees_the_scene(recording, tmp_path):
+    """@mcap/core (the reader Foxglove itself uses) reads the export: the well-known schemas,
+    and, decoded with the descriptors in the file, the path, the robot and the tube."""
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed")
+    assert (JS / "node_modules" / "@mcap" / "core").is_dir(), "run scripts/setup (npm ci)"
+    out = tmp_path / "fox.mcap"
+    export_foxglove(recording, out)
+    proc = subprocess.run([node, str(JS / "read_export.mjs"), str(out)], capture_output=True,
+                          text=True, timeout=120, check=True)  # fmt: skip
+    got = json.loads(proc.stdout)
+    assert WELL_KNOWN <= {s["name"] for s in got["schemas"] if s["encoding"] == "protobuf"}
+    ch = got["channels"]
+    assert ch["/tf"] == {"schema": "foxglove.FrameTransforms", "messageEncoding": "protobuf",
+                         "count": 12}  # fmt: skip
+    assert ch["tubempc/r0/state"]["messageEncoding"] == "json"
+    assert got["decoded"] == {t: c["count"] for t, c in ch.items()}
+    ent = got["entities"]
+    assert ent["/foxglove/path"]["reference_path"]["line_points"] == [20]
+    body = ent["/foxglove/r0/scene"]["body"]
+    assert body["frame_id"] == "r0" and body["cubes"] == 3 and body["updates"] == 12
+    tube = ent["/foxglove/r0/scene"]["tube"]
+    assert tube["frame_id"] == "world" and tube["line_points"] == [4, 4, 4]
+    assert tube["updates"] == 12
+    first, last, n = got["transforms"]["world->r0"]
+    assert n == 12 and first != last
+    assert got["logs"] == [{"name": "plant", "level": "INFO", "message": "started: 1 robot"}]
 
 
 def test_csv_export_round_trips(recording, tmp_path):

@@ -1,10 +1,12 @@
-"""Export a recording for other tools: Foxglove / mcap CLI (JSON messages) or CSV.
+"""Export a recording for other tools: Foxglove (an MCAP of JSON and well-known schemas) or CSV.
 
 Recordings carry msgpack payloads, which neither Foxglove nor the mcap CLI decode. They do decode
 ``json`` messages with ``jsonschema`` schemas, so :func:`export_foxglove` rewrites every message as
 the JSON of its payload map (:meth:`tubempc.messages.Message.to_dict`; the same fields, arrays as
-lists) under the schema of :func:`tubempc.messages.schema_json`, keeping topics, log and publish
-times, sequence numbers and metadata records. :func:`export_csv` writes one file per channel,
+lists) under the schema of :func:`tubempc.messages.schema_json`, keeping topics, log times and
+metadata records, and adds the 3-D scene in Foxglove's own schemas
+(:mod:`tubempc.analysis.scene`, the same conversion as the live ``tubempc foxglove`` service),
+written with the ``foxglove-sdk`` MCAP writer. :func:`export_csv` writes one file per channel,
 arrays flattened into columns (``pose_0, pose_1, pose_2``).
 
 Both read the source linearly (:func:`tubempc.recording.read_messages`), so a truncated recording
@@ -19,8 +21,6 @@ import dataclasses
 import json
 import os
 from pathlib import Path
-
-from mcap.writer import CompressionType, Writer
 
 from .. import __version__
 from .. import messages as m
@@ -105,11 +105,6 @@ def to_json_object(topic: str, data: bytes) -> tuple[str, dict]:
     return msg.SCHEMA, msg.to_dict()
 
 
-def _schema_bytes(name: str) -> bytes:
-    schema = INVALID_JSON_SCHEMA if name == INVALID_SCHEMA else m.schema_json(m.MESSAGE_TYPES[name])
-    return json.dumps(schema, sort_keys=True).encode()
-
-
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return b.exists() and os.path.samefile(a, b)
@@ -123,68 +118,77 @@ def export_foxglove(
     *,
     topics=None,
     compression: str = "zstd",
+    scenario=None,
 ) -> ExportResult:
-    """Write ``out``: an MCAP of ``json`` messages with ``jsonschema`` schemas (for Foxglove).
+    """Write ``out``: an MCAP for Foxglove, written with the ``foxglove-sdk`` writer.
 
-    Topics, log/publish times, sequence numbers and metadata records are kept; ``topics``
-    (key-expression patterns, :func:`~tubempc.analysis.load.topic_matches`) selects channels.
+    Every recorded message is kept as JSON on its own topic (``jsonschema`` schemas: plots of
+    errors, commands, slip and QP figures), and :class:`~tubempc.analysis.scene.SceneConverter`
+    adds Foxglove's well-known channels (``/tf``, the reference path, each robot's body, tube
+    and poses, the events as ``foxglove.Log``) when the recording's RunInfo (or ``scenario``)
+    gives the geometry. Log times, the payloads' own ``seq``/``stamp_ns`` and the metadata
+    records are kept; the SDK writes one time per message (publish time = log time) and its
+    own sequence per channel. ``topics`` (key-expression patterns,
+    :func:`~tubempc.analysis.load.topic_matches`) selects the recorded channels converted.
     The file is written beside ``out`` and renamed when finished, so ``out`` is never partial.
+    ``ExportResult.channels`` counts the messages of every channel written.
     """
+    import foxglove
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+    from .scene import FoxgloveSink, SceneConverter
+
     src = check_recording(path)
     out = Path(out)
     if _same_file(src, out):
         raise RecordingError(f"refusing to overwrite the source recording {src}")
-    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    comp = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
     if compression not in comp:
         raise RecordingError(f"compression must be one of {sorted(comp)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     it = read_messages(src)
-    schemas: dict[str, int] = {}
-    channels: dict[str, int] = {}
-    counts: dict[str, int] = {}
     skipped = 0
+    ctx = foxglove.Context()
+    sink = FoxgloveSink(ctx)
+    conv = SceneConverter(scenario)
     try:
-        with open(tmp, "wb") as f:
-            w = Writer(f, compression=comp[compression])
-            w.start(profile="", library=f"tubempc/{__version__} export")
-            for topic, log_ns, pub_ns, data in it:
+        options = MCAPWriteOptions(compression=comp[compression], profile="")
+        writer = foxglove.open_mcap(tmp, allow_overwrite=True, context=ctx,
+                                    writer_options=options)  # fmt: skip
+        try:
+            for topic, log_ns, _pub_ns, data in it:
                 if not topic_matches(topic, topics):
                     continue
                 try:
-                    name, obj = to_json_object(topic, data)
+                    outs = conv.convert(topic, data, log_ns)
                 except MessageError:
                     skipped += 1
                     continue
-                if name not in schemas:
-                    schemas[name] = w.register_schema(name, JSONSCHEMA, _schema_bytes(name))
-                if topic not in channels:
-                    channels[topic] = w.register_channel(topic, JSON_ENCODING, schemas[name])
-                w.add_message(
-                    channel_id=channels[topic],
-                    log_time=log_ns,
-                    publish_time=pub_ns,
-                    data=json.dumps(obj, separators=(",", ":"), allow_nan=False).encode(),
-                    sequence=int(obj.get("seq", 0)) & 0xFFFFFFFF,
-                )
-                counts[topic] = counts.get(topic, 0) + 1
+                for o in outs:
+                    sink.log(o)
             for name, meta in it.report.metadata.items():
-                w.add_metadata(name, meta)
-            w.add_metadata(
+                writer.write_metadata(name, dict(meta))
+            writer.write_metadata(
                 "tubempc.export",
                 {
                     "format": "foxglove",
+                    "writer": f"tubempc/{__version__} export",
                     "source": src.name,
                     "source_complete": str(it.report.complete).lower(),
                     "source_messages": str(it.report.messages),
                     "skipped": str(skipped),
+                    "scene": str(conv.has_scene).lower(),
                 },
             )
-            w.finish()
+        finally:
+            writer.close()
+            sink.close()
         os.replace(tmp, out)
     finally:
         if tmp.exists():
             tmp.unlink()
+    counts = {t: n for t, n in sink.counts.items() if n}
     return ExportResult([out], sum(counts.values()), skipped, counts, it.report)
 
 
