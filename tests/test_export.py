@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove_proto import decode
 from mcap.reader import make_reader
 
 from tubempc import messages as m
@@ -90,14 +91,7 @@ def test_foxglove_export_round_trips(recording, tmp_path):
 
 def _decode_protobuf(schema, data):
     """Decode a message with the FileDescriptorSet its schema carries (as Foxglove does)."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
-    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-    return cls.FromString(data)
+    return decode(schema.name, schema.data, data)
 
 
 def test_foxglove_export_draws_the_robot_its_path_and_its_tube(recording, tmp_path):
