@@ -51,6 +51,13 @@ def _role_config(text: str):
     return parse_role_config(text)
 
 
+def _host_port(text: str) -> tuple[str, int]:
+    """``--foxglove [HOST:]PORT``."""
+    from .foxglove import parse_host_port
+
+    return parse_host_port(text)
+
+
 def _duration(text: str) -> float:
     """A duration (in the option's unit), finite and >= 0."""
     value = float(text)
@@ -143,6 +150,23 @@ def cmd_recorder(args) -> int:
     return 0
 
 
+def cmd_foxglove(args) -> int:
+    from . import foxglove as viewer
+
+    stats = viewer.main(
+        config_from_args(args),
+        host=args.host,
+        port=args.port,
+        scenario=_scenario(args) if args.scenario else None,
+        robots=[r for r in (args.robots or "").split(",") if r],
+        queue_max=args.queue_max,
+        wait_viewer_s=args.wait_viewer,
+        backlog=args.backlog,
+    )
+    print(stats.to_json())
+    return 0
+
+
 def cmd_demo(args) -> int:
     from . import launcher
 
@@ -229,6 +253,49 @@ def add_subcommands(sub) -> None:
     p.set_defaults(func=cmd_recorder)
 
     p = sub.add_parser(
+        "foxglove",
+        help="service: serve the bus live to Foxglove (WebSocket, foxglove.websocket.v1)",
+        description="Subscribe to every tubempc key and serve the run to Foxglove over its "
+        "WebSocket protocol: the 3-D scene (robots, reference path, tubes) in Foxglove's "
+        "well-known schemas and every message as JSON, the same channels as `tubempc export "
+        "--format foxglove`. Open ws://HOST:PORT in Foxglove with the layout "
+        "deploy/foxglove/tubempc-layout.json.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: %(default)s)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (default: %(default)s)")
+    p.add_argument(
+        "--scenario",
+        default=None,
+        help="scenario of the run, for a viewer started after its run info (else taken from "
+        "the run info on the bus)",
+    )
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--horizon", type=int, help="override the scenario's horizon N")
+    p.add_argument("--robots", help="advertise these robots' channels at start (comma-separated)")
+    p.add_argument(
+        "--queue-max",
+        type=int,
+        default=1000,
+        help="samples waiting for conversion before new ones are dropped (default: %(default)s)",
+    )
+    p.add_argument(
+        "--wait-viewer",
+        type=_argument(_duration),
+        default=0.0,
+        metavar="SECONDS",
+        help="declare liveliness (which a plant requiring `foxglove` waits for) only once a "
+        "client subscribed, or after this long (default: %(default)s: at once)",
+    )
+    p.add_argument(
+        "--backlog",
+        type=int,
+        default=1024,
+        help="messages kept per slow client before the oldest are dropped (default: %(default)s)",
+    )
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_foxglove)
+
+    p = sub.add_parser(
         "demo",
         help="the distributed demo: router, design, recorder, controller(s), plant",
         description="Start every service as its own process on an embedded Zenoh router, run "
@@ -288,6 +355,22 @@ def add_subcommands(sub) -> None:
         help="kill (then restart) a service whose liveliness token has been gone this long "
         "while its process runs (frozen, or cut off; Zenoh drops a silent service's token "
         "after its lease, 10 s by default); 0: never (default: %(default)s)",
+    )
+    p.add_argument(
+        "--foxglove",
+        type=_argument(_host_port),
+        default=None,
+        metavar="[HOST:]PORT",
+        help="also start `tubempc foxglove` on this address (host 127.0.0.1 unless given): "
+        "watch the run live in Foxglove",
+    )
+    p.add_argument(
+        "--foxglove-wait",
+        type=_argument(_duration),
+        default=0.0,
+        metavar="SECONDS",
+        help="with --foxglove: the run starts once a Foxglove client subscribed, or after "
+        "this long (default: %(default)s: at once)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

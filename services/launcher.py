@@ -101,6 +101,10 @@ class DemoOptions:
     restart_backoff_s: float = 0.5
     hung_after_s: float = 2.0
     role_configs: dict = field(default_factory=dict)
+    foxglove: tuple | None = None
+    """``(host, port)`` of a live Foxglove viewer (``tubempc foxglove``) to start, or None."""
+    foxglove_wait_s: float = 0.0
+    """The plant waits for the viewer, which waits this long at most for a client."""
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -126,6 +130,8 @@ class DemoOptions:
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
             ],
+            foxglove=getattr(a, "foxglove", None),
+            foxglove_wait_s=getattr(a, "foxglove_wait", 0.0) or 0.0,
         )
 
 
@@ -470,6 +476,30 @@ def run_demo(opt: DemoOptions) -> dict:
                 opt.restart,
                 token="designer",
             )
+            viewer = []
+            if opt.foxglove is not None:
+                # the live viewer: the same key space as the recorder (and its role's
+                # configuration), its channels advertised for the fleet before step 0
+                fox_host, fox_port = opt.foxglove
+                child(
+                    "foxglove",
+                    service_argv(
+                        "foxglove",
+                        *role("recorder"),
+                        *common,
+                        "--host",
+                        str(fox_host),
+                        "--port",
+                        str(int(fox_port)),
+                        "--robots",
+                        ",".join(f"r{j}" for j in range(opt.robots)),
+                        "--wait-viewer",
+                        str(opt.foxglove_wait_s),
+                        *extra.get("foxglove", []),
+                    ),
+                    opt.restart,
+                )
+                viewer = ["foxglove"]
             ctrl_names = []
             for i in range(opt.controllers):
                 name = "controller" if opt.controllers == 1 else f"controller{i}"
@@ -500,12 +530,14 @@ def run_demo(opt: DemoOptions) -> dict:
                 "--speed",
                 str(opt.speed),
                 "--require",
-                ",".join([*ctrl_names, "recorder", "designer"]),
+                ",".join([*ctrl_names, "recorder", "designer", *viewer]),
                 *opt.extra_plant_args,
                 *extra.get("plant", []),
             ]
             if opt.max_steps is not None:
                 plant_args += ["--max-steps", str(opt.max_steps)]
+            if viewer:  # the viewer may wait for a client before it announces itself
+                plant_args += ["--wait-peers", str(max(60.0, opt.foxglove_wait_s + 30.0))]
             plant = child("plant", service_argv("plant", *plant_args), False)
             log("started", json.dumps({k: c.argv for k, c in children.items()}))
             pending = list(faults)
@@ -564,9 +596,11 @@ def run_demo(opt: DemoOptions) -> dict:
             log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
             # the plant published "done"; give the recorder a moment to receive everything
             time.sleep(0.3)
-            for name in [*ctrl_names, "design", "recorder"]:
+            for name in [*ctrl_names, "design", *viewer, "recorder"]:
                 code = children[name].stop()
                 result["services"][name] = {"exit": code, "restarts": children[name].restarts}
+            if viewer:
+                result["foxglove"] = _last_json_line(children["foxglove"].log_path)
             log("stopped", json.dumps(result["services"]))
         if "router" in children:
             code = children["router"].stop()
@@ -613,6 +647,19 @@ def run_demo(opt: DemoOptions) -> dict:
         result["error"] = result.get("error", "no recording was written")
     (out / "demo.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _last_json_line(path: Path) -> dict | None:
+    """The last line of a service's log that is a JSON object (the statistics it prints)."""
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("{"):
+            with contextlib.suppress(ValueError):
+                return json.loads(line)
+    return None
 
 
 def _figures(run, out: Path) -> list[str]:

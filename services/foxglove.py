@@ -1,0 +1,247 @@
+"""The live viewer service: the project's keys on Zenoh, served to Foxglove over its WebSocket
+protocol (``foxglove.websocket.v1``, the ``foxglove-sdk`` server).
+
+A recipe like the recorder's: open a session, subscribe to ``tubempc/**`` with a callback that
+only hands each sample to a bounded queue (a sample that finds the queue full is dropped and
+counted: the bus, and so the control loop, never waits for a viewer), start the WebSocket
+server, and in this service's own loop feed every sample to
+:class:`tubempc.analysis.scene.SceneConverter` (the conversion of the export) and log what it
+returns on the server's channels. A viewer that reads slowly loses messages inside the server
+(its per-client backlog keeps the newest), one that is absent costs only the conversion.
+
+Binds to 127.0.0.1 unless told otherwise. With ``robots`` known (the demo passes them) every
+channel is advertised at start, so a client can subscribe before the first step; with
+``wait_viewer_s`` the service declares its liveliness token (which the demo's plant waits for)
+only once a client subscribed, or that long has passed: a viewer then sees the run from its
+first step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import foxglove
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.analysis.scene import (
+    LOG,
+    LOG_TOPIC,
+    PATH_TOPIC,
+    SCENE_UPDATE,
+    TF_TOPIC,
+    FoxgloveSink,
+    SceneConverter,
+    robot_topics,
+)
+from tubempc.errors import MessageError
+from tubempc.scenario import Scenario
+
+from . import bus
+from .common import EventLog
+
+__all__ = ["SERVICE", "ViewerStats", "main", "parse_host_port"]
+
+SERVICE = "foxglove"
+_log = logging.getLogger("tubempc.foxglove")
+REPORT_S = 1.0
+"""Shortest interval between two ``dropped`` Events [s]."""
+
+
+def parse_host_port(text: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
+    """``"[HOST:]PORT"`` → ``(host, port)``; the host defaults to 127.0.0.1 (``[::1]:P`` for
+    IPv6). Raises ValueError for anything else."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep:
+        host = default_host
+    host = host.strip("[]") if host.startswith("[") else host
+    if not port.isdigit() or not 0 <= int(port) <= 65535 or (sep and not host):
+        raise ValueError(f"expected [HOST:]PORT with PORT in 0..65535, got {text!r}")
+    return host, int(port)
+
+
+@dataclass
+class ViewerStats:
+    """What one run of the service did.
+
+    received : samples the Zenoh callback got. dropped : samples it dropped because the queue
+    held ``queue_max`` (the service's loop was behind). invalid : samples that did not decode.
+    converted : samples converted. sent : Foxglove messages logged to the server (a slow
+    client may still lose some inside the server, which keeps its newest ``backlog``).
+    subscriptions : client subscriptions seen. channels : messages logged per topic.
+    """
+
+    host: str = ""
+    port: int = 0
+    queue_max: int = 0
+    received: int = 0
+    dropped: int = 0
+    invalid: int = 0
+    converted: int = 0
+    sent: int = 0
+    subscriptions: int = 0
+    waited_for_viewer_s: float = 0.0
+    started_ns: int = 0
+    stopped_ns: int = 0
+    channels: dict = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+class _Intake:
+    """The Zenoh callback: hands ``(key, payload, receive time)`` to a bounded queue, nothing
+    else (no decoding, no waiting); a full queue drops the sample and counts it."""
+
+    def __init__(self, queue_max: int):
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue_max = int(queue_max)
+        self._lock = threading.Lock()
+        self.received = 0
+        self.dropped = 0
+
+    def __call__(self, sample: Any) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        with self._lock:
+            self.received += 1
+            if self.queue.qsize() >= self.queue_max:
+                self.dropped += 1
+                return
+        self.queue.put(item)
+
+
+class _Listener:
+    """The server's callbacks (on its threads): count subscriptions, note the first."""
+
+    def __init__(self) -> None:
+        self.subscribed = threading.Event()
+        self.subscriptions = 0
+        self._lock = threading.Lock()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self.subscriptions += 1
+        self.subscribed.set()
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        return None
+
+
+def _declare_channels(sink: FoxgloveSink, robots: Sequence[str]) -> None:
+    """Advertise the channels of a run of ``robots`` now (else each appears with its first
+    message, too late for a client to subscribe before it)."""
+    from tubempc.analysis.scene import FRAME_TRANSFORMS
+
+    sink.declare(TF_TOPIC, FRAME_TRANSFORMS)
+    sink.declare(PATH_TOPIC, SCENE_UPDATE)
+    sink.declare(LOG_TOPIC, LOG)
+    sink.declare(keys.RUN_INFO, m.RunInfo.SCHEMA)
+    for r in robots:
+        for topic, schema in robot_topics(r).items():
+            sink.declare(topic, schema)
+        for key in (keys.state(r), keys.cmd(r), keys.diag(r)):
+            sink.declare(key, keys.message_type_for_key(key).SCHEMA)
+
+
+def main(
+    conf: Any,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    scenario: Scenario | None = None,
+    robots: Sequence[str] = (),
+    queue_max: int = 1000,
+    wait_viewer_s: float = 0.0,
+    backlog: int = 1024,
+    stop_event: threading.Event | None = None,
+    ready_event: threading.Event | None = None,
+    service: str = SERVICE,
+) -> ViewerStats:
+    """Serve ``tubempc/**`` to Foxglove clients on ``ws://host:port`` until ``stop_event`` is
+    set (or SIGINT/SIGTERM when it is ``None``); returns the :class:`ViewerStats`.
+
+    ``scenario`` gives the geometry until a RunInfo arrives (a viewer started mid-run).
+    ``robots`` are advertised at start. ``wait_viewer_s``: wait this long at most for a client
+    to subscribe before declaring the liveliness token. ``backlog``: messages the server keeps
+    per client before it drops the oldest. ``ready_event`` is set when the token is declared.
+    """
+    service = m.check_name(service, "service", reserved=False)
+    robots = [keys.check_robot(r) for r in robots]
+    with bus.open_session(conf) as session:
+        stop = stop_event if stop_event is not None else bus.install_stop_handler()
+        ctx = foxglove.Context()
+        listener = _Listener()
+        server = foxglove.start_server(name="tubempc", host=host, port=int(port), context=ctx,
+                                       server_listener=listener,
+                                       message_backlog_size=int(backlog))  # fmt: skip
+        stats = ViewerStats(host=host, port=server.port, queue_max=int(queue_max),
+                            started_ns=time.time_ns())  # fmt: skip
+        sink = FoxgloveSink(ctx)
+        conv = SceneConverter(scenario)
+        intake = _Intake(queue_max)
+        subscriber = None
+        token = None
+        log = EventLog(session, service)
+        try:
+            _declare_channels(sink, robots)
+            subscriber = session.declare_subscriber(keys.ALL, intake)
+            if wait_viewer_s > 0:
+                t0 = time.monotonic()
+                deadline = t0 + float(wait_viewer_s)
+                while not listener.subscribed.wait(0.05):
+                    if time.monotonic() > deadline or stop.is_set():
+                        break
+                if listener.subscribed.is_set():
+                    stop.wait(0.3)  # a client subscribes to its channels in a burst
+                stats.waited_for_viewer_s = round(time.monotonic() - t0, 3)
+            token = bus.declare_alive(session, service)
+            url = f"ws://{host}:{stats.port}"
+            log("started", f"serving Foxglove on {url} (queue {queue_max})")
+            _log.info("serving Foxglove on %s", url)
+            if ready_event is not None:
+                ready_event.set()
+            reported, last_report = 0, 0.0
+            while not stop.is_set():
+                try:
+                    item = intake.queue.get(timeout=0.1)
+                except queue.Empty:
+                    item = None
+                if item is not None:
+                    key, payload, recv_ns = item
+                    try:
+                        outs = conv.convert(key, payload, recv_ns)
+                    except MessageError:
+                        stats.invalid += 1
+                        outs = []
+                    else:
+                        stats.converted += 1
+                    for o in outs:
+                        sink.log(o)
+                    stats.sent += len(outs)
+                now = time.monotonic()
+                if intake.dropped > reported and now - last_report >= REPORT_S:
+                    n, reported, last_report = intake.dropped - reported, intake.dropped, now
+                    log("dropped", f"{n} samples dropped (queue of {queue_max} full)")
+                    _log.warning("%d samples dropped (queue full)", n)
+        finally:
+            if subscriber is not None:
+                subscriber.undeclare()
+            stats.received, stats.dropped = intake.received, intake.dropped
+            stats.subscriptions = listener.subscriptions
+            stats.channels = {t: n for t, n in sink.counts.items() if n}
+            stats.stopped_ns = time.time_ns()
+            server.stop()
+            sink.close()
+            text = {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
+            log("stopped", json.dumps(text, sort_keys=True))
+            if token is not None:
+                token.undeclare()
+    return stats

@@ -1,0 +1,187 @@
+"""The live viewer: `tubempc demo --foxglove` watched by a real Foxglove WebSocket client (the
+`websockets` package speaking foxglove.websocket.v1), from the first step to the last."""
+
+import asyncio
+import base64
+import json
+import struct
+import subprocess
+import time
+import types
+
+import pytest
+from foxglove_proto import decode
+
+from services import foxglove as viewer
+from services.launcher import free_port, service_argv
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+"""What the foxglove-sdk 0.30 server speaks: the same protocol as foxglove.websocket.v1 under a
+new name (it refuses a client that offers the old name only, see the test below)."""
+OLD_SUBPROTOCOL = "foxglove.websocket.v1"
+MESSAGE_DATA = 0x01  # binary opcode: subscription id (u32 LE), log time (u64 LE), payload
+
+
+async def _watch(port: int, *, until_done: str, timeout_s: float) -> dict:
+    """Connect (retrying until the server is up), subscribe to every channel advertised (also
+    those advertised later), and collect messages until the server goes away (at most 5 s
+    after a State with status "done" arrived on ``until_done``) or ``timeout_s`` passes."""
+    import websockets
+
+    deadline = time.monotonic() + timeout_s
+    ws = None
+    while ws is None:
+        try:
+            ws = await websockets.connect(
+                f"ws://127.0.0.1:{port}",
+                subprotocols=[OLD_SUBPROTOCOL, SUBPROTOCOL],
+                max_size=None,
+                open_timeout=5,
+            )
+        except (OSError, asyncio.TimeoutError, websockets.InvalidHandshake):
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    got = {"subprotocol": ws.subprotocol, "server_info": None, "channels": {}, "messages": {}}
+    subs: dict[int, dict] = {}
+    next_sub = 1
+    try:
+        while time.monotonic() < deadline:
+            try:
+                left = max(0.1, deadline - time.monotonic())
+                frame = await asyncio.wait_for(ws.recv(), timeout=left)
+            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+                break
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "serverInfo":
+                    got["server_info"] = msg
+                elif msg["op"] == "advertise":
+                    new = []
+                    for ch in msg["channels"]:
+                        got["channels"][ch["id"]] = ch
+                        subs[next_sub] = ch
+                        new.append({"id": next_sub, "channelId": ch["id"]})
+                        next_sub += 1
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                continue
+            if frame[0] != MESSAGE_DATA:
+                continue
+            sub_id, log_ns = struct.unpack_from("<IQ", frame, 1)
+            ch = subs[sub_id]
+            payload = bytes(frame[13:])
+            got["messages"].setdefault(ch["topic"], []).append((log_ns, payload))
+            if ch["topic"] == until_done and json.loads(payload).get("status") == "done":
+                # the rest of that step (its scene follows its JSON) until the server closes
+                deadline = min(deadline, time.monotonic() + 5.0)
+    finally:
+        await ws.close()
+    return got
+
+
+def _decoded(got: dict, topic: str) -> list:
+    """The messages of ``topic``, decoded by the schema its advertisement carried."""
+    ch = next(c for c in got["channels"].values() if c["topic"] == topic)
+    if ch["encoding"] == "json":
+        return [json.loads(p) for _t, p in got["messages"].get(topic, [])]
+    assert ch["encoding"] == "protobuf" and ch.get("schemaEncoding", "protobuf") == "protobuf"
+    fds = base64.b64decode(ch["schema"])
+    return [decode(ch["schemaName"], fds, p) for _t, p in got["messages"].get(topic, [])]
+
+
+@pytest.mark.network
+def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_path):
+    port = free_port()
+    out = tmp_path / "demo"
+    demo = subprocess.Popen(
+        service_argv("demo", "--scenario", "smoke", "--out", str(out), "--no-report",
+                     "--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", "60", "--json",
+                     "--timeout", "240"),  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        got = asyncio.run(_watch(port, until_done="tubempc/r0/state", timeout_s=180))
+        stdout, stderr = demo.communicate(timeout=240)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait(10)
+    assert demo.returncode == 0, stderr[-3000:]
+    result = json.loads(stdout)
+    assert got["subprotocol"] == SUBPROTOCOL and got["server_info"]["name"] == "tubempc"
+    advertised = {c["topic"]: c["schemaName"] for c in got["channels"].values()}
+    for topic, schema in {"/tf": "foxglove.FrameTransforms",
+                          "/foxglove/path": "foxglove.SceneUpdate",
+                          "/foxglove/r0/scene": "foxglove.SceneUpdate",
+                          "/foxglove/r0/poses": "foxglove.PosesInFrame",
+                          "/foxglove/log": "foxglove.Log",
+                          "tubempc/r0/state": "tubempc.State",
+                          "tubempc/r0/cmd": "tubempc.Command"}.items():  # fmt: skip
+        assert advertised.get(topic) == schema, topic
+    # every step, from the first to the last ("done"), as JSON and as a transform
+    states = _decoded(got, "tubempc/r0/state")
+    steps = result["metrics"]["steps"]
+    assert [s["k"] for s in states] == list(range(steps + 1))
+    assert states[-1]["status"] == "done"
+    tfs = _decoded(got, "/tf")
+    robot = [t for tf in tfs for t in tf.transforms if t.child_frame_id == "r0"]
+    assert len(robot) == len(states)
+    for t, s in zip(robot, states):
+        assert t.parent_frame_id == "world"
+        assert (t.translation.x, t.translation.y) == (s["pose"][0], s["pose"][1])
+    xs = {(t.translation.x, t.translation.y) for t in robot}
+    assert len(xs) == len(robot)  # the robot moves: every pose differs
+    # the scene: the robot's body at every state, its tube at every step, the reference path
+    scenes = _decoded(got, "/foxglove/r0/scene")
+    bodies = [e for s in scenes for e in s.entities if e.id == "body"]
+    tubes = [e for s in scenes for e in s.entities if e.id == "tube"]
+    assert [b.texts[0].text for b in bodies] == [f"r0 k={s['k']}" for s in states]
+    assert all(b.frame_id == "r0" and len(b.cubes) == 3 for b in bodies)
+    assert len(tubes) == steps and all(len(t.lines) == 3 for t in tubes)
+    assert len({tuple((p.x, p.y) for p in t.lines[1].points) for t in tubes}) == steps
+    path = _decoded(got, "/foxglove/path")
+    assert path and path[0].entities[0].id == "reference_path"
+    assert len(path[0].entities[0].lines[0].points) == steps + 1
+    logs = _decoded(got, "/foxglove/log")
+    assert any(x.name == "plant" and x.message.startswith("started") for x in logs)
+    # the service's own account
+    stats = result["foxglove"]
+    assert stats["dropped"] == 0 and stats["invalid"] == 0
+    assert stats["subscriptions"] >= len(advertised) - 5  # (some advertised after our count)
+    assert stats["channels"]["/tf"] == len(states)
+    assert result["services"]["foxglove"]["exit"] == 0
+
+
+def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
+    intake = viewer._Intake(queue_max=3)
+    payload = types.SimpleNamespace(to_bytes=lambda: b"x")
+    for i in range(10):
+        intake(types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}", payload=payload))
+    assert intake.received == 10 and intake.dropped == 7 and intake.queue.qsize() == 3
+    assert intake.queue.get()[0] == "tubempc/r0/state0"  # the oldest kept, the newest dropped
+
+
+def test_host_port():
+    assert viewer.parse_host_port("8765") == ("127.0.0.1", 8765)
+    assert viewer.parse_host_port("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    assert viewer.parse_host_port("[::1]:9000") == ("::1", 9000)
+    for bad in ("", "x", ":80", "127.0.0.1:99999", "host:port"):
+        with pytest.raises(ValueError):
+            viewer.parse_host_port(bad)
+
+
+def test_demo_and_foxglove_command_lines(capsys):
+    from services.cli import build_parser, main
+    from services.launcher import DemoOptions
+
+    args = build_parser().parse_args(["demo", "--foxglove", "9000", "--foxglove-wait", "5"])
+    opt = DemoOptions.from_args(args)
+    assert opt.foxglove == ("127.0.0.1", 9000) and opt.foxglove_wait_s == 5.0
+    assert DemoOptions.from_args(build_parser().parse_args(["demo"])).foxglove is None
+    with pytest.raises(SystemExit) as e:
+        main(["demo", "--foxglove", "host:port"])
+    assert e.value.code == 2 and "[HOST:]PORT" in capsys.readouterr().err
+    args = build_parser().parse_args(["foxglove", "--connect", "tcp/127.0.0.1:7447"])
+    assert (args.host, args.port, args.wait_viewer) == ("127.0.0.1", 8765, 0.0)
