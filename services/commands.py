@@ -162,6 +162,7 @@ def cmd_foxglove(args) -> int:
         queue_max=args.queue_max,
         wait_viewer_s=args.wait_viewer,
         backlog=args.backlog,
+        nice=args.nice,
     )
     print(stats.to_json())
     return 0
@@ -291,6 +292,13 @@ def add_subcommands(sub) -> None:
         type=int,
         default=1024,
         help="messages kept per slow client before the oldest are dropped (default: %(default)s)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="lower the service's CPU priority by this much, so the control loop is scheduled "
+        "first on a busy machine; 0: leave it (default: %(default)s)",
     )
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_foxglove)

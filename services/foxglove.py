@@ -18,9 +18,11 @@ first step.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -76,7 +78,8 @@ class ViewerStats:
     held ``queue_max`` (the service's loop was behind). invalid : samples that did not decode.
     converted : samples converted. sent : Foxglove messages logged to the server (a slow
     client may still lose some inside the server, which keeps its newest ``backlog``).
-    subscriptions : client subscriptions seen. channels : messages logged per topic.
+    subscriptions : client subscriptions seen. cpu_s : CPU time of the process (every thread:
+    Zenoh's, the server's, the loop) [s]. channels : messages logged per topic.
     """
 
     host: str = ""
@@ -89,6 +92,7 @@ class ViewerStats:
     sent: int = 0
     subscriptions: int = 0
     waited_for_viewer_s: float = 0.0
+    cpu_s: float = 0.0
     started_ns: int = 0
     stopped_ns: int = 0
     channels: dict = field(default_factory=dict)
@@ -161,6 +165,7 @@ def main(
     queue_max: int = 1000,
     wait_viewer_s: float = 0.0,
     backlog: int = 1024,
+    nice: int = 10,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
     service: str = SERVICE,
@@ -172,9 +177,15 @@ def main(
     ``robots`` are advertised at start. ``wait_viewer_s``: wait this long at most for a client
     to subscribe before declaring the liveliness token. ``backlog``: messages the server keeps
     per client before it drops the oldest. ``ready_event`` is set when the token is declared.
+    ``nice``: added to the process's nice value before any thread starts (Zenoh's and the
+    server's inherit it), so that on a busy machine the scheduler serves the control loop's
+    processes first; 0 leaves it.
     """
     service = m.check_name(service, "service", reserved=False)
     robots = [keys.check_robot(r) for r in robots]
+    if nice:
+        with contextlib.suppress(OSError):
+            os.nice(int(nice))
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         ctx = foxglove.Context()
@@ -238,6 +249,7 @@ def main(
             stats.subscriptions = listener.subscriptions
             stats.channels = {t: n for t, n in sink.counts.items() if n}
             stats.stopped_ns = time.time_ns()
+            stats.cpu_s = round(time.process_time(), 3)
             server.stop()
             sink.close()
             text = {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}

@@ -2,7 +2,8 @@
 
 ``run_demo`` opens a Zenoh session in router mode in this process (the embedded router; or
 connects to an external one), starts ``tubempc recorder``, ``tubempc design``,
-``tubempc controller`` (one or more) and ``tubempc plant`` as child processes, supervises them
+``tubempc controller`` (one or more), with ``foxglove`` set the live viewer ``tubempc foxglove``,
+and ``tubempc plant`` as child processes, supervises them
 (a service other than the plant that dies is restarted with backoff, and the restart is an
 event on the record), waits for the plant to finish the scenario, stops the others with
 SIGTERM, and analyses the recording. Everything lands in the output directory.
