@@ -6,6 +6,7 @@ import base64
 import json
 import struct
 import subprocess
+import threading
 import time
 import types
 
@@ -185,3 +186,74 @@ def test_demo_and_foxglove_command_lines(capsys):
     assert e.value.code == 2 and "[HOST:]PORT" in capsys.readouterr().err
     args = build_parser().parse_args(["foxglove", "--connect", "tcp/127.0.0.1:7447"])
     assert (args.host, args.port, args.wait_viewer) == ("127.0.0.1", 8765, 0.0)
+
+
+async def _stall(port: int, done: threading.Event, timeout_s: float) -> dict:
+    """A client that subscribes to every channel advertised at first, then reads nothing
+    until ``done`` (a viewer that froze)."""
+    import websockets
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],
+                                          max_size=None, open_timeout=5)  # fmt: skip
+            break
+        except (OSError, asyncio.TimeoutError, websockets.InvalidHandshake):
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    channels = 0
+    try:
+        while channels == 0 and time.monotonic() < deadline:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=10))
+            if msg["op"] == "advertise":
+                subs = [{"id": i + 1, "channelId": c["id"]} for i, c in enumerate(msg["channels"])]
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                channels = len(subs)
+        while not done.is_set() and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)  # read nothing: the server's backlog for us fills
+    finally:
+        ws.transport.abort()
+    return {"channels": channels}
+
+
+@pytest.mark.network
+def test_a_frozen_viewer_costs_the_loop_no_step(tmp_path):
+    """A client that stops reading: the server drops its oldest messages (a small backlog), the
+    run completes every step with a command answering it, and nothing waits on the viewer."""
+    import threading
+
+    from services.launcher import DemoOptions, run_demo
+
+    port = free_port()
+    done = threading.Event()
+    box = {}
+
+    def demo():
+        try:
+            box["result"] = run_demo(DemoOptions(
+                scenario="challenging", out=str(tmp_path / "demo"), timeout_s=300, report=False,
+                foxglove=("127.0.0.1", port), foxglove_wait_s=60,
+                extra_args={"foxglove": ["--backlog", "16"]}))  # fmt: skip
+        finally:
+            done.set()
+
+    t = threading.Thread(target=demo, daemon=True)
+    t.start()
+    client = asyncio.run(_stall(port, done, timeout_s=400))
+    t.join(60)
+    result = box["result"]
+    assert result["ok"], result.get("error")
+    assert client["channels"] > 10
+    met = result["metrics"]
+    from tubempc.analysis.load import load
+    from tubempc.scenario import build_reference, load_scenario
+
+    assert met["steps"] == len(build_reference(load_scenario("challenging"))) - 1
+    assert met["infeasible_steps"] == 0
+    r0 = load(result["recording"]).summary()["per_robot"]["r0"]
+    assert r0["unanswered_steps"] == [] and r0["safe_stop_steps"] == []
+    stats = result["foxglove"]
+    assert stats["subscriptions"] == client["channels"] and stats["dropped"] == 0
+    assert stats["sent"] > 16 * client["channels"]  # far more than the backlog could hold
