@@ -109,6 +109,7 @@ def run_case(case: str, scenario: str, robots: int, out: Path, clock: str = "loc
         "case": case,
         "wall_s": round(wall, 2),
         "loop_latency_ms": lat,
+        "loop_latency_max_step": {r: per[r]["loop_latency_max_step"] for r in sorted(per)},
         "controller_step_ms": step,
         "messages": analysis["recording"].get("messages"),
         "viewer": result.get("foxglove"),

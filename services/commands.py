@@ -163,6 +163,7 @@ def cmd_foxglove(args) -> int:
         wait_viewer_s=args.wait_viewer,
         backlog=args.backlog,
         nice=args.nice,
+        defer_s=args.defer_ms * 1e-3,
     )
     print(stats.to_json())
     return 0
@@ -299,6 +300,13 @@ def add_subcommands(sub) -> None:
         default=10,
         help="lower the service's CPU priority by this much, so the control loop is scheduled "
         "first on a busy machine; 0: leave it (default: %(default)s)",
+    )
+    p.add_argument(
+        "--defer-ms",
+        type=_argument(_duration),
+        default=10.0,
+        help="convert a sample once it is this old [ms], so that the viewer's work does not "
+        "run while the controller answers the same state (default: %(default)s)",
     )
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_foxglove)

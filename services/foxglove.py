@@ -166,6 +166,7 @@ def main(
     wait_viewer_s: float = 0.0,
     backlog: int = 1024,
     nice: int = 10,
+    defer_s: float = 0.01,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
     service: str = SERVICE,
@@ -179,10 +180,12 @@ def main(
     per client before it drops the oldest. ``ready_event`` is set when the token is declared.
     ``nice``: added to the process's nice value before any thread starts (Zenoh's and the
     server's inherit it), so that on a busy machine the scheduler serves the control loop's
-    processes first; 0 leaves it.
+    processes first; 0 leaves it. ``defer_s``: a sample is converted once it is this old, so
+    that the conversion of a state does not run while the controller answers it.
     """
     service = m.check_name(service, "service", reserved=False)
     robots = [keys.check_robot(r) for r in robots]
+    defer_ns = int(max(0.0, float(defer_s)) * 1e9)
     if nice:
         with contextlib.suppress(OSError):
             os.nice(int(nice))
@@ -227,6 +230,12 @@ def main(
                     item = None
                 if item is not None:
                     key, payload, recv_ns = item
+                    # converting the moment a state arrives would compete for the CPU with the
+                    # controller stepping on that very state: wait until the sample is a little
+                    # older (the loop's answer has gone by then; a viewer does not notice)
+                    wait_ns = recv_ns + defer_ns - time.time_ns()
+                    if wait_ns > 0:
+                        stop.wait(wait_ns * 1e-9)
                     try:
                         outs = conv.convert(key, payload, recv_ns)
                     except MessageError:
