@@ -75,7 +75,9 @@ class ViewerStats:
     """What one run of the service did.
 
     received : samples the Zenoh callback got. dropped : samples it dropped because the queue
-    held ``queue_max`` (the service's loop was behind). invalid : samples that did not decode.
+    held ``queue_max`` (the service's loop was behind). seq_gaps : samples missing before the
+    service got them (the publishers' ``seq`` skipped: lost on the way, e.g. dropped by the
+    router for a link that fell behind, or by the intake). invalid : samples that did not decode.
     converted : samples converted. sent : Foxglove messages logged to the server (a slow
     client may still lose some inside the server, which keeps its newest ``backlog``).
     subscriptions : client subscriptions seen. cpu_s : CPU time of the process (every thread:
@@ -87,6 +89,7 @@ class ViewerStats:
     queue_max: int = 0
     received: int = 0
     dropped: int = 0
+    seq_gaps: int = 0
     invalid: int = 0
     converted: int = 0
     sent: int = 0
@@ -192,20 +195,25 @@ def main(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         ctx = foxglove.Context()
+        sink = FoxgloveSink(ctx)
+        # declared before the server starts: a client's first advertisement lists them all
+        _declare_channels(sink, robots)
         listener = _Listener()
-        server = foxglove.start_server(name="tubempc", host=host, port=int(port), context=ctx,
-                                       server_listener=listener,
-                                       message_backlog_size=int(backlog))  # fmt: skip
+        try:
+            server = foxglove.start_server(name="tubempc", host=host, port=int(port),
+                                           context=ctx, server_listener=listener,
+                                           message_backlog_size=int(backlog))  # fmt: skip
+        except RuntimeError as e:  # the SDK's error: a port in use, an address not here
+            sink.close()
+            raise OSError(f"cannot serve Foxglove on {host}:{port}: {e}") from e
         stats = ViewerStats(host=host, port=server.port, queue_max=int(queue_max),
                             started_ns=time.time_ns())  # fmt: skip
-        sink = FoxgloveSink(ctx)
         conv = SceneConverter(scenario)
         intake = _Intake(queue_max)
         subscriber = None
         token = None
         log = EventLog(session, service)
         try:
-            _declare_channels(sink, robots)
             subscriber = session.declare_subscriber(keys.ALL, intake)
             if wait_viewer_s > 0:
                 t0 = time.monotonic()
@@ -223,6 +231,7 @@ def main(
             if ready_event is not None:
                 ready_event.set()
             reported, last_report = 0, 0.0
+            seq_last: dict[str, int] = {}
             while not stop.is_set():
                 try:
                     item = intake.queue.get(timeout=0.1)
@@ -243,6 +252,13 @@ def main(
                         outs = []
                     else:
                         stats.converted += 1
+                        msg = conv.last
+                        if msg is not None:
+                            last = seq_last.get(key)
+                            if last is not None and msg.seq > last + 1:
+                                stats.seq_gaps += msg.seq - last - 1
+                            if last is None or msg.seq > last:
+                                seq_last[key] = msg.seq
                     for o in outs:
                         sink.log(o)
                     stats.sent += len(outs)

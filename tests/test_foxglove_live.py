@@ -149,7 +149,7 @@ def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_pa
     assert any(x.name == "plant" and x.message.startswith("started") for x in logs)
     # the service's own account
     stats = result["foxglove"]
-    assert stats["dropped"] == 0 and stats["invalid"] == 0
+    assert stats["dropped"] == 0 and stats["invalid"] == 0 and stats["seq_gaps"] == 0
     assert stats["subscriptions"] >= len(advertised) - 5  # (some advertised after our count)
     assert stats["channels"]["/tf"] == len(states)
     assert result["services"]["foxglove"]["exit"] == 0
@@ -162,6 +162,36 @@ def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
         intake(types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}", payload=payload))
     assert intake.received == 10 and intake.dropped == 7 and intake.queue.qsize() == 3
     assert intake.queue.get()[0] == "tubempc/r0/state0"  # the oldest kept, the newest dropped
+
+
+def test_the_converter_keeps_the_message_it_decoded():
+    from tubempc import messages as m
+    from tubempc.analysis.scene import SceneConverter
+
+    conv = SceneConverter()
+    st = m.State(robot="r0", seq=7, stamp_ns=1, k=0, t=0.0, pose=[0, 0, 0],
+                 slip_measured=[0, 0], V_applied=[0, 0], status="ok")  # fmt: skip
+    conv.convert("tubempc/r0/state", m.encode(st), 10)
+    assert conv.last == st
+    with pytest.raises(m.MessageError):
+        conv.convert("tubempc/r0/state", b"junk", 11)
+    assert conv.last is None
+
+
+@pytest.mark.network
+def test_a_port_in_use_is_one_line_of_error(capsys):
+    import socket
+
+    from services.cli import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code = main(["foxglove", "--port", str(port), "--mode", "peer"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "cannot serve Foxglove on 127.0.0.1" in err and "in use" in err
 
 
 def test_host_port():

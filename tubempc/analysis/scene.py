@@ -286,6 +286,8 @@ class SceneConverter:
         self._states: dict[str, m.State] = {}
         self._trails: dict[str, deque] = {}
         self.robots: list[str] = []
+        self.last: m.Message | None = None
+        """The message the last :meth:`convert` decoded (None for an ``/_invalid`` record)."""
         if scenario is not None:
             self.set_scenario(scenario)
 
@@ -313,12 +315,13 @@ class SceneConverter:
         from .export import to_json_object
 
         out: list[FoxgloveOut] = []
+        self.last = None
         if topic == INVALID_TOPIC:
             name, obj = to_json_object(topic, data)
             if self.json:
                 out.append(FoxgloveOut(topic, name, _json_bytes(obj), log_time_ns))
             return out
-        msg = m.decode(data)
+        msg = self.last = m.decode(data)
         if self.json:
             out.append(FoxgloveOut(topic, msg.SCHEMA, _json_bytes(msg.to_dict()), log_time_ns))
         if isinstance(msg, m.RunInfo):
