@@ -2,7 +2,8 @@
 
 In-process jobs (``simulate``, ``compare``, ``results``, ``bench``, ``analyze``, ``report``,
 ``export``) use only the core; the services (``router``, ``design``, ``plant``, ``controller``,
-``recorder``, ``replay``) and the ``demo`` launcher use Zenoh through :mod:`services.bus`.
+``recorder``, ``replay``, ``foxglove``) and the ``demo`` launcher use Zenoh through
+:mod:`services.bus`.
 Every sub-command has ``--help``; the ones that produce numbers have ``--json``.
 """
 
