@@ -30,6 +30,7 @@ from tubempc import keys
 from tubempc import messages as m
 from tubempc.analysis.load import load
 from tubempc.controllers import make_controller
+from tubempc.feasibility import StartOutsideWarning
 from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 from tubempc.sim import Plant, run_loop, simulate
@@ -334,7 +335,8 @@ def test_bad_config_names_the_option(tmp_path, args, field):
 def test_start_outside_the_feasible_set_uses_the_fallback_within_track_limits():
     smoke = load_scenario("smoke")
     far = dataclasses.replace(smoke, initial_pose=(0.3, -0.6, 0.5))  # |e_y| > E_y = 0.5 m
-    result = simulate(far, "online")
+    with pytest.warns(StartOutsideWarning, match="outside the feasible set"):
+        result = simulate(far, "online")
     met = result.metrics(far)
     assert result.status[0] == "local_gain"  # the documented fallback (tubempc.controller)
     assert met["fallback_steps"] >= 1 and met["infeasible_steps"] >= 1  # counted

@@ -489,14 +489,6 @@ class OfflineTubeMPC(OnlineTubeMPC):
     def _gain(self, A_seq: np.ndarray) -> np.ndarray:
         return self._K
 
-    def tightened(self, A_seq, hu_seq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The exact offsets (26), (27), (31) of one step: ``hx (N+1, r_x)``, ``hu (N, r_u)``,
-        ``hf (r_f,)`` for ``A_seq (N, n, n)`` and ``hu_seq (N, r_u)``."""
-        _, hx, hu, hf, _, _, _ = self._offsets(
-            np.asarray(A_seq, float), np.asarray(hu_seq, float), None
-        )
-        return hx, hu, hf
-
     def _offsets(self, A_seq, hu_seq, xbar):
         cx = cu = None
         if xbar is not None and np.any(xbar):  # propagate mode

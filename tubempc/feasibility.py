@@ -26,7 +26,17 @@ import numpy as np
 from .errors import DimensionError
 from .sets import Polytope
 
-__all__ = ["FeasibleSet", "nominal_constraints", "is_feasible", "feasible_set"]
+__all__ = [
+    "FeasibleSet",
+    "StartOutsideWarning",
+    "nominal_constraints",
+    "is_feasible",
+    "feasible_set",
+]
+
+
+class StartOutsideWarning(UserWarning):
+    """The initial state lies outside the feasible set of the nominal MPC (28)-(31)."""
 
 
 @dataclass(frozen=True, eq=False)

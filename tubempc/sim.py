@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import numpy as np
 from .analysis.metrics import RunArrays, compute_metrics
 from .controllers import make_controller
 from .controllers.base import Command, Controller, Observation
+from .feasibility import StartOutsideWarning
 from .robot.error import tracking_error
 from .robot.model import clip_tracks, plant_step
 from .robot.slip import measure
@@ -193,9 +195,17 @@ def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResul
     }
     poses = [plant.pose.copy()]
     e_true = [plant.true_error()]
-    for _ in range(T):
+    for k in range(T):
         pose_m, slip_m = plant.measure()
         obs = plant.observation(pose_m, slip_m, N)
+        if k == 0 and hasattr(controller, "feasible") and not controller.feasible(obs):
+            warnings.warn(
+                f"{plant.scenario.name}: the initial pose {np.round(obs.pose, 4).tolist()} "
+                f"lies outside the feasible set of the nominal MPC (N = {N}); the "
+                f"{controller.name} controller starts on its fallbacks",
+                StartOutsideWarning,
+                stacklevel=2,
+            )
         cmd: Command = controller.step(obs)
         rec["slip_t"].append(plant.slip.at(plant.k))
         V_app = plant.apply(cmd.V)

@@ -24,6 +24,7 @@ from ..controller import (
     StepResult,
     TubeMPCConfig,
 )
+from ..feasibility import is_feasible
 from ..robot.error import A_matrix, tracking_error, tracks_from_u
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import Scenario
@@ -92,15 +93,25 @@ class _RobotTubeController:
         off = input_set_offsets(v_r, v_l, slip, self._b, self._vmax, self._theta_max)
         return np.minimum(off[..., :4], off[..., 4:])
 
-    def step(self, obs: Observation) -> Command:
-        t0 = time.perf_counter()
+    def _step_data(self, obs: Observation):
+        """The error (32), ``A_{k..k+N-1}`` (33) and the offsets of ``U_{k..k+N-1}``."""
         N = self.horizon
         ref = obs.ref
         slip = np.clip(np.asarray(obs.slip_measured, float), 0.0, 0.9)
         e = tracking_error(obs.pose, ref.pose[0])
         v_r, v_l = ref.v_r[:N], ref.v_l[:N]
         A_seq = A_matrix(v_r, v_l, slip, self._Ts, self._b)  # eq. (33) over the horizon
-        hu = self.input_offsets(v_r, v_l, slip)
+        return e, A_seq, self.input_offsets(v_r, v_l, slip), slip
+
+    def feasible(self, obs: Observation) -> bool:
+        """Is the nominal MPC feasible at this observation? (One LP: ``is_feasible``.)"""
+        e, A_seq, hu, _ = self._step_data(obs)
+        return is_feasible(self.core, e, A_seq, hu)
+
+    def step(self, obs: Observation) -> Command:
+        t0 = time.perf_counter()
+        ref = obs.ref
+        e, A_seq, hu, slip = self._step_data(obs)
         res: StepResult = self.core.step(e, A_seq, hu)
         V = tracks_from_u(res.u, e[2], ref.v_r[0], ref.v_l[0], slip, self._b)
         return self._command(obs, e, V, res, time.perf_counter() - t0)

@@ -16,15 +16,11 @@ import numpy as np
 
 from ..artefact import DesignArtefact, cached_design
 from ..controller import OnlineTubeMPC, TubeMPCConfig
-from ..feasibility import is_feasible
+from ..feasibility import StartOutsideWarning, is_feasible
 from ..tube import TubeW
 from .description import System
 
 __all__ = ["SystemRun", "system_controller", "simulate_system", "StartOutsideWarning"]
-
-
-class StartOutsideWarning(UserWarning):
-    """The initial state lies outside the feasible set of the nominal MPC (28)-(31)."""
 
 
 @dataclass(frozen=True, eq=False)
