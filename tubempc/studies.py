@@ -27,6 +27,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -36,6 +37,7 @@ import numpy as np
 from .analysis import figures
 from .controllers import make_controller
 from .controllers.base import Observation
+from .feasibility import StartOutsideWarning
 from .robot.inputs import input_set_normals
 from .robot.trajectories import Reference
 from .scenario import Scenario, build_reference, build_slip, load_scenario
@@ -161,7 +163,15 @@ class DisturbedPlant(Plant):
 
 def _run(scenario, name, artefact, N=None, plant=None, **kw) -> SimResult:
     ctrl = make_controller(name, scenario, artefact, N, **kw)
-    return run_loop(plant if plant is not None else Plant(scenario), ctrl)
+    return _quiet_loop(plant if plant is not None else Plant(scenario), ctrl)
+
+
+def _quiet_loop(plant, ctrl) -> SimResult:
+    """:func:`run_loop` without its start warning: the studies run infeasible starts and
+    horizons on purpose, and report the fallbacks they cause in their tables."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StartOutsideWarning)
+        return run_loop(plant, ctrl)
 
 
 def run_controllers(
@@ -349,7 +359,7 @@ def horizon_sweep(
         for c in controllers:
             ctrl = make_controller(c, s, art, N)
             hf_log = _record_terminal_offsets(ctrl)
-            r = run_loop(Plant(s), ctrl)
+            r = _quiet_loop(Plant(s), ctrl)
             m = r.metrics(s)
             rows.append(
                 {
