@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tubempc import studies
+from tubempc.feasibility import StartOutsideWarning
 from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 
@@ -99,7 +100,8 @@ def test_horizon_sweep_sees_an_infeasible_offline_tube(scenario, artefact):
     s = studies._truncated(scenario, 6)
     ctrl = studies.make_controller("offline", s, artefact, 3, bound=1.0)
     log = studies._record_terminal_offsets(ctrl)
-    r = studies.run_loop(studies.Plant(s), ctrl)
+    with pytest.warns(StartOutsideWarning):  # the empty terminal set: nowhere to start
+        r = studies.run_loop(studies.Plant(s), ctrl)
     sets = studies._sets_nonempty(r, artefact.Omega.A, log, s.robot.b)
     assert not sets["all"]
     assert r.metrics(s)["infeasible_steps"] == 5
