@@ -343,3 +343,16 @@ def test_solver_options_reach_the_lmi_and_stay_out_of_the_hash():
 def test_bad_solver_options_are_named(over, match):
     with pytest.raises(DimensionError, match=match):
         lpv_problem(**over)
+
+
+def test_the_cache_keeps_designs_of_other_solver_options_apart(tmp_path):
+    from tubempc.artefact import cached_design
+
+    loose = lpv_problem(verify_tol=0.5)
+    a, hit = cached_design(loose, tmp_path)
+    assert not hit and a.problem.verify_tol == 0.5
+    b, hit = cached_design(lpv_problem(), tmp_path)  # the defaults: not the loose design
+    assert not hit and b.problem.verify_tol == 1e-6
+    c, hit = cached_design(lpv_problem(), tmp_path)
+    assert hit and c.content_hash == b.content_hash
+    assert len(list(tmp_path.glob("design-*.json"))) == 2

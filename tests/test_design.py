@@ -506,3 +506,25 @@ def test_unstabilisable_vertex_is_infeasible_with_its_mode():
 def test_bad_scaling_option_is_named():
     with pytest.raises(DimensionError, match="scaling"):
         lyapunov_lmi(A_LPV, B_LPV, np.eye(2), np.eye(1), scaling="yes")
+
+
+def test_marginal_uncontrollable_mode_is_infeasible_when_q_is_definite():
+    # A rotation that B = 0 cannot touch: (15) asks x'Px to fall by x'Qx > 0 each step
+    A = np.array([[[0.0, 1.0], [-1.0, 0.0]]])
+    with pytest.raises(DesignInfeasibleError, match="PBH"):
+        lyapunov_lmi(A, np.zeros((2, 1)), np.eye(2), np.eye(1))
+    with pytest.raises(DesignInfeasibleError, match="PBH"):
+        lyapunov_lmi(np.eye(2), np.zeros((2, 1)), np.eye(2), np.eye(1))
+
+
+def test_a_large_p_does_not_excuse_a_violation_from_q():
+    # The check of (15) scales with ||P|| for rounding, but never beyond half the decrease
+    # (15) asks for: A = I, K = 0, Q = I leaves L = Q = I whatever P is.
+    from tubempc.design import _bound_15, _verify_15
+
+    P = 4.3e6 * np.eye(2)
+    K = np.zeros((1, 1, 2))
+    lam = _verify_15(np.eye(2)[None], np.zeros((2, 1)), np.eye(2), np.eye(1), P, K)
+    bound = _bound_15(np.eye(2), np.eye(1), K, P, 1e-6)
+    assert lam[0] == pytest.approx(1.0) and bound[0] == pytest.approx(0.5)
+    assert lam[0] > bound[0]

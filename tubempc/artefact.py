@@ -459,14 +459,20 @@ def cached_design(
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[DesignArtefact, bool]:
     """The artefact of ``problem``: from ``cache_dir/design-<problem_hash[:16]>.json`` or
-    computed (and saved there). Returns ``(artefact, from_cache)``. A corrupt or foreign cache
-    entry is recomputed and overwritten; a read-only cache is not an error."""
+    computed (and saved there). Returns ``(artefact, from_cache)``. Non-default solver options
+    add a tag of their own to the file name (a design is reused only for the same options). A
+    corrupt or foreign cache entry is recomputed and overwritten; a read-only cache is not an
+    error."""
     h = problem.problem_hash()
-    path = Path(cache_dir or default_cache_dir()) / f"design-{h[:16]}.json"
+    opts = problem.solver_options()
+    # the solver options are not in the problem hash, but a design made with others (a
+    # looser verify_tol, another solver) is not the one asked for: they name their own file
+    tag = "" if opts == _OPTION_DEFAULTS else "-" + _sha256(opts)[:8]
+    path = Path(cache_dir or default_cache_dir()) / f"design-{h[:16]}{tag}.json"
     if use_cache and path.exists():
         try:
             art = load(path)
-            if art.problem_hash == h:
+            if art.problem_hash == h and art.problem.solver_options() == opts:
                 return art, True
         except ArtefactError:
             pass

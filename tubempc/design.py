@@ -230,18 +230,20 @@ def _verify_15(A, B, Q, R, P, K) -> np.ndarray:
     return np.linalg.eigvalsh(L)[:, -1]
 
 
-def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray) -> tuple[int, complex] | None:
-    """A vertex with a mode ``|lambda| > 1`` that ``B`` cannot move (PBH test), or None.
+def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray, Q: np.ndarray):
+    """A vertex with a mode that ``B`` cannot move (PBH test) and that (15) cannot allow, or
+    None: ``|lambda| > 1``, or ``|lambda| = 1`` when ``Q`` is positive definite.
 
-    (17) at vertex ``j`` makes ``A^j + B kappa^j`` Schur stable, so such a mode is a
-    certificate that the LMI is infeasible.
+    Such a mode stays an eigenvalue of ``A^j + B kappa^j`` for every gain: with ``w`` its left
+    eigenvector, (17) gives ``(1 - |lambda|^2) w^H S w >= w^H S Q S w``, impossible for
+    ``|lambda| > 1``, and for ``|lambda| = 1`` when ``Q > 0``. So it certifies infeasibility.
     """
     J, n, _ = A.shape
+    marginal_ok = np.linalg.eigvalsh(Q).min() <= 1e-12 * max(1.0, float(np.abs(Q).max()))
     for j in range(J):
         for lam in np.linalg.eigvals(A[j]):
-            # strictly unstable only: a marginal mode (|lambda| = 1) may satisfy (15) with
-            # equality where Q is singular
-            if abs(lam) <= 1.0 + 1e-9:
+            limit = 1.0 + 1e-9 if marginal_ok else 1.0 - 1e-9
+            if abs(lam) < limit:
                 continue
             M = np.hstack([lam * np.eye(n) - A[j], B.astype(complex)])
             if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, np.abs(M).max())) < n:
@@ -290,7 +292,9 @@ def _solve_scaled(A, B, Q, R, eps, name, T, D):
     Bz = Ti[:, None] * B * D[None, :]
     Qz = T[:, None] * Q * T[None, :]
     Rz = D[:, None] * R * D[None, :]
-    weight = np.diag(Ti**2 / np.sum(Ti**2))
+    unit = bool(np.all(T == 1.0) and np.all(D == 1.0))
+    # as given: the paper's tr(Z) itself; scaled: tr(T^-2 Z) / tr(T^-2), the same minimiser
+    weight = None if unit else np.diag(Ti**2 / np.sum(Ti**2))
     problem, S_var, Y_var = _lmi_problem(Az, Bz, Qz, Rz, eps, weight)
     status = _solve_once(problem, name)
     if S_var.value is None or any(y.value is None for y in Y_var):
@@ -299,6 +303,17 @@ def _solve_scaled(A, B, Q, R, eps, name, T, D):
     S = T[:, None] * Sz * T[None, :]  # S = P^-1 = T S_z T
     Y = np.stack([D[:, None] * y.value * T[None, :] for y in Y_var])  # Y = kappa S
     return status, (S, Y)
+
+
+def _bound_15(Q, R, K, P, verify_tol: float) -> np.ndarray:
+    """The accepted ``lambda_max`` of (15) per vertex: the numerical tolerance
+    ``verify_tol * max(1, ||P||_2)``, but never more than half the decrease (15) must give,
+    ``lambda_min(Q + kappa^jT R kappa^j) / 2`` where that is positive — so a large ``P`` cannot
+    make a violation that comes from ``Q`` look like rounding."""
+    tol = verify_tol * max(1.0, float(np.linalg.norm(P, 2)))
+    M = Q + np.swapaxes(K, 1, 2) @ R @ K
+    floor = np.linalg.eigvalsh((M + np.swapaxes(M, 1, 2)) / 2)[:, 0]
+    return np.where(floor > 0, np.minimum(tol, floor / 2), tol)
 
 
 def _candidate(A, B, Q, R, S, Y):
@@ -356,7 +371,8 @@ def lyapunov_lmi(
 
     After the solve, (15) is checked with numpy at every vertex, on the unscaled answer:
     ``lambda_max(A_cl^jT P A_cl^j - P + Q + kappa^jT R kappa^j) <= verify_tol * max(1, ||P||_2)``
-    with ``A_cl^j = A^j + B kappa^j``.
+    with ``A_cl^j = A^j + B kappa^j``, and never more than half of
+    ``lambda_min(Q + kappa^jT R kappa^j)`` where that is positive.
 
     Parameters
     ----------
@@ -389,8 +405,9 @@ def lyapunov_lmi(
     DimensionError
         Inconsistent shapes, non-symmetric or indefinite weights, a bad option.
     DesignInfeasibleError
-        The LMI has no solution: a vertex with an unstabilisable mode (PBH test), or the
-        solver's infeasibility status on the conditioned problem.
+        The LMI has no solution: a vertex with a mode no gain moves (PBH test), or the
+        solver's infeasibility status for the homogeneous stabilisation LMI, a scale-free
+        necessary condition of (17), once the design LMI found no verified answer.
     DesignInaccurateError
         The solvers returned an answer, but none passes the check of (15); the error
         carries the smallest ``lambda_max`` found (``margin``) and the bound.
@@ -416,13 +433,13 @@ def lyapunov_lmi(
         raise DimensionError("rescale: must be a non-negative integer")
     solvers = _DEFAULT_SOLVERS if solver is None else (str(solver).upper(),)
 
-    bad = _unstabilisable_vertex(A, B)
+    bad = _unstabilisable_vertex(A, B, Q)
     if bad is not None:
         j, lam = bad
         raise DesignInfeasibleError(
             f"LMI (17)-(18) is infeasible: vertex {j} has the mode lambda = {lam:.4g} "
-            f"(|lambda| = {abs(lam):.4g} > 1) that B cannot move (PBH test), so no gain "
-            "kappa^j makes A^j + B kappa^j stable",
+            f"(|lambda| = {abs(lam):.4g}) that B cannot move (PBH test), so no gain "
+            "kappa^j makes A^j + B kappa^j decrease x^T P x as (15) asks",
             certificate={"vertex": j, "eigenvalue": [lam.real, lam.imag]},
         )
 
@@ -475,19 +492,19 @@ def lyapunov_lmi(
                 failures.append(f"{name}: status {status}, no positive definite S returned")
                 continue
             S, P, K, lam = cand
-            bound = verify_tol * max(1.0, float(np.linalg.norm(P, 2)))
-            worst = int(np.argmax(lam))
-            if lam[worst] <= bound:
+            bound = _bound_15(Q, R, K, P, verify_tol)
+            worst = int(np.argmax(lam - bound))
+            if lam[worst] <= bound[worst]:
                 if status == "optimal":
                     return result(name, status, S, np.asarray(sol[1]), P, K, lam)
                 accepted = accepted or (name, status, S, np.asarray(sol[1]), P, K, lam)
             else:
                 failures.append(
                     f"{name}: solution violates (15) at vertex {worst}: "
-                    f"lambda_max = {lam[worst]:.3e} > {bound:.3e} (status {status})"
+                    f"lambda_max = {lam[worst]:.3e} > {bound[worst]:.3e} (status {status})"
                 )
-                if best is None or lam[worst] / bound < best[0] / best[1]:
-                    best = (float(lam[worst]), bound)
+                if best is None or lam[worst] / bound[worst] < best[0] / best[1]:
+                    best = (float(lam[worst]), float(bound[worst]))
             if conditioned:  # the next round rescales from this answer
                 scalings.append(_scalings(np.diag(P), B, R, np.einsum("im,ij,jm->m", B, P, B)))
         if accepted is not None:
