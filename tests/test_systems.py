@@ -309,3 +309,13 @@ def test_lpv2_tightened_sets_match_the_peer_for_a_frozen_theta():
         D = Poly(A=S.X.A, b=S.X.b.reshape(-1, 1)) - F[i]
         lo_hi = np.array([float(np.ravel(support(D, d.reshape(-1, 1)))[0]) for d in S.X.A])
         np.testing.assert_allclose(lo_hi, hx[i], atol=1e-8)
+
+
+def test_a_longer_run_evaluates_the_schedule_over_all_of_it(oscillator, oscillator_design):
+    # the file says 200 steps; a 400-step run must not hold theta at its 209th value
+    run = simulate_system(oscillator, design=oscillator_design, steps=400, horizon=4)
+    k = np.arange(400)
+    np.testing.assert_allclose(run.theta[:, 0], 1 + np.sin(0.03 * k), atol=1e-12)
+    assert run.horizon == 4 and run.x.shape == (401, 2)
+    with pytest.raises(SystemFileError, match="controller.N"):
+        simulate_system(oscillator, design=oscillator_design, horizon=0, steps=3)

@@ -85,6 +85,9 @@ class System:
     description : str
     origin : str
         Where it was read from (a path or ``module:function``).
+    parameter_names : tuple of str
+    doc, base_dir : the validated TOML structure and the folder its relative paths start from
+        (empty for a ``System`` built in code).
     """
 
     name: str
@@ -114,6 +117,7 @@ class System:
     origin: str = ""
     parameter_names: tuple = ()
     doc: dict = field(default_factory=dict)
+    base_dir: str = "."
 
     @property
     def n(self) -> int:
@@ -171,6 +175,27 @@ class System:
         if self.preview == "hold":
             return np.repeat(np.asarray(theta_measured, float)[None], N, axis=0)
         return self.schedule.at(np.arange(k, k + N))
+
+    def for_run(self, steps: int | None = None, horizon: int | None = None) -> System:
+        """The same system for a run of ``steps`` steps with horizon ``horizon``: read again
+        from its file's structure with those values, so that the schedule and the reference
+        are evaluated (and checked) over the whole run. A ``System`` built in code (no
+        ``doc``) holds its schedules' last values beyond their end."""
+        steps = self.steps if steps is None else int(steps)
+        horizon = self.horizon if horizon is None else int(horizon)
+        if (steps, horizon) == (self.steps, self.horizon):
+            return self
+        if not self.doc:
+            import dataclasses
+
+            return dataclasses.replace(self, steps=steps, horizon=horizon)
+        from .file import system_from_dict
+
+        doc = {k: dict(v) if isinstance(v, dict) else v for k, v in self.doc.items()}
+        doc.setdefault("simulation", {})["steps"] = steps
+        doc.setdefault("controller", {})["N"] = horizon
+        return system_from_dict(doc, base_dir=self.base_dir, default_name=self.name,
+                                origin=self.origin)
 
     def reference(self, k) -> tuple[np.ndarray, np.ndarray]:
         """``(x_ref, u_ref)`` at the steps ``k`` (zeros without a reference)."""

@@ -388,6 +388,7 @@ def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str
         origin=origin,
         parameter_names=tuple(names),
         doc=data,
+        base_dir=str(base_dir),
     )
 
 

@@ -126,11 +126,10 @@ def simulate_system(
     Warns :class:`StartOutsideWarning` at step 0 when ``x_0`` lies outside the nominal MPC's
     feasible set (the controller then starts on its fallbacks).
     """
-    S = system
+    S = system.for_run(steps, horizon)  # schedules evaluated and checked over the whole run
     if design is None:
         design, _ = cached_design(S.design_problem(), cache_dir)
-    N = S.horizon if horizon is None else int(horizon)
-    T = S.steps if steps is None else int(steps)
+    N, T = S.horizon, S.steps
     ctrl = system_controller(S, design, N)
     rng = np.random.default_rng(seed)
     draw_w = _disturbance_sampler(S.W, rng)
