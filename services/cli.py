@@ -104,6 +104,8 @@ def cmd_simulate_system(args) -> int:
                            "the online tube MPC")
     if args.runs < 1 or (args.steps is not None and args.steps < 1):
         raise TubeMPCError("--runs and --steps must be positive")
+    if args.seed is not None and args.seed < 0:
+        raise TubeMPCError(f"--seed must be >= 0, got {args.seed}")
     system = load_system(args.system)
     design, cached = cached_design(system.design_problem())
     seed0 = int(args.seed or 0)
@@ -129,9 +131,10 @@ def cmd_simulate_system(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / f"{system.name}.npz", t=runs[0].t, x=runs[0].x, u=runs[0].u,
+        np.savez_compressed(out / "run.npz", t=runs[0].t, x=runs[0].x, u=runs[0].u,
                             theta=runs[0].theta, status=runs[0].status)
         design.save(out / "design.json")
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))  # before the figures
         from tubempc.analysis.system_figures import plot_system_run
 
         metrics["figures"] = [str(p) for p in plot_system_run(runs[0], design, out)]

@@ -248,3 +248,5 @@ def test_system_options_are_checked(capsys):
     assert "robot's" in capsys.readouterr().err
     assert main(["simulate", "--steps", "5"]) == 1
     assert "--system" in capsys.readouterr().err
+    assert main(["simulate", "--system", "lpv2", "--seed", "-1"]) == 1
+    assert "--seed must be >= 0" in capsys.readouterr().err

@@ -230,6 +230,7 @@ A3 = np.stack([I3, I3])
         ((A3, B32, I3, np.zeros((2, 2))), {}, "R: must be positive definite"),
         ((A3, B32 * np.nan, I3, I2), {}, "B: contains NaN or inf"),
         ((A3, B32, I3, I2), {"verify_tol": 0.0}, "verify_tol"),
+        ((A3, B32, I3, I2), {"solver": "FOO"}, "solver: 'FOO' is not installed"),
         (("abc", B32, I3, I2), {}, "A_vertices"),
     ],
 )

@@ -160,6 +160,11 @@ def test_module_function_gives_the_same_system(oscillator, tmp_path, monkeypatch
         load_system("mysys:broken")
     with pytest.raises(SystemFileError, match="has no function"):
         load_system("mysys:nothing")
+    with pytest.raises(SystemFileError, match="expected module:function"):
+        load_system(":make")
+    (tmp_path / "badsys.py").write_text("raise RuntimeError('broken at import')\n")
+    with pytest.raises(SystemFileError, match="broken at import"):
+        load_system("badsys:make")
     assert tomllib  # the module's own import
 
 
@@ -197,6 +202,13 @@ def _edit(text: str, old: str, new: str) -> str:
         ("[controller]", "[controler]", "controler", "unknown section"),
         ("N = 8", "N = 8\nhorizon = 3", "controller.horizon", "unknown key"),
         ("[sets]", "[sets]\n", None, None),
+        ("[controller]", "[design]\nverify_tol = 2\n[controller]", "design.verify_tol", "(0, 1)"),
+        ("[controller]", '[design]\nsolver = " "\n[controller]', "design.solver", "cvxpy"),
+        ("Q = [1.0, 0.5]", "Q = [1e308, 1e308]", "weights.Q", "too large"),
+        ("X = { lower = [-2.0, -2.0], upper = [2.0, 2.0] }",
+         "X = { lower = [0.0, -2.0], upper = [2.0, 2.0] }", "sets.X", "interior"),
+        ('preview = "schedule"', 'preview = "schedule"\ncolumns = ["a"]', "parameters.columns",
+         "only used with parameters.csv"),
     ],
 )
 def test_bad_system_files_name_the_field(tmp_path, old, new, field, match):

@@ -432,6 +432,14 @@ def lyapunov_lmi(
     if isinstance(rescale, bool) or not isinstance(rescale, (int, np.integer)) or rescale < 0:
         raise DimensionError("rescale: must be a non-negative integer")
     solvers = _DEFAULT_SOLVERS if solver is None else (str(solver).upper(),)
+    if solver is not None:
+        import cvxpy as cp
+
+        if solvers[0] not in cp.installed_solvers():
+            raise DimensionError(
+                f"solver: {solver!r} is not installed (installed: "
+                f"{', '.join(cp.installed_solvers())})"
+            )
 
     bad = _unstabilisable_vertex(A, B, Q)
     if bad is not None:

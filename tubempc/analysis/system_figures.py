@@ -5,9 +5,9 @@ at first.
 - ``inputs.png``: each input against the bounds of ``U``;
 - ``parameters.png``: the true ``theta`` over time, within its range;
 - ``tube.png``: how much the tube takes from each bound of ``X`` at the horizon's end;
-- ``sets.png``: in the plane of the first two states, ``X``, the tightened ``X ⊖ R_N`` and the
-  feasible set of the nominal MPC at step 0 (its exact supporting lines and the hull of the
-  touching points), ``Omega``, and the run's trajectory.
+- ``sets.png`` (two states or more): in the plane of the first two states, ``X``, the tightened
+  ``X ⊖ R_N``, ``Omega``, the run's trajectory and, for a 2-state system, the feasible set of the
+  nominal MPC at step 0 (the hull of the points where its exact supporting lines touch it).
 
 Projections of polytopes onto a plane are drawn from support LPs (exact in each direction).
 """
@@ -50,6 +50,11 @@ def projection_points(A, b, plane=(0, 1), n_directions: int = 72) -> np.ndarray:
     return np.array(pts)
 
 
+def _save(fig, path) -> Path:
+    fig.tight_layout()  # (axis labels inside the picture)
+    return save_png(fig, path, DPI)
+
+
 def _limits(ax, lo, hi, t):
     for v in (lo, hi):
         if np.isfinite(v):
@@ -79,7 +84,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: states against X (dashed)")
-    paths.append(save_png(fig, out / "states.png", DPI))
+    paths.append(_save(fig, out / "states.png"))
 
     fig = new_figure((8, 1.8 * S.m + 0.6), DPI)
     for j in range(S.m):
@@ -90,7 +95,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: inputs against U (dashed)")
-    paths.append(save_png(fig, out / "inputs.png", DPI))
+    paths.append(_save(fig, out / "inputs.png"))
 
     if S.p:
         fig = new_figure((8, 1.6 * S.p + 0.6), DPI)
@@ -103,7 +108,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
             ax.grid(alpha=0.3)
         ax.set_xlabel("time [s]")
         fig.suptitle(f"{S.name}: parameters (preview: {S.preview})")
-        paths.append(save_png(fig, out / "parameters.png", DPI))
+        paths.append(_save(fig, out / "parameters.png"))
 
     fig = new_figure((8, 3.2), DPI)
     ax = fig.add_subplot(1, 1, 1)
@@ -116,9 +121,10 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     ax.grid(alpha=0.3)
     if rel.shape[1] <= 8:
         ax.legend(fontsize=7, ncol=4)
-    paths.append(save_png(fig, out / "tube.png", DPI))
+    paths.append(_save(fig, out / "tube.png"))
 
-    paths.append(_plot_sets(run, design, out / "sets.png"))
+    if S.n >= 2:  # (a plane of states)
+        paths.append(_plot_sets(run, design, out / "sets.png"))
     return paths
 
 
@@ -146,15 +152,17 @@ def _plot_sets(run, design, path) -> Path:
     pts = poly(S.X.A, S.X.b, fill=False, ec="tab:red", lw=1.5, ls="--", label="X")
     poly(S.X.A, hx[-1], fc="tab:orange", alpha=0.25, ec="tab:orange", label="X ⊖ R_N (k = 0)")
     poly(design.Omega.A, design.Omega.b, fc="tab:green", alpha=0.3, ec="tab:green", label="Ω")
+    feasible_pts = np.empty((0, 2))
     if S.n == 2:
         F = feasible_set(ctrl, A_seq, hu, n_directions=72)
+        feasible_pts = F.inner
         if len(F.inner):
             ax.add_patch(MplPolygon(F.inner, closed=True, fill=False, ec="tab:blue", lw=1.5,
                                     label=f"feasible set (N = {run.horizon}, k = 0)"))
     dx = run.x - run.x_ref
     ax.plot(dx[:, plane[0]], dx[:, plane[1]], color="k", lw=1.0, label="trajectory")
     ax.plot(dx[0, plane[0]], dx[0, plane[1]], "ko", ms=4)
-    allpts = np.vstack([pts, dx[:, list(plane)]]) if len(pts) else dx[:, list(plane)]
+    allpts = np.vstack([p for p in (pts, dx[:, list(plane)], feasible_pts) if len(p)])
     lo, hi = allpts.min(axis=0), allpts.max(axis=0)
     pad = 0.08 * (hi - lo + 1e-9)
     ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
@@ -165,4 +173,4 @@ def _plot_sets(run, design, path) -> Path:
     ax.set_title(f"{S.name}: {title}")
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
-    return save_png(fig, path, DPI)
+    return _save(fig, path)

@@ -177,25 +177,29 @@ class System:
         return self.schedule.at(np.arange(k, k + N))
 
     def for_run(self, steps: int | None = None, horizon: int | None = None) -> System:
-        """The same system for a run of ``steps`` steps with horizon ``horizon``: read again
-        from its file's structure with those values, so that the schedule and the reference
-        are evaluated (and checked) over the whole run. A ``System`` built in code (no
-        ``doc``) holds its schedules' last values beyond their end."""
+        """The same system for a run of ``steps`` steps with horizon ``horizon``: its schedule
+        and reference are read again from its file's structure for that run, so that they are
+        evaluated (and checked, with the horizon's range) over all of it; the other fields are
+        this system's. A ``System`` built in code (no ``doc``) holds its schedules' last values
+        beyond their end."""
+        import dataclasses
+
         steps = self.steps if steps is None else int(steps)
         horizon = self.horizon if horizon is None else int(horizon)
         if (steps, horizon) == (self.steps, self.horizon):
             return self
         if not self.doc:
-            import dataclasses
-
             return dataclasses.replace(self, steps=steps, horizon=horizon)
         from .file import system_from_dict
 
         doc = {k: dict(v) if isinstance(v, dict) else v for k, v in self.doc.items()}
         doc.setdefault("simulation", {})["steps"] = steps
         doc.setdefault("controller", {})["N"] = horizon
-        return system_from_dict(doc, base_dir=self.base_dir, default_name=self.name,
-                                origin=self.origin)
+        new = system_from_dict(doc, base_dir=self.base_dir, default_name=self.name,
+                               origin=self.origin)
+        # only what depends on the run's length comes from the file again
+        return dataclasses.replace(self, steps=steps, horizon=horizon, schedule=new.schedule,
+                                   x_ref=new.x_ref, u_ref=new.u_ref, doc=new.doc)
 
     def reference(self, k) -> tuple[np.ndarray, np.ndarray]:
         """``(x_ref, u_ref)`` at the steps ``k`` (zeros without a reference)."""

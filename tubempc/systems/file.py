@@ -94,6 +94,10 @@ def _vector(value, field: str, n: int | None) -> np.ndarray:
 
 def _weight(value, field: str, k: int, *, definite: bool) -> np.ndarray:
     M = _matrix(value, field, k, k, diag_ok=True)
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = bool(np.all(np.isfinite(M + M.T)))
+    if not finite or np.abs(M).max() > 1e150:
+        raise _err("entries too large (keep them below 1e150)", field)
     if np.abs(M - M.T).max() > 1e-12 * max(1.0, np.abs(M).max()):
         raise _err("must be symmetric", field)
     lam = float(np.linalg.eigvalsh((M + M.T) / 2).min())
@@ -127,8 +131,9 @@ def _set(value, field: str, dim: int, *, contains_origin: bool) -> Polytope:
             raise _err("the set {x : A x <= b} is unbounded", field)
     else:
         raise _err(f"expected keys lower, upper or A, b; got {sorted(keys)}", field)
-    if contains_origin and not bool(np.all(S.contains(np.zeros(dim), tol=1e-12))):
-        raise _err("must contain the origin (the equilibrium the controller regulates to)", field)
+    if contains_origin and not bool(np.all(S.b > 1e-12 * max(1.0, float(np.abs(S.b).max())))):
+        raise _err("must contain the origin in its interior (the equilibrium the controller "
+                   "regulates to, with room around it)", field)
     return S
 
 
@@ -164,18 +169,20 @@ def formula_schedule(formulas, field: str, Ts: float, length: int) -> Schedule:
     return Schedule(values, source="formulas")
 
 
-def _csv_columns(path: Path, columns, field: str) -> Schedule:
+def _csv_columns(path: Path, columns, field: str, csv_field: str) -> Schedule:
+    """Columns of a CSV file; ``field`` names the columns' key, ``csv_field`` the file's."""
     if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns):
         raise _err("must be a list of column names", field)
     if not path.is_file():
-        raise _err(f"CSV file not found: {path}", field.rsplit(".", 1)[0] + ".csv")
+        raise _err(f"CSV file not found: {path}", csv_field)
     try:
         with path.open(newline="") as fh:
             rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
     except (OSError, UnicodeDecodeError) as e:
-        raise _err(f"cannot read CSV file {path}: {e}", field) from None
+        raise _err(f"cannot read CSV file {path}: {e}", csv_field) from None
     if len(rows) < 2:
-        raise _err(f"CSV file {path} needs a header row and at least one row of values", field)
+        raise _err(f"CSV file {path} needs a header row and at least one row of values",
+                   csv_field)
     header = [c.strip() for c in rows[0]]
     missing = [c for c in columns if c not in header]
     if missing:
@@ -189,9 +196,10 @@ def _csv_columns(path: Path, columns, field: str) -> Schedule:
                 v = float(row[i])
             except (IndexError, ValueError):
                 raise _err(f"{path.name} line {r}, column {columns[j]!r}: not a number",
-                           field) from None
+                           csv_field) from None
             if not math.isfinite(v):
-                raise _err(f"{path.name} line {r}, column {columns[j]!r}: not finite", field)
+                raise _err(f"{path.name} line {r}, column {columns[j]!r}: not finite",
+                           csv_field)
             values[r - 2, j] = v
     return Schedule(values, source=str(path))
 
@@ -281,10 +289,12 @@ def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str
 
     if s_par.has("schedule") and s_par.has("csv"):
         raise _err("give either schedule or csv, not both", "parameters.schedule")
+    if s_par.has("columns") and not s_par.has("csv"):
+        raise _err("only used with parameters.csv", "parameters.columns")
     if s_par.has("csv"):
         path = Path(s_par.string("csv", ""))
         schedule = _csv_columns(base_dir / path, s_par.data.get("columns", names),
-                                "parameters.columns")
+                                "parameters.columns", "parameters.csv")
         if schedule.values.shape[1] != p:
             raise _err(f"expected {p} columns", "parameters.columns")
     elif s_par.has("schedule"):
@@ -327,14 +337,18 @@ def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str
     for key, dim in (("X", n), ("U", m), ("W", n)):
         if not s_sets.has(key):
             raise _err("missing", f"sets.{key}")
-        sets[key] = _set(s_sets.data[key], f"sets.{key}", dim, contains_origin=True)
+        sets[key] = _set(s_sets.data[key], f"sets.{key}", dim, contains_origin=key != "W")
 
     s_des = _section(data, "design")
     options = {}
     if s_des.has("solver"):
         options["solver"] = s_des.string("solver", None)
+        if not options["solver"].strip():
+            raise _err("must name a cvxpy solver (e.g. CLARABEL, SCS)", "design.solver")
     if s_des.has("verify_tol"):
         options["verify_tol"] = _number_(s_des.data["verify_tol"], "design.verify_tol")
+        if not 0 < options["verify_tol"] < 1:
+            raise _err(f"must be in (0, 1), got {options['verify_tol']!r}", "design.verify_tol")
     if s_des.has("scaling"):
         options["scaling"] = s_des.string("scaling", "auto", ("auto", "none"))
     if s_des.has("max_iter"):
@@ -343,10 +357,16 @@ def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str
     x_ref = u_ref = None
     if "reference" in data:
         s_ref = _section(data, "reference")
+        for a, b in (("csv", "x"), ("csv", "u")):
+            if s_ref.has(a) and s_ref.has(b):
+                raise _err("give either csv (with x_columns, u_columns) or x and u formulas",
+                           f"reference.{b}")
         if s_ref.has("csv"):
             path = base_dir / Path(s_ref.string("csv", ""))
-            x_ref = _csv_columns(path, s_ref.data.get("x_columns"), "reference.x_columns")
-            u_ref = _csv_columns(path, s_ref.data.get("u_columns"), "reference.u_columns")
+            x_ref = _csv_columns(path, s_ref.data.get("x_columns"), "reference.x_columns",
+                                 "reference.csv")
+            u_ref = _csv_columns(path, s_ref.data.get("u_columns"), "reference.u_columns",
+                                 "reference.csv")
         else:
             for key in ("x", "u"):
                 if not s_ref.has(key):
@@ -437,10 +457,22 @@ def load_system(spec) -> System:
 
 def _from_function(spec: str) -> System:
     module, _, func = spec.partition(":")
+    if not module or not func or not func.isidentifier():
+        raise SystemFileError(f"{spec}: expected module:function (e.g. mypackage.plant:describe)")
+    # as `python -m` does: a module in the working directory is found
+    cwd = str(Path.cwd())
+    added = cwd not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
     try:
         mod = importlib.import_module(module)
-    except ImportError as e:
-        raise SystemFileError(f"{spec}: cannot import module {module!r}: {e}") from e
+    except Exception as e:  # ImportError, or the user's module failing as it is imported
+        raise SystemFileError(
+            f"{spec}: cannot import module {module!r}: {type(e).__name__}: {e}"
+        ) from e
+    finally:
+        if added:
+            sys.path.remove(cwd)
     fn = getattr(mod, func, None)
     if not callable(fn):
         raise SystemFileError(f"{spec}: module {module!r} has no function {func!r}")

@@ -84,8 +84,9 @@ class SystemRun:
             "fallback_steps": int(np.sum(self.status != "ok")),
             "flagged_steps": {f: flags.count(f) for f in ("outside_hull", "wide_inputs")},
             "feasible_start": bool(self.feasible_start),
-            "max_abs_state": np.abs(self.x).max(axis=0).tolist(),
-            "max_abs_input": np.abs(self.u).max(axis=0).tolist() if T else [0.0] * S.m,
+            # of the deviation from the reference (x itself without one): what X and U bound
+            "max_abs_state": np.abs(dx).max(axis=0).tolist(),
+            "max_abs_input": np.abs(du).max(axis=0).tolist() if T else [0.0] * S.m,
             "step_time_ms": {
                 "median": float(np.median(t_ms)) if T else 0.0,
                 "p99": float(np.percentile(t_ms, 99)) if T else 0.0,
