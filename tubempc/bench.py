@@ -701,100 +701,102 @@ def run_bench(
         out["peer_ms"] = "not installed"
     peer = _PeerWorker(timeout_s=max(10.0, 5.0 * budget)) if have_peer else None
     warm_cfg = None
-    for N in horizons:
-        key, lp = str(N), loops[N]
-        cfg, A_all, hu_all = lp.cfg, lp.A_all, lp.hu_all
-        L = gain_operator(cfg.B, cfg.P, cfg.R)
-        ours = tubes[N]
-        t_ours = out["tube_ms"][key] * 1e-3
+    try:
+        for N in horizons:
+            key, lp = str(N), loops[N]
+            cfg, A_all, hu_all = lp.cfg, lp.A_all, lp.hu_all
+            L = gain_operator(cfg.B, cfg.P, cfg.R)
+            ours = tubes[N]
+            t_ours = out["tube_ms"][key] * 1e-3
 
-        say(f"N={N}: hull route")
-        hull = _hull_tube(cfg, L)
-        _, (hx, hu, hf) = ours(A_all[0], hu_all[0])
-        hx2, hu2, hf2 = hull(A_all[0], hu_all[0])  # also the untimed first call (qhull warm-up)
-        out["hull_max_diff"][key] = float(
-            max(np.max(np.abs(hx - hx2)), np.max(np.abs(hu - hu2)), np.max(np.abs(hf - hf2)))
-        )
-        t_hull = float(np.median(_time_tube(hull, A_all[1:], hu_all[1:], hull_reps)))
-        out["hull_ms"][key] = t_hull * 1e3
-        out["tube_ratio_vs_hull"][key] = t_hull / t_ours
+            say(f"N={N}: hull route")
+            hull = _hull_tube(cfg, L)
+            _, (hx, hu, hf) = ours(A_all[0], hu_all[0])
+            hx2, hu2, hf2 = hull(A_all[0], hu_all[0])  # also the untimed first call (qhull warm-up)
+            out["hull_max_diff"][key] = float(
+                max(np.max(np.abs(hx - hx2)), np.max(np.abs(hu - hu2)), np.max(np.abs(hf - hf2)))
+            )
+            t_hull = float(np.median(_time_tube(hull, A_all[1:], hu_all[1:], hull_reps)))
+            out["hull_ms"][key] = t_hull * 1e3
+            out["tube_ratio_vs_hull"][key] = t_hull / t_ours
 
-        if polytope_over:
-            out["polytope_ms"][key] = "skipped"
-        else:
-            say(f"N={N}: polytope route (budget {budget:g} s)")
-            if warm_cfg is None:  # first use of qhull/HiGHS/cdd: imports, not timed
-                warm_cfg = _polytope_tube(cfg, L, A_all[1][:2], hu_all[1][:2], budget)
-            res = _polytope_tube(cfg, L, A_all[0], hu_all[0], budget)
-            if res is None:
-                polytope_over = True
+            if polytope_over:
                 out["polytope_ms"][key] = "skipped"
             else:
-                t_poly, sup = res
-                # fast enough to repeat: median of three, on other steps' data
-                if t_poly < 0.3 * budget / 3:
-                    more = [_polytope_tube(cfg, L, A_all[j], hu_all[j], budget) for j in (1, 2)]
-                    t_poly = float(np.median([t_poly] + [r[0] for r in more if r is not None]))
-                out["polytope_ms"][key] = t_poly * 1e3
-                out["tube_ratio_vs_polytope"][key] = t_poly / t_ours
-                out["polytope_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf) - sup)))
+                say(f"N={N}: polytope route (budget {budget:g} s)")
+                if warm_cfg is None:  # first use of qhull/HiGHS/cdd: imports, not timed
+                    warm_cfg = _polytope_tube(cfg, L, A_all[1][:2], hu_all[1][:2], budget)
+                res = _polytope_tube(cfg, L, A_all[0], hu_all[0], budget)
+                if res is None:
+                    polytope_over = True
+                    out["polytope_ms"][key] = "skipped"
+                else:
+                    t_poly, sup = res
+                    # fast enough to repeat: median of three, on other steps' data
+                    if t_poly < 0.3 * budget / 3:
+                        more = [_polytope_tube(cfg, L, A_all[j], hu_all[j], budget) for j in (1, 2)]
+                        t_poly = float(np.median([t_poly] + [r[0] for r in more if r is not None]))
+                    out["polytope_ms"][key] = t_poly * 1e3
+                    out["tube_ratio_vs_polytope"][key] = t_poly / t_ours
+                    out["polytope_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf) - sup)))
 
-        if not have_peer:
-            pass
-        elif peer_over:
-            out["peer_ms"][key] = "skipped"
-        else:
-            say(f"N={N}: peer (ampyc) route (budget {budget:g} s)")
-            A_c = artefact.problem.A_vertices.mean(axis=0)
-            hu0 = hu_all[0][0]
-            try:
-                res = peer(cfg, L, A_c, hu0, budget)
-            except Exception as e:  # noqa: BLE001 - the peer's own failure: said, not fatal
-                res = f"failed: {type(e).__name__}: {e}"[:200]
-            if res is None or res == "timeout":
-                peer_over = True  # (larger N take longer still)
+            if not have_peer:
+                pass
+            elif peer_over:
                 out["peer_ms"][key] = "skipped"
-            elif isinstance(res, str):
-                out["peer_ms"][key] = res
             else:
-                t_peer, sup = res
-                # our tube on the same, time-invariant data
-                A_ti = np.broadcast_to(A_c, (N,) + A_c.shape).copy()
-                hu_ti = np.broadcast_to(hu0, (N,) + hu0.shape).copy()
-                _, (_, _, hf_ti) = ours(A_ti, hu_ti)
-                t_ti = float(np.median(_time_tube(ours, A_ti[None], hu_ti[None], 200)))
-                out["peer_ms"][key] = t_peer * 1e3
-                out["tube_ratio_vs_peer"][key] = t_peer / t_ti
-                out["peer_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf_ti) - sup)))
+                say(f"N={N}: peer (ampyc) route (budget {budget:g} s)")
+                A_c = artefact.problem.A_vertices.mean(axis=0)
+                hu0 = hu_all[0][0]
+                try:
+                    res = peer(cfg, L, A_c, hu0, budget)
+                except Exception as e:  # noqa: BLE001 - the peer's own failure: said, not fatal
+                    res = f"failed: {type(e).__name__}: {e}"[:200]
+                if res is None or res == "timeout":
+                    peer_over = True  # (larger N take longer still)
+                    out["peer_ms"][key] = "skipped"
+                elif isinstance(res, str):
+                    out["peer_ms"][key] = res
+                else:
+                    t_peer, sup = res
+                    # our tube on the same, time-invariant data
+                    A_ti = np.broadcast_to(A_c, (N,) + A_c.shape).copy()
+                    hu_ti = np.broadcast_to(hu0, (N,) + hu0.shape).copy()
+                    _, (_, _, hf_ti) = ours(A_ti, hu_ti)
+                    t_ti = float(np.median(_time_tube(ours, A_ti[None], hu_ti[None], 200)))
+                    out["peer_ms"][key] = t_peer * 1e3
+                    out["tube_ratio_vs_peer"][key] = t_peer / t_ti
+                    out["peer_max_diff"][key] = float(np.max(np.abs((cfg.h_f - hf_ti) - sup)))
 
-        say(f"N={N}: QP solvers")
-        samples = lp.samples[:qp_samples]
-        if samples:
-            qp = _SparseQP(cfg, N)
-            runners = {
-                "piqp_sparse": _piqp_runner(cfg, N, "sparse"),
-                "piqp_condensed": _piqp_runner(cfg, N, "condensed"),
-                "osqp": _osqp_runner(qp),
-                "clarabel": _clarabel_runner(qp),
-            }
-            _time_qps(runners, samples[:2], 1)  # set-up solves, not timed
-            times, diffs, failed = _time_qps(runners, samples, 2 if quick else 3)
-            med = {k: float(np.median(v)) for k, v in times.items()}
-            out["qp_ms"][key] = {k: v * 1e3 for k, v in med.items()}
-            base = med["piqp_sparse"]
-            out["qp_condensed_vs_sparse"][key] = med["piqp_condensed"] / base
-            out["qp_osqp_vs_piqp"][key] = med["osqp"] / base
-            out["qp_clarabel_vs_piqp"][key] = med["clarabel"] / base
-            out["qp_max_diff"][key] = diffs
-            out["qp_failed"][key] = failed
-            worst = max(diffs.values())
-            if worst > QP_AGREEMENT_TOL:
-                raise AssertionError(
-                    f"N={N}: QP solvers disagree by {worst:.2e} > {QP_AGREEMENT_TOL:g}: {diffs}"
-                )
+            say(f"N={N}: QP solvers")
+            samples = lp.samples[:qp_samples]
+            if samples:
+                qp = _SparseQP(cfg, N)
+                runners = {
+                    "piqp_sparse": _piqp_runner(cfg, N, "sparse"),
+                    "piqp_condensed": _piqp_runner(cfg, N, "condensed"),
+                    "osqp": _osqp_runner(qp),
+                    "clarabel": _clarabel_runner(qp),
+                }
+                _time_qps(runners, samples[:2], 1)  # set-up solves, not timed
+                times, diffs, failed = _time_qps(runners, samples, 2 if quick else 3)
+                med = {k: float(np.median(v)) for k, v in times.items()}
+                out["qp_ms"][key] = {k: v * 1e3 for k, v in med.items()}
+                base = med["piqp_sparse"]
+                out["qp_condensed_vs_sparse"][key] = med["piqp_condensed"] / base
+                out["qp_osqp_vs_piqp"][key] = med["osqp"] / base
+                out["qp_clarabel_vs_piqp"][key] = med["clarabel"] / base
+                out["qp_max_diff"][key] = diffs
+                out["qp_failed"][key] = failed
+                worst = max(diffs.values())
+                if worst > QP_AGREEMENT_TOL:
+                    raise AssertionError(
+                        f"N={N}: QP solvers disagree by {worst:.2e} > {QP_AGREEMENT_TOL:g}: {diffs}"
+                    )
 
-    if peer is not None:
-        peer.close()
+    finally:  # the peer's worker process ends whatever happened here
+        if peer is not None:
+            peer.close()
     say("fleet: robots stepped one by one and as one batch")
     fleet_sizes = fleet_sizes or ((1, 10, 100) if quick else (1, 10, 100, 500))
     out["fleet_step_us"] = {
