@@ -31,6 +31,7 @@ import numpy as np
 
 from tubempc import keys
 from tubempc import messages as m
+from tubempc.admission import StepFilter
 from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers import make_controller
 from tubempc.controllers.base import Observation
@@ -219,8 +220,11 @@ def main(
             stats.design_hash = artefact.content_hash
         inbox: queue.SimpleQueue = queue.SimpleQueue()
 
-        def on_state(sample) -> None:
-            inbox.put((str(sample.key_expr), bytes(sample.payload)))
+        def on_state(sample) -> None:  # a Zenoh callback: never raises
+            try:
+                inbox.put((str(sample.key_expr), bytes(sample.payload)))
+            except Exception:  # noqa: BLE001 - counted; the loop goes on
+                stats.errors += 1
 
         if robots:
             subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
@@ -265,7 +269,9 @@ def main(
             ready_event.set()
         ctrls: dict = {}
         pubs: dict = {}
-        last_k: dict[str, int] = {}
+        # The run's step rule (tubempc.admission): a state beyond the run's last step or far
+        # ahead of the step in progress is refused as invalid, never answered.
+        gate = StepFilter(max_k=len(ref))
         last_seen: dict[str, tuple[int, int]] = {}  # robot -> (seq, stamp_ns) of its last state
         seqs: dict[str, int] = {}
         reported = [0, 0]  # invalid states, invalid design info already reported
@@ -380,120 +386,149 @@ def main(
                 ),
             )
 
+        last_error_report = [0.0]
+
+        def log_error(text: str) -> None:
+            """An ``error`` Event and a log line, at most one per ``REPORT_S`` (every error
+            is counted in ``stats.errors``)."""
+            if time.monotonic() - last_error_report[0] < REPORT_S:
+                return
+            last_error_report[0] = time.monotonic()
+            _log.warning("%s: %s", service, text[:500])
+            log("error", text[:1000])
+
+        def take_state(key: str, payload: bytes, newest: dict) -> None:
+            """Decode one state and keep it in ``newest`` if it is to be answered."""
+            if key == keys.DESIGN_INFO:
+                on_design_info(payload)
+                return
+            try:
+                robot = keys.robot_of(key)
+                st = m.decode(payload, m.State)
+                if st.robot != robot:
+                    raise m.MessageError("robot id does not match the key", "robot")
+                verdict = gate.classify(robot, st.k)  # the run's bounds on k
+            except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
+                stats.invalid_states += 1
+                refuse(key, e)
+                return
+            if new_run(robot, st):
+                # A new plant run restarts at k = 0: nothing of the old one is kept.
+                gate.forget(robot)
+                newest.pop(robot, None)
+                ctrls[robot] = make_controller(controller, scenario, artefact)
+                stats.resets += 1
+                log("new_run", json.dumps({"robot": robot, "k": st.k, "seq": st.seq}))
+                verdict = "new"
+            if st.status == "done":
+                return
+            if verdict == "old":
+                stats.skipped_states += 1  # duplicate or reordered
+                return
+            if robot in newest:
+                stats.skipped_states += 1
+            if robot not in newest or st.k > newest[robot].k:
+                newest[robot] = st
+
         try:
             while not stop.is_set():
-                report_rejections()
-                report_lost_plants()
                 try:
-                    first = inbox.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                batch = [first]
-                # Drain (answer only the newest state of each robot). Serving a fleet, a burst of
-                # states (one tick of every robot) trickles in over a millisecond or so: wait
-                # for a quiet gap of `gather_s` (at most `gather_max_s` in all) so that the
-                # burst is stepped as one batch rather than as a first slice and the rest.
-                wait = gather_s if batching and len(ctrls) + len(ready_made) > 1 else 0.0
-                t_first = time.monotonic()
-                while len(batch) < 100_000:
+                    report_rejections()
+                    report_lost_plants()
                     try:
-                        batch.append(inbox.get(timeout=wait) if wait else inbox.get_nowait())
+                        first = inbox.get(timeout=0.1)
                     except queue.Empty:
-                        break
-                    if wait and time.monotonic() - t_first > gather_max_s:
-                        wait = 0.0
-                newest: dict[str, m.State] = {}
-                for key, payload in batch:
-                    if key == keys.DESIGN_INFO:
-                        on_design_info(payload)
+                        continue
+                    batch = [first]
+                    # Drain (answer only the newest state of each robot). Serving a fleet, a
+                    # burst of states (one tick of every robot) trickles in over a millisecond
+                    # or so: wait for a quiet gap of `gather_s` (at most `gather_max_s` in all)
+                    # so that the burst is stepped as one batch rather than a slice and the rest.
+                    wait = gather_s if batching and len(ctrls) + len(ready_made) > 1 else 0.0
+                    t_first = time.monotonic()
+                    while len(batch) < 100_000:
+                        try:
+                            batch.append(inbox.get(timeout=wait) if wait else inbox.get_nowait())
+                        except queue.Empty:
+                            break
+                        if wait and time.monotonic() - t_first > gather_max_s:
+                            wait = 0.0
+                    newest: dict[str, m.State] = {}
+                    for key, payload in batch:
+                        try:
+                            take_state(key, payload, newest)
+                        except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
+                            stats.errors += 1
+                            log_error(f"state on {key[:100]}: {type(e).__name__}: {e}")
+                    todo = []  # (robot, state, controller, observation)
+                    started = stats.robots_started
+                    for robot, st in newest.items():
+                        try:
+                            if robot not in ctrls:  # a new nominal state: nothing carried over
+                                ctrls[robot] = ready_made.pop(robot, None) or make_controller(
+                                    controller, scenario, artefact
+                                )
+                                pubs[robot] = (
+                                    bus.command_publisher(session, robot),
+                                    bus.diagnostics_publisher(session, robot),
+                                )
+                                seqs[robot] = 0
+                                stats.robots_started += 1
+                                log("serving", json.dumps({"robot": robot, "k": st.k}))
+                            ctrl = ctrls[robot]
+                            previous = gate.answered(robot, st.k)
+                            if previous is not None and st.k != previous + 1:
+                                ctrl.reset()  # a gap: the nominal state no longer follows
+                                stats.resets += 1
+                            obs = Observation(
+                                k=st.k,
+                                t=st.t,
+                                pose=st.pose,
+                                slip_measured=st.slip_measured,
+                                ref=ref.window(st.k, ctrl.horizon),
+                            )
+                            todo.append((robot, st, ctrl, obs))
+                        except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's
+                            stats.errors += 1
+                            log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+                    if stats.robots_started != started and batching:
+                        # New robots (a fleet found by prefix): the stacks the grown fleet's bursts
+                        # can use are set up now, at its start, not one by one while it runs.
+                        prepare(list(ctrls.values()))
+                    if not todo:
                         continue
                     try:
-                        robot = keys.robot_of(key)
-                        st = m.decode(payload, m.State)
-                        if st.robot != robot:
-                            raise m.MessageError("robot id does not match the key", "robot")
-                    except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
-                        stats.invalid_states += 1
-                        refuse(key, e)
-                        continue
-                    if new_run(robot, st):
-                        # A new plant run restarts at k = 0: nothing of the old one is kept.
-                        last_k.pop(robot, None)
-                        newest.pop(robot, None)
-                        ctrls[robot] = make_controller(controller, scenario, artefact)
-                        stats.resets += 1
-                        log("new_run", json.dumps({"robot": robot, "k": st.k, "seq": st.seq}))
-                    if st.status == "done":
-                        continue
-                    if st.k <= last_k.get(robot, -1):
-                        stats.skipped_states += 1  # duplicate or reordered
-                        continue
-                    if robot in newest:
-                        stats.skipped_states += 1
-                    if robot not in newest or st.k > newest[robot].k:
-                        newest[robot] = st
-                todo = []  # (robot, state, controller, observation)
-                started = stats.robots_started
-                for robot, st in newest.items():
-                    if robot not in ctrls:  # a new nominal state: nothing carried over
-                        ctrls[robot] = ready_made.pop(robot, None) or make_controller(
-                            controller, scenario, artefact
-                        )
-                        pubs[robot] = (
-                            bus.command_publisher(session, robot),
-                            bus.diagnostics_publisher(session, robot),
-                        )
-                        seqs[robot] = 0
-                        stats.robots_started += 1
-                        log("serving", json.dumps({"robot": robot, "k": st.k}))
-                    ctrl = ctrls[robot]
-                    if robot in last_k and st.k != last_k[robot] + 1:
-                        ctrl.reset()  # a gap: the nominal state no longer follows
-                        stats.resets += 1
-                    last_k[robot] = st.k
-                    obs = Observation(
-                        k=st.k,
-                        t=st.t,
-                        pose=st.pose,
-                        slip_measured=st.slip_measured,
-                        ref=ref.window(st.k, ctrl.horizon),
-                    )
-                    todo.append((robot, st, ctrl, obs))
-                if stats.robots_started != started and batching:
-                    # New robots (a fleet found by prefix): the stacks the grown fleet's bursts
-                    # can use are set up now, at its start, not one by one while it runs.
-                    prepare(list(ctrls.values()))
-                if not todo:
-                    continue
-                try:
-                    answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
-                except Exception as e:  # noqa: BLE001 - never crash the loop
-                    answers = [e] * len(todo)
-                stats.batches, stats.batched_steps = stepper.batches, stepper.batched
-                stats.solver_setups = stepper.setups
-                sent = []  # every command first (the robots wait for them), then diagnostics
-                for (robot, st, _, _), cmd in zip(todo, answers):
-                    try:
-                        if isinstance(cmd, Exception):
-                            raise cmd
-                        V = np.asarray(cmd.V, float)
-                        if not np.all(np.isfinite(V)):
-                            raise FloatingPointError("non-finite command")
+                        answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
                     except Exception as e:  # noqa: BLE001 - never crash the loop
-                        stats.errors += 1
-                        log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
-                        continue
-                    try:
-                        sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
-                    except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
-                        stats.errors += 1
-                        log("error", f"{robot} command {st.k}: {type(e).__name__}: {e}")
-                for robot, st, cmd, seq, now in sent:
-                    try:
-                        publish_diagnostics(robot, st, cmd, seq, now)
-                    except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
-                        stats.errors += 1
-                        log("error", f"{robot} diagnostics {st.k}: {type(e).__name__}: {e}")
+                        answers = [e] * len(todo)
+                    stats.batches, stats.batched_steps = stepper.batches, stepper.batched
+                    stats.solver_setups = stepper.setups
+                    sent = []  # every command first (the robots wait for them), then diagnostics
+                    for (robot, st, _, _), cmd in zip(todo, answers):
+                        try:
+                            if isinstance(cmd, Exception):
+                                raise cmd
+                            V = np.asarray(cmd.V, float)
+                            if not np.all(np.isfinite(V)):
+                                raise FloatingPointError("non-finite command")
+                        except Exception as e:  # noqa: BLE001 - never crash the loop
+                            stats.errors += 1
+                            log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
+                            continue
+                        try:
+                            sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
+                        except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
+                            stats.errors += 1
+                            log("error", f"{robot} command {st.k}: {type(e).__name__}: {e}")
+                    for robot, st, cmd, seq, now in sent:
+                        try:
+                            publish_diagnostics(robot, st, cmd, seq, now)
+                        except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
+                            stats.errors += 1
+                            log("error", f"{robot} diagnostics {st.k}: {type(e).__name__}: {e}")
+                except Exception as e:  # noqa: BLE001 - no step may end the loop
+                    stats.errors += 1
+                    log_error(f"loop: {type(e).__name__}: {e}")
         finally:
             plant_watch.undeclare()
             for sub in subs:

@@ -279,6 +279,62 @@ def test_fuzz_live_services_count_refuse_and_keep_running(tmp_path, caplog):
     print(f"\nfuzz: {sum(sent.values())} payloads refused; per key {sent}")
 
 
+@pytest.mark.network
+def test_schema_valid_but_absurd_steps_neither_stop_nor_stall_the_controller(tmp_path):
+    """A State with k = 2**63 - 1 ended the controller (IndexError in the reference lookup);
+    one with k = 10**9 made it skip every real state for the rest of the run. Now each is
+    refused as invalid (the schema's bound on k, then the run's own bounds,
+    :class:`tubempc.admission.StepFilter`), counted, and the real states are answered."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    scenario = load_scenario(str(_scenario_file(tmp_path, 280)))
+    cache = tmp_path / "design.json"
+    compute_once(scenario, cache)
+    stop, ready, result = threading.Event(), threading.Event(), {}
+
+    def state(seq: int, k: int) -> bytes:
+        obj = _valid(m.State)
+        obj.update(robot="r5", seq=seq, k=k, t=0.35 * min(k, 100))
+        return msgpack.packb(obj, use_bin_type=True)
+
+    with bus.open_session(bus.make_config("router", listen=[endpoint])):
+        conf = bus.make_config("client", connect=[endpoint])
+        thread = threading.Thread(
+            target=lambda: result.setdefault(
+                "stats",
+                controller_service.main(
+                    conf, scenario, robots=["r5"], artefact_cache=cache, design_timeout_s=0.5,
+                    stop_event=stop, ready_event=ready,
+                ),
+            ),
+            daemon=True,
+        )  # fmt: skip
+        thread.start()
+        cmds: list[m.Command] = []
+        with bus.open_session(bus.make_config("client", connect=[endpoint])) as session:
+            sub = session.declare_subscriber(
+                keys.cmd("r5"), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
+            )
+            try:
+                assert ready.wait(30), "the controller did not start"
+                time.sleep(0.3)
+                script = [(0, True), (1, True), (2, True), (2**63 - 1, False), (10**9, False),
+                          (2 + 50 + 10, False), (3, True), (4, True)]  # fmt: skip
+                for seq, (k, answer) in enumerate(script):
+                    session.put(keys.state("r5"), state(seq, k), congestion_control=BLOCK)
+                    t_end = time.monotonic() + (10 if answer else 0.3)
+                    while time.monotonic() < t_end and not (answer and cmds and cmds[-1].k == k):
+                        time.sleep(0.005)
+                alive = thread.is_alive()
+            finally:
+                stop.set()
+                thread.join(timeout=30)
+                sub.undeclare()
+    assert alive, "the controller's loop ended"
+    assert [c.k for c in cmds] == [0, 1, 2, 3, 4]
+    stats = result["stats"]
+    assert stats.invalid_states == 3 and stats.errors == 0, stats
+
+
 # ----------------------------------------------------------------------------- CLI files
 BAD_SCENARIOS = [
     ("[scenario]\nname = 'x'\n[robot]\nTs = -1\n", "robot.Ts"),

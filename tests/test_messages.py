@@ -325,8 +325,11 @@ def test_golden_bytes(name, as_arrays):
 # Values the array fast path declines or that sit on its edges; the full check decides them.
 ARRAY_EDGES = [
     # (field of a State, value, accepted)
-    ("pose", [1e308, 1e308, 0.0], True),  # the sum overflows, every element is finite
-    ("pose", np.array([1e308, 1e308, -1e308]), True),
+    # the sum overflows, every element is finite: the full check decides (out of bounds)
+    ("pose", [1e308, 1e308, 0.0], False),
+    ("pose", np.array([1e308, 1e308, -1e308]), False),
+    ("pose", [m.MAX_ABS_VALUE, -m.MAX_ABS_VALUE, 0.0], True),
+    ("pose", [m.MAX_ABS_VALUE * (1 + 2**-52), 0.0, 0.0], False),
     ("pose", [1, 2, 3], True),  # ints: full path
     ("pose", (1.0, 2.0, 3.0), True),
     ("pose", [np.float64(1.0), np.float32(2.0), np.int64(3)], True),
@@ -452,3 +455,61 @@ def test_fuzz_corrupted_bytes(name, pos, junk):
         m.decode(bytes(data))
     except MessageError:
         pass
+
+
+# ----------------------------------------------------------------------------- hardening
+def _pack_pairs(pairs) -> bytes:
+    """A msgpack map written pair by pair (so a key may appear twice)."""
+    packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack_map_header(len(pairs)) + b"".join(packer.pack(x) for p in pairs for x in p)
+
+
+def test_duplicate_map_keys_are_refused():
+    """msgpack keeps the last of two equal keys, another reader may keep the first: the same
+    bytes would be two different commands. Refused, at the top level and nested."""
+    obj = SAMPLES["Command"].to_dict()
+    pairs = list(obj.items())
+    assert m.decode(_pack_pairs(pairs)) == SAMPLES["Command"]
+    twice = [*pairs, ("V", [50.0, 50.0])]
+    with pytest.raises(MessageError, match="more than once") as info:
+        m.decode(_pack_pairs(twice))
+    assert info.value.field == "payload"
+    # 17+ entries: a map16 header
+    run = SAMPLES["RunInfo"].to_dict()
+    run["scenario"] = {f"f{i}": i for i in range(20)}
+    nested = [(k, v) for k, v in run.items() if k != "scenario"]
+    packer = msgpack.Packer(use_bin_type=True)
+    scen = packer.pack_map_header(21) + b"".join(
+        packer.pack(x) for p in [*run["scenario"].items(), ("f3", 99)] for x in p
+    )
+    data = packer.pack_map_header(len(nested) + 1) + b"".join(
+        packer.pack(x) for p in nested for x in p
+    )
+    data += packer.pack("scenario") + scen
+    with pytest.raises(MessageError, match="more than once"):
+        m.decode(data)
+    big = {**SAMPLES["State"].to_dict(), **{}}
+    assert m.decode(msgpack.packb(big)) == SAMPLES["State"]
+
+
+ABSURD = [
+    ("Command", "e", [0.0, 1e308, 0.0]),
+    ("Command", "u", [1e7, 0.0]),
+    ("Command", "step_time_ms", 1e308),
+    ("Command", "k", 2**63 - 1),
+    ("State", "k", 2**63 - 1),
+    ("State", "pose", [1e9, 0.0, 0.0]),
+    ("State", "t", 1e300),
+    ("Diagnostics", "qp_time_ms", 1e308),
+    ("Diagnostics", "tube_support", [1e308]),
+    ("Diagnostics", "qp_iterations", 2**62),
+]
+
+
+@pytest.mark.parametrize("name, field, value", ABSURD)
+def test_values_far_outside_what_the_system_allows_are_refused(name, field, value):
+    obj = SAMPLES[name].to_dict()
+    obj[field] = value
+    with pytest.raises(MessageError, match="must be in") as info:
+        m.decode(msgpack.packb(obj, use_bin_type=True))
+    assert info.value.field == field

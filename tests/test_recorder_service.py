@@ -300,7 +300,7 @@ def _random_messages(rng, n):
     for i in range(n):
         robot = f"r{int(rng.integers(0, 4))}"
         head = dict(seq=int(rng.integers(0, 2**63)), stamp_ns=int(rng.integers(0, 2**63)))
-        k = int(rng.integers(0, 2**40))
+        k = int(rng.integers(0, m.MAX_STEP + 1))
         if i % 4 == 0:
             msg = m.State(
                 robot=robot, k=k, t=float(rng.uniform(0, 1e6)), pose=rng.normal(size=3) * 10,

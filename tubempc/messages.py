@@ -70,6 +70,19 @@ MAX_SCENARIO_BYTES = 64 * 1024
 MAX_SCENARIO_DEPTH = 16
 MAX_SET_POINT = 100.0  # |V| sanity bound [m/s]
 INT64_MAX = 2**63 - 1
+MAX_STEP = 2**31 - 1
+"""Largest step index ``k`` (68 years at 1 s a step); a run's own bound is tighter
+(:mod:`tubempc.admission`)."""
+MAX_ABS_VALUE = 1e6
+"""Largest magnitude of a pose, an error, an input or a diagnostic array element (1000 km, 10⁶
+rad): far outside what any tubempc system allows, so that a value up to 1e308 cannot pollute
+the metrics."""
+MAX_TIME_S = 1e9
+"""Largest step time ``t`` of a State [s] (31 years)."""
+MAX_DURATION_MS = 3.6e6
+"""Largest reported computation time (step, QP, tube) [ms]: one hour."""
+MAX_ITERATIONS = 10**6
+"""Largest reported solver iteration count."""
 
 ROBOT_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 """Robot ids and service names: one key-expression chunk, no wildcard characters."""
@@ -366,7 +379,13 @@ _K_SEQ = _k_int()
 _K_STAMP = _k_int()
 _K_TOKEN = _k_str(MAX_TOKEN_LEN, _TOKEN_RE)
 _K_HASH = _k_str(MAX_HASH_LEN, _HASH_RE)
-_K_MS = _k_float(0.0)
+_K_MS = _k_float(0.0, MAX_DURATION_MS)
+_K_STEP = _k_int(0, MAX_STEP)
+
+
+def _K_BOUNDED(length: int | None) -> _Kind:  # noqa: N802 - a kind, like the constants
+    """An array of values of magnitude at most :data:`MAX_ABS_VALUE`."""
+    return _k_array(length, -MAX_ABS_VALUE, MAX_ABS_VALUE)
 
 
 def _check_robots(value: Any, name: str) -> tuple[str, ...]:
@@ -485,9 +504,11 @@ class State(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index")
-    t: float = _f(_k_float(0.0), "time of step k [s]")
-    pose: np.ndarray = _f(_k_array(3), "(3,) measured pose (x, y, theta) [m, m, rad]")
+    k: int = _f(_K_STEP, "step index")
+    t: float = _f(_k_float(0.0, MAX_TIME_S), "time of step k [s]")
+    pose: np.ndarray = _f(
+        _k_array(3, -MAX_ABS_VALUE, MAX_ABS_VALUE), "(3,) measured pose (x, y, theta) [m, m, rad]"
+    )
     slip_measured: np.ndarray = _f(
         _k_array(2, 0.0, 1.0, hi_open=True), "(2,) measured slip (i_R, i_L) in [0, 1)"
     )
@@ -514,12 +535,12 @@ class Command(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index of the state this command answers")
+    k: int = _f(_K_STEP, "step index of the state this command answers")
     V: np.ndarray = _f(
         _k_array(2, -MAX_SET_POINT, MAX_SET_POINT), "(2,) requested set-points (V_R, V_L) [m/s]"
     )
-    u: np.ndarray = _f(_k_array(2), "(2,) error-system input (u1, u2)")
-    e: np.ndarray = _f(_k_array(3), "(3,) tracking error (e_x, e_y, e_theta) [m, m, rad]")
+    u: np.ndarray = _f(_K_BOUNDED(2), "(2,) error-system input (u1, u2)")
+    e: np.ndarray = _f(_K_BOUNDED(3), "(3,) tracking error (e_x, e_y, e_theta) [m, m, rad]")
     status: str = _f(_K_TOKEN, "ok, or the name of the fallback used")
     step_time_ms: float = _f(_K_MS, "controller step time [ms]")
     design_hash: str = _f(_K_HASH, "content hash of the design artefact")
@@ -541,16 +562,16 @@ class Diagnostics(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index")
+    k: int = _f(_K_STEP, "step index")
     qp_status: str = _f(_K_TOKEN, "QP solver status")
-    qp_iterations: int = _f(_k_int(), "QP iterations")
+    qp_iterations: int = _f(_k_int(0, MAX_ITERATIONS), "QP iterations")
     qp_time_ms: float = _f(_K_MS, "QP solve time [ms]")
     tube_time_ms: float = _f(_K_MS, "tube update time [ms]")
     fallback: str = _f(_K_TOKEN, "none, or the fallback used")
-    tube_support: np.ndarray = _f(_k_array(), "(p,) tube support values")
-    tightened_x_b: np.ndarray = _f(_k_array(), "(m_x,) tightened state-constraint offsets")
-    tightened_u_b: np.ndarray = _f(_k_array(), "(m_u,) tightened input-constraint offsets")
-    nominal_state: np.ndarray = _f(_k_array(3), "(3,) nominal error state [m, m, rad]")
+    tube_support: np.ndarray = _f(_K_BOUNDED(None), "(p,) tube support values")
+    tightened_x_b: np.ndarray = _f(_K_BOUNDED(None), "(m_x,) tightened state-constraint offsets")
+    tightened_u_b: np.ndarray = _f(_K_BOUNDED(None), "(m_u,) tightened input-constraint offsets")
+    nominal_state: np.ndarray = _f(_K_BOUNDED(3), "(3,) nominal error state [m, m, rad]")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -700,7 +721,40 @@ def _unpack(data: Any) -> dict:
         raise MessageError(f"not a msgpack document: {exc}", field="payload") from exc
     if not isinstance(obj, dict):
         raise MessageError(f"must be a msgpack map, got {type(obj).__name__}", field="payload")
+    # A key given twice is kept once by msgpack (the last wins): other readers of the same
+    # bytes may keep the first, so such a payload means different things to different readers.
+    if len(obj) != _map_header_len(data):
+        raise MessageError("a map key appears more than once", field="payload")
+    if any(type(v) is dict for v in obj.values()):  # nested maps (RunInfo.scenario): a 2nd pass
+        msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=MAX_PAYLOAD_BYTES,
+            max_bin_len=MAX_PAYLOAD_BYTES,
+            max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_ARRAY_LEN,
+            max_ext_len=0,
+            object_pairs_hook=_unique_pairs,
+        )
     return obj
+
+
+def _map_header_len(data: Any) -> int:
+    """The entry count written in the header of the top-level msgpack map of ``data``."""
+    b = data[0]
+    if 0x80 <= b <= 0x8F:  # fixmap
+        return b & 0x0F
+    if b == 0xDE:  # map 16
+        return int.from_bytes(bytes(data[1:3]), "big")
+    return int.from_bytes(bytes(data[1:5]), "big")  # map 32 (0xDF): nothing else is a map
+
+
+def _unique_pairs(pairs: list) -> dict:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise MessageError("a map key appears more than once", field="payload")
+    return out
 
 
 def _type_of(obj: dict) -> type[Message]:

@@ -1,0 +1,73 @@
+"""tubempc.admission: the run's own bounds on the step index (pure, no network)."""
+
+from __future__ import annotations
+
+import pytest
+
+from tubempc.admission import MAX_STEP_JUMP, StepFilter
+from tubempc.errors import MessageError
+
+
+def _answer(f: StepFilter, robot: str, k: int) -> str:
+    verdict = f.classify(robot, k)
+    if verdict == "new":
+        f.answered(robot, k)
+    return verdict
+
+
+def test_in_order_steps_are_new_duplicates_old():
+    f = StepFilter(max_k=100)
+    assert [_answer(f, "r0", k) for k in (0, 1, 2, 2, 1, 3)] == ["new"] * 3 + ["old"] * 2 + [
+        "new"
+    ]
+    assert f.last("r0") == 3 and f.resyncs == 0
+
+
+@pytest.mark.parametrize("k", [-1, 101, 10**9, 2**63 - 1])
+def test_a_step_outside_the_run_is_refused(k):
+    f = StepFilter(max_k=100)
+    _answer(f, "r0", 0)
+    with pytest.raises(MessageError) as info:
+        f.classify("r0", k)
+    assert info.value.field == "k"
+    assert _answer(f, "r0", 1) == "new"  # nothing remembered of the refused one
+
+
+def test_a_step_far_ahead_is_refused_then_a_stream_of_them_is_followed():
+    f = StepFilter(max_k=10_000)
+    _answer(f, "r0", 5)
+    far = 5 + MAX_STEP_JUMP + 1
+    with pytest.raises(MessageError, match="ahead"):
+        f.classify("r0", far)
+    assert _answer(f, "r0", 6) == "new"  # the real stream goes on
+    # a controller cut off for long: the plant's states come back far ahead, in a row
+    for k in (far + 10, far + 11):
+        with pytest.raises(MessageError):
+            f.classify("r0", k)
+    assert _answer(f, "r0", far + 12) == "new" and f.resyncs == 1
+
+
+def test_a_wrong_step_taken_costs_a_few_steps_only():
+    """A state accepted ahead of the step in progress (within the jump) makes the real states
+    'old'; three consecutive ones resynchronise the filter (the old code skipped them all)."""
+    f = StepFilter(max_k=10_000)
+    _answer(f, "r0", 3)
+    assert _answer(f, "r0", 40) == "new"  # forged, within the jump
+    assert [_answer(f, "r0", k) for k in (4, 5, 6, 7)] == ["old", "old", "new", "new"]
+    assert f.last("r0") == 7 and f.resyncs == 1
+
+
+def test_reordered_states_do_not_resynchronise():
+    f = StepFilter(max_k=100)
+    for k in range(10):
+        _answer(f, "r0", k)
+    assert [_answer(f, "r0", k) for k in (9, 8, 9, 7, 10)] == ["old"] * 4 + ["new"]
+    assert f.resyncs == 0
+
+
+def test_robots_are_independent_and_forget_starts_afresh():
+    f = StepFilter(max_k=100)
+    _answer(f, "r0", 50)
+    assert _answer(f, "r1", 0) == "new"
+    f.forget("r0")
+    assert f.last("r0") is None and _answer(f, "r0", 0) == "new"
