@@ -2,7 +2,10 @@
 
 Recipe
     1. The Zenoh callback only enqueues ``(key, payload bytes, zenoh timestamp, receive ns)``
-       into a bounded queue; a full queue drops the sample and counts it.
+       into a queue bounded in messages, in bytes (``queue_max_bytes``) and in bytes per key
+       (``key_max_bytes``): a sample that would overflow a bound is dropped and counted, per
+       key (``dropped_per_key``), so a flood of large payloads on one key neither grows the
+       recorder's memory past its bound nor crowds out the other keys.
     2. A writer thread validates each payload (:func:`tubempc.messages.decode` with the type
        its key implies, and the robot/service in the payload must match the key) and
        writes it with :class:`tubempc.recording.RotatingRecorder`: one channel per key,
@@ -53,7 +56,10 @@ class RecorderStats:
     """What one recorder run saw. ``received`` = samples the callback got; ``dropped`` = lost
     to a full queue; ``written`` = messages in the files (valid + invalid + own events);
     ``seq_gaps`` = missing sequence numbers per key (lost before reaching the recorder);
-    ``seq_regressions`` = duplicated or reordered samples."""
+    ``seq_regressions`` = duplicated or reordered samples; ``dropped_per_key`` = the drops of
+    each key (the first :data:`DROP_KEYS_MAX` keys by name, any further ones under ``"*"``);
+    ``queue_max_bytes`` / ``key_max_bytes`` = the byte bounds of the queue, in all and per
+    key; ``queued_bytes_max`` = the most bytes it held at once."""
 
     paths: list[str]
     received: int = 0
@@ -68,6 +74,10 @@ class RecorderStats:
     stopped_ns: int = 0
     flush_interval_s: float = 0.0
     queue_max: int = 0
+    queue_max_bytes: int = 0
+    key_max_bytes: int = 0
+    queued_bytes_max: int = 0
+    dropped_per_key: dict[str, int] = dataclasses.field(default_factory=dict)
     clean: bool = False
     error: str | None = None
 
@@ -114,32 +124,100 @@ def _key_info(key: str) -> _KeyInfo:
     return info
 
 
-class _Intake:
-    """The subscriber callback: hand over and return. Never blocks, never raises."""
+QUEUE_MAX_BYTES = 64 << 20
+"""Default bound of the intake queue in payload bytes (``--queue-max-bytes``)."""
+KEY_MAX_BYTES = 16 << 20
+"""Default bound of the intake queue per key (``--key-max-bytes``)."""
+ITEM_OVERHEAD = 256
+"""Bytes counted per queued sample besides its payload (the tuple, the key, the timestamp)."""
+DROP_KEYS_MAX = 1024
+"""Keys whose drops are counted by name; the drops of any further key are counted under
+``"*"`` (any process may publish on any number of keys)."""
 
-    def __init__(self, queue_max: int):
-        # SimpleQueue (C, unbounded, never blocks) with the bound kept here, under the lock
+
+class _Intake:
+    """The subscriber callback: hand over and return. Never blocks, never raises.
+
+    The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``) and in
+    bytes per key (``key_max_bytes``; 0: no bound). The writer calls :meth:`done` for every
+    sample it took, which gives its bytes back."""
+
+    def __init__(
+        self,
+        queue_max: int,
+        queue_max_bytes: int = QUEUE_MAX_BYTES,
+        key_max_bytes: int = KEY_MAX_BYTES,
+    ):
+        # SimpleQueue (C, unbounded, never blocks) with the bounds kept here, under the lock
         # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.queue_max = queue_max
+        self.queue_max_bytes = queue_max_bytes
+        self.key_max_bytes = key_max_bytes
         self._lock = threading.Lock()
         self.received = 0
         self.dropped = 0
         self.deletes = 0
+        self.queued_bytes = 0
+        self.queued_bytes_max = 0
+        self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
+        self.dropped_per_key: Counter[str] = Counter()
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        recv_ns = time.time_ns()
-        if sample.kind != _PUT:
+        try:
+            recv_ns = time.time_ns()
+            if sample.kind != _PUT:
+                with self._lock:
+                    self.deletes += 1
+                return
+            key = str(sample.key_expr)
+            # sized before it is copied: a dropped sample costs no copy of its payload
+            self.offer(key, len(sample.payload), lambda: sample.payload.to_bytes(), sample, recv_ns)
+        except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
             with self._lock:
-                self.deletes += 1
-            return
-        item = (str(sample.key_expr), sample.payload.to_bytes(), sample.timestamp, recv_ns)
+                self.received += 1
+                self.dropped += 1
+                self.dropped_per_key["*"] += 1
+
+    def offer(self, key: str, n_bytes: int, payload, sample, recv_ns: int) -> bool:
+        """Queue ``(key, payload(), sample.timestamp, recv_ns)`` unless a bound is reached
+        (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``)."""
+        size = n_bytes + ITEM_OVERHEAD
         with self._lock:
             self.received += 1
-            if 0 < self.queue_max <= self.queue.qsize():
+            held = self._key_bytes.get(key, 0)
+            if (
+                (0 < self.queue_max <= self.queue.qsize())
+                or (0 < self.queue_max_bytes < self.queued_bytes + size)
+                or (0 < self.key_max_bytes < held + size)
+            ):
                 self.dropped += 1
+                name = key if key in self.dropped_per_key else None
+                if name is None and len(self.dropped_per_key) < DROP_KEYS_MAX:
+                    name = key
+                self.dropped_per_key[name or "*"] += 1
+                return False
+            self._key_bytes[key] = held + size
+            self.queued_bytes += size
+            self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
+            data = payload()
+            # (5 items: counted; the writer gives their bytes back)
+            self.queue.put((key, data, sample.timestamp, recv_ns, len(data) + ITEM_OVERHEAD))
+            if len(data) != n_bytes:  # (cannot happen; keep the count exact anyway)
+                self.queued_bytes += len(data) - n_bytes
+                self._key_bytes[key] += len(data) - n_bytes
+            return True
+
+    def done(self, item: tuple) -> None:
+        """The writer has taken ``item`` (offered) off the queue: its bytes are free again."""
+        key, size = item[0], item[4]
+        with self._lock:
+            self.queued_bytes -= size
+            left = self._key_bytes.get(key, 0) - size
+            if left > 0:
+                self._key_bytes[key] = left
             else:
-                self.queue.put(item)
+                self._key_bytes.pop(key, None)
 
 
 class _Writer(threading.Thread):
@@ -173,6 +251,9 @@ class _Writer(threading.Thread):
                 if item is None:
                     self.recorder.maybe_flush()  # (each write checks the flush itself)
                     continue
+                if len(item) == 5:  # offered to the bounded queue: its bytes are free again
+                    self.intake.done(item)
+                    item = item[:4]
                 try:
                     self.process(*item)
                 except Exception as exc:  # noqa: BLE001 - one bad sample must not stop us
@@ -272,6 +353,8 @@ def main(
     rotate_seconds: float | None = None,
     flush_interval_s: float = 0.5,
     queue_max: int = 100_000,
+    queue_max_bytes: int = QUEUE_MAX_BYTES,
+    key_max_bytes: int = KEY_MAX_BYTES,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
     key_expr: str = keys.ALL,
@@ -308,6 +391,8 @@ def main(
             rotate_seconds=rotate_seconds,
             flush_interval_s=flush_interval_s,
             queue_max=queue_max,
+            queue_max_bytes=queue_max_bytes,
+            key_max_bytes=key_max_bytes,
             stop_event=stop_event,
             ready_event=ready_event,
             key_expr=key_expr,
@@ -327,6 +412,8 @@ def _record(
     rotate_seconds: float | None,
     flush_interval_s: float,
     queue_max: int,
+    queue_max_bytes: int,
+    key_max_bytes: int,
     stop_event: threading.Event | None,
     ready_event: threading.Event | None,
     key_expr: str,
@@ -337,7 +424,7 @@ def _record(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
-        intake = _Intake(queue_max)
+        intake = _Intake(queue_max, queue_max_bytes, key_max_bytes)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
         subscriber = session.declare_subscriber(key_expr, intake)
@@ -360,6 +447,8 @@ def _record(
             started_ns=time.time_ns(),
             flush_interval_s=flush_interval_s,
             queue_max=queue_max,
+            queue_max_bytes=queue_max_bytes,
+            key_max_bytes=key_max_bytes,
         )
         writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4))
         writer.start()
@@ -387,11 +476,17 @@ def _record(
                     break
                 if intake.dropped > reported_drops:
                     n, reported_drops = intake.dropped - reported_drops, intake.dropped
-                    bus.put_message(events, event("dropped", f"{n} samples dropped (queue full)"))
+                    with intake._lock:
+                        worst = intake.dropped_per_key.most_common(3)
+                    text = json.dumps({"dropped": n, "total": reported_drops, "keys": dict(worst)})
+                    bus.put_message(events, event("dropped", text))
         finally:
             subscriber.undeclare()
             stats.received, stats.dropped = intake.received, intake.dropped
             stats.deletes = intake.deletes
+            with intake._lock:
+                stats.dropped_per_key = dict(intake.dropped_per_key)
+                stats.queued_bytes_max = intake.queued_bytes_max
             if writer.is_alive():
                 # The last record of the file: the intake counts (the subscriber is gone).
                 counts = {"received": stats.received, "dropped": stats.dropped}
@@ -447,6 +542,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--flush-interval", type=float, default=0.5, help="seconds between chunk flushes"
     )
     parser.add_argument("--queue-max", type=int, default=100_000, help="intake queue bound")
+    parser.add_argument(
+        "--queue-max-bytes",
+        type=int,
+        default=QUEUE_MAX_BYTES,
+        help="intake queue bound in payload bytes (0: none)",
+    )
+    parser.add_argument(
+        "--key-max-bytes",
+        type=int,
+        default=KEY_MAX_BYTES,
+        help="intake queue bound in payload bytes per key (0: none)",
+    )
     parser.add_argument("--key-expr", default=keys.ALL, help="what to record")
 
 
@@ -458,6 +565,8 @@ def from_args(args: argparse.Namespace) -> dict[str, Any]:
         "rotate_seconds": args.rotate_seconds,
         "flush_interval_s": args.flush_interval,
         "queue_max": args.queue_max,
+        "queue_max_bytes": args.queue_max_bytes,
+        "key_max_bytes": args.key_max_bytes,
         "key_expr": args.key_expr,
     }
 

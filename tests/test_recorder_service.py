@@ -522,3 +522,104 @@ def test_key_cache_is_bounded(monkeypatch):
     with pytest.raises(MessageError):
         recorder_service._key_info("tubempc/r1/odometry")
     assert "tubempc/r1/odometry" not in recorder_service._KEYS
+
+
+def _heavy_payload() -> bytes:
+    """Just under 1 MiB that msgpack must build ~1 M objects for before the schema refuses it
+    (a decode-heavy payload on a key any authenticated role may publish)."""
+    row = [0] * m.MAX_ARRAY_LEN
+    data = msgpack.packb({"_t": "tubempc.Diagnostics", "_v": 1, "x": [row] * 255})
+    assert len(data) <= m.MAX_PAYLOAD_BYTES
+    return data
+
+
+def _vm_kb(pid: int, field: str) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise AssertionError(f"no {field} for pid {pid}")
+
+
+def test_intake_is_bounded_in_bytes_per_key_and_counts_drops_per_key():
+    intake = recorder_service._Intake(0, queue_max_bytes=10_000, key_max_bytes=4_000)
+    big = b"x" * 1_500
+    for _ in range(4):
+        intake(_Sample(keys.diag("r0"), big))  # 2 fit in the key's 4000 bytes
+    for _ in range(3):
+        intake(_Sample(keys.state("r0"), b"y"))  # another key still gets in
+    assert intake.dropped == 2 and intake.dropped_per_key == {keys.diag("r0"): 2}
+    assert intake.queue.qsize() == 5
+    item = intake.queue.get_nowait()
+    intake.done(item)  # the writer took one: room again on that key
+    intake(_Sample(keys.diag("r0"), big))
+    assert intake.dropped == 2 and intake.queued_bytes <= 10_000
+
+
+@pytest.mark.network
+def test_flood_of_large_payloads_keeps_a_real_recorder_within_its_memory_bound(
+    router, client, tmp_path
+):
+    """600 decode-heavy 1 MiB payloads as fast as the router takes them, into a recorder
+    process whose queue is bounded at 24 MiB (8 MiB per key): its peak resident memory grows
+    by no more than the bound plus a fixed allowance (Zenoh's own buffers for 1 MiB messages,
+    measured at ~37 MB with every sample dropped; one decode, ~8 MB), what it drops is counted
+    per key, and another key still gets through. (Bounded in messages only, the same flood
+    took a recorder from 55 MB to 729 MB.)"""
+    bound, per_key, allowance = 24 << 20, 8 << 20, 96 << 20
+    out = tmp_path / "flood.mcap"
+    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
+           "--out", str(out), "--queue-max-bytes", str(bound),
+           "--key-max-bytes", str(per_key)]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    drops: list[int] = []
+
+    def on_event(sample) -> None:
+        ev = m.decode(sample.payload.to_bytes(), m.Event)
+        if ev.kind == "dropped":
+            drops.append(json.loads(ev.text)["total"])
+
+    sub = client.declare_subscriber(keys.events("recorder"), on_event)
+    try:
+        _wait_alive(client, proc)
+        time.sleep(0.5)
+        base_kb = _vm_kb(proc.pid, "VmRSS")
+        payload = _heavy_payload()
+        key = keys.diag("r0")
+        pub = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        n = 600
+        for _ in range(n):
+            pub.put(payload)
+        marker = m.Diagnostics(robot="r1", seq=0, stamp_ns=time.time_ns(), k=0,
+                               qp_status="solved", qp_iterations=1, qp_time_ms=0.1,
+                               tube_time_ms=0.1, fallback="none", tube_support=[0.1],
+                               tightened_x_b=[0.1], tightened_u_b=[0.1],
+                               nominal_state=[0, 0, 0])  # fmt: skip
+        bus.put_message(bus.diagnostics_publisher(client, "r1"), marker)  # after the flood
+        _wait(lambda: drops, 30, "a dropped event")
+        for _ in range(60):  # until the drops stop growing (the flood is through)
+            seen = len(drops)
+            time.sleep(0.5)
+            if len(drops) == seen:
+                break
+        peak_kb = _vm_kb(proc.pid, "VmHWM")
+    finally:
+        sub.undeclare()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    stats = json.loads(stdout)
+    growth = (peak_kb - base_kb) * 1024
+    print(f"\nflood: {n} x {len(payload)} B; recorder RSS {base_kb / 1024:.0f} MB -> peak "
+          f"{peak_kb / 1024:.0f} MB (+{growth / 2**20:.0f} MiB; bound {bound >> 20} MiB, "
+          f"allowance {allowance >> 20} MiB); dropped {stats['dropped']} "
+          f"{stats['dropped_per_key']}; queued at most {stats['queued_bytes_max'] / 2**20:.1f} "
+          "MiB")  # fmt: skip
+    assert stats["received"] >= n + 1
+    assert stats["dropped"] > 0 and stats["dropped_per_key"] == {key: stats["dropped"]}
+    assert stats["queued_bytes_max"] <= bound
+    assert stats["written"] == stats["received"] - stats["dropped"] + 1  # nothing unaccounted
+    assert stats["channels"].get(keys.diag("r1")) == 1  # another key still got through
+    assert growth <= bound + allowance, growth
