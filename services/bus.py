@@ -178,6 +178,7 @@ def make_config(
     retry_max_ms: int = 1000,
     real_time_queue: int | None = 16,
     connect_timeout_ms: int = -1,
+    credentials: tuple[str, str] | None = None,
 ) -> zenoh.Config:
     """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
 
@@ -195,6 +196,9 @@ def make_config(
         messages at ~10 kHz lost 20-60 through a router with the default, none with 16 on
         every node. An external router (zenohd) needs the same setting. ``None`` keeps the
         file's/default value.
+
+    credentials : ``(user, password)`` for a router that authenticates
+        (``transport/auth/usrpwd``), on top of the file's.
 
     Every endpoint is checked first (:func:`check_endpoint`): a malformed one raises
     :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
@@ -241,6 +245,10 @@ def make_config(
         put("timestamping/enabled", bool(timestamping))
     if lease_ms is not None:
         put("transport/link/tx/lease", int(lease_ms))
+    if credentials is not None:
+        user, password = credentials
+        put("transport/auth/usrpwd/user", str(user))
+        put("transport/auth/usrpwd/password", str(password))
     return conf
 
 

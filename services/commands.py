@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from .common import add_zenoh_arguments, config_from_args
 
@@ -146,7 +147,10 @@ def cmd_recorder(args) -> int:
 def cmd_demo(args) -> int:
     from . import launcher
 
-    result = launcher.run_demo(launcher.DemoOptions.from_args(args))
+    options = launcher.DemoOptions.from_args(args)
+    if options.insecure and not options.connect:
+        print(launcher.INSECURE_WARNING, file=sys.stderr)
+    result = launcher.run_demo(options)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -250,6 +254,12 @@ def add_subcommands(sub) -> None:
     )
     p.add_argument(
         "--connect", metavar="ENDPOINT", help="use this external router instead of the embedded one"
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="embedded router without authentication or access control (a lab bench only: "
+        "any local process can then command the robot; see docs/security.md)",
     )
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many s")

@@ -4,6 +4,7 @@ peers by liveliness, and the Zenoh options of the command line."""
 from __future__ import annotations
 
 import argparse
+import json
 import threading
 import time
 from collections.abc import Iterable
@@ -13,7 +14,13 @@ from tubempc.errors import ScenarioError
 
 from . import bus
 
-__all__ = ["EventLog", "wait_for_services", "add_zenoh_arguments", "config_from_args"]
+__all__ = [
+    "EventLog",
+    "wait_for_services",
+    "add_zenoh_arguments",
+    "config_from_args",
+    "read_credentials",
+]
 
 
 class EventLog:
@@ -86,6 +93,13 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
     )
     g.add_argument("--config", metavar="FILE", help="Zenoh configuration file (JSON5)")
     g.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="user and password for an authenticating router, applied on top of --config: a "
+        "JSON Zenoh configuration with transport.auth.usrpwd.{user,password} (what "
+        "`tubempc demo` writes for each role of a run in OUT/secrets/)",
+    )
+    g.add_argument(
         "--mode",
         choices=("peer", "client", "router"),
         default=None,
@@ -100,8 +114,13 @@ def config_from_args(args):
     :class:`~tubempc.errors.ScenarioError` naming the option, so the CLI prints one line and
     exits with 1 instead of a traceback."""
     mode = args.mode or (None if args.config else args._default_mode)
+    credentials = None
+    if getattr(args, "credentials", None):
+        credentials = read_credentials(args.credentials)
     try:
-        return bus.make_config(mode, args.connect, args.listen, args.config)
+        return bus.make_config(
+            mode, args.connect, args.listen, args.config, credentials=credentials
+        )
     except ValueError:
         raise
     except bus.ZenohError as e:
@@ -109,3 +128,22 @@ def config_from_args(args):
         detail = " ".join(str(e).split(" at /")[0].split())[:400]
         where = f" {args.config}" if args.config else ""
         raise ScenarioError(f"invalid Zenoh configuration{where}: {detail}", field=option) from e
+
+
+def read_credentials(path: str) -> tuple[str, str]:
+    """``(user, password)`` from a JSON Zenoh configuration's ``transport.auth.usrpwd``;
+    :class:`~tubempc.errors.ScenarioError` naming ``--credentials`` if it has none."""
+    try:
+        with open(path) as fh:
+            auth = json.load(fh)["transport"]["auth"]["usrpwd"]
+        user, password = auth["user"], auth["password"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ScenarioError(
+            f"{str(path)[:200]}: no transport.auth.usrpwd user and password in a JSON file "
+            f"({type(e).__name__}: {str(e)[:100]})",
+            field="--credentials",
+        ) from e
+    if not (isinstance(user, str) and isinstance(password, str)):
+        raise ScenarioError(f"{str(path)[:200]}: user and password must be strings",
+                            field="--credentials")
+    return user, password

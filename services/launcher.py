@@ -1,8 +1,11 @@
 """The demo launcher: every service as its own OS process, on an embedded Zenoh router.
 
 ``run_demo`` opens a Zenoh session in router mode in this process (the embedded router; or
-connects to an external one), starts ``tubempc recorder``, ``tubempc design``,
-``tubempc controller`` (one or more) and ``tubempc plant`` as child processes, supervises them
+connects to an external one). The embedded router is secured by default: it accepts only the
+sessions of this run, by user and password made afresh for each run, and applies the access
+control of ``deploy/security/`` per role (:func:`run_secrets`; ``insecure=True`` opts out).
+It starts ``tubempc recorder``, ``tubempc design``, ``tubempc controller`` (one or more) and
+``tubempc plant`` as child processes, supervises them
 (a service other than the plant that dies is restarted with backoff, and the restart is an
 event on the record), waits for the plant to finish the scenario, stops the others with
 SIGTERM, and analyses the recording. Everything lands in the output directory.
@@ -29,7 +32,7 @@ from tubempc import keys
 from tubempc import messages as m
 
 from . import bus
-from .common import EventLog
+from .common import EventLog, read_credentials
 
 __all__ = [
     "DemoOptions",
@@ -41,8 +44,15 @@ __all__ = [
     "service_argv",
     "recording_parts",
     "parse_role_config",
+    "run_secrets",
     "ROLES",
+    "INSECURE_WARNING",
 ]
+
+INSECURE_WARNING = (
+    "WARNING: --insecure: the embedded router accepts any session without credentials or "
+    "access control; any process that can reach its port can command the robot"
+)
 
 
 @dataclass(frozen=True)
@@ -101,6 +111,7 @@ class DemoOptions:
     restart_backoff_s: float = 0.5
     hung_after_s: float = 2.0
     role_configs: dict = field(default_factory=dict)
+    insecure: bool = False
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -122,6 +133,7 @@ class DemoOptions:
             router=getattr(a, "router", "embedded"),
             hung_after_s=getattr(a, "hung_after", 2.0),
             role_configs=dict(getattr(a, "role_config", None) or []),
+            insecure=bool(getattr(a, "insecure", False)),
             faults=[
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
@@ -143,6 +155,55 @@ def parse_role_config(text: str) -> tuple[str, str]:
     if not Path(path).is_file():
         raise ValueError(f"--role-config {role}: no such file {path!r}")
     return role, path
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path``, readable and writable by this user only (mode 0600, from
+    its creation on: never readable by others, not even for a moment)."""
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+
+
+def run_secrets(out: Path, endpoint: str) -> dict[str, Path]:
+    """Make the credentials of one run in ``out/secrets/`` (directory 0700, files 0600): a
+    fresh random password per role (``tubempc.access.ROLES``), the router's dictionary
+    ``credentials.txt``, the router's configuration ``router.json`` (authentication by that
+    dictionary, the access control of ``tubempc.access`` per role) and, per role, a Zenoh
+    client configuration ``<role>.json`` (connect ``endpoint``, its user and password): what
+    each service gets as ``--credentials``, and what an operator's own tool can be given
+    (``observer.json``: read-only). Returns ``{"router": path, role: path, ...}``."""
+    from tubempc import access
+
+    secrets_dir = out / "secrets"
+    secrets_dir.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(secrets_dir, 0o700)
+    passwords = {role: access.make_password() for role in access.ROLES}
+    dictionary = secrets_dir / "credentials.txt"
+    _write_private(dictionary, access.dictionary_text(passwords))
+    files: dict[str, Path] = {}
+    router = {
+        "mode": "router",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}},
+        "access_control": access.access_control(access.ROLES),
+    }
+    files["router"] = secrets_dir / "router.json"
+    _write_private(files["router"], json.dumps(router, indent=2))
+    for role, pw in passwords.items():
+        client = {
+            "mode": "client",
+            "scouting": {"multicast": {"enabled": False}},
+            "connect": {"endpoints": [endpoint]},
+            "transport": {
+                "auth": {"usrpwd": {"user": role, "password": pw}},
+                "link": {"tx": {"queue": {"size": {"real_time": 16}}}},
+            },
+        }
+        files[role] = secrets_dir / f"{role}.json"
+        _write_private(files[role], json.dumps(client, indent=2))
+    return files
 
 
 def free_port() -> int:
@@ -342,9 +403,13 @@ def run_demo(opt: DemoOptions) -> dict:
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
     role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+    secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
 
     def role(name: str) -> list[str]:
-        """A service's ``--config`` for its role, if one was given."""
+        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
+        the secured embedded router."""
+        if name in secured:
+            return ["--credentials", str(secured[name])]
         return ["--config", role_configs[name]] if name in role_configs else []
 
     faults = sorted(
@@ -359,12 +424,18 @@ def run_demo(opt: DemoOptions) -> dict:
         stale.unlink()
     artefact = out / "design.json"
     router_conf = None
+    router_file: str | None = None
     if opt.connect:
         endpoint = opt.connect
     else:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
+        if not opt.insecure:  # only this run's sessions, each with its role's rights
+            secured.update(run_secrets(out, endpoint))
+            router_file = str(secured.pop("router"))
         if opt.router == "embedded":
-            router_conf = bus.make_config("router", listen=[endpoint, *opt.listen])
+            router_conf = bus.make_config(
+                "router", listen=[endpoint, *opt.listen], config_file=router_file
+            )
     common = ["--connect", endpoint, "--scenario", opt.scenario]
     if opt.seed is not None:
         common += ["--seed", str(opt.seed)]
@@ -375,6 +446,8 @@ def run_demo(opt: DemoOptions) -> dict:
         "recording": str(recording),
         "artefact": str(artefact),
         "endpoint": endpoint,
+        "secure": None if opt.connect else bool(secured),  # (--connect: the router's own)
+        "credentials": str(out / "secrets") if secured else None,
         "services": {},
         "faults": [],
         "events": [],
@@ -392,6 +465,7 @@ def run_demo(opt: DemoOptions) -> dict:
     try:
         if opt.router == "process" and not opt.connect:
             listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
+            listen += ["--config", router_file] if router_file else []
             child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
         plant_started = threading.Event()
         plant_ending = threading.Event()  # its token goes away on purpose from then on
@@ -420,6 +494,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 connect=[endpoint],
                 config_file=own,
                 connect_timeout_ms=int(wait_s * 1000),
+                credentials=read_credentials(str(secured["launcher"])) if secured else None,
             )
             try:
                 session = stack.enter_context(bus.open_session(conf))
@@ -444,6 +519,8 @@ def run_demo(opt: DemoOptions) -> dict:
                 )
                 _log(kind, text)
 
+            if opt.insecure and not opt.connect:
+                log("insecure", INSECURE_WARNING)
             child(
                 "recorder",
                 service_argv(

@@ -545,3 +545,106 @@ def test_make_credentials_writes_fresh_passwords(secrets):
     assert (secrets / "credentials.txt").stat().st_mode & 0o077 == 0
     conf = zenoh.Config.from_file(str(secrets / "clients" / "plant.json5"))
     assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == passwords[0]
+
+
+# --------------------------------------------------------------------------- the demo's router
+def test_the_generated_access_control_is_the_committed_one():
+    """tubempc.access (what the demo's embedded router applies) is the policy of
+    deploy/security/router-auth.json5, rule for rule."""
+    from tubempc import access
+
+    committed = json.loads(
+        zenoh.Config.from_file(str(SECURITY / "router-auth.json5")).get_json("access_control")
+    )
+    for subject in committed["subjects"]:  # (zenoh lists the fields not given as null)
+        for key in [k for k, v in subject.items() if v is None]:
+            del subject[key]
+    assert access.access_control(ROLES) == committed
+
+
+def _stranger(endpoint: str, mode: str = "client", **auth) -> zenoh.Config:
+    conf = zenoh.Config()
+    _put(conf, "mode", mode)
+    _put(conf, "scouting/multicast/enabled", False)
+    _put(conf, "connect/endpoints", [endpoint])
+    _put(conf, "connect/timeout_ms", 2000)
+    if auth:
+        _put(conf, "transport/auth/usrpwd", auth)
+    return conf
+
+
+def test_the_default_demo_refuses_a_stranger_on_the_same_host(tmp_path):
+    """`tubempc demo` with no option: its embedded router accepts only the sessions of this
+    run. A plain Zenoh client on the same host that knows the port (the port is no secret:
+    it is in /proc/net/tcp) cannot open a session, on the main endpoint nor on a --listen one,
+    with no password or a guessed one; a peer opens but stays alone (no state reaches it,
+    nothing it publishes reaches the plant). The run's own observer credentials (a file only
+    this user can read) let an operator's tool read the run, but not command it; and the demo
+    still runs to its end, the robot moved by the controller alone."""
+    import threading
+
+    import tubempc
+    from services.launcher import DemoOptions, run_demo
+
+    extra = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "demo"
+    scenario = tmp_path / "smoke60.toml"  # 60 steps of 0.35 s: long enough to try things
+    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
+    scenario.write_text(smoke.read_text().replace("steps = 20", "steps = 60"))
+    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, listen=[extra],
+                      out=str(out), report=False, timeout_s=120)  # fmt: skip
+    result: dict = {}
+    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
+    demo.start()
+    secrets = out / "secrets"
+    deadline = time.monotonic() + 60
+    while not (secrets / "observer.json").exists():
+        assert time.monotonic() < deadline and demo.is_alive(), result
+        time.sleep(0.05)
+    time.sleep(0.2)  # (written: the launcher opens its router right after)
+    observer = json.loads((secrets / "observer.json").read_text())
+    main_endpoint = observer["connect"]["endpoints"][0]
+    # only this user may read the secrets
+    assert secrets.stat().st_mode & 0o077 == 0
+    assert all(f.stat().st_mode & 0o077 == 0 for f in secrets.iterdir())
+    tag = "stranger"
+    try:
+        for endpoint in (main_endpoint, extra):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(_stranger(endpoint))
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(_stranger(endpoint, user="controller", password="guess"))
+        states = Inbox()
+        watched = Inbox()
+        with ExitStack() as stack:
+            peer = stack.enter_context(zenoh.open(_stranger(main_endpoint, mode="peer")))
+            peer.declare_subscriber("tubempc/**", states)
+            own = stack.enter_context(
+                zenoh.open(_stranger(main_endpoint, **observer["transport"]["auth"]["usrpwd"]))
+            )
+            own.declare_subscriber("tubempc/*/state", watched)
+            assert watched.wait_for("?", 30) > 0, "the observer reads the run"
+            for session in (peer, own):
+                _publish(session, "tubempc/r0/cmd", tag, _command, n=20)
+            assert states.count("?") == 0 and list(peer.info.routers_zid()) == []
+    finally:
+        demo.join(timeout=180)
+    assert result.get("ok"), result.get("error")
+    assert result["secure"] is True and result["credentials"] == str(secrets)
+    from tubempc.analysis.load import load
+
+    cmds = load(out / "run.mcap").robots["r0"].commands
+    assert cmds and all(c.design_hash != "0" * 64 for c in cmds)  # none of the strangers'
+
+
+def test_insecure_demo_warns(tmp_path):
+    out = subprocess.run(
+        service_argv("demo", "--insecure", "--scenario", "smoke", "--max-steps", "3",
+                     "--no-report", "--json", "--out", str(tmp_path / "demo")),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "WARNING: --insecure" in out.stderr
+    result = json.loads(out.stdout)
+    assert result["secure"] is False and not (tmp_path / "demo" / "secrets").exists()
+    assert any(e["kind"] == "insecure" for e in result["events"])

@@ -1,0 +1,144 @@
+"""Who may send and receive what on the bus: the access-control rules of a tubempc router.
+
+Pure data (no Zenoh): :func:`access_control` returns the ``access_control`` section of a Zenoh
+router configuration, with a subject per role (the user name authenticated by
+``transport/auth/usrpwd``), default deny. It is the same policy as
+``deploy/security/router-auth.json5`` (a test compares them) and is what the demo's embedded
+router applies with the credentials it makes for each run (``services/launcher.py``).
+
+The roles: ``plant``, ``controller``, ``designer``, ``recorder``, ``launcher`` (the services)
+and ``observer`` (an operator's own tool: reads everything, sends nothing). See
+``docs/security.md`` for the rules and for what zenoh 1.10 needs (writer-side filtering, so
+every role sees the subscriptions on ``tubempc/**``).
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterable
+
+from . import keys
+
+__all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "dictionary_text"]
+
+SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
+"""The roles of the services of a run."""
+
+ROLES = (*SERVICE_ROLES, "observer")
+"""Every role: the services and an operator's read-only tool."""
+
+P = keys.PREFIX
+
+
+def _rule(rid: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
+
+
+_SHARED = [
+    # writer-side filtering: without it no role sends anything (docs/security.md)
+    _rule("see_subscribers", "egress", ["declare_subscriber"], [keys.ALL]),
+    _rule(
+        "watch_presence",
+        "ingress",
+        ["declare_liveliness_subscriber", "liveliness_query"],
+        [keys.all_alive()],
+    ),
+    _rule("see_presence", "egress", ["liveliness_token"], [keys.all_alive()]),
+]
+
+_ROLE_RULES: dict[str, list[dict]] = {
+    "plant": [
+        _rule(
+            "plant_publish",
+            "ingress",
+            ["put"],
+            [keys.all_states(), keys.RUN_INFO, keys.events("plant")],
+        ),
+        _rule("plant_subscribe", "ingress", ["declare_subscriber"], [keys.all_cmds()]),
+        _rule("plant_alive", "ingress", ["liveliness_token"], [keys.alive("plant")]),
+        _rule("plant_receive", "egress", ["put"], [keys.all_cmds()]),
+    ],
+    "controller": [
+        _rule(
+            "controller_publish",
+            "ingress",
+            ["put"],
+            [keys.all_cmds(), keys.all_diags(), f"{P}/events/controller$*"],
+        ),
+        _rule("controller_subscribe", "ingress", ["declare_subscriber"], [keys.all_states()]),
+        _rule("controller_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule("controller_alive", "ingress", ["liveliness_token"], [f"{P}/alive/controller$*"]),
+        _rule("controller_receive_states", "egress", ["put"], [keys.all_states()]),
+        _rule("controller_receive_design", "egress", ["reply"], [keys.DESIGN]),
+    ],
+    "designer": [
+        _rule("designer_serve", "ingress", ["declare_queryable", "reply"], [keys.DESIGN]),
+        _rule(
+            "designer_publish", "ingress", ["put"], [keys.DESIGN_INFO, keys.events("designer")]
+        ),
+        _rule("designer_alive", "ingress", ["liveliness_token"], [keys.alive("designer")]),
+        _rule("designer_receive", "egress", ["query"], [keys.DESIGN]),
+    ],
+    "recorder": [
+        _rule("recorder_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule("recorder_publish", "ingress", ["put"], [keys.events("recorder")]),
+        _rule("recorder_alive", "ingress", ["liveliness_token"], [keys.alive("recorder")]),
+        _rule("recorder_receive", "egress", ["put"], [keys.ALL]),
+    ],
+    "launcher": [
+        _rule("launcher_publish", "ingress", ["put"], [keys.events("launcher")]),
+        _rule("launcher_subscribe", "ingress", ["declare_subscriber"], [keys.events("plant")]),
+        _rule("launcher_receive", "egress", ["put"], [keys.events("plant")]),
+    ],
+    "observer": [
+        _rule("observer_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule("observer_receive", "egress", ["put"], [keys.ALL]),
+    ],
+}
+
+
+def access_control(roles: Iterable[str] = SERVICE_ROLES) -> dict:
+    """The ``access_control`` section for ``roles`` (each a subject whose user name is the
+    role's name): default deny, each role allowed what its job needs."""
+    roles = list(roles)
+    unknown = sorted(set(roles) - set(ROLES))
+    if unknown:
+        raise ValueError(f"unknown role(s) {unknown}; roles are {', '.join(ROLES)}")
+    rules = [dict(r) for r in _SHARED]
+    subjects, policies = [], []
+    for role in roles:
+        rules += [dict(r) for r in _ROLE_RULES[role]]
+        subjects.append({"id": role, "usernames": [role]})
+        policies.append(
+            {
+                "id": role,
+                "subjects": [role],
+                "rules": [r["id"] for r in _SHARED] + [r["id"] for r in _ROLE_RULES[role]],
+            }
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def make_password() -> str:
+    """A fresh random password: 48 hex digits (no ``:``, the dictionary's separator)."""
+    return secrets.token_hex(24)
+
+
+def dictionary_text(passwords: dict[str, str]) -> str:
+    """The router's ``usrpwd`` dictionary file: ``user:password`` per line."""
+    for user, pw in passwords.items():
+        if ":" in user or ":" in pw or "\n" in user + pw:
+            raise ValueError(f"user {user!r}: no ':' or newline in a user or password")
+    return "".join(f"{u}:{p}\n" for u, p in passwords.items())
