@@ -360,6 +360,7 @@ def main(
                     status=cmd.status,
                     step_time_ms=cmd.step_time_s * 1e3,
                     design_hash=stats.design_hash,
+                    run=st.run,
                 ),
             )
             stats.commands += 1
@@ -485,7 +486,7 @@ def main(
                                 t=st.t,
                                 pose=st.pose,
                                 slip_measured=st.slip_measured,
-                                ref=ref.window(st.k, ctrl.horizon),
+                                ref=ref.window(st.ref_index, ctrl.horizon),
                             )
                             todo.append((robot, st, ctrl, obs))
                         except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -191,6 +192,10 @@ def main(
             history=False,
         )
         seqs = {r: 0 for r in names}
+        # This run's nonce: in the RunInfo, every State, and every Command answering one (so
+        # that a recording, and the plant, tell this run's commands from any other's).
+        run_nonce = secrets.token_hex(8)
+        applied = {r: "" for r in names}  # digest of the command applied in the last step
 
         def publish(r: str, status: str = "ok") -> None:
             p = plants[r]
@@ -205,6 +210,9 @@ def main(
                 slip_measured=np.clip(slip_m, 0.0, 0.999),
                 V_applied=p.V_applied,
                 status=status,
+                run=run_nonce,
+                applied=applied[r],
+                ref_k=p.k,
             )
             seqs[r] += 1
             bus.put_message(pubs[r], msg)
@@ -226,6 +234,7 @@ def main(
                 scenario=scenario.to_dict(),
                 robots=tuple(names),
                 clock=clock,
+                run=run_nonce,
             )
             bus.put_message(bus.run_info_publisher(session), run_info)
             log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
@@ -279,8 +288,10 @@ def main(
                         missed[r] = 0
                         stopped[r] = False
                         p.apply(cmd.V)
+                        applied[r] = m.command_digest(cmd)
                         stats.commands_applied += 1
                         continue
+                    applied[r] = ""
                     missed[r] += 1
                     hold = clock == "realtime" and missed[r] < watchdog_periods and not stopped[r]
                     if hold:

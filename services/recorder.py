@@ -70,6 +70,7 @@ class RecorderStats:
     channels: dict[str, int] = dataclasses.field(default_factory=dict)
     seq_gaps: dict[str, int] = dataclasses.field(default_factory=dict)
     seq_regressions: int = 0
+    run_info_conflicts: int = 0
     started_ns: int = 0
     stopped_ns: int = 0
     flush_interval_s: float = 0.0
@@ -236,7 +237,11 @@ class _Writer(threading.Thread):
         self.consumed_stop = False
         """True once the stop sentinel was taken: the queue was drained to the end."""
         self._design_hash: str | None = None
-        self._run_info_seen = False
+        self._run_info_seen: m.RunInfo | None = None
+        self.run_info_conflicts = 0
+        """RunInfos other than the first (a second announcement is an event, never a
+        replacement: the metadata keeps the first; the analysis takes the one the plant's
+        states name)."""
 
     def run(self) -> None:
         try:
@@ -297,8 +302,11 @@ class _Writer(threading.Thread):
         self._track_seq(key, msg.seq)
         publish_ns = ts_ns if ts_ns is not None else msg.stamp_ns
         self.recorder.write(key, payload, recv_ns, publish_ns, msg.seq)
-        if isinstance(msg, m.RunInfo) and not self._run_info_seen:
-            self._run_info_seen = True
+        if isinstance(msg, m.RunInfo) and self._run_info_seen is not None:
+            if msg != self._run_info_seen:
+                self.run_info_conflicts += 1
+        elif isinstance(msg, m.RunInfo):
+            self._run_info_seen = msg
             self.recorder.add_metadata(
                 "tubempc.run_info",
                 {
@@ -470,10 +478,14 @@ def _record(
             bus.put_message(events, event("started", f"recording {key_expr} to {stats.paths[0]}"))
             if ready_event is not None:
                 ready_event.set()
-            reported_drops = 0
+            reported_drops = reported_conflicts = 0
             while not stop.wait(0.2):
                 if not writer.is_alive():
                     break
+                if writer.run_info_conflicts > reported_conflicts:
+                    reported_conflicts = writer.run_info_conflicts
+                    text = f"{reported_conflicts} run info(s) other than the first recorded"
+                    bus.put_message(events, event("run_info_conflict", text))
                 if intake.dropped > reported_drops:
                     n, reported_drops = intake.dropped - reported_drops, intake.dropped
                     with intake._lock:
@@ -504,6 +516,7 @@ def _record(
                 stats.invalid = writer.invalid
                 stats.seq_gaps = dict(writer.seq_gaps)
                 stats.seq_regressions = writer.seq_regressions
+                stats.run_info_conflicts = writer.run_info_conflicts
                 stats.error = None if writer.error is None else str(writer.error)
                 stats.clean = (
                     writer.error is None and writer.consumed_stop and not writer.is_alive()

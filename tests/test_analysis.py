@@ -320,3 +320,105 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
     many = _fleet_recording(tmp_path / "many.mcap", robots, worst="r3", unanswered=(2,))
     tracks = [t.get_text() for t in report.fig_tracks(many).axes[0].get_legend().get_texts()]
     assert [t for t in tracks if "no command" in t] == ["no command (12 robot-steps)"]
+
+
+# ----------------------------------------------------------------------------- the truth
+def _lying_recording(path):
+    """A run whose record is full of lies, as an attacker on an open bus left it: a forged
+    RunInfo (10x the state box) before the plant's own; commands pre-published for every step
+    claiming a tiny error (the plant refused them: they are not what it applied); the plant's
+    states, whose poses drift to 1.4 m off the reference; the real controller's commands,
+    applied (the states name them by digest)."""
+    import dataclasses as dc
+
+    import numpy as np
+
+    from tubempc import keys
+    from tubempc import recording as rec
+    from tubempc.robot.error import tracking_error
+    from tubempc.scenario import build_reference, load_scenario
+
+    smoke = load_scenario("smoke")
+    ref = build_reference(smoke)
+    nonce = "5eed0000cafe0001"
+    big = dc.replace(smoke, sets=dc.replace(smoke.sets, E=tuple(10 * x for x in smoke.sets.E)))
+    forged_info = m.RunInfo(seq=0, stamp_ns=1, scenario=big.to_dict(), robots=("r0",),
+                            clock="lockstep", run="f0f0f0f0f0f0f0f0")  # fmt: skip
+    info = m.RunInfo(seq=0, stamp_ns=2, scenario=smoke.to_dict(), robots=("r0",),
+                     clock="lockstep", run=nonce)  # fmt: skip
+    t = [1_000]
+
+    def put(w, key, msg):
+        t[0] += 1_000_000
+        w.write(key, m.encode(msg), t[0], t[0], msg.seq)
+
+    T = 19
+
+    def lie(w, k):  # pre-published for the next step: first on the record
+        put(w, keys.cmd("r0"), m.Command(
+            robot="r0", seq=k, stamp_ns=t[0], k=k, V=[0.5, 0.5], u=[0, 0],
+            e=[1e-4, 1e-4, 1e-4], status="ok", step_time_ms=0.1, design_hash="x", run=nonce))
+
+    with rec.RecordingWriter(path) as w:
+        put(w, keys.RUN_INFO, forged_info)
+        put(w, keys.RUN_INFO, info)
+        lie(w, 0)
+        applied = ""
+        for k in range(T + 1):
+            off = 1.4 * k / T  # drifting off the path
+            pose = ref.pose[k] + np.array([0.0, off, 0.0])
+            put(w, keys.state("r0"), m.State(
+                robot="r0", seq=k, stamp_ns=t[0], k=k, t=0.35 * k, pose=pose,
+                slip_measured=[0.1, 0.1], V_applied=[0.2, 0.2],
+                status="done" if k == T else "ok", run=nonce, applied=applied, ref_k=k))
+            if k < T:
+                e = tracking_error(pose, ref.pose[k])
+                cmd = m.Command(robot="r0", seq=k, stamp_ns=t[0], k=k, V=[0.2, 0.2],
+                                u=[0, 0], e=e, status="ok", step_time_ms=1.0,
+                                design_hash="real", run=nonce)  # fmt: skip
+                put(w, keys.cmd("r0"), cmd)
+                applied = m.command_digest(cmd)
+                if k + 1 < T:
+                    lie(w, k + 1)
+    return T
+
+
+def test_the_analysis_tells_the_truth_of_a_lying_recording(tmp_path):
+    """Metrics come from the plant's own states against the reference of the verified
+    announcement (the RunInfo whose nonce the states carry), with the commands the plant says
+    it applied; the rest are reported as not applied, the other RunInfo as a conflict, and
+    the command key as having more than one publisher. (Before: the first command per step
+    and the first RunInfo: a max error of 0.1 mm, no violation.)"""
+    path = tmp_path / "lies.mcap"
+    T = _lying_recording(path)
+    run = load(path)
+    assert run.run_info.run == "5eed0000cafe0001" and len(run.run_info_conflicts()) == 1
+    met = run.metrics()
+    assert met["steps"] == T
+    mx = met["max_abs_error"]
+    assert max(mx["longitudinal_m"], mx["lateral_m"]) > 0.9  # the plant's states, not 1e-4
+    assert met["constraint_violations"]["state"] > 0  # against E of the verified scenario
+    r0 = run.robots["r0"]
+    assert {c.design_hash for c in r0._sorted_commands()} == {"real"}
+    assert len(r0.not_applied()) == T and all(c.design_hash == "x" for c in r0.not_applied())
+    summary = run.summary()
+    assert summary["integrity"]["commands_not_applied"] == T
+    assert summary["integrity"]["run_info_conflicts"] == 1
+    assert summary["integrity"]["multiple_publishers"] == {"tubempc/r0/cmd": 2}
+    assert "tubempc/r0/state" not in summary["integrity"]["multiple_publishers"]
+    text = text_report(summary)
+    assert "2 publishers" in text and "run info(s) other than the verified one" in text
+
+
+def test_a_restarted_publisher_is_a_successor_not_a_second_one():
+    from tubempc.analysis.load import publisher_streams
+
+    one = [(t, t, b"a%d" % t) for t in range(10)]
+    restarted = one + [(20 + t, t, b"b%d" % t) for t in range(5)]  # seq from 0 again, later
+    duplicated = one + [(11, 3, b"a3"), (12, 2, b"a2")]  # old ones re-sent: the same bytes
+    interleaved = one + [(t + 0.5, t, b"x%d" % t) for t in range(10)]
+    assert publisher_streams(one) == 1
+    assert publisher_streams(restarted) == 1
+    assert publisher_streams(duplicated) == 1
+    assert publisher_streams(interleaved) == 2
+    assert publisher_streams([]) == 0

@@ -131,8 +131,8 @@ def test_replay_check_rejects_an_artefact_that_is_not_an_artefact_file(
 @pytest.mark.network
 def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
     """SIGKILL the recorder early: the restarted recorder writes ``run-0001.mcap`` and the
-    demo's metrics count every command in any part (those published while no recorder ran
-    are lost), not just the first part's."""
+    demo's metrics count every plant state in any part (those published while no recorder
+    ran are lost), not just the first part's."""
     result = run_demo(
         DemoOptions(
             scenario="smoke",
@@ -148,7 +148,10 @@ def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
     assert result["ok"], result
     parts = recording_parts(result["recording"])
     assert [p.name for p in parts] == ["run.mcap", "run-0001.mcap"]
-    per_part = [{c.k for c in load(p).robots.get("r0", _NoRobot()).commands} for p in parts]
+    per_part = [
+        {s.k for s in load(p).robots.get("r0", _NoRobot()).states if s.status != "done"}
+        for p in parts
+    ]
     every = set().union(*per_part)
     assert result["metrics"]["steps"] == len(every) > len(per_part[0])
     assert 0 < len(per_part[1]) and result["metrics"]["steps"] <= 19
@@ -161,6 +164,7 @@ def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
 
 class _NoRobot:
     commands: list = []
+    states: list = []
 
 
 # ------------------------------------------------------------------------ SIGTERM

@@ -82,7 +82,7 @@ SAMPLES = {
 
 def test_registry_covers_every_type():
     assert set(m.MESSAGE_TYPES) == {f"tubempc.{name}" for name in SAMPLES}
-    assert m.SCHEMA_VERSION == 1
+    assert m.SCHEMA_VERSION == 2
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLES))
@@ -103,7 +103,7 @@ def test_round_trip(name):
 def test_payload_layout(name):
     obj = msgpack.unpackb(m.encode(SAMPLES[name]))
     assert obj["_t"] == f"tubempc.{name}"
-    assert obj["_v"] == 1
+    assert obj["_v"] == 2
     assert isinstance(obj["seq"], int) and isinstance(obj["stamp_ns"], int)
 
 
@@ -145,7 +145,8 @@ BAD = [
     (b"\x93\x01\x02\x03", "payload", "must be a msgpack map"),
     (msgpack.packb({"_t": "tubempc.Nope", "_v": 1}), "_t", "unknown message type"),
     (msgpack.packb({"_v": 1}), "_t", "unknown message type"),
-    (_payload(_v=2), "_v", "unsupported schema version"),
+    (_payload(_v=3), "_v", "unsupported schema version"),
+    (_payload(_v=1), "_v", "unsupported schema version"),  # v1 has no run, no applied
     (_payload(_v=True), "_v", "unsupported schema version"),
     (_payload(pose=_DELETE), "pose", "missing"),
     (_payload(extra=1), "extra", "unexpected field"),
@@ -273,8 +274,9 @@ def test_schema_json(name):
 
 # ----- wire format and the checks' fast paths -----------------------------------------------
 
-# Bytes of the implementation before the codec got its fast paths: the wire format must not drift.
-GOLDEN = {
+# Bytes of the implementation before the codec got its fast paths (schema version 1): the wire
+# format must not drift. Version 2 is derived from them below, by its documented change only.
+GOLDEN_V1 = {
     "State": (
         dict(robot="r1", seq=3, stamp_ns=1_700_000_000_000_000_000, k=3, t=0.3,
              pose=[1.0, -2.0, 0.5], slip_measured=[0.1, 0.0], V_applied=[0.2, -0.25],
@@ -307,6 +309,43 @@ GOLDEN = {
         "0000cb3f50624dd2f1a9fc"
     ),
 }  # fmt: skip
+
+# Version 2 (docs/wire.md): the same map with _v = 2 and the new fields appended, in this order.
+ADDED_V2 = {"State": [("run", ""), ("applied", ""), ("ref_k", -1)], "Command": [("run", "")]}
+
+
+def _to_v2(name: str, hex_v1: str) -> str:
+    data = bytearray.fromhex(hex_v1)
+    added = ADDED_V2.get(name, [])
+    assert 0x80 <= data[0] <= 0x8F - len(added)  # a fixmap: its count is in the first byte
+    data[0] += len(added)
+    version_at = data.index(bytes.fromhex("a25f7601"))  # "_v": 1
+    data[version_at + 3] = 2
+    for key, value in added:
+        data += msgpack.packb(key) + msgpack.packb(value)
+    return data.hex()
+
+
+GOLDEN = {name: (kw, _to_v2(name, hx)) for name, (kw, hx) in GOLDEN_V1.items()}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_V1))
+def test_version_1_payloads_still_decode(name):
+    """Recordings made before version 2 stay readable: the new fields take their defaults."""
+    kw, hex_bytes = GOLDEN_V1[name]
+    msg = m.decode(bytes.fromhex(hex_bytes), getattr(m, name))
+    assert msg == getattr(m, name)(**kw)
+    assert all(getattr(msg, field) == v for field, v in ADDED_V2.get(name, []))
+
+
+def test_run_nonce_and_applied_digest_travel():
+    st = _state(run="a1b2c3", applied="00ff")
+    assert m.decode(m.encode(st)) == st and st.run == "a1b2c3" and st.applied == "00ff"
+    cmd = SAMPLES["Command"]
+    digest = m.command_digest(cmd)
+    assert len(digest) == 16 and digest == m.command_digest(m.decode(m.encode(cmd)))
+    other = m.Command(**{**_fields(cmd), "V": np.array([0.3, -0.2])})
+    assert m.command_digest(other) != digest
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))

@@ -84,7 +84,7 @@ def test_round_trip_exact(tmp_path):
     assert sum(report.channels.values()) == 1000 and len(report.channels) == 4
     assert report.trailing_bytes == 0 and report.loss_bound_s == 0.0
     meta = report.metadata[rec.RECORDING_METADATA]
-    assert meta["scenario"] == "demo" and meta["schema_version"] == "1"
+    assert meta["scenario"] == "demo" and meta["schema_version"] == str(m.SCHEMA_VERSION)
     assert report.flush_interval_s == 0.5
     decoded = list(rec.read_decoded(path))
     assert [d.message for d in decoded] == [m.decode(d) for _, d, *_ in rows]

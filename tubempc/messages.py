@@ -17,6 +17,7 @@ Times are integer nanoseconds (``stamp_ns``, int64, ``>= 0``); ``seq`` is a per-
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -47,12 +48,23 @@ __all__ = [
     "encode",
     "decode",
     "peek_type",
+    "command_digest",
+    "READABLE_VERSIONS",
     "schema_json",
     "check_name",
 ]
 
-SCHEMA_VERSION = 1
-"""Version of every message layout below; bumped on any incompatible change."""
+SCHEMA_VERSION = 2
+"""Version of every message layout below; bumped on any incompatible change. Version 2 added
+the run nonce (``State.run``, ``Command.run``, ``RunInfo.run``) and the plant's record of the
+command it applied (``State.applied``). :func:`decode` still reads version 1 payloads (the
+fields added since take their defaults), so older recordings stay readable."""
+
+READABLE_VERSIONS = (1, 2)
+"""The ``_v`` values :func:`decode` accepts."""
+
+ADDED_IN_V2 = frozenset({"run", "applied", "ref_k"})
+"""Fields a version 1 payload does not have."""
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload :func:`decode` looks at (1 MiB); larger ones are refused unread."""
@@ -421,8 +433,11 @@ _K_ROBOTS = _Kind(
 _K_SCENARIO = _Kind(_check_scenario, {"type": "object"})
 
 
-def _f(kind: _Kind, doc: str) -> Any:
-    return field(metadata={"kind": kind, "doc": doc})
+def _f(kind: _Kind, doc: str, **default: Any) -> Any:
+    return field(metadata={"kind": kind, "doc": doc}, **default)
+
+
+_K_NONCE = _k_str(MAX_HASH_LEN, _HASH_RE)
 
 
 # --------------------------------------------------------------------------------------------
@@ -517,6 +532,23 @@ class State(Message):
         "(2,) set-points (V_R, V_L) applied in the last step, after clipping [m/s]",
     )
     status: str = _f(_k_enum(STATE_STATUSES), "ok | safe_stop | done")
+    run: str = _f(_K_NONCE, "the run's nonce (RunInfo.run); v2", default="")
+    applied: str = _f(
+        _K_NONCE,
+        "command_digest of the command applied in the last step, '' if none (hold, stop); v2",
+        default="",
+    )
+    ref_k: int = _f(
+        _k_int(-1, MAX_STEP),
+        "the reference sample this step tracks (-1: k itself); the plant holds it while the "
+        "robot is stopped; v2",
+        default=-1,
+    )
+
+    @property
+    def ref_index(self) -> int:
+        """The reference sample of this state: ``ref_k``, or ``k`` when ``ref_k`` is -1."""
+        return self.k if self.ref_k < 0 else self.ref_k
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -544,6 +576,7 @@ class Command(Message):
     status: str = _f(_K_TOKEN, "ok, or the name of the fallback used")
     step_time_ms: float = _f(_K_MS, "controller step time [ms]")
     design_hash: str = _f(_K_HASH, "content hash of the design artefact")
+    run: str = _f(_K_NONCE, "the run nonce of the state answered; v2", default="")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -626,6 +659,7 @@ class RunInfo(Message):
     scenario: dict = _f(_K_SCENARIO, "scenario (JSON-able map)")
     robots: tuple = _f(_K_ROBOTS, "robot ids")
     clock: str = _f(_K_TOKEN, "lockstep | realtime")
+    run: str = _f(_K_NONCE, "this run's nonce, carried by its states and commands; v2", default="")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -691,11 +725,22 @@ _ENCODE_TABLES: dict[type, tuple[tuple[str, bool], ...]] = {
     if cls is not RunInfo
 }
 
+def command_digest(cmd: Command) -> str:
+    """A short digest (16 hex digits) of a command's canonical encoding: what the plant
+    records in ``State.applied`` for the command it applied, so that a recording tells which
+    of the commands for a step moved the robot."""
+    return hashlib.blake2b(encode(cmd), digest_size=8).hexdigest()
+
+
 # Exact key set of each message's payload map, for decode's fast path.
 _PAYLOAD_KEYS: dict[type, frozenset[str]] = {
     cls: frozenset((_TAG, _VERSION, *(name for name, _, _ in _table(cls))))
     for cls in MESSAGE_TYPES.values()
 }
+
+
+# The classes whose version 1 payload has the same keys as version 2 (nothing was added).
+_SAME_IN_V1 = frozenset(cls for cls, ks in _PAYLOAD_KEYS.items() if not ks & ADDED_IN_V2)
 
 
 def _unpack(data: Any) -> dict:
@@ -797,7 +842,9 @@ def _decode(data: Any, expected_type: type[Message] | None) -> Message:
             raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
         version = obj.pop(_VERSION)
         # msgpack yields only exact ints (never bools or subclasses), so this is _is_int().
-        if type(version) is not int or version != SCHEMA_VERSION:
+        if type(version) is not int or not (
+            version == SCHEMA_VERSION or (version == 1 and cls in _SAME_IN_V1)
+        ):
             raise MessageError(
                 f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
                 field=_VERSION,
@@ -814,12 +861,14 @@ def _decode(data: Any, expected_type: type[Message] | None) -> Message:
     if expected_type is not None and cls is not expected_type:
         raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
     version = obj.get(_VERSION)
-    if not _is_int(version) or version != SCHEMA_VERSION:
+    if not _is_int(version) or version not in READABLE_VERSIONS:
         raise MessageError(
             f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
             field=_VERSION,
         )
     names = [f.name for f in dataclasses.fields(cls)]
+    if version != SCHEMA_VERSION:  # version 1: the fields added since take their defaults
+        names = [n for n in names if n not in ADDED_IN_V2]
     for name in names:
         if name not in obj:
             raise MessageError("missing", field=name)

@@ -621,6 +621,7 @@ _READ_ERRORS = (
     RuntimeError,  # lz4 frame errors
     IndexError,
     KeyError,
+    MemoryError,  # a damaged length inside a record (a chunk's data length): read() refuses it
     ZstdError,
 )
 

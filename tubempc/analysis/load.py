@@ -38,6 +38,7 @@ __all__ = [
     "topic_matches",
     "percentiles",
     "check_recording",
+    "publisher_streams",
     "MCAP_MAGIC",
 ]
 
@@ -50,6 +51,13 @@ class RobotLog:
     """One robot's recorded messages, ordered by step, and arrays built from them.
 
     states, commands, diags : lists of messages (states include the final "done" state).
+    run : the run nonce of the verified announcement (``""``: unknown, a version 1 recording).
+
+    The truth is the plant's: with ``run`` known, only the states of that run count, and the
+    command of a step is the one the plant says it applied (``State.applied`` of the next
+    state, :func:`tubempc.messages.command_digest`); every other command is not applied
+    (:meth:`not_applied`), whatever the controller or anyone else published. A version 1
+    recording has no such record: the first command of each step is taken.
     """
 
     robot: str
@@ -58,11 +66,52 @@ class RobotLog:
     diags: list = field(default_factory=list)
     state_log_ns: list = field(default_factory=list)
     command_log_ns: list = field(default_factory=list)
+    run: str = ""
+
+    def run_states(self) -> dict[int, m.State]:
+        """The states of this run by step (the first of each step; with ``run`` known, only
+        those carrying its nonce)."""
+        st: dict[int, m.State] = {}
+        for s in self.states:
+            if not self.run or s.run == self.run:
+                st.setdefault(s.k, s)
+        return st
+
+    def foreign_states(self) -> int:
+        """States on this robot's key that are not of this run (another nonce)."""
+        return sum(1 for s in self.states if self.run and s.run != self.run)
+
+    def applied(self) -> dict[int, m.Command | None] | None:
+        """Step → the command the plant applied at it (``None``: applied, but not in the
+        recording), for the steps whose next state says a command was applied; ``None`` for a
+        recording without the plant's record (version 1)."""
+        if not self.run:
+            return None
+        by_digest: dict[str, m.Command] = {}
+        for c in self.commands:
+            by_digest.setdefault(m.command_digest(c), c)
+        out: dict[int, m.Command | None] = {}
+        for k, s in self.run_states().items():
+            if s.applied and k >= 1:
+                out[k - 1] = by_digest.get(s.applied)
+        return out
+
+    def not_applied(self) -> list[m.Command]:
+        """The recorded commands the plant did not apply (refused, late, duplicated, forged,
+        of another run); empty for a version 1 recording (unknown)."""
+        applied = self.applied()
+        if applied is None:
+            return []
+        ids = {id(c) for c in applied.values() if c is not None}
+        return [c for c in self.commands if id(c) not in ids]
 
     def _sorted_commands(self) -> list:
+        applied = self.applied()
+        if applied is not None:
+            return [applied[k] for k in sorted(applied) if applied[k] is not None]
         seen: dict[int, m.Command] = {}
         for c in self.commands:
-            seen.setdefault(c.k, c)  # the first answer to a step is the one the plant applied
+            seen.setdefault(c.k, c)  # version 1: the first answer to a step
         return [seen[k] for k in sorted(seen)]
 
     @property
@@ -371,6 +420,18 @@ class RunLog:
     event_log_ns: list = field(default_factory=list)
     design_infos: list = field(default_factory=list)
     paths: list = field(default_factory=list)
+    run_infos: list = field(default_factory=list)
+    publishers: dict = field(default_factory=dict)
+
+    def run_info_conflicts(self) -> list[m.RunInfo]:
+        """Every recorded RunInfo that differs from the verified one (a second announcement
+        is an event of the record, never a replacement)."""
+        return [ri for ri in self.run_infos if self.run_info is not None and ri != self.run_info]
+
+    def multiple_publishers(self) -> dict[str, int]:
+        """Topics that should have one publisher but whose messages come from several at once
+        (overlapping sequence streams, :func:`publisher_streams`): topic → how many."""
+        return {t: n for t, n in sorted(self.publishers.items()) if n > 1}
 
     def distance_m(self, robot: str) -> np.ndarray:
         if self.scenario is None:
@@ -380,7 +441,14 @@ class RunLog:
         return ref.distance_m[k]
 
     def run_arrays(self, robot: str) -> RunArrays:
+        """The metrics' arrays of one robot. With the plant's record (a version 2 recording and
+        its scenario): one row per step the plant ran, the error from the plant's own state
+        against the reference of the verified announcement (the sample the state names), and
+        the command the plant applied (``status`` ``"no_command"``, the set-points it applied
+        instead, when none was). Otherwise the commands' own account."""
         r = self.robots[robot]
+        if r.run and self.scenario is not None:
+            return self._plant_arrays(r)
         return RunArrays(
             controller=self.controller,
             horizon=self.horizon,
@@ -390,6 +458,43 @@ class RunLog:
             status=r.status,
             qp_status=r.qp_status,
             step_time_s=r.step_time_s,
+        )
+
+    def _plant_arrays(self, r: RobotLog) -> RunArrays:
+        from ..robot.error import tracking_error
+
+        ref = build_reference(self.scenario)
+        states = r.run_states()
+        steps = [k for k in sorted(states) if states[k].status != "done"]
+        applied = r.applied() or {}
+        diags = {(d.k, d.seq): d for d in r.diags}
+        j = np.array([min(states[k].ref_index, len(ref) - 1) for k in steps], int)
+        poses = np.array([states[k].pose for k in steps], float).reshape(-1, 3)
+        e = tracking_error(poses, ref.pose[j]) if steps else np.zeros((0, 3))
+        V, status, qp, t = [], [], [], []
+        for k in steps:
+            c = applied.get(k)
+            if c is None:
+                nxt = states.get(k + 1)
+                V.append(nxt.V_applied if nxt is not None else np.zeros(2))
+                status.append("no_command")
+                qp.append("")
+                t.append(np.nan)
+                continue
+            V.append(c.V)
+            status.append(c.status)
+            d = diags.get((c.k, c.seq))
+            qp.append(_qp_name(d.qp_status) if d is not None else "")
+            t.append(c.step_time_ms * 1e-3)
+        return RunArrays(
+            controller=self.controller,
+            horizon=self.horizon,
+            e=np.asarray(e, float).reshape(-1, 3),
+            V_req=np.array(V, float).reshape(-1, 2),
+            distance_m=ref.distance_m[j] if steps else np.zeros(0),
+            status=np.array(status, dtype=str),
+            qp_status=np.array(qp, dtype=str),
+            step_time_s=np.array(t, float),
         )
 
     def robot_metrics(self, robot: str) -> dict:
@@ -482,6 +587,10 @@ class RunLog:
             "states": len(r.states),
             "commands": len(r.commands),
             "duplicate_commands": len(r.commands) - len(r.k),
+            "commands_not_applied": len(r.not_applied()),
+            "not_applied_steps": sorted({c.k for c in r.not_applied()}),
+            "applied_not_recorded": sum(1 for c in (r.applied() or {}).values() if c is None),
+            "foreign_states": r.foreign_states(),
             "diagnostics": len(r.diags),
             "loop_latency_ms": percentiles(r.loop_latency_ms()),
             "loop_latency_max_step": _argmax_step(*r.loop_latency_by_step()),
@@ -537,6 +646,12 @@ class RunLog:
             "per_robot": {r: self.robot_summary(r) for r in names},
             "channels": dict(sorted(self.report.channels.items())),
             "events": self.event_summary(),
+            "integrity": {
+                "run": info.run if info is not None else "",
+                "run_info_conflicts": len(self.run_info_conflicts()),
+                "multiple_publishers": self.multiple_publishers(),
+                "commands_not_applied": sum(len(r.not_applied()) for r in self.robots.values()),
+            },
         }
 
 
@@ -567,15 +682,17 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     events = []
     event_log_ns: list[int] = []
     design_infos: list = []
-    run_info = None
+    run_infos: list[m.RunInfo] = []
+    streams: dict[str, list] = {}  # topic -> (log_ns, seq, stamp_ns) of one-publisher keys
     counts: dict[str, int] = {}
     controller, horizon = "unknown", 0
     reports: list[ReadReport] = []
     for part in paths:
         it = read_decoded(part)
-        for _topic, log_ns, _pub_ns, msg in it:
+        for topic, log_ns, _pub_ns, msg in it:
             kind = type(msg).__name__
             counts[kind] = counts.get(kind, 0) + 1
+            streams.setdefault(topic, []).append((log_ns, msg.seq, _fingerprint(msg)))
             if isinstance(msg, (m.State, m.Command, m.Diagnostics)):
                 r = robots.setdefault(msg.robot, RobotLog(msg.robot))
                 if isinstance(msg, m.State):
@@ -587,7 +704,7 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
                 else:
                     r.diags.append(msg)
             elif isinstance(msg, m.RunInfo):
-                run_info = run_info or msg
+                run_infos.append(msg)
             elif isinstance(msg, m.DesignInfo):
                 design_infos.append(msg)
             elif isinstance(msg, m.Event):
@@ -601,6 +718,9 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
                     except (ValueError, TypeError, AttributeError):
                         pass
         reports.append(it.report)
+    run_info = _verified_run_info(run_infos, robots)
+    for r in robots.values():
+        r.run = run_info.run if run_info is not None else ""
     scenario = None
     if run_info is not None:
         try:
@@ -620,7 +740,66 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         event_log_ns=event_log_ns,
         design_infos=design_infos,
         paths=[str(p) for p in paths],
+        run_infos=run_infos,
+        publishers={t: publisher_streams(v) for t, v in streams.items()},
     )
+
+
+def _fingerprint(msg: m.Message) -> bytes:
+    return m.encode(msg)
+
+
+def _verified_run_info(run_infos: list, robots: dict) -> m.RunInfo | None:
+    """The run's announcement: the RunInfo whose nonce the plant's states carry (the most
+    frequent nonce among them); without nonces (version 1), the first one recorded."""
+    if not run_infos:
+        return None
+    nonces: dict[str, int] = {}
+    for r in robots.values():
+        for s in r.states:
+            if s.run:
+                nonces[s.run] = nonces.get(s.run, 0) + 1
+    for nonce in sorted(nonces, key=lambda n: -nonces[n]):
+        for ri in run_infos:
+            if ri.run == nonce:
+                return ri
+    return run_infos[0]
+
+
+def publisher_streams(messages: Sequence[tuple]) -> int:
+    """How many publishers sent ``(log_ns, seq, fingerprint)`` on one topic at once, as far as
+    the record shows: each publisher numbers its messages ``0, 1, 2, ...``; a message joins the
+    stream it continues (a higher ``seq``, or one it lacks); an exact duplicate is no new
+    publisher; a publisher that starts again at a lower ``seq`` after another's last message
+    (a restarted service) is a successor, not a second one. Returns the most streams alive at
+    one time (1 for a single publisher, 0 for no message)."""
+    open_streams: list[dict] = []  # {"seqs": {seq: fingerprint}, "last": seq, "t0", "t1"}
+    for log_ns, seq, fp in sorted(messages, key=lambda x: x[0]):
+        home = None
+        for s in open_streams:
+            if s["seqs"].get(seq) == fp:  # a duplicate
+                home = s
+                break
+        if home is None:
+            fits = [s for s in open_streams if seq > s["last"] or seq not in s["seqs"]]
+            fits = [s for s in fits if seq > s["last"]] or [
+                s for s in fits if s["t0"] <= log_ns and min(s["seqs"]) < seq < s["last"]
+            ]
+            home = max(fits, key=lambda s: s["last"]) if fits else None
+        if home is None:
+            home = {"seqs": {}, "last": -1, "t0": log_ns, "t1": log_ns}
+            open_streams.append(home)
+        home["seqs"].setdefault(seq, fp)
+        home["last"] = max(home["last"], seq)
+        home["t1"] = log_ns
+    # most streams alive at once (a successor starts after its predecessor's last message)
+    events = sorted([(s["t0"], 1) for s in open_streams] + [(s["t1"], -1) for s in open_streams],
+                    key=lambda x: (x[0], -x[1]))  # fmt: skip
+    alive = best = 0
+    for _, d in events:
+        alive += d
+        best = max(best, alive)
+    return best
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

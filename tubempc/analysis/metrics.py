@@ -22,6 +22,7 @@ METRIC_KEYS = (
     "constraint_violations",
     "infeasible_steps",
     "fallback_steps",
+    "steps_without_command",
     "step_time_ms",
 )
 
@@ -33,7 +34,8 @@ class RunArrays:
     e : (T, 3) tracking error (e_x, e_y, e_θ) [m, m, rad] seen by the controller at each step.
     V_req : (T, 2) requested track set-points [m/s] (before the plant's clipping).
     distance_m : (T,) distance travelled along the reference at each step.
-    status : (T,) controller status per step ("ok" or a fallback name).
+    status : (T,) controller status per step ("ok" or a fallback name; "no_command" for a step
+        the plant ran without applying any command: held or stopped).
     qp_status : (T,) QP status per step ("solved", "infeasible", ..., or "" for no QP).
     step_time_s : (T,) controller compute time per step.
     """
@@ -73,6 +75,7 @@ def compute_metrics(run: RunArrays, *, e_max: np.ndarray, v_max: float, tol: flo
     state_bad = np.any(np.abs(e) > np.asarray(e_max) + tol, axis=1)
     track_bad = np.any(np.abs(V) > v_max + tol, axis=1)
     t_ms = np.asarray(run.step_time_s, float) * 1e3
+    t_ms = t_ms[np.isfinite(t_ms)]  # (a step without a command has no compute time)
     qp = np.asarray(run.qp_status).astype(str)
     status = np.asarray(run.status).astype(str)
     return {
@@ -88,10 +91,11 @@ def compute_metrics(run: RunArrays, *, e_max: np.ndarray, v_max: float, tol: flo
             "any": int((state_bad | track_bad).sum()),
         },
         "infeasible_steps": int(np.sum((qp != "solved") & (qp != ""))),
-        "fallback_steps": int(np.sum(status != "ok")),
+        "fallback_steps": int(np.sum((status != "ok") & (status != "no_command"))),
+        "steps_without_command": int(np.sum(status == "no_command")),
         "step_time_ms": {
-            "median": float(np.median(t_ms)) if T else 0.0,
-            "p99": float(np.percentile(t_ms, 99)) if T else 0.0,
-            "max": float(t_ms.max()) if T else 0.0,
+            "median": float(np.median(t_ms)) if t_ms.size else 0.0,
+            "p99": float(np.percentile(t_ms, 99)) if t_ms.size else 0.0,
+            "max": float(t_ms.max()) if t_ms.size else 0.0,
         },
     }

@@ -789,6 +789,9 @@ def _robot_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
             f"{k} ({v})" for k, v in p["fallback_steps"].items())),
         row("steps without a command", lambda p: _steps_text(p["unanswered_steps"])),
         row("duplicate commands", lambda p: str(p["duplicate_commands"])),
+        row("commands not applied by the plant", lambda p: "{} {}".format(
+            p.get("commands_not_applied", 0),
+            _steps_text(p.get("not_applied_steps", [])) if p.get("not_applied_steps") else "")),
     ]  # fmt: skip
     return head, rows
 
@@ -865,6 +868,15 @@ def text_report(summary: dict) -> str:
         head, rows = _fleet_table(*_robot_rows(summary))
         parts += ["", "Loop, compute time and steps",
                   _plain_table(head, rows, text_cols=tuple(range(len(head))))]  # fmt: skip
+    integrity = summary.get("integrity") or {}
+    warnings = []
+    for topic, n in (integrity.get("multiple_publishers") or {}).items():
+        warnings.append(f"WARNING: {topic}: messages from {n} publishers at once (one expected)")
+    if integrity.get("run_info_conflicts"):
+        warnings.append(f"WARNING: {integrity['run_info_conflicts']} run info(s) other than the "
+                        "verified one (the run's states carry its nonce): not used")  # fmt: skip
+    if warnings:
+        parts += ["", "Integrity", *warnings]
     chans = summary["channels"]
     if chans:
         parts += [
