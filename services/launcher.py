@@ -166,20 +166,27 @@ def _write_private(path: Path, text: str) -> None:
         fh.write(text)
 
 
-def run_secrets(out: Path, endpoint: str) -> dict[str, Path]:
+def run_secrets(
+    out: Path, endpoint: str, controllers: dict[str, list[str]] | None = None
+) -> dict[str, Path]:
     """Make the credentials of one run in ``out/secrets/`` (directory 0700, files 0600): a
     fresh random password per role (``tubempc.access.ROLES``), the router's dictionary
     ``credentials.txt``, the router's configuration ``router.json`` (authentication by that
     dictionary, the access control of ``tubempc.access`` per role) and, per role, a Zenoh
     client configuration ``<role>.json`` (connect ``endpoint``, its user and password): what
     each service gets as ``--credentials``, and what an operator's own tool can be given
-    (``observer.json``: read-only). Returns ``{"router": path, role: path, ...}``."""
+    (``observer.json``: read-only). ``controllers`` (name → robots) gives each controller
+    process an identity of its own, bound to its robots by the access control (it may command
+    no other robot); the generic ``controller`` role is then not made. Returns
+    ``{"router": path, role or controller name: path, ...}``."""
     from tubempc import access
 
     secrets_dir = out / "secrets"
     secrets_dir.mkdir(mode=0o700, exist_ok=True)
     os.chmod(secrets_dir, 0o700)
-    passwords = {role: access.make_password() for role in access.ROLES}
+    roles = [r for r in access.ROLES if not (controllers and r == "controller")]
+    names = [*roles, *(controllers or {})]
+    passwords = {name: access.make_password() for name in names}
     dictionary = secrets_dir / "credentials.txt"
     _write_private(dictionary, access.dictionary_text(passwords))
     files: dict[str, Path] = {}
@@ -187,7 +194,7 @@ def run_secrets(out: Path, endpoint: str) -> dict[str, Path]:
         "mode": "router",
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}},
-        "access_control": access.access_control(access.ROLES),
+        "access_control": access.access_control(roles, controllers),
     }
     files["router"] = secrets_dir / "router.json"
     _write_private(files["router"], json.dumps(router, indent=2))
@@ -204,6 +211,13 @@ def run_secrets(out: Path, endpoint: str) -> dict[str, Path]:
         files[role] = secrets_dir / f"{role}.json"
         _write_private(files[role], json.dumps(client, indent=2))
     return files
+
+
+def _controller_robots(opt: DemoOptions) -> dict[str, list[str]]:
+    """The robots of each controller process of a demo (shared round robin)."""
+    c = opt.controllers
+    names = ["controller"] if c == 1 else [f"controller{i}" for i in range(c)]
+    return {n: [f"r{j}" for j in range(i, opt.robots, c)] for i, n in enumerate(names)}
 
 
 def free_port() -> int:
@@ -430,7 +444,7 @@ def run_demo(opt: DemoOptions) -> dict:
     else:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         if not opt.insecure:  # only this run's sessions, each with its role's rights
-            secured.update(run_secrets(out, endpoint))
+            secured.update(run_secrets(out, endpoint, _controller_robots(opt)))
             router_file = str(secured.pop("router"))
         if opt.router == "embedded":
             router_conf = bus.make_config(
@@ -551,7 +565,7 @@ def run_demo(opt: DemoOptions) -> dict:
             for i in range(opt.controllers):
                 name = "controller" if opt.controllers == 1 else f"controller{i}"
                 args = [
-                    *role("controller"),
+                    *role(name if name in secured else "controller"),
                     *common,
                     "--controller",
                     opt.controller,
@@ -563,7 +577,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 ]
                 # share the fleet round robin; a controller that knows its robots builds their
                 # controllers before it announces itself
-                mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
+                mine = _controller_robots(opt)[name]
                 args += ["--robots", ",".join(mine)]
                 child(name, service_argv("controller", *args), opt.restart)
                 ctrl_names.append(name)

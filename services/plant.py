@@ -57,9 +57,12 @@ class PlantStats:
     """What one plant run did. ``stale_commands``: duplicated, reordered or late commands
     (their step was already decided); ``future_commands``: commands for a step the plant has
     not published (impossible from a controller: refused); ``invalid_commands``: payloads
-    that failed validation. None of these is ever applied. ``holds``: robot-steps that kept
-    the last set-points (realtime, within the watchdog); ``safe_stops``: robot-steps at V = 0
-    because no valid command came."""
+    that failed validation; ``foreign_commands``: valid commands of another run (their ``run``
+    nonce is not this run's: replayed from a recording, or from a controller of another run);
+    ``conflicting_commands``: a second command for a step that differs from the first (kept
+    or applied), each a ``conflict`` Event. None of these is ever applied. ``holds``:
+    robot-steps that kept the last set-points (realtime, within the watchdog);
+    ``safe_stops``: robot-steps at V = 0 because no valid command came."""
 
     steps: int = 0
     states_published: int = 0
@@ -69,6 +72,8 @@ class PlantStats:
     stale_commands: int = 0
     future_commands: int = 0
     invalid_commands: int = 0
+    foreign_commands: int = 0
+    conflicting_commands: int = 0
     rejected_events: int = 0
     peers_lost: int = 0
     last_rejection: str = ""
@@ -84,8 +89,12 @@ class _Inbox:
     - future: its step has not been published yet (no controller can answer it).
     """
 
-    def __init__(self, robots: list[str]):
+    def __init__(self, robots: list[str], run: str = ""):
         self._lock = threading.Lock()
+        self.run = run  # this run's nonce: a command of any other run is refused (foreign)
+        self.foreign = 0
+        self.conflicts: list[tuple[str, int]] = []  # (robot, k): two different commands
+        self._taken: dict[str, tuple[int, str]] = {}  # robot -> (k, digest) decided last
         self.arrived = threading.Condition(self._lock)
         self._robots = set(robots)
         self._cmd: dict[str, m.Command] = {}
@@ -109,13 +118,22 @@ class _Inbox:
                 self.last_error = f"{key[:100]}: {e}"[:500]
             return
         with self.arrived:
+            if cmd.run != self.run:
+                self.foreign += 1
+                self.last_error = f"{key}: command of run {cmd.run[:20]!r}, not this run's"
+                return
             if cmd.k <= self._closed[robot]:
                 self.stale += 1
+                taken = self._taken.get(robot)
+                if taken is not None and taken[0] == cmd.k and taken[1] != m.command_digest(cmd):
+                    self.conflicts.append((robot, cmd.k))
             elif cmd.k > self._step:
                 self.future += 1
                 self.last_error = f"{key}: command for step {cmd.k}, plant at {self._step}"
             elif robot in self._cmd:
                 self.stale += 1  # a duplicate of the command already waiting: keep the first
+                if m.command_digest(self._cmd[robot]) != m.command_digest(cmd):
+                    self.conflicts.append((robot, cmd.k))
             else:
                 self._cmd[robot] = cmd
                 self.arrived.notify_all()
@@ -130,7 +148,16 @@ class _Inbox:
         with self._lock:
             self._closed[robot] = k
             cmd = self._cmd.pop(robot, None)
-            return cmd if cmd is not None and cmd.k == k else None
+            cmd = cmd if cmd is not None and cmd.k == k else None
+            if cmd is not None:
+                self._taken[robot] = (k, m.command_digest(cmd))
+            return cmd
+
+    def take_conflicts(self) -> list[tuple[str, int]]:
+        """The ``(robot, k)`` of the conflicts since the last call."""
+        with self._lock:
+            out, self.conflicts = self.conflicts, []
+            return out
 
     def wait_all(
         self,
@@ -180,7 +207,10 @@ def main(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, SERVICE)
-        inbox = _Inbox(names)
+        # This run's nonce: in the RunInfo, every State, and every Command answering one (so
+        # that a recording, and the plant, tell this run's commands from any other's).
+        run_nonce = secrets.token_hex(8)
+        inbox = _Inbox(names, run_nonce)
         subs = [session.declare_subscriber(keys.cmd(r), inbox) for r in names]
         pubs = {r: bus.state_publisher(session, r) for r in names}
         token = bus.declare_alive(session, SERVICE)
@@ -192,9 +222,6 @@ def main(
             history=False,
         )
         seqs = {r: 0 for r in names}
-        # This run's nonce: in the RunInfo, every State, and every Command answering one (so
-        # that a recording, and the plant, tell this run's commands from any other's).
-        run_nonce = secrets.token_hex(8)
         applied = {r: "" for r in names}  # digest of the command applied in the last step
 
         def publish(r: str, status: str = "ok") -> None:
@@ -240,7 +267,7 @@ def main(
             log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
             missed = {r: 0 for r in names}
             stopped = {r: False for r in names}
-            reported = (0, 0, 0)
+            reported = (0, 0, 0, 0)
             period = Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
 
@@ -250,18 +277,20 @@ def main(
                 """At most one ``rejected`` Event and log line per ``REPORT_S``."""
                 nonlocal reported, last_report
                 invalid, stale, future, last = inbox.counts()
-                if (invalid, stale, future) == reported or (
+                foreign = inbox.foreign
+                if (invalid, stale, future, foreign) == reported or (
                     not force and time.monotonic() - last_report < REPORT_S
                 ):
                     return
                 last_report = time.monotonic()
-                new_bad = invalid + future - reported[0] - reported[2]
-                reported = (invalid, stale, future)
+                new_bad = invalid + future + foreign - reported[0] - reported[2] - reported[3]
+                reported = (invalid, stale, future, foreign)
                 stats.last_rejection = last
                 stats.rejected_events += 1
                 text = json.dumps(
-                    {"invalid": invalid, "stale": stale, "future": future, "last": last}
-                )
+                    {"invalid": invalid, "stale": stale, "future": future, "foreign": foreign,
+                     "last": last}
+                )  # fmt: skip
                 log("rejected", text)
                 if new_bad:
                     _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
@@ -305,6 +334,10 @@ def main(
                     stopped[r] = True
                     p.apply(np.zeros(2))
                 stats.steps = k + 1
+                for r, kc in inbox.take_conflicts():
+                    stats.conflicting_commands += 1
+                    log("conflict", json.dumps({"robot": r, "k": kc}))
+                    _log.warning("plant: two different commands for %s step %d", r, kc)
                 report_rejections()
                 if peer_lost.is_set():
                     stats.peers_lost += 1
@@ -315,6 +348,10 @@ def main(
             time.sleep(0.05)
             report_rejections(force=True)
             stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = inbox.counts()
+            stats.foreign_commands = inbox.foreign
+            for r, kc in inbox.take_conflicts():
+                stats.conflicting_commands += 1
+                log("conflict", json.dumps({"robot": r, "k": kc}))
             log("finished", json.dumps(stats.__dict__))
         finally:
             watcher.undeclare()

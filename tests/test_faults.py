@@ -412,8 +412,9 @@ LEGIT = np.array([0.5, 0.4])
 MARK = np.array([-1.25, 1.25])  # the set-points of every command that must NOT be applied
 
 
-def _command(robot: str, seq: int, k: int, V) -> m.Command:
+def _command(robot: str, seq: int, k: int, V, run: str = "") -> m.Command:
     return m.Command(
+        run=run,
         robot=robot,
         seq=seq,
         stamp_ns=time.time_ns(),
@@ -430,14 +431,20 @@ def _command(robot: str, seq: int, k: int, V) -> m.Command:
 def test_command_faults_never_apply_a_stale_command(router, tmp_path):
     """A scripted controller answers the plant's states (lockstep) with faults by step:
     normal, duplicated, reordered (an old command re-sent), delayed past the step timeout,
-    dropped, and one for a future step. Only each step's own timely command is applied."""
-    steps, timeout_s = 36, 0.3
-    faults = ["ok", "duplicate", "reorder", "delay", "drop", "future"]
+    dropped, one for a future step, and one of another run (a command recorded in an earlier
+    run, replayed: its run nonce is not this run's). Only each step's own timely command of
+    this run is applied; a second, different command for a step is a ``conflict`` Event."""
+    steps, timeout_s = 42, 0.3
+    faults = ["ok", "duplicate", "reorder", "delay", "drop", "future", "foreign"]
+    events: list[m.Event] = []
     states: list[m.State] = []
     got: queue.Queue = queue.Queue()
     conf = bus.make_config("client", connect=[router])
     with bus.open_session(conf) as session:
         sub = session.declare_subscriber(keys.state("r0"), got.put)
+        ev_sub = session.declare_subscriber(
+            keys.events("plant"), lambda s: events.append(m.decode(bytes(s.payload), m.Event))
+        )
         pub = bus.command_publisher(session, "r0")
         stop, result = threading.Event(), {}
 
@@ -453,7 +460,7 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
 
         thread = threading.Thread(target=run_plant, daemon=True)
         thread.start()
-        seq, expect = 0, {"stale": 0, "future": 0, "applied": 0}
+        seq, expect = 0, {"stale": 0, "future": 0, "applied": 0, "foreign": 0, "conflict": 0}
         deadline = time.monotonic() + 60
         try:
             while time.monotonic() < deadline:
@@ -464,9 +471,9 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     break
                 k, fault = st.k, faults[st.k % len(faults)]
 
-                def send(kk, V):
+                def send(kk, V, run=st.run):
                     nonlocal seq
-                    bus.put_message(pub, _command("r0", seq, kk, V))
+                    bus.put_message(pub, _command("r0", seq, kk, V, run))
                     seq += 1
 
                 if fault == "ok":
@@ -477,11 +484,13 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     send(k, MARK)  # the same step again: the first one wins
                     expect["applied"] += 1
                     expect["stale"] += 1
+                    expect["conflict"] += 1  # and it differs: a conflict
                 elif fault == "reorder":
                     send(k - 1, MARK)  # step k-1 arrives again, late and out of order
                     send(k, LEGIT)
                     expect["applied"] += 1
                     expect["stale"] += 1
+                    expect["conflict"] += 1  # not what was applied at k-1
                 elif fault == "delay":
                     time.sleep(timeout_s + 0.2)  # the plant stopped the robot meanwhile
                     send(k, MARK)
@@ -491,11 +500,18 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     send(k, LEGIT)
                     expect["applied"] += 1
                     expect["future"] += 1
+                elif fault == "foreign":
+                    send(k, MARK, run="0123456789abcdef")  # replayed from another run
+                    send(k, LEGIT)
+                    expect["applied"] += 1
+                    expect["foreign"] += 1
                 # "drop": no answer at all
         finally:
             stop.set()
             thread.join(timeout=30)
             sub.undeclare()
+            time.sleep(0.2)
+            ev_sub.undeclare()
     stats = result["stats"]
     assert [s.k for s in states] == list(range(steps + 1))
     assert [s.seq for s in states] == list(range(steps + 1))  # the plant's sequence holds
@@ -509,6 +525,9 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
     assert stats.commands_applied == expect["applied"]
     assert stats.stale_commands == expect["stale"]
     assert stats.future_commands == expect["future"]
+    assert stats.foreign_commands == expect["foreign"] > 0
+    assert stats.conflicting_commands == expect["conflict"] > 0
+    assert sum(1 for e in events if e.kind == "conflict") == expect["conflict"]
     assert stats.invalid_commands == 0
 
 

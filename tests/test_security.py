@@ -648,3 +648,39 @@ def test_insecure_demo_warns(tmp_path):
     result = json.loads(out.stdout)
     assert result["secure"] is False and not (tmp_path / "demo" / "secrets").exists()
     assert any(e["kind"] == "insecure" for e in result["events"])
+
+
+def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
+    """The demo's secrets for a fleet (`run_secrets` with controllers): each controller
+    process has its own identity, bound by the access control to the robots it serves; its
+    commands to another robot reach nobody, while its own robot's do."""
+    from services.common import read_credentials
+    from services.launcher import run_secrets
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    files = run_secrets(tmp_path, endpoint, {"controller0": ["r0", "r2"], "controller1": ["r1"]})
+    assert "controller" not in files  # no identity may command every robot
+    router_conf = zenoh.Config.from_file(str(files["router"]))
+    _put(router_conf, "listen/endpoints", [endpoint])
+
+    def client(name):
+        user, password = read_credentials(str(files[name]))
+        return _stranger(endpoint, user=user, password=password)
+
+    with zenoh.open(router_conf), ExitStack() as stack:
+        plant = stack.enter_context(zenoh.open(client("plant")))
+        c0 = stack.enter_context(zenoh.open(client("controller0")))
+        inbox = {r: Inbox() for r in ("r0", "r1", "r2")}
+        for r, box in inbox.items():
+            plant.declare_subscriber(f"tubempc/{r}/cmd", box)
+        time.sleep(0.3)
+        for r in ("r1", "r0", "r2"):
+            _publish(c0, f"tubempc/{r}/cmd", "controller0", _command)
+        assert inbox["r0"].wait_for("controller0") == 5
+        assert inbox["r2"].wait_for("controller0") == 5
+        time.sleep(WAIT_S)
+        assert inbox["r1"].count("controller0") == 0
+        c1 = stack.enter_context(zenoh.open(client("controller1")))
+        _publish(c1, "tubempc/r1/cmd", "controller1", _command)
+        assert inbox["r1"].wait_for("controller1") == 5

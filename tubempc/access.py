@@ -103,23 +103,56 @@ _ROLE_RULES: dict[str, list[dict]] = {
 }
 
 
-def access_control(roles: Iterable[str] = SERVICE_ROLES) -> dict:
+def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
+    """The rules of one controller identity bound to the robots it serves: it may command,
+    and read the states of, those robots only (per-robot key expressions)."""
+    keys.events(name)  # (checks the name)
+    robots = [keys.check_robot(r) for r in robots]
+    rules = [
+        _rule(
+            f"{name}_publish",
+            "ingress",
+            ["put"],
+            [*(keys.cmd(r) for r in robots), *(keys.diag(r) for r in robots), keys.events(name)],
+        ),
+        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], map(keys.state, robots)),
+        _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule(f"{name}_alive", "ingress", ["liveliness_token"], [keys.alive(name)]),
+        _rule(f"{name}_receive_states", "egress", ["put"], map(keys.state, robots)),
+        _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN]),
+    ]
+    return [r for r in rules if r["key_exprs"]]  # (a controller without robots: no keys)
+
+
+def access_control(
+    roles: Iterable[str] = SERVICE_ROLES, fleet: dict[str, Iterable[str]] | None = None
+) -> dict:
     """The ``access_control`` section for ``roles`` (each a subject whose user name is the
-    role's name): default deny, each role allowed what its job needs."""
+    role's name): default deny, each role allowed what its job needs.
+
+    ``fleet`` (controller name → the robots it serves) binds each controller identity (its
+    user name is its name, e.g. ``controller0``) to its robots (:func:`controller_rules`);
+    then the generic ``controller`` role, which may command every robot, should not be among
+    ``roles``."""
     roles = list(roles)
     unknown = sorted(set(roles) - set(ROLES))
     if unknown:
         raise ValueError(f"unknown role(s) {unknown}; roles are {', '.join(ROLES)}")
+    role_rules = {role: _ROLE_RULES[role] for role in roles}
+    for name, robots in (fleet or {}).items():
+        if name in role_rules:
+            raise ValueError(f"controller name {name!r} is also a role")
+        role_rules[name] = controller_rules(name, robots)
     rules = [dict(r) for r in _SHARED]
     subjects, policies = [], []
-    for role in roles:
-        rules += [dict(r) for r in _ROLE_RULES[role]]
+    for role, own in role_rules.items():
+        rules += [dict(r) for r in own]
         subjects.append({"id": role, "usernames": [role]})
         policies.append(
             {
                 "id": role,
                 "subjects": [role],
-                "rules": [r["id"] for r in _SHARED] + [r["id"] for r in _ROLE_RULES[role]],
+                "rules": [r["id"] for r in _SHARED] + [r["id"] for r in own],
             }
         )
     return {
@@ -142,3 +175,27 @@ def dictionary_text(passwords: dict[str, str]) -> str:
         if ":" in user or ":" in pw or "\n" in user + pw:
             raise ValueError(f"user {user!r}: no ':' or newline in a user or password")
     return "".join(f"{u}:{p}\n" for u, p in passwords.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tubempc.access --controller NAME=ROBOT,ROBOT ...``: print the
+    ``access_control`` section (JSON) for the service roles, each controller bound to its
+    robots; paste it into a router configuration (``deploy/security/``)."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m tubempc.access", description=main.__doc__)
+    p.add_argument("--controller", action="append", default=[], metavar="NAME=ROBOTS",
+                   help="a controller identity and the robots it serves (repeatable)")
+    args = p.parse_args(argv)
+    fleet = {}
+    for text in args.controller:
+        name, _, robots = text.partition("=")
+        fleet[name.strip()] = [r.strip() for r in robots.split(",") if r.strip()]
+    roles = [r for r in SERVICE_ROLES if not (fleet and r == "controller")]
+    print(json.dumps(access_control(roles, fleet or None), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
