@@ -43,6 +43,7 @@ __all__ = [
     "design_info_publisher",
     "events_publisher",
     "run_info_publisher",
+    "beat_publisher",
     "put_message",
     "latest_channel",
     "subscribe_latest",
@@ -86,6 +87,8 @@ QOS: dict[str, QoS] = {
     # Rare announcements, re-published by their owner; above bulk data.
     "design_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
     "run_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
+    # Application heartbeats: small, rare (2 Hz per service), and their lateness is the signal.
+    "beat": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=True),
     # Replies of the design queryable (used by Query.reply and Session.get).
     "design": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
 }
@@ -297,6 +300,10 @@ def events_publisher(session: zenoh.Session, service: str) -> zenoh.Publisher:
 
 def run_info_publisher(session: zenoh.Session) -> zenoh.Publisher:
     return declare_publisher(session, keys.RUN_INFO)
+
+
+def beat_publisher(session: zenoh.Session, service: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.beat(service))
 
 
 def put_message(publisher: zenoh.Publisher, msg: m.Message) -> None:

@@ -299,5 +299,13 @@ def add_subcommands(sub) -> None:
         "while its process runs (frozen, or cut off; Zenoh drops a silent service's token "
         "after its lease, 10 s by default); 0: never (default: %(default)s)",
     )
+    p.add_argument(
+        "--stuck-after",
+        type=_argument(_duration),
+        default=5.0,
+        metavar="SECONDS",
+        help="kill (then restart) a service whose heartbeat (from its own loop) has been silent "
+        "this long while its process runs (a stuck loop); 0: never (default: %(default)s)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

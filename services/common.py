@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import threading
 import time
 from collections.abc import Iterable
@@ -16,6 +17,8 @@ from . import bus
 
 __all__ = [
     "EventLog",
+    "Heartbeat",
+    "BEAT_PERIOD_S",
     "wait_for_services",
     "add_zenoh_arguments",
     "config_from_args",
@@ -43,6 +46,51 @@ class EventLog:
         try:
             bus.put_message(self._pub, msg)
         except Exception:  # noqa: BLE001 - an event must never take the service down
+            pass
+
+
+BEAT_PERIOD_S = 0.5
+"""How often a service's loop publishes its heartbeat [s]."""
+
+BLOCK_SIGNAL = signal.SIGUSR1
+"""Fault injection (``tubempc demo --fault controller@3:SIGUSR1``): a service that gets it
+blocks its loop for good at its next beat, while its Zenoh session lives on: what a deadlock
+looks like from outside (tests of the heartbeat supervision)."""
+
+
+class Heartbeat:
+    """A service's application heartbeat: :meth:`beat` from the service's own loop publishes a
+    :class:`~tubempc.messages.Heartbeat` on ``tubempc/beat/<service>`` once per ``period_s``.
+    A loop that is stuck stops beating although Zenoh's threads keep the session's lease (and
+    the liveliness token) alive: the launcher restarts such a service (``docs/reliability.md``).
+    """
+
+    def __init__(self, session, service: str, period_s: float = BEAT_PERIOD_S):
+        self.service = service
+        self.period_s = period_s
+        self._pub = bus.beat_publisher(session, service)
+        self._seq = 0
+        self._next = 0.0
+        self._blocked = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            try:
+                signal.signal(BLOCK_SIGNAL, lambda signum, frame: self._blocked.set())
+            except (ValueError, OSError):
+                pass
+
+    def beat(self) -> None:
+        """Publish a beat if one is due (cheap otherwise). Never raises."""
+        if self._blocked.is_set():  # fault injection: this loop is stuck from now on
+            threading.Event().wait()
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.period_s
+        msg = m.Heartbeat(seq=self._seq, stamp_ns=time.time_ns(), service=self.service)
+        self._seq += 1
+        try:
+            bus.put_message(self._pub, msg)
+        except Exception:  # noqa: BLE001 - a beat must never take the service down
             pass
 
 

@@ -41,7 +41,7 @@ from tubempc.robot.design import design_problem
 from tubempc.scenario import Scenario, build_reference
 
 from . import bus
-from .common import EventLog
+from .common import EventLog, Heartbeat
 
 __all__ = ["ControllerStats", "fetch_artefact", "main"]
 
@@ -265,6 +265,7 @@ def main(
                 }
             ),
         )
+        heart = Heartbeat(session, service)
         if ready_event is not None:
             ready_event.set()
         ctrls: dict = {}
@@ -433,6 +434,7 @@ def main(
 
         try:
             while not stop.is_set():
+                heart.beat()  # from the loop itself: a stuck loop stops beating
                 try:
                     report_rejections()
                     report_lost_plants()

@@ -15,7 +15,7 @@ from tubempc.robot.design import design_for
 from tubempc.scenario import Scenario
 
 from . import bus
-from .common import EventLog
+from .common import BEAT_PERIOD_S, EventLog, Heartbeat
 
 __all__ = ["main", "compute_once"]
 
@@ -53,6 +53,7 @@ def main(
         queryable = session.declare_queryable(keys.DESIGN, on_query)
         info_pub = bus.design_info_publisher(session)
         token = bus.declare_alive(session, SERVICE)
+        heart = Heartbeat(session, SERVICE)
         log(
             "started",
             f"artefact {art.content_hash[:12]} ({'cache' if cached else 'computed'}), "
@@ -61,8 +62,15 @@ def main(
         if ready_event is not None:
             ready_event.set()
         seq = 0
+        next_info = 0.0
         try:
             while True:
+                heart.beat()
+                if time.monotonic() < next_info:
+                    if stop.wait(BEAT_PERIOD_S):
+                        break
+                    continue
+                next_info = time.monotonic() + announce_s
                 bus.put_message(
                     info_pub,
                     m.DesignInfo(
@@ -76,7 +84,7 @@ def main(
                     ),
                 )
                 seq += 1
-                if stop.wait(announce_s):
+                if stop.wait(min(announce_s, BEAT_PERIOD_S)):
                     break
         finally:
             queryable.undeclare()

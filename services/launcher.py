@@ -112,6 +112,7 @@ class DemoOptions:
     hung_after_s: float = 2.0
     role_configs: dict = field(default_factory=dict)
     insecure: bool = False
+    stuck_after_s: float = 5.0
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -134,6 +135,7 @@ class DemoOptions:
             hung_after_s=getattr(a, "hung_after", 2.0),
             role_configs=dict(getattr(a, "role_config", None) or []),
             insecure=bool(getattr(a, "insecure", False)),
+            stuck_after_s=getattr(a, "stuck_after", 5.0),
             faults=[
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
@@ -261,6 +263,7 @@ class _Child:
     def start(self) -> None:
         # its token: seen since this start? since when (monotonic s)? gone since when?
         self.seen_alive, self.alive_since, self.lost_at = False, 0.0, None
+        self.last_beat: float | None = None  # its heartbeat: last heard (monotonic s)
         self.ending = False  # it announced its end (its token goes away on purpose)
         log = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -389,6 +392,41 @@ def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) ->
             "service_hung",
             f"{c.name} (pid {c.proc.pid}): its liveliness token gone {lost_s:.1f} s while the "
             "process runs; killed",
+        )
+
+
+def _kill_stuck(children, beats, stuck_after_s, now, log, result) -> None:
+    """SIGKILL a service whose process runs and whose application heartbeat
+    (``tubempc/beat/<service>``, from its own loop) has been silent for ``stuck_after_s``
+    after it was heard: its loop is stuck (a deadlock) although its Zenoh session, and so its
+    liveliness token, lives on. Only while another service's heartbeat is still heard (when
+    every beat stops together the launcher is cut off, not the service); the restart rules
+    then apply as to any exit."""
+    by_token = {c.token: c for c in children.values()}
+    while True:
+        try:
+            svc, t = beats.get_nowait()
+        except queue.Empty:
+            break
+        c = by_token.get(svc)
+        if c is not None and c.poll() is None:
+            c.last_beat = t
+    heard = [c for c in children.values() if c.last_beat is not None]
+    for c in heard:
+        if now - c.last_beat < stuck_after_s or c.ending or c.poll() is not None:
+            continue
+        if not any(now - o.last_beat < stuck_after_s / 2 for o in heard if o is not c):
+            continue  # nobody is heard: the launcher's own link, not this service
+        silent_s = now - c.last_beat
+        c.proc.kill()
+        c.last_beat = None
+        result.setdefault("stuck", []).append(
+            {"service": c.name, "pid": c.proc.pid, "silent_s": round(silent_s, 2)}
+        )
+        log(
+            "service_stuck",
+            f"{c.name} (pid {c.proc.pid}): no heartbeat for {silent_s:.1f} s while its process "
+            "runs; killed",
         )
 
 
@@ -526,6 +564,16 @@ def run_demo(opt: DemoOptions) -> dict:
                 session, None, lambda svc, alive: liveliness.put((svc, alive, time.monotonic()))
             )
             stack.callback(alive_watch.undeclare)
+            beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
+
+            def on_beat(sample) -> None:  # a Zenoh thread: note, return
+                try:
+                    beats.put((keys.service_of(str(sample.key_expr)), time.monotonic()))
+                except m.MessageError:
+                    pass
+
+            beat_sub = session.declare_subscriber(keys.all_beats(), on_beat)
+            stack.callback(beat_sub.undeclare)
 
             def log(kind: str, text: str = "") -> None:
                 result["events"].append(
@@ -636,6 +684,8 @@ def run_demo(opt: DemoOptions) -> dict:
                 plant.ending = plant_ending.is_set()
                 if opt.hung_after_s > 0:
                     _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
+                if opt.stuck_after_s > 0:
+                    _kill_stuck(children, beats, opt.stuck_after_s, now, log, result)
                 for name, c in children.items():
                     if name == "plant" or not c.restart or c.poll() is None:
                         continue

@@ -37,7 +37,7 @@ from tubempc.scenario import Scenario
 from tubempc.sim import Plant
 
 from . import bus
-from .common import EventLog, wait_for_services
+from .common import EventLog, Heartbeat, wait_for_services
 
 __all__ = ["PlantStats", "main", "robot_names"]
 
@@ -166,14 +166,20 @@ class _Inbox:
         deadline: float,
         stop: threading.Event | None = None,
         poll_s: float = 0.05,
+        tick=None,
     ) -> None:
-        """Wait until every robot's command is in, ``deadline`` passes or ``stop`` is set."""
-        with self.arrived:
-            while not all(r in self._cmd for r in robots):
+        """Wait until every robot's command is in, ``deadline`` passes or ``stop`` is set;
+        ``tick()`` (the heartbeat) is called every ``poll_s`` meanwhile, outside the lock."""
+        while True:
+            with self.arrived:
+                if all(r in self._cmd for r in robots):
+                    return
                 left = deadline - time.monotonic()
                 if left <= 0 or (stop is not None and stop.is_set()):
                     return
-                self.arrived.wait(left if stop is None else min(left, poll_s))
+                self.arrived.wait(min(left, poll_s) if (stop or tick) else left)
+            if tick is not None:
+                tick()
 
     def counts(self) -> tuple[int, int, int, str]:
         with self._lock:
@@ -214,6 +220,7 @@ def main(
         subs = [session.declare_subscriber(keys.cmd(r), inbox) for r in names]
         pubs = {r: bus.state_publisher(session, r) for r in names}
         token = bus.declare_alive(session, SERVICE)
+        heart = Heartbeat(session, SERVICE)
         peer_lost = threading.Event()
         watcher = bus.watch_alive(
             session,
@@ -299,17 +306,23 @@ def main(
                 if stop.is_set():
                     log("stopped", f"stopped by signal at step {k}")
                     break
+                heart.beat()
                 inbox.begin(k)
                 for r in names:
                     publish(r, "safe_stop" if stopped[r] else "ok")
                 if clock == "lockstep":
-                    inbox.wait_all(names, k, time.monotonic() + step_timeout_s, stop)
+                    inbox.wait_all(
+                        names, k, time.monotonic() + step_timeout_s, stop, tick=heart.beat
+                    )
                 else:
                     next_tick += period
                     late = time.monotonic() - next_tick
                     if late > period:  # overran by more than a period: do not try to catch up
                         next_tick = time.monotonic()
-                    stop.wait(max(0.0, next_tick - time.monotonic()))
+                    while not stop.wait(min(0.25, max(0.0, next_tick - time.monotonic()))):
+                        heart.beat()
+                        if time.monotonic() >= next_tick:
+                            break
                 for r in names:
                     cmd = inbox.take(r, k)
                     p = plants[r]

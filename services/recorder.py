@@ -39,6 +39,7 @@ from typing import Any
 import zenoh
 
 from services import bus
+from services.common import Heartbeat
 from tubempc import keys
 from tubempc import messages as m
 from tubempc import recording as rec
@@ -107,7 +108,7 @@ class _KeyInfo:
         self.owner: str | None = None
         if self.kind in keys.ROBOT_KINDS:
             self.owner = keys.robot_of(key)
-        elif self.kind == "events":
+        elif self.kind in ("events", "beat"):
             self.owner = keys.service_of(key)
 
 
@@ -224,8 +225,11 @@ class _Intake:
 class _Writer(threading.Thread):
     """Drains the queue into the recording; flushes on time when idle."""
 
-    def __init__(self, intake: _Intake, recorder: rec.RotatingRecorder, tick_s: float):
+    def __init__(
+        self, intake: _Intake, recorder: rec.RotatingRecorder, tick_s: float, beat=None
+    ):
         super().__init__(name="recorder-writer", daemon=True)
+        self.beat = beat  # the service's heartbeat, beaten from this loop (the one that works)
         self.intake = intake
         self.recorder = recorder
         self.tick_s = tick_s
@@ -246,6 +250,8 @@ class _Writer(threading.Thread):
     def run(self) -> None:
         try:
             while True:
+                if self.beat is not None:
+                    self.beat()
                 try:
                     item = self.intake.queue.get(timeout=self.tick_s)
                 except queue.Empty:
@@ -338,7 +344,7 @@ class _Writer(threading.Thread):
         msg = m.decode(payload, expected_type=info.cls)
         if info.kind in keys.ROBOT_KINDS and msg.robot != info.owner:
             raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
-        if info.kind == "events" and msg.service != info.owner:
+        if info.kind in ("events", "beat") and msg.service != info.owner:
             raise MessageError(f"service {msg.service!r} published on {key!r}", field="service")
         return msg
 
@@ -458,7 +464,8 @@ def _record(
             queue_max_bytes=queue_max_bytes,
             key_max_bytes=key_max_bytes,
         )
-        writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4))
+        heart = Heartbeat(session, service)
+        writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4), beat=heart.beat)
         writer.start()
         events = bus.events_publisher(session, service)
         seq = iter(range(2**62))

@@ -174,6 +174,40 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     print(f"\nfrozen controller killed {frozen_s:.2f} s after SIGSTOP, restarted")
 
 
+# ----------------------------------------------------------------------------------- 1c
+def test_a_stuck_controller_loop_is_seen_by_its_heartbeat_killed_and_restarted(tmp_path):
+    """Block the controller's loop for good (SIGUSR1: the fault injection of
+    ``services.common.Heartbeat``) while its Zenoh session lives on: its liveliness token
+    stays (the liveliness watch cannot see it), but its heartbeat stops; the launcher kills it
+    ``stuck_after_s`` after its last beat (a ``service_stuck`` Event) and restarts it; the plant
+    safe-stops meanwhile, and the run completes with the new controller."""
+    stuck_after = 1.5
+    result = _fault_demo(
+        tmp_path,
+        Fault(2.0, "controller", "SIGUSR1"),
+        speed=2.0,
+        stuck_after_s=stuck_after,
+        extra_args={"plant": ["--watchdog", str(WATCHDOG)]},
+    )
+    assert result["ok"], result
+    (stuck,) = result["stuck"]
+    assert stuck["service"] == "controller" and stuck["pid"] == result["faults"][0]["pid"]
+    assert stuck["silent_s"] >= stuck_after  # never before its time
+    assert "hung" not in result  # its liveliness token never went away: Zenoh saw nothing
+    assert result["services"]["controller"]["restarts"] == 1
+    run = load(result["recording"])
+    (ev,) = _events(run, "service_stuck", "launcher")
+    assert len(_events(run, "started", "controller")) == 2
+    states = _states(run)
+    assert len(states) == 60 and states[-1].status == "done"
+    _assert_track_limits(states)
+    assert any(s.status == "safe_stop" for s in states)  # while it was stuck
+    assert max(c.k for c in run.robots["r0"].commands) >= 55  # served again after the restart
+    assert run.report.channels.get("tubempc/beat/controller", 0) > 0  # beats are recorded
+    blocked_s = (ev.stamp_ns - result["faults"][0]["wall_ns"]) * 1e-9
+    print(f"\nstuck controller killed {blocked_s:.2f} s after its loop was blocked, restarted")
+
+
 # ------------------------------------------------------------------------------------ 2
 def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
     """SIGKILL the recorder: its file reads up to the last flushed chunk (loss bounded by the

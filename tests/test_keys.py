@@ -135,3 +135,15 @@ def test_foreign_keys_refused(key):
     assert info.value.field == "key"
     with pytest.raises(MessageError):
         keys.message_type_for_key(key)
+
+
+def test_heartbeat_keys():
+    from tubempc import messages as m
+
+    assert keys.beat("controller0") == "tubempc/beat/controller0"
+    assert keys.kind_of("tubempc/beat/recorder") == "beat"
+    assert keys.service_of("tubempc/beat/recorder") == "recorder"
+    assert keys.message_type_for_key("tubempc/beat/plant") is m.Heartbeat
+    assert keys.all_beats() == "tubempc/beat/*"
+    with pytest.raises(m.MessageError):
+        keys.state("beat")  # a reserved chunk: no robot may be called so

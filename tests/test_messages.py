@@ -70,6 +70,7 @@ SAMPLES = {
         n_facets=42,
     ),
     "Event": m.Event(seq=0, stamp_ns=1, service="plant", kind="started", text="hello ✓"),
+    "Heartbeat": m.Heartbeat(seq=41, stamp_ns=7, service="controller0"),
     "RunInfo": m.RunInfo(
         seq=0,
         stamp_ns=1,

@@ -58,7 +58,7 @@ _ROLE_RULES: dict[str, list[dict]] = {
             "plant_publish",
             "ingress",
             ["put"],
-            [keys.all_states(), keys.RUN_INFO, keys.events("plant")],
+            [keys.all_states(), keys.RUN_INFO, keys.events("plant"), keys.beat("plant")],
         ),
         _rule("plant_subscribe", "ingress", ["declare_subscriber"], [keys.all_cmds()]),
         _rule("plant_alive", "ingress", ["liveliness_token"], [keys.alive("plant")]),
@@ -69,7 +69,12 @@ _ROLE_RULES: dict[str, list[dict]] = {
             "controller_publish",
             "ingress",
             ["put"],
-            [keys.all_cmds(), keys.all_diags(), f"{P}/events/controller$*"],
+            [
+                keys.all_cmds(),
+                keys.all_diags(),
+                f"{P}/events/controller$*",
+                f"{P}/beat/controller$*",
+            ],
         ),
         _rule("controller_subscribe", "ingress", ["declare_subscriber"], [keys.all_states()]),
         _rule("controller_query", "ingress", ["query"], [keys.DESIGN]),
@@ -80,21 +85,31 @@ _ROLE_RULES: dict[str, list[dict]] = {
     "designer": [
         _rule("designer_serve", "ingress", ["declare_queryable", "reply"], [keys.DESIGN]),
         _rule(
-            "designer_publish", "ingress", ["put"], [keys.DESIGN_INFO, keys.events("designer")]
+            "designer_publish",
+            "ingress",
+            ["put"],
+            [keys.DESIGN_INFO, keys.events("designer"), keys.beat("designer")],
         ),
         _rule("designer_alive", "ingress", ["liveliness_token"], [keys.alive("designer")]),
         _rule("designer_receive", "egress", ["query"], [keys.DESIGN]),
     ],
     "recorder": [
         _rule("recorder_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
-        _rule("recorder_publish", "ingress", ["put"], [keys.events("recorder")]),
+        _rule(
+            "recorder_publish", "ingress", ["put"], [keys.events("recorder"), keys.beat("recorder")]
+        ),
         _rule("recorder_alive", "ingress", ["liveliness_token"], [keys.alive("recorder")]),
         _rule("recorder_receive", "egress", ["put"], [keys.ALL]),
     ],
     "launcher": [
         _rule("launcher_publish", "ingress", ["put"], [keys.events("launcher")]),
-        _rule("launcher_subscribe", "ingress", ["declare_subscriber"], [keys.events("plant")]),
-        _rule("launcher_receive", "egress", ["put"], [keys.events("plant")]),
+        _rule(
+            "launcher_subscribe",
+            "ingress",
+            ["declare_subscriber"],
+            [keys.events("plant"), keys.all_beats()],
+        ),
+        _rule("launcher_receive", "egress", ["put"], [keys.events("plant"), keys.all_beats()]),
     ],
     "observer": [
         _rule("observer_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
@@ -113,7 +128,12 @@ def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
             f"{name}_publish",
             "ingress",
             ["put"],
-            [*(keys.cmd(r) for r in robots), *(keys.diag(r) for r in robots), keys.events(name)],
+            [
+                *(keys.cmd(r) for r in robots),
+                *(keys.diag(r) for r in robots),
+                keys.events(name),
+                keys.beat(name),
+            ],
         ),
         _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], map(keys.state, robots)),
         _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN]),

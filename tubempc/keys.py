@@ -8,6 +8,7 @@ Plain strings only: this module does not import Zenoh. The key space is::
     tubempc/events/<service>               Event
     tubempc/run/info                       RunInfo
     tubempc/alive/<service>                liveliness tokens (no payload)
+    tubempc/beat/<service>                 Heartbeat (a service's loop is alive)
 
 Robot ids and service names match :data:`tubempc.messages.ROBOT_ID_PATTERN`; robot ids may not
 be one of :data:`tubempc.messages.RESERVED_NAMES` (``design``, ``events``, ``run``, ``alive``),
@@ -35,6 +36,8 @@ __all__ = [
     "diag",
     "events",
     "alive",
+    "beat",
+    "all_beats",
     "all_states",
     "all_cmds",
     "all_diags",
@@ -56,7 +59,7 @@ RUN_INFO = f"{PREFIX}/run/info"
 ROBOT_KINDS = ("state", "cmd", "diag")
 """Kinds of the per-robot keys ``tubempc/<robot>/<kind>``."""
 
-KINDS = (*ROBOT_KINDS, "design", "design_info", "events", "run_info", "alive")
+KINDS = (*ROBOT_KINDS, "design", "design_info", "events", "run_info", "alive", "beat")
 """Every value :func:`kind_of` can return."""
 
 _PREFIX_RE = re.compile(r"[A-Za-z0-9_-]{1,63}")
@@ -70,6 +73,7 @@ _TYPE_OF_KIND: dict[str, type[m.Message] | None] = {
     "events": m.Event,
     "run_info": m.RunInfo,
     "alive": None,  # liveliness tokens carry no payload
+    "beat": m.Heartbeat,
 }
 
 
@@ -111,6 +115,16 @@ def events(service: str) -> str:
 def alive(service: str) -> str:
     """``tubempc/alive/<service>``: the liveliness token of a service instance."""
     return f"{PREFIX}/alive/{m.check_name(service, 'service', reserved=False)}"
+
+
+def beat(service: str) -> str:
+    """``tubempc/beat/<service>`` (:class:`~tubempc.messages.Heartbeat`)."""
+    return f"{PREFIX}/beat/{m.check_name(service, 'service', reserved=False)}"
+
+
+def all_beats() -> str:
+    """``tubempc/beat/*``: every service's heartbeat."""
+    return f"{PREFIX}/beat/*"
 
 
 def _all_robot(kind: str, fleet_prefix: str | None) -> str:
@@ -166,7 +180,7 @@ def _parse(key: str) -> tuple[str, str | None]:
     elif second == "run":
         if third == "info":
             return "run_info", None
-    elif second in ("events", "alive"):
+    elif second in ("events", "alive", "beat"):
         m.check_name(third, "key", reserved=False)
         return second, third
     elif third in ROBOT_KINDS:
@@ -189,9 +203,9 @@ def robot_of(key: str) -> str:
 
 
 def service_of(key: str) -> str:
-    """The service name of ``tubempc/events/<service>`` or ``tubempc/alive/<service>``."""
+    """The service name of ``tubempc/events|alive|beat/<service>``."""
     kind, name = _parse(key)
-    if kind not in ("events", "alive"):
+    if kind not in ("events", "alive", "beat"):
         raise MessageError(f"not a per-service key: {key[:120]!r}", field="key")
     return str(name)
 

@@ -44,6 +44,7 @@ __all__ = [
     "DesignInfo",
     "Event",
     "RunInfo",
+    "Heartbeat",
     "MESSAGE_TYPES",
     "encode",
     "decode",
@@ -99,7 +100,7 @@ MAX_ITERATIONS = 10**6
 ROBOT_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 """Robot ids and service names: one key-expression chunk, no wildcard characters."""
 
-RESERVED_NAMES = frozenset({"design", "events", "run", "alive"})
+RESERVED_NAMES = frozenset({"design", "events", "run", "alive", "beat"})
 """Second-level key chunks used by tubempc itself (``tubempc/design/...``): not robot ids."""
 
 STATE_STATUSES = ("ok", "safe_stop", "done")
@@ -662,8 +663,22 @@ class RunInfo(Message):
     run: str = _f(_K_NONCE, "this run's nonce, carried by its states and commands; v2", default="")
 
 
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Heartbeat(Message):
+    """A service's application heartbeat on ``tubempc/beat/<service>``: published from its
+    own loop every period (``seq`` counts them), so that a loop that is stuck shows although
+    the service's Zenoh session (and its liveliness token) lives on."""
+
+    SCHEMA: ClassVar[str] = "tubempc.Heartbeat"
+
+    seq: int = _f(_K_SEQ, "beat counter")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    service: str = _f(_K_NAME, "service name")
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.SCHEMA: cls for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo)
+    cls.SCHEMA: cls
+    for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo, Heartbeat)
 }
 """Schema name → message class."""
 
