@@ -37,6 +37,7 @@ from tubempc.controllers import make_controller
 from tubempc.controllers.base import Observation
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
+from tubempc.progress import EXTRA_STEPS_FACTOR
 from tubempc.robot.design import design_problem
 from tubempc.scenario import Scenario, build_reference
 
@@ -272,7 +273,7 @@ def main(
         pubs: dict = {}
         # The run's step rule (tubempc.admission): a state beyond the run's last step or far
         # ahead of the step in progress is refused as invalid, never answered.
-        gate = StepFilter(max_k=len(ref))
+        gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * len(ref))  # (a run re-timed after outages)
         last_seen: dict[str, tuple[int, int]] = {}  # robot -> (seq, stamp_ns) of its last state
         seqs: dict[str, int] = {}
         reported = [0, 0]  # invalid states, invalid design info already reported
@@ -410,6 +411,8 @@ def main(
                 if st.robot != robot:
                     raise m.MessageError("robot id does not match the key", "robot")
                 verdict = gate.classify(robot, st.k)  # the run's bounds on k
+                if st.ref_index > len(ref):
+                    raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
             except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
                 stats.invalid_states += 1
                 refuse(key, e)

@@ -33,6 +33,7 @@ import numpy as np
 
 from tubempc import keys
 from tubempc import messages as m
+from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
 from tubempc.sim import Plant
 
@@ -62,7 +63,9 @@ class PlantStats:
     ``conflicting_commands``: a second command for a step that differs from the first (kept
     or applied), each a ``conflict`` Event. None of these is ever applied. ``holds``:
     robot-steps that kept the last set-points (realtime, within the watchdog);
-    ``safe_stops``: robot-steps at V = 0 because no valid command came."""
+    ``safe_stops``: robot-steps at V = 0 because no valid command came; ``paused_steps``: per
+    robot, the steps its reference waited for it (:mod:`tubempc.progress`: the run is that
+    much longer)."""
 
     steps: int = 0
     states_published: int = 0
@@ -78,6 +81,7 @@ class PlantStats:
     peers_lost: int = 0
     last_rejection: str = ""
     per_robot_safe_stops: dict = field(default_factory=dict)
+    paused_steps: dict = field(default_factory=dict)
 
 
 class _Inbox:
@@ -229,6 +233,9 @@ def main(
             history=False,
         )
         seqs = {r: 0 for r in names}
+        # Each robot's place along its reference: it pauses while the plant stops the robot,
+        # and the run lasts until every robot reached its end (tubempc.progress).
+        progress = PathProgress(names, steps)
         applied = {r: "" for r in names}  # digest of the command applied in the last step
 
         def publish(r: str, status: str = "ok") -> None:
@@ -246,7 +253,7 @@ def main(
                 status=status,
                 run=run_nonce,
                 applied=applied[r],
-                ref_k=p.k,
+                ref_k=progress.ref_k[r],
             )
             seqs[r] += 1
             bus.put_message(pubs[r], msg)
@@ -302,17 +309,19 @@ def main(
                 if new_bad:
                     _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
 
-            for k in range(steps):
+            while progress.running:
+                k = progress.k
                 if stop.is_set():
                     log("stopped", f"stopped by signal at step {k}")
                     break
                 heart.beat()
                 inbox.begin(k)
-                for r in names:
+                active = progress.active()
+                for r in active:
                     publish(r, "safe_stop" if stopped[r] else "ok")
                 if clock == "lockstep":
                     inbox.wait_all(
-                        names, k, time.monotonic() + step_timeout_s, stop, tick=heart.beat
+                        active, k, time.monotonic() + step_timeout_s, stop, tick=heart.beat
                     )
                 else:
                     next_tick += period
@@ -323,7 +332,7 @@ def main(
                         heart.beat()
                         if time.monotonic() >= next_tick:
                             break
-                for r in names:
+                for r in active:
                     cmd = inbox.take(r, k)
                     p = plants[r]
                     if cmd is not None:
@@ -346,6 +355,10 @@ def main(
                         log("safe_stop", f"{r}: no command for step {k} ({missed[r]} missed)")
                     stopped[r] = True
                     p.apply(np.zeros(2))
+                progress.step({r: stopped[r] for r in active})  # a stopped robot's path waits
+                for r in active:
+                    if r not in progress.active():  # at the end of its path: its last state
+                        publish(r, "done")
                 stats.steps = k + 1
                 for r, kc in inbox.take_conflicts():
                     stats.conflicting_commands += 1
@@ -356,8 +369,9 @@ def main(
                     stats.peers_lost += 1
                     log("peer_lost", f"a controller went away before step {k + 1}")
                     peer_lost.clear()
-            for r in names:
+            for r in progress.active():  # (stopped early, or out of steps: the last state)
                 publish(r, "done")
+            stats.paused_steps = dict(progress.paused)
             time.sleep(0.05)
             report_rejections(force=True)
             stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = inbox.counts()

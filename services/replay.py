@@ -245,7 +245,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
                 resets.append(k)
             last = k
             obs = Observation(k=st.k, t=st.t, pose=st.pose, slip_measured=st.slip_measured,
-                              ref=ref.window(st.k, ctrl.horizon))  # fmt: skip
+                              ref=ref.window(st.ref_index, ctrl.horizon))  # fmt: skip
             cmd = ctrl.step(obs)
             V = np.clip(np.asarray(cmd.V, float), -m.MAX_SET_POINT, m.MAX_SET_POINT)
             diffs = (

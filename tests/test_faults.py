@@ -55,6 +55,20 @@ def _assert_track_limits(states):
         assert np.all(np.abs(s.V_applied) <= V_MAX + 1e-9), (s.k, s.V_applied)
 
 
+def _assert_back_on_path(run, states, steps: int = 59, *, contiguous: bool = True) -> dict:
+    """The run ended back on the path after its fault: the last state is "done" at the end of
+    the reference (which waited while the robot was stopped: ``tubempc.progress``), the
+    states' steps have no hole, no state left the state set E, and the tube MPC was feasible
+    again within a few steps (at most 3 fallback steps of the applied commands)."""
+    assert states[-1].status == "done" and states[-1].ref_k == steps, states[-1]
+    if contiguous:  # (not through a router outage: the states sent meanwhile reach nobody)
+        assert [s.k for s in states] == list(range(len(states)))
+    met = run.metrics()
+    assert met["constraint_violations"]["state"] == 0, met
+    assert met["fallback_steps"] <= 3, met
+    return met
+
+
 def _events(run, kind, service=None):
     return [e for e in run.events if e.kind == kind and (service is None or e.service == service)]
 
@@ -103,8 +117,12 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
     run = load(result["recording"])
     states = _states(run)
     answered = {c.k for c in run.robots["r0"].commands}
-    assert len(states) == 60 and states[-1].status == "done"  # the run completed
+    met = _assert_back_on_path(run, states)  # the run completed, back on the path
     _assert_track_limits(states)
+    mx = met["max_abs_error"]
+    print(f"\nafter the kill: max |e| {mx['longitudinal_m']:.3f} m {mx['lateral_m']:.3f} m "
+          f"{mx['orientation_deg']:.2f} deg, state violations 0, fallback steps "
+          f"{met['fallback_steps']}, reference paused {len(states) - 60} steps")
     # The first step the dead controller did not answer, and the first state showing V = 0.
     first_missed = min(s.k for s in states if s.k not in answered and s.status != "done")
     stopped = [s for s in states if s.k > first_missed and s.status == "safe_stop"]
@@ -165,12 +183,12 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     frozen_s = (ev.stamp_ns - stop_ns) * 1e-9
     assert frozen_s >= 2.0  # not before the lease (2 s) expired: Zenoh, not a guess, decided
     states = _states(run)
-    assert len(states) == 60 and states[-1].status == "done"
+    _assert_back_on_path(run, states)
     _assert_track_limits(states)
     assert any(s.status == "safe_stop" for s in states)  # while it was frozen
     assert len(_events(run, "started", "controller")) == 2
     answered = {c.k for c in run.robots["r0"].commands}
-    assert max(answered) >= 55  # served again after the restart
+    assert max(answered) >= len(states) - 5  # served again after the restart
     print(f"\nfrozen controller killed {frozen_s:.2f} s after SIGSTOP, restarted")
 
 
@@ -199,10 +217,10 @@ def test_a_stuck_controller_loop_is_seen_by_its_heartbeat_killed_and_restarted(t
     (ev,) = _events(run, "service_stuck", "launcher")
     assert len(_events(run, "started", "controller")) == 2
     states = _states(run)
-    assert len(states) == 60 and states[-1].status == "done"
+    _assert_back_on_path(run, states)
     _assert_track_limits(states)
     assert any(s.status == "safe_stop" for s in states)  # while it was stuck
-    assert max(c.k for c in run.robots["r0"].commands) >= 55  # served again after the restart
+    assert max(c.k for c in run.robots["r0"].commands) >= len(states) - 5  # served again
     assert run.report.channels.get("tubempc/beat/controller", 0) > 0  # beats are recorded
     blocked_s = (ev.stamp_ns - result["faults"][0]["wall_ns"]) * 1e-9
     print(f"\nstuck controller killed {blocked_s:.2f} s after its loop was blocked, restarted")
@@ -254,7 +272,7 @@ def test_router_restart_every_service_reconnects(tmp_path):
     run = load(parts[0])
     r0 = run.robots["r0"]
     states = _states(run)
-    assert states[-1].status == "done"
+    _assert_back_on_path(run, states, steps=79, contiguous=False)
     _assert_track_limits(states)
     after = [(t, c) for c, t in zip(r0.commands, r0.command_log_ns) if t > kill_ns]
     assert after, "no command after the router came back"
@@ -547,8 +565,11 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
             time.sleep(0.2)
             ev_sub.undeclare()
     stats = result["stats"]
-    assert [s.k for s in states] == list(range(steps + 1))
-    assert [s.seq for s in states] == list(range(steps + 1))  # the plant's sequence holds
+    # a stopped robot's reference waits (tubempc.progress): one more step per safe stop
+    stops = sum(1 for s in states[1:] if s.status == "safe_stop")
+    assert [s.k for s in states] == list(range(steps + 1 + stops))
+    assert [s.seq for s in states] == list(range(len(states)))  # the plant's sequence holds
+    assert states[-1].ref_k == steps and stats.paused_steps == {"r0": stops} and stops > 0
     for prev, s in zip(states, states[1:]):
         applied = s.V_applied
         assert not np.allclose(applied, MARK), f"a stale command was applied at {prev.k}"
