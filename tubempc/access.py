@@ -24,8 +24,9 @@ __all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "diction
 SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
 """The roles of the services of a run."""
 
-ROLES = (*SERVICE_ROLES, "observer")
-"""Every role: the services and an operator's read-only tool."""
+ROLES = (*SERVICE_ROLES, "observer", "foxglove")
+"""Every role: the services, an operator's read-only tool, and the live viewer (``tubempc
+foxglove``: reads everything, announces itself)."""
 
 P = keys.PREFIX
 
@@ -114,6 +115,14 @@ _ROLE_RULES: dict[str, list[dict]] = {
     "observer": [
         _rule("observer_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
         _rule("observer_receive", "egress", ["put"], [keys.ALL]),
+    ],
+    "foxglove": [
+        _rule("foxglove_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule(
+            "foxglove_publish", "ingress", ["put"], [keys.events("foxglove"), keys.beat("foxglove")]
+        ),
+        _rule("foxglove_alive", "ingress", ["liveliness_token"], [keys.alive("foxglove")]),
+        _rule("foxglove_receive", "egress", ["put"], [keys.ALL]),
     ],
 }
 

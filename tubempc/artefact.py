@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tubempc._checks import check_array
 from tubempc.design import explicit_vertex_gains, lyapunov_lmi, maximal_rpi, terminal_cost
 from tubempc.errors import ArtefactError, DesignError, DimensionError
 from tubempc.sets import Polytope
@@ -44,6 +45,8 @@ __all__ = [
     "DesignProblem",
     "DesignArtefact",
     "compute_design",
+    "cached_design",
+    "default_cache_dir",
     "save",
     "load",
     "to_bytes",
@@ -61,14 +64,8 @@ _OPTION_DEFAULTS = {"solver": None, "verify_tol": 1e-6, "scaling": "auto"}
 
 
 def _array(x, name: str, ndim: int) -> np.ndarray:
-    try:
-        a = np.array(x, dtype=float, copy=True)
-    except (TypeError, ValueError) as e:
-        raise DimensionError(f"{name}: not a numeric array") from e
-    if a.ndim != ndim or a.size == 0:
-        raise DimensionError(f"{name}: expected a non-empty {ndim}-d array, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise DimensionError(f"{name}: contains non-finite values")
+    """A read-only, finite, non-empty float copy with ``ndim`` axes."""
+    a = check_array(x, name, (None,) * ndim, copy=True, nonempty=True)
     a.setflags(write=False)
     return a
 
@@ -446,6 +443,47 @@ def compute_design(
         rpi_status=rpi.status,
         rpi_iterations=rpi.iterations,
     )
+
+
+def default_cache_dir() -> Path:
+    """``$TUBEMPC_CACHE`` or ``~/.cache/tubempc``."""
+    env = os.environ.get("TUBEMPC_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "tubempc"
+
+
+def cached_design(
+    problem: DesignProblem,
+    cache_dir: str | Path | None = None,
+    *,
+    use_cache: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[DesignArtefact, bool]:
+    """The artefact of ``problem``: from ``cache_dir/design-<problem_hash[:16]>.json`` or
+    computed (and saved there). Returns ``(artefact, from_cache)``. Non-default solver options
+    add a tag of their own to the file name (a design is reused only for the same options). A
+    corrupt or foreign cache entry is recomputed and overwritten; a read-only cache is not an
+    error."""
+    h = problem.problem_hash()
+    opts = problem.solver_options()
+    # the solver options are not in the problem hash, but a design made with others (a
+    # looser verify_tol, another solver) is not the one asked for: they name their own file
+    tag = "" if opts == _OPTION_DEFAULTS else "-" + _sha256(opts)[:8]
+    path = Path(cache_dir or default_cache_dir()) / f"design-{h[:16]}{tag}.json"
+    if use_cache and path.exists():
+        try:
+            art = load(path)
+            if art.problem_hash == h and art.problem.solver_options() == opts:
+                return art, True
+        except ArtefactError:
+            pass
+    art = compute_design(problem, progress=progress)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save(art, path)
+        except OSError:
+            pass  # the design is in memory
+    return art, False
 
 
 # --------------------------------------------------------------------------- I/O

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._checks import check_array
 from .errors import DimensionError
 
 __all__ = [
@@ -40,15 +41,6 @@ __all__ = [
 ]
 
 
-def _check(M: np.ndarray, shape: tuple, name: str) -> np.ndarray:
-    M = np.asarray(M, dtype=float)
-    if M.ndim != len(shape) or any(s is not None and d != s for d, s in zip(M.shape, shape)):
-        raise DimensionError(f"{name} must have shape {shape}, got {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise DimensionError(f"{name} must be finite")
-    return M
-
-
 def gain_operator(B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
     """The constant factor ``L = -(R + BᵀPB)⁻¹ BᵀP`` of eq. (23), shape ``(m, n)``.
 
@@ -56,8 +48,8 @@ def gain_operator(B: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
     """
     B = np.asarray(B, dtype=float)
     n, m = B.shape
-    P = _check(P, (n, n), "P")
-    R = _check(R, (m, m), "R")
+    P = check_array(P, "P", (n, n))
+    R = check_array(R, "R", (m, m))
     BtP = B.T @ P
     return -np.linalg.solve(R + BtP @ B, BtP)
 
@@ -74,13 +66,10 @@ def adaptive_gain(A: np.ndarray, B: np.ndarray, P: np.ndarray, R: np.ndarray) ->
     -------
     (m, n) or (N, m, n) gains. Exact (closed form of the convex problem (19)).
     """
-    B = np.asarray(B, dtype=float)
-    if B.ndim != 2:
-        raise DimensionError(f"B must be 2-D, got shape {B.shape}")
+    B = check_array(B, "B", (None, None))
     n = B.shape[0]
     A = np.asarray(A, dtype=float)
-    if A.shape[-2:] != (n, n) or A.ndim not in (2, 3):
-        raise DimensionError(f"A must have shape (n, n) or (N, n, n) with n={n}, got {A.shape}")
+    A = check_array(A, "A", (n, n) if A.ndim == 2 else (None, n, n))
     return gain_operator(B, P, R) @ A
 
 
@@ -132,6 +121,11 @@ class TubeW:
             return cls.box(lo, hi)
         return cls(center=np.zeros(V.shape[1]), vertices=V)
 
+    @classmethod
+    def of(cls, W) -> TubeW:
+        """``W`` itself if it is a :class:`TubeW`, else :meth:`from_polytope` of the polytope."""
+        return W if isinstance(W, cls) else cls.from_polytope(W)
+
     def support(self, D: np.ndarray) -> np.ndarray:
         """``h_W`` for directions ``D (k, n)`` → ``(k,)``. Exact."""
         if self.is_zonotope:
@@ -173,14 +167,16 @@ class Tube:
         return base + np.einsum("jqn,kn->jqk", self.images[i, :i], D).max(axis=1).sum(axis=0)
 
 
-def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W: TubeW) -> Tube:
+def reachable_tube(A_seq: np.ndarray, B: np.ndarray, L: np.ndarray, W) -> Tube:
     """Gains (23) and reachable sets (24) over a horizon, from ``R_0 = {0}``.
 
     Parameters
     ----------
     A_seq : (N, n, n) predicted system matrices ``A_{k..k+N-1}`` (Assumption 2.1).
-    B : (n, m); L : (m, n) the factor of :func:`gain_operator`; W : the uncertainty set.
+    B : (n, m); L : (m, n) the factor of :func:`gain_operator`; W : the uncertainty set (a
+    :class:`TubeW`, or a bounded :class:`~tubempc.sets.Polytope`: :meth:`TubeW.of`).
     """
+    W = TubeW.of(W)
     A_seq = np.asarray(A_seq, dtype=float)
     N, n, _ = A_seq.shape
     K = L @ A_seq  # (N, m, n), eq. (23)
@@ -337,7 +333,7 @@ def batch_offsets(
     A_seqs: np.ndarray,
     B: np.ndarray,
     L: np.ndarray,
-    W: TubeW,
+    W,
     H_x: np.ndarray,
     h_x: np.ndarray,
     H_u: np.ndarray,
@@ -363,6 +359,7 @@ def batch_offsets(
     K : (M, N, m, n) gains; A_cl : (M, N, n, n);
     hx_t : (M, N+1, r_x); hu_t : (M, N, r_u); hf_t : (M, r_f) — exact, as for one system.
     """
+    W = TubeW.of(W)
     A_seqs = np.asarray(A_seqs, dtype=float)
     h_us = np.asarray(h_us, dtype=float)
     M, N, n, _ = A_seqs.shape
@@ -426,15 +423,17 @@ def offline_tube(
     A_c: np.ndarray,
     B: np.ndarray,
     K: np.ndarray,
-    W: TubeW,
+    W,
     D_vertices: np.ndarray,
     N: int,
 ) -> Tube:
     """The offline comparison tube: ``R_{i+1} = (A_c + B K) R_i ⊕ D ⊕ W`` with a fixed ``K``.
 
     ``D ⊕ W`` enters as the point set of pairwise sums of ``D_vertices (d, n)`` and the vertices
-    of ``W`` (their support functions add, so the tube is exact for the set it bounds).
+    of ``W`` (their support functions add, so the tube is exact for the set it bounds). ``W``: a
+    :class:`TubeW` or a bounded :class:`~tubempc.sets.Polytope`.
     """
+    W = TubeW.of(W)
     A_c = np.asarray(A_c, float)
     n = A_c.shape[0]
     if W.is_zonotope:
