@@ -623,3 +623,19 @@ def test_flood_of_large_payloads_keeps_a_real_recorder_within_its_memory_bound(
     assert stats["written"] == stats["received"] - stats["dropped"] + 1  # nothing unaccounted
     assert stats["channels"].get(keys.diag("r1")) == 1  # another key still got through
     assert growth <= bound + allowance, growth
+
+
+def test_a_second_run_info_is_counted_not_a_replacement(tmp_path):
+    """The first RunInfo goes to the metadata; another one is kept on the record and counted
+    (the service reports it as a ``run_info_conflict`` Event), never used in its place."""
+    first = m.RunInfo(seq=0, stamp_ns=1, scenario={"name": "a"}, robots=("r0",),
+                      clock="lockstep", run="aa")  # fmt: skip
+    forged = m.RunInfo(seq=0, stamp_ns=2, scenario={"name": "b"}, robots=("r0",),
+                       clock="lockstep", run="bb")  # fmt: skip
+    items = [(keys.RUN_INFO, m.encode(msg), None, 10 + i)
+             for i, msg in enumerate([first, first, forged])]  # fmt: skip
+    writer, _ = _run_writer(tmp_path / "ri.mcap", items)
+    assert writer.run_info_conflicts == 1  # (the same one again is no conflict)
+    report = rec.scan(tmp_path / "ri.mcap")
+    assert json.loads(report.metadata["tubempc.run_info"]["scenario"]) == {"name": "a"}
+    assert report.channels[keys.RUN_INFO] == 3
