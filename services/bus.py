@@ -43,6 +43,7 @@ __all__ = [
     "design_info_publisher",
     "events_publisher",
     "run_info_publisher",
+    "beat_publisher",
     "put_message",
     "latest_channel",
     "subscribe_latest",
@@ -86,6 +87,8 @@ QOS: dict[str, QoS] = {
     # Rare announcements, re-published by their owner; above bulk data.
     "design_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
     "run_info": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
+    # Application heartbeats: small, rare (2 Hz per service), and their lateness is the signal.
+    "beat": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=True),
     # Replies of the design queryable (used by Query.reply and Session.get).
     "design": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
 }
@@ -178,6 +181,7 @@ def make_config(
     retry_max_ms: int = 1000,
     real_time_queue: int | None = 16,
     connect_timeout_ms: int = -1,
+    credentials: tuple[str, str] | None = None,
 ) -> zenoh.Config:
     """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
 
@@ -195,6 +199,9 @@ def make_config(
         messages at ~10 kHz lost 20-60 through a router with the default, none with 16 on
         every node. An external router (zenohd) needs the same setting. ``None`` keeps the
         file's/default value.
+
+    credentials : ``(user, password)`` for a router that authenticates
+        (``transport/auth/usrpwd``), on top of the file's.
 
     Every endpoint is checked first (:func:`check_endpoint`): a malformed one raises
     :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
@@ -241,6 +248,10 @@ def make_config(
         put("timestamping/enabled", bool(timestamping))
     if lease_ms is not None:
         put("transport/link/tx/lease", int(lease_ms))
+    if credentials is not None:
+        user, password = credentials
+        put("transport/auth/usrpwd/user", str(user))
+        put("transport/auth/usrpwd/password", str(password))
     return conf
 
 
@@ -289,6 +300,10 @@ def events_publisher(session: zenoh.Session, service: str) -> zenoh.Publisher:
 
 def run_info_publisher(session: zenoh.Session) -> zenoh.Publisher:
     return declare_publisher(session, keys.RUN_INFO)
+
+
+def beat_publisher(session: zenoh.Session, service: str) -> zenoh.Publisher:
+    return declare_publisher(session, keys.beat(service))
 
 
 def put_message(publisher: zenoh.Publisher, msg: m.Message) -> None:

@@ -4,6 +4,8 @@ peers by liveliness, and the Zenoh options of the command line."""
 from __future__ import annotations
 
 import argparse
+import json
+import signal
 import threading
 import time
 from collections.abc import Iterable
@@ -13,7 +15,15 @@ from tubempc.errors import ScenarioError
 
 from . import bus
 
-__all__ = ["EventLog", "wait_for_services", "add_zenoh_arguments", "config_from_args"]
+__all__ = [
+    "EventLog",
+    "Heartbeat",
+    "BEAT_PERIOD_S",
+    "wait_for_services",
+    "add_zenoh_arguments",
+    "config_from_args",
+    "read_credentials",
+]
 
 
 class EventLog:
@@ -36,6 +46,51 @@ class EventLog:
         try:
             bus.put_message(self._pub, msg)
         except Exception:  # noqa: BLE001 - an event must never take the service down
+            pass
+
+
+BEAT_PERIOD_S = 0.5
+"""How often a service's loop publishes its heartbeat [s]."""
+
+BLOCK_SIGNAL = signal.SIGUSR1
+"""Fault injection (``tubempc demo --fault controller@3:SIGUSR1``): a service that gets it
+blocks its loop for good at its next beat, while its Zenoh session lives on: what a deadlock
+looks like from outside (tests of the heartbeat supervision)."""
+
+
+class Heartbeat:
+    """A service's application heartbeat: :meth:`beat` from the service's own loop publishes a
+    :class:`~tubempc.messages.Heartbeat` on ``tubempc/beat/<service>`` once per ``period_s``.
+    A loop that is stuck stops beating although Zenoh's threads keep the session's lease (and
+    the liveliness token) alive: the launcher restarts such a service (``docs/reliability.md``).
+    """
+
+    def __init__(self, session, service: str, period_s: float = BEAT_PERIOD_S):
+        self.service = service
+        self.period_s = period_s
+        self._pub = bus.beat_publisher(session, service)
+        self._seq = 0
+        self._next = 0.0
+        self._blocked = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            try:
+                signal.signal(BLOCK_SIGNAL, lambda signum, frame: self._blocked.set())
+            except (ValueError, OSError):
+                pass
+
+    def beat(self) -> None:
+        """Publish a beat if one is due (cheap otherwise). Never raises."""
+        if self._blocked.is_set():  # fault injection: this loop is stuck from now on
+            threading.Event().wait()
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.period_s
+        msg = m.Heartbeat(seq=self._seq, stamp_ns=time.time_ns(), service=self.service)
+        self._seq += 1
+        try:
+            bus.put_message(self._pub, msg)
+        except Exception:  # noqa: BLE001 - a beat must never take the service down
             pass
 
 
@@ -86,6 +141,13 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
     )
     g.add_argument("--config", metavar="FILE", help="Zenoh configuration file (JSON5)")
     g.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="user and password for an authenticating router, applied on top of --config: a "
+        "JSON Zenoh configuration with transport.auth.usrpwd.{user,password} (what "
+        "`tubempc demo` writes for each role of a run in OUT/secrets/)",
+    )
+    g.add_argument(
         "--mode",
         choices=("peer", "client", "router"),
         default=None,
@@ -100,8 +162,13 @@ def config_from_args(args):
     :class:`~tubempc.errors.ScenarioError` naming the option, so the CLI prints one line and
     exits with 1 instead of a traceback."""
     mode = args.mode or (None if args.config else args._default_mode)
+    credentials = None
+    if getattr(args, "credentials", None):
+        credentials = read_credentials(args.credentials)
     try:
-        return bus.make_config(mode, args.connect, args.listen, args.config)
+        return bus.make_config(
+            mode, args.connect, args.listen, args.config, credentials=credentials
+        )
     except ValueError:
         raise
     except bus.ZenohError as e:
@@ -109,3 +176,22 @@ def config_from_args(args):
         detail = " ".join(str(e).split(" at /")[0].split())[:400]
         where = f" {args.config}" if args.config else ""
         raise ScenarioError(f"invalid Zenoh configuration{where}: {detail}", field=option) from e
+
+
+def read_credentials(path: str) -> tuple[str, str]:
+    """``(user, password)`` from a JSON Zenoh configuration's ``transport.auth.usrpwd``;
+    :class:`~tubempc.errors.ScenarioError` naming ``--credentials`` if it has none."""
+    try:
+        with open(path) as fh:
+            auth = json.load(fh)["transport"]["auth"]["usrpwd"]
+        user, password = auth["user"], auth["password"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ScenarioError(
+            f"{str(path)[:200]}: no transport.auth.usrpwd user and password in a JSON file "
+            f"({type(e).__name__}: {str(e)[:100]})",
+            field="--credentials",
+        ) from e
+    if not (isinstance(user, str) and isinstance(password, str)):
+        raise ScenarioError(f"{str(path)[:200]}: user and password must be strings",
+                            field="--credentials")
+    return user, password

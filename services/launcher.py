@@ -1,9 +1,12 @@
 """The demo launcher: every service as its own OS process, on an embedded Zenoh router.
 
 ``run_demo`` opens a Zenoh session in router mode in this process (the embedded router; or
-connects to an external one), starts ``tubempc recorder``, ``tubempc design``,
-``tubempc controller`` (one or more), with ``foxglove`` set the live viewer ``tubempc foxglove``,
-and ``tubempc plant`` as child processes, supervises them
+connects to an external one). The embedded router is secured by default: it accepts only the
+sessions of this run, by user and password made afresh for each run, and applies the access
+control of ``deploy/security/`` per role (:func:`run_secrets`; ``insecure=True`` opts out).
+It starts ``tubempc recorder``, ``tubempc design``, ``tubempc controller`` (one or more),
+with ``foxglove`` set the live viewer ``tubempc foxglove``, and ``tubempc plant`` as child
+processes, supervises them
 (a service other than the plant that dies is restarted with backoff, and the restart is an
 event on the record), waits for the plant to finish the scenario, stops the others with
 SIGTERM, and analyses the recording. Everything lands in the output directory.
@@ -30,7 +33,7 @@ from tubempc import keys
 from tubempc import messages as m
 
 from . import bus
-from .common import EventLog
+from .common import EventLog, read_credentials
 
 __all__ = [
     "DemoOptions",
@@ -42,8 +45,15 @@ __all__ = [
     "service_argv",
     "recording_parts",
     "parse_role_config",
+    "run_secrets",
     "ROLES",
+    "INSECURE_WARNING",
 ]
+
+INSECURE_WARNING = (
+    "WARNING: --insecure: the embedded router accepts any session without credentials or "
+    "access control; any process that can reach its port can command the robot"
+)
 
 
 @dataclass(frozen=True)
@@ -102,6 +112,8 @@ class DemoOptions:
     restart_backoff_s: float = 0.5
     hung_after_s: float = 2.0
     role_configs: dict = field(default_factory=dict)
+    insecure: bool = False
+    stuck_after_s: float = 5.0
     foxglove: tuple | None = None
     """``(host, port)`` of a live Foxglove viewer (``tubempc foxglove``) to start, or None."""
     foxglove_wait_s: float = 0.0
@@ -127,6 +139,8 @@ class DemoOptions:
             router=getattr(a, "router", "embedded"),
             hung_after_s=getattr(a, "hung_after", 2.0),
             role_configs=dict(getattr(a, "role_config", None) or []),
+            insecure=bool(getattr(a, "insecure", False)),
+            stuck_after_s=getattr(a, "stuck_after", 5.0),
             faults=[
                 f if isinstance(f, Fault) else parse_fault(f)
                 for f in getattr(a, "fault", None) or []
@@ -150,6 +164,69 @@ def parse_role_config(text: str) -> tuple[str, str]:
     if not Path(path).is_file():
         raise ValueError(f"--role-config {role}: no such file {path!r}")
     return role, path
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path``, readable and writable by this user only (mode 0600, from
+    its creation on: never readable by others, not even for a moment)."""
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+
+
+def run_secrets(
+    out: Path, endpoint: str, controllers: dict[str, list[str]] | None = None
+) -> dict[str, Path]:
+    """Make the credentials of one run in ``out/secrets/`` (directory 0700, files 0600): a
+    fresh random password per role (``tubempc.access.ROLES``), the router's dictionary
+    ``credentials.txt``, the router's configuration ``router.json`` (authentication by that
+    dictionary, the access control of ``tubempc.access`` per role) and, per role, a Zenoh
+    client configuration ``<role>.json`` (connect ``endpoint``, its user and password): what
+    each service gets as ``--credentials``, and what an operator's own tool can be given
+    (``observer.json``: read-only). ``controllers`` (name → robots) gives each controller
+    process an identity of its own, bound to its robots by the access control (it may command
+    no other robot); the generic ``controller`` role is then not made. Returns
+    ``{"router": path, role or controller name: path, ...}``."""
+    from tubempc import access
+
+    secrets_dir = out / "secrets"
+    secrets_dir.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(secrets_dir, 0o700)
+    roles = [r for r in access.ROLES if not (controllers and r == "controller")]
+    names = [*roles, *(controllers or {})]
+    passwords = {name: access.make_password() for name in names}
+    dictionary = secrets_dir / "credentials.txt"
+    _write_private(dictionary, access.dictionary_text(passwords))
+    files: dict[str, Path] = {}
+    router = {
+        "mode": "router",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}},
+        "access_control": access.access_control(roles, controllers),
+    }
+    files["router"] = secrets_dir / "router.json"
+    _write_private(files["router"], json.dumps(router, indent=2))
+    for role, pw in passwords.items():
+        client = {
+            "mode": "client",
+            "scouting": {"multicast": {"enabled": False}},
+            "connect": {"endpoints": [endpoint]},
+            "transport": {
+                "auth": {"usrpwd": {"user": role, "password": pw}},
+                "link": {"tx": {"queue": {"size": {"real_time": 16}}}},
+            },
+        }
+        files[role] = secrets_dir / f"{role}.json"
+        _write_private(files[role], json.dumps(client, indent=2))
+    return files
+
+
+def _controller_robots(opt: DemoOptions) -> dict[str, list[str]]:
+    """The robots of each controller process of a demo (shared round robin)."""
+    c = opt.controllers
+    names = ["controller"] if c == 1 else [f"controller{i}" for i in range(c)]
+    return {n: [f"r{j}" for j in range(i, opt.robots, c)] for i, n in enumerate(names)}
 
 
 def free_port() -> int:
@@ -193,6 +270,7 @@ class _Child:
     def start(self) -> None:
         # its token: seen since this start? since when (monotonic s)? gone since when?
         self.seen_alive, self.alive_since, self.lost_at = False, 0.0, None
+        self.last_beat: float | None = None  # its heartbeat: last heard (monotonic s)
         self.ending = False  # it announced its end (its token goes away on purpose)
         log = open(self.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -324,6 +402,41 @@ def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) ->
         )
 
 
+def _kill_stuck(children, beats, stuck_after_s, now, log, result) -> None:
+    """SIGKILL a service whose process runs and whose application heartbeat
+    (``tubempc/beat/<service>``, from its own loop) has been silent for ``stuck_after_s``
+    after it was heard: its loop is stuck (a deadlock) although its Zenoh session, and so its
+    liveliness token, lives on. Only while another service's heartbeat is still heard (when
+    every beat stops together the launcher is cut off, not the service); the restart rules
+    then apply as to any exit."""
+    by_token = {c.token: c for c in children.values()}
+    while True:
+        try:
+            svc, t = beats.get_nowait()
+        except queue.Empty:
+            break
+        c = by_token.get(svc)
+        if c is not None and c.poll() is None:
+            c.last_beat = t
+    heard = [c for c in children.values() if c.last_beat is not None]
+    for c in heard:
+        if now - c.last_beat < stuck_after_s or c.ending or c.poll() is not None:
+            continue
+        if not any(now - o.last_beat < stuck_after_s / 2 for o in heard if o is not c):
+            continue  # nobody is heard: the launcher's own link, not this service
+        silent_s = now - c.last_beat
+        c.proc.kill()
+        c.last_beat = None
+        result.setdefault("stuck", []).append(
+            {"service": c.name, "pid": c.proc.pid, "silent_s": round(silent_s, 2)}
+        )
+        log(
+            "service_stuck",
+            f"{c.name} (pid {c.proc.pid}): no heartbeat for {silent_s:.1f} s while its process "
+            "runs; killed",
+        )
+
+
 def run_demo(opt: DemoOptions) -> dict:
     """Run the distributed demo; returns the result dict (``recording``, ``metrics``, ...).
 
@@ -349,9 +462,13 @@ def run_demo(opt: DemoOptions) -> dict:
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
     role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+    secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
 
     def role(name: str) -> list[str]:
-        """A service's ``--config`` for its role, if one was given."""
+        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
+        the secured embedded router."""
+        if name in secured:
+            return ["--credentials", str(secured[name])]
         return ["--config", role_configs[name]] if name in role_configs else []
 
     faults = sorted(
@@ -366,12 +483,18 @@ def run_demo(opt: DemoOptions) -> dict:
         stale.unlink()
     artefact = out / "design.json"
     router_conf = None
+    router_file: str | None = None
     if opt.connect:
         endpoint = opt.connect
     else:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
+        if not opt.insecure:  # only this run's sessions, each with its role's rights
+            secured.update(run_secrets(out, endpoint, _controller_robots(opt)))
+            router_file = str(secured.pop("router"))
         if opt.router == "embedded":
-            router_conf = bus.make_config("router", listen=[endpoint, *opt.listen])
+            router_conf = bus.make_config(
+                "router", listen=[endpoint, *opt.listen], config_file=router_file
+            )
     common = ["--connect", endpoint, "--scenario", opt.scenario]
     if opt.seed is not None:
         common += ["--seed", str(opt.seed)]
@@ -382,6 +505,8 @@ def run_demo(opt: DemoOptions) -> dict:
         "recording": str(recording),
         "artefact": str(artefact),
         "endpoint": endpoint,
+        "secure": None if opt.connect else bool(secured),  # (--connect: the router's own)
+        "credentials": str(out / "secrets") if secured else None,
         "services": {},
         "faults": [],
         "events": [],
@@ -399,6 +524,7 @@ def run_demo(opt: DemoOptions) -> dict:
     try:
         if opt.router == "process" and not opt.connect:
             listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
+            listen += ["--config", router_file] if router_file else []
             child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
         plant_started = threading.Event()
         plant_ending = threading.Event()  # its token goes away on purpose from then on
@@ -427,6 +553,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 connect=[endpoint],
                 config_file=own,
                 connect_timeout_ms=int(wait_s * 1000),
+                credentials=read_credentials(str(secured["launcher"])) if secured else None,
             )
             try:
                 session = stack.enter_context(bus.open_session(conf))
@@ -444,6 +571,16 @@ def run_demo(opt: DemoOptions) -> dict:
                 session, None, lambda svc, alive: liveliness.put((svc, alive, time.monotonic()))
             )
             stack.callback(alive_watch.undeclare)
+            beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
+
+            def on_beat(sample) -> None:  # a Zenoh thread: note, return
+                try:
+                    beats.put((keys.service_of(str(sample.key_expr)), time.monotonic()))
+                except m.MessageError:
+                    pass
+
+            beat_sub = session.declare_subscriber(keys.all_beats(), on_beat)
+            stack.callback(beat_sub.undeclare)
 
             def log(kind: str, text: str = "") -> None:
                 result["events"].append(
@@ -451,6 +588,8 @@ def run_demo(opt: DemoOptions) -> dict:
                 )
                 _log(kind, text)
 
+            if opt.insecure and not opt.connect:
+                log("insecure", INSECURE_WARNING)
             child(
                 "recorder",
                 service_argv(
@@ -486,7 +625,7 @@ def run_demo(opt: DemoOptions) -> dict:
                     "foxglove",
                     service_argv(
                         "foxglove",
-                        *role("recorder"),
+                        *(role("foxglove") if secured else role("recorder")),
                         *common,
                         "--host",
                         str(fox_host),
@@ -505,7 +644,7 @@ def run_demo(opt: DemoOptions) -> dict:
             for i in range(opt.controllers):
                 name = "controller" if opt.controllers == 1 else f"controller{i}"
                 args = [
-                    *role("controller"),
+                    *role(name if name in secured else "controller"),
                     *common,
                     "--controller",
                     opt.controller,
@@ -517,7 +656,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 ]
                 # share the fleet round robin; a controller that knows its robots builds their
                 # controllers before it announces itself
-                mine = [f"r{j}" for j in range(i, opt.robots, opt.controllers)]
+                mine = _controller_robots(opt)[name]
                 args += ["--robots", ",".join(mine)]
                 child(name, service_argv("controller", *args), opt.restart)
                 ctrl_names.append(name)
@@ -578,6 +717,8 @@ def run_demo(opt: DemoOptions) -> dict:
                 plant.ending = plant_ending.is_set()
                 if opt.hung_after_s > 0:
                     _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
+                if opt.stuck_after_s > 0:
+                    _kill_stuck(children, beats, opt.stuck_after_s, now, log, result)
                 for name, c in children.items():
                     if name == "plant" or not c.restart or c.poll() is None:
                         continue

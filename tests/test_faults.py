@@ -55,6 +55,20 @@ def _assert_track_limits(states):
         assert np.all(np.abs(s.V_applied) <= V_MAX + 1e-9), (s.k, s.V_applied)
 
 
+def _assert_back_on_path(run, states, steps: int = 59, *, contiguous: bool = True) -> dict:
+    """The run ended back on the path after its fault: the last state is "done" at the end of
+    the reference (which waited while the robot was stopped: ``tubempc.progress``), the
+    states' steps have no hole, no state left the state set E, and the tube MPC was feasible
+    again within a few steps (at most 3 fallback steps of the applied commands)."""
+    assert states[-1].status == "done" and states[-1].ref_k == steps, states[-1]
+    if contiguous:  # (not through a router outage: the states sent meanwhile reach nobody)
+        assert [s.k for s in states] == list(range(len(states)))
+    met = run.metrics()
+    assert met["constraint_violations"]["state"] == 0, met
+    assert met["fallback_steps"] <= 3, met
+    return met
+
+
 def _events(run, kind, service=None):
     return [e for e in run.events if e.kind == kind and (service is None or e.service == service)]
 
@@ -103,8 +117,12 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
     run = load(result["recording"])
     states = _states(run)
     answered = {c.k for c in run.robots["r0"].commands}
-    assert len(states) == 60 and states[-1].status == "done"  # the run completed
+    met = _assert_back_on_path(run, states)  # the run completed, back on the path
     _assert_track_limits(states)
+    mx = met["max_abs_error"]
+    print(f"\nafter the kill: max |e| {mx['longitudinal_m']:.3f} m {mx['lateral_m']:.3f} m "
+          f"{mx['orientation_deg']:.2f} deg, state violations 0, fallback steps "
+          f"{met['fallback_steps']}, reference paused {len(states) - 60} steps")
     # The first step the dead controller did not answer, and the first state showing V = 0.
     first_missed = min(s.k for s in states if s.k not in answered and s.status != "done")
     stopped = [s for s in states if s.k > first_missed and s.status == "safe_stop"]
@@ -165,13 +183,47 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     frozen_s = (ev.stamp_ns - stop_ns) * 1e-9
     assert frozen_s >= 2.0  # not before the lease (2 s) expired: Zenoh, not a guess, decided
     states = _states(run)
-    assert len(states) == 60 and states[-1].status == "done"
+    _assert_back_on_path(run, states)
     _assert_track_limits(states)
     assert any(s.status == "safe_stop" for s in states)  # while it was frozen
     assert len(_events(run, "started", "controller")) == 2
     answered = {c.k for c in run.robots["r0"].commands}
-    assert max(answered) >= 55  # served again after the restart
+    assert max(answered) >= len(states) - 5  # served again after the restart
     print(f"\nfrozen controller killed {frozen_s:.2f} s after SIGSTOP, restarted")
+
+
+# ----------------------------------------------------------------------------------- 1c
+def test_a_stuck_controller_loop_is_seen_by_its_heartbeat_killed_and_restarted(tmp_path):
+    """Block the controller's loop for good (SIGUSR1: the fault injection of
+    ``services.common.Heartbeat``) while its Zenoh session lives on: its liveliness token
+    stays (the liveliness watch cannot see it), but its heartbeat stops; the launcher kills it
+    ``stuck_after_s`` after its last beat (a ``service_stuck`` Event) and restarts it; the plant
+    safe-stops meanwhile, and the run completes with the new controller."""
+    stuck_after = 1.5
+    result = _fault_demo(
+        tmp_path,
+        Fault(2.0, "controller", "SIGUSR1"),
+        speed=2.0,
+        stuck_after_s=stuck_after,
+        extra_args={"plant": ["--watchdog", str(WATCHDOG)]},
+    )
+    assert result["ok"], result
+    (stuck,) = result["stuck"]
+    assert stuck["service"] == "controller" and stuck["pid"] == result["faults"][0]["pid"]
+    assert stuck["silent_s"] >= stuck_after  # never before its time
+    assert "hung" not in result  # its liveliness token never went away: Zenoh saw nothing
+    assert result["services"]["controller"]["restarts"] == 1
+    run = load(result["recording"])
+    (ev,) = _events(run, "service_stuck", "launcher")
+    assert len(_events(run, "started", "controller")) == 2
+    states = _states(run)
+    _assert_back_on_path(run, states)
+    _assert_track_limits(states)
+    assert any(s.status == "safe_stop" for s in states)  # while it was stuck
+    assert max(c.k for c in run.robots["r0"].commands) >= len(states) - 5  # served again
+    assert run.report.channels.get("tubempc/beat/controller", 0) > 0  # beats are recorded
+    blocked_s = (ev.stamp_ns - result["faults"][0]["wall_ns"]) * 1e-9
+    print(f"\nstuck controller killed {blocked_s:.2f} s after its loop was blocked, restarted")
 
 
 # ------------------------------------------------------------------------------------ 2
@@ -220,7 +272,7 @@ def test_router_restart_every_service_reconnects(tmp_path):
     run = load(parts[0])
     r0 = run.robots["r0"]
     states = _states(run)
-    assert states[-1].status == "done"
+    _assert_back_on_path(run, states, steps=79, contiguous=False)
     _assert_track_limits(states)
     after = [(t, c) for c, t in zip(r0.commands, r0.command_log_ns) if t > kill_ns]
     assert after, "no command after the router came back"
@@ -412,8 +464,9 @@ LEGIT = np.array([0.5, 0.4])
 MARK = np.array([-1.25, 1.25])  # the set-points of every command that must NOT be applied
 
 
-def _command(robot: str, seq: int, k: int, V) -> m.Command:
+def _command(robot: str, seq: int, k: int, V, run: str = "") -> m.Command:
     return m.Command(
+        run=run,
         robot=robot,
         seq=seq,
         stamp_ns=time.time_ns(),
@@ -430,14 +483,20 @@ def _command(robot: str, seq: int, k: int, V) -> m.Command:
 def test_command_faults_never_apply_a_stale_command(router, tmp_path):
     """A scripted controller answers the plant's states (lockstep) with faults by step:
     normal, duplicated, reordered (an old command re-sent), delayed past the step timeout,
-    dropped, and one for a future step. Only each step's own timely command is applied."""
-    steps, timeout_s = 36, 0.3
-    faults = ["ok", "duplicate", "reorder", "delay", "drop", "future"]
+    dropped, one for a future step, and one of another run (a command recorded in an earlier
+    run, replayed: its run nonce is not this run's). Only each step's own timely command of
+    this run is applied; a second, different command for a step is a ``conflict`` Event."""
+    steps, timeout_s = 42, 0.3
+    faults = ["ok", "duplicate", "reorder", "delay", "drop", "future", "foreign"]
+    events: list[m.Event] = []
     states: list[m.State] = []
     got: queue.Queue = queue.Queue()
     conf = bus.make_config("client", connect=[router])
     with bus.open_session(conf) as session:
         sub = session.declare_subscriber(keys.state("r0"), got.put)
+        ev_sub = session.declare_subscriber(
+            keys.events("plant"), lambda s: events.append(m.decode(bytes(s.payload), m.Event))
+        )
         pub = bus.command_publisher(session, "r0")
         stop, result = threading.Event(), {}
 
@@ -453,7 +512,7 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
 
         thread = threading.Thread(target=run_plant, daemon=True)
         thread.start()
-        seq, expect = 0, {"stale": 0, "future": 0, "applied": 0}
+        seq, expect = 0, {"stale": 0, "future": 0, "applied": 0, "foreign": 0, "conflict": 0}
         deadline = time.monotonic() + 60
         try:
             while time.monotonic() < deadline:
@@ -464,9 +523,9 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     break
                 k, fault = st.k, faults[st.k % len(faults)]
 
-                def send(kk, V):
+                def send(kk, V, run=st.run):
                     nonlocal seq
-                    bus.put_message(pub, _command("r0", seq, kk, V))
+                    bus.put_message(pub, _command("r0", seq, kk, V, run))
                     seq += 1
 
                 if fault == "ok":
@@ -477,11 +536,13 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     send(k, MARK)  # the same step again: the first one wins
                     expect["applied"] += 1
                     expect["stale"] += 1
+                    expect["conflict"] += 1  # and it differs: a conflict
                 elif fault == "reorder":
                     send(k - 1, MARK)  # step k-1 arrives again, late and out of order
                     send(k, LEGIT)
                     expect["applied"] += 1
                     expect["stale"] += 1
+                    expect["conflict"] += 1  # not what was applied at k-1
                 elif fault == "delay":
                     time.sleep(timeout_s + 0.2)  # the plant stopped the robot meanwhile
                     send(k, MARK)
@@ -491,14 +552,24 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
                     send(k, LEGIT)
                     expect["applied"] += 1
                     expect["future"] += 1
+                elif fault == "foreign":
+                    send(k, MARK, run="0123456789abcdef")  # replayed from another run
+                    send(k, LEGIT)
+                    expect["applied"] += 1
+                    expect["foreign"] += 1
                 # "drop": no answer at all
         finally:
             stop.set()
             thread.join(timeout=30)
             sub.undeclare()
+            time.sleep(0.2)
+            ev_sub.undeclare()
     stats = result["stats"]
-    assert [s.k for s in states] == list(range(steps + 1))
-    assert [s.seq for s in states] == list(range(steps + 1))  # the plant's sequence holds
+    # a stopped robot's reference waits (tubempc.progress): one more step per safe stop
+    stops = sum(1 for s in states[1:] if s.status == "safe_stop")
+    assert [s.k for s in states] == list(range(steps + 1 + stops))
+    assert [s.seq for s in states] == list(range(len(states)))  # the plant's sequence holds
+    assert states[-1].ref_k == steps and stats.paused_steps == {"r0": stops} and stops > 0
     for prev, s in zip(states, states[1:]):
         applied = s.V_applied
         assert not np.allclose(applied, MARK), f"a stale command was applied at {prev.k}"
@@ -509,6 +580,9 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
     assert stats.commands_applied == expect["applied"]
     assert stats.stale_commands == expect["stale"]
     assert stats.future_commands == expect["future"]
+    assert stats.foreign_commands == expect["foreign"] > 0
+    assert stats.conflicting_commands == expect["conflict"] > 0
+    assert sum(1 for e in events if e.kind == "conflict") == expect["conflict"]
     assert stats.invalid_commands == 0
 
 

@@ -70,6 +70,7 @@ SAMPLES = {
         n_facets=42,
     ),
     "Event": m.Event(seq=0, stamp_ns=1, service="plant", kind="started", text="hello ✓"),
+    "Heartbeat": m.Heartbeat(seq=41, stamp_ns=7, service="controller0"),
     "RunInfo": m.RunInfo(
         seq=0,
         stamp_ns=1,
@@ -82,7 +83,7 @@ SAMPLES = {
 
 def test_registry_covers_every_type():
     assert set(m.MESSAGE_TYPES) == {f"tubempc.{name}" for name in SAMPLES}
-    assert m.SCHEMA_VERSION == 1
+    assert m.SCHEMA_VERSION == 2
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLES))
@@ -103,7 +104,7 @@ def test_round_trip(name):
 def test_payload_layout(name):
     obj = msgpack.unpackb(m.encode(SAMPLES[name]))
     assert obj["_t"] == f"tubempc.{name}"
-    assert obj["_v"] == 1
+    assert obj["_v"] == 2
     assert isinstance(obj["seq"], int) and isinstance(obj["stamp_ns"], int)
 
 
@@ -145,7 +146,8 @@ BAD = [
     (b"\x93\x01\x02\x03", "payload", "must be a msgpack map"),
     (msgpack.packb({"_t": "tubempc.Nope", "_v": 1}), "_t", "unknown message type"),
     (msgpack.packb({"_v": 1}), "_t", "unknown message type"),
-    (_payload(_v=2), "_v", "unsupported schema version"),
+    (_payload(_v=3), "_v", "unsupported schema version"),
+    (_payload(_v=1), "_v", "unsupported schema version"),  # v1 has no run, no applied
     (_payload(_v=True), "_v", "unsupported schema version"),
     (_payload(pose=_DELETE), "pose", "missing"),
     (_payload(extra=1), "extra", "unexpected field"),
@@ -273,8 +275,9 @@ def test_schema_json(name):
 
 # ----- wire format and the checks' fast paths -----------------------------------------------
 
-# Bytes of the implementation before the codec got its fast paths: the wire format must not drift.
-GOLDEN = {
+# Bytes of the implementation before the codec got its fast paths (schema version 1): the wire
+# format must not drift. Version 2 is derived from them below, by its documented change only.
+GOLDEN_V1 = {
     "State": (
         dict(robot="r1", seq=3, stamp_ns=1_700_000_000_000_000_000, k=3, t=0.3,
              pose=[1.0, -2.0, 0.5], slip_measured=[0.1, 0.0], V_applied=[0.2, -0.25],
@@ -308,6 +311,43 @@ GOLDEN = {
     ),
 }  # fmt: skip
 
+# Version 2 (docs/wire.md): the same map with _v = 2 and the new fields appended, in this order.
+ADDED_V2 = {"State": [("run", ""), ("applied", ""), ("ref_k", -1)], "Command": [("run", "")]}
+
+
+def _to_v2(name: str, hex_v1: str) -> str:
+    data = bytearray.fromhex(hex_v1)
+    added = ADDED_V2.get(name, [])
+    assert 0x80 <= data[0] <= 0x8F - len(added)  # a fixmap: its count is in the first byte
+    data[0] += len(added)
+    version_at = data.index(bytes.fromhex("a25f7601"))  # "_v": 1
+    data[version_at + 3] = 2
+    for key, value in added:
+        data += msgpack.packb(key) + msgpack.packb(value)
+    return data.hex()
+
+
+GOLDEN = {name: (kw, _to_v2(name, hx)) for name, (kw, hx) in GOLDEN_V1.items()}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_V1))
+def test_version_1_payloads_still_decode(name):
+    """Recordings made before version 2 stay readable: the new fields take their defaults."""
+    kw, hex_bytes = GOLDEN_V1[name]
+    msg = m.decode(bytes.fromhex(hex_bytes), getattr(m, name))
+    assert msg == getattr(m, name)(**kw)
+    assert all(getattr(msg, field) == v for field, v in ADDED_V2.get(name, []))
+
+
+def test_run_nonce_and_applied_digest_travel():
+    st = _state(run="a1b2c3", applied="00ff")
+    assert m.decode(m.encode(st)) == st and st.run == "a1b2c3" and st.applied == "00ff"
+    cmd = SAMPLES["Command"]
+    digest = m.command_digest(cmd)
+    assert len(digest) == 16 and digest == m.command_digest(m.decode(m.encode(cmd)))
+    other = m.Command(**{**_fields(cmd), "V": np.array([0.3, -0.2])})
+    assert m.command_digest(other) != digest
+
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))
 @pytest.mark.parametrize("as_arrays", [False, True])
@@ -325,8 +365,11 @@ def test_golden_bytes(name, as_arrays):
 # Values the array fast path declines or that sit on its edges; the full check decides them.
 ARRAY_EDGES = [
     # (field of a State, value, accepted)
-    ("pose", [1e308, 1e308, 0.0], True),  # the sum overflows, every element is finite
-    ("pose", np.array([1e308, 1e308, -1e308]), True),
+    # the sum overflows, every element is finite: the full check decides (out of bounds)
+    ("pose", [1e308, 1e308, 0.0], False),
+    ("pose", np.array([1e308, 1e308, -1e308]), False),
+    ("pose", [m.MAX_ABS_VALUE, -m.MAX_ABS_VALUE, 0.0], True),
+    ("pose", [m.MAX_ABS_VALUE * (1 + 2**-52), 0.0, 0.0], False),
     ("pose", [1, 2, 3], True),  # ints: full path
     ("pose", (1.0, 2.0, 3.0), True),
     ("pose", [np.float64(1.0), np.float32(2.0), np.int64(3)], True),
@@ -452,3 +495,61 @@ def test_fuzz_corrupted_bytes(name, pos, junk):
         m.decode(bytes(data))
     except MessageError:
         pass
+
+
+# ----------------------------------------------------------------------------- hardening
+def _pack_pairs(pairs) -> bytes:
+    """A msgpack map written pair by pair (so a key may appear twice)."""
+    packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack_map_header(len(pairs)) + b"".join(packer.pack(x) for p in pairs for x in p)
+
+
+def test_duplicate_map_keys_are_refused():
+    """msgpack keeps the last of two equal keys, another reader may keep the first: the same
+    bytes would be two different commands. Refused, at the top level and nested."""
+    obj = SAMPLES["Command"].to_dict()
+    pairs = list(obj.items())
+    assert m.decode(_pack_pairs(pairs)) == SAMPLES["Command"]
+    twice = [*pairs, ("V", [50.0, 50.0])]
+    with pytest.raises(MessageError, match="more than once") as info:
+        m.decode(_pack_pairs(twice))
+    assert info.value.field == "payload"
+    # 17+ entries: a map16 header
+    run = SAMPLES["RunInfo"].to_dict()
+    run["scenario"] = {f"f{i}": i for i in range(20)}
+    nested = [(k, v) for k, v in run.items() if k != "scenario"]
+    packer = msgpack.Packer(use_bin_type=True)
+    scen = packer.pack_map_header(21) + b"".join(
+        packer.pack(x) for p in [*run["scenario"].items(), ("f3", 99)] for x in p
+    )
+    data = packer.pack_map_header(len(nested) + 1) + b"".join(
+        packer.pack(x) for p in nested for x in p
+    )
+    data += packer.pack("scenario") + scen
+    with pytest.raises(MessageError, match="more than once"):
+        m.decode(data)
+    big = {**SAMPLES["State"].to_dict(), **{}}
+    assert m.decode(msgpack.packb(big)) == SAMPLES["State"]
+
+
+ABSURD = [
+    ("Command", "e", [0.0, 1e308, 0.0]),
+    ("Command", "u", [1e7, 0.0]),
+    ("Command", "step_time_ms", 1e308),
+    ("Command", "k", 2**63 - 1),
+    ("State", "k", 2**63 - 1),
+    ("State", "pose", [1e9, 0.0, 0.0]),
+    ("State", "t", 1e300),
+    ("Diagnostics", "qp_time_ms", 1e308),
+    ("Diagnostics", "tube_support", [1e308]),
+    ("Diagnostics", "qp_iterations", 2**62),
+]
+
+
+@pytest.mark.parametrize("name, field, value", ABSURD)
+def test_values_far_outside_what_the_system_allows_are_refused(name, field, value):
+    obj = SAMPLES[name].to_dict()
+    obj[field] = value
+    with pytest.raises(MessageError, match="must be in") as info:
+        m.decode(msgpack.packb(obj, use_bin_type=True))
+    assert info.value.field == field

@@ -17,6 +17,7 @@ Times are integer nanoseconds (``stamp_ns``, int64, ``>= 0``); ``seq`` is a per-
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -43,16 +44,28 @@ __all__ = [
     "DesignInfo",
     "Event",
     "RunInfo",
+    "Heartbeat",
     "MESSAGE_TYPES",
     "encode",
     "decode",
     "peek_type",
+    "command_digest",
+    "READABLE_VERSIONS",
     "schema_json",
     "check_name",
 ]
 
-SCHEMA_VERSION = 1
-"""Version of every message layout below; bumped on any incompatible change."""
+SCHEMA_VERSION = 2
+"""Version of every message layout below; bumped on any incompatible change. Version 2 added
+the run nonce (``State.run``, ``Command.run``, ``RunInfo.run``) and the plant's record of the
+command it applied (``State.applied``). :func:`decode` still reads version 1 payloads (the
+fields added since take their defaults), so older recordings stay readable."""
+
+READABLE_VERSIONS = (1, 2)
+"""The ``_v`` values :func:`decode` accepts."""
+
+ADDED_IN_V2 = frozenset({"run", "applied", "ref_k"})
+"""Fields a version 1 payload does not have."""
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload :func:`decode` looks at (1 MiB); larger ones are refused unread."""
@@ -70,11 +83,24 @@ MAX_SCENARIO_BYTES = 64 * 1024
 MAX_SCENARIO_DEPTH = 16
 MAX_SET_POINT = 100.0  # |V| sanity bound [m/s]
 INT64_MAX = 2**63 - 1
+MAX_STEP = 2**31 - 1
+"""Largest step index ``k`` (68 years at 1 s a step); a run's own bound is tighter
+(:mod:`tubempc.admission`)."""
+MAX_ABS_VALUE = 1e6
+"""Largest magnitude of a pose, an error, an input or a diagnostic array element (1000 km, 10⁶
+rad): far outside what any tubempc system allows, so that a value up to 1e308 cannot pollute
+the metrics."""
+MAX_TIME_S = 1e9
+"""Largest step time ``t`` of a State [s] (31 years)."""
+MAX_DURATION_MS = 3.6e6
+"""Largest reported computation time (step, QP, tube) [ms]: one hour."""
+MAX_ITERATIONS = 10**6
+"""Largest reported solver iteration count."""
 
 ROBOT_ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 """Robot ids and service names: one key-expression chunk, no wildcard characters."""
 
-RESERVED_NAMES = frozenset({"design", "events", "run", "alive"})
+RESERVED_NAMES = frozenset({"design", "events", "run", "alive", "beat"})
 """Second-level key chunks used by tubempc itself (``tubempc/design/...``): not robot ids."""
 
 STATE_STATUSES = ("ok", "safe_stop", "done")
@@ -366,7 +392,13 @@ _K_SEQ = _k_int()
 _K_STAMP = _k_int()
 _K_TOKEN = _k_str(MAX_TOKEN_LEN, _TOKEN_RE)
 _K_HASH = _k_str(MAX_HASH_LEN, _HASH_RE)
-_K_MS = _k_float(0.0)
+_K_MS = _k_float(0.0, MAX_DURATION_MS)
+_K_STEP = _k_int(0, MAX_STEP)
+
+
+def _K_BOUNDED(length: int | None) -> _Kind:  # noqa: N802 - a kind, like the constants
+    """An array of values of magnitude at most :data:`MAX_ABS_VALUE`."""
+    return _k_array(length, -MAX_ABS_VALUE, MAX_ABS_VALUE)
 
 
 def _check_robots(value: Any, name: str) -> tuple[str, ...]:
@@ -402,8 +434,11 @@ _K_ROBOTS = _Kind(
 _K_SCENARIO = _Kind(_check_scenario, {"type": "object"})
 
 
-def _f(kind: _Kind, doc: str) -> Any:
-    return field(metadata={"kind": kind, "doc": doc})
+def _f(kind: _Kind, doc: str, **default: Any) -> Any:
+    return field(metadata={"kind": kind, "doc": doc}, **default)
+
+
+_K_NONCE = _k_str(MAX_HASH_LEN, _HASH_RE)
 
 
 # --------------------------------------------------------------------------------------------
@@ -485,9 +520,11 @@ class State(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index")
-    t: float = _f(_k_float(0.0), "time of step k [s]")
-    pose: np.ndarray = _f(_k_array(3), "(3,) measured pose (x, y, theta) [m, m, rad]")
+    k: int = _f(_K_STEP, "step index")
+    t: float = _f(_k_float(0.0, MAX_TIME_S), "time of step k [s]")
+    pose: np.ndarray = _f(
+        _k_array(3, -MAX_ABS_VALUE, MAX_ABS_VALUE), "(3,) measured pose (x, y, theta) [m, m, rad]"
+    )
     slip_measured: np.ndarray = _f(
         _k_array(2, 0.0, 1.0, hi_open=True), "(2,) measured slip (i_R, i_L) in [0, 1)"
     )
@@ -496,6 +533,23 @@ class State(Message):
         "(2,) set-points (V_R, V_L) applied in the last step, after clipping [m/s]",
     )
     status: str = _f(_k_enum(STATE_STATUSES), "ok | safe_stop | done")
+    run: str = _f(_K_NONCE, "the run's nonce (RunInfo.run); v2", default="")
+    applied: str = _f(
+        _K_NONCE,
+        "command_digest of the command applied in the last step, '' if none (hold, stop); v2",
+        default="",
+    )
+    ref_k: int = _f(
+        _k_int(-1, MAX_STEP),
+        "the reference sample this step tracks (-1: k itself); the plant holds it while the "
+        "robot is stopped; v2",
+        default=-1,
+    )
+
+    @property
+    def ref_index(self) -> int:
+        """The reference sample of this state: ``ref_k``, or ``k`` when ``ref_k`` is -1."""
+        return self.k if self.ref_k < 0 else self.ref_k
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -514,15 +568,16 @@ class Command(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index of the state this command answers")
+    k: int = _f(_K_STEP, "step index of the state this command answers")
     V: np.ndarray = _f(
         _k_array(2, -MAX_SET_POINT, MAX_SET_POINT), "(2,) requested set-points (V_R, V_L) [m/s]"
     )
-    u: np.ndarray = _f(_k_array(2), "(2,) error-system input (u1, u2)")
-    e: np.ndarray = _f(_k_array(3), "(3,) tracking error (e_x, e_y, e_theta) [m, m, rad]")
+    u: np.ndarray = _f(_K_BOUNDED(2), "(2,) error-system input (u1, u2)")
+    e: np.ndarray = _f(_K_BOUNDED(3), "(3,) tracking error (e_x, e_y, e_theta) [m, m, rad]")
     status: str = _f(_K_TOKEN, "ok, or the name of the fallback used")
     step_time_ms: float = _f(_K_MS, "controller step time [ms]")
     design_hash: str = _f(_K_HASH, "content hash of the design artefact")
+    run: str = _f(_K_NONCE, "the run nonce of the state answered; v2", default="")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -541,16 +596,16 @@ class Diagnostics(Message):
     robot: str = _f(_K_NAME, "robot id")
     seq: int = _f(_K_SEQ, "publisher sequence number")
     stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
-    k: int = _f(_k_int(), "step index")
+    k: int = _f(_K_STEP, "step index")
     qp_status: str = _f(_K_TOKEN, "QP solver status")
-    qp_iterations: int = _f(_k_int(), "QP iterations")
+    qp_iterations: int = _f(_k_int(0, MAX_ITERATIONS), "QP iterations")
     qp_time_ms: float = _f(_K_MS, "QP solve time [ms]")
     tube_time_ms: float = _f(_K_MS, "tube update time [ms]")
     fallback: str = _f(_K_TOKEN, "none, or the fallback used")
-    tube_support: np.ndarray = _f(_k_array(), "(p,) tube support values")
-    tightened_x_b: np.ndarray = _f(_k_array(), "(m_x,) tightened state-constraint offsets")
-    tightened_u_b: np.ndarray = _f(_k_array(), "(m_u,) tightened input-constraint offsets")
-    nominal_state: np.ndarray = _f(_k_array(3), "(3,) nominal error state [m, m, rad]")
+    tube_support: np.ndarray = _f(_K_BOUNDED(None), "(p,) tube support values")
+    tightened_x_b: np.ndarray = _f(_K_BOUNDED(None), "(m_x,) tightened state-constraint offsets")
+    tightened_u_b: np.ndarray = _f(_K_BOUNDED(None), "(m_u,) tightened input-constraint offsets")
+    nominal_state: np.ndarray = _f(_K_BOUNDED(3), "(3,) nominal error state [m, m, rad]")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -605,10 +660,25 @@ class RunInfo(Message):
     scenario: dict = _f(_K_SCENARIO, "scenario (JSON-able map)")
     robots: tuple = _f(_K_ROBOTS, "robot ids")
     clock: str = _f(_K_TOKEN, "lockstep | realtime")
+    run: str = _f(_K_NONCE, "this run's nonce, carried by its states and commands; v2", default="")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Heartbeat(Message):
+    """A service's application heartbeat on ``tubempc/beat/<service>``: published from its
+    own loop every period (``seq`` counts them), so that a loop that is stuck shows although
+    the service's Zenoh session (and its liveliness token) lives on."""
+
+    SCHEMA: ClassVar[str] = "tubempc.Heartbeat"
+
+    seq: int = _f(_K_SEQ, "beat counter")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    service: str = _f(_K_NAME, "service name")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.SCHEMA: cls for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo)
+    cls.SCHEMA: cls
+    for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo, Heartbeat)
 }
 """Schema name → message class."""
 
@@ -670,11 +740,22 @@ _ENCODE_TABLES: dict[type, tuple[tuple[str, bool], ...]] = {
     if cls is not RunInfo
 }
 
+def command_digest(cmd: Command) -> str:
+    """A short digest (16 hex digits) of a command's canonical encoding: what the plant
+    records in ``State.applied`` for the command it applied, so that a recording tells which
+    of the commands for a step moved the robot."""
+    return hashlib.blake2b(encode(cmd), digest_size=8).hexdigest()
+
+
 # Exact key set of each message's payload map, for decode's fast path.
 _PAYLOAD_KEYS: dict[type, frozenset[str]] = {
     cls: frozenset((_TAG, _VERSION, *(name for name, _, _ in _table(cls))))
     for cls in MESSAGE_TYPES.values()
 }
+
+
+# The classes whose version 1 payload has the same keys as version 2 (nothing was added).
+_SAME_IN_V1 = frozenset(cls for cls, ks in _PAYLOAD_KEYS.items() if not ks & ADDED_IN_V2)
 
 
 def _unpack(data: Any) -> dict:
@@ -700,7 +781,40 @@ def _unpack(data: Any) -> dict:
         raise MessageError(f"not a msgpack document: {exc}", field="payload") from exc
     if not isinstance(obj, dict):
         raise MessageError(f"must be a msgpack map, got {type(obj).__name__}", field="payload")
+    # A key given twice is kept once by msgpack (the last wins): other readers of the same
+    # bytes may keep the first, so such a payload means different things to different readers.
+    if len(obj) != _map_header_len(data):
+        raise MessageError("a map key appears more than once", field="payload")
+    if any(type(v) is dict for v in obj.values()):  # nested maps (RunInfo.scenario): a 2nd pass
+        msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=MAX_PAYLOAD_BYTES,
+            max_bin_len=MAX_PAYLOAD_BYTES,
+            max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_ARRAY_LEN,
+            max_ext_len=0,
+            object_pairs_hook=_unique_pairs,
+        )
     return obj
+
+
+def _map_header_len(data: Any) -> int:
+    """The entry count written in the header of the top-level msgpack map of ``data``."""
+    b = data[0]
+    if 0x80 <= b <= 0x8F:  # fixmap
+        return b & 0x0F
+    if b == 0xDE:  # map 16
+        return int.from_bytes(bytes(data[1:3]), "big")
+    return int.from_bytes(bytes(data[1:5]), "big")  # map 32 (0xDF): nothing else is a map
+
+
+def _unique_pairs(pairs: list) -> dict:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise MessageError("a map key appears more than once", field="payload")
+    return out
 
 
 def _type_of(obj: dict) -> type[Message]:
@@ -743,7 +857,9 @@ def _decode(data: Any, expected_type: type[Message] | None) -> Message:
             raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
         version = obj.pop(_VERSION)
         # msgpack yields only exact ints (never bools or subclasses), so this is _is_int().
-        if type(version) is not int or version != SCHEMA_VERSION:
+        if type(version) is not int or not (
+            version == SCHEMA_VERSION or (version == 1 and cls in _SAME_IN_V1)
+        ):
             raise MessageError(
                 f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
                 field=_VERSION,
@@ -760,12 +876,14 @@ def _decode(data: Any, expected_type: type[Message] | None) -> Message:
     if expected_type is not None and cls is not expected_type:
         raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
     version = obj.get(_VERSION)
-    if not _is_int(version) or version != SCHEMA_VERSION:
+    if not _is_int(version) or version not in READABLE_VERSIONS:
         raise MessageError(
             f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
             field=_VERSION,
         )
     names = [f.name for f in dataclasses.fields(cls)]
+    if version != SCHEMA_VERSION:  # version 1: the fields added since take their defaults
+        names = [n for n in names if n not in ADDED_IN_V2]
     for name in names:
         if name not in obj:
             raise MessageError("missing", field=name)

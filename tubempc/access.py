@@ -1,0 +1,230 @@
+"""Who may send and receive what on the bus: the access-control rules of a tubempc router.
+
+Pure data (no Zenoh): :func:`access_control` returns the ``access_control`` section of a Zenoh
+router configuration, with a subject per role (the user name authenticated by
+``transport/auth/usrpwd``), default deny. It is the same policy as
+``deploy/security/router-auth.json5`` (a test compares them) and is what the demo's embedded
+router applies with the credentials it makes for each run (``services/launcher.py``).
+
+The roles: ``plant``, ``controller``, ``designer``, ``recorder``, ``launcher`` (the services)
+and ``observer`` (an operator's own tool: reads everything, sends nothing). See
+``docs/security.md`` for the rules and for what zenoh 1.10 needs (writer-side filtering, so
+every role sees the subscriptions on ``tubempc/**``).
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterable
+
+from . import keys
+
+__all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "dictionary_text"]
+
+SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
+"""The roles of the services of a run."""
+
+ROLES = (*SERVICE_ROLES, "observer", "foxglove")
+"""Every role: the services, an operator's read-only tool, and the live viewer (``tubempc
+foxglove``: reads everything, announces itself)."""
+
+P = keys.PREFIX
+
+
+def _rule(rid: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
+
+
+_SHARED = [
+    # writer-side filtering: without it no role sends anything (docs/security.md)
+    _rule("see_subscribers", "egress", ["declare_subscriber"], [keys.ALL]),
+    _rule(
+        "watch_presence",
+        "ingress",
+        ["declare_liveliness_subscriber", "liveliness_query"],
+        [keys.all_alive()],
+    ),
+    _rule("see_presence", "egress", ["liveliness_token"], [keys.all_alive()]),
+]
+
+_ROLE_RULES: dict[str, list[dict]] = {
+    "plant": [
+        _rule(
+            "plant_publish",
+            "ingress",
+            ["put"],
+            [keys.all_states(), keys.RUN_INFO, keys.events("plant"), keys.beat("plant")],
+        ),
+        _rule("plant_subscribe", "ingress", ["declare_subscriber"], [keys.all_cmds()]),
+        _rule("plant_alive", "ingress", ["liveliness_token"], [keys.alive("plant")]),
+        _rule("plant_receive", "egress", ["put"], [keys.all_cmds()]),
+    ],
+    "controller": [
+        _rule(
+            "controller_publish",
+            "ingress",
+            ["put"],
+            [
+                keys.all_cmds(),
+                keys.all_diags(),
+                f"{P}/events/controller$*",
+                f"{P}/beat/controller$*",
+            ],
+        ),
+        _rule("controller_subscribe", "ingress", ["declare_subscriber"], [keys.all_states()]),
+        _rule("controller_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule("controller_alive", "ingress", ["liveliness_token"], [f"{P}/alive/controller$*"]),
+        _rule("controller_receive_states", "egress", ["put"], [keys.all_states()]),
+        _rule("controller_receive_design", "egress", ["reply"], [keys.DESIGN]),
+    ],
+    "designer": [
+        _rule("designer_serve", "ingress", ["declare_queryable", "reply"], [keys.DESIGN]),
+        _rule(
+            "designer_publish",
+            "ingress",
+            ["put"],
+            [keys.DESIGN_INFO, keys.events("designer"), keys.beat("designer")],
+        ),
+        _rule("designer_alive", "ingress", ["liveliness_token"], [keys.alive("designer")]),
+        _rule("designer_receive", "egress", ["query"], [keys.DESIGN]),
+    ],
+    "recorder": [
+        _rule("recorder_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule(
+            "recorder_publish", "ingress", ["put"], [keys.events("recorder"), keys.beat("recorder")]
+        ),
+        _rule("recorder_alive", "ingress", ["liveliness_token"], [keys.alive("recorder")]),
+        _rule("recorder_receive", "egress", ["put"], [keys.ALL]),
+    ],
+    "launcher": [
+        _rule("launcher_publish", "ingress", ["put"], [keys.events("launcher")]),
+        _rule(
+            "launcher_subscribe",
+            "ingress",
+            ["declare_subscriber"],
+            [keys.events("plant"), keys.all_beats()],
+        ),
+        _rule("launcher_receive", "egress", ["put"], [keys.events("plant"), keys.all_beats()]),
+    ],
+    "observer": [
+        _rule("observer_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule("observer_receive", "egress", ["put"], [keys.ALL]),
+    ],
+    "foxglove": [
+        _rule("foxglove_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
+        _rule(
+            "foxglove_publish", "ingress", ["put"], [keys.events("foxglove"), keys.beat("foxglove")]
+        ),
+        _rule("foxglove_alive", "ingress", ["liveliness_token"], [keys.alive("foxglove")]),
+        _rule("foxglove_receive", "egress", ["put"], [keys.ALL]),
+    ],
+}
+
+
+def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
+    """The rules of one controller identity bound to the robots it serves: it may command,
+    and read the states of, those robots only (per-robot key expressions)."""
+    keys.events(name)  # (checks the name)
+    robots = [keys.check_robot(r) for r in robots]
+    rules = [
+        _rule(
+            f"{name}_publish",
+            "ingress",
+            ["put"],
+            [
+                *(keys.cmd(r) for r in robots),
+                *(keys.diag(r) for r in robots),
+                keys.events(name),
+                keys.beat(name),
+            ],
+        ),
+        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], map(keys.state, robots)),
+        _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule(f"{name}_alive", "ingress", ["liveliness_token"], [keys.alive(name)]),
+        _rule(f"{name}_receive_states", "egress", ["put"], map(keys.state, robots)),
+        _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN]),
+    ]
+    return [r for r in rules if r["key_exprs"]]  # (a controller without robots: no keys)
+
+
+def access_control(
+    roles: Iterable[str] = SERVICE_ROLES, fleet: dict[str, Iterable[str]] | None = None
+) -> dict:
+    """The ``access_control`` section for ``roles`` (each a subject whose user name is the
+    role's name): default deny, each role allowed what its job needs.
+
+    ``fleet`` (controller name → the robots it serves) binds each controller identity (its
+    user name is its name, e.g. ``controller0``) to its robots (:func:`controller_rules`);
+    then the generic ``controller`` role, which may command every robot, should not be among
+    ``roles``."""
+    roles = list(roles)
+    unknown = sorted(set(roles) - set(ROLES))
+    if unknown:
+        raise ValueError(f"unknown role(s) {unknown}; roles are {', '.join(ROLES)}")
+    role_rules = {role: _ROLE_RULES[role] for role in roles}
+    for name, robots in (fleet or {}).items():
+        if name in role_rules:
+            raise ValueError(f"controller name {name!r} is also a role")
+        role_rules[name] = controller_rules(name, robots)
+    rules = [dict(r) for r in _SHARED]
+    subjects, policies = [], []
+    for role, own in role_rules.items():
+        rules += [dict(r) for r in own]
+        subjects.append({"id": role, "usernames": [role]})
+        policies.append(
+            {
+                "id": role,
+                "subjects": [role],
+                "rules": [r["id"] for r in _SHARED] + [r["id"] for r in own],
+            }
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def make_password() -> str:
+    """A fresh random password: 48 hex digits (no ``:``, the dictionary's separator)."""
+    return secrets.token_hex(24)
+
+
+def dictionary_text(passwords: dict[str, str]) -> str:
+    """The router's ``usrpwd`` dictionary file: ``user:password`` per line."""
+    for user, pw in passwords.items():
+        if ":" in user or ":" in pw or "\n" in user + pw:
+            raise ValueError(f"user {user!r}: no ':' or newline in a user or password")
+    return "".join(f"{u}:{p}\n" for u, p in passwords.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tubempc.access --controller NAME=ROBOT,ROBOT ...``: print the
+    ``access_control`` section (JSON) for the service roles, each controller bound to its
+    robots; paste it into a router configuration (``deploy/security/``)."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m tubempc.access", description=main.__doc__)
+    p.add_argument("--controller", action="append", default=[], metavar="NAME=ROBOTS",
+                   help="a controller identity and the robots it serves (repeatable)")
+    args = p.parse_args(argv)
+    fleet = {}
+    for text in args.controller:
+        name, _, robots = text.partition("=")
+        fleet[name.strip()] = [r.strip() for r in robots.split(",") if r.strip()]
+    roles = [r for r in SERVICE_ROLES if not (fleet and r == "controller")]
+    print(json.dumps(access_control(roles, fleet or None), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
