@@ -386,6 +386,7 @@ def main(
                     tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
                     tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
                     nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
+                    nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
                 ),
             )
 

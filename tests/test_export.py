@@ -38,7 +38,8 @@ def recording(tmp_path, rng):
                               qp_iterations=6, qp_time_ms=0.1, tube_time_ms=0.05,
                               fallback="none", tube_support=rng.uniform(size=6 if k else 4),
                               tightened_x_b=rng.uniform(size=6), tightened_u_b=rng.uniform(size=4),
-                              nominal_state=rng.normal(size=3))  # fmt: skip
+                              nominal_state=rng.normal(size=3),
+                              nominal_plan=0.1 * rng.normal(size=12 if k else 0))  # fmt: skip
             w.write("tubempc/r0/diag", m.encode(d), st.stamp_ns + 900, sequence=k)
         w.write(INVALID_TOPIC, encode_invalid("tubempc/r0/cmd", "not msgpack", b"\x00\x01"),
                 t0 + 10**9)  # fmt: skip
@@ -131,6 +132,20 @@ def test_foxglove_export_draws_the_robot_its_path_and_its_tube(recording, tmp_pa
         c, s_ = np.cos(st.pose[2]), np.sin(st.pose[2])
         e = np.array([[c, s_], [-s_, c]]) @ (ref[d.k, :2] - want[2])
         assert np.allclose(e, [b[0], b[1]])
+    # the QP's nominal prediction over the horizon (N = 3: 4 states), from step 1 on
+    plans = [(e, s.entities[0].timestamp) for s in scenes for e in s.entities
+             if e.id == "nominal_prediction"]  # fmt: skip
+    assert len(plans) == len(diags) - 1
+    for (plan, _ts), d in zip(plans, diags[1:]):
+        z = d.nominal_plan.reshape(-1, 3)
+        pts = np.array([(p.x, p.y) for p in plan.lines[0].points])
+        assert pts.shape == (4, 2)
+        for i, (e, q) in enumerate(zip(z, pts)):
+            # a robot at that point, with the heading the prediction implies, has error e
+            r = ref[min(d.k + i, len(ref) - 1)]
+            th = r[2] - e[2]
+            c, s_ = np.cos(th), np.sin(th)
+            assert np.allclose(np.array([[c, s_], [-s_, c]]) @ (r[:2] - q), e[:2])
     logs = [_decode_protobuf(sc, d) for t, _l, _p, d, sc in got if t == "/foxglove/log"]
     assert [(x.name, x.message) for x in logs] == [("plant", "started: 1 robot")]
 
@@ -207,6 +222,8 @@ def test_the_typescript_reader_sees_the_scene(recording, tmp_path):
     tube = ent["/foxglove/r0/scene"]["tube"]
     assert tube["frame_id"] == "world" and tube["line_points"] == [4, 4, 4]
     assert tube["updates"] == 12
+    plan = ent["/foxglove/r0/scene"]["nominal_prediction"]
+    assert plan["frame_id"] == "world" and plan["line_points"] == [4] and plan["updates"] == 11
     first, last, n = got["transforms"]["world->r0"]
     assert n == 12 and first != last
     assert got["logs"] == [{"name": "plant", "level": "INFO", "message": "started: 1 robot"}]

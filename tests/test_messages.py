@@ -312,14 +312,21 @@ GOLDEN_V1 = {
 }  # fmt: skip
 
 # Version 2 (docs/wire.md): the same map with _v = 2 and the new fields appended, in this order.
-ADDED_V2 = {"State": [("run", ""), ("applied", ""), ("ref_k", -1)], "Command": [("run", "")]}
+ADDED_V2 = {
+    "State": [("run", ""), ("applied", ""), ("ref_k", -1)],
+    "Command": [("run", "")],
+    "Diagnostics": [("nominal_plan", [])],
+}
 
 
 def _to_v2(name: str, hex_v1: str) -> str:
     data = bytearray.fromhex(hex_v1)
     added = ADDED_V2.get(name, [])
-    assert 0x80 <= data[0] <= 0x8F - len(added)  # a fixmap: its count is in the first byte
-    data[0] += len(added)
+    assert 0x80 <= data[0] <= 0x8F  # a fixmap: its count is in the first byte
+    count = (data[0] & 0x0F) + len(added)
+    # the map header: a fixmap up to 15 entries, a map 16 beyond
+    header = bytes([0x80 | count]) if count <= 15 else b"\xde" + count.to_bytes(2, "big")
+    data[0:1] = header
     version_at = data.index(bytes.fromhex("a25f7601"))  # "_v": 1
     data[version_at + 3] = 2
     for key, value in added:
@@ -336,7 +343,8 @@ def test_version_1_payloads_still_decode(name):
     kw, hex_bytes = GOLDEN_V1[name]
     msg = m.decode(bytes.fromhex(hex_bytes), getattr(m, name))
     assert msg == getattr(m, name)(**kw)
-    assert all(getattr(msg, field) == v for field, v in ADDED_V2.get(name, []))
+    assert all(np.array_equal(getattr(msg, field), v) if isinstance(v, list)
+               else getattr(msg, field) == v for field, v in ADDED_V2.get(name, []))
 
 
 def test_run_nonce_and_applied_digest_travel():

@@ -64,7 +64,7 @@ fields added since take their defaults), so older recordings stay readable."""
 READABLE_VERSIONS = (1, 2)
 """The ``_v`` values :func:`decode` accepts."""
 
-ADDED_IN_V2 = frozenset({"run", "applied", "ref_k"})
+ADDED_IN_V2 = frozenset({"run", "applied", "ref_k", "nominal_plan"})
 """Fields a version 1 payload does not have."""
 
 MAX_PAYLOAD_BYTES = 1 << 20
@@ -589,6 +589,7 @@ class Diagnostics(Message):
     tube_support : (p,) support values of the tube, p <= MAX_ARRAY_LEN.
     tightened_x_b : (m_x,) tightened state-constraint offsets. tightened_u_b : (m_u,) tightened
     input-constraint offsets. nominal_state : (3,) nominal error state z [m, m, rad].
+    nominal_plan : ((N+1)*n,) the QP's nominal prediction over the horizon, flattened (v2).
     """
 
     SCHEMA: ClassVar[str] = "tubempc.Diagnostics"
@@ -606,6 +607,12 @@ class Diagnostics(Message):
     tightened_x_b: np.ndarray = _f(_K_BOUNDED(None), "(m_x,) tightened state-constraint offsets")
     tightened_u_b: np.ndarray = _f(_K_BOUNDED(None), "(m_u,) tightened input-constraint offsets")
     nominal_state: np.ndarray = _f(_K_BOUNDED(3), "(3,) nominal error state [m, m, rad]")
+    nominal_plan: np.ndarray = _f(
+        _K_BOUNDED(None),
+        "((N+1)*n,) the nominal prediction x~_0..x~_N of the step's QP, row after row "
+        "(empty when the QP was not solved); v2",
+        default_factory=lambda: np.empty(0),
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

@@ -17,7 +17,9 @@ topic                         schema                        what
                                                             tightened set ``Ẽ_N = E ⊖ R_N`` and
                                                             ``E`` drawn around the reference
                                                             pose, the tube ``R_N`` around the
-                                                            nominal position, per Diagnostics
+                                                            nominal position, per Diagnostics;
+                                                            ``nominal_prediction``: the QP's
+                                                            nominal states over the horizon
 ``/foxglove/<robot>/poses``   ``foxglove.PosesInFrame``     the last ``trail`` measured poses
 ``/foxglove/<robot>/reference``  ``foxglove.PosesInFrame``  the reference poses ``k .. k+N``
 ``/foxglove/<robot>/bounds``  ``tubempc.foxglove.Bounds``   JSON for plots: the bounds of ``E``
@@ -486,9 +488,37 @@ class SceneConverter:
                                _color(0.0, 0.75, 0.85, 0.95), 0.01, 0.03))  # fmt: skip
         ent = fm.SceneEntity(timestamp=ts, frame_id=WORLD, id="tube", lines=lines,
                              spheres=spheres)  # fmt: skip
+        entities = [ent]
+        plan = self._prediction(d, ts)
+        if plan is not None:
+            entities.append(plan)
         out.append(FoxgloveOut(scene_topic(d.robot), SCENE_UPDATE,
-                               fm.SceneUpdate(entities=[ent]), log_ns))  # fmt: skip
+                               fm.SceneUpdate(entities=entities), log_ns))  # fmt: skip
         return out
+
+    def _prediction(self, d: m.Diagnostics, ts) -> fm.SceneEntity | None:
+        """The QP's nominal prediction ``x~_0..x~_N`` as a line in the world (entity
+        ``nominal_prediction``): each predicted error ``e_i`` put back around the reference
+        pose of step ``k + i`` with the heading it implies, ``θ_ref - e_θ``."""
+        z = np.asarray(d.nominal_plan, float)
+        if z.size < 6 or z.size % 3:
+            return None
+        z = z.reshape(-1, 3)
+        pts = []
+        for i, e in enumerate(z):
+            ref = self._ref_at(d.k + i)
+            if ref is None:
+                return None
+            pts.append(_error_to_world(e[None, :2], ref, float(ref[2] - e[2]))[0])
+        line = fm.LinePrimitive(
+            type=fm.LinePrimitiveLineType.LineStrip,
+            thickness=0.02,
+            scale_invariant=False,
+            points=[fm.Point3(x=float(x), y=float(y), z=0.04) for x, y in pts],
+            color=_color(0.0, 0.75, 0.85, 0.9),
+        )
+        return fm.SceneEntity(timestamp=ts, frame_id=WORLD, id="nominal_prediction",
+                              lines=[line])  # fmt: skip
 
 
 _TYPED_CHANNELS = {

@@ -128,6 +128,8 @@ class _RobotTubeController:
             "tightened_u_b": res.hu[-1] if res.hu.size else np.empty(0),
             "tube_support": (self.core.h_x - res.hx[-1]) if res.hx.size else np.empty(0),
             "tightened_f_b": res.hf,  # Ω ⊖ R_N (31)
+            # the QP's nominal prediction x~_0..x~_N (error coordinates), when it was solved
+            "nominal_plan": res.qp.x if res.qp.ok and res.qp.x is not None else np.empty((0, 3)),
         }
         return Command(
             k=obs.k,
