@@ -24,20 +24,15 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from tubempc import keys
 from tubempc import messages as m
-from tubempc.admission import StepFilter
 from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers import make_controller
-from tubempc.controllers.base import Observation
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
-from tubempc.progress import EXTRA_STEPS_FACTOR
+from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.robot.design import design_problem
 from tubempc.scenario import Scenario, build_reference
 
@@ -52,37 +47,6 @@ PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
 _log = logging.getLogger("tubempc.controller")
 REPORT_S = 0.5
 """Shortest interval between two ``rejected`` Events / log lines [s]."""
-
-
-@dataclass
-class ControllerStats:
-    """What one controller run did. ``invalid_states`` / ``invalid_design_info``: payloads
-    refused by validation (each counted, logged, reported in a ``rejected`` Event);
-    ``skipped_states``: valid states not answered (duplicated, reordered, or superseded by a
-    newer one of the same robot); ``resets``: nominal states re-initialised after a gap, or
-    fresh controllers built for a robot whose plant started a new run (its ``k`` and ``seq``
-    back at 0); ``plant_lost``: plant liveliness tokens seen going away;
-    ``robots_started``: per-robot controllers created (new, so a restarted process starts
-    every robot afresh); ``errors``: steps that raised (logged, no command sent);
-    ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them;
-    ``solver_setups``: PIQP set-ups of their stacks (done when the fleet is known or grows, and
-    again after a failed solve: not per step)."""
-
-    commands: int = 0
-    invalid_states: int = 0
-    invalid_design_info: int = 0
-    skipped_states: int = 0
-    resets: int = 0
-    robots_started: int = 0
-    errors: int = 0
-    batches: int = 0
-    batched_steps: int = 0
-    solver_setups: int = 0
-    rejected_events: int = 0
-    bad_design_replies: int = 0
-    plant_lost: int = 0
-    design_hash: str = ""
-    design_source: str = ""
 
 
 def fetch_artefact(
@@ -269,20 +233,17 @@ def main(
         heart = Heartbeat(session, service)
         if ready_event is not None:
             ready_event.set()
-        ctrls: dict = {}
         pubs: dict = {}
-        # The run's step rule (tubempc.admission): a state beyond the run's last step or far
-        # ahead of the step in progress is refused as invalid, never answered.
-        gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * len(ref))  # (a run re-timed after outages)
-        last_seen: dict[str, tuple[int, int]] = {}  # robot -> (seq, stamp_ns) of its last state
-        seqs: dict[str, int] = {}
+        # The per-robot rules (which state to answer, new runs, gaps, the observation, the
+        # wire messages) are the core's: tubempc.loop.ControllerSession.
+        sess = ControllerSession(
+            lambda: make_controller(controller, scenario, artefact),
+            ref,
+            stats,
+            ready_made=ready_made,
+        )
         reported = [0, 0]  # invalid states, invalid design info already reported
-        last_error = [""]
         foreign_designs: set[str] = set()
-
-        def refuse(key: str, err: Exception) -> None:
-            last_error[0] = f"{key[:100]}: {err}"[:500]
-
         last_report = [0.0]
 
         def report_rejections(force: bool = False) -> None:
@@ -301,18 +262,18 @@ def main(
                     {
                         "invalid_states": now[0],
                         "invalid_design_info": now[1],
-                        "last": last_error[0],
+                        "last": sess.last_error,
                     }
                 ),
             )
-            _log.warning("%s: %d message(s) refused (%s)", service, n, last_error[0])
+            _log.warning("%s: %d message(s) refused (%s)", service, n, sess.last_error)
 
         def on_design_info(payload: bytes) -> None:
             try:
                 info = m.decode(payload, m.DesignInfo)
             except m.MessageError as e:
                 stats.invalid_design_info += 1
-                refuse(keys.DESIGN_INFO, e)
+                sess.last_error = f"{keys.DESIGN_INFO}: {e}"[:500]
                 return
             if artefact is not None and info.design_hash != stats.design_hash:
                 if info.design_hash not in foreign_designs:  # report each foreign design once
@@ -333,62 +294,7 @@ def main(
                 _log.warning("%s: plant %s went away", service, svc)
                 log("peer_lost", json.dumps({"peer": svc}))
 
-        def new_run(robot: str, st: m.State) -> bool:
-            """Is ``st`` the state of a new plant run for a robot already served? A new run
-            starts again at k = 0 and seq = 0 (a reordered or delayed state of the same run has
-            a lower seq but is not a new run: it is skipped as stale)."""
-            prev = last_seen.get(robot)
-            last_seen[robot] = (st.seq, st.stamp_ns)
-            if robot not in ctrls or prev is None:
-                return False
-            return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
-
         batching = controller == "online" and min_batch > 0  # only then is a burst gathered
-
-        def publish_command(robot: str, st: m.State, cmd, V: np.ndarray) -> tuple[int, int]:
-            seq = seqs[robot]
-            seqs[robot] += 1
-            now = time.time_ns()
-            bus.put_message(
-                pubs[robot][0],
-                m.Command(
-                    robot=robot,
-                    seq=seq,
-                    stamp_ns=now,
-                    k=st.k,
-                    V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
-                    u=cmd.u,
-                    e=cmd.e,
-                    status=cmd.status,
-                    step_time_ms=cmd.step_time_s * 1e3,
-                    design_hash=stats.design_hash,
-                    run=st.run,
-                ),
-            )
-            stats.commands += 1
-            return seq, now
-
-        def publish_diagnostics(robot: str, st: m.State, cmd, seq: int, now: int) -> None:
-            d = cmd.diag
-            bus.put_message(
-                pubs[robot][1],
-                m.Diagnostics(
-                    robot=robot,
-                    seq=seq,
-                    stamp_ns=now,
-                    k=st.k,
-                    qp_status=str(d.get("qp_status", "none") or "none"),
-                    qp_iterations=int(d.get("qp_iterations", 0)),
-                    qp_time_ms=float(d.get("qp_time_ms", 0.0)),
-                    tube_time_ms=float(d.get("tube_time_ms", 0.0)),
-                    fallback="none" if cmd.status == "ok" else cmd.status,
-                    tube_support=np.asarray(d.get("tube_support", []), float),
-                    tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
-                    tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
-                    nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
-                    nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
-                ),
-            )
 
         last_error_report = [0.0]
 
@@ -401,40 +307,34 @@ def main(
             _log.warning("%s: %s", service, text[:500])
             log("error", text[:1000])
 
+        def publish_answers(todo, answers) -> None:
+            """Every command first (the robots wait for them), then the diagnostics; one
+            robot's failure is counted and logged, never the loop's."""
+            sent = []
+            for step, cmd in zip(todo, answers):
+                where = f"{step.robot} step {step.state.k}"
+                try:
+                    command = sess.command(step, cmd, time.time_ns())
+                    bus.put_message(pubs[step.robot][0], command)
+                except Exception as e:  # noqa: BLE001 - no command for this robot
+                    stats.errors += 1
+                    log("error", f"{where}: {type(e).__name__}: {e}")
+                    continue
+                stats.commands += 1
+                sent.append((step, cmd, command))
+            for step, cmd, command in sent:
+                try:
+                    bus.put_message(pubs[step.robot][1], sess.diagnostics(step, cmd, command))
+                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                    stats.errors += 1
+                    log("error", f"{step.robot} diagnostics {step.state.k}: "
+                                 f"{type(e).__name__}: {e}")
+
         def take_state(key: str, payload: bytes, newest: dict) -> None:
-            """Decode one state and keep it in ``newest`` if it is to be answered."""
             if key == keys.DESIGN_INFO:
                 on_design_info(payload)
-                return
-            try:
-                robot = keys.robot_of(key)
-                st = m.decode(payload, m.State)
-                if st.robot != robot:
-                    raise m.MessageError("robot id does not match the key", "robot")
-                verdict = gate.classify(robot, st.k)  # the run's bounds on k
-                if st.ref_index > len(ref):
-                    raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
-            except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
-                stats.invalid_states += 1
-                refuse(key, e)
-                return
-            if new_run(robot, st):
-                # A new plant run restarts at k = 0: nothing of the old one is kept.
-                gate.forget(robot)
-                newest.pop(robot, None)
-                ctrls[robot] = make_controller(controller, scenario, artefact)
-                stats.resets += 1
-                log("new_run", json.dumps({"robot": robot, "k": st.k, "seq": st.seq}))
-                verdict = "new"
-            if st.status == "done":
-                return
-            if verdict == "old":
-                stats.skipped_states += 1  # duplicate or reordered
-                return
-            if robot in newest:
-                stats.skipped_states += 1
-            if robot not in newest or st.k > newest[robot].k:
-                newest[robot] = st
+            else:
+                sess.take(key, payload, newest)
 
         try:
             while not stop.is_set():
@@ -451,7 +351,8 @@ def main(
                     # burst of states (one tick of every robot) trickles in over a millisecond
                     # or so: wait for a quiet gap of `gather_s` (at most `gather_max_s` in all)
                     # so that the burst is stepped as one batch rather than a slice and the rest.
-                    wait = gather_s if batching and len(ctrls) + len(ready_made) > 1 else 0.0
+                    served = len(sess.controllers) + len(sess.ready_made)
+                    wait = gather_s if batching and served > 1 else 0.0
                     t_first = time.monotonic()
                     while len(batch) < 100_000:
                         try:
@@ -467,72 +368,37 @@ def main(
                         except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
                             stats.errors += 1
                             log_error(f"state on {key[:100]}: {type(e).__name__}: {e}")
-                    todo = []  # (robot, state, controller, observation)
+                    todo = []  # tubempc.loop.Step
                     started = stats.robots_started
                     for robot, st in newest.items():
                         try:
-                            if robot not in ctrls:  # a new nominal state: nothing carried over
-                                ctrls[robot] = ready_made.pop(robot, None) or make_controller(
-                                    controller, scenario, artefact
-                                )
+                            step, first = sess.plan(robot, st)
+                            if first:
                                 pubs[robot] = (
                                     bus.command_publisher(session, robot),
                                     bus.diagnostics_publisher(session, robot),
                                 )
-                                seqs[robot] = 0
-                                stats.robots_started += 1
-                                log("serving", json.dumps({"robot": robot, "k": st.k}))
-                            ctrl = ctrls[robot]
-                            previous = gate.answered(robot, st.k)
-                            if previous is not None and st.k != previous + 1:
-                                ctrl.reset()  # a gap: the nominal state no longer follows
-                                stats.resets += 1
-                            obs = Observation(
-                                k=st.k,
-                                t=st.t,
-                                pose=st.pose,
-                                slip_measured=st.slip_measured,
-                                ref=ref.window(st.ref_index, ctrl.horizon),
-                            )
-                            todo.append((robot, st, ctrl, obs))
+                            todo.append(step)
                         except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's
                             stats.errors += 1
                             log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+                    for kind, text in sess.drain_events():
+                        log(kind, text)
                     if stats.robots_started != started and batching:
                         # New robots (a fleet found by prefix): the stacks the grown fleet's bursts
                         # can use are set up now, at its start, not one by one while it runs.
-                        prepare(list(ctrls.values()))
+                        prepare(list(sess.controllers.values()))
                     if not todo:
                         continue
                     try:
-                        answers = stepper.step([t[2] for t in todo], [t[3] for t in todo])
+                        answers = stepper.step(
+                            [t.controller for t in todo], [t.observation for t in todo]
+                        )
                     except Exception as e:  # noqa: BLE001 - never crash the loop
                         answers = [e] * len(todo)
                     stats.batches, stats.batched_steps = stepper.batches, stepper.batched
                     stats.solver_setups = stepper.setups
-                    sent = []  # every command first (the robots wait for them), then diagnostics
-                    for (robot, st, _, _), cmd in zip(todo, answers):
-                        try:
-                            if isinstance(cmd, Exception):
-                                raise cmd
-                            V = np.asarray(cmd.V, float)
-                            if not np.all(np.isfinite(V)):
-                                raise FloatingPointError("non-finite command")
-                        except Exception as e:  # noqa: BLE001 - never crash the loop
-                            stats.errors += 1
-                            log("error", f"{robot} step {st.k}: {type(e).__name__}: {e}")
-                            continue
-                        try:
-                            sent.append((robot, st, cmd, *publish_command(robot, st, cmd, V)))
-                        except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
-                            stats.errors += 1
-                            log("error", f"{robot} command {st.k}: {type(e).__name__}: {e}")
-                    for robot, st, cmd, seq, now in sent:
-                        try:
-                            publish_diagnostics(robot, st, cmd, seq, now)
-                        except Exception as e:  # noqa: BLE001 - one robot's, never the loop's
-                            stats.errors += 1
-                            log("error", f"{robot} diagnostics {st.k}: {type(e).__name__}: {e}")
+                    publish_answers(todo, answers)
                 except Exception as e:  # noqa: BLE001 - no step may end the loop
                     stats.errors += 1
                     log_error(f"loop: {type(e).__name__}: {e}")

@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from tubempc import keys
-from tubempc import messages as m
 from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
 from tubempc.errors import ArtefactError, MessageError, RecordingError
 from tubempc.recording import INVALID_TOPIC, read_messages
@@ -192,7 +191,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
     controller name, the artefact used and whether its hash is the one in the commands.
     """
     from tubempc.controllers import NAMES, make_controller
-    from tubempc.controllers.base import Observation
+    from tubempc.loop import ControllerSession, ControllerStats
     from tubempc.scenario import build_reference
 
     # a bad --artefact is an error (never silently replaced), whichever controller runs
@@ -232,22 +231,26 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         cmds = {}
         for c in log.commands:
             cmds.setdefault(c.k, c)
-        ctrl = make_controller(name, run.scenario, art)
-        last, resets, n = -1, [], 0
+        # The service's own rules (tubempc.loop.ControllerSession): a gap between answered
+        # steps resets the nominal state; a command whose seq is 0 after the first is from a
+        # restarted controller process, which served the robot afresh.
+        sess = ControllerSession(lambda: make_controller(name, run.scenario, art), ref,
+                                 ControllerStats())  # fmt: skip
+        resets, n = [], 0
         dV = du = de = 0.0
         worst_k = None
         for k in sorted(cmds):
             st, rec = states.get(k), cmds[k]
             if st is None:
                 continue  # the state was lost on the way to the recorder
-            if last >= 0 and (k != last + 1 or rec.seq == 0):
-                ctrl.reset()  # the service skipped steps, or restarted (its seq began anew)
+            before = sess.stats.resets
+            if rec.seq == 0 and n:
+                sess.forget(robot)
+            step, _first = sess.plan(robot, st)
+            if n and (sess.stats.resets > before or rec.seq == 0):
                 resets.append(k)
-            last = k
-            obs = Observation(k=st.k, t=st.t, pose=st.pose, slip_measured=st.slip_measured,
-                              ref=ref.window(st.ref_index, ctrl.horizon))  # fmt: skip
-            cmd = ctrl.step(obs)
-            V = np.clip(np.asarray(cmd.V, float), -m.MAX_SET_POINT, m.MAX_SET_POINT)
+            cmd = step.controller.step(step.observation)
+            V = sess.command(step, cmd, 0).V
             diffs = (
                 float(np.max(np.abs(V - rec.V))),
                 float(np.max(np.abs(np.asarray(cmd.u, float) - rec.u))),

@@ -1,0 +1,143 @@
+"""Tests of tubempc.loop.ControllerSession: the controller side of the loop, in one process.
+
+No router, no processes: states are encoded as the plant sends them and fed to the session as
+the controller service does; the oracle for the commands is the in-process controller itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.controllers import make_controller
+from tubempc.loop import ControllerSession, ControllerStats
+from tubempc.robot.design import design_for
+from tubempc.scenario import build_reference, load_scenario
+
+
+@pytest.fixture(scope="module")
+def setup():
+    sc = load_scenario("smoke")
+    art, _ = design_for(sc)
+    return sc, art, build_reference(sc)
+
+
+def _session(setup, **kw):
+    sc, art, ref = setup
+    built = []
+
+    def make():
+        c = make_controller("online", sc, art)
+        built.append(c)
+        return c
+
+    stats = ControllerStats(design_hash=art.content_hash)
+    return ControllerSession(make, ref, stats, **kw), stats, built
+
+
+def _state(ref, k, seq=None, robot="r0", **kw):
+    pose = ref.pose[min(k, len(ref.pose) - 1)] + np.array([0.01, -0.01, 0.0])
+    msg = m.State(robot=robot, seq=k if seq is None else seq, stamp_ns=1000 + k, k=k, t=0.35 * k,
+                  pose=pose, slip_measured=np.array([0.1, 0.1]), V_applied=np.zeros(2),
+                  status=kw.pop("status", "ok"), **kw)  # fmt: skip
+    return keys.state(robot), m.encode(msg)
+
+
+def _answer(sess, newest):
+    """Plan, step each robot alone, build the messages: what the service publishes."""
+    out = []
+    for robot, st in newest.items():
+        step, _first = sess.plan(robot, st)
+        cmd = step.controller.step(step.observation)
+        command = sess.command(step, cmd, 5)
+        out.append((command, sess.diagnostics(step, cmd, command)))
+    return out
+
+
+def test_commands_are_the_in_process_controller_s(setup):
+    sc, art, ref = setup
+    sess, stats, _ = _session(setup)
+    oracle = make_controller("online", sc, art)
+    from tubempc.controllers.base import Observation
+
+    for k in range(6):
+        newest = {}
+        sess.take(*_state(ref, k), newest)
+        [(cmd, diag)] = _answer(sess, newest)
+        st = m.decode(_state(ref, k)[1], m.State)
+        want = oracle.step(Observation(k=k, t=st.t, pose=st.pose, slip_measured=st.slip_measured,
+                                       ref=ref.window(k, oracle.horizon)))  # fmt: skip
+        np.testing.assert_array_equal(cmd.V, np.clip(want.V, -m.MAX_SET_POINT, m.MAX_SET_POINT))
+        assert cmd.k == diag.k == k and cmd.seq == diag.seq == k
+        assert cmd.design_hash == art.content_hash
+        assert diag.nominal_plan.size == 3 * (oracle.horizon + 1)
+    assert stats.robots_started == 1 and stats.resets == 0
+    assert [kind for kind, _ in sess.drain_events()] == ["serving"]
+
+
+def test_duplicates_reordered_and_superseded_states_are_skipped(setup):
+    _, _, ref = setup
+    sess, stats, _ = _session(setup)
+    newest = {}
+    for k in (0, 1, 2):
+        sess.take(*_state(ref, k), newest)
+    assert newest["r0"].k == 2 and stats.skipped_states == 2  # only the newest of a burst
+    _answer(sess, newest)
+    newest = {}
+    sess.take(*_state(ref, 2), newest)  # a duplicate
+    sess.take(*_state(ref, 1), newest)  # a delayed one
+    assert newest == {} and stats.skipped_states == 4
+
+
+def test_a_gap_resets_the_nominal_state_and_a_new_run_starts_afresh(setup):
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    for k in (0, 1):
+        newest = {}
+        sess.take(*_state(ref, k), newest)
+        _answer(sess, newest)
+    newest = {}
+    sess.take(*_state(ref, 4), newest)  # states 2 and 3 were lost
+    _answer(sess, newest)
+    assert stats.resets == 1 and len(built) == 1
+    newest = {}
+    sess.take(*_state(ref, 0, seq=0), newest)  # the plant started a new run
+    assert stats.resets == 2 and len(built) == 2 and newest["r0"].k == 0
+    assert "new_run" in [kind for kind, _ in sess.drain_events()]
+
+
+@pytest.mark.parametrize(
+    "payload_of, field",
+    [
+        (lambda ref: (keys.state("r1"), _state(ref, 0)[1]), "robot"),  # another robot's key
+        (lambda ref: (keys.state("r0"), b"\x00\x01"), "payload"),
+        (lambda ref: _state(ref, 10**6), "k"),  # far beyond the run
+    ],
+)
+def test_bad_states_are_refused_and_counted(setup, payload_of, field):
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    newest = {}
+    sess.take(*payload_of(ref), newest)
+    assert newest == {} and stats.invalid_states == 1 and not built
+    assert field in sess.last_error
+
+
+def test_a_non_finite_answer_sends_no_command(setup):
+    _, _, ref = setup
+    sess, _, _ = _session(setup)
+    newest = {}
+    sess.take(*_state(ref, 0), newest)
+    step, first = sess.plan("r0", newest["r0"])
+    assert first
+    cmd = step.controller.step(step.observation)
+    import dataclasses
+
+    bad = dataclasses.replace(cmd, V=np.array([np.nan, 0.0]))
+    with pytest.raises(FloatingPointError):
+        sess.command(step, bad, 1)
+    with pytest.raises(RuntimeError, match="solver"):
+        sess.command(step, RuntimeError("solver"), 1)
+    assert sess.command(step, cmd, 1).seq == 0  # no sequence number was used by the failures

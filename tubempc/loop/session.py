@@ -1,0 +1,237 @@
+"""The controller side of the loop, per robot, without a network: which state to answer, when
+to start afresh, what to hand the controller, and which wire messages come back.
+
+A :class:`ControllerSession` serves the robots of one controller process. The service feeds it
+the payloads of a burst (:meth:`take`, into a dict of the newest state per robot), asks it for
+the steps to take (:meth:`plan`: a controller per robot, a reset after a gap, the
+observation), steps them (alone or as a batch) and turns each answer into its
+:class:`~tubempc.messages.Command` and :class:`~tubempc.messages.Diagnostics`
+(:meth:`command`, then :meth:`diagnostics`). The rules:
+
+- a payload that does not decode, whose robot is not its key's, whose ``k`` is outside the
+  run's bounds (:class:`tubempc.admission.StepFilter`) or whose reference sample is beyond the
+  run's is refused (``invalid_states``, ``last_error``);
+- a state at ``k = 0, seq = 0`` of a robot already served, unlike its last, starts a new plant
+  run: a fresh controller, nothing kept (``resets``; event ``new_run``);
+- a duplicate, reordered or delayed state is skipped (``skipped_states``), as is all but the
+  newest state of a robot in one burst; a ``done`` state is not answered;
+- a step that does not follow the last one answered re-initialises the controller's nominal
+  state (``resets``);
+- commands and diagnostics share one sequence per robot; the command's set-points are clipped
+  to the wire's bound, a non-finite one is an error (no command).
+
+The service logs :meth:`drain_events` and counts in the same :class:`ControllerStats`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import keys
+from .. import messages as m
+from ..admission import StepFilter
+from ..controllers.base import Observation
+from ..progress import EXTRA_STEPS_FACTOR
+
+__all__ = ["ControllerStats", "Step", "ControllerSession"]
+
+
+@dataclass
+class ControllerStats:
+    """What one controller run did. ``invalid_states`` / ``invalid_design_info``: payloads
+    refused by validation (each counted, logged, reported in a ``rejected`` Event);
+    ``skipped_states``: valid states not answered (duplicated, reordered, or superseded by a
+    newer one of the same robot); ``resets``: nominal states re-initialised after a gap, or
+    fresh controllers built for a robot whose plant started a new run (its ``k`` and ``seq``
+    back at 0); ``plant_lost``: plant liveliness tokens seen going away;
+    ``robots_started``: per-robot controllers created (new, so a restarted process starts
+    every robot afresh); ``errors``: steps that raised (logged, no command sent);
+    ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them;
+    ``solver_setups``: PIQP set-ups of their stacks (done when the fleet is known or grows, and
+    again after a failed solve: not per step)."""
+
+    commands: int = 0
+    invalid_states: int = 0
+    invalid_design_info: int = 0
+    skipped_states: int = 0
+    resets: int = 0
+    robots_started: int = 0
+    errors: int = 0
+    batches: int = 0
+    batched_steps: int = 0
+    solver_setups: int = 0
+    rejected_events: int = 0
+    bad_design_replies: int = 0
+    plant_lost: int = 0
+    design_hash: str = ""
+    design_source: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """One state to answer: the robot, its state, its controller, the observation."""
+
+    robot: str
+    state: m.State
+    controller: object
+    observation: Observation
+
+
+class ControllerSession:
+    """The per-robot rules of a controller process (see the module docstring).
+
+    ``make_controller()`` builds one robot's controller; ``ref`` is the run's reference (its
+    ``window`` gives the observation's reference over the horizon); ``ready_made`` maps robots
+    of a known fleet to controllers built ahead.
+    """
+
+    def __init__(self, make_controller, ref, stats: ControllerStats, *, ready_made=None):
+        self._make = make_controller
+        self.ref = ref
+        self.stats = stats
+        self.ready_made = dict(ready_made or {})
+        # (a run re-timed after outages lasts at most EXTRA_STEPS_FACTOR times its steps)
+        self.gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * len(ref))
+        self.controllers: dict = {}
+        self._last_seen: dict[str, tuple[int, int]] = {}
+        self._seqs: dict[str, int] = {}
+        self.last_error = ""
+        self._events: list[tuple[str, str]] = []
+
+    # ----------------------------------------------------------------------- events
+    def drain_events(self) -> list[tuple[str, str]]:
+        """``(kind, text)`` of the events since the last call (``new_run``, ``serving``)."""
+        out, self._events = self._events, []
+        return out
+
+    def refuse(self, key: str, err: Exception) -> None:
+        """Count a refused state and keep its reason for the next ``rejected`` report."""
+        self.stats.invalid_states += 1
+        self.last_error = f"{key[:100]}: {err}"[:500]
+
+    # ----------------------------------------------------------------------- intake
+    def _new_run(self, robot: str, st: m.State) -> bool:
+        """Is ``st`` the state of a new plant run for a robot already served? A new run
+        starts again at k = 0 and seq = 0 (a reordered or delayed state of the same run has
+        a lower seq but is not a new run: it is skipped as stale)."""
+        prev = self._last_seen.get(robot)
+        self._last_seen[robot] = (st.seq, st.stamp_ns)
+        if robot not in self.controllers or prev is None:
+            return False
+        return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
+
+    def take(self, key: str, payload: bytes, newest: dict) -> None:
+        """Decode one state and keep it in ``newest`` (robot -> state) if it is to be
+        answered; a refused one is counted (:meth:`refuse`), never raised."""
+        try:
+            robot = keys.robot_of(key)
+            st = m.decode(payload, m.State)
+            if st.robot != robot:
+                raise m.MessageError("robot id does not match the key", "robot")
+            verdict = self.gate.classify(robot, st.k)  # the run's bounds on k
+            if st.ref_index > len(self.ref):
+                raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
+        except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
+            self.refuse(key, e)
+            return
+        if self._new_run(robot, st):
+            # A new plant run restarts at k = 0: nothing of the old one is kept.
+            self.gate.forget(robot)
+            newest.pop(robot, None)
+            self.controllers[robot] = self._make()
+            self.stats.resets += 1
+            self._events.append(
+                ("new_run", json.dumps({"robot": robot, "k": st.k, "seq": st.seq}))
+            )
+            verdict = "new"
+        if st.status == "done":
+            return
+        if verdict == "old":
+            self.stats.skipped_states += 1  # duplicate or reordered
+            return
+        if robot in newest:
+            self.stats.skipped_states += 1
+        if robot not in newest or st.k > newest[robot].k:
+            newest[robot] = st
+
+    def forget(self, robot: str) -> None:
+        """Serve ``robot`` afresh, as a restarted controller process would: a new controller,
+        a new step track, sequence numbers from 0."""
+        self.controllers.pop(robot, None)
+        self.gate.forget(robot)
+        self._seqs.pop(robot, None)
+
+    # ----------------------------------------------------------------------- steps
+    def plan(self, robot: str, st: m.State) -> tuple[Step, bool]:
+        """The step for ``robot``'s state: ``(step, first)``, ``first`` when this robot is
+        served for the first time (its controller is new: its publishers are to be made)."""
+        first = robot not in self.controllers
+        if first:  # a new nominal state: nothing carried over
+            self.controllers[robot] = self.ready_made.pop(robot, None) or self._make()
+            self._seqs[robot] = 0
+            self.stats.robots_started += 1
+            self._events.append(("serving", json.dumps({"robot": robot, "k": st.k})))
+        ctrl = self.controllers[robot]
+        previous = self.gate.answered(robot, st.k)
+        if previous is not None and st.k != previous + 1:
+            ctrl.reset()  # a gap: the nominal state no longer follows
+            self.stats.resets += 1
+        obs = Observation(
+            k=st.k,
+            t=st.t,
+            pose=st.pose,
+            slip_measured=st.slip_measured,
+            ref=self.ref.window(st.ref_index, ctrl.horizon),
+        )
+        return Step(robot, st, ctrl, obs), first
+
+    def command(self, step: Step, cmd, stamp_ns: int) -> m.Command:
+        """The command of one answer (the next sequence number of its robot). Raises for an
+        answer that is an exception or has non-finite set-points: no command is sent."""
+        if isinstance(cmd, Exception):
+            raise cmd
+        V = np.asarray(cmd.V, float)
+        if not np.all(np.isfinite(V)):
+            raise FloatingPointError("non-finite command")
+        robot, st = step.robot, step.state
+        seq = self._seqs[robot]
+        self._seqs[robot] += 1
+        return m.Command(
+            robot=robot,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            k=st.k,
+            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
+            u=cmd.u,
+            e=cmd.e,
+            status=cmd.status,
+            step_time_ms=cmd.step_time_s * 1e3,
+            design_hash=self.stats.design_hash,
+            run=st.run,
+        )
+
+    @staticmethod
+    def diagnostics(step: Step, cmd, command: m.Command) -> m.Diagnostics:
+        """The diagnostics of an answer whose ``command`` was sent (its sequence number and
+        time); built after every command of a burst is out, so a failure here costs no
+        command."""
+        d = cmd.diag
+        return m.Diagnostics(
+            robot=step.robot,
+            seq=command.seq,
+            stamp_ns=command.stamp_ns,
+            k=step.state.k,
+            qp_status=str(d.get("qp_status", "none") or "none"),
+            qp_iterations=int(d.get("qp_iterations", 0)),
+            qp_time_ms=float(d.get("qp_time_ms", 0.0)),
+            tube_time_ms=float(d.get("tube_time_ms", 0.0)),
+            fallback="none" if cmd.status == "ok" else cmd.status,
+            tube_support=np.asarray(d.get("tube_support", []), float),
+            tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
+            tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
+            nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
+            nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
+        )
