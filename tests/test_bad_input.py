@@ -78,7 +78,8 @@ def bad_payload(draw, cls: type[m.Message]) -> bytes:
     if how == "bytes":
         return draw(st.binary(min_size=0, max_size=512))
     if how == "version":
-        obj["_v"] = draw(st.one_of(_INT.filter(lambda v: v != 1), _NOT_A_NUMBER))
+        unreadable = _INT.filter(lambda v: v not in m.READABLE_VERSIONS)  # (1 and 2 decode)
+        obj["_v"] = draw(st.one_of(unreadable, _NOT_A_NUMBER))
     elif how == "tag":
         obj["_t"] = draw(st.sampled_from([c.SCHEMA for c in m.MESSAGE_TYPES.values()
                                           if c is not cls] + ["tubempc.Nope", ""]))  # fmt: skip
