@@ -33,6 +33,7 @@ import numpy as np
 
 from tubempc import keys
 from tubempc import messages as m
+from tubempc.loop.plant import CommandInbox, CommandPolicy
 from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
 from tubempc.sim import Plant
@@ -84,112 +85,6 @@ class PlantStats:
     paused_steps: dict = field(default_factory=dict)
 
 
-class _Inbox:
-    """Zenoh callback target: per robot, the one valid command answering the step the plant
-    is at (validated here: cheap). Everything else is counted and dropped on arrival:
-
-    - invalid: not a ``Command`` for this key's robot (bad bytes, types, NaN, schema ...);
-    - stale: its step is already decided (a duplicate, a reordered or a late command);
-    - future: its step has not been published yet (no controller can answer it).
-    """
-
-    def __init__(self, robots: list[str], run: str = ""):
-        self._lock = threading.Lock()
-        self.run = run  # this run's nonce: a command of any other run is refused (foreign)
-        self.foreign = 0
-        self.conflicts: list[tuple[str, int]] = []  # (robot, k): two different commands
-        self._taken: dict[str, tuple[int, str]] = {}  # robot -> (k, digest) decided last
-        self.arrived = threading.Condition(self._lock)
-        self._robots = set(robots)
-        self._cmd: dict[str, m.Command] = {}
-        self._step = 0
-        self._closed: dict[str, int] = {r: -1 for r in robots}
-        self.invalid = 0
-        self.stale = 0
-        self.future = 0
-        self.last_error = ""
-
-    def __call__(self, sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            robot = keys.robot_of(key)
-            cmd = m.decode(bytes(sample.payload), m.Command)
-            if cmd.robot != robot or robot not in self._robots:
-                raise m.MessageError("robot id does not match the key", field="robot")
-        except Exception as e:  # noqa: BLE001 - a Zenoh callback must never raise
-            with self._lock:
-                self.invalid += 1
-                self.last_error = f"{key[:100]}: {e}"[:500]
-            return
-        with self.arrived:
-            if cmd.run != self.run:
-                self.foreign += 1
-                self.last_error = f"{key}: command of run {cmd.run[:20]!r}, not this run's"
-                return
-            if cmd.k <= self._closed[robot]:
-                self.stale += 1
-                taken = self._taken.get(robot)
-                if taken is not None and taken[0] == cmd.k and taken[1] != m.command_digest(cmd):
-                    self.conflicts.append((robot, cmd.k))
-            elif cmd.k > self._step:
-                self.future += 1
-                self.last_error = f"{key}: command for step {cmd.k}, plant at {self._step}"
-            elif robot in self._cmd:
-                self.stale += 1  # a duplicate of the command already waiting: keep the first
-                if m.command_digest(self._cmd[robot]) != m.command_digest(cmd):
-                    self.conflicts.append((robot, cmd.k))
-            else:
-                self._cmd[robot] = cmd
-                self.arrived.notify_all()
-
-    def begin(self, k: int) -> None:
-        """The plant is about to publish the states of step ``k``."""
-        with self._lock:
-            self._step = k
-
-    def take(self, robot: str, k: int) -> m.Command | None:
-        """Decide step ``k`` of ``robot``: its command, or ``None``; later ones are stale."""
-        with self._lock:
-            self._closed[robot] = k
-            cmd = self._cmd.pop(robot, None)
-            cmd = cmd if cmd is not None and cmd.k == k else None
-            if cmd is not None:
-                self._taken[robot] = (k, m.command_digest(cmd))
-            return cmd
-
-    def take_conflicts(self) -> list[tuple[str, int]]:
-        """The ``(robot, k)`` of the conflicts since the last call."""
-        with self._lock:
-            out, self.conflicts = self.conflicts, []
-            return out
-
-    def wait_all(
-        self,
-        robots: list[str],
-        k: int,
-        deadline: float,
-        stop: threading.Event | None = None,
-        poll_s: float = 0.05,
-        tick=None,
-    ) -> None:
-        """Wait until every robot's command is in, ``deadline`` passes or ``stop`` is set;
-        ``tick()`` (the heartbeat) is called every ``poll_s`` meanwhile, outside the lock."""
-        while True:
-            with self.arrived:
-                if all(r in self._cmd for r in robots):
-                    return
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return
-                self.arrived.wait(min(left, poll_s) if (stop or tick) else left)
-            if tick is not None:
-                tick()
-
-    def counts(self) -> tuple[int, int, int, str]:
-        with self._lock:
-            return self.invalid, self.stale, self.future, self.last_error
-
-
 def main(
     conf,
     scenario: Scenario,
@@ -205,8 +100,7 @@ def main(
     stop_event: threading.Event | None = None,
 ) -> PlantStats:
     """Run the plant of ``robots`` robots through ``scenario`` on the bus; returns statistics."""
-    if clock not in ("lockstep", "realtime"):
-        raise ValueError(f"clock must be lockstep or realtime, not {clock!r}")
+    CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
     names = robot_names(robots)
     plants = {r: Plant(scenario, robot_index=i) for i, r in enumerate(names)}
     steps = min(p.steps for p in plants.values())
@@ -220,8 +114,17 @@ def main(
         # This run's nonce: in the RunInfo, every State, and every Command answering one (so
         # that a recording, and the plant, tell this run's commands from any other's).
         run_nonce = secrets.token_hex(8)
-        inbox = _Inbox(names, run_nonce)
-        subs = [session.declare_subscriber(keys.cmd(r), inbox) for r in names]
+        # Which command applies to which step, and what happens without one, are the core's
+        # rules (tubempc.loop.plant); the callback only hands the bytes over.
+        inbox = CommandInbox(names, run_nonce)
+
+        def on_command(sample) -> None:  # a Zenoh callback: never raises
+            try:
+                inbox.put(str(sample.key_expr), bytes(sample.payload))
+            except Exception:  # noqa: BLE001 - counted; the plant goes on
+                inbox.invalid += 1
+
+        subs = [session.declare_subscriber(keys.cmd(r), on_command) for r in names]
         pubs = {r: bus.state_publisher(session, r) for r in names}
         token = bus.declare_alive(session, SERVICE)
         heart = Heartbeat(session, SERVICE)
@@ -279,8 +182,8 @@ def main(
             )
             bus.put_message(bus.run_info_publisher(session), run_info)
             log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
-            missed = {r: 0 for r in names}
-            stopped = {r: False for r in names}
+            policy = CommandPolicy(names, clock, watchdog_periods)
+            stopped = policy.stopped  # robot -> in a safe stop
             reported = (0, 0, 0, 0)
             period = Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
@@ -335,26 +238,18 @@ def main(
                 for r in active:
                     cmd = inbox.take(r, k)
                     p = plants[r]
-                    if cmd is not None:
-                        missed[r] = 0
-                        stopped[r] = False
-                        p.apply(cmd.V)
-                        applied[r] = m.command_digest(cmd)
+                    d = policy.decide(r, cmd, p.V_applied)
+                    p.apply(d.V)
+                    applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
+                    if d.action == "apply":
                         stats.commands_applied += 1
-                        continue
-                    applied[r] = ""
-                    missed[r] += 1
-                    hold = clock == "realtime" and missed[r] < watchdog_periods and not stopped[r]
-                    if hold:
+                    elif d.action == "hold":
                         stats.holds += 1
-                        p.apply(p.V_applied)
-                        continue
-                    stats.safe_stops += 1
-                    stats.per_robot_safe_stops[r] += 1
-                    if not stopped[r]:
-                        log("safe_stop", f"{r}: no command for step {k} ({missed[r]} missed)")
-                    stopped[r] = True
-                    p.apply(np.zeros(2))
+                    else:
+                        stats.safe_stops += 1
+                        stats.per_robot_safe_stops[r] += 1
+                        if d.first_stop:
+                            log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
                 progress.step({r: stopped[r] for r in active})  # a stopped robot's path waits
                 for r in active:
                     if r not in progress.active():  # at the end of its path: its last state

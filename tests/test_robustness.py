@@ -246,22 +246,20 @@ class _Payload:
         raise RuntimeError("a payload that cannot be read")
 
 
-class _Sample:
-    def __init__(self, key, payload):
-        self.key_expr = key
-        self.payload = payload
-
-
 def test_plant_inbox_counts_any_exception_as_invalid():
-    inbox = plant_service._Inbox(["r0"])
-    inbox(_Sample(keys.cmd("r0"), _Payload()))  # must not raise
-    inbox(_Sample(12345, b"\x00"))  # a key that is not even a string
+    from tubempc.loop.plant import CommandInbox
+
+    inbox = CommandInbox(["r0"])
+    inbox.put(keys.cmd("r0"), _Payload())  # must not raise
+    inbox.put(12345, b"\x00")  # a key that is not even a string
     invalid, stale, future, last = inbox.counts()
     assert (invalid, stale, future) == (2, 0, 0) and last
 
 
 def test_plant_wait_all_returns_when_stopped():
-    inbox = plant_service._Inbox(["r0"])
+    from tubempc.loop.plant import CommandInbox
+
+    inbox = CommandInbox(["r0"])
     stop = threading.Event()
     threading.Timer(0.2, stop.set).start()
     t0 = time.monotonic()

@@ -110,7 +110,7 @@ class ControllerSession:
     def refuse(self, key: str, err: Exception) -> None:
         """Count a refused state and keep its reason for the next ``rejected`` report."""
         self.stats.invalid_states += 1
-        self.last_error = f"{key[:100]}: {err}"[:500]
+        self.last_error = f"{str(key)[:100]}: {err}"[:500]
 
     # ----------------------------------------------------------------------- intake
     def _new_run(self, robot: str, st: m.State) -> bool:

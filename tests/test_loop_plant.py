@@ -1,0 +1,65 @@
+"""Tests of tubempc.loop.plant: which command a plant applies, and what it does without one.
+No network: commands are encoded as a controller sends them and put as the callback does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.loop.plant import CommandInbox, CommandPolicy
+
+
+def _cmd(k, V=(0.5, 0.4), run="abcd", robot="r0"):
+    msg = m.Command(robot=robot, seq=k, stamp_ns=1, k=k, V=np.array(V), u=np.zeros(2),
+                    e=np.zeros(3), status="ok", step_time_ms=0.1, design_hash="ab", run=run)
+    return keys.cmd(robot), m.encode(msg)
+
+
+def test_the_command_of_the_step_in_progress_is_applied_once():
+    inbox = CommandInbox(["r0"], run="abcd")
+    inbox.begin(0)
+    inbox.put(*_cmd(0))
+    inbox.put(*_cmd(0))  # a duplicate: kept once
+    cmd = inbox.take("r0", 0)
+    assert cmd is not None and cmd.k == 0
+    assert inbox.take("r0", 0) is None
+    inbox.put(*_cmd(0))  # late: its step is decided
+    invalid, stale, future, _ = inbox.counts()
+    assert (invalid, stale, future) == (0, 2, 0)
+
+
+def test_future_foreign_invalid_and_conflicting_commands():
+    inbox = CommandInbox(["r0"], run="abcd")
+    inbox.begin(3)
+    inbox.put(*_cmd(7))  # a step not yet published
+    inbox.put(*_cmd(3, run="ffff"))  # another run's
+    inbox.put(keys.cmd("r0"), _cmd(3, robot="r1")[1])  # r1's command on r0's key
+    inbox.put(*_cmd(3, V=(0.1, 0.1)))
+    inbox.put(*_cmd(3, V=(0.9, 0.9)))  # a different second command for step 3
+    assert inbox.take("r0", 3).V[0] == pytest.approx(0.1)  # the first is kept
+    invalid, stale, future, _ = inbox.counts()
+    assert (invalid, stale, future, inbox.foreign) == (1, 1, 1, 1)
+    assert inbox.take_conflicts() == [("r0", 3)] and inbox.take_conflicts() == []
+
+
+def test_lockstep_stops_at_once_and_resumes_with_a_command():
+    pol = CommandPolicy(["r0"], "lockstep")
+    d = pol.decide("r0", None, np.array([0.5, 0.5]))
+    assert d.action == "stop" and d.first_stop and np.all(d.V == 0)
+    d = pol.decide("r0", None, np.zeros(2))
+    assert d.action == "stop" and not d.first_stop and d.missed == 2
+    cmd = m.decode(_cmd(2)[1], m.Command)
+    d = pol.decide("r0", cmd, np.zeros(2))
+    assert d.action == "apply" and np.allclose(d.V, [0.5, 0.4]) and not pol.stopped["r0"]
+
+
+def test_realtime_holds_until_the_watchdog_then_stops():
+    pol = CommandPolicy(["r0"], "realtime", watchdog_periods=3)
+    last = np.array([0.7, 0.6])
+    actions = [pol.decide("r0", None, last).action for _ in range(4)]
+    assert actions == ["hold", "hold", "stop", "stop"]
+    assert np.allclose(CommandPolicy(["r0"], "realtime").decide("r0", None, last).V, last)
+    with pytest.raises(ValueError, match="clock"):
+        CommandPolicy(["r0"], "sundial")
