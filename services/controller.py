@@ -32,7 +32,7 @@ from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers import make_controller
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
-from tubempc.loop import ControllerSession, ControllerStats
+from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
 from tubempc.robot.design import design_problem
 from tubempc.scenario import Scenario, build_reference
 
@@ -122,6 +122,23 @@ def fetch_artefact(
         f"no design artefact: the design service did not answer within {timeout_s} s "
         "and no cached artefact was given (--artefact FILE)"
     )
+
+
+def _drain(inbox: queue.SimpleQueue, first, wait_s: float, gather_max_s: float) -> list:
+    """``first`` and what follows it in ``inbox`` (the newest state of each robot is answered).
+    Serving a fleet, a burst of states (one tick of every robot) trickles in over a millisecond
+    or so: with ``wait_s`` > 0, wait for a quiet gap of ``wait_s`` (at most ``gather_max_s`` in
+    all) so that the burst is stepped as one batch rather than a slice and the rest."""
+    batch = [first]
+    t_first = time.monotonic()
+    while len(batch) < 100_000:
+        try:
+            batch.append(inbox.get(timeout=wait_s) if wait_s else inbox.get_nowait())
+        except queue.Empty:
+            break
+        if wait_s and time.monotonic() - t_first > gather_max_s:
+            wait_s = 0.0
+    return batch
 
 
 @contextlib.contextmanager
@@ -242,31 +259,20 @@ def main(
             stats,
             ready_made=ready_made,
         )
-        reported = [0, 0]  # invalid states, invalid design info already reported
         foreign_designs: set[str] = set()
-        last_report = [0.0]
+        rejections = RejectionReport(REPORT_S)
 
         def report_rejections(force: bool = False) -> None:
-            """At most one ``rejected`` Event and log line per ``REPORT_S`` (a flood of bad
-            input must not become a flood of events)."""
-            now = [stats.invalid_states, stats.invalid_design_info]
-            if now == reported or (not force and time.monotonic() - last_report[0] < REPORT_S):
+            """A ``rejected`` Event and log line when refusals were counted (at most one per
+            ``REPORT_S``)."""
+            counts = (stats.invalid_states, stats.invalid_design_info)
+            if not rejections.update(counts, force):
                 return
-            last_report[0] = time.monotonic()
-            n = sum(now) - sum(reported)
-            reported[:] = now
             stats.rejected_events += 1
-            log(
-                "rejected",
-                json.dumps(
-                    {
-                        "invalid_states": now[0],
-                        "invalid_design_info": now[1],
-                        "last": sess.last_error,
-                    }
-                ),
-            )
-            _log.warning("%s: %d message(s) refused (%s)", service, n, sess.last_error)
+            last = sess.last_error
+            log("rejected", json.dumps({"invalid_states": counts[0],
+                                        "invalid_design_info": counts[1], "last": last}))
+            _log.warning("%s: %d message(s) refused (%s)", service, rejections.new, last)
 
         def on_design_info(payload: bytes) -> None:
             try:
@@ -346,21 +352,9 @@ def main(
                         first = inbox.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    batch = [first]
-                    # Drain (answer only the newest state of each robot). Serving a fleet, a
-                    # burst of states (one tick of every robot) trickles in over a millisecond
-                    # or so: wait for a quiet gap of `gather_s` (at most `gather_max_s` in all)
-                    # so that the burst is stepped as one batch rather than a slice and the rest.
                     served = len(sess.controllers) + len(sess.ready_made)
                     wait = gather_s if batching and served > 1 else 0.0
-                    t_first = time.monotonic()
-                    while len(batch) < 100_000:
-                        try:
-                            batch.append(inbox.get(timeout=wait) if wait else inbox.get_nowait())
-                        except queue.Empty:
-                            break
-                        if wait and time.monotonic() - t_first > gather_max_s:
-                            wait = 0.0
+                    batch = _drain(inbox, first, wait, gather_max_s)
                     newest: dict[str, m.State] = {}
                     for key, payload in batch:
                         try:

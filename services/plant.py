@@ -33,6 +33,7 @@ import numpy as np
 
 from tubempc import keys
 from tubempc import messages as m
+from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
 from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
@@ -184,29 +185,25 @@ def main(
             log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
             policy = CommandPolicy(names, clock, watchdog_periods)
             stopped = policy.stopped  # robot -> in a safe stop
-            reported = (0, 0, 0, 0)
             period = Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
 
-            last_report = 0.0
+            rejections = RejectionReport(REPORT_S)
 
             def report_rejections(force: bool = False) -> None:
-                """At most one ``rejected`` Event and log line per ``REPORT_S``."""
-                nonlocal reported, last_report
+                """A ``rejected`` Event (at most one per ``REPORT_S``) when refusals were
+                counted; a log line when some were not merely stale."""
                 invalid, stale, future, last = inbox.counts()
-                foreign = inbox.foreign
-                if (invalid, stale, future, foreign) == reported or (
-                    not force and time.monotonic() - last_report < REPORT_S
-                ):
+                counts = (invalid, stale, future, inbox.foreign)
+                if not rejections.update(counts, force):
                     return
-                last_report = time.monotonic()
-                new_bad = invalid + future + foreign - reported[0] - reported[2] - reported[3]
-                reported = (invalid, stale, future, foreign)
+                was = rejections.previous
+                new_bad = sum(counts) - sum(was) - (stale - was[1])
                 stats.last_rejection = last
                 stats.rejected_events += 1
                 text = json.dumps(
-                    {"invalid": invalid, "stale": stale, "future": future, "foreign": foreign,
-                     "last": last}
+                    {"invalid": invalid, "stale": stale, "future": future,
+                     "foreign": inbox.foreign, "last": last}
                 )  # fmt: skip
                 log("rejected", text)
                 if new_bad:

@@ -63,3 +63,18 @@ def test_realtime_holds_until_the_watchdog_then_stops():
     assert np.allclose(CommandPolicy(["r0"], "realtime").decide("r0", None, last).V, last)
     with pytest.raises(ValueError, match="clock"):
         CommandPolicy(["r0"], "sundial")
+
+
+def test_rejection_reports_are_throttled_and_only_on_change():
+    from tubempc.loop import RejectionReport
+
+    now = [0.0]
+    rep = RejectionReport(0.5, clock=lambda: now[0])
+    assert not rep.update((0, 0))  # nothing refused yet
+    assert rep.update((2, 0)) and rep.new == 2 and rep.previous == (0, 0)
+    now[0] = 0.1
+    assert not rep.update((3, 0))  # within the interval
+    assert rep.update((3, 0), force=True) and rep.new == 1  # (at the end of a run)
+    now[0] = 1.0
+    assert not rep.update((3, 0))  # unchanged
+    assert rep.update((3, 4)) and rep.new == 4 and rep.previous == (3, 0)
