@@ -363,6 +363,11 @@ def watch_alive(
     )
 
 
+def is_put(sample: zenoh.Sample) -> bool:
+    """A sample that carries a value (not a deletion)."""
+    return sample.kind == zenoh.SampleKind.PUT
+
+
 def sample_time_ns(sample: zenoh.Sample) -> int | None:
     """The sample's Zenoh timestamp as Unix-epoch ns, or ``None`` if it has none (peer mode
     without timestamping; a router stamps the samples it routes)."""

@@ -1,7 +1,7 @@
 """The recorder service: everything on ``tubempc/**`` into MCAP, without ever slowing the bus.
 
 Recipe
-    1. The Zenoh callback only enqueues ``(key, payload bytes, zenoh timestamp, receive ns)``
+    1. The Zenoh callback only enqueues ``(key, payload bytes, Zenoh time in ns, receive ns)``
        into a queue bounded in messages, in bytes (``queue_max_bytes``) and in bytes per key
        (``key_max_bytes``): a sample that would overflow a bound is dropped and counted, per
        key (``dropped_per_key``), so a flood of large payloads on one key neither grows the
@@ -36,8 +36,6 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from services import bus
 from services.common import Heartbeat
 from tubempc import keys
@@ -49,7 +47,6 @@ __all__ = ["RecorderStats", "main", "add_arguments", "from_args", "stats_path_fo
 
 SERVICE = "recorder"
 _STOP = object()
-_PUT = zenoh.SampleKind.PUT
 
 
 @dataclasses.dataclass
@@ -165,24 +162,25 @@ class _Intake:
         self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
         self.dropped_per_key: Counter[str] = Counter()
 
-    def __call__(self, sample: zenoh.Sample) -> None:
+    def __call__(self, sample) -> None:  # a Zenoh sample
         try:
             recv_ns = time.time_ns()
-            if sample.kind != _PUT:
+            if not bus.is_put(sample):
                 with self._lock:
                     self.deletes += 1
                 return
             key = str(sample.key_expr)
             # sized before it is copied: a dropped sample costs no copy of its payload
-            self.offer(key, len(sample.payload), lambda: sample.payload.to_bytes(), sample, recv_ns)
+            self.offer(key, len(sample.payload), lambda: sample.payload.to_bytes(),
+                       bus.sample_time_ns(sample), recv_ns)
         except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
             with self._lock:
                 self.received += 1
                 self.dropped += 1
                 self.dropped_per_key["*"] += 1
 
-    def offer(self, key: str, n_bytes: int, payload, sample, recv_ns: int) -> bool:
-        """Queue ``(key, payload(), sample.timestamp, recv_ns)`` unless a bound is reached
+    def offer(self, key: str, n_bytes: int, payload, ts_ns: int | None, recv_ns: int) -> bool:
+        """Queue ``(key, payload(), ts_ns, recv_ns)`` unless a bound is reached
         (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``)."""
         size = n_bytes + ITEM_OVERHEAD
         with self._lock:
@@ -204,7 +202,7 @@ class _Intake:
             self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
             data = payload()
             # (5 items: counted; the writer gives their bytes back)
-            self.queue.put((key, data, sample.timestamp, recv_ns, len(data) + ITEM_OVERHEAD))
+            self.queue.put((key, data, ts_ns, recv_ns, len(data) + ITEM_OVERHEAD))
             if len(data) != n_bytes:  # (cannot happen; keep the count exact anyway)
                 self.queued_bytes += len(data) - n_bytes
                 self._key_bytes[key] += len(data) - n_bytes
@@ -291,8 +289,8 @@ class _Writer(threading.Thread):
             self.invalid,
         )
 
-    def process(self, key: str, payload: bytes, timestamp: Any, recv_ns: int) -> None:
-        ts_ns = int(timestamp.get_time_as_ntp64().as_nanos()) if timestamp is not None else None
+    def process(self, key: str, payload: bytes, ts_ns: int | None, recv_ns: int) -> None:
+        """Validate and write one sample (``ts_ns``: its Zenoh timestamp, or None)."""
         try:
             msg = self._validate(key, payload)
         except MessageError as exc:
@@ -360,7 +358,7 @@ class _Writer(threading.Thread):
 
 
 def main(
-    conf: zenoh.Config,
+    conf,  # a zenoh.Config (services.bus.make_config)
     out_path: str | os.PathLike,
     *,
     rotate_bytes: int | None = None,
@@ -419,7 +417,7 @@ def main(
 
 
 def _record(
-    conf: zenoh.Config,
+    conf,  # a zenoh.Config (services.bus.make_config)
     out_path: str | os.PathLike,
     *,
     rotate_bytes: int | None,

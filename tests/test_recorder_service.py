@@ -371,17 +371,6 @@ def _mutations(rng, obj):
         yield good[: int(rng.integers(len(good)))]
 
 
-class _Timestamp:
-    def __init__(self, ns):
-        self.ns = ns
-
-    def get_time_as_ntp64(self):
-        return self
-
-    def as_nanos(self):
-        return self.ns
-
-
 _reserved_service_event = msgpack.packb(  # a valid key, but "run" is no service name
     {"_t": "tubempc.Event", "_v": 1, "seq": 0, "stamp_ns": 1, "service": "run", "kind": "x",
      "text": ""},
@@ -397,7 +386,7 @@ def _writer_items(rng):
         seqs[key] += 1 + (i % 37 == 0)  # a gap now and then
         seq = seqs[key] - 2 * (i % 53 == 0)  # and a regression
         payload = msgpack.packb({**msg.to_dict(), "seq": max(seq, 0)}, use_bin_type=True)
-        ts = _Timestamp(10**18 + i) if i % 3 else None
+        ts = 10**18 + i if i % 3 else None  # the Zenoh time in ns (bus.sample_time_ns)
         items.append((key, payload, ts, 10**18 + 1000 + i))
         if i % 5 == 0:
             bad = list(_mutations(rng, msg.to_dict()))
@@ -418,7 +407,7 @@ def _writer_items(rng):
             seq=i, stamp_ns=1, design_hash=design_hash, problem_hash="p", schema_version=1,
             path="/d.json", n_facets=8,
         )  # fmt: skip
-        items.append((keys.DESIGN_INFO, m.encode(info), _Timestamp(7), 12 + i))
+        items.append((keys.DESIGN_INFO, m.encode(info), 7, 12 + i))
     return items
 
 
