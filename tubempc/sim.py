@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis.metrics import RunArrays, compute_metrics
 from .controllers import make_controller
 from .controllers.base import Command, Controller, Observation
 from .feasibility import StartOutsideWarning
 from .robot.error import tracking_error
+from .robot.metrics import RunArrays, compute_metrics
 from .robot.model import clip_tracks, plant_step
 from .robot.slip import measure
 from .scenario import Scenario, build_reference, build_slip
