@@ -4,11 +4,15 @@ peers by liveliness, and the Zenoh options of the command line."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Iterable
+from pathlib import Path
 
 from tubempc import messages as m
 from tubempc.errors import ScenarioError
@@ -195,3 +199,54 @@ def read_credentials(path: str) -> tuple[str, str]:
         raise ScenarioError(f"{str(path)[:200]}: user and password must be strings",
                             field="--credentials")
     return user, password
+
+
+class ServiceProcess:
+    """A service started as a process of its own, its output in ``log_dir/<name>.log``;
+    stopped with SIGTERM (and SIGCONT, so that a stopped process handles it), then SIGKILL.
+    ``new_session``: its own process group, so that a Ctrl-C on the terminal reaches only the
+    parent, which then stops every service cleanly."""
+
+    def __init__(self, name: str, argv: list[str], log_dir: Path, *, new_session: bool = False):
+        self.name, self.argv, self.new_session = name, argv, new_session
+        self.log_path = Path(log_dir) / f"{name}.log"
+        self.proc: subprocess.Popen | None = None
+        self.start()
+
+    def start(self) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                self.argv,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=self.new_session,
+            )
+
+    def poll(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """Its exit code (None if it never started)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return None if self.proc is None else self.proc.returncode
+        self.proc.send_signal(signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):
+            self.proc.send_signal(signal.SIGCONT)  # a SIGSTOPped service handles it at once
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait(5)
+
+    def tail(self, chars: int = 800) -> str:
+        """The end of its log."""
+        try:
+            return self.log_path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return ""

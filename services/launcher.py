@@ -33,7 +33,7 @@ from tubempc import keys
 from tubempc import messages as m
 
 from . import bus
-from .common import EventLog, read_credentials
+from .common import EventLog, ServiceProcess, read_credentials
 
 __all__ = [
     "DemoOptions",
@@ -247,8 +247,9 @@ def service_argv(command: str, *args: str) -> list[str]:
     return [sys.executable, "-m", "services", command, *args]
 
 
-class _Child:
-    """A supervised service process."""
+class _Child(ServiceProcess):
+    """A supervised service process: its restarts and what the launcher knows of its
+    liveliness token and heartbeat (:class:`services.common.ServiceProcess` runs it)."""
 
     def __init__(
         self,
@@ -259,47 +260,21 @@ class _Child:
         backoff_s: float = 0.5,
         token: str | None = None,
     ):
-        self.name, self.argv, self.restart, self.backoff_s = name, argv, restart, backoff_s
+        self.restart, self.backoff_s = restart, backoff_s
         self.token = token  # the service name of its liveliness token
-        self.log_path = log_dir / f"{name}.log"
         self.restarts = 0
-        self.proc: subprocess.Popen | None = None
         self.next_start = 0.0
-        self.start()
+        super().__init__(name, argv, log_dir, new_session=True)
 
     def start(self) -> None:
         # its token: seen since this start? since when (monotonic s)? gone since when?
         self.seen_alive, self.alive_since, self.lost_at = False, 0.0, None
         self.last_beat: float | None = None  # its heartbeat: last heard (monotonic s)
         self.ending = False  # it announced its end (its token goes away on purpose)
-        log = open(self.log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        # a session of its own: a Ctrl-C on the terminal reaches the launcher only, which
-        # then stops every service cleanly (the recorder finishes its file)
-        self.proc = subprocess.Popen(
-            self.argv,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,
-        )
-        log.close()
-
-    def poll(self) -> int | None:
-        return None if self.proc is None else self.proc.poll()
+        super().start()
 
     def stop(self, timeout_s: float = 15.0) -> int | None:
-        if self.proc is None or self.proc.poll() is not None:
-            return None if self.proc is None else self.proc.returncode
-        self.proc.send_signal(signal.SIGTERM)
-        with contextlib.suppress(ProcessLookupError):
-            self.proc.send_signal(signal.SIGCONT)  # a SIGSTOPped service handles it at once
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait(5)
+        return super().stop(timeout_s)
 
 
 def _install_stop_handler(flag: threading.Event):

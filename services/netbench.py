@@ -44,8 +44,6 @@ import functools
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -59,7 +57,7 @@ from tubempc import keys
 from tubempc import messages as m
 
 from . import bus
-from .common import wait_for_services
+from .common import ServiceProcess, wait_for_services
 from .launcher import free_port, service_argv
 
 __all__ = [
@@ -162,36 +160,8 @@ def _summary(values_ms, *, lost: int = 0) -> dict:
 
 
 # --------------------------------------------------------------------------- processes
-class _Child:
-    """A service process started by the benchmark; stopped with SIGTERM (then SIGKILL)."""
-
-    def __init__(self, name: str, argv: list[str], log_dir: Path):
-        self.name = name
-        self.log_path = log_dir / f"{name}.log"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen(
-                argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
-            )
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return int(self.proc.returncode)
-
-    def tail(self, chars: int = 800) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-chars:]
-        except OSError:
-            return ""
+class _Child(ServiceProcess):
+    """A service process started by the benchmark (:class:`services.common.ServiceProcess`)."""
 
 
 class _Topology:
