@@ -11,6 +11,33 @@ from .common import add_zenoh_arguments, config_from_args
 __all__ = ["add_subcommands"]
 
 
+def _spec(args):
+    """The run of ``--system`` (any system) or ``--scenario`` (the robot's), with the
+    overrides: a :class:`tubempc.loop.spec.RunSpec`."""
+    from tubempc.loop.spec import RobotSpec, SystemSpec
+
+    if getattr(args, "system", None):
+        from tubempc.errors import TubeMPCError
+        from tubempc.systems import load_system
+
+        if getattr(args, "scenario_given", False):
+            raise TubeMPCError("give either --system or --scenario, not both")
+        if getattr(args, "controller", "online") != "online":
+            raise TubeMPCError(f"--controller {args.controller} is the robot's; a system runs "
+                               "the online tube MPC")  # fmt: skip
+        for name in ("seed", "steps", "horizon"):
+            value = getattr(args, name, None)
+            if value is not None and value < (0 if name == "seed" else 1):
+                raise TubeMPCError(f"--{name} must be {'>= 0' if name == 'seed' else '>= 1'}")
+        return SystemSpec(load_system(args.system), steps=getattr(args, "steps", None),
+                          horizon=args.horizon, seed=args.seed or 0)  # fmt: skip
+    if getattr(args, "steps", None) is not None:
+        from tubempc.errors import TubeMPCError
+
+        raise TubeMPCError("--steps is an option of --system runs (a scenario has its own length)")
+    return RobotSpec(_scenario(args))
+
+
 def _scenario(args):
     import dataclasses
 
@@ -67,10 +94,28 @@ def _duration(text: str) -> float:
     return value
 
 
-def _scenario_args(p) -> None:
-    p.add_argument("--scenario", default="challenging", help="scenario name or TOML file")
-    p.add_argument("--seed", type=int, help="override the scenario's seed")
-    p.add_argument("--horizon", type=int, help="override the scenario's horizon N")
+class _ScenarioAction(argparse.Action):
+    """``--scenario``, remembering that it was given (it has a default; ``--system`` is the
+    other kind of run)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        namespace.scenario_given = True
+
+
+def _scenario_args(p, *, system: bool = True) -> None:
+    p.add_argument("--scenario", default="challenging", action=_ScenarioAction,
+                   help="the robot's scenario: a shipped name or a TOML file "
+                   "(default: %(default)s)")  # fmt: skip
+    if system:
+        p.add_argument("--system", metavar="FILE",
+                       help="any system instead of the robot: a system file, a shipped name "
+                       "(lpv2, vehicle) or module:function (docs/systems.md)")  # fmt: skip
+        p.add_argument("--steps", type=int,
+                       help="--system: steps of the run (default: the file's)")  # fmt: skip
+    p.add_argument("--seed", type=int, help="override the scenario's seed (--system: the "
+                   "disturbance's, default 0)")  # fmt: skip
+    p.add_argument("--horizon", type=int, help="override the horizon N")
 
 
 def cmd_router(args) -> int:
@@ -82,9 +127,9 @@ def cmd_router(args) -> int:
 def cmd_design(args) -> int:
     from . import design
 
-    scenario = _scenario(args)
+    spec = _spec(args)
     if args.once:
-        art, cached = design.compute_once(scenario, args.out, args.cache_dir)
+        art, cached = design.compute_once(spec, args.out, args.cache_dir)
         info = {
             "path": args.out,
             "content_hash": art.content_hash,
@@ -100,7 +145,7 @@ def cmd_design(args) -> int:
             f"({'cache' if cached else 'computed'}), Omega {info['omega_facets']} facets"
         )
         return 0
-    design.main(config_from_args(args), scenario, out=args.out, cache_dir=args.cache_dir)
+    design.main(config_from_args(args), spec, out=args.out, cache_dir=args.cache_dir)
     return 0
 
 
@@ -109,7 +154,7 @@ def cmd_plant(args) -> int:
 
     stats = plant.main(
         config_from_args(args),
-        _scenario(args),
+        _spec(args),
         robots=args.robots,
         clock=args.clock,
         speed=args.speed,
@@ -128,7 +173,7 @@ def cmd_controller(args) -> int:
 
     stats = controller.main(
         config_from_args(args),
-        _scenario(args),
+        _spec(args),
         controller=args.controller,
         fleet_prefix=args.fleet_prefix,
         robots=[r for r in (args.robots or "").split(",") if r] or None,
@@ -173,6 +218,12 @@ def cmd_foxglove(args) -> int:
 def cmd_demo(args) -> int:
     from . import launcher
 
+    if args.system:
+        _spec(args)  # the system's file read (and refused with its field) before any process
+        if args.foxglove is not None:
+            from tubempc.errors import TubeMPCError
+
+            raise TubeMPCError("--foxglove shows the robot's scene; a system's run has none")
     options = launcher.DemoOptions.from_args(args)
     if options.insecure and not options.connect:
         print(launcher.INSECURE_WARNING, file=sys.stderr)
@@ -198,9 +249,10 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_design)
 
-    p = sub.add_parser("plant", help="service: the robot simulator(s)")
+    p = sub.add_parser("plant", help="service: the simulator(s) of the robot or of a system")
     _scenario_args(p)
-    p.add_argument("--robots", type=int, default=1, help="number of robots r0..r{M-1}")
+    p.add_argument("--robots", "--agents", type=int, default=1,
+                   help="number of robots r0..r{M-1} (--system: agents a0..a{M-1})")  # fmt: skip
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
     p.add_argument(
@@ -220,7 +272,8 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_plant)
 
-    p = sub.add_parser("controller", help="service: the tube MPC (or LF) for a fleet")
+    p = sub.add_parser("controller",
+                       help="service: the tube MPC (or the robot's LF) for a fleet")  # fmt: skip
     _scenario_args(p)
     p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
     p.add_argument("--fleet-prefix", help="serve only robots whose id starts with this")
@@ -323,7 +376,8 @@ def add_subcommands(sub) -> None:
         "the metrics and the report figures in --out.",
     )
     _scenario_args(p)
-    p.add_argument("--robots", type=int, default=1)
+    p.add_argument("--robots", "--agents", type=int, default=1,
+                   help="robots r0..r{M-1} (--system: agents a0..a{M-1})")  # fmt: skip
     p.add_argument("--controllers", type=int, default=1, help="controller processes")
     p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")

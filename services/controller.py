@@ -29,12 +29,11 @@ from pathlib import Path
 from tubempc import keys
 from tubempc import messages as m
 from tubempc.artefact import DesignArtefact, from_bytes, load
-from tubempc.controllers import make_controller
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
-from tubempc.robot.design import design_problem
-from tubempc.scenario import Scenario, build_reference
+from tubempc.loop.spec import RunSpec, as_spec
+from tubempc.scenario import Scenario
 
 from . import bus
 from .common import EventLog, Heartbeat
@@ -51,7 +50,7 @@ REPORT_S = 0.5
 
 def fetch_artefact(
     session,
-    scenario: Scenario,
+    spec: RunSpec | Scenario,
     *,
     cache: str | Path | None = None,
     timeout_s: float = 60.0,
@@ -59,22 +58,25 @@ def fetch_artefact(
     log=None,
     stats: ControllerStats | None = None,
 ) -> DesignArtefact:
-    """The design artefact for ``scenario``: from the design service, else from ``cache``.
+    """The design artefact of the run (``spec``, or a robot scenario): from the design
+    service, else from ``cache``.
 
     The design service is asked every second until ``timeout_s``; a reply whose problem hash is
-    not this scenario's is refused (:class:`ArtefactError`). A cached file is used at once when
+    not this run's is refused (:class:`ArtefactError`). A cached file is used at once when
     the service does not answer within a few seconds, and is refreshed by the service's copy.
     A reply that is not a valid artefact (any process may answer on the key) is skipped,
     counted in ``stats.bad_design_replies`` and logged; the other replies are still read.
     """
-    want = design_problem(scenario).problem_hash()
+    spec = as_spec(spec)
+    want = spec.design_problem().problem_hash()
+    what = f"this {'scenario' if spec.kind == 'robot' else 'system'}"
     cached = None
     if cache is not None and Path(cache).exists():
         cached = load(cache)  # ArtefactError on a corrupt file
         if cached.problem_hash != want:
             raise ArtefactError(
                 f"cached artefact {cache} is for problem {cached.problem_hash[:12]}, "
-                f"this scenario needs {want[:12]}"
+                f"{what} needs {want[:12]}"
             )
     deadline = time.monotonic() + (min(timeout_s, 3.0) if cached is not None else timeout_s)
     last_error = "no reply"
@@ -108,8 +110,8 @@ def fetch_artefact(
             return art
         if mismatch is not None:
             raise ArtefactError(
-                f"the design service serves problem {mismatch[:12]}, this "
-                f"scenario needs {want[:12]}: start it with the same scenario"
+                f"the design service serves problem {mismatch[:12]}, {what} needs "
+                f"{want[:12]}: start it with the same {what.split()[1]}"
             )
         time.sleep(0.5)
     if cached is not None:
@@ -153,7 +155,7 @@ def _switch_interval(seconds: float):
 
 def main(
     conf,
-    scenario: Scenario,
+    spec: RunSpec | Scenario,
     *,
     controller: str = "online",
     fleet_prefix: str | None = None,
@@ -175,14 +177,19 @@ def main(
     same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
     online controller that batches and serves more than one robot waits, after a state, for
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
-    tick's burst is then one batch. Otherwise a state is answered at once."""
+    tick's burst is then one batch. Otherwise a state is answered at once.
+
+    ``spec`` is the run (:class:`tubempc.loop.spec.RunSpec`: a robot scenario or any
+    system; a :class:`~tubempc.scenario.Scenario` is taken as the robot's)."""
+    spec = as_spec(spec)
+    if spec.kind == "system" and controller != "online":
+        raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
         raise ValueError(
             f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
         )
     service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
     stats = ControllerStats()
-    ref = build_reference(scenario)
     # Hand the interpreter lock over faster between Zenoh's callback thread and this loop:
     # the default 5 ms switch interval shows in the loop latency's tail.
     with _switch_interval(switch_interval_s), bus.open_session(conf) as session:
@@ -192,7 +199,7 @@ def main(
         if controller != "lf":
             artefact = fetch_artefact(
                 session,
-                scenario,
+                spec,
                 cache=artefact_cache,
                 timeout_s=design_timeout_s,
                 stop=stop,
@@ -215,7 +222,7 @@ def main(
         subs.append(session.declare_subscriber(keys.DESIGN_INFO, on_state))
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
-        ready_made = {r: make_controller(controller, scenario, artefact) for r in robots or ()}
+        ready_made = {r: spec.make_controller(controller, artefact) for r in robots or ()}
         stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
 
         def prepare(fleet) -> None:
@@ -243,7 +250,8 @@ def main(
                     "controller": controller,
                     "design_hash": stats.design_hash,
                     "design_source": stats.design_source,
-                    "horizon": 0 if controller == "lf" else scenario.horizon,
+                    "horizon": 0 if controller == "lf" else spec.horizon,
+                    "kind": spec.kind,
                 }
             ),
         )
@@ -254,8 +262,8 @@ def main(
         # The per-robot rules (which state to answer, new runs, gaps, the observation, the
         # wire messages) are the core's: tubempc.loop.ControllerSession.
         sess = ControllerSession(
-            lambda: make_controller(controller, scenario, artefact),
-            ref,
+            spec,
+            lambda: spec.make_controller(controller, artefact),
             stats,
             ready_made=ready_made,
         )
@@ -355,7 +363,7 @@ def main(
                     served = len(sess.controllers) + len(sess.ready_made)
                     wait = gather_s if batching and served > 1 else 0.0
                     batch = _drain(inbox, first, wait, gather_max_s)
-                    newest: dict[str, m.State] = {}
+                    newest: dict[str, m.Message] = {}
                     for key, payload in batch:
                         try:
                             take_state(key, payload, newest)

@@ -1,6 +1,7 @@
-"""The design service: computes (or loads from its cache) the design artefact of a scenario,
-writes it to disk, serves it on the ``tubempc/design/artefact`` queryable and announces it
-on ``tubempc/design/info`` every ``announce_s`` seconds."""
+"""The design service: computes (or loads from its cache) the design artefact of a run (the
+robot's scenario, or any system), writes it to disk, serves it on the
+``tubempc/design/artefact`` queryable and announces it on ``tubempc/design/info`` every
+``announce_s`` seconds."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ from pathlib import Path
 
 from tubempc import keys
 from tubempc import messages as m
-from tubempc.artefact import save, to_bytes
-from tubempc.robot.design import design_for
+from tubempc.artefact import cached_design, save, to_bytes
+from tubempc.loop.spec import RunSpec, as_spec
 from tubempc.scenario import Scenario
 
 from . import bus
@@ -22,9 +23,10 @@ __all__ = ["main", "compute_once"]
 SERVICE = "designer"  # "design" is a reserved key chunk (tubempc/design/...)
 
 
-def compute_once(scenario: Scenario, out: str | Path | None, cache_dir=None):
-    """Compute or load the artefact and write it to ``out``; returns ``(artefact, from_cache)``."""
-    art, cached = design_for(scenario, cache_dir)
+def compute_once(spec: RunSpec | Scenario, out: str | Path | None, cache_dir=None):
+    """Compute or load the artefact of ``spec`` (a run, or a robot scenario) and write it to
+    ``out``; returns ``(artefact, from_cache)``."""
+    art, cached = cached_design(as_spec(spec).design_problem(), cache_dir)
     if out is not None:
         save(art, out)
     return art, cached
@@ -32,7 +34,7 @@ def compute_once(scenario: Scenario, out: str | Path | None, cache_dir=None):
 
 def main(
     conf,
-    scenario: Scenario,
+    spec: RunSpec | Scenario,
     *,
     out: str | Path | None = None,
     cache_dir: str | Path | None = None,
@@ -41,7 +43,7 @@ def main(
     ready_event: threading.Event | None = None,
 ) -> str:
     """Serve the artefact until stopped; returns its content hash."""
-    art, cached = compute_once(scenario, out, cache_dir)
+    art, cached = compute_once(spec, out, cache_dir)
     payload = to_bytes(art)
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()

@@ -34,6 +34,7 @@ from tubempc import messages as m
 
 from . import bus
 from .common import EventLog, ServiceProcess, read_credentials
+from .plant import agent_prefix, robot_names
 
 __all__ = [
     "DemoOptions",
@@ -93,6 +94,10 @@ class DemoOptions:
     scenario: str = "challenging"
     seed: int | None = None
     horizon: int | None = None
+    system: str | None = None
+    """Any system instead of the robot (a file, a shipped name, ``module:function``)."""
+    steps: int | None = None
+    """Steps of a system's run (default: the system's)."""
     robots: int = 1
     controllers: int = 1
     controller: str = "online"
@@ -125,6 +130,8 @@ class DemoOptions:
             scenario=a.scenario,
             seed=a.seed,
             horizon=a.horizon,
+            system=a.system,
+            steps=a.steps,
             robots=a.robots,
             controllers=a.controllers,
             controller=a.controller,
@@ -226,7 +233,8 @@ def _controller_robots(opt: DemoOptions) -> dict[str, list[str]]:
     """The robots of each controller process of a demo (shared round robin)."""
     c = opt.controllers
     names = ["controller"] if c == 1 else [f"controller{i}" for i in range(c)]
-    return {n: [f"r{j}" for j in range(i, opt.robots, c)] for i, n in enumerate(names)}
+    prefix = agent_prefix("system" if opt.system else "robot")
+    return {n: robot_names(opt.robots, prefix)[i::c] for i, n in enumerate(names)}
 
 
 def free_port() -> int:
@@ -470,7 +478,12 @@ def run_demo(opt: DemoOptions) -> dict:
             router_conf = bus.make_config(
                 "router", listen=[endpoint, *opt.listen], config_file=router_file
             )
-    common = ["--connect", endpoint, "--scenario", opt.scenario]
+    if opt.system:
+        common = ["--connect", endpoint, "--system", opt.system]
+        if opt.steps is not None:
+            common += ["--steps", str(opt.steps)]
+    else:
+        common = ["--connect", endpoint, "--scenario", opt.scenario]
     if opt.seed is not None:
         common += ["--seed", str(opt.seed)]
     if opt.horizon is not None:
@@ -607,7 +620,7 @@ def run_demo(opt: DemoOptions) -> dict:
                         "--port",
                         str(int(fox_port)),
                         "--robots",
-                        ",".join(f"r{j}" for j in range(opt.robots)),
+                        ",".join(robot_names(opt.robots)),
                         "--wait-viewer",
                         str(opt.foxglove_wait_s),
                         *extra.get("foxglove", []),
@@ -752,10 +765,10 @@ def run_demo(opt: DemoOptions) -> dict:
         stats_file = stats_path_for(parts[-1])
         if stats_file.exists():
             result["recorder"] = json.loads(stats_file.read_text())
-        result["metrics"] = run.metrics() if run.scenario is not None else {}
+        result["metrics"] = run.metrics() if run.described else {}
         (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
         if opt.report:
-            result["figures"] = _figures(run, out)
+            result["figures"] = _figures(run, out, artefact)
             result["report"] = _html_report(run, out / "report.html")
         plant_ok = result["services"].get("plant", {}).get("exit") == 0
         # a killed recorder leaves a part cut short; the one that finished the run is last
@@ -779,11 +792,16 @@ def _last_json_line(path: Path) -> dict | None:
     return None
 
 
-def _figures(run, out: Path) -> list[str]:
+def _figures(run, out: Path, artefact: Path | None = None) -> list[str]:
     from tubempc.analysis import report
 
     try:
-        return [str(p) for p in report.figures(run, out)]
+        design = None
+        if run.system is not None and artefact is not None and Path(artefact).exists():
+            from tubempc.artefact import load as load_artefact
+
+            design = load_artefact(artefact)  # the run's own design (the sets figure)
+        return [str(p) for p in report.figures(run, out, design)]
     except Exception as e:  # noqa: BLE001 - a figure must not lose the run's results
         return [f"figures failed: {type(e).__name__}: {e}"]
 
@@ -809,6 +827,16 @@ def summary(result: dict) -> str:
     met = result.get("metrics") or {}
     robots = met.get("robots", {"r0": met} if met else {})
     robots = {r: robots[r] for r in sorted(robots, key=keys.robot_order)}
+    if robots and "system" in next(iter(robots.values())):  # any system's run
+        for r, mm in robots.items():
+            lines.append(
+                f"{'a0' if r == 'r0' else r}: online on {mm['system']} N={mm['horizon']} "
+                f"{mm['steps']} steps, max |x - x_ref| "
+                + ", ".join(f"{v:.4g}" for v in mm["max_abs_state"])
+                + f", violations {mm['constraint_violations']['any']}, infeasible "
+                f"{mm['infeasible_steps']}"
+            )
+        robots = {}
     if len(robots) > SUMMARY_ROBOTS:  # a fleet: one line, with the robot of each worst error
         ms = list(robots.values())
         worst = []

@@ -1,7 +1,9 @@
-"""The plant service: the robot simulator(s) on the bus.
+"""The plant service: the simulator(s) of a run's agents on the bus.
 
-Publishes ``State`` of every robot at each step and applies the ``Command`` answering it.
-The simulator is :class:`tubempc.sim.Plant`, the same as the in-process simulation.
+Publishes the state of every agent at each step and applies the command answering it: the
+robot's ``State`` / ``Command`` (simulator :class:`tubempc.sim.Plant`), or any system's
+``SystemState`` / ``SystemCommand`` (:class:`tubempc.systems.plant.SystemPlant`), the same
+simulators as the in-process runs (:class:`tubempc.loop.spec.RunSpec`).
 
 Clocks:
 
@@ -29,20 +31,18 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from tubempc import keys
 from tubempc import messages as m
 from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
+from tubempc.loop.spec import RunSpec, as_spec
 from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
-from tubempc.sim import Plant
 
 from . import bus
 from .common import EventLog, Heartbeat, wait_for_services
 
-__all__ = ["PlantStats", "main", "robot_names"]
+__all__ = ["PlantStats", "main", "robot_names", "agent_prefix"]
 
 SERVICE = "plant"
 _log = logging.getLogger("tubempc.plant")
@@ -51,8 +51,14 @@ REPORT_S = 0.5
 
 
 def robot_names(n: int, prefix: str = "r") -> list[str]:
-    """``["r0", "r1", ...]``: the robot ids of a fleet of ``n``."""
+    """``["r0", "r1", ...]``: the robot ids of a fleet of ``n`` (a system's agents:
+    ``prefix="a"``, ``a0, a1, ...``)."""
     return [f"{prefix}{i}" for i in range(n)]
+
+
+def agent_prefix(kind: str) -> str:
+    """The id prefix of a run's agents: ``r`` for the robot's, ``a`` for any system's."""
+    return "r" if kind == "robot" else "a"
 
 
 @dataclass
@@ -88,7 +94,7 @@ class PlantStats:
 
 def main(
     conf,
-    scenario: Scenario,
+    spec: RunSpec | Scenario,
     *,
     robots: int = 1,
     clock: str = "lockstep",
@@ -100,15 +106,17 @@ def main(
     max_steps: int | None = None,
     stop_event: threading.Event | None = None,
 ) -> PlantStats:
-    """Run the plant of ``robots`` robots through ``scenario`` on the bus; returns statistics."""
+    """Run the plant of ``robots`` agents of ``spec`` (a :class:`~tubempc.loop.spec.RunSpec`,
+    or a robot scenario) on the bus; returns statistics."""
     CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
-    names = robot_names(robots)
-    plants = {r: Plant(scenario, robot_index=i) for i, r in enumerate(names)}
+    spec = as_spec(spec)
+    names = robot_names(robots, agent_prefix(spec.kind))
+    plants = {r: spec.make_plant(i) for i, r in enumerate(names)}
     steps = min(p.steps for p in plants.values())
     if max_steps is not None:
         steps = min(steps, int(max_steps))
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
-    Ts = scenario.robot.Ts
+    Ts = spec.Ts
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, SERVICE)
@@ -117,7 +125,7 @@ def main(
         run_nonce = secrets.token_hex(8)
         # Which command applies to which step, and what happens without one, are the core's
         # rules (tubempc.loop.plant); the callback only hands the bytes over.
-        inbox = CommandInbox(names, run_nonce)
+        inbox = CommandInbox(names, run_nonce, spec.command_type)
 
         def on_command(sample) -> None:  # a Zenoh callback: never raises
             try:
@@ -143,22 +151,8 @@ def main(
         applied = {r: "" for r in names}  # digest of the command applied in the last step
 
         def publish(r: str, status: str = "ok") -> None:
-            p = plants[r]
-            pose_m, slip_m = p.measure() if status != "done" else (p.pose, p.slip.at(p.k - 1))
-            msg = m.State(
-                robot=r,
-                seq=seqs[r],
-                stamp_ns=time.time_ns(),
-                k=p.k,
-                t=p.k * Ts,
-                pose=np.asarray(pose_m, float),
-                slip_measured=np.clip(slip_m, 0.0, 0.999),
-                V_applied=p.V_applied,
-                status=status,
-                run=run_nonce,
-                applied=applied[r],
-                ref_k=progress.ref_k[r],
-            )
+            msg = spec.state_message(plants[r], r, seqs[r], time.time_ns(), status, run_nonce,
+                                     applied[r], progress.ref_k[r])  # fmt: skip
             seqs[r] += 1
             bus.put_message(pubs[r], msg)
             stats.states_published += 1
@@ -176,13 +170,14 @@ def main(
             run_info = m.RunInfo(
                 seq=0,
                 stamp_ns=time.time_ns(),
-                scenario=scenario.to_dict(),
+                scenario=spec.describe(),
                 robots=tuple(names),
                 clock=clock,
                 run=run_nonce,
             )
             bus.put_message(bus.run_info_publisher(session), run_info)
-            log("started", f"{robots} robot(s), {steps} steps, clock {clock}")
+            what = "robot(s)" if spec.kind == "robot" else f"agent(s) of {spec.name}"
+            log("started", f"{robots} {what}, {steps} steps, clock {clock}")
             policy = CommandPolicy(names, clock, watchdog_periods)
             stopped = policy.stopped  # robot -> in a safe stop
             period = Ts / max(speed, 1e-9)
@@ -235,7 +230,8 @@ def main(
                 for r in active:
                     cmd = inbox.take(r, k)
                     p = plants[r]
-                    d = policy.decide(r, cmd, p.V_applied)
+                    d = policy.decide(r, cmd, spec.held_input(p),
+                                      spec.safe_input(p, progress.ref_k[r]))
                     p.apply(d.V)
                     applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
                     if d.action == "apply":

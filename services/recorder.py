@@ -97,10 +97,10 @@ _KEY_CACHE_MAX = 1 << 16
 class _KeyInfo:
     """What a concrete key implies (:func:`_key_info`)."""
 
-    __slots__ = ("cls", "kind", "owner")
+    __slots__ = ("classes", "kind", "owner")
 
     def __init__(self, key: str):
-        self.cls = keys.message_type_for_key(key)  # MessageError for a foreign key
+        self.classes = keys.message_types_for_key(key)  # MessageError for a foreign key
         self.kind = keys.kind_of(key)
         self.owner: str | None = None
         if self.kind in keys.ROBOT_KINDS:
@@ -305,7 +305,7 @@ class _Writer(threading.Thread):
             return
         self._track_seq(key, msg.seq)
         publish_ns = ts_ns if ts_ns is not None else msg.stamp_ns
-        self.recorder.write(key, payload, recv_ns, publish_ns, msg.seq)
+        self.recorder.write(key, payload, recv_ns, publish_ns, msg.seq, schema=msg.SCHEMA)
         if isinstance(msg, m.RunInfo) and self._run_info_seen is not None:
             if msg != self._run_info_seen:
                 self.run_info_conflicts += 1
@@ -337,9 +337,11 @@ class _Writer(threading.Thread):
         """Raise :class:`MessageError` unless ``payload`` is a valid message of the type ``key``
         implies, from the robot/service it names; returns the decoded message."""
         info = _key_info(key)
-        if info.cls is None:
+        if not info.classes:
             raise MessageError("no message is published on this key", field="key")
-        msg = m.decode(payload, expected_type=info.cls)
+        msg = m.decode(payload, expected_type=info.classes[0] if len(info.classes) == 1 else None)
+        if type(msg) not in info.classes:
+            raise MessageError(f"{msg.SCHEMA} is not published on this key", field="_t")
         if info.kind in keys.ROBOT_KINDS and msg.robot != info.owner:
             raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
         if info.kind in ("events", "beat") and msg.service != info.owner:

@@ -192,7 +192,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
     """
     from tubempc.controllers import NAMES, make_controller
     from tubempc.loop import ControllerSession, ControllerStats
-    from tubempc.scenario import build_reference
+    from tubempc.loop.spec import RobotSpec
 
     # a bad --artefact is an error (never silently replaced), whichever controller runs
     given = _given_artefact(artefact) if artefact else None
@@ -211,7 +211,6 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         art, source = given, str(artefact)
     else:
         art, source = _artefact_for(run)
-    ref = build_reference(run.scenario)
     out: dict = {
         "recording": str(path),
         "complete": run.report.complete,
@@ -234,7 +233,8 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         # The service's own rules (tubempc.loop.ControllerSession): a gap between answered
         # steps resets the nominal state; a command whose seq is 0 after the first is from a
         # restarted controller process, which served the robot afresh.
-        sess = ControllerSession(lambda: make_controller(name, run.scenario, art), ref,
+        sess = ControllerSession(RobotSpec(run.scenario),
+                                 lambda: make_controller(name, run.scenario, art),
                                  ControllerStats())  # fmt: skip
         resets, n = [], 0
         dV = du = de = 0.0

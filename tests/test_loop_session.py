@@ -13,6 +13,7 @@ from tubempc import keys
 from tubempc import messages as m
 from tubempc.controllers import make_controller
 from tubempc.loop import ControllerSession, ControllerStats
+from tubempc.loop.spec import RobotSpec
 from tubempc.robot.design import design_for
 from tubempc.scenario import build_reference, load_scenario
 
@@ -34,7 +35,7 @@ def _session(setup, **kw):
         return c
 
     stats = ControllerStats(design_hash=art.content_hash)
-    return ControllerSession(make, ref, stats, **kw), stats, built
+    return ControllerSession(RobotSpec(sc), make, stats, **kw), stats, built
 
 
 def _state(ref, k, seq=None, robot="r0", **kw):

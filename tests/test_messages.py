@@ -78,6 +78,32 @@ SAMPLES = {
         robots=["r1", "r2"],
         clock="lockstep",
     ),
+    "SystemState": m.SystemState(
+        robot="a0",
+        seq=2,
+        stamp_ns=3,
+        k=2,
+        t=0.2,
+        x=[1.0, -0.5, 0.25],
+        theta=[0.3],
+        theta_preview=[0.3, 0.31, 0.32],
+        u_applied=[0.1],
+        status="ok",
+        run="abc123",
+        applied="00ff00ff00ff00ff",
+        ref_k=2,
+    ),
+    "SystemCommand": m.SystemCommand(
+        robot="a0",
+        seq=2,
+        stamp_ns=4,
+        k=2,
+        u=[0.05],
+        status="ok",
+        step_time_ms=0.7,
+        design_hash="sha256:99",
+        run="abc123",
+    ),
 }
 
 
@@ -561,3 +587,48 @@ def test_values_far_outside_what_the_system_allows_are_refused(name, field, valu
     with pytest.raises(MessageError, match="must be in") as info:
         m.decode(msgpack.packb(obj, use_bin_type=True))
     assert info.value.field == field
+
+
+def _packed(d: dict) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def test_generic_state_may_leave_out_its_defaulted_fields():
+    """An outside plant sends only what it has: the defaults fill the rest."""
+    got = m.decode(_packed({"_t": "tubempc.SystemState", "_v": 2, "robot": "a0", "seq": 0,
+                            "stamp_ns": 5, "k": 3, "t": 0.3, "x": [1.0, 2.0], "theta": [0.5]}))
+    assert isinstance(got, m.SystemState)
+    assert got.status == "ok" and got.run == "" and got.ref_k == -1
+    assert got.theta_preview.size == 0 and got.u_applied.size == 0
+    np.testing.assert_array_equal(got.x, [1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "drop, field",
+    [("x", "x"), ("theta", "theta"), ("k", "k"), ("robot", "robot"), ("stamp_ns", "stamp_ns")],
+)
+def test_generic_state_needs_its_required_fields(drop, field):
+    d = SAMPLES["SystemState"].to_dict()
+    del d[drop]
+    with pytest.raises(MessageError) as ei:
+        m.decode(_packed(d))
+    assert ei.value.field == field
+
+
+@pytest.mark.parametrize(
+    "over, field",
+    [
+        ({"x": [1.0, float("nan")]}, "x"),
+        ({"x": [1e7]}, "x"),
+        ({"u": [True]}, "u"),
+        ({"_v": 1}, "_v"),
+        ({"status": "Bad Status"}, "status"),
+    ],
+)
+def test_generic_messages_are_checked_on_decode(over, field):
+    base = SAMPLES["SystemCommand"].to_dict() if "u" in over or "status" in over else \
+        SAMPLES["SystemState"].to_dict()
+    base.update(over)
+    with pytest.raises(MessageError) as ei:
+        m.decode(_packed(base))
+    assert ei.value.field == field

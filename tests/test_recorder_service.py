@@ -280,12 +280,14 @@ def test_drops_are_counted_and_reported(router, client, tmp_path, monkeypatch):
 
 # --------------------------------------------------------------- the writer path, in process
 def _full_validation(key, payload):
-    """Plain validation, as the recorder did before its key cache: the payload decoded with
-    the type of the key, from the robot/service the key names."""
-    cls = keys.message_type_for_key(key)
-    if cls is None:
+    """Plain validation, as the recorder did before its key cache: the payload decoded as one
+    of the types of the key, from the robot/service the key names."""
+    classes = keys.message_types_for_key(key)
+    if not classes:
         raise MessageError("no message is published on this key", field="key")
-    msg = m.decode(payload, expected_type=cls)
+    msg = m.decode(payload, expected_type=classes[0] if len(classes) == 1 else None)
+    if type(msg) not in classes:
+        raise MessageError(f"{msg.SCHEMA} is not published on this key", field="_t")
     kind = keys.kind_of(key)
     if kind in keys.ROBOT_KINDS and msg.robot != keys.robot_of(key):
         raise MessageError(f"robot {msg.robot!r} published on {key!r}", field="robot")
@@ -506,7 +508,7 @@ def test_key_cache_is_bounded(monkeypatch):
     monkeypatch.setattr(recorder_service, "_KEY_CACHE_MAX", 5)
     for i in range(20):
         info = recorder_service._key_info(keys.state(f"k{i}"))
-        assert info.owner == f"k{i}" and info.cls is m.State
+        assert info.owner == f"k{i}" and info.classes == (m.State, m.SystemState)
     assert len(recorder_service._KEYS) == 5
     with pytest.raises(MessageError):
         recorder_service._key_info("tubempc/r1/odometry")

@@ -2,7 +2,7 @@
 
 Plain strings only: this module does not import Zenoh. The key space is::
 
-    tubempc/<robot>/state | cmd | diag     per-robot control loop
+    tubempc/<robot>/state | cmd | diag     per-agent control loop (a robot's or any system's)
     tubempc/design/artefact                queryable: the design artefact bytes
     tubempc/design/info                    DesignInfo announcement
     tubempc/events/<service>               Event
@@ -47,6 +47,7 @@ __all__ = [
     "kind_of",
     "service_of",
     "message_type_for_key",
+    "message_types_for_key",
     "check_robot",
 ]
 
@@ -63,6 +64,13 @@ KINDS = (*ROBOT_KINDS, "design", "design_info", "events", "run_info", "alive", "
 """Every value :func:`kind_of` can return."""
 
 _PREFIX_RE = re.compile(r"[A-Za-z0-9_-]{1,63}")
+
+_TYPES_OF_KIND: dict[str, tuple[type[m.Message], ...]] = {
+    # per-agent keys: the robot's messages, or the generic ones of any system
+    "state": (m.State, m.SystemState),
+    "cmd": (m.Command, m.SystemCommand),
+    "diag": (m.Diagnostics,),
+}
 
 _TYPE_OF_KIND: dict[str, type[m.Message] | None] = {
     "state": m.State,
@@ -211,9 +219,22 @@ def service_of(key: str) -> str:
 
 
 def message_type_for_key(key: str) -> type[m.Message] | None:
-    """The message class published on a concrete key, or ``None`` for keys that carry no
+    """The message class published on a concrete key (on a per-agent key, the robot's: see
+    :func:`message_types_for_key`), or ``None`` for keys that carry no
     :mod:`tubempc.messages` payload (the design artefact, liveliness tokens).
 
     Raises :class:`MessageError` for a key outside the tubempc key space.
     """
     return _TYPE_OF_KIND[kind_of(key)]
+
+
+def message_types_for_key(key: str) -> tuple[type[m.Message], ...]:
+    """Every message class a concrete key may carry: a per-agent ``state`` key carries a
+    robot's :class:`~tubempc.messages.State` or any system's
+    :class:`~tubempc.messages.SystemState` (``cmd`` likewise); other keys one class, or none
+    (``()``). :class:`MessageError` for a key outside the tubempc key space."""
+    kind = kind_of(key)
+    if kind in _TYPES_OF_KIND:
+        return _TYPES_OF_KIND[kind]
+    cls = _TYPE_OF_KIND[kind]
+    return () if cls is None else (cls,)

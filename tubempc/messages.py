@@ -40,6 +40,8 @@ __all__ = [
     "Message",
     "State",
     "Command",
+    "SystemState",
+    "SystemCommand",
     "Diagnostics",
     "DesignInfo",
     "Event",
@@ -57,8 +59,10 @@ __all__ = [
 
 SCHEMA_VERSION = 2
 """Version of every message layout below; bumped on any incompatible change. Version 2 added
-the run nonce (``State.run``, ``Command.run``, ``RunInfo.run``) and the plant's record of the
-command it applied (``State.applied``). :func:`decode` still reads version 1 payloads (the
+the run nonce (``State.run``, ``Command.run``, ``RunInfo.run``), the plant's record of the
+command it applied (``State.applied``), and the generic messages of any system
+(:class:`SystemState`, :class:`SystemCommand`; ``Diagnostics.nominal_state`` of any length).
+:func:`decode` still reads version 1 payloads (the
 fields added since take their defaults), so older recordings stay readable."""
 
 READABLE_VERSIONS = (1, 2)
@@ -581,6 +585,79 @@ class Command(Message):
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class SystemState(Message):
+    """The state of one agent of any system at step k (published by its plant).
+
+    robot : the agent's id (a robot, a machine: one key chunk). seq : publisher counter.
+    stamp_ns : wall time of publication [ns]. k : step index. t : time of step k [s].
+    x : (n,) measured state. theta : (p,) measured scheduling parameter at k.
+    theta_preview : (N*p,) the plant's own preview of the parameter over k..k+N-1, row after
+        row, or empty: the controller then predicts it as the system says (``schedule`` or
+        ``hold``).
+    u_applied : (m,) the input the plant applied in the last step (empty before the first).
+    status : "ok" | "safe_stop" | "done". run, applied, ref_k : as in :class:`State`.
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.SystemState"
+
+    robot: str = _f(_K_NAME, "agent id")
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    k: int = _f(_K_STEP, "step index")
+    t: float = _f(_k_float(0.0, MAX_TIME_S), "time of step k [s]")
+    x: np.ndarray = _f(_K_BOUNDED(None), "(n,) measured state")
+    theta: np.ndarray = _f(_K_BOUNDED(None), "(p,) measured scheduling parameter at step k")
+    theta_preview: np.ndarray = _f(
+        _K_BOUNDED(None),
+        "(N*p,) the plant's preview of the parameter over k..k+N-1, row after row; empty: "
+        "the controller predicts it from the system",
+        default_factory=lambda: np.empty(0),
+    )
+    u_applied: np.ndarray = _f(
+        _K_BOUNDED(None), "(m,) input applied in the last step; empty before the first",
+        default_factory=lambda: np.empty(0),
+    )
+    status: str = _f(_k_enum(STATE_STATUSES), "ok | safe_stop | done", default="ok")
+    run: str = _f(_K_NONCE, "the run's nonce (RunInfo.run)", default="")
+    applied: str = _f(
+        _K_NONCE, "command_digest of the command applied in the last step, '' if none",
+        default="",
+    )
+    ref_k: int = _f(
+        _k_int(-1, MAX_STEP),
+        "the reference sample this step tracks (-1: k itself)",
+        default=-1,
+    )
+
+    @property
+    def ref_index(self) -> int:
+        """The reference sample of this state: ``ref_k``, or ``k`` when ``ref_k`` is -1."""
+        return self.k if self.ref_k < 0 else self.ref_k
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class SystemCommand(Message):
+    """A controller's input for one agent of any system, answering its state of step k.
+
+    u : (m,) the input to apply (the reference input plus the tube MPC's (5)). status : "ok"
+    or the fallback used. step_time_ms : controller computation time [ms]. design_hash :
+    content hash of the design artefact. run : the nonce of the state it answers.
+    """
+
+    SCHEMA: ClassVar[str] = "tubempc.SystemCommand"
+
+    robot: str = _f(_K_NAME, "agent id")
+    seq: int = _f(_K_SEQ, "publisher sequence number")
+    stamp_ns: int = _f(_K_STAMP, "publication time [ns]")
+    k: int = _f(_K_STEP, "step index of the state this command answers")
+    u: np.ndarray = _f(_K_BOUNDED(None), "(m,) input to apply")
+    status: str = _f(_K_TOKEN, "ok, or the name of the fallback used")
+    step_time_ms: float = _f(_K_MS, "controller step time [ms]")
+    design_hash: str = _f(_K_HASH, "content hash of the design artefact")
+    run: str = _f(_K_NONCE, "the nonce of the state this command answers", default="")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Diagnostics(Message):
     """Per-step diagnostics of the controller for one robot (step k).
 
@@ -588,7 +665,8 @@ class Diagnostics(Message):
     tube_time_ms : timings [ms]. fallback : "none" or the fallback used.
     tube_support : (p,) support values of the tube, p <= MAX_ARRAY_LEN.
     tightened_x_b : (m_x,) tightened state-constraint offsets. tightened_u_b : (m_u,) tightened
-    input-constraint offsets. nominal_state : (3,) nominal error state z [m, m, rad].
+    input-constraint offsets. nominal_state : (n,) nominal state z (the robot's: its error
+    state [m, m, rad]).
     nominal_plan : ((N+1)*n,) the QP's nominal prediction over the horizon, flattened (v2).
     """
 
@@ -606,7 +684,9 @@ class Diagnostics(Message):
     tube_support: np.ndarray = _f(_K_BOUNDED(None), "(p,) tube support values")
     tightened_x_b: np.ndarray = _f(_K_BOUNDED(None), "(m_x,) tightened state-constraint offsets")
     tightened_u_b: np.ndarray = _f(_K_BOUNDED(None), "(m_u,) tightened input-constraint offsets")
-    nominal_state: np.ndarray = _f(_K_BOUNDED(3), "(3,) nominal error state [m, m, rad]")
+    nominal_state: np.ndarray = _f(
+        _K_BOUNDED(None), "(n,) nominal state z_k (the robot's: error state [m, m, rad])"
+    )
     nominal_plan: np.ndarray = _f(
         _K_BOUNDED(None),
         "((N+1)*n,) the nominal prediction x~_0..x~_N of the step's QP, row after row "
@@ -685,7 +765,10 @@ class Heartbeat(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.SCHEMA: cls
-    for cls in (State, Command, Diagnostics, DesignInfo, Event, RunInfo, Heartbeat)
+    for cls in (
+        State, Command, Diagnostics, DesignInfo, Event, RunInfo, Heartbeat, SystemState,
+        SystemCommand,
+    )
 }
 """Schema name → message class."""
 
@@ -761,8 +844,24 @@ _PAYLOAD_KEYS: dict[type, frozenset[str]] = {
 }
 
 
+_NEW_IN_V2 = frozenset({SystemState, SystemCommand})
+"""The generic messages (any system): version 2 only; on the wire a field with a default may
+be left out (an outside plant need not send what it has not got: ``theta_preview``,
+``u_applied``, ``run``, ``applied``, ``ref_k``, ``status``)."""
+
+_DEFAULTED: dict[type, frozenset[str]] = {
+    cls: frozenset(
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+    )
+    for cls in _NEW_IN_V2
+}
+
 # The classes whose version 1 payload has the same keys as version 2 (nothing was added).
-_SAME_IN_V1 = frozenset(cls for cls, ks in _PAYLOAD_KEYS.items() if not ks & ADDED_IN_V2)
+_SAME_IN_V1 = frozenset(
+    cls for cls, ks in _PAYLOAD_KEYS.items() if not ks & ADDED_IN_V2 and cls not in _NEW_IN_V2
+)
 
 
 def _unpack(data: Any) -> dict:
@@ -888,9 +987,13 @@ def _decode(data: Any, expected_type: type[Message] | None) -> Message:
             f"unsupported schema version {version!r:.40} (expected {SCHEMA_VERSION})",
             field=_VERSION,
         )
+    if version != SCHEMA_VERSION and cls in _NEW_IN_V2:
+        raise MessageError(f"{cls.SCHEMA} exists since version 2", field=_VERSION)
     names = [f.name for f in dataclasses.fields(cls)]
     if version != SCHEMA_VERSION:  # version 1: the fields added since take their defaults
         names = [n for n in names if n not in ADDED_IN_V2]
+    if cls in _NEW_IN_V2:  # the generic messages: a field with a default may be left out
+        names = [n for n in names if n in obj or n not in _DEFAULTED[cls]]
     for name in names:
         if name not in obj:
             raise MessageError("missing", field=name)

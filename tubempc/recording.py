@@ -214,7 +214,7 @@ class RecordingWriter:
         self._stream: Any = None
         self._writer: Writer | None = None
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._channels: dict = {}  # topic, or (topic, schema) -> channel id
         self._finished = False
         self._unflushed = 0
         self._last_flush = 0.0
@@ -313,8 +313,30 @@ class RecordingWriter:
         (:func:`tubempc.keys.message_type_for_key`), and a topic with no known type gets
         schema id 0 (no schema).
         """
-        if topic in self._channels:
-            return self._channels[topic]
+        key = topic if schema is None else (topic, schema)
+        if key in self._channels:
+            return self._channels[key]
+        writer = self._require_open()
+        if schema is None:
+            if topic == INVALID_TOPIC:
+                schema = INVALID_SCHEMA
+            else:
+                try:
+                    cls = k.message_type_for_key(topic)
+                except MessageError:
+                    cls = None
+                schema = cls.SCHEMA if cls is not None else ""
+        # one channel per (topic, schema): a per-agent key carries the robot's or the
+        # generic messages (tubempc.keys.message_types_for_key)
+        resolved = (topic, schema)
+        if resolved not in self._channels:
+            schema_id = self._schema_id(schema) if schema else 0
+            meta = {str(a): str(b) for a, b in (metadata or {}).items()}
+            self._channels[resolved] = writer.register_channel(
+                topic, MSGPACK_ENCODING, schema_id, meta
+            )
+        self._channels[key] = self._channels[resolved]
+        return self._channels[key]
         writer = self._require_open()
         if schema is None:
             if topic == INVALID_TOPIC:
@@ -345,7 +367,7 @@ class RecordingWriter:
         writer = self._writer
         if writer is None or self._finished:
             writer = self._require_open()  # raises
-        channel = self._channels.get(topic)
+        channel = self._channels.get(topic if schema is None else (topic, schema))
         if channel is None:
             channel = self.channel_id(topic, schema)
         log_time_ns = int(log_time_ns)

@@ -28,6 +28,8 @@ from .. import messages as m
 from ..errors import RecordingError, ScenarioError
 from ..recording import ReadReport, read_decoded
 from ..scenario import Scenario, build_reference, scenario_from_dict
+from ..systems.description import System
+from ..systems.run import SystemRun
 from .metrics import RunArrays, compute_metrics
 
 __all__ = [
@@ -422,6 +424,65 @@ class RunLog:
     paths: list = field(default_factory=list)
     run_infos: list = field(default_factory=list)
     publishers: dict = field(default_factory=dict)
+    system: System | None = None
+    """The system of any system's run (``None`` for the robot's), from its announcement."""
+    seed: int = 0
+    """The disturbance seed a system's announcement names."""
+
+    @property
+    def described(self) -> bool:
+        """Does the record say what the run was (a scenario or a system)? Metrics need it."""
+        return self.scenario is not None or self.system is not None
+
+    def system_run(self, agent: str) -> SystemRun:
+        """The plant's record of one agent of a system as a
+        :class:`~tubempc.systems.SystemRun` (what ``simulate --system`` returns): ``x`` the
+        states the plant published (its final one included), ``u`` the inputs it says it
+        applied (the next state's ``u_applied``), each step's status that of the command it
+        applied (``"no_command"`` when none was), the QP status and the tightening from that
+        command's diagnostics. ``flags`` are not on the wire (empty), ``feasible_start`` is
+        whether the first step needed no fallback."""
+        S = self.system
+        if S is None:
+            raise RecordingError("not a system's recording (no system in its run info)")
+        r = self.robots[agent]
+        states = r.run_states()
+        steps = [k for k in sorted(states) if states[k].status != "done"]
+        T = len(steps)
+        applied = r.applied() or {}
+        diags = {(d.k, d.seq): d for d in r.diags}
+        last = states.get(steps[-1] + 1) if steps else None
+        x = [states[k].x for k in steps] + ([last.x] if last is not None else [])
+        u, status, qp, t, tight = [], [], [], [], []
+        for k in steps:
+            nxt = states.get(k + 1)
+            u.append(nxt.u_applied if nxt is not None and nxt.u_applied.size == S.m
+                     else np.full(S.m, np.nan))  # fmt: skip
+            c = applied.get(k)
+            d = diags.get((c.k, c.seq)) if c is not None else None
+            status.append(c.status if c is not None else "no_command")
+            qp.append(_qp_name(d.qp_status) if d is not None else "")
+            t.append(c.step_time_ms * 1e-3 if c is not None else np.nan)
+            hx = d.tightened_x_b if d is not None else np.empty(0)
+            tight.append(S.X.b - hx if hx.size == S.X.b.size else np.full(S.X.b.size, np.nan))
+        j = np.array([states[k].ref_index for k in steps] + ([last.ref_index] if last else []))
+        x_ref, u_ref = S.reference(j.astype(int))
+        return SystemRun(
+            system=S,
+            horizon=self.horizon or S.horizon,
+            seed=self.seed,
+            x=np.array(x, float).reshape(-1, S.n),
+            u=np.array(u, float).reshape(T, S.m),
+            theta=np.array([states[k].theta for k in steps], float).reshape(T, S.p),
+            x_ref=x_ref.reshape(-1, S.n),
+            u_ref=u_ref[:T].reshape(T, S.m),
+            status=np.array(status, dtype=str),
+            qp_status=np.array(qp, dtype=str),
+            flags=np.array([""] * T, dtype=str),
+            step_time_s=np.array(t, float),
+            tightening=np.array(tight, float).reshape(T, S.X.b.size),
+            feasible_start=bool(T and status[0] == "ok"),
+        )
 
     def run_info_conflicts(self) -> list[m.RunInfo]:
         """Every recorded RunInfo that differs from the verified one (a second announcement
@@ -498,6 +559,8 @@ class RunLog:
         )
 
     def robot_metrics(self, robot: str) -> dict:
+        if self.system is not None:
+            return self.system_run(robot).metrics()
         if self.scenario is None:
             raise RecordingError("the recording has no run info: its scenario is unknown")
         met = compute_metrics(
@@ -636,13 +699,14 @@ class RunLog:
             "recording": self.recording_summary(),
             "run": {
                 "scenario": self.scenario.name if self.scenario is not None else None,
+                "system": self.system.name if self.system is not None else None,
                 "controller": self.controller,
                 "horizon": self.horizon,
                 "clock": info.clock if info is not None else None,
                 "robots": list(info.robots) if info is not None else names,
                 "design_hash": self.design_hash,
             },
-            "metrics": self.metrics() if self.scenario is not None else None,
+            "metrics": self.metrics() if self.described else None,
             "per_robot": {r: self.robot_summary(r) for r in names},
             "channels": dict(sorted(self.report.channels.items())),
             "events": self.event_summary(),
@@ -693,12 +757,12 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
             kind = type(msg).__name__
             counts[kind] = counts.get(kind, 0) + 1
             streams.setdefault(topic, []).append((log_ns, msg.seq, _fingerprint(msg)))
-            if isinstance(msg, (m.State, m.Command, m.Diagnostics)):
+            if isinstance(msg, _AGENT_MESSAGES):
                 r = robots.setdefault(msg.robot, RobotLog(msg.robot))
-                if isinstance(msg, m.State):
+                if isinstance(msg, (m.State, m.SystemState)):
                     r.states.append(msg)
                     r.state_log_ns.append(log_ns)
-                elif isinstance(msg, m.Command):
+                elif isinstance(msg, (m.Command, m.SystemCommand)):
                     r.commands.append(msg)
                     r.command_log_ns.append(log_ns)
                 else:
@@ -721,13 +785,24 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     run_info = _verified_run_info(run_infos, robots)
     for r in robots.values():
         r.run = run_info.run if run_info is not None else ""
-    scenario = None
-    if run_info is not None:
+    scenario = system = None
+    seed = 0
+    if run_info is not None and "system" in run_info.scenario:  # any system's run
+        from ..systems.portable import from_portable
+
+        try:
+            system = from_portable(run_info.scenario["system"])
+            seed = int(run_info.scenario.get("seed", 0))
+        except (ScenarioError, TypeError, ValueError):
+            system = None
+    elif run_info is not None:
         try:
             scenario = scenario_from_dict(dict(run_info.scenario))
         except ScenarioError:
             scenario = None
     return RunLog(
+        system=system,
+        seed=seed,
         path=str(paths[0]),
         report=RunReport.from_parts(reports),
         scenario=scenario,
@@ -743,6 +818,9 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         run_infos=run_infos,
         publishers={t: publisher_streams(v) for t, v in streams.items()},
     )
+
+
+_AGENT_MESSAGES = (m.State, m.Command, m.Diagnostics, m.SystemState, m.SystemCommand)
 
 
 def _fingerprint(msg: m.Message) -> bytes:

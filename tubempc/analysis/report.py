@@ -638,7 +638,10 @@ FIGURES = (
 
 def render_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
     """Every figure as ``(stem, title, caption, PNG bytes)``. A figure that cannot be drawn
-    from this recording is replaced by a note (it must not cost the rest of the report)."""
+    from this recording is replaced by a note (it must not cost the rest of the report).
+    A system's recording gets the system's figures (:func:`system_figures`)."""
+    if run.system is not None:
+        return system_figures(run)
     out = []
     for stem, title, func, caption in FIGURES:
         try:
@@ -650,12 +653,44 @@ def render_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
     return out
 
 
-def figures(run: RunLog, out_dir) -> list[Path]:
-    """Write the report's figures as ``report_<name>.png`` in ``out_dir``; return the paths."""
+SYSTEM_FIGURES = {
+    "states": ("States", "Each state's deviation from the reference against the bounds of X."),
+    "inputs": ("Inputs", "The inputs the plant applied, against the bounds of U."),
+    "parameters": ("Parameters", "The scheduling parameters the plant measured, in their box."),
+    "tube": ("Tube", "What the tube takes from each bound of X at the horizon's end (26)."),
+    "sets": ("Sets", "X, the feasible set of the nominal MPC, Ω and the states of the run."),
+}
+
+
+def system_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]]:
+    """The figures of a system's recording (of its first agent, from the plant's record):
+    the same as ``simulate --system --out``; ``design`` for the sets figure (default: the
+    system's design, from the cache or computed)."""
+    import tempfile
+
+    from ..artefact import cached_design
+    from .system_figures import plot_system_run
+
+    agents = sorted(run.robots, key=robot_order)
+    if not agents:
+        return [("states", "States", "", _png(_no_data(_new_figure((9.5, 2.0)), "no agent")))]
+    if design is None:
+        design, _ = cached_design(run.system.design_problem())
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = plot_system_run(run.system_run(agents[0]), design, tmp)
+        return [
+            (p.stem, *SYSTEM_FIGURES.get(p.stem, (p.stem, "")), p.read_bytes()) for p in paths
+        ]
+
+
+def figures(run: RunLog, out_dir, design=None) -> list[Path]:
+    """Write the report's figures as ``report_<name>.png`` in ``out_dir``; return the paths
+    (``design``: a system's design, for its sets figure)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for stem, _t, _c, png in render_figures(run):
+    made = system_figures(run, design) if run.system is not None else render_figures(run)
+    for stem, _t, _c, png in made:
         p = out / f"report_{stem}.png"
         p.write_bytes(png)
         paths.append(p)
@@ -707,6 +742,22 @@ def _metric_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     def row(name, get):
         return [name, *[get(m) for m in robots.values()]]
 
+    if "system" in next(iter(robots.values())):  # any system's metrics
+        def vec(v):
+            return ", ".join(f"{x:.4g}" for x in v)
+
+        return head, [
+            row("system", lambda m: str(m["system"])),
+            row("steps", lambda m: str(m["steps"])),
+            row("max |x − x_ref|", lambda m: vec(m["max_abs_state"])),
+            row("max |u − u_ref|", lambda m: vec(m["max_abs_input"])),
+            row("violations: state / input / any", lambda m: "{state} / {input} / {any}"
+                .format(**m["constraint_violations"])),
+            row("infeasible QPs", lambda m: str(m["infeasible_steps"])),
+            row("fallback steps", lambda m: str(m["fallback_steps"])),
+            row("step time median / p99 / max [ms]", lambda m: "{:.3f} / {:.3f} / {:.3f}".format(
+                m["step_time_ms"]["median"], m["step_time_ms"]["p99"], m["step_time_ms"]["max"])),
+        ]  # fmt: skip
     rows = [
         row("steps", lambda m: str(m["steps"])),
         row("distance [m]", lambda m: _f(m["distance_m"], 2)),
@@ -794,6 +845,7 @@ def _run_rows(summary: dict) -> list[list[str]]:
     run = summary["run"]
     ev = summary["events"]
     return [
+        ["system", str(run["system"])] if run.get("system") else
         ["scenario", str(run["scenario"] or "unknown (no run info)")],
         ["controller / horizon", f"{run['controller']} / N = {run['horizon']}"],
         ["clock", str(run["clock"] or "–")],

@@ -8,8 +8,12 @@ and what it does when none came.
   ``stale`` (its step is decided: a duplicate, a reordered or a late command), ``future`` (a
   step not yet published); two different commands for one step are a ``conflict``.
 - :class:`CommandPolicy` decides each robot's step from what the inbox gave: apply the command;
-  without one, in the realtime clock, hold the last set-points for up to ``watchdog_periods - 1``
-  periods; otherwise (and always in lockstep) a safe stop (``V = 0``) until a command returns.
+  without one, in the realtime clock, hold the last input for up to ``watchdog_periods - 1``
+  periods; otherwise (and always in lockstep) a safe stop (the robot's ``V = 0``; a system's
+  safe input, its reference input) until a command returns.
+
+Both serve any run: the robot's :class:`~tubempc.messages.Command` or a system's
+:class:`~tubempc.messages.SystemCommand` (``command_type``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 
 from .. import keys
 from .. import messages as m
+from .spec import RunSpec
 
 __all__ = ["CommandInbox", "CommandPolicy", "Decision"]
 
@@ -30,8 +35,9 @@ class CommandInbox:
     """Per robot, the one valid command answering the step the plant is at (see the module
     docstring); thread-safe."""
 
-    def __init__(self, robots, run: str = ""):
+    def __init__(self, robots, run: str = "", command_type: type[m.Message] = m.Command):
         self._lock = threading.Lock()
+        self.command_type = command_type
         self.run = run  # this run's nonce: a command of any other run is refused (foreign)
         self.foreign = 0
         self.conflicts: list[tuple[str, int]] = []  # (robot, k): two different commands
@@ -50,7 +56,7 @@ class CommandInbox:
         """One arriving payload on ``key``; never raises (a bad one is counted)."""
         try:
             robot = keys.robot_of(key)
-            cmd = m.decode(payload, m.Command)
+            cmd = m.decode(payload, self.command_type)
             if cmd.robot != robot or robot not in self._robots:
                 raise m.MessageError("robot id does not match the key", field="robot")
         except Exception as e:  # noqa: BLE001 - a callback's input: counted, never raised
@@ -125,8 +131,9 @@ class CommandInbox:
 @dataclass(frozen=True, slots=True)
 class Decision:
     """What the plant does with one robot at one step: ``action`` is ``"apply"``, ``"hold"``
-    or ``"stop"``; ``V`` the set-points to apply; ``missed`` the periods without a command in a
-    row; ``first_stop`` when this step starts a safe stop (the plant logs it once)."""
+    or ``"stop"``; ``V`` the input to apply (the robot's set-points, a system's ``u``);
+    ``missed`` the periods without a command in a row; ``first_stop`` when this step starts a
+    safe stop (the plant logs it once)."""
 
     action: str
     V: np.ndarray
@@ -146,17 +153,19 @@ class CommandPolicy:
         self.missed = {r: 0 for r in robots}
         self.stopped = {r: False for r in robots}
 
-    def decide(self, robot: str, cmd: m.Command | None, V_applied) -> Decision:
-        """The decision for ``robot`` given the command the inbox gave (or ``None``) and the
-        set-points it applied last."""
+    def decide(self, robot: str, cmd: m.Message | None, V_applied, safe=None) -> Decision:
+        """The decision for ``robot`` given the command the inbox gave (or ``None``), the
+        input it applied last, and the input of a safe stop (``safe``; the robot's ``V = 0``
+        by default)."""
         if cmd is not None:
             self.missed[robot] = 0
             self.stopped[robot] = False
-            return Decision("apply", np.asarray(cmd.V, float))
+            return Decision("apply", RunSpec.input_of(cmd))
         self.missed[robot] += 1
         n = self.missed[robot]
         if self.clock == "realtime" and n < self.watchdog_periods and not self.stopped[robot]:
             return Decision("hold", np.asarray(V_applied, float), n)
         first = not self.stopped[robot]
         self.stopped[robot] = True
-        return Decision("stop", np.zeros(2), n, first)
+        stop = np.zeros(2) if safe is None else np.asarray(safe, float)
+        return Decision("stop", stop, n, first)

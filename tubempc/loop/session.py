@@ -1,24 +1,29 @@
-"""The controller side of the loop, per robot, without a network: which state to answer, when
+"""The controller side of the loop, per agent, without a network: which state to answer, when
 to start afresh, what to hand the controller, and which wire messages come back.
 
-A :class:`ControllerSession` serves the robots of one controller process. The service feeds it
+A :class:`ControllerSession` serves the agents (robots, or any system's) of one controller
+process; what a state means and which messages answer it is the run's
+:class:`~tubempc.loop.spec.RunSpec` (the robot's ``State``/``Command``, a system's
+``SystemState``/``SystemCommand``). The service feeds it
 the payloads of a burst (:meth:`take`, into a dict of the newest state per robot), asks it for
 the steps to take (:meth:`plan`: a controller per robot, a reset after a gap, the
 observation), steps them (alone or as a batch) and turns each answer into its
 :class:`~tubempc.messages.Command` and :class:`~tubempc.messages.Diagnostics`
 (:meth:`command`, then :meth:`diagnostics`). The rules:
 
-- a payload that does not decode, whose robot is not its key's, whose ``k`` is outside the
-  run's bounds (:class:`tubempc.admission.StepFilter`) or whose reference sample is beyond the
-  run's is refused (``invalid_states``, ``last_error``);
+- a payload that does not decode as the run's state, whose robot is not its key's, whose
+  ``k`` is outside the run's bounds (:class:`tubempc.admission.StepFilter`), whose reference
+  sample is beyond the run's or whose sizes are not the system's
+  (:meth:`~tubempc.loop.spec.RunSpec.check_state`) is refused (``invalid_states``,
+  ``last_error``);
 - a state at ``k = 0, seq = 0`` of a robot already served, unlike its last, starts a new plant
   run: a fresh controller, nothing kept (``resets``; event ``new_run``);
 - a duplicate, reordered or delayed state is skipped (``skipped_states``), as is all but the
   newest state of a robot in one burst; a ``done`` state is not answered;
 - a step that does not follow the last one answered re-initialises the controller's nominal
   state (``resets``);
-- commands and diagnostics share one sequence per robot; the command's set-points are clipped
-  to the wire's bound, a non-finite one is an error (no command).
+- commands and diagnostics share one sequence per robot; the robot's set-points are clipped
+  to the wire's bound, a non-finite input is an error (no command).
 
 The service logs :meth:`drain_events` and counts in the same :class:`ControllerStats`.
 """
@@ -33,8 +38,8 @@ import numpy as np
 from .. import keys
 from .. import messages as m
 from ..admission import StepFilter
-from ..controllers.base import Observation
 from ..progress import EXTRA_STEPS_FACTOR
+from .spec import RunSpec
 
 __all__ = ["ControllerStats", "Step", "ControllerSession"]
 
@@ -70,31 +75,36 @@ class ControllerStats:
     design_source: str = ""
 
 
+# without a tube (the robot's LF controller) the robot's diagnostics carry a zero error state
+_NO_NOMINAL = {m.State: np.zeros(3), m.SystemState: np.empty(0)}
+
+
 @dataclass(frozen=True, slots=True)
 class Step:
     """One state to answer: the robot, its state, its controller, the observation."""
 
     robot: str
-    state: m.State
+    state: m.Message
     controller: object
-    observation: Observation
+    observation: object
 
 
 class ControllerSession:
     """The per-robot rules of a controller process (see the module docstring).
 
-    ``make_controller()`` builds one robot's controller; ``ref`` is the run's reference (its
-    ``window`` gives the observation's reference over the horizon); ``ready_made`` maps robots
+    ``spec`` is the run's :class:`~tubempc.loop.spec.RunSpec` (its states, observations and
+    commands); ``make_controller()`` builds one robot's controller; ``ready_made`` maps robots
     of a known fleet to controllers built ahead.
     """
 
-    def __init__(self, make_controller, ref, stats: ControllerStats, *, ready_made=None):
+    def __init__(self, spec: RunSpec, make_controller, stats: ControllerStats, *,
+                 ready_made=None):  # fmt: skip
+        self.spec = spec
         self._make = make_controller
-        self.ref = ref
         self.stats = stats
         self.ready_made = dict(ready_made or {})
         # (a run re-timed after outages lasts at most EXTRA_STEPS_FACTOR times its steps)
-        self.gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * len(ref))
+        self.gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * (spec.steps + 1))
         self.controllers: dict = {}
         self._last_seen: dict[str, tuple[int, int]] = {}
         self._seqs: dict[str, int] = {}
@@ -128,12 +138,11 @@ class ControllerSession:
         answered; a refused one is counted (:meth:`refuse`), never raised."""
         try:
             robot = keys.robot_of(key)
-            st = m.decode(payload, m.State)
+            st = m.decode(payload, self.spec.state_type)
             if st.robot != robot:
                 raise m.MessageError("robot id does not match the key", "robot")
             verdict = self.gate.classify(robot, st.k)  # the run's bounds on k
-            if st.ref_index > len(self.ref):
-                raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
+            self.spec.check_state(st)  # the reference's length, the system's sizes
         except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
             self.refuse(key, e)
             return
@@ -179,42 +188,23 @@ class ControllerSession:
         if previous is not None and st.k != previous + 1:
             ctrl.reset()  # a gap: the nominal state no longer follows
             self.stats.resets += 1
-        obs = Observation(
-            k=st.k,
-            t=st.t,
-            pose=st.pose,
-            slip_measured=st.slip_measured,
-            ref=self.ref.window(st.ref_index, ctrl.horizon),
-        )
+        obs = self.spec.observation(st, ctrl.horizon)
         return Step(robot, st, ctrl, obs), first
 
-    def command(self, step: Step, cmd, stamp_ns: int) -> m.Command:
+    def command(self, step: Step, cmd, stamp_ns: int) -> m.Message:
         """The command of one answer (the next sequence number of its robot). Raises for an
-        answer that is an exception or has non-finite set-points: no command is sent."""
+        answer that is an exception or has a non-finite input: no command is sent."""
         if isinstance(cmd, Exception):
             raise cmd
-        V = np.asarray(cmd.V, float)
-        if not np.all(np.isfinite(V)):
-            raise FloatingPointError("non-finite command")
         robot, st = step.robot, step.state
-        seq = self._seqs[robot]
-        self._seqs[robot] += 1
-        return m.Command(
-            robot=robot,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            k=st.k,
-            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
-            u=cmd.u,
-            e=cmd.e,
-            status=cmd.status,
-            step_time_ms=cmd.step_time_s * 1e3,
-            design_hash=self.stats.design_hash,
-            run=st.run,
+        command = self.spec.command(
+            robot, self._seqs[robot], stamp_ns, st, cmd, self.stats.design_hash
         )
+        self._seqs[robot] += 1
+        return command
 
     @staticmethod
-    def diagnostics(step: Step, cmd, command: m.Command) -> m.Diagnostics:
+    def diagnostics(step: Step, cmd, command: m.Message) -> m.Diagnostics:
         """The diagnostics of an answer whose ``command`` was sent (its sequence number and
         time); built after every command of a burst is out, so a failure here costs no
         command."""
@@ -232,6 +222,7 @@ class ControllerSession:
             tube_support=np.asarray(d.get("tube_support", []), float),
             tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
             tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
-            nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
+            nominal_state=np.asarray(d.get("nominal_state", _NO_NOMINAL[type(step.state)]),
+                                     float).ravel(),
             nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
         )

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..artefact import DesignArtefact, cached_design
-from ..controller import OnlineTubeMPC, TubeMPCConfig
+from ..controllers.system import SystemController, SystemObservation
 from ..feasibility import StartOutsideWarning, is_feasible
-from ..tube import TubeW
 from .description import System
+from .plant import SystemPlant
 
 __all__ = ["SystemRun", "system_controller", "simulate_system", "StartOutsideWarning"]
 
@@ -97,19 +97,7 @@ class SystemRun:
 
 def system_controller(system: System, design: DesignArtefact, horizon: int | None = None):
     """The online tube MPC of ``system`` with its design (:meth:`TubeMPCConfig.from_design`)."""
-    N = system.horizon if horizon is None else int(horizon)
-    return OnlineTubeMPC(TubeMPCConfig.from_design(design, N, nominal=system.nominal))
-
-
-def _disturbance_sampler(W, rng):
-    """Uniform in a box (on the zonotope form the tube uses for it); for another polytope, a
-    random convex combination of its vertices."""
-    tw = TubeW.from_polytope(W)
-    if tw.is_zonotope:  # a box: its generators are axis-aligned half-widths
-        G = tw.generators
-        return lambda: tw.center + G @ rng.uniform(-1.0, 1.0, G.shape[1])
-    V = tw.vertices
-    return lambda: rng.dirichlet(np.ones(len(V))) @ V
+    return SystemController(system, design, horizon).core
 
 
 def simulate_system(
@@ -124,6 +112,9 @@ def simulate_system(
 ) -> SystemRun:
     """Run the online tube MPC on the system's plant for ``steps`` steps.
 
+    The loop of the plant service and the controller service, in one process: the plant
+    (:class:`~tubempc.systems.plant.SystemPlant`) measures, the controller
+    (:class:`~tubempc.controllers.system.SystemController`) answers, the plant applies.
     Warns :class:`StartOutsideWarning` at step 0 when ``x_0`` lies outside the nominal MPC's
     feasible set (the controller then starts on its fallbacks).
     """
@@ -131,29 +122,22 @@ def simulate_system(
     if design is None:
         design, _ = cached_design(S.design_problem(), cache_dir)
     N, T = S.horizon, S.steps
-    ctrl = system_controller(S, design, N)
-    rng = np.random.default_rng(seed)
-    draw_w = _disturbance_sampler(S.W, rng)
-    n, m = S.n, S.m
-    b_u = S.U.b
-    x = np.empty((T + 1, n))
-    x[0] = S.x0
-    u = np.empty((T, m))
+    ctrl = SystemController(S, design, N)
+    plant = SystemPlant(S, seed=seed)
+    x = np.empty((T + 1, S.n))
+    x[0] = plant.x
+    u = np.empty((T, S.m))
     status, qp_status, flags = [], [], []
     times = np.empty(T)
     tight = np.empty((T, S.X.A.shape[0]))
-    theta = S.schedule.at(np.arange(T))
     x_ref, u_ref = S.reference(np.arange(T + 1))
-    u_ref = u_ref[:T]
     feasible_start = True
     for k in range(T):
-        th_prev = S.theta_preview(k, theta[k], N)
-        A_seq = S.A(th_prev)
-        # X and U bound the deviation from the reference (the origin without one)
-        hu_seq = np.broadcast_to(b_u, (N, b_u.size))
-        dx = x[k] - x_ref[k]
+        x_m, theta_m = plant.measure()
+        obs = SystemObservation(k=k, x=x_m, theta=theta_m)
         if k == 0:
-            feasible_start = is_feasible(ctrl, dx, A_seq, hu_seq)
+            dx, A_seq, hu_seq, _ = ctrl.step_data(obs)
+            feasible_start = is_feasible(ctrl.core, dx, A_seq, hu_seq)
             if not feasible_start:
                 warnings.warn(
                     f"{S.name}: the initial state {np.round(S.x0, 6).tolist()} lies outside the "
@@ -162,15 +146,15 @@ def simulate_system(
                     StartOutsideWarning,
                     stacklevel=2,
                 )
-        res = ctrl.step(dx, A_seq, hu_seq)
-        u[k] = u_ref[k] + res.u
-        status.append(res.status)
-        qp_status.append(res.qp.status if res.qp is not None else "")
-        flags.append(",".join(res.flags))
-        times[k] = res.total_time_s
-        hx = res.hx
-        tight[k] = S.X.b - hx[-1] if hx.size else np.nan
-        x[k + 1] = S.A(theta[k]) @ x[k] + S.B @ u[k] + draw_w()
+        ans = ctrl.step(obs)
+        u[k] = plant.apply(ans.u)
+        x[k + 1] = plant.x
+        status.append(ans.status)
+        qp_status.append("" if ans.diag["qp_status"] == "none" else ans.diag["qp_status"])
+        flags.append(",".join(ans.flags))
+        times[k] = ans.step_time_s
+        hx = ans.diag["tightened_x_b"]
+        tight[k] = S.X.b - hx if hx.size else np.nan
         if progress is not None:
             progress(k + 1, T)
     return SystemRun(
@@ -179,9 +163,9 @@ def simulate_system(
         seed=int(seed),
         x=x,
         u=u,
-        theta=theta,
+        theta=plant._theta.copy(),
         x_ref=x_ref,
-        u_ref=u_ref,
+        u_ref=u_ref[:T],
         status=np.array(status, dtype=str),
         qp_status=np.array(qp_status, dtype=str),
         flags=np.array(flags, dtype=str),

@@ -1,0 +1,73 @@
+"""Any system through every service: `tubempc demo --system FILE` as separate processes on a
+real (embedded) Zenoh router on 127.0.0.1, recorded, analysed, against `simulate`."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.launcher import DemoOptions, run_demo
+from tubempc import messages as m
+from tubempc.analysis.load import load
+from tubempc.systems import load_system, simulate_system
+
+pytestmark = pytest.mark.network
+
+STEPS = 40
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def lpv2_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sysdemo")
+    result = run_demo(DemoOptions(system="lpv2", steps=STEPS, seed=SEED, out=str(out),
+                                  timeout_s=180))  # fmt: skip
+    return out, result
+
+
+def _comparable(metrics: dict) -> dict:
+    """The metrics that a record and an in-process run share (times differ)."""
+    return {k: v for k, v in metrics.items() if k not in ("step_time_ms",)}
+
+
+def test_system_demo_equals_the_in_process_run(lpv2_demo):
+    out, result = lpv2_demo
+    assert result["ok"], result
+    sim = simulate_system(load_system("lpv2"), steps=STEPS, seed=SEED)
+    run = load(out / "run.mcap")
+    assert run.system is not None and run.system.name == "lpv2"
+    a0 = run.robots["a0"]
+    assert all(isinstance(s, m.SystemState) for s in a0.states)
+    assert all(isinstance(c, m.SystemCommand) for c in a0.commands)
+    # msgpack carries float64 exactly and both runs execute the same code on the same numbers
+    rec = run.system_run("a0")
+    assert np.array_equal(rec.x, sim.x)
+    assert np.array_equal(rec.u, sim.u)
+    assert _comparable(result["metrics"]) == _comparable(sim.metrics())
+    assert result["metrics"]["constraint_violations"]["any"] == 0
+    assert a0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
+
+
+def test_analyze_of_a_system_recording_equals_the_demo_s_metrics(lpv2_demo):
+    out, result = lpv2_demo
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "analyze", str(out / "run.mcap"), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["metrics"] == result["metrics"]
+
+
+def test_a_system_recording_describes_itself(lpv2_demo, tmp_path):
+    """The announcement carries the system as numbers: the recording is analysed with no
+    file of the plant's (here: the recording alone, copied elsewhere)."""
+    out, result = lpv2_demo
+    moved = tmp_path / "elsewhere.mcap"
+    moved.write_bytes((out / "run.mcap").read_bytes())
+    run = load(moved)
+    assert run.system.design_problem().problem_hash() == \
+        load_system("lpv2").design_problem().problem_hash()
+    assert run.metrics() == result["metrics"]
