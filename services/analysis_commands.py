@@ -41,7 +41,7 @@ def _load(args):
         from tubempc.scenario import load_scenario
 
         run.scenario = load_scenario(args.scenario)
-    if run.scenario is None:
+    if not run.described:
         _warn(args.command, "no run info in the recording: metrics need its scenario "
               "(give --scenario NAME)")  # fmt: skip
     return run
@@ -106,14 +106,18 @@ def cmd_replay(args) -> int:
             print(json.dumps(result, indent=2))
         else:
             print(
-                f"{result['controller']} on '{result['scenario']}' rerun offline "
+                f"{result['controller']} on '{result.get('scenario') or result.get('system')}' "
+                "rerun offline "
                 f"(design: {result['artefact']}"
                 f"{'' if result['design_hash_matches'] else ', NOT the recorded hash'})"
             )
             for r, d in result["robots"].items():
+                robot = "max_abs_diff_V" in d
                 print(
-                    f"  {r}: {d['steps']} steps, max |ΔV| {d['max_abs_diff_V']:.3g} m/s, "
-                    f"max |Δu| {d['max_abs_diff_u']:.3g}, max |Δe| {d['max_abs_diff_e']:.3g}"
+                    f"  {r}: {d['steps']} steps, "
+                    + (f"max |ΔV| {d['max_abs_diff_V']:.3g} m/s, " if robot else "")
+                    + f"max |Δu| {d['max_abs_diff_u']:.3g}"
+                    + (f", max |Δe| {d['max_abs_diff_e']:.3g}" if robot else "")
                     + (f", resets at {d['resets']}" if d["resets"] else "")
                 )
             print(f"largest difference from the recorded commands: {result['max_abs_diff']!r}")

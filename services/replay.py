@@ -164,6 +164,7 @@ def _artefact_for(run: RunLog, artefact_path=None):
     artefact file); else the ``design.json`` beside the recording if its hash is the
     commands', else :func:`tubempc.robot.design.design_for`.
     """
+    from tubempc.artefact import cached_design
     from tubempc.artefact import load as load_artefact
     from tubempc.robot.design import design_for
 
@@ -178,6 +179,9 @@ def _artefact_for(run: RunLog, artefact_path=None):
             art = None
         if art is not None and (not want or art.content_hash == want):
             return art, str(p)
+    if run.system is not None:
+        art, _cached = cached_design(run.system.design_problem())
+        return art, "cached_design(system)"
     art, _cached = design_for(run.scenario)
     return art, "design_for(scenario)"
 
@@ -188,18 +192,22 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
     Returns a JSON-able dict: ``max_abs_diff`` (the largest absolute difference over V, u and e
     of every robot and step), per robot ``max_abs_diff_V``, ``_u``, ``_e``, ``steps``, the step
     of the largest difference and the steps where the controller was reset; plus the
-    controller name, the artefact used and whether its hash is the one in the commands.
+    controller name, the artefact used and whether its hash is the one in the commands. A
+    system's recording (any system) compares ``u`` only (``max_abs_diff_u``).
     """
-    from tubempc.controllers import NAMES, make_controller
+    from tubempc.controllers import NAMES
     from tubempc.loop import ControllerSession, ControllerStats
-    from tubempc.loop.spec import RobotSpec
+    from tubempc.loop.spec import RobotSpec, SystemSpec
 
     # a bad --artefact is an error (never silently replaced), whichever controller runs
     given = _given_artefact(artefact) if artefact else None
     run = load(check_recording(path))
-    if run.scenario is None:
+    if not run.described:
         raise RecordingError(f"{path}: no run info, so the scenario to rerun is unknown")
+    spec = RobotSpec(run.scenario) if run.system is None else SystemSpec(run.system)
     name = controller or run.controller
+    if spec.kind == "system" and name != "online":
+        raise RecordingError(f"{path}: a system's run is replayed with the online tube MPC")
     if name not in NAMES:
         raise RecordingError(
             f"{path}: the controller's 'started' event is missing (controller {name!r}); "
@@ -215,7 +223,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         "recording": str(path),
         "complete": run.report.complete,
         "controller": name,
-        "scenario": run.scenario.name,
+        ("scenario" if spec.kind == "robot" else "system"): spec.name,
         "artefact": source,
         "design_hash_matches": art is None or not run.design_hash
         or art.content_hash == run.design_hash,
@@ -233,8 +241,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         # The service's own rules (tubempc.loop.ControllerSession): a gap between answered
         # steps resets the nominal state; a command whose seq is 0 after the first is from a
         # restarted controller process, which served the robot afresh.
-        sess = ControllerSession(RobotSpec(run.scenario),
-                                 lambda: make_controller(name, run.scenario, art),
+        sess = ControllerSession(spec, lambda: spec.make_controller(name, art),
                                  ControllerStats())  # fmt: skip
         resets, n = [], 0
         dV = du = de = 0.0
@@ -250,21 +257,25 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
             if n and (sess.stats.resets > before or rec.seq == 0):
                 resets.append(k)
             cmd = step.controller.step(step.observation)
-            V = sess.command(step, cmd, 0).V
-            diffs = (
-                float(np.max(np.abs(V - rec.V))),
-                float(np.max(np.abs(np.asarray(cmd.u, float) - rec.u))),
-                float(np.max(np.abs(np.asarray(cmd.e, float) - rec.e))),
-            )
+            again = sess.command(step, cmd, 0)
+            if spec.kind == "robot":
+                diffs = (
+                    float(np.max(np.abs(again.V - rec.V))),
+                    float(np.max(np.abs(np.asarray(cmd.u, float) - rec.u))),
+                    float(np.max(np.abs(np.asarray(cmd.e, float) - rec.e))),
+                )
+            else:  # a system's command is its input
+                du_k = np.abs(again.u - rec.u) if again.u.shape == rec.u.shape else [np.inf]
+                diffs = (0.0, float(np.max(du_k)), 0.0)
             if max(diffs) > max(dV, du, de):
                 worst_k = k
             dV, du, de = max(dV, diffs[0]), max(du, diffs[1]), max(de, diffs[2])
             n += 1
         out["robots"][robot] = {
             "steps": n,
-            "max_abs_diff_V": dV,
+            **({"max_abs_diff_V": dV} if spec.kind == "robot" else {}),
             "max_abs_diff_u": du,
-            "max_abs_diff_e": de,
+            **({"max_abs_diff_e": de} if spec.kind == "robot" else {}),
             "worst_step": worst_k,
             "resets": resets,
         }

@@ -71,3 +71,40 @@ def test_a_system_recording_describes_itself(lpv2_demo, tmp_path):
     assert run.system.design_problem().problem_hash() == \
         load_system("lpv2").design_problem().problem_hash()
     assert run.metrics() == result["metrics"]
+
+
+def test_replay_check_of_a_system_recording_is_exact(lpv2_demo):
+    out, _ = lpv2_demo
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "replay", str(out / "run.mcap"), "--check", "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["system"] == "lpv2" and got["robots"]["a0"]["steps"] == STEPS
+    assert got["max_abs_diff"] == 0.0
+
+
+def test_the_recording_names_the_generic_schemas(lpv2_demo):
+    from mcap.reader import make_reader
+
+    out, _ = lpv2_demo
+    with open(out / "run.mcap", "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    by_topic = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert by_topic["tubempc/a0/state"] == "tubempc.SystemState"
+    assert by_topic["tubempc/a0/cmd"] == "tubempc.SystemCommand"
+    assert by_topic["tubempc/a0/diag"] == "tubempc.Diagnostics"
+    assert "/_invalid" not in by_topic
+
+
+def test_a_fleet_of_agents_shared_by_two_controller_processes(tmp_path):
+    result = run_demo(DemoOptions(system="lpv2", robots=3, controllers=2, steps=25, seed=SEED,
+                                  out=str(tmp_path), timeout_s=180, report=False))  # fmt: skip
+    assert result["ok"], result
+    per = result["metrics"]["robots"]
+    assert sorted(per) == ["a0", "a1", "a2"]
+    assert all(v["constraint_violations"]["any"] == 0 and v["steps"] == 25 for v in per.values())
+    sim = simulate_system(load_system("lpv2"), steps=25, seed=SEED)  # agent 0's disturbances
+    assert _comparable(per["a0"]) == _comparable(sim.metrics())
+    assert per["a1"]["max_abs_state"] != per["a0"]["max_abs_state"]  # its own stream

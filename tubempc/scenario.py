@@ -9,7 +9,9 @@ type, finiteness and range, and a bad one raises :class:`~tubempc.errors.Scenari
     [scenario]   name (default: the file stem), seed (int >= 0), description
     [trajectory] kind = "challenging" | "agriculture" | "csv"; csv (path, relative to the TOML
                  file, only with kind = "csv"); speed (waypoint CSVs, m/s); steps (optional cap
-                 on the number of control steps); distance_m (optional target length)
+                 on the number of control steps); distance_m (optional target length);
+                 csv_text (the CSV's content instead of reading csv: what a run's announcement
+                 carries, Scenario.self_contained)
     [robot]      b, Ts, v_track_max, substeps
     [controller] N, Q (3 diagonal entries), R (2), Phi (3), Lambda (2)
     [sets]       W, E (half-widths: m, m, deg), gamma ([lo, hi] m/s), slip_nominal,
@@ -27,6 +29,7 @@ stays inside the paper's ``W`` (±3.5 mm, ±0.25°); design slip range [0, 0.2] 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -65,19 +68,24 @@ __all__ = [
 ]
 
 TRAJECTORY_KINDS = ("challenging", "agriculture", "csv")
+MAX_CSV_TEXT_BYTES = 48 * 1024
+"""Largest trajectory CSV a scenario carries as text (a run's announcement is at most 64 KiB)."""
 SLIP_KINDS = ("smooth", "abrupt", "constant")
 DEFAULT_DISTANCE_M = {"challenging": 70.0, "agriculture": 160.0}
 
 
 @dataclass(frozen=True, slots=True)
 class TrajectorySpec:
-    """Which reference to build. ``csv`` is a resolved path (kind "csv" only)."""
+    """Which reference to build. ``csv`` is a resolved path (kind "csv" only); ``csv_text``
+    the file's content when the scenario carries it (a run's announcement: the path is then
+    only its name, never opened)."""
 
     kind: str = "challenging"
     csv: str | None = None
     speed: float = 0.8
     steps: int | None = None
     distance_m: float | None = None
+    csv_text: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,7 +174,7 @@ class Scenario:
         """JSON-able nested dict in the file's layout and units (degrees); loads back equal."""
         t = self.trajectory
         traj: dict[str, Any] = {"kind": t.kind, "speed": t.speed}
-        for key in ("csv", "steps", "distance_m"):
+        for key in ("csv", "steps", "distance_m", "csv_text"):
             if getattr(t, key) is not None:
                 traj[key] = getattr(t, key)
         s = self.sets
@@ -204,6 +212,25 @@ class Scenario:
             "lf": {"beta": self.lf.beta, "xi": self.lf.xi},
             "initial": {"pose": _to_deg3(self.initial_pose)},
         }
+
+    def self_contained(self) -> Scenario:
+        """The same scenario carrying the content of its trajectory's CSV file
+        (``trajectory.csv_text``), so that it needs no file on another machine: what a run's
+        announcement carries. Raises :class:`ScenarioError` if the file cannot be read."""
+        t = self.trajectory
+        if t.kind != "csv" or t.csv_text is not None:
+            return self
+        path = Path(t.csv)
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"cannot read CSV file {path}: {exc}", "trajectory.csv") from exc
+        if len(text.encode()) > MAX_CSV_TEXT_BYTES:
+            raise ScenarioError(
+                f"CSV file {path} is larger than {MAX_CSV_TEXT_BYTES} bytes: a run's "
+                "announcement cannot carry it", "trajectory.csv",
+            )  # fmt: skip
+        return dataclasses.replace(self, trajectory=dataclasses.replace(t, csv_text=text))
 
     @property
     def content_hash(self) -> str:
@@ -312,7 +339,7 @@ def _number(value, name, lo=None, hi=None, lo_open=False, hi_open=False) -> floa
 
 _SECTIONS = {
     "scenario": ("name", "seed", "description"),
-    "trajectory": ("kind", "csv", "speed", "steps", "distance_m"),
+    "trajectory": ("kind", "csv", "speed", "steps", "distance_m", "csv_text"),
     "robot": ("b", "Ts", "v_track_max", "substeps"),
     "controller": ("N", "Q", "R", "Phi", "Lambda"),
     "sets": ("W", "E", "gamma", "slip_nominal", "design_slip_range"),
@@ -355,11 +382,15 @@ def scenario_from_dict(
     t = sec["trajectory"]
     kind = t.string("kind", d.trajectory.kind, TRAJECTORY_KINDS)
     csv_path = t.string("csv", None)
+    csv_text = t.string("csv_text", None)
+    if csv_text is not None and (kind != "csv" or len(csv_text.encode()) > MAX_CSV_TEXT_BYTES):
+        raise ScenarioError(f'only with kind = "csv", at most {MAX_CSV_TEXT_BYTES} bytes',
+                            field="trajectory.csv_text")  # fmt: skip
     if kind == "csv":
         if csv_path is None or not csv_path.strip():
             raise ScenarioError('required when trajectory.kind = "csv"', field="trajectory.csv")
         p = Path(csv_path)
-        if not p.is_absolute() and base_dir is not None:
+        if not p.is_absolute() and base_dir is not None and csv_text is None:
             p = Path(base_dir) / p
         csv_path = str(p)
     elif csv_path is not None:
@@ -371,7 +402,7 @@ def scenario_from_dict(
     distance = t.number("distance_m", None, 0.0, 1e6, lo_open=True)
     if distance is not None and kind == "csv":
         raise ScenarioError('not used with kind = "csv"', field="trajectory.distance_m")
-    trajectory = TrajectorySpec(kind, csv_path, speed, steps, distance)
+    trajectory = TrajectorySpec(kind, csv_path, speed, steps, distance, csv_text)
 
     r = sec["robot"]
     robot = RobotParams(
@@ -521,7 +552,7 @@ def build_reference(scenario: Scenario) -> trajectories.Reference:
     t, r = scenario.trajectory, scenario.robot
     if t.kind == "csv":
         try:
-            ref = trajectories.from_csv(t.csv, Ts=r.Ts, b=r.b, speed=t.speed)
+            ref = trajectories.from_csv(t.csv, Ts=r.Ts, b=r.b, speed=t.speed, text=t.csv_text)
         except ScenarioError as exc:
             raise ScenarioError(exc.args[0], field="trajectory.csv") from exc
     else:

@@ -164,7 +164,9 @@ class RobotSpec(RunSpec):
         return np.zeros(2)
 
     def describe(self) -> dict:
-        return self.scenario.to_dict()
+        """The scenario's map, carrying its trajectory CSV's content (a controller or an
+        analysis on another machine needs no file of the plant's)."""
+        return self.scenario.self_contained().to_dict()
 
 
 class SystemSpec(RunSpec):

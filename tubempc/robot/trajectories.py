@@ -21,6 +21,7 @@ the paper's Γ):
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -288,14 +289,19 @@ def agriculture(
 # CSV
 
 
-def _read_columns(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
+def _read_columns(path: Path, text: str | None = None) -> dict[str, np.ndarray]:
+    """The columns of the CSV file at ``path``, or of its content ``text`` when given (a run's
+    announcement carries it: ``path`` then only names it)."""
+    if text is not None:
+        rows = [r for r in csv.reader(io.StringIO(text)) if r and any(c.strip() for c in r)]
+    elif not path.is_file():
         raise ScenarioError(f"CSV file not found: {path}", field="csv")
-    try:
-        with open(path, newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"cannot read CSV file {path}: {exc}", field="csv") from exc
+    else:
+        try:
+            with open(path, newline="") as fh:
+                rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"cannot read CSV file {path}: {exc}", field="csv") from exc
     if not rows:
         raise ScenarioError(f"CSV file {path} is empty", field="csv")
     header = [h.strip().lower() for h in rows[0]]
@@ -341,8 +347,10 @@ def from_csv(
     speed: float = 0.8,
     lookahead_m: float = 1.5,
     pose0=(0.0, 0.0, 0.0),
+    *,
+    text: str | None = None,
 ) -> Reference:
-    """A reference from a CSV file.
+    """A reference from a CSV file (or from its content ``text``: ``path`` only names it).
 
     - Columns ``t,v_r,v_l``: the velocities (within ``[0.1, 1.4]``) are resampled linearly on the
       grid ``t_0 + k Ts`` (used as they are when ``t`` already is that grid) and integrated from
@@ -359,7 +367,7 @@ def from_csv(
         velocities, non-increasing ``t`` (``field`` names the column).
     """
     path = Path(path)
-    cols = _read_columns(path)
+    cols = _read_columns(path, text)
     if "t" in cols:
         t = cols["t"]
         if np.any(np.diff(t) <= 0):
