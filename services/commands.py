@@ -171,9 +171,16 @@ def cmd_plant(args) -> int:
 def cmd_controller(args) -> int:
     from . import controller
 
+    if args.from_run and (getattr(args, "scenario_given", False) or args.system
+                          or args.steps is not None or args.seed is not None
+                          or args.horizon is not None):  # fmt: skip
+        from tubempc.errors import TubeMPCError
+
+        raise TubeMPCError("--from-run takes the run from the plant's announcement: give no "
+                           "--scenario, --system, --steps, --seed or --horizon with it")
     stats = controller.main(
         config_from_args(args),
-        _spec(args),
+        None if args.from_run else _spec(args),
         controller=args.controller,
         fleet_prefix=args.fleet_prefix,
         robots=[r for r in (args.robots or "").split(",") if r] or None,
@@ -276,6 +283,10 @@ def add_subcommands(sub) -> None:
                        help="service: the tube MPC (or the robot's LF) for a fleet")  # fmt: skip
     _scenario_args(p)
     p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    p.add_argument("--from-run", action="store_true",
+                   help="take the run (the robot's scenario or the system, with its trajectory "
+                   "or schedule) from the plant's announcement on the bus: no file of the "
+                   "plant's is needed on this host")  # fmt: skip
     p.add_argument("--fleet-prefix", help="serve only robots whose id starts with this")
     p.add_argument("--robots", help="serve exactly these robots (comma-separated ids)")
     p.add_argument("--artefact", help="cached design artefact (used if the service is down)")
@@ -379,6 +390,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--robots", "--agents", type=int, default=1,
                    help="robots r0..r{M-1} (--system: agents a0..a{M-1})")  # fmt: skip
     p.add_argument("--controllers", type=int, default=1, help="controller processes")
+    p.add_argument("--controllers-from-run", action="store_true",
+                   help="start the controllers with --from-run: they read the run from the "
+                   "plant's announcement, as a controller on another host would")  # fmt: skip
     p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--speed", type=float, default=1.0)

@@ -32,13 +32,13 @@ from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
-from tubempc.loop.spec import RunSpec, as_spec
+from tubempc.loop.spec import RunSpec, as_spec, spec_from_run_info
 from tubempc.scenario import Scenario
 
 from . import bus
 from .common import EventLog, Heartbeat
 
-__all__ = ["ControllerStats", "fetch_artefact", "main"]
+__all__ = ["ControllerStats", "fetch_artefact", "await_run", "main"]
 
 SERVICE = "controller"
 PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
@@ -126,6 +126,36 @@ def fetch_artefact(
     )
 
 
+def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None = None,
+              poll_s: float = 0.5) -> RunSpec:  # fmt: skip
+    """The run the plant announces: its ``RunInfo``, heard on ``tubempc/run/info`` or asked
+    for there (the plant answers the query for the rest of its run, so a controller that
+    starts late or again gets it too), as a :class:`~tubempc.loop.spec.RunSpec`. Raises
+    :class:`TimeoutError` if none comes within ``timeout_s``; an announcement that does not
+    decode or describe a run is skipped (any process may answer)."""
+    heard: queue.SimpleQueue = queue.SimpleQueue()
+    sub = session.declare_subscriber(keys.RUN_INFO, lambda s: heard.put(bytes(s.payload)))
+    deadline = time.monotonic() + timeout_s
+    last = "no announcement"
+    try:
+        while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+            payloads = []
+            for reply in session.get(keys.RUN_INFO, timeout=min(poll_s * 2, 2.0)):
+                if reply.ok is not None:
+                    payloads.append(bytes(reply.ok.payload))
+            while not heard.empty():
+                payloads.append(heard.get_nowait())
+            for payload in payloads:
+                try:
+                    return spec_from_run_info(m.decode(payload, m.RunInfo))
+                except (m.MessageError, ValueError, TypeError) as e:
+                    last = f"refused an announcement: {e}"[:300]
+            time.sleep(poll_s)
+    finally:
+        sub.undeclare()
+    raise TimeoutError(f"no run announced on {keys.RUN_INFO} within {timeout_s} s ({last})")
+
+
 def _drain(inbox: queue.SimpleQueue, first, wait_s: float, gather_max_s: float) -> list:
     """``first`` and what follows it in ``inbox`` (the newest state of each robot is answered).
     Serving a fleet, a burst of states (one tick of every robot) trickles in over a millisecond
@@ -180,10 +210,15 @@ def main(
     tick's burst is then one batch. Otherwise a state is answered at once.
 
     ``spec`` is the run (:class:`tubempc.loop.spec.RunSpec`: a robot scenario or any
-    system; a :class:`~tubempc.scenario.Scenario` is taken as the robot's)."""
-    spec = as_spec(spec)
-    if spec.kind == "system" and controller != "online":
-        raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
+    system; a :class:`~tubempc.scenario.Scenario` is taken as the robot's). ``None``: the run
+    the plant announces (:func:`await_run`: the service declares itself, then waits for the
+    plant's ``RunInfo``), so that a controller on another host needs no file of the plant's.
+    """
+    from_run = spec is None
+    if not from_run:
+        spec = as_spec(spec)
+        if spec.kind == "system" and controller != "online":
+            raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
         raise ValueError(
             f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
@@ -195,6 +230,11 @@ def main(
     with _switch_interval(switch_interval_s), bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, service)
+        if from_run:  # asked of the plant, which starts stepping once it sees this service
+            spec = await_run(session, timeout_s=design_timeout_s, stop=stop)
+            log("run", json.dumps({"kind": spec.kind, "name": spec.name, "steps": spec.steps}))
+            if spec.kind == "system" and controller != "online":
+                raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
         artefact = None
         if controller != "lf":
             artefact = fetch_artefact(

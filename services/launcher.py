@@ -98,6 +98,8 @@ class DemoOptions:
     """Any system instead of the robot (a file, a shipped name, ``module:function``)."""
     steps: int | None = None
     """Steps of a system's run (default: the system's)."""
+    controllers_from_run: bool = False
+    """Start the controllers with ``--from-run``: the run from the plant's announcement."""
     robots: int = 1
     controllers: int = 1
     controller: str = "online"
@@ -132,6 +134,7 @@ class DemoOptions:
             horizon=a.horizon,
             system=a.system,
             steps=a.steps,
+            controllers_from_run=a.controllers_from_run,
             robots=a.robots,
             controllers=a.controllers,
             controller=a.controller,
@@ -633,7 +636,8 @@ def run_demo(opt: DemoOptions) -> dict:
                 name = "controller" if opt.controllers == 1 else f"controller{i}"
                 args = [
                     *role(name if name in secured else "controller"),
-                    *common,
+                    *(["--connect", endpoint, "--from-run"] if opt.controllers_from_run
+                      else common),
                     "--controller",
                     opt.controller,
                     "--name",

@@ -157,6 +157,21 @@ def main(
             bus.put_message(pubs[r], msg)
             stats.states_published += 1
 
+        # The run's announcement: served on request from now on (a controller started with
+        # --from-run asks for it before it declares itself, one that starts again asks again),
+        # and published once every peer is up (the recorder keeps it).
+        run_info = m.RunInfo(
+            seq=0,
+            stamp_ns=time.time_ns(),
+            scenario=spec.describe(),
+            robots=tuple(names),
+            clock=clock,
+            run=run_nonce,
+        )
+        announced = m.encode(run_info)
+        subs.append(session.declare_queryable(
+            keys.RUN_INFO, lambda query: query.reply(keys.RUN_INFO, announced)
+        ))  # fmt: skip
         try:
             missing = wait_for_services(session, require, wait_peers_s, stop)
             if stop.is_set():
@@ -167,15 +182,8 @@ def main(
                 raise TimeoutError(
                     f"plant: peers not seen within {wait_peers_s} s: {sorted(missing)}"
                 )
-            run_info = m.RunInfo(
-                seq=0,
-                stamp_ns=time.time_ns(),
-                scenario=spec.describe(),
-                robots=tuple(names),
-                clock=clock,
-                run=run_nonce,
-            )
             bus.put_message(bus.run_info_publisher(session), run_info)
+
             what = "robot(s)" if spec.kind == "robot" else f"agent(s) of {spec.name}"
             log("started", f"{robots} {what}, {steps} steps, clock {clock}")
             policy = CommandPolicy(names, clock, watchdog_periods)

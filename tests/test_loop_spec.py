@@ -30,7 +30,8 @@ def lpv2():
 def _state(spec, k, x, seq=None, **kw):
     S = spec.system
     msg = m.SystemState(robot="a0", seq=k if seq is None else seq, stamp_ns=100 + k, k=k,
-                        t=k * S.Ts, x=np.asarray(x, float), theta=S.schedule.at(k), **kw)  # fmt: skip
+                        t=k * S.Ts, x=np.asarray(x, float), theta=S.schedule.at(k),
+                        **kw)  # fmt: skip
     return keys.state("a0"), m.encode(msg)
 
 
@@ -91,7 +92,8 @@ def test_robot_state_on_a_system_run_is_refused(lpv2):
     sess = ControllerSession(spec, lambda: spec.make_controller("online", design),
                              ControllerStats())  # fmt: skip
     robot_state = m.State(robot="a0", seq=0, stamp_ns=1, k=0, t=0.0, pose=np.zeros(3),
-                          slip_measured=np.zeros(2), V_applied=np.zeros(2), status="ok")  # fmt: skip
+                          slip_measured=np.zeros(2), V_applied=np.zeros(2),
+                          status="ok")  # fmt: skip
     sess.take(keys.state("a0"), m.encode(robot_state), {})
     assert sess.stats.invalid_states == 1 and "_t" in sess.last_error
 
@@ -100,7 +102,8 @@ def test_plant_inbox_and_policy_for_a_system(lpv2):
     spec, _ = lpv2
     inbox = CommandInbox(["a0"], run="n1", command_type=m.SystemCommand)
     robot_cmd = m.Command(robot="a0", seq=0, stamp_ns=0, k=0, V=[0.1, 0.1], u=[0, 0],
-                          e=[0, 0, 0], status="ok", step_time_ms=0.1, design_hash="h", run="n1")  # fmt: skip
+                          e=[0, 0, 0], status="ok", step_time_ms=0.1, design_hash="h",
+                          run="n1")  # fmt: skip
     inbox.put(keys.cmd("a0"), m.encode(robot_cmd))
     assert inbox.invalid == 1
     good = m.SystemCommand(robot="a0", seq=0, stamp_ns=0, k=0, u=[0.25], status="ok",

@@ -64,6 +64,9 @@ _ROLE_RULES: dict[str, list[dict]] = {
         _rule("plant_subscribe", "ingress", ["declare_subscriber"], [keys.all_cmds()]),
         _rule("plant_alive", "ingress", ["liveliness_token"], [keys.alive("plant")]),
         _rule("plant_receive", "egress", ["put"], [keys.all_cmds()]),
+        # the run's announcement, asked for by a controller that started late or again
+        _rule("plant_serve_run", "ingress", ["declare_queryable", "reply"], [keys.RUN_INFO]),
+        _rule("plant_receive_query", "egress", ["query"], [keys.RUN_INFO]),
     ],
     "controller": [
         _rule(
@@ -78,10 +81,10 @@ _ROLE_RULES: dict[str, list[dict]] = {
             ],
         ),
         _rule("controller_subscribe", "ingress", ["declare_subscriber"], [keys.all_states()]),
-        _rule("controller_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule("controller_query", "ingress", ["query"], [keys.DESIGN, keys.RUN_INFO]),
         _rule("controller_alive", "ingress", ["liveliness_token"], [f"{P}/alive/controller$*"]),
         _rule("controller_receive_states", "egress", ["put"], [keys.all_states()]),
-        _rule("controller_receive_design", "egress", ["reply"], [keys.DESIGN]),
+        _rule("controller_receive_design", "egress", ["reply"], [keys.DESIGN, keys.RUN_INFO]),
     ],
     "designer": [
         _rule("designer_serve", "ingress", ["declare_queryable", "reply"], [keys.DESIGN]),
@@ -145,10 +148,10 @@ def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
             ],
         ),
         _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], map(keys.state, robots)),
-        _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN]),
+        _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN, keys.RUN_INFO]),
         _rule(f"{name}_alive", "ingress", ["liveliness_token"], [keys.alive(name)]),
         _rule(f"{name}_receive_states", "egress", ["put"], map(keys.state, robots)),
-        _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN]),
+        _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN, keys.RUN_INFO]),
     ]
     return [r for r in rules if r["key_exprs"]]  # (a controller without robots: no keys)
 
