@@ -197,7 +197,7 @@ def test_fuzz_live_services_count_refuse_and_keep_running(tmp_path, caplog):
             threads = [
                 run("recorder", recorder_service.main, out_path=out, stop_event=stop,
                     ready_event=ready["recorder"]),
-                run("controller", controller_service.main, scenario=scenario, robots=["r5"],
+                run("controller", controller_service.main, spec=scenario, robots=["r5"],
                     artefact_cache=cache, design_timeout_s=0.5, stop_event=stop,
                     ready_event=ready["controller"]),
             ]  # fmt: skip
@@ -207,7 +207,7 @@ def test_fuzz_live_services_count_refuse_and_keep_running(tmp_path, caplog):
                 run(
                     "plant",
                     plant_service.main,
-                    scenario=scenario,
+                    spec=scenario,
                     clock="realtime",
                     speed=10.0,
                     require=(),
