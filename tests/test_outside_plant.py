@@ -1,0 +1,171 @@
+"""A plant of one's own (``examples/outside_plant.py``: zenoh and msgpack, no tubempc) against
+the real services: a router secured by per-run credentials and the access control of each role,
+the design written once, the controller and the recorder as processes, all on 127.0.0.1.
+
+The oracles are tubempc's, not the example's: the system's own X and U, the recorded commands,
+the in-process SystemController stepped from the plant's states, ``command_digest``."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services import bus
+from services.common import ServiceProcess, read_credentials
+from services.launcher import free_port, run_secrets, service_argv
+from tubempc import messages as m
+from tubempc.analysis.load import load as load_recording
+from tubempc.artefact import load as load_artefact
+from tubempc.controllers.system import SystemObservation
+from tubempc.loop.spec import SystemSpec
+from tubempc.systems import load_system
+
+pytestmark = pytest.mark.network
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "outside_plant.py"
+STEPS = 40
+SEED = 7
+AGENT = "a0"
+
+
+def _wait_alive(endpoint: str, secrets: Path, wanted: set[str], timeout_s: float) -> set[str]:
+    """The services of ``wanted`` seen alive within ``timeout_s`` (as the read-only
+    observer of the run)."""
+    creds = read_credentials(str(secrets / "observer.json"))
+    conf = bus.make_config("client", [endpoint], credentials=creds, connect_timeout_ms=10_000)
+    seen: set[str] = set()
+    with bus.open_session(conf) as session:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not wanted <= seen:
+            seen |= bus.alive_services(session, 1.0) & wanted
+            time.sleep(0.1)
+    return seen
+
+
+@pytest.fixture(scope="module")
+def outside_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("outside")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    files = run_secrets(out, endpoint)
+    secrets = out / "secrets"
+    design = out / "design.json"
+    subprocess.run(
+        service_argv("design", "--once", "--system", "lpv2", "--steps", str(STEPS), "--out",
+                     str(design)),
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    conn = ["--connect", endpoint]
+    children = []
+    try:
+        children.append(ServiceProcess("router", service_argv(
+            "router", "--config", str(files["router"]), "--listen", endpoint), out))
+        children.append(ServiceProcess("recorder", service_argv(
+            "recorder", "--credentials", str(files["recorder"]), *conn, "--out",
+            str(out / "run.mcap")), out))
+        children.append(ServiceProcess("controller", service_argv(
+            "controller", "--system", "lpv2", "--steps", str(STEPS), "--robots", AGENT,
+            "--artefact", str(design), "--credentials", str(files["controller"]), *conn), out))
+        seen = _wait_alive(endpoint, secrets, {"controller", "recorder"}, 120)
+        assert seen == {"controller", "recorder"}, [c.tail() for c in children]
+        t0 = time.monotonic()
+        plant = subprocess.run(
+            [sys.executable, str(EXAMPLE), "--config", str(files["plant"]), *conn, "--agent",
+             AGENT, "--steps", str(STEPS), "--seed", str(SEED), "--timeout", "5", "--wait",
+             "60", "--json"],
+            capture_output=True, text=True, timeout=240,
+        )  # fmt: skip
+        elapsed = time.monotonic() - t0
+        time.sleep(0.5)  # the last state reaches the recorder
+    finally:
+        for child in reversed(children):
+            child.stop()
+    assert plant.returncode == 0, (plant.stdout[-2000:], plant.stderr[-2000:],
+                                   [c.tail() for c in children])  # fmt: skip
+    return {"out": out, "endpoint": endpoint, "design": design, "elapsed_s": elapsed,
+            "plant": json.loads(plant.stdout), "secrets": secrets}  # fmt: skip
+
+
+def test_the_example_imports_nothing_of_tubempc():
+    tree = ast.parse(EXAMPLE.read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, "a relative import"
+            imported.add(node.module.split(".")[0])
+    assert {"zenoh", "msgpack"} <= imported
+    assert imported - {"zenoh", "msgpack"} <= set(sys.stdlib_module_names), imported
+    assert len(EXAMPLE.read_text().splitlines()) <= 160  # about a page
+
+
+def test_the_loop_closed_on_every_step(outside_run):
+    plant = outside_run["plant"]
+    steps = plant["states"]
+    assert plant["steps"] == STEPS and len(steps) == STEPS + 1  # the last: the final state
+    assert [s["k"] for s in steps] == list(range(STEPS + 1))
+    assert plant["missed"] == 0 and all(s["status"] == "ok" for s in steps[:-1])
+    # the controller's own account, recorded: one command per step, each answering its k, of
+    # this run (the plant's nonce), and nothing else on the command key
+    rec = load_recording(outside_run["out"] / "run.mcap")
+    cmds = rec.robots[AGENT].commands
+    assert all(isinstance(c, m.SystemCommand) for c in cmds)
+    assert [c.k for c in cmds] == list(range(STEPS))
+    assert {c.run for c in cmds} == {plant["run"]}
+    assert [c.u[0] for c in cmds] == [s["u"][0] for s in steps[:-1]]
+    # every state the plant published decodes as tubempc's SystemState, bit for bit its x
+    states = rec.robots[AGENT].run_states()
+    assert sorted(states) == list(range(STEPS + 1))
+    assert all(np.array_equal(states[s["k"]].x, s["x"]) for s in steps)
+    assert states[STEPS].status == "done"
+    # the plant's record of the command it applied is tubempc's command_digest of it
+    for k in range(1, STEPS + 1):
+        assert states[k].applied == m.command_digest(cmds[k - 1])
+
+
+def test_no_state_or_input_violation(outside_run):
+    system = load_system("lpv2")
+    steps = outside_run["plant"]["states"]
+    x = np.array([s["x"] for s in steps])
+    u = np.array([s["u"] for s in steps[:-1]])
+    assert all(system.X.contains(xk) for xk in x)
+    assert all(system.U.contains(uk, tol=1e-9) for uk in u)
+    assert outside_run["plant"]["violations"] == {"state": 0, "input": 0}
+
+
+def test_the_inputs_are_the_in_process_controller_s(outside_run):
+    """The controller service computed exactly what SystemController computes here from the
+    same states (msgpack carries float64 exactly)."""
+    spec = SystemSpec(load_system("lpv2"), steps=STEPS)
+    ctrl = spec.make_controller("online", load_artefact(outside_run["design"]))
+    du = []
+    for s in outside_run["plant"]["states"][:-1]:
+        obs = SystemObservation(k=s["k"], x=np.array(s["x"]), theta=np.array(s["theta"]))
+        du.append(abs(ctrl.step(obs).u[0] - s["u"][0]))
+    assert max(du) <= 1e-9, max(du)
+
+
+def test_without_credentials_the_plant_does_not_reach_the_secured_router(outside_run, tmp_path):
+    """Nothing of the run is up any more; a fresh router with the same secrets: the plant
+    without its credentials gives up (exit != 0) within its --wait, publishing nothing."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = ServiceProcess("router2", service_argv(
+        "router", "--config", str(outside_run["secrets"] / "router.json"), "--listen",
+        endpoint), tmp_path)  # fmt: skip
+    try:
+        plant = subprocess.run(
+            [sys.executable, str(EXAMPLE), "--connect", endpoint, "--steps", "3", "--wait", "3"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    finally:
+        router.stop()
+    assert plant.returncode != 0
