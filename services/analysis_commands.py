@@ -37,14 +37,36 @@ def _load(args):
             f"{rep.messages} messages spanning {run.duration_s:.3f} s, up to the last complete "
             f"chunk; lost: {lost}",
         )
-    if getattr(args, "scenario", None) and run.scenario is None:
+    if getattr(args, "scenario", None) and getattr(args, "system", None):
+        from tubempc.errors import TubeMPCError
+
+        raise TubeMPCError("give either --system or --scenario, not both")
+    if getattr(args, "scenario", None) and not run.described:
         from tubempc.scenario import load_scenario
 
         run.scenario = load_scenario(args.scenario)
-    if run.scenario is None:
-        _warn(args.command, "no run info in the recording: metrics need its scenario "
-              "(give --scenario NAME)")  # fmt: skip
+    if getattr(args, "system", None) and not run.described:
+        _assume_system(args, run)
+    if not run.described:
+        _warn(args.command, "no run info in the recording: metrics need what it ran (give "
+              "--system FILE for a system's run, --scenario NAME for the robot's)")  # fmt: skip
     return run
+
+
+def _assume_system(args, run) -> None:
+    """``--system FILE``: a recording without a run announcement (a plant of one's own) read
+    as a run of that system, for as many steps as its states hold (seed 0: a plant of one's
+    own draws its disturbance itself)."""
+    from tubempc.systems import load_system
+
+    system = load_system(args.system)
+    steps = max((s.k for r in run.robots.values() for s in r.states), default=0)
+    if steps >= 1:
+        system = system.for_run(steps=steps)
+    unsure = run.assume_system(system)
+    if unsure:
+        _warn(args.command, f"no single run nonce in the states of {', '.join(sorted(unsure))}: "
+              "their steps are read from the commands' own account")  # fmt: skip
 
 
 def cmd_analyze(args) -> int:
@@ -186,12 +208,16 @@ def add_subcommands(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="write analysis.json, metrics.json and figures")
     p.add_argument("--report", metavar="FILE", help="also write the HTML report")
     p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
+                   "run info (a plant of one's own): a file, a shipped name or module:function")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("report", help="one self-contained HTML page about a recording")
     p.add_argument("recording", metavar="RUN.mcap")
     p.add_argument("-o", "--output", required=True, metavar="FILE.html")
     p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
+                   "run info (a plant of one's own): a file, a shipped name or module:function")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("replay", help="publish a recording onto Zenoh, or --check it offline")

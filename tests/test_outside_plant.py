@@ -169,3 +169,28 @@ def test_without_credentials_the_plant_does_not_reach_the_secured_router(outside
     finally:
         router.stop()
     assert plant.returncode != 0
+
+
+def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
+    """A plant of one's own announces no run: ``analyze --system`` reads it as lpv2's, from
+    the plant's own record (its states, the commands its ``applied`` digests name)."""
+    path = str(outside_run["out"] / "run.mcap")
+    analyze = [sys.executable, "-m", "services", "analyze", path, "--json"]
+    bare = subprocess.run(analyze, capture_output=True, text=True, timeout=120)
+    assert bare.returncode == 0 and "give --system FILE" in bare.stderr
+    assert json.loads(bare.stdout)["metrics"] is None  # it does not know what ran
+    proc = subprocess.run([*analyze, "--system", "lpv2"], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    met = json.loads(proc.stdout)["metrics"]
+    assert met["system"] == "lpv2" and met["steps"] == STEPS
+    assert met["constraint_violations"] == {"state": 0, "input": 0, "any": 0}
+    assert met["fallback_steps"] == 0 and met["feasible_start"]
+    # the same arrays as the plant's own account
+    run = load_recording(path)
+    assert run.assume_system(load_system("lpv2").for_run(steps=STEPS)) == []
+    rec = run.system_run(AGENT)
+    steps = outside_run["plant"]["states"]
+    assert np.array_equal(rec.x, np.array([s["x"] for s in steps]))
+    assert np.array_equal(rec.u, np.array([s["u"] for s in steps[:-1]]))
+    assert list(rec.status) == ["ok"] * STEPS

@@ -434,6 +434,25 @@ class RunLog:
         """Does the record say what the run was (a scenario or a system)? Metrics need it."""
         return self.scenario is not None or self.system is not None
 
+    def assume_system(self, system: System, seed: int = 0) -> list[str]:
+        """Read a recording without a run announcement (a plant of one's own publishes no
+        RunInfo) as a run of ``system``: its metrics, figures and report then work as for an
+        announced run. Each agent's run is the nonce its states carry if they all carry one
+        and the same (the plant's record of the command it applied is then used); returns the
+        agents for which they do not (no nonce, or several runs on one key: their commands'
+        own account is used instead). A recording that announces its run is left as it is."""
+        if self.described:
+            return []
+        self.system, self.seed = system, int(seed)
+        unsure = []
+        for name, r in self.robots.items():
+            nonces = {s.run for s in r.states}
+            if r.run or (len(nonces) == 1 and "" not in nonces):
+                r.run = r.run or nonces.pop()
+            else:
+                unsure.append(name)
+        return unsure
+
     def system_run(self, agent: str) -> SystemRun:
         """The plant's record of one agent of a system as a
         :class:`~tubempc.systems.SystemRun` (what ``simulate --system`` returns): ``x`` the
