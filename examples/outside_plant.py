@@ -82,6 +82,7 @@ def main(argv=None):
         pub = session.declare_publisher(f"{base}/state", priority=zenoh.Priority.REAL_TIME,
                                         congestion_control=zenoh.CongestionControl.DROP)
         sub = session.declare_subscriber(f"{base}/cmd", on_cmd)
+        token = session.liveliness().declare_token("tubempc/alive/plant")  # presence
         deadline = time.monotonic() + args.wait  # the controller is up when its token is
         while not any(r.ok for r in session.liveliness().get("tubempc/alive/controller$*",
                                                              timeout=1.0)):
@@ -123,6 +124,7 @@ def main(argv=None):
             u_applied = [u]
             time.sleep(max(0.0, t_next - time.monotonic()))  # the machine's period
         sub.undeclare()
+        token.undeclare()
         time.sleep(0.1)  # let the last state leave
     finally:
         session.close()

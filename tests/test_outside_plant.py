@@ -194,3 +194,54 @@ def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
     assert np.array_equal(rec.x, np.array([s["x"] for s in steps]))
     assert np.array_equal(rec.u, np.array([s["u"] for s in steps[:-1]]))
     assert list(rec.status) == ["ok"] * STEPS
+
+
+def test_without_a_command_in_time_the_plant_applies_its_safe_input(tmp_path):
+    """A stand-in controller (this process, on an embedded insecure router) answers only the
+    odd steps: the plant waits --timeout for each even one, applies u = 0 there, and says so."""
+    import threading
+
+    from services import router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=router.main, args=(bus.make_config(
+        "router", listen=[endpoint]),), kwargs={"stop_event": stop, "ready_event": ready},
+        daemon=True)  # fmt: skip
+    thread.start()
+    assert ready.wait(30)
+    answered = []
+    try:
+        with bus.open_session(bus.make_config("client", [endpoint])) as session:
+            pub = bus.command_publisher(session, AGENT)
+
+            def on_state(sample):
+                st = m.decode(bytes(sample.payload), m.SystemState)
+                if st.k % 2 and st.status == "ok" and st.k not in answered:
+                    answered.append(st.k)
+                    bus.put_message(pub, m.SystemCommand(
+                        robot=AGENT, seq=len(answered), stamp_ns=time.time_ns(), k=st.k,
+                        u=np.array([0.5]), status="ok", step_time_ms=0.0, design_hash="",
+                        run=st.run))  # fmt: skip
+
+            sub = session.declare_subscriber(f"tubempc/{AGENT}/state", on_state)
+            token = bus.declare_alive(session, "controller")
+            t0 = time.monotonic()
+            plant = subprocess.run(
+                [sys.executable, str(EXAMPLE), "--connect", endpoint, "--steps", "6",
+                 "--timeout", "0.3", "--resend", "0.1", "--wait", "30", "--json"],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            elapsed = time.monotonic() - t0
+            token.undeclare()
+            sub.undeclare()
+    finally:
+        stop.set()
+        thread.join(10)
+    assert plant.returncode == 1, plant.stderr  # it ran, but not every step had its command
+    run = json.loads(plant.stdout)
+    steps = run["states"][:-1]
+    assert run["missed"] == 3 and answered == [1, 3, 5]
+    assert [s["status"] for s in steps] == ["missed", "ok"] * 3
+    assert [s["u"] for s in steps] == [[0.0], [0.5]] * 3
+    assert 3 * 0.3 <= elapsed < 30  # it waited its timeout for each unanswered step, no more
