@@ -38,7 +38,9 @@ class EventLog:
         self._pub = bus.events_publisher(session, service)
         self._seq = 0
 
-    def __call__(self, kind: str, text: str = "") -> None:
+    def make(self, kind: str, text: str = "") -> m.Event:
+        """The next event of this service (its sequence number taken), not published: for a
+        service that records it itself (the recorder's last one)."""
         msg = m.Event(
             seq=self._seq,
             stamp_ns=time.time_ns(),
@@ -47,6 +49,10 @@ class EventLog:
             text=text[: m.MAX_TEXT_LEN],
         )
         self._seq += 1
+        return msg
+
+    def __call__(self, kind: str, text: str = "") -> None:
+        msg = self.make(kind, text)
         try:
             bus.put_message(self._pub, msg)
         except Exception:  # noqa: BLE001 - an event must never take the service down

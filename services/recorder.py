@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from services import bus
-from services.common import Heartbeat
+from services.common import EventLog, Heartbeat, add_zenoh_arguments, config_from_args
 from tubempc import keys
 from tubempc import messages as m
 from tubempc import recording as rec
@@ -467,22 +467,12 @@ def _record(
         heart = Heartbeat(session, service)
         writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4), beat=heart.beat)
         writer.start()
-        events = bus.events_publisher(session, service)
-        seq = iter(range(2**62))
-
-        def event(kind: str, text: str) -> m.Event:
-            return m.Event(
-                seq=next(seq),
-                stamp_ns=time.time_ns(),
-                service=service,
-                kind=kind,
-                text=text[: m.MAX_TEXT_LEN],
-            )
+        log = EventLog(session, service)
 
         token = None
         try:
             token = bus.declare_alive(session, service)
-            bus.put_message(events, event("started", f"recording {key_expr} to {stats.paths[0]}"))
+            log("started", f"recording {key_expr} to {stats.paths[0]}")
             if ready_event is not None:
                 ready_event.set()
             reported_drops = reported_conflicts = 0
@@ -492,13 +482,13 @@ def _record(
                 if writer.run_info_conflicts > reported_conflicts:
                     reported_conflicts = writer.run_info_conflicts
                     text = f"{reported_conflicts} run info(s) other than the first recorded"
-                    bus.put_message(events, event("run_info_conflict", text))
+                    log("run_info_conflict", text)
                 if intake.dropped > reported_drops:
                     n, reported_drops = intake.dropped - reported_drops, intake.dropped
                     with intake._lock:
                         worst = intake.dropped_per_key.most_common(3)
                     text = json.dumps({"dropped": n, "total": reported_drops, "keys": dict(worst)})
-                    bus.put_message(events, event("dropped", text))
+                    log("dropped", text)
         finally:
             subscriber.undeclare()
             stats.received, stats.dropped = intake.received, intake.dropped
@@ -509,7 +499,7 @@ def _record(
             if writer.is_alive():
                 # The last record of the file: the intake counts (the subscriber is gone).
                 counts = {"received": stats.received, "dropped": stats.dropped}
-                last = event("stopping", json.dumps(counts, sort_keys=True))
+                last = log.make("stopping", json.dumps(counts, sort_keys=True))
                 intake.queue.put((keys.events(service), m.encode(last), None, time.time_ns()))
                 intake.queue.put(_STOP)
                 writer.join(timeout=120.0)
@@ -533,7 +523,7 @@ def _record(
                     {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
                 )
                 try:
-                    bus.put_message(events, event("stopped" if stats.clean else "error", text))
+                    log("stopped" if stats.clean else "error", text)
                 finally:
                     if token is not None:
                         token.undeclare()
@@ -593,13 +583,10 @@ def from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 def _standalone(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__)
-    parser.add_argument("--mode", choices=("peer", "client", "router"), default=None)
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    parser.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 config")
     add_arguments(parser)
+    add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    conf = bus.make_config(args.mode, args.connect, args.listen, args.config)
+    conf = config_from_args(args)
     try:
         stats = main(conf, **from_args(args))
     except RecordingError as exc:
