@@ -108,3 +108,19 @@ def test_a_fleet_of_agents_shared_by_two_controller_processes(tmp_path):
     sim = simulate_system(load_system("lpv2"), steps=25, seed=SEED)  # agent 0's disturbances
     assert _comparable(per["a0"]) == _comparable(sim.metrics())
     assert per["a1"]["max_abs_state"] != per["a0"]["max_abs_state"]  # its own stream
+
+
+def test_export_of_a_system_recording(lpv2_demo, tmp_path):
+    import csv
+
+    out, _ = lpv2_demo
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "export", str(out / "run.mcap"), "--format", "csv",
+         "--out", str(tmp_path / "csv")], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    with open(tmp_path / "csv" / "tubempc.a0.state.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    sim = simulate_system(load_system("lpv2"), steps=STEPS, seed=SEED)
+    x = np.array([[float(r["x_0"]), float(r["x_1"])] for r in rows])
+    assert np.array_equal(x, sim.x)  # every state, the final one included, exactly
