@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     from services import bus
-    from tubempc import keys
+    from tubempc.wire import keys
 
     key = keys.alive(args.service)
     conf = bus.make_config(

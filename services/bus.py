@@ -1,7 +1,7 @@
 """The Zenoh adapter: configuration, sessions, the QoS of each key, liveliness, stop signals.
 
 The only module of the project that imports ``zenoh``. Thin on purpose: key expressions come
-from :mod:`tubempc.keys`, payloads from :mod:`tubempc.messages`; the QoS table below is
+from :mod:`tubempc.wire.keys`, payloads from :mod:`tubempc.wire.messages`; the QoS table below is
 explained in ``docs/wire.md``.
 
 Rule of the table: every publication uses congestion control ``DROP``. With ``BLOCK`` a
@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.errors import ScenarioError
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 __all__ = [
     "QoS",
@@ -92,7 +92,7 @@ QOS: dict[str, QoS] = {
     # Replies of the design queryable (used by Query.reply and Session.get).
     "design": QoS(zenoh.Priority.DATA_HIGH, _DROP, express=False),
 }
-"""QoS per key kind (:func:`tubempc.keys.kind_of`); see ``docs/wire.md``."""
+"""QoS per key kind (:func:`tubempc.wire.keys.kind_of`); see ``docs/wire.md``."""
 
 
 PROTOCOLS = frozenset(

@@ -14,8 +14,8 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
-from tubempc import messages as m
 from tubempc.errors import ScenarioError
+from tubempc.wire import messages as m
 
 from . import bus
 
@@ -31,7 +31,7 @@ __all__ = [
 
 
 class EventLog:
-    """Publishes :class:`~tubempc.messages.Event` records of one service, in sequence."""
+    """Publishes :class:`~tubempc.wire.messages.Event` records of one service, in sequence."""
 
     def __init__(self, session, service: str):
         self.service = service
@@ -70,7 +70,7 @@ looks like from outside (tests of the heartbeat supervision)."""
 
 class Heartbeat:
     """A service's application heartbeat: :meth:`beat` from the service's own loop publishes a
-    :class:`~tubempc.messages.Heartbeat` on ``tubempc/beat/<service>`` once per ``period_s``.
+    :class:`~tubempc.wire.messages.Heartbeat` on ``tubempc/beat/<service>`` once per ``period_s``.
     A loop that is stuck stops beating although Zenoh's threads keep the session's lease (and
     the liveliness token) alive: the launcher restarts such a service (``docs/reliability.md``).
     """

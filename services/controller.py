@@ -26,14 +26,14 @@ import threading
 import time
 from pathlib import Path
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
 from tubempc.loop.spec import RunSpec, as_spec, spec_from_run_info
 from tubempc.scenario import Scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import EventLog, Heartbeat
@@ -43,7 +43,7 @@ __all__ = ["ControllerStats", "fetch_artefact", "await_run", "main"]
 SERVICE = "controller"
 PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
 """The liveliness tokens of the plant(s) this controller watches (``peer_lost`` Events)."""
-_log = logging.getLogger("tubempc.controller")
+_log = logging.getLogger("tubempc.tube_mpc")
 REPORT_S = 0.5
 """Shortest interval between two ``rejected`` Events / log lines [s]."""
 

@@ -9,11 +9,11 @@ import threading
 import time
 from pathlib import Path
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.artefact import cached_design, save, to_bytes
 from tubempc.loop.spec import RunSpec, as_spec
 from tubempc.scenario import Scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import BEAT_PERIOD_S, EventLog, Heartbeat

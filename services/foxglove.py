@@ -32,8 +32,6 @@ from typing import Any
 
 import foxglove
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.analysis.scene import (
     LOG,
     LOG_TOPIC,
@@ -46,6 +44,8 @@ from tubempc.analysis.scene import (
 )
 from tubempc.errors import MessageError
 from tubempc.scenario import Scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import EventLog

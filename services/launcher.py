@@ -29,8 +29,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tubempc import keys
-from tubempc import messages as m
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import EventLog, ServiceProcess, read_credentials

@@ -53,8 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc import keys
-from tubempc import messages as m
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import ServiceProcess, wait_for_services

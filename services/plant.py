@@ -31,13 +31,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
 from tubempc.loop.spec import RunSpec, as_spec
 from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 from . import bus
 from .common import EventLog, Heartbeat, wait_for_services

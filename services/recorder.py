@@ -6,9 +6,9 @@ Recipe
        (``key_max_bytes``): a sample that would overflow a bound is dropped and counted, per
        key (``dropped_per_key``), so a flood of large payloads on one key neither grows the
        recorder's memory past its bound nor crowds out the other keys.
-    2. A writer thread validates each payload (:func:`tubempc.messages.decode` with the type
+    2. A writer thread validates each payload (:func:`tubempc.wire.messages.decode` with the type
        its key implies, and the robot/service in the payload must match the key) and
-       writes it with :class:`tubempc.recording.RotatingRecorder`: one channel per key,
+       writes it with :class:`tubempc.wire.recording.RotatingRecorder`: one channel per key,
        message encoding ``msgpack``, log time = receive time, publish time = the Zenoh
        timestamp if the sample has one, else the payload's ``stamp_ns``. A refused sample is
        kept on the ``/_invalid`` channel (its key, the reason, its first 64 KiB) and counted.
@@ -38,10 +38,10 @@ from typing import Any
 
 from services import bus
 from services.common import EventLog, Heartbeat, add_zenoh_arguments, config_from_args
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.errors import MessageError, RecordingError
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 __all__ = ["RecorderStats", "main", "add_arguments", "from_args", "stats_path_for"]
 

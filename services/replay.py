@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc import keys
 from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
 from tubempc.errors import ArtefactError, MessageError, RecordingError
-from tubempc.recording import INVALID_TOPIC, read_messages
+from tubempc.wire import keys
+from tubempc.wire.recording import INVALID_TOPIC, read_messages
 
 __all__ = ["ReplayStats", "check", "main", "select_messages"]
 

@@ -12,11 +12,11 @@ import pytest
 
 from services import analysis_commands
 from services.launcher import DemoOptions, run_demo
-from tubempc import messages as m
 from tubempc.analysis import load
 from tubempc.analysis.load import check_recording, topic_matches
 from tubempc.analysis.report import render_html, text_report, write_report
 from tubempc.errors import RecordingError
+from tubempc.wire import messages as m
 
 
 def _cli(*args, timeout=120):
@@ -196,8 +196,8 @@ def test_analyze_report_flag_and_python_api(demo, tmp_path):
 
 def test_multi_robot_summary_and_figures_from_a_synthetic_recording(tmp_path):
     """Several robots, a skipped step and a fallback: the summary reports them."""
-    from tubempc.recording import RecordingWriter
     from tubempc.scenario import load_scenario
+    from tubempc.wire.recording import RecordingWriter
 
     scenario = load_scenario("smoke")
     path = tmp_path / "syn.mcap"
@@ -263,8 +263,8 @@ def test_cli_wiring_is_present():
 def _fleet_recording(path, robots, worst, steps=6, unanswered=()):
     """A synthetic recording of ``robots`` (no diagnostics); ``worst`` tracks 20x worse; the
     steps ``unanswered`` of every robot get no command."""
-    from tubempc.recording import RecordingWriter
     from tubempc.scenario import load_scenario
+    from tubempc.wire.recording import RecordingWriter
 
     scenario = load_scenario("smoke")
     t0 = time.time_ns()
@@ -333,10 +333,10 @@ def _lying_recording(path):
 
     import numpy as np
 
-    from tubempc import keys
-    from tubempc import recording as rec
     from tubempc.robot.error import tracking_error
     from tubempc.scenario import build_reference, load_scenario
+    from tubempc.wire import keys
+    from tubempc.wire import recording as rec
 
     smoke = load_scenario("smoke")
     ref = build_reference(smoke)

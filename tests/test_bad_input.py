@@ -26,14 +26,14 @@ from services import plant as plant_service
 from services import recorder as recorder_service
 from services.design import compute_once
 from services.launcher import free_port, service_argv
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.analysis.load import load
 from tubempc.controllers import make_controller
 from tubempc.feasibility import StartOutsideWarning
 from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 from tubempc.sim import Plant, run_loop, simulate
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 FUZZ_EXAMPLES = 150
 BLOCK = zenoh.CongestionControl.BLOCK  # the fuzzer's own puts: delivered, not dropped
@@ -395,7 +395,7 @@ def test_start_outside_the_feasible_set_uses_the_fallback_within_track_limits():
     with pytest.warns(StartOutsideWarning, match="outside the feasible set"):
         result = simulate(far, "online")
     met = result.metrics(far)
-    assert result.status[0] == "local_gain"  # the documented fallback (tubempc.controller)
+    assert result.status[0] == "local_gain"  # the documented fallback (tubempc.tube_mpc)
     assert met["fallback_steps"] >= 1 and met["infeasible_steps"] >= 1  # counted
     assert met["constraint_violations"]["track_velocity"] == 0
     assert np.all(np.abs(result.V_applied) <= smoke.robot.v_track_max + 1e-12)

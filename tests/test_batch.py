@@ -8,11 +8,10 @@ the same inputs (to the QP tolerance), including the robots that fail.
 import numpy as np
 import pytest
 
-from tubempc.controller import BatchTubeMPC, OnlineTubeMPC
 from tubempc.controllers import make_controller
 from tubempc.controllers.base import Observation
 from tubempc.controllers.fleet import FleetStepper
-from tubempc.controllers.tube_mpc import OnlineTubeController, step_online_batch, tube_config
+from tubempc.controllers.robot import OnlineTubeController, step_online_batch, tube_config
 from tubempc.errors import DimensionError
 from tubempc.mpc import BatchNominalMPC, NominalMPC
 from tubempc.robot.design import design_for
@@ -20,6 +19,7 @@ from tubempc.robot.error import A_matrix
 from tubempc.scenario import build_reference, load_scenario
 from tubempc.sets import Polytope
 from tubempc.tube import TubeW, batch_offsets, gain_operator, reachable_tube, tightened_offsets
+from tubempc.tube_mpc import BatchTubeMPC, OnlineTubeMPC
 
 
 @pytest.fixture(scope="module")
@@ -323,9 +323,9 @@ def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, kno
     from services import bus
     from services import controller as controller_service
     from services.launcher import free_port
-    from tubempc import keys
-    from tubempc import messages as m
     from tubempc.artefact import save
+    from tubempc.wire import keys
+    from tubempc.wire import messages as m
 
     sc, art = robot
     art_path = tmp_path / "design.json"

@@ -12,10 +12,10 @@ import pytest
 from foxglove_proto import decode
 from mcap.reader import make_reader
 
-from tubempc import messages as m
 from tubempc.analysis.export import csv_name, export_csv, export_foxglove
-from tubempc.recording import INVALID_TOPIC, RecordingWriter, encode_invalid, read_decoded
 from tubempc.scenario import load_scenario
+from tubempc.wire import messages as m
+from tubempc.wire.recording import INVALID_TOPIC, RecordingWriter, encode_invalid, read_decoded
 
 
 @pytest.fixture

@@ -26,11 +26,11 @@ from services import controller as controller_service
 from services import plant as plant_service
 from services.design import compute_once
 from services.launcher import DemoOptions, Fault, free_port, recording_parts, run_demo, service_argv
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.analysis.load import load
 from tubempc.scenario import load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 pytestmark = pytest.mark.network
 

@@ -10,11 +10,11 @@ import pytest
 from foxglove_proto import decode
 from mcap.reader import make_reader
 
-from tubempc import messages as m
 from tubempc.analysis.export import export_foxglove
 from tubempc.analysis.layout import SHIPPED, foxglove_layout, plot_paths
-from tubempc.recording import RecordingWriter
 from tubempc.scenario import load_scenario
+from tubempc.wire import messages as m
+from tubempc.wire.recording import RecordingWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 PATH = re.compile(r"^(?P<topic>[A-Za-z0-9_/-]+)\.(?P<field>[A-Za-z_][A-Za-z0-9_]*)"

@@ -165,8 +165,8 @@ def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
 
 
 def test_the_converter_keeps_the_message_it_decoded():
-    from tubempc import messages as m
     from tubempc.analysis.scene import SceneConverter
+    from tubempc.wire import messages as m
 
     conv = SceneConverter()
     st = m.State(robot="r0", seq=7, stamp_ns=1, k=0, t=0.0, pose=[0, 0, 0],

@@ -1,12 +1,12 @@
-"""tubempc.keys: build/parse round trips, refusal of bad ids and foreign keys."""
+"""tubempc.wire.keys: build/parse round trips, refusal of bad ids and foreign keys."""
 
 from __future__ import annotations
 
 import pytest
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.errors import MessageError
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 
 @pytest.mark.parametrize("robot", ["r1", "robot_07", "A-b_c", "x" * 64, "0"])
@@ -138,7 +138,7 @@ def test_foreign_keys_refused(key):
 
 
 def test_heartbeat_keys():
-    from tubempc import messages as m
+    from tubempc.wire import messages as m
 
     assert keys.beat("controller0") == "tubempc/beat/controller0"
     assert keys.kind_of("tubempc/beat/recorder") == "beat"

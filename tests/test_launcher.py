@@ -16,13 +16,13 @@ import pytest
 
 from services import replay
 from services.launcher import DemoOptions, Fault, recording_parts, run_demo, service_argv
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.analysis.load import load
 from tubempc.errors import ArtefactError
-from tubempc.recording import RecordingWriter
 from tubempc.scenario import load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
+from tubempc.wire.recording import RecordingWriter
 
 # ------------------------------------------------------------------------ synthetic parts
 

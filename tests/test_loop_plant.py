@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.loop.plant import CommandInbox, CommandPolicy
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 
 def _cmd(k, V=(0.5, 0.4), run="abcd", robot="r0"):

@@ -9,13 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.controllers import make_controller
 from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.loop.spec import RobotSpec
 from tubempc.robot.design import design_for
 from tubempc.scenario import build_reference, load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tubempc import keys
-from tubempc import messages as m
 from tubempc.artefact import cached_design
 from tubempc.controllers.system import SystemController, SystemObservation
 from tubempc.errors import MessageError, SystemFileError
@@ -18,6 +16,8 @@ from tubempc.loop.spec import RobotSpec, SystemSpec, as_spec, spec_from_descript
 from tubempc.scenario import build_reference, load_scenario
 from tubempc.systems import load_system, simulate_system
 from tubempc.systems.portable import from_portable, to_portable
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""tubempc.messages: round trips, strict validation, and fuzzing of decode."""
+"""tubempc.wire.messages: round trips, strict validation, and fuzzing of decode."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tubempc import messages as m
 from tubempc.errors import MessageError
+from tubempc.wire import messages as m
 
 
 def _state(**over):

@@ -20,10 +20,10 @@ from mcap.stream_reader import StreamReader
 
 from services import bus
 from services import recorder as recorder_service
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.errors import MessageError
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 
 def _free_port() -> int:

@@ -15,10 +15,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.errors import MessageError, RecordingError
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 
 def _state(robot: str, i: int) -> m.State:
@@ -191,7 +191,7 @@ def test_killed_writer_process(tmp_path):
     code = textwrap.dedent(
         f"""
         import sys, time
-        from tubempc import messages as m, keys, recording as rec
+        from tubempc.wire import keys, messages as m, recording as rec
         w = rec.RecordingWriter({str(path)!r}, flush_interval_s=0.1)
         w.start()
         i = 0

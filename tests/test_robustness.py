@@ -21,11 +21,11 @@ from services import controller as controller_service
 from services import plant as plant_service
 from services import recorder as recorder_service
 from services.launcher import free_port
-from tubempc import keys
-from tubempc import messages as m
-from tubempc import recording as rec
 from tubempc.errors import MessageError, RecordingError
 from tubempc.scenario import load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 CLI_TIMEOUT_S = 60
 

@@ -32,7 +32,7 @@ import pytest
 import zenoh
 
 from services.launcher import free_port, service_argv
-from tubempc import messages as m
+from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
 

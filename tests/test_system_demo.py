@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from services.launcher import DemoOptions, run_demo
-from tubempc import messages as m
 from tubempc.analysis.load import load
 from tubempc.systems import load_system, simulate_system
+from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import secrets
 from collections.abc import Iterable
 
-from . import keys
+from .wire import keys
 
 __all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "dictionary_text"]
 

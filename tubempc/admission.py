@@ -1,6 +1,6 @@
 """Which steps of a run a service acts on: the run's own bounds on the step index ``k``.
 
-:func:`tubempc.messages.decode` checks a message against the schema (types, shapes, finite,
+:func:`tubempc.wire.messages.decode` checks a message against the schema (types, shapes, finite,
 magnitudes). A schema-valid ``k`` can still be absurd for this run: beyond its last step, or
 far ahead of the step in progress (one such state used to make the controller skip every real
 state for the rest of the run). :class:`StepFilter` is the controller's step rule, per robot:
@@ -47,7 +47,7 @@ class _Track:
 @dataclass
 class StepFilter:
     """The step rule of one controller (module docstring). ``max_k``: the run's last step
-    (``None``: no upper bound but :data:`tubempc.messages.MAX_STEP`)."""
+    (``None``: no upper bound but :data:`tubempc.wire.messages.MAX_STEP`)."""
 
     max_k: int | None = None
     max_jump: int = MAX_STEP_JUMP

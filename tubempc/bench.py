@@ -4,7 +4,7 @@ Everything is measured in one process and one run, on the robot's matrices (``A_
 random reference velocities in Γ and slip estimates in the design range, the box ``W``, the state
 box ``E``, the designed ``Ω``, and ``U_k`` from :mod:`tubempc.robot.inputs` with its 4 normals):
 
-1. ``online_step_ms``: :meth:`tubempc.controller.OnlineTubeMPC.step` (gain (23), tube (24),
+1. ``online_step_ms``: :meth:`tubempc.tube_mpc.OnlineTubeMPC.step` (gain (23), tube (24),
    tightening (26), (27), (31), QP (28)-(31)), warm (the first solve is excluded), in closed loop
    with the error system and disturbances in ``W``; median and p99 per horizon.
 2. ``tube_ms``: gains + reachable sets + tightened and terminal offsets alone.
@@ -22,7 +22,7 @@ box ``E``, the designed ``Ω``, and ``U_k`` from :mod:`tubempc.robot.inputs` wit
    Clarabel on the same QPs (set up once and updated in place), with the largest difference of
    their solutions (``qp_max_diff``; the run fails if any exceeds 1e-4).
 6. ``fleet_step_us``: per-robot µs of stepping ``M`` robots' online controllers one by one
-   against one batch (:func:`tubempc.controllers.tube_mpc.step_online_batch`: one tube
+   against one batch (:func:`tubempc.controllers.robot.step_online_batch`: one tube
    computation and one block-diagonal QP), at N = 3 and 10, with the ratio and ``max_dV``,
    the largest difference of their commands.
 7. ``design_ms``: the offline LMI (18) and the terminal set Ω (25).
@@ -159,8 +159,8 @@ class _Loop:
     are active, not just the origin). ``run(count)`` continues the loop and records times."""
 
     def __init__(self, data: _Data, N: int, warmup: int = 5):
-        from .controller import OnlineTubeMPC
-        from .controllers.tube_mpc import tube_config
+        from .controllers.robot import tube_config
+        from .tube_mpc import OnlineTubeMPC
 
         self.data, self.N = data, N
         self.cfg = tube_config(data.s, data.art, N)
@@ -560,14 +560,14 @@ def _design_times(scenario, reps: int) -> dict:
 def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict:
     """Per-robot cost of stepping ``M`` robots: one by one against one batch (same run).
 
-    The robot controllers of :func:`tubempc.controllers.tube_mpc.step_online_batch`, fed the
+    The robot controllers of :func:`tubempc.controllers.robot.step_online_batch`, fed the
     same observations (``M`` robots at random points of the reference), interleaved rep by
     rep; ``max_dV`` is the largest difference of the commands.
     """
-    from .controller import BatchTubeMPC
     from .controllers.base import Observation
-    from .controllers.tube_mpc import OnlineTubeController, step_online_batch
+    from .controllers.robot import OnlineTubeController, step_online_batch
     from .scenario import build_reference
+    from .tube_mpc import BatchTubeMPC
 
     ref = build_reference(scenario)
     T = ref.pose.shape[0] - N - 1

@@ -55,7 +55,7 @@ class FeasibleSet:
 
 def nominal_constraints(ctrl, A_seq, hu_seq):
     """``(G_x, G_g, h)`` of the nominal MPC's constraints at one step of ``ctrl``
-    (an :class:`tubempc.controller.OnlineTubeMPC`), with its exact tightened offsets."""
+    (an :class:`tubempc.tube_mpc.OnlineTubeMPC`), with its exact tightened offsets."""
     A_seq = np.asarray(A_seq, float)
     hu_seq = np.asarray(hu_seq, float)
     N, n, m = ctrl.N, ctrl.n, ctrl.m

@@ -10,7 +10,7 @@ Problem at step k, over the nominal system (3) with the tightened sets of :mod:`
 
 ``c_i`` are known offsets (zero when the nominal state is the measured one, as in the paper's
 ``R_k = {0}``; ``Φ_i x̄_k`` when a propagated nominal state is kept, see
-:mod:`tubempc.controller`). Only vectors and the dynamics' numbers change between steps, so the
+:mod:`tubempc.tube_mpc`). Only vectors and the dynamics' numbers change between steps, so the
 solver is set up once and updated in place (PIQP's allocation-free ``update``).
 
 Two formulations, same optimum (tested against each other):

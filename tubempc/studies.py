@@ -402,7 +402,7 @@ def offline_bound_sweep(
     (``largest_feasible_N[f]``: the largest N such that every horizon up to N is feasible; 0 if
     none).
     """
-    from .controllers.tube_mpc import OfflineTubeController, offline_bounding_set
+    from .controllers.robot import OfflineTubeController, offline_bounding_set
 
     fractions = [float(f) for f in fractions]
     horizons = [int(N) for N in horizons]

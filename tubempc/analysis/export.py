@@ -2,15 +2,16 @@
 
 Recordings carry msgpack payloads, which neither Foxglove nor the mcap CLI decode. They do decode
 ``json`` messages with ``jsonschema`` schemas, so :func:`export_foxglove` rewrites every message as
-the JSON of its payload map (:meth:`tubempc.messages.Message.to_dict`; the same fields, arrays as
-lists) under the schema of :func:`tubempc.messages.schema_json`, keeping topics, log times and
-metadata records, and adds the 3-D scene in Foxglove's own schemas
+the JSON of its payload map (:meth:`~tubempc.wire.messages.Message.to_dict`; the same fields,
+arrays as lists) under the schema of :func:`tubempc.wire.messages.schema_json`, keeping topics,
+log times and metadata records, and adds the 3-D scene in Foxglove's own schemas
 (:mod:`tubempc.analysis.scene`, the same conversion as the live ``tubempc foxglove`` service),
 written with the ``foxglove-sdk`` MCAP writer. :func:`export_csv` writes one file per channel,
 arrays flattened into columns (``pose_0, pose_1, pose_2``).
 
-Both read the source linearly (:func:`tubempc.recording.read_messages`), so a truncated recording
-exports up to its last complete chunk; the returned :class:`ExportResult` carries the read report.
+Both read the source linearly (:func:`~tubempc.wire.recording.read_messages`), so a truncated
+recording exports up to its last complete chunk; the returned :class:`ExportResult` carries the
+read report.
 """
 
 from __future__ import annotations
@@ -23,9 +24,15 @@ import os
 from pathlib import Path
 
 from .. import __version__
-from .. import messages as m
 from ..errors import MessageError, RecordingError
-from ..recording import INVALID_SCHEMA, INVALID_TOPIC, ReadReport, decode_invalid, read_messages
+from ..wire import messages as m
+from ..wire.recording import (
+    INVALID_SCHEMA,
+    INVALID_TOPIC,
+    ReadReport,
+    decode_invalid,
+    read_messages,
+)
 from .load import check_recording, topic_matches
 
 __all__ = [
@@ -65,7 +72,7 @@ class ExportResult:
 
     paths : files written. messages : messages exported. skipped : messages left out because
     their payload did not decode (counted, never fatal). channels : topic → messages exported.
-    source : the :class:`~tubempc.recording.ReadReport` of the recording read.
+    source : the :class:`~tubempc.wire.recording.ReadReport` of the recording read.
     """
 
     paths: list[Path]

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import messages as m
 from ..errors import RecordingError, ScenarioError
-from ..recording import ReadReport, read_decoded
 from ..scenario import Scenario, build_reference, scenario_from_dict
 from ..systems.description import System
 from ..systems.run import SystemRun
+from ..wire import messages as m
+from ..wire.recording import ReadReport, read_decoded
 from .metrics import RunArrays, compute_metrics
 
 __all__ = [
@@ -57,7 +57,7 @@ class RobotLog:
 
     The truth is the plant's: with ``run`` known, only the states of that run count, and the
     command of a step is the one the plant says it applied (``State.applied`` of the next
-    state, :func:`tubempc.messages.command_digest`); every other command is not applied
+    state, :func:`tubempc.wire.messages.command_digest`); every other command is not applied
     (:meth:`not_applied`), whatever the controller or anyone else published. A version 1
     recording has no such record: the first command of each step is taken.
     """

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ScenarioError
-from ..keys import robot_order
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import build_reference
+from ..wire.keys import robot_order
 from .drawing import draw_box, draw_polygon, new_figure, png_bytes, representative_step
 from .load import RunLog
 

@@ -59,10 +59,10 @@ import numpy as np
 from foxglove import channels as fch
 from foxglove import messages as fm
 
-from .. import messages as m
 from ..errors import MessageError, ScenarioError
-from ..recording import INVALID_SCHEMA, INVALID_TOPIC
 from ..scenario import Scenario, build_reference, scenario_from_dict
+from ..wire import messages as m
+from ..wire.recording import INVALID_SCHEMA, INVALID_TOPIC
 
 __all__ = [
     "WORLD",

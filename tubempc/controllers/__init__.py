@@ -22,7 +22,7 @@ def make_controller(name: str, scenario, artefact=None, N: int | None = None, **
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(NAMES)}")
     if artefact is None:
         raise ValueError(f"the {name} tube MPC needs a design artefact")
-    from .tube_mpc import OfflineTubeController, OnlineTubeController
+    from .robot import OfflineTubeController, OnlineTubeController
 
     cls = OnlineTubeController if name == "online" else OfflineTubeController
     return cls(scenario, artefact, N, **kw)

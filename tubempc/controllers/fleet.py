@@ -2,7 +2,7 @@
 
 :class:`FleetStepper` takes the controllers and observations of the robots whose states
 arrived together and answers each. Online tube MPCs of one configuration are stepped as one
-batch (:func:`tubempc.controllers.tube_mpc.step_online_batch`: one tube computation and one
+batch (:func:`tubempc.controllers.robot.step_online_batch`: one tube computation and one
 block-diagonal QP for all of them); every other controller, and every robot of a group smaller
 than ``min_batch``, is stepped on its own. The answers are the same either way (to the QP
 tolerance), so batching is a matter of cost only.
@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from ..controller import BatchTubeMPC, OnlineTubeMPC
+from ..tube_mpc import BatchTubeMPC, OnlineTubeMPC
 from .base import Command, Controller, Observation
-from .tube_mpc import OnlineTubeController, step_online_batch
+from .robot import OnlineTubeController, step_online_batch
 
 __all__ = ["FleetStepper"]
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..artefact import DesignArtefact
-from ..controller import OnlineTubeMPC, StepResult, TubeMPCConfig
+from ..tube_mpc import OnlineTubeMPC, StepResult, TubeMPCConfig
 
 __all__ = ["SystemObservation", "SystemAnswer", "SystemController", "step_diagnostics"]
 
@@ -36,7 +36,7 @@ class SystemObservation:
 class SystemAnswer:
     """A system controller's answer: the input ``u (m,)`` to apply, ``du`` its deviation from
     the reference input (the tube MPC's (5)), ``status`` ("ok" or the fallback used),
-    ``flags`` (:attr:`tubempc.controller.StepResult.flags`), the step's time, the
+    ``flags`` (:attr:`tubempc.tube_mpc.StepResult.flags`), the step's time, the
     diagnostics."""
 
     k: int

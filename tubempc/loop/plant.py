@@ -12,8 +12,8 @@ and what it does when none came.
   periods; otherwise (and always in lockstep) a safe stop (the robot's ``V = 0``; a system's
   safe input, its reference input) until a command returns.
 
-Both serve any run: the robot's :class:`~tubempc.messages.Command` or a system's
-:class:`~tubempc.messages.SystemCommand` (``command_type``).
+Both serve any run: the robot's :class:`~tubempc.wire.messages.Command` or a system's
+:class:`~tubempc.wire.messages.SystemCommand` (``command_type``).
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import keys
-from .. import messages as m
+from ..wire import keys
+from ..wire import messages as m
 from .spec import RunSpec
 
 __all__ = ["CommandInbox", "CommandPolicy", "Decision"]

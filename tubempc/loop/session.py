@@ -8,7 +8,7 @@ process; what a state means and which messages answer it is the run's
 the payloads of a burst (:meth:`take`, into a dict of the newest state per robot), asks it for
 the steps to take (:meth:`plan`: a controller per robot, a reset after a gap, the
 observation), steps them (alone or as a batch) and turns each answer into its
-:class:`~tubempc.messages.Command` and :class:`~tubempc.messages.Diagnostics`
+:class:`~tubempc.wire.messages.Command` and :class:`~tubempc.wire.messages.Diagnostics`
 (:meth:`command`, then :meth:`diagnostics`). The rules:
 
 - a payload that does not decode as the run's state, whose robot is not its key's, whose
@@ -35,10 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import keys
-from .. import messages as m
 from ..admission import StepFilter
 from ..progress import EXTRA_STEPS_FACTOR
+from ..wire import keys
+from ..wire import messages as m
 from .spec import RunSpec
 
 __all__ = ["ControllerStats", "Step", "ControllerSession"]

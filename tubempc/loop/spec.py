@@ -1,9 +1,10 @@
 """What a run is about, for every floor of the loop: the robot of a scenario, or any system.
 
 A :class:`RunSpec` answers what the controller session, the plant, the design service and the
-analysis ask of a run: its messages (:class:`~tubempc.messages.State` /
-:class:`~tubempc.messages.Command` for the robot, :class:`~tubempc.messages.SystemState` /
-:class:`~tubempc.messages.SystemCommand` for a system), its design problem, its controllers, the
+analysis ask of a run: its messages (:class:`~tubempc.wire.messages.State` /
+:class:`~tubempc.wire.messages.Command` for the robot,
+:class:`~tubempc.wire.messages.SystemState` / :class:`~tubempc.wire.messages.SystemCommand` for a
+system), its design problem, its controllers, the
 observation a state gives, the command message of an answer, its plants, and the description a
 run's announcement carries (:meth:`RunSpec.describe`, read back by :func:`spec_from_run_info`).
 
@@ -17,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import messages as m
 from ..errors import MessageError
+from ..wire import messages as m
 
 __all__ = [
     "RunSpec",
@@ -297,7 +298,7 @@ def spec_from_description(doc: dict) -> RunSpec:
 
 
 def spec_from_run_info(info: m.RunInfo) -> RunSpec:
-    """The spec a :class:`~tubempc.messages.RunInfo` announces."""
+    """The spec a :class:`~tubempc.wire.messages.RunInfo` announces."""
     return spec_from_description(info.scenario)
 
 

@@ -79,7 +79,7 @@ class System:
     x_ref, u_ref : Schedule or None
         The reference (both or neither).
     nominal : str
-        ``"measured"`` or ``"propagate"`` (:mod:`tubempc.controller`).
+        ``"measured"`` or ``"propagate"`` (:mod:`tubempc.tube_mpc`).
     design_options : dict
         ``solver``, ``verify_tol``, ``scaling``, ``max_iter`` of the design.
     description : str

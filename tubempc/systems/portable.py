@@ -4,8 +4,8 @@ another host and the analysis of a recording need no file of the plant's.
 :func:`to_portable` writes every array of a :class:`~tubempc.systems.System` (its schedule and
 reference evaluated over the run, no formula, no CSV path, no module) as lists of floats;
 :func:`from_portable` rebuilds the same system, bit for bit (floats travel as float64). The
-map is JSON-able and fits :data:`tubempc.messages.RunInfo` (``{"system": ...}``): a run of at
-most :data:`tubempc.messages.MAX_ARRAY_LEN` steps.
+map is JSON-able and fits :data:`tubempc.wire.messages.RunInfo` (``{"system": ...}``): a run of at
+most :data:`tubempc.wire.messages.MAX_ARRAY_LEN` steps.
 """
 
 from __future__ import annotations

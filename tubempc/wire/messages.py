@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-from tubempc.errors import MessageError
+from ..errors import MessageError
 
 __all__ = [
     "SCHEMA_VERSION",

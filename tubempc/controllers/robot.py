@@ -1,6 +1,6 @@
 """The two robust tube MPCs applied to the tracked robot: online (the paper's) and offline.
 
-Both wrap the generic controllers of :mod:`tubempc.controller` with the robot's model:
+Both wrap the generic controllers of :mod:`tubempc.tube_mpc` with the robot's model:
 
 - the error ``e_k`` (32) from the measured pose and the reference pose;
 - ``A_{k+i}`` (33) from the reference track velocities over the horizon and the slip estimate
@@ -17,19 +17,19 @@ import time
 import numpy as np
 
 from ..artefact import DesignArtefact
-from ..controller import (
-    BatchTubeMPC,
-    OfflineTubeMPC,
-    OnlineTubeMPC,
-    StepResult,
-    TubeMPCConfig,
-)
 from ..feasibility import is_feasible
 from ..robot.error import A_matrix, tracking_error, tracks_from_u
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import Scenario
 from ..sets import Polytope
 from ..tube import TubeW, gain_operator, offline_tube, variation_vertices
+from ..tube_mpc import (
+    BatchTubeMPC,
+    OfflineTubeMPC,
+    OnlineTubeMPC,
+    StepResult,
+    TubeMPCConfig,
+)
 from .base import Command, Observation
 
 __all__ = [

@@ -10,8 +10,8 @@ Plain strings only: this module does not import Zenoh. The key space is::
     tubempc/alive/<service>                liveliness tokens (no payload)
     tubempc/beat/<service>                 Heartbeat (a service's loop is alive)
 
-Robot ids and service names match :data:`tubempc.messages.ROBOT_ID_PATTERN`; robot ids may not
-be one of :data:`tubempc.messages.RESERVED_NAMES` (``design``, ``events``, ``run``, ``alive``),
+Robot ids and service names match :data:`tubempc.wire.messages.ROBOT_ID_PATTERN`; robot ids may not
+be one of :data:`tubempc.wire.messages.RESERVED_NAMES` (``design``, ``events``, ``run``, ``alive``),
 so a robot key never collides with tubempc's own keys.
 """
 
@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import re
 
-from tubempc import messages as m
-from tubempc.errors import MessageError
+from ..errors import MessageError
+from . import messages as m
 
 __all__ = [
     "robot_order",
@@ -101,22 +101,23 @@ def _robot_key(robot: str, kind: str) -> str:
 
 
 def state(robot: str) -> str:
-    """``tubempc/<robot>/state`` (:class:`~tubempc.messages.State`, plant → controller)."""
+    """``tubempc/<robot>/state`` (:class:`~tubempc.wire.messages.State`, plant → controller)."""
     return _robot_key(robot, "state")
 
 
 def cmd(robot: str) -> str:
-    """``tubempc/<robot>/cmd`` (:class:`~tubempc.messages.Command`, controller → plant)."""
+    """``tubempc/<robot>/cmd`` (:class:`~tubempc.wire.messages.Command`, controller → plant)."""
     return _robot_key(robot, "cmd")
 
 
 def diag(robot: str) -> str:
-    """``tubempc/<robot>/diag`` (:class:`~tubempc.messages.Diagnostics`, controller → recorder)."""
+    """``tubempc/<robot>/diag`` (:class:`~tubempc.wire.messages.Diagnostics`, controller →
+    recorder)."""
     return _robot_key(robot, "diag")
 
 
 def events(service: str) -> str:
-    """``tubempc/events/<service>`` (:class:`~tubempc.messages.Event`)."""
+    """``tubempc/events/<service>`` (:class:`~tubempc.wire.messages.Event`)."""
     return f"{PREFIX}/events/{m.check_name(service, 'service', reserved=False)}"
 
 
@@ -126,7 +127,7 @@ def alive(service: str) -> str:
 
 
 def beat(service: str) -> str:
-    """``tubempc/beat/<service>`` (:class:`~tubempc.messages.Heartbeat`)."""
+    """``tubempc/beat/<service>`` (:class:`~tubempc.wire.messages.Heartbeat`)."""
     return f"{PREFIX}/beat/{m.check_name(service, 'service', reserved=False)}"
 
 
@@ -221,7 +222,7 @@ def service_of(key: str) -> str:
 def message_type_for_key(key: str) -> type[m.Message] | None:
     """The message class published on a concrete key (on a per-agent key, the robot's: see
     :func:`message_types_for_key`), or ``None`` for keys that carry no
-    :mod:`tubempc.messages` payload (the design artefact, liveliness tokens).
+    :mod:`tubempc.wire.messages` payload (the design artefact, liveliness tokens).
 
     Raises :class:`MessageError` for a key outside the tubempc key space.
     """
@@ -230,8 +231,8 @@ def message_type_for_key(key: str) -> type[m.Message] | None:
 
 def message_types_for_key(key: str) -> tuple[type[m.Message], ...]:
     """Every message class a concrete key may carry: a per-agent ``state`` key carries a
-    robot's :class:`~tubempc.messages.State` or any system's
-    :class:`~tubempc.messages.SystemState` (``cmd`` likewise); other keys one class, or none
+    robot's :class:`~tubempc.wire.messages.State` or any system's
+    :class:`~tubempc.wire.messages.SystemState` (``cmd`` likewise); other keys one class, or none
     (``()``). :class:`MessageError` for a key outside the tubempc key space."""
     kind = kind_of(key)
     if kind in _TYPES_OF_KIND:

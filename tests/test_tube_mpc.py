@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from tubempc.artefact import DesignProblem, compute_design
-from tubempc.controller import OfflineTubeMPC, OnlineTubeMPC, TubeMPCConfig
 from tubempc.robot.error import A_matrix, A_vertices, B_matrix
 from tubempc.robot.inputs import design_input_set
 from tubempc.sets import Polytope
 from tubempc.tube import TubeW, offline_tube, variation_vertices
+from tubempc.tube_mpc import OfflineTubeMPC, OnlineTubeMPC, TubeMPCConfig
 
 TS = 0.35
 W_HALF = np.array([0.0035, 0.0035, np.deg2rad(0.25)])

@@ -6,7 +6,7 @@ Writing
     :class:`RecordingWriter` wraps ``mcap.writer.Writer`` with an explicit lifecycle (a context
     manager: a file is always finished, also on an exception). One channel per topic (the Zenoh
     key), message encoding ``msgpack``, one ``jsonschema`` schema per message type
-    (:func:`tubempc.messages.schema_json`). Loss on a kill is bounded: the chunk in progress is
+    (:func:`tubempc.wire.messages.schema_json`). Loss on a kill is bounded: the chunk in progress is
     closed and handed to the OS every ``flush_interval_s`` seconds (and/or every
     ``flush_every_messages`` messages) with ``Writer.flush()``, so a SIGKILLed writer loses at
     most the messages of the last interval. :class:`RotatingRecorder` starts a new file by size
@@ -38,10 +38,10 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from tubempc import __version__
-from tubempc import keys as k
-from tubempc import messages as m
-from tubempc.errors import MessageError, RecordingError
+from .. import __version__
+from ..errors import MessageError, RecordingError
+from . import keys as k
+from . import messages as m
 
 try:  # the registry's names, when this mcap version has them
     from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -308,9 +308,9 @@ class RecordingWriter:
     ) -> int:
         """The id of the channel for ``topic``, registering it (and its schema) on first use.
 
-        ``schema`` is a schema name (a key of :data:`tubempc.messages.MESSAGE_TYPES`, or
+        ``schema`` is a schema name (a key of :data:`tubempc.wire.messages.MESSAGE_TYPES`, or
         :data:`INVALID_SCHEMA`); by default it is inferred from the topic
-        (:func:`tubempc.keys.message_type_for_key`), and a topic with no known type gets
+        (:func:`tubempc.wire.keys.message_type_for_key`), and a topic with no known type gets
         schema id 0 (no schema).
         """
         key = topic if schema is None else (topic, schema)
@@ -327,7 +327,7 @@ class RecordingWriter:
                     cls = None
                 schema = cls.SCHEMA if cls is not None else ""
         # one channel per (topic, schema): a per-agent key carries the robot's or the
-        # generic messages (tubempc.keys.message_types_for_key)
+        # generic messages (tubempc.wire.keys.message_types_for_key)
         resolved = (topic, schema)
         if resolved not in self._channels:
             schema_id = self._schema_id(schema) if schema else 0
@@ -563,7 +563,7 @@ class RecordedMessage(NamedTuple):
 
 
 class DecodedMessage(NamedTuple):
-    """One message decoded with :func:`tubempc.messages.decode`."""
+    """One message decoded with :func:`tubempc.wire.messages.decode`."""
 
     topic: str
     log_time_ns: int
@@ -583,7 +583,7 @@ class ReadReport:
         for an incomplete file, the messages lost after ``last_log_time_ns`` span at most this.
     expected_messages : the message count in the file's statistics (complete files only).
     invalid : records on :data:`INVALID_TOPIC`. decode_errors : payloads that failed
-        :func:`tubempc.messages.decode` (:func:`read_decoded` only). orphans : messages on an
+        :func:`tubempc.wire.messages.decode` (:func:`read_decoded` only). orphans : messages on an
         unknown channel.
     """
 
