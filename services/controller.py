@@ -43,7 +43,7 @@ __all__ = ["ControllerStats", "fetch_artefact", "await_run", "main"]
 SERVICE = "controller"
 PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
 """The liveliness tokens of the plant(s) this controller watches (``peer_lost`` Events)."""
-_log = logging.getLogger("tubempc.tube_mpc")
+_log = logging.getLogger("tubempc.controller")
 REPORT_S = 0.5
 """Shortest interval between two ``rejected`` Events / log lines [s]."""
 

@@ -92,6 +92,131 @@ class PlantStats:
     paused_steps: dict = field(default_factory=dict)
 
 
+class _PlantRun:
+    """One run of the plant on an open session: its agents' simulators, the inbox the
+    commands arrive in, the core's policy and path progress, what it publishes and counts.
+    :func:`main` is the recipe that drives it."""
+
+    def __init__(self, session, spec: RunSpec, names: list[str], steps: int, clock: str,
+                 watchdog_periods: int, stats: PlantStats):  # fmt: skip
+        self.session, self.spec, self.names, self.stats = session, spec, names, stats
+        self.plants = {r: spec.make_plant(i) for i, r in enumerate(names)}
+        self.log = EventLog(session, SERVICE)
+        self.heart = Heartbeat(session, SERVICE)
+        # This run's nonce: in the RunInfo, every state, and every command answering one (so
+        # that a recording, and the plant, tell this run's commands from any other's).
+        self.run_nonce = secrets.token_hex(8)
+        # Which command applies to which step, and what happens without one, are the core's
+        # rules (tubempc.loop.plant); the callback only hands the bytes over.
+        self.inbox = CommandInbox(names, self.run_nonce, spec.command_type)
+        self.policy = CommandPolicy(names, clock, watchdog_periods)
+        # Each agent's place along its reference: it pauses while the plant stops it, and
+        # the run lasts until every agent reached its end (tubempc.progress).
+        self.progress = PathProgress(names, steps)
+        self.seqs = {r: 0 for r in names}
+        self.applied = {r: "" for r in names}  # digest of the command applied in the last step
+        self.pubs = {r: bus.state_publisher(session, r) for r in names}
+        self.rejections = RejectionReport(REPORT_S)
+        self.run_info = m.RunInfo(
+            seq=0,
+            stamp_ns=time.time_ns(),
+            scenario=spec.describe(),
+            robots=tuple(names),
+            clock=clock,
+            run=self.run_nonce,
+        )
+
+    def on_command(self, sample) -> None:  # a Zenoh callback: never raises
+        try:
+            self.inbox.put(str(sample.key_expr), bytes(sample.payload))
+        except Exception:  # noqa: BLE001 - counted; the plant goes on
+            self.inbox.invalid += 1
+
+    def publish(self, r: str, status: str = "ok") -> None:
+        msg = self.spec.state_message(self.plants[r], r, self.seqs[r], time.time_ns(), status,
+                                      self.run_nonce, self.applied[r],
+                                      self.progress.ref_k[r])  # fmt: skip
+        self.seqs[r] += 1
+        bus.put_message(self.pubs[r], msg)
+        self.stats.states_published += 1
+
+    def apply(self, k: int, active: list[str]) -> None:
+        """Step ``k`` of every active agent: its command, or hold, or a safe stop."""
+        stats, spec = self.stats, self.spec
+        for r in active:
+            cmd = self.inbox.take(r, k)
+            p = self.plants[r]
+            d = self.policy.decide(r, cmd, spec.held_input(p),
+                                   spec.safe_input(p, self.progress.ref_k[r]))  # fmt: skip
+            p.apply(d.V)
+            self.applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
+            if d.action == "apply":
+                stats.commands_applied += 1
+            elif d.action == "hold":
+                stats.holds += 1
+            else:
+                stats.safe_stops += 1
+                stats.per_robot_safe_stops[r] += 1
+                if d.first_stop:
+                    self.log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
+        self.progress.step({r: self.policy.stopped[r] for r in active})  # a stopped path waits
+        for r in active:
+            if r not in self.progress.active():  # at the end of its path: its last state
+                self.publish(r, "done")
+        stats.steps = k + 1
+
+    def report_conflicts(self) -> None:
+        for r, kc in self.inbox.take_conflicts():
+            self.stats.conflicting_commands += 1
+            self.log("conflict", json.dumps({"robot": r, "k": kc}))
+            _log.warning("plant: two different commands for %s step %d", r, kc)
+
+    def report_rejections(self, force: bool = False) -> None:
+        """A ``rejected`` Event (at most one per ``REPORT_S``) when refusals were counted; a
+        log line when some were not merely stale."""
+        inbox = self.inbox
+        invalid, stale, future, last = inbox.counts()
+        counts = (invalid, stale, future, inbox.foreign)
+        if not self.rejections.update(counts, force):
+            return
+        was = self.rejections.previous
+        new_bad = sum(counts) - sum(was) - (stale - was[1])
+        self.stats.last_rejection = last
+        self.stats.rejected_events += 1
+        self.log("rejected", json.dumps({"invalid": invalid, "stale": stale, "future": future,
+                                         "foreign": inbox.foreign, "last": last}))  # fmt: skip
+        if new_bad:
+            _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
+
+    def finish(self) -> None:
+        """The last states of the agents still on their way, the final counts and events."""
+        stats = self.stats
+        for r in self.progress.active():  # (stopped early, or out of steps: the last state)
+            self.publish(r, "done")
+        stats.paused_steps = dict(self.progress.paused)
+        time.sleep(0.05)
+        self.report_rejections(force=True)
+        stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = (
+            self.inbox.counts()
+        )
+        stats.foreign_commands = self.inbox.foreign
+        self.report_conflicts()
+        self.log("finished", json.dumps(stats.__dict__))
+
+
+def _wait_tick(stop, heart, next_tick: float, period: float) -> float:
+    """Realtime: wait for the next tick (beating meanwhile); the tick after it. A plant that
+    overran by more than a period does not try to catch up."""
+    next_tick += period
+    if time.monotonic() - next_tick > period:
+        next_tick = time.monotonic()
+    while not stop.wait(min(0.25, max(0.0, next_tick - time.monotonic()))):
+        heart.beat()
+        if time.monotonic() >= next_tick:
+            break
+    return next_tick
+
+
 def main(
     conf,
     spec: RunSpec | Scenario,
@@ -111,32 +236,14 @@ def main(
     CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
     spec = as_spec(spec)
     names = robot_names(robots, agent_prefix(spec.kind))
-    plants = {r: spec.make_plant(i) for i, r in enumerate(names)}
-    steps = min(p.steps for p in plants.values())
-    if max_steps is not None:
-        steps = min(steps, int(max_steps))
+    steps = spec.steps if max_steps is None else min(spec.steps, int(max_steps))
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
-    Ts = spec.Ts
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
-        log = EventLog(session, SERVICE)
-        # This run's nonce: in the RunInfo, every State, and every Command answering one (so
-        # that a recording, and the plant, tell this run's commands from any other's).
-        run_nonce = secrets.token_hex(8)
-        # Which command applies to which step, and what happens without one, are the core's
-        # rules (tubempc.loop.plant); the callback only hands the bytes over.
-        inbox = CommandInbox(names, run_nonce, spec.command_type)
-
-        def on_command(sample) -> None:  # a Zenoh callback: never raises
-            try:
-                inbox.put(str(sample.key_expr), bytes(sample.payload))
-            except Exception:  # noqa: BLE001 - counted; the plant goes on
-                inbox.invalid += 1
-
-        subs = [session.declare_subscriber(keys.cmd(r), on_command) for r in names]
-        pubs = {r: bus.state_publisher(session, r) for r in names}
+        run = _PlantRun(session, spec, names, steps, clock, watchdog_periods, stats)
+        log, inbox, progress = run.log, run.inbox, run.progress
+        subs = [session.declare_subscriber(keys.cmd(r), run.on_command) for r in names]
         token = bus.declare_alive(session, SERVICE)
-        heart = Heartbeat(session, SERVICE)
         peer_lost = threading.Event()
         watcher = bus.watch_alive(
             session,
@@ -144,31 +251,10 @@ def main(
             lambda svc, alive: (not alive and svc.startswith("controller")) and peer_lost.set(),
             history=False,
         )
-        seqs = {r: 0 for r in names}
-        # Each robot's place along its reference: it pauses while the plant stops the robot,
-        # and the run lasts until every robot reached its end (tubempc.progress).
-        progress = PathProgress(names, steps)
-        applied = {r: "" for r in names}  # digest of the command applied in the last step
-
-        def publish(r: str, status: str = "ok") -> None:
-            msg = spec.state_message(plants[r], r, seqs[r], time.time_ns(), status, run_nonce,
-                                     applied[r], progress.ref_k[r])  # fmt: skip
-            seqs[r] += 1
-            bus.put_message(pubs[r], msg)
-            stats.states_published += 1
-
         # The run's announcement: served on request from now on (a controller started with
         # --from-run asks for it before it declares itself, one that starts again asks again),
         # and published once every peer is up (the recorder keeps it).
-        run_info = m.RunInfo(
-            seq=0,
-            stamp_ns=time.time_ns(),
-            scenario=spec.describe(),
-            robots=tuple(names),
-            clock=clock,
-            run=run_nonce,
-        )
-        announced = m.encode(run_info)
+        announced = m.encode(run.run_info)
         subs.append(session.declare_queryable(
             keys.RUN_INFO, lambda query: query.reply(keys.RUN_INFO, announced)
         ))  # fmt: skip
@@ -182,100 +268,34 @@ def main(
                 raise TimeoutError(
                     f"plant: peers not seen within {wait_peers_s} s: {sorted(missing)}"
                 )
-            bus.put_message(bus.run_info_publisher(session), run_info)
-
+            bus.put_message(bus.run_info_publisher(session), run.run_info)
             what = "robot(s)" if spec.kind == "robot" else f"agent(s) of {spec.name}"
             log("started", f"{robots} {what}, {steps} steps, clock {clock}")
-            policy = CommandPolicy(names, clock, watchdog_periods)
-            stopped = policy.stopped  # robot -> in a safe stop
-            period = Ts / max(speed, 1e-9)
+            period = spec.Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
-
-            rejections = RejectionReport(REPORT_S)
-
-            def report_rejections(force: bool = False) -> None:
-                """A ``rejected`` Event (at most one per ``REPORT_S``) when refusals were
-                counted; a log line when some were not merely stale."""
-                invalid, stale, future, last = inbox.counts()
-                counts = (invalid, stale, future, inbox.foreign)
-                if not rejections.update(counts, force):
-                    return
-                was = rejections.previous
-                new_bad = sum(counts) - sum(was) - (stale - was[1])
-                stats.last_rejection = last
-                stats.rejected_events += 1
-                text = json.dumps(
-                    {"invalid": invalid, "stale": stale, "future": future,
-                     "foreign": inbox.foreign, "last": last}
-                )  # fmt: skip
-                log("rejected", text)
-                if new_bad:
-                    _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
-
             while progress.running:
                 k = progress.k
                 if stop.is_set():
                     log("stopped", f"stopped by signal at step {k}")
                     break
-                heart.beat()
+                run.heart.beat()
                 inbox.begin(k)
                 active = progress.active()
                 for r in active:
-                    publish(r, "safe_stop" if stopped[r] else "ok")
+                    run.publish(r, "safe_stop" if run.policy.stopped[r] else "ok")
                 if clock == "lockstep":
-                    inbox.wait_all(
-                        active, k, time.monotonic() + step_timeout_s, stop, tick=heart.beat
-                    )
+                    deadline = time.monotonic() + step_timeout_s
+                    inbox.wait_all(active, k, deadline, stop, tick=run.heart.beat)
                 else:
-                    next_tick += period
-                    late = time.monotonic() - next_tick
-                    if late > period:  # overran by more than a period: do not try to catch up
-                        next_tick = time.monotonic()
-                    while not stop.wait(min(0.25, max(0.0, next_tick - time.monotonic()))):
-                        heart.beat()
-                        if time.monotonic() >= next_tick:
-                            break
-                for r in active:
-                    cmd = inbox.take(r, k)
-                    p = plants[r]
-                    d = policy.decide(r, cmd, spec.held_input(p),
-                                      spec.safe_input(p, progress.ref_k[r]))
-                    p.apply(d.V)
-                    applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
-                    if d.action == "apply":
-                        stats.commands_applied += 1
-                    elif d.action == "hold":
-                        stats.holds += 1
-                    else:
-                        stats.safe_stops += 1
-                        stats.per_robot_safe_stops[r] += 1
-                        if d.first_stop:
-                            log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
-                progress.step({r: stopped[r] for r in active})  # a stopped robot's path waits
-                for r in active:
-                    if r not in progress.active():  # at the end of its path: its last state
-                        publish(r, "done")
-                stats.steps = k + 1
-                for r, kc in inbox.take_conflicts():
-                    stats.conflicting_commands += 1
-                    log("conflict", json.dumps({"robot": r, "k": kc}))
-                    _log.warning("plant: two different commands for %s step %d", r, kc)
-                report_rejections()
+                    next_tick = _wait_tick(stop, run.heart, next_tick, period)
+                run.apply(k, active)
+                run.report_conflicts()
+                run.report_rejections()
                 if peer_lost.is_set():
                     stats.peers_lost += 1
                     log("peer_lost", f"a controller went away before step {k + 1}")
                     peer_lost.clear()
-            for r in progress.active():  # (stopped early, or out of steps: the last state)
-                publish(r, "done")
-            stats.paused_steps = dict(progress.paused)
-            time.sleep(0.05)
-            report_rejections(force=True)
-            stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = inbox.counts()
-            stats.foreign_commands = inbox.foreign
-            for r, kc in inbox.take_conflicts():
-                stats.conflicting_commands += 1
-                log("conflict", json.dumps({"robot": r, "k": kc}))
-            log("finished", json.dumps(stats.__dict__))
+            run.finish()
         finally:
             watcher.undeclare()
             for s in subs:
