@@ -50,7 +50,14 @@ from .tube import (
     tightened_offsets,
 )
 
-__all__ = ["TubeMPCConfig", "StepResult", "OnlineTubeMPC", "OfflineTubeMPC", "BatchTubeMPC"]
+__all__ = [
+    "TubeMPCConfig",
+    "StepResult",
+    "OnlineTubeMPC",
+    "OfflineTubeMPC",
+    "BatchTubeMPC",
+    "BatchColumns",
+]
 
 
 @dataclass(frozen=True)
@@ -602,6 +609,18 @@ class BatchTubeMPC:
         arguments raise before any controller changes.
         """
         t_start = time.perf_counter()
+        xs, A_seqs, hu_seqs, K0s, finite = self._checked(ctrls, xs, A_seqs, hu_seqs)
+        out: list[StepResult | None] = [None] * len(ctrls)
+        idx = np.flatnonzero(finite)
+        if idx.size:  # (first: what raises here raises before any controller changed)
+            self._step_finite(ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start)
+        for j in np.flatnonzero(~finite):  # non-finite data: the single path's safe stop
+            out[j] = _guarded(ctrls[j].step, xs[j], A_seqs[j], hu_seqs[j])
+        return out  # type: ignore[return-value]
+
+    def _checked(self, ctrls, xs, A_seqs, hu_seqs):
+        """The arguments of :meth:`step` as arrays (raising on a wrong one), ``K_k`` of every
+        system and which systems' data are finite."""
         M, N, n = len(ctrls), self.N, self.n
         xs = np.asarray(xs, float)
         A_seqs = np.asarray(A_seqs, float)
@@ -617,21 +636,17 @@ class BatchTubeMPC:
                 raise ValueError("BatchTubeMPC steps OnlineTubeMPC of its own configuration only")
         if len({id(c) for c in ctrls}) != M:
             raise ValueError("a controller appears twice in one batch")
-        out: list[StepResult | None] = [None] * M
         K0s = self._L @ A_seqs[:, 0]
         finite = np.isfinite(
             np.add.reduce(xs, axis=1)
             + np.add.reduce(A_seqs.reshape(M, -1), axis=1)
             + np.add.reduce(hu_seqs.reshape(M, -1), axis=1)
         )
-        idx = np.flatnonzero(finite)
-        if idx.size:  # (first: what raises here raises before any controller changed)
-            self._step_finite(ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start)
-        for j in np.flatnonzero(~finite):  # non-finite data: the single path's safe stop
-            out[j] = _guarded(ctrls[j].step, xs[j], A_seqs[j], hu_seqs[j])
-        return out  # type: ignore[return-value]
+        return xs, A_seqs, hu_seqs, K0s, finite
 
-    def _step_finite(self, ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start) -> None:
+    def _solve_finite(self, ctrls, idx, xs, A_seqs, hu_seqs):
+        """The shared work of a step of the systems ``idx`` (finite data): their tubes,
+        offsets and stacked QPs (``sols[q]`` ``None``: to be solved alone)."""
         N, c = self.N, idx.size
         x, A, hus = xs[idx], A_seqs[idx], hu_seqs[idx]
         prop = np.array(
@@ -669,6 +684,14 @@ class BatchTubeMPC:
             s = stacked
             for q, sol in zip(s, self._solve(x_nom[s], A[s], qhx[s], qhu[s], qhf[s])):
                 sols[q] = sol
+        return x, A, hus, prop, x_nom, xbar, (hx, hu, hf), (cxs, cus, known), sols, t_tube
+
+    def _step_finite(self, ctrls, idx, xs, A_seqs, hu_seqs, K0s, out, t_start) -> None:
+        x, A, hus, prop, x_nom, xbar, offs, known, sols, t_tube = self._solve_finite(
+            ctrls, idx, xs, A_seqs, hu_seqs
+        )
+        hx, hu, hf = offs
+        cxs, cus, known = known
         for q, j in enumerate(idx):
             out[j] = _guarded(
                 self._conclude_one,
@@ -711,6 +734,149 @@ class BatchTubeMPC:
             sol,
             t_tube,
             t0,
+        )
+
+
+    def step_columns(
+        self,
+        ctrls: Sequence[OnlineTubeMPC],
+        xs: np.ndarray,
+        A_seqs: np.ndarray,
+        hu_seqs: np.ndarray,
+    ) -> BatchColumns:
+        """:meth:`step`, with the outcome of the common case as arrays instead of one
+        :class:`StepResult` per system (a fleet's burst: no per-system objects).
+
+        The systems whose stacked QP was solved, with no run-time check configured
+        (``A_vertices``, ``hu_max``), are concluded together — the control law (5), the
+        nominal update (3) and the input-set test, the same arithmetic as
+        :meth:`OnlineTubeMPC._conclude` — and described by the columns of the returned
+        :class:`BatchColumns`; every other system (a fallback, a QP solved alone, non-finite
+        data, an input moved into ``U_k``) takes :meth:`step`'s per-system path and is in
+        ``results``. Same arguments, checks and exceptions as :meth:`step`.
+        """
+        t_start = time.perf_counter()
+        xs, A_seqs, hu_seqs, K0s, finite = self._checked(ctrls, xs, A_seqs, hu_seqs)
+        results: dict[int, StepResult | Exception] = {}
+        idx = np.flatnonzero(finite)
+        fast_q = np.empty(0, int)
+        cols = None
+        if idx.size:
+            x, A, hus, prop, x_nom, xbar, offs, known, sols, t_tube = self._solve_finite(
+                ctrls, idx, xs, A_seqs, hu_seqs
+            )
+            hx, hu, hf = offs
+            fast_q = np.array(
+                [
+                    q
+                    for q, sol in enumerate(sols)
+                    if sol is not None
+                    and sol.ok
+                    and ctrls[idx[q]]._hull is None
+                    and ctrls[idx[q]]._hu_max is None
+                ],
+                dtype=int,
+            )
+            if fast_q.size:
+                sol_f = [sols[q] for q in fast_q]
+                G0 = np.array([sol.g[0] for sol in sol_f])
+                X = np.array([sol.x for sol in sol_f])  # (F, N+1, n)
+                xb = xbar[fast_q]
+                u = np.einsum("jab,jb->ja", K0s[idx[fast_q]], xb) + G0  # eq. (5)
+                h0 = hus[fast_q, 0]
+                a = u @ self._H_u.T
+                inside = np.isfinite(np.add.reduce(u, axis=1)) & (
+                    a <= h0 + 1e-7 * np.maximum(1.0, np.abs(h0))
+                ).all(axis=1)
+                for p, q in enumerate(fast_q):  # the nominal update (3), per controller
+                    ctrl, sol = ctrls[idx[q]], sol_f[p]
+                    ctrl.counters["steps"] += 1
+                    ctrl._x_nom = sol.x[1]
+                    ctrl._plan = sol.g[1:]
+                    ctrl._plan_x = sol.x[1:]
+                    if not inside[p]:  # moved into U_k (counted), as _conclude does
+                        try:
+                            u[p] = ctrl._into_input_set(u[p], h0[p])
+                        except Exception as exc:  # noqa: BLE001 - this system's own failure
+                            results[int(idx[q])] = exc
+                cols = BatchColumns(
+                    index=idx[fast_q],
+                    u=u,
+                    x_nominal=x_nom[fast_q],
+                    hx=hx[fast_q, -1],
+                    hu=hu[fast_q, -1],
+                    hf=hf[fast_q],
+                    plan=X,
+                    iterations=[sol.iterations for sol in sol_f],
+                    qp_time_s=[sol.solve_time_s for sol in sol_f],
+                    tube_time_s=t_tube,
+                )
+            slow = np.ones(idx.size, bool)
+            slow[fast_q] = False
+            for q in np.flatnonzero(slow):
+                j = int(idx[q])
+                results[j] = _guarded(
+                    self._conclude_one,
+                    ctrls[j],
+                    q,
+                    sols[q],
+                    x,
+                    A,
+                    hus,
+                    K0s[j],
+                    prop,
+                    x_nom,
+                    xbar,
+                    offs,
+                    known,
+                    t_tube,
+                    t_start,
+                )
+        for j in np.flatnonzero(~finite):
+            results[int(j)] = _guarded(ctrls[j].step, xs[j], A_seqs[j], hu_seqs[j])
+        if cols is None:
+            r_x, r_u, n, N = self._H_x.shape[0], self._H_u.shape[0], self.n, self.N
+            cols = BatchColumns(
+                np.empty(0, int), np.empty((0, self.m)), np.empty((0, n)), np.empty((0, r_x)),
+                np.empty((0, r_u)), np.empty((0, self._H_f.shape[0])),
+                np.empty((0, N + 1, n)), [], [], 0.0,
+            )
+        if results:  # a system's own failure after its stack: it leaves the columns
+            keep = np.array([int(j) not in results for j in cols.index], bool)
+            if not keep.all():
+                cols = cols.subset(keep)
+        cols.results = results
+        return cols
+
+
+@dataclass
+class BatchColumns:
+    """The systems of a batch step concluded together (:meth:`BatchTubeMPC.step_columns`),
+    row ``p`` for system ``index[p]`` of the batch: all with status ``"ok"``, a solved QP, no
+    flags. ``u (F, m)`` the applied inputs (5); ``x_nominal (F, n)``; ``hx``, ``hu`` the
+    tightened offsets of the last step of the horizon (``(F, r_x)``, ``(F, r_u)``), ``hf (F,
+    r_f)``; ``plan (F, N+1, n)`` the QPs' nominal states; ``iterations``, ``qp_time_s`` per
+    system, ``tube_time_s`` each system's share; ``results``: every other system of the
+    batch, index → its :class:`StepResult` or exception."""
+
+    index: np.ndarray
+    u: np.ndarray
+    x_nominal: np.ndarray
+    hx: np.ndarray
+    hu: np.ndarray
+    hf: np.ndarray
+    plan: np.ndarray
+    iterations: list
+    qp_time_s: list
+    tube_time_s: float
+    results: dict = field(default_factory=dict)
+
+    def subset(self, keep: np.ndarray) -> BatchColumns:
+        pick = np.flatnonzero(keep)
+        return BatchColumns(
+            self.index[pick], self.u[pick], self.x_nominal[pick], self.hx[pick], self.hu[pick],
+            self.hf[pick], self.plan[pick], [self.iterations[p] for p in pick],
+            [self.qp_time_s[p] for p in pick], self.tube_time_s, self.results,
         )
 
 

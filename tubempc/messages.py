@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -925,3 +926,377 @@ def schema_json(cls: type[Message]) -> dict:
         "required": list(props),
         "additionalProperties": False,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Bursts: many messages of one type at once (a fleet controller's tick)
+# --------------------------------------------------------------------------------------------
+#
+# The same validation as :func:`decode` / the constructors, done column by column over the
+# burst (one numpy check per array field instead of one per message), and the same bytes as
+# :func:`encode`. They only *accept* on their own: whatever a column check does not accept as
+# is goes through the per-message path, which accepts or refuses exactly as it always did and
+# words the error.
+
+_UNPACK_KW = dict(
+    raw=False,
+    strict_map_key=True,
+    use_list=True,
+    max_str_len=MAX_PAYLOAD_BYTES,
+    max_bin_len=MAX_PAYLOAD_BYTES,
+    max_array_len=MAX_ARRAY_LEN,
+    max_map_len=MAX_ARRAY_LEN,
+    max_ext_len=0,
+)
+_INTS = frozenset((int,))  # exact type: bools (and int subclasses) take the per-message path
+_VALID_TEXT: dict[str, dict[str, bool]] = {"name": {}, "hash": {}, "token": {}}
+"""Strings already checked by a column check, per kind (a fleet sends the same robot ids,
+run nonce and statuses at every tick); bounded, emptied when full."""
+
+
+def _valid_text(kind: str, value: Any) -> bool:
+    """Would the per-message check of ``kind`` accept ``value`` unchanged? (cached)"""
+    cache = _VALID_TEXT[kind]
+    ok = cache.get(value) if type(value) is str else False
+    if ok is None:
+        try:
+            if kind == "name":
+                check_name(value, "x")
+            elif kind == "hash":
+                _check_str(value, "x", MAX_HASH_LEN, _HASH_RE)
+            else:
+                _check_str(value, "x", MAX_TOKEN_LEN, _TOKEN_RE)
+            ok = True
+        except MessageError:
+            ok = False
+        if len(cache) >= 100_000:
+            cache.clear()
+        cache[value] = ok
+    return bool(ok)
+
+
+def _int_column(col: list, lo: int, hi: int) -> bool:
+    return _INTS.issuperset(map(type, col)) and (not col or (min(col) >= lo and max(col) <= hi))
+
+
+def _float_rows(rows: list, width: int, lo: float, hi: float, hi_open: bool = False):
+    """``rows`` (lists of exact floats, each ``width`` long, finite, in bounds) as one
+    ``(len(rows), width)`` float64 array, or ``None`` when any row is not such a list."""
+    if not rows:
+        return np.empty((0, width))
+    if not (_LIST_ONLY.issuperset(map(type, rows)) and set(map(len, rows)) == {width}):
+        return None
+    flat = list(_chain(rows))
+    if not _FLOATS.issuperset(map(type, flat)):
+        return None
+    a = np.array(flat, dtype=np.float64).reshape(len(rows), width)
+    if not np.isfinite(a).all() or a.min() < lo or a.max() > hi or (hi_open and a.max() >= hi):
+        return None
+    return a
+
+
+_LIST_ONLY = frozenset((list,))
+_chain = itertools.chain.from_iterable
+_STATE_KEYS_V2 = None  # set below, after _PAYLOAD_KEYS
+
+
+def decode_states(payloads: Sequence[Any]) -> list[State | MessageError]:
+    """Decode a burst of ``State`` payloads: one :class:`State` per payload, or the
+    :class:`MessageError` :func:`decode` raises for it (in its place, not raised).
+
+    The same states and the same refusals as ``decode(p, State)`` for each ``p``; what the
+    burst's column checks do not accept (another version, a bool or an int where a float is
+    expected, any invalid value) is decoded payload by payload. The array fields of the
+    states are read-only rows of one array per field.
+    """
+    out: list[Any] = [None] * len(payloads)
+    objs: list[dict] = []
+    where: list[int] = []
+    unpackb = msgpack.unpackb
+    for j, data in enumerate(payloads):
+        obj = None
+        if type(data) is bytes and len(data) <= MAX_PAYLOAD_BYTES and data[:1] and (
+            0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF)
+        ):
+            try:
+                obj = unpackb(data, **_UNPACK_KW)
+            except Exception:  # noqa: BLE001 - the per-message path words it
+                obj = None
+            if (
+                type(obj) is not dict
+                or obj.keys() != _STATE_KEYS_V2
+                or len(obj) != _map_header_len(data)
+                or obj[_TAG] != State.SCHEMA
+                or obj[_VERSION] != SCHEMA_VERSION
+                or type(obj[_VERSION]) is not int
+            ):
+                obj = None
+        if obj is None:
+            out[j] = _decode_or_error(data)
+        else:
+            objs.append(obj)
+            where.append(j)
+    if not objs:
+        return out
+    states = _states_of_columns(objs)
+    if states is None:  # a column the burst checks do not accept: message by message
+        for j in where:
+            out[j] = _decode_or_error(payloads[j])
+        return out
+    for j, st in zip(where, states):
+        out[j] = st
+    return out
+
+
+def _decode_or_error(data: Any) -> State | MessageError:
+    try:
+        return decode(data, State)  # type: ignore[return-value]
+    except MessageError as e:
+        return e
+
+
+def _states_of_columns(objs: list[dict]) -> list[State] | None:
+    """The states of unpacked maps with exactly the State keys, every field checked column by
+    column; ``None`` if a column is not accepted as is (then the caller decodes one by one)."""
+    col = {name: [o[name] for o in objs] for name in ("robot", "status", "run", "applied")}
+    if not (
+        all(_valid_text("name", v) for v in col["robot"])
+        and all(type(v) is str and v in STATE_STATUSES for v in col["status"])
+        and all(_valid_text("hash", v) for v in col["run"])
+        and all(_valid_text("hash", v) for v in col["applied"])
+    ):
+        return None
+    seq = [o["seq"] for o in objs]
+    stamp = [o["stamp_ns"] for o in objs]
+    k = [o["k"] for o in objs]
+    ref_k = [o["ref_k"] for o in objs]
+    t = [o["t"] for o in objs]
+    if not (
+        _int_column(seq, 0, INT64_MAX)
+        and _int_column(stamp, 0, INT64_MAX)
+        and _int_column(k, 0, MAX_STEP)
+        and _int_column(ref_k, -1, MAX_STEP)
+        and _FLOATS.issuperset(map(type, t))
+        and math.isfinite(sum(t))
+        and min(t) >= 0.0
+        and max(t) <= MAX_TIME_S
+    ):
+        return None
+    pose = _float_rows([o["pose"] for o in objs], 3, -MAX_ABS_VALUE, MAX_ABS_VALUE)
+    slip = _float_rows([o["slip_measured"] for o in objs], 2, 0.0, 1.0, hi_open=True)
+    V = _float_rows([o["V_applied"] for o in objs], 2, -MAX_SET_POINT, MAX_SET_POINT)
+    if pose is None or slip is None or V is None:
+        return None
+    for a in (pose, slip, V):
+        a.setflags(write=False)
+    new, put = object.__new__, object.__setattr__
+    out = []
+    for j, o in enumerate(objs):
+        st = new(State)
+        put(st, "robot", o["robot"])
+        put(st, "seq", o["seq"])
+        put(st, "stamp_ns", o["stamp_ns"])
+        put(st, "k", o["k"])
+        put(st, "t", o["t"])
+        put(st, "pose", pose[j])
+        put(st, "slip_measured", slip[j])
+        put(st, "V_applied", V[j])
+        put(st, "status", o["status"])
+        put(st, "run", o["run"])
+        put(st, "applied", o["applied"])
+        put(st, "ref_k", o["ref_k"])
+        out.append(st)
+    return out
+
+
+_STATE_KEYS_V2 = _PAYLOAD_KEYS[State]
+
+
+def _rows_ok(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Per row of ``a`` (2-D): every entry finite and in ``[lo, hi]``."""
+    if a.shape[1] == 0:
+        return np.ones(a.shape[0], bool)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(a).all(axis=1) & (a >= lo).all(axis=1) & (a <= hi).all(axis=1)
+
+
+def encode_commands(
+    robot: Sequence[str],
+    seq: Sequence[int],
+    stamp_ns: int,
+    k: Sequence[int],
+    V: np.ndarray,
+    u: np.ndarray,
+    e: np.ndarray,
+    status: Sequence[str],
+    step_time_ms: float,
+    design_hash: str,
+    run: Sequence[str],
+) -> list[bytes | MessageError]:
+    """``encode(Command(...))`` of many commands at once (row ``j`` of every column; one
+    ``stamp_ns``, ``step_time_ms`` and ``design_hash`` for all): the same bytes, or in a row's
+    place the :class:`MessageError` its ``Command`` raises."""
+    V, u, e = (np.asarray(a, np.float64) for a in (V, u, e))
+    M = len(robot)
+    good = (
+        _rows_ok(V, -MAX_SET_POINT, MAX_SET_POINT)
+        & _rows_ok(u, -MAX_ABS_VALUE, MAX_ABS_VALUE)
+        & _rows_ok(e, -MAX_ABS_VALUE, MAX_ABS_VALUE)
+    )
+    scalars_ok = (
+        type(stamp_ns) is int
+        and 0 <= stamp_ns <= INT64_MAX
+        and type(step_time_ms) is float
+        and 0.0 <= step_time_ms <= MAX_DURATION_MS
+        and _valid_text("hash", design_hash)
+        and V.shape[1:] == (2,)
+        and u.shape[1:] == (2,)
+        and e.shape[1:] == (3,)
+    )
+    Vl, ul, el = V.tolist(), u.tolist(), e.tolist()
+    packb = msgpack.packb
+    out: list[Any] = []
+    for j in range(M):
+        r, s, kj, st, rn = robot[j], seq[j], k[j], status[j], run[j]
+        if (
+            scalars_ok
+            and good[j]
+            and _valid_text("name", r)
+            and type(s) is int
+            and 0 <= s <= INT64_MAX
+            and type(kj) is int
+            and 0 <= kj <= MAX_STEP
+            and _valid_text("token", st)
+            and _valid_text("hash", rn)
+        ):
+            out.append(
+                packb(
+                    {
+                        _TAG: "tubempc.Command",
+                        _VERSION: SCHEMA_VERSION,
+                        "robot": r,
+                        "seq": s,
+                        "stamp_ns": stamp_ns,
+                        "k": kj,
+                        "V": Vl[j],
+                        "u": ul[j],
+                        "e": el[j],
+                        "status": st,
+                        "step_time_ms": step_time_ms,
+                        "design_hash": design_hash,
+                        "run": rn,
+                    },
+                    use_bin_type=True,
+                )
+            )
+            continue
+        try:  # the constructor's checks word the refusal
+            out.append(
+                encode(
+                    Command(
+                        robot=r, seq=s, stamp_ns=stamp_ns, k=kj, V=V[j], u=u[j], e=e[j],
+                        status=st, step_time_ms=step_time_ms, design_hash=design_hash, run=rn,
+                    )
+                )
+            )
+        except MessageError as exc:
+            out.append(exc)
+    return out
+
+
+def encode_diagnostics(
+    robot: Sequence[str],
+    seq: Sequence[int],
+    stamp_ns: int,
+    k: Sequence[int],
+    qp_status: Sequence[str],
+    qp_iterations: Sequence[int],
+    qp_time_ms: Sequence[float],
+    tube_time_ms: Sequence[float],
+    fallback: Sequence[str],
+    tube_support: np.ndarray,
+    tightened_x_b: np.ndarray,
+    tightened_u_b: np.ndarray,
+    nominal_state: np.ndarray,
+    nominal_plan: np.ndarray,
+    has_plan: Sequence[bool],
+) -> list[bytes | MessageError]:
+    """``encode(Diagnostics(...))`` of many at once, as :func:`encode_commands`: the array
+    columns are 2-D (a row per message); row ``j`` of ``nominal_plan`` is sent only where
+    ``has_plan[j]`` (elsewhere the QP was not solved: an empty plan)."""
+    arrays = [
+        np.asarray(a, np.float64)
+        for a in (tube_support, tightened_x_b, tightened_u_b, nominal_plan)
+    ]
+    ns = np.asarray(nominal_state, np.float64)
+    good = _rows_ok(ns, -MAX_ABS_VALUE, MAX_ABS_VALUE) if ns.shape[1:] == (3,) else None
+    for i, a in enumerate(arrays):
+        if a.ndim != 2 or a.shape[1] > MAX_ARRAY_LEN or a.shape[0] != ns.shape[0]:
+            good = None
+        elif good is not None:
+            ok = _rows_ok(a, -MAX_ABS_VALUE, MAX_ABS_VALUE)
+            good &= ok | ~np.asarray(has_plan, bool) if i == 3 else ok
+    scalars_ok = type(stamp_ns) is int and 0 <= stamp_ns <= INT64_MAX and good is not None
+    lists = [a.tolist() for a in arrays] + [ns.tolist()] if scalars_ok else None
+    packb = msgpack.packb
+    out: list[Any] = []
+    empty: list = []
+    for j in range(len(robot)):
+        r, s, kj, qs, it, fb = robot[j], seq[j], k[j], qp_status[j], qp_iterations[j], fallback[j]
+        qt, tt = qp_time_ms[j], tube_time_ms[j]
+        if (
+            scalars_ok
+            and good[j]
+            and _valid_text("name", r)
+            and type(s) is int
+            and 0 <= s <= INT64_MAX
+            and type(kj) is int
+            and 0 <= kj <= MAX_STEP
+            and _valid_text("token", qs)
+            and type(it) is int
+            and 0 <= it <= MAX_ITERATIONS
+            and type(qt) is float
+            and 0.0 <= qt <= MAX_DURATION_MS
+            and type(tt) is float
+            and 0.0 <= tt <= MAX_DURATION_MS
+            and _valid_text("token", fb)
+        ):
+            out.append(
+                packb(
+                    {
+                        _TAG: "tubempc.Diagnostics",
+                        _VERSION: SCHEMA_VERSION,
+                        "robot": r,
+                        "seq": s,
+                        "stamp_ns": stamp_ns,
+                        "k": kj,
+                        "qp_status": qs,
+                        "qp_iterations": it,
+                        "qp_time_ms": qt,
+                        "tube_time_ms": tt,
+                        "fallback": fb,
+                        "tube_support": lists[0][j],
+                        "tightened_x_b": lists[1][j],
+                        "tightened_u_b": lists[2][j],
+                        "nominal_state": lists[4][j],
+                        "nominal_plan": lists[3][j] if has_plan[j] else empty,
+                    },
+                    use_bin_type=True,
+                )
+            )
+            continue
+        try:
+            out.append(
+                encode(
+                    Diagnostics(
+                        robot=r, seq=s, stamp_ns=stamp_ns, k=kj, qp_status=qs,
+                        qp_iterations=it, qp_time_ms=qt, tube_time_ms=tt, fallback=fb,
+                        tube_support=arrays[0][j], tightened_x_b=arrays[1][j],
+                        tightened_u_b=arrays[2][j], nominal_state=ns[j],
+                        nominal_plan=arrays[3][j] if has_plan[j] else np.empty(0),
+                    )
+                )
+            )
+        except MessageError as exc:
+            out.append(exc)
+    return out

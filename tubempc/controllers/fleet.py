@@ -11,12 +11,26 @@ tolerance), so batching is a matter of cost only.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from ..controller import BatchTubeMPC, OnlineTubeMPC
-from .base import Command, Controller, Observation
-from .tube_mpc import OnlineTubeController, step_online_batch
+from .base import Command, Controller, Observation, ReferenceWindow
+from .tube_mpc import OnlineTubeController, RobotColumns, step_online_batch, step_online_burst
 
-__all__ = ["FleetStepper"]
+__all__ = ["FleetStepper", "BurstAnswers"]
+
+
+@dataclass
+class BurstAnswers:
+    """The answers of :meth:`FleetStepper.step_burst`: ``blocks``, the robots answered in
+    columns (one :class:`~tubempc.controllers.tube_mpc.RobotColumns` per batch, its ``index``
+    into the burst), and ``results``, every other robot of the burst: index → its
+    :class:`Command` or the exception its step raised."""
+
+    blocks: list[RobotColumns] = field(default_factory=list)
+    results: dict = field(default_factory=dict)
 
 
 class FleetStepper:
@@ -98,3 +112,53 @@ class FleetStepper:
             except Exception as e:  # noqa: BLE001 - reported per robot by the caller
                 out[j] = e
         return out  # type: ignore[return-value]
+
+    def step_burst(
+        self,
+        ctrls: Sequence[Controller],
+        ks,
+        ts,
+        poses,
+        slips,
+        ref_pose,
+        ref_v_r,
+        ref_v_l,
+    ) -> BurstAnswers:
+        """:meth:`step` for a burst given as arrays (row ``j``: robot ``j``'s step, time,
+        pose, slip and reference window ``ref_pose (M, N'+1, 3)``, ``ref_v_r``, ``ref_v_l
+        (M, N'+1)``, ``N'`` at least every controller's horizon), answered in columns where
+        a batch allows (:func:`~tubempc.controllers.tube_mpc.step_online_burst`): the same
+        commands, without a per-robot object for the batched ones."""
+        out = BurstAnswers()
+        alone = set(range(len(ctrls)))
+        for idx in self._groups(ctrls):
+            batch = self._batcher(ctrls[idx[0]])
+            sel = np.asarray(idx)
+            try:
+                cols = step_online_burst(
+                    batch, [ctrls[j] for j in idx], [ks[j] for j in idx],
+                    [ts[j] for j in idx], poses[sel], slips[sel], ref_pose[sel],
+                    ref_v_r[sel], ref_v_l[sel],
+                )
+            except Exception:  # noqa: BLE001 - before any state changed: robot by robot
+                self.batch_errors += 1
+                continue
+            self.batches += 1
+            self.batched += len(idx)
+            cols.index = sel[cols.index]
+            out.results.update({int(sel[j]): r for j, r in cols.results.items()})
+            cols.results = {}
+            out.blocks.append(cols)
+            alone.difference_update(idx)
+        for j in sorted(alone):
+            self.single += 1
+            c = ctrls[j]
+            try:
+                H = c.horizon + 1
+                window = ReferenceWindow(
+                    pose=ref_pose[j][:H], v_r=ref_v_r[j][:H], v_l=ref_v_l[j][:H]
+                )
+                out.results[j] = c.step(Observation(ks[j], ts[j], poses[j], slips[j], window))
+            except Exception as e:  # noqa: BLE001 - reported per robot by the caller
+                out.results[j] = e
+        return out

@@ -13,6 +13,7 @@ Both wrap the generic controllers of :mod:`tubempc.controller` with the robot's 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import Scenario
 from ..sets import Polytope
 from ..tube import TubeW, gain_operator, offline_tube, variation_vertices
-from .base import Command, Observation
+from .base import Command, Observation, ReferenceWindow
 
 __all__ = [
     "tube_config",
@@ -38,6 +39,8 @@ __all__ = [
     "OfflineTubeController",
     "offline_bounding_set",
     "step_online_batch",
+    "step_online_burst",
+    "RobotColumns",
 ]
 
 
@@ -191,6 +194,116 @@ def step_online_batch(
         except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
             out[j] = exc
     return out
+
+
+@dataclass
+class RobotColumns:
+    """The robots of a burst answered together (:func:`step_online_burst`), row ``p`` for
+    robot ``index[p]``: every one with status ``"ok"``, the QP solved. Their commands —
+    ``V (F, 2)``, ``u (F, 2)``, ``e (F, 3)``, ``step_time_s`` the batch's wall time — and the
+    columns of their diagnostics, as :meth:`_RobotTubeController._command` would put them in
+    each command's ``diag``. ``results``: every other robot, index → its :class:`Command` or
+    exception."""
+
+    index: np.ndarray
+    V: np.ndarray
+    u: np.ndarray
+    e: np.ndarray
+    step_time_s: float
+    qp_iterations: list
+    qp_time_ms: list
+    tube_time_ms: float
+    nominal_state: np.ndarray
+    tightened_x_b: np.ndarray
+    tightened_u_b: np.ndarray
+    tube_support: np.ndarray
+    nominal_plan: np.ndarray
+    results: dict = field(default_factory=dict)
+
+
+def step_online_burst(
+    batch: BatchTubeMPC,
+    ctrls: list[OnlineTubeController],
+    ks,
+    ts,
+    poses,
+    slips,
+    ref_pose,
+    ref_v_r,
+    ref_v_l,
+) -> RobotColumns:
+    """:func:`step_online_batch` on arrays, answering in columns (a fleet's burst).
+
+    Row ``j`` of every argument is robot ``j``: ``ks``, ``ts`` its step and time, ``poses
+    (M, 3)``, ``slips (M, 2)``, and its reference window ``ref_pose (M, N'+1, 3)``,
+    ``ref_v_r``, ``ref_v_l (M, N'+1)`` with ``N' >= N`` (what ``Reference.window`` gives).
+    The same commands as ``step_online_batch`` for the same observations (the same
+    arithmetic on the same stacked solutions); the robots of the common case are answered in
+    the columns of the returned :class:`RobotColumns`, the others (fallbacks, ...) by a
+    :class:`Command` each in its ``results``. Raises only before any controller changed.
+    """
+    t0 = time.perf_counter()
+    M, N = len(ctrls), batch.N
+    c0 = ctrls[0]
+    Ts, b = c0._Ts, c0._b
+    poses = np.asarray(poses, float)
+    ref_pose = np.asarray(ref_pose, float)
+    v_r = np.asarray(ref_v_r, float)[:, : N + 1]
+    v_l = np.asarray(ref_v_l, float)[:, : N + 1]
+    if (
+        v_r.shape != (M, N + 1)
+        or v_l.shape != (M, N + 1)
+        or poses.shape != (M, 3)
+        or ref_pose.ndim != 3
+        or ref_pose.shape[0] != M
+        or ref_pose.shape[1] < N + 1
+    ):
+        raise ValueError(f"every reference window must cover the horizon N = {N}")
+    slip = np.clip(np.asarray(slips, float), 0.0, 0.9)
+    e = tracking_error(poses, ref_pose[:, 0])  # (M, 3), eq. (32)
+    slip_h = np.repeat(slip, N, axis=0)  # the latest slip, held over the horizon
+    vr, vl = v_r[:, :N].ravel(), v_l[:, :N].ravel()
+    A = A_matrix(vr, vl, slip_h, Ts, b).reshape(M, N, 3, 3)  # eq. (33)
+    hu = c0.input_offsets(vr, vl, slip_h).reshape(M, N, -1)  # U_k over every horizon
+    cols = batch.step_columns([c.core for c in ctrls], e, A, hu)
+    results: dict = {}
+    F = cols.index
+    try:
+        V = tracks_from_u(cols.u, e[F, 2], v_r[F, 0], v_l[F, 0], slip[F], b)
+    except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
+        for j in F:
+            results[int(j)] = exc
+        F, V = F[:0], np.empty((0, 2))
+        cols = cols.subset(np.zeros(len(cols.index), bool))
+    wall = time.perf_counter() - t0  # each robot waited for the whole batch
+    for j, res in cols.results.items():
+        if isinstance(res, Exception):
+            results[j] = res
+            continue
+        try:
+            Vj = tracks_from_u(res.u, e[j, 2], v_r[j, 0], v_l[j, 0], slip[j], b)
+            window = ReferenceWindow(pose=ref_pose[j], v_r=v_r[j], v_l=v_l[j])
+            obs = Observation(int(ks[j]), float(ts[j]), poses[j], slips[j], window)
+            results[j] = ctrls[j]._command(obs, e[j], Vj, res, wall)
+        except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
+            results[j] = exc
+    h_x = c0.core.h_x
+    return RobotColumns(
+        index=F,
+        V=np.asarray(V, float),
+        u=cols.u,
+        e=e[F],
+        step_time_s=wall,
+        qp_iterations=cols.iterations,
+        qp_time_ms=[t * 1e3 for t in cols.qp_time_s],
+        tube_time_ms=cols.tube_time_s * 1e3,
+        nominal_state=cols.x_nominal,
+        tightened_x_b=cols.hx,
+        tightened_u_b=cols.hu,
+        tube_support=h_x - cols.hx,
+        nominal_plan=cols.plan.reshape(len(F), -1),
+        results=results,
+    )
 
 
 class OnlineTubeController(_RobotTubeController):

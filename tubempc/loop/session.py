@@ -36,7 +36,7 @@ from ..admission import StepFilter
 from ..controllers.base import Observation
 from ..progress import EXTRA_STEPS_FACTOR
 
-__all__ = ["ControllerStats", "Step", "ControllerSession"]
+__all__ = ["ControllerStats", "Step", "ControllerSession", "Burst"]
 
 
 @dataclass
@@ -137,6 +137,10 @@ class ControllerSession:
         except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
             self.refuse(key, e)
             return
+        self._admit(robot, st, verdict, newest)
+
+    def _admit(self, robot: str, st: m.State, verdict: str, newest: dict) -> None:
+        """The rules of :meth:`take` after a state was decoded and checked."""
         if self._new_run(robot, st):
             # A new plant run restarts at k = 0: nothing of the old one is kept.
             self.gate.forget(robot)
@@ -157,6 +161,26 @@ class ControllerSession:
         if robot not in newest or st.k > newest[robot].k:
             newest[robot] = st
 
+    def take_burst(self, items, newest: dict) -> None:
+        """:meth:`take` of every ``(key, payload)`` of a burst, decoded together
+        (:func:`tubempc.messages.decode_states`): the same states kept, the same refusals."""
+        decoded = m.decode_states([p for _, p in items])
+        gate, n_ref = self.gate, len(self.ref)
+        for (key, _), st in zip(items, decoded):
+            try:
+                robot = keys.robot_of(key)
+                if isinstance(st, Exception):
+                    raise st
+                if st.robot != robot:
+                    raise m.MessageError("robot id does not match the key", "robot")
+                verdict = gate.classify(robot, st.k)
+                if st.ref_index > n_ref:
+                    raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
+            except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
+                self.refuse(key, e)
+                continue
+            self._admit(robot, st, verdict, newest)
+
     def forget(self, robot: str) -> None:
         """Serve ``robot`` afresh, as a restarted controller process would: a new controller,
         a new step track, sequence numbers from 0."""
@@ -169,16 +193,7 @@ class ControllerSession:
         """The step for ``robot``'s state: ``(step, first)``, ``first`` when this robot is
         served for the first time (its controller is new: its publishers are to be made)."""
         first = robot not in self.controllers
-        if first:  # a new nominal state: nothing carried over
-            self.controllers[robot] = self.ready_made.pop(robot, None) or self._make()
-            self._seqs[robot] = 0
-            self.stats.robots_started += 1
-            self._events.append(("serving", json.dumps({"robot": robot, "k": st.k})))
-        ctrl = self.controllers[robot]
-        previous = self.gate.answered(robot, st.k)
-        if previous is not None and st.k != previous + 1:
-            ctrl.reset()  # a gap: the nominal state no longer follows
-            self.stats.resets += 1
+        ctrl = self._planned(robot, st)
         obs = Observation(
             k=st.k,
             t=st.t,
@@ -235,3 +250,154 @@ class ControllerSession:
             nominal_state=np.asarray(d.get("nominal_state", np.zeros(3)), float),
             nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
         )
+
+    # ----------------------------------------------------------------------- bursts
+    def plan_burst(self, newest: dict) -> tuple[Burst, list[str]]:
+        """:meth:`plan` of every robot of ``newest`` at once: ``(burst, first)``, ``first``
+        the robots served for the first time. The reference windows of the whole burst are
+        one fancy index into the reference (``Reference.window``'s samples). A robot whose
+        planning raised is left out and reported in ``burst.errors``."""
+        robots, states, ctrls, first, errors = [], [], [], [], []
+        for robot, st in newest.items():
+            try:
+                if robot not in self.controllers:
+                    first.append(robot)
+                ctrl = self._planned(robot, st)
+            except Exception as e:  # noqa: BLE001 - one robot's failure, not the burst's
+                errors.append((robot, st, e))
+                continue
+            robots.append(robot)
+            states.append(st)
+            ctrls.append(ctrl)
+        H = max((c.horizon for c in ctrls), default=0)
+        ref_i = np.array([st.ref_index for st in states], dtype=int).reshape(-1, 1)
+        idx = np.minimum(ref_i + np.arange(H + 1), len(self.ref) - 1)
+        burst = Burst(
+            robots=robots,
+            states=states,
+            controllers=ctrls,
+            ks=[st.k for st in states],
+            ts=[st.t for st in states],
+            poses=np.array([st.pose for st in states], float).reshape(-1, 3),
+            slips=np.array([st.slip_measured for st in states], float).reshape(-1, 2),
+            ref_pose=self.ref.pose[idx],
+            ref_v_r=self.ref.v_r[idx],
+            ref_v_l=self.ref.v_l[idx],
+            errors=errors,
+        )
+        return burst, first
+
+    def _planned(self, robot: str, st: m.State):
+        """The controller of ``robot`` for ``st``, by :meth:`plan`'s rules (without the
+        observation)."""
+        if robot not in self.controllers:  # a new nominal state: nothing carried over
+            self.controllers[robot] = self.ready_made.pop(robot, None) or self._make()
+            self._seqs[robot] = 0
+            self.stats.robots_started += 1
+            self._events.append(("serving", json.dumps({"robot": robot, "k": st.k})))
+        ctrl = self.controllers[robot]
+        previous = self.gate.answered(robot, st.k)
+        if previous is not None and st.k != previous + 1:
+            ctrl.reset()  # a gap: the nominal state no longer follows
+            self.stats.resets += 1
+        return ctrl
+
+    def encode_burst(
+        self, burst: Burst, answers, stamp_ns: int, *, diag_every: int = 1
+    ) -> tuple[list, list, list]:
+        """The wire bytes of a burst's answers (``answers``:
+        :class:`tubempc.controllers.fleet.BurstAnswers`): ``(commands, diagnostics,
+        errors)``, lists of ``(robot, payload)`` and of ``(robot, k, exception)`` (no command
+        for those). The same messages as :meth:`command` and :meth:`diagnostics` answer by
+        answer — same sequence numbers, same bytes — encoded a batch at a time; with
+        ``diag_every`` = n > 1 only the diagnostics of every n-th command of a robot (its
+        sequence number a multiple of n) are built."""
+        robots, states = burst.robots, burst.states
+        cmds: list = []
+        diags: list = []
+        errors: list = []
+        design_hash = self.stats.design_hash
+        pending = []  # (robot, payload) of the diagnostics of the per-robot answers
+        for block in answers.blocks:
+            Vraw = block.V
+            finite = np.isfinite(Vraw).all(axis=1)
+            rows = np.flatnonzero(finite)
+            for p in np.flatnonzero(~finite):
+                j = int(block.index[p])
+                errors.append((robots[j], states[j].k, FloatingPointError("non-finite command")))
+            if not rows.size:
+                continue
+            js = block.index[rows].tolist()
+            names = [robots[j] for j in js]
+            seqs = []
+            for r in names:
+                q = self._seqs[r]
+                self._seqs[r] = q + 1
+                seqs.append(q)
+            ks = [states[j].k for j in js]
+            V = np.clip(Vraw[rows], -m.MAX_SET_POINT, m.MAX_SET_POINT)
+            out = m.encode_commands(
+                names, seqs, stamp_ns, ks, V, block.u[rows], block.e[rows],
+                ["ok"] * len(js), block.step_time_s * 1e3, design_hash,
+                [states[j].run for j in js],
+            )
+            sent = []
+            for p, (r, payload) in enumerate(zip(names, out)):
+                if isinstance(payload, Exception):
+                    errors.append((r, ks[p], payload))
+                else:
+                    cmds.append((r, payload))
+                    if seqs[p] % diag_every == 0:
+                        sent.append(p)
+            if not sent:
+                continue
+            pick = rows[sent]
+            dout = m.encode_diagnostics(
+                [names[p] for p in sent], [seqs[p] for p in sent], stamp_ns,
+                [ks[p] for p in sent], ["solved"] * len(sent),
+                [int(block.qp_iterations[i]) for i in pick],
+                [float(block.qp_time_ms[i]) for i in pick], [float(block.tube_time_ms)] * len(sent),
+                ["none"] * len(sent), block.tube_support[pick], block.tightened_x_b[pick],
+                block.tightened_u_b[pick], block.nominal_state[pick], block.nominal_plan[pick],
+                [True] * len(sent),
+            )
+            for p, payload in zip(sent, dout):
+                if isinstance(payload, Exception):
+                    errors.append((names[p], ks[p], payload))
+                else:
+                    diags.append((names[p], payload))
+        for j, cmd in sorted(answers.results.items()):
+            step = Step(robots[j], states[j], burst.controllers[j], None)
+            try:
+                command = self.command(step, cmd, stamp_ns)
+                cmds.append((step.robot, m.encode(command)))
+            except Exception as e:  # noqa: BLE001 - no command for this robot
+                errors.append((step.robot, step.state.k, e))
+                continue
+            if command.seq % diag_every == 0:
+                try:
+                    pending.append((step.robot, m.encode(self.diagnostics(step, cmd, command))))
+                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                    errors.append((step.robot, step.state.k, e))
+        diags += pending
+        return cmds, diags, errors
+
+
+@dataclass(slots=True)
+class Burst:
+    """The robots of one burst, planned (:meth:`ControllerSession.plan_burst`): row ``j``
+    of every column is ``robots[j]``; ``ref_*`` their reference windows over the longest
+    horizon served; ``errors``: ``(robot, state, exception)`` of those whose planning
+    raised (left out)."""
+
+    robots: list
+    states: list
+    controllers: list
+    ks: list
+    ts: list
+    poses: np.ndarray
+    slips: np.ndarray
+    ref_pose: np.ndarray
+    ref_v_r: np.ndarray
+    ref_v_l: np.ndarray
+    errors: list

@@ -1,0 +1,255 @@
+"""The controller's burst path in one process, stage by stage: ``tubempc bench --burst M``.
+
+What a fleet controller process does with one synchronous tick of ``M`` robots, without the
+network: the states' payload bytes (as the plant encodes them) are decoded, admitted and
+planned by a :class:`tubempc.loop.ControllerSession`, stepped by a
+:class:`tubempc.controllers.fleet.FleetStepper`, and every answer is turned into the bytes of
+its ``Command`` and ``Diagnostics``. Two paths on the same bursts, interleaved burst by burst in
+one process, each with its own controllers (same start, same states):
+
+- ``per_robot``: the per-robot path (``take``, ``plan``, ``step``, ``command`` +
+  ``diagnostics`` + ``encode`` one by one), what the service ran before;
+- ``burst``: the burst path (``take_burst``, ``plan_burst``, ``step_burst``,
+  ``encode_burst``: columns, one pass per stage);
+- ``burst_diag_1_in_10``: the burst path with diagnostics decimated (``diag_every=10``).
+
+CPU time (``time.process_time``) per state of each stage, and of the PIQP solves alone (the
+solver's floor); ratios per-robot / burst. The largest difference of their commands' set-points
+is ``max_dV`` (the same stacked solutions: 0 expected) and ``same_commands`` counts commands
+whose bytes agree outside the two fields that are times (``stamp_ns``, ``step_time_ms``). No
+threshold is asserted: the numbers are judged in ``docs/performance-network.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+__all__ = ["run_burst_bench", "format_burst_table", "STAGES"]
+
+STAGES = ("decode", "plan", "step", "encode")
+
+
+class _Plant:
+    """States of ``M`` robots on the reference (each at its own place) plus noise, as the
+    network benchmark's synthetic plant makes them."""
+
+    NOISE = np.array([0.01, 0.01, math.radians(0.5)])
+
+    def __init__(self, scenario, M: int, seed: int):
+        from .scenario import build_reference, build_slip
+
+        self.ref = build_reference(scenario)
+        self.slip = build_slip(scenario, len(self.ref))
+        self.Ts = float(scenario.robot.Ts)
+        self.rng = np.random.default_rng(seed)
+        spread = max(1, len(self.ref) // 2)
+        self.robots = [f"r{j}" for j in range(M)]
+        self.k = {r: (j * 37) % spread for j, r in enumerate(self.robots)}
+        self.seq = dict.fromkeys(self.robots, 0)
+
+    def burst(self) -> list[tuple[str, bytes]]:
+        from . import keys
+        from . import messages as m
+
+        out = []
+        for r in self.robots:
+            k = self.k[r]
+            self.k[r] = k + 1
+            i = min(k, len(self.ref) - 1)
+            pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
+            slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
+            st = m.State(
+                robot=r, seq=self.seq[r], stamp_ns=time.time_ns(), k=k, t=k * self.Ts,
+                pose=pose, slip_measured=slip,
+                V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]), status="ok",
+            )
+            self.seq[r] += 1
+            out.append((keys.state(r), m.encode(st)))
+        return out
+
+
+class _Path:
+    """One controller process's session and stepper (its own controllers)."""
+
+    def __init__(self, scenario, artefact, robots):
+        from .controllers import make_controller
+        from .controllers.fleet import FleetStepper
+        from .loop import ControllerSession, ControllerStats
+        from .scenario import build_reference
+
+        ready = {r: make_controller("online", scenario, artefact) for r in robots}
+        self.stepper = FleetStepper(min_batch=4)
+        self.stepper.prepare(list(ready.values()))
+        self.stats = ControllerStats(design_hash=artefact.content_hash)
+        self.sess = ControllerSession(
+            lambda: make_controller("online", scenario, artefact),
+            build_reference(scenario),
+            self.stats,
+            ready_made=ready,
+        )
+        self.t = dict.fromkeys(STAGES, 0.0)
+        self.states = 0
+
+    def per_robot(self, items) -> dict:
+        from . import messages as m
+
+        s, clock = self.sess, time.process_time
+        t0 = clock()
+        newest: dict = {}
+        for key, payload in items:
+            s.take(key, payload, newest)
+        t1 = clock()
+        todo = [s.plan(r, st)[0] for r, st in newest.items()]
+        t2 = clock()
+        answers = self.stepper.step([t.controller for t in todo], [t.observation for t in todo])
+        t3 = clock()
+        out, sent = {}, []
+        stamp = time.time_ns()
+        for step, cmd in zip(todo, answers):
+            command = s.command(step, cmd, stamp)
+            out[step.robot] = m.encode(command)
+            sent.append((step, cmd, command))
+        for step, cmd, command in sent:
+            m.encode(s.diagnostics(step, cmd, command))
+        t4 = clock()
+        self._add((t1 - t0, t2 - t1, t3 - t2, t4 - t3), len(items))
+        return out
+
+    def burst(self, items, diag_every: int = 1) -> dict:
+        s, clock = self.sess, time.process_time
+        t0 = clock()
+        newest: dict = {}
+        s.take_burst(items, newest)
+        t1 = clock()
+        b, _ = s.plan_burst(newest)
+        t2 = clock()
+        answers = self.stepper.step_burst(
+            b.controllers, b.ks, b.ts, b.poses, b.slips, b.ref_pose, b.ref_v_r, b.ref_v_l
+        )
+        t3 = clock()
+        cmds, _, errors = s.encode_burst(b, answers, time.time_ns(), diag_every=diag_every)
+        t4 = clock()
+        self._add((t1 - t0, t2 - t1, t3 - t2, t4 - t3), len(items))
+        return dict(cmds)
+
+    def _add(self, dts, n: int) -> None:
+        for stage, dt in zip(STAGES, dts):
+            self.t[stage] += dt
+        self.states += n
+
+    def per_state_ms(self) -> dict:
+        n = max(1, self.states)
+        out = {k: round(v * 1e3 / n, 4) for k, v in self.t.items()}
+        out["total"] = round(sum(self.t.values()) * 1e3 / n, 4)
+        return out
+
+
+def _piqp_solve_time():
+    """A counter of the CPU time spent inside PIQP's ``solve`` (installed on the batch
+    stacks' solver class for the run)."""
+    from . import mpc
+
+    spent = [0.0]
+    cls = mpc._piqp().SparseSolver
+    orig = cls.solve
+
+    def timed(self, *a, **kw):
+        t0 = time.process_time()
+        try:
+            return orig(self, *a, **kw)
+        finally:
+            spent[0] += time.process_time() - t0
+
+    return cls, orig, timed, spent
+
+
+def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
+    """Profile the controller's handling of ``bursts`` synchronous ticks of ``robots``
+    robots, per-robot path against burst path (module docstring). Two warm-up bursts first
+    (the solvers' first solves)."""
+    from . import messages as m
+    from .robot.design import design_for
+    from .scenario import load_scenario
+
+    base = load_scenario("challenging")
+    scenario = dataclasses.replace(
+        base, trajectory=dataclasses.replace(base.trajectory, distance_m=700.0)
+    )
+    artefact, _ = design_for(scenario)
+    plant = _Plant(scenario, robots, seed)
+    names = plant.robots
+    paths = {
+        "per_robot": _Path(scenario, artefact, names),
+        "burst": _Path(scenario, artefact, names),
+        "burst_diag_1_in_10": _Path(scenario, artefact, names),
+    }
+    cls, orig, timed, spent = _piqp_solve_time()
+    piqp_s = dict.fromkeys(paths, 0.0)
+    max_dV, same, compared = 0.0, 0, 0
+    try:
+        cls.solve = timed
+        for b in range(bursts + 2):
+            items = plant.burst()
+            if b == 2:  # warm-up over: count from here
+                for p in paths.values():
+                    p.t = dict.fromkeys(STAGES, 0.0)
+                    p.states = 0
+                piqp_s = dict.fromkeys(paths, 0.0)
+            got = {}
+            for name, p in paths.items():
+                spent[0] = 0.0
+                if name == "per_robot":
+                    got[name] = p.per_robot(items)
+                else:
+                    got[name] = p.burst(items, diag_every=10 if name.endswith("10") else 1)
+                piqp_s[name] += spent[0]
+            for r, payload in got["per_robot"].items():
+                other = got["burst"].get(r)
+                if other is None:
+                    continue
+                a, c = m.decode(payload, m.Command), m.decode(other, m.Command)
+                max_dV = max(max_dV, float(np.max(np.abs(a.V - c.V))))
+                compared += 1
+                c2 = dataclasses.replace(c, stamp_ns=a.stamp_ns, step_time_ms=a.step_time_ms)
+                same += m.encode(c2) == m.encode(a)
+    finally:
+        cls.solve = orig
+    out: dict = {"robots": robots, "bursts": bursts, "per_state_ms": {}}
+    for name, p in paths.items():
+        d = p.per_state_ms()
+        d["piqp_solve"] = round(piqp_s[name] * 1e3 / max(1, p.states), 4)
+        out["per_state_ms"][name] = d
+    base_d, new_d = out["per_state_ms"]["per_robot"], out["per_state_ms"]["burst"]
+    out["ratio_per_robot_vs_burst"] = {
+        k: round(base_d[k] / new_d[k], 2) if new_d[k] > 0 else None for k in (*STAGES, "total")
+    }
+    out["max_dV"] = max_dV
+    out["same_commands"] = f"{same}/{compared}"
+    return out
+
+
+def format_burst_table(result: dict) -> str:
+    """A Markdown table of :func:`run_burst_bench`'s result."""
+    cols = (*STAGES, "total", "piqp_solve")
+    lines = [
+        f"Controller CPU per state [ms], one synchronous burst of {result['robots']} robots "
+        f"({result['bursts']} bursts, in process)",
+        "",
+        "| path | " + " | ".join(cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
+    for name, d in result["per_state_ms"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{d[c]:.4f}" for c in cols) + " |")
+    r = result["ratio_per_robot_vs_burst"]
+    lines.append(
+        "| ratio per-robot / burst | " + " | ".join(
+            "—" if r.get(c) is None else f"{r[c]:.2f}" for c in cols
+        ) + " |"
+    )
+    lines.append("")
+    lines.append(f"max |ΔV| {result['max_dV']:.3g}; same commands {result['same_commands']}")
+    return "\n".join(lines)
