@@ -138,6 +138,8 @@ def cmd_controller(args) -> int:
         min_batch=args.min_batch,
         gather_s=args.gather_ms * 1e-3,
         gather_max_s=args.gather_max_ms * 1e-3,
+        diag_every=args.diag_every,
+        burst_max_s=args.burst_max_ms * 1e-3,
     )
     print(json.dumps(stats.__dict__))
     return 0
@@ -247,6 +249,20 @@ def add_subcommands(sub) -> None:
         type=_argument(_duration),
         default=3.0,
         help="batching: wait at most this long [ms]",
+    )
+    p.add_argument(
+        "--burst-max-ms",
+        type=_argument(_duration),
+        default=25.0,
+        help="batching: once 16 states came together, it is a synchronous tick: wait up to "
+        "this long [ms] for the rest of the robots served (a 2 ms quiet gap ends it too)",
+    )
+    p.add_argument(
+        "--diag-every",
+        type=int,
+        default=1,
+        help="publish the diagnostics of every n-th command of a robot only (a large "
+        "fleet's bulk observability; every command is sent); default 1: all",
     )
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_controller)

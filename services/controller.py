@@ -124,21 +124,54 @@ def fetch_artefact(
     )
 
 
-def _drain(inbox: queue.SimpleQueue, first, wait_s: float, gather_max_s: float) -> list:
+def _drain(
+    inbox: queue.SimpleQueue,
+    first,
+    wait_s: float,
+    gather_max_s: float,
+    *,
+    expect: int = 0,
+    burst_max_s: float = 0.0,
+) -> list:
     """``first`` and what follows it in ``inbox`` (the newest state of each robot is answered).
     Serving a fleet, a burst of states (one tick of every robot) trickles in over a millisecond
     or so: with ``wait_s`` > 0, wait for a quiet gap of ``wait_s`` (at most ``gather_max_s`` in
-    all) so that the burst is stepped as one batch rather than a slice and the rest."""
+    all) so that the burst is stepped as one batch rather than a slice and the rest.
+
+    A synchronous tick of a large fleet takes longer to come in (the plant publishes its
+    states one after the other: ~12 ms for 500), and stepping a first slice meanwhile starves
+    the rest (their callbacks wait for the interpreter lock the step holds). So once
+    ``BURST_MIN`` states have come together, of more ``expect`` robots served, it is a burst:
+    the quiet gap no longer ends the wait; all ``expect`` states do, a quiet gap of
+    ``BURST_GAP_S``, or ``burst_max_s`` in all. (Robots sampling at their own instants
+    rarely come 16 within 0.3 ms of each other; when they do, the wait is still bounded.)"""
     batch = [first]
     t_first = time.monotonic()
+    burst_at = BURST_MIN if expect > BURST_MIN else 0
     while len(batch) < 100_000:
         try:
             batch.append(inbox.get(timeout=wait_s) if wait_s else inbox.get_nowait())
         except queue.Empty:
+            if burst_at and burst_at <= len(batch) < expect:
+                left = burst_max_s - (time.monotonic() - t_first)
+                if left > 0:
+                    try:
+                        batch.append(inbox.get(timeout=min(left, BURST_GAP_S)))
+                        continue
+                    except queue.Empty:
+                        pass
             break
-        if wait_s and time.monotonic() - t_first > gather_max_s:
+        if wait_s and time.monotonic() - t_first > gather_max_s and not (
+            burst_at and len(batch) >= burst_at
+        ):
             wait_s = 0.0
     return batch
+
+
+BURST_MIN = 16
+"""Fewest states of one gather that make it a fleet's burst (:func:`_drain`)."""
+BURST_GAP_S = 0.002
+"""The quiet gap that ends a fleet's burst [s] (:func:`_drain`)."""
 
 
 @contextlib.contextmanager
@@ -167,6 +200,8 @@ def main(
     min_batch: int = 4,
     gather_s: float = 0.0003,
     gather_max_s: float = 0.003,
+    diag_every: int = 1,
+    burst_max_s: float = 0.025,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
@@ -175,7 +210,13 @@ def main(
     same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
     online controller that batches and serves more than one robot waits, after a state, for
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
-    tick's burst is then one batch. Otherwise a state is answered at once."""
+    tick's burst is then one batch. Otherwise a state is answered at once. A batch of at
+    least ``min_batch`` states is served by the burst path (decoded, planned, stepped and
+    encoded a column at a time: the same commands). ``diag_every`` = n > 1 publishes the
+    diagnostics of every n-th command of a robot only (bulk observability of a large
+    fleet; the commands are all sent)."""
+    if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
+        raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
         raise ValueError(
             f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
@@ -336,6 +377,63 @@ def main(
                     log("error", f"{step.robot} diagnostics {step.state.k}: "
                                  f"{type(e).__name__}: {e}")
 
+        def serve_burst(batch) -> None:
+            """A batch of states served a column at a time (``ControllerSession.take_burst``
+            … ``encode_burst``): the same rules and commands as the per-robot path below,
+            commands first, then the diagnostics."""
+            states = [item for item in batch if item[0] != keys.DESIGN_INFO]
+            for key, payload in batch:
+                if key == keys.DESIGN_INFO:
+                    on_design_info(payload)
+            newest: dict[str, m.State] = {}
+            sess.take_burst(states, newest)
+            started = stats.robots_started
+            burst, first = sess.plan_burst(newest)
+            for robot in first:
+                if robot not in pubs:
+                    pubs[robot] = (
+                        bus.command_publisher(session, robot),
+                        bus.diagnostics_publisher(session, robot),
+                    )
+            for robot, st, e in burst.errors:
+                stats.errors += 1
+                log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+            for kind, text in sess.drain_events():
+                log(kind, text)
+            if stats.robots_started != started:
+                prepare(list(sess.controllers.values()))
+            if not burst.robots:
+                return
+            answers = stepper.step_burst(
+                burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
+                burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
+            )
+            stats.batches, stats.batched_steps = stepper.batches, stepper.batched
+            stats.solver_setups = stepper.setups
+            cmds, diags, errors = sess.encode_burst(
+                burst, answers, time.time_ns(), diag_every=diag_every
+            )
+            failed = set()
+            for robot, payload in cmds:
+                try:
+                    pubs[robot][0].put(payload)
+                except Exception as e:  # noqa: BLE001 - no command for this robot
+                    stats.errors += 1
+                    failed.add(robot)
+                    log_error(f"{robot} command: {type(e).__name__}: {e}")
+            stats.commands += len(cmds) - len(failed)
+            for robot, k, e in errors:
+                stats.errors += 1
+                log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
+            for robot, payload in diags:
+                if robot in failed:
+                    continue
+                try:
+                    pubs[robot][1].put(payload)
+                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                    stats.errors += 1
+                    log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+
         def take_state(key: str, payload: bytes, newest: dict) -> None:
             if key == keys.DESIGN_INFO:
                 on_design_info(payload)
@@ -354,7 +452,13 @@ def main(
                         continue
                     served = len(sess.controllers) + len(sess.ready_made)
                     wait = gather_s if batching and served > 1 else 0.0
-                    batch = _drain(inbox, first, wait, gather_max_s)
+                    batch = _drain(
+                        inbox, first, wait, gather_max_s,
+                        expect=served if wait else 0, burst_max_s=burst_max_s,
+                    )
+                    if batching and len(batch) >= min_batch:
+                        serve_burst(batch)
+                        continue
                     newest: dict[str, m.State] = {}
                     for key, payload in batch:
                         try:

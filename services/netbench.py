@@ -101,6 +101,8 @@ class NetBenchOptions:
         one burst: the worst case) or ``phased`` (robot ``j`` of ``M`` at ``j·Ts/M``: robots
         with clocks of their own) — and whether the recorder runs (the deployment has one).
     time_budget_s : a ramp stops starting new points once the run is this old.
+    fleet_controller_args : more arguments of the fleet's controller processes (e.g.
+        ``("--diag-every", "10")``).
     """
 
     scenario: str = "challenging"
@@ -116,6 +118,7 @@ class NetBenchOptions:
     latency_fraction: float = 0.10
     time_budget_s: float = 900.0
     start_timeout_s: float = 60.0
+    fleet_controller_args: tuple[str, ...] = ()
 
     @classmethod
     def for_mode(cls, quick: bool) -> NetBenchOptions:
@@ -534,7 +537,8 @@ def measure_fleet(
         for i in range(processes):
             mine = names[i::processes]
             name = f"nbfleet{processes}x{i}"
-            children.append(_Child(name, ctrl_argv(name, mine), log_dir))
+            argv = ctrl_argv(name, mine) + list(opt.fleet_controller_args)
+            children.append(_Child(name, argv, log_dir))
             ctl_names.append(name)
         topo.wait_for(ctl_names, opt.start_timeout_s, children)
 
