@@ -140,6 +140,7 @@ def cmd_controller(args) -> int:
         gather_max_s=args.gather_max_ms * 1e-3,
         diag_every=args.diag_every,
         burst_max_s=args.burst_max_ms * 1e-3,
+        burst_part=args.burst_part,
     )
     print(json.dumps(stats.__dict__))
     return 0
@@ -256,6 +257,13 @@ def add_subcommands(sub) -> None:
         default=25.0,
         help="batching: once 16 states came together, it is a synchronous tick: wait up to "
         "this long [ms] for the rest of the robots served (a 2 ms quiet gap ends it too)",
+    )
+    p.add_argument(
+        "--burst-part",
+        type=int,
+        default=128,
+        help="a burst is stepped in parts of this many robots, each part's commands sent "
+        "as soon as it is stepped",
     )
     p.add_argument(
         "--diag-every",

@@ -202,6 +202,7 @@ def main(
     gather_max_s: float = 0.003,
     diag_every: int = 1,
     burst_max_s: float = 0.025,
+    burst_part: int = 128,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
@@ -212,11 +213,14 @@ def main(
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
     tick's burst is then one batch. Otherwise a state is answered at once. A batch of at
     least ``min_batch`` states is served by the burst path (decoded, planned, stepped and
-    encoded a column at a time: the same commands). ``diag_every`` = n > 1 publishes the
+    encoded a column at a time: the same commands), in parts of ``burst_part`` robots whose
+    commands leave as soon as the part is stepped. ``diag_every`` = n > 1 publishes the
     diagnostics of every n-th command of a robot only (bulk observability of a large
     fleet; the commands are all sent)."""
     if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
         raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
+    if not (isinstance(burst_part, int) and burst_part >= 1):
+        raise ValueError(f"burst_part must be a positive integer: {burst_part!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
         raise ValueError(
             f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
@@ -379,14 +383,33 @@ def main(
 
         def serve_burst(batch) -> None:
             """A batch of states served a column at a time (``ControllerSession.take_burst``
-            … ``encode_burst``): the same rules and commands as the per-robot path below,
-            commands first, then the diagnostics."""
+            … ``encode_burst``): the same rules and commands as the per-robot path below. In
+            parts of ``burst_part`` robots, each part's commands put as soon as it is
+            stepped (they travel while the next part is stepped); the diagnostics after every
+            command."""
             states = [item for item in batch if item[0] != keys.DESIGN_INFO]
             for key, payload in batch:
                 if key == keys.DESIGN_INFO:
                     on_design_info(payload)
             newest: dict[str, m.State] = {}
             sess.take_burst(states, newest)
+            items = list(newest.items())
+            failed: set = set()
+            later = []
+            for lo in range(0, len(items), burst_part):
+                later += serve_part(dict(items[lo : lo + burst_part]), failed)
+            for robot, payload in later:
+                if robot in failed:
+                    continue
+                try:
+                    pubs[robot][1].put(payload)
+                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                    stats.errors += 1
+                    log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+
+        def serve_part(newest: dict, failed: set) -> list:
+            """Plan, step, encode and put the commands of part of a burst; returns its
+            diagnostics ``(robot, payload)``, to be put after every command."""
             started = stats.robots_started
             burst, first = sess.plan_burst(newest)
             for robot in first:
@@ -403,7 +426,7 @@ def main(
             if stats.robots_started != started:
                 prepare(list(sess.controllers.values()))
             if not burst.robots:
-                return
+                return []
             answers = stepper.step_burst(
                 burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
                 burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
@@ -413,7 +436,6 @@ def main(
             cmds, diags, errors = sess.encode_burst(
                 burst, answers, time.time_ns(), diag_every=diag_every
             )
-            failed = set()
             for robot, payload in cmds:
                 try:
                     pubs[robot][0].put(payload)
@@ -421,18 +443,12 @@ def main(
                     stats.errors += 1
                     failed.add(robot)
                     log_error(f"{robot} command: {type(e).__name__}: {e}")
-            stats.commands += len(cmds) - len(failed)
+                    continue
+                stats.commands += 1
             for robot, k, e in errors:
                 stats.errors += 1
                 log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
-            for robot, payload in diags:
-                if robot in failed:
-                    continue
-                try:
-                    pubs[robot][1].put(payload)
-                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                    stats.errors += 1
-                    log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+            return diags
 
         def take_state(key: str, payload: bytes, newest: dict) -> None:
             if key == keys.DESIGN_INFO:

@@ -1,0 +1,284 @@
+"""A fleet's burst served a column at a time against the per-robot path (the oracle).
+
+The burst path (``messages.decode_states``, ``ControllerSession.take_burst`` /
+``plan_burst`` / ``encode_burst``, ``FleetStepper.step_burst``, ``BatchTubeMPC.step_columns``,
+``messages.encode_commands`` / ``encode_diagnostics``) must keep the same states, refuse the
+same payloads with the same errors, give the same commands (to the QP tolerance: here the same
+stacked solutions, so equal) and the same bytes wherever they are deterministic. No timing is
+asserted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+
+from tubempc import bench_burst
+from tubempc import keys
+from tubempc import messages as m
+from tubempc.controller import BatchTubeMPC, OnlineTubeMPC
+from tubempc.controllers import make_controller
+from tubempc.controllers.fleet import FleetStepper
+from tubempc.controllers.tube_mpc import tube_config
+from tubempc.loop import ControllerSession, ControllerStats
+from tubempc.robot.design import design_for
+from tubempc.robot.error import A_matrix
+from tubempc.scenario import build_reference, load_scenario
+
+
+@pytest.fixture(scope="module")
+def robot():
+    sc = load_scenario("challenging")
+    art, _ = design_for(sc)
+    return sc, art, build_reference(sc)
+
+
+def _state(ref, robot, k, seq, rng, **kw):
+    i = min(k, len(ref.pose) - 1)
+    return m.State(
+        robot=robot, seq=seq, stamp_ns=10_000 + seq, k=k, t=0.35 * k,
+        pose=ref.pose[i] + rng.normal(0, 0.01, 3), slip_measured=rng.uniform(0.0, 0.2, 2),
+        V_applied=np.array([ref.v_r[i], ref.v_l[i]]), status=kw.pop("status", "ok"), **kw,
+    )  # fmt: skip
+
+
+def _raw(d: dict) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def _same_outcome(a, b):
+    if isinstance(a, m.MessageError):
+        assert isinstance(b, m.MessageError), (a, b)
+        assert (str(a), a.field) == (str(b), b.field)
+    else:
+        assert not isinstance(b, Exception), b
+        assert a == b and m.encode(a) == m.encode(b)
+
+
+# ------------------------------------------------------------------------------------ codec
+def test_decode_states_keeps_the_states_and_the_refusals_of_decode(robot, rng):
+    _, _, ref = robot
+    good = [m.encode(_state(ref, f"r{j}", 3 * j, j, rng, run="abc", ref_k=j)) for j in range(9)]
+    base = _state(ref, "r1", 2, 2, rng).to_dict()
+    bad = [
+        _raw({**base, "seq": True}),  # a bool where an int is expected
+        _raw({**base, "t": 1}),  # an int where a float is: accepted (per message)
+        _raw({**base, "pose": [0.0, 1.0]}),
+        _raw({**base, "pose": [0.0, 1.0, float("nan")]}),
+        _raw({**base, "slip_measured": [0.1, 1.0]}),
+        _raw({**base, "robot": "design"}),  # reserved
+        _raw({**base, "status": "flying"}),
+        _raw({**base, "_v": 1}),
+        _raw({**base, "k": -1}),
+        _raw({**base, "extra": 1}),
+        b"\x93\x01\x02\x03",
+        b"not msgpack",
+        m.encode(m.Heartbeat(seq=0, stamp_ns=0, service="x")),
+    ]
+    for payloads in (good, good[:4] + bad + good[4:], bad):
+        want = []
+        for p in payloads:
+            try:
+                want.append(m.decode(p, m.State))
+            except m.MessageError as e:
+                want.append(e)
+        got = m.decode_states(payloads)
+        assert len(got) == len(want)
+        for a, b in zip(want, got):
+            _same_outcome(a, b)
+    st = m.decode_states(good)[0]
+    with pytest.raises(ValueError):
+        st.pose[0] = 1.0  # read-only, like decode's
+
+
+def test_encode_commands_and_diagnostics_give_the_bytes_of_encode(rng):
+    M = 7
+    V = rng.normal(0, 1, (M, 2))
+    u, e = rng.normal(0, 0.1, (M, 2)), rng.normal(0, 0.01, (M, 3))
+    robots = [f"r{j}" for j in range(M)]
+    seqs, ks = list(range(5, 5 + M)), [3 * j for j in range(M)]
+    V[2, 0] = 200.0  # beyond the wire's bound: the constructor's refusal, in its place
+    got = m.encode_commands(robots, seqs, 123, ks, V, u, e, ["ok"] * M, 1.5, "h1", ["run"] * M)
+    for j in range(M):
+        kw = dict(robot=robots[j], seq=seqs[j], stamp_ns=123, k=ks[j], V=V[j], u=u[j], e=e[j],
+                  status="ok", step_time_ms=1.5, design_hash="h1", run="run")  # fmt: skip
+        try:
+            want = m.encode(m.Command(**kw))
+        except m.MessageError as exc:
+            assert isinstance(got[j], m.MessageError) and str(got[j]) == str(exc)
+            continue
+        assert got[j] == want
+    assert isinstance(got[2], m.MessageError)
+    sup, hx, hu = rng.normal(0, 1, (M, 6)), rng.normal(0, 1, (M, 6)), rng.normal(0, 1, (M, 4))
+    ns, plan = rng.normal(0, 0.1, (M, 3)), rng.normal(0, 0.1, (M, 12))
+    has = [j != 4 for j in range(M)]
+    its, qt = list(range(M)), [0.01 * j for j in range(M)]
+    got = m.encode_diagnostics(robots, seqs, 9, ks, ["solved"] * M, its, qt, [0.2] * M,
+                               ["none"] * M, sup, hx, hu, ns, plan, has)  # fmt: skip
+    for j in range(M):
+        want = m.encode(m.Diagnostics(
+            robot=robots[j], seq=seqs[j], stamp_ns=9, k=ks[j], qp_status="solved",
+            qp_iterations=its[j], qp_time_ms=qt[j], tube_time_ms=0.2, fallback="none",
+            tube_support=sup[j], tightened_x_b=hx[j], tightened_u_b=hu[j], nominal_state=ns[j],
+            nominal_plan=plan[j] if has[j] else np.empty(0),
+        ))  # fmt: skip
+        assert got[j] == want
+
+
+# ------------------------------------------------------------------------------------ steps
+def test_step_columns_conclude_as_step_does(robot, rng):
+    sc, art, _ = robot
+    cfg = tube_config(sc, art)
+    batch, twin = BatchTubeMPC(cfg), BatchTubeMPC(cfg)  # (each its own stacks, warm starts)
+    M, N = 12, cfg.N
+    one = [OnlineTubeMPC(cfg) for _ in range(M)]
+    cols_ctrls = [OnlineTubeMPC(cfg) for _ in range(M)]
+    helper = make_controller("online", sc, art)
+    for rep in range(3):
+        vr, vl = rng.uniform(0.1, 1.4, (M, N)), rng.uniform(0.1, 1.4, (M, N))
+        slip = rng.uniform(0.0, 0.1, (M, 2))
+        A = np.stack([A_matrix(vr[j], vl[j], slip[j], sc.robot.Ts, sc.robot.b) for j in range(M)])
+        hu = np.stack([helper.input_offsets(vr[j], vl[j], slip[j]) for j in range(M)])
+        x = rng.uniform(-1, 1, (M, 3)) * 0.05
+        x[3] = [0.49, 0.49, 0.3]  # infeasible: a fallback, on the per-system path
+        x[5, 0] = np.nan  # non-finite: the safe stop
+        res = batch.step(one, x, A, hu)
+        cols = twin.step_columns(cols_ctrls, x, A, hu)
+        assert 3 in cols.results and 5 in cols.results
+        # (the first time, robot 3 fails the whole stack: every robot is solved alone; then
+        # it is solved alone for a while and the others are concluded together)
+        assert len(cols.index) == (0 if rep == 0 else M - 2)
+        for p, j in enumerate(cols.index):
+            r = res[j]
+            assert r.status == "ok"
+            np.testing.assert_array_equal(cols.u[p], r.u)
+            np.testing.assert_array_equal(cols.x_nominal[p], r.x_nominal)
+            np.testing.assert_array_equal(cols.hx[p], r.hx[-1])
+            np.testing.assert_array_equal(cols.hu[p], r.hu[-1])
+            np.testing.assert_array_equal(cols.plan[p], r.qp.x)
+        for j, r in cols.results.items():
+            assert r.status == res[j].status
+            np.testing.assert_allclose(r.u, res[j].u, atol=1e-9)
+        for a, b in zip(one, cols_ctrls):  # the controllers' own state moved alike
+            assert a.counters == b.counters
+            for name in ("_x_nom", "_plan", "_plan_x"):
+                va, vb = getattr(a, name), getattr(b, name)
+                assert (va is None) == (vb is None)
+                if va is not None:
+                    np.testing.assert_array_equal(va, vb)
+
+
+# ------------------------------------------------------------------------------------ session
+def _paths(robot, robots, diag_every=1):
+    sc, art, ref = robot
+    out = []
+    for _ in range(2):
+        ready = {r: make_controller("online", sc, art) for r in robots}
+        stats = ControllerStats(design_hash=art.content_hash)
+        sess = ControllerSession(lambda: make_controller("online", sc, art), ref, stats,
+                                 ready_made=ready)  # fmt: skip
+        out.append((sess, stats, FleetStepper(min_batch=4)))
+    return out
+
+
+def _per_robot(sess, stepper, items, stamp):
+    newest: dict = {}
+    for key, payload in items:
+        sess.take(key, payload, newest)
+    todo = [sess.plan(r, st)[0] for r, st in newest.items()]
+    answers = stepper.step([t.controller for t in todo], [t.observation for t in todo])
+    cmds, diags = {}, {}
+    for step, cmd in zip(todo, answers):
+        try:
+            command = sess.command(step, cmd, stamp)
+        except Exception:  # noqa: BLE001 - no command, as the service
+            continue
+        cmds[step.robot] = m.encode(command)
+        diags[step.robot] = m.encode(sess.diagnostics(step, cmd, command))
+    return cmds, diags
+
+
+def _burst(sess, stepper, items, stamp, diag_every=1):
+    newest: dict = {}
+    sess.take_burst(items, newest)
+    b, _ = sess.plan_burst(newest)
+    ans = stepper.step_burst(b.controllers, b.ks, b.ts, b.poses, b.slips, b.ref_pose,
+                             b.ref_v_r, b.ref_v_l)  # fmt: skip
+    cmds, diags, _ = sess.encode_burst(b, ans, stamp, diag_every=diag_every)
+    return dict(cmds), dict(diags)
+
+
+def _untimed(payload: bytes, cls):
+    """The payload with its time fields (wall times, not deterministic) zeroed."""
+    msg = m.decode(payload, cls)
+    if cls is m.Command:
+        fields = {"step_time_ms": 0.0}
+    else:
+        fields = {"qp_time_ms": 0.0, "tube_time_ms": 0.0}
+    return m.encode(dataclasses.replace(msg, **fields))
+
+
+def test_the_burst_path_answers_as_the_per_robot_path(robot, rng):
+    """Same bursts to two sessions (duplicates, a reordered state, a foreign key, a bad
+    payload, a new run, a gap, a done state): the same counts, the same commands and
+    diagnostics byte for byte outside their time fields."""
+    _, _, ref = robot
+    robots = [f"r{j}" for j in range(10)]
+    (s1, st1, f1), (s2, st2, f2) = _paths(robot, robots)
+    k = {r: 7 * j for j, r in enumerate(robots)}
+    seq = dict.fromkeys(robots, 0)
+    for tick in range(6):
+        items = []
+        for r in robots:
+            if tick == 3 and r == "r2":
+                k[r] += 2  # a gap: the nominal state is reset
+            st = _state(ref, r, k[r], seq[r], rng)
+            items.append((keys.state(r), m.encode(st)))
+            k[r] += 1
+            seq[r] += 1
+        items.append(items[0])  # a duplicate
+        if tick == 4:  # a new plant run of r1 (k and seq back at 0)
+            items.append((keys.state("r1"), m.encode(_state(ref, "r1", 0, 0, rng))))
+        items.append((keys.state("r9"), items[1][1]))  # r1's state on r9's key: refused
+        items.append((keys.state("r3"), b"\x80"))  # not a State
+        if tick == 2:  # a delayed state of r4: skipped
+            items.append((keys.state("r4"), m.encode(_state(ref, "r4", k["r4"] - 3, 0, rng))))
+        if tick == 5:  # a done state: not answered
+            done = _state(ref, "r5", k["r5"], 99, rng, status="done")
+            items.append((keys.state("r5"), m.encode(done)))
+        c1, d1 = _per_robot(s1, f1, items, 777)
+        c2, d2 = _burst(s2, f2, items, 777)
+        assert set(c1) == set(c2) and set(d1) == set(d2)
+        for r in c1:
+            assert _untimed(c1[r], m.Command) == _untimed(c2[r], m.Command), r
+            assert _untimed(d1[r], m.Diagnostics) == _untimed(d2[r], m.Diagnostics), r
+        assert st1 == st2
+        assert s1.last_error == s2.last_error
+    assert st2.invalid_states > 0 and st2.skipped_states > 0 and st2.resets > 0
+
+
+def test_diagnostics_are_decimated_by_sequence_number(robot, rng):
+    _, _, ref = robot
+    robots = [f"r{j}" for j in range(6)]
+    (sess, stats, stepper), _ = _paths(robot, robots)
+    seen = []
+    for tick in range(7):
+        items = [(keys.state(r), m.encode(_state(ref, r, 5 * j + tick, tick, rng)))
+                 for j, r in enumerate(robots)]  # fmt: skip
+        cmds, diags = _burst(sess, stepper, items, 1, diag_every=3)
+        assert set(cmds) == set(robots)
+        seen.append(sorted({m.decode(p, m.Diagnostics).seq for p in diags.values()}))
+    assert seen == [[0], [], [], [3], [], [], [6]]
+
+
+def test_the_burst_profile_runs(robot):
+    out = bench_burst.run_burst_bench(robots=8, bursts=1)
+    assert set(out["per_state_ms"]) == {"per_robot", "burst", "burst_diag_1_in_10"}
+    for d in out["per_state_ms"].values():
+        assert set(d) >= {*bench_burst.STAGES, "total", "piqp_solve"}
+    same, compared = out["same_commands"].split("/")
+    assert out["max_dV"] == 0.0 and same == compared and int(compared) >= 8
+    assert "| burst |" in bench_burst.format_burst_table(out)
