@@ -149,22 +149,36 @@ def _drain(
     t_first = time.monotonic()
     burst_at = BURST_MIN if expect > BURST_MIN else 0
     while len(batch) < 100_000:
+        if burst_at and len(batch) >= burst_at:
+            return _drain_burst(inbox, batch, expect, t_first + burst_max_s)
         try:
             batch.append(inbox.get(timeout=wait_s) if wait_s else inbox.get_nowait())
         except queue.Empty:
-            if burst_at and burst_at <= len(batch) < expect:
-                left = burst_max_s - (time.monotonic() - t_first)
-                if left > 0:
-                    try:
-                        batch.append(inbox.get(timeout=min(left, BURST_GAP_S)))
-                        continue
-                    except queue.Empty:
-                        pass
             break
-        if wait_s and time.monotonic() - t_first > gather_max_s and not (
-            burst_at and len(batch) >= burst_at
-        ):
+        if wait_s and time.monotonic() - t_first > gather_max_s:
             wait_s = 0.0
+    return batch
+
+
+def _drain_burst(inbox: queue.SimpleQueue, batch: list, expect: int, deadline: float) -> list:
+    """The rest of a fleet's burst (:func:`_drain`), taken in slices: a short sleep, then
+    everything queued, until ``expect`` states, a quiet ``BURST_GAP_S`` or ``deadline`` (so
+    the loop is not woken once per state while the burst comes in)."""
+    quiet_since = time.monotonic()
+    while len(batch) < expect and len(batch) < 100_000:
+        n = len(batch)
+        try:
+            while True:
+                batch.append(inbox.get_nowait())
+        except queue.Empty:
+            pass
+        now = time.monotonic()
+        if len(batch) > n:
+            quiet_since = now
+        elif now - quiet_since >= BURST_GAP_S or now >= deadline:
+            break
+        if len(batch) < expect:
+            time.sleep(BURST_SLICE_S)
     return batch
 
 
@@ -172,6 +186,8 @@ BURST_MIN = 16
 """Fewest states of one gather that make it a fleet's burst (:func:`_drain`)."""
 BURST_GAP_S = 0.002
 """The quiet gap that ends a fleet's burst [s] (:func:`_drain`)."""
+BURST_SLICE_S = 0.0005
+"""How long a fleet's burst is left to come in between two takes [s] (:func:`_drain_burst`)."""
 
 
 @contextlib.contextmanager

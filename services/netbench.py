@@ -440,7 +440,8 @@ def _fleet_point(
         else:
             warm += 1
             measuring = warm >= opt.fleet_warmup or all(key in arrived for key in batch)
-        payloads = [(r, fleet.state(r, i)) for i, r in enumerate(robots)]
+        if period < opt.fleet_periods:  # (a state made and never sent is a seq gap)
+            payloads = [(r, fleet.state(r, i)) for i, r in enumerate(robots)]
         next_tick += Ts
     time.sleep(max(0.0, next_tick - time.monotonic()))
     collect()

@@ -954,6 +954,15 @@ _VALID_TEXT: dict[str, dict[str, bool]] = {"name": {}, "hash": {}, "token": {}}
 run nonce and statuses at every tick); bounded, emptied when full."""
 
 
+_VALID_SET: dict[str, set[str]] = {"name": set(), "hash": set(), "token": set()}
+"""The accepted strings of :data:`_VALID_TEXT`, as sets (a column is checked in one call)."""
+
+
+def _texts_valid(kind: str, column: Sequence[Any]) -> bool:
+    """Would the per-message check of ``kind`` accept every value of ``column``?"""
+    return _VALID_SET[kind].issuperset(column) or all(_valid_text(kind, v) for v in column)
+
+
 def _valid_text(kind: str, value: Any) -> bool:
     """Would the per-message check of ``kind`` accept ``value`` unchanged? (cached)"""
     cache = _VALID_TEXT[kind]
@@ -971,12 +980,21 @@ def _valid_text(kind: str, value: Any) -> bool:
             ok = False
         if len(cache) >= 100_000:
             cache.clear()
+            _VALID_SET[kind].clear()
         cache[value] = ok
+        if ok:
+            _VALID_SET[kind].add(value)
     return bool(ok)
 
 
 def _int_column(col: list, lo: int, hi: int) -> bool:
     return _INTS.issuperset(map(type, col)) and (not col or (min(col) >= lo and max(col) <= hi))
+
+
+def _ms_column(col: list) -> bool:
+    return _FLOATS.issuperset(map(type, col)) and (
+        not col or (math.isfinite(sum(col)) and min(col) >= 0.0 and max(col) <= MAX_DURATION_MS)
+    )
 
 
 def _float_rows(rows: list, width: int, lo: float, hi: float, hi_open: bool = False):
@@ -996,6 +1014,7 @@ def _float_rows(rows: list, width: int, lo: float, hi: float, hi_open: bool = Fa
 
 
 _LIST_ONLY = frozenset((list,))
+_STATUS_SET = frozenset(STATE_STATUSES)
 _chain = itertools.chain.from_iterable
 _STATE_KEYS_V2 = None  # set below, after _PAYLOAD_KEYS
 
@@ -1025,7 +1044,7 @@ def decode_states(payloads: Sequence[Any]) -> list[State | MessageError]:
             if (
                 type(obj) is not dict
                 or obj.keys() != _STATE_KEYS_V2
-                or len(obj) != _map_header_len(data)
+                or len(obj) != (data[0] & 0x0F if data[0] <= 0x8F else _map_header_len(data))
                 or obj[_TAG] != State.SCHEMA
                 or obj[_VERSION] != SCHEMA_VERSION
                 or type(obj[_VERSION]) is not int
@@ -1060,10 +1079,10 @@ def _states_of_columns(objs: list[dict]) -> list[State] | None:
     column; ``None`` if a column is not accepted as is (then the caller decodes one by one)."""
     col = {name: [o[name] for o in objs] for name in ("robot", "status", "run", "applied")}
     if not (
-        all(_valid_text("name", v) for v in col["robot"])
-        and all(type(v) is str and v in STATE_STATUSES for v in col["status"])
-        and all(_valid_text("hash", v) for v in col["run"])
-        and all(_valid_text("hash", v) for v in col["applied"])
+        _texts_valid("name", col["robot"])
+        and _STATUS_SET.issuperset(col["status"])
+        and _texts_valid("hash", col["run"])
+        and _texts_valid("hash", col["applied"])
     ):
         return None
     seq = [o["seq"] for o in objs]
@@ -1154,20 +1173,31 @@ def encode_commands(
         and e.shape[1:] == (3,)
     )
     Vl, ul, el = V.tolist(), u.tolist(), e.tolist()
-    packb = msgpack.packb
+    columns_ok = (
+        scalars_ok
+        and _int_column(list(seq), 0, INT64_MAX)
+        and _int_column(list(k), 0, MAX_STEP)
+        and _texts_valid("name", robot)
+        and _texts_valid("token", status)
+        and _texts_valid("hash", run)
+    )
+    good = good.tolist()
+    packb = msgpack.Packer(use_bin_type=True).pack
     out: list[Any] = []
     for j in range(M):
         r, s, kj, st, rn = robot[j], seq[j], k[j], status[j], run[j]
-        if (
-            scalars_ok
-            and good[j]
-            and _valid_text("name", r)
-            and type(s) is int
-            and 0 <= s <= INT64_MAX
-            and type(kj) is int
-            and 0 <= kj <= MAX_STEP
-            and _valid_text("token", st)
-            and _valid_text("hash", rn)
+        if good[j] and (
+            columns_ok
+            or (
+                scalars_ok
+                and _valid_text("name", r)
+                and type(s) is int
+                and 0 <= s <= INT64_MAX
+                and type(kj) is int
+                and 0 <= kj <= MAX_STEP
+                and _valid_text("token", st)
+                and _valid_text("hash", rn)
+            )
         ):
             out.append(
                 packb(
@@ -1185,8 +1215,7 @@ def encode_commands(
                         "step_time_ms": step_time_ms,
                         "design_hash": design_hash,
                         "run": rn,
-                    },
-                    use_bin_type=True,
+                    }
                 )
             )
             continue
@@ -1238,28 +1267,41 @@ def encode_diagnostics(
             good &= ok | ~np.asarray(has_plan, bool) if i == 3 else ok
     scalars_ok = type(stamp_ns) is int and 0 <= stamp_ns <= INT64_MAX and good is not None
     lists = [a.tolist() for a in arrays] + [ns.tolist()] if scalars_ok else None
-    packb = msgpack.packb
+    columns_ok = (
+        scalars_ok
+        and _int_column(list(seq), 0, INT64_MAX)
+        and _int_column(list(k), 0, MAX_STEP)
+        and _int_column(list(qp_iterations), 0, MAX_ITERATIONS)
+        and _ms_column(list(qp_time_ms))
+        and _ms_column(list(tube_time_ms))
+        and _texts_valid("name", robot)
+        and _texts_valid("token", qp_status)
+        and _texts_valid("token", fallback)
+    )
+    good = good.tolist() if good is not None else None
+    packb = msgpack.Packer(use_bin_type=True).pack
     out: list[Any] = []
     empty: list = []
     for j in range(len(robot)):
         r, s, kj, qs, it, fb = robot[j], seq[j], k[j], qp_status[j], qp_iterations[j], fallback[j]
         qt, tt = qp_time_ms[j], tube_time_ms[j]
-        if (
-            scalars_ok
-            and good[j]
-            and _valid_text("name", r)
-            and type(s) is int
-            and 0 <= s <= INT64_MAX
-            and type(kj) is int
-            and 0 <= kj <= MAX_STEP
-            and _valid_text("token", qs)
-            and type(it) is int
-            and 0 <= it <= MAX_ITERATIONS
-            and type(qt) is float
-            and 0.0 <= qt <= MAX_DURATION_MS
-            and type(tt) is float
-            and 0.0 <= tt <= MAX_DURATION_MS
-            and _valid_text("token", fb)
+        if scalars_ok and good[j] and (
+            columns_ok
+            or (
+                _valid_text("name", r)
+                and type(s) is int
+                and 0 <= s <= INT64_MAX
+                and type(kj) is int
+                and 0 <= kj <= MAX_STEP
+                and _valid_text("token", qs)
+                and type(it) is int
+                and 0 <= it <= MAX_ITERATIONS
+                and type(qt) is float
+                and 0.0 <= qt <= MAX_DURATION_MS
+                and type(tt) is float
+                and 0.0 <= tt <= MAX_DURATION_MS
+                and _valid_text("token", fb)
+            )
         ):
             out.append(
                 packb(
@@ -1280,8 +1322,7 @@ def encode_diagnostics(
                         "tightened_u_b": lists[2][j],
                         "nominal_state": lists[4][j],
                         "nominal_plan": lists[3][j] if has_plan[j] else empty,
-                    },
-                    use_bin_type=True,
+                    }
                 )
             )
             continue

@@ -100,6 +100,7 @@ class ControllerSession:
         self._seqs: dict[str, int] = {}
         self.last_error = ""
         self._events: list[tuple[str, str]] = []
+        self._key_robot: dict[str, str] = {}  # state key -> robot, for take_burst
 
     # ----------------------------------------------------------------------- events
     def drain_events(self) -> list[tuple[str, str]]:
@@ -165,10 +166,15 @@ class ControllerSession:
         """:meth:`take` of every ``(key, payload)`` of a burst, decoded together
         (:func:`tubempc.messages.decode_states`): the same states kept, the same refusals."""
         decoded = m.decode_states([p for _, p in items])
-        gate, n_ref = self.gate, len(self.ref)
+        gate, n_ref, known = self.gate, len(self.ref), self._key_robot
         for (key, _), st in zip(items, decoded):
             try:
-                robot = keys.robot_of(key)
+                robot = known.get(key)
+                if robot is None:
+                    robot = keys.robot_of(key)
+                    if len(known) >= 100_000:
+                        known.clear()
+                    known[key] = robot
                 if isinstance(st, Exception):
                     raise st
                 if st.robot != robot:
