@@ -231,6 +231,15 @@ def cmd_results(args) -> int:
 def cmd_bench(args) -> int:
     from tubempc import bench
 
+    if args.burst:  # the controller's burst path alone, in process
+        from tubempc import bench_burst
+
+        out = bench_burst.run_burst_bench(robots=args.burst, bursts=3 if args.quick else 10)
+        if args.json:
+            _print_json(out)
+        else:
+            print(bench_burst.format_burst_table(out))
+        return 0
     result = bench.run_bench(quick=args.quick)
     net = None
     if args.network:
@@ -316,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also measure the Zenoh loop latency and the fleet size "
         "(starts processes on 127.0.0.1; about 12 min, --quick about 4 min)",
+    )
+    b.add_argument(
+        "--burst",
+        type=int,
+        metavar="M",
+        help="only profile a controller serving a synchronous burst of M robots, stage by "
+        "stage, burst path against the per-robot path (in process, about 20 s for 500)",
     )
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
