@@ -17,6 +17,7 @@ fresh nominal state.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -142,7 +143,8 @@ def _drain(
     states one after the other: ~12 ms for 500), and stepping a first slice meanwhile starves
     the rest (their callbacks wait for the interpreter lock the step holds). So once
     ``BURST_MIN`` states have come together, of more ``expect`` robots served, it is a burst:
-    the quiet gap no longer ends the wait; all ``expect`` states do, a quiet gap of
+    the quiet gap no longer ends the wait; ``expect`` states do (the size of the last
+    bursts: a tick brings the same robots; at first every robot served), a quiet gap of
     ``BURST_GAP_S``, or ``burst_max_s`` in all. (Robots sampling at their own instants
     rarely come 16 within 0.3 ms of each other; when they do, the wait is still bounded.)"""
     batch = [first]
@@ -472,6 +474,7 @@ def main(
             else:
                 sess.take(key, payload, newest)
 
+        recent_bursts: collections.deque = collections.deque(maxlen=3)
         try:
             while not stop.is_set():
                 heart.beat()  # from the loop itself: a stuck loop stops beating
@@ -484,11 +487,15 @@ def main(
                         continue
                     served = len(sess.controllers) + len(sess.ready_made)
                     wait = gather_s if batching and served > 1 else 0.0
+                    # a tick brings the robots of the last ticks' bursts (at first: all served)
+                    expect = max(recent_bursts, default=served)
                     batch = _drain(
                         inbox, first, wait, gather_max_s,
-                        expect=served if wait else 0, burst_max_s=burst_max_s,
+                        expect=expect if wait else 0, burst_max_s=burst_max_s,
                     )
                     if batching and len(batch) >= min_batch:
+                        if len(batch) >= BURST_MIN:
+                            recent_bursts.append(len(batch))
                         serve_burst(batch)
                         continue
                     newest: dict[str, m.State] = {}
