@@ -17,6 +17,7 @@ fresh nominal state.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -156,14 +157,34 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
     raise TimeoutError(f"no run announced on {keys.RUN_INFO} within {timeout_s} s ({last})")
 
 
-def _drain(inbox: queue.SimpleQueue, first, wait_s: float, gather_max_s: float) -> list:
+def _drain(
+    inbox: queue.SimpleQueue,
+    first,
+    wait_s: float,
+    gather_max_s: float,
+    *,
+    expect: int = 0,
+    burst_max_s: float = 0.0,
+) -> list:
     """``first`` and what follows it in ``inbox`` (the newest state of each robot is answered).
     Serving a fleet, a burst of states (one tick of every robot) trickles in over a millisecond
     or so: with ``wait_s`` > 0, wait for a quiet gap of ``wait_s`` (at most ``gather_max_s`` in
-    all) so that the burst is stepped as one batch rather than a slice and the rest."""
+    all) so that the burst is stepped as one batch rather than a slice and the rest.
+
+    A synchronous tick of a large fleet takes longer to come in (the plant publishes its
+    states one after the other: ~12 ms for 500), and stepping a first slice meanwhile starves
+    the rest (their callbacks wait for the interpreter lock the step holds). So once
+    ``BURST_MIN`` states have come together, of more ``expect`` robots served, it is a burst:
+    the quiet gap no longer ends the wait; ``expect`` states do (the size of the last
+    bursts: a tick brings the same robots; at first every robot served), a quiet gap of
+    ``BURST_GAP_S``, or ``burst_max_s`` in all. (Robots sampling at their own instants
+    rarely come 16 within 0.3 ms of each other; when they do, the wait is still bounded.)"""
     batch = [first]
     t_first = time.monotonic()
+    burst_at = BURST_MIN if expect > BURST_MIN else 0
     while len(batch) < 100_000:
+        if burst_at and len(batch) >= burst_at:
+            return _drain_burst(inbox, batch, expect, t_first + burst_max_s)
         try:
             batch.append(inbox.get(timeout=wait_s) if wait_s else inbox.get_nowait())
         except queue.Empty:
@@ -171,6 +192,36 @@ def _drain(inbox: queue.SimpleQueue, first, wait_s: float, gather_max_s: float) 
         if wait_s and time.monotonic() - t_first > gather_max_s:
             wait_s = 0.0
     return batch
+
+
+def _drain_burst(inbox: queue.SimpleQueue, batch: list, expect: int, deadline: float) -> list:
+    """The rest of a fleet's burst (:func:`_drain`), taken in slices: a short sleep, then
+    everything queued, until ``expect`` states, a quiet ``BURST_GAP_S`` or ``deadline`` (so
+    the loop is not woken once per state while the burst comes in)."""
+    quiet_since = time.monotonic()
+    while len(batch) < expect and len(batch) < 100_000:
+        n = len(batch)
+        try:
+            while True:
+                batch.append(inbox.get_nowait())
+        except queue.Empty:
+            pass
+        now = time.monotonic()
+        if len(batch) > n:
+            quiet_since = now
+        elif now - quiet_since >= BURST_GAP_S or now >= deadline:
+            break
+        if len(batch) < expect:
+            time.sleep(BURST_SLICE_S)
+    return batch
+
+
+BURST_MIN = 16
+"""Fewest states of one gather that make it a fleet's burst (:func:`_drain`)."""
+BURST_GAP_S = 0.002
+"""The quiet gap that ends a fleet's burst [s] (:func:`_drain`)."""
+BURST_SLICE_S = 0.0005
+"""How long a fleet's burst is left to come in between two takes [s] (:func:`_drain_burst`)."""
 
 
 @contextlib.contextmanager
@@ -199,6 +250,9 @@ def main(
     min_batch: int = 4,
     gather_s: float = 0.0003,
     gather_max_s: float = 0.003,
+    diag_every: int = 1,
+    burst_max_s: float = 0.025,
+    burst_part: int = 128,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
@@ -207,18 +261,27 @@ def main(
     same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
     online controller that batches and serves more than one robot waits, after a state, for
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
-    tick's burst is then one batch. Otherwise a state is answered at once.
+    tick's burst is then one batch. Otherwise a state is answered at once. A batch of at
+    least ``min_batch`` states of the robot's fleet is served by the burst path (decoded,
+    planned, stepped and encoded a column at a time: the same commands), in parts of
+    ``burst_part`` robots whose commands leave as soon as the part is stepped. ``diag_every``
+    = n > 1 publishes the diagnostics of every n-th command of a robot only (bulk
+    observability of a large fleet; the commands are all sent).
 
     ``spec`` is the run (:class:`tubempc.loop.spec.RunSpec`: a robot scenario or any
     system; a :class:`~tubempc.scenario.Scenario` is taken as the robot's). ``None``: the run
-    the plant announces (:func:`await_run`: the service declares itself, then waits for the
-    plant's ``RunInfo``), so that a controller on another host needs no file of the plant's.
+    the plant announces (:func:`await_run`: asked of the plant, which serves its ``RunInfo``
+    from its start), so that a controller on another host needs no file of the plant's.
     """
     from_run = spec is None
     if not from_run:
         spec = as_spec(spec)
         if spec.kind == "system" and controller != "online":
             raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
+    if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
+        raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
+    if not (isinstance(burst_part, int) and burst_part >= 1):
+        raise ValueError(f"burst_part must be a positive integer: {burst_part!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
         raise ValueError(
             f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
@@ -349,6 +412,7 @@ def main(
                 log("peer_lost", json.dumps({"peer": svc}))
 
         batching = controller == "online" and min_batch > 0  # only then is a burst gathered
+        bursts = batching and spec.kind == "robot"  # the burst path is the robot fleet's
 
         last_error_report = [0.0]
 
@@ -384,12 +448,82 @@ def main(
                     log("error", f"{step.robot} diagnostics {step.state.k}: "
                                  f"{type(e).__name__}: {e}")
 
+        def serve_burst(batch) -> None:
+            """A batch of states served a column at a time (``ControllerSession.take_burst``
+            … ``encode_burst``): the same rules and commands as the per-robot path below. In
+            parts of ``burst_part`` robots, each part's commands put as soon as it is
+            stepped (they travel while the next part is stepped); the diagnostics after every
+            command."""
+            states = [item for item in batch if item[0] != keys.DESIGN_INFO]
+            for key, payload in batch:
+                if key == keys.DESIGN_INFO:
+                    on_design_info(payload)
+            newest: dict[str, m.State] = {}
+            sess.take_burst(states, newest)
+            items = list(newest.items())
+            failed: set = set()
+            later = []
+            for lo in range(0, len(items), burst_part):
+                later += serve_part(dict(items[lo : lo + burst_part]), failed)
+            for robot, payload in later:
+                if robot in failed:
+                    continue
+                try:
+                    pubs[robot][1].put(payload)
+                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                    stats.errors += 1
+                    log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+
+        def serve_part(newest: dict, failed: set) -> list:
+            """Plan, step, encode and put the commands of part of a burst; returns its
+            diagnostics ``(robot, payload)``, to be put after every command."""
+            started = stats.robots_started
+            burst, first = sess.plan_burst(newest)
+            for robot in first:
+                if robot not in pubs:
+                    pubs[robot] = (
+                        bus.command_publisher(session, robot),
+                        bus.diagnostics_publisher(session, robot),
+                    )
+            for robot, st, e in burst.errors:
+                stats.errors += 1
+                log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+            for kind, text in sess.drain_events():
+                log(kind, text)
+            if stats.robots_started != started:
+                prepare(list(sess.controllers.values()))
+            if not burst.robots:
+                return []
+            answers = stepper.step_burst(
+                burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
+                burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
+            )
+            stats.batches, stats.batched_steps = stepper.batches, stepper.batched
+            stats.solver_setups = stepper.setups
+            cmds, diags, errors = sess.encode_burst(
+                burst, answers, time.time_ns(), diag_every=diag_every
+            )
+            for robot, payload in cmds:
+                try:
+                    pubs[robot][0].put(payload)
+                except Exception as e:  # noqa: BLE001 - no command for this robot
+                    stats.errors += 1
+                    failed.add(robot)
+                    log_error(f"{robot} command: {type(e).__name__}: {e}")
+                    continue
+                stats.commands += 1
+            for robot, k, e in errors:
+                stats.errors += 1
+                log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
+            return diags
+
         def take_state(key: str, payload: bytes, newest: dict) -> None:
             if key == keys.DESIGN_INFO:
                 on_design_info(payload)
             else:
                 sess.take(key, payload, newest)
 
+        recent_bursts: collections.deque = collections.deque(maxlen=3)
         try:
             while not stop.is_set():
                 heart.beat()  # from the loop itself: a stuck loop stops beating
@@ -402,7 +536,17 @@ def main(
                         continue
                     served = len(sess.controllers) + len(sess.ready_made)
                     wait = gather_s if batching and served > 1 else 0.0
-                    batch = _drain(inbox, first, wait, gather_max_s)
+                    # a tick brings the robots of the last ticks' bursts (at first: all served)
+                    expect = max(recent_bursts, default=served)
+                    batch = _drain(
+                        inbox, first, wait, gather_max_s,
+                        expect=expect if wait else 0, burst_max_s=burst_max_s,
+                    )
+                    if bursts and len(batch) >= min_batch:
+                        if len(batch) >= BURST_MIN:
+                            recent_bursts.append(len(batch))
+                        serve_burst(batch)
+                        continue
                     newest: dict[str, m.Message] = {}
                     for key, payload in batch:
                         try:
