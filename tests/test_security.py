@@ -211,7 +211,12 @@ class Inbox:
 
 def _publish(session: zenoh.Session, key: str, tag: str, payload, n: int = 5) -> None:
     pub = session.declare_publisher(key)
-    time.sleep(0.05)  # let the declaration reach the router
+    # Writer-side filtering: a publisher sends only once it knows of a matching subscriber.
+    # Wait for that (bounded) when the rules allow one; a denied key never matches.
+    deadline = time.monotonic() + 2.0
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.05)
     for i in range(n):
         pub.put(payload(i), attachment=tag)
     pub.undeclare()
