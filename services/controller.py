@@ -237,6 +237,8 @@ def main(
     fleet; the commands are all sent)."""
     if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
         raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
+    if not 0.0 <= burst_max_s < 1e3:
+        raise ValueError(f"burst_max_s must be in [0, 1000) s: {burst_max_s}")
     if not (isinstance(burst_part, int) and burst_part >= 1):
         raise ValueError(f"burst_part must be a positive integer: {burst_part!r}")
     if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):

@@ -14,7 +14,8 @@ one process, each with its own controllers (same start, same states):
 - ``burst_diag_1_in_10``: the burst path with diagnostics decimated (``diag_every=10``).
 
 CPU time (``time.process_time``) per state of each stage, and of the PIQP solves alone (the
-solver's floor); ratios per-robot / burst. The largest difference of their commands' set-points
+solver's floor); ratios per-robot / burst. The garbage collector runs (untimed) before each
+path, so that none pays for the garbage of the one before. The largest difference of their commands' set-points
 is ``max_dV`` (the same stacked solutions: 0 expected) and ``same_commands`` counts commands
 whose bytes agree outside the two fields that are times (``stamp_ns``, ``step_time_ms``). No
 threshold is asserted: the numbers are judged in ``docs/performance-network.md``.
@@ -23,6 +24,7 @@ threshold is asserted: the numbers are judged in ``docs/performance-network.md``
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import time
 
@@ -201,6 +203,7 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
                 piqp_s = dict.fromkeys(paths, 0.0)
             got = {}
             for name, p in paths.items():
+                gc.collect()  # (untimed: no path pays for the garbage of the one before)
                 spent[0] = 0.0
                 if name == "per_robot":
                     got[name] = p.per_robot(items)
