@@ -18,7 +18,8 @@ solver's floor); ratios per-robot / burst. The garbage collector runs (untimed) 
 path, so that none pays for the garbage of the one before. The largest difference of their
 commands' set-points is ``max_dV`` (the same stacked solutions: 0 expected) and
 ``same_commands`` counts commands whose bytes agree outside the two fields that are times
-(``stamp_ns``, ``step_time_ms``). No threshold is asserted: the numbers are judged in ``docs/performance-network.md``.
+(``stamp_ns``, ``step_time_ms``). No threshold is asserted: the numbers are judged in
+``docs/performance-network.md``.
 """
 
 from __future__ import annotations
