@@ -124,3 +124,28 @@ def test_export_of_a_system_recording(lpv2_demo, tmp_path):
     sim = simulate_system(load_system("lpv2"), steps=STEPS, seed=SEED)
     x = np.array([[float(r["x_0"]), float(r["x_1"])] for r in rows])
     assert np.array_equal(x, sim.x)  # every state, the final one included, exactly
+
+
+def test_a_system_run_survives_its_controller_killed(tmp_path):
+    """Realtime, the controller SIGKILLed mid-run: the plant holds, then applies the safe input
+    (the reference input: zero for lpv2) until the restarted controller answers; the run ends,
+    no constraint violated."""
+    from services.launcher import Fault
+
+    result = run_demo(DemoOptions(system="lpv2", steps=80, clock="realtime", speed=2.0,
+                                  out=str(tmp_path), timeout_s=180, report=False,
+                                  restart_backoff_s=0.2,
+                                  faults=[Fault(2.0, "controller", "SIGKILL")]))  # fmt: skip
+    assert result["ok"], result
+    assert result["services"]["controller"]["restarts"] == 1
+    met = result["metrics"]
+    assert met["constraint_violations"]["any"] == 0
+    run = load(result["recording"])
+    states = run.robots["a0"].run_states()
+    stopped = [s for s in states.values() if s.status == "safe_stop"]
+    assert stopped, "no safe stop while the controller was away"
+    for s in stopped:  # the safe input was applied in the step before each stopped state
+        prev = states.get(s.k + 1)
+        if prev is not None and prev.status == "safe_stop":
+            assert np.all(prev.u_applied == 0.0)
+    assert max(states) >= 80  # the run went on to its end
