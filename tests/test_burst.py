@@ -16,8 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from tubempc import bench_burst
-from tubempc import keys
+from tubempc import bench_burst, keys
 from tubempc import messages as m
 from tubempc.controller import BatchTubeMPC, OnlineTubeMPC
 from tubempc.controllers import make_controller

@@ -15,10 +15,11 @@ one process, each with its own controllers (same start, same states):
 
 CPU time (``time.process_time``) per state of each stage, and of the PIQP solves alone (the
 solver's floor); ratios per-robot / burst. The garbage collector runs (untimed) before each
-path, so that none pays for the garbage of the one before. The largest difference of their commands' set-points
-is ``max_dV`` (the same stacked solutions: 0 expected) and ``same_commands`` counts commands
-whose bytes agree outside the two fields that are times (``stamp_ns``, ``step_time_ms``). No
-threshold is asserted: the numbers are judged in ``docs/performance-network.md``.
+path, so that none pays for the garbage of the one before. The largest difference of their
+commands' set-points is ``max_dV`` (the same stacked solutions: 0 expected) and
+``same_commands`` counts commands whose bytes agree outside the two fields that are times
+(``stamp_ns``, ``step_time_ms``). No threshold is asserted: the numbers are judged in
+``docs/performance-network.md``.
 """
 
 from __future__ import annotations
@@ -65,9 +66,15 @@ class _Plant:
             pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
             slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
             st = m.State(
-                robot=r, seq=self.seq[r], stamp_ns=time.time_ns(), k=k, t=k * self.Ts,
-                pose=pose, slip_measured=slip,
-                V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]), status="ok",
+                robot=r,
+                seq=self.seq[r],
+                stamp_ns=time.time_ns(),
+                k=k,
+                t=k * self.Ts,
+                pose=pose,
+                slip_measured=slip,
+                V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]),
+                status="ok",
             )
             self.seq[r] += 1
             out.append((keys.state(r), m.encode(st)))
@@ -249,9 +256,9 @@ def format_burst_table(result: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(f"{d[c]:.4f}" for c in cols) + " |")
     r = result["ratio_per_robot_vs_burst"]
     lines.append(
-        "| ratio per-robot / burst | " + " | ".join(
-            "—" if r.get(c) is None else f"{r[c]:.2f}" for c in cols
-        ) + " |"
+        "| ratio per-robot / burst | "
+        + " | ".join("—" if r.get(c) is None else f"{r[c]:.2f}" for c in cols)
+        + " |"
     )
     lines.append("")
     lines.append(f"max |ΔV| {result['max_dV']:.3g}; same commands {result['same_commands']}")
