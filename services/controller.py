@@ -234,6 +234,247 @@ def _switch_interval(seconds: float):
         sys.setswitchinterval(previous)
 
 
+class _Serving:
+    """One controller process serving its robots on an open session: the session of the
+    core's rules (:class:`~tubempc.loop.ControllerSession`), the fleet's stepper, the
+    publishers, the reports. :func:`main` is the recipe that drives it; every method counts
+    and logs a failure, none raises into the loop."""
+
+    def __init__(self, session, service: str, spec: RunSpec, controller: str, artefact,
+                 stats: ControllerStats, log: EventLog, *, ready_made: dict, min_batch: int,
+                 diag_every: int, burst_part: int):  # fmt: skip
+        self.session, self.service, self.spec, self.stats, self.log = (
+            session, service, spec, stats, log
+        )
+        self.artefact = artefact
+        self.min_batch, self.diag_every, self.burst_part = min_batch, diag_every, burst_part
+        self.stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
+        # The per-robot rules (which state to answer, new runs, gaps, the observation, the
+        # wire messages) are the core's: tubempc.loop.ControllerSession.
+        self.sess = ControllerSession(spec, lambda: spec.make_controller(controller, artefact),
+                                      stats, ready_made=ready_made)  # fmt: skip
+        self.batching = controller == "online" and min_batch > 0  # only then: a burst gathered
+        self.bursts = self.batching and spec.kind == "robot"  # the burst path: a robot fleet's
+        self.pubs: dict = {}
+        self.lost_plants: queue.SimpleQueue = queue.SimpleQueue()
+        self.foreign_designs: set[str] = set()
+        self.rejections = RejectionReport(REPORT_S)
+        self.last_error_report = 0.0
+        self.recent_bursts: collections.deque = collections.deque(maxlen=3)
+
+    # ------------------------------------------------------------------ reports
+    def prepare(self, fleet) -> None:
+        """Set up the batch solvers this fleet's bursts can use now, not while serving (a
+        failure only costs the set-ups later: it is logged, never raised)."""
+        try:
+            self.stepper.prepare(fleet)
+        except Exception as e:  # noqa: BLE001 - an optimisation must not stop the service
+            self.stats.errors += 1
+            self.log("error", f"preparing the batch solvers: {type(e).__name__}: {e}")
+
+    def on_plant_alive(self, svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
+        if not alive:
+            self.lost_plants.put(svc)
+
+    def report_lost_plants(self) -> None:
+        while True:
+            try:
+                svc = self.lost_plants.get_nowait()
+            except queue.Empty:
+                return
+            self.stats.plant_lost += 1
+            _log.warning("%s: plant %s went away", self.service, svc)
+            self.log("peer_lost", json.dumps({"peer": svc}))
+
+    def report_rejections(self, force: bool = False) -> None:
+        """A ``rejected`` Event and log line when refusals were counted (at most one per
+        ``REPORT_S``)."""
+        stats = self.stats
+        counts = (stats.invalid_states, stats.invalid_design_info)
+        if not self.rejections.update(counts, force):
+            return
+        stats.rejected_events += 1
+        last = self.sess.last_error
+        self.log("rejected", json.dumps({"invalid_states": counts[0],
+                                         "invalid_design_info": counts[1], "last": last}))
+        _log.warning("%s: %d message(s) refused (%s)", self.service, self.rejections.new, last)
+
+    def log_error(self, text: str) -> None:
+        """An ``error`` Event and a log line, at most one per ``REPORT_S`` (every error is
+        counted in ``stats.errors``)."""
+        if time.monotonic() - self.last_error_report < REPORT_S:
+            return
+        self.last_error_report = time.monotonic()
+        _log.warning("%s: %s", self.service, text[:500])
+        self.log("error", text[:1000])
+
+    def on_design_info(self, payload: bytes) -> None:
+        stats = self.stats
+        try:
+            info = m.decode(payload, m.DesignInfo)
+        except m.MessageError as e:
+            stats.invalid_design_info += 1
+            self.sess.last_error = f"{keys.DESIGN_INFO}: {e}"[:500]
+            return
+        if self.artefact is not None and info.design_hash != stats.design_hash:
+            if info.design_hash not in self.foreign_designs:  # each foreign design once
+                self.foreign_designs.add(info.design_hash)
+                self.log("design_mismatch", f"design {info.design_hash[:12]} announced; "
+                                            f"serving {stats.design_hash[:12]} (unchanged)")
+
+    def _publishers(self, robot: str) -> None:
+        if robot not in self.pubs:
+            self.pubs[robot] = (
+                bus.command_publisher(self.session, robot),
+                bus.diagnostics_publisher(self.session, robot),
+            )
+
+    def _stepper_counts(self) -> None:
+        st = self.stepper
+        self.stats.batches, self.stats.batched_steps = st.batches, st.batched
+        self.stats.solver_setups = st.setups
+
+    # ------------------------------------------------------------------ serving
+    def serve(self, batch: list) -> None:
+        """Answer a batch of ``(key, payload)``: the burst path for a robot fleet's burst,
+        else state by state."""
+        if self.bursts and len(batch) >= self.min_batch:
+            if len(batch) >= BURST_MIN:
+                self.recent_bursts.append(len(batch))
+            self.serve_burst(batch)
+        else:
+            self.serve_states(batch)
+
+    def serve_states(self, batch: list) -> None:
+        """The per-robot path: take, plan, step (as a batch when the fleet's controllers
+        allow), publish."""
+        stats, sess = self.stats, self.sess
+        newest: dict[str, m.Message] = {}
+        for key, payload in batch:
+            try:
+                if key == keys.DESIGN_INFO:
+                    self.on_design_info(payload)
+                else:
+                    sess.take(key, payload, newest)
+            except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
+                stats.errors += 1
+                self.log_error(f"state on {key[:100]}: {type(e).__name__}: {e}")
+        todo = []  # tubempc.loop.Step
+        started = stats.robots_started
+        for robot, st in newest.items():
+            try:
+                step, first = sess.plan(robot, st)
+                if first:
+                    self._publishers(robot)
+                todo.append(step)
+            except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's
+                stats.errors += 1
+                self.log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+        for kind, text in sess.drain_events():
+            self.log(kind, text)
+        if stats.robots_started != started and self.batching:
+            # New robots (a fleet found by prefix): the stacks the grown fleet's bursts can
+            # use are set up now, at its start, not one by one while it runs.
+            self.prepare(list(sess.controllers.values()))
+        if not todo:
+            return
+        try:
+            answers = self.stepper.step([t.controller for t in todo],
+                                        [t.observation for t in todo])  # fmt: skip
+        except Exception as e:  # noqa: BLE001 - never crash the loop
+            answers = [e] * len(todo)
+        self._stepper_counts()
+        self.publish_answers(todo, answers)
+
+    def publish_answers(self, todo, answers) -> None:
+        """Every command first (the robots wait for them), then the diagnostics; one robot's
+        failure is counted and logged, never the loop's."""
+        stats, sess, pubs = self.stats, self.sess, self.pubs
+        sent = []
+        for step, cmd in zip(todo, answers):
+            where = f"{step.robot} step {step.state.k}"
+            try:
+                command = sess.command(step, cmd, time.time_ns())
+                bus.put_message(pubs[step.robot][0], command)
+            except Exception as e:  # noqa: BLE001 - no command for this robot
+                stats.errors += 1
+                self.log("error", f"{where}: {type(e).__name__}: {e}")
+                continue
+            stats.commands += 1
+            sent.append((step, cmd, command))
+        for step, cmd, command in sent:
+            try:
+                bus.put_message(pubs[step.robot][1], sess.diagnostics(step, cmd, command))
+            except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                stats.errors += 1
+                self.log("error", f"{step.robot} diagnostics {step.state.k}: "
+                                  f"{type(e).__name__}: {e}")
+
+    def serve_burst(self, batch) -> None:
+        """A batch of states served a column at a time (``ControllerSession.take_burst`` …
+        ``encode_burst``): the same rules and commands as :meth:`serve_states`. In parts of
+        ``burst_part`` robots, each part's commands put as soon as it is stepped (they travel
+        while the next part is stepped); the diagnostics after every command."""
+        states = [item for item in batch if item[0] != keys.DESIGN_INFO]
+        for key, payload in batch:
+            if key == keys.DESIGN_INFO:
+                self.on_design_info(payload)
+        newest: dict[str, m.State] = {}
+        self.sess.take_burst(states, newest)
+        items = list(newest.items())
+        failed: set = set()
+        later = []
+        for lo in range(0, len(items), self.burst_part):
+            later += self.serve_part(dict(items[lo : lo + self.burst_part]), failed)
+        for robot, payload in later:
+            if robot in failed:
+                continue
+            try:
+                self.pubs[robot][1].put(payload)
+            except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
+                self.stats.errors += 1
+                self.log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+
+    def serve_part(self, newest: dict, failed: set) -> list:
+        """Plan, step, encode and put the commands of part of a burst; returns its
+        diagnostics ``(robot, payload)``, to be put after every command."""
+        stats, sess = self.stats, self.sess
+        started = stats.robots_started
+        burst, first = sess.plan_burst(newest)
+        for robot in first:
+            self._publishers(robot)
+        for robot, st, e in burst.errors:
+            stats.errors += 1
+            self.log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+        for kind, text in sess.drain_events():
+            self.log(kind, text)
+        if stats.robots_started != started:
+            self.prepare(list(sess.controllers.values()))
+        if not burst.robots:
+            return []
+        answers = self.stepper.step_burst(
+            burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
+            burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
+        )  # fmt: skip
+        self._stepper_counts()
+        cmds, diags, errors = sess.encode_burst(
+            burst, answers, time.time_ns(), diag_every=self.diag_every
+        )
+        for robot, payload in cmds:
+            try:
+                self.pubs[robot][0].put(payload)
+            except Exception as e:  # noqa: BLE001 - no command for this robot
+                stats.errors += 1
+                failed.add(robot)
+                self.log_error(f"{robot} command: {type(e).__name__}: {e}")
+                continue
+            stats.commands += 1
+        for robot, k, e in errors:
+            stats.errors += 1
+            self.log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
+        return diags
+
+
 def main(
     conf,
     spec: RunSpec | Scenario,
@@ -302,15 +543,9 @@ def main(
                 raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
         artefact = None
         if controller != "lf":
-            artefact = fetch_artefact(
-                session,
-                spec,
-                cache=artefact_cache,
-                timeout_s=design_timeout_s,
-                stop=stop,
-                log=log,
-                stats=stats,
-            )
+            artefact = fetch_artefact(session, spec, cache=artefact_cache,
+                                      timeout_s=design_timeout_s, stop=stop, log=log,
+                                      stats=stats)  # fmt: skip
             stats.design_hash = artefact.content_hash
         inbox: queue.SimpleQueue = queue.SimpleQueue()
 
@@ -328,274 +563,50 @@ def main(
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: spec.make_controller(controller, artefact) for r in robots or ()}
-        stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
-
-        def prepare(fleet) -> None:
-            """Set up the batch solvers this fleet's bursts can use now, not while serving (a
-            failure only costs the set-ups later: it is logged, never raised)."""
-            try:
-                stepper.prepare(fleet)
-            except Exception as e:  # noqa: BLE001 - an optimisation must not stop the service
-                stats.errors += 1
-                log("error", f"preparing the batch solvers: {type(e).__name__}: {e}")
-
-        prepare(list(ready_made.values()))
-        lost_plants: queue.SimpleQueue = queue.SimpleQueue()
-
-        def on_plant_alive(svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
-            if not alive:
-                lost_plants.put(svc)
-
-        plant_watch = bus.watch_alive(session, PLANT_ALIVE, on_plant_alive, history=False)
+        serving = _Serving(session, service, spec, controller, artefact, stats, log,
+                           ready_made=ready_made, min_batch=min_batch, diag_every=diag_every,
+                           burst_part=burst_part)  # fmt: skip
+        serving.prepare(list(ready_made.values()))
+        plant_watch = bus.watch_alive(session, PLANT_ALIVE, serving.on_plant_alive,
+                                      history=False)  # fmt: skip
         token = bus.declare_alive(session, service)
-        log(
-            "started",
-            json.dumps(
-                {
-                    "controller": controller,
-                    "design_hash": stats.design_hash,
-                    "design_source": stats.design_source,
-                    "horizon": 0 if controller == "lf" else spec.horizon,
-                    "kind": spec.kind,
-                }
-            ),
-        )
+        log("started", json.dumps({
+            "controller": controller,
+            "design_hash": stats.design_hash,
+            "design_source": stats.design_source,
+            "horizon": 0 if controller == "lf" else spec.horizon,
+            "kind": spec.kind,
+        }))  # fmt: skip
         heart = Heartbeat(session, service)
         if ready_event is not None:
             ready_event.set()
-        pubs: dict = {}
-        # The per-robot rules (which state to answer, new runs, gaps, the observation, the
-        # wire messages) are the core's: tubempc.loop.ControllerSession.
-        sess = ControllerSession(
-            spec,
-            lambda: spec.make_controller(controller, artefact),
-            stats,
-            ready_made=ready_made,
-        )
-        foreign_designs: set[str] = set()
-        rejections = RejectionReport(REPORT_S)
-
-        def report_rejections(force: bool = False) -> None:
-            """A ``rejected`` Event and log line when refusals were counted (at most one per
-            ``REPORT_S``)."""
-            counts = (stats.invalid_states, stats.invalid_design_info)
-            if not rejections.update(counts, force):
-                return
-            stats.rejected_events += 1
-            last = sess.last_error
-            log("rejected", json.dumps({"invalid_states": counts[0],
-                                        "invalid_design_info": counts[1], "last": last}))
-            _log.warning("%s: %d message(s) refused (%s)", service, rejections.new, last)
-
-        def on_design_info(payload: bytes) -> None:
-            try:
-                info = m.decode(payload, m.DesignInfo)
-            except m.MessageError as e:
-                stats.invalid_design_info += 1
-                sess.last_error = f"{keys.DESIGN_INFO}: {e}"[:500]
-                return
-            if artefact is not None and info.design_hash != stats.design_hash:
-                if info.design_hash not in foreign_designs:  # report each foreign design once
-                    foreign_designs.add(info.design_hash)
-                    log(
-                        "design_mismatch",
-                        f"design {info.design_hash[:12]} announced; serving "
-                        f"{stats.design_hash[:12]} (unchanged)",
-                    )
-
-        def report_lost_plants() -> None:
-            while True:
-                try:
-                    svc = lost_plants.get_nowait()
-                except queue.Empty:
-                    return
-                stats.plant_lost += 1
-                _log.warning("%s: plant %s went away", service, svc)
-                log("peer_lost", json.dumps({"peer": svc}))
-
-        batching = controller == "online" and min_batch > 0  # only then is a burst gathered
-        bursts = batching and spec.kind == "robot"  # the burst path is the robot fleet's
-
-        last_error_report = [0.0]
-
-        def log_error(text: str) -> None:
-            """An ``error`` Event and a log line, at most one per ``REPORT_S`` (every error
-            is counted in ``stats.errors``)."""
-            if time.monotonic() - last_error_report[0] < REPORT_S:
-                return
-            last_error_report[0] = time.monotonic()
-            _log.warning("%s: %s", service, text[:500])
-            log("error", text[:1000])
-
-        def publish_answers(todo, answers) -> None:
-            """Every command first (the robots wait for them), then the diagnostics; one
-            robot's failure is counted and logged, never the loop's."""
-            sent = []
-            for step, cmd in zip(todo, answers):
-                where = f"{step.robot} step {step.state.k}"
-                try:
-                    command = sess.command(step, cmd, time.time_ns())
-                    bus.put_message(pubs[step.robot][0], command)
-                except Exception as e:  # noqa: BLE001 - no command for this robot
-                    stats.errors += 1
-                    log("error", f"{where}: {type(e).__name__}: {e}")
-                    continue
-                stats.commands += 1
-                sent.append((step, cmd, command))
-            for step, cmd, command in sent:
-                try:
-                    bus.put_message(pubs[step.robot][1], sess.diagnostics(step, cmd, command))
-                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                    stats.errors += 1
-                    log("error", f"{step.robot} diagnostics {step.state.k}: "
-                                 f"{type(e).__name__}: {e}")
-
-        def serve_burst(batch) -> None:
-            """A batch of states served a column at a time (``ControllerSession.take_burst``
-            … ``encode_burst``): the same rules and commands as the per-robot path below. In
-            parts of ``burst_part`` robots, each part's commands put as soon as it is
-            stepped (they travel while the next part is stepped); the diagnostics after every
-            command."""
-            states = [item for item in batch if item[0] != keys.DESIGN_INFO]
-            for key, payload in batch:
-                if key == keys.DESIGN_INFO:
-                    on_design_info(payload)
-            newest: dict[str, m.State] = {}
-            sess.take_burst(states, newest)
-            items = list(newest.items())
-            failed: set = set()
-            later = []
-            for lo in range(0, len(items), burst_part):
-                later += serve_part(dict(items[lo : lo + burst_part]), failed)
-            for robot, payload in later:
-                if robot in failed:
-                    continue
-                try:
-                    pubs[robot][1].put(payload)
-                except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                    stats.errors += 1
-                    log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
-
-        def serve_part(newest: dict, failed: set) -> list:
-            """Plan, step, encode and put the commands of part of a burst; returns its
-            diagnostics ``(robot, payload)``, to be put after every command."""
-            started = stats.robots_started
-            burst, first = sess.plan_burst(newest)
-            for robot in first:
-                if robot not in pubs:
-                    pubs[robot] = (
-                        bus.command_publisher(session, robot),
-                        bus.diagnostics_publisher(session, robot),
-                    )
-            for robot, st, e in burst.errors:
-                stats.errors += 1
-                log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
-            for kind, text in sess.drain_events():
-                log(kind, text)
-            if stats.robots_started != started:
-                prepare(list(sess.controllers.values()))
-            if not burst.robots:
-                return []
-            answers = stepper.step_burst(
-                burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
-                burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
-            )
-            stats.batches, stats.batched_steps = stepper.batches, stepper.batched
-            stats.solver_setups = stepper.setups
-            cmds, diags, errors = sess.encode_burst(
-                burst, answers, time.time_ns(), diag_every=diag_every
-            )
-            for robot, payload in cmds:
-                try:
-                    pubs[robot][0].put(payload)
-                except Exception as e:  # noqa: BLE001 - no command for this robot
-                    stats.errors += 1
-                    failed.add(robot)
-                    log_error(f"{robot} command: {type(e).__name__}: {e}")
-                    continue
-                stats.commands += 1
-            for robot, k, e in errors:
-                stats.errors += 1
-                log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
-            return diags
-
-        def take_state(key: str, payload: bytes, newest: dict) -> None:
-            if key == keys.DESIGN_INFO:
-                on_design_info(payload)
-            else:
-                sess.take(key, payload, newest)
-
-        recent_bursts: collections.deque = collections.deque(maxlen=3)
         try:
             while not stop.is_set():
                 heart.beat()  # from the loop itself: a stuck loop stops beating
                 try:
-                    report_rejections()
-                    report_lost_plants()
+                    serving.report_rejections()
+                    serving.report_lost_plants()
                     try:
                         first = inbox.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    served = len(sess.controllers) + len(sess.ready_made)
-                    wait = gather_s if batching and served > 1 else 0.0
+                    served = len(serving.sess.controllers) + len(serving.sess.ready_made)
+                    wait = gather_s if serving.batching and served > 1 else 0.0
                     # a tick brings the robots of the last ticks' bursts (at first: all served)
-                    expect = max(recent_bursts, default=served)
-                    batch = _drain(
-                        inbox, first, wait, gather_max_s,
-                        expect=expect if wait else 0, burst_max_s=burst_max_s,
-                    )
-                    if bursts and len(batch) >= min_batch:
-                        if len(batch) >= BURST_MIN:
-                            recent_bursts.append(len(batch))
-                        serve_burst(batch)
-                        continue
-                    newest: dict[str, m.Message] = {}
-                    for key, payload in batch:
-                        try:
-                            take_state(key, payload, newest)
-                        except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
-                            stats.errors += 1
-                            log_error(f"state on {key[:100]}: {type(e).__name__}: {e}")
-                    todo = []  # tubempc.loop.Step
-                    started = stats.robots_started
-                    for robot, st in newest.items():
-                        try:
-                            step, first = sess.plan(robot, st)
-                            if first:
-                                pubs[robot] = (
-                                    bus.command_publisher(session, robot),
-                                    bus.diagnostics_publisher(session, robot),
-                                )
-                            todo.append(step)
-                        except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's
-                            stats.errors += 1
-                            log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
-                    for kind, text in sess.drain_events():
-                        log(kind, text)
-                    if stats.robots_started != started and batching:
-                        # New robots (a fleet found by prefix): the stacks the grown fleet's bursts
-                        # can use are set up now, at its start, not one by one while it runs.
-                        prepare(list(sess.controllers.values()))
-                    if not todo:
-                        continue
-                    try:
-                        answers = stepper.step(
-                            [t.controller for t in todo], [t.observation for t in todo]
-                        )
-                    except Exception as e:  # noqa: BLE001 - never crash the loop
-                        answers = [e] * len(todo)
-                    stats.batches, stats.batched_steps = stepper.batches, stepper.batched
-                    stats.solver_setups = stepper.setups
-                    publish_answers(todo, answers)
+                    expect = max(serving.recent_bursts, default=served)
+                    batch = _drain(inbox, first, wait, gather_max_s,
+                                   expect=expect if wait else 0,
+                                   burst_max_s=burst_max_s)  # fmt: skip
+                    serving.serve(batch)
                 except Exception as e:  # noqa: BLE001 - no step may end the loop
                     stats.errors += 1
-                    log_error(f"loop: {type(e).__name__}: {e}")
+                    serving.log_error(f"loop: {type(e).__name__}: {e}")
         finally:
             plant_watch.undeclare()
             for sub in subs:
                 sub.undeclare()
-            report_lost_plants()
-            report_rejections(force=True)
+            serving.report_lost_plants()
+            serving.report_rejections(force=True)
             log("stopped", json.dumps(stats.__dict__))
             token.undeclare()
             time.sleep(0.05)
