@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _require import unavailable
 
 from services.launcher import free_port, service_argv
 from tubempc.analysis.load import load
@@ -59,11 +60,6 @@ METRIC_KEYS = ("steps", "max_abs_error", "rms_error", "constraint_violations", "
 T_PROBE, T_BASE, T_WHEELS, T_BUILD, T_UP, T_DOWN = 60, 900, 900, 1200, 600, 180
 
 
-def unavailable(reason: str):
-    """Docker cannot be had here: a skip that says why, or under CI a failure."""
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"docker tier under CI=true: {reason}")
-    pytest.skip(reason)
 
 
 def _run(argv, timeout, **kw) -> subprocess.CompletedProcess:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _require import unavailable
 from foxglove_proto import decode
 from mcap.reader import make_reader
 
@@ -202,7 +203,7 @@ def test_the_typescript_reader_sees_the_scene(recording, tmp_path):
     and, decoded with the descriptors in the file, the path, the robot and the tube."""
     node = shutil.which("node")
     if node is None:
-        pytest.skip("node is not installed")
+        unavailable("node is not installed (Debian: nodejs, npm; then scripts/setup)")
     assert (JS / "node_modules" / "@mcap" / "core").is_dir(), "run scripts/setup (npm ci)"
     out = tmp_path / "fox.mcap"
     export_foxglove(recording, out)

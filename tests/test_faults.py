@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _require import unavailable
 
 import tubempc
 from services import bus
@@ -353,7 +354,7 @@ def _namespaces():
     """Three namespaces: router ``R``, plant ``P``, controller ``C``; veth P<->R and C<->R
     with addresses in 10.200.0.0/16 that exist only inside them."""
     if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("network namespaces need root and iproute2 (`ip`)")
+        unavailable("network namespaces need root and iproute2 (`ip`)")
     tag = uuid.uuid4().hex[:6]
     ns = {"R": f"tmpc{tag}R", "P": f"tmpc{tag}P", "C": f"tmpc{tag}C"}
     made = []
@@ -362,7 +363,7 @@ def _namespaces():
             try:
                 _sh("ip", "netns", "add", name)
             except subprocess.CalledProcessError as e:
-                pytest.skip(f"cannot create network namespaces: {e.stderr.decode().strip()}")
+                unavailable(f"cannot create network namespaces: {e.stderr.decode().strip()}")
             made.append(name)
             _sh("ip", "-n", name, "link", "set", "lo", "up")
         for side, net in (("P", 1), ("C", 2)):

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from _require import unavailable
 
 from services.launcher import free_port, service_argv
 from tubempc.wire import messages as m
@@ -63,7 +64,7 @@ def secrets(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
     if shutil.which("openssl") is None:
-        pytest.skip("openssl is needed to make the test certificates")
+        unavailable("openssl is needed to make the test certificates")
     out = tmp_path_factory.mktemp("certs")
     env = dict(os.environ, CLIENTS="plant controller designer recorder launcher", DAYS="2")
     subprocess.run(
