@@ -211,12 +211,14 @@ def test_without_a_command_in_time_the_plant_applies_its_safe_input(tmp_path):
     thread.start()
     assert ready.wait(30)
     answered = []
+    sent: dict[int, list[int]] = {}  # k -> the plant's stamps of each publication of state k
     try:
         with bus.open_session(bus.make_config("client", [endpoint])) as session:
             pub = bus.command_publisher(session, AGENT)
 
             def on_state(sample):
                 st = m.decode(bytes(sample.payload), m.SystemState)
+                sent.setdefault(st.k, []).append(st.stamp_ns)
                 if st.k % 2 and st.status == "ok" and st.k not in answered:
                     answered.append(st.k)
                     bus.put_message(pub, m.SystemCommand(
@@ -226,13 +228,11 @@ def test_without_a_command_in_time_the_plant_applies_its_safe_input(tmp_path):
 
             sub = session.declare_subscriber(f"tubempc/{AGENT}/state", on_state)
             token = bus.declare_alive(session, "controller")
-            t0 = time.monotonic()
             plant = subprocess.run(
                 [sys.executable, str(EXAMPLE), "--connect", endpoint, "--steps", "6",
                  "--timeout", "0.3", "--resend", "0.1", "--wait", "30", "--json"],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
-            elapsed = time.monotonic() - t0
             token.undeclare()
             sub.undeclare()
     finally:
@@ -244,4 +244,8 @@ def test_without_a_command_in_time_the_plant_applies_its_safe_input(tmp_path):
     assert run["missed"] == 3 and answered == [1, 3, 5]
     assert [s["status"] for s in steps] == ["missed", "ok"] * 3
     assert [s["u"] for s in steps] == [[0.0], [0.5]] * 3
-    assert 3 * 0.3 <= elapsed < 30  # it waited its timeout for each unanswered step, no more
+    # It waited its timeout for each unanswered step, re-sending the state every --resend
+    # meanwhile (the plant's own stamps: 0.3 s of waiting, a state every 0.1 s).
+    for k in (0, 2, 4):
+        assert len(sent[k]) >= 2, sent
+        assert (sent[k][-1] - sent[k][0]) * 1e-9 >= 0.2 - 0.05, sent

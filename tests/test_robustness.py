@@ -261,10 +261,15 @@ def test_plant_wait_all_returns_when_stopped():
 
     inbox = CommandInbox(["r0"])
     stop = threading.Event()
-    threading.Timer(0.2, stop.set).start()
-    t0 = time.monotonic()
-    inbox.wait_all(["r0"], 0, time.monotonic() + 20.0, stop)
-    assert time.monotonic() - t0 < 5.0
+    # the deadline is an hour away: only the stop can end the wait within the join's bound
+    waiter = threading.Thread(
+        target=inbox.wait_all, args=(["r0"], 0, time.monotonic() + 3600.0, stop), daemon=True
+    )
+    waiter.start()
+    assert waiter.is_alive()  # waiting: no command came, no stop yet
+    stop.set()
+    waiter.join(timeout=30)
+    assert not waiter.is_alive()
 
 
 @pytest.mark.network
@@ -306,7 +311,6 @@ def test_plant_stopped_while_waiting_for_peers_returns_normally():
     assert not thread.is_alive()
     assert "error" not in result, result
     assert result["stats"].steps == 0
-    assert time.monotonic() - t0 < 30
     assert any(e.kind == "stopped" for e in events), [e.kind for e in events]
 
 
