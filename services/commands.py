@@ -246,10 +246,25 @@ def cmd_demo(args) -> int:
 
 
 def add_subcommands(sub) -> None:
+    """The services' sub-commands and the demo's, one parser each."""
+    _add_router(sub)
+    _add_design(sub)
+    _add_plant(sub)
+    _add_controller(sub)
+    _add_recorder(sub)
+    _add_foxglove(sub)
+    _add_demo(sub)
+
+
+def _add_router(sub) -> None:
+    """`tubempc router`."""
     p = sub.add_parser("router", help="service: a Zenoh router (routes, applies ACL/auth/TLS)")
     add_zenoh_arguments(p, default_mode="router")
     p.set_defaults(func=cmd_router)
 
+
+def _add_design(sub) -> None:
+    """`tubempc design`."""
     p = sub.add_parser("design", help="service: compute/cache the design and serve it")
     _scenario_args(p)
     p.add_argument("--out", help="where to write the artefact (JSON)")
@@ -259,6 +274,9 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_design)
 
+
+def _add_plant(sub) -> None:
+    """`tubempc plant`."""
     p = sub.add_parser("plant", help="service: the simulator(s) of the robot or of a system")
     _scenario_args(p)
     p.add_argument("--robots", "--agents", type=int, default=1,
@@ -282,6 +300,9 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_plant)
 
+
+def _add_controller(sub) -> None:
+    """`tubempc controller`."""
     p = sub.add_parser("controller",
                        help="service: the tube MPC (or the robot's LF) for a fleet")  # fmt: skip
     _scenario_args(p)
@@ -339,6 +360,9 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_controller)
 
+
+def _add_recorder(sub) -> None:
+    """`tubempc recorder`."""
     from . import recorder
 
     p = sub.add_parser("recorder", help="service: record every message to MCAP")
@@ -346,6 +370,9 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_recorder)
 
+
+def _add_foxglove(sub) -> None:
+    """`tubempc foxglove`."""
     p = sub.add_parser(
         "foxglove",
         help="service: serve the bus live to Foxglove (WebSocket, foxglove.websocket.v1)",
@@ -403,6 +430,9 @@ def add_subcommands(sub) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_foxglove)
 
+
+def _add_demo(sub) -> None:
+    """`tubempc demo`."""
     p = sub.add_parser(
         "demo",
         help="the distributed demo: router, design, recorder, controller(s), plant",
