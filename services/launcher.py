@@ -481,16 +481,7 @@ def run_demo(opt: DemoOptions) -> dict:
             router_conf = bus.make_config(
                 "router", listen=[endpoint, *opt.listen], config_file=router_file
             )
-    if opt.system:
-        common = ["--connect", endpoint, "--system", opt.system]
-        if opt.steps is not None:
-            common += ["--steps", str(opt.steps)]
-    else:
-        common = ["--connect", endpoint, "--scenario", opt.scenario]
-    if opt.seed is not None:
-        common += ["--seed", str(opt.seed)]
-    if opt.horizon is not None:
-        common += ["--horizon", str(opt.horizon)]
+    common = ["--connect", endpoint, *_run_args(opt)]
     result: dict = {
         "ok": False,
         "recording": str(recording),
@@ -745,6 +736,32 @@ def run_demo(opt: DemoOptions) -> dict:
             signal.signal(signal.SIGTERM, previous_handler)
     result["invalid_events"] = invalid_events[0]
     result["wall_time_s"] = time.monotonic() - t0
+    _read_recording(result, recording, out, artefact, opt.report)
+    (out / "demo.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _run_args(opt: DemoOptions) -> list[str]:
+    """The arguments that say what the run is, as every service of the demo takes them: the
+    system (with its steps) or the scenario, and the overrides."""
+    if opt.system:
+        args = ["--system", opt.system]
+        if opt.steps is not None:
+            args += ["--steps", str(opt.steps)]
+    else:
+        args = ["--scenario", opt.scenario]
+    if opt.seed is not None:
+        args += ["--seed", str(opt.seed)]
+    if opt.horizon is not None:
+        args += ["--horizon", str(opt.horizon)]
+    return args
+
+
+def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
+                    report: bool) -> None:  # fmt: skip
+    """What the run's recording says, into ``result``: its parts and their completeness, the
+    recorder's statistics, the metrics (from the plant's record; ``metrics.json``), the
+    figures and report (with ``report``), and whether the run is ``ok``."""
     parts = recording_parts(recording)
     if parts:
         from tubempc.analysis.load import load
@@ -771,7 +788,7 @@ def run_demo(opt: DemoOptions) -> dict:
             result["recorder"] = json.loads(stats_file.read_text())
         result["metrics"] = run.metrics() if run.described else {}
         (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
-        if opt.report:
+        if report:
             result["figures"] = _figures(run, out, artefact)
             result["report"] = _html_report(run, out / "report.html")
         plant_ok = result["services"].get("plant", {}).get("exit") == 0
@@ -779,8 +796,6 @@ def run_demo(opt: DemoOptions) -> dict:
         result["ok"] = bool(plant_ok and run.report.complete and "error" not in result)
     else:
         result["error"] = result.get("error", "no recording was written")
-    (out / "demo.json").write_text(json.dumps(result, indent=2))
-    return result
 
 
 def _last_json_line(path: Path) -> dict | None:
