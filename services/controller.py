@@ -70,14 +70,14 @@ def fetch_artefact(
     """
     spec = as_spec(spec)
     want = spec.design_problem().problem_hash()
-    what = f"this {'scenario' if spec.kind == 'robot' else 'system'}"
+    kind = "scenario" if spec.kind == "robot" else "system"
     cached = None
     if cache is not None and Path(cache).exists():
         cached = load(cache)  # ArtefactError on a corrupt file
         if cached.problem_hash != want:
             raise ArtefactError(
                 f"cached artefact {cache} is for problem {cached.problem_hash[:12]}, "
-                f"{what} needs {want[:12]}"
+                f"this {kind} needs {want[:12]}"
             )
     deadline = time.monotonic() + (min(timeout_s, 3.0) if cached is not None else timeout_s)
     last_error = "no reply"
@@ -111,8 +111,8 @@ def fetch_artefact(
             return art
         if mismatch is not None:
             raise ArtefactError(
-                f"the design service serves problem {mismatch[:12]}, {what} needs "
-                f"{want[:12]}: start it with the same {what.split()[1]}"
+                f"the design service serves problem {mismatch[:12]}, this {kind} needs "
+                f"{want[:12]}: start it with the same {kind}"
             )
         time.sleep(0.5)
     if cached is not None:

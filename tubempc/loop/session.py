@@ -177,7 +177,7 @@ class ControllerSession:
         refusals. (The burst path is the robot's fleet's: a :class:`~tubempc.loop.spec.RobotSpec`
         run.)"""
         decoded = m.decode_states([p for _, p in items])
-        gate, n_ref, known = self.gate, len(self.spec.ref), self._key_robot
+        gate, check, known = self.gate, self.spec.check_state, self._key_robot
         for (key, _), st in zip(items, decoded):
             try:
                 robot = known.get(key)
@@ -191,8 +191,7 @@ class ControllerSession:
                 if st.robot != robot:
                     raise m.MessageError("robot id does not match the key", "robot")
                 verdict = gate.classify(robot, st.k)
-                if st.ref_index > n_ref:
-                    raise m.MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
+                check(st)  # the run's own checks, as take's
             except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
                 self.refuse(key, e)
                 continue
