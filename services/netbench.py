@@ -854,10 +854,25 @@ def run_network_bench(
     return out
 
 
-def _throughput(fleet_out: dict, Ts: float, limit_ms: float) -> dict:
-    """What bounds one process, from its largest fleet point: the controller's CPU time per
-    answered state, and the robots that would fit in the latency limit and in one period if
-    it had a core to itself and robots were served back to back."""
+def _fit(budget_ms: float, per_robot_ms: float) -> int:
+    """How many robots of ``per_robot_ms`` fit in ``budget_ms`` (a quotient that is an
+    integer up to rounding counts in full)."""
+    return int(budget_ms / per_robot_ms + 1e-9)
+
+
+def _throughput(fleet_out: dict, Ts: float, limit_ms: float, cores: int | None = None) -> dict:
+    """What bounds one process, from its largest fleet point (CPU per answered state of each
+    process group, measured):
+
+    - ``robots_in_limit_one_core``: the robots whose states one controller process can
+      answer within the latency limit if it had a core to itself (a synchronous tick is
+      served one robot after the other: the last command leaves after every robot's CPU);
+      ``robots_in_period_one_core`` the same within one period;
+    - ``robots_in_limit_all_cores``: the tick whose work in *every* process (plant and
+      router, controller, recorder: ``machine_cpu_ms_per_state``) fits in the latency limit
+      on all ``cores`` at once — the machine's own bound on a synchronous fleet, whatever
+      the controller's share.
+    """
     one = fleet_out.get("1")
     if not one or not one["points"]:
         return {}
@@ -867,11 +882,17 @@ def _throughput(fleet_out: dict, Ts: float, limit_ms: float) -> dict:
     c = cpu.get("controllers")
     if c:
         out["controller_cpu_ms_per_state"] = c
-        out["robots_in_limit_one_core"] = int(limit_ms / c)
-        out["robots_in_period_one_core"] = int(Ts * 1e3 / c)
+        out["robots_in_limit_one_core"] = _fit(limit_ms, c)
+        out["robots_in_period_one_core"] = _fit(Ts * 1e3, c)
     for g in ("recorder", "bench"):
         if cpu.get(g) is not None:
             out[f"{g}_cpu_ms_per_state"] = cpu[g]
+    total = sum(cpu[g] for g in ("controllers", "recorder", "bench") if cpu.get(g))
+    if total > 0:
+        cores = cores or os.cpu_count() or 1
+        out["machine_cpu_ms_per_state"] = round(total, 4)
+        out["cores"] = cores
+        out["robots_in_limit_all_cores"] = _fit(cores * limit_ms, total)
     last = p["from_tick_ms"]["max"]
     if last is not None and p["missed"] == 0:
         out["wall_ms_per_robot"] = round(last / p["robots"], 4)
@@ -930,7 +951,10 @@ def format_network_table(result: dict) -> str:
                 f"\n{name}: CPU per answered state at {te['from_point']} robots: controller "
                 f"{te['controller_cpu_ms_per_state']:.3f} ms, recorder "
                 f"{f(te.get('recorder_cpu_ms_per_state'))} ms, plant + router "
-                f"{f(te.get('bench_cpu_ms_per_state'))} ms."
+                f"{f(te.get('bench_cpu_ms_per_state'))} ms; in the latency limit: "
+                f"{te.get('robots_in_limit_one_core', '—')} robots on a core of its own, "
+                f"{te.get('robots_in_limit_all_cores', '—')} with every process's work on "
+                f"{te.get('cores', '—')} cores."
             )
     return "\n".join(lines)
 

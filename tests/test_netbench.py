@@ -99,6 +99,26 @@ def test_every_fleet_case_is_measured(result):
                 assert ("recorder" in p["cpu_ms_per_state"]) == with_rec
 
 
+def test_the_capacity_estimate_is_the_cpu_budget_of_the_latency_limit():
+    """At the largest point: 35 ms of one core at 0.14 ms per state is 250 robots; 35 ms of
+    two cores at 0.14 + 0.2 + 0.36 = 0.7 ms per state (every process) is 100."""
+    pts = [
+        {"robots": 50, "cpu_ms_per_state": {"controllers": 9.0}, "from_tick_ms": {"max": 1.0},
+         "missed": 0},
+        {"robots": 400, "cpu_ms_per_state": {"controllers": 0.14, "recorder": 0.2,
+                                             "bench": 0.36},
+         "from_tick_ms": {"max": 200.0}, "missed": 0},
+    ]  # fmt: skip
+    te = netbench._throughput({"1": {"points": pts}}, 0.35, 35.0, cores=2)
+    assert te["from_point"] == 400
+    assert te["robots_in_limit_one_core"] == 250
+    assert te["robots_in_period_one_core"] == 2500
+    assert te["machine_cpu_ms_per_state"] == pytest.approx(0.7)
+    assert te["robots_in_limit_all_cores"] == 100
+    assert te["wall_ms_per_robot"] == pytest.approx(0.5)
+    assert netbench._throughput({}, 0.35, 35.0) == {}
+
+
 def test_an_unknown_fleet_case_is_refused(tmp_path):
     opt = dataclasses.replace(TINY, fleet_cases=("sometimes",))
     with pytest.raises(ValueError, match="fleet case"):
