@@ -47,6 +47,8 @@ __all__ = [
     "put_message",
     "latest_channel",
     "subscribe_latest",
+    "subscribe_queued",
+    "INTAKE_CAPACITY",
     "declare_alive",
     "alive_services",
     "watch_alive",
@@ -319,6 +321,43 @@ def latest_channel() -> zenoh.handlers.RingChannel:
 def subscribe_latest(session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
     """A subscriber whose ``try_recv()`` / ``recv()`` give the newest sample only."""
     return session.declare_subscriber(key_expr, latest_channel())
+
+
+INTAKE_CAPACITY = 1 << 16
+"""Samples :func:`subscribe_queued` lets wait in Zenoh's queue (the oldest go first beyond)."""
+
+
+def subscribe_queued(
+    session: zenoh.Session,
+    key_expr: str,
+    on_sample: Callable[[str, bytes], None],
+    *,
+    capacity: int = INTAKE_CAPACITY,
+    name: str = "zenoh-intake",
+) -> zenoh.Subscriber:
+    """A subscriber whose samples wait in Zenoh's own queue, taken by a thread of ours that
+    calls ``on_sample(key, payload)`` for each: Zenoh's receiving threads never wait for
+    Python. With a callback subscriber every sample needs the interpreter lock on Zenoh's
+    thread, and code that holds the lock in C for milliseconds (PIQP's solve does) stalls the
+    transport meanwhile; here the samples keep coming in and are handed over in a run.
+
+    ``on_sample`` runs on that thread (keep it short: put on a queue) and must not raise (an
+    exception ends the thread). The queue is a ring of ``capacity`` samples: beyond it the
+    oldest are dropped rather than the transport blocked. Undeclaring the subscriber (or
+    closing the session) ends the thread."""
+    sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(int(capacity)))
+    handler = sub.handler  # (taken apart from the subscriber: undeclaring it ends recv())
+
+    def pump() -> None:
+        with suppress(zenoh.ZError):  # "channel is empty and closed": undeclared
+            while True:
+                sample = handler.recv()  # (waits without the interpreter lock)
+                while sample is not None:
+                    on_sample(str(sample.key_expr), bytes(sample.payload))
+                    sample = handler.try_recv()
+
+    threading.Thread(target=pump, name=name, daemon=True).start()
+    return sub
 
 
 def declare_alive(session: zenoh.Session, service: str) -> zenoh.LivelinessToken:

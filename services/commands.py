@@ -311,8 +311,11 @@ def _add_controller(sub) -> None:
                    help="take the run (the robot's scenario or the system, with its trajectory "
                    "or schedule) from the plant's announcement on the bus: no file of the "
                    "plant's is needed on this host")  # fmt: skip
-    p.add_argument("--fleet-prefix", help="serve only robots whose id starts with this")
-    p.add_argument("--robots", help="serve exactly these robots (comma-separated ids)")
+    p.add_argument("--fleet-prefix", help="serve the robots whose id starts with this (one "
+                   "subscription, its states queued by Zenoh)")
+    p.add_argument("--robots", help="serve exactly these robots (comma-separated ids; one "
+                   "subscription each); with --fleet-prefix: the prefix's robots known in "
+                   "advance, their controllers built before the service starts")
     p.add_argument("--artefact", help="cached design artefact (used if the service is down)")
     p.add_argument("--design-timeout", type=float, default=60.0)
     p.add_argument("--name", help="service name (liveliness and events)")

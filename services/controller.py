@@ -497,6 +497,15 @@ def main(
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
+    Exactly ``robots``: one subscription per robot (what an access control that binds a
+    controller to its robots allows), each state handed over by a Zenoh callback. A prefix
+    (or neither: every robot): one subscription whose states wait in Zenoh's own queue and
+    are taken by a thread of ours (:func:`services.bus.subscribe_queued`), so that the
+    solver holding the interpreter lock does not stall the transport; ``robots`` with a
+    ``fleet_prefix`` are the robots known in advance (their controllers built before the
+    service announces itself; each must start with the prefix), others of the prefix are
+    served as they come.
+
     States that arrive together are answered together: from ``min_batch`` robots on, the
     online tube MPCs are stepped as one batch (:class:`tubempc.controllers.fleet.FleetStepper`;
     same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
@@ -519,6 +528,11 @@ def main(
         spec = as_spec(spec)
         if spec.kind == "system" and controller != "online":
             raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
+    if robots and fleet_prefix is not None:
+        outside = [r for r in robots if not r.startswith(fleet_prefix)]
+        if outside:
+            raise ValueError(f"robots {outside[:5]} do not start with the fleet prefix "
+                             f"{fleet_prefix!r}")
     if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
         raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
     if not 0.0 <= burst_max_s < 1e3:
@@ -555,10 +569,11 @@ def main(
             except Exception:  # noqa: BLE001 - counted; the loop goes on
                 stats.errors += 1
 
-        if robots:
+        if robots and fleet_prefix is None:  # (what an access control per robot allows)
             subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
-        else:
-            subs = [session.declare_subscriber(keys.all_states(fleet_prefix), on_state)]
+        else:  # one subscription: its states wait in Zenoh's queue, not on the lock
+            subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix),
+                                         lambda key, payload: inbox.put((key, payload)))]
         subs.append(session.declare_subscriber(keys.DESIGN_INFO, on_state))
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).

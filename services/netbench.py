@@ -103,6 +103,11 @@ class NetBenchOptions:
     time_budget_s : a ramp stops starting new points once the run is this old.
     fleet_controller_args : more arguments of the fleet's controller processes (e.g.
         ``("--diag-every", "10")``).
+    fleet_intake : how a fleet's controller process subscribes to its robots: ``robots`` (one
+        subscription per robot, a Zenoh callback per state: what an access control binding
+        a controller to its robots allows) or ``prefix`` (robot ``j`` of ``P`` processes is
+        ``p<j mod P>r<j>``, each process serves ``--fleet-prefix p<i>r``: one subscription,
+        its states queued by Zenoh).
     """
 
     scenario: str = "challenging"
@@ -119,6 +124,11 @@ class NetBenchOptions:
     time_budget_s: float = 900.0
     start_timeout_s: float = 60.0
     fleet_controller_args: tuple[str, ...] = ()
+    fleet_intake: str = "robots"
+
+    def __post_init__(self):
+        if self.fleet_intake not in ("robots", "prefix"):
+            raise ValueError(f"fleet_intake must be 'robots' or 'prefix': {self.fleet_intake!r}")
 
     @classmethod
     def for_mode(cls, quick: bool) -> NetBenchOptions:
@@ -515,7 +525,7 @@ def measure_fleet(
     topo: _Topology,
     fleet: _Fleet,
     processes: int,
-    ctrl_argv: Callable[[str, list[str]], list[str]],
+    ctrl_argv: Callable[..., list[str]],
     log_dir: Path,
     opt: NetBenchOptions,
     t_start: float,
@@ -525,7 +535,8 @@ def measure_fleet(
 ) -> dict:
     """Ramp the fleet served by ``processes`` controller processes; see the module docstring."""
     sizes = sorted({int(s) for s in opt.fleet_sizes if s > 0})
-    names = [f"r{j}" for j in range(max(sizes))]
+    by_prefix = opt.fleet_intake == "prefix"
+    names = [f"p{j % processes}r{j}" if by_prefix else f"r{j}" for j in range(max(sizes))]
     fleet.restart()
     children: list[_Child] = []
     inbox = _Inbox()
@@ -538,7 +549,8 @@ def measure_fleet(
         for i in range(processes):
             mine = names[i::processes]
             name = f"nbfleet{processes}x{i}"
-            argv = ctrl_argv(name, mine) + list(opt.fleet_controller_args)
+            argv = ctrl_argv(name, mine, f"p{i}r" if by_prefix else None)
+            argv += list(opt.fleet_controller_args)
             children.append(_Child(name, argv, log_dir))
             ctl_names.append(name)
         topo.wait_for(ctl_names, opt.start_timeout_s, children)
@@ -663,9 +675,16 @@ def _recorder_stats(path: Path) -> dict | None:
 
 
 def _controller_argv(
-    topo: _Topology, scenario_path: Path, art_path: Path, name: str, robots: list[str]
+    topo: _Topology,
+    scenario_path: Path,
+    art_path: Path,
+    name: str,
+    robots: list[str],
+    prefix: str | None = None,
 ) -> list[str]:
-    """``tubempc controller`` serving exactly ``robots``, connected to ``topo``."""
+    """``tubempc controller`` serving exactly ``robots`` (or the robots of ``prefix``,
+    ``robots`` known in advance), connected to ``topo``."""
+    shard = () if prefix is None else ("--fleet-prefix", prefix)
     return service_argv(
         "controller",
         *topo.child_args(),
@@ -675,6 +694,7 @@ def _controller_argv(
         str(art_path),
         "--robots",
         ",".join(robots),
+        *shard,
         "--name",
         name,
     )

@@ -311,12 +311,16 @@ def test_an_infeasible_robot_is_solved_alone_for_a_while(robot, rng):
 
 
 @pytest.mark.network
-@pytest.mark.parametrize("known", [True, False], ids=["robots", "prefix"])
-def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, known):
+@pytest.mark.parametrize(
+    "known, prefix", [(True, None), (False, "r"), (True, "r")],
+    ids=["robots", "prefix", "robots+prefix"],
+)
+def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, known, prefix):
     """The service end to end on 127.0.0.1: six robots' states published back to back are
     answered by one batch, with the commands the robots' own controllers compute alone. The
     stacks six robots can use (4 and 8 blocks) are set up once: at the start for a known fleet,
-    when the robots appear for one found by prefix."""
+    when the robots appear for one found by prefix. With a prefix the states come through one
+    subscription queued by Zenoh (``bus.subscribe_queued``), else one callback per robot."""
     import threading
     import time
 
@@ -340,7 +344,7 @@ def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, kno
                 bus.make_config("peer", listen=[f"tcp/127.0.0.1:{port}"]),
                 sc,
                 robots=robots if known else None,
-                fleet_prefix=None if known else "r",
+                fleet_prefix=prefix,
                 artefact_cache=art_path,
                 design_timeout_s=0.5,
                 stop_event=stop,

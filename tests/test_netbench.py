@@ -125,6 +125,22 @@ def test_an_unknown_fleet_case_is_refused(tmp_path):
         netbench.run_network_bench(options=opt)
 
 
+def test_the_fleet_intake_is_checked_and_a_prefix_shard_subscribes_by_prefix(tmp_path):
+    with pytest.raises(ValueError, match="fleet_intake"):
+        dataclasses.replace(TINY, fleet_intake="sometimes")
+
+    class Topo:
+        def child_args(self):
+            return ["--connect", "tcp/127.0.0.1:7447"]
+
+    argv = netbench._controller_argv(Topo(), tmp_path / "s.toml", tmp_path / "a.json", "c1",
+                                     ["p1r1", "p1r3"], "p1r")  # fmt: skip
+    assert argv[argv.index("--fleet-prefix") + 1] == "p1r"
+    assert argv[argv.index("--robots") + 1] == "p1r1,p1r3"
+    assert "--fleet-prefix" not in netbench._controller_argv(Topo(), tmp_path, tmp_path, "c",
+                                                             ["r0"])  # fmt: skip
+
+
 def test_an_unknown_timing_is_refused():
     with pytest.raises(ValueError, match="timing"):
         netbench._fleet_point(None, None, {}, None, ["r0"], TINY, timing="sometimes")

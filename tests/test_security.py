@@ -690,3 +690,43 @@ def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
         c1 = stack.enter_context(zenoh.open(client("controller1")))
         _publish(c1, "tubempc/r1/cmd", "controller1", _command)
         assert inbox["r1"].wait_for("controller1") == 5
+
+
+def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_path):
+    """A controller serving ``--fleet-prefix p0r`` takes its states through one wildcard
+    subscription: its identity bound to ``p0r*`` may subscribe to it, gets the states of
+    ``p0r…`` robots and commands them, and none of ``p1r…`` — neither through the prefix's
+    subscription nor a wider one of its own (``tubempc/*/state``)."""
+    from services.common import read_credentials
+    from services.launcher import run_secrets
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    files = run_secrets(tmp_path, endpoint, {"controller0": ["p0r*"], "controller1": ["p1r*"]})
+    router_conf = zenoh.Config.from_file(str(files["router"]))
+    _put(router_conf, "listen/endpoints", [endpoint])
+
+    def client(name):
+        user, password = read_credentials(str(files[name]))
+        return _stranger(endpoint, user=user, password=password)
+
+    with zenoh.open(router_conf), ExitStack() as stack:
+        plant = stack.enter_context(zenoh.open(client("plant")))
+        c0 = stack.enter_context(zenoh.open(client("controller0")))
+        mine, wide = Inbox(), Inbox()
+        c0.declare_subscriber("tubempc/p0r$*/state", mine)
+        c0.declare_subscriber("tubempc/*/state", wide)
+        cmds = {r: Inbox() for r in ("p0r7", "p1r7")}
+        for r, box in cmds.items():
+            plant.declare_subscriber(f"tubempc/{r}/cmd", box)
+        time.sleep(0.3)
+        _publish(plant, "tubempc/p1r3/state", "theirs", _state)
+        _publish(plant, "tubempc/p0r3/state", "mine", _state)
+        assert mine.wait_for("mine") == 5
+        time.sleep(WAIT_S)
+        assert mine.count("theirs") == 0 and wide.count("theirs") == 0
+        for r in ("p1r7", "p0r7"):
+            _publish(c0, f"tubempc/{r}/cmd", "controller0", _command)
+        assert cmds["p0r7"].wait_for("controller0") == 5
+        time.sleep(WAIT_S)
+        assert cmds["p1r7"].count("controller0") == 0

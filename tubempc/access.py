@@ -130,27 +130,40 @@ _ROLE_RULES: dict[str, list[dict]] = {
 }
 
 
+def _robot_keys(robot: str) -> tuple[str, str, str]:
+    """(state, cmd, diag) key expressions of a robot id, or of a prefix ``p*``: every robot
+    whose id starts with ``p`` (``tubempc/p$*/state``, ...)."""
+    if robot.endswith("*"):
+        prefix = robot[:-1]
+        return keys.all_states(prefix), keys.all_cmds(prefix), keys.all_diags(prefix)
+    keys.check_robot(robot)
+    return keys.state(robot), keys.cmd(robot), keys.diag(robot)
+
+
 def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
     """The rules of one controller identity bound to the robots it serves: it may command,
-    and read the states of, those robots only (per-robot key expressions)."""
+    and read the states of, those robots only. A robot id per robot (per-robot key
+    expressions), or a prefix ``p*`` for every robot whose id starts with ``p`` (one key
+    expression: what a controller serving ``--fleet-prefix p`` subscribes to)."""
     keys.events(name)  # (checks the name)
-    robots = [keys.check_robot(r) for r in robots]
+    triples = [_robot_keys(r) for r in robots]
+    states = [t[0] for t in triples]
     rules = [
         _rule(
             f"{name}_publish",
             "ingress",
             ["put"],
             [
-                *(keys.cmd(r) for r in robots),
-                *(keys.diag(r) for r in robots),
+                *(t[1] for t in triples),
+                *(t[2] for t in triples),
                 keys.events(name),
                 keys.beat(name),
             ],
         ),
-        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], map(keys.state, robots)),
+        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], states),
         _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN, keys.RUN_INFO]),
         _rule(f"{name}_alive", "ingress", ["liveliness_token"], [keys.alive(name)]),
-        _rule(f"{name}_receive_states", "egress", ["put"], map(keys.state, robots)),
+        _rule(f"{name}_receive_states", "egress", ["put"], states),
         _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN, keys.RUN_INFO]),
     ]
     return [r for r in rules if r["key_exprs"]]  # (a controller without robots: no keys)
@@ -218,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m tubempc.access", description=main.__doc__)
     p.add_argument("--controller", action="append", default=[], metavar="NAME=ROBOTS",
-                   help="a controller identity and the robots it serves (repeatable)")
+                   help="a controller identity and the robots it serves (repeatable); a robot "
+                   "'p*' is every robot whose id starts with p (a controller serving "
+                   "--fleet-prefix p)")
     args = p.parse_args(argv)
     fleet = {}
     for text in args.controller:
