@@ -324,27 +324,28 @@ def subscribe_latest(session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
 
 
 INTAKE_CAPACITY = 1 << 16
-"""Samples :func:`subscribe_queued` lets wait in Zenoh's queue (the oldest go first beyond)."""
+"""Samples :func:`subscribe_queued` lets wait in Zenoh's queue (beyond: the oldest dropped)."""
 
 
 def subscribe_queued(
     session: zenoh.Session,
     key_expr: str,
-    on_sample: Callable[[str, bytes], None],
+    on_sample: Callable[[zenoh.Sample], None],
     *,
     capacity: int = INTAKE_CAPACITY,
     name: str = "zenoh-intake",
 ) -> zenoh.Subscriber:
     """A subscriber whose samples wait in Zenoh's own queue, taken by a thread of ours that
-    calls ``on_sample(key, payload)`` for each: Zenoh's receiving threads never wait for
-    Python. With a callback subscriber every sample needs the interpreter lock on Zenoh's
-    thread, and code that holds the lock in C for milliseconds (PIQP's solve does) stalls the
-    transport meanwhile; here the samples keep coming in and are handed over in a run.
+    calls ``on_sample(sample)`` for each, as a callback subscriber would: Zenoh's receiving
+    threads never wait for Python. With a callback every sample needs the interpreter lock
+    on Zenoh's thread, and code that holds the lock in C for milliseconds (PIQP's solve does)
+    stalls the transport meanwhile; here the samples keep coming in and are handed over in a
+    run, one thread switch for many samples.
 
     ``on_sample`` runs on that thread (keep it short: put on a queue) and must not raise (an
     exception ends the thread). The queue is a ring of ``capacity`` samples: beyond it the
-    oldest are dropped rather than the transport blocked. Undeclaring the subscriber (or
-    closing the session) ends the thread."""
+    oldest are dropped (a controller answers the newest state of each robot), never Zenoh's
+    receiving blocked. Undeclaring the subscriber (or closing the session) ends the thread."""
     sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(int(capacity)))
     handler = sub.handler  # (taken apart from the subscriber: undeclaring it ends recv())
 
@@ -353,7 +354,7 @@ def subscribe_queued(
             while True:
                 sample = handler.recv()  # (waits without the interpreter lock)
                 while sample is not None:
-                    on_sample(str(sample.key_expr), bytes(sample.payload))
+                    on_sample(sample)
                     sample = handler.try_recv()
 
     threading.Thread(target=pump, name=name, daemon=True).start()

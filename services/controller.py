@@ -572,8 +572,7 @@ def main(
         if robots and fleet_prefix is None:  # (what an access control per robot allows)
             subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
         else:  # one subscription: its states wait in Zenoh's queue, not on the lock
-            subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix),
-                                         lambda key, payload: inbox.put((key, payload)))]
+            subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix), on_state)]
         subs.append(session.declare_subscriber(keys.DESIGN_INFO, on_state))
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).

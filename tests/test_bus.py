@@ -1,0 +1,64 @@
+"""The Zenoh adapter's own rules (services.bus), on a real Zenoh session in one process."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from services import bus
+
+pytestmark = pytest.mark.network
+
+
+def _wait(cond, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def test_a_queued_subscriber_hands_over_every_sample_in_order_on_its_own_thread():
+    got, threads = [], set()
+
+    def on_sample(sample) -> None:
+        got.append((str(sample.key_expr), bytes(sample.payload)))
+        threads.add(threading.current_thread().name)
+
+    with bus.open_session(bus.make_config("peer")) as session:
+        sub = bus.subscribe_queued(session, "tubempc/*/state", on_sample, name="test-intake")
+        pub = session.declare_publisher("tubempc/r1/state")
+        other = session.declare_publisher("tubempc/r1/cmd")
+        for i in range(500):
+            pub.put(i.to_bytes(2, "little"))
+            other.put(b"not mine")
+        assert _wait(lambda: len(got) == 500), len(got)
+        assert got == [("tubempc/r1/state", i.to_bytes(2, "little")) for i in range(500)]
+        assert threads == {"test-intake"}
+        sub.undeclare()  # ends the thread
+        assert _wait(lambda: "test-intake" not in {t.name for t in threading.enumerate()})
+
+
+def test_a_queued_subscriber_keeps_the_newest_samples_while_its_taker_is_busy():
+    """While ``on_sample`` is held up the samples wait in Zenoh's ring; beyond its capacity
+    the oldest go, and Zenoh's receiving never waits for Python."""
+    release, got = threading.Event(), []
+
+    def on_sample(sample) -> None:
+        got.append(int.from_bytes(bytes(sample.payload), "little"))
+        release.wait(10)
+
+    with bus.open_session(bus.make_config("peer")) as session:
+        sub = bus.subscribe_queued(session, "tubempc/*/state", on_sample, capacity=4)
+        pub = session.declare_publisher("tubempc/r1/state")
+        pub.put((0).to_bytes(2, "little"))
+        assert _wait(lambda: got == [0])
+        for i in range(1, 11):  # (a put that waited for the taker would never end: it is
+            pub.put(i.to_bytes(2, "little"))  # released only after this loop)
+        release.set()
+        assert _wait(lambda: len(got) == 5), got
+        assert got == [0, 7, 8, 9, 10]
+        sub.undeclare()
