@@ -6,13 +6,17 @@ down), refuses one whose problem hash does not match its own scenario's, then an
 (:func:`tubempc.controllers.make_controller`). One process serves many robots; several processes
 share a fleet by serving different key expressions (``fleet_prefix``).
 
-The Zenoh callback only enqueues; the loop takes, per robot, the newest state it has not
-answered yet (older, duplicated or reordered states are skipped and counted). Payloads that
-fail validation (states, design info) are counted in :class:`ControllerStats`, logged, and
-reported in a ``rejected`` Event (at most one per :data:`REPORT_S`); nothing is answered for
-them. The per-robot controllers of a known fleet (``robots``), and the batch solvers they will
-use, are built before the service announces itself; a new process starts every robot with a
-fresh nominal state.
+The states come through a subscription per robot (a Zenoh callback each, what an access
+control binding a controller to its robot ids allows) or, serving a prefix, through one
+subscription whose states wait in Zenoh's own queue (:func:`services.bus.subscribe_queued`:
+the solver holding the interpreter lock no longer stalls the transport; measured faster for
+a fleet's burst, ``docs/performance-network.md``). Either only enqueues; the loop takes, per
+robot, the newest state it has not answered yet (older, duplicated or reordered states are
+skipped and counted). Payloads that fail validation (states, design info) are counted in
+:class:`ControllerStats`, logged, and reported in a ``rejected`` Event (at most one per
+:data:`REPORT_S`); nothing is answered for them. The per-robot controllers of a known fleet
+(``robots``), and the batch solvers they will use, are built before the service announces
+itself; a new process starts every robot with a fresh nominal state.
 """
 
 from __future__ import annotations

@@ -19,14 +19,16 @@ controller``, ``tubempc recorder``) and this process standing in for the plant.
    REAL_TIME / DROP, the QoS of ``state``) is the baseline, and the controller's own
    compute time (``Command.step_time_ms``) is reported, so ``loop - step`` is what the bus and
    the services' Python cost.
-5. **Fleet** (:func:`measure_fleet`): a synthetic plant publishes the states of ``M`` robots at
-   every tick of ``Ts`` (realtime) through the embedded router; ``P`` controller processes
-   share the fleet (``--robots`` round robin, as the launcher splits it). The latency of
-   each robot's loop is measured from its own state's publication to its command's arrival;
-   a command that does not come counts as infinitely late. ``M`` is ramped (doubling, then
-   bisection between the last size that met the criterion and the first that did not); the
-   criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4, for each case of
-   :data:`FLEET_CASES`: the timing of the robots' sampling instants (``synchronous``: every
+5. **Fleet** (:func:`measure_fleet`): a synthetic plant publishes the states of ``M`` robots
+   at every tick of ``Ts`` (realtime) through the embedded router; ``P`` controller processes
+   share the fleet by key expression (robot ``j`` is ``p<j mod P>r<j>``, process ``i`` serves
+   ``--fleet-prefix p<i>r``, its robots known in advance; ``fleet_intake="robots"``:
+   ``--robots`` round robin with a subscription per robot, as the launcher splits it). The
+   latency of each robot's loop is measured from its own state's publication to its command's
+   arrival; a command that does not come counts as infinitely late. ``M`` is ramped (doubling,
+   then bisection between the last size that met the criterion and the first that did not);
+   the criterion is the p99 under 10 % of ``Ts``. Reported for ``P`` = 1, 2, 4, for each case
+   of :data:`FLEET_CASES`: the timing of the robots' sampling instants (``synchronous``: every
    state at the tick, one burst, the worst case; ``phased``: robot ``j`` of ``M`` at
    ``j·Ts/M``, as robots with clocks of their own sample) and whether the recorder runs. The
    headline is ``synchronous`` with the recorder.
@@ -107,7 +109,8 @@ class NetBenchOptions:
         subscription per robot, a Zenoh callback per state: what an access control binding
         a controller to its robots allows) or ``prefix`` (robot ``j`` of ``P`` processes is
         ``p<j mod P>r<j>``, each process serves ``--fleet-prefix p<i>r``: one subscription,
-        its states queued by Zenoh).
+        its states queued by Zenoh; the default: measured the faster, see
+        ``docs/performance-network.md``).
     """
 
     scenario: str = "challenging"
@@ -124,7 +127,7 @@ class NetBenchOptions:
     time_budget_s: float = 900.0
     start_timeout_s: float = 60.0
     fleet_controller_args: tuple[str, ...] = ()
-    fleet_intake: str = "robots"
+    fleet_intake: str = "prefix"
 
     def __post_init__(self):
         if self.fleet_intake not in ("robots", "prefix"):
