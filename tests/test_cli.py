@@ -216,9 +216,11 @@ def test_simulate_a_system_with_runs_steps_horizon_and_figures(tmp_path, capsys)
          "solved only inaccurately"),
         (("[sets]", "[set]"), "set: unknown section"),
         # no common quadratic Lyapunov function: the vertices of B-less switching
-        (("A0 = [[1.0, 0.1], [0.0, 1.0]]\nA = [[[0.0, 0.0], [0.0, -0.05]]]\nB = [[0.005], [0.1]]",
-          "vertices = [[[0.0, 2.0], [0.0, 0.0]], [[0.0, 0.0], [2.0, 0.0]]]\nB = [[0.0], [0.0]]"),
-         "infeasible"),
+        pytest.param(
+            ("A0 = [[1.0, 0.1], [0.0, 1.0]]\nA = [[[0.0, 0.0], [0.0, -0.05]]]\n"
+             "B = [[0.005], [0.1]]",
+             "vertices = [[[0.0, 2.0], [0.0, 0.0]], [[0.0, 0.0], [2.0, 0.0]]]\nB = [[0.0], [0.0]]"),
+            "infeasible", marks=pytest.mark.slow),
     ],
 )
 def test_bad_or_infeasible_system_gets_one_clear_message(tmp_path, edit, message):

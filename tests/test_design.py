@@ -485,6 +485,7 @@ def test_conditioning_keeps_the_dare_answer_for_one_vertex():
     np.testing.assert_allclose(res.P, P, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_no_common_lyapunov_function_is_infeasible_with_a_certificate():
     # Each vertex is stable (nilpotent), but A1 A2 = diag(4, 0): no common quadratic
     # Lyapunov function, and B = 0 cannot help. No PBH certificate exists here.

@@ -38,6 +38,7 @@ def result() -> dict:
 
 
 @pytest.mark.network
+@pytest.mark.slow
 def test_headline_keys(result):
     lat = result["loop_latency_ms"]
     assert set(lat) == {"p50", "p99"}
@@ -50,6 +51,7 @@ def test_headline_keys(result):
 
 
 @pytest.mark.network
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["router", "router+recorder", "peer", "peer+recorder"])
 def test_every_case_measured(result, case):
     r = result["loop_latency"][case]
@@ -65,6 +67,7 @@ def test_every_case_measured(result, case):
 
 
 @pytest.mark.network
+@pytest.mark.slow
 def test_fleet_points(result):
     by = result["fleet"]["by_processes"]
     assert set(by) == {str(p) for p in TINY.fleet_processes}
@@ -82,6 +85,7 @@ def test_fleet_points(result):
 
 
 @pytest.mark.network
+@pytest.mark.slow
 def test_every_fleet_case_is_measured(result):
     fl = result["fleet"]
     assert fl["case"] == "synchronous" and fl["timing"] == "synchronous" and fl["recorder"]
@@ -147,6 +151,7 @@ def test_an_unknown_timing_is_refused():
 
 
 @pytest.mark.network
+@pytest.mark.slow
 def test_table(result):
     text = netbench.format_network_table(result)
     assert "router+recorder" in text and "robots per process" in text

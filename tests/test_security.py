@@ -203,9 +203,10 @@ class Inbox:
     def count(self, sender: str) -> int:
         return self.by_sender.get(sender, 0)
 
-    def wait_for(self, sender: str, timeout_s: float = 5.0) -> int:
+    def wait_for(self, sender: str, timeout_s: float = 5.0, n: int = 1) -> int:
+        """The count of ``sender``'s samples once it reaches ``n`` (or at ``timeout_s``)."""
         deadline = time.monotonic() + timeout_s
-        while self.count(sender) == 0 and time.monotonic() < deadline:
+        while self.count(sender) < n and time.monotonic() < deadline:
             time.sleep(0.02)
         return self.count(sender)
 
@@ -683,13 +684,13 @@ def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
         time.sleep(0.3)
         for r in ("r1", "r0", "r2"):
             _publish(c0, f"tubempc/{r}/cmd", "controller0", _command)
-        assert inbox["r0"].wait_for("controller0") == 5
-        assert inbox["r2"].wait_for("controller0") == 5
+        assert inbox["r0"].wait_for("controller0", n=5) == 5
+        assert inbox["r2"].wait_for("controller0", n=5) == 5
         time.sleep(WAIT_S)
         assert inbox["r1"].count("controller0") == 0
         c1 = stack.enter_context(zenoh.open(client("controller1")))
         _publish(c1, "tubempc/r1/cmd", "controller1", _command)
-        assert inbox["r1"].wait_for("controller1") == 5
+        assert inbox["r1"].wait_for("controller1", n=5) == 5
 
 
 def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_path):
@@ -722,11 +723,11 @@ def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_pat
         time.sleep(0.3)
         _publish(plant, "tubempc/p1r3/state", "theirs", _state)
         _publish(plant, "tubempc/p0r3/state", "mine", _state)
-        assert mine.wait_for("mine") == 5
+        assert mine.wait_for("mine", n=5) == 5
         time.sleep(WAIT_S)
         assert mine.count("theirs") == 0 and wide.count("theirs") == 0
         for r in ("p1r7", "p0r7"):
             _publish(c0, f"tubempc/{r}/cmd", "controller0", _command)
-        assert cmds["p0r7"].wait_for("controller0") == 5
+        assert cmds["p0r7"].wait_for("controller0", n=5) == 5
         time.sleep(WAIT_S)
         assert cmds["p1r7"].count("controller0") == 0
