@@ -347,6 +347,10 @@ def test_controller_service_steps_a_burst_as_one_batch(robot, tmp_path, rng, kno
                 fleet_prefix=prefix,
                 artefact_cache=art_path,
                 design_timeout_s=0.5,
+                # a burst is what arrives within 50 ms of quiet (not 0.3: on a loaded machine
+                # six puts back to back can be further apart, and then no batch forms)
+                gather_s=0.05,
+                gather_max_s=0.5,
                 stop_event=stop,
                 ready_event=ready,
             )

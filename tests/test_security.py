@@ -657,17 +657,15 @@ def test_insecure_demo_warns(tmp_path):
     assert any(e["kind"] == "insecure" for e in result["events"])
 
 
-def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
-    """The demo's secrets for a fleet (`run_secrets` with controllers): each controller
-    process has its own identity, bound by the access control to the robots it serves; its
-    commands to another robot reach nobody, while its own robot's do."""
+def _fleet_router(tmp_path, fleet: dict):
+    """The demo's secrets for a fleet (`run_secrets` with controllers ``fleet``): the files,
+    the router's configuration listening on a free port, and ``client(role)``, the
+    configuration of a client with that role's credentials."""
     from services.common import read_credentials
     from services.launcher import run_secrets
 
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    files = run_secrets(tmp_path, endpoint, {"controller0": ["r0", "r2"], "controller1": ["r1"]})
-    assert "controller" not in files  # no identity may command every robot
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    files = run_secrets(tmp_path, endpoint, fleet)
     router_conf = zenoh.Config.from_file(str(files["router"]))
     _put(router_conf, "listen/endpoints", [endpoint])
 
@@ -675,6 +673,17 @@ def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
         user, password = read_credentials(str(files[name]))
         return _stranger(endpoint, user=user, password=password)
 
+    return files, router_conf, client
+
+
+def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
+    """The demo's secrets for a fleet (`run_secrets` with controllers): each controller
+    process has its own identity, bound by the access control to the robots it serves; its
+    commands to another robot reach nobody, while its own robot's do."""
+    files, router_conf, client = _fleet_router(
+        tmp_path, {"controller0": ["r0", "r2"], "controller1": ["r1"]}
+    )
+    assert "controller" not in files  # no identity may command every robot
     with zenoh.open(router_conf), ExitStack() as stack:
         plant = stack.enter_context(zenoh.open(client("plant")))
         c0 = stack.enter_context(zenoh.open(client("controller0")))
@@ -698,19 +707,9 @@ def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_pat
     subscription: its identity bound to ``p0r*`` may subscribe to it, gets the states of
     ``p0r…`` robots and commands them, and none of ``p1r…`` — neither through the prefix's
     subscription nor a wider one of its own (``tubempc/*/state``)."""
-    from services.common import read_credentials
-    from services.launcher import run_secrets
-
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    files = run_secrets(tmp_path, endpoint, {"controller0": ["p0r*"], "controller1": ["p1r*"]})
-    router_conf = zenoh.Config.from_file(str(files["router"]))
-    _put(router_conf, "listen/endpoints", [endpoint])
-
-    def client(name):
-        user, password = read_credentials(str(files[name]))
-        return _stranger(endpoint, user=user, password=password)
-
+    _, router_conf, client = _fleet_router(
+        tmp_path, {"controller0": ["p0r*"], "controller1": ["p1r*"]}
+    )
     with zenoh.open(router_conf), ExitStack() as stack:
         plant = stack.enter_context(zenoh.open(client("plant")))
         c0 = stack.enter_context(zenoh.open(client("controller0")))
