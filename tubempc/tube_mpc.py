@@ -690,8 +690,6 @@ class BatchTubeMPC:
         x, A, hus, prop, x_nom, xbar, offs, known, sols, t_tube = self._solve_finite(
             ctrls, idx, xs, A_seqs, hu_seqs
         )
-        hx, hu, hf = offs
-        cxs, cus, known = known
         for q, j in enumerate(idx):
             out[j] = _guarded(
                 self._conclude_one,
@@ -705,8 +703,8 @@ class BatchTubeMPC:
                 prop,
                 x_nom,
                 xbar,
-                (hx, hu, hf),
-                (cxs, cus, known),
+                offs,
+                known,
                 t_tube,
                 t_start,
             )
