@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tubempc.bench_burst import SyntheticFleet
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
@@ -213,53 +214,7 @@ class _Topology:
             raise TimeoutError(f"netbench: {sorted(missing)} not seen within {timeout_s} s {dead}")
 
 
-# --------------------------------------------------------------------------- the plant's states
-class _Fleet:
-    """Synthetic states: the reference at each robot's own step ``k`` plus noise, so the MPC
-    sees a realistic tracking error and does its full online work.
-
-    Robot ``j`` starts at a step of its own (spread over the reference) and advances by one
-    per state; counters start afresh for a new set of controller processes (``restart``).
-    """
-
-    NOISE = np.array([0.01, 0.01, math.radians(0.5)])  # m, m, rad
-
-    def __init__(self, scenario, seed: int = 7):
-        from tubempc.scenario import build_reference, build_slip
-
-        self.ref = build_reference(scenario)
-        self.slip = build_slip(scenario, len(self.ref))
-        self.Ts = float(scenario.robot.Ts)
-        self.rng = np.random.default_rng(seed)
-        self.k: dict[str, int] = {}
-        self.seq: dict[str, int] = {}
-        self.spread = max(1, len(self.ref) // 2)
-
-    def restart(self) -> None:
-        self.k.clear()
-
-    def state(self, robot: str, index: int) -> m.State:
-        k = self.k.get(robot)
-        k = (index * 37) % self.spread if k is None else k + 1
-        self.k[robot] = k
-        seq = self.seq.get(robot, 0)
-        self.seq[robot] = seq + 1
-        i = min(k, len(self.ref) - 1)
-        pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
-        slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
-        return m.State(
-            robot=robot,
-            seq=seq,
-            stamp_ns=time.time_ns(),
-            k=k,
-            t=k * self.Ts,
-            pose=pose,
-            slip_measured=slip,
-            V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]),
-            status="ok",
-        )
-
-
+# --------------------------------------------------------------------------- the plant's inbox
 class _Inbox:
     """Zenoh callback target: the arrival time and the raw bytes, nothing else (decoded later,
     outside the measured path)."""
@@ -332,7 +287,9 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
 
 
 # --------------------------------------------------------------------------- 4: the loop
-def measure_loop(session, fleet: _Fleet, robot: str, n: int, gap_s: float, deadline: float) -> dict:
+def measure_loop(
+    session, fleet: SyntheticFleet, robot: str, n: int, gap_s: float, deadline: float
+) -> dict:
     """State of ``robot`` published → its command received, ``n`` times, one at a time.
 
     Returns ``{"loop_ms", "step_ms", "loop_minus_step_ms"}`` summaries.
@@ -389,7 +346,7 @@ def measure_loop(session, fleet: _Fleet, robot: str, n: int, gap_s: float, deadl
 # --------------------------------------------------------------------------- 5: the fleet
 def _fleet_point(
     session,
-    fleet: _Fleet,
+    fleet: SyntheticFleet,
     pubs: dict,
     inbox: _Inbox,
     robots: list[str],
@@ -526,7 +483,7 @@ def _cpu_diff(c0: dict, c1: dict, wall_s: float, states: int) -> dict:
 
 def measure_fleet(
     topo: _Topology,
-    fleet: _Fleet,
+    fleet: SyntheticFleet,
     processes: int,
     ctrl_argv: Callable[..., list[str]],
     log_dir: Path,
@@ -752,7 +709,7 @@ def run_network_bench(
         art_path = work / "design.json"
         save(artefact, art_path)
         art_bytes = to_bytes(artefact)
-        fleet = _Fleet(scenario)
+        fleet = SyntheticFleet(scenario)
         Ts = fleet.Ts
         out["scenario"] = (
             f"{opt.scenario} (reference {BENCH_DISTANCE_M:g} m), N = {scenario.horizon}"

@@ -31,54 +31,76 @@ import time
 
 import numpy as np
 
-__all__ = ["run_burst_bench", "format_burst_table", "STAGES"]
+__all__ = ["run_burst_bench", "format_burst_table", "STAGES", "SyntheticFleet"]
 
 STAGES = ("decode", "plan", "step", "encode")
 
 
-class _Plant:
-    """States of ``M`` robots on the reference (each at its own place) plus noise, as the
-    network benchmark's synthetic plant makes them."""
+class SyntheticFleet:
+    """Synthetic states of a fleet: the reference at each robot's own step ``k`` plus noise,
+    so the MPC sees a realistic tracking error and does its full online work (this bench's
+    bursts and the network benchmark's plant, ``services.netbench``).
 
-    NOISE = np.array([0.01, 0.01, math.radians(0.5)])
+    Robot ``index`` starts at a step of its own (spread over the reference) and advances by
+    one per state; :meth:`restart` starts the steps afresh (a new set of controllers), the
+    sequence numbers go on."""
 
-    def __init__(self, scenario, M: int, seed: int):
+    NOISE = np.array([0.01, 0.01, math.radians(0.5)])  # m, m, rad
+
+    def __init__(self, scenario, seed: int = 7):
         from .scenario import build_reference, build_slip
 
         self.ref = build_reference(scenario)
         self.slip = build_slip(scenario, len(self.ref))
         self.Ts = float(scenario.robot.Ts)
         self.rng = np.random.default_rng(seed)
-        spread = max(1, len(self.ref) // 2)
+        self.k: dict[str, int] = {}
+        self.seq: dict[str, int] = {}
+        self.spread = max(1, len(self.ref) // 2)
+
+    def restart(self) -> None:
+        self.k.clear()
+
+    def state(self, robot: str, index: int):
+        """The next :class:`~tubempc.wire.messages.State` of ``robot`` (``index``: its place
+        in the fleet, which sets its first step)."""
+        from .wire import messages as m
+
+        k = self.k.get(robot)
+        k = (index * 37) % self.spread if k is None else k + 1
+        self.k[robot] = k
+        seq = self.seq.get(robot, 0)
+        self.seq[robot] = seq + 1
+        i = min(k, len(self.ref) - 1)
+        pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
+        slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
+        return m.State(
+            robot=robot,
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            k=k,
+            t=k * self.Ts,
+            pose=pose,
+            slip_measured=slip,
+            V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]),
+            status="ok",
+        )
+
+
+class _Plant:
+    """The payload bytes of ``M`` robots' states, a burst at a time, as the network
+    benchmark's synthetic plant makes and encodes them."""
+
+    def __init__(self, scenario, M: int, seed: int):
+        self.fleet = SyntheticFleet(scenario, seed)
         self.robots = [f"r{j}" for j in range(M)]
-        self.k = {r: (j * 37) % spread for j, r in enumerate(self.robots)}
-        self.seq = dict.fromkeys(self.robots, 0)
 
     def burst(self) -> list[tuple[str, bytes]]:
         from .wire import keys
         from .wire import messages as m
 
-        out = []
-        for r in self.robots:
-            k = self.k[r]
-            self.k[r] = k + 1
-            i = min(k, len(self.ref) - 1)
-            pose = self.ref.pose[i] + self.rng.normal(0.0, 1.0, 3) * self.NOISE
-            slip = np.clip(self.slip.at(k) + self.rng.normal(0.0, 0.005, 2), 0.0, 0.999)
-            st = m.State(
-                robot=r,
-                seq=self.seq[r],
-                stamp_ns=time.time_ns(),
-                k=k,
-                t=k * self.Ts,
-                pose=pose,
-                slip_measured=slip,
-                V_applied=np.array([self.ref.v_r[i], self.ref.v_l[i]]),
-                status="ok",
-            )
-            self.seq[r] += 1
-            out.append((keys.state(r), m.encode(st)))
-        return out
+        return [(keys.state(r), m.encode(self.fleet.state(r, j)))
+                for j, r in enumerate(self.robots)]  # fmt: skip
 
 
 class _Path:
