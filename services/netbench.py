@@ -670,6 +670,25 @@ def _started(children: list[_Child]) -> Iterator[list[_Child]]:
 
 
 # --------------------------------------------------------------------------- the run
+@dataclasses.dataclass
+class _Run:
+    """What every part of one benchmark run shares: its options, work directory and logs,
+    the synthetic fleet, its start and hard deadline, and where progress goes."""
+
+    opt: NetBenchOptions
+    work: Path
+    logs: Path
+    fleet: SyntheticFleet
+    t_start: float
+    deadline: float
+    say: Callable[[str], None]
+
+    def recorder(self, topo: _Topology, name: str, path: Path) -> _Child:
+        """``tubempc recorder`` writing ``path``, connected to ``topo``."""
+        argv = service_argv("recorder", *topo.child_args(), "--out", str(path))
+        return _Child(name, argv, self.logs)
+
+
 def run_network_bench(
     quick: bool = False,
     progress: Callable[[str], None] | None = None,
@@ -688,29 +707,23 @@ def run_network_bench(
     for name in opt.fleet_cases:
         if name not in FLEET_CASES:
             raise ValueError(f"unknown fleet case {name!r}: {list(FLEET_CASES)}")
-
-    def say(msg: str) -> None:
-        if progress is not None:
-            progress(msg)
-
     t_start = time.monotonic()
-    deadline = t_start + opt.time_budget_s + 120.0  # hard bound of every loop below
     out: dict = {"quick": bool(quick), "machine": _machine(), "options": dataclasses.asdict(opt)}
     with tempfile.TemporaryDirectory(prefix="tubempc-netbench-") as tmp:
         work = Path(tmp)
-        logs = work / "logs"
-        logs.mkdir()
+        (work / "logs").mkdir()
         scenario, scenario_path = _bench_scenario(opt, work)
         from tubempc.artefact import save, to_bytes
         from tubempc.robot.design import design_for
 
-        say("design (cached if possible)")
+        run = _Run(opt, work, work / "logs", SyntheticFleet(scenario), t_start,
+                   t_start + opt.time_budget_s + 120.0,  # hard bound of every loop
+                   progress or (lambda msg: None))  # fmt: skip
+        run.say("design (cached if possible)")
         artefact, _ = design_for(scenario)
         art_path = work / "design.json"
         save(artefact, art_path)
         art_bytes = to_bytes(artefact)
-        fleet = SyntheticFleet(scenario)
-        Ts = fleet.Ts
         out["scenario"] = (
             f"{opt.scenario} (reference {BENCH_DISTANCE_M:g} m), N = {scenario.horizon}"
         )
@@ -725,80 +738,87 @@ def run_network_bench(
                     keys.DESIGN, lambda query: query.reply(keys.DESIGN, art_bytes)
                 )
                 stack.callback(q.undeclare)
-
                 ctrl_argv = functools.partial(_controller_argv, topo, scenario_path, art_path)
-
-                say(f"{kind}: starting the echo and the controller")
-                fleet.restart()
-                echo = _Child(
-                    f"echo-{kind}",
-                    [sys.executable, "-m", "services.netbench", "echo", *topo.child_args()],
-                    logs,
-                )
-                ctl = _Child(f"controller-{kind}", ctrl_argv(f"nbctl-{kind}", ["r0"]), logs)
-                with _started([echo, ctl]) as children:
-                    topo.wait_for([ECHO_SERVICE, f"nbctl-{kind}"], opt.start_timeout_s, children)
-                    for with_rec in (False, True):
-                        case = f"{kind}{'+recorder' if with_rec else ''}"
-                        rec_path = work / f"rec-{kind}.mcap"
-                        recs = []
-                        if with_rec:
-                            recs = [
-                                _Child(
-                                    f"recorder-{kind}",
-                                    service_argv(
-                                        "recorder", *topo.child_args(), "--out", str(rec_path)
-                                    ),
-                                    logs,
-                                )
-                            ]
-                        with _started(recs):
-                            if recs:
-                                topo.wait_for(["recorder"], opt.start_timeout_s, recs)
-                                time.sleep(0.3)  # its subscription reaches every node
-                            say(f"{case}: ping-pong x{opt.pings}")
-                            ping = measure_ping(topo.session, opt.pings, opt.gap_s, deadline)
-                            say(f"{case}: loop latency x{opt.loops}")
-                            res = measure_loop(
-                                topo.session, fleet, "r0", opt.loops, opt.gap_s, deadline
-                            )
-                        res["ping_ms"] = ping
-                        if with_rec:
-                            res["recorder"] = _recorder_stats(rec_path)
-                            res["recorder_view_loop_ms"] = _recorder_view(rec_path)
-                        cases[case] = res
+                cases.update(_loop_cases(run, topo, ctrl_argv))
                 if kind == "router":
-                    for name in opt.fleet_cases:
-                        timing, with_rec = FLEET_CASES[name]
-                        rec_path = work / f"rec-fleet-{name}.mcap"
-                        fleet_rec = []
-                        if with_rec:
-                            argv = service_argv(
-                                "recorder", *topo.child_args(), "--out", str(rec_path)
-                            )
-                            fleet_rec = [_Child(f"recorder-fleet-{name}", argv, logs)]
-                        with _started(fleet_rec):
-                            if fleet_rec:
-                                topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
-                            fleet_out[name] = {
-                                str(P): measure_fleet(
-                                    topo,
-                                    fleet,
-                                    P,
-                                    ctrl_argv,
-                                    logs,
-                                    opt,
-                                    t_start,
-                                    say,
-                                    recorder_pid=fleet_rec[0].proc.pid if fleet_rec else None,
-                                    timing=timing,
-                                )
-                                for P in opt.fleet_processes
-                            }
-                        fleet_recs[name] = _recorder_stats(rec_path) if with_rec else None
+                    fleet_out, fleet_recs = _fleet_cases(run, topo, ctrl_argv)
     head = cases["router+recorder"]["loop_ms"]
     out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
     out["loop_latency"] = cases
+    out["fleet"] = _fleet_summary(opt, run.fleet.Ts, fleet_out, fleet_recs)
+    out["wall_time_s"] = round(time.monotonic() - t_start, 1)
+    return out
+
+
+def _loop_cases(run: _Run, topo: _Topology, ctrl_argv) -> dict:
+    """Item 4 on one topology: ping-pong and one robot's loop, without and with the
+    recorder (cases ``<kind>`` and ``<kind>+recorder``)."""
+    opt, kind, cases = run.opt, topo.kind, {}
+    run.say(f"{kind}: starting the echo and the controller")
+    run.fleet.restart()
+    echo = _Child(
+        f"echo-{kind}",
+        [sys.executable, "-m", "services.netbench", "echo", *topo.child_args()],
+        run.logs,
+    )
+    ctl = _Child(f"controller-{kind}", ctrl_argv(f"nbctl-{kind}", ["r0"]), run.logs)
+    with _started([echo, ctl]) as children:
+        topo.wait_for([ECHO_SERVICE, f"nbctl-{kind}"], opt.start_timeout_s, children)
+        for with_rec in (False, True):
+            case = f"{kind}{'+recorder' if with_rec else ''}"
+            rec_path = run.work / f"rec-{kind}.mcap"
+            recs = [run.recorder(topo, f"recorder-{kind}", rec_path)] if with_rec else []
+            with _started(recs):
+                if recs:
+                    topo.wait_for(["recorder"], opt.start_timeout_s, recs)
+                    time.sleep(0.3)  # its subscription reaches every node
+                run.say(f"{case}: ping-pong x{opt.pings}")
+                ping = measure_ping(topo.session, opt.pings, opt.gap_s, run.deadline)
+                run.say(f"{case}: loop latency x{opt.loops}")
+                res = measure_loop(
+                    topo.session, run.fleet, "r0", opt.loops, opt.gap_s, run.deadline
+                )
+            res["ping_ms"] = ping
+            if with_rec:
+                res["recorder"] = _recorder_stats(rec_path)
+                res["recorder_view_loop_ms"] = _recorder_view(rec_path)
+            cases[case] = res
+    return cases
+
+
+def _fleet_cases(run: _Run, topo: _Topology, ctrl_argv) -> tuple[dict, dict]:
+    """Item 5: every fleet case of the options, each with its own recorder if it has one;
+    returns ``(case → processes → ramp, case → recorder counts or None)``."""
+    opt, fleet_out, fleet_recs = run.opt, {}, {}
+    for name in opt.fleet_cases:
+        timing, with_rec = FLEET_CASES[name]
+        rec_path = run.work / f"rec-fleet-{name}.mcap"
+        fleet_rec = [run.recorder(topo, f"recorder-fleet-{name}", rec_path)] if with_rec else []
+        with _started(fleet_rec):
+            if fleet_rec:
+                topo.wait_for(["recorder"], opt.start_timeout_s, fleet_rec)
+            fleet_out[name] = {
+                str(P): measure_fleet(
+                    topo,
+                    run.fleet,
+                    P,
+                    ctrl_argv,
+                    run.logs,
+                    opt,
+                    run.t_start,
+                    run.say,
+                    recorder_pid=fleet_rec[0].proc.pid if fleet_rec else None,
+                    timing=timing,
+                )
+                for P in opt.fleet_processes
+            }
+        fleet_recs[name] = _recorder_stats(rec_path) if with_rec else None
+    return fleet_out, fleet_recs
+
+
+def _fleet_summary(opt: NetBenchOptions, Ts: float, fleet_out: dict, fleet_recs: dict) -> dict:
+    """The result's ``fleet``: the headline case (the first of the options: by default the
+    synchronous burst with the recorder, the worst case) and every case under ``cases``."""
     limit = opt.latency_fraction * Ts * 1e3
     by_case = {
         name: {
@@ -812,11 +832,9 @@ def run_network_bench(
         }
         for name, by_p in fleet_out.items()
     }
-    # the headline is the first case (by default the synchronous burst with the recorder, the
-    # worst case); every case is under "cases"
     head_case = opt.fleet_cases[0] if opt.fleet_cases else None
     head = by_case.get(head_case, {"robots_per_process": 0, "by_processes": {}, "details": {}})
-    out["fleet"] = {
+    return {
         "robots_per_process": head["robots_per_process"],
         "case": head_case,
         "timing": head.get("timing"),
@@ -830,8 +848,6 @@ def run_network_bench(
         "cases": {n: {k: v for k, v in d.items() if k != "details"} for n, d in by_case.items()},
         "details_by_case": {n: d["details"] for n, d in by_case.items()},
     }
-    out["wall_time_s"] = round(time.monotonic() - t_start, 1)
-    return out
 
 
 def _fit(budget_ms: float, per_robot_ms: float) -> int:
