@@ -572,96 +572,12 @@ def run_demo(opt: DemoOptions) -> dict:
 
             if opt.insecure and not opt.connect:
                 log("insecure", INSECURE_WARNING)
-            child(
-                "recorder",
-                service_argv(
-                    "recorder",
-                    *role("recorder"),
-                    "--connect",
-                    endpoint,
-                    "--out",
-                    str(recording),
-                    *extra.get("recorder", []),
-                ),
-                opt.restart,
+            services, ctrl_names, viewer = _service_commands(
+                opt, role, common, endpoint, recording, artefact, extra, set(secured)
             )
-            child(
-                "design",
-                service_argv(
-                    "design",
-                    *role("designer"),
-                    *common,
-                    "--out",
-                    str(artefact),
-                    *extra.get("design", []),
-                ),
-                opt.restart,
-                token="designer",
-            )
-            viewer = []
-            if opt.foxglove is not None:
-                # the live viewer: the same key space as the recorder (and its role's
-                # configuration), its channels advertised for the fleet before step 0
-                fox_host, fox_port = opt.foxglove
-                child(
-                    "foxglove",
-                    service_argv(
-                        "foxglove",
-                        *(role("foxglove") if secured else role("recorder")),
-                        *common,
-                        "--host",
-                        str(fox_host),
-                        "--port",
-                        str(int(fox_port)),
-                        "--robots",
-                        ",".join(robot_names(opt.robots)),
-                        "--wait-viewer",
-                        str(opt.foxglove_wait_s),
-                        *extra.get("foxglove", []),
-                    ),
-                    opt.restart,
-                )
-                viewer = ["foxglove"]
-            ctrl_names = []
-            for i in range(opt.controllers):
-                name = "controller" if opt.controllers == 1 else f"controller{i}"
-                args = [
-                    *role(name if name in secured else "controller"),
-                    *(["--connect", endpoint, "--from-run"] if opt.controllers_from_run
-                      else common),
-                    "--controller",
-                    opt.controller,
-                    "--name",
-                    name,
-                    "--artefact",
-                    str(artefact),
-                    *extra.get("controller", []),
-                ]
-                # share the fleet round robin; a controller that knows its robots builds their
-                # controllers before it announces itself
-                mine = _controller_robots(opt)[name]
-                args += ["--robots", ",".join(mine)]
-                child(name, service_argv("controller", *args), opt.restart)
-                ctrl_names.append(name)
-            plant_args = [
-                *role("plant"),
-                *common,
-                "--robots",
-                str(opt.robots),
-                "--clock",
-                opt.clock,
-                "--speed",
-                str(opt.speed),
-                "--require",
-                ",".join([*ctrl_names, "recorder", "designer", *viewer]),
-                *opt.extra_plant_args,
-                *extra.get("plant", []),
-            ]
-            if opt.max_steps is not None:
-                plant_args += ["--max-steps", str(opt.max_steps)]
-            if viewer:  # the viewer may wait for a client before it announces itself
-                plant_args += ["--wait-peers", str(max(60.0, opt.foxglove_wait_s + 30.0))]
-            plant = child("plant", service_argv("plant", *plant_args), False)
+            for name, argv, restart, token in services:  # (the plant last)
+                child(name, argv, restart, token)
+            plant = children["plant"]
             log("started", json.dumps({k: c.argv for k, c in children.items()}))
             pending = list(faults)
             while plant.poll() is None:
@@ -676,43 +592,14 @@ def run_demo(opt: DemoOptions) -> dict:
                     result["error"] = f"timeout after {opt.timeout_s} s"
                     plant.stop()
                     break
-                while (
-                    pending
-                    and plant_started.is_set()
-                    and (now >= plant_started_at[0] + pending[0].after_s)
-                ):
-                    f = pending.pop(0)
-                    c = children.get(f.service)
-                    if c is None or c.proc is None or c.poll() is not None:
-                        log("error", f"fault {f}: no running service {f.service!r}")
-                        continue
-                    c.proc.send_signal(getattr(signal, f.signal))
-                    result["faults"].append(
-                        {
-                            "service": f.service,
-                            "signal": f.signal,
-                            "pid": c.proc.pid,
-                            "after_s": f.after_s,
-                            "wall_ns": time.time_ns(),
-                        }
-                    )
-                    log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+                if plant_started.is_set():
+                    _inject_due_faults(pending, now - plant_started_at[0], children, log, result)
                 plant.ending = plant_ending.is_set()
                 if opt.hung_after_s > 0:
                     _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
                 if opt.stuck_after_s > 0:
                     _kill_stuck(children, beats, opt.stuck_after_s, now, log, result)
-                for name, c in children.items():
-                    if name == "plant" or not c.restart or c.poll() is None:
-                        continue
-                    if c.next_start == 0.0:
-                        c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
-                        log("service_died", f"{name} exited with {c.poll()}")
-                    elif now >= c.next_start:
-                        c.restarts += 1
-                        c.next_start = 0.0
-                        c.start()
-                        log("restart", f"{name} restart #{c.restarts} (pid {c.proc.pid})")
+                _restart_exited(children, now, log)
                 time.sleep(0.05)
             result["services"]["plant"] = {"exit": plant.poll()}
             for f in pending:
@@ -739,6 +626,128 @@ def run_demo(opt: DemoOptions) -> dict:
     _read_recording(result, recording, out, artefact, opt.report)
     (out / "demo.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _service_commands(opt: DemoOptions, role, common: list[str], endpoint: str,
+                      recording: Path, artefact: Path, extra: dict,
+                      secured: set[str]) -> tuple[list, list[str], list[str]]:  # fmt: skip
+    """The demo's services in start order, the plant last: ``(name, argv, restart, token)``
+    each (``token``: its liveliness name, ``None`` for its own), the controllers' names and
+    the viewer's (``[]`` or ``["foxglove"]``). ``role(name)`` gives a role's ``--config`` or
+    ``--credentials``; ``secured``: the roles with credentials of this run (none: not
+    secured)."""
+    out: list = [
+        ("recorder",
+         service_argv("recorder", *role("recorder"), "--connect", endpoint, "--out",
+                      str(recording), *extra.get("recorder", [])),
+         opt.restart, None),
+        ("design",
+         service_argv("design", *role("designer"), *common, "--out", str(artefact),
+                      *extra.get("design", [])),
+         opt.restart, "designer"),
+    ]  # fmt: skip
+    viewer = []
+    if opt.foxglove is not None:
+        # the live viewer: the same key space as the recorder (and its role's configuration),
+        # its channels advertised for the fleet before step 0
+        fox_host, fox_port = opt.foxglove
+        argv = service_argv(
+            "foxglove",
+            *(role("foxglove") if secured else role("recorder")),
+            *common,
+            "--host",
+            str(fox_host),
+            "--port",
+            str(int(fox_port)),
+            "--robots",
+            ",".join(robot_names(opt.robots)),
+            "--wait-viewer",
+            str(opt.foxglove_wait_s),
+            *extra.get("foxglove", []),
+        )
+        out.append(("foxglove", argv, opt.restart, None))
+        viewer = ["foxglove"]
+    ctrl_names = []
+    shares = _controller_robots(opt)
+    for i in range(opt.controllers):
+        name = "controller" if opt.controllers == 1 else f"controller{i}"
+        args = [
+            *role(name if name in secured else "controller"),
+            *(["--connect", endpoint, "--from-run"] if opt.controllers_from_run else common),
+            "--controller",
+            opt.controller,
+            "--name",
+            name,
+            "--artefact",
+            str(artefact),
+            *extra.get("controller", []),
+            # the fleet shared round robin; a controller that knows its robots builds their
+            # controllers before it announces itself
+            "--robots",
+            ",".join(shares[name]),
+        ]
+        out.append((name, service_argv("controller", *args), opt.restart, None))
+        ctrl_names.append(name)
+    plant_args = [
+        *role("plant"),
+        *common,
+        "--robots",
+        str(opt.robots),
+        "--clock",
+        opt.clock,
+        "--speed",
+        str(opt.speed),
+        "--require",
+        ",".join([*ctrl_names, "recorder", "designer", *viewer]),
+        *opt.extra_plant_args,
+        *extra.get("plant", []),
+    ]
+    if opt.max_steps is not None:
+        plant_args += ["--max-steps", str(opt.max_steps)]
+    if viewer:  # the viewer may wait for a client before it announces itself
+        plant_args += ["--wait-peers", str(max(60.0, opt.foxglove_wait_s + 30.0))]
+    out.append(("plant", service_argv("plant", *plant_args), False, None))
+    return out, ctrl_names, viewer
+
+
+def _inject_due_faults(pending: list, since_plant_s: float, children: dict, log,
+                       result: dict) -> None:  # fmt: skip
+    """Send the signals of the faults of ``pending`` (sorted by time) that are due
+    ``since_plant_s`` after the plant started; each is logged and listed in
+    ``result["faults"]``, one for a service not running is logged as an error."""
+    while pending and since_plant_s >= pending[0].after_s:
+        f = pending.pop(0)
+        c = children.get(f.service)
+        if c is None or c.proc is None or c.poll() is not None:
+            log("error", f"fault {f}: no running service {f.service!r}")
+            continue
+        c.proc.send_signal(getattr(signal, f.signal))
+        result["faults"].append(
+            {
+                "service": f.service,
+                "signal": f.signal,
+                "pid": c.proc.pid,
+                "after_s": f.after_s,
+                "wall_ns": time.time_ns(),
+            }
+        )
+        log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+
+
+def _restart_exited(children: dict, now: float, log) -> None:
+    """Restart every restartable service but the plant that exited: after its backoff
+    (doubling per restart, at most 8 s), with a ``service_died`` and a ``restart`` Event."""
+    for name, c in children.items():
+        if name == "plant" or not c.restart or c.poll() is None:
+            continue
+        if c.next_start == 0.0:
+            c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
+            log("service_died", f"{name} exited with {c.poll()}")
+        elif now >= c.next_start:
+            c.restarts += 1
+            c.next_start = 0.0
+            c.start()
+            log("restart", f"{name} restart #{c.restarts} (pid {c.proc.pid})")
 
 
 def _run_args(opt: DemoOptions) -> list[str]:
