@@ -1,18 +1,15 @@
 """A fleet's burst served a column at a time against the per-robot path (the oracle).
 
-The burst path (``messages.decode_states``, ``ControllerSession.take_burst`` /
-``plan_burst`` / ``encode_burst``, ``FleetStepper.step_burst``, ``BatchTubeMPC.step_columns``,
-``messages.encode_commands`` / ``encode_diagnostics``) must keep the same states, refuse the
-same payloads with the same errors, give the same commands (to the QP tolerance: here the same
-stacked solutions, so equal) and the same bytes wherever they are deterministic. No timing is
+The burst path (``ControllerSession.take_burst`` / ``plan_burst`` / ``encode_burst``,
+``FleetStepper.step_burst``, ``BatchTubeMPC.step_columns``; its messages go through the one
+codec, ``messages.encode`` / ``decode``) must keep the same states, refuse the same payloads
+with the same errors, give the same commands (to the QP tolerance: here the same stacked
+solutions, so equal) and the same bytes wherever they are deterministic. No timing is
 asserted.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
-import msgpack
 import numpy as np
 import pytest
 
@@ -44,89 +41,6 @@ def _state(ref, robot, k, seq, rng, **kw):
         pose=ref.pose[i] + rng.normal(0, 0.01, 3), slip_measured=rng.uniform(0.0, 0.2, 2),
         V_applied=np.array([ref.v_r[i], ref.v_l[i]]), status=kw.pop("status", "ok"), **kw,
     )  # fmt: skip
-
-
-def _raw(d: dict) -> bytes:
-    return msgpack.packb(d, use_bin_type=True)
-
-
-def _same_outcome(a, b):
-    if isinstance(a, m.MessageError):
-        assert isinstance(b, m.MessageError), (a, b)
-        assert (str(a), a.field) == (str(b), b.field)
-    else:
-        assert not isinstance(b, Exception), b
-        assert a == b and m.encode(a) == m.encode(b)
-
-
-# ------------------------------------------------------------------------------------ codec
-def test_decode_states_keeps_the_states_and_the_refusals_of_decode(robot, rng):
-    _, _, ref = robot
-    good = [m.encode(_state(ref, f"r{j}", 3 * j, j, rng, run="abc", ref_k=j)) for j in range(9)]
-    base = _state(ref, "r1", 2, 2, rng).to_dict()
-    bad = [
-        _raw({**base, "seq": True}),  # a bool where an int is expected
-        _raw({**base, "t": 1}),  # an int where a float is: accepted (per message)
-        _raw({**base, "pose": [0.0, 1.0]}),
-        _raw({**base, "pose": [0.0, 1.0, float("nan")]}),
-        _raw({**base, "slip_measured": [0.1, 1.0]}),
-        _raw({**base, "robot": "design"}),  # reserved
-        _raw({**base, "status": "flying"}),
-        _raw({**base, "_v": 1}),
-        _raw({**base, "k": -1}),
-        _raw({**base, "extra": 1}),
-        b"\x93\x01\x02\x03",
-        b"not msgpack",
-        m.encode(m.Heartbeat(seq=0, stamp_ns=0, service="x")),
-    ]
-    for payloads in (good, good[:4] + bad + good[4:], bad):
-        want = []
-        for p in payloads:
-            try:
-                want.append(m.decode(p, m.State))
-            except m.MessageError as e:
-                want.append(e)
-        got = m.decode_states(payloads)
-        assert len(got) == len(want)
-        for a, b in zip(want, got):
-            _same_outcome(a, b)
-    st = m.decode_states(good)[0]
-    with pytest.raises(ValueError):
-        st.pose[0] = 1.0  # read-only, like decode's
-
-
-def test_encode_commands_and_diagnostics_give_the_bytes_of_encode(rng):
-    M = 7
-    V = rng.normal(0, 1, (M, 2))
-    u, e = rng.normal(0, 0.1, (M, 2)), rng.normal(0, 0.01, (M, 3))
-    robots = [f"r{j}" for j in range(M)]
-    seqs, ks = list(range(5, 5 + M)), [3 * j for j in range(M)]
-    V[2, 0] = 200.0  # beyond the wire's bound: the constructor's refusal, in its place
-    got = m.encode_commands(robots, seqs, 123, ks, V, u, e, ["ok"] * M, 1.5, "h1", ["run"] * M)
-    for j in range(M):
-        kw = dict(robot=robots[j], seq=seqs[j], stamp_ns=123, k=ks[j], V=V[j], u=u[j], e=e[j],
-                  status="ok", step_time_ms=1.5, design_hash="h1", run="run")  # fmt: skip
-        try:
-            want = m.encode(m.Command(**kw))
-        except m.MessageError as exc:
-            assert isinstance(got[j], m.MessageError) and str(got[j]) == str(exc)
-            continue
-        assert got[j] == want
-    assert isinstance(got[2], m.MessageError)
-    sup, hx, hu = rng.normal(0, 1, (M, 6)), rng.normal(0, 1, (M, 6)), rng.normal(0, 1, (M, 4))
-    ns, plan = rng.normal(0, 0.1, (M, 3)), rng.normal(0, 0.1, (M, 12))
-    has = [j != 4 for j in range(M)]
-    its, qt = list(range(M)), [0.01 * j for j in range(M)]
-    got = m.encode_diagnostics(robots, seqs, 9, ks, ["solved"] * M, its, qt, [0.2] * M,
-                               ["none"] * M, sup, hx, hu, ns, plan, has)  # fmt: skip
-    for j in range(M):
-        want = m.encode(m.Diagnostics(
-            robot=robots[j], seq=seqs[j], stamp_ns=9, k=ks[j], qp_status="solved",
-            qp_iterations=its[j], qp_time_ms=qt[j], tube_time_ms=0.2, fallback="none",
-            tube_support=sup[j], tightened_x_b=hx[j], tightened_u_b=hu[j], nominal_state=ns[j],
-            nominal_plan=plan[j] if has[j] else np.empty(0),
-        ))  # fmt: skip
-        assert got[j] == want
 
 
 # ------------------------------------------------------------------------------------ steps
@@ -219,7 +133,7 @@ def _untimed(payload: bytes, cls):
         fields = {"step_time_ms": 0.0}
     else:
         fields = {"qp_time_ms": 0.0, "tube_time_ms": 0.0}
-    return m.encode(dataclasses.replace(msg, **fields))
+    return m.encode(m.replace(msg, **fields))
 
 
 def test_the_burst_path_answers_as_the_per_robot_path(robot, rng):

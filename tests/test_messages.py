@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
+from typing import Annotated
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -177,28 +178,28 @@ BAD = [
     (_payload(_v=True), "_v", "unsupported schema version"),
     (_payload(pose=_DELETE), "pose", "missing"),
     (_payload(extra=1), "extra", "unexpected field"),
-    (_payload(seq=True), "seq", "must be an int"),
-    (_payload(seq=-1), "seq", r"must be in \[0"),
-    (_payload(seq=1.0), "seq", "must be an int"),
-    (_payload(stamp_ns=2**63), "stamp_ns", r"must be in \[0"),
-    (_payload(k="3"), "k", "must be an int"),
+    (_payload(seq=True), "seq", "Expected `int`, got `bool`"),
+    (_payload(seq=-1), "seq", "Expected `int` >= 0, got -1"),
+    (_payload(seq=1.0), "seq", "Expected `int`, got `float`"),
+    (_payload(stamp_ns=2**63), "stamp_ns", f"Expected `int` <= {2**63 - 1}"),
+    (_payload(k="3"), "k", "Expected `int`, got `str`"),
     (_payload(t=float("nan")), "t", "must be finite"),
     (_payload(t=float("inf")), "t", "must be finite"),
-    (_payload(t=False), "t", "must be a number"),
-    (_payload(pose=[0.0, 0.0]), "pose", r"shape \(3,\)"),
+    (_payload(t=False), "t", "Expected `float`, got `bool`"),
+    (_payload(pose=[0.0, 0.0]), "pose", "Expected `array` of length >= 3"),
     (_payload(pose=[0.0, float("nan"), 0.0]), "pose", "finite"),
     (_payload(pose=[0.0, float("-inf"), 0.0]), "pose", "finite"),
-    (_payload(pose=[0.0, True, 0.0]), "pose", "element 1 must be a number"),
-    (_payload(pose=[[0.0], [0.0], [0.0]]), "pose", "element 0 must be a number"),
-    (_payload(pose="abc"), "pose", "must be a list"),
-    (_payload(slip_measured=[0.1, 1.0]), "slip_measured", "must be in"),
-    (_payload(slip_measured=[-0.1, 0.0]), "slip_measured", "must be in"),
-    (_payload(V_applied=[0.0, 1e3]), "V_applied", "must be in"),
-    (_payload(status="flying"), "status", "must be one of"),
+    (_payload(pose=[0.0, True, 0.0]), "pose", r"`float`, got `bool` \(at \$\.pose\[1\]\)"),
+    (_payload(pose=[[0.0], [0.0], [0.0]]), "pose", r"`float`, got `array` \(at \$\.pose\[0\]\)"),
+    (_payload(pose="abc"), "pose", "Expected `array`, got `str`"),
+    (_payload(slip_measured=[0.1, 1.0]), "slip_measured", r"< 1.0, got 1.0 \(at \$\.slip_m"),
+    (_payload(slip_measured=[-0.1, 0.0]), "slip_measured", "`float` >= 0.0, got -0.1"),
+    (_payload(V_applied=[0.0, 1e3]), "V_applied", "`float` <= 100.0, got 1000.0"),
+    (_payload(status="flying"), "status", "Invalid enum value 'flying'"),
     (_payload(robot="bad id"), "robot", "must match"),
     (_payload(robot="x" * 65), "robot", "must match"),
     (_payload(robot="design"), "robot", "reserved"),
-    (_payload(robot=7), "robot", "must be a string"),
+    (_payload(robot=7), "robot", "Expected `str`, got `int`"),
     (b"\x00" * (m.MAX_PAYLOAD_BYTES + 1), "payload", "larger than"),
 ]
 
@@ -215,34 +216,35 @@ def test_huge_variable_array_rejected_before_conversion():
     diag["tube_support"] = [0.0] * (m.MAX_ARRAY_LEN + 1)
     with pytest.raises(MessageError) as info:
         m.decode(msgpack.packb(diag))
-    # msgpack's own max_array_len stops it while parsing
-    assert info.value.field == "payload"
-    with pytest.raises(MessageError, match="longer than") as info:
+    # the decoder's length bound stops it while parsing
+    assert info.value.field == "tube_support" and "length <= 4096" in str(info.value)
+    with pytest.raises(MessageError, match="length <= 4096") as info:
         m.Diagnostics(**{**_fields(SAMPLES["Diagnostics"]), "tube_support": [0.0] * 5000})
     assert info.value.field == "tube_support"
 
 
 def _fields(msg):
-    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    return m.fields(msg)
 
 
 CONSTRUCT_BAD = [
-    ("Command", {"V": [101.0, 0.0]}, "V", "must be in"),
-    ("Command", {"step_time_ms": -1.0}, "step_time_ms", "must be in"),
-    ("Command", {"status": "Not-A-Token"}, "status", "must match"),
+    ("Command", {"V": [101.0, 0.0]}, "V", r"`float` <= 100.0, got 101.0 \(at \$\.V\[0\]\)"),
+    ("Command", {"step_time_ms": -1.0}, "step_time_ms", "`float` >= 0.0, got -1.0"),
+    ("Command", {"status": "Not-A-Token"}, "status", r"must match \[a-z\]"),
     ("Command", {"design_hash": "a b"}, "design_hash", "must match"),
-    ("Diagnostics", {"qp_iterations": np.int64(-1)}, "qp_iterations", "must be in"),
-    ("Diagnostics", {"nominal_state": np.zeros((3, 1))}, "nominal_state", "1-D"),
-    ("Event", {"text": "x" * (m.MAX_TEXT_LEN + 1)}, "text", "longer than"),
+    ("Diagnostics", {"qp_iterations": np.int64(-1)}, "qp_iterations", "`int` >= 0, got -1"),
+    ("Diagnostics", {"nominal_state": np.zeros((3, 1))}, "nominal_state",
+     r"`float`, got `array` \(at \$\.nominal_state\[0\]"),
+    ("Event", {"text": "x" * (m.MAX_TEXT_LEN + 1)}, "text", "`str` of length <= 4096"),
     ("Event", {"text": "\ud800"}, "text", "UTF-8"),
     ("Event", {"service": "a/b"}, "service", "must match"),
     ("RunInfo", {"robots": ["r1", "r1"]}, "robots", "unique"),
-    ("RunInfo", {"robots": ["ok", "no/slash"]}, "robots[1]", "must match"),
+    ("RunInfo", {"robots": ["ok", "no/slash"]}, "robots", r"must match .*\(at \$\.robots\[1\]\)"),
     ("RunInfo", {"scenario": {"x": float("nan")}}, "scenario.x", "finite"),
     ("RunInfo", {"scenario": {"x": object()}}, "scenario.x", "JSON-able"),
     ("RunInfo", {"scenario": {"x": "y" * 70_000}}, "scenario", "larger than"),
     ("RunInfo", {"scenario": [1]}, "scenario", "must be a map"),
-    ("DesignInfo", {"n_facets": 2**40}, "n_facets", "must be in"),
+    ("DesignInfo", {"n_facets": 2**40}, "n_facets", f"`int` <= {2**31 - 1}, got {2**40}"),
 ]
 
 
@@ -255,9 +257,9 @@ def test_construction_validates(name, over, field, match):
 
 
 def test_bool_is_not_int_even_in_process():
-    with pytest.raises(MessageError, match="must be an int"):
+    with pytest.raises(MessageError, match="Expected `int`, got `bool`"):
         _state(k=True)
-    with pytest.raises(MessageError, match="must be a number"):
+    with pytest.raises(MessageError, match="Expected `float`, got `bool`"):
         _state(t=np.bool_(True))
 
 
@@ -448,9 +450,8 @@ def test_arrays_are_copies():
 
 
 def test_subclass_fields_are_checked():
-    @dataclasses.dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-    class Tagged(m.State):
-        tag: str = m._f(m._K_TOKEN, "extra token")
+    class Tagged(m.State, tag="test.Tagged", kw_only=True):
+        tag: Annotated[str, msgspec.Meta(pattern="^[a-z]+$")]
 
     kw = _fields(_state())
     assert Tagged(**kw, tag="fine").tag == "fine"
@@ -460,6 +461,14 @@ def test_subclass_fields_are_checked():
     with pytest.raises(MessageError) as info:
         Tagged(**{**kw, "seq": -1}, tag="fine")
     assert info.value.field == "seq"
+
+
+def test_replace_checks_the_new_message():
+    s = _state()
+    assert m.replace(s, k=4).k == 4 and m.replace(s, k=4).pose is not None
+    with pytest.raises(MessageError) as info:
+        m.replace(s, pose=[0.0, math.nan, 0.0])
+    assert info.value.field == "pose"
 
 
 # ----- fuzzing: only MessageError, ever -----------------------------------------------------
@@ -584,7 +593,7 @@ ABSURD = [
 def test_values_far_outside_what_the_system_allows_are_refused(name, field, value):
     obj = SAMPLES[name].to_dict()
     obj[field] = value
-    with pytest.raises(MessageError, match="must be in") as info:
+    with pytest.raises(MessageError, match=r"Expected `(int|float)` (<=|>=)") as info:
         m.decode(msgpack.packb(obj, use_bin_type=True))
     assert info.value.field == field
 
@@ -632,3 +641,11 @@ def test_generic_messages_are_checked_on_decode(over, field):
     with pytest.raises(MessageError) as ei:
         m.decode(_packed(base))
     assert ei.value.field == field
+
+
+def test_equality_and_inequality_agree():
+    a, b = _state(), _state()
+    assert a == b and not (a != b)
+    c = _state(k=4)
+    assert a != c and not (a == c)
+    assert a != SAMPLES["Command"]

@@ -128,11 +128,11 @@ def test_decode_never_raises_anything_but_message_error(extra):
 
 
 def test_decode_wraps_unexpected_check_errors(monkeypatch):
-    def boom(self):
+    def boom(*args):
         raise TypeError("a check that blew up")
 
     payload = m.encode(_state())
-    monkeypatch.setattr(m.State, "__post_init__", boom)
+    monkeypatch.setattr(m, "_admit", boom)  # the rules after the field types
     with pytest.raises(MessageError) as info:
         m.decode(payload)
     assert isinstance(info.value.__cause__, TypeError)

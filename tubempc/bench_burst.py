@@ -246,7 +246,7 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
                 a, c = m.decode(payload, m.Command), m.decode(other, m.Command)
                 max_dV = max(max_dV, float(np.max(np.abs(a.V - c.V))))
                 compared += 1
-                c2 = dataclasses.replace(c, stamp_ns=a.stamp_ns, step_time_ms=a.step_time_ms)
+                c2 = m.replace(c, stamp_ns=a.stamp_ns, step_time_ms=a.step_time_ms)
                 same += m.encode(c2) == m.encode(a)
     finally:
         cls.solve = orig

@@ -110,7 +110,6 @@ class ControllerSession:
         self._seqs: dict[str, int] = {}
         self.last_error = ""
         self._events: list[tuple[str, str]] = []
-        self._key_robot: dict[str, str] = {}  # state key -> robot, for take_burst
 
     # ----------------------------------------------------------------------- events
     def drain_events(self) -> list[tuple[str, str]]:
@@ -172,30 +171,9 @@ class ControllerSession:
             newest[robot] = st
 
     def take_burst(self, items, newest: dict) -> None:
-        """:meth:`take` of every ``(key, payload)`` of a burst of the robot's states, decoded
-        together (:func:`tubempc.wire.messages.decode_states`): the same states kept, the same
-        refusals. (The burst path is the robot's fleet's: a :class:`~tubempc.loop.spec.RobotSpec`
-        run.)"""
-        decoded = m.decode_states([p for _, p in items])
-        gate, check, known = self.gate, self.spec.check_state, self._key_robot
-        for (key, _), st in zip(items, decoded):
-            try:
-                robot = known.get(key)
-                if robot is None:
-                    robot = keys.robot_of(key)
-                    if len(known) >= 100_000:
-                        known.clear()
-                    known[key] = robot
-                if isinstance(st, Exception):
-                    raise st
-                if st.robot != robot:
-                    raise m.MessageError("robot id does not match the key", "robot")
-                verdict = gate.classify(robot, st.k)
-                check(st)  # the run's own checks, as take's
-            except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
-                self.refuse(key, e)
-                continue
-            self._admit(robot, st, verdict, newest)
+        """:meth:`take` of every ``(key, payload)`` of a burst, in order."""
+        for key, payload in items:
+            self.take(key, payload, newest)
 
     def forget(self, robot: str) -> None:
         """Serve ``robot`` afresh, as a restarted controller process would: a new controller,
@@ -335,36 +313,35 @@ class ControllerSession:
                 seqs.append(q)
             ks = [states[j].k for j in js]
             V = np.clip(Vraw[rows], -m.MAX_SET_POINT, m.MAX_SET_POINT)
-            out = m.encode_commands(
-                names, seqs, stamp_ns, ks, V, block.u[rows], block.e[rows],
-                ["ok"] * len(js), block.step_time_s * 1e3, design_hash,
-                [states[j].run for j in js],
-            )
+            step_time_ms = block.step_time_s * 1e3
             sent = []
-            for p, (r, payload) in enumerate(zip(names, out)):
-                if isinstance(payload, Exception):
-                    errors.append((r, ks[p], payload))
-                else:
-                    cmds.append((r, payload))
-                    if seqs[p] % diag_every == 0:
-                        sent.append(p)
-            if not sent:
-                continue
-            pick = rows[sent]
-            dout = m.encode_diagnostics(
-                [names[p] for p in sent], [seqs[p] for p in sent], stamp_ns,
-                [ks[p] for p in sent], ["solved"] * len(sent),
-                [int(block.qp_iterations[i]) for i in pick],
-                [float(block.qp_time_ms[i]) for i in pick], [float(block.tube_time_ms)] * len(sent),
-                ["none"] * len(sent), block.tube_support[pick], block.tightened_x_b[pick],
-                block.tightened_u_b[pick], block.nominal_state[pick], block.nominal_plan[pick],
-                [True] * len(sent),
-            )
-            for p, payload in zip(sent, dout):
-                if isinstance(payload, Exception):
-                    errors.append((names[p], ks[p], payload))
-                else:
-                    diags.append((names[p], payload))
+            for p, j in enumerate(js):
+                r, k = names[p], ks[p]
+                try:
+                    cmds.append((r, m.encode(m.Command(
+                        robot=r, seq=seqs[p], stamp_ns=stamp_ns, k=k, V=V[p], u=block.u[rows[p]],
+                        e=block.e[rows[p]], status="ok", step_time_ms=step_time_ms,
+                        design_hash=design_hash, run=states[j].run,
+                    ))))  # fmt: skip
+                except m.MessageError as exc:
+                    errors.append((r, k, exc))
+                    continue
+                if seqs[p] % diag_every == 0:
+                    sent.append(p)
+            for p in sent:
+                i = rows[p]
+                try:
+                    diags.append((names[p], m.encode(m.Diagnostics(
+                        robot=names[p], seq=seqs[p], stamp_ns=stamp_ns, k=ks[p],
+                        qp_status="solved", qp_iterations=int(block.qp_iterations[i]),
+                        qp_time_ms=float(block.qp_time_ms[i]),
+                        tube_time_ms=float(block.tube_time_ms), fallback="none",
+                        tube_support=block.tube_support[i], tightened_x_b=block.tightened_x_b[i],
+                        tightened_u_b=block.tightened_u_b[i],
+                        nominal_state=block.nominal_state[i], nominal_plan=block.nominal_plan[i],
+                    ))))  # fmt: skip
+                except m.MessageError as exc:
+                    errors.append((names[p], ks[p], exc))
         for j, cmd in sorted(answers.results.items()):
             step = Step(robots[j], states[j], burst.controllers[j], None)
             try:
