@@ -355,6 +355,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        # heavy (the kinds import the design's solvers): once the arguments are parsed
+        from tubempc import kinds
+
+        kinds.load()  # the kinds of run (and their messages), plug-ins named in TUBEMPC_KINDS
         return int(args.func(args) or 0)
     except TubeMPCError as e:
         print(f"tubempc {args.command}: error: {e}", file=sys.stderr)

@@ -6,49 +6,12 @@ import argparse
 import json
 import sys
 
-from .common import add_zenoh_arguments, config_from_args
+from .common import add_zenoh_arguments, config_from_args, run_scenario, run_spec
 
 __all__ = ["add_subcommands"]
 
-
-def _spec(args):
-    """The run of ``--system`` (any system) or ``--scenario`` (the robot's), with the
-    overrides: a :class:`tubempc.loop.spec.RunSpec`."""
-    from tubempc.loop.spec import RobotSpec, SystemSpec
-
-    if getattr(args, "system", None):
-        from tubempc.errors import TubeMPCError
-        from tubempc.systems import load_system
-
-        if getattr(args, "scenario_given", False):
-            raise TubeMPCError("give either --system or --scenario, not both")
-        if getattr(args, "controller", "online") != "online":
-            raise TubeMPCError(f"--controller {args.controller} is the robot's; a system runs "
-                               "the online tube MPC")  # fmt: skip
-        for name in ("seed", "steps", "horizon"):
-            value = getattr(args, name, None)
-            if value is not None and value < (0 if name == "seed" else 1):
-                raise TubeMPCError(f"--{name} must be {'>= 0' if name == 'seed' else '>= 1'}")
-        return SystemSpec(load_system(args.system), steps=getattr(args, "steps", None),
-                          horizon=args.horizon, seed=args.seed or 0)  # fmt: skip
-    if getattr(args, "steps", None) is not None:
-        from tubempc.errors import TubeMPCError
-
-        raise TubeMPCError("--steps is an option of --system runs (a scenario has its own length)")
-    return RobotSpec(_scenario(args))
-
-
-def _scenario(args):
-    import dataclasses
-
-    from tubempc.scenario import load_scenario
-
-    s = load_scenario(args.scenario)
-    if getattr(args, "seed", None) is not None:
-        s = dataclasses.replace(s, seed=int(args.seed))
-    if getattr(args, "horizon", None) is not None:
-        s = dataclasses.replace(s, controller=dataclasses.replace(s.controller, N=args.horizon))
-    return s
+CONTROLLER_HELP = ("the controller: the robot's online, offline or lf, a system's online, "
+                   "or another kind's own (default: the kind's first, online)")
 
 
 def _argument(parse):
@@ -113,6 +76,9 @@ def _scenario_args(p, *, system: bool = True) -> None:
                        "(lpv2, vehicle) or module:function (docs/systems.md)")  # fmt: skip
         p.add_argument("--steps", type=int,
                        help="--system: steps of the run (default: the file's)")  # fmt: skip
+        p.add_argument("--run", metavar="FILE", dest="run",
+                       help="a run of any kind, by its description (a JSON file, as a "
+                       "recording's RunInfo carries it: docs/kinds.md)")  # fmt: skip
     p.add_argument("--seed", type=int, help="override the scenario's seed (--system: the "
                    "disturbance's, default 0)")  # fmt: skip
     p.add_argument("--horizon", type=int, help="override the horizon N")
@@ -127,7 +93,7 @@ def cmd_router(args) -> int:
 def cmd_design(args) -> int:
     from . import design
 
-    spec = _spec(args)
+    spec = run_spec(args)
     if args.once:
         art, cached = design.compute_once(spec, args.out, args.cache_dir)
         info = {
@@ -154,7 +120,7 @@ def cmd_plant(args) -> int:
 
     stats = plant.main(
         config_from_args(args),
-        _spec(args),
+        run_spec(args),
         robots=args.robots,
         clock=args.clock,
         speed=args.speed,
@@ -180,7 +146,7 @@ def cmd_controller(args) -> int:
                            "--scenario, --system, --steps, --seed or --horizon with it")
     stats = controller.main(
         config_from_args(args),
-        None if args.from_run else _spec(args),
+        None if args.from_run else run_spec(args),
         controller=args.controller,
         fleet_prefix=args.fleet_prefix,
         robots=[r for r in (args.robots or "").split(",") if r] or None,
@@ -213,7 +179,7 @@ def cmd_foxglove(args) -> int:
         config_from_args(args),
         host=args.host,
         port=args.port,
-        scenario=_scenario(args) if args.scenario else None,
+        scenario=run_scenario(args) if args.scenario else None,
         robots=[r for r in (args.robots or "").split(",") if r],
         queue_max=args.queue_max,
         wait_viewer_s=args.wait_viewer,
@@ -228,12 +194,12 @@ def cmd_foxglove(args) -> int:
 def cmd_demo(args) -> int:
     from . import launcher
 
-    if args.system:
-        _spec(args)  # the system's file read (and refused with its field) before any process
-        if args.foxglove is not None:
+    if args.system or args.run:
+        spec = run_spec(args)  # the run's file read (and refused with its field) before any process
+        if args.foxglove is not None and not spec.foxglove_scene:
             from tubempc.errors import TubeMPCError
 
-            raise TubeMPCError("--foxglove shows the robot's scene; a system's run has none")
+            raise TubeMPCError(f"--foxglove shows the robot's scene; a {spec.noun}'s run has none")
     options = launcher.DemoOptions.from_args(args)
     if options.insecure and not options.connect:
         print(launcher.INSECURE_WARNING, file=sys.stderr)
@@ -306,7 +272,7 @@ def _add_controller(sub) -> None:
     p = sub.add_parser("controller",
                        help="service: the tube MPC (or the robot's LF) for a fleet")  # fmt: skip
     _scenario_args(p)
-    p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    p.add_argument("--controller", help=CONTROLLER_HELP)
     p.add_argument("--from-run", action="store_true",
                    help="take the run (the robot's scenario or the system, with its trajectory "
                    "or schedule) from the plant's announcement on the bus: no file of the "
@@ -450,7 +416,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--controllers-from-run", action="store_true",
                    help="start the controllers with --from-run: they read the run from the "
                    "plant's announcement, as a controller on another host would")  # fmt: skip
-    p.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    p.add_argument("--controller", help=CONTROLLER_HELP)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument(

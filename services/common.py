@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -14,7 +15,12 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
-from tubempc.errors import ScenarioError
+from tubempc import kinds
+from tubempc.errors import ScenarioError, TubeMPCError
+from tubempc.kinds.robot import RobotSpec
+from tubempc.kinds.system import SystemSpec
+from tubempc.scenario import load_scenario
+from tubempc.systems import load_system
 from tubempc.wire import messages as m
 
 from . import bus
@@ -27,6 +33,8 @@ __all__ = [
     "add_zenoh_arguments",
     "config_from_args",
     "read_credentials",
+    "run_spec",
+    "run_scenario",
 ]
 
 
@@ -256,3 +264,43 @@ class ServiceProcess:
             return self.log_path.read_text(errors="replace")[-chars:]
         except OSError:
             return ""
+
+
+def run_spec(args):
+    """The run of ``--run`` (any kind's description), ``--system`` (any system) or
+    ``--scenario`` (the robot's), with the overrides (an argparse namespace or the demo's
+    options): a :class:`tubempc.loop.spec.RunSpec` that runs the controller asked for."""
+    if getattr(args, "run", None):
+        if getattr(args, "system", None) or getattr(args, "scenario_given", False):
+            raise TubeMPCError("give one of --run, --system or --scenario")
+        spec = kinds.read_description(args.run)
+    elif getattr(args, "system", None):
+        if getattr(args, "scenario_given", False):
+            raise TubeMPCError("give either --system or --scenario, not both")
+        for name in ("seed", "steps", "horizon"):
+            value = getattr(args, name, None)
+            if value is not None and value < (0 if name == "seed" else 1):
+                raise TubeMPCError(f"--{name} must be {'>= 0' if name == 'seed' else '>= 1'}")
+        spec = SystemSpec(load_system(args.system), steps=getattr(args, "steps", None),
+                          horizon=args.horizon, seed=args.seed or 0)  # fmt: skip
+    elif getattr(args, "steps", None) is not None:
+        raise TubeMPCError("--steps is an option of --system runs (a scenario has its own length)")
+    else:
+        spec = RobotSpec(run_scenario(args))
+    controller = getattr(args, "controller", None)
+    if controller is not None:
+        try:
+            spec.check_controller(controller)
+        except ValueError as exc:
+            raise TubeMPCError(f"--controller {controller}: {exc}") from None
+    return spec
+
+
+def run_scenario(args):
+    """The ``--scenario`` of ``args`` with its ``--seed`` and ``--horizon``."""
+    s = load_scenario(args.scenario)
+    if getattr(args, "seed", None) is not None:
+        s = dataclasses.replace(s, seed=int(args.seed))
+    if getattr(args, "horizon", None) is not None:
+        s = dataclasses.replace(s, controller=dataclasses.replace(s.controller, N=args.horizon))
+    return s

@@ -31,11 +31,12 @@ import threading
 import time
 from pathlib import Path
 
+from tubempc import kinds
 from tubempc.artefact import DesignArtefact, from_bytes, load
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
-from tubempc.loop.spec import RunSpec, as_spec, spec_from_run_info
+from tubempc.loop.spec import RunSpec
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -72,9 +73,9 @@ def fetch_artefact(
     A reply that is not a valid artefact (any process may answer on the key) is skipped,
     counted in ``stats.bad_design_replies`` and logged; the other replies are still read.
     """
-    spec = as_spec(spec)
+    spec = kinds.as_spec(spec)
     want = spec.design_problem().problem_hash()
-    kind = "scenario" if spec.kind == "robot" else "system"
+    kind = spec.noun
     cached = None
     if cache is not None and Path(cache).exists():
         cached = load(cache)  # ArtefactError on a corrupt file
@@ -152,7 +153,7 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
                 payloads.append(heard.get_nowait())
             for payload in payloads:
                 try:
-                    return spec_from_run_info(m.decode(payload, m.RunInfo))
+                    return kinds.from_run_info(m.decode(payload, m.RunInfo))
                 except (m.MessageError, ValueError, TypeError) as e:
                     last = f"refused an announcement: {e}"[:300]
             time.sleep(poll_s)
@@ -258,7 +259,7 @@ class _Serving:
         self.sess = ControllerSession(spec, lambda: spec.make_controller(controller, artefact),
                                       stats, ready_made=ready_made)  # fmt: skip
         self.batching = controller == "online" and min_batch > 0  # only then: a burst gathered
-        self.bursts = self.batching and spec.kind == "robot"  # the burst path: a robot fleet's
+        self.bursts = self.batching and spec.batch_columns  # the burst path (a robot fleet's)
         self.pubs: dict = {}
         self.lost_plants: queue.SimpleQueue = queue.SimpleQueue()
         self.foreign_designs: set[str] = set()
@@ -483,7 +484,7 @@ def main(
     conf,
     spec: RunSpec | Scenario,
     *,
-    controller: str = "online",
+    controller: str | None = None,
     fleet_prefix: str | None = None,
     robots: list[str] | None = None,
     artefact_cache: str | Path | None = None,
@@ -529,9 +530,9 @@ def main(
     """
     from_run = spec is None
     if not from_run:
-        spec = as_spec(spec)
-        if spec.kind == "system" and controller != "online":
-            raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
+        spec = kinds.as_spec(spec)
+        controller = controller or spec.controllers[0]
+        spec.check_controller(controller)
     if robots and fleet_prefix is not None:
         outside = [r for r in robots if not r.startswith(fleet_prefix)]
         if outside:
@@ -557,10 +558,10 @@ def main(
         if from_run:  # asked of the plant, which starts stepping once it sees this service
             spec = await_run(session, timeout_s=design_timeout_s, stop=stop)
             log("run", json.dumps({"kind": spec.kind, "name": spec.name, "steps": spec.steps}))
-            if spec.kind == "system" and controller != "online":
-                raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
+            controller = controller or spec.controllers[0]
+            spec.check_controller(controller)
         artefact = None
-        if controller != "lf":
+        if spec.needs_design(controller):
             artefact = fetch_artefact(session, spec, cache=artefact_cache,
                                       timeout_s=design_timeout_s, stop=stop, log=log,
                                       stats=stats)  # fmt: skip
@@ -592,7 +593,7 @@ def main(
             "controller": controller,
             "design_hash": stats.design_hash,
             "design_source": stats.design_source,
-            "horizon": 0 if controller == "lf" else spec.horizon,
+            "horizon": spec.horizon if spec.needs_design(controller) else 0,
             "kind": spec.kind,
         }))  # fmt: skip
         heart = Heartbeat(session, service)

@@ -9,8 +9,9 @@ import threading
 import time
 from pathlib import Path
 
-from tubempc.artefact import cached_design, save, to_bytes
-from tubempc.loop.spec import RunSpec, as_spec
+from tubempc import kinds
+from tubempc.artefact import save, to_bytes
+from tubempc.loop.spec import RunSpec
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -26,7 +27,7 @@ SERVICE = "designer"  # "design" is a reserved key chunk (tubempc/design/...)
 def compute_once(spec: RunSpec | Scenario, out: str | Path | None, cache_dir=None):
     """Compute or load the artefact of ``spec`` (a run, or a robot scenario) and write it to
     ``out``; returns ``(artefact, from_cache)``."""
-    art, cached = cached_design(as_spec(spec).design_problem(), cache_dir)
+    art, cached = kinds.as_spec(spec).design(cache_dir)
     if out is not None:
         save(art, out)
     return art, cached

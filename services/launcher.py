@@ -29,12 +29,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tubempc import kinds
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import EventLog, ServiceProcess, read_credentials
-from .plant import agent_prefix, robot_names
+from .common import EventLog, ServiceProcess, read_credentials, run_spec
+from .plant import robot_names
 
 __all__ = [
     "DemoOptions",
@@ -98,11 +99,14 @@ class DemoOptions:
     """Any system instead of the robot (a file, a shipped name, ``module:function``)."""
     steps: int | None = None
     """Steps of a system's run (default: the system's)."""
+    run: str | None = None
+    """A run of any kind instead, by its description file (JSON, ``docs/kinds.md``)."""
     controllers_from_run: bool = False
     """Start the controllers with ``--from-run``: the run from the plant's announcement."""
     robots: int = 1
     controllers: int = 1
-    controller: str = "online"
+    controller: str | None = None
+    """The controller (default: the kind's first, ``online``)."""
     clock: str = "lockstep"
     speed: float = 1.0
     listen: list = field(default_factory=list)
@@ -134,6 +138,7 @@ class DemoOptions:
             horizon=a.horizon,
             system=a.system,
             steps=a.steps,
+            run=a.run,
             controllers_from_run=a.controllers_from_run,
             robots=a.robots,
             controllers=a.controllers,
@@ -232,12 +237,11 @@ def run_secrets(
     return files
 
 
-def _controller_robots(opt: DemoOptions) -> dict[str, list[str]]:
+def _controller_robots(opt: DemoOptions, spec) -> dict[str, list[str]]:
     """The robots of each controller process of a demo (shared round robin)."""
     c = opt.controllers
     names = ["controller"] if c == 1 else [f"controller{i}" for i in range(c)]
-    prefix = agent_prefix("system" if opt.system else "robot")
-    return {n: robot_names(opt.robots, prefix)[i::c] for i, n in enumerate(names)}
+    return {n: robot_names(opt.robots, spec.agent_prefix)[i::c] for i, n in enumerate(names)}
 
 
 def free_port() -> int:
@@ -448,6 +452,7 @@ def run_demo(opt: DemoOptions) -> dict:
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
     role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+    spec = run_spec(opt)  # what the run is (its kind's spec), read before any process starts
     secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
 
     def role(name: str) -> list[str]:
@@ -475,7 +480,7 @@ def run_demo(opt: DemoOptions) -> dict:
     else:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         if not opt.insecure:  # only this run's sessions, each with its role's rights
-            secured.update(run_secrets(out, endpoint, _controller_robots(opt)))
+            secured.update(run_secrets(out, endpoint, _controller_robots(opt, spec)))
             router_file = str(secured.pop("router"))
         if opt.router == "embedded":
             router_conf = bus.make_config(
@@ -484,6 +489,7 @@ def run_demo(opt: DemoOptions) -> dict:
     common = ["--connect", endpoint, *_run_args(opt)]
     result: dict = {
         "ok": False,
+        "kind": spec.kind,
         "recording": str(recording),
         "artefact": str(artefact),
         "endpoint": endpoint,
@@ -573,7 +579,7 @@ def run_demo(opt: DemoOptions) -> dict:
             if opt.insecure and not opt.connect:
                 log("insecure", INSECURE_WARNING)
             services, ctrl_names, viewer = _service_commands(
-                opt, role, common, endpoint, recording, artefact, extra, set(secured)
+                opt, spec, role, common, endpoint, recording, artefact, extra, set(secured)
             )
             for name, argv, restart, token in services:  # (the plant last)
                 child(name, argv, restart, token)
@@ -628,7 +634,7 @@ def run_demo(opt: DemoOptions) -> dict:
     return result
 
 
-def _service_commands(opt: DemoOptions, role, common: list[str], endpoint: str,
+def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint: str,
                       recording: Path, artefact: Path, extra: dict,
                       secured: set[str]) -> tuple[list, list[str], list[str]]:  # fmt: skip
     """The demo's services in start order, the plant last: ``(name, argv, restart, token)``
@@ -668,14 +674,14 @@ def _service_commands(opt: DemoOptions, role, common: list[str], endpoint: str,
         out.append(("foxglove", argv, opt.restart, None))
         viewer = ["foxglove"]
     ctrl_names = []
-    shares = _controller_robots(opt)
+    shares = _controller_robots(opt, spec)
     for i in range(opt.controllers):
         name = "controller" if opt.controllers == 1 else f"controller{i}"
         args = [
             *role(name if name in secured else "controller"),
             *(["--connect", endpoint, "--from-run"] if opt.controllers_from_run else common),
             "--controller",
-            opt.controller,
+            opt.controller or spec.controllers[0],
             "--name",
             name,
             "--artefact",
@@ -753,7 +759,9 @@ def _restart_exited(children: dict, now: float, log) -> None:
 def _run_args(opt: DemoOptions) -> list[str]:
     """The arguments that say what the run is, as every service of the demo takes them: the
     system (with its steps) or the scenario, and the overrides."""
-    if opt.system:
+    if opt.run:
+        args = ["--run", opt.run]
+    elif opt.system:
         args = ["--system", opt.system]
         if opt.steps is not None:
             args += ["--steps", str(opt.steps)]
@@ -825,10 +833,10 @@ def _figures(run, out: Path, artefact: Path | None = None) -> list[str]:
 
     try:
         design = None
-        if run.system is not None and artefact is not None and Path(artefact).exists():
+        if artefact is not None and Path(artefact).exists():
             from tubempc.artefact import load as load_artefact
 
-            design = load_artefact(artefact)  # the run's own design (the sets figure)
+            design = load_artefact(artefact)  # the run's own design (a system's sets figure)
         return [str(p) for p in report.figures(run, out, design)]
     except Exception as e:  # noqa: BLE001 - a figure must not lose the run's results
         return [f"figures failed: {type(e).__name__}: {e}"]
@@ -844,10 +852,6 @@ def _html_report(run, path: Path) -> str | None:
         return None
 
 
-#: Up to this many robots the demo's summary has a line per robot, beyond it one fleet line.
-SUMMARY_ROBOTS = 12
-
-
 def summary(result: dict) -> str:
     lines = [f"recording: {result['recording']}", f"artefact:  {result['artefact']}"]
     if result.get("report"):
@@ -855,38 +859,8 @@ def summary(result: dict) -> str:
     met = result.get("metrics") or {}
     robots = met.get("robots", {"r0": met} if met else {})
     robots = {r: robots[r] for r in sorted(robots, key=keys.robot_order)}
-    if robots and "system" in next(iter(robots.values())):  # any system's run
-        for r, mm in robots.items():
-            lines.append(
-                f"{'a0' if r == 'r0' else r}: online on {mm['system']} N={mm['horizon']} "
-                f"{mm['steps']} steps, max |x - x_ref| "
-                + ", ".join(f"{v:.4g}" for v in mm["max_abs_state"])
-                + f", violations {mm['constraint_violations']['any']}, infeasible "
-                f"{mm['infeasible_steps']}"
-            )
-        robots = {}
-    if len(robots) > SUMMARY_ROBOTS:  # a fleet: one line, with the robot of each worst error
-        ms = list(robots.values())
-        worst = []
-        for key, fmt, unit in (("longitudinal_m", ".4f", " m"), ("lateral_m", ".4f", " m"),
-                               ("orientation_deg", ".3f", "°")):  # fmt: skip
-            r = max(robots, key=lambda q, key=key: robots[q]["max_abs_error"][key])
-            worst.append(f"{robots[r]['max_abs_error'][key]:{fmt}}{unit} ({r})")
-        lines.append(
-            f"{len(robots)} robots: {ms[0]['controller']} N={ms[0]['horizon']}, "
-            f"{sum(m['steps'] for m in ms)} steps, max |e| {' '.join(worst)}, violations "
-            f"{sum(m['constraint_violations']['any'] for m in ms)}, infeasible "
-            f"{sum(m['infeasible_steps'] for m in ms)} (per robot: metrics.json)"
-        )
-        robots = {}
-    for r, mm in robots.items():
-        mx = mm["max_abs_error"]
-        lines.append(
-            f"{r}: {mm['controller']} N={mm['horizon']} {mm['steps']} steps, max |e| "
-            f"{mx['longitudinal_m']:.4f} m {mx['lateral_m']:.4f} m {mx['orientation_deg']:.3f}°, "
-            f"violations {mm['constraint_violations']['any']}, infeasible "
-            f"{mm['infeasible_steps']}"
-        )
+    if robots:
+        lines += kinds.named(result.get("kind", "robot")).summary_lines(robots)
     if "error" in result:
         lines.append(f"error: {result['error']}")
     lines.append("ok" if result.get("ok") else "FAILED")

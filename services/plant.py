@@ -31,9 +31,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from tubempc import kinds
 from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
-from tubempc.loop.spec import RunSpec, as_spec
+from tubempc.loop.spec import RunSpec
 from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
@@ -42,7 +43,7 @@ from tubempc.wire import messages as m
 from . import bus
 from .common import EventLog, Heartbeat, wait_for_services
 
-__all__ = ["PlantStats", "main", "robot_names", "agent_prefix"]
+__all__ = ["PlantStats", "main", "robot_names"]
 
 SERVICE = "plant"
 _log = logging.getLogger("tubempc.plant")
@@ -54,11 +55,6 @@ def robot_names(n: int, prefix: str = "r") -> list[str]:
     """``["r0", "r1", ...]``: the robot ids of a fleet of ``n`` (a system's agents:
     ``prefix="a"``, ``a0, a1, ...``)."""
     return [f"{prefix}{i}" for i in range(n)]
-
-
-def agent_prefix(kind: str) -> str:
-    """The id prefix of a run's agents: ``r`` for the robot's, ``a`` for any system's."""
-    return "r" if kind == "robot" else "a"
 
 
 @dataclass
@@ -234,8 +230,8 @@ def main(
     """Run the plant of ``robots`` agents of ``spec`` (a :class:`~tubempc.loop.spec.RunSpec`,
     or a robot scenario) on the bus; returns statistics."""
     CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
-    spec = as_spec(spec)
-    names = robot_names(robots, agent_prefix(spec.kind))
+    spec = kinds.as_spec(spec)
+    names = robot_names(robots, spec.agent_prefix)
     steps = spec.steps if max_steps is None else min(spec.steps, int(max_steps))
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
     with bus.open_session(conf) as session:
@@ -269,8 +265,7 @@ def main(
                     f"plant: peers not seen within {wait_peers_s} s: {sorted(missing)}"
                 )
             bus.put_message(bus.run_info_publisher(session), run.run_info)
-            what = "robot(s)" if spec.kind == "robot" else f"agent(s) of {spec.name}"
-            log("started", f"{robots} {what}, {steps} steps, clock {clock}")
+            log("started", f"{spec.agents_text(robots)}, {steps} steps, clock {clock}")
             period = spec.Ts / max(speed, 1e-9)
             next_tick = time.monotonic()
             while progress.running:

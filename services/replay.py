@@ -24,10 +24,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
+from tubempc import kinds
 from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
 from tubempc.errors import ArtefactError, MessageError, RecordingError
+from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.wire import keys
 from tubempc.wire.recording import INVALID_TOPIC, read_messages
 
@@ -164,9 +164,7 @@ def _artefact_for(run: RunLog, artefact_path=None):
     artefact file); else the ``design.json`` beside the recording if its hash is the
     commands', else :func:`tubempc.robot.design.design_for`.
     """
-    from tubempc.artefact import cached_design
     from tubempc.artefact import load as load_artefact
-    from tubempc.robot.design import design_for
 
     if artefact_path:
         return _given_artefact(artefact_path), str(artefact_path)
@@ -179,42 +177,39 @@ def _artefact_for(run: RunLog, artefact_path=None):
             art = None
         if art is not None and (not want or art.content_hash == want):
             return art, str(p)
-    if run.system is not None:
-        art, _cached = cached_design(run.system.design_problem())
-        return art, "cached_design(system)"
-    art, _cached = design_for(run.scenario)
-    return art, "design_for(scenario)"
+    art, _cached = run.spec.design()
+    return art, f"the {run.spec.noun}'s design (cache)"
 
 
 def check(path, *, artefact: str | None = None, controller: str | None = None) -> dict:
     """Rerun the recorded run's controller on its recorded states; compare with its commands.
 
     Returns a JSON-able dict: ``max_abs_diff`` (the largest absolute difference over V, u and e
-    of every robot and step), per robot ``max_abs_diff_V``, ``_u``, ``_e``, ``steps``, the step
-    of the largest difference and the steps where the controller was reset; plus the
-    controller name, the artefact used and whether its hash is the one in the commands. A
-    system's recording (any system) compares ``u`` only (``max_abs_diff_u``).
+    of every robot and step), per robot ``max_abs_diff_<q>`` of each quantity the run's kind
+    compares (:meth:`~tubempc.loop.spec.RunSpec.compare`: the robot's ``V``, ``u``, ``e``; a
+    system's ``u``), ``steps``, the step of the largest difference and the steps where the
+    controller was reset; plus the controller name, the artefact used and whether its hash is
+    the one in the commands.
     """
-    from tubempc.controllers import NAMES
-    from tubempc.loop import ControllerSession, ControllerStats
-    from tubempc.loop.spec import RobotSpec, SystemSpec
 
     # a bad --artefact is an error (never silently replaced), whichever controller runs
     given = _given_artefact(artefact) if artefact else None
     run = load(check_recording(path))
     if not run.described:
         raise RecordingError(f"{path}: no run info, so the scenario to rerun is unknown")
-    spec = RobotSpec(run.scenario) if run.system is None else SystemSpec(run.system)
+    spec = run.spec
     name = controller or run.controller
-    if spec.kind == "system" and name != "online":
-        raise RecordingError(f"{path}: a system's run is replayed with the online tube MPC")
-    if name not in NAMES:
+    if name not in spec.controllers:
+        if name in {c for k in kinds.names() for c in kinds.named(k).controllers}:
+            raise RecordingError(
+                f"{path}: a {spec.noun}'s run is replayed with {' or '.join(spec.controllers)}"
+            )
         raise RecordingError(
             f"{path}: the controller's 'started' event is missing (controller {name!r}); "
-            f"give --controller {{{','.join(NAMES)}}}"
+            f"give --controller {{{','.join(spec.controllers)}}}"
         )
-    if name == "lf":
-        art, source = None, "none (lf)"
+    if not spec.needs_design(name):
+        art, source = None, f"none ({name})"
     elif given is not None:
         art, source = given, str(artefact)
     else:
@@ -223,7 +218,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         "recording": str(path),
         "complete": run.report.complete,
         "controller": name,
-        ("scenario" if spec.kind == "robot" else "system"): spec.name,
+        spec.noun: spec.name,
         "artefact": source,
         "design_hash_matches": art is None or not run.design_hash
         or art.content_hash == run.design_hash,
@@ -244,8 +239,8 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         sess = ControllerSession(spec, lambda: spec.make_controller(name, art),
                                  ControllerStats())  # fmt: skip
         resets, n = [], 0
-        dV = du = de = 0.0
-        worst_k = None
+        worst_of: dict[str, float] = {}
+        worst_k, worst_here = None, 0.0
         for k in sorted(cmds):
             st, rec = states.get(k), cmds[k]
             if st is None:
@@ -258,27 +253,18 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
                 resets.append(k)
             cmd = step.controller.step(step.observation)
             again = sess.command(step, cmd, 0)
-            if spec.kind == "robot":
-                diffs = (
-                    float(np.max(np.abs(again.V - rec.V))),
-                    float(np.max(np.abs(np.asarray(cmd.u, float) - rec.u))),
-                    float(np.max(np.abs(np.asarray(cmd.e, float) - rec.e))),
-                )
-            else:  # a system's command is its input
-                du_k = np.abs(again.u - rec.u) if again.u.shape == rec.u.shape else [np.inf]
-                diffs = (0.0, float(np.max(du_k)), 0.0)
-            if max(diffs) > max(dV, du, de):
-                worst_k = k
-            dV, du, de = max(dV, diffs[0]), max(du, diffs[1]), max(de, diffs[2])
+            diffs = spec.compare(again, rec, cmd)  # the kind's quantities (V, u, e; or u)
+            if max(diffs.values(), default=0.0) > worst_here:
+                worst_k, worst_here = k, max(diffs.values())
+            for q, d in diffs.items():
+                worst_of[q] = max(worst_of.get(q, 0.0), d)
             n += 1
         out["robots"][robot] = {
             "steps": n,
-            **({"max_abs_diff_V": dV} if spec.kind == "robot" else {}),
-            "max_abs_diff_u": du,
-            **({"max_abs_diff_e": de} if spec.kind == "robot" else {}),
+            **{f"max_abs_diff_{q}": d for q, d in worst_of.items()},
             "worst_step": worst_k,
             "resets": resets,
         }
-        worst = max(worst, dV, du, de)
+        worst = max(worst, *worst_of.values(), 0.0)
     out["max_abs_diff"] = worst
     return out

@@ -17,8 +17,8 @@ from tubempc import bench_burst
 from tubempc.controllers import make_controller
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.controllers.robot import tube_config
+from tubempc.kinds.robot import RobotSpec
 from tubempc.loop import ControllerSession, ControllerStats
-from tubempc.loop.spec import RobotSpec
 from tubempc.robot.design import design_for
 from tubempc.robot.error import A_matrix
 from tubempc.scenario import build_reference, load_scenario

@@ -352,7 +352,8 @@ def test_liveliness_events_mark_the_children(monkeypatch):
 
 
 def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():
-    from services.launcher import SUMMARY_ROBOTS, summary
+    from services.launcher import summary
+    from tubempc.kinds.robot import SUMMARY_ROBOTS
 
     def metrics(j):
         return {"controller": "online", "horizon": 3, "steps": 10,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from tubempc.controllers import make_controller
+from tubempc.kinds.robot import RobotSpec
 from tubempc.loop import ControllerSession, ControllerStats
-from tubempc.loop.spec import RobotSpec
 from tubempc.robot.design import design_for
 from tubempc.scenario import build_reference, load_scenario
 from tubempc.wire import keys

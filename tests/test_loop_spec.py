@@ -7,12 +7,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tubempc import kinds
 from tubempc.artefact import cached_design
 from tubempc.controllers.system import SystemController, SystemObservation
 from tubempc.errors import MessageError, SystemFileError
+from tubempc.kinds import as_spec
+from tubempc.kinds import from_description as spec_from_description
+from tubempc.kinds.robot import RobotSpec
+from tubempc.kinds.system import SystemSpec
 from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.loop.plant import CommandInbox, CommandPolicy
-from tubempc.loop.spec import RobotSpec, SystemSpec, as_spec, spec_from_description
 from tubempc.scenario import build_reference, load_scenario
 from tubempc.systems import load_system, simulate_system
 from tubempc.systems.portable import from_portable, to_portable
@@ -183,8 +187,10 @@ def test_a_robot_run_announces_its_csv_trajectory(tmp_path):
 
 
 def test_per_agent_keys_carry_the_robot_s_or_a_system_s_messages():
-    assert keys.message_types_for_key("tubempc/a0/state") == (m.State, m.SystemState)
-    assert keys.message_types_for_key("tubempc/a0/cmd") == (m.Command, m.SystemCommand)
+    # the shipped kinds' first (a kind registered since, e.g. tests/test_toy_kind.py, after)
+    assert keys.message_types_for_key("tubempc/a0/state")[:2] == (m.State, m.SystemState)
+    assert keys.message_types_for_key("tubempc/a0/cmd")[:2] == (m.Command, m.SystemCommand)
+    assert keys.message_types_for_key("tubempc/a0/diag")[:1] == (m.Diagnostics,)
     assert keys.message_types_for_key("tubempc/run/info") == (m.RunInfo,)
     assert keys.message_types_for_key("tubempc/alive/plant") == ()
     with pytest.raises(MessageError):
@@ -199,3 +205,24 @@ def test_as_spec_takes_scenarios_systems_and_specs():
         as_spec("lpv2")
     with pytest.raises(ValueError, match="online"):
         sspec.make_controller("lf", None)
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [("RobotSpec", RobotSpec), ("SystemSpec", SystemSpec), ("as_spec", as_spec),
+     ("spec_from_description", spec_from_description)],
+)
+def test_the_names_that_moved_to_kinds_still_work_with_a_warning(old, new):
+    import tubempc.loop.spec as old_home
+
+    with pytest.warns(DeprecationWarning, match="moved to tubempc.kinds"):
+        assert getattr(old_home, old) is new
+
+
+def test_the_registry_names_the_shipped_kinds():
+    assert {"robot", "system"} <= set(kinds.names())
+    assert kinds.named("robot") is RobotSpec and kinds.named("system") is SystemSpec
+    with pytest.raises(KeyError, match="unknown kind"):
+        kinds.named("no-such-kind")
+    with pytest.raises(TypeError):
+        kinds.register(object)

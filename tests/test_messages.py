@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import msgpack
 import msgspec
@@ -109,7 +109,8 @@ SAMPLES = {
 
 
 def test_registry_covers_every_type():
-    assert set(m.MESSAGE_TYPES) == {f"tubempc.{name}" for name in SAMPLES}
+    ours = {name for name in m.MESSAGE_TYPES if name.startswith("tubempc.")}
+    assert ours == {f"tubempc.{name}" for name in SAMPLES}  # (a kind may register its own)
     assert m.SCHEMA_VERSION == 2
 
 
@@ -649,3 +650,28 @@ def test_equality_and_inequality_agree():
     c = _state(k=4)
     assert a != c and not (a == c)
     assert a != SAMPLES["Command"]
+
+
+def test_register_refuses_what_would_break_the_wire():
+    class Defaulted(m.Message, tag="test.Defaulted", kw_only=True):
+        SCHEMA: ClassVar[str] = "test.Defaulted"
+        seq: int = 0  # a default hides a key left out or given twice
+
+    with pytest.raises(MessageError, match="must be required") as info:
+        m.register(Defaulted)
+    assert info.value.field == "seq"
+
+    class Mistagged(m.Message, tag="test.Other", kw_only=True):
+        SCHEMA: ClassVar[str] = "test.Mistagged"
+        seq: int
+
+    with pytest.raises(MessageError, match="tag must be its SCHEMA"):
+        m.register(Mistagged)
+
+    class Clash(m.Message, tag="tubempc.State", kw_only=True):
+        SCHEMA: ClassVar[str] = "tubempc.State"
+        seq: int
+
+    with pytest.raises(MessageError, match="already another class"):
+        m.register(Clash)
+    assert m.MESSAGE_TYPES["tubempc.State"] is m.State

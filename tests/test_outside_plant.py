@@ -23,7 +23,7 @@ from services.launcher import free_port, run_secrets, service_argv
 from tubempc.analysis.load import load as load_recording
 from tubempc.artefact import load as load_artefact
 from tubempc.controllers.system import SystemObservation
-from tubempc.loop.spec import SystemSpec
+from tubempc.kinds.system import SystemSpec
 from tubempc.systems import load_system
 from tubempc.wire import messages as m
 

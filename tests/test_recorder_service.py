@@ -508,7 +508,7 @@ def test_key_cache_is_bounded(monkeypatch):
     monkeypatch.setattr(recorder_service, "_KEY_CACHE_MAX", 5)
     for i in range(20):
         info = recorder_service._key_info(keys.state(f"k{i}"))
-        assert info.owner == f"k{i}" and info.classes == (m.State, m.SystemState)
+        assert info.owner == f"k{i}" and info.classes[:2] == (m.State, m.SystemState)
     assert len(recorder_service._KEYS) == 5
     with pytest.raises(MessageError):
         recorder_service._key_info("tubempc/r1/odometry")

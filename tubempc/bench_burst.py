@@ -109,8 +109,8 @@ class _Path:
     def __init__(self, scenario, artefact, robots):
         from .controllers import make_controller
         from .controllers.fleet import FleetStepper
+        from .kinds.robot import RobotSpec
         from .loop import ControllerSession, ControllerStats
-        from .loop.spec import RobotSpec
 
         ready = {r: make_controller("online", scenario, artefact) for r in robots}
         self.stepper = FleetStepper(min_batch=4)

@@ -24,13 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RecordingError, ScenarioError
-from ..scenario import Scenario, build_reference, scenario_from_dict
+from .. import kinds
+from ..errors import RecordingError, TubeMPCError
+from ..loop.spec import RunSpec
+from ..scenario import Scenario, build_reference
 from ..systems.description import System
 from ..systems.run import SystemRun
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
-from .metrics import RunArrays, compute_metrics
+from .metrics import RunArrays
 
 __all__ = [
     "RobotLog",
@@ -412,7 +414,9 @@ class RunLog:
 
     path: str
     report: ReadReport
-    scenario: Scenario | None
+    spec: RunSpec | None
+    """What the run was (its kind's :class:`~tubempc.loop.spec.RunSpec`), from its verified
+    announcement or assumed (:meth:`assume`); ``None`` when the record does not say."""
     run_info: m.RunInfo | None
     robots: dict[str, RobotLog]
     events: list
@@ -424,26 +428,45 @@ class RunLog:
     paths: list = field(default_factory=list)
     run_infos: list = field(default_factory=list)
     publishers: dict = field(default_factory=dict)
-    system: System | None = None
-    """The system of any system's run (``None`` for the robot's), from its announcement."""
-    seed: int = 0
-    """The disturbance seed a system's announcement names."""
 
     @property
     def described(self) -> bool:
-        """Does the record say what the run was (a scenario or a system)? Metrics need it."""
-        return self.scenario is not None or self.system is not None
+        """Does the record say what the run was? Metrics need it."""
+        return self.spec is not None
+
+    @property
+    def scenario(self) -> Scenario | None:
+        """The robot's scenario, for a robot's run (else ``None``)."""
+        return getattr(self.spec, "scenario", None)
+
+    @scenario.setter
+    def scenario(self, scenario: Scenario | None) -> None:
+        self.spec = None if scenario is None else kinds.as_spec(scenario)
+
+    @property
+    def system(self) -> System | None:
+        """The system of any system's run (else ``None``)."""
+        return getattr(self.spec, "system", None)
+
+    @property
+    def seed(self) -> int:
+        """The disturbance seed the run's announcement names (0 if none)."""
+        return int(getattr(self.spec, "seed", 0))
 
     def assume_system(self, system: System, seed: int = 0) -> list[str]:
+        """:meth:`assume` a run of ``system`` with disturbance ``seed``."""
+        return self.assume(kinds.named("system")(system, seed=seed))
+
+    def assume(self, spec: RunSpec) -> list[str]:
         """Read a recording without a run announcement (a plant of one's own publishes no
-        RunInfo) as a run of ``system``: its metrics, figures and report then work as for an
+        RunInfo) as a run of ``spec``: its metrics, figures and report then work as for an
         announced run. Each agent's run is the nonce its states carry if they all carry one
         and the same (the plant's record of the command it applied is then used); returns the
         agents for which they do not (no nonce, or several runs on one key: their commands'
         own account is used instead). A recording that announces its run is left as it is."""
         if self.described:
             return []
-        self.system, self.seed = system, int(seed)
+        self.spec = spec
         unsure = []
         for name, r in self.robots.items():
             nonces = {s.run for s in r.states}
@@ -578,17 +601,11 @@ class RunLog:
         )
 
     def robot_metrics(self, robot: str) -> dict:
-        if self.system is not None:
-            return self.system_run(robot).metrics()
-        if self.scenario is None:
-            raise RecordingError("the recording has no run info: its scenario is unknown")
-        met = compute_metrics(
-            self.run_arrays(robot),
-            e_max=self.scenario.E_half,
-            v_max=self.scenario.robot.v_track_max,
-        )
-        met["scenario"] = self.scenario.name
-        return met
+        """The metrics of one agent, as its run's kind computes them from the plant's record
+        (:meth:`~tubempc.loop.spec.RunSpec.recording_metrics`)."""
+        if self.spec is None:
+            raise RecordingError("the recording has no run info: what it ran is unknown")
+        return self.spec.recording_metrics(self, robot)
 
     def metrics(self) -> dict:
         """For one robot the keys of ``simulate --json``; for several a ``robots`` map."""
@@ -717,6 +734,9 @@ class RunLog:
         return {
             "recording": self.recording_summary(),
             "run": {
+                "kind": self.spec.kind if self.spec is not None else None,
+                "noun": self.spec.noun if self.spec is not None else "scenario",
+                "name": self.spec.name if self.spec is not None else None,
                 "scenario": self.scenario.name if self.scenario is not None else None,
                 "system": self.system.name if self.system is not None else None,
                 "controller": self.controller,
@@ -770,18 +790,21 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     counts: dict[str, int] = {}
     controller, horizon = "unknown", 0
     reports: list[ReadReport] = []
+    kinds.load()  # every kind's messages known before any is read
+    roles = {cls: role for role, classes in m.AGENT_TYPES.items() for cls in classes}
     for part in paths:
         it = read_decoded(part)
         for topic, log_ns, _pub_ns, msg in it:
             kind = type(msg).__name__
             counts[kind] = counts.get(kind, 0) + 1
             streams.setdefault(topic, []).append((log_ns, msg.seq, _fingerprint(msg)))
-            if isinstance(msg, _AGENT_MESSAGES):
+            role = roles.get(type(msg))
+            if role is not None:  # a per-agent message: of any kind, by its role
                 r = robots.setdefault(msg.robot, RobotLog(msg.robot))
-                if isinstance(msg, (m.State, m.SystemState)):
+                if role == "state":
                     r.states.append(msg)
                     r.state_log_ns.append(log_ns)
-                elif isinstance(msg, (m.Command, m.SystemCommand)):
+                elif role == "cmd":
                     r.commands.append(msg)
                     r.command_log_ns.append(log_ns)
                 else:
@@ -804,27 +827,16 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     run_info = _verified_run_info(run_infos, robots)
     for r in robots.values():
         r.run = run_info.run if run_info is not None else ""
-    scenario = system = None
-    seed = 0
-    if run_info is not None and "system" in run_info.scenario:  # any system's run
-        from ..systems.portable import from_portable
-
+    spec = None
+    if run_info is not None:
         try:
-            system = from_portable(run_info.scenario["system"])
-            seed = int(run_info.scenario.get("seed", 0))
-        except (ScenarioError, TypeError, ValueError):
-            system = None
-    elif run_info is not None:
-        try:
-            scenario = scenario_from_dict(dict(run_info.scenario))
-        except ScenarioError:
-            scenario = None
+            spec = kinds.from_run_info(run_info)
+        except (TubeMPCError, TypeError, ValueError, KeyError):
+            spec = None  # an announcement this version cannot read: metrics need one
     return RunLog(
-        system=system,
-        seed=seed,
         path=str(paths[0]),
         report=RunReport.from_parts(reports),
-        scenario=scenario,
+        spec=spec,
         run_info=run_info,
         robots=robots,
         events=events,
@@ -837,9 +849,6 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         run_infos=run_infos,
         publishers={t: publisher_streams(v) for t, v in streams.items()},
     )
-
-
-_AGENT_MESSAGES = (m.State, m.Command, m.Diagnostics, m.SystemState, m.SystemCommand)
 
 
 def _fingerprint(msg: m.Message) -> bytes:

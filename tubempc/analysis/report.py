@@ -26,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import kinds
 from ..errors import ScenarioError
+from ..loop.spec import RunSpec
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import build_reference
 from ..wire.keys import robot_order
@@ -139,7 +141,7 @@ def _reference(run: RunLog):
 
 
 def _title(run: RunLog, what: str) -> str:
-    name = run.scenario.name if run.scenario is not None else "unknown scenario"
+    name = run.spec.name if run.spec is not None else "unknown run"
     n = f", N = {run.horizon}" if run.horizon else ""
     return f"{what} — '{name}', {run.controller}{n}"
 
@@ -636,12 +638,19 @@ FIGURES = (
 )  # fmt: skip
 
 
-def render_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
-    """Every figure as ``(stem, title, caption, PNG bytes)``. A figure that cannot be drawn
-    from this recording is replaced by a note (it must not cost the rest of the report).
-    A system's recording gets the system's figures (:func:`system_figures`)."""
-    if run.system is not None:
-        return system_figures(run)
+def render_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]]:
+    """Every figure as ``(stem, title, caption, PNG bytes)``, as the run's kind draws them
+    (:meth:`~tubempc.loop.spec.RunSpec.figures`; ``design``: the run's artefact, if at hand).
+    A recording that does not say what it ran gets the robot's figures, each one that cannot
+    be drawn replaced by a note."""
+    if run.spec is not None:
+        return run.spec.figures(run, design)
+    return robot_figures(run)
+
+
+def robot_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
+    """The robot's figures (:data:`FIGURES`). A figure that cannot be drawn from this
+    recording is replaced by a note (it must not cost the rest of the report)."""
     out = []
     for stem, title, func, caption in FIGURES:
         try:
@@ -689,7 +698,7 @@ def figures(run: RunLog, out_dir, design=None) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    made = system_figures(run, design) if run.system is not None else render_figures(run)
+    made = render_figures(run, design)
     for stem, _t, _c, png in made:
         p = out / f"report_{stem}.png"
         p.write_bytes(png)
@@ -739,42 +748,11 @@ def _metric_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     robots = {r: robots[r] for r in sorted(robots, key=robot_order)}
     head = ["metric", *robots]
 
-    def row(name, get):
-        return [name, *[get(m) for m in robots.values()]]
-
-    if "system" in next(iter(robots.values())):  # any system's metrics
-        def vec(v):
-            return ", ".join(f"{x:.4g}" for x in v)
-
-        return head, [
-            row("system", lambda m: str(m["system"])),
-            row("steps", lambda m: str(m["steps"])),
-            row("max |x − x_ref|", lambda m: vec(m["max_abs_state"])),
-            row("max |u − u_ref|", lambda m: vec(m["max_abs_input"])),
-            row("violations: state / input / any", lambda m: "{state} / {input} / {any}"
-                .format(**m["constraint_violations"])),
-            row("infeasible QPs", lambda m: str(m["infeasible_steps"])),
-            row("fallback steps", lambda m: str(m["fallback_steps"])),
-            row("step time median / p99 / max [ms]", lambda m: "{:.3f} / {:.3f} / {:.3f}".format(
-                m["step_time_ms"]["median"], m["step_time_ms"]["p99"], m["step_time_ms"]["max"])),
-        ]  # fmt: skip
-    rows = [
-        row("steps", lambda m: str(m["steps"])),
-        row("distance [m]", lambda m: _f(m["distance_m"], 2)),
-        row("max |e_x| [m]", lambda m: _f(m["max_abs_error"]["longitudinal_m"], 4)),
-        row("max |e_y| [m]", lambda m: _f(m["max_abs_error"]["lateral_m"], 4)),
-        row("max |e_θ| [deg]", lambda m: _f(m["max_abs_error"]["orientation_deg"], 3)),
-        row("rms e_x [m]", lambda m: _f(m["rms_error"]["longitudinal_m"], 4)),
-        row("rms e_y [m]", lambda m: _f(m["rms_error"]["lateral_m"], 4)),
-        row("rms e_θ [deg]", lambda m: _f(m["rms_error"]["orientation_deg"], 3)),
-        row("violations: state / track / any", lambda m: "{state} / {track_velocity} / {any}"
-            .format(**m["constraint_violations"])),  # fmt: skip
-        row("infeasible QPs", lambda m: str(m["infeasible_steps"])),
-        row("fallback steps", lambda m: str(m["fallback_steps"])),
-        row("step time median / p99 / max [ms]", lambda m: "{:.3f} / {:.3f} / {:.3f}".format(
-            m["step_time_ms"]["median"], m["step_time_ms"]["p99"], m["step_time_ms"]["max"])),
-    ]  # fmt: skip
-    return head, rows
+    kind = (summary.get("run") or {}).get("kind")
+    rows_of = kinds.named(kind).metric_rows if kind else RunSpec.metric_rows
+    per = {r: dict(rows_of(mm)) for r, mm in robots.items()}
+    labels = [label for label, _ in rows_of(next(iter(robots.values())))]
+    return head, [[label, *[p.get(label, "–") for p in per.values()]] for label in labels]
 
 
 def _pct(d: dict, digits: int = 3) -> str:
@@ -845,8 +823,7 @@ def _run_rows(summary: dict) -> list[list[str]]:
     run = summary["run"]
     ev = summary["events"]
     return [
-        ["system", str(run["system"])] if run.get("system") else
-        ["scenario", str(run["scenario"] or "unknown (no run info)")],
+        [run.get("noun") or "scenario", str(run.get("name") or "unknown (no run info)")],
         ["controller / horizon", f"{run['controller']} / N = {run['horizon']}"],
         ["clock", str(run["clock"] or "–")],
         ["robots", ", ".join(run["robots"]) or "–"],
@@ -964,13 +941,14 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
     summary = summary if summary is not None else run.summary()
     e = html.escape
     rec, info = summary["recording"], summary["run"]
-    name = info["scenario"] or "unknown scenario"
+    name = info.get("name") or "unknown"
+    noun = info.get("noun") or "scenario"
     created = run.report.metadata.get("tubempc.recording", {}).get("created_ns", "")
     when = ""
     if created.isdigit():
         when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(int(created) / 1e9))
     body = [
-        f"<h1>Run report — scenario '{e(name)}', {e(info['controller'])}"
+        f"<h1>Run report — {e(noun)} '{e(name)}', {e(info['controller'])}"
         f"{', N = ' + str(info['horizon']) if info['horizon'] else ''}</h1>",
         f'<p class="sub">{e(Path(rec["path"]).name)} · {len(summary["per_robot"])} robot(s) · '
         f"clock {e(str(info['clock'] or '–'))} · {rec['duration_s']:.1f} s recorded"

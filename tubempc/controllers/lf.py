@@ -84,5 +84,6 @@ class LinearFeedbackController:
             e=e,
             status="ok",
             step_time_s=time.perf_counter() - start,
-            diag={"k1": k1, "k2": k2, "k3": k3},
+            # no tube, no nominal state: the diagnostics carry a zero error state
+            diag={"k1": k1, "k2": k2, "k3": k3, "nominal_state": np.zeros(3)},
         )

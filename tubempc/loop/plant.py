@@ -26,7 +26,6 @@ import numpy as np
 
 from ..wire import keys
 from ..wire import messages as m
-from .spec import RunSpec
 
 __all__ = ["CommandInbox", "CommandPolicy", "Decision"]
 
@@ -160,7 +159,7 @@ class CommandPolicy:
         if cmd is not None:
             self.missed[robot] = 0
             self.stopped[robot] = False
-            return Decision("apply", RunSpec.input_of(cmd))
+            return Decision("apply", np.asarray(cmd.input, float))
         self.missed[robot] += 1
         n = self.missed[robot]
         if self.clock == "realtime" and n < self.watchdog_periods and not self.stopped[robot]:

@@ -75,9 +75,6 @@ class ControllerStats:
     design_source: str = ""
 
 
-# without a tube (the robot's LF controller) the robot's diagnostics carry a zero error state
-_NO_NOMINAL = {m.State: np.zeros(3), m.SystemState: np.empty(0)}
-
 
 @dataclass(frozen=True, slots=True)
 class Step:
@@ -222,8 +219,7 @@ class ControllerSession:
             tube_support=np.asarray(d.get("tube_support", []), float),
             tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
             tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
-            nominal_state=np.asarray(d.get("nominal_state", _NO_NOMINAL[type(step.state)]),
-                                     float).ravel(),
+            nominal_state=np.asarray(d.get("nominal_state", ()), float).ravel(),
             nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
         )
 

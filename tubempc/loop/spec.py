@@ -1,40 +1,52 @@
-"""What a run is about, for every floor of the loop: the robot of a scenario, or any system.
+"""What a run is about, for every floor of the loop: the protocol of a kind of run.
 
-A :class:`RunSpec` answers what the controller session, the plant, the design service and the
-analysis ask of a run: its messages (:class:`~tubempc.wire.messages.State` /
-:class:`~tubempc.wire.messages.Command` for the robot,
-:class:`~tubempc.wire.messages.SystemState` / :class:`~tubempc.wire.messages.SystemCommand` for a
-system), its design problem, its controllers, the
-observation a state gives, the command message of an answer, its plants, and the description a
-run's announcement carries (:meth:`RunSpec.describe`, read back by :func:`spec_from_run_info`).
+A :class:`RunSpec` answers what the controller session, the plant, the design service, replay
+and the analysis ask of a run: its messages (a state type and a command type of
+:mod:`tubempc.wire.messages`), its design problem, its controllers, the observation a state
+gives, the command message of an answer, its plants, the description a run's announcement
+carries (:meth:`RunSpec.describe`, read back by :func:`tubempc.kinds.from_description`), and
+how a rerun's command compares with a recorded one.
 
-- :class:`RobotSpec` is the paper's tracked robot on a :class:`~tubempc.scenario.Scenario`
-  (the reference over the horizon, slip, the track set-points);
-- :class:`SystemSpec` is a :class:`~tubempc.systems.System` (the measured ``x`` and ``theta``,
-  the input ``u``).
+The kinds are plug-ins (:mod:`tubempc.kinds`): the paper's robot
+(:class:`tubempc.kinds.robot.RobotSpec`) and any LTV system
+(:class:`tubempc.kinds.system.SystemSpec`) are two of them, each a package that subclasses
+:class:`RunSpec` and registers itself; nothing outside a kind's package branches on the kind.
 """
 
 from __future__ import annotations
 
+import importlib
+import warnings
+
 import numpy as np
 
+from ..artefact import cached_design
 from ..errors import MessageError
 from ..wire import messages as m
 
-__all__ = [
-    "RunSpec",
-    "RobotSpec",
-    "SystemSpec",
-    "as_spec",
-    "spec_from_description",
-    "spec_from_run_info",
-]
+__all__ = ["RunSpec"]
 
 
 class RunSpec:
-    """The interface (see the module docstring); :class:`RobotSpec` and :class:`SystemSpec`."""
+    """The protocol of a kind of run (see the module docstring).
+
+    Class attributes a kind sets: ``kind`` (its registry name), ``noun`` (what a run of it is
+    about, in messages: "scenario", "system"), ``agent_prefix`` (the ids of a fleet's agents:
+    ``r0, r1, ...``), ``controllers`` (the controllers it can run, the first the default),
+    ``state_type`` / ``command_type`` (its wire messages), ``fallback`` (it claims the
+    descriptions no other kind claims), ``batch_columns`` (a fleet's burst is stepped column
+    by column, :class:`tubempc.controllers.fleet.FleetStepper`), ``foxglove_scene`` (its
+    export and live viewer draw a 3-D scene). An instance knows ``name``,
+    ``Ts``, ``horizon`` and ``steps``.
+    """
 
     kind: str = ""
+    noun: str = "run"
+    agent_prefix: str = "a"
+    controllers: tuple[str, ...] = ("online",)
+    fallback: bool = False
+    batch_columns: bool = False
+    foxglove_scene: bool = False
     state_type: type[m.Message]
     command_type: type[m.Message]
 
@@ -44,12 +56,50 @@ class RunSpec:
     steps: int
     """Control steps of the run (the reference has ``steps + 1`` samples)."""
 
+    # ------------------------------------------------------------------ what it is built of
+    @classmethod
+    def claims(cls, doc: dict) -> bool:
+        """Is ``doc`` (a run's description) this kind's? By default: its ``kind`` key."""
+        return doc.get("kind") == cls.kind
+
+    @classmethod
+    def from_description(cls, doc: dict) -> RunSpec:
+        """The spec of a description this kind claims."""
+        raise NotImplementedError
+
+    @classmethod
+    def of(cls, what) -> RunSpec | None:
+        """The spec of an object this kind is built from (a scenario, a system), else None."""
+        return None
+
+    def describe(self) -> dict:
+        """The run's description, JSON-able (``RunInfo.scenario``): all another process
+        needs to know the run."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ design, controllers
     def design_problem(self):
         raise NotImplementedError
+
+    def design(self, cache_dir=None):
+        """``(artefact, from_cache)``: the run's design, cached by its problem's hash."""
+        return cached_design(self.design_problem(), cache_dir)
+
+    def needs_design(self, controller: str) -> bool:
+        """Does ``controller`` need the design artefact?"""
+        return True
+
+    def check_controller(self, controller: str) -> None:
+        """Raise ``ValueError`` for a controller this kind does not run."""
+        if controller not in self.controllers:
+            raise ValueError(
+                f"a {self.noun} runs {' or '.join(self.controllers)}, not {controller!r}"
+            )
 
     def make_controller(self, controller: str, artefact):
         raise NotImplementedError
 
+    # ------------------------------------------------------------------ the loop
     def check_state(self, st) -> None:
         """Raise :class:`MessageError` for a state this run cannot answer (beyond the
         message's own checks: the system's sizes, the reference's length)."""
@@ -64,254 +114,79 @@ class RunSpec:
 
     @staticmethod
     def input_of(cmd) -> np.ndarray:
-        """The input a plant applies for a command: the robot's set-points ``V``, a
-        system's ``u``."""
-        return np.asarray(cmd.V if isinstance(cmd, m.Command) else cmd.u, float)
+        """The input a plant applies for a command (its message's ``input``: the robot's
+        set-points ``V``, a system's ``u``)."""
+        return np.asarray(cmd.input, float)
 
-    def describe(self) -> dict:
+    def compare(self, again, recorded, answer) -> dict[str, float]:
+        """How far a rerun's command (``again``, from the controller's ``answer``) is from the
+        recorded one: the largest absolute difference per quantity (``replay --check``).
+        By default the input; inputs of different sizes differ infinitely."""
+        a, b = self.input_of(again), self.input_of(recorded)
+        return {"u": float(np.max(np.abs(a - b))) if a.shape == b.shape else float("inf")}
+
+    def make_plant(self, index: int = 0):
         raise NotImplementedError
 
+    # ------------------------------------------------------------------ the analysis
+    def recording_metrics(self, run, agent: str) -> dict:
+        """The metrics of one agent of a recorded run (``run``: a
+        :class:`tubempc.analysis.load.RunLog`), from the plant's own record."""
+        raise NotImplementedError
 
-class RobotSpec(RunSpec):
-    """The tracked robot of ``scenario`` (the paper's example)."""
+    def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
+        """The report's figures of a recorded run: ``(stem, title, caption, PNG bytes)``
+        each (``design``: the run's artefact, if at hand). None by default."""
+        return []
 
-    kind = "robot"
-    state_type = m.State
-    command_type = m.Command
+    def agents_text(self, n: int) -> str:
+        """How a log line names ``n`` agents of this run."""
+        return f"{n} agent(s) of {self.name}"
 
-    def __init__(self, scenario):
-        from ..scenario import build_reference
+    @classmethod
+    def metric_rows(cls, metrics: dict) -> list[tuple[str, str]]:
+        """The report's table of one agent's metrics: ``(label, value)`` rows. By default
+        every number, and every number of a nested map as ``outer.inner``."""
+        rows = []
+        for key, value in metrics.items():
+            items = value.items() if isinstance(value, dict) else [("", value)]
+            for sub, v in items:
+                if isinstance(v, (bool, int, float, str)):
+                    label = f"{key}.{sub}" if sub else key
+                    rows.append((label, f"{v:.4g}" if isinstance(v, float) else str(v)))
+        return rows
 
-        self.scenario = scenario
-        self.name = scenario.name
-        self.Ts = scenario.robot.Ts
-        self.horizon = scenario.horizon
-        self.ref = build_reference(scenario)
-        self.steps = len(self.ref) - 1
-
-    def design_problem(self):
-        from ..robot.design import design_problem
-
-        return design_problem(self.scenario)
-
-    def make_controller(self, controller: str, artefact):
-        from ..controllers import make_controller
-
-        return make_controller(controller, self.scenario, artefact)
-
-    def observation(self, st: m.State, horizon: int):
-        from ..controllers.base import Observation
-
-        return Observation(
-            k=st.k,
-            t=st.t,
-            pose=st.pose,
-            slip_measured=st.slip_measured,
-            ref=self.ref.window(st.ref_index, horizon),
-        )
-
-    def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.Command:
-        V = np.asarray(answer.V, float)
-        if not np.all(np.isfinite(V)):
-            raise FloatingPointError("non-finite command")
-        return m.Command(
-            robot=robot,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            k=st.k,
-            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
-            u=answer.u,
-            e=answer.e,
-            status=answer.status,
-            step_time_ms=answer.step_time_s * 1e3,
-            design_hash=design_hash,
-            run=st.run,
-        )
-
-    def make_plant(self, index: int = 0):
-        from ..sim import Plant
-
-        return Plant(self.scenario, robot_index=index)
-
-    def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k) -> m.State:
-        """The state the plant publishes (measured now; a ``done`` state: the last pose)."""
-        if status != "done":
-            pose_m, slip_m = plant.measure()
-        else:
-            pose_m, slip_m = plant.pose, plant.slip.at(plant.k - 1)
-        return m.State(
-            robot=robot,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            k=plant.k,
-            t=plant.k * self.Ts,
-            pose=np.asarray(pose_m, float),
-            slip_measured=np.clip(slip_m, 0.0, 0.999),
-            V_applied=plant.V_applied,
-            status=status,
-            run=run,
-            applied=applied,
-            ref_k=ref_k,
-        )
-
-    @staticmethod
-    def held_input(plant) -> np.ndarray:
-        """What a plant holds without a command: the set-points it applied last."""
-        return plant.V_applied
-
-    @staticmethod
-    def safe_input(plant, ref_k: int) -> np.ndarray:
-        """The input of a safe stop: the tracks at rest."""
-        return np.zeros(2)
-
-    def describe(self) -> dict:
-        """The scenario's map, carrying its trajectory CSV's content (a controller or an
-        analysis on another machine needs no file of the plant's)."""
-        return self.scenario.self_contained().to_dict()
+    @classmethod
+    def summary_lines(cls, metrics: dict[str, dict]) -> list[str]:
+        """The demo's summary of each agent's metrics (:meth:`recording_metrics`); by
+        default its steps and, where the metrics have them, violations and infeasible steps."""
+        out = []
+        for agent, mm in metrics.items():
+            parts = [f"{agent}: {mm.get('steps', '?')} steps"]
+            if isinstance(mm.get("constraint_violations"), dict):
+                parts.append(f"violations {mm['constraint_violations'].get('any', '?')}")
+            if "infeasible_steps" in mm:
+                parts.append(f"infeasible {mm['infeasible_steps']}")
+            out.append(", ".join(parts))
+        return out
 
 
-class SystemSpec(RunSpec):
-    """Any :class:`~tubempc.systems.System`, for a run of ``steps`` steps (the system's own
-    by default) with horizon ``horizon``."""
-
-    kind = "system"
-    state_type = m.SystemState
-    command_type = m.SystemCommand
-
-    def __init__(self, system, *, steps: int | None = None, horizon: int | None = None,
-                 seed: int = 0):  # fmt: skip
-        self.system = S = system.for_run(steps, horizon)
-        self.name = S.name
-        self.Ts = S.Ts
-        self.horizon = S.horizon
-        self.steps = S.steps
-        self.seed = int(seed)
-
-    def design_problem(self):
-        return self.system.design_problem()
-
-    def make_controller(self, controller: str, artefact):
-        from ..controllers.system import SystemController
-
-        if controller != "online":
-            raise ValueError(f"a system runs the online tube MPC, not {controller!r}")
-        if artefact is None:
-            raise ValueError("the online tube MPC needs a design artefact")
-        return SystemController(self.system, artefact, self.horizon)
-
-    def check_state(self, st: m.SystemState) -> None:
-        super().check_state(st)
-        S = self.system
-        if st.x.shape != (S.n,):
-            raise MessageError(f"must have shape ({S.n},) for {S.name}, got {st.x.shape}", "x")
-        if st.theta.shape != (S.p,):
-            raise MessageError(
-                f"must have shape ({S.p},) for {S.name}, got {st.theta.shape}", "theta"
-            )
-        if st.theta_preview.size not in (0, self.horizon * S.p):
-            raise MessageError(
-                f"must have {self.horizon * S.p} elements (N x p) or none, got "
-                f"{st.theta_preview.size}", "theta_preview",
-            )  # fmt: skip
-
-    def observation(self, st: m.SystemState, horizon: int):
-        from ..controllers.system import SystemObservation
-
-        return SystemObservation(
-            k=st.k,
-            x=st.x,
-            theta=st.theta,
-            preview=st.theta_preview if st.theta_preview.size else None,
-            ref_k=st.ref_index,
-        )
-
-    def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.SystemCommand:
-        u = np.asarray(answer.u, float)
-        if not np.all(np.isfinite(u)):
-            raise FloatingPointError("non-finite command")
-        return m.SystemCommand(
-            robot=robot,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            k=st.k,
-            u=u,
-            status=answer.status,
-            step_time_ms=answer.step_time_s * 1e3,
-            design_hash=design_hash,
-            run=st.run,
-        )
-
-    def make_plant(self, index: int = 0):
-        from ..systems.plant import SystemPlant
-
-        return SystemPlant(self.system, seed=self.seed, index=index)
-
-    def state_message(self, plant, robot, seq, stamp_ns, status, run, applied,
-                      ref_k) -> m.SystemState:  # fmt: skip
-        """The state the plant publishes (measured exactly)."""
-        x, theta = plant.measure()
-        return m.SystemState(
-            robot=robot,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            k=plant.k,
-            t=plant.k * self.Ts,
-            x=x,
-            theta=theta,
-            u_applied=plant.u_applied,
-            status=status,
-            run=run,
-            applied=applied,
-            ref_k=ref_k,
-        )
-
-    @staticmethod
-    def held_input(plant) -> np.ndarray:
-        """What a plant holds without a command: the input it applied last (before the
-        first, the safe input)."""
-        return plant.u_applied if plant.u_applied.size else plant.safe_input()
-
-    @staticmethod
-    def safe_input(plant, ref_k: int) -> np.ndarray:
-        """The input of a safe stop: the reference input (zero without a reference)."""
-        return plant.safe_input(ref_k)
-
-    def describe(self) -> dict:
-        from ..systems.portable import to_portable
-
-        return {"system": to_portable(self.system), "seed": self.seed}
+_MOVED = {
+    "RobotSpec": "tubempc.kinds.robot",
+    "SystemSpec": "tubempc.kinds.system",
+    "as_spec": "tubempc.kinds",
+    "spec_from_description": ("tubempc.kinds", "from_description"),
+    "spec_from_run_info": ("tubempc.kinds", "from_run_info"),
+}
 
 
-def spec_from_description(doc: dict) -> RunSpec:
-    """The spec of a run's description (:meth:`RunSpec.describe`): a system's
-    ``{"system": ..., "seed": ...}``, or a robot scenario's map."""
-    if not isinstance(doc, dict):
-        raise MessageError(f"must be a map, got {type(doc).__name__}", field="scenario")
-    if "system" in doc:
-        from ..systems.portable import from_portable
-
-        system = from_portable(doc["system"])
-        return SystemSpec(system, seed=int(doc.get("seed", 0)))
-    from ..scenario import scenario_from_dict
-
-    return RobotSpec(scenario_from_dict(doc))
-
-
-def spec_from_run_info(info: m.RunInfo) -> RunSpec:
-    """The spec a :class:`~tubempc.wire.messages.RunInfo` announces."""
-    return spec_from_description(info.scenario)
-
-
-def as_spec(what) -> RunSpec:
-    """A :class:`RunSpec` of a spec, a :class:`~tubempc.scenario.Scenario` or a
-    :class:`~tubempc.systems.System`."""
-    if isinstance(what, RunSpec):
-        return what
-    from ..scenario import Scenario
-    from ..systems.description import System
-
-    if isinstance(what, Scenario):
-        return RobotSpec(what)
-    if isinstance(what, System):
-        return SystemSpec(what)
-    raise TypeError(f"expected a scenario, a system or a RunSpec, got {type(what).__name__}")
+def __getattr__(name: str):
+    """The names that moved to :mod:`tubempc.kinds`, for a release, with a warning."""
+    where = _MOVED.get(name)
+    if where is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module, attr = where if isinstance(where, tuple) else (where, name)
+    warnings.warn(
+        f"tubempc.loop.spec.{name} moved to {module}.{attr}", DeprecationWarning, stacklevel=2
+    )
+    return getattr(importlib.import_module(module), attr)

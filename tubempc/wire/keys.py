@@ -65,13 +65,6 @@ KINDS = (*ROBOT_KINDS, "design", "design_info", "events", "run_info", "alive", "
 
 _PREFIX_RE = re.compile(r"[A-Za-z0-9_-]{1,63}")
 
-_TYPES_OF_KIND: dict[str, tuple[type[m.Message], ...]] = {
-    # per-agent keys: the robot's messages, or the generic ones of any system
-    "state": (m.State, m.SystemState),
-    "cmd": (m.Command, m.SystemCommand),
-    "diag": (m.Diagnostics,),
-}
-
 _TYPE_OF_KIND: dict[str, type[m.Message] | None] = {
     "state": m.State,
     "cmd": m.Command,
@@ -235,7 +228,7 @@ def message_types_for_key(key: str) -> tuple[type[m.Message], ...]:
     :class:`~tubempc.wire.messages.SystemState` (``cmd`` likewise); other keys one class, or none
     (``()``). :class:`MessageError` for a key outside the tubempc key space."""
     kind = kind_of(key)
-    if kind in _TYPES_OF_KIND:
-        return _TYPES_OF_KIND[kind]
+    if kind in m.AGENT_TYPES:  # per-agent keys: the robot's, any system's, a kind's own
+        return tuple(m.AGENT_TYPES[kind])
     cls = _TYPE_OF_KIND[kind]
     return () if cls is None else (cls,)

@@ -56,6 +56,8 @@ __all__ = [
     "RunInfo",
     "Heartbeat",
     "MESSAGE_TYPES",
+    "AGENT_TYPES",
+    "register",
     "encode",
     "decode",
     "peek_type",
@@ -315,6 +317,11 @@ class Command(Message, tag="tubempc.Command", kw_only=True):
     design_hash: _hash("content hash of the design artefact")
     run: _hash("the run nonce of the state answered; v2") | UnsetType = UNSET
 
+    @property
+    def input(self) -> np.ndarray:
+        """What a plant applies: the set-points ``V``."""
+        return self.V
+
 
 class SystemState(Message, tag="tubempc.SystemState", kw_only=True):
     """The state of one agent of any system at step k (published by its plant).
@@ -378,6 +385,11 @@ class SystemCommand(Message, tag="tubempc.SystemCommand", kw_only=True):
     step_time_ms: Annotated[_Ms, Meta(description="controller step time [ms]")]
     design_hash: _hash("content hash of the design artefact")
     run: _hash("the nonce of the state this command answers") | UnsetType = UNSET
+
+    @property
+    def input(self) -> np.ndarray:
+        """What a plant applies: ``u``."""
+        return self.u
 
 
 class Diagnostics(Message, tag="tubempc.Diagnostics", kw_only=True):
@@ -613,7 +625,52 @@ def _spec(cls: type) -> _Spec:
         return spec
 
 
-_UNION = msgspec.msgpack.Decoder(Union[tuple(MESSAGE_TYPES.values())])  # noqa: UP007
+AGENT_TYPES: dict[str, list[type[Message]]] = {
+    "state": [State, SystemState],
+    "cmd": [Command, SystemCommand],
+    "diag": [Diagnostics],
+}
+"""The message classes a per-agent key ``tubempc/<agent>/<role>`` may carry, per role: the
+robot's, any system's, and those of the kinds registered since (:func:`register`)."""
+
+
+def _union() -> msgspec.msgpack.Decoder:
+    return msgspec.msgpack.Decoder(Union[tuple(MESSAGE_TYPES.values())])  # noqa: UP007
+
+
+_UNION = _union()
+
+
+def register(cls: type[Message], role: str | None = None) -> type[Message]:
+    """Make a kind's own message class known to :func:`decode` (and, with ``role`` "state",
+    "cmd" or "diag", to the per-agent keys of that role). ``cls`` is a :class:`Message`
+    subclass with its own ``SCHEMA`` and ``tag``; registering it again changes nothing."""
+    global _UNION
+    if not (isinstance(cls, type) and issubclass(cls, Message)) or not cls.SCHEMA:
+        raise MessageError(f"not a message class with a SCHEMA: {cls!r}", field=_TAG)
+    if cls.__struct_config__.tag != cls.SCHEMA:
+        raise MessageError(f"{cls.__name__}: its tag must be its SCHEMA {cls.SCHEMA!r}",
+                           field=_TAG)  # fmt: skip
+    plain = [f.name for f in msgspec.structs.fields(cls) if f.name != _VERSION and (
+        f.default is not msgspec.NODEFAULT or f.default_factory is not msgspec.NODEFAULT
+    ) and not (f.default is UNSET and f.name in _DEFAULTS)]  # fmt: skip
+    if plain:  # a default would hide a key left out or given twice (see _admit)
+        raise MessageError(
+            f"{cls.__name__}: every field must be required (or default to UNSET with a value "
+            f"in the wire's defaults), not {plain[0]!r}", field=plain[0],
+        )  # fmt: skip
+    known = MESSAGE_TYPES.get(cls.SCHEMA)
+    if known is not None and known is not cls:
+        raise MessageError(f"{cls.SCHEMA} is already another class's", field=_TAG)
+    if known is None:
+        MESSAGE_TYPES[cls.SCHEMA] = cls
+        _UNION = _union()
+    if role is not None:
+        if role not in AGENT_TYPES:
+            raise ValueError(f"role must be one of {sorted(AGENT_TYPES)}, not {role!r}")
+        if cls not in AGENT_TYPES[role]:
+            AGENT_TYPES[role].append(cls)
+    return cls
 
 
 # --------------------------------------------------------------------------------------------

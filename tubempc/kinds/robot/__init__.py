@@ -1,0 +1,214 @@
+"""The paper's tracked robot under slip as a kind of run: a :class:`RobotSpec` of a
+:class:`~tubempc.scenario.Scenario` (the reference over the horizon, the measured slip, the
+track set-points ``V``), with the paper's three controllers (online and offline tube MPC, the
+linear feedback LF)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ... import kinds
+from ...controllers import NAMES, make_controller
+from ...controllers.base import Observation
+from ...loop.spec import RunSpec
+from ...robot.design import design_problem
+from ...robot.metrics import compute_metrics
+from ...scenario import Scenario, build_reference, scenario_from_dict
+from ...sim import Plant
+from ...wire import messages as m
+
+__all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
+
+SUMMARY_ROBOTS = 12
+"""Up to this many robots the demo's summary has a line per robot, beyond it one fleet line."""
+
+
+@kinds.register
+class RobotSpec(RunSpec):
+    """The tracked robot of ``scenario`` (the paper's example)."""
+
+    kind = "robot"
+    noun = "scenario"
+    agent_prefix = "r"
+    controllers = NAMES
+    fallback = True  # a scenario's map has no marker of its own (recordings of version 1)
+    batch_columns = True  # a fleet's burst is stepped column by column (FleetStepper)
+    foxglove_scene = True
+    state_type = m.State
+    command_type = m.Command
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        self.name = scenario.name
+        self.Ts = scenario.robot.Ts
+        self.horizon = scenario.horizon
+        self.ref = build_reference(scenario)
+        self.steps = len(self.ref) - 1
+
+    # ------------------------------------------------------------------ what it is built of
+    @classmethod
+    def claims(cls, doc: dict) -> bool:
+        return True  # the fallback: any description no other kind claims is a scenario's
+
+    @classmethod
+    def from_description(cls, doc: dict) -> RobotSpec:
+        return cls(scenario_from_dict(doc))
+
+    @classmethod
+    def of(cls, what) -> RobotSpec | None:
+        return cls(what) if isinstance(what, Scenario) else None
+
+    def describe(self) -> dict:
+        """The scenario's map, carrying its trajectory CSV's content (a controller or an
+        analysis on another machine needs no file of the plant's)."""
+        return self.scenario.self_contained().to_dict()
+
+    # ------------------------------------------------------------------ design, controllers
+    def design_problem(self):
+        return design_problem(self.scenario)
+
+    def needs_design(self, controller: str) -> bool:
+        return controller != "lf"
+
+    def make_controller(self, controller: str, artefact):
+        return make_controller(controller, self.scenario, artefact)
+
+    # ------------------------------------------------------------------ the loop
+    def observation(self, st: m.State, horizon: int) -> Observation:
+        return Observation(
+            k=st.k,
+            t=st.t,
+            pose=st.pose,
+            slip_measured=st.slip_measured,
+            ref=self.ref.window(st.ref_index, horizon),
+        )
+
+    def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.Command:
+        V = np.asarray(answer.V, float)
+        if not np.all(np.isfinite(V)):
+            raise FloatingPointError("non-finite command")
+        return m.Command(
+            robot=robot,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            k=st.k,
+            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
+            u=answer.u,
+            e=answer.e,
+            status=answer.status,
+            step_time_ms=answer.step_time_s * 1e3,
+            design_hash=design_hash,
+            run=st.run,
+        )
+
+    def compare(self, again: m.Command, recorded: m.Command, answer) -> dict[str, float]:
+        """The rerun's command against the recorded one: ``V``, ``u`` and ``e``."""
+        return {
+            "V": float(np.max(np.abs(again.V - recorded.V))),
+            "u": float(np.max(np.abs(np.asarray(answer.u, float) - recorded.u))),
+            "e": float(np.max(np.abs(np.asarray(answer.e, float) - recorded.e))),
+        }
+
+    def make_plant(self, index: int = 0) -> Plant:
+        return Plant(self.scenario, robot_index=index)
+
+    def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k) -> m.State:
+        """The state the plant publishes (measured now; a ``done`` state: the last pose)."""
+        if status != "done":
+            pose_m, slip_m = plant.measure()
+        else:
+            pose_m, slip_m = plant.pose, plant.slip.at(plant.k - 1)
+        return m.State(
+            robot=robot,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            k=plant.k,
+            t=plant.k * self.Ts,
+            pose=np.asarray(pose_m, float),
+            slip_measured=np.clip(slip_m, 0.0, 0.999),
+            V_applied=plant.V_applied,
+            status=status,
+            run=run,
+            applied=applied,
+            ref_k=ref_k,
+        )
+
+    @staticmethod
+    def held_input(plant) -> np.ndarray:
+        """What a plant holds without a command: the set-points it applied last."""
+        return plant.V_applied
+
+    @staticmethod
+    def safe_input(plant, ref_k: int) -> np.ndarray:
+        """The input of a safe stop: the tracks at rest."""
+        return np.zeros(2)
+
+    # ------------------------------------------------------------------ the analysis
+    def recording_metrics(self, run, agent: str) -> dict:
+        """The keys of ``simulate --json``, from the plant's record
+        (:meth:`tubempc.analysis.load.RunLog.run_arrays`)."""
+        met = compute_metrics(
+            run.run_arrays(agent), e_max=self.scenario.E_half,
+            v_max=self.scenario.robot.v_track_max,
+        )  # fmt: skip
+        met["scenario"] = self.name
+        return met
+
+    def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
+        # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked
+        from ...analysis.report import robot_figures
+
+        return robot_figures(run)
+
+    def agents_text(self, n: int) -> str:
+        return f"{n} robot(s)"
+
+    @classmethod
+    def metric_rows(cls, metrics: dict) -> list[tuple[str, str]]:
+        """The errors against the reference, the violations, the solver, the step time."""
+        mx, rms = metrics["max_abs_error"], metrics["rms_error"]
+        t = metrics["step_time_ms"]
+        return [
+            ("steps", str(metrics["steps"])),
+            ("distance [m]", f"{metrics['distance_m']:.2f}"),
+            ("max |e_x| [m]", f"{mx['longitudinal_m']:.4f}"),
+            ("max |e_y| [m]", f"{mx['lateral_m']:.4f}"),
+            ("max |e_θ| [deg]", f"{mx['orientation_deg']:.3f}"),
+            ("rms e_x [m]", f"{rms['longitudinal_m']:.4f}"),
+            ("rms e_y [m]", f"{rms['lateral_m']:.4f}"),
+            ("rms e_θ [deg]", f"{rms['orientation_deg']:.3f}"),
+            ("violations: state / track / any",
+             "{state} / {track_velocity} / {any}".format(**metrics["constraint_violations"])),
+            ("infeasible QPs", str(metrics["infeasible_steps"])),
+            ("fallback steps", str(metrics["fallback_steps"])),
+            ("step time median / p99 / max [ms]",
+             f"{t['median']:.3f} / {t['p99']:.3f} / {t['max']:.3f}"),
+        ]  # fmt: skip
+
+    @classmethod
+    def summary_lines(cls, metrics: dict[str, dict]) -> list[str]:
+        """A line per robot, or beyond :data:`SUMMARY_ROBOTS` one fleet line with the robot
+        of each worst error."""
+        if len(metrics) > SUMMARY_ROBOTS:
+            ms = list(metrics.values())
+            worst = []
+            for key, fmt, unit in (("longitudinal_m", ".4f", " m"), ("lateral_m", ".4f", " m"),
+                                   ("orientation_deg", ".3f", "°")):  # fmt: skip
+                r = max(metrics, key=lambda q, key=key: metrics[q]["max_abs_error"][key])
+                worst.append(f"{metrics[r]['max_abs_error'][key]:{fmt}}{unit} ({r})")
+            return [
+                f"{len(metrics)} robots: {ms[0]['controller']} N={ms[0]['horizon']}, "
+                f"{sum(m['steps'] for m in ms)} steps, max |e| {' '.join(worst)}, violations "
+                f"{sum(m['constraint_violations']['any'] for m in ms)}, infeasible "
+                f"{sum(m['infeasible_steps'] for m in ms)} (per robot: metrics.json)"
+            ]
+        lines = []
+        for r, mm in metrics.items():
+            mx = mm["max_abs_error"]
+            lines.append(
+                f"{r}: {mm['controller']} N={mm['horizon']} {mm['steps']} steps, max |e| "
+                f"{mx['longitudinal_m']:.4f} m {mx['lateral_m']:.4f} m "
+                f"{mx['orientation_deg']:.3f}°, violations "
+                f"{mm['constraint_violations']['any']}, infeasible {mm['infeasible_steps']}"
+            )
+        return lines

@@ -1,0 +1,185 @@
+"""Any LTV system of a file as a kind of run: a :class:`SystemSpec` of a
+:class:`~tubempc.systems.System` (the measured ``x`` and ``theta``, the input ``u``), run by
+the online tube MPC."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ... import kinds
+from ...controllers.system import SystemController, SystemObservation
+from ...errors import MessageError
+from ...loop.spec import RunSpec
+from ...systems.description import System
+from ...systems.plant import SystemPlant
+from ...systems.portable import from_portable, to_portable
+from ...wire import messages as m
+
+__all__ = ["SystemSpec"]
+
+
+@kinds.register
+class SystemSpec(RunSpec):
+    """Any :class:`~tubempc.systems.System`, for a run of ``steps`` steps (the system's own
+    by default) with horizon ``horizon``."""
+
+    kind = "system"
+    noun = "system"
+    agent_prefix = "a"
+    controllers = ("online",)
+    state_type = m.SystemState
+    command_type = m.SystemCommand
+
+    def __init__(self, system: System, *, steps: int | None = None, horizon: int | None = None,
+                 seed: int = 0):  # fmt: skip
+        self.system = S = system.for_run(steps, horizon)
+        self.name = S.name
+        self.Ts = S.Ts
+        self.horizon = S.horizon
+        self.steps = S.steps
+        self.seed = int(seed)
+
+    # ------------------------------------------------------------------ what it is built of
+    @classmethod
+    def claims(cls, doc: dict) -> bool:
+        return "system" in doc
+
+    @classmethod
+    def from_description(cls, doc: dict) -> SystemSpec:
+        return cls(from_portable(doc["system"]), seed=int(doc.get("seed", 0)))
+
+    @classmethod
+    def of(cls, what) -> SystemSpec | None:
+        return cls(what) if isinstance(what, System) else None
+
+    def describe(self) -> dict:
+        return {"system": to_portable(self.system), "seed": self.seed}
+
+    # ------------------------------------------------------------------ design, controllers
+    def design_problem(self):
+        return self.system.design_problem()
+
+    def make_controller(self, controller: str, artefact):
+        self.check_controller(controller)
+        if artefact is None:
+            raise ValueError("the online tube MPC needs a design artefact")
+        return SystemController(self.system, artefact, self.horizon)
+
+    # ------------------------------------------------------------------ the loop
+    def check_state(self, st: m.SystemState) -> None:
+        super().check_state(st)
+        S = self.system
+        if st.x.shape != (S.n,):
+            raise MessageError(f"must have shape ({S.n},) for {S.name}, got {st.x.shape}", "x")
+        if st.theta.shape != (S.p,):
+            raise MessageError(
+                f"must have shape ({S.p},) for {S.name}, got {st.theta.shape}", "theta"
+            )
+        if st.theta_preview.size not in (0, self.horizon * S.p):
+            raise MessageError(
+                f"must have {self.horizon * S.p} elements (N x p) or none, got "
+                f"{st.theta_preview.size}", "theta_preview",
+            )  # fmt: skip
+
+    def observation(self, st: m.SystemState, horizon: int) -> SystemObservation:
+        return SystemObservation(
+            k=st.k,
+            x=st.x,
+            theta=st.theta,
+            preview=st.theta_preview if st.theta_preview.size else None,
+            ref_k=st.ref_index,
+        )
+
+    def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.SystemCommand:
+        u = np.asarray(answer.u, float)
+        if not np.all(np.isfinite(u)):
+            raise FloatingPointError("non-finite command")
+        return m.SystemCommand(
+            robot=robot,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            k=st.k,
+            u=u,
+            status=answer.status,
+            step_time_ms=answer.step_time_s * 1e3,
+            design_hash=design_hash,
+            run=st.run,
+        )
+
+    def make_plant(self, index: int = 0) -> SystemPlant:
+        return SystemPlant(self.system, seed=self.seed, index=index)
+
+    def state_message(self, plant, robot, seq, stamp_ns, status, run, applied,
+                      ref_k) -> m.SystemState:  # fmt: skip
+        """The state the plant publishes (measured exactly)."""
+        x, theta = plant.measure()
+        return m.SystemState(
+            robot=robot,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            k=plant.k,
+            t=plant.k * self.Ts,
+            x=x,
+            theta=theta,
+            u_applied=plant.u_applied,
+            status=status,
+            run=run,
+            applied=applied,
+            ref_k=ref_k,
+        )
+
+    @staticmethod
+    def held_input(plant) -> np.ndarray:
+        """What a plant holds without a command: the input it applied last (before the
+        first, the safe input)."""
+        return plant.u_applied if plant.u_applied.size else plant.safe_input()
+
+    @staticmethod
+    def safe_input(plant, ref_k: int) -> np.ndarray:
+        """The input of a safe stop: the reference input (zero without a reference)."""
+        return plant.safe_input(ref_k)
+
+    # ------------------------------------------------------------------ the analysis
+    def recording_metrics(self, run, agent: str) -> dict:
+        """The keys of ``simulate --system --json``, from the plant's record
+        (:meth:`tubempc.analysis.load.RunLog.system_run`)."""
+        return run.system_run(agent).metrics()
+
+    def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
+        # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked
+        from ...analysis.report import system_figures
+
+        return system_figures(run, design)
+
+    @classmethod
+    def metric_rows(cls, metrics: dict) -> list[tuple[str, str]]:
+        """The deviations from the reference, the violations, the solver, the step time."""
+
+        def vec(v):
+            return ", ".join(f"{x:.4g}" for x in v)
+
+        t = metrics["step_time_ms"]
+        return [
+            ("system", str(metrics["system"])),
+            ("steps", str(metrics["steps"])),
+            ("max |x − x_ref|", vec(metrics["max_abs_state"])),
+            ("max |u − u_ref|", vec(metrics["max_abs_input"])),
+            ("violations: state / input / any",
+             "{state} / {input} / {any}".format(**metrics["constraint_violations"])),
+            ("infeasible QPs", str(metrics["infeasible_steps"])),
+            ("fallback steps", str(metrics["fallback_steps"])),
+            ("step time median / p99 / max [ms]",
+             f"{t['median']:.3f} / {t['p99']:.3f} / {t['max']:.3f}"),
+        ]  # fmt: skip
+
+    @classmethod
+    def summary_lines(cls, metrics: dict[str, dict]) -> list[str]:
+        """A line per agent: the system, horizon, steps, largest deviation, violations."""
+        return [
+            f"{'a0' if r == 'r0' else r}: online on {mm['system']} N={mm['horizon']} "
+            f"{mm['steps']} steps, max |x - x_ref| "
+            + ", ".join(f"{v:.4g}" for v in mm["max_abs_state"])
+            + f", violations {mm['constraint_violations']['any']}, infeasible "
+            f"{mm['infeasible_steps']}"
+            for r, mm in metrics.items()
+        ]
