@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 from tubempc import kinds
 from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
+from tubempc.loop.progress import PathProgress
 from tubempc.loop.spec import RunSpec
-from tubempc.progress import PathProgress
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -68,7 +68,7 @@ class PlantStats:
     or applied), each a ``conflict`` Event. None of these is ever applied. ``holds``:
     robot-steps that kept the last set-points (realtime, within the watchdog);
     ``safe_stops``: robot-steps at V = 0 because no valid command came; ``paused_steps``: per
-    robot, the steps its reference waited for it (:mod:`tubempc.progress`: the run is that
+    robot, the steps its reference waited for it (:mod:`tubempc.loop.progress`: the run is that
     much longer)."""
 
     steps: int = 0
@@ -107,7 +107,7 @@ class _PlantRun:
         self.inbox = CommandInbox(names, self.run_nonce, spec.command_type)
         self.policy = CommandPolicy(names, clock, watchdog_periods)
         # Each agent's place along its reference: it pauses while the plant stops it, and
-        # the run lasts until every agent reached its end (tubempc.progress).
+        # the run lasts until every agent reached its end (tubempc.loop.progress).
         self.progress = PathProgress(names, steps)
         self.seqs = {r: 0 for r in names}
         self.applied = {r: "" for r in names}  # digest of the command applied in the last step

@@ -1,11 +1,11 @@
-"""tubempc.admission: the run's own bounds on the step index (pure, no network)."""
+"""tubempc.loop.admission: the run's own bounds on the step index (pure, no network)."""
 
 from __future__ import annotations
 
 import pytest
 
-from tubempc.admission import MAX_STEP_JUMP, StepFilter
 from tubempc.errors import MessageError
+from tubempc.loop.admission import MAX_STEP_JUMP, StepFilter
 
 
 def _answer(f: StepFilter, robot: str, k: int) -> str:
@@ -71,3 +71,16 @@ def test_robots_are_independent_and_forget_starts_afresh():
     assert _answer(f, "r1", 0) == "new"
     f.forget("r0")
     assert f.last("r0") is None and _answer(f, "r0", 0) == "new"
+
+
+@pytest.mark.parametrize("old, new", [("tubempc.admission", "tubempc.loop.admission"),
+                                      ("tubempc.progress", "tubempc.loop.progress")])
+def test_the_moved_modules_still_import_with_a_warning(old, new):
+    import importlib
+    import sys
+
+    sys.modules.pop(old, None)
+    with pytest.warns(DeprecationWarning, match=f"{old} moved to {new}"):
+        moved = importlib.import_module(old)
+    fresh = importlib.import_module(new)
+    assert all(getattr(moved, name) is getattr(fresh, name) for name in fresh.__all__)

@@ -286,7 +286,7 @@ def test_schema_valid_but_absurd_steps_neither_stop_nor_stall_the_controller(tmp
     """A State with k = 2**63 - 1 ended the controller (IndexError in the reference lookup);
     one with k = 10**9 made it skip every real state for the rest of the run. Now each is
     refused as invalid (the schema's bound on k, then the run's own bounds,
-    :class:`tubempc.admission.StepFilter`), counted, and the real states are answered."""
+    :class:`tubempc.loop.admission.StepFilter`), counted, and the real states are answered."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     scenario = load_scenario(str(_scenario_file(tmp_path, 280)))
     cache = tmp_path / "design.json"

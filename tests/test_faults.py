@@ -58,7 +58,7 @@ def _assert_track_limits(states):
 
 def _assert_back_on_path(run, states, steps: int = 59, *, contiguous: bool = True) -> dict:
     """The run ended back on the path after its fault: the last state is "done" at the end of
-    the reference (which waited while the robot was stopped: ``tubempc.progress``), the
+    the reference (which waited while the robot was stopped: ``tubempc.loop.progress``), the
     states' steps have no hole, no state left the state set E, and the tube MPC was feasible
     again within a few steps (at most 3 fallback steps of the applied commands)."""
     assert states[-1].status == "done" and states[-1].ref_k == steps, states[-1]
@@ -566,7 +566,7 @@ def test_command_faults_never_apply_a_stale_command(router, tmp_path):
             time.sleep(0.2)
             ev_sub.undeclare()
     stats = result["stats"]
-    # a stopped robot's reference waits (tubempc.progress): one more step per safe stop
+    # a stopped robot's reference waits (tubempc.loop.progress): one more step per safe stop
     stops = sum(1 for s in states[1:] if s.status == "safe_stop")
     assert [s.k for s in states] == list(range(steps + 1 + stops))
     assert [s.seq for s in states] == list(range(len(states)))  # the plant's sequence holds

@@ -1,8 +1,8 @@
-"""tubempc.progress: the reference waits for a stopped robot (pure, no network)."""
+"""tubempc.loop.progress: the reference waits for a stopped robot (pure, no network)."""
 
 import pytest
 
-from tubempc.progress import PathProgress
+from tubempc.loop.progress import PathProgress
 
 
 def test_without_outages_the_reference_index_is_the_step():

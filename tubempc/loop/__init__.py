@@ -1,5 +1,7 @@
 """The loop's rules in one process: the controller side (:mod:`.session`), the plant side
-(:mod:`.plant`), and when a service reports what it refused (:mod:`.report`)."""
+(:mod:`.plant`), the run's bounds on a step (:mod:`.admission`), the reference that waits for a
+stopped agent (:mod:`.progress`), what a run is (:mod:`.spec`, the protocol of a kind of run),
+and when a service reports what it refused (:mod:`.report`)."""
 
 from .report import RejectionReport
 from .session import ControllerSession, ControllerStats, Step

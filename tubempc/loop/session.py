@@ -12,7 +12,7 @@ observation), steps them (alone or as a batch) and turns each answer into its
 (:meth:`command`, then :meth:`diagnostics`). The rules:
 
 - a payload that does not decode as the run's state, whose robot is not its key's, whose
-  ``k`` is outside the run's bounds (:class:`tubempc.admission.StepFilter`), whose reference
+  ``k`` is outside the run's bounds (:class:`tubempc.loop.admission.StepFilter`), whose reference
   sample is beyond the run's or whose sizes are not the system's
   (:meth:`~tubempc.loop.spec.RunSpec.check_state`) is refused (``invalid_states``,
   ``last_error``);
@@ -35,10 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..admission import StepFilter
-from ..progress import EXTRA_STEPS_FACTOR
 from ..wire import keys
 from ..wire import messages as m
+from .admission import StepFilter
+from .progress import EXTRA_STEPS_FACTOR
 from .spec import RunSpec
 
 __all__ = ["ControllerStats", "Step", "ControllerSession", "Burst"]

@@ -101,7 +101,7 @@ MAX_SET_POINT = 100.0  # |V| sanity bound [m/s]
 INT64_MAX = 2**63 - 1
 MAX_STEP = 2**31 - 1
 """Largest step index ``k`` (68 years at 1 s a step); a run's own bound is tighter
-(:mod:`tubempc.admission`)."""
+(:mod:`tubempc.loop.admission`)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude of a pose, an error, an input or a diagnostic array element (1000 km, 10⁶
 rad): far outside what any tubempc system allows, so that a value up to 1e308 cannot pollute
