@@ -16,7 +16,6 @@ read report.
 
 from __future__ import annotations
 
-import base64
 import csv
 import dataclasses
 import json
@@ -25,14 +24,11 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import MessageError, RecordingError
-from ..wire import messages as m
 from ..wire.recording import (
-    INVALID_SCHEMA,
-    INVALID_TOPIC,
     ReadReport,
-    decode_invalid,
     read_messages,
 )
+from .jsonview import INVALID_JSON_SCHEMA, to_json_object
 from .load import check_recording, topic_matches
 
 __all__ = [
@@ -46,25 +42,6 @@ __all__ = [
 
 JSON_ENCODING = "json"
 JSONSCHEMA = "jsonschema"
-
-INVALID_JSON_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": INVALID_SCHEMA,
-    "description": "A sample the recorder refused, kept for forensics (payload in base64).",
-    "type": "object",
-    "properties": {
-        "_t": {"const": INVALID_SCHEMA},
-        "_v": {"const": m.SCHEMA_VERSION},
-        "key": {"type": "string", "description": "the Zenoh key it arrived on"},
-        "reason": {"type": "string", "description": "why it was refused"},
-        "size": {"type": "integer", "minimum": 0, "description": "original size [bytes]"},
-        "payload_base64": {"type": "string", "description": "the kept bytes, base64"},
-    },
-    "required": ["_t", "_v", "key", "reason", "size", "payload_base64"],
-    "additionalProperties": False,
-}
-"""JSON Schema of the ``/_invalid`` records in an export (the bytes become base64 text)."""
-
 
 @dataclasses.dataclass
 class ExportResult:
@@ -91,25 +68,6 @@ class ExportResult:
             "source_messages": self.source.messages,
             "source_error": self.source.error,
         }
-
-
-def to_json_object(topic: str, data: bytes) -> tuple[str, dict]:
-    """``(schema name, JSON-able payload map)`` of one recorded message.
-
-    Raises :class:`~tubempc.errors.MessageError` if the payload does not decode.
-    """
-    if topic == INVALID_TOPIC:
-        rec = decode_invalid(data)
-        return INVALID_SCHEMA, {
-            "_t": INVALID_SCHEMA,
-            "_v": m.SCHEMA_VERSION,
-            "key": str(rec.get("key", "")),
-            "reason": str(rec.get("reason", "")),
-            "size": int(rec.get("size", 0)),
-            "payload_base64": base64.b64encode(bytes(rec.get("payload", b""))).decode("ascii"),
-        }
-    msg = m.decode(data)
-    return msg.SCHEMA, msg.to_dict()
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -63,6 +63,7 @@ from ..errors import MessageError, ScenarioError
 from ..scenario import Scenario, build_reference, scenario_from_dict
 from ..wire import messages as m
 from ..wire.recording import INVALID_SCHEMA, INVALID_TOPIC
+from .jsonview import INVALID_JSON_SCHEMA, to_json_object
 
 __all__ = [
     "WORLD",
@@ -160,8 +161,6 @@ only when the scenario is known, the tightened set and the tube only for 3-D err
 
 def json_schema_bytes(name: str) -> bytes:
     """The JSON Schema (as bytes) of a JSON channel's schema name."""
-    from .export import INVALID_JSON_SCHEMA
-
     if name == INVALID_SCHEMA:
         schema = INVALID_JSON_SCHEMA
     elif name == BOUNDS_SCHEMA:
@@ -314,8 +313,6 @@ class SceneConverter:
     def convert(self, topic: str, data: bytes, log_time_ns: int) -> list[FoxgloveOut]:
         """The Foxglove messages of one recorded message. Raises
         :class:`~tubempc.errors.MessageError` if the payload does not decode."""
-        from .export import to_json_object
-
         out: list[FoxgloveOut] = []
         self.last = None
         if topic == INVALID_TOPIC:

@@ -21,8 +21,11 @@ bounds the tracking error). Without one, it regulates ``x`` to the origin.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -89,6 +92,10 @@ class System:
     doc, base_dir : the validated TOML structure and the folder its relative paths start from
         (empty for a ``System`` built in code).
     """
+
+    from_doc: ClassVar[Callable | None] = None
+    """The loader of a system file's structure (:func:`tubempc.systems.file.system_from_dict`,
+    which sets it): :meth:`for_run` reads a system's schedule and reference again with it."""
 
     name: str
     Ts: float
@@ -182,15 +189,13 @@ class System:
         evaluated (and checked, with the horizon's range) over all of it; the other fields are
         this system's. A ``System`` built in code (no ``doc``) holds its schedules' last values
         beyond their end."""
-        import dataclasses
-
         steps = self.steps if steps is None else int(steps)
         horizon = self.horizon if horizon is None else int(horizon)
         if (steps, horizon) == (self.steps, self.horizon):
             return self
-        if not self.doc:
+        if not self.doc or System.from_doc is None:
             return dataclasses.replace(self, steps=steps, horizon=horizon)
-        from .file import system_from_dict
+        system_from_dict = System.from_doc
 
         doc = {k: dict(v) if isinstance(v, dict) else v for k, v in self.doc.items()}
         doc.setdefault("simulation", {})["steps"] = steps

@@ -485,3 +485,6 @@ def _from_function(spec: str) -> System:
     if isinstance(out, dict):
         return system_from_dict(out, base_dir=Path.cwd(), default_name=func, origin=spec)
     raise SystemFileError(f"{spec}: expected a System or a dict, got {type(out).__name__}")
+
+
+System.from_doc = staticmethod(system_from_dict)  # System.for_run reads a file's structure again
