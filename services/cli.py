@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -355,10 +356,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        # heavy (the kinds import the design's solvers): once the arguments are parsed
-        from tubempc import kinds
+        if os.environ.get("TUBEMPC_KINDS"):  # kinds of one's own (docs/kinds.md)
+            # heavy (a kind imports the design's solvers): only when plug-ins are named, so a
+            # service of the shipped kinds starts as fast as before
+            from tubempc import kinds
 
-        kinds.load()  # the kinds of run (and their messages), plug-ins named in TUBEMPC_KINDS
+            kinds.load()  # their specs and messages registered before the command runs
         return int(args.func(args) or 0)
     except TubeMPCError as e:
         print(f"tubempc {args.command}: error: {e}", file=sys.stderr)

@@ -195,8 +195,9 @@ def test_robot_batch_commands_equal_single_commands(robot, rng):
             np.testing.assert_allclose(y.V, x.V, atol=1e-7)
             np.testing.assert_allclose(y.e, x.e, atol=1e-15)
             for key in ("tightened_x_b", "tightened_u_b", "tube_support", "tightened_f_b"):
-                np.testing.assert_allclose(y.diag[key], x.diag[key], atol=1e-12)
-            assert y.diag["qp_status"] == x.diag["qp_status"]
+                np.testing.assert_allclose(getattr(y.diag, key), getattr(x.diag, key),
+                                           atol=1e-12)
+            assert y.diag.qp_status == x.diag.qp_status
 
 
 def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):

@@ -27,6 +27,7 @@ from tubempc import kinds
 from tubempc.artefact import DesignProblem
 from tubempc.loop.spec import RunSpec
 from tubempc.sets import Polytope
+from tubempc.tube_mpc import StepDiagnostics
 from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
@@ -82,7 +83,8 @@ class ToyCommand(m.Message, tag="toy.Command", kw_only=True):
 
 class ToyAnswer:
     def __init__(self, u, step_time_s):
-        self.u, self.status, self.step_time_s, self.diag = u, "ok", step_time_s, {}
+        self.u, self.status, self.step_time_s = u, "ok", step_time_s
+        self.diag = StepDiagnostics()  # no QP, no tube
 
 
 class ToyController:

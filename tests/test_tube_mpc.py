@@ -8,7 +8,7 @@ from tubempc.robot.error import A_matrix, A_vertices, B_matrix
 from tubempc.robot.inputs import design_input_set
 from tubempc.sets import Polytope
 from tubempc.tube import TubeW, offline_tube, variation_vertices
-from tubempc.tube_mpc import OfflineTubeMPC, OnlineTubeMPC, TubeMPCConfig
+from tubempc.tube_mpc import OfflineTubeMPC, OnlineTubeMPC, StepDiagnostics, TubeMPCConfig
 
 TS = 0.35
 W_HALF = np.array([0.0035, 0.0035, np.deg2rad(0.25)])
@@ -345,3 +345,21 @@ def test_run_time_flags_are_counted(lpv_design):
     res = ctrl.step(np.array([np.inf, 0.0]), np.stack([A[0]] * 3), hu)
     assert res.status == "bad_measurement" and ctrl.counters["bad_measurement"] == 1
     assert U.contains(res.u, tol=1e-12)
+
+
+def test_step_diagnostics_say_what_the_step_computed(design):
+    """The typed diagnostics of a step: the last tightened sets, the tube's share of each
+    bound, the QP's plan (N+1, n) when it was solved."""
+    N = 4
+    ctrl = OnlineTubeMPC(make_config(design, N))
+    hu = np.tile(design.problem.U.b, (N, 1))
+    A_all = random_A_sequence(np.random.default_rng(2), N)
+    res = ctrl.step(np.array([0.05, -0.02, 0.01]), A_all, hu)
+    d = StepDiagnostics.of_step(ctrl.h_x, res, ctrl.n)
+    assert d.qp_status == res.qp.status and d.qp_iterations == res.qp.iterations
+    np.testing.assert_array_equal(d.tightened_x_b, res.hx[-1])
+    np.testing.assert_array_equal(d.tube_support, ctrl.h_x - res.hx[-1])
+    assert np.all(d.tube_support >= -1e-12)  # the tube only ever takes from a bound
+    assert d.nominal_plan.shape == (N + 1, ctrl.n) and d.qp_time_ms >= 0.0
+    empty = StepDiagnostics()
+    assert empty.qp_status == "" and empty.tightened_x_b.size == 0 and empty.extra == {}

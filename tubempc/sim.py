@@ -218,11 +218,11 @@ def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResul
         rec["V_app"].append(V_app)
         rec["u"].append(cmd.u)
         rec["status"].append(cmd.status)
-        rec["qp"].append(cmd.diag.get("qp_status", ""))
+        rec["qp"].append(cmd.diag.qp_status)
         rec["time"].append(cmd.step_time_s)
-        rec["iters"].append(cmd.diag.get("qp_iterations", 0))
-        rec["hx"].append(np.asarray(cmd.diag.get("tightened_x_b", np.empty(0)), float))
-        rec["hu"].append(np.asarray(cmd.diag.get("tightened_u_b", np.empty(0)), float))
+        rec["iters"].append(cmd.diag.qp_iterations)
+        rec["hx"].append(np.asarray(cmd.diag.tightened_x_b, float))
+        rec["hu"].append(np.asarray(cmd.diag.tightened_u_b, float))
         if progress is not None:
             progress(1)
     ref = plant.ref

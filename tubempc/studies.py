@@ -427,7 +427,7 @@ def offline_bound_sweep(
                     slip_measured=np.full(2, scenario.sets.slip_nominal),
                     ref=ref.window(0, N),
                 )
-                qp = str(ctrl.step(obs).diag["qp_status"])
+                qp = str(ctrl.step(obs).diag.qp_status)
             rows.append(
                 {
                     "bound": f,

@@ -53,6 +53,7 @@ from .tube import (
 __all__ = [
     "TubeMPCConfig",
     "StepResult",
+    "StepDiagnostics",
     "OnlineTubeMPC",
     "OfflineTubeMPC",
     "BatchTubeMPC",
@@ -214,6 +215,57 @@ class StepResult:
     total_time_s: float
     counters: dict = field(default_factory=dict)
     flags: tuple = ()
+
+
+def _empty() -> np.ndarray:
+    return np.empty(0)
+
+
+@dataclass(frozen=True, slots=True)
+class StepDiagnostics:
+    """What a controller's step reports beside its input: the wire's
+    :class:`~tubempc.wire.messages.Diagnostics` (the robot's and any system's alike).
+
+    qp_status : the QP's status name, ``""`` without a QP (the linear feedback).
+    qp_iterations, qp_time_ms, tube_time_ms : the solver's work and the step's timings.
+    nominal_state : (n,) the nominal state x̃_k used. tightened_x_b, tightened_u_b : the offsets
+    of ``E ⊖ R_N`` (26) and ``U_{N-1} ⊖ K R_{N-1}`` (27) (the sets of the paper's figures 5
+    and 9). tube_support : ``h_x`` minus the former (what the tube takes of each bound).
+    tightened_f_b : ``Ω ⊖ R_N`` (31). nominal_plan : (N+1, n) the QP's nominal prediction, when
+    it was solved (else empty). extra : a controller's own numbers (the LF's gains).
+    Empty arrays where a controller has none.
+    """
+
+    qp_status: str = ""
+    qp_iterations: int = 0
+    qp_time_ms: float = 0.0
+    tube_time_ms: float = 0.0
+    nominal_state: np.ndarray = field(default_factory=_empty)
+    tightened_x_b: np.ndarray = field(default_factory=_empty)
+    tightened_u_b: np.ndarray = field(default_factory=_empty)
+    tube_support: np.ndarray = field(default_factory=_empty)
+    tightened_f_b: np.ndarray = field(default_factory=_empty)
+    nominal_plan: np.ndarray = field(default_factory=_empty)
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def of_step(cls, h_x: np.ndarray, res: StepResult, n: int) -> StepDiagnostics:
+        """The diagnostics of one tube MPC step ``res`` of a controller whose state
+        constraints have offsets ``h_x`` and whose state has ``n`` components."""
+        solved = res.qp is not None
+        return cls(
+            qp_status=res.qp.status if solved else "none",
+            qp_iterations=res.qp.iterations if solved else 0,
+            qp_time_ms=res.qp_time_s * 1e3,
+            tube_time_ms=res.tube_time_s * 1e3,
+            nominal_state=res.x_nominal,
+            tightened_x_b=res.hx[-1] if res.hx.size else np.empty(0),
+            tightened_u_b=res.hu[-1] if res.hu.size else np.empty(0),
+            tube_support=(h_x - res.hx[-1]) if res.hx.size else np.empty(0),
+            tightened_f_b=res.hf,
+            nominal_plan=(res.qp.x if solved and res.qp.ok and res.qp.x is not None
+                          else np.empty((0, n))),
+        )  # fmt: skip
 
 
 class OnlineTubeMPC:

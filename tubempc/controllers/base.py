@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..robot.trajectories import ReferenceWindow
+from ..tube_mpc import StepDiagnostics
 
 __all__ = ["ReferenceWindow", "Observation", "Command", "Controller"]
 
@@ -42,7 +43,8 @@ class Command:
     e : (3,) the tracking error (e_x, e_y, e_θ) the controller computed from the observation.
     status : "ok", or the name of the fallback that was used ("reinit", "shifted", "local_gain"),
         or "bad_measurement" (non-finite data: no step taken on it).
-    diag : free-form numeric diagnostics (QP iterations, timings, tube support values, ...).
+    diag : what the step reports beside its input
+        (:class:`~tubempc.tube_mpc.StepDiagnostics`: the QP, timings, tightened sets, ...).
     """
 
     k: int
@@ -51,7 +53,7 @@ class Command:
     e: np.ndarray
     status: str = "ok"
     step_time_s: float = 0.0
-    diag: dict = field(default_factory=dict)
+    diag: StepDiagnostics = field(default_factory=StepDiagnostics)
 
 
 @runtime_checkable

@@ -31,6 +31,7 @@ import numpy as np
 from tubempc.controllers.base import Command, Observation
 from tubempc.robot.error import tracking_error, tracks_from_u
 from tubempc.robot.model import RobotParams
+from tubempc.tube_mpc import StepDiagnostics
 
 __all__ = ["LinearFeedbackController"]
 
@@ -84,6 +85,7 @@ class LinearFeedbackController:
             e=e,
             status="ok",
             step_time_s=time.perf_counter() - start,
-            # no tube, no nominal state: the diagnostics carry a zero error state
-            diag={"k1": k1, "k2": k2, "k3": k3, "nominal_state": np.zeros(3)},
+            # no tube, no QP, no nominal state: the diagnostics carry a zero error state
+            diag=StepDiagnostics(nominal_state=np.zeros(3),
+                                 extra={"k1": k1, "k2": k2, "k3": k3}),
         )

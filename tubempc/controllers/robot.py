@@ -28,6 +28,7 @@ from ..tube_mpc import (
     BatchTubeMPC,
     OfflineTubeMPC,
     OnlineTubeMPC,
+    StepDiagnostics,
     StepResult,
     TubeMPCConfig,
 )
@@ -120,20 +121,7 @@ class _RobotTubeController:
         return self._command(obs, e, V, res, time.perf_counter() - t0)
 
     def _command(self, obs: Observation, e, V, res: StepResult, step_time_s: float) -> Command:
-        diag = {
-            "qp_status": res.qp.status,
-            "qp_iterations": res.qp.iterations,
-            "qp_time_ms": res.qp_time_s * 1e3,
-            "tube_time_ms": res.tube_time_s * 1e3,
-            "nominal_state": res.x_nominal,
-            # E ⊖ R_N (26) and U_{N-1} ⊖ K R_{N-1} (27): the sets of the paper's figures 5 and 9
-            "tightened_x_b": res.hx[-1] if res.hx.size else np.empty(0),
-            "tightened_u_b": res.hu[-1] if res.hu.size else np.empty(0),
-            "tube_support": (self.core.h_x - res.hx[-1]) if res.hx.size else np.empty(0),
-            "tightened_f_b": res.hf,  # Ω ⊖ R_N (31)
-            # the QP's nominal prediction x~_0..x~_N (error coordinates), when it was solved
-            "nominal_plan": res.qp.x if res.qp.ok and res.qp.x is not None else np.empty((0, 3)),
-        }
+        diag = StepDiagnostics.of_step(self.core.h_x, res, 3)
         return Command(
             k=obs.k,
             V=np.asarray(V, float),

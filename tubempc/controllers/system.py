@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..artefact import DesignArtefact
-from ..tube_mpc import OnlineTubeMPC, StepResult, TubeMPCConfig
+from ..tube_mpc import OnlineTubeMPC, StepDiagnostics, StepResult, TubeMPCConfig
 
 __all__ = ["SystemObservation", "SystemAnswer", "SystemController", "step_diagnostics"]
 
@@ -45,26 +45,12 @@ class SystemAnswer:
     status: str = "ok"
     flags: tuple = ()
     step_time_s: float = 0.0
-    diag: dict = field(default_factory=dict)
+    diag: StepDiagnostics = field(default_factory=StepDiagnostics)
 
 
-def step_diagnostics(core: OnlineTubeMPC, res: StepResult) -> dict:
-    """The diagnostics of one tube MPC step (the same keys as the robot's)."""
-    return {
-        "qp_status": res.qp.status if res.qp is not None else "none",
-        "qp_iterations": res.qp.iterations if res.qp is not None else 0,
-        "qp_time_ms": res.qp_time_s * 1e3,
-        "tube_time_ms": res.tube_time_s * 1e3,
-        "nominal_state": res.x_nominal,
-        "tightened_x_b": res.hx[-1] if res.hx.size else np.empty(0),
-        "tightened_u_b": res.hu[-1] if res.hu.size else np.empty(0),
-        "tube_support": (core.h_x - res.hx[-1]) if res.hx.size else np.empty(0),
-        "tightened_f_b": res.hf,
-        "nominal_plan": (
-            res.qp.x if res.qp is not None and res.qp.ok and res.qp.x is not None
-            else np.empty((0, core.n))
-        ),
-    }
+def step_diagnostics(core: OnlineTubeMPC, res: StepResult) -> StepDiagnostics:
+    """The diagnostics of one tube MPC step (as the robot's)."""
+    return StepDiagnostics.of_step(core.h_x, res, core.n)
 
 
 class SystemController:

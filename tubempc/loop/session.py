@@ -205,22 +205,22 @@ class ControllerSession:
         """The diagnostics of an answer whose ``command`` was sent (its sequence number and
         time); built after every command of a burst is out, so a failure here costs no
         command."""
-        d = cmd.diag
+        d = cmd.diag  # a tubempc.tube_mpc.StepDiagnostics
         return m.Diagnostics(
             robot=step.robot,
             seq=command.seq,
             stamp_ns=command.stamp_ns,
             k=step.state.k,
-            qp_status=str(d.get("qp_status", "none") or "none"),
-            qp_iterations=int(d.get("qp_iterations", 0)),
-            qp_time_ms=float(d.get("qp_time_ms", 0.0)),
-            tube_time_ms=float(d.get("tube_time_ms", 0.0)),
+            qp_status=d.qp_status or "none",
+            qp_iterations=int(d.qp_iterations),
+            qp_time_ms=float(d.qp_time_ms),
+            tube_time_ms=float(d.tube_time_ms),
             fallback="none" if cmd.status == "ok" else cmd.status,
-            tube_support=np.asarray(d.get("tube_support", []), float),
-            tightened_x_b=np.asarray(d.get("tightened_x_b", []), float),
-            tightened_u_b=np.asarray(d.get("tightened_u_b", []), float),
-            nominal_state=np.asarray(d.get("nominal_state", ()), float).ravel(),
-            nominal_plan=np.asarray(d.get("nominal_plan", []), float).ravel(),
+            tube_support=np.asarray(d.tube_support, float),
+            tightened_x_b=np.asarray(d.tightened_x_b, float),
+            tightened_u_b=np.asarray(d.tightened_u_b, float),
+            nominal_state=np.asarray(d.nominal_state, float).ravel(),
+            nominal_plan=np.asarray(d.nominal_plan, float).ravel(),
         )
 
     # ----------------------------------------------------------------------- bursts

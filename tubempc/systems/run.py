@@ -150,10 +150,10 @@ def simulate_system(
         u[k] = plant.apply(ans.u)
         x[k + 1] = plant.x
         status.append(ans.status)
-        qp_status.append("" if ans.diag["qp_status"] == "none" else ans.diag["qp_status"])
+        qp_status.append("" if ans.diag.qp_status == "none" else ans.diag.qp_status)
         flags.append(",".join(ans.flags))
         times[k] = ans.step_time_s
-        hx = ans.diag["tightened_x_b"]
+        hx = ans.diag.tightened_x_b
         tight[k] = S.X.b - hx if hx.size else np.nan
         if progress is not None:
             progress(k + 1, T)
