@@ -102,6 +102,7 @@ def _stop(proc, timeout_s=15.0):
 
 
 # ------------------------------------------------------------------------------------ 1
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
     """SIGKILL the controller mid-run (realtime): V = 0 within the watchdog periods, the
     launcher restarts it (a ``restart`` Event), the new process fetches the artefact, starts
@@ -155,6 +156,7 @@ def test_controller_sigkill_safe_stop_restart_and_completion(tmp_path):
 
 
 # ----------------------------------------------------------------------------------- 1b
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
     """SIGSTOP the controller (frozen: its process runs, its Zenoh session is silent). The
     router drops its liveliness token after its lease (2 s here, by its own Zenoh config
@@ -194,6 +196,7 @@ def test_a_frozen_controller_is_killed_and_restarted(tmp_path):
 
 
 # ----------------------------------------------------------------------------------- 1c
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_a_stuck_controller_loop_is_seen_by_its_heartbeat_killed_and_restarted(tmp_path):
     """Block the controller's loop for good (SIGUSR1: the fault injection of
     ``services.common.Heartbeat``) while its Zenoh session lives on: its liveliness token
@@ -228,6 +231,7 @@ def test_a_stuck_controller_loop_is_seen_by_its_heartbeat_killed_and_restarted(t
 
 
 # ------------------------------------------------------------------------------------ 2
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
     """SIGKILL the recorder: its file reads up to the last flushed chunk (loss bounded by the
     flush interval and reported), the restarted recorder writes a new part, and the SIGTERM
@@ -259,6 +263,7 @@ def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ 3
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_router_restart_every_service_reconnects(tmp_path):
     """Kill the router (a supervised ``tubempc router`` process): the launcher restarts it on
     the same endpoint, every service reconnects, and the run resumes and completes."""
@@ -384,6 +389,7 @@ def _recorded(path: Path, topic: str) -> int:
     return rec.scan(path).channels.get(topic, 0) if path.exists() else 0
 
 
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_network_partition_between_plant_and_controller(tmp_path):
     """Plant and controller in separate namespaces, the router reachable by both; cut the
     controller's link for k periods: hold, then the safe stop, then recovery."""

@@ -44,6 +44,7 @@ def test_a_controller_from_the_run_needs_no_file_and_the_record_moves(tmp_path):
     assert again.metrics() == result["metrics"]
 
 
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_a_controller_restarted_mid_run_asks_for_the_run(tmp_path):
     """SIGKILLed mid-run, the controller started again with --from-run missed the
     announcement: it asks the plant for it (a query the plant answers all run long)."""

@@ -129,6 +129,7 @@ def test_replay_check_rejects_an_artefact_that_is_not_an_artefact_file(
 
 
 @pytest.mark.network
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
     """SIGKILL the recorder early: the restarted recorder writes ``run-0001.mcap`` and the
     demo's metrics count every plant state in any part (those published while no recorder

@@ -580,6 +580,7 @@ def _stranger(endpoint: str, mode: str = "client", **auth) -> zenoh.Config:
     return conf
 
 
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_the_default_demo_refuses_a_stranger_on_the_same_host(tmp_path):
     """`tubempc demo` with no option: its embedded router accepts only the sessions of this
     run. A plain Zenoh client on the same host that knows the port (the port is no secret:

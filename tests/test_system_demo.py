@@ -126,6 +126,7 @@ def test_export_of_a_system_recording(lpv2_demo, tmp_path):
     assert np.array_equal(x, sim.x)  # every state, the final one included, exactly
 
 
+@pytest.mark.slow  # one of the longest end-to-end runs: the slow tier
 def test_a_system_run_survives_its_controller_killed(tmp_path):
     """Realtime, the controller SIGKILLed mid-run: the plant holds, then applies the safe input
     (the reference input: zero for lpv2) until the restarted controller answers; the run ends,
