@@ -1,8 +1,12 @@
-"""The Zenoh adapter: configuration, sessions, the QoS of each key, liveliness, stop signals.
+"""The Zenoh adapter: configuration, sessions, the QoS of each key, publishing, subscribing,
+queries, liveliness, stop signals.
 
-The only module of the project that imports ``zenoh``. Thin on purpose: key expressions come
-from :mod:`tubempc.wire.keys`, payloads from :mod:`tubempc.wire.messages`; the QoS table below is
-explained in ``docs/wire.md``.
+The only module of the project that imports ``zenoh``, and the only code that touches a Zenoh
+object: a service holds the handles this module returns (a session, a publisher, a
+subscription) and hands them back to it (:func:`put_bytes`, :func:`close`); what arrives is a
+:class:`Received` (key, payload, size, time), what a query answers a :class:`Reply`. Thin on
+purpose: key expressions come from :mod:`tubempc.wire.keys`, payloads from
+:mod:`tubempc.wire.messages`; the QoS table below is explained in ``docs/wire.md``.
 
 Rule of the table: every publication uses congestion control ``DROP``. With ``BLOCK`` a
 subscriber that cannot keep up (a slow recorder) back-pressures the router and, after
@@ -45,6 +49,14 @@ __all__ = [
     "run_info_publisher",
     "beat_publisher",
     "put_message",
+    "put_bytes",
+    "Received",
+    "Reply",
+    "subscribe",
+    "serve",
+    "ask",
+    "close",
+    "has_subscribers",
     "latest_channel",
     "subscribe_latest",
     "subscribe_queued",
@@ -268,9 +280,10 @@ def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
         session.close()
 
 
-def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher on a concrete tubempc key with the QoS of its kind."""
-    qos = QOS[keys.kind_of(key)]
+def declare_publisher(session: zenoh.Session, key: str, qos: str | None = None) -> zenoh.Publisher:
+    """A publisher on a concrete tubempc key with the QoS of its kind (``qos``: the QoS of that
+    kind instead, for a key outside tubempc's key space, e.g. the benchmark's pings)."""
+    qos = QOS[qos if qos is not None else keys.kind_of(key)]
     return session.declare_publisher(
         key,
         encoding=zenoh.Encoding(MSGPACK),
@@ -313,6 +326,86 @@ def put_message(publisher: zenoh.Publisher, msg: m.Message) -> None:
     publisher.put(m.encode(msg))
 
 
+def put_bytes(publisher: zenoh.Publisher, payload: bytes) -> None:
+    """Publish an already encoded payload."""
+    publisher.put(payload)
+
+
+class Received:
+    """One sample as a service sees it: ``key`` (str), ``size`` of its payload [bytes] (known
+    before the payload is copied), ``put`` (False for a deletion), ``time_ns`` (the router's
+    stamp as Unix-epoch ns, or ``None``), and :attr:`payload` (the bytes, copied when read:
+    read it once)."""
+
+    __slots__ = ("_sample", "key")
+
+    def __init__(self, sample: zenoh.Sample):
+        self._sample = sample
+        self.key = str(sample.key_expr)
+
+    @property
+    def payload(self) -> bytes:
+        return self._sample.payload.to_bytes()
+
+    @property
+    def size(self) -> int:
+        return len(self._sample.payload)
+
+    @property
+    def put(self) -> bool:
+        return self._sample.kind == zenoh.SampleKind.PUT
+
+    @property
+    def time_ns(self) -> int | None:
+        return sample_time_ns(self._sample)
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """One answer to :func:`ask`: ``payload`` (bytes), or ``None`` with ``error`` saying why."""
+
+    payload: bytes | None
+    error: str = ""
+
+
+def subscribe(session: zenoh.Session, key_expr: str,
+              on_message: Callable[[Received], None]) -> zenoh.Subscriber:  # fmt: skip
+    """Call ``on_message(received)`` on a Zenoh thread for every sample on ``key_expr`` (keep
+    it short: put on a queue; it must not raise)."""
+    return session.declare_subscriber(key_expr, lambda sample: on_message(Received(sample)))
+
+
+def serve(session: zenoh.Session, key: str, answer: Callable[[], bytes]) -> zenoh.Queryable:
+    """Answer every query on ``key`` with ``answer()`` (called on a Zenoh thread)."""
+    return session.declare_queryable(key, lambda query: query.reply(key, answer()))
+
+
+def ask(session: zenoh.Session, key_expr: str, timeout_s: float) -> Iterator[Reply]:
+    """The answers to a query on ``key_expr``, as they come, for up to ``timeout_s``."""
+    for reply in session.get(key_expr, timeout=timeout_s):
+        if reply.ok is not None:
+            yield Reply(reply.ok.payload.to_bytes())
+        else:
+            yield Reply(None, reply.err.payload.to_string() if reply.err else "error reply")
+
+
+def has_subscribers(publisher: zenoh.Publisher) -> bool:
+    """Does a subscriber match ``publisher`` now? (True where Zenoh cannot say.)"""
+    try:
+        return bool(publisher.matching_status.matching)
+    except (AttributeError, RuntimeError):  # an older zenoh without matching status
+        return True
+
+
+def close(*handles) -> None:
+    """Undeclare what this module declared (subscriptions, publishers, queryables, liveliness
+    tokens); ``None`` is skipped. Each is undeclared even if another fails."""
+    for h in handles:
+        if h is not None:
+            with suppress(zenoh.ZError):
+                h.undeclare()
+
+
 def latest_channel() -> zenoh.handlers.RingChannel:
     """A handler that keeps only the newest sample (``RingChannel(1)``): "latest state"."""
     return zenoh.handlers.RingChannel(1)
@@ -330,15 +423,16 @@ INTAKE_CAPACITY = 1 << 16
 def subscribe_queued(
     session: zenoh.Session,
     key_expr: str,
-    on_sample: Callable[[zenoh.Sample], None],
+    on_sample: Callable[[Received], None],
     *,
     capacity: int = INTAKE_CAPACITY,
     name: str = "zenoh-intake",
 ) -> zenoh.Subscriber:
     """A subscriber whose samples wait in Zenoh's own queue, taken by a thread of ours that
-    calls ``on_sample(sample)`` for each, as a callback subscriber would: Zenoh's receiving
-    threads never wait for Python. With a callback every sample needs the interpreter lock
-    on Zenoh's thread, and code that holds the lock in C for milliseconds (PIQP's solve does)
+    calls ``on_sample(received)`` for each (a :class:`Received`), as :func:`subscribe` would:
+    Zenoh's receiving threads never wait for Python. With a callback every sample needs the
+    interpreter lock on Zenoh's thread, and code that holds the lock in C for milliseconds
+    (PIQP's solve does)
     stalls the transport meanwhile; here the samples keep coming in and are handed over in a
     run, one thread switch for many samples.
 
@@ -354,7 +448,7 @@ def subscribe_queued(
             while True:
                 sample = handler.recv()  # (waits without the interpreter lock)
                 while sample is not None:
-                    on_sample(sample)
+                    on_sample(Received(sample))
                     sample = handler.try_recv()
 
     threading.Thread(target=pump, name=name, daemon=True).start()

@@ -139,7 +139,7 @@ def wait_for_services(
             if time.monotonic() > deadline or (stop is not None and stop.is_set()):
                 break
     finally:
-        sub.undeclare()
+        bus.close(sub)
     with lock:
         return wanted - seen
 

@@ -88,12 +88,12 @@ def fetch_artefact(
     last_error = "no reply"
     while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
         mismatch = None
-        for reply in session.get(keys.DESIGN, timeout=2.0):
-            if reply.ok is None:
-                last_error = str(reply.err.payload.to_string()) if reply.err else "error reply"
+        for reply in bus.ask(session, keys.DESIGN, timeout_s=2.0):
+            if reply.payload is None:
+                last_error = reply.error
                 continue
             try:
-                art = from_bytes(bytes(reply.ok.payload))  # verifies the content hash
+                art = from_bytes(reply.payload)  # verifies the content hash
             except (ArtefactError, ValueError) as e:  # any process may answer: skip garbage
                 last_error = f"refused a reply: {e}"[:300]
                 if stats is not None:
@@ -140,15 +140,15 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
     :class:`TimeoutError` if none comes within ``timeout_s``; an announcement that does not
     decode or describe a run is skipped (any process may answer)."""
     heard: queue.SimpleQueue = queue.SimpleQueue()
-    sub = session.declare_subscriber(keys.RUN_INFO, lambda s: heard.put(bytes(s.payload)))
+    sub = bus.subscribe(session, keys.RUN_INFO, lambda r: heard.put(r.payload))
     deadline = time.monotonic() + timeout_s
     last = "no announcement"
     try:
         while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
             payloads = []
-            for reply in session.get(keys.RUN_INFO, timeout=min(poll_s * 2, 2.0)):
-                if reply.ok is not None:
-                    payloads.append(bytes(reply.ok.payload))
+            for reply in bus.ask(session, keys.RUN_INFO, timeout_s=min(poll_s * 2, 2.0)):
+                if reply.payload is not None:
+                    payloads.append(reply.payload)
             while not heard.empty():
                 payloads.append(heard.get_nowait())
             for payload in payloads:
@@ -158,7 +158,7 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
                     last = f"refused an announcement: {e}"[:300]
             time.sleep(poll_s)
     finally:
-        sub.undeclare()
+        bus.close(sub)
     raise TimeoutError(f"no run announced on {keys.RUN_INFO} within {timeout_s} s ({last})")
 
 
@@ -435,7 +435,7 @@ class _Serving:
             if robot in failed:
                 continue
             try:
-                self.pubs[robot][1].put(payload)
+                bus.put_bytes(self.pubs[robot][1], payload)
             except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
                 self.stats.errors += 1
                 self.log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
@@ -467,7 +467,7 @@ class _Serving:
         )
         for robot, payload in cmds:
             try:
-                self.pubs[robot][0].put(payload)
+                bus.put_bytes(self.pubs[robot][0], payload)
             except Exception as e:  # noqa: BLE001 - no command for this robot
                 stats.errors += 1
                 failed.add(robot)
@@ -568,17 +568,17 @@ def main(
             stats.design_hash = artefact.content_hash
         inbox: queue.SimpleQueue = queue.SimpleQueue()
 
-        def on_state(sample) -> None:  # a Zenoh callback: never raises
+        def on_state(r: bus.Received) -> None:  # on a Zenoh thread: never raises
             try:
-                inbox.put((str(sample.key_expr), bytes(sample.payload)))
+                inbox.put((r.key, r.payload))
             except Exception:  # noqa: BLE001 - counted; the loop goes on
                 stats.errors += 1
 
         if robots and fleet_prefix is None:  # (what an access control per robot allows)
-            subs = [session.declare_subscriber(keys.state(r), on_state) for r in robots]
+            subs = [bus.subscribe(session, keys.state(r), on_state) for r in robots]
         else:  # one subscription: its states wait in Zenoh's queue, not on the lock
             subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix), on_state)]
-        subs.append(session.declare_subscriber(keys.DESIGN_INFO, on_state))
+        subs.append(bus.subscribe(session, keys.DESIGN_INFO, on_state))
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: spec.make_controller(controller, artefact) for r in robots or ()}
@@ -621,12 +621,10 @@ def main(
                     stats.errors += 1
                     serving.log_error(f"loop: {type(e).__name__}: {e}")
         finally:
-            plant_watch.undeclare()
-            for sub in subs:
-                sub.undeclare()
+            bus.close(plant_watch, *subs)
             serving.report_lost_plants()
             serving.report_rejections(force=True)
             log("stopped", json.dumps(stats.__dict__))
-            token.undeclare()
+            bus.close(token)
             time.sleep(0.05)
     return stats

@@ -50,10 +50,7 @@ def main(
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, SERVICE)
 
-        def on_query(query) -> None:
-            query.reply(keys.DESIGN, payload)
-
-        queryable = session.declare_queryable(keys.DESIGN, on_query)
+        queryable = bus.serve(session, keys.DESIGN, lambda: payload)
         info_pub = bus.design_info_publisher(session)
         token = bus.declare_alive(session, SERVICE)
         heart = Heartbeat(session, SERVICE)
@@ -90,8 +87,8 @@ def main(
                 if stop.wait(min(announce_s, BEAT_PERIOD_S)):
                     break
         finally:
-            queryable.undeclare()
+            bus.close(queryable)
             log("stopped", "")
-            token.undeclare()
+            bus.close(token)
             time.sleep(0.05)
     return art.content_hash

@@ -115,8 +115,8 @@ class _Intake:
         self.received = 0
         self.dropped = 0
 
-    def __call__(self, sample: Any) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+    def __call__(self, r: bus.Received) -> None:
+        item = (r.key, r.payload, time.time_ns())
         with self._lock:
             self.received += 1
             if self.queue.qsize() >= self.queue_max:
@@ -214,7 +214,7 @@ def main(
         token = None
         log = EventLog(session, service)
         try:
-            subscriber = session.declare_subscriber(keys.ALL, intake)
+            subscriber = bus.subscribe(session, keys.ALL, intake)
             if wait_viewer_s > 0:
                 t0 = time.monotonic()
                 deadline = t0 + float(wait_viewer_s)
@@ -268,8 +268,7 @@ def main(
                     log("dropped", f"{n} samples dropped (queue of {queue_max} full)")
                     _log.warning("%d samples dropped (queue full)", n)
         finally:
-            if subscriber is not None:
-                subscriber.undeclare()
+            bus.close(subscriber)
             stats.received, stats.dropped = intake.received, intake.dropped
             stats.subscriptions = listener.subscriptions
             stats.channels = {t: n for t, n in sink.counts.items() if n}
@@ -279,6 +278,5 @@ def main(
             sink.close()
             text = {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
             log("stopped", json.dumps(text, sort_keys=True))
-            if token is not None:
-                token.undeclare()
+            bus.close(token)
     return stats

@@ -519,9 +519,9 @@ def run_demo(opt: DemoOptions) -> dict:
         plant_started_at = [0.0]
         invalid_events = [0]
 
-        def on_plant_event(sample) -> None:  # a Zenoh thread: decode, note, return
+        def on_plant_event(r: bus.Received) -> None:  # a Zenoh thread: decode, note, return
             try:
-                ev = m.decode(bytes(sample.payload), m.Event)
+                ev = m.decode(r.payload, m.Event)
             except m.MessageError:
                 invalid_events[0] += 1
                 return
@@ -551,24 +551,23 @@ def run_demo(opt: DemoOptions) -> dict:
                     "router up? a secured router refuses a launcher without credentials: "
                     f"--role-config launcher=FILE): {' '.join(str(e).split())[:300]}"
                 ) from e
-            events_sub = session.declare_subscriber(keys.events("plant"), on_plant_event)
-            stack.callback(events_sub.undeclare)
+            stack.callback(bus.close, bus.subscribe(session, keys.events("plant"),
+                                                    on_plant_event))  # fmt: skip
             _log = EventLog(session, "launcher")
             liveliness: queue.SimpleQueue = queue.SimpleQueue()  # (service, alive, monotonic s)
             alive_watch = bus.watch_alive(
                 session, None, lambda svc, alive: liveliness.put((svc, alive, time.monotonic()))
             )
-            stack.callback(alive_watch.undeclare)
+            stack.callback(bus.close, alive_watch)
             beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
 
-            def on_beat(sample) -> None:  # a Zenoh thread: note, return
+            def on_beat(r: bus.Received) -> None:  # a Zenoh thread: note, return
                 try:
-                    beats.put((keys.service_of(str(sample.key_expr)), time.monotonic()))
+                    beats.put((keys.service_of(r.key), time.monotonic()))
                 except m.MessageError:
                     pass
 
-            beat_sub = session.declare_subscriber(keys.all_beats(), on_beat)
-            stack.callback(beat_sub.undeclare)
+            stack.callback(bus.close, bus.subscribe(session, keys.all_beats(), on_beat))
 
             def log(kind: str, text: str = "") -> None:
                 result["events"].append(

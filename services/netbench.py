@@ -224,9 +224,9 @@ class _Inbox:
         self._items: list[tuple[int, str, bytes]] = []
         self.event = threading.Event()
 
-    def __call__(self, sample) -> None:
+    def __call__(self, r: bus.Received) -> None:
         t = time.perf_counter_ns()
-        item = (t, str(sample.key_expr), bytes(sample.payload))
+        item = (t, r.key, r.payload)
         with self._lock:
             self._items.append(item)
         self.event.set()
@@ -241,21 +241,15 @@ class _Inbox:
 # --------------------------------------------------------------------------- 4: ping-pong
 def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
     """64 B round trips to the echo process: ``{p50, p99, max, n, lost}`` [ms]."""
-    qos = bus.QOS["state"]
-    pub = session.declare_publisher(
-        PING_KEY,
-        priority=qos.priority,
-        congestion_control=qos.congestion_control,
-        express=qos.express,
-    )
+    pub = bus.declare_publisher(session, PING_KEY, qos="state")
     inbox = _Inbox()
-    sub = session.declare_subscriber(PONG_KEY, inbox)
+    sub = bus.subscribe(session, PONG_KEY, inbox)
     rtt: list[float] = []
     lost = 0
     try:
         # warm up until the echo answers (subscriptions propagate asynchronously)
         for i in range(200):
-            pub.put(i.to_bytes(8, "little") + bytes(PING_BYTES - 8))
+            bus.put_bytes(pub, i.to_bytes(8, "little") + bytes(PING_BYTES - 8))
             if inbox.event.wait(0.05):
                 break
         time.sleep(0.05)
@@ -266,7 +260,7 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
             seq = (1 << 32) + i
             payload = seq.to_bytes(8, "little") + bytes(PING_BYTES - 8)
             t0 = time.perf_counter_ns()
-            pub.put(payload)
+            bus.put_bytes(pub, payload)
             got = None
             wait_until = time.monotonic() + 0.5
             while got is None and time.monotonic() < wait_until:
@@ -281,8 +275,7 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
                 rtt.append((got - t0) * 1e-6)
             time.sleep(gap_s)
     finally:
-        sub.undeclare()
-        pub.undeclare()
+        bus.close(sub, pub)
     return _summary(rtt, lost=lost)
 
 
@@ -296,7 +289,7 @@ def measure_loop(
     """
     pub = bus.state_publisher(session, robot)
     inbox = _Inbox()
-    sub = session.declare_subscriber(keys.cmd(robot), inbox)
+    sub = bus.subscribe(session, keys.cmd(robot), inbox)
     loop: list[float] = []
     step: list[float] = []
     lost = 0
@@ -305,7 +298,7 @@ def measure_loop(
         st = fleet.state(robot, 0)
         payload = m.encode(st)
         t0 = time.perf_counter_ns()
-        pub.put(payload)
+        bus.put_bytes(pub, payload)
         wait_until = time.monotonic() + timeout_s
         while time.monotonic() < wait_until:
             if not inbox.event.wait(0.05):
@@ -333,8 +326,7 @@ def measure_loop(
                 step.append(got[1])
             time.sleep(gap_s)
     finally:
-        sub.undeclare()
-        pub.undeclare()
+        bus.close(sub, pub)
     diff = np.asarray(loop) - np.asarray(step)
     return {
         "loop_ms": _summary(loop, lost=lost),
@@ -395,7 +387,7 @@ def _fleet_point(
                 time.sleep(max(0.0, next_tick + j * slot - time.monotonic()))
             data = m.encode(st)
             t = time.perf_counter_ns()
-            pubs[r].put(data)
+            bus.put_bytes(pubs[r], data)
             batch.append((r, st.k))
             sent[(r, st.k)] = t
             tick_of[(r, st.k)] = t if phased else t_tick
@@ -501,7 +493,7 @@ def measure_fleet(
     children: list[_Child] = []
     inbox = _Inbox()
     session = topo.session
-    sub = session.declare_subscriber(keys.all_cmds(), inbox)
+    sub = bus.subscribe(session, keys.all_cmds(), inbox)
     pubs = {r: bus.state_publisher(session, r) for r in names}
     points: list[dict] = []
     try:
@@ -551,9 +543,7 @@ def measure_fleet(
     finally:
         for c in children:
             c.stop()
-        sub.undeclare()
-        for p in pubs.values():
-            p.undeclare()
+        bus.close(sub, *pubs.values())
     return {
         "max_robots": good,
         "first_failing": bad,
@@ -734,10 +724,7 @@ def run_network_bench(
             with contextlib.ExitStack() as stack:
                 topo = _Topology(kind, stack)
                 # the design service's queryable, so controllers start at once
-                q = topo.session.declare_queryable(
-                    keys.DESIGN, lambda query: query.reply(keys.DESIGN, art_bytes)
-                )
-                stack.callback(q.undeclare)
+                stack.callback(bus.close, bus.serve(topo.session, keys.DESIGN, lambda: art_bytes))
                 ctrl_argv = functools.partial(_controller_argv, topo, scenario_path, art_path)
                 cases.update(_loop_cases(run, topo, ctrl_argv))
                 if kind == "router":
@@ -966,22 +953,15 @@ def _echo(argv: list[str] | None = None) -> int:
     p.add_argument("--max-life", type=float, default=1800.0, help="exit after this many s")
     a = p.parse_args(argv)
     conf = bus.make_config(a.mode, a.connect, a.listen)
-    qos = bus.QOS["state"]
     with bus.open_session(conf) as session:
         stop = bus.install_stop_handler()
-        pong = session.declare_publisher(
-            PONG_KEY,
-            priority=qos.priority,
-            congestion_control=qos.congestion_control,
-            express=qos.express,
-        )
-        sub = session.declare_subscriber(PING_KEY, lambda s: pong.put(bytes(s.payload)))
+        pong = bus.declare_publisher(session, PONG_KEY, qos="state")
+        sub = bus.subscribe(session, PING_KEY, lambda r: bus.put_bytes(pong, r.payload))
         token = bus.declare_alive(session, ECHO_SERVICE)
         try:
             stop.wait(a.max_life)
         finally:
-            sub.undeclare()
-            token.undeclare()
+            bus.close(sub, token, pong)
     return 0
 
 

@@ -122,9 +122,9 @@ class _PlantRun:
             run=self.run_nonce,
         )
 
-    def on_command(self, sample) -> None:  # a Zenoh callback: never raises
+    def on_command(self, r: bus.Received) -> None:  # on a Zenoh thread: never raises
         try:
-            self.inbox.put(str(sample.key_expr), bytes(sample.payload))
+            self.inbox.put(r.key, r.payload)
         except Exception:  # noqa: BLE001 - counted; the plant goes on
             self.inbox.invalid += 1
 
@@ -238,7 +238,7 @@ def main(
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         run = _PlantRun(session, spec, names, steps, clock, watchdog_periods, stats)
         log, inbox, progress = run.log, run.inbox, run.progress
-        subs = [session.declare_subscriber(keys.cmd(r), run.on_command) for r in names]
+        subs = [bus.subscribe(session, keys.cmd(r), run.on_command) for r in names]
         token = bus.declare_alive(session, SERVICE)
         peer_lost = threading.Event()
         watcher = bus.watch_alive(
@@ -251,9 +251,7 @@ def main(
         # --from-run asks for it before it declares itself, one that starts again asks again),
         # and published once every peer is up (the recorder keeps it).
         announced = m.encode(run.run_info)
-        subs.append(session.declare_queryable(
-            keys.RUN_INFO, lambda query: query.reply(keys.RUN_INFO, announced)
-        ))  # fmt: skip
+        subs.append(bus.serve(session, keys.RUN_INFO, lambda: announced))
         try:
             missing = wait_for_services(session, require, wait_peers_s, stop)
             if stop.is_set():
@@ -292,9 +290,6 @@ def main(
                     peer_lost.clear()
             run.finish()
         finally:
-            watcher.undeclare()
-            for s in subs:
-                s.undeclare()
-            token.undeclare()
+            bus.close(watcher, *subs, token)
             time.sleep(0.05)  # let the last messages leave before the session closes
     return stats

@@ -162,17 +162,15 @@ class _Intake:
         self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
         self.dropped_per_key: Counter[str] = Counter()
 
-    def __call__(self, sample) -> None:  # a Zenoh sample
+    def __call__(self, r: bus.Received) -> None:  # on a Zenoh thread
         try:
             recv_ns = time.time_ns()
-            if not bus.is_put(sample):
+            if not r.put:
                 with self._lock:
                     self.deletes += 1
                 return
-            key = str(sample.key_expr)
             # sized before it is copied: a dropped sample costs no copy of its payload
-            self.offer(key, len(sample.payload), lambda: sample.payload.to_bytes(),
-                       bus.sample_time_ns(sample), recv_ns)
+            self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns)
         except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
             with self._lock:
                 self.received += 1
@@ -441,7 +439,7 @@ def _record(
         intake = _Intake(queue_max, queue_max_bytes, key_max_bytes)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
-        subscriber = session.declare_subscriber(key_expr, intake)
+        subscriber = bus.subscribe(session, key_expr, intake)
         try:
             recorder = rec.RotatingRecorder(
                 out_path,
@@ -454,7 +452,7 @@ def _record(
             )
             recorder.start()
         except BaseException:
-            subscriber.undeclare()
+            bus.close(subscriber)
             raise
         stats = RecorderStats(
             paths=[str(recorder.paths[0])],
@@ -490,7 +488,7 @@ def _record(
                     text = json.dumps({"dropped": n, "total": reported_drops, "keys": dict(worst)})
                     log("dropped", text)
         finally:
-            subscriber.undeclare()
+            bus.close(subscriber)
             stats.received, stats.dropped = intake.received, intake.dropped
             stats.deletes = intake.deletes
             with intake._lock:
@@ -525,8 +523,7 @@ def _record(
                 try:
                     log("stopped" if stats.clean else "error", text)
                 finally:
-                    if token is not None:
-                        token.undeclare()
+                    bus.close(token)
     if writer.error is not None:
         raise RecordingError(f"recorder failed: {writer.error}") from writer.error
     return stats

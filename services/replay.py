@@ -104,7 +104,7 @@ def main(
                 pubs[rec.topic] = bus.declare_publisher(session, rec.topic)
         deadline = time.monotonic() + max(0.0, wait_subscribers_s)
         while not stop.is_set() and time.monotonic() < deadline:
-            if any(_matching(p) for p in pubs.values()):
+            if any(bus.has_subscribers(p) for p in pubs.values()):
                 stats.matched = True
                 stop.wait(0.05)  # let the routes settle
                 break
@@ -120,21 +120,14 @@ def main(
                     stop.wait(delay)
                 else:
                     stats.max_lag_ms = max(stats.max_lag_ms, -delay * 1e3)
-            pubs[rec.topic].put(rec.data)
+            bus.put_bytes(pubs[rec.topic], rec.data)
             stats.published += 1
             stats.channels[rec.topic] = stats.channels.get(rec.topic, 0) + 1
         stats.duration_s = time.monotonic() - t0
         time.sleep(0.1)  # let the last samples leave before the session closes
-        for p in pubs.values():
-            p.undeclare()
+        bus.close(*pubs.values())
     return stats
 
-
-def _matching(publisher) -> bool:
-    try:
-        return bool(publisher.matching_status.matching)
-    except (AttributeError, RuntimeError):  # an older zenoh without matching status
-        return True
 
 
 # ---------------------------------------------------------------------------------------------

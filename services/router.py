@@ -22,5 +22,5 @@ def main(
         try:
             stop.wait()
         finally:
-            token.undeclare()
+            bus.close(token)
     return 0

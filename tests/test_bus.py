@@ -24,8 +24,8 @@ def _wait(cond, timeout_s: float = 5.0) -> bool:
 def test_a_queued_subscriber_hands_over_every_sample_in_order_on_its_own_thread():
     got, threads = [], set()
 
-    def on_sample(sample) -> None:
-        got.append((str(sample.key_expr), bytes(sample.payload)))
+    def on_sample(r: bus.Received) -> None:
+        got.append((r.key, r.payload))
         threads.add(threading.current_thread().name)
 
     with bus.open_session(bus.make_config("peer")) as session:
@@ -47,8 +47,8 @@ def test_a_queued_subscriber_keeps_the_newest_samples_while_its_taker_is_busy():
     the oldest go, and Zenoh's receiving never waits for Python."""
     release, got = threading.Event(), []
 
-    def on_sample(sample) -> None:
-        got.append(int.from_bytes(bytes(sample.payload), "little"))
+    def on_sample(r: bus.Received) -> None:
+        got.append(int.from_bytes(r.payload, "little"))
         release.wait(10)
 
     with bus.open_session(bus.make_config("peer")) as session:

@@ -13,6 +13,7 @@ import types
 import pytest
 from foxglove_proto import decode
 
+from services import bus
 from services import foxglove as viewer
 from services.launcher import free_port, service_argv
 
@@ -159,7 +160,8 @@ def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
     intake = viewer._Intake(queue_max=3)
     payload = types.SimpleNamespace(to_bytes=lambda: b"x")
     for i in range(10):
-        intake(types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}", payload=payload))
+        intake(bus.Received(types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}",
+                                                  payload=payload)))
     assert intake.received == 10 and intake.dropped == 7 and intake.queue.qsize() == 3
     assert intake.queue.get()[0] == "tubempc/r0/state0"  # the oldest kept, the newest dropped
 

@@ -487,8 +487,8 @@ class _Sample:
 def test_intake_bounds_counts_and_keeps_order():
     intake = recorder_service._Intake(3)
     for i in range(5):
-        intake(_Sample(keys.state("r1"), bytes([i])))
-    intake(_Sample(keys.state("r1"), kind=zenoh.SampleKind.DELETE))
+        intake(bus.Received(_Sample(keys.state("r1"), bytes([i]))))
+    intake(bus.Received(_Sample(keys.state("r1"), kind=zenoh.SampleKind.DELETE)))
     assert (intake.received, intake.dropped, intake.deletes) == (5, 2, 1)
     intake.queue.put(recorder_service._STOP)  # past the bound: the stop sentinel gets in
     got = [intake.queue.get(timeout=0.01) for _ in range(4)]
@@ -499,7 +499,7 @@ def test_intake_bounds_counts_and_keeps_order():
         intake.queue.get(timeout=0.01)
     unbounded = recorder_service._Intake(0)  # as queue.Queue(maxsize=0)
     for i in range(1000):
-        unbounded(_Sample(keys.state("r1"), bytes([i % 256])))
+        unbounded(bus.Received(_Sample(keys.state("r1"), bytes([i % 256]))))
     assert unbounded.dropped == 0 and unbounded.queue.qsize() == 1000
 
 
@@ -536,14 +536,14 @@ def test_intake_is_bounded_in_bytes_per_key_and_counts_drops_per_key():
     intake = recorder_service._Intake(0, queue_max_bytes=10_000, key_max_bytes=4_000)
     big = b"x" * 1_500
     for _ in range(4):
-        intake(_Sample(keys.diag("r0"), big))  # 2 fit in the key's 4000 bytes
+        intake(bus.Received(_Sample(keys.diag("r0"), big)))  # 2 fit in the key's 4000 bytes
     for _ in range(3):
-        intake(_Sample(keys.state("r0"), b"y"))  # another key still gets in
+        intake(bus.Received(_Sample(keys.state("r0"), b"y")))  # another key still gets in
     assert intake.dropped == 2 and intake.dropped_per_key == {keys.diag("r0"): 2}
     assert intake.queue.qsize() == 5
     item = intake.queue.get_nowait()
     intake.done(item)  # the writer took one: room again on that key
-    intake(_Sample(keys.diag("r0"), big))
+    intake(bus.Received(_Sample(keys.diag("r0"), big)))
     assert intake.dropped == 2 and intake.queued_bytes <= 10_000
 
 
