@@ -43,6 +43,7 @@ from tubempc.analysis.scene import (
     robot_topics,
 )
 from tubempc.errors import MessageError
+from tubempc.loop.intake import Intake, SequenceGaps
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -102,27 +103,6 @@ class ViewerStats:
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-
-class _Intake:
-    """The Zenoh callback: hands ``(key, payload, receive time)`` to a bounded queue, nothing
-    else (no decoding, no waiting); a full queue drops the sample and counts it."""
-
-    def __init__(self, queue_max: int):
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
-        self.queue_max = int(queue_max)
-        self._lock = threading.Lock()
-        self.received = 0
-        self.dropped = 0
-
-    def __call__(self, r: bus.Received) -> None:
-        item = (r.key, r.payload, time.time_ns())
-        with self._lock:
-            self.received += 1
-            if self.queue.qsize() >= self.queue_max:
-                self.dropped += 1
-                return
-        self.queue.put(item)
 
 
 class _Listener:
@@ -209,7 +189,9 @@ def main(
         stats = ViewerStats(host=host, port=server.port, queue_max=int(queue_max),
                             started_ns=time.time_ns())  # fmt: skip
         conv = SceneConverter(scenario)
-        intake = _Intake(queue_max)
+        # bounded in samples only (a viewer keeps no bytes bound of its own)
+        intake = Intake(queue_max, queue_max_bytes=0, key_max_bytes=0)
+        seqs = SequenceGaps()
         subscriber = None
         token = None
         log = EventLog(session, service)
@@ -231,14 +213,14 @@ def main(
             if ready_event is not None:
                 ready_event.set()
             reported, last_report = 0, 0.0
-            seq_last: dict[str, int] = {}
             while not stop.is_set():
                 try:
                     item = intake.queue.get(timeout=0.1)
                 except queue.Empty:
                     item = None
                 if item is not None:
-                    key, payload, recv_ns = item
+                    key, payload, _ts, recv_ns, _size = item
+                    intake.done(item)
                     # converting the moment a state arrives would compete for the CPU with the
                     # controller stepping on that very state: wait until the sample is a little
                     # older (the loop's answer has gone by then; a viewer does not notice)
@@ -254,11 +236,7 @@ def main(
                         stats.converted += 1
                         msg = conv.last
                         if msg is not None:
-                            last = seq_last.get(key)
-                            if last is not None and msg.seq > last + 1:
-                                stats.seq_gaps += msg.seq - last - 1
-                            if last is None or msg.seq > last:
-                                seq_last[key] = msg.seq
+                            seqs.observe(key, msg.seq)
                     for o in outs:
                         sink.log(o)
                     stats.sent += len(outs)
@@ -270,6 +248,7 @@ def main(
         finally:
             bus.close(subscriber)
             stats.received, stats.dropped = intake.received, intake.dropped
+            stats.seq_gaps = seqs.total
             stats.subscriptions = listener.subscriptions
             stats.channels = {t: n for t, n in sink.counts.items() if n}
             stats.stopped_ns = time.time_ns()

@@ -32,13 +32,13 @@ import queue
 import sys
 import threading
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from services import bus
 from services.common import EventLog, Heartbeat, add_zenoh_arguments, config_from_args
 from tubempc.errors import MessageError, RecordingError
+from tubempc.loop.intake import KEY_MAX_BYTES, QUEUE_MAX_BYTES, Intake, SequenceGaps
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
@@ -123,106 +123,11 @@ def _key_info(key: str) -> _KeyInfo:
     return info
 
 
-QUEUE_MAX_BYTES = 64 << 20
-"""Default bound of the intake queue in payload bytes (``--queue-max-bytes``)."""
-KEY_MAX_BYTES = 16 << 20
-"""Default bound of the intake queue per key (``--key-max-bytes``)."""
-ITEM_OVERHEAD = 256
-"""Bytes counted per queued sample besides its payload (the tuple, the key, the timestamp)."""
-DROP_KEYS_MAX = 1024
-"""Keys whose drops are counted by name; the drops of any further key are counted under
-``"*"`` (any process may publish on any number of keys)."""
-
-
-class _Intake:
-    """The subscriber callback: hand over and return. Never blocks, never raises.
-
-    The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``) and in
-    bytes per key (``key_max_bytes``; 0: no bound). The writer calls :meth:`done` for every
-    sample it took, which gives its bytes back."""
-
-    def __init__(
-        self,
-        queue_max: int,
-        queue_max_bytes: int = QUEUE_MAX_BYTES,
-        key_max_bytes: int = KEY_MAX_BYTES,
-    ):
-        # SimpleQueue (C, unbounded, never blocks) with the bounds kept here, under the lock
-        # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
-        self.queue_max = queue_max
-        self.queue_max_bytes = queue_max_bytes
-        self.key_max_bytes = key_max_bytes
-        self._lock = threading.Lock()
-        self.received = 0
-        self.dropped = 0
-        self.deletes = 0
-        self.queued_bytes = 0
-        self.queued_bytes_max = 0
-        self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
-        self.dropped_per_key: Counter[str] = Counter()
-
-    def __call__(self, r: bus.Received) -> None:  # on a Zenoh thread
-        try:
-            recv_ns = time.time_ns()
-            if not r.put:
-                with self._lock:
-                    self.deletes += 1
-                return
-            # sized before it is copied: a dropped sample costs no copy of its payload
-            self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns)
-        except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
-            with self._lock:
-                self.received += 1
-                self.dropped += 1
-                self.dropped_per_key["*"] += 1
-
-    def offer(self, key: str, n_bytes: int, payload, ts_ns: int | None, recv_ns: int) -> bool:
-        """Queue ``(key, payload(), ts_ns, recv_ns)`` unless a bound is reached
-        (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``)."""
-        size = n_bytes + ITEM_OVERHEAD
-        with self._lock:
-            self.received += 1
-            held = self._key_bytes.get(key, 0)
-            if (
-                (0 < self.queue_max <= self.queue.qsize())
-                or (0 < self.queue_max_bytes < self.queued_bytes + size)
-                or (0 < self.key_max_bytes < held + size)
-            ):
-                self.dropped += 1
-                name = key if key in self.dropped_per_key else None
-                if name is None and len(self.dropped_per_key) < DROP_KEYS_MAX:
-                    name = key
-                self.dropped_per_key[name or "*"] += 1
-                return False
-            self._key_bytes[key] = held + size
-            self.queued_bytes += size
-            self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
-            data = payload()
-            # (5 items: counted; the writer gives their bytes back)
-            self.queue.put((key, data, ts_ns, recv_ns, len(data) + ITEM_OVERHEAD))
-            if len(data) != n_bytes:  # (cannot happen; keep the count exact anyway)
-                self.queued_bytes += len(data) - n_bytes
-                self._key_bytes[key] += len(data) - n_bytes
-            return True
-
-    def done(self, item: tuple) -> None:
-        """The writer has taken ``item`` (offered) off the queue: its bytes are free again."""
-        key, size = item[0], item[4]
-        with self._lock:
-            self.queued_bytes -= size
-            left = self._key_bytes.get(key, 0) - size
-            if left > 0:
-                self._key_bytes[key] = left
-            else:
-                self._key_bytes.pop(key, None)
-
-
 class _Writer(threading.Thread):
     """Drains the queue into the recording; flushes on time when idle."""
 
     def __init__(
-        self, intake: _Intake, recorder: rec.RotatingRecorder, tick_s: float, beat=None
+        self, intake: Intake, recorder: rec.RotatingRecorder, tick_s: float, beat=None
     ):
         super().__init__(name="recorder-writer", daemon=True)
         self.beat = beat  # the service's heartbeat, beaten from this loop (the one that works)
@@ -230,9 +135,7 @@ class _Writer(threading.Thread):
         self.recorder = recorder
         self.tick_s = tick_s
         self.invalid = 0
-        self.seq_last: dict[str, int] = {}
-        self.seq_gaps: Counter[str] = Counter()
-        self.seq_regressions = 0
+        self.seqs = SequenceGaps()  # per key
         self.error: BaseException | None = None
         self.consumed_stop = False
         """True once the stop sentinel was taken: the queue was drained to the end."""
@@ -301,7 +204,7 @@ class _Writer(threading.Thread):
                 self.invalid,
             )
             return
-        self._track_seq(key, msg.seq)
+        self.seqs.observe(key, msg.seq)
         publish_ns = ts_ns if ts_ns is not None else msg.stamp_ns
         self.recorder.write(key, payload, recv_ns, publish_ns, msg.seq, schema=msg.SCHEMA)
         if isinstance(msg, m.RunInfo) and self._run_info_seen is not None:
@@ -345,16 +248,6 @@ class _Writer(threading.Thread):
         if info.kind in ("events", "beat") and msg.service != info.owner:
             raise MessageError(f"service {msg.service!r} published on {key!r}", field="service")
         return msg
-
-    def _track_seq(self, key: str, seq: int) -> None:
-        last = self.seq_last.get(key)
-        if last is not None:
-            if seq > last + 1:
-                self.seq_gaps[key] += seq - last - 1
-            elif seq <= last:
-                self.seq_regressions += 1
-                return
-        self.seq_last[key] = seq
 
 
 def main(
@@ -436,7 +329,7 @@ def _record(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
-        intake = _Intake(queue_max, queue_max_bytes, key_max_bytes)
+        intake = Intake(queue_max, queue_max_bytes, key_max_bytes)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
         subscriber = bus.subscribe(session, key_expr, intake)
@@ -509,8 +402,8 @@ def _record(
                 stats.written = recorder.messages_written
                 stats.channels = dict(recorder.channel_counts)
                 stats.invalid = writer.invalid
-                stats.seq_gaps = dict(writer.seq_gaps)
-                stats.seq_regressions = writer.seq_regressions
+                stats.seq_gaps = dict(writer.seqs.gaps)
+                stats.seq_regressions = writer.seqs.regressions
                 stats.run_info_conflicts = writer.run_info_conflicts
                 stats.error = None if writer.error is None else str(writer.error)
                 stats.clean = (

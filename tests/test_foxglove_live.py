@@ -11,11 +11,13 @@ import time
 import types
 
 import pytest
+import zenoh
 from foxglove_proto import decode
 
 from services import bus
 from services import foxglove as viewer
 from services.launcher import free_port, service_argv
+from tubempc.loop.intake import Intake
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 """What the foxglove-sdk 0.30 server speaks: the same protocol as foxglove.websocket.v1 under a
@@ -157,11 +159,11 @@ def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_pa
 
 
 def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
-    intake = viewer._Intake(queue_max=3)
-    payload = types.SimpleNamespace(to_bytes=lambda: b"x")
+    intake = Intake(3, queue_max_bytes=0, key_max_bytes=0)  # the viewer's: samples only
     for i in range(10):
-        intake(bus.Received(types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}",
-                                                  payload=payload)))
+        sample = types.SimpleNamespace(key_expr=f"tubempc/r0/state{i}", payload=zenoh.ZBytes(b"x"),
+                                       kind=zenoh.SampleKind.PUT, timestamp=None)
+        intake(bus.Received(sample))
     assert intake.received == 10 and intake.dropped == 7 and intake.queue.qsize() == 3
     assert intake.queue.get()[0] == "tubempc/r0/state0"  # the oldest kept, the newest dropped
 

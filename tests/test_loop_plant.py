@@ -78,3 +78,13 @@ def test_rejection_reports_are_throttled_and_only_on_change():
     now[0] = 1.0
     assert not rep.update((3, 0))  # unchanged
     assert rep.update((3, 4)) and rep.new == 4 and rep.previous == (3, 0)
+
+
+def test_sequence_gaps_count_the_missing_and_the_reordered():
+    from tubempc.loop.intake import SequenceGaps
+
+    s = SequenceGaps()
+    for key, seq in [("a", 0), ("a", 1), ("a", 4), ("b", 7), ("a", 3), ("a", 5), ("b", 7)]:
+        s.observe(key, seq)
+    assert s.gaps == {"a": 2} and s.total == 2  # a: 2 and 3 missed when 4 came
+    assert s.regressions == 2 and s.last == {"a": 5, "b": 7}  # a's 3 after 4, b's 7 again

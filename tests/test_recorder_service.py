@@ -21,6 +21,7 @@ from mcap.stream_reader import StreamReader
 from services import bus
 from services import recorder as recorder_service
 from tubempc.errors import MessageError
+from tubempc.loop.intake import Intake
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
@@ -416,7 +417,7 @@ def _writer_items(rng):
 def _run_writer(path, items):
     recorder = rec.RotatingRecorder(path, flush_interval_s=0.05, chunk_size=4096)
     recorder.start()
-    intake = recorder_service._Intake(10)  # the writer's own puts ignore the bound
+    intake = Intake(10)  # the writer's own puts ignore the bound
     writer = recorder_service._Writer(intake, recorder, tick_s=0.01)
     writer.start()
     for item in items:
@@ -461,8 +462,8 @@ def test_writer_records_exactly_what_full_validation_alone_records(tmp_path, rng
     got, want = _all_records(tmp_path / "fast.mcap"), _all_records(tmp_path / "full.mcap")
     assert len(got) == len(items) and got == want  # same records, reasons, times, sequences
     assert fast_writer.invalid == full_writer.invalid > 50
-    assert fast_writer.seq_gaps == full_writer.seq_gaps and sum(fast_writer.seq_gaps.values())
-    assert fast_writer.seq_regressions == full_writer.seq_regressions > 0
+    assert fast_writer.seqs.gaps == full_writer.seqs.gaps and fast_writer.seqs.total
+    assert fast_writer.seqs.regressions == full_writer.seqs.regressions > 0
     assert fast_rec.channel_counts == full_rec.channel_counts
     meta = [rec.scan(tmp_path / n).metadata for n in ("fast.mcap", "full.mcap")]
     for name in ("tubempc.run_info", "tubempc.design_info"):
@@ -485,7 +486,7 @@ class _Sample:
 
 
 def test_intake_bounds_counts_and_keeps_order():
-    intake = recorder_service._Intake(3)
+    intake = Intake(3)
     for i in range(5):
         intake(bus.Received(_Sample(keys.state("r1"), bytes([i]))))
     intake(bus.Received(_Sample(keys.state("r1"), kind=zenoh.SampleKind.DELETE)))
@@ -497,7 +498,7 @@ def test_intake_bounds_counts_and_keeps_order():
     assert all(g[0] == keys.state("r1") and g[3] > 0 for g in got[:3])
     with pytest.raises(queue.Empty):
         intake.queue.get(timeout=0.01)
-    unbounded = recorder_service._Intake(0)  # as queue.Queue(maxsize=0)
+    unbounded = Intake(0)  # as queue.Queue(maxsize=0)
     for i in range(1000):
         unbounded(bus.Received(_Sample(keys.state("r1"), bytes([i % 256]))))
     assert unbounded.dropped == 0 and unbounded.queue.qsize() == 1000
@@ -533,7 +534,7 @@ def _vm_kb(pid: int, field: str) -> int:
 
 
 def test_intake_is_bounded_in_bytes_per_key_and_counts_drops_per_key():
-    intake = recorder_service._Intake(0, queue_max_bytes=10_000, key_max_bytes=4_000)
+    intake = Intake(0, queue_max_bytes=10_000, key_max_bytes=4_000)
     big = b"x" * 1_500
     for _ in range(4):
         intake(bus.Received(_Sample(keys.diag("r0"), big)))  # 2 fit in the key's 4000 bytes

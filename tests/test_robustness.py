@@ -22,6 +22,7 @@ from services import plant as plant_service
 from services import recorder as recorder_service
 from services.launcher import free_port
 from tubempc.errors import MessageError, RecordingError
+from tubempc.loop.intake import Intake
 from tubempc.scenario import load_scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -142,7 +143,7 @@ def test_decode_wraps_unexpected_check_errors(monkeypatch):
 def _run_writer(tmp_path, items):
     recorder = rec.RotatingRecorder(tmp_path / "w.mcap", flush_interval_s=0.1)
     recorder.start()
-    intake = recorder_service._Intake(100)
+    intake = Intake(100)
     writer = recorder_service._Writer(intake, recorder, tick_s=0.01)
     writer.start()
     for item in items:
@@ -183,7 +184,7 @@ def test_recorder_writer_fatal_error_is_recorded(tmp_path, monkeypatch):
     monkeypatch.setattr(rec.RotatingRecorder, "maybe_flush", broken)
     recorder = rec.RotatingRecorder(tmp_path / "w.mcap", flush_interval_s=0.1)
     recorder.start()
-    writer = recorder_service._Writer(recorder_service._Intake(10), recorder, tick_s=0.01)
+    writer = recorder_service._Writer(Intake(10), recorder, tick_s=0.01)
     writer.start()
     writer.join(timeout=30)  # no stop sentinel: it ends only by its error
     recorder.finish()

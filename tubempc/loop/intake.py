@@ -1,0 +1,138 @@
+"""The one intake of a subscriber: a bounded, counted queue between a callback on the bus's
+thread and the service's own loop, and the one counter of sequence gaps per key.
+
+The callback hands a sample over and returns: it never blocks and never raises. The queue is
+bounded in samples, in bytes and in bytes per key (each 0: no bound); what does not fit is
+dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
+whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``);
+nothing here imports the bus. The recorder and the live viewer use both.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import Counter
+
+__all__ = ["Intake", "SequenceGaps", "QUEUE_MAX_BYTES", "KEY_MAX_BYTES", "ITEM_OVERHEAD",
+           "DROP_KEYS_MAX"]
+
+QUEUE_MAX_BYTES = 64 << 20
+"""Default bound of the intake queue in payload bytes (``--queue-max-bytes``)."""
+KEY_MAX_BYTES = 16 << 20
+"""Default bound of the intake queue per key (``--key-max-bytes``)."""
+ITEM_OVERHEAD = 256
+"""Bytes counted per queued sample besides its payload (the tuple, the key, the timestamp)."""
+DROP_KEYS_MAX = 1024
+"""Keys whose drops are counted by name; the drops of any further key are counted under
+``"*"`` (any process may publish on any number of keys)."""
+
+
+class Intake:
+    """The subscriber callback: hand over and return. Never blocks, never raises.
+
+    The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``) and in
+    bytes per key (``key_max_bytes``; 0: no bound). The writer calls :meth:`done` for every
+    sample it took, which gives its bytes back."""
+
+    def __init__(
+        self,
+        queue_max: int,
+        queue_max_bytes: int = QUEUE_MAX_BYTES,
+        key_max_bytes: int = KEY_MAX_BYTES,
+    ):
+        # SimpleQueue (C, unbounded, never blocks) with the bounds kept here, under the lock
+        # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue_max = queue_max
+        self.queue_max_bytes = queue_max_bytes
+        self.key_max_bytes = key_max_bytes
+        self._lock = threading.Lock()
+        self.received = 0
+        self.dropped = 0
+        self.deletes = 0
+        self.queued_bytes = 0
+        self.queued_bytes_max = 0
+        self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
+        self.dropped_per_key: Counter[str] = Counter()
+
+    def __call__(self, r) -> None:  # a services.bus.Received, on the bus's thread
+        try:
+            recv_ns = time.time_ns()
+            if not r.put:
+                with self._lock:
+                    self.deletes += 1
+                return
+            # sized before it is copied: a dropped sample costs no copy of its payload
+            self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns)
+        except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
+            with self._lock:
+                self.received += 1
+                self.dropped += 1
+                self.dropped_per_key["*"] += 1
+
+    def offer(self, key: str, n_bytes: int, payload, ts_ns: int | None, recv_ns: int) -> bool:
+        """Queue ``(key, payload(), ts_ns, recv_ns)`` unless a bound is reached
+        (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``)."""
+        size = n_bytes + ITEM_OVERHEAD
+        with self._lock:
+            self.received += 1
+            held = self._key_bytes.get(key, 0)
+            if (
+                (0 < self.queue_max <= self.queue.qsize())
+                or (0 < self.queue_max_bytes < self.queued_bytes + size)
+                or (0 < self.key_max_bytes < held + size)
+            ):
+                self.dropped += 1
+                name = key if key in self.dropped_per_key else None
+                if name is None and len(self.dropped_per_key) < DROP_KEYS_MAX:
+                    name = key
+                self.dropped_per_key[name or "*"] += 1
+                return False
+            self._key_bytes[key] = held + size
+            self.queued_bytes += size
+            self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
+            data = payload()
+            # (5 items: counted; the writer gives their bytes back)
+            self.queue.put((key, data, ts_ns, recv_ns, len(data) + ITEM_OVERHEAD))
+            if len(data) != n_bytes:  # (cannot happen; keep the count exact anyway)
+                self.queued_bytes += len(data) - n_bytes
+                self._key_bytes[key] += len(data) - n_bytes
+            return True
+
+    def done(self, item: tuple) -> None:
+        """The writer has taken ``item`` (offered) off the queue: its bytes are free again."""
+        key, size = item[0], item[4]
+        with self._lock:
+            self.queued_bytes -= size
+            left = self._key_bytes.get(key, 0) - size
+            if left > 0:
+                self._key_bytes[key] = left
+            else:
+                self._key_bytes.pop(key, None)
+
+
+class SequenceGaps:
+    """Missing sequence numbers per key: ``gaps[key]`` counts the numbers skipped (lost before
+    they arrived), ``regressions`` the duplicated or reordered samples (a sequence number not
+    above the last one of its key, which is kept)."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, int] = {}
+        self.gaps: Counter[str] = Counter()
+        self.regressions = 0
+
+    def observe(self, key: str, seq: int) -> None:
+        last = self.last.get(key)
+        if last is not None:
+            if seq > last + 1:
+                self.gaps[key] += seq - last - 1
+            elif seq <= last:
+                self.regressions += 1
+                return
+        self.last[key] = seq
+
+    @property
+    def total(self) -> int:
+        return sum(self.gaps.values())
