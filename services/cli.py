@@ -232,7 +232,7 @@ def cmd_results(args) -> int:
 def cmd_bench(args) -> int:
     from tubempc import bench
 
-    if args.burst:  # the controller's burst path alone, in process
+    if args.burst:  # the controller's path alone, in process
         from tubempc import bench_burst
 
         out = bench_burst.run_burst_bench(robots=args.burst, bursts=3 if args.quick else 10)
@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="M",
         help="only profile a controller serving a synchronous burst of M robots, stage by "
-        "stage, burst path against the per-robot path (in process, about 20 s for 500)",
+        "stage, the robots batched against each alone (in process, about 20 s for 500)",
     )
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)

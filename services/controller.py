@@ -259,7 +259,6 @@ class _Serving:
         self.sess = ControllerSession(spec, lambda: spec.make_controller(controller, artefact),
                                       stats, ready_made=ready_made)  # fmt: skip
         self.batching = controller == "online" and min_batch > 0  # only then: a burst gathered
-        self.bursts = self.batching and spec.batch_columns  # the burst path (a robot fleet's)
         self.pubs: dict = {}
         self.lost_plants: queue.SimpleQueue = queue.SimpleQueue()
         self.foreign_designs: set[str] = set()
@@ -341,18 +340,12 @@ class _Serving:
 
     # ------------------------------------------------------------------ serving
     def serve(self, batch: list) -> None:
-        """Answer a batch of ``(key, payload)``: the burst path for a robot fleet's burst,
-        else state by state."""
-        if self.bursts and len(batch) >= self.min_batch:
-            if len(batch) >= BURST_MIN:
-                self.recent_bursts.append(len(batch))
-            self.serve_burst(batch)
-        else:
-            self.serve_states(batch)
-
-    def serve_states(self, batch: list) -> None:
-        """The per-robot path: take, plan, step (as a batch when the fleet's controllers
-        allow), publish."""
+        """Answer a batch of ``(key, payload)`` — one path for any kind and any number of
+        agents (``ControllerSession.take``, ``plan``, ``Batch.step``, ``answer``): in parts
+        of ``burst_part`` agents, each part's commands put as soon as it is stepped (they
+        travel while the next part is stepped); the diagnostics after every command."""
+        if len(batch) >= BURST_MIN:
+            self.recent_bursts.append(len(batch))
         stats, sess = self.stats, self.sess
         newest: dict[str, m.Message] = {}
         for key, payload in batch:
@@ -364,119 +357,60 @@ class _Serving:
             except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
                 stats.errors += 1
                 self.log_error(f"state on {key[:100]}: {type(e).__name__}: {e}")
-        todo = []  # tubempc.loop.Step
-        started = stats.robots_started
-        for robot, st in newest.items():
-            try:
-                step, first = sess.plan(robot, st)
-                if first:
-                    self._publishers(robot)
-                todo.append(step)
-            except Exception as e:  # noqa: BLE001 - one robot's failure, not the loop's
-                stats.errors += 1
-                self.log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
-        for kind, text in sess.drain_events():
-            self.log(kind, text)
-        if stats.robots_started != started and self.batching:
-            # New robots (a fleet found by prefix): the stacks the grown fleet's bursts can
-            # use are set up now, at its start, not one by one while it runs.
-            self.prepare(list(sess.controllers.values()))
-        if not todo:
-            return
-        try:
-            answers = self.stepper.step([t.controller for t in todo],
-                                        [t.observation for t in todo])  # fmt: skip
-        except Exception as e:  # noqa: BLE001 - never crash the loop
-            answers = [e] * len(todo)
-        self._stepper_counts()
-        self.publish_answers(todo, answers)
-
-    def publish_answers(self, todo, answers) -> None:
-        """Every command first (the robots wait for them), then the diagnostics; one robot's
-        failure is counted and logged, never the loop's."""
-        stats, sess, pubs = self.stats, self.sess, self.pubs
-        sent = []
-        for step, cmd in zip(todo, answers):
-            where = f"{step.robot} step {step.state.k}"
-            try:
-                command = sess.command(step, cmd, time.time_ns())
-                bus.put_message(pubs[step.robot][0], command)
-            except Exception as e:  # noqa: BLE001 - no command for this robot
-                stats.errors += 1
-                self.log("error", f"{where}: {type(e).__name__}: {e}")
-                continue
-            stats.commands += 1
-            sent.append((step, cmd, command))
-        for step, cmd, command in sent:
-            try:
-                bus.put_message(pubs[step.robot][1], sess.diagnostics(step, cmd, command))
-            except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                stats.errors += 1
-                self.log("error", f"{step.robot} diagnostics {step.state.k}: "
-                                  f"{type(e).__name__}: {e}")
-
-    def serve_burst(self, batch) -> None:
-        """A batch of states served a column at a time (``ControllerSession.take_burst`` …
-        ``encode_burst``): the same rules and commands as :meth:`serve_states`. In parts of
-        ``burst_part`` robots, each part's commands put as soon as it is stepped (they travel
-        while the next part is stepped); the diagnostics after every command."""
-        states = [item for item in batch if item[0] != keys.DESIGN_INFO]
-        for key, payload in batch:
-            if key == keys.DESIGN_INFO:
-                self.on_design_info(payload)
-        newest: dict[str, m.State] = {}
-        self.sess.take_burst(states, newest)
         items = list(newest.items())
         failed: set = set()
         later = []
         for lo in range(0, len(items), self.burst_part):
             later += self.serve_part(dict(items[lo : lo + self.burst_part]), failed)
-        for robot, payload in later:
-            if robot in failed:
+        for agent, diag in later:
+            if agent in failed:
                 continue
             try:
-                bus.put_bytes(self.pubs[robot][1], payload)
+                bus.put_message(self.pubs[agent][1], diag)
             except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                self.stats.errors += 1
-                self.log_error(f"{robot} diagnostics: {type(e).__name__}: {e}")
+                stats.errors += 1
+                self.log_error(f"{agent} diagnostics: {type(e).__name__}: {e}")
 
     def serve_part(self, newest: dict, failed: set) -> list:
-        """Plan, step, encode and put the commands of part of a burst; returns its
-        diagnostics ``(robot, payload)``, to be put after every command."""
+        """Plan, step and answer part of a batch, putting its commands; returns its
+        diagnostics ``(agent, message)``, to be put after every command."""
         stats, sess = self.stats, self.sess
         started = stats.robots_started
-        burst, first = sess.plan_burst(newest)
-        for robot in first:
-            self._publishers(robot)
-        for robot, st, e in burst.errors:
+        batch = sess.plan(newest)
+        for agent in batch.first:
+            self._publishers(agent)
+        for agent, st, e in batch.errors:
             stats.errors += 1
-            self.log_error(f"{robot} step {st.k}: {type(e).__name__}: {e}")
+            self.log_error(f"{agent} step {st.k}: {type(e).__name__}: {e}")
         for kind, text in sess.drain_events():
             self.log(kind, text)
-        if stats.robots_started != started:
+        if stats.robots_started != started and self.batching:
+            # New agents (a fleet found by prefix): the stacks the grown fleet's bursts can
+            # use are set up now, at its start, not one by one while it runs.
             self.prepare(list(sess.controllers.values()))
-        if not burst.robots:
+        if not batch.agents:
             return []
-        answers = self.stepper.step_burst(
-            burst.controllers, burst.ks, burst.ts, burst.poses, burst.slips,
-            burst.ref_pose, burst.ref_v_r, burst.ref_v_l,
-        )  # fmt: skip
+        try:
+            answers = batch.step(self.stepper)
+        except Exception as e:  # noqa: BLE001 - never crash the loop: no command this time
+            stats.errors += 1
+            self.log_error(f"stepping {len(batch)} agent(s): {type(e).__name__}: {e}")
+            return []
         self._stepper_counts()
-        cmds, diags, errors = sess.encode_burst(
-            burst, answers, time.time_ns(), diag_every=self.diag_every
-        )
-        for robot, payload in cmds:
+        cmds, diags, errors = sess.answer(batch, answers, time.time_ns(),
+                                          diag_every=self.diag_every)  # fmt: skip
+        for agent, command in cmds:
             try:
-                bus.put_bytes(self.pubs[robot][0], payload)
-            except Exception as e:  # noqa: BLE001 - no command for this robot
+                bus.put_message(self.pubs[agent][0], command)
+            except Exception as e:  # noqa: BLE001 - no command for this agent
                 stats.errors += 1
-                failed.add(robot)
-                self.log_error(f"{robot} command: {type(e).__name__}: {e}")
+                failed.add(agent)
+                self.log_error(f"{agent} command: {type(e).__name__}: {e}")
                 continue
             stats.commands += 1
-        for robot, k, e in errors:
+        for agent, k, e in errors:
             stats.errors += 1
-            self.log_error(f"{robot} step {k}: {type(e).__name__}: {e}")
+            self.log_error(f"{agent} step {k}: {type(e).__name__}: {e}")
         return diags
 
 
@@ -516,9 +450,8 @@ def main(
     same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
     online controller that batches and serves more than one robot waits, after a state, for
     ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
-    tick's burst is then one batch. Otherwise a state is answered at once. A batch of at
-    least ``min_batch`` states of the robot's fleet is served by the burst path (decoded,
-    planned, stepped and encoded a column at a time: the same commands), in parts of
+    tick's burst is then one batch. Otherwise a state is answered at once. Every batch, of
+    one state or of a fleet's burst, goes down one path (:meth:`_Serving.serve`), in parts of
     ``burst_part`` robots whose commands leave as soon as the part is stepped. ``diag_every``
     = n > 1 publishes the diagnostics of every n-th command of a robot only (bulk
     observability of a large fleet; the commands are all sent).

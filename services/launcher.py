@@ -582,6 +582,10 @@ def run_demo(opt: DemoOptions) -> dict:
             )
             for name, argv, restart, token in services:  # (the plant last)
                 child(name, argv, restart, token)
+                if name == "design":
+                    # Every other service's first events are recorded: they start once the
+                    # recorder (started first, the design beside it) has subscribed.
+                    _await_alive(session, children["recorder"], stop_requested, log)
             plant = children["plant"]
             log("started", json.dumps({k: c.argv for k, c in children.items()}))
             pending = list(faults)
@@ -737,6 +741,24 @@ def _inject_due_faults(pending: list, since_plant_s: float, children: dict, log,
             }
         )
         log("fault", f"{f.signal} sent to {f.service} (pid {c.proc.pid})")
+
+
+RECORDER_WAIT_S = 30.0
+"""How long the launcher waits for the recorder's liveliness token before it starts the
+controllers and the plant [s] (then it starts them anyway: the plant waits for the recorder)."""
+
+
+def _await_alive(session, c: _Child, stop: threading.Event, log,
+                 timeout_s: float = RECORDER_WAIT_S) -> bool:  # fmt: skip
+    """Wait until ``c``'s liveliness token is declared (True), it exited, a stop was asked or
+    ``timeout_s`` passed (False; logged)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set() and c.poll() is None:
+        if c.token in bus.alive_services(session, timeout_s=0.5):
+            return True
+        time.sleep(0.05)
+    log("waiting", f"{c.name} not alive after {timeout_s:g} s: the others start anyway")
+    return False
 
 
 def _restart_exited(children: dict, now: float, log) -> None:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from tubempc import kinds
 from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
+from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError, MessageError, RecordingError
 from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.wire import keys
@@ -231,6 +232,7 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
         # restarted controller process, which served the robot afresh.
         sess = ControllerSession(spec, lambda: spec.make_controller(name, art),
                                  ControllerStats())  # fmt: skip
+        stepper = FleetStepper()
         resets, n = [], 0
         worst_of: dict[str, float] = {}
         worst_k, worst_here = None, 0.0
@@ -241,11 +243,13 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
             before = sess.stats.resets
             if rec.seq == 0 and n:
                 sess.forget(robot)
-            step, _first = sess.plan(robot, st)
+            batch = sess.plan({robot: st})  # a batch of one, as the service steps it
+            for _agent, _st, e in batch.errors:
+                raise e
             if n and (sess.stats.resets > before or rec.seq == 0):
                 resets.append(k)
-            cmd = step.controller.step(step.observation)
-            again = sess.command(step, cmd, 0)
+            [(_, cmd)] = batch.step(stepper).items()
+            again = sess.command(robot, st, cmd, 0)
             diffs = spec.compare(again, rec, cmd)  # the kind's quantities (V, u, e; or u)
             if max(diffs.values(), default=0.0) > worst_here:
                 worst_k, worst_here = k, max(diffs.values())

@@ -11,7 +11,12 @@ import pytest
 from tubempc.controllers import make_controller
 from tubempc.controllers.base import Observation
 from tubempc.controllers.fleet import FleetStepper
-from tubempc.controllers.robot import OnlineTubeController, step_online_batch, tube_config
+from tubempc.controllers.robot import (
+    OnlineTubeController,
+    RobotInputs,
+    step_online_batch,
+    tube_config,
+)
 from tubempc.errors import DimensionError
 from tubempc.mpc import BatchNominalMPC, NominalMPC
 from tubempc.robot.design import design_for
@@ -189,7 +194,12 @@ def test_robot_batch_commands_equal_single_commands(robot, rng):
     for _ in range(5):
         obs = _observations(sc, rng, M, 3)
         c1 = [c.step(o) for c, o in zip(a, obs)]
-        c2 = step_online_batch(batch, b, obs)
+        cols = step_online_batch(batch, b, RobotInputs.of(obs))
+        c2: list = [None] * M
+        for p, j in enumerate(cols.index):
+            c2[j] = cols.answer(p)
+        c2 = [cols.results.get(j, c) for j, c in enumerate(c2)]
+        assert len(cols.index) > 0
         for x, y in zip(c1, c2):
             assert x.k == y.k and x.status == y.status
             np.testing.assert_allclose(y.V, x.V, atol=1e-7)
@@ -198,6 +208,8 @@ def test_robot_batch_commands_equal_single_commands(robot, rng):
                 np.testing.assert_allclose(getattr(y.diag, key), getattr(x.diag, key),
                                            atol=1e-12)
             assert y.diag.qp_status == x.diag.qp_status
+            np.testing.assert_allclose(y.diag.nominal_plan, np.ravel(x.diag.nominal_plan),
+                                       atol=1e-7)  # fmt: skip
 
 
 def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
@@ -207,7 +219,7 @@ def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
     twins = [make_controller(k, sc, art) for k in kinds]
     stepper = FleetStepper(min_batch=4)
     obs = _observations(sc, rng, len(ctrls), 3)
-    out = stepper.step(ctrls, obs)
+    out = stepper.step(ctrls, obs).as_list()
     ref = [c.step(o) for c, o in zip(twins, obs)]
     assert stepper.batches == 1 and stepper.batched == 6 and stepper.single == 2
     for x, y in zip(ref, out):
@@ -223,7 +235,7 @@ def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
         bad[1].slip_measured,
         type(w)(w.pose[:2], w.v_r[:2], w.v_l[:2]),
     )
-    out = stepper.step(ctrls, bad)
+    out = stepper.step(ctrls, bad).as_list()
     assert stepper.batch_errors == 1
     assert isinstance(out[1], Exception)
     assert all(not isinstance(r, Exception) for j, r in enumerate(out) if j != 1)
@@ -278,7 +290,8 @@ def test_a_prepared_fleet_sets_up_nothing_while_it_serves(robot, rng):
         cut = int(rng.integers(4, M - 4))
         for part, ref in ((ctrls[:cut], twins[:cut]), (ctrls[cut:], twins[cut:])):
             obs = _observations(sc, rng, len(part), 3)
-            for x, y in zip([c.step(o) for c, o in zip(ref, obs)], stepper.step(part, obs)):
+            for x, y in zip([c.step(o) for c, o in zip(ref, obs)],
+                            stepper.step(part, obs).as_list()):  # fmt: skip
                 assert x.status == y.status
                 np.testing.assert_allclose(y.V, x.V, atol=1e-7)
     assert stepper.batches == 12

@@ -1,11 +1,12 @@
-"""A fleet's burst served a column at a time against the per-robot path (the oracle).
+"""A fleet's burst down the service's one path, batched from the states' columns, against the
+same batch built from the robots' observations and against every robot stepped alone by its
+own controller (the oracles).
 
-The burst path (``ControllerSession.take_burst`` / ``plan_burst`` / ``encode_burst``,
-``FleetStepper.step_burst``, ``BatchTubeMPC.step_columns``; its messages go through the one
-codec, ``messages.encode`` / ``decode``) must keep the same states, refuse the same payloads
-with the same errors, give the same commands (to the QP tolerance: here the same stacked
-solutions, so equal) and the same bytes wherever they are deterministic. No timing is
-asserted.
+The path (``ControllerSession.take`` / ``plan`` / ``answer``, ``Batch.step`` with a
+``FleetStepper``, ``BatchTubeMPC.step_columns``; its messages go through the one codec,
+``messages.encode`` / ``decode``) must keep the same states, refuse the same payloads with the
+same errors, give the same commands (the same stacked solutions: equal, the same bytes
+wherever they are deterministic; robot by robot: to the QP tolerance). No timing is asserted.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def test_step_columns_conclude_as_step_does(robot, rng):
 def _paths(robot, robots, diag_every=1):
     sc, art, ref = robot
     out = []
-    for _ in range(2):
+    for _ in range(3):
         ready = {r: make_controller("online", sc, art) for r in robots}
         stats = ControllerStats(design_hash=art.content_hash)
         sess = ControllerSession(RobotSpec(sc), lambda: make_controller("online", sc, art),
@@ -99,31 +100,47 @@ def _paths(robot, robots, diag_every=1):
     return out
 
 
-def _per_robot(sess, stepper, items, stamp):
+def _alone(sess, items, stamp):
+    """Each robot's controller stepped on its own on its observation (``spec.observation``),
+    its messages built one by one."""
     newest: dict = {}
     for key, payload in items:
         sess.take(key, payload, newest)
-    todo = [sess.plan(r, st)[0] for r, st in newest.items()]
-    answers = stepper.step([t.controller for t in todo], [t.observation for t in todo])
+    batch = sess.plan(newest)
     cmds, diags = {}, {}
-    for step, cmd in zip(todo, answers):
+    for robot, st, ctrl in zip(batch.agents, batch.states, batch.controllers):
         try:
-            command = sess.command(step, cmd, stamp)
+            ans = ctrl.step(sess.spec.observation(st, ctrl.horizon))
+            command = sess.command(robot, st, ans, stamp)
         except Exception:  # noqa: BLE001 - no command, as the service
             continue
-        cmds[step.robot] = m.encode(command)
-        diags[step.robot] = m.encode(sess.diagnostics(step, cmd, command))
+        cmds[robot] = m.encode(command)
+        diags[robot] = m.encode(sess.diagnostics(robot, st, ans, command))
     return cmds, diags
 
 
-def _burst(sess, stepper, items, stamp, diag_every=1):
+def _from_observations(sess, stepper, items, stamp):
+    """The batch built from the robots' observations (``inputs_of``), not from the states'
+    columns (``spec.inputs``): the same stacked solutions, so the same bytes."""
     newest: dict = {}
-    sess.take_burst(items, newest)
-    b, _ = sess.plan_burst(newest)
-    ans = stepper.step_burst(b.controllers, b.ks, b.ts, b.poses, b.slips, b.ref_pose,
-                             b.ref_v_r, b.ref_v_l)  # fmt: skip
-    cmds, diags, _ = sess.encode_burst(b, ans, stamp, diag_every=diag_every)
-    return dict(cmds), dict(diags)
+    for key, payload in items:
+        sess.take(key, payload, newest)
+    batch = sess.plan(newest)
+    obs = [batch.observations[j] for j in range(len(batch))]
+    answers = stepper.step(batch.controllers, obs)
+    cmds, diags, _ = sess.answer(batch, answers, stamp)
+    return ({r: m.encode(c) for r, c in cmds}, {r: m.encode(d) for r, d in diags})
+
+
+def _served(sess, stepper, items, stamp, diag_every=1):
+    newest: dict = {}
+    for key, payload in items:
+        sess.take(key, payload, newest)
+    batch = sess.plan(newest)
+    answers = batch.step(stepper)
+    assert answers.blocks, "the burst was batched"
+    cmds, diags, _ = sess.answer(batch, answers, stamp, diag_every=diag_every)
+    return ({r: m.encode(c) for r, c in cmds}, {r: m.encode(d) for r, d in diags})
 
 
 def _untimed(payload: bytes, cls):
@@ -136,13 +153,13 @@ def _untimed(payload: bytes, cls):
     return m.encode(m.replace(msg, **fields))
 
 
-def test_the_burst_path_answers_as_the_per_robot_path(robot, rng):
+def test_a_batched_burst_answers_as_every_robot_alone(robot, rng):
     """Same bursts to two sessions (duplicates, a reordered state, a foreign key, a bad
     payload, a new run, a gap, a done state): the same counts, the same commands and
     diagnostics byte for byte outside their time fields."""
     _, _, ref = robot
     robots = [f"r{j}" for j in range(10)]
-    (s1, st1, f1), (s2, st2, f2) = _paths(robot, robots)
+    (s1, st1, f1), (s2, st2, f2), (s3, st3, _) = _paths(robot, robots)
     k = {r: 7 * j for j, r in enumerate(robots)}
     seq = dict.fromkeys(robots, 0)
     for tick in range(6):
@@ -164,26 +181,31 @@ def test_the_burst_path_answers_as_the_per_robot_path(robot, rng):
         if tick == 5:  # a done state: not answered
             done = _state(ref, "r5", k["r5"], 99, rng, status="done")
             items.append((keys.state("r5"), m.encode(done)))
-        c1, d1 = _per_robot(s1, f1, items, 777)
-        c2, d2 = _burst(s2, f2, items, 777)
-        assert set(c1) == set(c2) and set(d1) == set(d2)
+        c1, d1 = _from_observations(s1, f1, items, 777)
+        c2, d2 = _served(s2, f2, items, 777)
+        c3, _ = _alone(s3, items, 777)
+        assert set(c1) == set(c2) == set(c3) and set(d1) == set(d2)
         for r in c1:
             assert _untimed(c1[r], m.Command) == _untimed(c2[r], m.Command), r
             assert _untimed(d1[r], m.Diagnostics) == _untimed(d2[r], m.Diagnostics), r
-        assert st1 == st2
-        assert s1.last_error == s2.last_error
+            a, b = m.decode(c3[r], m.Command), m.decode(c2[r], m.Command)
+            assert (a.k, a.seq, a.status) == (b.k, b.seq, b.status)
+            np.testing.assert_allclose(b.V, a.V, atol=1e-7)  # alone: to the QP tolerance
+            np.testing.assert_array_equal(b.e, a.e)
+        assert st1 == st2 == st3
+        assert s1.last_error == s2.last_error == s3.last_error
     assert st2.invalid_states > 0 and st2.skipped_states > 0 and st2.resets > 0
 
 
 def test_diagnostics_are_decimated_by_sequence_number(robot, rng):
     _, _, ref = robot
     robots = [f"r{j}" for j in range(6)]
-    (sess, stats, stepper), _ = _paths(robot, robots)
+    (sess, stats, stepper), *_ = _paths(robot, robots)
     seen = []
     for tick in range(7):
         items = [(keys.state(r), m.encode(_state(ref, r, 5 * j + tick, tick, rng)))
                  for j, r in enumerate(robots)]  # fmt: skip
-        cmds, diags = _burst(sess, stepper, items, 1, diag_every=3)
+        cmds, diags = _served(sess, stepper, items, 1, diag_every=3)
         assert set(cmds) == set(robots)
         seen.append(sorted({m.decode(p, m.Diagnostics).seq for p in diags.values()}))
     assert seen == [[0], [], [], [3], [], [], [6]]
@@ -191,9 +213,9 @@ def test_diagnostics_are_decimated_by_sequence_number(robot, rng):
 
 def test_the_burst_profile_runs(robot):
     out = bench_burst.run_burst_bench(robots=8, bursts=1)
-    assert set(out["per_state_ms"]) == {"per_robot", "burst", "burst_diag_1_in_10"}
+    assert set(out["per_state_ms"]) == {"alone", "batched", "batched_diag_1_in_10"}
     for d in out["per_state_ms"].values():
         assert set(d) >= {*bench_burst.STAGES, "total", "piqp_solve"}
     same, compared = out["same_commands"].split("/")
-    assert out["max_dV"] == 0.0 and same == compared and int(compared) >= 8
-    assert "| burst |" in bench_burst.format_burst_table(out)
+    assert out["max_dV"] < 1e-6 and same == compared and int(compared) >= 8
+    assert "| batched |" in bench_burst.format_burst_table(out)

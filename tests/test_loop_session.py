@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tubempc.controllers import make_controller
+from tubempc.controllers.fleet import FleetStepper
 from tubempc.kinds.robot import RobotSpec
 from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.robot.design import design_for
@@ -47,14 +48,12 @@ def _state(ref, k, seq=None, robot="r0", **kw):
 
 
 def _answer(sess, newest):
-    """Plan, step each robot alone, build the messages: what the service publishes."""
-    out = []
-    for robot, st in newest.items():
-        step, _first = sess.plan(robot, st)
-        cmd = step.controller.step(step.observation)
-        command = sess.command(step, cmd, 5)
-        out.append((command, sess.diagnostics(step, cmd, command)))
-    return out
+    """The service's one path (plan, step as a batch — here of one —, answer): what it
+    publishes, as ``[(command, diagnostics)]``."""
+    batch = sess.plan(newest)
+    cmds, diags, errors = sess.answer(batch, batch.step(FleetStepper()), 5)
+    assert not errors and len(cmds) == len(diags)
+    return [(c, d) for (_, c), (_, d) in zip(cmds, diags)]
 
 
 def test_commands_are_the_in_process_controller_s(setup):
@@ -131,14 +130,15 @@ def test_a_non_finite_answer_sends_no_command(setup):
     sess, _, _ = _session(setup)
     newest = {}
     sess.take(*_state(ref, 0), newest)
-    step, first = sess.plan("r0", newest["r0"])
-    assert first
-    cmd = step.controller.step(step.observation)
+    batch = sess.plan(newest)
+    assert batch.first == ["r0"]
+    st, ctrl = batch.states[0], batch.controllers[0]
+    cmd = ctrl.step(batch.observations[0])
     import dataclasses
 
     bad = dataclasses.replace(cmd, V=np.array([np.nan, 0.0]))
     with pytest.raises(FloatingPointError):
-        sess.command(step, bad, 1)
+        sess.command("r0", st, bad, 1)
     with pytest.raises(RuntimeError, match="solver"):
-        sess.command(step, RuntimeError("solver"), 1)
-    assert sess.command(step, cmd, 1).seq == 0  # no sequence number was used by the failures
+        sess.command("r0", st, RuntimeError("solver"), 1)
+    assert sess.command("r0", st, cmd, 1).seq == 0  # no sequence number was used by the failures

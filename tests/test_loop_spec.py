@@ -9,6 +9,7 @@ import pytest
 
 from tubempc import kinds
 from tubempc.artefact import cached_design
+from tubempc.controllers.fleet import FleetStepper
 from tubempc.controllers.system import SystemController, SystemObservation
 from tubempc.errors import MessageError, SystemFileError
 from tubempc.kinds import as_spec
@@ -48,12 +49,11 @@ def test_session_answers_a_system_as_its_controller_does(lpv2):
     for k in range(spec.steps):
         newest: dict = {}
         sess.take(*_state(spec, k, sim.x[k]), newest)
-        step, _ = sess.plan("a0", newest["a0"])
-        ans = step.controller.step(step.observation)
-        cmd = sess.command(step, ans, 7)
+        batch = sess.plan(newest)  # the service's one path: a batch of one
+        [(_, cmd)], [(_, diag)], errors = sess.answer(batch, batch.step(FleetStepper()), 7)
+        assert not errors
         assert isinstance(cmd, m.SystemCommand) and cmd.k == k and cmd.seq == k
         assert np.array_equal(cmd.u, sim.u[k])  # bit for bit
-        diag = sess.diagnostics(step, ans, cmd)
         assert diag.nominal_state.shape == (spec.system.n,)
     assert sess.stats.invalid_states == 0
 

@@ -560,14 +560,15 @@ def _design_times(scenario, reps: int) -> dict:
 def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict:
     """Per-robot cost of stepping ``M`` robots: one by one against one batch (same run).
 
-    The robot controllers of :func:`tubempc.controllers.robot.step_online_batch`, fed the
+    The robot controllers stepped by :class:`tubempc.controllers.fleet.FleetStepper`
+    (:func:`tubempc.controllers.robot.step_online_batch`), fed the
     same observations (``M`` robots at random points of the reference), interleaved rep by
     rep; ``max_dV`` is the largest difference of the commands.
     """
     from .controllers.base import Observation
-    from .controllers.robot import OnlineTubeController, step_online_batch
+    from .controllers.fleet import FleetStepper
+    from .controllers.robot import OnlineTubeController
     from .scenario import build_reference
-    from .tube_mpc import BatchTubeMPC
 
     ref = build_reference(scenario)
     T = ref.pose.shape[0] - N - 1
@@ -575,7 +576,7 @@ def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict
     for M in sizes:
         one = [OnlineTubeController(scenario, artefact, N) for _ in range(M)]
         many = [OnlineTubeController(scenario, artefact, N) for _ in range(M)]
-        batch = BatchTubeMPC(many[0].core.cfg)
+        stepper = FleetStepper(min_batch=2)
         t1, t2, dV = [], [], 0.0
         for r in range(reps + 1):
             obs = []
@@ -587,7 +588,7 @@ def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict
             a = time.perf_counter()
             c1 = [c.step(o) for c, o in zip(one, obs)]
             b = time.perf_counter()
-            c2 = step_online_batch(batch, many, obs)
+            c2 = stepper.step(many, obs).as_list()
             c = time.perf_counter()
             if r:  # the first round sets the solvers up
                 t1.append((b - a) / M)

@@ -1,24 +1,27 @@
-"""The controller's burst path in one process, stage by stage: ``tubempc bench --burst M``.
+"""The controller's path for a fleet's burst in one process, stage by stage: ``tubempc bench
+--burst M``.
 
 What a fleet controller process does with one synchronous tick of ``M`` robots, without the
 network: the states' payload bytes (as the plant encodes them) are decoded, admitted and
 planned by a :class:`tubempc.loop.ControllerSession`, stepped by a
 :class:`tubempc.controllers.fleet.FleetStepper`, and every answer is turned into the bytes of
-its ``Command`` and ``Diagnostics``. Two paths on the same bursts, interleaved burst by burst in
-one process, each with its own controllers (same start, same states):
+its ``Command`` and ``Diagnostics``. The service's one path (``take``, ``plan``, ``Batch.step``,
+``answer``, ``encode``), three ways on the same bursts, interleaved burst by burst in one
+process, each with its own controllers (same start, same states):
 
-- ``per_robot``: the per-robot path (``take``, ``plan``, ``step``, ``command`` +
-  ``diagnostics`` + ``encode`` one by one), what the service ran before;
-- ``burst``: the burst path (``take_burst``, ``plan_burst``, ``step_burst``,
-  ``encode_burst``: columns, one pass per stage);
-- ``burst_diag_1_in_10``: the burst path with diagnostics decimated (``diag_every=10``).
+- ``alone``: every robot stepped on its own (``FleetStepper(min_batch=∞)``: what a batch of one
+  does, and the service with ``--min-batch 0``);
+- ``batched``: the robots stepped as one batch (one tube computation and one stacked QP,
+  answered in columns);
+- ``batched_diag_1_in_10``: batched, with diagnostics decimated (``diag_every=10``).
 
 CPU time (``time.process_time``) per state of each stage, and of the PIQP solves alone (the
-solver's floor); ratios per-robot / burst. The garbage collector runs (untimed) before each
-path, so that none pays for the garbage of the one before. The largest difference of their
-commands' set-points is ``max_dV`` (the same stacked solutions: 0 expected) and
-``same_commands`` counts commands whose bytes agree outside the two fields that are times
-(``stamp_ns``, ``step_time_ms``). No threshold is asserted: the numbers are judged in
+solver's floor); ratios alone / batched. The garbage collector runs (untimed) before each
+path, so that none pays for the garbage of the one before. The largest difference of the
+set-points alone and batched is ``max_dV`` (one QP against a stacked one: the solver's
+tolerance, ~1e-9), and ``same_commands`` counts the commands of the two batched ways whose
+bytes agree outside the two fields that are times (``stamp_ns``, ``step_time_ms``: the same
+stacked solutions, all expected). No threshold is asserted: the numbers are judged in
 ``docs/performance-network.md``.
 """
 
@@ -106,15 +109,16 @@ class _Plant:
 class _Path:
     """One controller process's session and stepper (its own controllers)."""
 
-    def __init__(self, scenario, artefact, robots):
+    def __init__(self, scenario, artefact, robots, *, batched: bool, diag_every: int = 1):
         from .controllers import make_controller
         from .controllers.fleet import FleetStepper
         from .kinds.robot import RobotSpec
         from .loop import ControllerSession, ControllerStats
 
         ready = {r: make_controller("online", scenario, artefact) for r in robots}
-        self.stepper = FleetStepper(min_batch=4)
+        self.stepper = FleetStepper(min_batch=4 if batched else 1 << 30)
         self.stepper.prepare(list(ready.values()))
+        self.diag_every = diag_every
         self.stats = ControllerStats(design_hash=artefact.content_hash)
         self.sess = ControllerSession(
             RobotSpec(scenario),
@@ -125,7 +129,8 @@ class _Path:
         self.t = dict.fromkeys(STAGES, 0.0)
         self.states = 0
 
-    def per_robot(self, items) -> dict:
+    def serve(self, items) -> dict:
+        """One burst down the service's path; the commands' bytes by robot."""
         from .wire import messages as m
 
         s, clock = self.sess, time.process_time
@@ -134,38 +139,17 @@ class _Path:
         for key, payload in items:
             s.take(key, payload, newest)
         t1 = clock()
-        todo = [s.plan(r, st)[0] for r, st in newest.items()]
+        batch = s.plan(newest)
         t2 = clock()
-        answers = self.stepper.step([t.controller for t in todo], [t.observation for t in todo])
+        answers = batch.step(self.stepper)
         t3 = clock()
-        out, sent = {}, []
-        stamp = time.time_ns()
-        for step, cmd in zip(todo, answers):
-            command = s.command(step, cmd, stamp)
-            out[step.robot] = m.encode(command)
-            sent.append((step, cmd, command))
-        for step, cmd, command in sent:
-            m.encode(s.diagnostics(step, cmd, command))
+        cmds, diags, _ = s.answer(batch, answers, time.time_ns(), diag_every=self.diag_every)
+        out = {r: m.encode(c) for r, c in cmds}
+        for _, d in diags:
+            m.encode(d)
         t4 = clock()
         self._add((t1 - t0, t2 - t1, t3 - t2, t4 - t3), len(items))
         return out
-
-    def burst(self, items, diag_every: int = 1) -> dict:
-        s, clock = self.sess, time.process_time
-        t0 = clock()
-        newest: dict = {}
-        s.take_burst(items, newest)
-        t1 = clock()
-        b, _ = s.plan_burst(newest)
-        t2 = clock()
-        answers = self.stepper.step_burst(
-            b.controllers, b.ks, b.ts, b.poses, b.slips, b.ref_pose, b.ref_v_r, b.ref_v_l
-        )
-        t3 = clock()
-        cmds, _, errors = s.encode_burst(b, answers, time.time_ns(), diag_every=diag_every)
-        t4 = clock()
-        self._add((t1 - t0, t2 - t1, t3 - t2, t4 - t3), len(items))
-        return dict(cmds)
 
     def _add(self, dts, n: int) -> None:
         for stage, dt in zip(STAGES, dts):
@@ -200,7 +184,7 @@ def _piqp_solve_time():
 
 def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
     """Profile the controller's handling of ``bursts`` synchronous ticks of ``robots``
-    robots, per-robot path against burst path (module docstring). Two warm-up bursts first
+    robots, alone against batched (module docstring). Two warm-up bursts first
     (the solvers' first solves)."""
     from .robot.design import design_for
     from .scenario import load_scenario
@@ -214,9 +198,9 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
     plant = _Plant(scenario, robots, seed)
     names = plant.robots
     paths = {
-        "per_robot": _Path(scenario, artefact, names),
-        "burst": _Path(scenario, artefact, names),
-        "burst_diag_1_in_10": _Path(scenario, artefact, names),
+        "alone": _Path(scenario, artefact, names, batched=False),
+        "batched": _Path(scenario, artefact, names, batched=True),
+        "batched_diag_1_in_10": _Path(scenario, artefact, names, batched=True, diag_every=10),
     }
     cls, orig, timed, spent = _piqp_solve_time()
     piqp_s = dict.fromkeys(paths, 0.0)
@@ -234,17 +218,16 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
             for name, p in paths.items():
                 gc.collect()  # (untimed: no path pays for the garbage of the one before)
                 spent[0] = 0.0
-                if name == "per_robot":
-                    got[name] = p.per_robot(items)
-                else:
-                    got[name] = p.burst(items, diag_every=10 if name.endswith("10") else 1)
+                got[name] = p.serve(items)
                 piqp_s[name] += spent[0]
-            for r, payload in got["per_robot"].items():
-                other = got["burst"].get(r)
+            for r, payload in got["batched"].items():
+                alone, other = got["alone"].get(r), got["batched_diag_1_in_10"].get(r)
+                a = m.decode(payload, m.Command)
+                if alone is not None:
+                    max_dV = max(max_dV, float(np.max(np.abs(a.V - m.decode(alone, m.Command).V))))
                 if other is None:
                     continue
-                a, c = m.decode(payload, m.Command), m.decode(other, m.Command)
-                max_dV = max(max_dV, float(np.max(np.abs(a.V - c.V))))
+                c = m.decode(other, m.Command)
                 compared += 1
                 c2 = m.replace(c, stamp_ns=a.stamp_ns, step_time_ms=a.step_time_ms)
                 same += m.encode(c2) == m.encode(a)
@@ -255,8 +238,8 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
         d = p.per_state_ms()
         d["piqp_solve"] = round(piqp_s[name] * 1e3 / max(1, p.states), 4)
         out["per_state_ms"][name] = d
-    base_d, new_d = out["per_state_ms"]["per_robot"], out["per_state_ms"]["burst"]
-    out["ratio_per_robot_vs_burst"] = {
+    base_d, new_d = out["per_state_ms"]["alone"], out["per_state_ms"]["batched"]
+    out["ratio_alone_vs_batched"] = {
         k: round(base_d[k] / new_d[k], 2) if new_d[k] > 0 else None for k in (*STAGES, "total")
     }
     out["max_dV"] = max_dV
@@ -276,9 +259,9 @@ def format_burst_table(result: dict) -> str:
     ]
     for name, d in result["per_state_ms"].items():
         lines.append(f"| {name} | " + " | ".join(f"{d[c]:.4f}" for c in cols) + " |")
-    r = result["ratio_per_robot_vs_burst"]
+    r = result["ratio_alone_vs_batched"]
     lines.append(
-        "| ratio per-robot / burst | "
+        "| ratio alone / batched | "
         + " | ".join("—" if r.get(c) is None else f"{r[c]:.2f}" for c in cols)
         + " |"
     )

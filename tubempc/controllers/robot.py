@@ -13,6 +13,7 @@ Both wrap the generic controllers of :mod:`tubempc.tube_mpc` with the robot's mo
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +41,7 @@ __all__ = [
     "OfflineTubeController",
     "offline_bounding_set",
     "step_online_batch",
-    "step_online_burst",
+    "RobotInputs",
     "RobotColumns",
 ]
 
@@ -133,65 +134,53 @@ class _RobotTubeController:
         )
 
 
-def step_online_batch(
-    batch: BatchTubeMPC, ctrls: list[OnlineTubeController], observations: list[Observation]
-) -> list[Command | Exception]:
-    """One step of many robots' online tube MPCs at once (see :class:`BatchTubeMPC`).
+@dataclass(slots=True)
+class RobotInputs:
+    """What a batch of robots' controllers see, as columns (row ``j``: robot ``j``): ``ks``,
+    ``ts`` their steps and times, ``poses (M, 3)``, ``slips (M, 2)`` and their reference
+    windows ``ref_pose (M, N'+1, 3)``, ``ref_v_r``, ``ref_v_l (M, N'+1)``, ``N'`` at least
+    every controller's horizon. From observations (:meth:`of`) or straight from a burst's
+    states (:meth:`tubempc.kinds.robot.RobotSpec.columns`: one fancy index into the
+    reference)."""
 
-    The same commands as ``[c.step(o) for c, o in zip(ctrls, observations)]`` (to the QP
-    tolerance): the robot's maps (32), (33), ``U_k`` and the track set-points are evaluated
-    for all robots in one go, the tubes and QPs by ``batch``. ``step_time_s`` of each command
-    is the batch's wall time (what the robot waited for); its diagnostics' tube and QP times
-    are its share. A robot whose own conclusion raised gets the exception in its place; an
-    exception is raised only before any robot's state changed (e.g. a malformed reference
-    window).
-    """
-    t0 = time.perf_counter()
-    M, N = len(ctrls), batch.N
-    c0 = ctrls[0]
-    Ts, b = c0._Ts, c0._b
-    poses = np.array([o.pose for o in observations], float)
-    ref0 = np.array([o.ref.pose[0] for o in observations], float)
-    v_r = np.array([o.ref.v_r[: N + 1] for o in observations], float)  # (M, N+1)
-    v_l = np.array([o.ref.v_l[: N + 1] for o in observations], float)
-    if v_r.shape != (M, N + 1) or v_l.shape != (M, N + 1):
-        raise ValueError(f"every reference window must cover the horizon N = {N}")
-    slip = np.clip(np.array([o.slip_measured for o in observations], float), 0.0, 0.9)
-    e = tracking_error(poses, ref0)  # (M, 3), eq. (32)
-    slip_h = np.repeat(slip, N, axis=0)  # the latest slip, held over the horizon
-    vr, vl = v_r[:, :N].ravel(), v_l[:, :N].ravel()
-    A = A_matrix(vr, vl, slip_h, Ts, b).reshape(M, N, 3, 3)  # eq. (33)
-    hu = c0.input_offsets(vr, vl, slip_h).reshape(M, N, -1)  # U_k over every horizon
-    results = batch.step([c.core for c in ctrls], e, A, hu)
-    ok = [j for j, r in enumerate(results) if isinstance(r, StepResult)]
-    out: list[Command | Exception] = list(results)
-    if not ok:
-        return out
-    # The controllers have stepped: from here on a failure is reported per robot, never raised.
-    try:
-        U = np.array([results[j].u for j in ok])
-        V = tracks_from_u(U, e[ok, 2], v_r[ok, 0], v_l[ok, 0], slip[ok], b)
-    except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
-        for j in ok:
-            out[j] = exc
-        return out
-    wall = time.perf_counter() - t0  # each robot waited for the whole batch
-    for q, j in enumerate(ok):
-        try:
-            out[j] = ctrls[j]._command(observations[j], e[j], V[q], results[j], wall)
-        except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
-            out[j] = exc
-    return out
+    ks: list
+    ts: list
+    poses: np.ndarray
+    slips: np.ndarray
+    ref_pose: np.ndarray
+    ref_v_r: np.ndarray
+    ref_v_l: np.ndarray
+
+    @classmethod
+    def of(cls, observations: Sequence[Observation]) -> RobotInputs:
+        """The columns of ``observations`` (their windows cut to the shortest)."""
+        H = min(len(o.ref.v_r) for o in observations)
+        return cls(
+            ks=[o.k for o in observations],
+            ts=[o.t for o in observations],
+            poses=np.array([o.pose for o in observations], float).reshape(-1, 3),
+            slips=np.array([o.slip_measured for o in observations], float).reshape(-1, 2),
+            ref_pose=np.array([o.ref.pose[:H] for o in observations], float),
+            ref_v_r=np.array([o.ref.v_r[:H] for o in observations], float),
+            ref_v_l=np.array([o.ref.v_l[:H] for o in observations], float),
+        )
+
+    def take(self, rows: np.ndarray) -> RobotInputs:
+        """The rows ``rows`` (an index array) of every column."""
+        return RobotInputs(
+            [self.ks[j] for j in rows], [self.ts[j] for j in rows], self.poses[rows],
+            self.slips[rows], self.ref_pose[rows], self.ref_v_r[rows], self.ref_v_l[rows],
+        )  # fmt: skip
 
 
 @dataclass
 class RobotColumns:
-    """The robots of a burst answered together (:func:`step_online_burst`), row ``p`` for
+    """The robots of a batch answered together (:func:`step_online_batch`), row ``p`` for
     robot ``index[p]``: every one with status ``"ok"``, the QP solved. Their commands —
     ``V (F, 2)``, ``u (F, 2)``, ``e (F, 3)``, ``step_time_s`` the batch's wall time — and the
-    columns of their diagnostics, as :meth:`_RobotTubeController._command` would put them in
-    each command's ``diag``. ``results``: every other robot, index → its :class:`Command` or
-    exception."""
+    columns of their diagnostics; :meth:`answer` is row ``p``'s :class:`Command`, the one
+    :meth:`_RobotTubeController.step` would give. ``results``: every other robot, index → its
+    :class:`Command` or exception."""
 
     index: np.ndarray
     V: np.ndarray
@@ -204,40 +193,60 @@ class RobotColumns:
     nominal_state: np.ndarray
     tightened_x_b: np.ndarray
     tightened_u_b: np.ndarray
+    tightened_f_b: np.ndarray
     tube_support: np.ndarray
     nominal_plan: np.ndarray
+    ks: list = field(default_factory=list)
     results: dict = field(default_factory=dict)
 
+    def answer(self, p: int) -> Command:
+        """Row ``p`` as the :class:`Command` of its robot."""
+        return Command(
+            k=self.ks[p],
+            V=self.V[p],
+            u=self.u[p],
+            e=self.e[p],
+            status="ok",
+            step_time_s=self.step_time_s,
+            diag=StepDiagnostics(
+                qp_status="solved",
+                qp_iterations=int(self.qp_iterations[p]),
+                qp_time_ms=float(self.qp_time_ms[p]),
+                tube_time_ms=float(self.tube_time_ms),
+                nominal_state=self.nominal_state[p],
+                tightened_x_b=self.tightened_x_b[p],
+                tightened_u_b=self.tightened_u_b[p],
+                tube_support=self.tube_support[p],
+                tightened_f_b=self.tightened_f_b[p],
+                nominal_plan=self.nominal_plan[p],
+            ),
+        )
 
-def step_online_burst(
-    batch: BatchTubeMPC,
-    ctrls: list[OnlineTubeController],
-    ks,
-    ts,
-    poses,
-    slips,
-    ref_pose,
-    ref_v_r,
-    ref_v_l,
+
+def step_online_batch(
+    batch: BatchTubeMPC, ctrls: list[OnlineTubeController], inputs: RobotInputs
 ) -> RobotColumns:
-    """:func:`step_online_batch` on arrays, answering in columns (a fleet's burst).
+    """One step of many robots' online tube MPCs at once (see :class:`BatchTubeMPC`), row
+    ``j`` of ``inputs`` robot ``ctrls[j]``'s.
 
-    Row ``j`` of every argument is robot ``j``: ``ks``, ``ts`` its step and time, ``poses
-    (M, 3)``, ``slips (M, 2)``, and its reference window ``ref_pose (M, N'+1, 3)``,
-    ``ref_v_r``, ``ref_v_l (M, N'+1)`` with ``N' >= N`` (what ``Reference.window`` gives).
-    The same commands as ``step_online_batch`` for the same observations (the same
-    arithmetic on the same stacked solutions); the robots of the common case are answered in
-    the columns of the returned :class:`RobotColumns`, the others (fallbacks, ...) by a
-    :class:`Command` each in its ``results``. Raises only before any controller changed.
+    The same commands as ``[c.step(o) for c, o in zip(ctrls, observations)]`` (to the QP
+    tolerance; the same stacked solutions give the same bits): the robot's maps (32), (33),
+    ``U_k`` and the track set-points are evaluated for all robots in one go, the tubes and QPs
+    by ``batch``. The robots of the common case are answered in the columns of the returned
+    :class:`RobotColumns`, the others (fallbacks, ...) by a :class:`Command` each in its
+    ``results`` (or the exception their own conclusion raised). ``step_time_s`` of each
+    command is the batch's wall time (what the robot waited for); its diagnostics' tube and
+    QP times are its share. Raises only before any controller changed (e.g. a reference
+    window shorter than the horizon).
     """
     t0 = time.perf_counter()
     M, N = len(ctrls), batch.N
     c0 = ctrls[0]
     Ts, b = c0._Ts, c0._b
-    poses = np.asarray(poses, float)
-    ref_pose = np.asarray(ref_pose, float)
-    v_r = np.asarray(ref_v_r, float)[:, : N + 1]
-    v_l = np.asarray(ref_v_l, float)[:, : N + 1]
+    poses = np.asarray(inputs.poses, float)
+    ref_pose = np.asarray(inputs.ref_pose, float)
+    v_r = np.asarray(inputs.ref_v_r, float)[:, : N + 1]
+    v_l = np.asarray(inputs.ref_v_l, float)[:, : N + 1]
     if (
         v_r.shape != (M, N + 1)
         or v_l.shape != (M, N + 1)
@@ -247,7 +256,8 @@ def step_online_burst(
         or ref_pose.shape[1] < N + 1
     ):
         raise ValueError(f"every reference window must cover the horizon N = {N}")
-    slip = np.clip(np.asarray(slips, float), 0.0, 0.9)
+    ks, ts = inputs.ks, inputs.ts
+    slip = np.clip(np.asarray(inputs.slips, float), 0.0, 0.9)
     e = tracking_error(poses, ref_pose[:, 0])  # (M, 3), eq. (32)
     slip_h = np.repeat(slip, N, axis=0)  # the latest slip, held over the horizon
     vr, vl = v_r[:, :N].ravel(), v_l[:, :N].ravel()
@@ -271,7 +281,7 @@ def step_online_burst(
         try:
             Vj = tracks_from_u(res.u, e[j, 2], v_r[j, 0], v_l[j, 0], slip[j], b)
             window = ReferenceWindow(pose=ref_pose[j], v_r=v_r[j], v_l=v_l[j])
-            obs = Observation(int(ks[j]), float(ts[j]), poses[j], slips[j], window)
+            obs = Observation(int(ks[j]), float(ts[j]), poses[j], inputs.slips[j], window)
             results[j] = ctrls[j]._command(obs, e[j], Vj, res, wall)
         except Exception as exc:  # noqa: BLE001 - reported per robot by the caller
             results[j] = exc
@@ -288,8 +298,10 @@ def step_online_burst(
         nominal_state=cols.x_nominal,
         tightened_x_b=cols.hx,
         tightened_u_b=cols.hu,
+        tightened_f_b=cols.hf,
         tube_support=h_x - cols.hx,
         nominal_plan=cols.plan.reshape(len(F), -1),
+        ks=[ks[j] for j in F],
         results=results,
     )
 
@@ -301,6 +313,15 @@ class OnlineTubeController(_RobotTubeController):
 
     def __init__(self, scenario: Scenario, artefact: DesignArtefact, N: int | None = None, **kw):
         super().__init__(scenario, OnlineTubeMPC(tube_config(scenario, artefact, N, **kw)))
+        core = self.core
+        # Controllers of one key are stepped as one batch (tubempc.controllers.fleet): the
+        # sparse online tube MPC of one configuration; None: always alone.
+        self.batch_key = core.batch_key if core.cfg.formulation == "sparse" else None
+
+    inputs_of = staticmethod(RobotInputs.of)
+    """The batch form of a list of observations (:class:`RobotInputs`)."""
+    step_batch = staticmethod(step_online_batch)
+    """One step of a batch of these controllers (:func:`step_online_batch`)."""
 
 
 def offline_bounding_set(

@@ -4,6 +4,6 @@ stopped agent (:mod:`.progress`), what a run is (:mod:`.spec`, the protocol of a
 and when a service reports what it refused (:mod:`.report`)."""
 
 from .report import RejectionReport
-from .session import ControllerSession, ControllerStats, Step
+from .session import Batch, ControllerSession, ControllerStats
 
-__all__ = ["ControllerSession", "ControllerStats", "Step", "RejectionReport"]
+__all__ = ["ControllerSession", "ControllerStats", "Batch", "RejectionReport"]

@@ -4,12 +4,14 @@ to start afresh, what to hand the controller, and which wire messages come back.
 A :class:`ControllerSession` serves the agents (robots, or any system's) of one controller
 process; what a state means and which messages answer it is the run's
 :class:`~tubempc.loop.spec.RunSpec` (the robot's ``State``/``Command``, a system's
-``SystemState``/``SystemCommand``). The service feeds it
-the payloads of a burst (:meth:`take`, into a dict of the newest state per robot), asks it for
-the steps to take (:meth:`plan`: a controller per robot, a reset after a gap, the
-observation), steps them (alone or as a batch) and turns each answer into its
-:class:`~tubempc.wire.messages.Command` and :class:`~tubempc.wire.messages.Diagnostics`
-(:meth:`command`, then :meth:`diagnostics`). The rules:
+``SystemState``/``SystemCommand``). One path for every kind and every size — a single agent is
+a batch of one: the service feeds it the payloads that came together (:meth:`take`, into a
+dict of the newest state per agent), asks it for the batch to step (:meth:`plan`: a
+controller per agent, a reset after a gap), steps it (:meth:`Batch.step`: a
+:class:`tubempc.controllers.fleet.FleetStepper` batches what it can, the rest alone) and turns
+every answer into its :class:`~tubempc.wire.messages.Command` and
+:class:`~tubempc.wire.messages.Diagnostics` (:meth:`answer`). The rerun of ``replay --check``
+(the recorded states fed again) goes the same way. The rules:
 
 - a payload that does not decode as the run's state, whose robot is not its key's, whose
   ``k`` is outside the run's bounds (:class:`tubempc.loop.admission.StepFilter`), whose reference
@@ -41,7 +43,7 @@ from .admission import StepFilter
 from .progress import EXTRA_STEPS_FACTOR
 from .spec import RunSpec
 
-__all__ = ["ControllerStats", "Step", "ControllerSession", "Burst"]
+__all__ = ["ControllerStats", "ControllerSession", "Batch"]
 
 
 @dataclass
@@ -74,16 +76,6 @@ class ControllerStats:
     design_hash: str = ""
     design_source: str = ""
 
-
-
-@dataclass(frozen=True, slots=True)
-class Step:
-    """One state to answer: the robot, its state, its controller, the observation."""
-
-    robot: str
-    state: m.Message
-    controller: object
-    observation: object
 
 
 class ControllerSession:
@@ -167,11 +159,6 @@ class ControllerSession:
         if robot not in newest or st.k > newest[robot].k:
             newest[robot] = st
 
-    def take_burst(self, items, newest: dict) -> None:
-        """:meth:`take` of every ``(key, payload)`` of a burst, in order."""
-        for key, payload in items:
-            self.take(key, payload, newest)
-
     def forget(self, robot: str) -> None:
         """Serve ``robot`` afresh, as a restarted controller process would: a new controller,
         a new step track, sequence numbers from 0."""
@@ -180,89 +167,28 @@ class ControllerSession:
         self._seqs.pop(robot, None)
 
     # ----------------------------------------------------------------------- steps
-    def plan(self, robot: str, st: m.State) -> tuple[Step, bool]:
-        """The step for ``robot``'s state: ``(step, first)``, ``first`` when this robot is
-        served for the first time (its controller is new: its publishers are to be made)."""
-        first = robot not in self.controllers
-        ctrl = self._planned(robot, st)
-        obs = self.spec.observation(st, ctrl.horizon)
-        return Step(robot, st, ctrl, obs), first
-
-    def command(self, step: Step, cmd, stamp_ns: int) -> m.Message:
-        """The command of one answer (the next sequence number of its robot). Raises for an
-        answer that is an exception or has a non-finite input: no command is sent."""
-        if isinstance(cmd, Exception):
-            raise cmd
-        robot, st = step.robot, step.state
-        command = self.spec.command(
-            robot, self._seqs[robot], stamp_ns, st, cmd, self.stats.design_hash
-        )
-        self._seqs[robot] += 1
-        return command
-
-    @staticmethod
-    def diagnostics(step: Step, cmd, command: m.Message) -> m.Diagnostics:
-        """The diagnostics of an answer whose ``command`` was sent (its sequence number and
-        time); built after every command of a burst is out, so a failure here costs no
-        command."""
-        d = cmd.diag  # a tubempc.tube_mpc.StepDiagnostics
-        return m.Diagnostics(
-            robot=step.robot,
-            seq=command.seq,
-            stamp_ns=command.stamp_ns,
-            k=step.state.k,
-            qp_status=d.qp_status or "none",
-            qp_iterations=int(d.qp_iterations),
-            qp_time_ms=float(d.qp_time_ms),
-            tube_time_ms=float(d.tube_time_ms),
-            fallback="none" if cmd.status == "ok" else cmd.status,
-            tube_support=np.asarray(d.tube_support, float),
-            tightened_x_b=np.asarray(d.tightened_x_b, float),
-            tightened_u_b=np.asarray(d.tightened_u_b, float),
-            nominal_state=np.asarray(d.nominal_state, float).ravel(),
-            nominal_plan=np.asarray(d.nominal_plan, float).ravel(),
-        )
-
-    # ----------------------------------------------------------------------- bursts
-    def plan_burst(self, newest: dict) -> tuple[Burst, list[str]]:
-        """:meth:`plan` of every robot of ``newest`` at once: ``(burst, first)``, ``first``
-        the robots served for the first time. The reference windows of the whole burst are
-        one fancy index into the reference (``Reference.window``'s samples). A robot whose
-        planning raised is left out and reported in ``burst.errors``."""
-        robots, states, ctrls, first, errors = [], [], [], [], []
-        for robot, st in newest.items():
+    def plan(self, newest: dict) -> Batch:
+        """The steps for the states of ``newest`` (agent -> state): a :class:`Batch` of their
+        controllers, by the rules of the module docstring (a controller per agent, a reset
+        after a gap). An agent whose planning raised is left out and reported in
+        ``batch.errors``; ``batch.first`` are the agents served for the first time (their
+        publishers are to be made)."""
+        agents, states, ctrls, first, errors = [], [], [], [], []
+        for agent, st in newest.items():
             try:
-                if robot not in self.controllers:
-                    first.append(robot)
-                ctrl = self._planned(robot, st)
-            except Exception as e:  # noqa: BLE001 - one robot's failure, not the burst's
-                errors.append((robot, st, e))
+                if agent not in self.controllers:
+                    first.append(agent)
+                ctrl = self._planned(agent, st)
+            except Exception as e:  # noqa: BLE001 - one agent's failure, not the batch's
+                errors.append((agent, st, e))
                 continue
-            robots.append(robot)
+            agents.append(agent)
             states.append(st)
             ctrls.append(ctrl)
-        H = max((c.horizon for c in ctrls), default=0)
-        ref_i = np.array([st.ref_index for st in states], dtype=int).reshape(-1, 1)
-        ref = self.spec.ref
-        idx = np.minimum(ref_i + np.arange(H + 1), len(ref) - 1)
-        burst = Burst(
-            robots=robots,
-            states=states,
-            controllers=ctrls,
-            ks=[st.k for st in states],
-            ts=[st.t for st in states],
-            poses=np.array([st.pose for st in states], float).reshape(-1, 3),
-            slips=np.array([st.slip_measured for st in states], float).reshape(-1, 2),
-            ref_pose=ref.pose[idx],
-            ref_v_r=ref.v_r[idx],
-            ref_v_l=ref.v_l[idx],
-            errors=errors,
-        )
-        return burst, first
+        return Batch(self.spec, agents, states, ctrls, first, errors)
 
     def _planned(self, robot: str, st: m.State):
-        """The controller of ``robot`` for ``st``, by :meth:`plan`'s rules (without the
-        observation)."""
+        """The controller of ``robot`` for ``st``, by :meth:`plan`'s rules."""
         if robot not in self.controllers:  # a new nominal state: nothing carried over
             self.controllers[robot] = self.ready_made.pop(robot, None) or self._make()
             self._seqs[robot] = 0
@@ -275,101 +201,110 @@ class ControllerSession:
             self.stats.resets += 1
         return ctrl
 
-    def encode_burst(
-        self, burst: Burst, answers, stamp_ns: int, *, diag_every: int = 1
+    def command(self, agent: str, st, answer, stamp_ns: int) -> m.Message:
+        """The command of one answer (the next sequence number of its agent). Raises for an
+        answer that is an exception or has a non-finite input: no command is sent."""
+        if isinstance(answer, Exception):
+            raise answer
+        command = self.spec.command(
+            agent, self._seqs[agent], stamp_ns, st, answer, self.stats.design_hash
+        )
+        self._seqs[agent] += 1
+        return command
+
+    @staticmethod
+    def diagnostics(agent: str, st, answer, command: m.Message) -> m.Diagnostics:
+        """The diagnostics of an answer whose ``command`` was sent (its sequence number and
+        time)."""
+        d = answer.diag  # a tubempc.tube_mpc.StepDiagnostics
+        return m.Diagnostics(
+            robot=agent,
+            seq=command.seq,
+            stamp_ns=command.stamp_ns,
+            k=st.k,
+            qp_status=d.qp_status or "none",
+            qp_iterations=int(d.qp_iterations),
+            qp_time_ms=float(d.qp_time_ms),
+            tube_time_ms=float(d.tube_time_ms),
+            fallback="none" if answer.status == "ok" else answer.status,
+            tube_support=np.asarray(d.tube_support, float),
+            tightened_x_b=np.asarray(d.tightened_x_b, float),
+            tightened_u_b=np.asarray(d.tightened_u_b, float),
+            nominal_state=np.asarray(d.nominal_state, float).ravel(),
+            nominal_plan=np.asarray(d.nominal_plan, float).ravel(),
+        )
+
+    def answer(
+        self, batch: Batch, answers, stamp_ns: int, *, diag_every: int = 1
     ) -> tuple[list, list, list]:
-        """The wire bytes of a burst's answers (``answers``:
-        :class:`tubempc.controllers.fleet.BurstAnswers`): ``(commands, diagnostics,
-        errors)``, lists of ``(robot, payload)`` and of ``(robot, k, exception)`` (no command
-        for those). The same messages as :meth:`command` and :meth:`diagnostics` answer by
-        answer — same sequence numbers, same bytes — encoded a batch at a time; with
-        ``diag_every`` = n > 1 only the diagnostics of every n-th command of a robot (its
-        sequence number a multiple of n) are built."""
-        robots, states = burst.robots, burst.states
+        """The wire messages of a batch's answers (``answers``:
+        :class:`tubempc.controllers.fleet.Answers`): ``(commands, diagnostics, errors)``,
+        lists of ``(agent, message)`` and of ``(agent, k, exception)`` (no command for those;
+        a failure of the diagnostics costs only them). Commands and diagnostics share one
+        sequence per agent; with ``diag_every`` = n > 1 only the diagnostics of every n-th
+        command of an agent (its sequence number a multiple of n) are built."""
+        agents, states = batch.agents, batch.states
         cmds: list = []
         diags: list = []
         errors: list = []
-        design_hash = self.stats.design_hash
-        pending = []  # (robot, payload) of the diagnostics of the per-robot answers
-        for block in answers.blocks:
-            Vraw = block.V
-            finite = np.isfinite(Vraw).all(axis=1)
-            rows = np.flatnonzero(finite)
-            for p in np.flatnonzero(~finite):
-                j = int(block.index[p])
-                errors.append((robots[j], states[j].k, FloatingPointError("non-finite command")))
-            if not rows.size:
-                continue
-            js = block.index[rows].tolist()
-            names = [robots[j] for j in js]
-            seqs = []
-            for r in names:
-                q = self._seqs[r]
-                self._seqs[r] = q + 1
-                seqs.append(q)
-            ks = [states[j].k for j in js]
-            V = np.clip(Vraw[rows], -m.MAX_SET_POINT, m.MAX_SET_POINT)
-            step_time_ms = block.step_time_s * 1e3
-            sent = []
-            for p, j in enumerate(js):
-                r, k = names[p], ks[p]
-                try:
-                    cmds.append((r, m.encode(m.Command(
-                        robot=r, seq=seqs[p], stamp_ns=stamp_ns, k=k, V=V[p], u=block.u[rows[p]],
-                        e=block.e[rows[p]], status="ok", step_time_ms=step_time_ms,
-                        design_hash=design_hash, run=states[j].run,
-                    ))))  # fmt: skip
-                except m.MessageError as exc:
-                    errors.append((r, k, exc))
-                    continue
-                if seqs[p] % diag_every == 0:
-                    sent.append(p)
-            for p in sent:
-                i = rows[p]
-                try:
-                    diags.append((names[p], m.encode(m.Diagnostics(
-                        robot=names[p], seq=seqs[p], stamp_ns=stamp_ns, k=ks[p],
-                        qp_status="solved", qp_iterations=int(block.qp_iterations[i]),
-                        qp_time_ms=float(block.qp_time_ms[i]),
-                        tube_time_ms=float(block.tube_time_ms), fallback="none",
-                        tube_support=block.tube_support[i], tightened_x_b=block.tightened_x_b[i],
-                        tightened_u_b=block.tightened_u_b[i],
-                        nominal_state=block.nominal_state[i], nominal_plan=block.nominal_plan[i],
-                    ))))  # fmt: skip
-                except m.MessageError as exc:
-                    errors.append((names[p], ks[p], exc))
-        for j, cmd in sorted(answers.results.items()):
-            step = Step(robots[j], states[j], burst.controllers[j], None)
+        for j, ans in answers.items():
+            agent, st = agents[j], states[j]
             try:
-                command = self.command(step, cmd, stamp_ns)
-                cmds.append((step.robot, m.encode(command)))
-            except Exception as e:  # noqa: BLE001 - no command for this robot
-                errors.append((step.robot, step.state.k, e))
+                command = self.command(agent, st, ans, stamp_ns)
+            except Exception as e:  # noqa: BLE001 - no command for this agent
+                errors.append((agent, st.k, e))
                 continue
+            cmds.append((agent, command))
             if command.seq % diag_every == 0:
                 try:
-                    pending.append((step.robot, m.encode(self.diagnostics(step, cmd, command))))
+                    diags.append((agent, self.diagnostics(agent, st, ans, command)))
                 except Exception as e:  # noqa: BLE001 - the command is out; only this is lost
-                    errors.append((step.robot, step.state.k, e))
-        diags += pending
+                    errors.append((agent, st.k, e))
         return cmds, diags, errors
 
 
-@dataclass(slots=True)
-class Burst:
-    """The robots of one burst, planned (:meth:`ControllerSession.plan_burst`): row ``j``
-    of every column is ``robots[j]``; ``ref_*`` their reference windows over the longest
-    horizon served; ``errors``: ``(robot, state, exception)`` of those whose planning
-    raised (left out)."""
+class Batch:
+    """The agents of one batch, planned (:meth:`ControllerSession.plan`): row ``j`` is
+    ``agents[j]``, its state ``states[j]``, its controller ``controllers[j]``;
+    ``observations[j]`` what that controller sees (built when asked: an agent stepped in a
+    batch needs none), :meth:`inputs` the batch form of every row (the kind's
+    :meth:`~tubempc.loop.spec.RunSpec.inputs`: for the robot one fancy index into the
+    reference). ``first``: agents served for the first time; ``errors``: ``(agent, state,
+    exception)`` of those whose planning raised (left out)."""
 
-    robots: list
-    states: list
-    controllers: list
-    ks: list
-    ts: list
-    poses: np.ndarray
-    slips: np.ndarray
-    ref_pose: np.ndarray
-    ref_v_r: np.ndarray
-    ref_v_l: np.ndarray
-    errors: list
+    __slots__ = ("spec", "agents", "states", "controllers", "first", "errors", "observations")
+
+    def __init__(self, spec: RunSpec, agents, states, controllers, first, errors):
+        self.spec = spec
+        self.agents, self.states, self.controllers = agents, states, controllers
+        self.first, self.errors = first, errors
+        self.observations = _Observations(self)
+
+    def __len__(self) -> int:
+        return len(self.agents)
+
+    def inputs(self):
+        """The kind's batch form of every row (over the longest horizon served)."""
+        H = max((c.horizon for c in self.controllers), default=0)
+        return self.spec.inputs(self.states, H)
+
+    def step(self, stepper):
+        """Step the batch with ``stepper`` (a :class:`tubempc.controllers.fleet.FleetStepper`):
+        its :class:`~tubempc.controllers.fleet.Answers`."""
+        return stepper.step(self.controllers, self.observations, self.inputs)
+
+
+class _Observations:
+    """``batch.observations[j]``: the kind's observation of row ``j``, built when asked."""
+
+    __slots__ = ("_b",)
+
+    def __init__(self, batch: Batch):
+        self._b = batch
+
+    def __len__(self) -> int:
+        return len(self._b.agents)
+
+    def __getitem__(self, j: int):
+        b = self._b
+        return b.spec.observation(b.states[j], b.controllers[j].horizon)

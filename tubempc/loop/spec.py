@@ -34,8 +34,7 @@ class RunSpec:
     about, in messages: "scenario", "system"), ``agent_prefix`` (the ids of a fleet's agents:
     ``r0, r1, ...``), ``controllers`` (the controllers it can run, the first the default),
     ``state_type`` / ``command_type`` (its wire messages), ``fallback`` (it claims the
-    descriptions no other kind claims), ``batch_columns`` (a fleet's burst is stepped column
-    by column, :class:`tubempc.controllers.fleet.FleetStepper`), ``foxglove_scene`` (its
+    descriptions no other kind claims), ``foxglove_scene`` (its
     export and live viewer draw a 3-D scene). An instance knows ``name``,
     ``Ts``, ``horizon`` and ``steps``.
     """
@@ -45,7 +44,6 @@ class RunSpec:
     agent_prefix: str = "a"
     controllers: tuple[str, ...] = ("online",)
     fallback: bool = False
-    batch_columns: bool = False
     foxglove_scene: bool = False
     state_type: type[m.Message]
     command_type: type[m.Message]
@@ -107,7 +105,14 @@ class RunSpec:
             raise MessageError(f"reference sample {st.ref_k} beyond the run's", "ref_k")
 
     def observation(self, st, horizon: int):
+        """What a controller of ``horizon`` steps sees of the state ``st``."""
         raise NotImplementedError
+
+    def inputs(self, states: list, horizon: int):
+        """The batch form of ``states`` (what a batching controller's ``inputs_of`` gives of
+        their observations, :mod:`tubempc.controllers.fleet`), built straight from the
+        states; ``None`` (the default): built from the observations when a batch asks."""
+        return None
 
     def command(self, robot: str, seq: int, stamp_ns: int, st, answer, design_hash: str):
         raise NotImplementedError

@@ -10,6 +10,7 @@ import numpy as np
 from ... import kinds
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
+from ...controllers.robot import RobotInputs
 from ...loop.spec import RunSpec
 from ...robot.design import design_problem
 from ...robot.metrics import compute_metrics
@@ -32,7 +33,6 @@ class RobotSpec(RunSpec):
     agent_prefix = "r"
     controllers = NAMES
     fallback = True  # a scenario's map has no marker of its own (recordings of version 1)
-    batch_columns = True  # a fleet's burst is stepped column by column (FleetStepper)
     foxglove_scene = True
     state_type = m.State
     command_type = m.Command
@@ -81,6 +81,22 @@ class RobotSpec(RunSpec):
             pose=st.pose,
             slip_measured=st.slip_measured,
             ref=self.ref.window(st.ref_index, horizon),
+        )
+
+    def inputs(self, states: list, horizon: int) -> RobotInputs:
+        """The states' columns, their reference windows one fancy index into the reference
+        (the samples ``Reference.window`` gives)."""
+        ref = self.ref
+        ref_i = np.array([st.ref_index for st in states], dtype=int).reshape(-1, 1)
+        idx = np.minimum(ref_i + np.arange(horizon + 1), len(ref) - 1)
+        return RobotInputs(
+            ks=[st.k for st in states],
+            ts=[st.t for st in states],
+            poses=np.array([st.pose for st in states], float).reshape(-1, 3),
+            slips=np.array([st.slip_measured for st in states], float).reshape(-1, 2),
+            ref_pose=ref.pose[idx],
+            ref_v_r=ref.v_r[idx],
+            ref_v_l=ref.v_l[idx],
         )
 
     def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.Command:
