@@ -198,14 +198,23 @@ class RobotColumns:
     nominal_plan: np.ndarray
     ks: list = field(default_factory=list)
     results: dict = field(default_factory=dict)
+    _rows: dict | None = field(default=None, repr=False)
 
     def answer(self, p: int) -> Command:
-        """Row ``p`` as the :class:`Command` of its robot."""
+        """Row ``p`` as the :class:`Command` of its robot (its arrays as lists of floats:
+        every row of a block is made of one ``tolist`` per column)."""
+        rows = self._rows
+        if rows is None:
+            rows = self._rows = {
+                name: getattr(self, name).tolist()
+                for name in ("V", "u", "e", "nominal_state", "tightened_x_b", "tightened_u_b",
+                             "tube_support", "tightened_f_b", "nominal_plan")
+            }  # fmt: skip
         return Command(
             k=self.ks[p],
-            V=self.V[p],
-            u=self.u[p],
-            e=self.e[p],
+            V=rows["V"][p],
+            u=rows["u"][p],
+            e=rows["e"][p],
             status="ok",
             step_time_s=self.step_time_s,
             diag=StepDiagnostics(
@@ -213,12 +222,12 @@ class RobotColumns:
                 qp_iterations=int(self.qp_iterations[p]),
                 qp_time_ms=float(self.qp_time_ms[p]),
                 tube_time_ms=float(self.tube_time_ms),
-                nominal_state=self.nominal_state[p],
-                tightened_x_b=self.tightened_x_b[p],
-                tightened_u_b=self.tightened_u_b[p],
-                tube_support=self.tube_support[p],
-                tightened_f_b=self.tightened_f_b[p],
-                nominal_plan=self.nominal_plan[p],
+                nominal_state=rows["nominal_state"][p],
+                tightened_x_b=rows["tightened_x_b"][p],
+                tightened_u_b=rows["tightened_u_b"][p],
+                tube_support=rows["tube_support"][p],
+                tightened_f_b=rows["tightened_f_b"][p],
+                nominal_plan=rows["nominal_plan"][p],
             ),
         )
 

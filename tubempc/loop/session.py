@@ -35,10 +35,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import numpy as np
-
 from ..wire import keys
 from ..wire import messages as m
+from ..wire.messages import floats as _floats
 from .admission import StepFilter
 from .progress import EXTRA_STEPS_FACTOR
 from .spec import RunSpec
@@ -227,11 +226,11 @@ class ControllerSession:
             qp_time_ms=float(d.qp_time_ms),
             tube_time_ms=float(d.tube_time_ms),
             fallback="none" if answer.status == "ok" else answer.status,
-            tube_support=np.asarray(d.tube_support, float),
-            tightened_x_b=np.asarray(d.tightened_x_b, float),
-            tightened_u_b=np.asarray(d.tightened_u_b, float),
-            nominal_state=np.asarray(d.nominal_state, float).ravel(),
-            nominal_plan=np.asarray(d.nominal_plan, float).ravel(),
+            tube_support=_floats(d.tube_support),
+            tightened_x_b=_floats(d.tightened_x_b),
+            tightened_u_b=_floats(d.tightened_u_b),
+            nominal_state=_floats(d.nominal_state),
+            nominal_plan=_floats(d.nominal_plan),
         )
 
     def answer(

@@ -46,6 +46,7 @@ __all__ = [
     "RESERVED_NAMES",
     "STATE_STATUSES",
     "Message",
+    "floats",
     "State",
     "Command",
     "SystemState",
@@ -582,12 +583,14 @@ class _Spec:
     """Per message class: its field names, which are arrays, which may be left out, how many
     keys a payload with every field has."""
 
-    __slots__ = ("names", "arrays", "defaulted", "added", "n_keys", "decoder", "nested", "checked")
+    __slots__ = ("names", "arrays", "scalars", "defaulted", "added", "n_keys", "decoder",
+                 "nested", "checked")
 
     def __init__(self, cls: type[Message]) -> None:
         infos = [f for f in msgspec.structs.fields(cls) if f.name != _VERSION]
         self.names = tuple(f.name for f in infos)
         self.arrays = tuple(f.name for f in infos if _is_array(f.type))
+        self.scalars = tuple(n for n in self.names if n not in self.arrays)
         self.defaulted = tuple(f.name for f in infos if f.default is UNSET)
         self.added = tuple(n for n in self.defaulted if n in ADDED_IN_V2)
         self.n_keys = len(self.names) + 2  # + _t, _v
@@ -687,6 +690,15 @@ def _enc_hook(obj: Any) -> Any:
 
 
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+def floats(a: Any) -> list:
+    """``a`` flattened as a list of plain floats: what a message's array field is built from
+    fastest. A list is taken as it is (the message's construction checks it: a nested list
+    or a value that is not a number is refused there, with the field's name)."""
+    if type(a) is list:
+        return a
+    return np.asarray(a, float).ravel().tolist()
 
 
 def encode(msg: Message) -> bytes:
@@ -944,9 +956,25 @@ def _construct(msg: Message) -> None:
         raise _refusal(exc, cls, data) from None
     finally:
         _TRUST.on = False
-    _admit(valid, spec, None, data)
-    for name in spec.names:
-        set_(msg, name, getattr(valid, name))
+    # The decoded (normalised) values into the message itself: its scalars as decoded, its
+    # arrays read-only views of one float64 array (as _admit does for a decoded message).
+    get = getattr
+    for name in spec.scalars:
+        set_(msg, name, get(valid, name))
+    if spec.arrays:
+        flat: list = []
+        ends = []
+        for name in spec.arrays:
+            flat += get(valid, name)
+            ends.append(len(flat))
+        whole = np.array(flat, dtype=np.float64)
+        whole.setflags(write=False)
+        start = 0
+        for name, end in zip(spec.arrays, ends):
+            set_(msg, name, whole[start:end])
+            start = end
+    if spec.checked:
+        msg._check()
 
 
 def _unencodable(msg: Message, spec: _Spec, exc: Exception) -> MessageError:

@@ -5,6 +5,8 @@ linear feedback LF)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ... import kinds
@@ -17,6 +19,7 @@ from ...robot.metrics import compute_metrics
 from ...scenario import Scenario, build_reference, scenario_from_dict
 from ...sim import Plant
 from ...wire import messages as m
+from ...wire.messages import floats as _floats
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
 
@@ -100,17 +103,19 @@ class RobotSpec(RunSpec):
         )
 
     def command(self, robot, seq, stamp_ns, st, answer, design_hash) -> m.Command:
-        V = np.asarray(answer.V, float)
-        if not np.all(np.isfinite(V)):
+        # (plain floats: a fleet's burst builds one per robot, numpy per element costs more)
+        V = _floats(answer.V)
+        if not all(map(math.isfinite, V)):
             raise FloatingPointError("non-finite command")
+        lim = m.MAX_SET_POINT
         return m.Command(
             robot=robot,
             seq=seq,
             stamp_ns=stamp_ns,
             k=st.k,
-            V=np.clip(V, -m.MAX_SET_POINT, m.MAX_SET_POINT),
-            u=answer.u,
-            e=answer.e,
+            V=[min(max(v, -lim), lim) for v in V],
+            u=_floats(answer.u),
+            e=_floats(answer.e),
             status=answer.status,
             step_time_ms=answer.step_time_s * 1e3,
             design_hash=design_hash,
