@@ -121,9 +121,9 @@ def cmd_replay(args) -> int:
     if args.check:
         from . import replay
 
-        result = replay.check(args.recording, artefact=args.artefact, controller=args.controller)
-        if not result["complete"]:
-            _warn("replay", f"{args.recording} is incomplete: checked the steps it holds")
+        run = _load(args)  # (warnings, and --system / --scenario for a run announced by none)
+        result = replay.check(args.recording, artefact=args.artefact, controller=args.controller,
+                              run=run)  # fmt: skip
         if args.json:
             print(json.dumps(result, indent=2))
         else:
@@ -134,14 +134,10 @@ def cmd_replay(args) -> int:
                 f"{'' if result['design_hash_matches'] else ', NOT the recorded hash'})"
             )
             for r, d in result["robots"].items():
-                robot = "max_abs_diff_V" in d
-                print(
-                    f"  {r}: {d['steps']} steps, "
-                    + (f"max |ΔV| {d['max_abs_diff_V']:.3g} m/s, " if robot else "")
-                    + f"max |Δu| {d['max_abs_diff_u']:.3g}"
-                    + (f", max |Δe| {d['max_abs_diff_e']:.3g}" if robot else "")
-                    + (f", resets at {d['resets']}" if d["resets"] else "")
-                )
+                diffs = [f"max |Δ{k.removeprefix('max_abs_diff_')}| {v:.3g}"
+                         for k, v in d.items() if k.startswith("max_abs_diff_")]  # fmt: skip
+                print(f"  {r}: {d['steps']} steps, " + ", ".join(diffs)
+                      + (f", resets at {d['resets']}" if d["resets"] else ""))  # fmt: skip
             print(f"largest difference from the recorded commands: {result['max_abs_diff']!r}")
         if not result["max_abs_diff"] <= args.tolerance:  # (a NaN difference fails too)
             print(
@@ -237,6 +233,10 @@ def add_subcommands(sub) -> None:
                    "largest difference from the recorded commands")  # fmt: skip
     p.add_argument("--artefact", metavar="FILE", help="with --check: the design artefact")
     p.add_argument("--controller", help="with --check: override the recorded controller name")
+    p.add_argument("--scenario", help="with --check: scenario to use when the recording has no "
+                   "run info")
+    p.add_argument("--system", metavar="FILE", help="with --check: system to use when the "
+                   "recording has no run info (a plant of one's own)")
     p.add_argument("--tolerance", type=_non_negative, default=1e-6, metavar="TOL",
                    help="with --check: exit 1 when a rerun command differs by more (default "
                    "1e-6; a lockstep run of one robot reproduces exactly, a batched fleet to the "

@@ -269,6 +269,20 @@ def make_config(
     return conf
 
 
+def authenticates(conf: zenoh.Config) -> bool:
+    """Does ``conf`` make its session (a router) ask who connects: a user/password dictionary
+    or mutual TLS?"""
+
+    def value(key: str):
+        try:
+            return json.loads(conf.get_json(key))
+        except Exception:  # noqa: BLE001 - a key this version of Zenoh does not know
+            return None
+
+    return bool(value("transport/auth/usrpwd/dictionary_file")
+                or value("transport/link/tls/enable_mtls"))  # fmt: skip
+
+
 @contextmanager
 def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
     """``with open_session(conf) as session:`` — the session is always closed (a session left

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.errors import TubeMPCError
+from tubempc.errors import TubeMPCError, cures_by_restart
 
 __all__ = ["main", "build_parser"]
 
@@ -365,6 +365,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except TubeMPCError as e:
         print(f"tubempc {args.command}: error: {e}", file=sys.stderr)
+        from services.common import EXIT_NO_RESTART, SERVICES
+
+        if args.command in SERVICES and not cures_by_restart(e):
+            return EXIT_NO_RESTART  # a supervisor does not start it again: it would fail alike
         return 1
     except OSError as e:  # a missing file, a directory given as a file, no permission, ...
         text = " ".join(str(e).split()) or type(e).__name__

@@ -70,6 +70,15 @@ class EventLog:
 BEAT_PERIOD_S = 0.5
 """How often a service's loop publishes its heartbeat [s]."""
 
+EXIT_NO_RESTART = 3
+"""The exit code of a service that stopped on what it was given (an error of
+:data:`tubempc.errors.NO_RESTART`: an infeasible design, a bad scenario or system file):
+running it again would fail alike, so a supervisor does not restart it (the demo's launcher
+stops the run; systemd: ``RestartPreventExitStatus=3``). Any other failure exits with 1."""
+
+SERVICES = frozenset({"router", "design", "controller", "plant", "recorder", "foxglove"})
+"""The commands that are services (supervised, restarted on failure)."""
+
 BLOCK_SIGNAL = signal.SIGUSR1
 """Fault injection (``tubempc demo --fault controller@3:SIGUSR1``): a service that gets it
 blocks its loop for good at its next beat, while its Zenoh session lives on: what a deadlock

@@ -34,7 +34,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import EventLog, ServiceProcess, read_credentials, run_spec
+from .common import EXIT_NO_RESTART, EventLog, ServiceProcess, read_credentials, run_spec
 from .plant import robot_names
 
 __all__ = [
@@ -608,8 +608,16 @@ def run_demo(opt: DemoOptions) -> dict:
                     _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
                 if opt.stuck_after_s > 0:
                     _kill_stuck(children, beats, opt.stuck_after_s, now, log, result)
-                _restart_exited(children, now, log)
+                refused = _restart_exited(children, now, log)
+                if refused:  # deterministic: stop now, say why (not a restart per backoff)
+                    log("error", refused)
+                    result["error"] = refused
+                    plant.stop()
+                    break
                 time.sleep(0.05)
+            if plant.poll() == EXIT_NO_RESTART and "error" not in result:
+                result["error"] = (f"plant cannot run: "
+                                   f"{_error_line(plant.log_path) or 'see ' + str(plant.log_path)}")
             result["services"]["plant"] = {"exit": plant.poll()}
             for f in pending:
                 log("error", f"fault {f} not injected: the plant finished first")
@@ -632,7 +640,9 @@ def run_demo(opt: DemoOptions) -> dict:
             signal.signal(signal.SIGTERM, previous_handler)
     result["invalid_events"] = invalid_events[0]
     result["wall_time_s"] = time.monotonic() - t0
-    _read_recording(result, recording, out, artefact, opt.report)
+    # no figures nor report of a run that did not happen (the plant never stepped)
+    result["plant_started"] = plant_started.is_set()
+    _read_recording(result, recording, out, artefact, opt.report and plant_started.is_set())
     (out / "demo.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -761,11 +771,17 @@ def _await_alive(session, c: _Child, stop: threading.Event, log,
     return False
 
 
-def _restart_exited(children: dict, now: float, log) -> None:
+def _restart_exited(children: dict, now: float, log) -> str | None:
     """Restart every restartable service but the plant that exited: after its backoff
-    (doubling per restart, at most 8 s), with a ``service_died`` and a ``restart`` Event."""
+    (doubling per restart, at most 8 s), with a ``service_died`` and a ``restart`` Event.
+    A service that exited with :data:`~services.common.EXIT_NO_RESTART` (what it was given
+    cannot work) is not restarted: the reason it gave is returned (the run stops)."""
     for name, c in children.items():
-        if name == "plant" or not c.restart or c.poll() is None:
+        if name == "plant" or c.poll() is None:
+            continue
+        if c.poll() == EXIT_NO_RESTART:
+            return f"{name} cannot run: {_error_line(c.log_path) or 'see ' + str(c.log_path)}"
+        if not c.restart:
             continue
         if c.next_start == 0.0:
             c.next_start = now + min(8.0, c.backoff_s * 2**c.restarts)
@@ -836,6 +852,21 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
         result["error"] = result.get("error", "no recording was written")
 
 
+def _error_line(path: Path) -> str | None:
+    """The last error a service printed in its log (``tubempc <command>: error: ...``)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 65536))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("tubempc ") and ": error: " in line:
+            return line.split(": error: ", 1)[1].strip()[:1000]
+    return None
+
+
 def _last_json_line(path: Path) -> dict | None:
     """The last line of a service's log that is a JSON object (the statistics it prints)."""
     try:
@@ -874,7 +905,9 @@ def _html_report(run, path: Path) -> str | None:
 
 
 def summary(result: dict) -> str:
-    lines = [f"recording: {result['recording']}", f"artefact:  {result['artefact']}"]
+    lines = [f"recording: {result['recording']}"]
+    if Path(result["artefact"]).exists():  # (not written when the design could not be made)
+        lines.append(f"artefact:  {result['artefact']}")
     if result.get("report"):
         lines.append(f"report:    {result['report']}")
     met = result.get("metrics") or {}

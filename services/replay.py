@@ -175,7 +175,8 @@ def _artefact_for(run: RunLog, artefact_path=None):
     return art, f"the {run.spec.noun}'s design (cache)"
 
 
-def check(path, *, artefact: str | None = None, controller: str | None = None) -> dict:
+def check(path, *, artefact: str | None = None, controller: str | None = None,
+          run: RunLog | None = None) -> dict:  # fmt: skip
     """Rerun the recorded run's controller on its recorded states; compare with its commands.
 
     Returns a JSON-able dict: ``max_abs_diff`` (the largest absolute difference over V, u and e
@@ -183,12 +184,14 @@ def check(path, *, artefact: str | None = None, controller: str | None = None) -
     compares (:meth:`~tubempc.loop.spec.RunSpec.compare`: the robot's ``V``, ``u``, ``e``; a
     system's ``u``), ``steps``, the step of the largest difference and the steps where the
     controller was reset; plus the controller name, the artefact used and whether its hash is
-    the one in the commands.
+    the one in the commands. ``run``: the recording already read (``RunLog``), e.g. told
+    the system of a plant of one's own that announced none (``replay --check --system``).
     """
 
     # a bad --artefact is an error (never silently replaced), whichever controller runs
     given = _given_artefact(artefact) if artefact else None
-    run = load(check_recording(path))
+    if run is None:  # (given: the recording already read, and told what it ran)
+        run = load(check_recording(path))
     if not run.described:
         raise RecordingError(f"{path}: no run info, so the scenario to rerun is unknown")
     spec = run.spec

@@ -356,3 +356,21 @@ def test_the_cache_keeps_designs_of_other_solver_options_apart(tmp_path):
     c, hit = cached_design(lpv_problem(), tmp_path)
     assert hit and c.content_hash == b.content_hash
     assert len(list(tmp_path.glob("design-*.json"))) == 2
+
+
+def test_a_fresh_design_is_the_cached_one_bit_for_bit(tmp_path):
+    """The first run of a new system (design computed in process) and every later one (read
+    from the cache) give the same numbers: the shipped vehicle's simulations differed by
+    2e-15 when only the cached design went through its file."""
+    from tubempc.artefact import cached_design
+    from tubempc.systems import load_system, simulate_system
+
+    system = load_system("vehicle")
+    fresh, hit = cached_design(system.design_problem(), tmp_path)
+    assert not hit
+    cached, hit = cached_design(system.design_problem(), tmp_path)
+    assert hit and fresh.content_hash == cached.content_hash
+    np.testing.assert_array_equal(fresh.P, cached.P)
+    a = simulate_system(system, design=fresh, seed=0)
+    b = simulate_system(system, design=cached, seed=0)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)

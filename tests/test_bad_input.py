@@ -24,6 +24,7 @@ from services import bus
 from services import controller as controller_service
 from services import plant as plant_service
 from services import recorder as recorder_service
+from services.common import EXIT_NO_RESTART
 from services.design import compute_once
 from services.launcher import free_port, service_argv
 from tubempc.analysis.load import load
@@ -363,7 +364,7 @@ def test_bad_scenario_file_names_the_field(tmp_path, service, text, field):
     out = subprocess.run(
         service_argv(service, "--scenario", str(path)), capture_output=True, text=True, timeout=60
     )
-    assert out.returncode == 1
+    assert out.returncode == EXIT_NO_RESTART  # a restart would fail alike
     assert field in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert out.stderr.strip().count("\n") == 0  # one line
 
@@ -384,7 +385,7 @@ def test_bad_config_names_the_option(tmp_path, args, field):
     out = subprocess.run(
         service_argv("controller", *args), capture_output=True, text=True, timeout=60
     )
-    assert out.returncode == 1
+    assert out.returncode == EXIT_NO_RESTART
     assert field in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 

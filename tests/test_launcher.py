@@ -371,4 +371,6 @@ def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():
     assert f"{0.001 * (n - 1):.4f} m (r{n - 1})" in fleet and "0.0100 m (r0)" in fleet
     assert "violations 1" in fleet and lines[-1] == "ok"
     few = dict(result, metrics={"robots": {f"r{j}": metrics(j) for j in (10, 2)}})
-    assert [ln.split(":")[0] for ln in summary(few).splitlines()[2:4]] == ["r2", "r10"]
+    per_robot = [ln.split(":")[0] for ln in summary(few).splitlines()
+                 if ln.split(":")[0] in ("r2", "r10")]  # fmt: skip
+    assert per_robot == ["r2", "r10"]

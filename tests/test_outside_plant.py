@@ -196,6 +196,22 @@ def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
     assert list(rec.status) == ["ok"] * STEPS
 
 
+def test_replay_check_reruns_an_outside_plant_s_recording_with_the_system_given(outside_run):
+    """``replay --check --system``: the recording announces no run, so it is told what ran
+    (as ``analyze --system``), and the controller rerun on the plant's recorded states gives
+    the recorded commands."""
+    path = str(outside_run["out"] / "run.mcap")
+    replay = [sys.executable, "-m", "services", "replay", path, "--check", "--json"]
+    bare = subprocess.run(replay, capture_output=True, text=True, timeout=120)
+    assert bare.returncode == 1 and "no run info" in bare.stderr
+    proc = subprocess.run([*replay, "--system", "lpv2"], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["system"] == "lpv2" and out["robots"][AGENT]["steps"] == STEPS
+    assert out["max_abs_diff"] <= 1e-9
+
+
 def test_without_a_command_in_time_the_plant_applies_its_safe_input(tmp_path):
     """A stand-in controller (this process, on an embedded insecure router) answers only the
     odd steps: the plant waits --timeout for each even one, applies u = 0 there, and says so."""

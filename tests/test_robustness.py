@@ -20,6 +20,7 @@ from services import bus
 from services import controller as controller_service
 from services import plant as plant_service
 from services import recorder as recorder_service
+from services.common import EXIT_NO_RESTART
 from services.launcher import free_port
 from tubempc.errors import MessageError, RecordingError
 from tubempc.loop.intake import Intake
@@ -55,8 +56,9 @@ def _cli(*argv: str, cwd=None) -> subprocess.CompletedProcess:
     )
 
 
-def _assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
-    assert proc.returncode == 1, (proc.returncode, proc.stdout, proc.stderr)
+def _assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str,
+                           code: int = 1) -> None:  # fmt: skip
+    assert proc.returncode == code, (proc.returncode, proc.stdout, proc.stderr)
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -492,7 +494,8 @@ def test_listen_allows_port_zero_connect_does_not():
 @pytest.mark.parametrize("endpoint", ["tcp/300.1.1.1:1", "foo/bar", "tcp/localhost"])
 def test_controller_cli_refuses_malformed_connect(endpoint):
     proc = _cli("controller", "--scenario", "smoke", "--connect", endpoint)
-    _assert_one_line_error(proc, endpoint)
+    # what it was given cannot work: a supervisor is told not to restart it
+    _assert_one_line_error(proc, endpoint, code=EXIT_NO_RESTART)
 
 
 # --------------------------------------------------------------------------- 6. CLI OSError

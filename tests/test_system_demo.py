@@ -48,6 +48,8 @@ def test_system_demo_equals_the_in_process_run(lpv2_demo):
     assert _comparable(result["metrics"]) == _comparable(sim.metrics())
     assert result["metrics"]["constraint_violations"]["any"] == 0
     assert a0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
+    # a plant that leaves after its end is not a lost peer (the report said "peers lost 1")
+    assert run.event_summary()["peers_lost"] == 0
 
 
 def test_analyze_of_a_system_recording_equals_the_demo_s_metrics(lpv2_demo):
@@ -150,3 +152,35 @@ def test_a_system_run_survives_its_controller_killed(tmp_path):
         if prev is not None and prev.status == "safe_stop":
             assert np.all(prev.u_applied == 0.0)
     assert max(states) >= 80  # the run went on to its end
+
+
+def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path):
+    """The shipped badly scaled system designed as given on one solver: only inaccurate, a
+    deterministic failure. The design service exits with EXIT_NO_RESTART, the launcher does
+    not restart it, stops the run, and prints the design's own message; no report, no
+    figures of a run that did not happen."""
+    from importlib import resources
+
+    from services.common import EXIT_NO_RESTART
+
+    text = (resources.files("tubempc") / "systems" / "lpv2.toml").read_text()
+    text = text.replace("[controller]",
+                        '[design]\nscaling = "none"\nsolver = "CLARABEL"\n[controller]')
+    path = tmp_path / "inaccurate.toml"
+    path.write_text(text)
+    out = tmp_path / "run"
+    env = {**__import__("os").environ, "TUBEMPC_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "demo", "--system", str(path), "--steps", "20",
+         "--out", str(out), "--timeout", "120"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "design cannot run" in proc.stdout and "solved only inaccurately" in proc.stdout
+    result = json.loads((out / "demo.json").read_text())
+    assert result["services"]["design"]["exit"] == EXIT_NO_RESTART
+    assert result["services"]["design"]["restarts"] == 0
+    assert not [e for e in result["events"] if e["kind"] == "restart"]
+    assert result["plant_started"] is False and not result.get("ok")
+    assert not (out / "report.html").exists() and not list(out.glob("*.png"))
+    assert "Traceback" not in (out / "logs" / "design.log").read_text()

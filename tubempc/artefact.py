@@ -476,7 +476,9 @@ def cached_design(
                 return art, True
         except ArtefactError:
             pass
-    art = compute_design(problem, progress=progress)
+    # as its file gives it back: a fresh design and a cached one are the same numbers (the
+    # file's form normalises what the computation leaves, e.g. P symmetrised on load)
+    art = from_bytes(to_bytes(compute_design(problem, progress=progress)))
     if use_cache:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

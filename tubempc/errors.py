@@ -21,6 +21,8 @@ __all__ = [
     "SystemFileError",
     "RecordingError",
     "SolverError",
+    "NO_RESTART",
+    "cures_by_restart",
 ]
 
 
@@ -93,3 +95,20 @@ class SystemFileError(ScenarioError):
 
 class RecordingError(TubeMPCError, OSError):
     """An MCAP recording cannot be read or written."""
+
+
+NO_RESTART: tuple[type[TubeMPCError], ...] = (
+    DesignError,
+    ScenarioError,
+    DimensionError,
+    EmptySetError,
+    UnboundedSetError,
+)
+"""The errors that a restart does not cure: what a service was given cannot work (an
+infeasible or inaccurate design, a bad scenario or system file, sets that do not fit). A
+service that stops on one exits with ``EXIT_NO_RESTART`` (``services.common``)."""
+
+
+def cures_by_restart(err: BaseException) -> bool:
+    """May running the same thing again succeed? False for :data:`NO_RESTART`'s errors."""
+    return not isinstance(err, NO_RESTART)

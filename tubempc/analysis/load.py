@@ -711,13 +711,21 @@ class RunLog:
         for e in self.events:
             kinds[e.kind] = kinds.get(e.kind, 0) + 1
         plant = self.plant_stats() or {}
+        # A plant that left after it announced its end was not lost: only the losses before
+        # the plant's "finished" (or "stopped") are counted as such.
+        ended = min((e.stamp_ns for e in self.events
+                     if e.service == "plant" and e.kind in ("finished", "stopped")),
+                    default=None)  # fmt: skip
+        lost = [e for e in self.events if e.kind == "peer_lost"]
+        during = sum(1 for e in lost if ended is None or e.stamp_ns < ended)
         return {
             "counts": dict(sorted(kinds.items())),
             "restarts": kinds.get("restart", 0),
             "services_died": kinds.get("service_died", 0),
             "safe_stops": int(plant.get("safe_stops", kinds.get("safe_stop", 0)) or 0),
             "errors": kinds.get("error", 0),
-            "peers_lost": kinds.get("peer_lost", 0),
+            "peers_lost": during,
+            "peers_left_after_end": len(lost) - during,
             "plant": plant or None,
             "list": self.event_rows(),
         }
