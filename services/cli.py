@@ -63,6 +63,11 @@ def cmd_simulate(args) -> int:
 
     if args.scenario is None:
         args.scenario = "challenging"
+    from tubempc.controllers import NAMES
+
+    if args.controller not in NAMES:
+        raise TubeMPCError(f"--controller {args.controller} is a system's; the robot runs "
+                           f"{', '.join(NAMES)}")
     scenario = _with_overrides(_scenario(args), args)
     artefact = None
     if args.controller != "lf":
@@ -100,9 +105,11 @@ def cmd_simulate_system(args) -> int:
 
     if args.scenario is not None:
         raise TubeMPCError("give either --system or --scenario, not both")
-    if args.controller != "online":
+    from tubempc.controllers.system import SYSTEM_CONTROLLERS
+
+    if args.controller not in SYSTEM_CONTROLLERS:
         raise TubeMPCError(f"--controller {args.controller} is the robot's; a system runs "
-                           "the online tube MPC")
+                           f"{', '.join(SYSTEM_CONTROLLERS)}")
     if args.runs < 1 or (args.steps is not None and args.steps < 1):
         raise TubeMPCError("--runs and --steps must be positive")
     if args.seed is not None and args.seed < 0:
@@ -118,7 +125,8 @@ def cmd_simulate_system(args) -> int:
                 warnings.simplefilter("always", StartOutsideWarning)
                 run = simulate_system(system, design=design, horizon=args.horizon,
                                       steps=args.steps, seed=seed0 + r,
-                                      progress=lambda k, T: bar.update(1))
+                                      progress=lambda k, T: bar.update(1),
+                                      controller=args.controller)
             warned += [str(w.message) for w in caught if w.category is StartOutsideWarning]
             runs.append(run)
     metrics = runs[0].metrics()
@@ -207,8 +215,14 @@ def _print_summary(m: dict) -> None:
 
 # --------------------------------------------------------------------------- compare / results
 def cmd_compare(args) -> int:
+    if args.system is not None:
+        return cmd_compare_system(args)
+    if args.runs != 1 or args.steps is not None:
+        raise TubeMPCError("--runs and --steps are options of --system comparisons")
     from tubempc import studies
 
+    if args.scenario is None:
+        args.scenario = "challenging"
     scenario = _with_overrides(_scenario(args), args)
     result = studies.compare(
         scenario, args.out, progress=None if args.json else studies.tqdm_progress()
@@ -217,6 +231,26 @@ def cmd_compare(args) -> int:
         _print_json(result)
     else:
         print((Path(args.out) / "metrics.md").read_text())
+    return 0
+
+
+def cmd_compare_system(args) -> int:
+    """``compare --system FILE``: the online tube MPC and its comparators on the system."""
+    from tubempc.systems import load_system
+    from tubempc.systems.compare import compare_system, format_comparison
+
+    if args.scenario is not None:
+        raise TubeMPCError("give either --system or --scenario, not both")
+    if args.runs < 1 or (args.steps is not None and args.steps < 1):
+        raise TubeMPCError("--runs and --steps must be positive")
+    system = load_system(args.system)
+    say = None if args.json else (lambda name: print(f"running {name} ...", file=sys.stderr))
+    result = compare_system(system, args.out, runs=args.runs, seed=int(args.seed or 0),
+                            steps=args.steps, horizon=args.horizon, progress=say)  # fmt: skip
+    if args.json:
+        _print_json(result)
+    else:
+        print(format_comparison(result))
     return 0
 
 
@@ -295,7 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(default challenging)",
     )
     s.add_argument("--system", help="a system file, a shipped system name, or module:function")
-    s.add_argument("--controller", choices=("online", "offline", "lf"), default="online")
+    s.add_argument("--controller", choices=("online", "offline", "lf", "nominal"),
+                   default="online", help="online (the paper's), offline (the offline tube "
+                   "MPC), lf (linear feedback), nominal (no tube: a system's only)")
     s.add_argument("--horizon", type=int, help="prediction horizon N (default: the file's)")
     s.add_argument("--seed", type=int, help="seed of the reference, slip and noise (robot), "
                    "of the disturbance (system; default 0)")
@@ -306,8 +342,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
 
-    c = sub.add_parser("compare", help="all three controllers on one scenario, with figures")
-    scenario_arg(c)
+    c = sub.add_parser(
+        "compare",
+        help="the online tube MPC beside its comparators, on the robot's scenario or a system",
+        description="The paper's comparison in one process: on the robot's scenario (online, "
+        "offline, lf), or on any system (--system FILE: online, offline, lf and the nominal "
+        "MPC with no tube, over --runs seeded runs), with figures and metrics.md.",
+    )
+    c.add_argument("--scenario", default=None,
+                   help="shipped scenario name or TOML file (default challenging)")
+    c.add_argument("--system", help="a system file, a shipped system name, or module:function")
+    c.add_argument("--runs", type=int, default=1, help="seeded runs from --seed on (system)")
+    c.add_argument("--steps", type=int, help="steps per run (system; default: the file's)")
     c.add_argument("--horizon", type=int)
     c.add_argument("--seed", type=int)
     c.add_argument("--out", required=True, help="directory for figures and metrics.md")

@@ -184,3 +184,15 @@ def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path):
     assert result["plant_started"] is False and not result.get("ok")
     assert not (out / "report.html").exists() and not list(out.glob("*.png"))
     assert "Traceback" not in (out / "logs" / "design.log").read_text()
+
+
+@pytest.mark.parametrize("controller", ["offline", "nominal"])
+def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controller):
+    """The comparators through every service: the demo's record equals simulate bit for bit."""
+    result = run_demo(DemoOptions(system="lpv2", steps=20, seed=SEED, out=str(tmp_path),
+                                  controller=controller, timeout_s=180))  # fmt: skip
+    assert result["ok"], result
+    sim = simulate_system(load_system("lpv2"), steps=20, seed=SEED, controller=controller)
+    rec = load(tmp_path / "run.mcap").system_run("a0")
+    assert np.array_equal(rec.x, sim.x) and np.array_equal(rec.u, sim.u)
+    assert result["metrics"]["controller"] == controller

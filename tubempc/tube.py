@@ -38,6 +38,7 @@ __all__ = [
     "known_error",
     "variation_vertices",
     "offline_tube",
+    "offline_error_bound",
 ]
 
 
@@ -464,3 +465,40 @@ def offline_tube(
         p=q,
         images=imgs,
     )
+
+
+def offline_error_bound(
+    A_vertices: np.ndarray,
+    B: np.ndarray,
+    K: np.ndarray,
+    W,
+    N: int,
+    start: np.ndarray,
+    limit: np.ndarray,
+    max_iter: int = 100,
+) -> tuple[np.ndarray, bool]:
+    """Half-widths ``(n,)`` of the smallest box ``S`` over which the variation set ``D`` of
+    :func:`offline_tube` is self-consistent: ``S ← box(∪_{i<=N} R_i(S))`` iterated from
+    ``S = box(start)`` (``x̄ ∈ S`` then makes ``(A_k - A_c) x̄ ∈ D(S)``, so the error provably
+    stays in ``S`` over the horizon). The gain ``K`` is fixed, ``A_c`` the centre of the
+    vertices. Returns ``(half_widths, True)``, or ``(limit, False)`` when the iteration leaves
+    the box ``limit`` (no self-consistent bound inside it: the offline tube does not exist)."""
+    from .sets import Polytope
+
+    Av = np.asarray(A_vertices, float)
+    A_c = Av.mean(axis=0)
+    n = A_c.shape[0]
+    half = np.maximum(np.asarray(start, float), 0.0).copy()
+    limit = np.asarray(limit, float)
+    eye = np.vstack([np.eye(n), -np.eye(n)])
+    for _ in range(max_iter):
+        S = Polytope.from_box(-half, half)
+        tube = offline_tube(A_c, B, K, W, variation_vertices(Av, A_c, S.vertices()), N)
+        sup = np.max([tube.support(i, eye) for i in range(N + 1)], axis=0)
+        new = np.maximum(sup[:n], sup[n:])
+        if np.any(new > limit):
+            return limit.copy(), False
+        if np.all(new <= half * (1 + 1e-9)):
+            return half, True
+        half = np.maximum(half, new)
+    return half, True

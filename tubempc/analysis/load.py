@@ -524,6 +524,8 @@ class RunLog:
             step_time_s=np.array(t, float),
             tightening=np.array(tight, float).reshape(T, S.X.b.size),
             feasible_start=bool(T and status[0] == "ok"),
+            # (the controller's own 'started' event names it; a recording without one: online)
+            controller=self.controller if self.controller != "unknown" else "online",
         )
 
     def run_info_conflicts(self) -> list[m.RunInfo]:

@@ -21,7 +21,7 @@ import numpy as np
 from ..feasibility import feasible_set
 from .drawing import new_figure, save_png
 
-__all__ = ["plot_system_run", "bounds_along_axes", "projection_points"]
+__all__ = ["plot_system_run", "plot_comparison", "bounds_along_axes", "projection_points"]
 
 DPI = 120
 
@@ -60,6 +60,63 @@ def _limits(ax, lo, hi, t):
         if np.isfinite(v):
             ax.axhline(v, color="tab:red", lw=1.0, ls="--")
     ax.set_xlim(t[0], t[-1])
+
+
+COMPARISON_STYLE = {
+    "online": ("tab:blue", "-"),
+    "offline": ("tab:orange", "--"),
+    "lf": ("tab:red", ":"),
+    "nominal": ("tab:green", "-."),
+}
+
+
+def plot_comparison(runs: dict, path) -> Path:
+    """``compare.png``: every state and input (their deviations from the reference) of one
+    seeded run per controller (``runs``: name → :class:`~tubempc.systems.SystemRun`), side by
+    side on the same axes, against the bounds of ``X`` and ``U`` (dashed red)."""
+    first = next(iter(runs.values()))
+    S = first.system
+    t = first.t
+    xlo, xhi = bounds_along_axes(S.X)
+    ulo, uhi = bounds_along_axes(S.U)
+    rows = S.n + S.m
+    # the transient is what differs: the axes end at twice the time after which every
+    # deviation of every controller stays within 20 % of its bound's half-width (the whole
+    # run when one never does)
+    half = np.concatenate([(xhi - xlo) / 2, (uhi - ulo) / 2])
+    half = np.where(np.isfinite(half) & (half > 0), half, np.inf)
+    last = 0
+    for run in runs.values():
+        dev = np.abs(np.hstack([(run.x - run.x_ref)[:-1], run.u - run.u_ref]))
+        idx = np.flatnonzero((dev > 0.2 * half).any(axis=1))
+        last = max(last, int(idx[-1]) if idx.size else 0)
+    t_end = float(t[min(len(t) - 1, max(2 * last, 20))])
+    fig = new_figure((9, 1.7 * rows + 0.9), DPI)
+    for i in range(rows):
+        ax = fig.add_subplot(rows, 1, i + 1)
+        for name, run in runs.items():
+            color, ls = COMPARISON_STYLE.get(name, ("tab:gray", "-"))
+            if i < S.n:
+                ax.plot(t, run.x[:, i] - run.x_ref[:, i], lw=1.2, color=color, ls=ls, label=name)
+            else:
+                j = i - S.n
+                ax.step(t[:-1], run.u[:, j] - run.u_ref[:, j], where="post", lw=1.2,
+                        color=color, ls=ls, label=name)  # fmt: skip
+        if i < S.n:
+            _limits(ax, xlo[i], xhi[i], t)
+            ax.set_ylabel(f"x{i + 1}" + (" − ref" if S.x_ref is not None else ""))
+        else:
+            _limits(ax, ulo[i - S.n], uhi[i - S.n], t[:-1])
+            ax.set_ylabel(f"u{i - S.n + 1}" + (" − ref" if S.u_ref is not None else ""))
+        ax.set_xlim(t[0], t_end)
+        ax.grid(alpha=0.3)
+        if i == 0:
+            ax.legend(loc="upper right", ncol=len(runs), fontsize=8)
+    ax.set_xlabel("time [s]")
+    span = "" if t_end >= t[-1] else f", first {t_end:g} s of {t[-1]:g} s"
+    fig.suptitle(f"{S.name}: the online tube MPC and its comparators (seed {first.seed}"
+                 f"{span}); bounds of X and U dashed")  # fmt: skip
+    return _save(fig, path)
 
 
 def plot_system_run(run, design, out_dir) -> list[Path]:

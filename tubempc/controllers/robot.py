@@ -24,7 +24,7 @@ from ..robot.error import A_matrix, tracking_error, tracks_from_u
 from ..robot.inputs import input_set_normals, input_set_offsets
 from ..scenario import Scenario
 from ..sets import Polytope
-from ..tube import TubeW, gain_operator, offline_tube, variation_vertices
+from ..tube import TubeW, gain_operator, offline_error_bound, offline_tube, variation_vertices
 from ..tube_mpc import (
     BatchTubeMPC,
     OfflineTubeMPC,
@@ -355,21 +355,8 @@ def offline_bounding_set(
         raise ValueError(f"bound must be 'fixed_point' or a fraction of E, not {bound!r}")
     cfg = tube_config(scenario, artefact, N)
     Av = artefact.problem.A_vertices
-    A_c = Av.mean(axis=0)
-    K = gain_operator(cfg.B, cfg.P, cfg.R) @ A_c
-    half = scenario.W_half.copy()
-    eye = np.vstack([np.eye(3), -np.eye(3)])
-    for _ in range(max_iter):
-        S = Polytope.from_box(-half, half)
-        tube = offline_tube(A_c, cfg.B, K, cfg.W, variation_vertices(Av, A_c, S.vertices()), N)
-        sup = np.max([tube.support(i, eye) for i in range(N + 1)], axis=0)
-        new = np.maximum(sup[:3], sup[3:])
-        if np.any(new > E):
-            return E.copy(), False
-        if np.all(new <= half * (1 + 1e-9)):
-            return half, True
-        half = np.maximum(half, new)
-    return half, True
+    K = gain_operator(cfg.B, cfg.P, cfg.R) @ Av.mean(axis=0)
+    return offline_error_bound(Av, cfg.B, K, cfg.W, N, scenario.W_half, E, max_iter)
 
 
 class OfflineTubeController(_RobotTubeController):

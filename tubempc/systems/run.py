@@ -16,6 +16,7 @@ import numpy as np
 
 from ..artefact import DesignArtefact, cached_design
 from ..controllers.system import SystemController, SystemObservation
+from ..controllers.system import system_controller as make_system_controller
 from ..feasibility import StartOutsideWarning, is_feasible
 from .description import System
 from .plant import SystemPlant
@@ -48,6 +49,7 @@ class SystemRun:
     step_time_s: np.ndarray
     tightening: np.ndarray
     feasible_start: bool
+    controller: str = "online"
 
     @property
     def t(self) -> np.ndarray:
@@ -71,7 +73,7 @@ class SystemRun:
         flags = [f for fs in self.flags for f in fs.split(",") if f]
         return {
             "system": S.name,
-            "controller": "online",
+            "controller": self.controller,
             "horizon": int(self.horizon),
             "steps": int(T),
             "seed": int(self.seed),
@@ -87,6 +89,9 @@ class SystemRun:
             # of the deviation from the reference (x itself without one): what X and U bound
             "max_abs_state": np.abs(dx).max(axis=0).tolist(),
             "max_abs_input": np.abs(du).max(axis=0).tolist() if T else [0.0] * S.m,
+            # the stage cost of the deviations, summed: sum_k dx_k' Q dx_k + du_k' R du_k
+            "cost": float(np.einsum("ki,ij,kj->", dx[:T], S.Q, dx[:T])
+                          + np.einsum("ki,ij,kj->", du, S.R, du)),  # fmt: skip
             "step_time_ms": {
                 "median": float(np.median(t_ms)) if T else 0.0,
                 "p99": float(np.percentile(t_ms, 99)) if T else 0.0,
@@ -109,8 +114,10 @@ def simulate_system(
     seed: int = 0,
     cache_dir=None,
     progress=None,
+    controller: str = "online",
 ) -> SystemRun:
-    """Run the online tube MPC on the system's plant for ``steps`` steps.
+    """Run a controller of the system (``online``, the paper's, or a comparator:
+    :data:`tubempc.controllers.system.SYSTEM_CONTROLLERS`) on its plant for ``steps`` steps.
 
     The loop of the plant service and the controller service, in one process: the plant
     (:class:`~tubempc.systems.plant.SystemPlant`) measures, the controller
@@ -122,7 +129,7 @@ def simulate_system(
     if design is None:
         design, _ = cached_design(S.design_problem(), cache_dir)
     N, T = S.horizon, S.steps
-    ctrl = SystemController(S, design, N)
+    ctrl = make_system_controller(controller, S, design, N)
     plant = SystemPlant(S, seed=seed)
     x = np.empty((T + 1, S.n))
     x[0] = plant.x
@@ -135,7 +142,7 @@ def simulate_system(
     for k in range(T):
         x_m, theta_m = plant.measure()
         obs = SystemObservation(k=k, x=x_m, theta=theta_m)
-        if k == 0:
+        if k == 0 and hasattr(ctrl, "core"):  # (a tube MPC: the linear feedback has no QP)
             dx, A_seq, hu_seq, _ = ctrl.step_data(obs)
             feasible_start = is_feasible(ctrl.core, dx, A_seq, hu_seq)
             if not feasible_start:
@@ -172,4 +179,5 @@ def simulate_system(
         step_time_s=times,
         tightening=tight,
         feasible_start=feasible_start,
+        controller=ctrl.name,
     )

@@ -1,13 +1,13 @@
 """Any LTV system of a file as a kind of run: a :class:`SystemSpec` of a
 :class:`~tubempc.systems.System` (the measured ``x`` and ``theta``, the input ``u``), run by
-the online tube MPC."""
+the online tube MPC or one of its comparators (:mod:`tubempc.controllers.system`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ... import kinds
-from ...controllers.system import SystemController, SystemObservation
+from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ...errors import MessageError
 from ...loop.spec import RunSpec
 from ...systems.description import System
@@ -26,7 +26,7 @@ class SystemSpec(RunSpec):
     kind = "system"
     noun = "system"
     agent_prefix = "a"
-    controllers = ("online",)
+    controllers = SYSTEM_CONTROLLERS
     state_type = m.SystemState
     command_type = m.SystemCommand
 
@@ -62,8 +62,8 @@ class SystemSpec(RunSpec):
     def make_controller(self, controller: str, artefact):
         self.check_controller(controller)
         if artefact is None:
-            raise ValueError("the online tube MPC needs a design artefact")
-        return SystemController(self.system, artefact, self.horizon)
+            raise ValueError(f"the {controller} controller of a system needs its design artefact")
+        return system_controller(controller, self.system, artefact, self.horizon)
 
     # ------------------------------------------------------------------ the loop
     def check_state(self, st: m.SystemState) -> None:

@@ -1,0 +1,148 @@
+"""Any system judged as the paper judges the robot: the online tube MPC beside the offline
+tube MPC, the linear feedback and the nominal MPC (``compare --system``, ``simulate --system
+--controller``), checked against what each controller is by construction."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tubempc.artefact import cached_design
+from tubempc.controllers import system as sysctl
+from tubempc.controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
+from tubempc.errors import DesignError
+from tubempc.systems import load_system, simulate_system
+from tubempc.systems.compare import compare_system, format_comparison
+from tubempc.tube import offline_error_bound
+
+STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    S = load_system("vehicle").for_run(steps=STEPS)
+    design, _ = cached_design(S.design_problem())
+    return S, design
+
+
+@pytest.mark.filterwarnings("ignore::tubempc.feasibility.StartOutsideWarning")
+def test_every_controller_of_a_system_runs_and_names_itself(vehicle):
+    S, design = vehicle
+    for name in SYSTEM_CONTROLLERS:
+        run = simulate_system(S, design=design, controller=name, seed=1)
+        assert run.metrics()["controller"] == name and run.u.shape == (STEPS, S.m)
+        assert np.all(np.isfinite(run.x))
+    with pytest.raises(ValueError, match="online, offline, lf, nominal"):
+        system_controller("mpc", S, design)
+
+
+def test_the_nominal_mpc_tightens_nothing(vehicle):
+    """No tube: the QP's state, input and terminal constraints are X, U and Omega as they are."""
+    S, design = vehicle
+    core = system_controller("nominal", S, design).core
+    N = core.N
+    np.testing.assert_array_equal(core._hx, np.tile(design.problem.X.b, (len(core._hx), 1)))
+    assert len(core._hx) in (N, N + 1)
+    np.testing.assert_array_equal(core._du, np.zeros_like(core._du))
+    np.testing.assert_array_equal(core._hf, design.Omega.b)
+
+
+def test_the_offline_tube_is_self_consistent_over_its_box(vehicle):
+    """The box S of the variation set holds every reachable set of the offline tube built over
+    it (the fixed point), and S lies inside X's box."""
+    S, design = vehicle
+    ctrl = system_controller("offline", S, design)
+    half = ctrl.bound_half
+    tube = ctrl.core.tube
+    n = S.n
+    eye = np.vstack([np.eye(n), -np.eye(n)])
+    reach = np.max([tube.support(i, eye) for i in range(tube.horizon + 1)], axis=0)
+    assert np.all(np.maximum(reach[:n], reach[n:]) <= half * (1 + 1e-9) + 1e-15)
+    V = design.problem.X.vertices()
+    assert np.all(half <= np.minimum(-V.min(axis=0), V.max(axis=0)))
+    # the same gain everywhere: K = L A_c, with L = -(R + B'PB)^-1 B'P (23) written out
+    p = design.problem
+    L = -np.linalg.inv(p.R + p.B.T @ design.P @ p.B) @ p.B.T @ design.P
+    np.testing.assert_allclose(tube.K[0], L @ p.A_vertices.mean(axis=0), atol=1e-12)
+
+
+def test_no_self_consistent_box_means_no_offline_tube():
+    """A box the iteration must leave (a limit inside the disturbance itself)."""
+    S = load_system("lpv2")
+    design, _ = cached_design(S.design_problem())
+    p = design.problem
+    L = -np.linalg.inv(p.R + p.B.T @ design.P @ p.B) @ p.B.T @ design.P
+    K = L @ p.A_vertices.mean(axis=0)
+    start = np.array([0.01, 0.01])
+    half, ok = offline_error_bound(p.A_vertices, p.B, K, p.W, S.horizon, start, start / 2)
+    assert not ok and np.array_equal(half, start / 2)
+
+
+def test_the_linear_feedback_is_the_gain_of_23_alone(vehicle):
+    S, design = vehicle
+    lf = system_controller("lf", S, design)
+    p = design.problem
+    rng = np.random.default_rng(3)
+    for k in (0, 7, 30):
+        x = rng.uniform(-0.1, 0.1, S.n)
+        theta = S.schedule.at(k)
+        ans = lf.step(SystemObservation(k=k, x=x, theta=theta))
+        A = S.A(theta[None])[0]
+        K = -np.linalg.solve(p.R + p.B.T @ design.P @ p.B, p.B.T @ design.P @ A)
+        x_ref, u_ref = S.reference(k)
+        np.testing.assert_allclose(ans.u, u_ref + K @ (x - x_ref), atol=1e-12)
+
+
+def test_compare_a_system_writes_the_paper_s_comparison(vehicle, tmp_path):
+    S, design = vehicle
+    out = compare_system(S, tmp_path, runs=2, design=design, feasible_samples=40)
+    c = out["controllers"]
+    assert set(c) == set(SYSTEM_CONTROLLERS) and out["seeds"] == [0, 1]
+    # the tube MPCs keep X and U; the linear feedback, which handles no constraint, does not
+    for name in ("online", "offline", "nominal"):
+        assert c[name]["constraint_violations"]["any"] == 0, name
+    assert c["lf"]["constraint_violations"]["any"] > 0 and c["lf"]["feasible_share_of_X"] is None
+    # the same points of X: the online MPC's tightened constraints are within the nominal's,
+    # so where it is feasible the nominal MPC is too
+    assert c["online"]["feasible_share_of_X"] <= c["nominal"]["feasible_share_of_X"]
+    assert 0 < c["online"]["feasible_share_of_X"] <= 1
+    md = (tmp_path / "metrics.md").read_text()
+    assert md.count("\n| ") >= 5 and "| lf |" in md
+    assert json.loads((tmp_path / "metrics.json").read_text())["system"] == "vehicle"
+    assert (tmp_path / "compare.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_comparator_that_cannot_be_built_says_why(vehicle, monkeypatch):
+    S, design = vehicle
+
+    def no_box(Av, B, K, W, N, start, limit, max_iter=100):
+        return limit, False
+
+    monkeypatch.setattr(sysctl, "offline_error_bound", no_box)
+    with pytest.raises(DesignError, match="offline tube MPC cannot be built"):
+        system_controller("offline", S, design)
+    out = compare_system(S, None, runs=1, design=design, controllers=("online", "offline"),
+                         feasible_samples=5)  # fmt: skip
+    assert "cannot be built" in out["controllers"]["offline"]["error"]
+    assert "cannot be built" in format_comparison(out)
+
+
+def test_simulate_and_compare_a_system_from_the_command_line(tmp_path):
+    base = [sys.executable, "-m", "services"]
+    proc = subprocess.run([*base, "simulate", "--system", "lpv2", "--controller", "nominal",
+                           "--steps", "30", "--json"], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["controller"] == "nominal"
+    robot = subprocess.run([*base, "simulate", "--controller", "nominal"], capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+    assert robot.returncode == 1 and "a system's" in robot.stderr
+    proc = subprocess.run([*base, "compare", "--system", "lpv2", "--steps", "30", "--out",
+                           str(tmp_path), "--json"], capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert set(json.loads(proc.stdout)["controllers"]) == set(SYSTEM_CONTROLLERS)
