@@ -246,8 +246,8 @@ def test_bad_or_infeasible_system_gets_one_clear_message(tmp_path, edit, message
 
 
 def test_system_options_are_checked(capsys):
-    assert main(["simulate", "--system", "lpv2", "--controller", "lf"]) == 1
-    assert "robot's" in capsys.readouterr().err
+    assert main(["simulate", "--controller", "nominal"]) == 1  # (the robot runs no such)
+    assert "a system's" in capsys.readouterr().err
     assert main(["simulate", "--steps", "5"]) == 1
     assert "--system" in capsys.readouterr().err
     assert main(["simulate", "--system", "lpv2", "--seed", "-1"]) == 1

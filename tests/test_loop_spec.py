@@ -203,7 +203,9 @@ def test_as_spec_takes_scenarios_systems_and_specs():
     assert sspec.kind == "system" and as_spec(sspec) is sspec
     with pytest.raises(TypeError):
         as_spec("lpv2")
-    with pytest.raises(ValueError, match="online"):
+    with pytest.raises(ValueError, match="online or offline or lf or nominal, not 'mpc'"):
+        sspec.make_controller("mpc", None)
+    with pytest.raises(ValueError, match="design artefact"):
         sspec.make_controller("lf", None)
 
 

@@ -366,6 +366,13 @@ def test_the_services_run_through_the_secured_router(tmp_path, secrets):
         procs = [
             start("recorder", service_argv("recorder", *cfg("recorder"), *common[:2], "--out",
                                            str(tmp_path / "run.mcap")), stdout=subprocess.DEVNULL),
+        ]  # fmt: skip
+        # the others once the recorder has subscribed (it starts its file after that), as
+        # the demo's launcher starts them: their first announcements are then recorded
+        deadline = time.monotonic() + 30.0
+        while not (tmp_path / "run.mcap").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        procs += [
             start("design", service_argv("design", *cfg("designer"), *common, "--out",
                                          str(tmp_path / "design.json")), stdout=subprocess.DEVNULL),
             start("controller", service_argv("controller", *cfg("controller"), *common),
