@@ -146,3 +146,14 @@ def test_simulate_and_compare_a_system_from_the_command_line(tmp_path):
                           timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert set(json.loads(proc.stdout)["controllers"]) == set(SYSTEM_CONTROLLERS)
+
+
+def test_constraints_are_labelled_as_a_person_writes_them():
+    from tubempc.analysis.system_figures import constraint_labels
+
+    A = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, -0.5], [0, 2]], float)
+    b = np.array([3, 3, 5, 1, 1, 4], float)
+    assert constraint_labels(A, b) == [
+        ([0, 1], "|x1| ≤ 3"), ([2], "x2 ≤ 5"), ([3], "x2 ≥ -1"), ([4], "x1 - 0.5 x2 ≤ 1"),
+        ([5], "x2 ≤ 2"),
+    ]  # fmt: skip

@@ -663,7 +663,7 @@ def robot_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
 
 
 SYSTEM_FIGURES = {
-    "states": ("States", "Each state's deviation from the reference against the bounds of X."),
+    "states": ("States", "Each state's deviation from the reference, against the bounds of X."),
     "inputs": ("Inputs", "The inputs the plant applied, against the bounds of U."),
     "parameters": ("Parameters", "The scheduling parameters the plant measured, in their box."),
     "tube": ("Tube", "What the tube takes from each bound of X at the horizon's end (26)."),
@@ -685,11 +685,12 @@ def system_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]
         return [("states", "States", "", _png(_no_data(_new_figure((9.5, 2.0)), "no agent")))]
     if design is None:
         design, _ = cached_design(run.system.design_problem())
+    captions = dict(SYSTEM_FIGURES)
+    if run.system.x_ref is None:  # no reference: the states themselves, not deviations
+        captions["states"] = ("States", "Each state against the bounds of X.")
     with tempfile.TemporaryDirectory() as tmp:
         paths = plot_system_run(run.system_run(agents[0]), design, tmp)
-        return [
-            (p.stem, *SYSTEM_FIGURES.get(p.stem, (p.stem, "")), p.read_bytes()) for p in paths
-        ]
+        return [(p.stem, *captions.get(p.stem, (p.stem, "")), p.read_bytes()) for p in paths]
 
 
 def figures(run: RunLog, out_dir, design=None) -> list[Path]:

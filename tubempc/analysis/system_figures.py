@@ -21,7 +21,13 @@ import numpy as np
 from ..feasibility import feasible_set
 from .drawing import new_figure, save_png
 
-__all__ = ["plot_system_run", "plot_comparison", "bounds_along_axes", "projection_points"]
+__all__ = [
+    "plot_system_run",
+    "plot_comparison",
+    "bounds_along_axes",
+    "projection_points",
+    "constraint_labels",
+]
 
 DPI = 120
 
@@ -48,6 +54,44 @@ def projection_points(A, b, plane=(0, 1), n_directions: int = 72) -> np.ndarray:
             return np.empty((0, 2))
         pts.append(res.x[list(plane)])
     return np.array(pts)
+
+
+def _term(a: float, i: int, first: bool) -> str:
+    sign = "-" if a < 0 else ("" if first else "+")
+    mag = "" if np.isclose(abs(a), 1.0) else f"{abs(a):.3g} "
+    return f"{sign} {mag}x{i + 1}".strip() if first else f" {sign} {mag}x{i + 1}"
+
+
+def constraint_labels(A: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> list[tuple[list, str]]:
+    """The rows of ``A x <= b`` by constraint, in order: ``([rows], label)``, a pair of
+    opposite rows with equal offsets as one (``|x1| ≤ 2``), an axis row as ``x1 ≤ 2`` /
+    ``x1 ≥ -1``, any other row written out (``x1 - 0.5 x2 ≤ 1``)."""
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    out, used = [], set()
+    for r in range(A.shape[0]):
+        if r in used:
+            continue
+        twin = next((q for q in range(r + 1, A.shape[0]) if q not in used
+                     and np.allclose(A[q], -A[r], atol=tol) and np.isclose(b[q], b[r])), None)
+        nz = np.flatnonzero(np.abs(A[r]) > tol)
+        scale = abs(A[r, nz[0]]) if nz.size == 1 else 1.0
+        if nz.size == 1:
+            i = int(nz[0])
+            bound = b[r] / scale
+            if twin is not None:
+                label = f"|x{i + 1}| ≤ {bound:.3g}"
+            elif A[r, i] > 0:
+                label = f"x{i + 1} ≤ {bound:.3g}"
+            else:
+                label = f"x{i + 1} ≥ {-bound:.3g}"
+        else:
+            lhs = "".join(_term(A[r, i], i, k == 0) for k, i in enumerate(nz))
+            label = f"|{lhs}| ≤ {b[r]:.3g}" if twin is not None else f"{lhs} ≤ {b[r]:.3g}"
+        rows = [r] if twin is None else [r, twin]
+        used.update(rows)
+        out.append((rows, label))
+    return out
 
 
 def _save(fig, path) -> Path:
@@ -170,13 +214,15 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     fig = new_figure((8, 3.2), DPI)
     ax = fig.add_subplot(1, 1, 1)
     rel = run.tightening / np.maximum(np.abs(S.X.b), 1e-12)
-    for r in range(rel.shape[1]):
-        ax.plot(t[:-1], 100 * rel[:, r], lw=1.0, label=f"row {r + 1} of X")
+    labels = constraint_labels(S.X.A, S.X.b)
+    for rows, label in labels:
+        # a symmetric pair (x_i <= b and -x_i <= b) is one curve: the tube takes the same
+        ax.plot(t[:-1], 100 * rel[:, rows].max(axis=1), lw=1.0, label=label)
     ax.set_ylabel("h_R_N / h_X  [%]")
     ax.set_xlabel("time [s]")
     ax.set_title(f"{S.name}: the tube's share of each bound of X at the horizon's end")
     ax.grid(alpha=0.3)
-    if rel.shape[1] <= 8:
+    if len(labels) <= 12:
         ax.legend(fontsize=7, ncol=4)
     paths.append(_save(fig, out / "tube.png"))
 

@@ -86,6 +86,7 @@ class SystemRun:
             "fallback_steps": int(np.sum(self.status != "ok")),
             "flagged_steps": {f: flags.count(f) for f in ("outside_hull", "wide_inputs")},
             "feasible_start": bool(self.feasible_start),
+            "tracks_reference": S.x_ref is not None,  # (else the deviations are x and u)
             # of the deviation from the reference (x itself without one): what X and U bound
             "max_abs_state": np.abs(dx).max(axis=0).tolist(),
             "max_abs_input": np.abs(du).max(axis=0).tolist() if T else [0.0] * S.m,

@@ -159,11 +159,13 @@ class SystemSpec(RunSpec):
             return ", ".join(f"{x:.4g}" for x in v)
 
         t = metrics["step_time_ms"]
+        ref = metrics.get("tracks_reference", True)
         return [
             ("system", str(metrics["system"])),
+            ("controller", str(metrics.get("controller", "online"))),
             ("steps", str(metrics["steps"])),
-            ("max |x − x_ref|", vec(metrics["max_abs_state"])),
-            ("max |u − u_ref|", vec(metrics["max_abs_input"])),
+            ("max |x − x_ref|" if ref else "max |x|", vec(metrics["max_abs_state"])),
+            ("max |u − u_ref|" if ref else "max |u|", vec(metrics["max_abs_input"])),
             ("violations: state / input / any",
              "{state} / {input} / {any}".format(**metrics["constraint_violations"])),
             ("infeasible QPs", str(metrics["infeasible_steps"])),
@@ -176,8 +178,9 @@ class SystemSpec(RunSpec):
     def summary_lines(cls, metrics: dict[str, dict]) -> list[str]:
         """A line per agent: the system, horizon, steps, largest deviation, violations."""
         return [
-            f"{'a0' if r == 'r0' else r}: online on {mm['system']} N={mm['horizon']} "
-            f"{mm['steps']} steps, max |x - x_ref| "
+            f"{'a0' if r == 'r0' else r}: {mm.get('controller', 'online')} on {mm['system']} "
+            f"N={mm['horizon']} {mm['steps']} steps, "
+            + ("max |x - x_ref| " if mm.get("tracks_reference", True) else "max |x| ")
             + ", ".join(f"{v:.4g}" for v in mm["max_abs_state"])
             + f", violations {mm['constraint_violations']['any']}, infeasible "
             f"{mm['infeasible_steps']}"
