@@ -147,6 +147,33 @@ def test_portable_system_is_the_same_system():
         assert (back.steps, back.horizon, back.preview) == (S.steps, S.horizon, S.preview)
         spec = spec_from_description(SystemSpec(S, seed=4).describe())
         assert spec.kind == "system" and spec.seed == 4 and spec.steps == 50
+        assert back.labels("states") == S.labels("states")  # names and units travel too
+        assert back.labels("parameters") == S.labels("parameters")
+
+
+def test_a_system_s_names_and_units_come_from_its_file(tmp_path):
+    V = load_system("vehicle")
+    assert V.labels("states") == ("e_y [m]", "de_y [m/s]", "e_psi [rad]", "de_psi [rad/s]")
+    assert V.labels("inputs") == ("delta [rad]", "M_z [kN m]")
+    assert V.labels("parameters") == ("inv_speed [s/m]",) and V.names("states")[0] == "e_y"
+    L = load_system("lpv2")  # none given: the defaults
+    assert L.labels("states") == ("x1", "x2") and L.labels("inputs") == ("u1",)
+    doc = to_portable(L)
+    doc.pop("labels")  # a portable system written before names travelled
+    assert from_portable(doc).labels("states") == ("x1", "x2")
+    doc = to_portable(V)
+    doc["labels"]["state_names"] = ["a", "b"]  # not one per state
+    with pytest.raises(SystemFileError, match="4 entries") as e:
+        from_portable(doc)
+    assert e.value.field == "labels.state_names"
+    from importlib import resources
+
+    text = (resources.files("tubempc") / "systems" / "lpv2.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("Ts = 0.1", 'Ts = 0.1\nstates = ["only one"]'))
+    with pytest.raises(SystemFileError) as e:
+        load_system(str(bad))
+    assert e.value.field == "system.states"
 
 
 @pytest.mark.parametrize(

@@ -56,17 +56,20 @@ def projection_points(A, b, plane=(0, 1), n_directions: int = 72) -> np.ndarray:
     return np.array(pts)
 
 
-def _term(a: float, i: int, first: bool) -> str:
+def _term(a: float, name: str, first: bool) -> str:
     sign = "-" if a < 0 else ("" if first else "+")
     mag = "" if np.isclose(abs(a), 1.0) else f"{abs(a):.3g} "
-    return f"{sign} {mag}x{i + 1}".strip() if first else f" {sign} {mag}x{i + 1}"
+    return f"{sign} {mag}{name}".strip() if first else f" {sign} {mag}{name}"
 
 
-def constraint_labels(A: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> list[tuple[list, str]]:
+def constraint_labels(A: np.ndarray, b: np.ndarray, tol: float = 1e-12,
+                      names=None) -> list[tuple[list, str]]:  # fmt: skip
     """The rows of ``A x <= b`` by constraint, in order: ``([rows], label)``, a pair of
     opposite rows with equal offsets as one (``|x1| ≤ 2``), an axis row as ``x1 ≤ 2`` /
-    ``x1 ≥ -1``, any other row written out (``x1 - 0.5 x2 ≤ 1``)."""
+    ``x1 ≥ -1``, any other row written out (``x1 - 0.5 x2 ≤ 1``); ``names`` the states' names
+    (``x1…`` by default)."""
     A = np.asarray(A, float)
+    names = list(names) if names is not None else [f"x{i + 1}" for i in range(A.shape[1])]
     b = np.asarray(b, float)
     out, used = [], set()
     for r in range(A.shape[0]):
@@ -80,13 +83,13 @@ def constraint_labels(A: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> list[
             i = int(nz[0])
             bound = b[r] / scale
             if twin is not None:
-                label = f"|x{i + 1}| ≤ {bound:.3g}"
+                label = f"|{names[i]}| ≤ {bound:.3g}"
             elif A[r, i] > 0:
-                label = f"x{i + 1} ≤ {bound:.3g}"
+                label = f"{names[i]} ≤ {bound:.3g}"
             else:
-                label = f"x{i + 1} ≥ {-bound:.3g}"
+                label = f"{names[i]} ≥ {-bound:.3g}"
         else:
-            lhs = "".join(_term(A[r, i], i, k == 0) for k, i in enumerate(nz))
+            lhs = "".join(_term(A[r, i], names[i], k == 0) for k, i in enumerate(nz))
             label = f"|{lhs}| ≤ {b[r]:.3g}" if twin is not None else f"{lhs} ≤ {b[r]:.3g}"
         rows = [r] if twin is None else [r, twin]
         used.update(rows)
@@ -148,10 +151,10 @@ def plot_comparison(runs: dict, path) -> Path:
                         color=color, ls=ls, label=name)  # fmt: skip
         if i < S.n:
             _limits(ax, xlo[i], xhi[i], t)
-            ax.set_ylabel(f"x{i + 1}" + (" − ref" if S.x_ref is not None else ""))
+            ax.set_ylabel(S.labels("states")[i] + (" − ref" if S.x_ref is not None else ""))
         else:
             _limits(ax, ulo[i - S.n], uhi[i - S.n], t[:-1])
-            ax.set_ylabel(f"u{i - S.n + 1}" + (" − ref" if S.u_ref is not None else ""))
+            ax.set_ylabel(S.labels("inputs")[i - S.n] + (" − ref" if S.u_ref is not None else ""))
         ax.set_xlim(t[0], t_end)
         ax.grid(alpha=0.3)
         if i == 0:
@@ -181,7 +184,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax = fig.add_subplot(S.n, 1, i + 1)
         ax.plot(t, dx[:, i], lw=1.2, color="tab:blue")
         _limits(ax, xlo[i], xhi[i], t)
-        ax.set_ylabel(f"x{i + 1}{dev}")
+        ax.set_ylabel(f"{S.labels('states')[i]}{dev}")
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: states against X (dashed)")
@@ -192,7 +195,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
         ax = fig.add_subplot(S.m, 1, j + 1)
         ax.step(t[:-1], du[:, j], where="post", lw=1.2, color="tab:green")
         _limits(ax, ulo[j], uhi[j], t[:-1])
-        ax.set_ylabel(f"u{j + 1}" + (" − ref" if S.u_ref is not None else ""))
+        ax.set_ylabel(S.labels("inputs")[j] + (" − ref" if S.u_ref is not None else ""))
         ax.grid(alpha=0.3)
     ax.set_xlabel("time [s]")
     fig.suptitle(f"{S.name}: inputs against U (dashed)")
@@ -200,7 +203,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
 
     if S.p:
         fig = new_figure((8, 1.6 * S.p + 0.6), DPI)
-        names = S.parameter_names or tuple(f"theta{i}" for i in range(S.p))
+        names = S.labels("parameters")
         for i in range(S.p):
             ax = fig.add_subplot(S.p, 1, i + 1)
             ax.plot(t[:-1], run.theta[:, i], lw=1.2, color="tab:purple")
@@ -214,7 +217,7 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     fig = new_figure((8, 3.2), DPI)
     ax = fig.add_subplot(1, 1, 1)
     rel = run.tightening / np.maximum(np.abs(S.X.b), 1e-12)
-    labels = constraint_labels(S.X.A, S.X.b)
+    labels = constraint_labels(S.X.A, S.X.b, names=S.names("states"))
     for rows, label in labels:
         # a symmetric pair (x_i <= b and -x_i <= b) is one curve: the tube takes the same
         ax.plot(t[:-1], 100 * rel[:, rows].max(axis=1), lw=1.0, label=label)
@@ -270,9 +273,11 @@ def _plot_sets(run, design, path) -> Path:
     pad = 0.08 * (hi - lo + 1e-9)
     ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-    ax.set_xlabel(f"x{plane[0] + 1}")
-    ax.set_ylabel(f"x{plane[1] + 1}")
-    title = "sets" if S.n == 2 else f"sets, projected on (x{plane[0] + 1}, x{plane[1] + 1})"
+    lab = S.labels("states")
+    ax.set_xlabel(lab[plane[0]])
+    ax.set_ylabel(lab[plane[1]])
+    nm = S.names("states")
+    title = "sets" if S.n == 2 else f"sets, projected on ({nm[plane[0]]}, {nm[plane[1]]})"
     ax.set_title(f"{S.name}: {title}")
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)

@@ -89,6 +89,8 @@ class System:
     origin : str
         Where it was read from (a path or ``module:function``).
     parameter_names : tuple of str
+    state_names, input_names, state_units, input_units, parameter_units : tuples of str, the
+        file's names and units (empty: ``x1…``, ``u1…`` and no unit; :meth:`labels`)
     doc, base_dir : the validated TOML structure and the folder its relative paths start from
         (empty for a ``System`` built in code).
     """
@@ -123,8 +125,32 @@ class System:
     description: str = ""
     origin: str = ""
     parameter_names: tuple = ()
+    state_names: tuple = ()
+    input_names: tuple = ()
+    state_units: tuple = ()
+    input_units: tuple = ()
+    parameter_units: tuple = ()
     doc: dict = field(default_factory=dict)
     base_dir: str = "."
+
+    def labels(self, what: str) -> tuple[str, ...]:
+        """The names of the ``"states"``, ``"inputs"`` or ``"parameters"`` with their units
+        (``"e_y [m]"``); ``x1…``, ``u1…``, ``theta0…`` where the file names none."""
+        names, units, count, stem, start = {
+            "states": (self.state_names, self.state_units, self.n, "x", 1),
+            "inputs": (self.input_names, self.input_units, self.m, "u", 1),
+            "parameters": (self.parameter_names, self.parameter_units, self.p, "theta", 0),
+        }[what]
+        names = names or tuple(f"{stem}{i + start}" for i in range(count))
+        if not units:
+            return tuple(names)
+        return tuple(f"{nm} [{u}]" for nm, u in zip(names, units))
+
+    def names(self, what: str) -> tuple[str, ...]:
+        """The names of the ``"states"`` or ``"inputs"`` alone (``x1…``, ``u1…`` by default)."""
+        if what == "states":
+            return self.state_names or tuple(f"x{i + 1}" for i in range(self.n))
+        return self.input_names or tuple(f"u{i + 1}" for i in range(self.m))
 
     @property
     def n(self) -> int:

@@ -29,9 +29,9 @@ else:  # pragma: no cover
 __all__ = ["load_system", "system_from_dict", "list_systems", "formula_schedule"]
 
 _SECTIONS = {
-    "system": ("name", "description", "Ts"),
+    "system": ("name", "description", "Ts", "states", "inputs", "state_units", "input_units"),
     "model": ("A0", "A", "vertices", "B"),
-    "parameters": ("names", "lower", "upper", "preview", "schedule", "csv", "columns"),
+    "parameters": ("names", "units", "lower", "upper", "preview", "schedule", "csv", "columns"),
     "weights": ("Q", "R", "Phi", "Lambda"),
     "sets": ("X", "U", "W"),
     "controller": ("N", "nominal"),
@@ -51,6 +51,18 @@ _FUNCTIONS.update(abs=abs, min=min, max=max)
 
 def _err(message: str, field: str) -> SystemFileError:
     return SystemFileError(message, field=field)
+
+
+def _labels(section, key: str, count: int, what: str) -> tuple[str, ...]:
+    """An optional list of ``count`` short strings (names or units), ``()`` when absent."""
+    if not section.has(key):
+        return ()
+    value = section.data[key]
+    if (not isinstance(value, list) or len(value) != count
+            or not all(isinstance(x, str) and 0 < len(x) <= 40 for x in value)):  # fmt: skip
+        raise _err(f"must be a list of {count} strings of 1 to 40 characters (one per {what})",
+                   f"{section.name}.{key}")  # fmt: skip
+    return tuple(value)
 
 
 def _section(data: dict, name: str) -> _Section:
@@ -407,6 +419,11 @@ def _system_from_dict(data: dict, base_dir: Path, default_name: str, origin: str
         description=s_sys.string("description", "") or "",
         origin=origin,
         parameter_names=tuple(names),
+        state_names=_labels(s_sys, "states", n, "state"),
+        input_names=_labels(s_sys, "inputs", m, "input"),
+        state_units=_labels(s_sys, "state_units", n, "state"),
+        input_units=_labels(s_sys, "input_units", m, "input"),
+        parameter_units=_labels(s_par, "units", p, "parameter"),
         doc=data,
         base_dir=str(base_dir),
     )

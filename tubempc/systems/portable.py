@@ -46,6 +46,7 @@ def to_portable(system: System) -> dict:
         "description": S.description[:1000],
         "origin": S.origin[:500],
         "parameter_names": list(S.parameter_names),
+        "labels": {k: list(getattr(S, k)) for k in _LABELS},
         "schedule": _lists(S.schedule.values),
         "x_ref": None if S.x_ref is None else _lists(S.x_ref.values),
         "u_ref": None if S.u_ref is None else _lists(S.u_ref.values),
@@ -55,6 +56,23 @@ def to_portable(system: System) -> dict:
     for name in _SETS:
         P = getattr(S, name)
         out[name] = {"A": _lists(P.A), "b": _lists(P.b)}
+    return out
+
+
+_LABELS = ("state_names", "input_names", "state_units", "input_units", "parameter_units")
+
+
+def _labels_of(doc: dict) -> dict:
+    """The names and units of a portable system (none in one written before they existed)."""
+    got = doc.get("labels") or {}
+    if not isinstance(got, dict):
+        raise SystemFileError("must be a map of lists of strings", field="labels")
+    out = {}
+    for k in _LABELS:
+        v = got.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise SystemFileError("must be a list of strings", field=f"labels.{k}")
+        out[k] = tuple(x[:40] for x in v[:10_000])
     return out
 
 
@@ -114,7 +132,13 @@ def from_portable(doc: dict) -> System:
             description=str(doc.get("description", "")),
             origin=str(doc.get("origin", "")),
             parameter_names=tuple(str(n) for n in doc.get("parameter_names", ())),
+            **_labels_of(doc),
         )
+        S = system
+        for k, count in (("state_names", S.n), ("input_names", S.m), ("state_units", S.n),
+                         ("input_units", S.m), ("parameter_units", S.p)):  # fmt: skip
+            if getattr(S, k) and len(getattr(S, k)) != count:
+                raise SystemFileError(f"must have {count} entries", field=f"labels.{k}")
     except SystemFileError:
         raise
     except (KeyError, TypeError, ValueError) as e:
