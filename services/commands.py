@@ -437,7 +437,9 @@ def _add_demo(sub) -> None:
     )
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after this many s")
-    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--out", default="runs/demo",
+                   help="the run's directory (default runs/demo; a previous run in it is moved "
+                   "aside to <out>.<its time>, never mixed with this one or deleted)")
     p.add_argument("--no-report", action="store_true", help="skip the report figures")
     p.add_argument(
         "--router",

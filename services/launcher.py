@@ -22,6 +22,7 @@ import queue
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tubempc import kinds
+from tubempc.errors import ScenarioError
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
@@ -466,12 +468,10 @@ def run_demo(opt: DemoOptions) -> dict:
         (f if isinstance(f, Fault) else Fault(*f) for f in opt.faults), key=lambda f: f.after_s
     )
     out = Path(opt.out)
-    out.mkdir(parents=True, exist_ok=True)
+    previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     recording = out / "run.mcap"
-    for stale in [*recording_parts(recording), *out.glob("run*.stats.json")]:
-        stale.unlink()
     artefact = out / "design.json"
     router_conf = None
     router_file: str | None = None
@@ -498,6 +498,7 @@ def run_demo(opt: DemoOptions) -> dict:
         "services": {},
         "faults": [],
         "events": [],
+        "previous_run": str(previous) if previous else None,
     }
     extra = {k: list(v) for k, v in (opt.extra_args or {}).items()}
     t0 = time.monotonic()
@@ -645,6 +646,45 @@ def run_demo(opt: DemoOptions) -> dict:
     _read_recording(result, recording, out, artefact, opt.report and plant_started.is_set())
     (out / "demo.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def fresh_out_dir(out: Path) -> Path | None:
+    """Make ``out`` the directory of this run: created (0700) when missing. One that holds a
+    previous run (its ``demo.json`` or ``run.mcap``) is moved aside whole to
+    ``<out>.<its time>`` — nothing recorded is lost, nothing of it is mixed with this run's
+    files — and that path returned. Refused (:class:`~tubempc.errors.ScenarioError`, field
+    ``--out``) when ``out`` is a symbolic link, not a directory, belongs to another user or
+    is writable by group or others (another local user could then replace what the run
+    reads and writes)."""
+    if out.is_symlink():
+        raise ScenarioError(f"{out} is a symbolic link: give a directory of your own",
+                            field="--out")  # fmt: skip
+    if not out.exists():
+        out.mkdir(parents=True, mode=0o700)
+        return None
+    if not out.is_dir():
+        raise ScenarioError(f"{out} is not a directory", field="--out")
+    st = out.stat()
+    if st.st_uid != os.getuid():
+        raise ScenarioError(f"{out} belongs to another user (uid {st.st_uid}): give a "
+                            "directory of your own", field="--out")  # fmt: skip
+    if st.st_mode & 0o022:
+        raise ScenarioError(f"{out} is writable by group or others (mode "
+                            f"{stat.S_IMODE(st.st_mode):04o}): give a directory only you "
+                            "can write", field="--out")  # fmt: skip
+    marks = [out / "demo.json", out / "run.mcap"]
+    if not any(p.exists() for p in marks):
+        return None  # empty, or files of the user's own: this run writes only its own
+    when = max(p.stat().st_mtime for p in marks if p.exists())
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(when))
+    dest = out.with_name(f"{out.name}.{stamp}")
+    i = 1
+    while dest.exists():
+        i += 1
+        dest = out.with_name(f"{out.name}.{stamp}-{i}")
+    out.rename(dest)
+    out.mkdir(mode=0o700)
+    return dest
 
 
 def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint: str,
@@ -906,6 +946,8 @@ def _html_report(run, path: Path) -> str | None:
 
 def summary(result: dict) -> str:
     lines = [f"recording: {result['recording']}"]
+    if result.get("previous_run"):
+        lines.insert(0, f"(the previous run in that directory moved to {result['previous_run']})")
     if Path(result["artefact"]).exists():  # (not written when the design could not be made)
         lines.append(f"artefact:  {result['artefact']}")
     if result.get("report"):

@@ -374,3 +374,39 @@ def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():
     per_robot = [ln.split(":")[0] for ln in summary(few).splitlines()
                  if ln.split(":")[0] in ("r2", "r10")]  # fmt: skip
     assert per_robot == ["r2", "r10"]
+
+
+def test_the_output_directory_is_this_run_s_own(tmp_path):
+    """A previous run is moved aside whole (not deleted, not mixed with the next one's
+    files); a directory another user could write, or that is not the user's, is refused."""
+    import os
+
+    from services.launcher import fresh_out_dir
+    from tubempc.errors import ScenarioError
+
+    out = tmp_path / "demo"
+    assert fresh_out_dir(out) is None and out.is_dir()
+    assert (out.stat().st_mode & 0o777) == 0o700
+    (out / "notes.txt").write_text("mine")  # the user's own file, no run: left as it is
+    assert fresh_out_dir(out) is None and (out / "notes.txt").exists()
+    (out / "run.mcap").write_bytes(b"an earlier recording")
+    (out / "report_tube.png").write_bytes(b"an earlier figure")
+    moved = fresh_out_dir(out)
+    assert moved is not None and moved.parent == tmp_path and moved.name.startswith("demo.")
+    assert (moved / "run.mcap").read_bytes() == b"an earlier recording"
+    assert list(out.iterdir()) == []  # nothing of the previous run beside the next one
+    (out / "demo.json").write_text("{}")
+    again = fresh_out_dir(out)
+    assert again != moved and again.exists() and moved.exists()
+    os.chmod(out, 0o777)
+    with pytest.raises(ScenarioError, match="writable by group or others"):
+        fresh_out_dir(out)
+    os.chmod(out, 0o700)
+    link = tmp_path / "link"
+    link.symlink_to(out)
+    with pytest.raises(ScenarioError, match="symbolic link"):
+        fresh_out_dir(link)
+    if os.getuid() == 0:  # (as root: a directory of another uid)
+        os.chown(out, 12345, -1)
+        with pytest.raises(ScenarioError, match="another user"):
+            fresh_out_dir(out)
