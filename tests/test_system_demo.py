@@ -186,7 +186,7 @@ def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path):
     assert "Traceback" not in (out / "logs" / "design.log").read_text()
 
 
-@pytest.mark.parametrize("controller", ["offline", "nominal"])
+@pytest.mark.parametrize("controller", ["offline", pytest.param("nominal", marks=pytest.mark.slow)])
 def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controller):
     """The comparators through every service: the demo's record equals simulate bit for bit."""
     result = run_demo(DemoOptions(system="lpv2", steps=20, seed=SEED, out=str(tmp_path),
