@@ -157,3 +157,17 @@ def test_constraints_are_labelled_as_a_person_writes_them():
         ([0, 1], "|x1| ≤ 3"), ([2], "x2 ≤ 5"), ([3], "x2 ≥ -1"), ([4], "x1 - 0.5 x2 ≤ 1"),
         ([5], "x2 ≤ 2"),
     ]  # fmt: skip
+
+
+def test_the_tube_s_share_of_x_along_each_axis():
+    from tubempc.analysis.system_figures import _tightened_bounds
+    from tubempc.sets import Polytope
+
+    X = Polytope.from_box([-3.0, -5.0], [3.0, 5.0])
+    tight = np.zeros((2, len(X.b)))
+    rows = {tuple(a): r for r, a in enumerate(X.A)}
+    tight[:, rows[(1.0, 0.0)]] = [1.0, 0.5]  # x1 <= 3 tightened by 1, then 0.5
+    tight[:, rows[(0.0, -1.0)]] = [2.0, 2.0]  # x2 >= -5 by 2
+    lo, hi = _tightened_bounds(X, tight)
+    np.testing.assert_allclose(hi, [[2.0, 5.0], [2.5, 5.0]])
+    np.testing.assert_allclose(lo, [[-3.0, -3.0], [-3.0, -3.0]])

@@ -45,6 +45,7 @@ def test_system_demo_equals_the_in_process_run(lpv2_demo):
     rec = run.system_run("a0")
     assert np.array_equal(rec.x, sim.x)
     assert np.array_equal(rec.u, sim.u)
+    assert np.array_equal(rec.x_nominal, sim.x_nominal)  # the diagnostics' nominal states
     assert _comparable(result["metrics"]) == _comparable(sim.metrics())
     assert result["metrics"]["constraint_violations"]["any"] == 0
     assert a0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}

@@ -495,7 +495,7 @@ class RunLog:
         diags = {(d.k, d.seq): d for d in r.diags}
         last = states.get(steps[-1] + 1) if steps else None
         x = [states[k].x for k in steps] + ([last.x] if last is not None else [])
-        u, status, qp, t, tight = [], [], [], [], []
+        u, status, qp, t, tight, nominal = [], [], [], [], [], []
         for k in steps:
             nxt = states.get(k + 1)
             u.append(nxt.u_applied if nxt is not None and nxt.u_applied.size == S.m
@@ -507,6 +507,8 @@ class RunLog:
             t.append(c.step_time_ms * 1e-3 if c is not None else np.nan)
             hx = d.tightened_x_b if d is not None else np.empty(0)
             tight.append(S.X.b - hx if hx.size == S.X.b.size else np.full(S.X.b.size, np.nan))
+            xn = d.nominal_state if d is not None else np.empty(0)
+            nominal.append(xn if xn.size == S.n else np.full(S.n, np.nan))
         j = np.array([states[k].ref_index for k in steps] + ([last.ref_index] if last else []))
         x_ref, u_ref = S.reference(j.astype(int))
         return SystemRun(
@@ -526,6 +528,7 @@ class RunLog:
             feasible_start=bool(T and status[0] == "ok"),
             # (the controller's own 'started' event names it; a recording without one: online)
             controller=self.controller if self.controller != "unknown" else "online",
+            x_nominal=np.array(nominal, float).reshape(T, S.n),
         )
 
     def run_info_conflicts(self) -> list[m.RunInfo]:

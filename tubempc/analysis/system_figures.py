@@ -1,7 +1,9 @@
 """Figures of a system's run (:class:`tubempc.systems.SystemRun`): what a control engineer looks
 at first.
 
-- ``states.png``: each state (its deviation from the reference) against the bounds of ``X``;
+- ``states.png``: each state (its deviation from the reference) against the bounds of ``X``,
+  the nominal state where it differs from the measured one, and what the tube takes from
+  ``X`` (shaded: ``X ⊖ R_N``'s bounds, where the nominal plan must end);
 - ``inputs.png``: each input against the bounds of ``U``;
 - ``parameters.png``: the true ``theta`` over time, within its range;
 - ``tube.png``: how much the tube takes from each bound of ``X`` at the horizon's end;
@@ -97,6 +99,26 @@ def constraint_labels(A: np.ndarray, b: np.ndarray, tol: float = 1e-12,
     return out
 
 
+def _tightened_bounds(X, tightening: np.ndarray, tol: float = 1e-12):
+    """``(lower, upper)`` (T, n) of ``X ⊖ R_N`` along each axis, from the axis-aligned rows of
+    ``X`` and what the tube takes from each (``tightening (T, r)``); NaN along an axis with
+    no such row."""
+    A, b = np.asarray(X.A, float), np.asarray(X.b, float)
+    T, n = tightening.shape[0], A.shape[1]
+    lo, hi = np.full((T, n), np.nan), np.full((T, n), np.nan)
+    for r in range(A.shape[0]):
+        nz = np.flatnonzero(np.abs(A[r]) > tol)
+        if nz.size != 1:
+            continue
+        i, a = int(nz[0]), A[r, nz[0]]
+        bound = (b[r] - tightening[:, r]) / abs(a)
+        if a > 0:
+            hi[:, i] = np.fmin(hi[:, i], bound) if np.isfinite(hi[:, i]).any() else bound
+        else:
+            lo[:, i] = np.fmax(lo[:, i], -bound) if np.isfinite(lo[:, i]).any() else -bound
+    return lo, hi
+
+
 def _save(fig, path) -> Path:
     fig.tight_layout()  # (axis labels inside the picture)
     return save_png(fig, path, DPI)
@@ -180,14 +202,29 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     dev = " − ref" if S.x_ref is not None else ""
 
     fig = new_figure((8, 1.8 * S.n + 0.6), DPI)
+    bands = _tightened_bounds(S.X, run.tightening)  # (T, n) lower and upper of X ⊖ R_N
+    nominal = run.x_nominal
     for i in range(S.n):
         ax = fig.add_subplot(S.n, 1, i + 1)
-        ax.plot(t, dx[:, i], lw=1.2, color="tab:blue")
+        lo_t, hi_t = bands[0][:, i], bands[1][:, i]
+        # what the tube takes from X at the horizon's end: the nominal plan keeps out of it
+        if np.isfinite(hi_t).any():
+            ax.fill_between(t[:-1], hi_t, xhi[i], step="post", color="tab:red", alpha=0.12,
+                            lw=0, label="tube's share of X")  # fmt: skip
+        if np.isfinite(lo_t).any():
+            ax.fill_between(t[:-1], xlo[i], lo_t, step="post", color="tab:red", alpha=0.12, lw=0)
+        ax.plot(t, dx[:, i], lw=1.2, color="tab:blue", label="measured")
+        if nominal is not None and np.isfinite(nominal[:, i]).any() and not np.allclose(
+            nominal[:, i], dx[:-1, i], equal_nan=True
+        ):
+            ax.plot(t[:-1], nominal[:, i], lw=1.0, ls="--", color="tab:green", label="nominal x̃")
         _limits(ax, xlo[i], xhi[i], t)
         ax.set_ylabel(f"{S.labels('states')[i]}{dev}")
         ax.grid(alpha=0.3)
+        if i == 0:
+            ax.legend(loc="upper right", fontsize=7, ncol=3)
     ax.set_xlabel("time [s]")
-    fig.suptitle(f"{S.name}: states against X (dashed)")
+    fig.suptitle(f"{S.name}: states against X (dashed) and the tube's share of it (shaded)")
     paths.append(_save(fig, out / "states.png"))
 
     fig = new_figure((8, 1.8 * S.m + 0.6), DPI)

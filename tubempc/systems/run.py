@@ -32,7 +32,9 @@ class SystemRun:
     x_ref : (T+1, n), u_ref : (T, m) (zeros without a reference); status, qp_status : (T,);
     flags : (T,) comma-joined run-time flags ("" normally); step_time_s : (T,);
     tightening : (T, r_x) ``h_x - hx_N``, what the tube takes from X at the horizon's end;
-    feasible_start : the nominal MPC was feasible from ``x_0``; seed.
+    feasible_start : the nominal MPC was feasible from ``x_0``; seed; controller : its name;
+    x_nominal : (T, n) the nominal state x̃_k each step's QP started from (the deviation from
+    the reference; NaN where the controller has none, as the linear feedback).
     """
 
     system: System
@@ -50,6 +52,7 @@ class SystemRun:
     tightening: np.ndarray
     feasible_start: bool
     controller: str = "online"
+    x_nominal: np.ndarray | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -138,6 +141,7 @@ def simulate_system(
     status, qp_status, flags = [], [], []
     times = np.empty(T)
     tight = np.empty((T, S.X.A.shape[0]))
+    nominal = np.full((T, S.n), np.nan)
     x_ref, u_ref = S.reference(np.arange(T + 1))
     feasible_start = True
     for k in range(T):
@@ -163,6 +167,8 @@ def simulate_system(
         times[k] = ans.step_time_s
         hx = ans.diag.tightened_x_b
         tight[k] = S.X.b - hx if hx.size else np.nan
+        if hasattr(ctrl, "core") and ans.diag.nominal_state.size == S.n:
+            nominal[k] = ans.diag.nominal_state
         if progress is not None:
             progress(k + 1, T)
     return SystemRun(
@@ -181,4 +187,5 @@ def simulate_system(
         tightening=tight,
         feasible_start=feasible_start,
         controller=ctrl.name,
+        x_nominal=nominal,
     )
