@@ -171,3 +171,26 @@ def test_the_tube_s_share_of_x_along_each_axis():
     lo, hi = _tightened_bounds(X, tight)
     np.testing.assert_allclose(hi, [[2.0, 5.0], [2.5, 5.0]])
     np.testing.assert_allclose(lo, [[-3.0, -3.0], [-3.0, -3.0]])
+
+
+def test_the_feasible_set_s_projection_is_the_exact_one():
+    """The sets figure draws the nominal MPC's feasible set of any system as the projection of
+    its lifted constraints on a plane of states; for a 2-state system that is the feasible set
+    itself (tubempc.feasibility.feasible_set, from the exact supporting lines): the same
+    support in every direction."""
+    from tubempc.analysis.system_figures import projection_points, state_planes
+    from tubempc.feasibility import feasible_set, nominal_constraints
+
+    assert state_planes(2) == [(0, 1)] and state_planes(4) == [(0, 1), (2, 3)]
+    assert state_planes(3) == [(0, 1), (1, 2)] and len(state_planes(7)) == 3
+    S = load_system("lpv2")
+    design, _ = cached_design(S.design_problem())
+    ctrl = system_controller("online", S, design).core
+    A_seq = S.A(S.theta_preview(0, S.schedule.at(0)))
+    hu = np.tile(S.U.b, (S.horizon, 1))
+    Gx, Gg, h = nominal_constraints(ctrl, A_seq, hu)
+    proj = projection_points(np.hstack([Gx, Gg]), h, (0, 1), 72)
+    exact = feasible_set(ctrl, A_seq, hu, n_directions=72).inner
+    for a in np.linspace(0, 2 * np.pi, 17):
+        d = np.array([np.cos(a), np.sin(a)])
+        assert np.max(proj @ d) == pytest.approx(np.max(exact @ d), rel=1e-6, abs=1e-7)

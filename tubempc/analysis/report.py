@@ -667,7 +667,8 @@ SYSTEM_FIGURES = {
     "inputs": ("Inputs", "The inputs the plant applied, against the bounds of U."),
     "parameters": ("Parameters", "The scheduling parameters the plant measured, in their box."),
     "tube": ("Tube", "What the tube takes from each bound of X at the horizon's end (26)."),
-    "sets": ("Sets", "X, the feasible set of the nominal MPC, Ω and the states of the run."),
+    "sets": ("Sets", "X, the tightened X, Ω, the feasible set of the nominal MPC at step 0 and "
+             "the states of the run (for more than two states: projected on pairs of them)."),
 }
 
 

@@ -7,9 +7,9 @@ at first.
 - ``inputs.png``: each input against the bounds of ``U``;
 - ``parameters.png``: the true ``theta`` over time, within its range;
 - ``tube.png``: how much the tube takes from each bound of ``X`` at the horizon's end;
-- ``sets.png`` (two states or more): in the plane of the first two states, ``X``, the tightened
-  ``X ⊖ R_N``, ``Omega``, the run's trajectory and, for a 2-state system, the feasible set of the
-  nominal MPC at step 0 (the hull of the points where its exact supporting lines touch it).
+- ``sets.png`` (two states or more): in the plane of two states (for more than two, projections
+  on up to three pairs, :func:`state_planes`), ``X``, the tightened ``X ⊖ R_N``, ``Omega``, the
+  feasible set of the nominal MPC at step 0 and the run's trajectory.
 
 Projections of polytopes onto a plane are drawn from support LPs (exact in each direction).
 """
@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..feasibility import feasible_set
 from .drawing import new_figure, save_png
 
 __all__ = [
@@ -29,6 +28,7 @@ __all__ = [
     "bounds_along_axes",
     "projection_points",
     "constraint_labels",
+    "state_planes",
 ]
 
 DPI = 120
@@ -271,9 +271,21 @@ def plot_system_run(run, design, out_dir) -> list[Path]:
     return paths
 
 
+def state_planes(n: int) -> list[tuple[int, int]]:
+    """The planes of states the sets figure shows: the only one of 2 states; for more, the
+    first two, the next two (or the second and third), and the fifth and sixth (at most 3)."""
+    if n == 2:
+        return [(0, 1)]
+    planes = [(0, 1), (2, 3) if n >= 4 else (1, 2)]
+    if n >= 6:
+        planes.append((4, 5))
+    return planes
+
+
 def _plot_sets(run, design, path) -> Path:
     from matplotlib.patches import Polygon as MplPolygon
 
+    from ..feasibility import nominal_constraints
     from ..systems.run import system_controller
 
     S = run.system
@@ -282,40 +294,42 @@ def _plot_sets(run, design, path) -> Path:
     A_seq = S.A(th)
     hu = np.tile(S.U.b, (run.horizon, 1))
     hx, _, _ = ctrl.tightened(A_seq, hu)
-    plane = (0, 1)
-    fig = new_figure((6.4, 5.6), DPI)
-    ax = fig.add_subplot(1, 1, 1)
-
-    def poly(A, b, **kw):
-        pts = projection_points(A, b, plane)
-        if len(pts):
-            ax.add_patch(MplPolygon(pts, closed=True, **kw))
-        return pts
-
-    pts = poly(S.X.A, S.X.b, fill=False, ec="tab:red", lw=1.5, ls="--", label="X")
-    poly(S.X.A, hx[-1], fc="tab:orange", alpha=0.25, ec="tab:orange", label="X ⊖ R_N (k = 0)")
-    poly(design.Omega.A, design.Omega.b, fc="tab:green", alpha=0.3, ec="tab:green", label="Ω")
-    feasible_pts = np.empty((0, 2))
-    if S.n == 2:
-        F = feasible_set(ctrl, A_seq, hu, n_directions=72)
-        feasible_pts = F.inner
-        if len(F.inner):
-            ax.add_patch(MplPolygon(F.inner, closed=True, fill=False, ec="tab:blue", lw=1.5,
-                                    label=f"feasible set (N = {run.horizon}, k = 0)"))
+    # the nominal MPC's feasible set at k = 0 is the projection of {(x, g) : Gx x + Gg g <= h}
+    # onto the states: its projection on a plane is one LP per direction in (x, g)
+    Gx, Gg, h = nominal_constraints(ctrl, A_seq, hu)
+    lifted = np.hstack([Gx, Gg])
+    planes = state_planes(S.n)
+    fig = new_figure((6.2 * len(planes), 5.6), DPI)
+    lab, nm = S.labels("states"), S.names("states")
     dx = run.x - run.x_ref
-    ax.plot(dx[:, plane[0]], dx[:, plane[1]], color="k", lw=1.0, label="trajectory")
-    ax.plot(dx[0, plane[0]], dx[0, plane[1]], "ko", ms=4)
-    allpts = np.vstack([p for p in (pts, dx[:, list(plane)], feasible_pts) if len(p)])
-    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
-    pad = 0.08 * (hi - lo + 1e-9)
-    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-    lab = S.labels("states")
-    ax.set_xlabel(lab[plane[0]])
-    ax.set_ylabel(lab[plane[1]])
-    nm = S.names("states")
-    title = "sets" if S.n == 2 else f"sets, projected on ({nm[plane[0]]}, {nm[plane[1]]})"
-    ax.set_title(f"{S.name}: {title}")
-    ax.legend(fontsize=8, loc="best")
-    ax.grid(alpha=0.3)
+    for q, plane in enumerate(planes):
+        ax = fig.add_subplot(1, len(planes), q + 1)
+
+        def poly(A, b, plane=plane, ax=ax, **kw):
+            pts = projection_points(A, b, plane)
+            if len(pts):
+                ax.add_patch(MplPolygon(pts, closed=True, **kw))
+            return pts
+
+        pts = poly(S.X.A, S.X.b, fill=False, ec="tab:red", lw=1.5, ls="--", label="X")
+        poly(S.X.A, hx[-1], fc="tab:orange", alpha=0.25, ec="tab:orange",
+             label="X ⊖ R_N (k = 0)")  # fmt: skip
+        poly(design.Omega.A, design.Omega.b, fc="tab:green", alpha=0.3, ec="tab:green",
+             label="Ω")  # fmt: skip
+        feasible_pts = poly(lifted, h, fill=False, ec="tab:blue", lw=1.5,
+                            label=f"feasible set (N = {run.horizon}, k = 0)")  # fmt: skip
+        ax.plot(dx[:, plane[0]], dx[:, plane[1]], color="k", lw=1.0, label="trajectory")
+        ax.plot(dx[0, plane[0]], dx[0, plane[1]], "ko", ms=4)
+        allpts = np.vstack([p for p in (pts, dx[:, list(plane)], feasible_pts) if len(p)])
+        lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+        pad = 0.08 * (hi - lo + 1e-9)
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+        ax.set_xlabel(lab[plane[0]])
+        ax.set_ylabel(lab[plane[1]])
+        ax.set_title("sets" if S.n == 2 else f"projected on ({nm[plane[0]]}, {nm[plane[1]]})")
+        if q == 0:
+            ax.legend(fontsize=8, loc="best")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{S.name}: X, the tightened X, Ω and the feasible set of the nominal MPC")
     return _save(fig, path)
