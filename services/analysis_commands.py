@@ -185,14 +185,37 @@ def cmd_export(args) -> int:
               f"{result.messages} messages up to its last complete chunk")  # fmt: skip
     if result.skipped:
         _warn("export", f"{result.skipped} messages did not decode and were left out")
+    layout = _write_layout(args) if args.layout else None
     if args.json:
-        print(json.dumps(result.to_dict(), indent=2))
+        print(json.dumps({**result.to_dict(), "layout": layout}, indent=2))
     else:
         where = (
             args.out if args.format == "foxglove" else f"{len(result.paths)} files in {args.out}"
         )
         print(f"exported {result.messages} messages ({args.format}) to {where}")
+        if layout:
+            print(f"layout written to {layout} (Foxglove: Layouts → Import from file)")
     return 0
+
+
+def _write_layout(args) -> str:
+    """``export --layout``: the run's kind's layout for its agents."""
+    from pathlib import Path
+
+    from tubempc.errors import TubeMPCError
+    from tubempc.wire import keys
+
+    run = _load(args)
+    if not run.described:
+        raise TubeMPCError(f"{args.recording}: no run info, so no layout of its kind")
+    agents = sorted(run.robots, key=keys.robot_order)
+    layout = run.spec.foxglove_layout(agents)
+    if layout is None:
+        raise TubeMPCError(f"a {run.spec.noun}'s run has no Foxglove layout")
+    path = Path(args.layout)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(layout, indent=2, ensure_ascii=False) + "\n")
+    return str(path)
 
 
 def _topics(p) -> None:
@@ -249,6 +272,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("recording", metavar="RUN.mcap")
     p.add_argument("--format", choices=("foxglove", "csv"), required=True)
     p.add_argument("--out", required=True, metavar="PATH", help="MCAP file, or CSV directory")
+    p.add_argument("--layout", metavar="FILE.json",
+                   help="also write a Foxglove layout made for this run (its kind, its agents, "
+                   "a system's own state and input names)")
     _topics(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)

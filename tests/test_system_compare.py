@@ -194,3 +194,20 @@ def test_the_feasible_set_s_projection_is_the_exact_one():
     for a in np.linspace(0, 2 * np.pi, 17):
         d = np.array([np.cos(a), np.sin(a)])
         assert np.max(proj @ d) == pytest.approx(np.max(exact @ d), rel=1e-6, abs=1e-7)
+
+
+def test_a_system_s_plots_are_named_after_its_states():
+    from tubempc.analysis.system_plots import SystemPlots, identifiers
+    from tubempc.wire import messages as m
+
+    assert identifiers(["e_y", "2nd", "a b", "a b"]) == ["e_y", "_2nd", "a_b", "a_b_2"]
+    V = load_system("vehicle")
+    plots = SystemPlots(V)
+    st = m.SystemState(robot="a0", seq=0, stamp_ns=1, k=3, t=0.06,
+                       x=np.array([0.1, 0.0, 0.02, -0.1]), theta=np.array([0.05]))  # fmt: skip
+    [(topic, schema, obj)] = plots.convert(st)
+    assert topic == "/foxglove/a0/states" and set(obj["x"]) == {"e_y", "de_y", "e_psi", "de_psi"}
+    assert obj["theta"] == {"inv_speed": 0.05} and obj["dx"]["e_y"] == pytest.approx(0.1)
+    import jsonschema
+
+    jsonschema.validate(obj, json.loads(plots.schema_bytes(schema)))

@@ -197,3 +197,55 @@ def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controll
     rec = load(tmp_path / "run.mcap").system_run("a0")
     assert np.array_equal(rec.x, sim.x) and np.array_equal(rec.u, sim.u)
     assert result["metrics"]["controller"] == controller
+
+
+def test_a_system_s_foxglove_export_and_layout_know_its_states(lpv2_demo, tmp_path):
+    """`export --layout`: plots-ready channels named after the system's states and inputs,
+    valid against their own JSON Schemas, and a layout for the run's agents whose every plot
+    reads a number the export wrote; every panel is placed."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    from tubempc.analysis.layout import plot_paths
+
+    out, _ = lpv2_demo
+    fox, lay = tmp_path / "fox.mcap", tmp_path / "layout.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "export", str(out / "run.mcap"), "--format",
+         "foxglove", "--out", str(fox), "--layout", str(lay), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    messages: dict[str, list] = {}
+    with open(fox, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages():
+            if channel.topic.startswith("/foxglove/a0/"):
+                obj = json.loads(msg.data)
+                jsonschema.validate(obj, json.loads(schema.data))
+                messages.setdefault(channel.topic, []).append(obj)
+    assert set(messages) == {"/foxglove/a0/states", "/foxglove/a0/inputs", "/foxglove/a0/bounds"}
+    assert len(messages["/foxglove/a0/states"]) == STEPS + 1
+    first = messages["/foxglove/a0/bounds"][0]
+    assert first["x_max"] == {"x1": 3.0, "x2": 5.0} and first["u_min"] == {"u1": -2.0}
+    assert set(first["tightened_max"]) == {"x1", "x2"}
+    layout = json.loads(lay.read_text())
+    paths = plot_paths(layout)
+    assert len(paths) >= 2 * 5 + 3
+    for value in paths:
+        topic, _, rest = value.partition(".")
+        assert topic in messages, value
+        for obj in messages[topic]:
+            for part in rest.split("."):
+                obj = obj[part]
+            assert isinstance(obj, float), value
+    placed = set()
+
+    def walk(node):
+        if isinstance(node, str):
+            placed.add(node)
+        else:
+            walk(node["first"])
+            walk(node["second"])
+
+    walk(layout["layout"])
+    assert placed == set(layout["configById"])

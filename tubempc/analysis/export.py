@@ -24,6 +24,8 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import MessageError, RecordingError
+from ..wire import keys
+from ..wire import messages as m
 from ..wire.recording import (
     ReadReport,
     read_messages,
@@ -112,11 +114,22 @@ def export_foxglove(
         raise RecordingError(f"compression must be one of {sorted(comp)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
-    it = read_messages(src)
     skipped = 0
     ctx = foxglove.Context()
     sink = FoxgloveSink(ctx)
     conv = SceneConverter(scenario)
+    # the run's announcement first, wherever it is in the file (when it is among the topics
+    # converted): what it says (the kind, the geometry, a system's names) applies from the
+    # first state on
+    for topic, _log_ns, _pub_ns, data in read_messages(src):
+        if topic == keys.RUN_INFO and topic_matches(topic, topics):
+            try:
+                info = m.decode(data, m.RunInfo)
+            except MessageError:
+                continue
+            conv.prime(info)
+            break
+    it = read_messages(src)
     try:
         options = MCAPWriteOptions(compression=comp[compression], profile="")
         writer = foxglove.open_mcap(tmp, allow_overwrite=True, context=ctx,

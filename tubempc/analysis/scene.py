@@ -183,6 +183,8 @@ class FoxgloveOut:
     schema: str
     message: Any
     log_time_ns: int
+    json_schema: bytes | None = None
+    """The JSON Schema of a JSON channel whose schema is the run's own (a system's plots)."""
 
     @property
     def is_json(self) -> bool:
@@ -287,6 +289,9 @@ class SceneConverter:
         self._states: dict[str, m.State] = {}
         self._trails: dict[str, deque] = {}
         self.robots: list[str] = []
+        self.plots = None
+        """The plots of the run's kind (its spec's ``foxglove_plots()``: a system's named
+        states, inputs and bounds), once its RunInfo is seen."""
         self.last: m.Message | None = None
         """The message the last :meth:`convert` decoded (None for an ``/_invalid`` record)."""
         if scenario is not None:
@@ -327,6 +332,11 @@ class SceneConverter:
             self._on_run_info(msg)
         elif isinstance(msg, m.Event):
             out.append(self._log(msg, log_time_ns))
+        if self.plots is not None:
+            for topic_, schema, obj in self.plots.convert(msg):
+                out.append(FoxgloveOut(topic_, schema, _json_bytes(obj), log_time_ns,
+                                       self.plots.schema_bytes(schema)))  # fmt: skip
+            return out  # (the robot's scene and bounds are not this run's)
         if self.has_scene:
             if isinstance(msg, m.State):
                 out += self._on_state(msg, log_time_ns)
@@ -349,10 +359,26 @@ class SceneConverter:
             except MessageError:
                 continue
 
+    def prime(self, info: m.RunInfo) -> None:
+        """Take the run's announcement ahead of the messages (an export, which has the whole
+        recording): its states are then drawn from the first one on."""
+        self._on_run_info(info)
+
     def _on_run_info(self, msg: m.RunInfo) -> None:
         for r in msg.robots:
             if r not in self.robots:
                 self.robots.append(r)
+        if self.plots is None and self.scenario is None:
+            # the run's kind, for its own plots (imported here: the kinds import the design's
+            # solvers, which a converter of the robot's scene alone does not need)
+            from .. import kinds
+
+            try:
+                self.plots = kinds.from_run_info(msg).foxglove_plots()
+            except (MessageError, ScenarioError, ValueError, TypeError, KeyError):
+                self.plots = None
+            if self.plots is not None:
+                return
         try:
             scenario = scenario_from_dict(dict(msg.scenario))
         except (ScenarioError, ValueError, TypeError):
@@ -536,7 +562,7 @@ class FoxgloveSink:
         self.channels: dict[str, Any] = {}
         self.counts: dict[str, int] = {}
 
-    def declare(self, topic: str, schema: str) -> None:
+    def declare(self, topic: str, schema: str, json_schema: bytes | None = None) -> None:
         """Create the channel of ``topic`` now (a WebSocket server advertises it at once)."""
         if topic in self.channels:
             return
@@ -546,7 +572,7 @@ class FoxgloveSink:
             ch = foxglove.Channel(
                 topic,
                 schema=foxglove.Schema(name=schema, encoding="jsonschema",
-                                       data=json_schema_bytes(schema)),
+                                       data=json_schema or json_schema_bytes(schema)),
                 message_encoding=JSON,
                 context=self.context,
             )  # fmt: skip
@@ -554,7 +580,7 @@ class FoxgloveSink:
         self.counts.setdefault(topic, 0)
 
     def log(self, out: FoxgloveOut) -> None:
-        self.declare(out.topic, out.schema)
+        self.declare(out.topic, out.schema, out.json_schema)
         self.channels[out.topic].log(out.message, log_time=int(out.log_time_ns))
         self.counts[out.topic] += 1
 

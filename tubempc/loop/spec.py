@@ -133,6 +133,16 @@ class RunSpec:
     def make_plant(self, index: int = 0):
         raise NotImplementedError
 
+    def foxglove_plots(self):
+        """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →
+        ``[(topic, schema, JSON object)]`` and ``schema_bytes(schema)``), or None (the
+        default: the robot draws its scene, :mod:`tubempc.analysis.scene`)."""
+        return None
+
+    def foxglove_layout(self, agents: list[str]) -> dict | None:
+        """A Foxglove layout for the run's ``agents``, or None (the default)."""
+        return None
+
     # ------------------------------------------------------------------ the analysis
     def recording_metrics(self, run, agent: str) -> dict:
         """The metrics of one agent of a recorded run (``run``: a

@@ -130,6 +130,11 @@ class RobotSpec(RunSpec):
             "e": float(np.max(np.abs(np.asarray(answer.e, float) - recorded.e))),
         }
 
+    def foxglove_layout(self, agents: list[str]) -> dict:
+        from ...analysis.layout import foxglove_layout
+
+        return foxglove_layout(agents[0] if agents else "r0")
+
     def make_plant(self, index: int = 0) -> Plant:
         return Plant(self.scenario, robot_index=index)
 

@@ -106,6 +106,16 @@ class SystemSpec(RunSpec):
             run=st.run,
         )
 
+    def foxglove_plots(self):
+        from ...analysis.system_plots import SystemPlots
+
+        return SystemPlots(self.system)
+
+    def foxglove_layout(self, agents: list[str]) -> dict:
+        from ...analysis.system_plots import system_layout
+
+        return system_layout(self.system, agents)
+
     def make_plant(self, index: int = 0) -> SystemPlant:
         return SystemPlant(self.system, seed=self.seed, index=index)
 
