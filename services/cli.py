@@ -255,8 +255,19 @@ def cmd_compare_system(args) -> int:
 
 
 def cmd_results(args) -> int:
+    if args.system is not None:
+        from tubempc.systems import load_system
+        from tubempc.systems.compare import write_results
+
+        out = args.out or f"runs/{Path(args.system).stem}-results"
+        say = lambda name: print(f"running {name} ...", file=sys.stderr)  # noqa: E731
+        path = write_results(load_system(args.system), out, runs=2 if args.quick else 5,
+                             steps=60 if args.quick else None, progress=say)  # fmt: skip
+        print(f"results written to {path}")
+        return 0
     from tubempc import studies
 
+    args.out = args.out or "docs"
     studies.write_results_md(args.out, quick=args.quick, progress=studies.tqdm_progress())
     print(f"results written to {args.out}")
     return 0
@@ -360,8 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_compare)
 
-    r = sub.add_parser("results", help="regenerate docs/results.md: every study of the paper")
-    r.add_argument("--out", default="docs", help="directory for results.md and its figures")
+    r = sub.add_parser("results", help="regenerate docs/results.md: every study of the paper "
+                       "(--system FILE: the same claims for any system)")
+    r.add_argument("--out", default=None, help="directory for results.md and its figures "
+                   "(default docs; with --system: runs/<system>-results)")
+    r.add_argument("--system", help="a system file, a shipped name or module:function: its "
+                   "comparison, horizon sweep and tightened-set volumes")
     r.add_argument("--quick", action="store_true", help="short runs (for a smoke check)")
     r.set_defaults(func=cmd_results)
 

@@ -211,3 +211,51 @@ def test_a_system_s_plots_are_named_after_its_states():
     import jsonschema
 
     jsonschema.validate(obj, json.loads(plots.schema_bytes(schema)))
+
+
+def test_tightened_volumes_are_exact_for_a_box(tmp_path):
+    """lpv2's X is a box: X ⊖ R_N is the box shrunk by what the tube takes from each face, so
+    its share of X is the product of the shrunk widths over the product of the widths."""
+    from tubempc.systems.compare import tightened_volumes
+
+    S = load_system("lpv2").for_run(steps=20)
+    design, _ = cached_design(S.design_problem())
+    run = simulate_system(S, design=design, seed=0)
+    out = tightened_volumes({"online": run})
+    A, b = S.X.A, S.X.b
+    shares = []
+    for t in run.tightening:
+        w = []
+        for i in range(S.n):
+            up = [r for r in range(len(b)) if A[r, i] > 0.5][0]
+            lo = [r for r in range(len(b)) if A[r, i] < -0.5][0]
+            w.append((b[up] - t[up] + b[lo] - t[lo]) / (b[up] + b[lo]))
+        shares.append(np.prod(w))
+    got = out["share_of_X"]["online"]
+    assert got["median"] == pytest.approx(np.median(shares), rel=1e-9)
+    assert got["min"] == pytest.approx(min(shares), rel=1e-9) and 0 < got["min"] < 1
+    assert out["X_volume"] == pytest.approx(60.0)
+
+
+def test_the_horizon_sweep_and_the_results_page(tmp_path, monkeypatch):
+    from tubempc.systems.compare import format_sweep, horizon_sweep
+
+    S = load_system("lpv2")
+    sweep = horizon_sweep(S, (2, 5), steps=20)
+    assert [(r["controller"], r["N"]) for r in sweep["rows"]] == [
+        ("online", 2), ("offline", 2), ("online", 5), ("offline", 5)]
+    assert all(isinstance(r["feasible"], bool) for r in sweep["rows"])
+    assert format_sweep(sweep).count("\n") == 5
+    proc = subprocess.run([sys.executable, "-m", "services", "results", "--system", "lpv2",
+                           "--quick", "--out", str(tmp_path)], capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    page = (tmp_path / "results.md").read_text()
+    assert "## Horizons" in page and "| online | 20 |" in page and "compare.png" in page
+    assert (tmp_path / "compare.png").exists()
+    assert json.loads((tmp_path / "results.json").read_text())["horizon_sweep"]["rows"]
+    # a comparator that cannot be built at a horizon says so in its row
+    monkeypatch.setattr(sysctl, "offline_error_bound", lambda *a, **k: (a[6], False))
+    rows = horizon_sweep(S, (3,), steps=10)["rows"]
+    assert "cannot be built" in rows[1]["error"] and "cannot be built" in format_sweep(
+        {"rows": rows})

@@ -25,10 +25,12 @@ from ..artefact import DesignArtefact, cached_design
 from ..controllers.system import SYSTEM_CONTROLLERS, system_controller
 from ..errors import DesignError
 from ..feasibility import StartOutsideWarning, is_feasible
+from ..sets import Polytope
 from .description import System
 from .run import SystemRun, simulate_system
 
-__all__ = ["compare_system", "format_comparison", "FEASIBLE_SAMPLES"]
+__all__ = ["compare_system", "format_comparison", "format_sweep", "horizon_sweep",
+           "tightened_volumes", "write_results", "FEASIBLE_SAMPLES"]  # fmt: skip
 
 FEASIBLE_SAMPLES = 200
 """Points of ``X`` at which each tube MPC's feasibility at step 0 is tested."""
@@ -99,6 +101,9 @@ def compare_system(
         first_runs[name] = done[0]
         result["controllers"][name] = _summary(done, _feasible_share(ctrl, S, feasible_samples,
                                                                       seed))  # fmt: skip
+    tubes = {k: r for k, r in first_runs.items() if k in ("online", "offline")}
+    if tubes:
+        result["tightened_volumes"] = tightened_volumes(tubes)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -165,9 +170,145 @@ def format_comparison(result: dict) -> str:
         )
     if missing:
         lines += ["", *missing]
+    vol = result.get("tightened_volumes")
+    if vol and vol.get("share_of_X"):
+        parts = [f"{k} median {v['median']:.3g} (min {v['min']:.3g}, max {v['max']:.3g})"
+                 for k, v in vol["share_of_X"].items()]  # fmt: skip
+        lines += ["", "Volume of the tightened X ⊖ R_N as a share of X's, over seed "
+                  f"{result['seeds'][0]}'s run: " + "; ".join(parts) + "."]  # fmt: skip
+        if "online_at_least_offline_every_step" in vol:
+            verdict = "yes" if vol["online_at_least_offline_every_step"] else "no"
+            lines.append(f"The online tube leaves at least the offline's at every step: {verdict}.")
     lines += ["", "online: the paper's online tube MPC; offline: the offline tube MPC (a fixed "
               "gain, the tube computed once); lf: the linear feedback of the gain (23) alone; "
               "nominal: the nominal MPC with no tube. The feasible share is the fraction of "
               "seeded points of X from which the controller's QP is feasible at step 0 (the "
               "linear feedback has none)."]  # fmt: skip
     return "\n".join(lines)
+
+
+def horizon_sweep(
+    system: System,
+    horizons=(1, 2, 3, 5, 8, 10, 15, 20),
+    controllers: tuple[str, ...] = ("online", "offline"),
+    *,
+    design: DesignArtefact | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """One closed-loop run of each tube controller per horizon ``N`` (the paper's horizon
+    sweep, online against offline): per row ``feasible`` (the QP solved at every step),
+    ``infeasible_steps``, ``fallback_steps``, the violations and the median step time; a
+    controller that cannot be built at that horizon has its reason (``error``) instead."""
+    S0 = system.for_run(steps)
+    if design is None:
+        design, _ = cached_design(S0.design_problem())
+    rows = []
+    for N in [int(n) for n in horizons]:
+        S = system.for_run(steps, N)
+        for name in controllers:
+            if progress is not None:
+                progress(f"{name} N={N}")
+            try:
+                system_controller(name, S, design, N)
+            except DesignError as e:
+                rows.append({"controller": name, "N": N, "error": str(e)})
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", StartOutsideWarning)
+                met = simulate_system(S, design=design, seed=seed, controller=name).metrics()
+            rows.append({
+                "controller": name, "N": N,
+                "feasible": met["infeasible_steps"] == 0,
+                "infeasible_steps": met["infeasible_steps"],
+                "fallback_steps": met["fallback_steps"],
+                "constraint_violations": met["constraint_violations"]["any"],
+                "step_time_ms": met["step_time_ms"]["median"],
+            })  # fmt: skip
+    return {"system": S0.name, "steps": S0.steps, "seed": seed, "rows": rows}
+
+
+def tightened_volumes(runs: dict[str, SystemRun]) -> dict:
+    """The volume of ``X ⊖ R_N`` at every step of each run (``runs``: controller name → run;
+    exact, from the vertices of ``{x : A x <= b - what the tube takes}``), as a share of
+    ``X``'s volume: median, min and max per controller, and whether the online tube's set is
+    at least the offline's at every step (the paper's claim)."""
+    first = next(iter(runs.values()))
+    S = first.system
+    vol_X = S.X.volume()
+    shares = {}
+    for name, run in runs.items():
+        v = []
+        for t in run.tightening:
+            if not np.all(np.isfinite(t)):
+                v.append(np.nan)
+                continue
+            P = Polytope(S.X.A, S.X.b - t)
+            v.append(0.0 if P.is_empty() else P.volume() / vol_X)
+        shares[name] = np.array(v, float)
+    out = {"X_volume": float(vol_X), "share_of_X": {
+        k: {"median": float(np.nanmedian(v)), "min": float(np.nanmin(v)),
+            "max": float(np.nanmax(v))} for k, v in shares.items() if np.isfinite(v).any()}}
+    if "online" in shares and "offline" in shares:
+        a, b = shares["online"], shares["offline"]
+        T = min(len(a), len(b))
+        ok = np.isfinite(a[:T]) & np.isfinite(b[:T])
+        out["online_at_least_offline_every_step"] = bool(np.all(a[:T][ok] >= b[:T][ok] - 1e-12))
+    return out
+
+
+def format_sweep(sweep: dict) -> str:
+    """A Markdown table of :func:`horizon_sweep`'s rows."""
+    lines = ["| controller | N | feasible at every step | infeasible | fallback | violations "
+             "| step [ms] median |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in sweep["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['controller']} | {r['N']} | cannot be built | — | — | — | — |")
+            continue
+        lines.append(f"| {r['controller']} | {r['N']} | {'yes' if r['feasible'] else 'no'} "
+                     f"| {r['infeasible_steps']} | {r['fallback_steps']} "
+                     f"| {r['constraint_violations']} | {r['step_time_ms']:.3f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def write_results(system: System, out: str | Path, *, runs: int = 5, seed: int = 0,
+                  steps: int | None = None, horizons=(1, 2, 3, 5, 8, 10, 15, 20),
+                  progress: Callable[[str], None] | None = None) -> Path:  # fmt: skip
+    """``results --system``: the paper's claims page for ``system`` — the comparison of
+    :func:`compare_system` (with ``compare.png``), the horizon sweep online against offline,
+    the tightened sets' volumes — as ``results.md`` in ``out`` (with ``results.json``)."""
+    out = Path(out)
+    S = system.for_run(steps)
+    design, _ = cached_design(S.design_problem())
+    comp = compare_system(S, out, runs=runs, seed=seed, design=design, progress=progress)
+    sweep = horizon_sweep(system, horizons, design=design, seed=seed, steps=steps,
+                          progress=progress)  # fmt: skip
+    online = [r["N"] for r in sweep["rows"] if r["controller"] == "online" and r.get("feasible")]
+    offline = [r["N"] for r in sweep["rows"]
+               if r["controller"] == "offline" and r.get("feasible")]  # fmt: skip
+    text = [
+        f"# {S.name}: the paper's claims, measured on this system",
+        "",
+        "Generated by `tubempc results --system`; every number below is a run of this "
+        "system's own plant in one process (the services give the same numbers bit for bit).",
+        "",
+        "## The online tube MPC against its comparators",
+        "",
+        format_comparison(comp).split("\n", 2)[2].strip(),
+        "",
+        "![compare](compare.png)",
+        "",
+        "## Horizons: where each tube MPC stays feasible",
+        "",
+        format_sweep(sweep),
+        "",
+        f"Feasible at every step: online at N = {online or 'none'}; offline at "
+        f"N = {offline or 'none'} (the paper's claim: the online tube MPC stays feasible where "
+        "the offline one does not).",
+        "",
+    ]
+    (out / "results.md").write_text("\n".join(text))
+    (out / "results.json").write_text(json.dumps({"comparison": comp, "horizon_sweep": sweep},
+                                                 indent=2))  # fmt: skip
+    return out / "results.md"
