@@ -949,10 +949,12 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
     when = ""
     if created.isdigit():
         when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(int(created) / 1e9))
+    n_agents = len(summary["per_robot"])
+    agents = run.spec.agents_text(n_agents) if run.described else f"{n_agents} agent(s)"
     body = [
         f"<h1>Run report — {e(noun)} '{e(name)}', {e(info['controller'])}"
         f"{', N = ' + str(info['horizon']) if info['horizon'] else ''}</h1>",
-        f'<p class="sub">{e(Path(rec["path"]).name)} · {len(summary["per_robot"])} robot(s) · '
+        f'<p class="sub">{e(Path(rec["path"]).name)} · {e(agents)} · '
         f"clock {e(str(info['clock'] or '–'))} · {rec['duration_s']:.1f} s recorded"
         f"{' · ' + when if when else ''}</p>",
     ]
