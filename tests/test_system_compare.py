@@ -259,3 +259,92 @@ def test_the_horizon_sweep_and_the_results_page(tmp_path, monkeypatch):
     rows = horizon_sweep(S, (3,), steps=10)["rows"]
     assert "cannot be built" in rows[1]["error"] and "cannot be built" in format_sweep(
         {"rows": rows})
+
+
+OSCILLATOR = """
+# a 3-state system of the tests' own: a damped oscillator and an integrator, the damping
+# measured and varying
+[system]
+name = "oscillator3"
+Ts = 0.05
+states = ["p", "v", "i"]
+inputs = ["f", "g"]
+[model]
+A0 = [[1.0, 0.05, 0.0], [-0.05, 1.0, 0.0], [0.05, 0.0, 1.0]]
+A = [[[0.0, 0.0, 0.0], [0.0, -0.05, 0.0], [0.0, 0.0, 0.0]]]
+B = [[0.0, 0.0], [0.05, 0.0], [0.0, 0.05]]
+[parameters]
+names = ["damping"]
+lower = [0.2]
+upper = [1.0]
+schedule = ["0.6 + 0.4 * sin(0.02 * k)"]
+[weights]
+Q = [1.0, 1.0, 1.0]
+R = [0.1, 0.1]
+[sets]
+X = { lower = [-2.0, -2.0, -2.0], upper = [2.0, 2.0, 2.0] }
+U = { lower = [-3.0, -3.0], upper = [3.0, 3.0] }
+W = { lower = [-0.005, -0.005, -0.005], upper = [0.005, 0.005, 0.005] }
+[controller]
+N = 8
+[simulation]
+steps = 80
+x0 = [1.0, 0.0, 0.5]
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lpv2", "vehicle", "oscillator3"])
+def test_a_hundred_seeded_runs_the_online_tube_keeps_every_constraint(name, tmp_path):
+    """compare --system over 100 seeded runs of each shipped system and of one of the tests'
+    own: the four controllers side by side, the online tube MPC with no violation; the
+    others' violations, if any, counted."""
+    if name == "oscillator3":
+        (tmp_path / "osc.toml").write_text(OSCILLATOR)
+        name = str(tmp_path / "osc.toml")
+    system = load_system(name)
+    out = compare_system(system, tmp_path / "cmp", runs=100, steps=min(system.steps, 80),
+                         feasible_samples=20)  # fmt: skip
+    c = out["controllers"]
+    assert set(c) == set(SYSTEM_CONTROLLERS) and len(out["seeds"]) == 100
+    assert c["online"]["constraint_violations"]["any"] == 0
+    for k in SYSTEM_CONTROLLERS:
+        if "error" not in c[k]:
+            assert c[k]["constraint_violations"]["any"] >= 0  # counted, whatever it is
+            assert f"| {k} |" in (tmp_path / "cmp" / "metrics.md").read_text()
+
+
+def test_every_legend_entry_of_a_system_s_figures_is_visible(monkeypatch, tmp_path):
+    """Reads the artists of every figure of a 3-state and a 4-state system: each labelled
+    curve is drawn (visible, not transparent) and no two labelled curves of one axes are the
+    same line (one hidden under the other, as the symmetric rows of X were)."""
+    from tubempc.analysis import system_figures as sf
+
+    figures = []
+    monkeypatch.setattr(sf, "save_png", lambda fig, path, dpi: figures.append(fig) or path)
+    (tmp_path / "osc.toml").write_text(OSCILLATOR)
+    for name in ("vehicle", str(tmp_path / "osc.toml")):
+        S = load_system(name).for_run(steps=40)
+        design, _ = cached_design(S.design_problem())
+        runs = {c: simulate_system(S, design=design, controller=c) for c in ("online", "lf")}
+        sf.plot_system_run(runs["online"], design, tmp_path / "figs")
+        sf.plot_comparison(runs, tmp_path / "figs" / "compare.png")
+    assert len(figures) >= 10
+    checked = 0
+    for fig in figures:
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is None:
+                continue
+            labelled = [a for a in ax.get_lines() if not a.get_label().startswith("_")]
+            for a in labelled:
+                assert a.get_visible() and (a.get_alpha() is None or a.get_alpha() > 0)
+            seen = set()
+            for a in labelled:
+                key = (tuple(np.round(a.get_xdata(), 12)), tuple(np.round(a.get_ydata(), 12)))
+                assert key not in seen, f"{a.get_label()} hides another curve"
+                seen.add(key)
+            checked += len(labelled)
+            texts = [t.get_text() for t in leg.get_texts()]
+            assert all(texts) and not any("row" in t or "robot" in t for t in texts), texts
+    assert checked > 10

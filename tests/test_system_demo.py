@@ -155,20 +155,44 @@ def test_a_system_run_survives_its_controller_killed(tmp_path):
     assert max(states) >= 80  # the run went on to its end
 
 
-def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path):
-    """The shipped badly scaled system designed as given on one solver: only inaccurate, a
-    deterministic failure. The design service exits with EXIT_NO_RESTART, the launcher does
-    not restart it, stops the run, and prints the design's own message; no report, no
-    figures of a run that did not happen."""
+def _certified_infeasible() -> str:
+    """A system with no common quadratic Lyapunov function (B-less switching vertices)."""
     from importlib import resources
 
-    from services.common import EXIT_NO_RESTART
+    text = (resources.files("tubempc") / "systems" / "lpv2.toml").read_text()
+    text = text.replace("A0 = [[1.0, 0.1], [0.0, 1.0]]\nA = [[[0.0, 0.0], [0.0, -0.1]]]\n"
+                        "B = [[0.0], [0.0787]]",
+                        "vertices = [[[0.0, 2.0], [0.0, 0.0]], [[0.0, 0.0], [2.0, 0.0]]]\n"
+                        "B = [[0.0], [0.0]]")  # fmt: skip
+    text = text.replace('names = ["theta"]\nlower = [0.1]\nupper = [10.0]\n',
+                        'names = ["a", "b"]\n')
+    return text.replace('schedule = ["5.05 + 4.95 * sin(0.05 * k)"]', 'schedule = ["0.5", "0.5"]')
+
+
+def _inaccurate() -> str:
+    """The shipped badly scaled system designed as given on one solver."""
+    from importlib import resources
 
     text = (resources.files("tubempc") / "systems" / "lpv2.toml").read_text()
-    text = text.replace("[controller]",
+    return text.replace("[controller]",
                         '[design]\nscaling = "none"\nsolver = "CLARABEL"\n[controller]')
-    path = tmp_path / "inaccurate.toml"
-    path.write_text(text)
+
+
+@pytest.mark.parametrize("make, message", [
+    (_inaccurate, "solved only inaccurately"),
+    # (its solvers' tries take ~10 s: 12 s for the whole demo, measured)
+    pytest.param(_certified_infeasible, "no common quadratic Lyapunov function",
+                 marks=pytest.mark.slow),
+])  # fmt: skip
+def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path, make, message):
+    """A deterministic design failure (only inaccurate, or certified infeasible). The design
+    service exits with EXIT_NO_RESTART, the launcher does not restart it, stops the run, and
+    prints the design's own message (the certificate's text); no report, no figures of a run
+    that did not happen."""
+    from services.common import EXIT_NO_RESTART
+
+    path = tmp_path / "cannot.toml"
+    path.write_text(make())
     out = tmp_path / "run"
     env = {**__import__("os").environ, "TUBEMPC_CACHE": str(tmp_path / "cache")}
     proc = subprocess.run(
@@ -177,7 +201,7 @@ def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path):
         capture_output=True, text=True, timeout=300, env=env,
     )  # fmt: skip
     assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "design cannot run" in proc.stdout and "solved only inaccurately" in proc.stdout
+    assert "design cannot run" in proc.stdout and message in proc.stdout
     result = json.loads((out / "demo.json").read_text())
     assert result["services"]["design"]["exit"] == EXIT_NO_RESTART
     assert result["services"]["design"]["restarts"] == 0
@@ -199,7 +223,20 @@ def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controll
     assert result["metrics"]["controller"] == controller
 
 
-def test_a_system_s_foxglove_export_and_layout_know_its_states(lpv2_demo, tmp_path):
+@pytest.fixture(scope="module")
+def vehicle_demo(tmp_path_factory):
+    """A 4-state system with names and units in its file, through every service."""
+    out = tmp_path_factory.mktemp("vehdemo")
+    result = run_demo(DemoOptions(system="vehicle", steps=15, out=str(out), timeout_s=180))
+    return out, result
+
+
+@pytest.mark.parametrize("demo, states, x_max", [
+    ("lpv2_demo", ["x1", "x2"], {"x1": 3.0, "x2": 5.0}),
+    ("vehicle_demo", ["e_y", "de_y", "e_psi", "de_psi"], None),
+])  # fmt: skip
+def test_a_system_s_foxglove_export_and_layout_know_its_states(request, tmp_path, demo, states,
+                                                              x_max):  # fmt: skip
     """`export --layout`: plots-ready channels named after the system's states and inputs,
     valid against their own JSON Schemas, and a layout for the run's agents whose every plot
     reads a number the export wrote; every panel is placed."""
@@ -208,7 +245,9 @@ def test_a_system_s_foxglove_export_and_layout_know_its_states(lpv2_demo, tmp_pa
 
     from tubempc.analysis.layout import plot_paths
 
-    out, _ = lpv2_demo
+    out, result = request.getfixturevalue(demo)
+    assert result["ok"], result
+    steps = result["metrics"]["steps"]
     fox, lay = tmp_path / "fox.mcap", tmp_path / "layout.json"
     proc = subprocess.run(
         [sys.executable, "-m", "services", "export", str(out / "run.mcap"), "--format",
@@ -224,13 +263,15 @@ def test_a_system_s_foxglove_export_and_layout_know_its_states(lpv2_demo, tmp_pa
                 jsonschema.validate(obj, json.loads(schema.data))
                 messages.setdefault(channel.topic, []).append(obj)
     assert set(messages) == {"/foxglove/a0/states", "/foxglove/a0/inputs", "/foxglove/a0/bounds"}
-    assert len(messages["/foxglove/a0/states"]) == STEPS + 1
+    assert len(messages["/foxglove/a0/states"]) == steps + 1
     first = messages["/foxglove/a0/bounds"][0]
-    assert first["x_max"] == {"x1": 3.0, "x2": 5.0} and first["u_min"] == {"u1": -2.0}
-    assert set(first["tightened_max"]) == {"x1", "x2"}
+    assert list(first["x_max"]) == states and set(first["tightened_max"]) == set(states)
+    assert list(messages["/foxglove/a0/states"][0]["dx"]) == states
+    if x_max is not None:
+        assert first["x_max"] == x_max and first["u_min"] == {"u1": -2.0}
     layout = json.loads(lay.read_text())
     paths = plot_paths(layout)
-    assert len(paths) >= 2 * 5 + 3
+    assert len(paths) >= 5 * len(states) + 3
     for value in paths:
         topic, _, rest = value.partition(".")
         assert topic in messages, value
