@@ -366,6 +366,8 @@ def _record(
             log("started", f"recording {key_expr} to {stats.paths[0]}")
             if ready_event is not None:
                 ready_event.set()
+            threading.Thread(target=_ask_run_info, args=(session, key_expr, intake),
+                             name="ask-run-info", daemon=True).start()  # fmt: skip
             reported_drops = reported_conflicts = 0
             while not stop.wait(0.2):
                 if not writer.is_alive():
@@ -469,6 +471,35 @@ def from_args(args: argparse.Namespace) -> dict[str, Any]:
         "key_max_bytes": args.key_max_bytes,
         "key_expr": args.key_expr,
     }
+
+
+RUN_INFO_ASK_S = 3.0
+"""How long a starting recorder keeps asking the running plant about the run [s] (its
+session's routes are not known at once: it asks every 0.3 s until an answer or this)."""
+
+
+def _ask_run_info(session, key_expr: str, intake: Intake) -> None:
+    """Record the run's announcement as the plant answers it now: a recorder that (re)starts
+    after the plant did — a restart writes a new part — would otherwise hold no ``RunInfo``,
+    and its part would be read as a run of nothing. Queued like a received sample (the same
+    bounds; an answer is recorded as it came, as any put would be: the analysis takes the
+    announcement whose nonce the plant's states carry). Nothing when no plant answers. On a
+    thread of its own: it never delays the recording."""
+    if not keys.matches(keys.RUN_INFO, key_expr):
+        return
+    deadline = time.monotonic() + RUN_INFO_ASK_S
+    try:
+        while time.monotonic() < deadline:
+            answers = [r.payload for r in bus.ask(session, keys.RUN_INFO, timeout_s=0.5)
+                       if r.payload is not None]  # fmt: skip
+            for payload in answers:
+                intake.offer(keys.RUN_INFO, len(payload), lambda p=payload: p, None,
+                             time.time_ns())  # fmt: skip
+            if answers:
+                return
+            time.sleep(0.3)
+    except Exception:  # noqa: BLE001 - a convenience of a restart: never the recorder's end
+        return
 
 
 def _standalone(argv: list[str] | None = None) -> int:

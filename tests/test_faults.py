@@ -251,6 +251,7 @@ def test_recorder_sigkill_bounded_loss_new_part_then_clean_finish(tmp_path):
     assert not killed.complete and killed.messages > 0
     assert killed.loss_bound_s == flush_s  # the reader reports the bound
     assert final.complete and result["recorder"]["clean"]
+    assert load(parts[1]).described  # the restart's part alone says what ran (it asked)
     # Everything the killed recorder logged more than a flush interval (plus delivery and
     # scheduling slack) before the kill is in its file.
     kill_ns = result["faults"][0]["wall_ns"]

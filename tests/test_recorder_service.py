@@ -631,3 +631,39 @@ def test_a_second_run_info_is_counted_not_a_replacement(tmp_path):
     report = rec.scan(tmp_path / "ri.mcap")
     assert json.loads(report.metadata["tubempc.run_info"]["scenario"]) == {"name": "a"}
     assert report.channels[keys.RUN_INFO] == 3
+
+
+def test_a_recorder_started_after_the_plant_records_the_run_s_announcement(router, client,
+                                                                            tmp_path):  # fmt: skip
+    """A recorder (re)started while the plant runs asks the plant's queryable for the run's
+    announcement, so its file (a restart's new part) alone says what ran."""
+    from tubempc.analysis.load import load
+    from tubempc.kinds.robot import RobotSpec
+    from tubempc.scenario import load_scenario
+
+    info = m.RunInfo(seq=0, stamp_ns=1, scenario=RobotSpec(load_scenario("smoke")).describe(),
+                     robots=("r0",), clock="lockstep", run="0123456789abcdef")  # fmt: skip
+    payload = m.encode(info)
+    answering = bus.serve(client, keys.RUN_INFO, lambda: payload)  # the plant's queryable
+    out = tmp_path / "late.mcap"
+    proc = _start_recorder(router, out, 0.2, tmp_path)
+    try:
+        _wait_alive(client, proc)
+        _wait(lambda: rec.scan(out).channels.get(keys.RUN_INFO), 10.0, "the run info recorded")
+        _stop(proc)
+    finally:
+        bus.close(answering)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert rec.scan(out).channels.get(keys.RUN_INFO) == 1
+    run = load(out)  # the file alone says what ran
+    assert run.described and run.spec.name == "smoke"
+
+
+def test_key_expressions_match_as_zenoh_s():
+    assert keys.matches("tubempc/run/info", "tubempc/**")
+    assert keys.matches("tubempc/r0/state", "tubempc/*/state")
+    assert keys.matches("tubempc/r12/cmd", "tubempc/r$*/cmd")
+    assert not keys.matches("tubempc/run/info", "tubempc/*/state")
+    assert not keys.matches("tubempc/a/b/state", "tubempc/*/state")

@@ -15,7 +15,6 @@ gaps, infeasible and fallback steps, events and the completeness of the file.
 from __future__ import annotations
 
 import ast
-import fnmatch
 import json
 import os
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from ..loop.spec import RunSpec
 from ..scenario import Scenario, build_reference
 from ..systems.description import System
 from ..systems.run import SystemRun
+from ..wire import keys
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
 from .metrics import RunArrays
@@ -284,30 +284,13 @@ def _argmax_step(k: np.ndarray, values: np.ndarray) -> int | None:
 
 
 def topic_matches(topic: str, patterns) -> bool:
-    """Whether ``topic`` matches any of ``patterns`` (Zenoh-style key expressions).
-
-    ``*`` is one chunk (``tubempc/*/state``), ``**`` any number of chunks (``tubempc/**``),
-    and ``$*`` or ``*`` inside a chunk any characters of that chunk (``tubempc/r$*/cmd``).
-    No pattern (``None`` or empty) matches every topic.
-    """
+    """Whether ``topic`` matches any of ``patterns`` (Zenoh-style key expressions,
+    :func:`tubempc.wire.keys.matches`). No pattern (``None`` or empty) matches every topic."""
     if not patterns:
         return True
     if isinstance(patterns, str):
         patterns = [patterns]
-    return any(_ke_match(topic.split("/"), p.split("/")) for p in patterns)
-
-
-def _ke_match(chunks: list[str], pattern: list[str]) -> bool:
-    if not pattern:
-        return not chunks
-    head, rest = pattern[0], pattern[1:]
-    if head == "**":
-        return any(_ke_match(chunks[i:], rest) for i in range(len(chunks) + 1))
-    if not chunks:
-        return False
-    glob = head.replace("$*", "*")
-    ok = chunks[0] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[0], glob))
-    return ok and _ke_match(chunks[1:], rest)
+    return any(keys.matches(topic, p) for p in patterns)
 
 
 def _qp_name(status: str) -> str:

@@ -17,6 +17,7 @@ so a robot key never collides with tubempc's own keys.
 
 from __future__ import annotations
 
+import fnmatch
 import re
 
 from ..errors import MessageError
@@ -24,6 +25,7 @@ from . import messages as m
 
 __all__ = [
     "robot_order",
+    "matches",
     "PREFIX",
     "ALL",
     "DESIGN",
@@ -232,3 +234,23 @@ def message_types_for_key(key: str) -> tuple[type[m.Message], ...]:
         return tuple(m.AGENT_TYPES[kind])
     cls = _TYPE_OF_KIND[kind]
     return () if cls is None else (cls,)
+
+
+def matches(key: str, pattern: str) -> bool:
+    """Whether ``key`` matches the key expression ``pattern``: ``*`` one chunk
+    (``tubempc/*/state``), ``**`` any number of chunks (``tubempc/**``), ``$*`` or ``*``
+    inside a chunk any characters of that chunk (``tubempc/r$*/cmd``)."""
+    return _ke_match(key.split("/"), pattern.split("/"))
+
+
+def _ke_match(chunks: list[str], pattern: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head, rest = pattern[0], pattern[1:]
+    if head == "**":
+        return any(_ke_match(chunks[i:], rest) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    glob = head.replace("$*", "*")
+    ok = chunks[0] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[0], glob))
+    return ok and _ke_match(chunks[1:], rest)
