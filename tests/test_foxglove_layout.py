@@ -11,7 +11,7 @@ from foxglove_proto import decode
 from mcap.reader import make_reader
 
 from tubempc.analysis.export import export_foxglove
-from tubempc.analysis.layout import SHIPPED, foxglove_layout, plot_paths
+from tubempc.analysis.layout import SHIPPED, foxglove_layout, placed_panels, plot_paths
 from tubempc.scenario import load_scenario
 from tubempc.wire import messages as m
 from tubempc.wire.recording import RecordingWriter
@@ -94,17 +94,7 @@ def test_the_layout_references_only_what_the_export_writes(export):
     logs = [c for k, c in panels.items() if k.startswith("RosOut!")]
     assert [channels[c["topicToRender"]] for c in logs] == ["foxglove.Log"]
     # every panel of the mosaic is configured, every configured panel is placed
-    placed = set()
-
-    def walk(node):
-        if isinstance(node, str):
-            placed.add(node)
-        else:
-            walk(node["first"])
-            walk(node["second"])
-
-    walk(layout["layout"])
-    assert placed == set(panels)
+    assert placed_panels(layout) == set(panels)
 
 
 def test_a_path_to_a_missing_field_would_be_caught(export):

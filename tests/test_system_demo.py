@@ -243,7 +243,7 @@ def test_a_system_s_foxglove_export_and_layout_know_its_states(request, tmp_path
     import jsonschema
     from mcap.reader import make_reader
 
-    from tubempc.analysis.layout import plot_paths
+    from tubempc.analysis.layout import placed_panels, plot_paths
 
     out, result = request.getfixturevalue(demo)
     assert result["ok"], result
@@ -279,14 +279,4 @@ def test_a_system_s_foxglove_export_and_layout_know_its_states(request, tmp_path
             for part in rest.split("."):
                 obj = obj[part]
             assert isinstance(obj, float), value
-    placed = set()
-
-    def walk(node):
-        if isinstance(node, str):
-            placed.add(node)
-        else:
-            walk(node["first"])
-            walk(node["second"])
-
-    walk(layout["layout"])
-    assert placed == set(layout["configById"])
+    assert placed_panels(layout) == set(layout["configById"])

@@ -104,6 +104,9 @@ _ROLE_RULES: dict[str, list[dict]] = {
         ),
         _rule("recorder_alive", "ingress", ["liveliness_token"], [keys.alive("recorder")]),
         _rule("recorder_receive", "egress", ["put"], [keys.ALL]),
+        # a recorder (re)started while the plant runs asks for the run's announcement
+        _rule("recorder_query", "ingress", ["query"], [keys.RUN_INFO]),
+        _rule("recorder_receive_run", "egress", ["reply"], [keys.RUN_INFO]),
     ],
     "launcher": [
         _rule("launcher_publish", "ingress", ["put"], [keys.events("launcher")]),

@@ -16,7 +16,7 @@ from pathlib import Path
 from .scene import LOG_TOPIC, PATH_TOPIC, TF_TOPIC, bounds_topic, poses_topic, reference_topic
 from .scene import scene_topic as _scene_topic
 
-__all__ = ["foxglove_layout", "plot_paths", "SHIPPED", "write_layout"]
+__all__ = ["foxglove_layout", "plot_paths", "placed_panels", "SHIPPED", "write_layout"]
 
 SHIPPED = Path("deploy") / "foxglove" / "tubempc-layout.json"
 """Where the project ships the layout of robot ``r0`` (relative to the repository root)."""
@@ -136,6 +136,22 @@ def foxglove_layout(robot: str = "r0") -> dict:
             "splitPercentage": 55,
         },
     }  # fmt: skip
+
+
+def placed_panels(layout: dict) -> set[str]:
+    """The panels the layout's mosaic places (each should be configured, and every
+    configured one placed)."""
+    placed: set[str] = set()
+
+    def walk(node) -> None:
+        if isinstance(node, str):
+            placed.add(node)
+        else:
+            walk(node["first"])
+            walk(node["second"])
+
+    walk(layout["layout"])
+    return placed
 
 
 def plot_paths(layout: dict) -> list[str]:

@@ -903,11 +903,21 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
         set_(msg, _VERSION, SCHEMA_VERSION)  # in memory every message is of this version
     for name in unset:
         set_(msg, name, _DEFAULTS[name])
-    # Every array field a read-only view of one float64 array (one conversion per message).
+    _set_arrays(msg, spec, msg)
+    if spec.checked:
+        msg._check()
+
+
+def _set_arrays(msg: Message, spec: _Spec, source: Message) -> None:
+    """Every array field of ``msg`` a read-only view of one float64 array made of
+    ``source``'s lists (one conversion per message)."""
+    if not spec.arrays:
+        return
+    set_ = msgspec.structs.force_setattr
     flat: list = []
     ends = []
     for name in spec.arrays:
-        flat += getattr(msg, name)
+        flat += getattr(source, name)
         ends.append(len(flat))
     whole = np.array(flat, dtype=np.float64)
     whole.setflags(write=False)
@@ -915,8 +925,6 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
     for name, end in zip(spec.arrays, ends):
         set_(msg, name, whole[start:end])
         start = end
-    if spec.checked:
-        msg._check()
 
 
 def _no_nested_duplicates(data: Any) -> None:
@@ -961,18 +969,7 @@ def _construct(msg: Message) -> None:
     get = getattr
     for name in spec.scalars:
         set_(msg, name, get(valid, name))
-    if spec.arrays:
-        flat: list = []
-        ends = []
-        for name in spec.arrays:
-            flat += get(valid, name)
-            ends.append(len(flat))
-        whole = np.array(flat, dtype=np.float64)
-        whole.setflags(write=False)
-        start = 0
-        for name, end in zip(spec.arrays, ends):
-            set_(msg, name, whole[start:end])
-            start = end
+    _set_arrays(msg, spec, valid)
     if spec.checked:
         msg._check()
 
