@@ -252,7 +252,7 @@ class _Serving:
             session, service, spec, stats, log
         )
         self.artefact = artefact
-        self.min_batch, self.diag_every, self.burst_part = min_batch, diag_every, burst_part
+        self.diag_every, self.burst_part = diag_every, burst_part
         self.stepper = FleetStepper(min_batch=min_batch if min_batch > 0 else 1 << 30)
         # The per-robot rules (which state to answer, new runs, gaps, the observation, the
         # wire messages) are the core's: tubempc.loop.ControllerSession.

@@ -617,8 +617,7 @@ def run_demo(opt: DemoOptions) -> dict:
                     break
                 time.sleep(0.05)
             if plant.poll() == EXIT_NO_RESTART and "error" not in result:
-                result["error"] = (f"plant cannot run: "
-                                   f"{_error_line(plant.log_path) or 'see ' + str(plant.log_path)}")
+                result["error"] = _cannot_run(plant)
             result["services"]["plant"] = {"exit": plant.poll()}
             for f in pending:
                 log("error", f"fault {f} not injected: the plant finished first")
@@ -820,7 +819,7 @@ def _restart_exited(children: dict, now: float, log) -> str | None:
         if name == "plant" or c.poll() is None:
             continue
         if c.poll() == EXIT_NO_RESTART:
-            return f"{name} cannot run: {_error_line(c.log_path) or 'see ' + str(c.log_path)}"
+            return _cannot_run(c)
         if not c.restart:
             continue
         if c.next_start == 0.0:
@@ -890,6 +889,11 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
         result["ok"] = bool(plant_ok and run.report.complete and "error" not in result)
     else:
         result["error"] = result.get("error", "no recording was written")
+
+
+def _cannot_run(c: _Child) -> str:
+    """Why a service that exited with ``EXIT_NO_RESTART`` cannot run: its own last error."""
+    return f"{c.name} cannot run: {_error_line(c.log_path) or 'see ' + str(c.log_path)}"
 
 
 def _error_line(path: Path) -> str | None:

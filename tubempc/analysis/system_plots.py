@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..wire import messages as m
+from .layout import _column  # (the mosaic of the robot's layout)
 
 __all__ = ["SystemPlots", "system_layout", "identifiers", "STATES_SCHEMA", "INPUTS_SCHEMA",
            "SYSTEM_BOUNDS_SCHEMA"]  # fmt: skip
@@ -175,8 +176,6 @@ def system_layout(system, agents: list[str], log_topic: str = "/foxglove/log") -
     """A Foxglove layout (Layouts → Import from file) of a system's run: for the first agent,
     a plot per state against X and the tightened X, a plot per input against U, the
     parameters, and the event log; each further agent's states in one plot per state."""
-    from .layout import _column  # (the mosaic of the robot's layout)
-
     plots = SystemPlots(system)
     S = system
     agent = agents[0] if agents else "a0"

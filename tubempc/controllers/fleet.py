@@ -36,9 +36,6 @@ class Answers:
     blocks: list = field(default_factory=list)
     results: dict = field(default_factory=dict)
 
-    def __len__(self) -> int:
-        return len(self.results) + sum(len(b.index) for b in self.blocks)
-
     def items(self):
         """``(j, answer)`` of every agent: the blocks' rows, then the others by index (an
         answer may be an exception)."""

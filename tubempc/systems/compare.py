@@ -22,11 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from ..artefact import DesignArtefact, cached_design
-from ..controllers.system import SYSTEM_CONTROLLERS, system_controller
+from ..controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ..errors import DesignError
 from ..feasibility import StartOutsideWarning, is_feasible
 from ..sets import Polytope
 from .description import System
+from .plant import SystemPlant
 from .run import SystemRun, simulate_system
 
 __all__ = ["compare_system", "format_comparison", "format_sweep", "horizon_sweep",
@@ -54,9 +55,6 @@ def _feasible_share(ctrl, system: System, samples: int, seed: int) -> float | No
 
 def _obs0(system: System):
     """What the controller sees at step 0 (the plant's own measurement)."""
-    from ..controllers.system import SystemObservation
-    from .plant import SystemPlant
-
     x, theta = SystemPlant(system, seed=0).measure()
     return SystemObservation(k=0, x=x, theta=theta)
 
