@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .common import add_zenoh_arguments, config_from_args, run_scenario, run_spec
+from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
 
 __all__ = ["add_subcommands"]
 
@@ -179,7 +179,7 @@ def cmd_foxglove(args) -> int:
         config_from_args(args),
         host=args.host,
         port=args.port,
-        scenario=run_scenario(args) if args.scenario else None,
+        spec=run_spec(args) if told_run(args) else None,
         robots=[r for r in (args.robots or "").split(",") if r],
         queue_max=args.queue_max,
         wait_viewer_s=args.wait_viewer,
@@ -195,11 +195,7 @@ def cmd_demo(args) -> int:
     from . import launcher
 
     if args.system or args.run:
-        spec = run_spec(args)  # the run's file read (and refused with its field) before any process
-        if args.foxglove is not None and not spec.foxglove_scene:
-            from tubempc.errors import TubeMPCError
-
-            raise TubeMPCError(f"--foxglove shows the robot's scene; a {spec.noun}'s run has none")
+        run_spec(args)  # the run's file read (and refused with its field) before any process
     options = launcher.DemoOptions.from_args(args)
     if options.insecure and not options.connect:
         print(launcher.INSECURE_WARNING, file=sys.stderr)
@@ -348,19 +344,15 @@ def _add_foxglove(sub) -> None:
         description="Subscribe to every tubempc key and serve the run to Foxglove over its "
         "WebSocket protocol: the 3-D scene (robots, reference path, tubes) in Foxglove's "
         "well-known schemas and every message as JSON, the same channels as `tubempc export "
-        "--format foxglove`. Open ws://HOST:PORT in Foxglove with the layout "
-        "deploy/foxglove/tubempc-layout.json.",
+        "--format foxglove`. Open ws://HOST:PORT in Foxglove with the run's layout (`tubempc "
+        "export --layout`, the demo's foxglove-layout.json; the robot's: "
+        "deploy/foxglove/tubempc-layout.json). The run (--scenario, --system or --run) is "
+        "taken from its run info on the bus; give it for a viewer started after that, or to "
+        "advertise its channels before the first step.",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: %(default)s)")
     p.add_argument("--port", type=int, default=8765, help="TCP port (default: %(default)s)")
-    p.add_argument(
-        "--scenario",
-        default=None,
-        help="scenario of the run, for a viewer started after its run info (else taken from "
-        "the run info on the bus)",
-    )
-    p.add_argument("--seed", type=int, help="override the scenario's seed")
-    p.add_argument("--horizon", type=int, help="override the scenario's horizon N")
+    _scenario_args(p)
     p.add_argument("--robots", help="advertise these robots' channels at start (comma-separated)")
     p.add_argument(
         "--queue-max",

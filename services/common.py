@@ -305,6 +305,13 @@ def run_spec(args):
     return spec
 
 
+def told_run(args) -> bool:
+    """Was the run given (``--run``, ``--system`` or a ``--scenario`` of one's own)? A service
+    that can learn it from the bus (the live viewer) uses the default scenario only when told."""
+    return bool(getattr(args, "run", None) or getattr(args, "system", None)
+                or getattr(args, "scenario_given", False))  # fmt: skip
+
+
 def run_scenario(args):
     """The ``--scenario`` of ``args`` with its ``--seed`` and ``--horizon``."""
     s = load_scenario(args.scenario)

@@ -32,19 +32,10 @@ from typing import Any
 
 import foxglove
 
-from tubempc.analysis.scene import (
-    LOG,
-    LOG_TOPIC,
-    PATH_TOPIC,
-    SCENE_UPDATE,
-    TF_TOPIC,
-    FoxgloveSink,
-    SceneConverter,
-    robot_topics,
-)
+from tubempc.analysis.scene import FoxgloveSink, SceneConverter
 from tubempc.errors import MessageError
 from tubempc.loop.intake import Intake, SequenceGaps
-from tubempc.scenario import Scenario
+from tubempc.loop.spec import RunSpec
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
@@ -122,20 +113,11 @@ class _Listener:
         return None
 
 
-def _declare_channels(sink: FoxgloveSink, robots: Sequence[str]) -> None:
+def _declare_channels(sink: FoxgloveSink, conv: SceneConverter, robots: Sequence[str]) -> None:
     """Advertise the channels of a run of ``robots`` now (else each appears with its first
-    message, too late for a client to subscribe before it)."""
-    from tubempc.analysis.scene import FRAME_TRANSFORMS
-
-    sink.declare(TF_TOPIC, FRAME_TRANSFORMS)
-    sink.declare(PATH_TOPIC, SCENE_UPDATE)
-    sink.declare(LOG_TOPIC, LOG)
-    sink.declare(keys.RUN_INFO, m.RunInfo.SCHEMA)
-    for r in robots:
-        for topic, schema in robot_topics(r).items():
-            sink.declare(topic, schema)
-        for key in (keys.state(r), keys.cmd(r), keys.diag(r)):
-            sink.declare(key, keys.message_type_for_key(key).SCHEMA)
+    message, too late for a client to subscribe before it), as far as ``conv`` knows the run."""
+    for topic, schema, json_schema in conv.channels(robots):
+        sink.declare(topic, schema, json_schema)
 
 
 def main(
@@ -143,7 +125,7 @@ def main(
     *,
     host: str = "127.0.0.1",
     port: int = 8765,
-    scenario: Scenario | None = None,
+    spec: RunSpec | None = None,
     robots: Sequence[str] = (),
     queue_max: int = 1000,
     wait_viewer_s: float = 0.0,
@@ -157,8 +139,10 @@ def main(
     """Serve ``tubempc/**`` to Foxglove clients on ``ws://host:port`` until ``stop_event`` is
     set (or SIGINT/SIGTERM when it is ``None``); returns the :class:`ViewerStats`.
 
-    ``scenario`` gives the geometry until a RunInfo arrives (a viewer started mid-run).
-    ``robots`` are advertised at start. ``wait_viewer_s``: wait this long at most for a client
+    ``spec`` is the run (of any kind: :mod:`tubempc.kinds`) until its RunInfo arrives (a
+    viewer started mid-run): its channels (the robot's scene, a system's named plots) are
+    advertised at start for ``robots``; without it only the wire's JSON channels are.
+    ``wait_viewer_s``: wait this long at most for a client
     to subscribe before declaring the liveliness token. ``backlog``: messages the server keeps
     per client before it drops the oldest. ``ready_event`` is set when the token is declared.
     ``nice``: added to the process's nice value before any thread starts (Zenoh's and the
@@ -176,8 +160,11 @@ def main(
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         ctx = foxglove.Context()
         sink = FoxgloveSink(ctx)
+        conv = SceneConverter()
+        if spec is not None:
+            conv.know(spec)
         # declared before the server starts: a client's first advertisement lists them all
-        _declare_channels(sink, robots)
+        _declare_channels(sink, conv, robots)
         listener = _Listener()
         try:
             server = foxglove.start_server(name="tubempc", host=host, port=int(port),
@@ -188,7 +175,6 @@ def main(
             raise OSError(f"cannot serve Foxglove on {host}:{port}: {e}") from e
         stats = ViewerStats(host=host, port=server.port, queue_max=int(queue_max),
                             started_ns=time.time_ns())  # fmt: skip
-        conv = SceneConverter(scenario)
         # bounded in samples only (a viewer keeps no bytes bound of its own)
         intake = Intake(queue_max, queue_max_bytes=0, key_max_bytes=0)
         seqs = SequenceGaps()

@@ -487,6 +487,7 @@ def run_demo(opt: DemoOptions) -> dict:
                 "router", listen=[endpoint, *opt.listen], config_file=router_file
             )
     common = ["--connect", endpoint, *_run_args(opt)]
+    layout = _write_layout(out, spec, opt) if opt.foxglove is not None else None
     result: dict = {
         "ok": False,
         "kind": spec.kind,
@@ -495,6 +496,7 @@ def run_demo(opt: DemoOptions) -> dict:
         "endpoint": endpoint,
         "secure": None if opt.connect else bool(secured),  # (--connect: the router's own)
         "credentials": str(out / "secrets") if secured else None,
+        "foxglove_layout": layout,
         "services": {},
         "faults": [],
         "events": [],
@@ -647,6 +649,17 @@ def run_demo(opt: DemoOptions) -> dict:
     return result
 
 
+def _write_layout(out: Path, spec, opt) -> str | None:
+    """The live viewer's Foxglove layout, made by the run's kind for its agents
+    (``<out>/foxglove-layout.json``), or None when the kind has none."""
+    layout = spec.foxglove_layout(robot_names(opt.robots, spec.agent_prefix))
+    if layout is None:
+        return None
+    path = out / "foxglove-layout.json"
+    path.write_text(json.dumps(layout, indent=2, ensure_ascii=False) + "\n")
+    return str(path)
+
+
 def fresh_out_dir(out: Path) -> Path | None:
     """Make ``out`` the directory of this run: created (0700) when missing. One that holds a
     previous run (its ``demo.json`` or ``run.mcap``) is moved aside whole to
@@ -718,7 +731,7 @@ def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint:
             "--port",
             str(int(fox_port)),
             "--robots",
-            ",".join(robot_names(opt.robots)),
+            ",".join(robot_names(opt.robots, spec.agent_prefix)),
             "--wait-viewer",
             str(opt.foxglove_wait_s),
             *extra.get("foxglove", []),
@@ -956,6 +969,8 @@ def summary(result: dict) -> str:
         lines.append(f"artefact:  {result['artefact']}")
     if result.get("report"):
         lines.append(f"report:    {result['report']}")
+    if result.get("foxglove_layout"):
+        lines.append(f"layout:    {result['foxglove_layout']} (Foxglove: Layouts, Import)")
     met = result.get("metrics") or {}
     robots = met.get("robots", {"r0": met} if met else {})
     robots = {r: robots[r] for r in sorted(robots, key=keys.robot_order)}

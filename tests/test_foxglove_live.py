@@ -158,6 +158,68 @@ def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_pa
     assert result["services"]["foxglove"]["exit"] == 0
 
 
+@pytest.mark.network
+def test_a_foxglove_client_watches_a_systems_demo_with_its_own_names_and_layout(tmp_path):
+    """The live viewer of a 4-state system's run: its plots channels advertised before step 0
+    (named after the system's states and inputs, valid against their own JSON Schemas), every
+    step drawn, and the demo's layout reads only numbers the viewer sent."""
+    import jsonschema
+
+    from tubempc.analysis.layout import placed_panels, plot_paths
+
+    port = free_port()
+    out = tmp_path / "demo"
+    demo = subprocess.Popen(
+        service_argv("demo", "--system", "vehicle", "--steps", "12", "--out", str(out),
+                     "--no-report", "--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", "60",
+                     "--json", "--timeout", "240"),  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        got = asyncio.run(_watch(port, until_done="tubempc/a0/state", timeout_s=180))
+        stdout, stderr = demo.communicate(timeout=240)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait(10)
+    assert demo.returncode == 0, stderr[-3000:]
+    result = json.loads(stdout)
+    advertised = {c["topic"]: c for c in got["channels"].values()}
+    schemas = {t: c["schemaName"] for t, c in advertised.items()}
+    for topic, schema in {"/foxglove/a0/states": "tubempc.foxglove.SystemStates",
+                          "/foxglove/a0/inputs": "tubempc.foxglove.SystemInputs",
+                          "/foxglove/a0/bounds": "tubempc.foxglove.SystemBounds",
+                          "/foxglove/log": "foxglove.Log",
+                          "tubempc/a0/state": "tubempc.SystemState",
+                          "tubempc/a0/cmd": "tubempc.SystemCommand"}.items():  # fmt: skip
+        assert schemas.get(topic) == schema, topic
+    assert "/tf" not in schemas and "/foxglove/a0/scene" not in schemas  # (no robot's scene)
+    steps = result["metrics"]["steps"]
+    states = _decoded(got, "/foxglove/a0/states")
+    assert [s["k"] for s in states] == list(range(steps + 1))
+    names = ["e_y", "de_y", "e_psi", "de_psi"]
+    assert list(states[0]["x"]) == names and list(states[0]["dx"]) == names
+    for topic in ("/foxglove/a0/states", "/foxglove/a0/inputs", "/foxglove/a0/bounds"):
+        schema = json.loads(advertised[topic]["schema"])
+        for obj in _decoded(got, topic):
+            jsonschema.validate(obj, schema)
+    assert len(_decoded(got, "/foxglove/a0/bounds")) == steps
+    # the demo wrote the run's own layout, and every plot in it reads a number sent live
+    layout = json.loads((out / "foxglove-layout.json").read_text())
+    assert result["foxglove_layout"] == str(out / "foxglove-layout.json")
+    for value in plot_paths(layout):
+        topic, _, rest = value.partition(".")
+        assert topic in advertised, value
+        for obj in _decoded(got, topic):
+            for part in rest.split("."):
+                obj = obj[part]
+            assert isinstance(obj, float), value
+    assert placed_panels(layout) == set(layout["configById"])
+    assert result["foxglove"]["invalid"] == 0 and result["foxglove"]["dropped"] == 0
+
+
 def test_the_zenoh_callback_only_queues_and_drops_beyond_its_bound():
     intake = Intake(3, queue_max_bytes=0, key_max_bytes=0)  # the viewer's: samples only
     for i in range(10):

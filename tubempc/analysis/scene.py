@@ -61,6 +61,7 @@ from foxglove import messages as fm
 
 from ..errors import MessageError, ScenarioError
 from ..scenario import Scenario, build_reference, scenario_from_dict
+from ..wire import keys
 from ..wire import messages as m
 from ..wire.recording import INVALID_SCHEMA, INVALID_TOPIC
 from .jsonview import INVALID_JSON_SCHEMA, to_json_object
@@ -289,6 +290,8 @@ class SceneConverter:
         self._states: dict[str, m.State] = {}
         self._trails: dict[str, deque] = {}
         self.robots: list[str] = []
+        self.spec = None
+        """The run's kind, when told (:meth:`know`)."""
         self.plots = None
         """The plots of the run's kind (its spec's ``foxglove_plots()``: a system's named
         states, inputs and bounds), once its RunInfo is seen."""
@@ -364,23 +367,61 @@ class SceneConverter:
         recording): its states are then drawn from the first one on."""
         self._on_run_info(info)
 
+    def know(self, spec) -> None:
+        """Take the run's kind (a :class:`~tubempc.loop.spec.RunSpec`) ahead of its RunInfo:
+        a live viewer told the run on its command line draws, and advertises
+        (:meth:`channels`), the run's own channels before the first message."""
+        self.spec = spec
+        self._take(spec.describe(), spec)
+
+    def channels(self, agents) -> list[tuple[str, str, bytes | None]]:
+        """``(topic, schema, JSON Schema or None)`` of every channel this converter writes for
+        a run of ``agents``, as far as it knows the run (its kind from :meth:`know` or a
+        RunInfo): a live viewer advertises them at start, so that a client can subscribe
+        before the first step."""
+        out: list[tuple[str, str, bytes | None]] = [(LOG_TOPIC, LOG, None),
+                                                    (keys.RUN_INFO, m.RunInfo.SCHEMA, None)]
+        if self.has_scene:
+            out += [(TF_TOPIC, FRAME_TRANSFORMS, None), (PATH_TOPIC, SCENE_UPDATE, None)]
+        spec = self.spec
+        for a in agents:
+            if self.plots is not None:
+                out += [(t, s, self.plots.schema_bytes(s))
+                        for t, s in self.plots.topics(a).items()]  # fmt: skip
+            elif self.has_scene:
+                out += [(t, s, None) for t, s in robot_topics(a).items()]
+            wire = (
+                (keys.state(a), spec.state_type if spec is not None else None),
+                (keys.cmd(a), spec.command_type if spec is not None else None),
+                (keys.diag(a), None),
+            )
+            for key, typ in wire:
+                typ = typ or keys.message_type_for_key(key)
+                out.append((key, typ.SCHEMA, None))
+        return out
+
     def _on_run_info(self, msg: m.RunInfo) -> None:
         for r in msg.robots:
             if r not in self.robots:
                 self.robots.append(r)
+        self._take(dict(msg.scenario), None)
+
+    def _take(self, description: dict, spec) -> None:
+        """What a run's description says: its kind's own plots, or the robot's geometry."""
         if self.plots is None and self.scenario is None:
             # the run's kind, for its own plots (imported here: the kinds import the design's
             # solvers, which a converter of the robot's scene alone does not need)
             from .. import kinds
 
             try:
-                self.plots = kinds.from_run_info(msg).foxglove_plots()
+                spec = spec if spec is not None else kinds.from_description(description)
+                self.plots = spec.foxglove_plots()
             except (MessageError, ScenarioError, ValueError, TypeError, KeyError):
                 self.plots = None
             if self.plots is not None:
                 return
         try:
-            scenario = scenario_from_dict(dict(msg.scenario))
+            scenario = scenario_from_dict(description)
         except (ScenarioError, ValueError, TypeError):
             return  # not a scenario this version reads: JSON channels only
         if self.scenario is None or scenario.to_dict() != self.scenario.to_dict():

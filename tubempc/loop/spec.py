@@ -135,7 +135,8 @@ class RunSpec:
 
     def foxglove_plots(self):
         """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →
-        ``[(topic, schema, JSON object)]`` and ``schema_bytes(schema)``), or None (the
+        ``[(topic, schema, JSON object)]``, ``schema_bytes(schema)`` and ``topics(agent)`` →
+        ``{topic: schema}``, the channels of one agent), or None (the
         default: the robot draws its scene, :mod:`tubempc.analysis.scene`)."""
         return None
 
