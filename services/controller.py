@@ -133,10 +133,11 @@ def fetch_artefact(
 
 
 def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None = None,
-              poll_s: float = 0.5) -> RunSpec:  # fmt: skip
+              poll_s: float = 0.5) -> tuple[RunSpec, bytes]:  # fmt: skip
     """The run the plant announces: its ``RunInfo``, heard on ``tubempc/run/info`` or asked
     for there (the plant answers the query for the rest of its run, so a controller that
-    starts late or again gets it too), as a :class:`~tubempc.loop.spec.RunSpec`. Raises
+    starts late or again gets it too), as a :class:`~tubempc.loop.spec.RunSpec` and the
+    announcement's payload (its nonce binds the states served). Raises
     :class:`TimeoutError` if none comes within ``timeout_s``; an announcement that does not
     decode or describe a run is skipped (any process may answer)."""
     heard: queue.SimpleQueue = queue.SimpleQueue()
@@ -153,7 +154,7 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
                 payloads.append(heard.get_nowait())
             for payload in payloads:
                 try:
-                    return kinds.from_run_info(m.decode(payload, m.RunInfo))
+                    return kinds.from_run_info(m.decode(payload, m.RunInfo)), payload
                 except (m.MessageError, ValueError, TypeError) as e:
                     last = f"refused an announcement: {e}"[:300]
             time.sleep(poll_s)
@@ -294,13 +295,17 @@ class _Serving:
         """A ``rejected`` Event and log line when refusals were counted (at most one per
         ``REPORT_S``)."""
         stats = self.stats
-        counts = (stats.invalid_states, stats.invalid_design_info)
+        counts = (stats.invalid_states, stats.invalid_design_info, stats.foreign_states,
+                  stats.refused_announcements)  # fmt: skip
         if not self.rejections.update(counts, force):
             return
         stats.rejected_events += 1
         last = self.sess.last_error
         self.log("rejected", json.dumps({"invalid_states": counts[0],
-                                         "invalid_design_info": counts[1], "last": last}))
+                                         "invalid_design_info": counts[1],
+                                         "foreign_states": counts[2],
+                                         "refused_announcements": counts[3],
+                                         "last": last}))  # fmt: skip
         _log.warning("%s: %d message(s) refused (%s)", self.service, self.rejections.new, last)
 
     def log_error(self, text: str) -> None:
@@ -352,6 +357,8 @@ class _Serving:
             try:
                 if key == keys.DESIGN_INFO:
                     self.on_design_info(payload)
+                elif key == keys.RUN_INFO:
+                    sess.announce(payload)
                 else:
                     sess.take(key, payload, newest)
             except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's
@@ -489,7 +496,7 @@ def main(
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         log = EventLog(session, service)
         if from_run:  # asked of the plant, which starts stepping once it sees this service
-            spec = await_run(session, timeout_s=design_timeout_s, stop=stop)
+            spec, announced = await_run(session, timeout_s=design_timeout_s, stop=stop)
             log("run", json.dumps({"kind": spec.kind, "name": spec.name, "steps": spec.steps}))
             controller = controller or spec.controllers[0]
             spec.check_controller(controller)
@@ -512,6 +519,9 @@ def main(
         else:  # one subscription: its states wait in Zenoh's queue, not on the lock
             subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix), on_state)]
         subs.append(bus.subscribe(session, keys.DESIGN_INFO, on_state))
+        # the plant's announcements: the run nonce its states are bound to (a restarted
+        # plant announces a new one; tubempc.loop.session)
+        subs.append(bus.subscribe(session, keys.RUN_INFO, on_state))
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: spec.make_controller(controller, artefact) for r in robots or ()}
@@ -519,6 +529,8 @@ def main(
                            ready_made=ready_made, min_batch=min_batch, diag_every=diag_every,
                            burst_part=burst_part)  # fmt: skip
         serving.prepare(list(ready_made.values()))
+        if from_run:
+            serving.sess.announce(announced)
         plant_watch = bus.watch_alive(session, PLANT_ALIVE, serving.on_plant_alive,
                                       history=False)  # fmt: skip
         token = bus.declare_alive(session, service)

@@ -11,7 +11,8 @@ Clocks:
   state k; a robot whose command does not come is stopped for that step (safe stop, V = 0).
 - ``realtime``: a tick every ``Ts / speed``; at each tick the command answering the last
   published state is applied if it arrived in time, otherwise the last applied set-points are
-  held, and after ``watchdog_periods`` missed periods in a row the robot is stopped (V = 0)
+  held, and after ``watchdog_periods`` missed periods in a row (or half of a window of them:
+  :class:`tubempc.loop.plant.CommandPolicy`) the robot is stopped (V = 0)
   until valid commands return.
 
 A command is applied only if its step ``k`` is the one the plant is at and not decided yet:
@@ -64,6 +65,8 @@ class PlantStats:
     not published (impossible from a controller: refused); ``invalid_commands``: payloads
     that failed validation; ``foreign_commands``: valid commands of another run (their ``run``
     nonce is not this run's: replayed from a recording, or from a controller of another run);
+    ``other_design_commands``: valid commands of a design other than ``design_hash``, the
+    run's (the design of the first command applied), each design a ``conflict`` Event;
     ``conflicting_commands``: a second command for a step that differs from the first (kept
     or applied), each a ``conflict`` Event. None of these is ever applied. ``holds``:
     robot-steps that kept the last set-points (realtime, within the watchdog);
@@ -80,6 +83,8 @@ class PlantStats:
     future_commands: int = 0
     invalid_commands: int = 0
     foreign_commands: int = 0
+    other_design_commands: int = 0
+    design_hash: str = ""
     conflicting_commands: int = 0
     rejected_events: int = 0
     peers_lost: int = 0
@@ -162,6 +167,12 @@ class _PlantRun:
         stats.steps = k + 1
 
     def report_conflicts(self) -> None:
+        for design in self.inbox.take_designs():
+            self.log("conflict", json.dumps({
+                "design": design, "run_design": self.inbox.design,
+                "what": "commands of another design than the run's: refused"}))  # fmt: skip
+            _log.warning("plant: commands of design %s refused (the run's: %s)", design[:12],
+                         (self.inbox.design or "")[:12])  # fmt: skip
         for r, kc in self.inbox.take_conflicts():
             self.stats.conflicting_commands += 1
             self.log("conflict", json.dumps({"robot": r, "k": kc}))
@@ -172,7 +183,7 @@ class _PlantRun:
         log line when some were not merely stale."""
         inbox = self.inbox
         invalid, stale, future, last = inbox.counts()
-        counts = (invalid, stale, future, inbox.foreign)
+        counts = (invalid, stale, future, inbox.foreign, inbox.other_design)
         if not self.rejections.update(counts, force):
             return
         was = self.rejections.previous
@@ -180,7 +191,9 @@ class _PlantRun:
         self.stats.last_rejection = last
         self.stats.rejected_events += 1
         self.log("rejected", json.dumps({"invalid": invalid, "stale": stale, "future": future,
-                                         "foreign": inbox.foreign, "last": last}))  # fmt: skip
+                                         "foreign": inbox.foreign,
+                                         "other_design": inbox.other_design,
+                                         "last": last}))  # fmt: skip
         if new_bad:
             _log.warning("plant: %d command(s) refused (%s)", new_bad, last)
 
@@ -196,6 +209,8 @@ class _PlantRun:
             self.inbox.counts()
         )
         stats.foreign_commands = self.inbox.foreign
+        stats.other_design_commands = self.inbox.other_design
+        stats.design_hash = self.inbox.design or ""
         self.report_conflicts()
         self.log("finished", json.dumps(stats.__dict__))
 

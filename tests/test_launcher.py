@@ -161,6 +161,10 @@ def test_demo_metrics_cover_every_part_after_a_recorder_restart(tmp_path):
     assert result["incomplete_parts"] == [str(parts[0])]
     assert json.loads((tmp_path / "out" / "metrics.json").read_text()) == result["metrics"]
     assert load(parts).metrics() == result["metrics"]
+    # the restarted recorder asked the plant for the run's announcement: its part alone
+    # says what ran (issue 23, finding 7)
+    second = load(parts[1])
+    assert second.run_info is not None and second.run_info.run == load(parts[0]).run_info.run
 
 
 class _NoRobot:

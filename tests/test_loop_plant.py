@@ -11,9 +11,9 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 
-def _cmd(k, V=(0.5, 0.4), run="abcd", robot="r0"):
+def _cmd(k, V=(0.5, 0.4), run="abcd", robot="r0", design="ab"):
     msg = m.Command(robot=robot, seq=k, stamp_ns=1, k=k, V=np.array(V), u=np.zeros(2),
-                    e=np.zeros(3), status="ok", step_time_ms=0.1, design_hash="ab", run=run)
+                    e=np.zeros(3), status="ok", step_time_ms=0.1, design_hash=design, run=run)
     return keys.cmd(robot), m.encode(msg)
 
 
@@ -63,6 +63,44 @@ def test_realtime_holds_until_the_watchdog_then_stops():
     assert np.allclose(CommandPolicy(["r0"], "realtime").decide("r0", None, last).V, last)
     with pytest.raises(ValueError, match="clock"):
         CommandPolicy(["r0"], "sundial")
+
+
+def test_the_run_is_bound_to_the_design_of_its_first_command():
+    """finding 8 of the second trust round: a peer with a controller's credentials and
+    another design pre-empted the real controller's commands for 5 steps. The run's design is
+    that of its first command applied; commands of another design are refused, however early
+    they come, and each such design is reported once."""
+    inbox = CommandInbox(["r0", "r1"], run="abcd")
+    inbox.begin(0)
+    inbox.put(*_cmd(0, design="ab"))
+    inbox.put(*_cmd(0, design="cd", robot="r1"))  # waiting before the design was bound
+    assert inbox.take("r0", 0).design_hash == "ab" and inbox.design == "ab"
+    assert inbox.take("r1", 0) is None and inbox.other_design == 1
+    for k in range(1, 6):
+        inbox.begin(k)
+        inbox.put(*_cmd(k, V=(0.0, 2.0), design="ff"))  # first, and of another design
+        inbox.put(*_cmd(k, design="ab"))
+        assert np.allclose(inbox.take("r0", k).V, [0.5, 0.4])
+    assert inbox.other_design == 6 and inbox.take_conflicts() == []
+    assert inbox.take_designs() == ["cd", "ff"] and inbox.take_designs() == []
+
+
+def test_the_watchdog_stops_a_stream_that_misses_two_periods_in_three():
+    """finding 2: a stream that lost two periods in three (the third state reset the count
+    of misses in a row) held stale set-points for 70-90 of 175 steps and never stopped. Half
+    of a window missed stops the robot; an occasional miss still only holds."""
+    pol = CommandPolicy(["r0"], "realtime", watchdog_periods=3)
+    cmd = m.decode(_cmd(0)[1], m.Command)
+    last = np.array([0.7, 0.6])
+    actions = [pol.decide("r0", cmd if i % 3 == 2 else None, last).action for i in range(30)]
+    held = actions.count("hold")
+    assert "stop" in actions[:12] and held <= 5, actions
+    # after the window: never two misses held in a row once half the window was missed
+    pol = CommandPolicy(["r0"], "realtime", watchdog_periods=3)
+    actions = [pol.decide("r0", None if i % 10 == 9 else cmd, last).action for i in range(60)]
+    assert actions.count("stop") == 0 and actions.count("hold") == 6
+    with pytest.raises(ValueError, match="window"):
+        CommandPolicy(["r0"], "realtime", watchdog_window=0)
 
 
 def test_rejection_reports_are_throttled_and_only_on_change():

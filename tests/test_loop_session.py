@@ -142,3 +142,98 @@ def test_a_non_finite_answer_sends_no_command(setup):
     with pytest.raises(RuntimeError, match="solver"):
         sess.command("r0", st, RuntimeError("solver"), 1)
     assert sess.command("r0", st, cmd, 1).seq == 0  # no sequence number was used by the failures
+
+
+# ---------------------------------------------------------------------------- one run per agent
+RUN_A, RUN_B, RUN_X = "a" * 16, "b" * 16, "f" * 16
+
+
+def _announcement(sess, run, description=None):
+    info = m.RunInfo(seq=0, stamp_ns=1, scenario=description or sess.spec.describe(),
+                     robots=("r0",), clock="realtime", run=run)  # fmt: skip
+    return m.encode(info)
+
+
+def _serve(sess, *states):
+    newest = {}
+    for st in states:
+        sess.take(*st, newest)
+    return _answer(sess, newest) if newest else []
+
+
+def test_a_forged_restart_of_the_same_run_moves_nothing(setup):
+    """finding 2 of the second trust round: a `k = 0, seq = 0` state (what a restarting plant
+    sent) of the run being served is no restart: it is an old state, skipped; the real
+    stream's next steps are answered as before, with no reset."""
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    assert sess.announce(_announcement(sess, RUN_A))
+    for k in range(5):
+        _serve(sess, _state(ref, k, run=RUN_A))
+    for k in range(5, 20):
+        forged = _state(ref, 0, seq=0, run=RUN_A)
+        answered = _serve(sess, forged, _state(ref, k, run=RUN_A))
+        assert [c.k for c, _ in answered] == [k]
+    assert stats.resets == 0 and len(built) == 1 and sess.gate.last("r0") == 19
+    assert "new_run" not in [kind for kind, _ in sess.drain_events()]
+
+
+def test_states_of_another_run_are_refused_and_never_move_the_step(setup):
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    assert sess.announce(_announcement(sess, RUN_A))
+    for k in range(3):
+        _serve(sess, _state(ref, k, run=RUN_A))
+    for k in (0, 1, 2, 3, 60, 61, 62):  # a stale simulator: its own run, any step
+        assert _serve(sess, _state(ref, k, seq=k, run=RUN_X)) == []
+    assert stats.foreign_states == 7 and stats.resets == 0 and len(built) == 1
+    assert sess.gate.last("r0") == 2
+    [(c, _)] = _serve(sess, _state(ref, 3, run=RUN_A))
+    assert c.k == 3
+    events = sess.drain_events()
+    assert [kind for kind, _ in events].count("conflict") == 1  # one event per foreign run
+    assert RUN_X in sess.last_error
+
+
+def test_a_restarted_plant_announces_a_new_run_and_is_served_afresh(setup):
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    assert sess.announce(_announcement(sess, RUN_A))
+    for k in range(4):
+        _serve(sess, _state(ref, k, run=RUN_A))
+    # the new run's first state before its announcement arrived: refused, nothing moved
+    assert _serve(sess, _state(ref, 0, seq=0, run=RUN_B)) == []
+    assert stats.foreign_states == 1
+    assert sess.announce(_announcement(sess, RUN_B))
+    [(c, _)] = _serve(sess, _state(ref, 0, seq=0, run=RUN_B))
+    assert c.k == 0 and stats.resets == 1 and len(built) == 2
+    # a late state of the old run: refused (the run announced last is the one served)
+    assert _serve(sess, _state(ref, 4, run=RUN_A)) == [] and stats.foreign_states == 2
+    [(c, _)] = _serve(sess, _state(ref, 1, run=RUN_B))
+    assert c.k == 1
+
+
+def test_an_announcement_of_another_run_or_without_a_nonce_is_refused(setup):
+    _, _, ref = setup
+    sess, stats, _ = _session(setup)
+    other = {**sess.spec.describe(), "seed": 12345}
+    assert not sess.announce(_announcement(sess, RUN_B, other))
+    assert not sess.announce(b"\x01\x02")
+    bare = m.RunInfo(seq=0, stamp_ns=1, scenario=sess.spec.describe(), robots=("r0",),
+                     clock="realtime")  # fmt: skip
+    assert not sess.announce(m.encode(bare))
+    assert stats.refused_announcements == 3 and stats.run_announcements == 0
+    # nothing announced: the first run seen binds
+    _serve(sess, _state(ref, 0, run=RUN_A))
+    assert _serve(sess, _state(ref, 1, run=RUN_B)) == [] and stats.foreign_states == 1
+
+
+def test_a_plant_that_sets_no_nonce_still_restarts_by_k_0(setup):
+    """States without a run nonce (wire version 1, a plant of one's own): a new run is a
+    `k = 0, seq = 0` state, as before."""
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    for k in range(3):
+        _serve(sess, _state(ref, k))
+    _serve(sess, _state(ref, 0, seq=0))
+    assert stats.resets == 1 and len(built) == 2

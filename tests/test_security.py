@@ -738,3 +738,100 @@ def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_pat
         assert cmds["p0r7"].wait_for("controller0", n=5) == 5
         time.sleep(WAIT_S)
         assert cmds["p1r7"].count("controller0") == 0
+
+
+# --------------------------------------------------------------- a peer with the run's own rights
+@pytest.mark.slow  # a realtime run of 60 steps under attack: the slow tier
+def test_a_peer_holding_the_run_s_own_credentials_moves_nothing(tmp_path):
+    """The second trust round, findings 2 and 8, from the wire: a raw Zenoh client holding
+    the plant's credentials sends, every third period, a `k = 0, seq = 0` state of the run
+    (its nonce read from the commands it receives: what a restarting plant sent) and a state
+    of a run of its own; another holding the controller's credentials answers every real
+    state at once with a command of another design, far off the path. The real plant's states
+    show no violation, every real state but at most one is answered in its period, the
+    forged commands are refused and reported, and the controller counted the foreign run."""
+    import threading
+
+    import tubempc
+    from services.launcher import DemoOptions, run_demo
+    from tubempc.analysis.load import load
+
+    out = tmp_path / "demo"
+    scenario = tmp_path / "smoke60.toml"
+    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
+    scenario.write_text(smoke.read_text().replace("steps = 20", "steps = 60"))
+    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, out=str(out),
+                      report=False, timeout_s=150)  # fmt: skip
+    result: dict = {}
+    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
+    demo.start()
+    secrets = out / "secrets"
+    deadline = time.monotonic() + 60
+    while not (secrets / "controller.json").exists():
+        assert time.monotonic() < deadline and demo.is_alive(), result
+        time.sleep(0.05)
+    time.sleep(0.2)
+    plant_conf = zenoh.Config.from_file(str(secrets / "plant.json"))
+    ctrl_conf = zenoh.Config.from_file(str(secrets / "controller.json"))
+    sent = {"forged_restart": 0, "other_run": 0, "other_design": 0}
+    try:
+        with zenoh.open(plant_conf) as fake_plant, zenoh.open(ctrl_conf) as fake_ctrl:
+            heard: list[m.Command] = []
+            fake_plant.declare_subscriber(
+                "tubempc/r0/cmd", lambda s: heard.append(m.decode(s.payload.to_bytes()))
+            )
+            lock = threading.Lock()
+
+            def pre_empt(sample) -> None:  # on the real state: a command of another design
+                try:
+                    st = m.decode(sample.payload.to_bytes(), m.State)
+                except m.MessageError:
+                    return
+                if st.run != run_nonce[0]:
+                    return
+                bad = m.Command(robot="r0", seq=st.k, stamp_ns=time.time_ns(), k=st.k,
+                                V=np.array([2.0, -2.0]), u=np.zeros(2), e=np.zeros(3),
+                                status="ok", step_time_ms=0.1, design_hash="0" * 64,
+                                run=st.run)  # fmt: skip
+                fake_ctrl.put("tubempc/r0/cmd", m.encode(bad))
+                with lock:
+                    sent["other_design"] += 1
+
+            run_nonce = [None]
+            end = time.monotonic() + 60
+            while not heard and time.monotonic() < end:
+                time.sleep(0.05)
+            assert heard, "the plant's credentials receive the commands"
+            run_nonce[0] = heard[0].run
+            fake_ctrl.declare_subscriber("tubempc/r0/state", pre_empt)
+            for _ in range(40):  # one forged state every third period, ~14 s
+                if not demo.is_alive():
+                    break
+                pose = np.array([50.0, -50.0, 3.0])
+                for run, what in ((run_nonce[0], "forged_restart"), ("f" * 16, "other_run")):
+                    forged = m.State(robot="r0", seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
+                                     pose=pose, slip_measured=np.zeros(2),
+                                     V_applied=np.zeros(2), status="ok", run=run)  # fmt: skip
+                    fake_plant.put("tubempc/r0/state", m.encode(forged))
+                    sent[what] += 1
+                time.sleep(3 * 0.35)
+    finally:
+        demo.join(timeout=200)
+    assert result.get("ok"), result.get("error")
+    assert sent["forged_restart"] >= 10 and sent["other_design"] >= 10, sent
+    met = result["metrics"]
+    assert met["constraint_violations"]["any"] == 0, met
+    assert met["steps_without_command"] <= 1, met
+    assert met["max_abs_error"]["lateral_m"] < 0.05, met
+    run = load(out / "run.mcap")
+    plant = run.plant_stats()
+    assert plant["other_design_commands"] >= sent["other_design"] - 2, plant
+    assert plant["design_hash"] == result["metrics"].get("design_hash", plant["design_hash"])
+    assert plant["safe_stops"] == 0 and plant["holds"] <= 1, plant
+    events = [e for e in run.events if e.kind == "conflict"]
+    assert any(e.service == "plant" and "0" * 12 in e.text for e in events), events
+    assert any(e.service.startswith("controller") and "f" * 16 in e.text for e in events)
+    finished = next(e for e in run.events if e.kind == "stopped"
+                    and e.service.startswith("controller"))  # fmt: skip
+    counts = json.loads(finished.text)
+    assert counts["foreign_states"] >= sent["other_run"] - 2 and counts["resets"] == 0, counts

@@ -80,10 +80,11 @@ _ROLE_RULES: dict[str, list[dict]] = {
                 f"{P}/beat/controller$*",
             ],
         ),
-        _rule("controller_subscribe", "ingress", ["declare_subscriber"], [keys.all_states()]),
+        _rule("controller_subscribe", "ingress", ["declare_subscriber"],
+              [keys.all_states(), keys.RUN_INFO]),  # fmt: skip
         _rule("controller_query", "ingress", ["query"], [keys.DESIGN, keys.RUN_INFO]),
         _rule("controller_alive", "ingress", ["liveliness_token"], [f"{P}/alive/controller$*"]),
-        _rule("controller_receive_states", "egress", ["put"], [keys.all_states()]),
+        _rule("controller_receive_states", "egress", ["put"], [keys.all_states(), keys.RUN_INFO]),
         _rule("controller_receive_design", "egress", ["reply"], [keys.DESIGN, keys.RUN_INFO]),
     ],
     "designer": [
@@ -163,10 +164,10 @@ def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
                 keys.beat(name),
             ],
         ),
-        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], states),
+        _rule(f"{name}_subscribe", "ingress", ["declare_subscriber"], [*states, keys.RUN_INFO]),
         _rule(f"{name}_query", "ingress", ["query"], [keys.DESIGN, keys.RUN_INFO]),
         _rule(f"{name}_alive", "ingress", ["liveliness_token"], [keys.alive(name)]),
-        _rule(f"{name}_receive_states", "egress", ["put"], states),
+        _rule(f"{name}_receive_states", "egress", ["put"], [*states, keys.RUN_INFO]),
         _rule(f"{name}_receive_design", "egress", ["reply"], [keys.DESIGN, keys.RUN_INFO]),
     ]
     return [r for r in rules if r["key_exprs"]]  # (a controller without robots: no keys)

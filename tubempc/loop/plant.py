@@ -5,12 +5,18 @@ and what it does when none came.
   service's Zenoh callback hands it ``(key, payload)``) and keeps, per robot, the one valid
   command answering the step the plant is at. Everything else is counted and dropped on
   arrival: ``invalid`` (not a ``Command`` for this key's robot), ``foreign`` (another run's),
+  ``other_design`` (a design other than the run's: the run is bound to the design of the first
+  command it takes, so a peer with a controller's credentials but another design can neither
+  pre-empt nor replace the run's controller; each such design is reported once,
+  :meth:`CommandInbox.take_designs`),
   ``stale`` (its step is decided: a duplicate, a reordered or a late command), ``future`` (a
   step not yet published); two different commands for one step are a ``conflict``.
 - :class:`CommandPolicy` decides each robot's step from what the inbox gave: apply the command;
   without one, in the realtime clock, hold the last input for up to ``watchdog_periods - 1``
-  periods; otherwise (and always in lockstep) a safe stop (the robot's ``V = 0``; a system's
-  safe input, its reference input) until a command returns.
+  periods in a row, and while fewer than half of the last ``watchdog_window`` periods were
+  missed (a stream that loses two periods in three, each command a real one, never holds a
+  robot on stale set-points for long); otherwise (and always in lockstep) a safe stop (the
+  robot's ``V = 0``; a system's safe input, its reference input) until a command returns.
 
 Both serve any run: the robot's :class:`~tubempc.wire.messages.Command` or a system's
 :class:`~tubempc.wire.messages.SystemCommand` (``command_type``).
@@ -39,6 +45,10 @@ class CommandInbox:
         self.command_type = command_type
         self.run = run  # this run's nonce: a command of any other run is refused (foreign)
         self.foreign = 0
+        self.other_design = 0
+        self.design: str | None = None  # the run's design (of the first command taken)
+        self._designs_seen: dict[str, None] = {}  # other designs, each reported once
+        self._designs_new: list[str] = []
         self.conflicts: list[tuple[str, int]] = []  # (robot, k): two different commands
         self._taken: dict[str, tuple[int, str]] = {}  # robot -> (k, digest) decided last
         self.arrived = threading.Condition(self._lock)
@@ -67,6 +77,9 @@ class CommandInbox:
             if cmd.run != self.run:
                 self.foreign += 1
                 self.last_error = f"{key}: command of run {cmd.run[:20]!r}, not this run's"
+                return
+            if self.design is not None and cmd.design_hash != self.design:
+                self._other_design(key, cmd.design_hash)
                 return
             if cmd.k <= self._closed[robot]:
                 self.stale += 1
@@ -97,7 +110,29 @@ class CommandInbox:
             cmd = cmd if cmd is not None and cmd.k == k else None
             if cmd is not None:
                 self._taken[robot] = (k, m.command_digest(cmd))
+                if self.design is None:  # the run's design from now on
+                    self.design = cmd.design_hash
+                    for r, waiting in list(self._cmd.items()):  # (came before it was bound)
+                        if waiting.design_hash != self.design:
+                            del self._cmd[r]
+                            self._other_design(keys.cmd(r), waiting.design_hash)
             return cmd
+
+    def _other_design(self, key: str, design: str) -> None:
+        """Count a command of another design than the run's (the lock held)."""
+        self.other_design += 1
+        self.last_error = (f"{key}: command of design {design[:12]!r}, not the run's "
+                           f"{(self.design or '')[:12]!r}")  # fmt: skip
+        if design not in self._designs_seen and len(self._designs_seen) < 100:
+            self._designs_seen[design] = None
+            self._designs_new.append(design)
+
+    def take_designs(self) -> list[str]:
+        """The designs other than the run's that commands came with, since the last call
+        (each once)."""
+        with self._lock:
+            out, self._designs_new = self._designs_new, []
+            return out
 
     def take_conflicts(self) -> list[tuple[str, int]]:
         """The ``(robot, k)`` of the conflicts since the last call."""
@@ -142,27 +177,49 @@ class Decision:
 
 class CommandPolicy:
     """Per robot: apply, hold or stop (the module docstring). ``clock`` is ``"lockstep"`` or
-    ``"realtime"``; ``watchdog_periods`` missed periods in a row stop a realtime robot."""
+    ``"realtime"``; ``watchdog_periods`` missed periods in a row stop a realtime robot, and
+    so does missing half of the last ``watchdog_window`` periods (default: four times
+    ``watchdog_periods``)."""
 
-    def __init__(self, robots, clock: str, watchdog_periods: int = 3):
+    def __init__(self, robots, clock: str, watchdog_periods: int = 3,
+                 watchdog_window: int | None = None):  # fmt: skip
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be lockstep or realtime, not {clock!r}")
         self.clock = clock
         self.watchdog_periods = int(watchdog_periods)
+        window = 4 * self.watchdog_periods if watchdog_window is None else int(watchdog_window)
+        if window < 1:
+            raise ValueError(f"watchdog_window must be >= 1, not {watchdog_window!r}")
+        self.watchdog_window = window
         self.missed = {r: 0 for r in robots}
         self.stopped = {r: False for r in robots}
+        # per robot, the last `window` periods as bits (1: missed) and how many are set
+        self._recent = {r: 0 for r in robots}
+        self._recent_missed = {r: 0 for r in robots}
+
+    def _remember(self, robot: str, missed: bool) -> int:
+        """Shift this period into the robot's window; the periods missed in it."""
+        w = self.watchdog_window
+        bits = self._recent.get(robot, 0)
+        n = self._recent_missed.get(robot, 0) - ((bits >> (w - 1)) & 1)
+        bits = ((bits << 1) | int(missed)) & ((1 << w) - 1)
+        self._recent[robot], self._recent_missed[robot] = bits, n + int(missed)
+        return n + int(missed)
 
     def decide(self, robot: str, cmd: m.Message | None, V_applied, safe=None) -> Decision:
         """The decision for ``robot`` given the command the inbox gave (or ``None``), the
         input it applied last, and the input of a safe stop (``safe``; the robot's ``V = 0``
         by default)."""
         if cmd is not None:
+            self._remember(robot, False)
             self.missed[robot] = 0
             self.stopped[robot] = False
             return Decision("apply", np.asarray(cmd.input, float))
+        in_window = self._remember(robot, True)
         self.missed[robot] += 1
         n = self.missed[robot]
-        if self.clock == "realtime" and n < self.watchdog_periods and not self.stopped[robot]:
+        if (self.clock == "realtime" and n < self.watchdog_periods and not self.stopped[robot]
+                and 2 * in_window < self.watchdog_window):  # fmt: skip
             return Decision("hold", np.asarray(V_applied, float), n)
         first = not self.stopped[robot]
         self.stopped[robot] = True

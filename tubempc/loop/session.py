@@ -18,8 +18,15 @@ every answer into its :class:`~tubempc.wire.messages.Command` and
   sample is beyond the run's or whose sizes are not the system's
   (:meth:`~tubempc.loop.spec.RunSpec.check_state`) is refused (``invalid_states``,
   ``last_error``);
-- a state at ``k = 0, seq = 0`` of a robot already served, unlike its last, starts a new plant
-  run: a fresh controller, nothing kept (``resets``; event ``new_run``);
+- each agent's states are bound to one plant run, by the run nonce they carry (``State.run``):
+  the first run seen, or, once the plant announced its run (a ``RunInfo`` handed to
+  :meth:`announce`), an announced one. A state of another run is refused before it touches
+  the step (``foreign_states``; one ``conflict`` event per agent and run): a stale simulator
+  or a second process holding the plant's credentials cannot move the step. A plant that
+  restarts announces a new run (a new nonce) for the same description: its agents' states
+  then start afresh, a fresh controller, nothing kept (``resets``; event ``new_run``). Only a
+  state that carries no nonce (a plant of wire version 1, or one of one's own that sets none)
+  starts a new run by ``k = 0, seq = 0``, unlike its last;
 - a duplicate, reordered or delayed state is skipped (``skipped_states``), as is all but the
   newest state of a robot in one burst; a ``done`` state is not answered;
 - a step that does not follow the last one answered re-initialises the controller's nominal
@@ -42,7 +49,20 @@ from .admission import StepFilter
 from .progress import EXTRA_STEPS_FACTOR
 from .spec import RunSpec
 
-__all__ = ["ControllerStats", "ControllerSession", "Batch"]
+__all__ = ["ControllerStats", "ControllerSession", "Batch", "MAX_RUNS"]
+
+MAX_RUNS = 64
+"""Run announcements a controller remembers (the oldest forgotten first)."""
+MAX_CONFLICTS = 1000
+"""``conflict`` events a controller raises for states of foreign runs (then only counted)."""
+
+
+class _Foreign(Exception):
+    """A state of a run its agent is not bound to."""
+
+    def __init__(self, run: str, bound: str | None):
+        super().__init__(run)
+        self.run, self.bound = run, bound
 
 
 @dataclass
@@ -57,7 +77,10 @@ class ControllerStats:
     every robot afresh); ``errors``: steps that raised (logged, no command sent);
     ``batches`` / ``batched_steps``: fleet batches stepped and the robot steps in them;
     ``solver_setups``: PIQP set-ups of their stacks (done when the fleet is known or grows, and
-    again after a failed solve: not per step)."""
+    again after a failed solve: not per step); ``foreign_states``: valid states of a run
+    other than the one their agent is bound to (refused); ``run_announcements`` /
+    ``refused_announcements``: RunInfo taken (a run this controller may serve) or refused (it
+    describes another run, or carries no nonce)."""
 
     commands: int = 0
     invalid_states: int = 0
@@ -72,6 +95,9 @@ class ControllerStats:
     rejected_events: int = 0
     bad_design_replies: int = 0
     plant_lost: int = 0
+    foreign_states: int = 0
+    run_announcements: int = 0
+    refused_announcements: int = 0
     design_hash: str = ""
     design_source: str = ""
 
@@ -95,6 +121,10 @@ class ControllerSession:
         self.gate = StepFilter(max_k=EXTRA_STEPS_FACTOR * (spec.steps + 1))
         self.controllers: dict = {}
         self._last_seen: dict[str, tuple[int, int]] = {}
+        self._runs: dict[str, str] = {}  # agent -> the run nonce its states are bound to
+        self._announced: dict[str, int] = {}  # run nonce -> order of its announcement
+        self._conflicts: set[tuple[str, str]] = set()  # (agent, run) already reported
+        self._description = json.dumps(spec.describe(), sort_keys=True)
         self._seqs: dict[str, int] = {}
         self.last_error = ""
         self._events: list[tuple[str, str]] = []
@@ -111,15 +141,66 @@ class ControllerSession:
         self.last_error = f"{str(key)[:100]}: {err}"[:500]
 
     # ----------------------------------------------------------------------- intake
-    def _new_run(self, robot: str, st: m.State) -> bool:
-        """Is ``st`` the state of a new plant run for a robot already served? A new run
-        starts again at k = 0 and seq = 0 (a reordered or delayed state of the same run has
-        a lower seq but is not a new run: it is skipped as stale)."""
+    def announce(self, payload: bytes) -> bool:
+        """A plant's announcement (``RunInfo``) heard: its nonce is a run the agents may be
+        bound to, if it describes this very run. Returns whether it was taken; a payload that
+        does not decode, has no nonce or describes another run is refused (counted,
+        ``last_error``), never raised."""
+        try:
+            info = m.decode(payload, m.RunInfo)
+            if not info.run:
+                raise m.MessageError("no run nonce: cannot bind states to it", "run")
+            if json.dumps(info.scenario, sort_keys=True) != self._description:
+                raise m.MessageError("describes another run than this controller's", "scenario")
+        except Exception as e:  # noqa: BLE001 - any bad announcement: refused, counted
+            self.stats.refused_announcements += 1
+            self.last_error = f"{keys.RUN_INFO}: {e}"[:500]
+            return False
+        if info.run not in self._announced:
+            if len(self._announced) >= MAX_RUNS:  # the oldest announcement is forgotten
+                self._announced.pop(next(iter(self._announced)))
+            self._announced[info.run] = self.stats.run_announcements
+            self.stats.run_announcements += 1
+        return True
+
+    def _bind(self, robot: str, st: m.State) -> bool:
+        """The run rule (module docstring): True when ``st`` starts a new run of an agent
+        already served; raises :class:`_Foreign` for a state of a run it is not bound to."""
+        run = st.run
+        if not run:  # no nonce (wire version 1, a plant of one's own): k = 0, seq = 0
+            return self._new_run_unbound(robot, st)
+        bound = self._runs.get(robot)
+        if bound == run:
+            return False
+        order = self._announced.get(run)
+        if bound is None and (order is not None or not self._announced):
+            self._runs[robot] = run  # the first run seen (announced, if any was)
+            return False
+        if bound is not None and order is not None and order > self._announced.get(bound, -1):
+            self._runs[robot] = run  # a run announced after the one served: a restart
+            return robot in self.controllers
+        raise _Foreign(run, bound)
+
+    def _new_run_unbound(self, robot: str, st: m.State) -> bool:
+        """Is ``st`` (a state without a run nonce) the state of a new plant run for a robot
+        already served? A new run starts again at k = 0 and seq = 0 (a reordered or delayed
+        state of the same run has a lower seq but is not a new run: it is skipped as
+        stale)."""
         prev = self._last_seen.get(robot)
         self._last_seen[robot] = (st.seq, st.stamp_ns)
         if robot not in self.controllers or prev is None:
             return False
         return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
+
+    def _foreign(self, robot: str, err: _Foreign) -> None:
+        self.stats.foreign_states += 1
+        self.last_error = f"{keys.state(robot)}: a state of run {err.run!r}, not of run " \
+                          f"{err.bound!r}"[:500]  # fmt: skip
+        if (robot, err.run) not in self._conflicts and len(self._conflicts) < MAX_CONFLICTS:
+            self._conflicts.add((robot, err.run))
+            self._events.append(("conflict", json.dumps(
+                {"robot": robot, "run": err.run, "bound": err.bound,
+                 "what": "states of another run than the one served: refused"})))  # fmt: skip
 
     def take(self, key: str, payload: bytes, newest: dict) -> None:
         """Decode one state and keep it in ``newest`` (robot -> state) if it is to be
@@ -129,16 +210,22 @@ class ControllerSession:
             st = m.decode(payload, self.spec.state_type)
             if st.robot != robot:
                 raise m.MessageError("robot id does not match the key", "robot")
-            verdict = self.gate.classify(robot, st.k)  # the run's bounds on k
+            new_run = self._bind(robot, st)  # before the step rule: another run's state
+            # never moves this one's step
+            verdict = self.gate.classify(robot, st.k) if not new_run else "new"
             self.spec.check_state(st)  # the reference's length, the system's sizes
+        except _Foreign as e:
+            self._foreign(robot, e)
+            return
         except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
             self.refuse(key, e)
             return
-        self._admit(robot, st, verdict, newest)
+        self._admit(robot, st, verdict, newest, new_run)
 
-    def _admit(self, robot: str, st: m.State, verdict: str, newest: dict) -> None:
+    def _admit(self, robot: str, st: m.State, verdict: str, newest: dict,
+               new_run: bool) -> None:  # fmt: skip
         """The rules of :meth:`take` after a state was decoded and checked."""
-        if self._new_run(robot, st):
+        if new_run:
             # A new plant run restarts at k = 0: nothing of the old one is kept.
             self.gate.forget(robot)
             newest.pop(robot, None)
@@ -164,6 +251,8 @@ class ControllerSession:
         self.controllers.pop(robot, None)
         self.gate.forget(robot)
         self._seqs.pop(robot, None)
+        self._runs.pop(robot, None)
+        self._last_seen.pop(robot, None)
 
     # ----------------------------------------------------------------------- steps
     def plan(self, newest: dict) -> Batch:
