@@ -46,7 +46,7 @@ async def _client(port: int, timeout_s: float) -> dict:
             url = f"ws://127.0.0.1:{port}"
             ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
             break
-        except (OSError, websockets.InvalidHandshake, asyncio.TimeoutError):
+        except (TimeoutError, OSError, websockets.InvalidHandshake):
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.2)
@@ -56,7 +56,7 @@ async def _client(port: int, timeout_s: float) -> dict:
         while time.monotonic() < deadline:
             try:
                 f = await asyncio.wait_for(ws.recv(), timeout=deadline - time.monotonic())
-            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+            except (TimeoutError, websockets.ConnectionClosed):
                 break
             if isinstance(f, str):
                 msg = json.loads(f)

@@ -340,9 +340,46 @@ def put_message(publisher: zenoh.Publisher, msg: m.Message) -> None:
     publisher.put(m.encode(msg))
 
 
-def put_bytes(publisher: zenoh.Publisher, payload: bytes) -> None:
-    """Publish an already encoded payload."""
-    publisher.put(payload)
+def put_bytes(publisher: zenoh.Publisher, payload: bytes,
+              attachment: bytes | None = None) -> None:  # fmt: skip
+    """Publish an already encoded payload (with ``attachment``, if given)."""
+    if attachment is None:
+        publisher.put(payload)
+    else:
+        publisher.put(payload, attachment=attachment)
+
+
+# ------------------------------------------------------------------ outside key spaces (ROS 2)
+def open_publisher(session: zenoh.Session, key: str, *, reliable: bool = True,
+                   drop: bool = True) -> zenoh.Publisher:  # fmt: skip
+    """A publisher on a key outside tubempc's key space (a ROS 2 topic's data key, whose
+    QoS is the ROS side's: rmw_zenoh publishes with congestion DROP but for RELIABLE with
+    KEEP_ALL)."""
+    return session.declare_publisher(
+        key,
+        reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+        congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
+    )
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Declare a liveliness token on any key (a ROS 2 graph entity's)."""
+    return session.liveliness().declare_token(key)
+
+
+def tokens(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+    """The liveliness tokens matching ``key_expr`` declared right now (a query: blocks for up
+    to ``timeout_s``)."""
+    out = []
+    for reply in session.liveliness().get(key_expr, timeout=timeout_s):
+        if reply.ok is not None:
+            out.append(str(reply.ok.key_expr))
+    return out
+
+
+def zid(session: zenoh.Session) -> str:
+    """The session's Zenoh id, as 32 hex characters at most (ROS 2's tokens carry it)."""
+    return str(session.zid())
 
 
 class Received:
@@ -364,6 +401,12 @@ class Received:
     @property
     def size(self) -> int:
         return len(self._sample.payload)
+
+    @property
+    def attachment(self) -> bytes | None:
+        """The sample's attachment (bytes), or ``None`` (rmw_zenoh's carries one on each)."""
+        a = self._sample.attachment
+        return None if a is None else a.to_bytes()
 
     @property
     def put(self) -> bool:

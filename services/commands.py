@@ -134,6 +134,33 @@ def cmd_plant(args) -> int:
     return 0
 
 
+def cmd_ros2_bridge(args) -> int:
+    from . import bus, ros2_bridge
+
+    if args.ros_config:
+        ros_conf = bus.make_config(config_file=args.ros_config)
+    else:
+        ros_conf = bus.make_config("client", connect=[bus.check_endpoint(args.ros_connect)])
+    result = ros2_bridge.main(
+        config_from_args(args),
+        run_spec(args),
+        ros_conf=ros_conf,
+        mapping=args.mapping,
+        robots=args.robots,
+        clock=args.clock,
+        wait_robot_s=args.wait_robot,
+        answer_timeout_s=args.answer_timeout,
+        speed=args.speed,
+        step_timeout_s=args.step_timeout,
+        watchdog_periods=args.watchdog,
+        require=tuple(x for x in args.require.split(",") if x),
+        wait_peers_s=args.wait_peers,
+        max_steps=args.max_steps,
+    )
+    print(json.dumps(result))
+    return 0
+
+
 def cmd_controller(args) -> int:
     from . import controller
 
@@ -212,6 +239,7 @@ def add_subcommands(sub) -> None:
     _add_router(sub)
     _add_design(sub)
     _add_plant(sub)
+    _add_ros2_bridge(sub)
     _add_controller(sub)
     _add_recorder(sub)
     _add_foxglove(sub)
@@ -261,6 +289,49 @@ def _add_plant(sub) -> None:
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_plant)
+
+
+def _add_ros2_bridge(sub) -> None:
+    """`tubempc ros2-bridge`."""
+    p = sub.add_parser(
+        "ros2-bridge",
+        help="service: a ROS 2 robot (rmw_zenoh) as the run's plant",
+        description="Drive ROS 2 robots over rmw_zenoh with nothing of ROS installed: the "
+        "bridge declares its node and topics on the robot's graph, takes each robot's "
+        "nav_msgs/Odometry as the run's state and sends the commands as its twist; on the "
+        "tubempc bus it is the run's plant (docs/ros2.md).",
+    )
+    _scenario_args(p)
+    p.add_argument("--mapping", metavar="FILE",
+                   help="the robots' topics and the bridge's node (TOML, docs/ros2.md; "
+                   "default: /odom and /cmd_vel as Twist, /<robot>/... for a fleet)")  # fmt: skip
+    p.add_argument("--ros-connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="the robot's Zenoh router (rmw_zenohd), joined in client mode "
+                   "(default: %(default)s)")  # fmt: skip
+    p.add_argument("--ros-config", metavar="FILE",
+                   help="a Zenoh configuration for the robot's side instead (its TLS or "
+                   "credentials; mode client)")  # fmt: skip
+    p.add_argument("--robots", type=int, default=1, help="number of robots r0..r{M-1}")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime",
+                   help="realtime for a real robot; lockstep for a simulator that answers "
+                   "each command with its odometry of the next step (default: %(default)s)")
+    p.add_argument("--wait-robot", type=_argument(_duration), default=30.0, metavar="SECONDS",
+                   help="wait this long for the robot's subscriber and first odometry "
+                   "(default: %(default)s)")  # fmt: skip
+    p.add_argument("--answer-timeout", type=_argument(_duration), default=5.0,
+                   metavar="SECONDS", help="lockstep: wait this long for the odometry that "
+                   "answers a command (default: %(default)s)")  # fmt: skip
+    p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
+    p.add_argument("--step-timeout", type=float, default=5.0,
+                   help="lockstep: seconds to wait for a command before the safe stop")
+    p.add_argument("--watchdog", type=int, default=3,
+                   help="realtime: missed periods before the safe stop")
+    p.add_argument("--require", default="controller",
+                   help="comma-separated services to wait for before step 0")
+    p.add_argument("--wait-peers", type=float, default=60.0, help="seconds to wait for them")
+    p.add_argument("--max-steps", type=int, help="stop after this many steps")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_ros2_bridge)
 
 
 def _add_controller(sub) -> None:

@@ -76,7 +76,8 @@ EXIT_NO_RESTART = 3
 running it again would fail alike, so a supervisor does not restart it (the demo's launcher
 stops the run; systemd: ``RestartPreventExitStatus=3``). Any other failure exits with 1."""
 
-SERVICES = frozenset({"router", "design", "controller", "plant", "recorder", "foxglove"})
+SERVICES = frozenset({"router", "design", "controller", "plant", "recorder", "foxglove",
+                      "ros2-bridge"})  # fmt: skip
 """The commands that are services (supervised, restarted on failure)."""
 
 BLOCK_SIGNAL = signal.SIGUSR1

@@ -99,9 +99,9 @@ class _PlantRun:
     :func:`main` is the recipe that drives it."""
 
     def __init__(self, session, spec: RunSpec, names: list[str], steps: int, clock: str,
-                 watchdog_periods: int, stats: PlantStats):  # fmt: skip
+                 watchdog_periods: int, stats: PlantStats, plants=None):  # fmt: skip
         self.session, self.spec, self.names, self.stats = session, spec, names, stats
-        self.plants = {r: spec.make_plant(i) for i, r in enumerate(names)}
+        self.plants = plants or {r: spec.make_plant(i) for i, r in enumerate(names)}
         self.log = EventLog(session, SERVICE)
         self.heart = Heartbeat(session, SERVICE)
         # This run's nonce: in the RunInfo, every state, and every command answering one (so
@@ -241,9 +241,12 @@ def main(
     wait_peers_s: float = 60.0,
     max_steps: int | None = None,
     stop_event: threading.Event | None = None,
+    plants=None,
 ) -> PlantStats:
     """Run the plant of ``robots`` agents of ``spec`` (a :class:`~tubempc.loop.spec.RunSpec`,
-    or a robot scenario) on the bus; returns statistics."""
+    or a robot scenario) on the bus; returns statistics. ``plants(names)``, if given, makes
+    the agents' plants (agent → plant) in place of the kind's simulators: the ROS 2 bridge's
+    robots (:mod:`services.ros2_bridge`)."""
     CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
     spec = kinds.as_spec(spec)
     names = robot_names(robots, spec.agent_prefix)
@@ -251,7 +254,8 @@ def main(
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
-        run = _PlantRun(session, spec, names, steps, clock, watchdog_periods, stats)
+        run = _PlantRun(session, spec, names, steps, clock, watchdog_periods, stats,
+                        None if plants is None else plants(names))  # fmt: skip
         log, inbox, progress = run.log, run.inbox, run.progress
         subs = [bus.subscribe(session, keys.cmd(r), run.on_command) for r in names]
         token = bus.declare_alive(session, SERVICE)

@@ -4,18 +4,13 @@ file format the loader accepts."""
 from __future__ import annotations
 
 import re
-import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
 from tubempc.systems import file as system_file
 from tubempc.systems import load_system
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 SYSTEMS_MD = (DOCS / "systems.md").read_text()
@@ -52,3 +47,20 @@ def test_every_field_of_the_loader_is_documented(section, key):
 
 def test_the_example_toml_parses():
     assert tomllib.loads(_blocks("toml")[0])["system"]["name"] == "lpv2"
+
+
+def test_the_ros2_mapping_example_is_a_valid_mapping(tmp_path):
+    """docs/ros2.md's mapping file, read by the bridge's own reader, says what its comments
+    say; every field the reader takes is in it."""
+    from tubempc.ros2 import messages as rm
+    from tubempc.ros2.plant import RobotTopics, read_mapping
+
+    text = (DOCS / "ros2.md").read_text()
+    (block,) = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
+    path = tmp_path / "robot.toml"
+    path.write_text(block)
+    m = read_mapping(path)
+    assert (m.domain, m.namespace, m.node) == (0, "/", "tubempc_bridge")
+    assert m.topics("r0") == RobotTopics("/odom", "/cmd_vel", rm.TWIST_STAMPED, "/slip", (0, 0))
+    for name in RobotTopics.__dataclass_fields__:
+        assert f"\n{name} = " in block, name

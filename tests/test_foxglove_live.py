@@ -42,7 +42,7 @@ async def _watch(port: int, *, until_done: str, timeout_s: float) -> dict:
                 max_size=None,
                 open_timeout=5,
             )
-        except (OSError, asyncio.TimeoutError, websockets.InvalidHandshake):
+        except (TimeoutError, OSError, websockets.InvalidHandshake):
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.2)
@@ -54,7 +54,7 @@ async def _watch(port: int, *, until_done: str, timeout_s: float) -> dict:
             try:
                 left = max(0.1, deadline - time.monotonic())
                 frame = await asyncio.wait_for(ws.recv(), timeout=left)
-            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+            except (TimeoutError, websockets.ConnectionClosed):
                 break
             if isinstance(frame, str):
                 msg = json.loads(frame)
@@ -295,7 +295,7 @@ async def _stall(port: int, done: threading.Event, timeout_s: float) -> dict:
             ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],
                                           max_size=None, open_timeout=5)  # fmt: skip
             break
-        except (OSError, asyncio.TimeoutError, websockets.InvalidHandshake):
+        except (TimeoutError, OSError, websockets.InvalidHandshake):
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.2)

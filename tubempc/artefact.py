@@ -30,7 +30,7 @@ import os
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -433,7 +433,7 @@ def compute_design(
         raise DesignError(f"terminal set Omega (25) did not converge in {p.max_iter} iterations")
     return _make_artefact(
         p,
-        datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z"),
+        datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
         P=lmi.P,
         S=lmi.S,
         gains=lmi.gains,

@@ -33,7 +33,7 @@ import dataclasses
 import hashlib
 import json
 import math
-import sys
+import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -45,11 +45,6 @@ from tubempc.errors import ScenarioError
 from tubempc.robot import slip as slip_mod
 from tubempc.robot import trajectories
 from tubempc.robot.model import RobotParams
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = [
     "TrajectorySpec",

@@ -21,7 +21,7 @@ import warnings
 import numpy as np
 
 from ..artefact import cached_design
-from ..errors import MessageError
+from ..errors import MessageError, ScenarioError
 from ..wire import messages as m
 
 __all__ = ["RunSpec"]
@@ -132,6 +132,15 @@ class RunSpec:
 
     def make_plant(self, index: int = 0):
         raise NotImplementedError
+
+    def ros2_plant(self, topics, send, gid: bytes, *, lockstep: bool = True,
+                   answer_timeout_s: float = 5.0):  # fmt: skip
+        """The plant of one agent that is a ROS 2 robot (:mod:`tubempc.ros2`): what
+        ``tubempc ros2-bridge`` steps in place of :meth:`make_plant`'s simulator. ``topics``
+        are its :class:`~tubempc.ros2.plant.RobotTopics`, ``send(payload, attachment)``
+        publishes on its command topic, ``gid`` that publisher's GID. By default a kind has
+        no ROS 2 mapping (refused with a message)."""
+        raise ScenarioError(f"a {self.noun}'s run has no ROS 2 mapping yet (the robot's has)")
 
     def foxglove_plots(self):
         """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →

@@ -21,11 +21,6 @@ from ..scenario import _number, _Section, list_shipped, read_toml
 from ..sets import Polytope
 from .description import Schedule, System
 
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
-
 __all__ = ["load_system", "system_from_dict", "list_systems", "formula_schedule"]
 
 _SECTIONS = {

@@ -138,6 +138,15 @@ class RobotSpec(RunSpec):
     def make_plant(self, index: int = 0) -> Plant:
         return Plant(self.scenario, robot_index=index)
 
+    def ros2_plant(self, topics, send, gid: bytes, *, lockstep: bool = True,
+                   answer_timeout_s: float = 5.0):  # fmt: skip
+        """A tracked robot on ROS 2: odometry in, its twist out (the scenario's track
+        width converts the set-points), :class:`tubempc.ros2.plant.Ros2Robot`."""
+        from ...ros2.plant import Ros2Robot
+
+        return Ros2Robot(topics, self.scenario.robot.b, send, gid, lockstep=lockstep,
+                         answer_timeout_s=answer_timeout_s)  # fmt: skip
+
     def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k) -> m.State:
         """The state the plant publishes (measured now; a ``done`` state: the last pose)."""
         if status != "done":

@@ -1,0 +1,208 @@
+"""A ROS 2 robot driven by `tubempc ros2-bridge` + `tubempc controller`, over a real Zenoh router
+on 127.0.0.1, the robot played by ``pyzeros`` (an rmw_zenoh participant no one here wrote:
+its node, its tokens, its attachments, its own CDR) stepping the scenario's simulator on each
+twist it receives. The oracle is the in-process run of the same scenario: the controller saw
+the same errors and asked the same set-points, to the rounding of the twist conversion."""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from pyzeros.node import Node as PzNode
+from pyzeros.pub import Pub as PzPub
+from pyzeros.qos import QosProfile
+from pyzeros.sub import RawSub
+from ros2_pyterfaces.cydr.geometry_msgs.msg import Twist
+from ros2_pyterfaces.cydr.nav_msgs.msg import Odometry
+from ros2_pyterfaces.cydr.std_msgs.msg import Float64MultiArray
+
+from services.common import ServiceProcess
+from services.launcher import free_port, service_argv
+from tubempc.analysis.load import load
+from tubempc.ros2 import graph as g
+from tubempc.ros2 import messages as rm
+from tubempc.scenario import load_scenario
+from tubempc.sim import Plant, simulate
+
+pytestmark = pytest.mark.network
+
+
+class _Float64MultiArray(Float64MultiArray):
+    """pyzeros 0.1.0's Float64MultiArray is not ROS's: another type hash than the type
+    description JSON of ros-std-msgs 5.3.6 (which rosbags matches) and a CDR without the
+    layout. A real ROS 2 node publishes the slip on ROS's key, in ROS's CDR: so does the robot
+    played here (its publisher declared with ROS's hash, its slip serialised by rosbags; its
+    odometry and twists stay pyzeros' own)."""
+
+    @classmethod
+    def hash_rihs01(cls) -> str:
+        return rm.TYPE_HASHES[rm.FLOAT64_ARRAY]
+
+
+def _client(endpoint: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/timeout_ms", "20000")  # (the router may still be starting)
+    return conf
+
+
+class _Robot:
+    """The scenario's simulator behind ROS 2 topics, as a ROS 2 robot driver would be: it
+    publishes /slip then /odom (its measurement of the step), and steps once per /cmd_vel."""
+
+    def __init__(self, endpoint: str, scenario, cmd_type=Twist):
+        self.scenario, self.plant = scenario, Plant(scenario)
+        # pyzeros ties its entities' lifetimes to an asyncio loop of the thread that makes them
+        # (an earlier asyncio.run in this process leaves none current): one of its own
+        self.loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(self.loop)
+        self.session = zenoh.open(_client(endpoint))
+        self.node = PzNode("robot_driver", session=self.session, domain_id=0)
+        self.odom = PzPub(Odometry, "/odom", QosProfile(depth=10), session=self.node)
+        self.slip = PzPub(_Float64MultiArray, "/slip", QosProfile(depth=10), session=self.node)
+        self.twists: queue.Queue = queue.Queue()
+        self.sub = RawSub(cmd_type, "/cmd_vel", self.twists.put, QosProfile(depth=10),
+                          session=self.node)  # fmt: skip
+        self.attachments: list = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _measurement(self):
+        pose, slip = self.plant.measure()  # once per step: the noise stream is the simulation's
+        o = Odometry()
+        o.pose.pose.position.x, o.pose.pose.position.y = float(pose[0]), float(pose[1])
+        o.pose.pose.orientation.z = float(np.sin(pose[2] / 2))
+        o.pose.pose.orientation.w = float(np.cos(pose[2] / 2))
+        o.header.frame_id, o.child_frame_id = b"odom", b"base_link"
+        return o, rm.encode(rm.vector(slip), rm.FLOAT64_ARRAY)
+
+    def _publish(self, odom, slip) -> None:
+        self.slip.publish(slip)
+        self.odom.publish(odom)
+
+    def _run(self) -> None:
+        odom, slip = self._measurement()
+        b = self.scenario.robot.b
+        while not self.stop.is_set() and not self.plant.done:
+            try:
+                sample = self.twists.get(timeout=0.2)
+            except queue.Empty:
+                if self.plant.k == 0:
+                    self._publish(odom, slip)  # a driver's odometry at rest, until driven
+                continue
+            self.attachments.append(sample.attachment.to_bytes() if sample.attachment else None)
+            t = Twist.deserialize(sample.payload.to_bytes())
+            v, w = float(t.linear.x), float(t.angular.z)
+            self.plant.apply(np.array([v + w * b / 2, v - w * b / 2]))
+            odom, slip = self._measurement()
+            self._publish(odom, slip)
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join(10)
+        self.session.close()
+        asyncio.set_event_loop(None)
+        self.loop.close()
+
+
+def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
+    scenario = load_scenario("smoke")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    conn = ["--connect", endpoint]
+    mapping = tmp_path / "robot.toml"
+    mapping.write_text('[robots.r0]\nodom = "/odom"\ncmd_vel = "/cmd_vel"\nslip = "/slip"\n')
+    design = tmp_path / "design.json"
+    children = []
+    robot = None
+    try:
+        children.append(ServiceProcess("router", service_argv("router", "--listen", endpoint),
+                                       tmp_path))  # fmt: skip
+        children.append(ServiceProcess("design", service_argv(
+            "design", "--once", "--scenario", "smoke", "--out", str(design)), tmp_path))
+        deadline = time.monotonic() + 300
+        while children[1].alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert children[1].poll() == 0, children[1].tail()
+        robot = _Robot(endpoint, scenario)
+        robot.thread.start()
+        children.append(ServiceProcess("recorder", service_argv(
+            "recorder", *conn, "--out", str(tmp_path / "run.mcap")), tmp_path))
+        children.append(ServiceProcess("controller", service_argv(
+            "controller", "--scenario", "smoke", "--artefact", str(design), *conn), tmp_path))
+        bridge = ServiceProcess("bridge", service_argv(
+            "ros2-bridge", "--scenario", "smoke", "--clock", "lockstep", "--mapping",
+            str(mapping), "--ros-connect", endpoint, *conn, "--wait-robot", "60"), tmp_path)
+        children.append(bridge)
+        # the ROS 2 graph as the robot's side sees it: the bridge's node and its entities
+        with zenoh.open(_client(endpoint)) as watcher:
+            names: list[str] = []
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and len(names) < 4:
+                names = [t for t in (str(r.ok.key_expr) for r in
+                                     watcher.liveliness().get("@ros2_lv/0/**", timeout=1.0)
+                                     if r.ok is not None) if "/tubempc_bridge" in t]
+                time.sleep(0.2)
+        deadline = time.monotonic() + 180
+        while bridge.alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert bridge.poll() == 0, bridge.tail(3000)
+        time.sleep(0.5)  # the last messages reach the recorder
+    finally:
+        if robot is not None:
+            robot.close()
+        for child in reversed(children):
+            child.stop()
+    kinds = sorted(t.split("/")[5] for t in names)
+    assert kinds == ["MP", "MS", "MS", "NN"], names
+    assert any(g.parse_entity_token(t) and g.parse_entity_token(t)["topic"] == "/cmd_vel"
+               for t in names)  # fmt: skip
+    # every twist carried rmw_zenoh's attachment, numbered from 1
+    atts = [g.Attachment.decode(a) for a in robot.attachments]
+    assert [a.seq for a in atts] == list(range(1, len(atts) + 1))
+    # the controller saw what the in-process run sees, and asked the same set-points
+    sim = simulate(scenario, "online")
+    r0 = load(tmp_path / "run.mcap").robots["r0"]
+    assert len(r0.commands) == len(sim.V_req) == robot.plant.k
+    np.testing.assert_allclose(r0.e, sim.e, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(r0.V_req, sim.V_req, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(robot.plant.pose, sim.pose[-1], atol=1e-9, rtol=0)
+    met = load(tmp_path / "run.mcap").metrics()
+    assert met["constraint_violations"]["any"] == 0 and met["steps_without_command"] == 0
+
+
+def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_path):
+    """A robot subscribing /cmd_vel as TwistStamped, a mapping that says Twist: the keys of
+    the two never meet, so the bridge refuses at once, naming both types (exit 3: no
+    restart cures it)."""
+    from ros2_pyterfaces.cydr.geometry_msgs.msg import TwistStamped
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
+    robot = None
+    try:
+        robot = _Robot(endpoint, load_scenario("smoke"), cmd_type=TwistStamped)
+        bridge = ServiceProcess("bridge", service_argv(
+            "ros2-bridge", "--scenario", "smoke", "--ros-connect", endpoint, "--connect",
+            endpoint, "--wait-robot", "20"), tmp_path)
+        deadline = time.monotonic() + 60
+        while bridge.alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        code = bridge.poll()
+    finally:
+        if robot is not None:
+            robot.close()
+        router.stop()
+    log = bridge.tail(3000)
+    assert code == 3, log
+    assert "TwistStamped_" in log and "geometry_msgs::msg::dds_::Twist_" in log, log
