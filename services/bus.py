@@ -183,6 +183,12 @@ def check_endpoint(endpoint: str, *, listen: bool = False) -> str:
     return endpoint
 
 
+MAX_MESSAGE_BYTES = 4 << 20
+"""The largest message a tubempc session or router reassembles [bytes]: above the wire's 1 MiB
+payloads (and the design artefact a controller asks for: ~9 KB for the robot), far below
+Zenoh's 1 GiB default, which let two 100 MB samples take a controller from 121 to 383 MB."""
+
+
 def make_config(
     mode: str | None = None,
     connect: Sequence[str] = (),
@@ -196,6 +202,7 @@ def make_config(
     real_time_queue: int | None = 16,
     connect_timeout_ms: int = -1,
     credentials: tuple[str, str] | None = None,
+    max_message_bytes: int | None = MAX_MESSAGE_BYTES,
 ) -> zenoh.Config:
     """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
 
@@ -216,6 +223,12 @@ def make_config(
 
     credentials : ``(user, password)`` for a router that authenticates
         (``transport/auth/usrpwd``), on top of the file's.
+
+    max_message_bytes : the largest message this session (or router) reassembles
+        (``transport/link/rx/max_message_size``; Zenoh's default is 1 GiB): a larger one is
+        dropped by the transport before any byte of it reaches a service, so the wire's 1 MiB
+        rule (:data:`tubempc.wire.messages.MAX_PAYLOAD_BYTES`, checked by ``decode``) also
+        bounds memory. :data:`MAX_MESSAGE_BYTES` by default; ``None`` keeps the file's.
 
     Every endpoint is checked first (:func:`check_endpoint`): a malformed one raises
     :class:`~tubempc.errors.ScenarioError` (a ``ValueError``) naming it.
@@ -258,6 +271,8 @@ def make_config(
         )
     if real_time_queue is not None:
         put("transport/link/tx/queue/size/real_time", int(real_time_queue))
+    if max_message_bytes is not None:
+        put("transport/link/rx/max_message_size", int(max_message_bytes))
     if timestamping is not None:
         put("timestamping/enabled", bool(timestamping))
     if lease_ms is not None:

@@ -449,6 +449,15 @@ def run_demo(opt: DemoOptions) -> dict:
     ``recording_complete`` says whether the run's recording is complete (a part cut short by
     a killed recorder before the last is expected; ``incomplete_parts`` names it).
     """
+    old = os.umask(0o077)  # every file of the run, its services' too, is the user's alone
+    try:
+        return _demo(opt)
+    finally:
+        os.umask(old)
+
+
+def _demo(opt: DemoOptions) -> dict:
+    """:func:`run_demo`, its umask set."""
     if opt.router not in ("embedded", "process"):
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
     if not opt.hung_after_s >= 0:  # (also refuses NaN)

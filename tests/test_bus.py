@@ -62,3 +62,52 @@ def test_a_queued_subscriber_keeps_the_newest_samples_while_its_taker_is_busy():
         assert _wait(lambda: len(got) == 5), got
         assert got == [0, 7, 8, 9, 10]
         sub.undeclare()
+
+
+def _peak_rss_mb(pid: int) -> float:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmHWM")
+
+
+@pytest.mark.network
+def test_a_sample_beyond_the_message_bound_is_dropped_by_the_transport(tmp_path):
+    """Trust, second round, finding 5: Zenoh reassembled a sample up to its default 1 GiB
+    before `decode` looked at its size. A router and a subscriber made by `make_config` drop
+    a 100 MB sample (put with BLOCK by a plain Zenoh client holding no limit of its own)
+    before it reaches any service: it never arrives, the router's peak memory stays within
+    tens of MB, and a sample within the bound still passes."""
+    import zenoh
+
+    from services.common import ServiceProcess
+    from services.launcher import free_port, service_argv
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
+    got: list[int] = []
+    try:
+        conf = bus.make_config("client", [endpoint], connect_timeout_ms=20_000)
+        with bus.open_session(conf) as session:
+            sub = bus.subscribe(session, "tubempc/r0/state", lambda r: got.append(r.size))
+            raw = zenoh.Config()
+            raw.insert_json5("mode", '"client"')
+            raw.insert_json5("connect/endpoints", f'["{endpoint}"]')
+            raw.insert_json5("scouting/multicast/enabled", "false")
+            with zenoh.open(raw) as attacker:
+                time.sleep(0.5)
+                before = _peak_rss_mb(router.proc.pid)
+                pub = attacker.declare_publisher("tubempc/r0/state",
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+                pub.put(b"\x00" * (100 << 20))
+                pub.put(b"\x01" * (512 << 10))  # within the bound
+                deadline = time.monotonic() + 10
+                while not got and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(0.5)
+                after = _peak_rss_mb(router.proc.pid)
+            bus.close(sub)
+    finally:
+        router.stop()
+    assert got == [512 << 10], got
+    assert after - before < 40, (before, after)

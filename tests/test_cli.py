@@ -252,3 +252,15 @@ def test_system_options_are_checked(capsys):
     assert "--system" in capsys.readouterr().err
     assert main(["simulate", "--system", "lpv2", "--seed", "-1"]) == 1
     assert "--seed must be >= 0" in capsys.readouterr().err
+
+
+def test_demo_steps_of_a_scenario_is_refused(capsys, tmp_path):
+    """Trust, second round, finding 9: `demo --steps 400` with a scenario ran its own 275
+    steps without a word. It is refused before any process starts (a scenario has its own
+    length), and nothing is written."""
+    from services.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--scenario", "smoke", "--steps", "400", "--out", str(out)]) != 0
+    assert "--steps is an option of --system runs" in capsys.readouterr().err
+    assert not out.exists()

@@ -34,6 +34,17 @@ def test_demo_runs_and_records_every_message(smoke_demo):
     assert result["recorder"]["dropped"] == 0
 
 
+def test_every_file_of_the_run_is_the_user_s_alone(smoke_demo):
+    """Trust, second round, finding 9: another user read `run.mcap` (the positions) and the
+    logs (0644). Every file the demo and its services wrote is 0600, every directory 0700."""
+    out, result = smoke_demo
+    paths = [out, *out.rglob("*")]
+    assert len(paths) > 8 and (out / "run.mcap") in paths and (out / "logs" / "plant.log") in paths
+    for p in paths:
+        mode = p.stat().st_mode & 0o777
+        assert mode == (0o700 if p.is_dir() else 0o600), (p, oct(mode))
+
+
 def test_lockstep_demo_gives_the_in_process_commands_bit_for_bit(smoke_demo):
     out, result = smoke_demo
     scenario = load_scenario("smoke")

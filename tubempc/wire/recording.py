@@ -243,8 +243,11 @@ class RecordingWriter:
         """Create the file, write the header and the metadata record, and flush them."""
         if self._writer is not None or self._finished:
             raise RecordingError(f"{self.path.name}: already started")
+        # the owner's alone (0600), never through a symbolic link of someone else's making
+        flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+        flags |= os.O_TRUNC if self.overwrite else os.O_EXCL
         try:
-            self._stream = open(self.path, "wb" if self.overwrite else "xb")
+            self._stream = os.fdopen(os.open(self.path, flags, 0o600), "wb")
         except OSError as exc:
             raise RecordingError(f"cannot create {self.path}: {exc}") from exc
         self._writer = Writer(
