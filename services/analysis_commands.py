@@ -178,6 +178,8 @@ def cmd_export(args) -> int:
 
     if args.format == "foxglove":
         result = export.export_foxglove(args.recording, args.out, topics=args.topics or None)
+    elif args.format == "ros2":
+        result = export.export_ros2(args.recording, args.out, run=_load(args))
     else:
         result = export.export_csv(args.recording, args.out, topics=args.topics or None)
     if not result.source.complete:
@@ -192,6 +194,8 @@ def cmd_export(args) -> int:
         where = (
             args.out if args.format == "foxglove" else f"{len(result.paths)} files in {args.out}"
         )
+        if args.format == "ros2":
+            where = f"the ROS 2 bag {args.out} ({', '.join(sorted(result.channels))})"
         print(f"exported {result.messages} messages ({args.format}) to {where}")
         if layout:
             print(f"layout written to {layout} (Foxglove: Layouts → Import from file)")
@@ -270,11 +274,18 @@ def add_subcommands(sub) -> None:
 
     p = sub.add_parser("export", help="export a recording for Foxglove (JSON MCAP) or as CSV")
     p.add_argument("recording", metavar="RUN.mcap")
-    p.add_argument("--format", choices=("foxglove", "csv"), required=True)
-    p.add_argument("--out", required=True, metavar="PATH", help="MCAP file, or CSV directory")
+    p.add_argument("--format", choices=("foxglove", "csv", "ros2"), required=True,
+                   help="foxglove: an MCAP for Foxglove; csv: a CSV per channel; ros2: a "
+                   "rosbag2 directory (MCAP, CDR) of the run's ROS 2 messages (docs/ros2.md)")
+    p.add_argument("--out", required=True, metavar="PATH",
+                   help="MCAP file, CSV directory, or the bag's directory (new)")
     p.add_argument("--layout", metavar="FILE.json",
                    help="also write a Foxglove layout made for this run (its kind, its agents, "
                    "a system's own state and input names)")
+    p.add_argument("--scenario", help="--format ros2: scenario to use when the recording has "
+                   "no run info")  # fmt: skip
+    p.add_argument("--system", metavar="FILE", help="--format ros2: system to use when the "
+                   "recording has no run info")  # fmt: skip
     _topics(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)

@@ -243,3 +243,29 @@ def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike, *, topics=No
         paths.append(p)
     counts = {t: len(v) for t, v in rows.items()}
     return ExportResult(paths, sum(counts.values()), skipped, counts, it.report)
+
+
+def export_ros2(path: str | os.PathLike, out: str | os.PathLike, *, run=None) -> ExportResult:
+    """Write the run as a ROS 2 bag: a rosbag2 directory ``out`` (``metadata.yaml`` and one
+    MCAP file of profile ``ros2``, ``ros2msg`` schemas, ``cdr`` messages;
+    :mod:`tubempc.ros2.bag`) of the messages the run's kind gives
+    (:meth:`~tubempc.loop.spec.RunSpec.ros2_records`: the robot's odometry, twists, ``/tf``,
+    reference path and tube markers; a system's state, parameters and input). ``run``: the
+    recording already loaded (with its kind assumed, ``--system``/``--scenario``), else
+    loaded here; a recording whose kind is not known is refused."""
+    from ..ros2.bag import write_bag
+    from .load import load
+
+    src = check_recording(path)
+    if run is None:
+        run = load(src)
+    if run.spec is None:
+        raise RecordingError(f"{src}: no run info, so the kind of run is not known (give "
+                             "--scenario or --system)")  # fmt: skip
+    out = Path(out)
+    if _same_file(src, out):
+        raise RecordingError(f"refusing to overwrite the source recording {src}")
+    channels = write_bag(run.spec.ros2_records(run), out)
+    paths = [out / "metadata.yaml", *sorted(out.glob("*.mcap"))]
+    return ExportResult(paths=paths, messages=sum(channels.values()), skipped=0,
+                        channels=channels, source=run.report)  # fmt: skip

@@ -153,6 +153,12 @@ class RunSpec:
         """A Foxglove layout for the run's ``agents``, or None (the default)."""
         return None
 
+    def ros2_records(self, run) -> list:
+        """The run's recording (``run``: a :class:`tubempc.analysis.load.RunLog`) as ROS 2
+        messages, :class:`tubempc.ros2.bag.Ros2Record` (``export --format ros2``). By default
+        a kind has none (refused with a message)."""
+        raise ScenarioError(f"a {self.noun}'s run has no ROS 2 export")
+
     # ------------------------------------------------------------------ the analysis
     def recording_metrics(self, run, agent: str) -> dict:
         """The metrics of one agent of a recorded run (``run``: a

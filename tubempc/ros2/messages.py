@@ -92,14 +92,14 @@ def _t():
     return typestore().types
 
 
-def _time(stamp_ns: int):
+def stamp(stamp_ns: int):
     T = _t()["builtin_interfaces/msg/Time"]
     return T(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
 
 
-def _header(stamp_ns: int, frame: str):
+def header(stamp_ns: int, frame: str):
     H = _t()["std_msgs/msg/Header"]
-    return H(stamp=_time(stamp_ns), frame_id=frame)
+    return H(stamp=stamp(stamp_ns), frame_id=frame)
 
 
 def _finite(values, what: str) -> np.ndarray:
@@ -122,7 +122,7 @@ def odometry(pose, stamp_ns: int, *, frame: str = "odom", child: str = "base_lin
     )
     tw = T["geometry_msgs/msg/TwistWithCovariance"](twist=twist(v, omega),
                                                      covariance=np.zeros(36))  # fmt: skip
-    return T[ODOMETRY](header=_header(stamp_ns, frame), child_frame_id=child, pose=pose_msg,
+    return T[ODOMETRY](header=header(stamp_ns, frame), child_frame_id=child, pose=pose_msg,
                        twist=tw)  # fmt: skip
 
 
@@ -149,7 +149,7 @@ def twist(v: float, omega: float):
 
 def twist_stamped(v: float, omega: float, stamp_ns: int, frame: str = "base_link"):
     """``geometry_msgs/msg/TwistStamped`` of a planar body velocity."""
-    return _t()[TWIST_STAMPED](header=_header(stamp_ns, frame), twist=twist(v, omega))
+    return _t()[TWIST_STAMPED](header=header(stamp_ns, frame), twist=twist(v, omega))
 
 
 def twist_of_tracks(V, b: float) -> tuple[float, float]:

@@ -135,6 +135,12 @@ class RobotSpec(RunSpec):
 
         return foxglove_layout(agents[0] if agents else "r0")
 
+    def ros2_records(self, run) -> list:
+        """The run as ROS 2 messages (:mod:`tubempc.kinds.robot.ros2`)."""
+        from .ros2 import records
+
+        return records(self, run)
+
     def make_plant(self, index: int = 0) -> Plant:
         return Plant(self.scenario, robot_index=index)
 

@@ -116,6 +116,12 @@ class SystemSpec(RunSpec):
 
         return system_layout(self.system, agents)
 
+    def ros2_records(self, run) -> list:
+        """The run as ROS 2 messages (:mod:`tubempc.kinds.system.ros2`)."""
+        from .ros2 import records
+
+        return records(self, run)
+
     def make_plant(self, index: int = 0) -> SystemPlant:
         return SystemPlant(self.system, seed=self.seed, index=index)
 
