@@ -392,6 +392,17 @@ def tokens(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> lis
     return out
 
 
+def watch_tokens(session: zenoh.Session, key_expr: str,
+                 on_change: Callable[[str, bool], None]) -> zenoh.Subscriber:  # fmt: skip
+    """Call ``on_change(key, alive)`` when a liveliness token on ``key_expr`` appears (True;
+    those present already too) or goes away (False), on a Zenoh thread: keep it short."""
+    return session.liveliness().declare_subscriber(
+        key_expr, lambda sample: on_change(str(sample.key_expr),
+                                           sample.kind == zenoh.SampleKind.PUT),
+        history=True,
+    )  # fmt: skip
+
+
 def zid(session: zenoh.Session) -> str:
     """The session's Zenoh id, as 32 hex characters at most (ROS 2's tokens carry it)."""
     return str(session.zid())

@@ -161,6 +161,15 @@ def cmd_ros2_bridge(args) -> int:
     return 0
 
 
+def cmd_ros2_robot(args) -> int:
+    from . import ros2_robot
+
+    result = ros2_robot.main(config_from_args(args), run_spec(args), mapping=args.mapping,
+                             robots=args.robots, node_name=args.node)  # fmt: skip
+    print(json.dumps(result))
+    return 0
+
+
 def cmd_controller(args) -> int:
     from . import controller
 
@@ -240,6 +249,7 @@ def add_subcommands(sub) -> None:
     _add_design(sub)
     _add_plant(sub)
     _add_ros2_bridge(sub)
+    _add_ros2_robot(sub)
     _add_controller(sub)
     _add_recorder(sub)
     _add_foxglove(sub)
@@ -332,6 +342,24 @@ def _add_ros2_bridge(sub) -> None:
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_ros2_bridge)
+
+
+def _add_ros2_robot(sub) -> None:
+    """`tubempc ros2-robot`."""
+    p = sub.add_parser(
+        "ros2-robot",
+        help="service: the run's simulated robots as ROS 2 robots on rmw_zenoh",
+        description="Serve the scenario's simulated robots on the ROS 2 graph as a robot "
+        "driver would: each publishes its odometry and slip and steps once per twist on its "
+        "command topic (what `tubempc ros2-bridge` drives; `demo --ros2` runs both).",
+    )
+    _scenario_args(p)
+    p.add_argument("--mapping", metavar="FILE", help="the robots' topics (docs/ros2.md); a "
+                   "simulated robot needs a slip topic")  # fmt: skip
+    p.add_argument("--robots", type=int, default=1, help="number of robots r0..r{M-1}")
+    p.add_argument("--node", default="tubempc_robot", help="the node's name on the graph")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_ros2_robot)
 
 
 def _add_controller(sub) -> None:
@@ -561,6 +589,13 @@ def _add_demo(sub) -> None:
         metavar="SECONDS",
         help="with --foxglove: the run starts once a Foxglove client subscribed, or after "
         "this long (default: %(default)s: at once)",
+    )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="the robots as ROS 2 robots: their simulators on rmw_zenoh (`tubempc ros2-robot`: "
+        "/odom, /slip, /cmd_vel) driven through `tubempc ros2-bridge` as the run's plant "
+        "(docs/ros2.md)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -77,7 +77,7 @@ running it again would fail alike, so a supervisor does not restart it (the demo
 stops the run; systemd: ``RestartPreventExitStatus=3``). Any other failure exits with 1."""
 
 SERVICES = frozenset({"router", "design", "controller", "plant", "recorder", "foxglove",
-                      "ros2-bridge"})  # fmt: skip
+                      "ros2-bridge", "ros2-robot"})  # fmt: skip
 """The commands that are services (supervised, restarted on failure)."""
 
 BLOCK_SIGNAL = signal.SIGUSR1

@@ -131,6 +131,9 @@ class DemoOptions:
     """``(host, port)`` of a live Foxglove viewer (``tubempc foxglove``) to start, or None."""
     foxglove_wait_s: float = 0.0
     """The plant waits for the viewer, which waits this long at most for a client."""
+    ros2: bool = False
+    """The plant as ROS 2 robots: ``tubempc ros2-robot`` (the simulators on rmw_zenoh) driven
+    through ``tubempc ros2-bridge`` (the run's plant on the bus)."""
 
     @classmethod
     def from_args(cls, a) -> DemoOptions:
@@ -164,6 +167,7 @@ class DemoOptions:
             ],
             foxglove=getattr(a, "foxglove", None),
             foxglove_wait_s=getattr(a, "foxglove_wait", 0.0) or 0.0,
+            ros2=bool(getattr(a, "ros2", False)),
         )
 
 
@@ -464,6 +468,9 @@ def _demo(opt: DemoOptions) -> dict:
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
     role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
     spec = run_spec(opt)  # what the run is (its kind's spec), read before any process starts
+    if opt.ros2 and not spec.ros2:
+        raise ScenarioError(f"--ros2: a {spec.noun}'s run has no ROS 2 robots yet (the robot's "
+                            "has)")  # fmt: skip
     secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
 
     def role(name: str) -> list[str]:
@@ -786,8 +793,35 @@ def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint:
         plant_args += ["--max-steps", str(opt.max_steps)]
     if viewer:  # the viewer may wait for a client before it announces itself
         plant_args += ["--wait-peers", str(max(60.0, opt.foxglove_wait_s + 30.0))]
-    out.append(("plant", service_argv("plant", *plant_args), False, None))
+    plant = "plant"
+    if opt.ros2:
+        # the robots on ROS 2 (their simulators behind rmw_zenoh topics), and the bridge as the
+        # run's plant: both on this run's router, the ROS side with the ros2 role's rights
+        mapping = _ros2_mapping(artefact.parent / "ros2-mapping.toml", opt, spec)
+        ros_role = role("ros2") if "ros2" in secured else []
+        out.append(("ros2-robot", service_argv(
+            "ros2-robot", *ros_role, "--connect", endpoint, *_run_args(opt), "--robots",
+            str(opt.robots), "--mapping", str(mapping)), opt.restart, None))  # fmt: skip
+        ros_side = (["--ros-config", ros_role[1]] if ros_role
+                    else ["--ros-connect", endpoint])  # fmt: skip
+        plant = "ros2-bridge"
+        plant_args += ["--mapping", str(mapping), *ros_side, "--wait-robot", "60"]
+    out.append(("plant", service_argv(plant, *plant_args), False, None))
     return out, ctrl_names, viewer
+
+
+def _ros2_mapping(path: Path, opt: DemoOptions, spec) -> Path:
+    """The demo's ROS 2 mapping (``docs/ros2.md``): each robot's odometry, slip and command
+    topics (``/odom``, ``/slip``, ``/cmd_vel`` for one robot; under ``/<robot>/`` for a
+    fleet), written for the simulated robots and the bridge alike."""
+    names = robot_names(opt.robots, spec.agent_prefix)
+    lines = ["# written by tubempc demo --ros2: the simulated robots' topics", ""]
+    for r in names:
+        ns = "" if len(names) == 1 else f"/{r}"
+        lines += [f"[robots.{r}]", f'odom = "{ns}/odom"', f'cmd_vel = "{ns}/cmd_vel"',
+                  f'slip = "{ns}/slip"', ""]  # fmt: skip
+    path.write_text("\n".join(lines))
+    return path
 
 
 def _inject_due_faults(pending: list, since_plant_s: float, children: dict, log,

@@ -206,3 +206,53 @@ def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_pa
     log = bridge.tail(3000)
     assert code == 3, log
     assert "TwistStamped_" in log and "geometry_msgs::msg::dds_::Twist_" in log, log
+
+
+@pytest.fixture(scope="module")
+def native_and_ros2_demos(tmp_path_factory):
+    from services.launcher import DemoOptions, run_demo
+
+    out = {}
+    for ros2 in (False, True):
+        d = tmp_path_factory.mktemp("ros2" if ros2 else "native")
+        out[ros2] = (d, run_demo(DemoOptions(scenario="smoke", out=str(d), ros2=ros2,
+                                             report=False, timeout_s=180)))  # fmt: skip
+    return out
+
+
+def _flat(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def test_the_ros2_demo_ends_with_the_native_demo_s_metrics(native_and_ros2_demos):
+    """`demo --ros2` (secured, as every demo): the simulated robot behind rmw_zenoh topics,
+    the bridge as the run's plant; its analysed metrics equal the native demo's to 1e-9 (the
+    twist conversion rounds), but the step times."""
+    (_, native), (out, ros2) = native_and_ros2_demos[False], native_and_ros2_demos[True]
+    assert native["ok"] and ros2["ok"], (native.get("error"), ros2.get("error"))
+    assert ros2["secure"] is True
+    a, b = dict(_flat(ros2["metrics"])), dict(_flat(native["metrics"]))
+    assert set(a) == set(b)
+    for key in a:
+        if key.startswith("step_time"):
+            continue
+        if isinstance(a[key], float):
+            assert abs(a[key] - b[key]) <= 1e-9, key
+        else:
+            assert a[key] == b[key], key
+    robot = (out / "logs" / "ros2-robot.log").read_text().strip().splitlines()[-1]
+    assert '"twists": 19' in robot and '"invalid": 0' in robot, robot
+    assert 'cmd_vel = "/cmd_vel"' in (out / "ros2-mapping.toml").read_text()
+
+
+def test_demo_ros2_of_a_system_is_refused_before_anything_starts(tmp_path):
+    from services.launcher import DemoOptions, run_demo
+    from tubempc.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match="no ROS 2 robots"):
+        run_demo(DemoOptions(system="lpv2", ros2=True, out=str(tmp_path / "d")))
+    assert not (tmp_path / "d").exists()

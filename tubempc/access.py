@@ -24,9 +24,15 @@ __all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "diction
 SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
 """The roles of the services of a run."""
 
-ROLES = (*SERVICE_ROLES, "observer", "foxglove")
-"""Every role: the services, an operator's read-only tool, and the live viewer (``tubempc
-foxglove``: reads everything, announces itself)."""
+ROLES = (*SERVICE_ROLES, "observer", "foxglove", "ros2")
+"""Every role: the services, an operator's read-only tool, the live viewer (``tubempc
+foxglove``: reads everything, announces itself) and the ROS 2 side of a run (``tubempc
+ros2-robot``, the bridge's session to the robot's graph)."""
+
+ROS2_DATA = "0/**"
+"""The data keys of ROS_DOMAIN_ID 0 (rmw_zenoh's ``<domain>/<topic>/<type>/<hash>``)."""
+ROS2_GRAPH = "@ros2_lv/0/**"
+"""The ROS 2 graph's liveliness tokens of ROS_DOMAIN_ID 0."""
 
 P = keys.PREFIX
 
@@ -122,6 +128,16 @@ _ROLE_RULES: dict[str, list[dict]] = {
     "observer": [
         _rule("observer_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),
         _rule("observer_receive", "egress", ["put"], [keys.ALL]),
+    ],
+    "ros2": [
+        # a ROS 2 participant of domain 0: its topics' samples and the graph's tokens, nothing
+        # of tubempc's keys but what every role sees
+        _rule("ros2_data", "ingress", ["put", "declare_subscriber"], [ROS2_DATA]),
+        _rule("ros2_receive", "egress", ["put", "declare_subscriber"], [ROS2_DATA]),
+        _rule("ros2_graph", "ingress",
+              ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+              [ROS2_GRAPH]),  # fmt: skip
+        _rule("ros2_see_graph", "egress", ["liveliness_token"], [ROS2_GRAPH]),
     ],
     "foxglove": [
         _rule("foxglove_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),

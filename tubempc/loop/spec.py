@@ -34,9 +34,9 @@ class RunSpec:
     about, in messages: "scenario", "system"), ``agent_prefix`` (the ids of a fleet's agents:
     ``r0, r1, ...``), ``controllers`` (the controllers it can run, the first the default),
     ``state_type`` / ``command_type`` (its wire messages), ``fallback`` (it claims the
-    descriptions no other kind claims), ``foxglove_scene`` (its
-    export and live viewer draw a 3-D scene). An instance knows ``name``,
-    ``Ts``, ``horizon`` and ``steps``.
+    descriptions no other kind claims), ``foxglove_scene`` (its export and live viewer draw a
+    3-D scene), ``ros2`` (its agents can be ROS 2 robots). An instance knows ``name``, ``Ts``,
+    ``horizon`` and ``steps``.
     """
 
     kind: str = ""
@@ -45,6 +45,8 @@ class RunSpec:
     controllers: tuple[str, ...] = ("online",)
     fallback: bool = False
     foxglove_scene: bool = False
+    ros2: bool = False
+    """Its agents can be ROS 2 robots (:meth:`ros2_plant`, :meth:`ros2_robot`)."""
     state_type: type[m.Message]
     command_type: type[m.Message]
 
@@ -152,6 +154,12 @@ class RunSpec:
     def foxglove_layout(self, agents: list[str]) -> dict | None:
         """A Foxglove layout for the run's ``agents``, or None (the default)."""
         return None
+
+    def ros2_robot(self, index: int, node, topics):
+        """Agent ``index``'s simulator as a ROS 2 robot (:mod:`tubempc.ros2.robot`: what
+        ``tubempc ros2-robot`` serves), its entities on ``node`` for ``topics``. By default a
+        kind has none (refused with a message)."""
+        raise ScenarioError(f"a {self.noun}'s run has no simulated ROS 2 robot")
 
     def ros2_records(self, run) -> list:
         """The run's recording (``run``: a :class:`tubempc.analysis.load.RunLog`) as ROS 2

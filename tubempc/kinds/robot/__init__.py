@@ -37,6 +37,7 @@ class RobotSpec(RunSpec):
     controllers = NAMES
     fallback = True  # a scenario's map has no marker of its own (recordings of version 1)
     foxglove_scene = True
+    ros2 = True
     state_type = m.State
     command_type = m.Command
 
@@ -134,6 +135,13 @@ class RobotSpec(RunSpec):
         from ...analysis.layout import foxglove_layout
 
         return foxglove_layout(agents[0] if agents else "r0")
+
+    def ros2_robot(self, index: int, node, topics):
+        """The simulator of robot ``index`` behind ROS 2 topics (odometry and slip out, its
+        twist in): :class:`tubempc.ros2.robot.SimulatedRobot`."""
+        from ...ros2.robot import SimulatedRobot
+
+        return SimulatedRobot(self.make_plant(index), self.scenario.robot.b, node, topics)
 
     def ros2_records(self, run) -> list:
         """The run as ROS 2 messages (:mod:`tubempc.kinds.robot.ros2`)."""
