@@ -202,3 +202,47 @@ def test_mapping_files_are_checked_field_by_field(tmp_path):
     (tmp_path / "bad.toml").write_text("[ros2\n")
     with pytest.raises(ScenarioError, match="bad.toml"):
         read_mapping(tmp_path / "bad.toml")
+
+
+def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
+    """A missing attachment, the old labelled one, a malformed CDR payload, a sample of
+    another type, a NaN pose, a zero quaternion, slips out of [0, 1): each is counted with
+    its reason and changes nothing; a good one after them is taken."""
+    from tubempc.ros2.plant import RobotTopics, Ros2Robot
+
+    sent = []
+    robot = Ros2Robot(RobotTopics(slip="/slip"), 0.5, lambda p, a: sent.append((p, a)),
+                      bytes(16), lockstep=False)  # fmt: skip
+    gid = bytes(range(16))
+    att = [g.Attachment(i, 1, gid).encode() for i in range(1, 20)]
+    good = rm.encode(rm.odometry([1.0, 2.0, 0.5], 1), rm.ODOMETRY)
+    nan = rm.odometry([0.0, 0.0, 0.0], 1)
+    nan.pose.pose.position.x = float("nan")
+    zero_q = rm.odometry([0.0, 0.0, 0.0], 1)
+    zero_q.pose.pose.orientation.w = 0.0
+    bad = [
+        (good, None),
+        (good, (struct.pack("<I", 15) + b"sequence_number" + b"\0" * 58)[:77]),
+        (good[:20], att[0]),
+        (rm.encode(rm.twist(1.0, 0.0), rm.TWIST), att[1]),
+        (rm.encode(nan, rm.ODOMETRY), att[2]),
+        (rm.encode(zero_q, rm.ODOMETRY), att[3]),
+    ]
+    for payload, a in bad:
+        robot.on_odometry(payload, a)  # never raises
+    robot.on_slip(rm.encode(rm.vector([0.5, 1.5]), rm.FLOAT64_ARRAY), att[4])
+    robot.on_slip(rm.encode(rm.vector([0.5]), rm.FLOAT64_ARRAY), att[5])
+    assert robot.stats.invalid == 8 and robot.stats.odometry == 0 and robot.stats.slips == 0
+    assert "/slip" in robot.stats.last_error
+    with pytest.raises(MessageError, match="no odometry"):
+        robot.measure()
+    robot.on_odometry(good, att[10])  # (sequences 7..10 lost on the way: counted as gaps)
+    robot.on_slip(rm.encode(rm.vector([0.1, 0.2]), rm.FLOAT64_ARRAY), att[11])
+    pose, slip = robot.measure()
+    np.testing.assert_allclose(pose, [1.0, 2.0, 0.5], atol=1e-12)
+    np.testing.assert_array_equal(slip, [0.1, 0.2])
+    assert robot.stats.seq_gaps == 4
+    robot.apply(np.array([0.6, 0.4]))
+    (payload, a), = sent
+    assert g.Attachment.decode(a).seq == 1 and g.Attachment.decode(a).gid == bytes(16)
+    np.testing.assert_allclose(rm.tracks_of_twist(rm.decode(payload, rm.TWIST), 0.5), [0.6, 0.4])
