@@ -469,8 +469,7 @@ def _demo(opt: DemoOptions) -> dict:
     role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
     spec = run_spec(opt)  # what the run is (its kind's spec), read before any process starts
     if opt.ros2 and not spec.ros2:
-        raise ScenarioError(f"--ros2: a {spec.noun}'s run has no ROS 2 robots yet (the robot's "
-                            "has)")  # fmt: skip
+        raise ScenarioError(f"--ros2: a {spec.noun}'s run has no ROS 2 agents")
     secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
 
     def role(name: str) -> list[str]:
@@ -797,7 +796,7 @@ def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint:
     if opt.ros2:
         # the robots on ROS 2 (their simulators behind rmw_zenoh topics), and the bridge as the
         # run's plant: both on this run's router, the ROS side with the ros2 role's rights
-        mapping = _ros2_mapping(artefact.parent / "ros2-mapping.toml", opt, spec)
+        mapping = _ros2_mapping(artefact.parent / "ros2-mapping.json", opt, spec)
         ros_role = role("ros2") if "ros2" in secured else []
         out.append(("ros2-robot", service_argv(
             "ros2-robot", *ros_role, "--connect", endpoint, *_run_args(opt), "--robots",
@@ -811,16 +810,10 @@ def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint:
 
 
 def _ros2_mapping(path: Path, opt: DemoOptions, spec) -> Path:
-    """The demo's ROS 2 mapping (``docs/ros2.md``): each robot's odometry, slip and command
-    topics (``/odom``, ``/slip``, ``/cmd_vel`` for one robot; under ``/<robot>/`` for a
-    fleet), written for the simulated robots and the bridge alike."""
-    names = robot_names(opt.robots, spec.agent_prefix)
-    lines = ["# written by tubempc demo --ros2: the simulated robots' topics", ""]
-    for r in names:
-        ns = "" if len(names) == 1 else f"/{r}"
-        lines += [f"[robots.{r}]", f'odom = "{ns}/odom"', f'cmd_vel = "{ns}/cmd_vel"',
-                  f'slip = "{ns}/slip"', ""]  # fmt: skip
-    path.write_text("\n".join(lines))
+    """The demo's ROS 2 mapping (``docs/ros2.md``; the kind's topics for its simulated
+    agents), written for the simulated agents and the bridge alike."""
+    path.write_text(json.dumps(spec.ros2_demo_mapping(robot_names(opt.robots, spec.agent_prefix)),
+                               indent=2) + "\n")  # fmt: skip
     return path
 
 

@@ -23,7 +23,7 @@ from tubempc import kinds
 from tubempc.errors import ScenarioError, TubeMPCError
 from tubempc.ros2 import graph as g
 from tubempc.ros2 import messages as rm
-from tubempc.ros2.plant import COMMAND_TYPES, Mapping, RobotTopics, read_mapping
+from tubempc.ros2.plant import COMMAND_TYPES, Mapping, read_mapping
 
 from . import bus
 from . import plant as plant_service
@@ -35,32 +35,33 @@ SERVICE = "ros2-bridge"
 _log = logging.getLogger("tubempc.ros2_bridge")
 
 
-def check_command_type(session, mapping: Mapping, topics: RobotTopics, timeout_s: float,
+def check_command_type(session, domain: int, topic: str, ros_type: str, timeout_s: float,
                        stop: threading.Event | None = None) -> str:  # fmt: skip
-    """Wait (at most ``timeout_s``) for the robot's subscription of ``topics.cmd_vel`` among
-    the graph's tokens; return its type if it is ``topics.cmd_type``'s. Raises
+    """Wait (at most ``timeout_s``) for the agent's subscription of its command ``topic``
+    among the graph's tokens; return ``ros_type`` if it subscribes with that type. Raises
     :class:`TubeMPCError` when it subscribes with another type, or when none appears."""
-    want = g.dds_type(topics.cmd_type)
-    topic = g.qualified(topics.cmd_vel)
+    want = g.dds_type(ros_type)
+    topic = g.qualified(topic)
     deadline = time.monotonic() + timeout_s
     seen: set[str] = set()
     while True:
-        prefix = f"{g.LIVELINESS_PREFIX}/{mapping.domain}/**"
+        prefix = f"{g.LIVELINESS_PREFIX}/{domain}/**"
         for token in bus.tokens(session, prefix, timeout_s=min(1.0, max(0.1, timeout_s))):
             e = g.parse_entity_token(token)
             if e is None or e["kind"] != "MS" or e["topic"] != topic:
                 continue
-            if e["dds_type"] == want and e["type_hash"] == rm.type_hash(topics.cmd_type):
-                return topics.cmd_type
+            if e["dds_type"] == want and e["type_hash"] == rm.type_hash(ros_type):
+                return ros_type
             seen.add(f"{e['dds_type']} ({e['type_hash'][:20]}...)")
         if seen:
             raise ScenarioError(
                 f"the robot subscribes to {topic} as {', '.join(sorted(seen))}, not {want}: "
-                f"set cmd_type in the mapping (one of {', '.join(COMMAND_TYPES)})",
+                "set the command's type in the mapping (a robot's cmd_type: one of "
+                f"{', '.join(COMMAND_TYPES)})",
                 field="cmd_type",
             )
         if time.monotonic() > deadline or (stop is not None and stop.is_set()):
-            raise TubeMPCError(f"no subscriber of {topic} on ROS_DOMAIN_ID {mapping.domain} "
+            raise TubeMPCError(f"no subscriber of {topic} on ROS_DOMAIN_ID {domain} "
                                f"within {timeout_s} s: is the robot's router reachable "
                                "(client mode) and its driver running?")  # fmt: skip
         time.sleep(0.2)
@@ -69,10 +70,11 @@ def check_command_type(session, mapping: Mapping, topics: RobotTopics, timeout_s
 def main(conf, spec, *, ros_conf, mapping: Mapping | str | None = None, robots: int = 1,
          clock: str = "realtime", wait_robot_s: float = 30.0, answer_timeout_s: float = 5.0,
          stop_event: threading.Event | None = None, **plant_options) -> dict:  # fmt: skip
-    """Run the robots of ``spec`` that are ROS 2 robots reached with ``ros_conf`` (their
-    topics from ``mapping``: a :class:`~tubempc.ros2.plant.Mapping`, a file, or None for the
-    defaults) as the plant of the run on the bus of ``conf``. Returns the plant's statistics
-    and, per robot, the bridge's (``robots``)."""
+    """Run the agents of ``spec`` that are on ROS 2, reached with ``ros_conf`` (their topics
+    from ``mapping``: a :class:`~tubempc.ros2.plant.Mapping`, a file, or None for the
+    defaults; what they are the kind says, :meth:`~tubempc.loop.spec.RunSpec.ros2_plant`), as
+    the plant of the run on the bus of ``conf``. Returns the plant's statistics and, per
+    agent, the bridge's (``robots``)."""
     spec = kinds.as_spec(spec)
     if not isinstance(mapping, Mapping):
         mapping = read_mapping(mapping)
@@ -84,34 +86,29 @@ def main(conf, spec, *, ros_conf, mapping: Mapping | str | None = None, robots: 
         handles = [bus.declare_token(ros, node.token)]
         try:
             for r in names:
-                topics = mapping.topics(r, len(names))
-                check_command_type(ros, mapping, topics, wait_robot_s, stop)
-                pub = node.entity("MP", topics.cmd_vel, topics.cmd_type,
-                                  rm.type_hash(topics.cmd_type))  # fmt: skip
+                plant = spec.ros2_plant(mapping, r, len(names), lockstep=clock == "lockstep",
+                                        answer_timeout_s=answer_timeout_s)  # fmt: skip
+                check_command_type(ros, mapping.domain, plant.command_topic, plant.command_type,
+                                   wait_robot_s, stop)  # fmt: skip
+                pub = node.entity("MP", plant.command_topic, plant.command_type,
+                                  rm.type_hash(plant.command_type))  # fmt: skip
                 publisher = bus.open_publisher(ros, pub.key)
                 handles += [publisher, bus.declare_token(ros, pub.token)]
-                robot = spec.ros2_plant(
-                    topics,
-                    lambda payload, att, p=publisher: bus.put_bytes(p, payload, att),
-                    pub.gid,
-                    lockstep=clock == "lockstep",
-                    answer_timeout_s=answer_timeout_s,
-                )
-                ins = [(topics.odom, rm.ODOMETRY, robot.on_odometry)]
-                if topics.slip:
-                    ins.append((topics.slip, rm.FLOAT64_ARRAY, robot.on_slip))
-                for topic, typ, callback in ins:
+                plant.connect(lambda payload, att, p=publisher: bus.put_bytes(p, payload, att),
+                              pub.gid)  # fmt: skip
+                for i, (topic, typ) in enumerate(plant.subscriptions):
                     sub = node.entity("MS", topic, typ, rm.type_hash(typ))
                     handles.append(bus.subscribe(
-                        ros, sub.key, lambda rec, cb=callback: cb(rec.payload, rec.attachment)
+                        ros, sub.key,
+                        lambda rec, i=i, p=plant: p.on_sample(i, rec.payload, rec.attachment),
                     ))  # fmt: skip
                     handles.append(bus.declare_token(ros, sub.token))
-                made[r] = robot
-            for r, robot in made.items():
-                if not robot.wait_first(wait_robot_s, stop):
-                    raise TubeMPCError(f"{r}: no odometry on {robot.topics.odom} within "
-                                       f"{wait_robot_s} s ({robot.stats.invalid} refused: "
-                                       f"{robot.stats.last_error or 'none'})")  # fmt: skip
+                made[r] = plant
+            for r, plant in made.items():
+                if not plant.wait_first(wait_robot_s, stop):
+                    raise TubeMPCError(f"{r}: nothing on {plant.first_missing} within "
+                                       f"{wait_robot_s} s ({plant.stats.invalid} refused: "
+                                       f"{plant.stats.last_error or 'none'})")  # fmt: skip
             _log.info("bridging %d robot(s) on ROS_DOMAIN_ID %d", len(made), mapping.domain)
             stats = plant_service.main(conf, spec, robots=robots, clock=clock,
                                        stop_event=stop, plants=lambda _names: made,

@@ -48,9 +48,9 @@ def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
         sims, pubs = {}, {}
         try:
             for i, r in enumerate(names):
-                sim = spec.ros2_robot(i, node, mapping.topics(r, len(names)))
+                sim = spec.ros2_robot(i, node, mapping, r, len(names))
                 sims[r] = sim
-                for e in (sim.odom, sim.slip):
+                for e in sim.outputs:
                     pubs[e.key] = bus.open_publisher(session, e.key)
                     handles += [pubs[e.key], bus.declare_token(session, e.token)]
                 handles.append(bus.subscribe(
@@ -59,7 +59,7 @@ def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
                 ))  # fmt: skip
                 handles.append(bus.declare_token(session, sim.cmd.token))
             # the subscribers of each robot's odometry: its first measurement for each new one
-            odom_of = {g.qualified(s.topics.odom): r for r, s in sims.items()}
+            odom_of = {g.qualified(s.watch_topic): r for r, s in sims.items()}
 
             def on_token(sample_key: str, alive: bool) -> None:
                 e = g.parse_entity_token(sample_key)

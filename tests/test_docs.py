@@ -53,7 +53,7 @@ def test_the_ros2_mapping_example_is_a_valid_mapping(tmp_path):
     """docs/ros2.md's mapping file, read by the bridge's own reader, says what its comments
     say; every field the reader takes is in it."""
     from tubempc.ros2 import messages as rm
-    from tubempc.ros2.plant import RobotTopics, read_mapping
+    from tubempc.ros2.plant import RobotTopics, SystemTopics, read_mapping
 
     text = (DOCS / "ros2.md").read_text()
     (block,) = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
@@ -62,5 +62,6 @@ def test_the_ros2_mapping_example_is_a_valid_mapping(tmp_path):
     m = read_mapping(path)
     assert (m.domain, m.namespace, m.node) == (0, "/", "tubempc_bridge")
     assert m.topics("r0") == RobotTopics("/odom", "/cmd_vel", rm.TWIST_STAMPED, "/slip", (0, 0))
-    for name in RobotTopics.__dataclass_fields__:
+    assert m.system_topics("a0") == SystemTopics("/a0/state", "/a0/theta", "/a0/input")
+    for name in (*RobotTopics.__dataclass_fields__, *SystemTopics.__dataclass_fields__):
         assert f"\n{name} = " in block, name

@@ -246,13 +246,42 @@ def test_the_ros2_demo_ends_with_the_native_demo_s_metrics(native_and_ros2_demos
             assert a[key] == b[key], key
     robot = (out / "logs" / "ros2-robot.log").read_text().strip().splitlines()[-1]
     assert '"twists": 19' in robot and '"invalid": 0' in robot, robot
-    assert 'cmd_vel = "/cmd_vel"' in (out / "ros2-mapping.toml").read_text()
+    assert '"cmd_vel": "/cmd_vel"' in (out / "ros2-mapping.json").read_text()
 
 
-def test_demo_ros2_of_a_system_is_refused_before_anything_starts(tmp_path):
+def test_a_system_s_ros2_demo_ends_with_the_native_demo_s_metrics(tmp_path):
+    """`demo --ros2 --system lpv2`: each agent's simulator publishes its state and
+    parameters (Float64MultiArray) and steps on each input it receives; the bridge is the
+    plant. Two agents, in a fleet's topics (/a0/state, ...). The metrics equal the native
+    demo's to 1e-9."""
+    from services.launcher import DemoOptions, run_demo
+
+    results = {}
+    for ros2 in (False, True):
+        out = tmp_path / ("ros2" if ros2 else "native")
+        results[ros2] = run_demo(DemoOptions(system="lpv2", steps=15, robots=2, ros2=ros2,
+                                             out=str(out), report=False, timeout_s=180))
+    native, ros2 = results[False], results[True]
+    assert native["ok"] and ros2["ok"], (native.get("error"), ros2.get("error"))
+    a, b = dict(_flat(ros2["metrics"])), dict(_flat(native["metrics"]))
+    assert set(a) == set(b) and any(k.startswith("robots.a1.") for k in a)
+    for key in a:
+        if "step_time" in key:
+            continue
+        if isinstance(a[key], float):
+            assert abs(a[key] - b[key]) <= 1e-9, key
+        else:
+            assert a[key] == b[key], key
+    log = (tmp_path / "ros2" / "logs" / "ros2-robot.log").read_text().strip().splitlines()[-1]
+    assert '"a1": {"twists": 15' in log, log
+
+
+def test_demo_ros2_of_a_kind_without_ros2_agents_is_refused_up_front(tmp_path, monkeypatch):
     from services.launcher import DemoOptions, run_demo
     from tubempc.errors import ScenarioError
+    from tubempc.kinds.system import SystemSpec
 
-    with pytest.raises(ScenarioError, match="no ROS 2 robots"):
+    monkeypatch.setattr(SystemSpec, "ros2", False)  # (a kind of one's own gives none)
+    with pytest.raises(ScenarioError, match="no ROS 2 agents"):
         run_demo(DemoOptions(system="lpv2", ros2=True, out=str(tmp_path / "d")))
     assert not (tmp_path / "d").exists()

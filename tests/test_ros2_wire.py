@@ -211,8 +211,10 @@ def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
     from tubempc.ros2.plant import RobotTopics, Ros2Robot
 
     sent = []
-    robot = Ros2Robot(RobotTopics(slip="/slip"), 0.5, lambda p, a: sent.append((p, a)),
-                      bytes(16), lockstep=False)  # fmt: skip
+    robot = Ros2Robot(RobotTopics(slip="/slip"), 0.5, lockstep=False)
+    robot.connect(lambda p, a: sent.append((p, a)), bytes(16))
+    assert robot.subscriptions == [("/odom", rm.ODOMETRY), ("/slip", rm.FLOAT64_ARRAY)]
+    assert (robot.command_topic, robot.command_type) == ("/cmd_vel", rm.TWIST)
     gid = bytes(range(16))
     att = [g.Attachment(i, 1, gid).encode() for i in range(1, 20)]
     good = rm.encode(rm.odometry([1.0, 2.0, 0.5], 1), rm.ODOMETRY)
@@ -229,15 +231,15 @@ def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
         (rm.encode(zero_q, rm.ODOMETRY), att[3]),
     ]
     for payload, a in bad:
-        robot.on_odometry(payload, a)  # never raises
-    robot.on_slip(rm.encode(rm.vector([0.5, 1.5]), rm.FLOAT64_ARRAY), att[4])
-    robot.on_slip(rm.encode(rm.vector([0.5]), rm.FLOAT64_ARRAY), att[5])
-    assert robot.stats.invalid == 8 and robot.stats.odometry == 0 and robot.stats.slips == 0
+        robot.on_sample(0, payload, a)  # never raises
+    robot.on_sample(1, rm.encode(rm.vector([0.5, 1.5]), rm.FLOAT64_ARRAY), att[4])
+    robot.on_sample(1, rm.encode(rm.vector([0.5]), rm.FLOAT64_ARRAY), att[5])
+    assert robot.stats.invalid == 8 and robot.stats.samples == {"/odom": 0, "/slip": 0}
     assert "/slip" in robot.stats.last_error
-    with pytest.raises(MessageError, match="no odometry"):
+    with pytest.raises(MessageError, match="no sample from /odom"):
         robot.measure()
-    robot.on_odometry(good, att[10])  # (sequences 7..10 lost on the way: counted as gaps)
-    robot.on_slip(rm.encode(rm.vector([0.1, 0.2]), rm.FLOAT64_ARRAY), att[11])
+    robot.on_sample(0, good, att[10])  # (sequences 7..10 lost on the way: counted as gaps)
+    robot.on_sample(1, rm.encode(rm.vector([0.1, 0.2]), rm.FLOAT64_ARRAY), att[11])
     pose, slip = robot.measure()
     np.testing.assert_allclose(pose, [1.0, 2.0, 0.5], atol=1e-12)
     np.testing.assert_array_equal(slip, [0.1, 0.2])

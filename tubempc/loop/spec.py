@@ -135,31 +135,25 @@ class RunSpec:
     def make_plant(self, index: int = 0):
         raise NotImplementedError
 
-    def ros2_plant(self, topics, send, gid: bytes, *, lockstep: bool = True,
+    def ros2_plant(self, mapping, agent: str, fleet: int, *, lockstep: bool = True,
                    answer_timeout_s: float = 5.0):  # fmt: skip
-        """The plant of one agent that is a ROS 2 robot (:mod:`tubempc.ros2`): what
-        ``tubempc ros2-bridge`` steps in place of :meth:`make_plant`'s simulator. ``topics``
-        are its :class:`~tubempc.ros2.plant.RobotTopics`, ``send(payload, attachment)``
-        publishes on its command topic, ``gid`` that publisher's GID. By default a kind has
-        no ROS 2 mapping (refused with a message)."""
-        raise ScenarioError(f"a {self.noun}'s run has no ROS 2 mapping yet (the robot's has)")
+        """The plant of ``agent`` (of a run of ``fleet`` agents) when it is on ROS 2: a
+        :class:`tubempc.ros2.plant.Ros2Plant` whose topics the ``mapping``
+        (:class:`~tubempc.ros2.plant.Mapping`) gives, what ``tubempc ros2-bridge`` steps in
+        place of :meth:`make_plant`'s simulator. By default a kind has none (refused)."""
+        raise ScenarioError(f"a {self.noun}'s run has no ROS 2 mapping")
 
-    def foxglove_plots(self):
-        """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →
-        ``[(topic, schema, JSON object)]``, ``schema_bytes(schema)`` and ``topics(agent)`` →
-        ``{topic: schema}``, the channels of one agent), or None (the
-        default: the robot draws its scene, :mod:`tubempc.analysis.scene`)."""
-        return None
-
-    def foxglove_layout(self, agents: list[str]) -> dict | None:
-        """A Foxglove layout for the run's ``agents``, or None (the default)."""
-        return None
-
-    def ros2_robot(self, index: int, node, topics):
-        """Agent ``index``'s simulator as a ROS 2 robot (:mod:`tubempc.ros2.robot`: what
-        ``tubempc ros2-robot`` serves), its entities on ``node`` for ``topics``. By default a
-        kind has none (refused with a message)."""
+    def ros2_robot(self, index: int, node, mapping, agent: str, fleet: int):
+        """Agent ``index``'s simulator as a ROS 2 participant (:mod:`tubempc.ros2.robot`: what
+        ``tubempc ros2-robot`` serves), its entities on ``node``, its topics the
+        ``mapping``'s. By default a kind has none (refused)."""
         raise ScenarioError(f"a {self.noun}'s run has no simulated ROS 2 robot")
+
+    def ros2_demo_mapping(self, agents: list[str]) -> dict:
+        """The mapping (its tables, :func:`tubempc.ros2.plant.read_mapping`) that the demo's
+        simulated agents and its bridge share (``demo --ros2``); by default none (the
+        defaults)."""
+        return {}
 
     def ros2_records(self, run) -> list:
         """The run's recording (``run``: a :class:`tubempc.analysis.load.RunLog`) as ROS 2

@@ -1,20 +1,22 @@
-"""A ROS 2 robot as the plant of a run: what the bridge (``tubempc ros2-bridge``) maps between
-the robot's topics and the loop, without a network.
+"""An agent on ROS 2 as the plant of a run: what the bridge (``tubempc ros2-bridge``) maps
+between the agent's topics and the loop, without a network.
 
-:class:`Ros2Robot` stands where the simulated plant of the robot's kind stands
-(:meth:`~tubempc.kinds.robot.RobotSpec.make_plant`): ``measure()`` is the pose of the robot's
-newest ``nav_msgs/msg/Odometry`` (and its slip: the newest of a configured topic, else the
-mapping's default), ``apply(V)`` sends the track set-points as a twist on its command topic.
-Every sample the robot sends is checked before it counts: its attachment (rmw_zenoh's, 33
-bytes), its CDR, a finite pose; a bad one is counted and dropped, never raised.
+A :class:`Ros2Plant` stands where the kind's simulator stands
+(:meth:`~tubempc.loop.spec.RunSpec.make_plant`; the kind makes it,
+:meth:`~tubempc.loop.spec.RunSpec.ros2_plant`): :class:`Ros2Robot` measures the pose of the
+robot's newest ``nav_msgs/msg/Odometry`` (and its slip: the newest of a configured topic,
+else the mapping's default) and sends the track set-points as a twist; :class:`Ros2System`
+measures a system's state and parameters and sends its input, each a
+``std_msgs/msg/Float64MultiArray``. Every sample is checked before it counts: its attachment
+(rmw_zenoh's, 33 bytes), its CDR, finite values of the right size; a bad one is counted and
+dropped, never raised.
 
-In the ``lockstep`` clock the robot is expected to answer each command with its odometry of
-the next step (a simulator stepping on each command): ``measure()`` after ``apply()`` waits
-for that odometry — the first one sent (its attachment's source time) after the twist was —
-and for the slip's (when the mapping names a slip topic: the two arrive in any order), at
-most ``answer_timeout_s``, then takes the newest ones (counted ``late``). That needs the
-robot's clock and the bridge's in step (one host, or synchronised). In ``realtime`` it takes
-the newest one.
+In the ``lockstep`` clock the agent is expected to answer each command with its inputs of
+the next step (a simulator stepping on each command): ``measure()`` after a command waits
+for every input sent (its attachment's source time) after the command was — they arrive in
+any order — at most ``answer_timeout_s``, then takes the newest ones (counted ``late``).
+That needs the agent's clock and the bridge's in step (one host, or synchronised). In
+``realtime`` it takes the newest ones.
 
 :class:`Mapping` is the mapping file (``docs/ros2.md``), checked like the system files: a
 wrong field is refused with its name.
@@ -33,7 +35,8 @@ from ..errors import MessageError, ScenarioError
 from . import graph as g
 from . import messages as rm
 
-__all__ = ["Mapping", "RobotTopics", "Ros2Robot", "COMMAND_TYPES", "read_mapping"]
+__all__ = ["Mapping", "RobotTopics", "SystemTopics", "Ros2Plant", "Ros2Robot", "Ros2System",
+           "COMMAND_TYPES", "read_mapping"]
 
 COMMAND_TYPES = (rm.TWIST, rm.TWIST_STAMPED)
 """The command types a robot's ``cmd_vel`` may take (they have different keys: a publisher
@@ -53,6 +56,16 @@ class RobotTopics:
 
 
 @dataclass(frozen=True)
+class SystemTopics:
+    """One agent of any system: its measured ``state`` and parameters ``theta`` in, its
+    ``input`` out, each a ``std_msgs/msg/Float64MultiArray``."""
+
+    state: str = "/state"
+    theta: str = "/theta"
+    input: str = "/input"
+
+
+@dataclass(frozen=True)
 class Mapping:
     """The bridge's mapping: its node (``node`` in ``namespace`` on ``domain``) and each
     robot's :class:`RobotTopics` (``robots``; a robot not listed gets ``/<robot>/odom`` and
@@ -62,13 +75,24 @@ class Mapping:
     namespace: str = "/"
     node: str = "tubempc_bridge"
     robots: dict[str, RobotTopics] = field(default_factory=dict)
+    agents: dict[str, SystemTopics] = field(default_factory=dict)
 
     def topics(self, robot: str, fleet: int = 1) -> RobotTopics:
+        """A robot's topics (``[robots.<id>]``)."""
         if robot in self.robots:
             return self.robots[robot]
         if fleet == 1:
             return RobotTopics()
         return RobotTopics(odom=f"/{robot}/odom", cmd_vel=f"/{robot}/cmd_vel")
+
+    def system_topics(self, agent: str, fleet: int = 1) -> SystemTopics:
+        """A system's agent's topics (``[agents.<id>]``; ``/state``, ``/theta``, ``/input``,
+        under ``/<agent>/`` in a fleet)."""
+        if agent in self.agents:
+            return self.agents[agent]
+        if fleet == 1:
+            return SystemTopics()
+        return SystemTopics(f"/{agent}/state", f"/{agent}/theta", f"/{agent}/input")
 
 
 def _field(table: dict, name: str, kind, where: str, default):
@@ -85,25 +109,31 @@ def _field(table: dict, name: str, kind, where: str, default):
 
 
 def read_mapping(source: str | Path | dict | None) -> Mapping:
-    """The :class:`Mapping` of a TOML file (or of its parsed dict; ``None``: the defaults).
+    """The :class:`Mapping` of a TOML file (``.json``: the same tables in JSON), or of its
+    parsed dict (``None``: the defaults).
     Raises :class:`~tubempc.errors.ScenarioError` naming the field for anything wrong."""
     if source is None:
         return Mapping()
     if isinstance(source, dict):
         doc = source
     else:
+        import json
         import tomllib
 
         path = Path(source)
         try:
-            doc = tomllib.loads(path.read_text())
+            text = path.read_text()
+            doc = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
         except FileNotFoundError:
             raise ScenarioError(f"{path}: no such mapping file") from None
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # (TOML's and JSON's errors)
             raise ScenarioError(f"{path}: {e}") from None
-    unknown = set(doc) - {"ros2", "robots"}
+        if not isinstance(doc, dict):
+            raise ScenarioError(f"{path}: a mapping is a table")
+    unknown = set(doc) - {"ros2", "robots", "agents"}
     if unknown:
-        raise ScenarioError(f"mapping: unknown table(s) {sorted(unknown)} (ros2, robots)")
+        raise ScenarioError(f"mapping: unknown table(s) {sorted(unknown)} (ros2, robots, "
+                            "agents)")  # fmt: skip
     top = doc.get("ros2", {})
     if not isinstance(top, dict):
         raise ScenarioError("ros2: expected a table")
@@ -156,63 +186,87 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
                 except ValueError as e:
                     raise ScenarioError(f"{where}.{name_}: {e}") from None
         robots[str(name)] = topics
-    return Mapping(domain=domain, namespace=namespace, node=node, robots=robots)
-
-
-class _Slip:
-    """``at(k)``: the slip the robot measured last (what a ``done`` state reports)."""
-
-    def __init__(self, robot: Ros2Robot):
-        self._robot = robot
-
-    def at(self, k: int) -> np.ndarray:
-        return self._robot.slip_now()
+    agents = {}
+    table = doc.get("agents", {})
+    if not isinstance(table, dict):
+        raise ScenarioError("agents: expected a table of agents")
+    for name, t in table.items():
+        where = f"agents.{name}"
+        if not isinstance(t, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        bad = set(t) - {"state", "theta", "input"}
+        if bad:
+            raise ScenarioError(f"{where}: unknown field(s) {sorted(bad)} (state, theta, input)")
+        d = SystemTopics(f"/{name}/state", f"/{name}/theta", f"/{name}/input")
+        values = {f: _field(t, f, str, where, getattr(d, f)) for f in ("state", "theta", "input")}
+        for f, value in values.items():
+            try:
+                g.qualified(value)
+            except ValueError as e:
+                raise ScenarioError(f"{where}.{f}: {e}") from None
+        agents[str(name)] = SystemTopics(**values)
+    return Mapping(domain=domain, namespace=namespace, node=node, robots=robots, agents=agents)
 
 
 @dataclass
-class Ros2RobotStats:
-    """What the bridge took from one robot: ``odometry`` samples used, ``invalid`` ones
-    (bad CDR, a non-finite pose, no or a wrong attachment: ``last_error``), ``late`` answers
-    (lockstep: no odometry within the timeout after a command), ``seq_gaps`` (the robot's
-    attachment sequence skipped: samples lost), ``twists`` sent."""
+class Ros2PlantStats:
+    """What the bridge took from one agent: ``samples`` used per topic, ``invalid`` ones
+    (bad CDR, a non-finite value, no or a wrong attachment: ``last_error``), ``late`` answers
+    (lockstep: not every input within the timeout after a command), ``seq_gaps`` (the
+    publishers' attachment sequences skipped: samples lost), ``commands`` sent."""
 
-    odometry: int = 0
-    slips: int = 0
+    samples: dict = field(default_factory=dict)
     invalid: int = 0
     late: int = 0
     seq_gaps: int = 0
-    twists: int = 0
+    commands: int = 0
     last_error: str = ""
 
 
-class Ros2Robot:
-    """One robot on ROS 2 as a plant (module docstring). ``send(payload, attachment)``
-    publishes on its command topic; ``gid`` is that publisher's GID; ``b`` the track width."""
+class _Input:
+    """One input topic of a :class:`Ros2Plant`: its newest value and how many arrived sent
+    after the last command (the lockstep answer)."""
 
-    def __init__(self, topics: RobotTopics, b: float, send, gid: bytes, *,
-                 lockstep: bool = True, answer_timeout_s: float = 5.0):  # fmt: skip
-        self.topics = topics
-        self.b = float(b)
-        self._send = send
-        self._gid = bytes(gid)
+    __slots__ = ("topic", "ros_type", "parse", "value", "answers", "answered")
+
+    def __init__(self, topic: str, ros_type: str, parse, value=None):
+        self.topic, self.ros_type, self.parse = topic, ros_type, parse
+        self.value, self.answers, self.answered = value, 0, 0
+
+
+class Ros2Plant:
+    """An agent on ROS 2 as the plant of a run (module docstring): the inputs it subscribes
+    to (:attr:`subscriptions`, each parsed into a value; those given a default need not
+    come), the command it publishes (:attr:`command_topic` of :attr:`command_type`, built by
+    :meth:`_command`). :meth:`connect` gives it the publisher (``send(payload,
+    attachment)``) and its GID; :meth:`on_sample` takes a sample of input ``i`` (on a Zenoh
+    thread: never raises)."""
+
+    command_topic: str
+    command_type: str
+
+    def __init__(self, inputs: list[_Input], *, lockstep: bool = True,
+                 answer_timeout_s: float = 5.0):  # fmt: skip
+        self._inputs = inputs
         self.lockstep = bool(lockstep)
         self.answer_timeout_s = float(answer_timeout_s)
         self.k = 0
-        self.V_applied = np.zeros(2)
-        self.stats = Ros2RobotStats()
-        self.slip = _Slip(self)
+        self.stats = Ros2PlantStats(samples={i.topic: 0 for i in inputs})
         self._cond = threading.Condition()
-        self._pose: np.ndarray | None = None
-        self._answers = 0  # odometry sent after the last twist
-        self._answered = 0  # ... as counted when it was sent
-        self._slip_answers = 0  # the same for the slip (lockstep waits for both)
-        self._slip_answered = 0
-        self._sent_ns = 0
-        self._slip = np.asarray(topics.slip_default, float)
+        self._send = None
+        self._gid = bytes(16)
         self._seq_out = 0
         self._seq_in: dict[bytes, int] = {}
+        self._sent_ns = 0
 
-    # ------------------------------------------------------------------ the robot's samples
+    @property
+    def subscriptions(self) -> list[tuple[str, str]]:
+        """``(topic, ros_type)`` of each input, in :meth:`on_sample`'s numbering."""
+        return [(i.topic, i.ros_type) for i in self._inputs]
+
+    def connect(self, send, gid: bytes) -> None:
+        self._send, self._gid = send, bytes(gid)
+
     def _attachment(self, attachment: bytes | None) -> g.Attachment:
         a = g.Attachment.decode(attachment)
         last = self._seq_in.get(a.gid)
@@ -222,98 +276,163 @@ class Ros2Robot:
             self._seq_in[a.gid] = a.seq
         return a
 
-    def on_odometry(self, payload: bytes, attachment: bytes | None) -> None:
-        """An odometry sample (on a Zenoh thread): never raises."""
+    def on_sample(self, index: int, payload: bytes, attachment: bytes | None) -> None:
+        inp = self._inputs[index]
         try:
             with self._cond:
                 a = self._attachment(attachment)
-            pose = rm.pose_of_odometry(rm.decode(payload, rm.ODOMETRY))
+            value = inp.parse(rm.decode(payload, inp.ros_type))
         except Exception as e:  # noqa: BLE001 - counted; the bridge goes on
             with self._cond:
                 self.stats.invalid += 1
-                self.stats.last_error = f"{self.topics.odom}: {e}"[:300]
+                self.stats.last_error = f"{inp.topic}: {e}"[:300]
             return
         with self._cond:
-            self._pose = pose
-            if a.stamp_ns >= self._sent_ns:  # (lockstep: sent after the last twist)
-                self._answers += 1
-            self.stats.odometry += 1
+            inp.value = value
+            if a.stamp_ns >= self._sent_ns:  # (lockstep: sent after the last command)
+                inp.answers += 1
+            self.stats.samples[inp.topic] += 1
             self._cond.notify_all()
 
-    def on_slip(self, payload: bytes, attachment: bytes | None) -> None:
-        """A slip sample ``[i_R, i_L]`` (on a Zenoh thread): never raises."""
-        try:
-            with self._cond:
-                a = self._attachment(attachment)
-            slip = rm.values_of(rm.decode(payload, rm.FLOAT64_ARRAY), 2)
-            if not np.all((slip >= 0) & (slip < 1)):
-                raise MessageError("slips outside [0, 1)", "data")
-        except Exception as e:  # noqa: BLE001
-            with self._cond:
-                self.stats.invalid += 1
-                self.stats.last_error = f"{self.topics.slip}: {e}"[:300]
-            return
-        with self._cond:
-            self._slip = slip
-            if a.stamp_ns >= self._sent_ns:
-                self._slip_answers += 1
-            self.stats.slips += 1
-            self._cond.notify_all()
-
-    # ------------------------------------------------------------------ the plant's side
     def wait_first(self, timeout_s: float, stop=None) -> bool:
-        """Wait for the robot's first odometry; True once it came."""
+        """Wait for a first value of every input; True once they came."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._pose is None:
+            while any(i.value is None for i in self._inputs):
                 left = deadline - time.monotonic()
                 if left <= 0 or (stop is not None and stop.is_set()):
                     return False
                 self._cond.wait(min(left, 0.1))
             return True
 
-    def slip_now(self) -> np.ndarray:
-        with self._cond:
-            return self._slip.copy()
-
     @property
-    def pose(self) -> np.ndarray:
+    def first_missing(self) -> str:
+        """The first input with no value yet (for a message)."""
         with self._cond:
-            return np.zeros(3) if self._pose is None else self._pose.copy()
+            return next((i.topic for i in self._inputs if i.value is None), "")
 
-    def measure(self) -> tuple[np.ndarray, np.ndarray]:
-        """The pose of the newest odometry and the slip (lockstep: the odometry that
-        answered the last command, waited for)."""
+    def _values(self) -> list:
+        """The inputs' newest values (lockstep, after a command: the ones that answered it,
+        waited for)."""
         with self._cond:
             if self.lockstep and self.k > 0:
                 deadline = time.monotonic() + self.answer_timeout_s
-                while self._answers <= self._answered or (
-                    self.topics.slip and self._slip_answers <= self._slip_answered
-                ):
+                while any(i.answers <= i.answered for i in self._inputs):
                     left = deadline - time.monotonic()
                     if left <= 0:
                         self.stats.late += 1
                         break
                     self._cond.wait(left)
-            if self._pose is None:
-                raise MessageError(f"no odometry from {self.topics.odom} yet", "odom")
-            return self._pose.copy(), self._slip.copy()
+            missing = [i.topic for i in self._inputs if i.value is None]
+            if missing:
+                raise MessageError(f"no sample from {missing[0]} yet", "input")
+            return [np.array(i.value, copy=True) for i in self._inputs]
 
-    def apply(self, V) -> None:
-        """Send the set-points ``V = (V_R, V_L)`` as the robot's twist."""
-        V = np.asarray(V, float)
-        v, w = rm.twist_of_tracks(V, self.b)
+    def _command(self, u: np.ndarray, stamp_ns: int):
+        raise NotImplementedError
+
+    def send_command(self, u) -> None:
+        """Publish the input ``u`` as the agent's command; the step advances."""
+        u = np.asarray(u, float)
         stamp = time.time_ns()
-        if self.topics.cmd_type == rm.TWIST_STAMPED:
-            msg = rm.twist_stamped(v, w, stamp)
-        else:
-            msg = rm.twist(v, w)
+        msg = self._command(u, stamp)
         self._seq_out += 1
         attachment = g.Attachment(self._seq_out, stamp, self._gid).encode()
         with self._cond:
-            self._answered, self._sent_ns = self._answers, stamp
-            self._slip_answered = self._slip_answers
-        self._send(rm.encode(msg, self.topics.cmd_type), attachment)
-        self.stats.twists += 1
-        self.V_applied = V.copy()
+            self._sent_ns = stamp
+            for i in self._inputs:
+                i.answered = i.answers
+        self._send(rm.encode(msg, self.command_type), attachment)
+        self.stats.commands += 1
         self.k += 1
+
+
+class _Slip:
+    """``at(k)``: the slip the robot measured last (what a ``done`` state reports)."""
+
+    def __init__(self, robot: Ros2Robot):
+        self._robot = robot
+
+    def at(self, k: int) -> np.ndarray:
+        return self._robot.measure_now()[1]
+
+
+class Ros2Robot(Ros2Plant):
+    """A tracked robot on ROS 2: its odometry (and slip, from a topic or the mapping's
+    default) in, its twist out (``b`` the track width)."""
+
+    def __init__(self, topics: RobotTopics, b: float, *, lockstep: bool = True,
+                 answer_timeout_s: float = 5.0):  # fmt: skip
+        self.topics, self.b = topics, float(b)
+        inputs = [_Input(topics.odom, rm.ODOMETRY, rm.pose_of_odometry)]
+        if topics.slip:
+            inputs.append(_Input(topics.slip, rm.FLOAT64_ARRAY, _slips))
+        super().__init__(inputs, lockstep=lockstep, answer_timeout_s=answer_timeout_s)
+        self._default_slip = np.asarray(topics.slip_default, float)
+        self.command_topic, self.command_type = topics.cmd_vel, topics.cmd_type
+        self.V_applied = np.zeros(2)
+        self.slip = _Slip(self)
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(pose, slip)``: the newest odometry's pose and the slip (lockstep: those that
+        answered the last command, waited for)."""
+        values = self._values()
+        return values[0], (values[1] if len(values) > 1 else self._default_slip.copy())
+
+    def measure_now(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._cond:
+            pose = self._inputs[0].value
+            slip = self._inputs[1].value if len(self._inputs) > 1 else self._default_slip
+            return (np.zeros(3) if pose is None else np.array(pose),
+                    np.array(slip if slip is not None else self._default_slip))  # fmt: skip
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.measure_now()[0]
+
+    def _command(self, V: np.ndarray, stamp_ns: int):
+        v, w = rm.twist_of_tracks(V, self.b)
+        if self.command_type == rm.TWIST_STAMPED:
+            return rm.twist_stamped(v, w, stamp_ns)
+        return rm.twist(v, w)
+
+    def apply(self, V) -> None:
+        """Send the set-points ``V = (V_R, V_L)`` as the robot's twist."""
+        self.send_command(V)
+        self.V_applied = np.asarray(V, float).copy()
+
+
+def _slips(msg) -> np.ndarray:
+    slip = rm.values_of(msg, 2)
+    if not np.all((slip >= 0) & (slip < 1)):
+        raise MessageError("slips outside [0, 1)", "data")
+    return slip
+
+
+class Ros2System(Ros2Plant):
+    """An agent of any system on ROS 2: its state ``x`` and parameters ``θ`` in, its input
+    ``u`` out, each a ``Float64MultiArray`` (sizes checked against ``system``)."""
+
+    def __init__(self, topics: SystemTopics, system, *, lockstep: bool = True,
+                 answer_timeout_s: float = 5.0):  # fmt: skip
+        self.topics, self.system = topics, system
+        n, p = system.n, system.p
+        inputs = [_Input(topics.state, rm.FLOAT64_ARRAY, lambda msg: rm.values_of(msg, n)),
+                  _Input(topics.theta, rm.FLOAT64_ARRAY, lambda msg: rm.values_of(msg, p))]
+        super().__init__(inputs, lockstep=lockstep, answer_timeout_s=answer_timeout_s)
+        self.command_topic, self.command_type = topics.input, rm.FLOAT64_ARRAY
+        self.u_applied = np.empty(0)
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        x, theta = self._values()
+        return x, theta
+
+    def safe_input(self, ref_k: int | None = None) -> np.ndarray:
+        return np.asarray(self.system.reference(self.k if ref_k is None else ref_k)[1], float)
+
+    def _command(self, u: np.ndarray, stamp_ns: int):
+        return rm.vector(u)
+
+    def apply(self, u) -> None:
+        self.send_command(u)
+        self.u_applied = np.asarray(u, float).copy()

@@ -1,10 +1,11 @@
-"""A simulated robot behind ROS 2 topics, as a robot's driver would be: what ``tubempc
+"""A simulated agent behind ROS 2 topics, as a robot's driver would be: what ``tubempc
 ros2-robot`` (and so ``tubempc demo --ros2``) runs in place of a real ROS 2 robot.
 
-:class:`SimulatedRobot` holds one agent's simulator (the kind's, :meth:`RunSpec.make_plant`)
+A :class:`SimulatedAgent` holds one agent's simulator (the kind's, :meth:`RunSpec.make_plant`)
 and speaks the rmw_zenoh wire of :mod:`tubempc.ros2.graph`: it publishes its measurement of
-the step — the slip (``std_msgs/msg/Float64MultiArray`` ``[i_R, i_L]``) then the odometry
-(``nav_msgs/msg/Odometry``) — and steps once per twist it receives on its command topic,
+the step — :class:`SimulatedRobot`: the slip (``std_msgs/msg/Float64MultiArray``
+``[i_R, i_L]``) then the odometry (``nav_msgs/msg/Odometry``); :class:`SimulatedSystem`: the
+parameters then the state — and steps once per command it receives on its command topic,
 then publishes the next step's measurement: the lockstep of a simulator. Each measurement is
 drawn once per step (the simulator's noise stream does not depend on how often it is sent),
 so a run through the bridge sees what the in-process run sees. Pure: the service sends what
@@ -22,7 +23,7 @@ from . import graph as g
 from . import messages as rm
 from .plant import RobotTopics
 
-__all__ = ["SimulatedRobot", "Outgoing"]
+__all__ = ["SimulatedAgent", "SimulatedRobot", "SimulatedSystem", "Outgoing"]
 
 
 @dataclass(frozen=True)
@@ -34,22 +35,22 @@ class Outgoing:
     attachment: bytes
 
 
-class SimulatedRobot:
-    """One simulated robot on ROS 2 (module docstring): ``plant`` the kind's simulator, ``b``
-    its track width, its entities declared on ``node`` for ``topics``."""
+class SimulatedAgent:
+    """One simulated agent on ROS 2 (module docstring): ``plant`` the kind's simulator; its
+    measurement published on :attr:`outputs` (entities of ``node``, in the order they are
+    sent: the step's answer is complete with the last), its command taken on :attr:`cmd`.
+    A kind's agent says how a measurement becomes payloads (:meth:`_payloads`) and a command
+    an input (:meth:`_input`)."""
 
-    def __init__(self, plant, b: float, node: g.Node, topics: RobotTopics):
-        if not topics.slip:
-            raise ScenarioError("a simulated robot publishes its slip: the mapping needs a "
-                                "slip topic for it", field="slip")  # fmt: skip
-        self.plant, self.b, self.topics = plant, float(b), topics
-        self.odom = node.entity("MP", topics.odom, rm.ODOMETRY, rm.type_hash(rm.ODOMETRY))
-        self.slip = node.entity("MP", topics.slip, rm.FLOAT64_ARRAY,
-                                rm.type_hash(rm.FLOAT64_ARRAY))  # fmt: skip
-        self.cmd = node.entity("MS", topics.cmd_vel, topics.cmd_type,
-                               rm.type_hash(topics.cmd_type))  # fmt: skip
-        self._seq = {self.odom.key: 0, self.slip.key: 0}
-        self._measured: tuple[bytes, bytes] | None = None
+    def __init__(self, plant, node: g.Node, outputs: list[tuple[str, str]],
+                 command: tuple[str, str]):  # fmt: skip
+        self.plant = plant
+        self.outputs = [node.entity("MP", t, typ, rm.type_hash(typ)) for t, typ in outputs]
+        topic, typ = command
+        self.cmd_type = typ
+        self.cmd = node.entity("MS", topic, typ, rm.type_hash(typ))
+        self._seq = {e.key: 0 for e in self.outputs}
+        self._measured: list[bytes] | None = None
         self._last_in: dict[bytes, int] = {}
         self.twists = 0
         self.invalid = 0
@@ -57,7 +58,12 @@ class SimulatedRobot:
 
     @property
     def entities(self) -> list[g.Entity]:
-        return [self.odom, self.slip, self.cmd]
+        return [*self.outputs, self.cmd]
+
+    @property
+    def watch_topic(self) -> str:
+        """The topic whose subscribers get this agent's first measurement."""
+        return self.outputs[-1].topic
 
     @property
     def done(self) -> bool:
@@ -67,38 +73,77 @@ class SimulatedRobot:
         self._seq[entity.key] += 1
         return g.Attachment(self._seq[entity.key], stamp_ns, entity.gid).encode()
 
-    def _measure(self, stamp_ns: int) -> tuple[bytes, bytes]:
-        pose, slip = self.plant.measure()
-        odom = rm.encode(rm.odometry(pose, stamp_ns), rm.ODOMETRY)
-        return rm.encode(rm.vector(np.clip(slip, 0.0, 0.999)), rm.FLOAT64_ARRAY), odom
+    def _payloads(self, stamp_ns: int) -> list[bytes]:
+        raise NotImplementedError
+
+    def _input(self, msg) -> np.ndarray:
+        raise NotImplementedError
 
     def measurement(self, stamp_ns: int) -> list[Outgoing]:
         """The step's measurement to publish (drawn at the first call of a step, the same
-        values when sent again): the slip, then the odometry."""
+        values when sent again)."""
         if self._measured is None:
-            self._measured = self._measure(stamp_ns)
-        slip, odom = self._measured
-        return [Outgoing(self.slip.key, slip, self._attach(self.slip, stamp_ns)),
-                Outgoing(self.odom.key, odom, self._attach(self.odom, stamp_ns))]  # fmt: skip
+            self._measured = self._payloads(stamp_ns)
+        return [Outgoing(e.key, p, self._attach(e, stamp_ns))
+                for e, p in zip(self.outputs, self._measured)]  # fmt: skip
 
     def on_twist(self, payload: bytes, attachment: bytes | None, stamp_ns: int) -> list[Outgoing]:
-        """A twist received: step the simulator with its set-points and return the next
-        step's measurement. A bad sample (no attachment, not CDR of the command type, not
-        finite) is counted and changes nothing (``[]``)."""
+        """A command received: step the simulator with it and return the next step's
+        measurement. A bad sample (no attachment, not CDR of the command type, not finite,
+        a sequence again) is counted and changes nothing (``[]``)."""
         if self.done:
             return []
         try:
             a = g.Attachment.decode(attachment)
-            msg = rm.decode(payload, self.topics.cmd_type)
-            V = rm.tracks_of_twist(msg, self.b)
+            u = self._input(rm.decode(payload, self.cmd_type))
             if self._last_in.get(a.gid, 0) >= a.seq:
                 raise MessageError(f"sequence {a.seq} again (or behind)", "attachment")
         except MessageError as e:
             self.invalid += 1
-            self.last_error = f"{self.topics.cmd_vel}: {e}"[:300]
+            self.last_error = f"{self.cmd.topic}: {e}"[:300]
             return []
         self._last_in[a.gid] = a.seq
-        self.plant.apply(V)
+        self.plant.apply(u)
         self.twists += 1
         self._measured = None
         return self.measurement(stamp_ns)
+
+
+class SimulatedRobot(SimulatedAgent):
+    """The tracked robot's simulator (``b`` its track width): its slip then its odometry out,
+    its twist in."""
+
+    def __init__(self, plant, b: float, node: g.Node, topics: RobotTopics):
+        if not topics.slip:
+            raise ScenarioError("a simulated robot publishes its slip: the mapping needs a "
+                                "slip topic for it", field="slip")  # fmt: skip
+        self.b, self.topics = float(b), topics
+        super().__init__(plant, node, [(topics.slip, rm.FLOAT64_ARRAY), (topics.odom, rm.ODOMETRY)],
+                         (topics.cmd_vel, topics.cmd_type))  # fmt: skip
+
+    def _payloads(self, stamp_ns: int) -> list[bytes]:
+        pose, slip = self.plant.measure()  # once per step: the simulation's noise stream
+        return [rm.encode(rm.vector(np.clip(slip, 0.0, 0.999)), rm.FLOAT64_ARRAY),
+                rm.encode(rm.odometry(pose, stamp_ns), rm.ODOMETRY)]  # fmt: skip
+
+    def _input(self, msg) -> np.ndarray:
+        return rm.tracks_of_twist(msg, self.b)
+
+
+class SimulatedSystem(SimulatedAgent):
+    """A system's simulator: its parameters then its state out, its input in
+    (``Float64MultiArray`` each)."""
+
+    def __init__(self, plant, node: g.Node, topics):
+        self.topics = topics
+        super().__init__(plant, node, [(topics.theta, rm.FLOAT64_ARRAY),
+                                       (topics.state, rm.FLOAT64_ARRAY)],
+                         (topics.input, rm.FLOAT64_ARRAY))  # fmt: skip
+
+    def _payloads(self, stamp_ns: int) -> list[bytes]:
+        x, theta = self.plant.measure()
+        return [rm.encode(rm.vector(theta), rm.FLOAT64_ARRAY),
+                rm.encode(rm.vector(x), rm.FLOAT64_ARRAY)]  # fmt: skip
+
+    def _input(self, msg) -> np.ndarray:
+        return rm.values_of(msg, self.plant.system.m)

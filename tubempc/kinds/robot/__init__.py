@@ -136,30 +136,40 @@ class RobotSpec(RunSpec):
 
         return foxglove_layout(agents[0] if agents else "r0")
 
-    def ros2_robot(self, index: int, node, topics):
+    def make_plant(self, index: int = 0) -> Plant:
+        return Plant(self.scenario, robot_index=index)
+
+    def ros2_plant(self, mapping, agent: str, fleet: int, *, lockstep: bool = True,
+                   answer_timeout_s: float = 5.0):  # fmt: skip
+        """A tracked robot on ROS 2: odometry in, its twist out (the scenario's track
+        width converts the set-points), :class:`tubempc.ros2.plant.Ros2Robot`."""
+        from ...ros2.plant import Ros2Robot
+
+        return Ros2Robot(mapping.topics(agent, fleet), self.scenario.robot.b,
+                         lockstep=lockstep, answer_timeout_s=answer_timeout_s)  # fmt: skip
+
+    def ros2_robot(self, index: int, node, mapping, agent: str, fleet: int):
         """The simulator of robot ``index`` behind ROS 2 topics (odometry and slip out, its
         twist in): :class:`tubempc.ros2.robot.SimulatedRobot`."""
         from ...ros2.robot import SimulatedRobot
 
-        return SimulatedRobot(self.make_plant(index), self.scenario.robot.b, node, topics)
+        return SimulatedRobot(self.make_plant(index), self.scenario.robot.b, node,
+                              mapping.topics(agent, fleet))  # fmt: skip
+
+    def ros2_demo_mapping(self, agents: list[str]) -> dict:
+        """Each robot's odometry, slip and command topics (``/odom``, ``/slip``, ``/cmd_vel``
+        for one robot; under ``/<robot>/`` for a fleet): a simulated robot publishes its slip."""
+        def ns(r: str) -> str:
+            return "" if len(agents) == 1 else f"/{r}"
+
+        return {"robots": {r: {"odom": f"{ns(r)}/odom", "cmd_vel": f"{ns(r)}/cmd_vel",
+                               "slip": f"{ns(r)}/slip"} for r in agents}}  # fmt: skip
 
     def ros2_records(self, run) -> list:
         """The run as ROS 2 messages (:mod:`tubempc.kinds.robot.ros2`)."""
         from .ros2 import records
 
         return records(self, run)
-
-    def make_plant(self, index: int = 0) -> Plant:
-        return Plant(self.scenario, robot_index=index)
-
-    def ros2_plant(self, topics, send, gid: bytes, *, lockstep: bool = True,
-                   answer_timeout_s: float = 5.0):  # fmt: skip
-        """A tracked robot on ROS 2: odometry in, its twist out (the scenario's track
-        width converts the set-points), :class:`tubempc.ros2.plant.Ros2Robot`."""
-        from ...ros2.plant import Ros2Robot
-
-        return Ros2Robot(topics, self.scenario.robot.b, send, gid, lockstep=lockstep,
-                         answer_timeout_s=answer_timeout_s)  # fmt: skip
 
     def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k) -> m.State:
         """The state the plant publishes (measured now; a ``done`` state: the last pose)."""

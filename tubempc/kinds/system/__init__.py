@@ -27,6 +27,7 @@ class SystemSpec(RunSpec):
     noun = "system"
     agent_prefix = "a"
     controllers = SYSTEM_CONTROLLERS
+    ros2 = True
     state_type = m.SystemState
     command_type = m.SystemCommand
 
@@ -121,6 +122,22 @@ class SystemSpec(RunSpec):
         from .ros2 import records
 
         return records(self, run)
+
+    def ros2_plant(self, mapping, agent: str, fleet: int, *, lockstep: bool = True,
+                   answer_timeout_s: float = 5.0):  # fmt: skip
+        """An agent of the system on ROS 2: its state and parameters in, its input out
+        (``Float64MultiArray``), :class:`tubempc.ros2.plant.Ros2System`."""
+        from ...ros2.plant import Ros2System
+
+        return Ros2System(mapping.system_topics(agent, fleet), self.system,
+                          lockstep=lockstep, answer_timeout_s=answer_timeout_s)  # fmt: skip
+
+    def ros2_robot(self, index: int, node, mapping, agent: str, fleet: int):
+        """Agent ``index``'s simulator behind ROS 2 topics (state and parameters out, its
+        input in): :class:`tubempc.ros2.robot.SimulatedSystem`."""
+        from ...ros2.robot import SimulatedSystem
+
+        return SimulatedSystem(self.make_plant(index), node, mapping.system_topics(agent, fleet))
 
     def make_plant(self, index: int = 0) -> SystemPlant:
         return SystemPlant(self.system, seed=self.seed, index=index)
