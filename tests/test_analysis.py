@@ -422,3 +422,34 @@ def test_a_restarted_publisher_is_a_successor_not_a_second_one():
     assert publisher_streams(duplicated) == 1
     assert publisher_streams(interleaved) == 2
     assert publisher_streams([]) == 0
+
+
+def test_made_up_agent_ids_are_no_agents_of_the_run(tmp_path):
+    """Trust, second round, finding 4: 50 000 made-up robot ids gave "48 920 robots", 1.2 GB
+    and a 43 MB demo.json. The run's agents are the ones its plant announced; any other id is
+    counted (ids, messages, the first few named) and never analysed."""
+    import numpy as np
+
+    from tubempc.scenario import load_scenario
+    from tubempc.wire.recording import RecordingWriter
+
+    path = tmp_path / "run.mcap"
+    sc, t0, run = load_scenario("smoke"), 1_700_000_000_000_000_000, "a" * 16
+    with RecordingWriter(path) as w:
+        w.write("tubempc/run/info", m.encode(m.RunInfo(seq=0, stamp_ns=t0, scenario=sc.to_dict(),
+                robots=("r0",), clock="lockstep", run=run)), t0)  # fmt: skip
+        for k in range(3):
+            st = m.State(robot="r0", seq=k, stamp_ns=t0 + k, k=k, t=0.35 * k, pose=np.zeros(3),
+                         slip_measured=np.zeros(2), V_applied=np.zeros(2), status="ok", run=run)
+            w.write("tubempc/r0/state", m.encode(st), t0 + 10 * k, sequence=k)
+        for i in range(300):
+            st = m.State(robot=f"x{i}", seq=0, stamp_ns=t0, k=0, t=0.0, pose=np.ones(3),
+                         slip_measured=np.zeros(2), V_applied=np.zeros(2), status="ok", run=run)
+            w.write(f"tubempc/x{i}/state", m.encode(st), t0 + 100 + i, sequence=i)
+    rec = load(path)
+    assert set(rec.robots) == {"r0"} and len(rec.robots["r0"].states) == 3
+    summary = rec.summary()
+    foreign = summary["integrity"]["foreign_agents"]
+    assert (foreign["ids"], foreign["messages"]) == (300, 300)
+    assert foreign["first"][:3] == ["x0", "x1", "x2"] and len(foreign["first"]) == 20
+    assert list(summary["per_robot"]) == ["r0"]

@@ -411,6 +411,9 @@ class RunLog:
     paths: list = field(default_factory=list)
     run_infos: list = field(default_factory=list)
     publishers: dict = field(default_factory=dict)
+    foreign_agents: dict = field(default_factory=dict)
+    """Ids that messages named but the run's announcement does not (id → messages): no agent
+    of the run, reported in :meth:`summary`'s ``integrity``, never analysed."""
 
     @property
     def described(self) -> bool:
@@ -750,6 +753,11 @@ class RunLog:
                 "run_info_conflicts": len(self.run_info_conflicts()),
                 "multiple_publishers": self.multiple_publishers(),
                 "commands_not_applied": sum(len(r.not_applied()) for r in self.robots.values()),
+                "foreign_agents": {
+                    "ids": len(self.foreign_agents),
+                    "messages": sum(self.foreign_agents.values()),
+                    "first": sorted(self.foreign_agents, key=keys.robot_order)[:20],
+                },
             },
         }
 
@@ -821,6 +829,14 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
                         pass
         reports.append(it.report)
     run_info = _verified_run_info(run_infos, robots)
+    foreign_agents: dict[str, int] = {}
+    if run_info is not None and run_info.robots:
+        # the run's agents are those its plant announced; messages under any other id are
+        # no agent of the run (a made-up id, another run's plant): counted, never analysed
+        announced = set(run_info.robots)
+        for name in [n for n in robots if n not in announced]:
+            r = robots.pop(name)
+            foreign_agents[name] = len(r.states) + len(r.commands) + len(r.diags)
     for r in robots.values():
         r.run = run_info.run if run_info is not None else ""
     spec = None
@@ -844,6 +860,7 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         paths=[str(p) for p in paths],
         run_infos=run_infos,
         publishers={t: publisher_streams(v) for t, v in streams.items()},
+        foreign_agents=foreign_agents,
     )
 
 

@@ -135,6 +135,17 @@ class RunSpec:
     def make_plant(self, index: int = 0):
         raise NotImplementedError
 
+    def foxglove_plots(self):
+        """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →
+        ``[(topic, schema, JSON object)]``, ``schema_bytes(schema)`` and ``topics(agent)`` →
+        ``{topic: schema}``, the channels of one agent), or None (the
+        default: the robot draws its scene, :mod:`tubempc.analysis.scene`)."""
+        return None
+
+    def foxglove_layout(self, agents: list[str]) -> dict | None:
+        """A Foxglove layout for the run's ``agents``, or None (the default)."""
+        return None
+
     def ros2_plant(self, mapping, agent: str, fleet: int, *, lockstep: bool = True,
                    answer_timeout_s: float = 5.0):  # fmt: skip
         """The plant of ``agent`` (of a run of ``fleet`` agents) when it is on ROS 2: a
