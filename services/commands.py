@@ -118,18 +118,7 @@ def cmd_design(args) -> int:
 def cmd_plant(args) -> int:
     from . import plant
 
-    stats = plant.main(
-        config_from_args(args),
-        run_spec(args),
-        robots=args.robots,
-        clock=args.clock,
-        speed=args.speed,
-        step_timeout_s=args.step_timeout,
-        watchdog_periods=args.watchdog,
-        require=tuple(x for x in args.require.split(",") if x),
-        wait_peers_s=args.wait_peers,
-        max_steps=args.max_steps,
-    )
+    stats = plant.main(config_from_args(args), run_spec(args), **_plant_loop_options(args))
     print(json.dumps(stats.__dict__))
     return 0
 
@@ -146,16 +135,9 @@ def cmd_ros2_bridge(args) -> int:
         run_spec(args),
         ros_conf=ros_conf,
         mapping=args.mapping,
-        robots=args.robots,
-        clock=args.clock,
         wait_robot_s=args.wait_robot,
         answer_timeout_s=args.answer_timeout,
-        speed=args.speed,
-        step_timeout_s=args.step_timeout,
-        watchdog_periods=args.watchdog,
-        require=tuple(x for x in args.require.split(",") if x),
-        wait_peers_s=args.wait_peers,
-        max_steps=args.max_steps,
+        **_plant_loop_options(args),
     )
     print(json.dumps(result))
     return 0
@@ -275,28 +257,43 @@ def _add_design(sub) -> None:
     p.set_defaults(func=cmd_design)
 
 
+def _plant_loop_args(p, *, clock: str) -> None:
+    """The options of the plant's loop (`plant`, and `ros2-bridge`, which runs that loop)."""
+    p.add_argument("--robots", "--agents", type=int, default=1,
+                   help="number of robots r0..r{M-1} (--system: agents a0..a{M-1})")  # fmt: skip
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=clock,
+                   help="lockstep: each step waits for its commands; realtime: a tick every "
+                   "period (default: %(default)s)")  # fmt: skip
+    p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
+    p.add_argument("--step-timeout", type=float, default=5.0,
+                   help="lockstep: seconds to wait for a command before the safe stop")
+    p.add_argument("--watchdog", type=int, default=3,
+                   help="realtime: missed periods before the safe stop")
+    p.add_argument("--require", default="controller",
+                   help="comma-separated services to wait for before step 0")
+    p.add_argument("--wait-peers", type=float, default=60.0, help="seconds to wait for them")
+    p.add_argument("--max-steps", type=int, help="stop after this many steps")
+
+
+def _plant_loop_options(args) -> dict:
+    """The keyword arguments of :func:`services.plant.main` of :func:`_plant_loop_args`."""
+    return {
+        "robots": args.robots,
+        "clock": args.clock,
+        "speed": args.speed,
+        "step_timeout_s": args.step_timeout,
+        "watchdog_periods": args.watchdog,
+        "require": tuple(x for x in args.require.split(",") if x),
+        "wait_peers_s": args.wait_peers,
+        "max_steps": args.max_steps,
+    }
+
+
 def _add_plant(sub) -> None:
     """`tubempc plant`."""
     p = sub.add_parser("plant", help="service: the simulator(s) of the robot or of a system")
     _scenario_args(p)
-    p.add_argument("--robots", "--agents", type=int, default=1,
-                   help="number of robots r0..r{M-1} (--system: agents a0..a{M-1})")  # fmt: skip
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
-    p.add_argument(
-        "--step-timeout",
-        type=float,
-        default=5.0,
-        help="lockstep: seconds to wait for a command before the safe stop",
-    )
-    p.add_argument(
-        "--watchdog", type=int, default=3, help="realtime: missed periods before the safe stop"
-    )
-    p.add_argument(
-        "--require", default="controller", help="comma-separated services to wait for before step 0"
-    )
-    p.add_argument("--wait-peers", type=float, default=60.0, help="seconds to wait for them")
-    p.add_argument("--max-steps", type=int, help="stop after this many steps")
+    _plant_loop_args(p, clock="lockstep")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_plant)
 
@@ -321,25 +318,14 @@ def _add_ros2_bridge(sub) -> None:
     p.add_argument("--ros-config", metavar="FILE",
                    help="a Zenoh configuration for the robot's side instead (its TLS or "
                    "credentials; mode client)")  # fmt: skip
-    p.add_argument("--robots", type=int, default=1, help="number of robots r0..r{M-1}")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime",
-                   help="realtime for a real robot; lockstep for a simulator that answers "
-                   "each command with its odometry of the next step (default: %(default)s)")
+    _plant_loop_args(p, clock="realtime")  # (lockstep: a simulator that answers each command
+    # with its odometry of the next step)
     p.add_argument("--wait-robot", type=_argument(_duration), default=30.0, metavar="SECONDS",
                    help="wait this long for the robot's subscriber and first odometry "
                    "(default: %(default)s)")  # fmt: skip
     p.add_argument("--answer-timeout", type=_argument(_duration), default=5.0,
                    metavar="SECONDS", help="lockstep: wait this long for the odometry that "
                    "answers a command (default: %(default)s)")  # fmt: skip
-    p.add_argument("--speed", type=float, default=1.0, help="realtime: speed-up factor")
-    p.add_argument("--step-timeout", type=float, default=5.0,
-                   help="lockstep: seconds to wait for a command before the safe stop")
-    p.add_argument("--watchdog", type=int, default=3,
-                   help="realtime: missed periods before the safe stop")
-    p.add_argument("--require", default="controller",
-                   help="comma-separated services to wait for before step 0")
-    p.add_argument("--wait-peers", type=float, default=60.0, help="seconds to wait for them")
-    p.add_argument("--max-steps", type=int, help="stop after this many steps")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_ros2_bridge)
 

@@ -93,27 +93,31 @@ def _decoded(got: dict, topic: str) -> list:
     return [decode(ch["schemaName"], fds, p) for _t, p in got["messages"].get(topic, [])]
 
 
-@pytest.mark.network
-def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_path):
+def _watched_demo(out, run_args: list[str], until_done: str) -> tuple[dict, dict]:
+    """Run `tubempc demo` (``run_args``) with its live viewer while a client watches it:
+    ``(what the client got, the demo's result)``."""
     port = free_port()
-    out = tmp_path / "demo"
     demo = subprocess.Popen(
-        service_argv("demo", "--scenario", "smoke", "--out", str(out), "--no-report",
-                     "--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", "60", "--json",
-                     "--timeout", "240"),  # fmt: skip
+        service_argv("demo", *run_args, "--out", str(out), "--no-report", "--foxglove",
+                     f"127.0.0.1:{port}", "--foxglove-wait", "60", "--json", "--timeout", "240"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-    )
+    )  # fmt: skip
     try:
-        got = asyncio.run(_watch(port, until_done="tubempc/r0/state", timeout_s=180))
+        got = asyncio.run(_watch(port, until_done=until_done, timeout_s=180))
         stdout, stderr = demo.communicate(timeout=240)
     finally:
         if demo.poll() is None:
             demo.kill()
             demo.wait(10)
     assert demo.returncode == 0, stderr[-3000:]
-    result = json.loads(stdout)
+    return got, json.loads(stdout)
+
+
+@pytest.mark.network
+def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_path):
+    got, result = _watched_demo(tmp_path / "demo", ["--scenario", "smoke"], "tubempc/r0/state")
     assert got["subprotocol"] == SUBPROTOCOL and got["server_info"]["name"] == "tubempc"
     advertised = {c["topic"]: c["schemaName"] for c in got["channels"].values()}
     for topic, schema in {"/tf": "foxglove.FrameTransforms",
@@ -167,25 +171,8 @@ def test_a_foxglove_client_watches_a_systems_demo_with_its_own_names_and_layout(
 
     from tubempc.analysis.layout import placed_panels, plot_paths
 
-    port = free_port()
     out = tmp_path / "demo"
-    demo = subprocess.Popen(
-        service_argv("demo", "--system", "vehicle", "--steps", "12", "--out", str(out),
-                     "--no-report", "--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", "60",
-                     "--json", "--timeout", "240"),  # fmt: skip
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        got = asyncio.run(_watch(port, until_done="tubempc/a0/state", timeout_s=180))
-        stdout, stderr = demo.communicate(timeout=240)
-    finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait(10)
-    assert demo.returncode == 0, stderr[-3000:]
-    result = json.loads(stdout)
+    got, result = _watched_demo(out, ["--system", "vehicle", "--steps", "12"], "tubempc/a0/state")
     advertised = {c["topic"]: c for c in got["channels"].values()}
     schemas = {t: c["schemaName"] for t, c in advertised.items()}
     for topic, schema in {"/foxglove/a0/states": "tubempc.foxglove.SystemStates",

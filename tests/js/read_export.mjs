@@ -2,25 +2,11 @@
 // object, what a Foxglove user would get from it: its schemas and channels, and the content of
 // the well-known messages, decoded with the protobuf descriptors the file carries.
 // Usage: node read_export.mjs FILE.mcap
-import { open } from "node:fs/promises";
+import { protobufFromBinaryDescriptor } from "@mcap/support";
 
-import { McapIndexedReader } from "@mcap/core";
-import { loadDecompressHandlers, protobufFromBinaryDescriptor } from "@mcap/support";
+import { openMcap } from "./open_mcap.mjs";
 
-const path = process.argv[2];
-const handle = await open(path, "r");
-const readable = {
-  size: async () => BigInt((await handle.stat()).size),
-  read: async (offset, length) => {
-    const buffer = new Uint8Array(Number(length));
-    await handle.read(buffer, 0, Number(length), Number(offset));
-    return buffer;
-  },
-};
-const reader = await McapIndexedReader.Initialize({
-  readable,
-  decompressHandlers: await loadDecompressHandlers(),
-});
+const { reader, close } = await openMcap(process.argv[2]);
 
 const schemas = [...reader.schemasById.values()].map((s) => ({ name: s.name, encoding: s.encoding }));
 const types = new Map();
@@ -76,5 +62,5 @@ for await (const msg of reader.readMessages()) {
     logs.push({ name: obj.name, level: obj.level, message: obj.message.slice(0, 80) });
   }
 }
-await handle.close();
+await close();
 console.log(JSON.stringify({ schemas, channels, decoded, entities, transforms, logs }));

@@ -3,27 +3,12 @@
 // Prints, as one JSON object, the header's profile, each channel's schema and encodings, and
 // every message decoded (numbers as numbers, 64-bit integers as strings).
 // Usage: node read_ros2_bag.mjs FILE.mcap
-import { open } from "node:fs/promises";
-
-import { McapIndexedReader } from "@mcap/core";
 import { parse } from "@foxglove/rosmsg";
 import { MessageReader } from "@foxglove/rosmsg2-serialization";
-import { loadDecompressHandlers } from "@mcap/support";
 
-const path = process.argv[2];
-const handle = await open(path, "r");
-const readable = {
-  size: async () => BigInt((await handle.stat()).size),
-  read: async (offset, length) => {
-    const buffer = new Uint8Array(Number(length));
-    await handle.read(buffer, 0, Number(length), Number(offset));
-    return buffer;
-  },
-};
-const reader = await McapIndexedReader.Initialize({
-  readable,
-  decompressHandlers: await loadDecompressHandlers(),
-});
+import { openMcap } from "./open_mcap.mjs";
+
+const { reader, close } = await openMcap(process.argv[2]);
 const readers = new Map();
 const channels = {};
 for (const ch of reader.channelsById.values()) {
@@ -42,7 +27,7 @@ for await (const msg of reader.readMessages()) {
   const value = readers.get(msg.channelId).readMessage(msg.data);
   (messages[ch.topic] ??= []).push(value);
 }
-await handle.close();
+await close();
 const replacer = (_k, v) =>
   typeof v === "bigint" ? v.toString() : ArrayBuffer.isView(v) ? Array.from(v) : v;
 console.log(JSON.stringify({ profile: reader.header.profile, channels, messages }, replacer));
