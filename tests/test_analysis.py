@@ -453,3 +453,21 @@ def test_made_up_agent_ids_are_no_agents_of_the_run(tmp_path):
     assert (foreign["ids"], foreign["messages"]) == (300, 300)
     assert foreign["first"][:3] == ["x0", "x1", "x2"] and len(foreign["first"]) == 20
     assert list(summary["per_robot"]) == ["r0"]
+
+
+def test_the_plant_s_closing_statistics_are_read_as_json_and_as_older_literals():
+    """The plant writes its closing statistics as JSON (`true`, `null` included); an older
+    plant wrote a Python literal. Both are read; anything else is no statistics."""
+    from tubempc.analysis.load import RunLog
+
+    rec = RunLog(path="x", report=None, spec=None, run_info=None, robots={}, events=[],
+                 controller="", horizon=0, counts={})  # fmt: skip
+
+    def finished(text):
+        rec.events = [m.Event(seq=0, stamp_ns=1, service="plant", kind="finished", text=text)]
+        return rec.plant_stats()
+
+    assert finished('{"steps": 3, "ok": true, "why": null}') == {"steps": 3, "ok": True,
+                                                                  "why": None}  # fmt: skip
+    assert finished("{'steps': 3, 'safe_stops': 0}") == {"steps": 3, "safe_stops": 0}
+    assert finished("steps: 3") is None and finished("[1, 2]") is None

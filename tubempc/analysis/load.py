@@ -640,9 +640,12 @@ class RunLog:
         for e in reversed(self.events):
             if e.service.startswith("plant") and e.kind == "finished":
                 try:
-                    value = ast.literal_eval(e.text)
-                except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-                    return None
+                    value = json.loads(e.text)  # (the plant writes JSON)
+                except ValueError:
+                    try:  # (a Python literal: what older plants wrote)
+                        value = ast.literal_eval(e.text)
+                    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+                        return None
                 return value if isinstance(value, dict) else None
         return None
 
