@@ -471,3 +471,33 @@ def test_the_plant_s_closing_statistics_are_read_as_json_and_as_older_literals()
                                                                   "why": None}  # fmt: skip
     assert finished("{'steps': 3, 'safe_stops': 0}") == {"steps": 3, "safe_stops": 0}
     assert finished("steps: 3") is None and finished("[1, 2]") is None
+
+
+def test_states_beyond_the_run_or_of_another_run_are_no_steps(tmp_path):
+    """Trust, second round, finding 4: `k = 10⁹` and `2³¹−1` appeared as unanswered steps,
+    and a second stream's states were analysed. The steps of a run are its plant's states
+    (its nonce) within the controller's own bound on `k`."""
+    import numpy as np
+
+    from tubempc.scenario import load_scenario
+    from tubempc.wire.recording import RecordingWriter
+
+    path = tmp_path / "run.mcap"
+    sc, t0, run = load_scenario("smoke"), 1_700_000_000_000_000_000, "a" * 16
+
+    def state(k, seq, nonce, pose=0.0):
+        return m.State(robot="r0", seq=seq, stamp_ns=t0 + seq, k=k, t=0.35 * min(k, 100),
+                       pose=np.full(3, pose), slip_measured=np.zeros(2), V_applied=np.zeros(2),
+                       status="ok", run=nonce)  # fmt: skip
+
+    with RecordingWriter(path) as w:
+        w.write("tubempc/run/info", m.encode(m.RunInfo(seq=0, stamp_ns=t0, scenario=sc.to_dict(),
+                robots=("r0",), clock="lockstep", run=run)), t0)  # fmt: skip
+        for i, (k, nonce, pose) in enumerate([(0, run, 0.0), (1, run, 0.0), (10**9, run, 9.0),
+                                              (2**31 - 1, run, 9.0), (5, "f" * 16, 9.0)]):
+            w.write("tubempc/r0/state", m.encode(state(k, i, nonce, pose)), t0 + 10 * i,
+                    sequence=i)  # fmt: skip
+    r0 = load(path).robots["r0"]
+    assert sorted(r0.run_states()) == [0, 1]
+    assert r0.unanswered_steps() == [0, 1]  # (no command was recorded for either)
+    assert list(r0.state_k) == [0, 1]

@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import kinds
 from ..errors import RecordingError, TubeMPCError
+from ..loop.progress import EXTRA_STEPS_FACTOR
 from ..loop.spec import RunSpec
 from ..scenario import Scenario, build_reference
 from ..systems.description import System
@@ -71,13 +72,16 @@ class RobotLog:
     state_log_ns: list = field(default_factory=list)
     command_log_ns: list = field(default_factory=list)
     run: str = ""
+    max_k: int | None = None
+    """The last step the run can be at (the controller's own bound, when the run is known):
+    a state beyond it is no step of the run."""
 
     def run_states(self) -> dict[int, m.State]:
         """The states of this run by step (the first of each step; with ``run`` known, only
-        those carrying its nonce)."""
+        those carrying its nonce; with ``max_k``, none beyond it)."""
         st: dict[int, m.State] = {}
         for s in self.states:
-            if not self.run or s.run == self.run:
+            if (not self.run or s.run == self.run) and (self.max_k is None or s.k <= self.max_k):
                 st.setdefault(s.k, s)
         return st
 
@@ -195,10 +199,7 @@ class RobotLog:
 
     # Arrays for figures and tables -------------------------------------------------------
     def _state_by_k(self) -> dict:
-        st: dict[int, m.State] = {}
-        for s in self.states:
-            st.setdefault(s.k, s)
-        return st
+        return self.run_states()
 
     def _diag_by_k(self) -> dict:
         by_k: dict[int, m.Diagnostics] = {}
@@ -454,6 +455,7 @@ class RunLog:
             return []
         self.spec = spec
         unsure = []
+        _bound_steps(self.robots, spec)
         for name, r in self.robots.items():
             nonces = {s.run for s in r.states}
             if r.run or (len(nonces) == 1 and "" not in nonces):
@@ -848,6 +850,7 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
             spec = kinds.from_run_info(run_info)
         except (TubeMPCError, TypeError, ValueError, KeyError):
             spec = None  # an announcement this version cannot read: metrics need one
+    _bound_steps(robots, spec)
     return RunLog(
         path=str(paths[0]),
         report=RunReport.from_parts(reports),
@@ -865,6 +868,15 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
         publishers={t: publisher_streams(v) for t, v in streams.items()},
         foreign_agents=foreign_agents,
     )
+
+
+def _bound_steps(robots: dict, spec) -> None:
+    """Each agent's ``max_k``: the last step its run can be at, the controller's own bound
+    (:data:`tubempc.loop.progress.EXTRA_STEPS_FACTOR` times the run's steps)."""
+    if spec is None:
+        return
+    for r in robots.values():
+        r.max_k = EXTRA_STEPS_FACTOR * (spec.steps + 1)
 
 
 def _fingerprint(msg: m.Message) -> bytes:
