@@ -73,6 +73,17 @@ class _Robot:
                           session=self.node)  # fmt: skip
         self.attachments: list = []
         self.stop = threading.Event()
+        # its first measurement goes out once a reader of its odometry is on the graph (the
+        # bridge's subscription token), never while a twist may be on its way
+        self.reader = threading.Event()
+
+        def on_token(sample) -> None:
+            e = g.parse_entity_token(str(sample.key_expr))
+            if e is not None and e["kind"] == "MS" and e["topic"] == "/odom":
+                self.reader.set()
+
+        self.graph = self.session.liveliness().declare_subscriber("@ros2_lv/0/**", on_token,
+                                                                  history=True)  # fmt: skip
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _measurement(self):
@@ -91,12 +102,14 @@ class _Robot:
     def _run(self) -> None:
         odom, slip = self._measurement()
         b = self.scenario.robot.b
+        while not self.reader.wait(0.1):
+            if self.stop.is_set():
+                return
+        self._publish(odom, slip)
         while not self.stop.is_set() and not self.plant.done:
             try:
                 sample = self.twists.get(timeout=0.2)
             except queue.Empty:
-                if self.plant.k == 0:
-                    self._publish(odom, slip)  # a driver's odometry at rest, until driven
                 continue
             self.attachments.append(sample.attachment.to_bytes() if sample.attachment else None)
             t = Twist.deserialize(sample.payload.to_bytes())
