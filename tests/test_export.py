@@ -97,7 +97,7 @@ def _decode_protobuf(schema, data):
 
 
 def test_foxglove_export_draws_the_robot_its_path_and_its_tube(recording, tmp_path):
-    from tubempc.analysis.scene import _error_to_world
+    from tubempc.robot.error import error_to_world
     from tubempc.scenario import build_reference
 
     out = tmp_path / "fox.mcap"
@@ -127,7 +127,7 @@ def test_foxglove_export_draws_the_robot_its_path_and_its_tube(recording, tmp_pa
         st = states[d.k]
         b = d.tightened_x_b
         corners = np.array([[-b[3], -b[4]], [b[0], -b[4]], [b[0], b[1]], [-b[3], b[1]]])
-        want = _error_to_world(corners, ref[d.k], st.pose[2])
+        want = error_to_world(corners, ref[d.k], st.pose[2])
         assert np.allclose([(p.x, p.y) for p in tube.lines[1].points], want)
         # a robot whose error is a corner of the set stands at that corner
         c, s_ = np.cos(st.pose[2]), np.sin(st.pose[2])

@@ -60,6 +60,7 @@ from foxglove import channels as fch
 from foxglove import messages as fm
 
 from ..errors import MessageError, ScenarioError
+from ..robot.error import error_box, error_to_world
 from ..scenario import Scenario, build_reference, scenario_from_dict
 from ..wire import keys
 from ..wire import messages as m
@@ -236,18 +237,6 @@ _LOG_LEVELS = {
     "design_cached": fm.LogLevel.Warning,
     "restart": fm.LogLevel.Warning,
 }
-
-
-def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(4, 2) corners of the (e_x, e_y) box ``[lo, hi]``, counter-clockwise."""
-    return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-
-
-def _error_to_world(points: np.ndarray, p_ref: np.ndarray, theta: float) -> np.ndarray:
-    """World positions ``p_ref - R(θ) e`` of error points ``e`` (k, 2) [m]."""
-    c, s = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -s], [s, c]])
-    return np.asarray(p_ref, float)[None, :2] - points @ R.T
 
 
 def _loop(points: np.ndarray, color: fm.Color, thickness: float, z: float) -> fm.LinePrimitive:
@@ -533,22 +522,22 @@ class SceneConverter:
         ts = _time(log_ns)
         lines = []
         E = np.asarray(self.scenario.E_half, float)
-        lines.append(_loop(_error_to_world(_box_corners(-E, E), ref, theta),
+        lines.append(_loop(error_to_world(error_box(-E, E), ref, theta),
                            _color(0.6, 0.6, 0.6, 0.6), 0.015, 0.01))  # fmt: skip
         hi, lo = d.tightened_x_b[:3], -d.tightened_x_b[3:]
         if np.all(lo[:2] <= hi[:2]):
-            lines.append(_loop(_error_to_world(_box_corners(lo, hi), ref, theta),
+            lines.append(_loop(error_to_world(error_box(lo, hi), ref, theta),
                                _color(1.0, 0.55, 0.0, 0.95), 0.025, 0.02))  # fmt: skip
         spheres = []
         z = d.nominal_state
-        p_nom = _error_to_world(np.asarray(z[:2], float)[None, :], ref, theta)[0]
+        p_nom = error_to_world(np.asarray(z[:2], float)[None, :], ref, theta)[0]
         spheres.append(fm.SpherePrimitive(pose=_pose(p_nom[0], p_nom[1], theta, 0.05),
                                           size=fm.Vector3(x=0.08, y=0.08, z=0.08),
                                           color=_color(0.0, 0.75, 0.85)))  # fmt: skip
         if d.tube_support.size == 6:
             h = d.tube_support
-            corners = _box_corners(np.asarray(z[:2]) - h[3:5], np.asarray(z[:2]) + h[:2])
-            lines.append(_loop(_error_to_world(corners, ref, theta),
+            corners = error_box(np.asarray(z[:2]) - h[3:5], np.asarray(z[:2]) + h[:2])
+            lines.append(_loop(error_to_world(corners, ref, theta),
                                _color(0.0, 0.75, 0.85, 0.95), 0.01, 0.03))  # fmt: skip
         ent = fm.SceneEntity(timestamp=ts, frame_id=WORLD, id="tube", lines=lines,
                              spheres=spheres)  # fmt: skip
@@ -573,7 +562,7 @@ class SceneConverter:
             ref = self._ref_at(d.k + i)
             if ref is None:
                 return None
-            pts.append(_error_to_world(e[None, :2], ref, float(ref[2] - e[2]))[0])
+            pts.append(error_to_world(e[None, :2], ref, float(ref[2] - e[2]))[0])
         line = fm.LinePrimitive(
             type=fm.LinePrimitiveLineType.LineStrip,
             thickness=0.02,

@@ -48,6 +48,8 @@ against finite differences of the nonlinear model, and the ε difference by its 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tubempc.errors import DimensionError
@@ -56,6 +58,8 @@ from tubempc.robot.model import _last_axis
 __all__ = [
     "wrap_angle",
     "tracking_error",
+    "error_box",
+    "error_to_world",
     "error_dynamics",
     "reference_velocity",
     "A_matrix",
@@ -92,6 +96,20 @@ def tracking_error(pose, ref_pose) -> np.ndarray:
     s = np.sin(pose[..., 2])
     e_th = wrap_angle(ref_pose[..., 2] - pose[..., 2])
     return np.stack(np.broadcast_arrays(c * dx + s * dy, -s * dx + c * dy, e_th), axis=-1)
+
+
+def error_box(lo, hi) -> np.ndarray:
+    """(4, 2) corners of the ``(e_x, e_y)`` box ``[lo, hi]``, counter-clockwise."""
+    return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+
+
+def error_to_world(points, p_ref, theta: float) -> np.ndarray:
+    """World positions ``p_ref - R(θ) e`` of error points ``e`` (k, 2) [m]: where the robot
+    would be, at heading ``θ``, with that error from the reference position ``p_ref`` (the
+    inverse of :func:`tracking_error`'s position part)."""
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    return np.asarray(p_ref, float)[None, :2] - np.asarray(points, float) @ R.T
 
 
 def error_dynamics(e, u, v_ref, omega_ref, Ts: float | None = None) -> np.ndarray:

@@ -12,10 +12,9 @@ drawn where the robot would be (``p_ref − R(θ) e``); the reference as a
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from ...robot.error import error_box, error_to_world
 from ...ros2 import bag
 from ...ros2 import messages as rm
 
@@ -23,15 +22,6 @@ __all__ = ["records"]
 
 _ORANGE = (1.0, 0.55, 0.0, 0.95)
 _CYAN = (0.0, 0.75, 0.85, 0.95)
-
-
-def _box(lo, hi) -> np.ndarray:
-    return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-
-
-def _to_world(points: np.ndarray, p_ref, theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.asarray(p_ref, float)[None, :2] - points @ np.array([[c, -s], [s, c]]).T
 
 
 def records(spec, run) -> list[bag.Ros2Record]:
@@ -67,11 +57,11 @@ def records(spec, run) -> list[bag.Ros2Record]:
             markers = []
             tb = np.asarray(d.tightened_x_b, float)
             if tb.size == 6:  # E ⊖ R_N, a box in (e_x, e_y): rows +x, +y, +θ, -x, -y, -θ
-                pts = _to_world(_box(-tb[3:5], tb[:2]), ref[k], theta)
+                pts = error_to_world(error_box(-tb[3:5], tb[:2]), ref[k], theta)
                 markers.append(bag.line_marker("tightened", 0, pts, d.stamp_ns, _ORANGE))
             h, z = np.asarray(d.tube_support, float), np.asarray(d.nominal_state, float)
             if h.size == 6 and z.size >= 2:
-                pts = _to_world(_box(z[:2] - h[3:5], z[:2] + h[:2]), ref[k], theta)
+                pts = error_to_world(error_box(z[:2] - h[3:5], z[:2] + h[:2]), ref[k], theta)
                 markers.append(bag.line_marker("tube", 1, pts, d.stamp_ns, _CYAN, 0.01))
             if markers:
                 out.append(bag.Ros2Record(f"/{r}/tube", "visualization_msgs/msg/MarkerArray",
