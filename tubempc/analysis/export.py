@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import MessageError, RecordingError
+from ..ros2.bag import write_bag
 from ..wire import keys
 from ..wire import messages as m
 from ..wire.recording import (
@@ -31,7 +32,7 @@ from ..wire.recording import (
     read_messages,
 )
 from .jsonview import INVALID_JSON_SCHEMA, to_json_object
-from .load import check_recording, topic_matches
+from .load import check_recording, load, topic_matches
 
 __all__ = [
     "ExportResult",
@@ -253,9 +254,6 @@ def export_ros2(path: str | os.PathLike, out: str | os.PathLike, *, run=None) ->
     reference path and tube markers; a system's state, parameters and input). ``run``: the
     recording already loaded (with its kind assumed, ``--system``/``--scenario``), else
     loaded here; a recording whose kind is not known is refused."""
-    from ..ros2.bag import write_bag
-    from .load import load
-
     src = check_recording(path)
     if run is None:
         run = load(src)

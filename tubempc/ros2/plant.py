@@ -24,8 +24,10 @@ wrong field is refused with its name.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,9 +69,10 @@ class SystemTopics:
 
 @dataclass(frozen=True)
 class Mapping:
-    """The bridge's mapping: its node (``node`` in ``namespace`` on ``domain``) and each
-    robot's :class:`RobotTopics` (``robots``; a robot not listed gets ``/<robot>/odom`` and
-    ``/<robot>/cmd_vel``, and the only one of a run ``/odom`` and ``/cmd_vel``)."""
+    """The bridge's mapping: its node (``node`` in ``namespace`` on ``domain``), each robot's
+    :class:`RobotTopics` (``robots``) and each system agent's :class:`SystemTopics`
+    (``agents``); one not listed gets the defaults of :meth:`topics` and
+    :meth:`system_topics`."""
 
     domain: int = 0
     namespace: str = "/"
@@ -108,6 +111,17 @@ def _field(table: dict, name: str, kind, where: str, default):
     return value
 
 
+def _topic(table: dict, name: str, where: str, default: str) -> str:
+    """A topic field of a mapping's table (a string that names a ROS 2 topic, or empty)."""
+    value = _field(table, name, str, where, default)
+    if value:
+        try:
+            g.qualified(value)
+        except ValueError as e:
+            raise ScenarioError(f"{where}.{name}: {e}") from None
+    return value
+
+
 def read_mapping(source: str | Path | dict | None) -> Mapping:
     """The :class:`Mapping` of a TOML file (``.json``: the same tables in JSON), or of its
     parsed dict (``None``: the defaults).
@@ -117,9 +131,6 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
     if isinstance(source, dict):
         doc = source
     else:
-        import json
-        import tomllib
-
         path = Path(source)
         try:
             text = path.read_text()
@@ -171,21 +182,13 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
             for v in slip_default
         ):
             raise ScenarioError(f"{where}.slip_default: two slips in [0, 1), got {slip_default}")
-        topics = RobotTopics(
-            odom=_field(t, "odom", str, where, d.odom),
-            cmd_vel=_field(t, "cmd_vel", str, where, d.cmd_vel),
+        robots[str(name)] = RobotTopics(
+            odom=_topic(t, "odom", where, d.odom),
+            cmd_vel=_topic(t, "cmd_vel", where, d.cmd_vel),
             cmd_type=cmd_type,
-            slip=_field(t, "slip", str, where, ""),
+            slip=_topic(t, "slip", where, ""),
             slip_default=(float(slip_default[0]), float(slip_default[1])),
         )
-        for name_ in ("odom", "cmd_vel", "slip"):
-            value = getattr(topics, name_)
-            if value:
-                try:
-                    g.qualified(value)
-                except ValueError as e:
-                    raise ScenarioError(f"{where}.{name_}: {e}") from None
-        robots[str(name)] = topics
     agents = {}
     table = doc.get("agents", {})
     if not isinstance(table, dict):
@@ -198,13 +201,9 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
         if bad:
             raise ScenarioError(f"{where}: unknown field(s) {sorted(bad)} (state, theta, input)")
         d = SystemTopics(f"/{name}/state", f"/{name}/theta", f"/{name}/input")
-        values = {f: _field(t, f, str, where, getattr(d, f)) for f in ("state", "theta", "input")}
-        for f, value in values.items():
-            try:
-                g.qualified(value)
-            except ValueError as e:
-                raise ScenarioError(f"{where}.{f}: {e}") from None
-        agents[str(name)] = SystemTopics(**values)
+        agents[str(name)] = SystemTopics(
+            **{f: _topic(t, f, where, getattr(d, f)) for f in ("state", "theta", "input")}
+        )
     return Mapping(domain=domain, namespace=namespace, node=node, robots=robots, agents=agents)
 
 
@@ -236,8 +235,8 @@ class _Input:
 
 class Ros2Plant:
     """An agent on ROS 2 as the plant of a run (module docstring): the inputs it subscribes
-    to (:attr:`subscriptions`, each parsed into a value; those given a default need not
-    come), the command it publishes (:attr:`command_topic` of :attr:`command_type`, built by
+    to (:attr:`subscriptions`, each parsed into a value; every one must come), the command it
+    publishes (:attr:`command_topic` of :attr:`command_type`, built by
     :meth:`_command`). :meth:`connect` gives it the publisher (``send(payload,
     attachment)``) and its GID; :meth:`on_sample` takes a sample of input ``i`` (on a Zenoh
     thread: never raises)."""

@@ -16,10 +16,13 @@ from ...controllers.robot import RobotInputs
 from ...loop.spec import RunSpec
 from ...robot.design import design_problem
 from ...robot.metrics import compute_metrics
+from ...ros2.plant import Ros2Robot
+from ...ros2.robot import SimulatedRobot
 from ...scenario import Scenario, build_reference, scenario_from_dict
 from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
+from .ros2 import records as _ros2_records
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
 
@@ -143,16 +146,12 @@ class RobotSpec(RunSpec):
                    answer_timeout_s: float = 5.0):  # fmt: skip
         """A tracked robot on ROS 2: odometry in, its twist out (the scenario's track
         width converts the set-points), :class:`tubempc.ros2.plant.Ros2Robot`."""
-        from ...ros2.plant import Ros2Robot
-
         return Ros2Robot(mapping.topics(agent, fleet), self.scenario.robot.b,
                          lockstep=lockstep, answer_timeout_s=answer_timeout_s)  # fmt: skip
 
     def ros2_robot(self, index: int, node, mapping, agent: str, fleet: int):
         """The simulator of robot ``index`` behind ROS 2 topics (odometry and slip out, its
         twist in): :class:`tubempc.ros2.robot.SimulatedRobot`."""
-        from ...ros2.robot import SimulatedRobot
-
         return SimulatedRobot(self.make_plant(index), self.scenario.robot.b, node,
                               mapping.topics(agent, fleet))  # fmt: skip
 
@@ -167,9 +166,7 @@ class RobotSpec(RunSpec):
 
     def ros2_records(self, run) -> list:
         """The run as ROS 2 messages (:mod:`tubempc.kinds.robot.ros2`)."""
-        from .ros2 import records
-
-        return records(self, run)
+        return _ros2_records(self, run)
 
     def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k) -> m.State:
         """The state the plant publishes (measured now; a ``done`` state: the last pose)."""

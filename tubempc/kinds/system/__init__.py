@@ -10,10 +10,13 @@ from ... import kinds
 from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ...errors import MessageError
 from ...loop.spec import RunSpec
+from ...ros2.plant import Ros2System
+from ...ros2.robot import SimulatedSystem
 from ...systems.description import System
 from ...systems.plant import SystemPlant
 from ...systems.portable import from_portable, to_portable
 from ...wire import messages as m
+from .ros2 import records as _ros2_records
 
 __all__ = ["SystemSpec"]
 
@@ -119,24 +122,18 @@ class SystemSpec(RunSpec):
 
     def ros2_records(self, run) -> list:
         """The run as ROS 2 messages (:mod:`tubempc.kinds.system.ros2`)."""
-        from .ros2 import records
-
-        return records(self, run)
+        return _ros2_records(self, run)
 
     def ros2_plant(self, mapping, agent: str, fleet: int, *, lockstep: bool = True,
                    answer_timeout_s: float = 5.0):  # fmt: skip
         """An agent of the system on ROS 2: its state and parameters in, its input out
         (``Float64MultiArray``), :class:`tubempc.ros2.plant.Ros2System`."""
-        from ...ros2.plant import Ros2System
-
         return Ros2System(mapping.system_topics(agent, fleet), self.system,
                           lockstep=lockstep, answer_timeout_s=answer_timeout_s)  # fmt: skip
 
     def ros2_robot(self, index: int, node, mapping, agent: str, fleet: int):
         """Agent ``index``'s simulator behind ROS 2 topics (state and parameters out, its
         input in): :class:`tubempc.ros2.robot.SimulatedSystem`."""
-        from ...ros2.robot import SimulatedSystem
-
         return SimulatedSystem(self.make_plant(index), node, mapping.system_topics(agent, fleet))
 
     def make_plant(self, index: int = 0) -> SystemPlant:
