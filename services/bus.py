@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
 import re
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -66,6 +68,7 @@ __all__ = [
     "watch_alive",
     "sample_time_ns",
     "install_stop_handler",
+    "route_zenoh_log",
 ]
 
 ZenohError = zenoh.ZError
@@ -611,3 +614,26 @@ def install_stop_handler(
     for sig in signals:
         signal.signal(sig, handler)
     return stop
+
+
+def route_zenoh_log(directive: str, on_line: Callable[[str], None]) -> None:
+    """Turn Zenoh's own log on (``directive``: a ``tracing`` filter in ``RUST_LOG`` syntax;
+    ``RUST_LOG``, when set, wins) and hand each of its lines to ``on_line``, on a thread of
+    ours. Zenoh writes its log to the process's standard output: file descriptor 1 becomes a
+    pipe read by that thread, and ``sys.stdout`` a copy of the original output (what the
+    process prints still goes there). Once per process, before the first session."""
+    out = os.dup(1)
+    read_end, write_end = os.pipe()
+    sys.stdout.flush()
+    os.dup2(write_end, 1)
+    os.close(write_end)
+    sys.stdout = os.fdopen(out, "w", buffering=1)
+
+    def pump() -> None:
+        with os.fdopen(read_end, encoding="utf-8", errors="replace") as lines:
+            for line in lines:
+                with suppress(Exception):  # a sink's failure costs that line only
+                    on_line(line)
+
+    threading.Thread(target=pump, name="zenoh-log", daemon=True).start()
+    zenoh.init_log_from_env_or(directive)

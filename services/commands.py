@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from tubempc.router_log import LEVELS
+
 from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
 
 __all__ = ["add_subcommands"]
@@ -87,7 +89,7 @@ def _scenario_args(p, *, system: bool = True) -> None:
 def cmd_router(args) -> int:
     from . import router
 
-    return router.main(config_from_args(args))
+    return router.main(config_from_args(args), log_level=args.log_level)
 
 
 def cmd_design(args) -> int:
@@ -242,6 +244,12 @@ def _add_router(sub) -> None:
     """`tubempc router`."""
     p = sub.add_parser("router", help="service: a Zenoh router (routes, applies ACL/auth/TLS)")
     add_zenoh_arguments(p, default_mode="router")
+    p.add_argument("--log-level", choices=LEVELS, default="info",
+                   help="info (default): links opened, closed and refused (no "
+                        "credentials, unknown user, wrong password) and messages the access "
+                        "control denied; warn/error: Zenoh's own problems only; debug/trace: "
+                        "Zenoh's whole log (RUST_LOG, when set, picks Zenoh's lines "
+                        "instead)")  # fmt: skip
     p.set_defaults(func=cmd_router)
 
 

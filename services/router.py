@@ -1,10 +1,17 @@
 """The router service: a Zenoh session in router mode (routing, ACL, authentication, TLS as
-configured), until SIGINT/SIGTERM. Plugins (REST, storages) need ``zenohd`` instead."""
+configured), until SIGINT/SIGTERM. Plugins (REST, storages) need ``zenohd`` instead.
+
+Its log (standard error) says who came and what was refused: links opened and closed,
+links refused (no credentials, an unknown user, a wrong password), messages the access
+control denied (:mod:`tubempc.router_log`, at ``log_level`` ``info``, the default)."""
 
 from __future__ import annotations
 
 import sys
 import threading
+import time
+
+from tubempc.router_log import RouterLog, zenoh_filter
 
 from . import bus
 
@@ -18,9 +25,23 @@ OPEN_WARNING = (
 
 
 def main(
-    conf, *, stop_event: threading.Event | None = None, ready_event: threading.Event | None = None
+    conf,
+    *,
+    log_level: str | None = None,
+    stop_event: threading.Event | None = None,
+    ready_event: threading.Event | None = None,
 ) -> int:
-    """Route until stopped (a warning on stderr when it authenticates no one)."""
+    """Route until stopped (a warning on stderr when it authenticates no one). ``log_level``
+    (:data:`tubempc.router_log.LEVELS`) turns the router's log on, written to stderr: once
+    per process (Zenoh's log cannot be set twice); ``None`` leaves Zenoh's log as it is."""
+    if log_level is not None:
+        events = RouterLog(log_level)
+
+        def write(line: str) -> None:
+            for out in events.feed(line, time.monotonic()):
+                print(f"tubempc router: {out}", file=sys.stderr, flush=True)
+
+        bus.route_zenoh_log(zenoh_filter(log_level), write)
     if not bus.authenticates(conf):
         print(f"tubempc router: {OPEN_WARNING}", file=sys.stderr, flush=True)
     with bus.open_session(conf) as session:
