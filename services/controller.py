@@ -358,7 +358,7 @@ class _Serving:
                 if key == keys.DESIGN_INFO:
                     self.on_design_info(payload)
                 elif key == keys.RUN_INFO:
-                    sess.announce(payload)
+                    sess.announce(payload, newest)  # (its run's held states join the batch)
                 else:
                     sess.take(key, payload, newest)
             except Exception as e:  # noqa: BLE001 - one state's failure, not the loop's

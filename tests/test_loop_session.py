@@ -145,7 +145,7 @@ def test_a_non_finite_answer_sends_no_command(setup):
 
 
 # ---------------------------------------------------------------------------- one run per agent
-RUN_A, RUN_B, RUN_X = "a" * 16, "b" * 16, "f" * 16
+RUN_A, RUN_B, RUN_C, RUN_X = "a" * 16, "b" * 16, "c" * 16, "f" * 16
 
 
 def _announcement(sess, run, description=None):
@@ -201,16 +201,41 @@ def test_a_restarted_plant_announces_a_new_run_and_is_served_afresh(setup):
     assert sess.announce(_announcement(sess, RUN_A))
     for k in range(4):
         _serve(sess, _state(ref, k, run=RUN_A))
-    # the new run's first state before its announcement arrived: refused, nothing moved
+    # the new run's first state before its announcement (they travel apart): held, nothing
+    # moved; the announcement takes it, and it is answered
     assert _serve(sess, _state(ref, 0, seq=0, run=RUN_B)) == []
-    assert stats.foreign_states == 1
-    assert sess.announce(_announcement(sess, RUN_B))
-    [(c, _)] = _serve(sess, _state(ref, 0, seq=0, run=RUN_B))
-    assert c.k == 0 and stats.resets == 1 and len(built) == 2
+    assert stats.foreign_states == 1 and stats.resets == 0 and sess.gate.last("r0") == 3
+    newest = {}
+    assert sess.announce(_announcement(sess, RUN_B), newest)
+    [(c, _)] = _answer(sess, newest)
+    assert c.k == 0 and stats.resets == 1 and len(built) == 2 and stats.released_states == 1
+    assert "conflict" not in [kind for kind, _ in sess.drain_events()]
     # a late state of the old run: refused (the run announced last is the one served)
     assert _serve(sess, _state(ref, 4, run=RUN_A)) == [] and stats.foreign_states == 2
     [(c, _)] = _serve(sess, _state(ref, 1, run=RUN_B))
     assert c.k == 1
+
+
+def test_a_held_state_of_a_run_never_announced_is_foreign_once_the_served_run_goes_on(setup):
+    """The hold is no way in: a state of an unannounced run, held, is dropped as foreign (one
+    conflict event) by the next state of the agent's own run, or by a state of yet another
+    run; announcing a run afterwards takes nothing of what was dropped."""
+    _, _, ref = setup
+    sess, stats, built = _session(setup)
+    assert sess.announce(_announcement(sess, RUN_A))
+    _serve(sess, _state(ref, 0, run=RUN_A))
+    assert _serve(sess, _state(ref, 0, seq=0, run=RUN_X)) == []
+    [(c, _)] = _serve(sess, _state(ref, 1, run=RUN_A))  # the served run goes on
+    assert c.k == 1 and [k for k, _ in sess.drain_events()].count("conflict") == 1
+    newest = {}
+    assert sess.announce(_announcement(sess, RUN_X), newest) and newest == {}
+    assert stats.released_states == 0 and stats.resets == 0 and len(built) == 1
+    # yet another run replaces a held one: the first is foreign for good
+    assert _serve(sess, _state(ref, 0, seq=0, run=RUN_B)) == []
+    assert _serve(sess, _state(ref, 0, seq=0, run=RUN_C)) == []
+    assert [k for k, _ in sess.drain_events()].count("conflict") == 1
+    assert sess.announce(_announcement(sess, RUN_B), newest) and newest == {}
+    assert stats.foreign_states == 3 and sess.gate.last("r0") == 1
 
 
 def test_an_announcement_of_another_run_or_without_a_nonce_is_refused(setup):

@@ -24,7 +24,13 @@ every answer into its :class:`~tubempc.wire.messages.Command` and
   the step (``foreign_states``; one ``conflict`` event per agent and run): a stale simulator
   or a second process holding the plant's credentials cannot move the step. A plant that
   restarts announces a new run (a new nonce) for the same description: its agents' states
-  then start afresh, a fresh controller, nothing kept (``resets``; event ``new_run``). Only a
+  then start afresh, a fresh controller, nothing kept (``resets``; event ``new_run``). The
+  announcement and the states travel apart (another priority, another subscription), so
+  a new run's first state may come before it: the newest state of a run never announced is
+  held (one per agent, counted foreign) and taken once that run is announced
+  (``released_states``: the restarted plant's first step is answered, not lost); it is
+  foreign for good — its ``conflict`` event then — once a state of the agent's own run, or
+  of yet another run, comes after it. Only a
   state that carries no nonce (a plant of wire version 1, or one of one's own that sets none)
   starts a new run by ``k = 0, seq = 0``, unlike its last;
 - a duplicate, reordered or delayed state is skipped (``skipped_states``), as is all but the
@@ -55,6 +61,8 @@ MAX_RUNS = 64
 """Run announcements a controller remembers (the oldest forgotten first)."""
 MAX_CONFLICTS = 1000
 """``conflict`` events a controller raises for states of foreign runs (then only counted)."""
+MAX_HELD = 10_000
+"""Agents whose state of a run not yet announced a controller holds (beyond: refused)."""
 
 
 class _Foreign(Exception):
@@ -80,7 +88,8 @@ class ControllerStats:
     again after a failed solve: not per step); ``foreign_states``: valid states of a run
     other than the one their agent is bound to (refused); ``run_announcements`` /
     ``refused_announcements``: RunInfo taken (a run this controller may serve) or refused (it
-    describes another run, or carries no nonce)."""
+    describes another run, or carries no nonce); ``released_states``: foreign states held
+    for a run not yet announced, taken when it was (a restarted plant's first states)."""
 
     commands: int = 0
     invalid_states: int = 0
@@ -98,6 +107,7 @@ class ControllerStats:
     foreign_states: int = 0
     run_announcements: int = 0
     refused_announcements: int = 0
+    released_states: int = 0
     design_hash: str = ""
     design_source: str = ""
 
@@ -124,6 +134,8 @@ class ControllerSession:
         self._runs: dict[str, str] = {}  # agent -> the run nonce its states are bound to
         self._announced: dict[str, int] = {}  # run nonce -> order of its announcement
         self._conflicts: set[tuple[str, str]] = set()  # (agent, run) already reported
+        # agent -> (run, key, payload): its newest state of a run not announced (yet)
+        self._held: dict[str, tuple[str, str, bytes]] = {}
         self._description = json.dumps(spec.describe(), sort_keys=True)
         self._seqs: dict[str, int] = {}
         self.last_error = ""
@@ -141,11 +153,12 @@ class ControllerSession:
         self.last_error = f"{str(key)[:100]}: {err}"[:500]
 
     # ----------------------------------------------------------------------- intake
-    def announce(self, payload: bytes) -> bool:
+    def announce(self, payload: bytes, newest: dict | None = None) -> bool:
         """A plant's announcement (``RunInfo``) heard: its nonce is a run the agents may be
         bound to, if it describes this very run. Returns whether it was taken; a payload that
         does not decode, has no nonce or describes another run is refused (counted,
-        ``last_error``), never raised."""
+        ``last_error``), never raised. The states held for that run are taken now, into
+        ``newest`` (the batch being gathered, as :meth:`take` would)."""
         try:
             info = m.decode(payload, m.RunInfo)
             if not info.run:
@@ -161,6 +174,12 @@ class ControllerSession:
                 self._announced.pop(next(iter(self._announced)))
             self._announced[info.run] = self.stats.run_announcements
             self.stats.run_announcements += 1
+        waiting = [(a, held) for a, held in self._held.items() if held[0] == info.run]
+        for agent, (_, key, state) in waiting:
+            del self._held[agent]
+            self.stats.released_states += 1
+            if newest is not None:
+                self.take(key, state, newest)
         return True
 
     def _bind(self, robot: str, st: m.State) -> bool:
@@ -192,14 +211,29 @@ class ControllerSession:
             return False
         return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
 
-    def _foreign(self, robot: str, err: _Foreign) -> None:
+    def _hold_or_refuse(self, robot: str, err: _Foreign, key: str, payload: bytes) -> None:
+        """A state of a run its agent is not bound to: counted foreign; held if its run was
+        never announced (its announcement may be on its way), else refused for good."""
         self.stats.foreign_states += 1
         self.last_error = f"{keys.state(robot)}: a state of run {err.run!r}, not of run " \
                           f"{err.bound!r}"[:500]  # fmt: skip
-        if (robot, err.run) not in self._conflicts and len(self._conflicts) < MAX_CONFLICTS:
-            self._conflicts.add((robot, err.run))
+        if err.run in self._announced:
+            self._conflict(robot, err.run, err.bound)
+            return
+        held = self._held.get(robot)
+        if held is not None and held[0] != err.run:  # yet another run: that one was foreign
+            self._conflict(robot, held[0], err.bound)
+        if held is not None or len(self._held) < MAX_HELD:
+            self._held[robot] = (err.run, key, payload)
+        else:
+            self._conflict(robot, err.run, err.bound)
+
+    def _conflict(self, robot: str, run: str, bound: str | None) -> None:
+        """One ``conflict`` event per agent and foreign run (at most :data:`MAX_CONFLICTS`)."""
+        if (robot, run) not in self._conflicts and len(self._conflicts) < MAX_CONFLICTS:
+            self._conflicts.add((robot, run))
             self._events.append(("conflict", json.dumps(
-                {"robot": robot, "run": err.run, "bound": err.bound,
+                {"robot": robot, "run": run, "bound": bound,
                  "what": "states of another run than the one served: refused"})))  # fmt: skip
 
     def take(self, key: str, payload: bytes, newest: dict) -> None:
@@ -215,11 +249,14 @@ class ControllerSession:
             verdict = self.gate.classify(robot, st.k) if not new_run else "new"
             self.spec.check_state(st)  # the reference's length, the system's sizes
         except _Foreign as e:
-            self._foreign(robot, e)
+            self._hold_or_refuse(robot, e, key, payload)
             return
         except Exception as e:  # noqa: BLE001 - any bad payload: refused, counted
             self.refuse(key, e)
             return
+        if robot in self._held:  # its own run goes on: the held state was foreign
+            run, _, _ = self._held.pop(robot)
+            self._conflict(robot, run, self._runs.get(robot))
         self._admit(robot, st, verdict, newest, new_run)
 
     def _admit(self, robot: str, st: m.State, verdict: str, newest: dict,
