@@ -501,3 +501,55 @@ def test_states_beyond_the_run_or_of_another_run_are_no_steps(tmp_path):
     assert sorted(r0.run_states()) == [0, 1]
     assert r0.unanswered_steps() == [0, 1]  # (no command was recorded for either)
     assert list(r0.state_k) == [0, 1]
+
+
+def _rewritten(src, dst, keep):
+    """``src``'s messages for which ``keep(topic, payload)`` holds, written again to ``dst``."""
+    from mcap.reader import make_reader
+
+    from tubempc.wire.recording import RecordingWriter
+
+    with open(src, "rb") as f, RecordingWriter(dst) as w:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if keep(channel.topic, message.data):
+                w.write(channel.topic, message.data, message.log_time)
+    return dst
+
+
+@pytest.mark.network
+def test_a_record_with_a_hole_or_without_the_plant_s_end_does_not_vouch_for_the_run(
+    demo, tmp_path
+):
+    """Issue 24's second finding: a recording far from the plant lost 44 states in a link
+    cut and still said "complete: yes". Complete as a file is not the whole run: the
+    coverage names the hole, and a record without the plant's closing statistics cannot
+    vouch for the run's end."""
+    path, result = demo
+    whole = load(path).coverage()
+    steps = load(path).plant_stats()["steps"]
+    assert whole == {"vouches": True, "last_k": steps, "missing": [], "missing_states": 0,
+                     "reasons": [], "text": f"every step of every agent (k 0 to {steps})"}
+
+    def not_5_to_9(topic, data):
+        return not (topic.endswith("/state") and 5 <= m.decode(data, m.State).k <= 9)
+
+    holed = load(_rewritten(path, tmp_path / "holed.mcap", not_5_to_9))
+    cov = holed.coverage()
+    assert holed.report.complete and not cov["vouches"]
+    assert cov["missing"] == [{"agent": "r0", "states": 5, "from_k": 5, "to_k": 9}]
+    assert cov["text"] == "incomplete: 5 states of r0 missing between k 5 and 9"
+    out = _cli("analyze", str(tmp_path / "holed.mcap"))
+    assert out.returncode == 0, out.stderr
+    assert "file complete           yes" in out.stdout
+    assert "the whole run           NO, incomplete: 5 states of r0 missing" in out.stdout
+
+    def no_end(topic, data):
+        is_event = topic.startswith("tubempc/events/")
+        return not (is_event and m.decode(data, m.Event).kind == "finished")
+
+    cut = load(_rewritten(path, tmp_path / "cut.mcap", no_end)).coverage()
+    assert not cut["vouches"] and cut["missing"] == [] and cut["last_k"] is None
+    assert "no closing statistics of the plant" in cut["text"]
+    html = tmp_path / "holed.html"
+    write_report(holed, html)
+    assert "The record does not hold the whole run." in html.read_text()

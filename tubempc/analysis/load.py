@@ -651,6 +651,49 @@ class RunLog:
                 return value if isinstance(value, dict) else None
         return None
 
+    def coverage(self) -> dict:
+        """Can this record vouch for the run? Only if it holds every state of the plant's
+        run: per announced agent, every step from 0 to the plant's last (its closing
+        statistics), in a file read whole. A recorder far from the plant misses what a cut
+        link kept from it (the states reach nobody meanwhile), and a recording can be
+        complete as a file and still not hold the run: then ``vouches`` is False and
+        ``text`` names what is missing ("44 states of r0 missing between k 37 and 80").
+        ``missing``: ``{"agent", "states", "from_k", "to_k"}`` per hole; ``reasons``: why
+        the record cannot vouch for the run besides its holes."""
+        plant = self.plant_stats() or {}
+        last = plant.get("steps")
+        last = last if isinstance(last, int) and not isinstance(last, bool) and last >= 0 else None
+        reasons = []
+        if not self.report.complete:
+            reasons.append("the file is damaged or cut short")
+        if self.run_info is None:
+            reasons.append("no run announcement: which agents and steps the run had is unknown")
+        if last is None:
+            reasons.append("no closing statistics of the plant: the run's end is not in the "
+                           "record")  # fmt: skip
+        agents = list(self.run_info.robots) if self.run_info is not None else list(self.robots)
+        missing = []
+        for agent in sorted(agents, key=keys.robot_order):
+            log = self.robots.get(agent)
+            have = sorted(log.run_states()) if log is not None else []
+            end = last if last is not None else (have[-1] if have else -1)
+            missing += [{"agent": agent, "states": hi - lo + 1, "from_k": lo, "to_k": hi}
+                        for lo, hi in _holes(have, end)]  # fmt: skip
+        said = [f"{h['states']} state{'s' if h['states'] != 1 else ''} of {h['agent']} missing "
+                + (f"at k {h['from_k']}" if h["from_k"] == h["to_k"]
+                   else f"between k {h['from_k']} and {h['to_k']}")
+                for h in missing[:5]]  # fmt: skip
+        if len(missing) > 5:
+            said.append(f"and {len(missing) - 5} more hole(s)")
+        vouches = not missing and not reasons
+        if vouches:
+            text = f"every step of every agent (k 0 to {last})"
+        else:
+            text = "incomplete: " + "; ".join(said + reasons)
+        return {"vouches": vouches, "last_k": last, "missing": missing,
+                "missing_states": sum(h["states"] for h in missing), "reasons": reasons,
+                "text": text}  # fmt: skip
+
     def recording_summary(self) -> dict:
         """Completeness of the file: what was read and, for a damaged file, what was lost."""
         rep = self.report
@@ -731,7 +774,8 @@ class RunLog:
 
         ``metrics`` is :meth:`metrics` (``None`` when the recording has no run info, hence no
         scenario); ``per_robot`` holds :meth:`robot_summary`; ``channels`` the message count
-        per topic; ``events`` :meth:`event_summary`; ``recording`` :meth:`recording_summary`.
+        per topic; ``events`` :meth:`event_summary`; ``recording`` :meth:`recording_summary`
+        (the file); ``coverage`` :meth:`coverage` (whether it holds the whole run).
         """
         names = sorted(self.robots)
         info = self.run_info
@@ -750,6 +794,7 @@ class RunLog:
                 "design_hash": self.design_hash,
             },
             "metrics": self.metrics() if self.described else None,
+            "coverage": self.coverage(),
             "per_robot": {r: self.robot_summary(r) for r in names},
             "channels": dict(sorted(self.report.channels.items())),
             "events": self.event_summary(),
@@ -765,6 +810,20 @@ class RunLog:
                 },
             },
         }
+
+
+def _holes(have: list[int], end: int) -> list[tuple[int, int]]:
+    """The ranges ``(lo, hi)`` of ``0..end`` that the sorted steps ``have`` leave out."""
+    out, expect = [], 0
+    for k in have:
+        if k > end:
+            break
+        if k > expect:
+            out.append((expect, k - 1))
+        expect = max(expect, k + 1)
+    if end >= expect:
+        out.append((expect, end))
+    return out
 
 
 def _part_summary(rep: ReadReport) -> dict:

@@ -794,9 +794,11 @@ def _robot_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
 
 def _recording_rows(summary: dict) -> list[list[str]]:
     rec = summary["recording"]
+    cov = summary.get("coverage") or {}
     rows = [
         ["file", rec["path"]],
-        ["complete", "yes" if rec["complete"] else "NO"],
+        ["file complete", "yes" if rec["complete"] else "NO"],
+        ["the whole run", ("yes: " if cov.get("vouches") else "NO, ") + cov.get("text", "–")],
         ["messages read", str(rec["messages"])
          + (f" of {rec['expected_messages']}" if rec["expected_messages"] is not None else "")],
         ["time span read [s]", _f(rec["duration_s"], 3)],
@@ -958,9 +960,15 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
         f"clock {e(str(info['clock'] or '–'))} · {rec['duration_s']:.1f} s recorded"
         f"{' · ' + when if when else ''}</p>",
     ]
-    if rec["complete"]:
+    cov = summary.get("coverage") or {}
+    if rec["complete"] and cov.get("vouches"):
         body.append(f'<div class="ok">Recording complete: {rec["messages"]} messages, every '
-                    "chunk intact.</div>")  # fmt: skip
+                    f"chunk intact; {e(cov['text'])}.</div>")  # fmt: skip
+    elif rec["complete"]:
+        body.append(f'<div class="warn"><b>The record does not hold the whole run.</b> The '
+                    f"file is intact ({rec['messages']} messages), but it is "
+                    f"{e(cov.get('text', 'incomplete'))}: the metrics are those of the steps "
+                    "recorded.</div>")  # fmt: skip
     else:
         body.append(
             f'<div class="warn"><b>Incomplete recording.</b> Read {rec["messages"]} messages '
