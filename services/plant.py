@@ -116,6 +116,7 @@ class _PlantRun:
         self.progress = PathProgress(names, steps)
         self.seqs = {r: 0 for r in names}
         self.applied = {r: "" for r in names}  # digest of the command applied in the last step
+        self.arrival = {r: 0 for r in names}  # and when it came, by this plant's clock [ns]
         self.pubs = {r: bus.state_publisher(session, r) for r in names}
         self.rejections = RejectionReport(REPORT_S)
         self.run_info = m.RunInfo(
@@ -129,7 +130,7 @@ class _PlantRun:
 
     def on_command(self, r: bus.Received) -> None:  # on a Zenoh thread: never raises
         try:
-            self.inbox.put(r.key, r.payload)
+            self.inbox.put(r.key, r.payload, time.time_ns())
         except Exception:  # noqa: BLE001 - counted; the plant goes on
             self.inbox.invalid += 1
 
@@ -137,6 +138,7 @@ class _PlantRun:
         msg = self.spec.state_message(self.plants[r], r, self.seqs[r], time.time_ns(), status,
                                       self.run_nonce, self.applied[r],
                                       self.progress.ref_k[r])  # fmt: skip
+        msg = m.with_arrival(msg, self.arrival[r])
         self.seqs[r] += 1
         bus.put_message(self.pubs[r], msg)
         self.stats.states_published += 1
@@ -151,6 +153,7 @@ class _PlantRun:
                                    spec.safe_input(p, self.progress.ref_k[r]))  # fmt: skip
             p.apply(d.V)
             self.applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
+            self.arrival[r] = self.inbox.taken_arrival.get(r, 0) if d.action == "apply" else 0
             if d.action == "apply":
                 stats.commands_applied += 1
             elif d.action == "hold":

@@ -527,6 +527,7 @@ def test_a_record_with_a_hole_or_without_the_plant_s_end_does_not_vouch_for_the_
     path, result = demo
     whole = load(path).coverage()
     steps = load(path).plant_stats()["steps"]
+    assert load(path).robots["r0"].loop_latency_source == "plant"  # (the plant stamps)
     assert whole == {"vouches": True, "last_k": steps, "missing": [], "missing_states": 0,
                      "reasons": [], "text": f"every step of every agent (k 0 to {steps})"}
 
@@ -553,3 +554,50 @@ def test_a_record_with_a_hole_or_without_the_plant_s_end_does_not_vouch_for_the_
     html = tmp_path / "holed.html"
     write_report(holed, html)
     assert "The record does not hold the whole run." in html.read_text()
+
+
+def test_the_loop_latency_is_the_plant_s_own_wherever_the_recording_was_made(tmp_path):
+    """Issue 24: a recorder behind a slow link timed the loop at 23.8 ms where the robot saw
+    44.5. With the plant's stamp of each applied command's arrival (``State.applied_ns``) the
+    latency is the plant's, whatever the recorder's clock and place; without it, the
+    recorder's."""
+    import numpy as np
+
+    from tubempc.scenario import load_scenario
+    from tubempc.wire.recording import RecordingWriter
+
+    sc, t0, run = load_scenario("smoke"), 1_700_000_000_000_000_000, "a" * 16
+    loop_ms = [7.0, 12.5, 30.0, 9.25, 44.5]
+
+    def write(path, stamped):
+        with RecordingWriter(path) as w:
+            w.write("tubempc/run/info", m.encode(m.RunInfo(
+                seq=0, stamp_ns=t0, scenario=sc.to_dict(), robots=("r0",), clock="lockstep",
+                run=run)), t0)  # fmt: skip
+            prev = ""
+            for k in range(len(loop_ms) + 1):
+                stamp = t0 + k * 350_000_000
+                st = m.State(robot="r0", seq=k, stamp_ns=stamp, k=k, t=0.35 * k,
+                             pose=np.zeros(3), slip_measured=np.zeros(2),
+                             V_applied=np.zeros(2), status="ok", run=run,
+                             applied=prev)  # fmt: skip
+                if stamped and k:
+                    st = m.with_arrival(st, stamp - 350_000_000 + int(loop_ms[k - 1] * 1e6))
+                w.write("tubempc/r0/state", m.encode(st), stamp + 5_000_000, sequence=k)
+                if k == len(loop_ms):
+                    break
+                cmd = m.Command(robot="r0", seq=k, stamp_ns=stamp + 1_000_000, k=k,
+                                V=[0.1, 0.1], u=[0.0, 0.0], e=[0.0, 0.0, 0.0], status="ok",
+                                step_time_ms=0.5, design_hash="", run=run)  # fmt: skip
+                prev = m.command_digest(cmd)
+                # a far recorder: each command logged 20 ms after it was sent
+                w.write("tubempc/r0/cmd", m.encode(cmd), stamp + 21_000_000, sequence=k)
+        return load(path).robots["r0"]
+
+    near = write(tmp_path / "plant.mcap", stamped=True)
+    k, ms = near.loop_latency_by_step()
+    assert near.loop_latency_source == "plant"
+    assert list(k) == list(range(len(loop_ms))) and np.allclose(ms, loop_ms, atol=1e-6)
+    far = write(tmp_path / "far.mcap", stamped=False)
+    assert far.loop_latency_source == "recorder"
+    assert np.allclose(far.loop_latency_ms(), 21.0)

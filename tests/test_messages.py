@@ -281,8 +281,8 @@ def test_schema_json(name):
     obj = SAMPLES[name].to_dict()
     assert schema["title"] == cls.SCHEMA
     assert schema["additionalProperties"] is False
-    assert set(schema["required"]) == set(obj)
-    assert set(schema["properties"]) == set(obj)
+    assert set(schema["required"]) == set(obj) - m.OPTIONAL
+    assert set(schema["properties"]) == set(obj) | (set(schema["properties"]) & m.OPTIONAL)
     # A minimal independent check of the schema against the sample's map.
     for key, value in obj.items():
         prop = schema["properties"][key]
@@ -675,3 +675,25 @@ def test_register_refuses_what_would_break_the_wire():
     with pytest.raises(MessageError, match="already another class"):
         m.register(Clash)
     assert m.MESSAGE_TYPES["tubempc.State"] is m.State
+
+
+def test_the_plant_s_arrival_stamp_is_optional_and_stays_off_the_wire_until_given():
+    """``applied_ns`` (issue 24: latency from the plant's side): a state without it has the
+    bytes it always had and reads 0; given, it round-trips; out of bounds it is refused by
+    name; a version 1 payload cannot carry it."""
+    plain = _state()
+    assert plain.arrival_ns == 0 and b"applied_ns" not in m.encode(plain)
+    stamped = m.with_arrival(_state(), 1_700_000_000_123_456_789)
+    back = m.decode(m.encode(stamped), m.State)
+    assert back.arrival_ns == 1_700_000_000_123_456_789 == back.applied_ns
+    assert m.with_arrival(_state(), 0).arrival_ns == 0  # 0: left out
+    doc = msgpack.unpackb(m.encode(stamped))
+    for bad in (-1, 2**63, 0.5, True):
+        with pytest.raises(MessageError) as info:
+            m.decode(msgpack.packb({**doc, "applied_ns": bad}), m.State)
+        assert info.value.field == "applied_ns"
+    v1 = {k: v for k, v in doc.items() if k not in ("run", "applied", "ref_k")}
+    with pytest.raises(MessageError, match="version 2 field 'applied_ns'"):
+        m.decode(msgpack.packb({**v1, "_v": 1}), m.State)
+    with pytest.raises(MessageError):
+        m.with_arrival(_state(), -5)

@@ -174,24 +174,31 @@ class RobotLog:
         return out
 
     def loop_latency_ms(self) -> np.ndarray:
-        """State published → command received (recorder's log time), per answered step [ms]."""
-        st = {}
-        for s in self.states:
-            st.setdefault(s.k, s.stamp_ns)
-        out = []
-        for c, t in zip(self.commands, self.command_log_ns):
-            if c.k in st:
-                out.append((t - st[c.k]) * 1e-6)
-        return np.array(out, float)
+        """State published → its command, per answered step [ms] (:meth:`loop_latency_by_step`)."""
+        return self.loop_latency_by_step()[1]
+
+    @property
+    def loop_latency_source(self) -> str:
+        """Whose clock times the loop: ``"plant"`` when the plant stamps the arrival of the
+        commands it applies (``State.applied_ns``), else ``"recorder"``."""
+        return "plant" if any(s.arrival_ns for s in self.run_states().values()) else "recorder"
 
     def loop_latency_by_step(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(k, latency_ms)`` of every command whose state was recorded (as
-        :meth:`loop_latency_ms`, with the step each value belongs to)."""
-        st: dict[int, int] = {}
-        for s in self.states:
-            st.setdefault(s.k, s.stamp_ns)
-        pairs = [(c.k, (t - st[c.k]) * 1e-6) for c, t in zip(self.commands, self.command_log_ns)
-                 if c.k in st]  # fmt: skip
+        """``(k, latency_ms)`` per answered step: from the plant publishing the state of step
+        k to the command it applied at k reaching it — both by the plant's clock, wherever
+        the recording was made (the next state's ``applied_ns``) — or, for a plant that does
+        not stamp, to the recorder receiving each command answering a recorded state."""
+        states = self.run_states()
+        if self.loop_latency_source == "plant":
+            pairs = [(k, (nxt.arrival_ns - s.stamp_ns) * 1e-6) for k, s in sorted(states.items())
+                     if (nxt := states.get(k + 1)) is not None and nxt.applied
+                     and nxt.arrival_ns]  # fmt: skip
+        else:
+            st: dict[int, int] = {}
+            for s in self.states:
+                st.setdefault(s.k, s.stamp_ns)
+            pairs = [(c.k, (t - st[c.k]) * 1e-6)
+                     for c, t in zip(self.commands, self.command_log_ns) if c.k in st]  # fmt: skip
         if not pairs:
             return np.zeros(0, int), np.zeros(0, float)
         k, ms = zip(*pairs)
@@ -731,6 +738,7 @@ class RunLog:
             "foreign_states": r.foreign_states(),
             "diagnostics": len(r.diags),
             "loop_latency_ms": percentiles(r.loop_latency_ms()),
+            "loop_latency_clock": r.loop_latency_source,
             "loop_latency_max_step": _argmax_step(*r.loop_latency_by_step()),
             "compute_time_ms": {
                 "step": percentiles(r.step_time_s * 1e3),

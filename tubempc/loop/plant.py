@@ -54,6 +54,8 @@ class CommandInbox:
         self.arrived = threading.Condition(self._lock)
         self._robots = set(robots)
         self._cmd: dict[str, m.Command] = {}
+        self._arrived: dict[str, int] = {}  # robot -> when its waiting command came [ns]
+        self.taken_arrival: dict[str, int] = {}  # robot -> when the command taken last came
         self._step = 0
         self._closed: dict[str, int] = {r: -1 for r in robots}
         self.invalid = 0
@@ -61,8 +63,9 @@ class CommandInbox:
         self.future = 0
         self.last_error = ""
 
-    def put(self, key: str, payload: bytes) -> None:
-        """One arriving payload on ``key``; never raises (a bad one is counted)."""
+    def put(self, key: str, payload: bytes, arrived_ns: int = 0) -> None:
+        """One arriving payload on ``key`` (``arrived_ns``: when, by the plant's clock; the
+        state after the step it decides says so); never raises (a bad one is counted)."""
         try:
             robot = keys.robot_of(key)
             cmd = m.decode(payload, self.command_type)
@@ -95,6 +98,7 @@ class CommandInbox:
                     self.conflicts.append((robot, cmd.k))
             else:
                 self._cmd[robot] = cmd
+                self._arrived[robot] = int(arrived_ns)
                 self.arrived.notify_all()
 
     def begin(self, k: int) -> None:
@@ -107,7 +111,9 @@ class CommandInbox:
         with self._lock:
             self._closed[robot] = k
             cmd = self._cmd.pop(robot, None)
+            arrived = self._arrived.pop(robot, 0)
             cmd = cmd if cmd is not None and cmd.k == k else None
+            self.taken_arrival[robot] = arrived if cmd is not None else 0
             if cmd is not None:
                 self._taken[robot] = (k, m.command_digest(cmd))
                 if self.design is None:  # the run's design from now on
@@ -115,6 +121,7 @@ class CommandInbox:
                     for r, waiting in list(self._cmd.items()):  # (came before it was bound)
                         if waiting.design_hash != self.design:
                             del self._cmd[r]
+                            self._arrived.pop(r, None)
                             self._other_design(keys.cmd(r), waiting.design_hash)
             return cmd
 

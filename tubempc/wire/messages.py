@@ -65,6 +65,8 @@ __all__ = [
     "replace",
     "fields",
     "command_digest",
+    "with_arrival",
+    "OPTIONAL",
     "READABLE_VERSIONS",
     "schema_json",
     "check_name",
@@ -81,8 +83,13 @@ fields added since take their defaults), so older recordings stay readable."""
 READABLE_VERSIONS = (1, 2)
 """The ``_v`` values :func:`decode` accepts."""
 
-ADDED_IN_V2 = frozenset({"run", "applied", "ref_k", "nominal_plan"})
+ADDED_IN_V2 = frozenset({"run", "applied", "ref_k", "nominal_plan", "applied_ns"})
 """Fields a version 1 payload does not have."""
+
+OPTIONAL = frozenset({"applied_ns"})
+"""Fields added within version 2 that any payload may leave out, and that stay out of the
+wire until given (a state without them has the bytes it always had): in process they read as
+``UNSET`` until set (:attr:`State.arrival_ns` reads 0 then)."""
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload :func:`decode` looks at (1 MiB); larger ones are refused unread."""
@@ -181,6 +188,11 @@ def _text(doc: str) -> Any:
 
 _Seq = _ints(0, INT64_MAX, "publisher sequence number")
 _Stamp = _ints(0, INT64_MAX, "publication time [ns]")
+_ARRIVAL = _ints(
+    0, INT64_MAX,
+    "when the command applied in the last step reached the plant, by its clock [ns]; left "
+    "out: not stamped",
+)
 _Ms = Annotated[float, Meta(ge=0.0, le=MAX_DURATION_MS)]
 _Status = Annotated[Literal["ok", "safe_stop", "done"], Meta(description="ok | safe_stop | done")]
 _Version = Literal[1, 2]
@@ -287,11 +299,18 @@ class State(Message, tag="tubempc.State", kw_only=True):
         "the reference sample this step tracks (-1: k itself); the plant holds it while the "
         "robot is stopped; v2",
     ) | UnsetType = UNSET
+    applied_ns: _ARRIVAL | UnsetType = UNSET
 
     @property
     def ref_index(self) -> int:
         """The reference sample of this state: ``ref_k``, or ``k`` when ``ref_k`` is -1."""
         return self.k if self.ref_k < 0 else self.ref_k
+
+    @property
+    def arrival_ns(self) -> int:
+        """When the command applied in the last step reached the plant, by the plant's clock
+        [ns]; 0 when the state does not say (none applied, or a plant that does not stamp)."""
+        return 0 if self.applied_ns is UNSET else self.applied_ns
 
 
 class Command(Message, tag="tubempc.Command", kw_only=True):
@@ -360,11 +379,14 @@ class SystemState(Message, tag="tubempc.SystemState", kw_only=True):
     ) | UnsetType = UNSET
     ref_k: _ints(-1, MAX_STEP, "the reference sample this step tracks (-1: k itself)") | \
         UnsetType = UNSET
+    applied_ns: _ARRIVAL | UnsetType = UNSET
 
     @property
     def ref_index(self) -> int:
         """The reference sample of this state: ``ref_k``, or ``k`` when ``ref_k`` is -1."""
         return self.k if self.ref_k < 0 else self.ref_k
+
+    arrival_ns = State.arrival_ns
 
 
 class SystemCommand(Message, tag="tubempc.SystemCommand", kw_only=True):
@@ -656,7 +678,7 @@ def register(cls: type[Message], role: str | None = None) -> type[Message]:
                            field=_TAG)  # fmt: skip
     plain = [f.name for f in msgspec.structs.fields(cls) if f.name != _VERSION and (
         f.default is not msgspec.NODEFAULT or f.default_factory is not msgspec.NODEFAULT
-    ) and not (f.default is UNSET and f.name in _DEFAULTS)]  # fmt: skip
+    ) and not (f.default is UNSET and (f.name in _DEFAULTS or f.name in OPTIONAL))]  # fmt: skip
     if plain:  # a default would hide a key left out or given twice (see _admit)
         raise MessageError(
             f"{cls.__name__}: every field must be required (or default to UNSET with a value "
@@ -707,6 +729,19 @@ def encode(msg: Message) -> bytes:
     if not isinstance(msg, Message) or MESSAGE_TYPES.get(cls.SCHEMA) is not cls:
         raise MessageError(f"not a tubempc message: {cls.__name__}", field=_TAG)
     return _ENCODER.encode(msg)
+
+
+def with_arrival(state: Message, arrived_ns: int) -> Message:
+    """Set on ``state`` (of a class with ``applied_ns``: :class:`State`, :class:`SystemState`;
+    a fresh message of the plant's, not yet sent) the arrival of the command applied in the
+    last step, by the plant's clock, and return it; ``arrived_ns`` 0 leaves it out. A state
+    of a class without the field is returned as it is."""
+    if not arrived_ns or "applied_ns" not in _spec(type(state)).names:
+        return state
+    if not (isinstance(arrived_ns, int) and 0 < arrived_ns <= INT64_MAX):
+        raise MessageError(f"not a time in ns: {arrived_ns!r}", field="applied_ns")
+    msgspec.structs.force_setattr(state, "applied_ns", arrived_ns)  # (an int of ours, checked)
+    return state
 
 
 def command_digest(cmd: Command) -> str:
@@ -880,6 +915,7 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
     built in process (its bytes are ours)."""
     set_ = msgspec.structs.force_setattr
     unset = [name for name in spec.defaulted if getattr(msg, name) is UNSET]
+    missing = [name for name in unset if name not in OPTIONAL]
     if count is not None:
         cls = type(msg)
         if msg._v != SCHEMA_VERSION:
@@ -892,8 +928,8 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
                     f"{present[0]!r} (expected {SCHEMA_VERSION})",
                     field=_VERSION,
                 )
-        elif unset and cls not in _GENERIC:
-            raise MessageError("missing", field=unset[0])
+        elif missing and cls not in _GENERIC:
+            raise MessageError("missing", field=missing[0])
         # Every key is a field (unknown ones are refused) and every field present once counts
         # once: a header with more entries than that names a key twice.
         if count != spec.n_keys - len(unset):
@@ -901,7 +937,7 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
         if spec.nested:
             _no_nested_duplicates(data)
         set_(msg, _VERSION, SCHEMA_VERSION)  # in memory every message is of this version
-    for name in unset:
+    for name in missing:
         set_(msg, name, _DEFAULTS[name])
     _set_arrays(msg, spec, msg)
     if spec.checked:
@@ -949,7 +985,7 @@ def _construct(msg: Message) -> None:
     spec = _spec(cls)
     set_(msg, _VERSION, SCHEMA_VERSION)
     for name in spec.defaulted:
-        if getattr(msg, name) is UNSET:
+        if getattr(msg, name) is UNSET and name not in OPTIONAL:
             set_(msg, name, _DEFAULTS[name])
     if cls is RunInfo or isinstance(msg, RunInfo):
         msg._check()  # the scenario's own checks name the element
@@ -992,7 +1028,8 @@ def schema_json(cls: type[Message]) -> dict:
     Used as the MCAP schema record (encoding ``jsonschema``). Made from the same declaration
     as the codec (:func:`msgspec.json.schema`). It describes the map that msgpack carries;
     numeric bounds are included, finiteness is implied (msgpack floats may be NaN, JSON numbers
-    cannot). Every field is listed as required: :func:`encode` always writes every one.
+    cannot). Every field is listed as required (:func:`encode` always writes every one)
+    but the :data:`OPTIONAL` ones, written only once given.
     """
     if not (isinstance(cls, type) and MESSAGE_TYPES.get(getattr(cls, "SCHEMA", None)) is cls):
         raise MessageError(f"not a tubempc message class: {cls!r}", field=_TAG)
@@ -1015,7 +1052,7 @@ def schema_json(cls: type[Message]) -> dict:
         "description": (cls.__doc__ or "").strip().splitlines()[0],
         "type": "object",
         "properties": props,
-        "required": list(props),
+        "required": [key for key in props if key not in OPTIONAL],
         "additionalProperties": False,
     }
 
