@@ -181,7 +181,8 @@ class RobotLog:
     def loop_latency_source(self) -> str:
         """Whose clock times the loop: ``"plant"`` when the plant stamps the arrival of the
         commands it applies (``State.applied_ns``), else ``"recorder"``."""
-        return "plant" if any(s.arrival_ns for s in self.run_states().values()) else "recorder"
+        stamped = any(_arrival(s) for s in self.run_states().values())
+        return "plant" if stamped else "recorder"
 
     def loop_latency_by_step(self) -> tuple[np.ndarray, np.ndarray]:
         """``(k, latency_ms)`` per answered step: from the plant publishing the state of step
@@ -190,9 +191,9 @@ class RobotLog:
         not stamp, to the recorder receiving each command answering a recorded state."""
         states = self.run_states()
         if self.loop_latency_source == "plant":
-            pairs = [(k, (nxt.arrival_ns - s.stamp_ns) * 1e-6) for k, s in sorted(states.items())
+            pairs = [(k, (_arrival(nxt) - s.stamp_ns) * 1e-6) for k, s in sorted(states.items())
                      if (nxt := states.get(k + 1)) is not None and nxt.applied
-                     and nxt.arrival_ns]  # fmt: skip
+                     and _arrival(nxt)]  # fmt: skip
         else:
             st: dict[int, int] = {}
             for s in self.states:
@@ -818,6 +819,12 @@ class RunLog:
                 },
             },
         }
+
+
+def _arrival(state) -> int:
+    """The plant's stamp of the applied command's arrival (0: none; a kind's own state type
+    may not have the field)."""
+    return getattr(state, "arrival_ns", 0)
 
 
 def _holes(have: list[int], end: int) -> list[tuple[int, int]]:
