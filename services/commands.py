@@ -120,7 +120,8 @@ def cmd_design(args) -> int:
 def cmd_plant(args) -> int:
     from . import plant
 
-    stats = plant.main(config_from_args(args), run_spec(args), **_plant_loop_options(args))
+    stats = plant.main(config_from_args(args), run_spec(args), shards=args.shards,
+                       **_plant_loop_options(args))  # fmt: skip
     print(json.dumps(stats.__dict__))
     return 0
 
@@ -302,6 +303,10 @@ def _add_plant(sub) -> None:
     p = sub.add_parser("plant", help="service: the simulator(s) of the robot or of a system")
     _scenario_args(p)
     _plant_loop_args(p, clock="lockstep")
+    p.add_argument("--shards", type=int, default=1,
+                   help="name the fleet by shard for P controllers: robot j is p<j mod P>r<j>, "
+                   "so that controller i serves exactly `--fleet-prefix p<i>r` (default 1: "
+                   "r0..r{M-1})")  # fmt: skip
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_plant)
 

@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass, field
 
 from tubempc import kinds
+from tubempc.errors import ScenarioError
 from tubempc.loop import RejectionReport
 from tubempc.loop.plant import CommandInbox, CommandPolicy
 from tubempc.loop.progress import PathProgress
@@ -52,10 +53,18 @@ REPORT_S = 0.5
 """Shortest interval between two ``rejected`` Events / log lines [s]."""
 
 
-def robot_names(n: int, prefix: str = "r") -> list[str]:
+def robot_names(n: int, prefix: str = "r", shards: int = 1) -> list[str]:
     """``["r0", "r1", ...]``: the robot ids of a fleet of ``n`` (a system's agents:
-    ``prefix="a"``, ``a0, a1, ...``)."""
-    return [f"{prefix}{i}" for i in range(n)]
+    ``prefix="a"``, ``a0, a1, ...``). With ``shards`` P > 1 the fleet is named by shard,
+    robot j ``p<j mod P>r<j>``: controller i then serves exactly its shard with
+    ``--fleet-prefix p<i>r`` (a prefix of the plain ids cannot split them: ``r1`` is also
+    the prefix of ``r10`` … ``r19``)."""
+    if not (isinstance(shards, int) and 1 <= shards <= max(n, 1)):
+        raise ScenarioError(f"must be an integer in [1, {max(n, 1)}] (at most one shard a "
+                            f"robot): {shards!r}", field="shards")
+    if shards == 1:
+        return [f"{prefix}{i}" for i in range(n)]
+    return [f"p{i % shards}{prefix}{i}" for i in range(n)]
 
 
 @dataclass
@@ -236,6 +245,7 @@ def main(
     spec: RunSpec | Scenario,
     *,
     robots: int = 1,
+    shards: int = 1,
     clock: str = "lockstep",
     speed: float = 1.0,
     step_timeout_s: float = 5.0,
@@ -252,7 +262,7 @@ def main(
     robots (:mod:`services.ros2_bridge`)."""
     CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
     spec = kinds.as_spec(spec)
-    names = robot_names(robots, spec.agent_prefix)
+    names = robot_names(robots, spec.agent_prefix, shards)
     steps = spec.steps if max_steps is None else min(spec.steps, int(max_steps))
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
     with bus.open_session(conf) as session:
