@@ -77,8 +77,9 @@ services:
         condition: service_started
     healthcheck:
       # Healthy once the token tubempc/alive/designer is on the bus: the artefact is
-      # computed (or loaded from the cache volume) and served.
-      test: ["CMD", "tubempc-healthcheck", "designer", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
+      # computed (or loaded from the cache volume) and served; and while its loop beats
+      # (tubempc/beat/designer: a stuck loop is unhealthy, though its token lives on).
+      test: ["CMD", "tubempc-healthcheck", "designer", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--beat-within", "2"]
       interval: 5s
       timeout: 10s
       retries: 3
@@ -102,7 +103,7 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: ["CMD", "tubempc-healthcheck", "recorder", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
+      test: ["CMD", "tubempc-healthcheck", "recorder", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--beat-within", "2"]
       interval: 5s
       timeout: 10s
       retries: 3
@@ -131,8 +132,8 @@ services:
         condition: service_healthy
     healthcheck:
       # Healthy once tubempc/alive/controller is declared: the artefact is fetched (its
-      # hash checked) and the state subscriber is in place.
-      test: ["CMD", "tubempc-healthcheck", "controller", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5"]
+      # hash checked) and the state subscriber is in place; and while its loop beats.
+      test: ["CMD", "tubempc-healthcheck", "controller", "--connect", "tcp/router:7447", "--config", "/etc/tubempc/zenoh/client.json5", "--beat-within", "2"]
       interval: 5s
       timeout: 10s
       retries: 3

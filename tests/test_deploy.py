@@ -559,3 +559,42 @@ def test_compose_demo_as_local_processes(tmp_path):
     assert r0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
     assert (local.volumes["design"] / "design.json").exists()
     assert sorted(os.listdir(local.volumes["recordings"])) == ["run.mcap", "run.stats.json"]
+
+
+@pytest.mark.network
+def test_the_healthcheck_sees_a_stuck_loop_by_its_heartbeat(tmp_path):
+    """``--beat-within``: a design service beating is healthy; its loop blocked (the fault
+    injection of ``services.common.Heartbeat``) while its session and token live on, it is
+    not, though the token alone still answers."""
+    from services.common import BLOCK_SIGNAL
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = [subprocess.Popen(service_argv("router", "--listen", endpoint, "--log-level", "warn"),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]  # fmt: skip
+    procs.append(subprocess.Popen(
+        service_argv("design", "--connect", endpoint, "--scenario", "smoke", "--out",
+                     str(tmp_path / "design.json"), "--cache-dir", str(tmp_path / "cache")),
+        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "design.log", "w")))  # fmt: skip
+
+    def check(*extra: str) -> subprocess.CompletedProcess:
+        argv = [sys.executable, str(DOCKER / "healthcheck.py"), "designer", "--connect",
+                endpoint, "--timeout", "2", *extra]  # fmt: skip
+        return subprocess.run(argv, capture_output=True, text=True, timeout=30)
+
+    try:
+        deadline = time.monotonic() + 120
+        while check().returncode != 0:
+            assert time.monotonic() < deadline, (tmp_path / "design.log").read_text()[-2000:]
+            assert procs[1].poll() is None, (tmp_path / "design.log").read_text()[-2000:]
+            time.sleep(0.5)
+        beating = check("--beat-within", "2")
+        assert beating.returncode == 0 and "beating" in beating.stdout, beating
+        procs[1].send_signal(BLOCK_SIGNAL)  # its loop is stuck from its next beat on
+        time.sleep(1.5)
+        stuck = check("--beat-within", "2")
+        assert stuck.returncode == 1 and "no heartbeat within 2 s" in stuck.stderr, stuck
+        assert check().returncode == 0  # (the token alone does not tell)
+    finally:
+        for proc in reversed(procs):
+            proc.kill()
+            proc.wait(10)
