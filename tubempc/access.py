@@ -19,7 +19,8 @@ from collections.abc import Iterable
 
 from .wire import keys
 
-__all__ = ["ROLES", "SERVICE_ROLES", "access_control", "make_password", "dictionary_text"]
+__all__ = ["ROLES", "SERVICE_ROLES", "access_control", "link_rules", "make_password",
+           "dictionary_text"]
 
 SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
 """The roles of the services of a run."""
@@ -190,7 +191,9 @@ def controller_rules(name: str, robots: Iterable[str]) -> list[dict]:
 
 
 def access_control(
-    roles: Iterable[str] = SERVICE_ROLES, fleet: dict[str, Iterable[str]] | None = None
+    roles: Iterable[str] = SERVICE_ROLES,
+    fleet: dict[str, Iterable[str]] | None = None,
+    links: dict[str, tuple[dict, list[dict]]] | None = None,
 ) -> dict:
     """The ``access_control`` section for ``roles`` (each a subject whose user name is the
     role's name): default deny, each role allowed what its job needs.
@@ -198,7 +201,8 @@ def access_control(
     ``fleet`` (controller name → the robots it serves) binds each controller identity (its
     user name is its name, e.g. ``controller0``) to its robots (:func:`controller_rules`);
     then the generic ``controller`` role, which may command every robot, should not be among
-    ``roles``."""
+    ``roles``. ``links`` (link name → (its subject's attributes, e.g. ``{"cert_common_names":
+    [...]}``, its rules: :func:`link_rules`)) adds the links to peer routers."""
     roles = list(roles)
     unknown = sorted(set(roles) - set(ROLES))
     if unknown:
@@ -220,6 +224,12 @@ def access_control(
                 "rules": [r["id"] for r in _SHARED] + [r["id"] for r in own],
             }
         )
+    for link, (subject, own) in (links or {}).items():
+        if link in role_rules:
+            raise ValueError(f"link name {link!r} is also a role")
+        rules += [dict(r) for r in own]
+        subjects.append({"id": link, **subject})
+        policies.append({"id": link, "subjects": [link], "rules": [r["id"] for r in own]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -227,6 +237,48 @@ def access_control(
         "subjects": subjects,
         "policies": policies,
     }
+
+
+LINK_MESSAGES = ("put", "declare_subscriber", "declare_queryable", "query", "reply",
+                 "liveliness_token")
+"""What crosses a link between two routers: the messages a session sends."""
+
+
+def _sends(roles: Iterable[str], fleet: dict[str, Iterable[str]] | None) -> dict[str, set[str]]:
+    """Per message of :data:`LINK_MESSAGES`, the key expressions the sessions of ``roles``
+    (and the controller identities of ``fleet``) may send: their own ingress rules."""
+    own = [r for role in roles for r in _ROLE_RULES[role]]
+    own += [r for name, robots in (fleet or {}).items() for r in controller_rules(name, robots)]
+    out: dict[str, set[str]] = {msg: set() for msg in LINK_MESSAGES}
+    for rule in own:
+        if rule["flows"] == ["ingress"]:
+            for msg in rule["messages"]:
+                if msg in out:
+                    out[msg].update(rule["key_exprs"])
+    return out
+
+
+def link_rules(link: str, here: Iterable[str], there: Iterable[str], *,
+               here_fleet: dict[str, Iterable[str]] | None = None,
+               there_fleet: dict[str, Iterable[str]] | None = None) -> list[dict]:  # fmt: skip
+    """The rules of a router's link to a peer router (the subject ``link``): the sessions of
+    this router are the roles ``here``, those of the peer ``there``. Out (egress) goes what
+    the roles here may send, in (ingress) what the roles there may send — per message, the
+    key expressions of their own rules, nothing else — and the presence queries both ways.
+    So a session's rules still hold where it lands, and the link carries no more than its
+    two sides' roles may say."""
+    keys.events(link)  # (checks the name)
+    rules = []
+    sides = (("egress", _sends(here, here_fleet)), ("ingress", _sends(there, there_fleet)))
+    for flow, sends in sides:
+        for msg, exprs in sends.items():
+            if exprs:
+                rules.append(_rule(f"{link}_{flow}_{msg}", flow, [msg], sorted(exprs)))
+    for flow in ("ingress", "egress"):
+        rules.append(_rule(f"{link}_{flow}_presence", flow,
+                           ["declare_liveliness_subscriber", "liveliness_query"],
+                           [keys.all_alive()]))  # fmt: skip
+    return rules
 
 
 def make_password() -> str:

@@ -138,11 +138,12 @@ class RouterLog:
             return self._decision(thread, m, now_s)
         self._caching.pop(thread, None)
         if m := _ACCEPTED.search(rest):
-            self._addr[thread] = m["addr"]
+            self._addr[thread] = m["addr"].rstrip(".")
             return None
         if m := _OPENED.search(rest):
-            came = self._addr.get(thread, "?")
-            return f"link opened   session {m['peer'][:8]} ({m['what']}) from {came}"
+            came = self._addr.pop(thread, None)
+            where = f"from {came}" if came else "(a link this router opened)"
+            return f"link opened   session {m['peer'][:8]} ({m['what']}) {where}"
         if m := _CLOSING.search(rest):
             return f"link closed   session {m['peer'][:8]}"
         if "establishment::accept:" in rest and "New transport" not in rest:

@@ -8,7 +8,8 @@
 # rustls checks the endpoint's host against the certificate's subjectAltName (the CN is not
 # used). Default: router localhost 127.0.0.1.
 #
-# Environment: CLIENTS (default "plant controller designer recorder launcher"): the client
+# Environment: ROUTERS (default "router"): the router certificates to make (several hosts'
+# routers, e.g. "robot-router edge-router": CN=<name>). CLIENTS (default "plant controller designer recorder launcher"): the client
 # certificates to make; each gets CN=<name>, which an mTLS router can match in ACL subjects
 # (`cert_common_names`). DAYS (default 365): validity.
 #
@@ -61,12 +62,18 @@ sign() {
     rm -f "$out/$1.csr" "$out/$1.ext"
 }
 
-# The router: a server for clients, and a client when it connects to another router.
-sign router "/CN=tubempc-router" "extendedKeyUsage=serverAuth,clientAuth
+# The router(s): a server for clients, and a client when it connects to another router.
+# ROUTERS (default "router"): one certificate each; "router" has CN=tubempc-router, any
+# other name CN=<name> (the routers of several hosts tell each other apart by it).
+for r in ${ROUTERS:-router}; do
+    cn=$r
+    [ "$r" = router ] && cn=tubempc-router
+    sign "$r" "/CN=$cn" "extendedKeyUsage=serverAuth,clientAuth
 subjectAltName=$san"
+done
 for c in $clients; do
     sign "$c" "/CN=$c" "extendedKeyUsage=clientAuth"
 done
 rm -f "$out/ca.srl"
 chmod 644 "$out"/*.pem
-echo "certificates in $out: ca.pem router.pem $(printf '%s.pem ' $clients)(keys: *.key)"
+echo "certificates in $out: ca.pem $(printf '%s.pem ' ${ROUTERS:-router} $clients)(keys: *.key)"

@@ -1,0 +1,135 @@
+"""The secrets of a deployment across hosts: one router per host, the routers linked by mutual
+TLS, each router's access control holding the rules of the roles whose sessions land on it
+and, for each link, only what the roles of its two sides may send
+(:func:`tubempc.access.link_rules`).
+
+:func:`write_hosts` makes, per host, what ``run_secrets`` makes for one router: a fresh
+password per role of the host, the router's dictionary and configuration, a client
+configuration per role (connect the host's own router). A router that connects to another
+gets a user of its own on that router (``<host>-router``) and proves itself twice: its
+certificate (the link's subject matches its common name) and its password. The certificates
+come from ``deploy/security/make-certs.sh`` with ``ROUTERS="<host>-router ..."`` (one CA);
+their paths are written into the configurations as given (nothing fixed in a committed
+file).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tubempc import access
+
+from .launcher import _write_private
+
+__all__ = ["Host", "write_hosts", "router_user"]
+
+
+@dataclass(frozen=True)
+class Host:
+    """One host of a deployment. ``roles``: the services whose sessions land on its router;
+    ``listen``: the endpoint its clients connect to (``tcp/…``); ``link_listen``: the TLS
+    endpoint other routers connect to (``tls/…``), if any; ``connect``: the TLS endpoints of
+    the routers it connects to, by host name; ``fleet``: controller identities bound to their
+    robots (as ``run_secrets``'s ``controllers``)."""
+
+    name: str
+    roles: tuple[str, ...]
+    listen: str
+    link_listen: str | None = None
+    connect: dict[str, str] = field(default_factory=dict)
+    fleet: dict[str, list[str]] | None = None
+
+
+def router_user(host: str) -> str:
+    """The identity of a host's router on a link: its user name and certificate CN."""
+    return f"{host}-router"
+
+
+def _tls(certs: Path, host: str) -> dict:
+    me = router_user(host)
+    return {
+        "root_ca_certificate": str((certs / "ca.pem").resolve()),
+        "listen_certificate": str((certs / f"{me}.pem").resolve()),
+        "listen_private_key": str((certs / f"{me}.key").resolve()),
+        "connect_certificate": str((certs / f"{me}.pem").resolve()),
+        "connect_private_key": str((certs / f"{me}.key").resolve()),
+        "enable_mtls": True,
+    }
+
+
+def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str, Path]]:
+    """The secrets of every host in ``out/<host>/secrets/`` (directories 0700, files 0600):
+    ``credentials.txt``, ``router.json`` and ``<role>.json`` per role. Returns, per host,
+    ``{"router": path, role: path, ...}``."""
+    by_name = {h.name: h for h in hosts}
+    for h in hosts:
+        for peer in h.connect:
+            if peer not in by_name or by_name[peer].link_listen is None:
+                raise ValueError(f"host {h.name} connects to {peer!r}, which has no link_listen")
+    # who connects to whom: each such link has a password of its own
+    links = {(h.name, peer): access.make_password() for h in hosts for peer in h.connect}
+    files: dict[str, dict[str, Path]] = {}
+    for h in hosts:
+        secrets_dir = out / h.name / "secrets"
+        secrets_dir.mkdir(parents=True, mode=0o700, exist_ok=True)
+        secrets_dir.chmod(0o700)
+        roles = [r for r in h.roles if not (h.fleet and r == "controller")]
+        passwords = {name: access.make_password() for name in [*roles, *(h.fleet or {})]}
+        dictionary = dict(passwords)
+        rules = {}
+        for (a, b), password in links.items():
+            peer = b if a == h.name else a if b == h.name else None
+            if peer is None:
+                continue
+            if b == h.name:  # the peer connects here: its user and its certificate
+                dictionary[router_user(peer)] = password
+                subject = {"cert_common_names": [router_user(peer)],
+                           "usernames": [router_user(peer)]}  # fmt: skip
+            else:  # this router connects there: the peer is who its certificate says
+                subject = {"cert_common_names": [router_user(peer)]}
+            other = by_name[peer]
+            rules[router_user(peer)] = (subject, access.link_rules(
+                router_user(peer), roles, [r for r in other.roles
+                                           if not (other.fleet and r == "controller")],
+                here_fleet=h.fleet, there_fleet=other.fleet))  # fmt: skip
+        dict_path = secrets_dir / "credentials.txt"
+        _write_private(dict_path, access.dictionary_text(dictionary))
+        usrpwd: dict = {"dictionary_file": str(dict_path.resolve())}
+        if h.connect:  # (one user for every router it connects to)
+            (peer,) = list(h.connect)[:1]
+            usrpwd.update(user=router_user(h.name), password=links[(h.name, peer)])
+            if len(h.connect) > 1:
+                raise ValueError(f"host {h.name}: a router connects to one other router here")
+        listen = [h.listen] + ([h.link_listen] if h.link_listen else [])
+        router = {
+            "mode": "router",
+            "listen": {"endpoints": listen},
+            "connect": {"endpoints": list(h.connect.values()), "timeout_ms": -1,
+                        "exit_on_failure": False,
+                        "retry": {"period_init_ms": 100, "period_max_ms": 1000,
+                                  "period_increase_factor": 2}},  # fmt: skip
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "timestamping": {"enabled": True},
+            "transport": {
+                "auth": {"usrpwd": usrpwd},
+                "link": {"tx": {"queue": {"size": {"real_time": 16}}}, "tls": _tls(certs, h.name)},
+            },
+            "access_control": access.access_control(roles, h.fleet, rules),
+        }
+        files[h.name] = {"router": secrets_dir / "router.json"}
+        _write_private(files[h.name]["router"], json.dumps(router, indent=2))
+        for role, pw in passwords.items():
+            client = {
+                "mode": "client",
+                "scouting": {"multicast": {"enabled": False}},
+                "connect": {"endpoints": [h.listen.replace("0.0.0.0", "127.0.0.1")]},
+                "transport": {
+                    "auth": {"usrpwd": {"user": role, "password": pw}},
+                    "link": {"tx": {"queue": {"size": {"real_time": 16}}}},
+                },
+            }
+            files[h.name][role] = secrets_dir / f"{role}.json"
+            _write_private(files[h.name][role], json.dumps(client, indent=2))
+    return files

@@ -1,0 +1,331 @@
+"""A deployment across two routers (``services.hosts``): a robot host (its router, the plant,
+the recorder) and an edge host (its router, the design service, the controller), the routers
+linked by mutual TLS plus a password, each router's access control holding its own roles and,
+for the link, only what the roles of the two sides may send.
+
+On 127.0.0.1 (two routers, two ports): the run equals ``simulate`` bit for bit; the designer's
+credentials see no state and move nothing; a stranger without the CA's certificate, or with
+a certificate of another CA, opens no link; a role's credentials of one host are refused by
+the other's router. In network namespaces (slow): the same with the link cut for 3 s and for
+15 s (past the 10 s lease), each ending with 0 violations and commands back within 2 s."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _require import unavailable
+
+import tubempc
+from services import bus
+from services.hosts import Host, router_user, write_hosts
+from services.launcher import free_port, service_argv
+from tubempc import access
+from tubempc.analysis.load import load
+from tubempc.scenario import load_scenario
+from tubempc.sim import simulate
+from tubempc.wire import keys
+from tubempc.wire import recording as rec
+
+MAKE_CERTS = Path(__file__).resolve().parents[1] / "deploy" / "security" / "make-certs.sh"
+ROBOT_ROLES = ("plant", "recorder", "observer")
+EDGE_ROLES = ("designer", "controller")
+
+
+# ---------------------------------------------------------------------------- the rules
+def _rules(link: str, here, there) -> dict[tuple[str, str], set[str]]:
+    out: dict[tuple[str, str], set[str]] = {}
+    for r in access.link_rules(link, here, there):
+        for msg in r["messages"]:
+            out.setdefault((r["flows"][0], msg), set()).update(r["key_exprs"])
+    return out
+
+
+def test_a_link_carries_what_its_two_sides_may_send_and_nothing_else():
+    robot = _rules("edge-router", ROBOT_ROLES, EDGE_ROLES)  # the robot router's link rules
+    assert robot[("egress", "put")] >= {"tubempc/*/state", "tubempc/run/info"}
+    assert not any("cmd" in k for k in robot[("egress", "put")])  # no command leaves it
+    assert robot[("ingress", "put")] >= {"tubempc/*/cmd", "tubempc/*/diag", "tubempc/design/info"}
+    assert not any("state" in k for k in robot[("ingress", "put")])  # no state comes in
+    assert robot[("ingress", "query")] == {keys.DESIGN, keys.RUN_INFO}
+    assert robot[("egress", "reply")] == {"tubempc/run/info"}  # the plant's announcement
+    assert ("ingress", "reply") not in robot or "tubempc/run/info" not in robot[("ingress",
+                                                                                "reply")]
+    edge = _rules("robot-router", EDGE_ROLES, ROBOT_ROLES)
+    assert edge[("ingress", "put")] == robot[("egress", "put")]  # the two ends agree
+    assert edge[("egress", "put")] == robot[("ingress", "put")]
+    # a controller bound to its robots: only its robots' commands cross
+    bound = access.link_rules("robot-router", ["designer"], ROBOT_ROLES,
+                              here_fleet={"controller0": ["r0", "r1"]})  # fmt: skip
+    puts = {k for r in bound if r["flows"] == ["egress"] and "put" in r["messages"]
+            for k in r["key_exprs"]}  # fmt: skip
+    assert {"tubempc/r0/cmd", "tubempc/r1/cmd"} <= puts and "tubempc/*/cmd" not in puts
+
+
+def _certs(tmp: Path, *names: str, routers=("robot-router", "edge-router")) -> Path:
+    if shutil.which("openssl") is None:
+        unavailable("openssl is needed to make the test's certificates")
+    out = tmp / "certs"
+    subprocess.run(["sh", str(MAKE_CERTS), str(out), *names],
+                   env={**os.environ, "ROUTERS": " ".join(routers), "CLIENTS": "stranger"},
+                   check=True, capture_output=True, timeout=60)  # fmt: skip
+    return out
+
+
+def _hosts(robot_ip: str, edge_ip: str, ports: tuple[int, int, int]) -> list[Host]:
+    pr, pl, pe = ports
+    return [
+        Host("robot", ROBOT_ROLES, f"tcp/{robot_ip}:{pr}", link_listen=f"tls/{robot_ip}:{pl}"),
+        Host("edge", EDGE_ROLES, f"tcp/{edge_ip}:{pe}",
+             connect={"robot": f"tls/{robot_ip}:{pl}"}),  # fmt: skip
+    ]
+
+
+def test_every_host_gets_its_own_secrets_and_no_fixed_path(tmp_path):
+    certs = tmp_path / "certs"  # (paths only: nothing opens them here)
+    files = write_hosts(tmp_path / "out", _hosts("10.0.0.1", "10.0.0.2", (7447, 7448, 7447)),
+                        certs)  # fmt: skip
+    assert set(files) == {"robot", "edge"}
+    assert set(files["robot"]) == {"router", *ROBOT_ROLES}
+    assert set(files["edge"]) == {"router", *EDGE_ROLES}
+    robot = json.loads(files["robot"]["router"].read_text())
+    edge = json.loads(files["edge"]["router"].read_text())
+    assert robot["listen"]["endpoints"] == ["tcp/10.0.0.1:7447", "tls/10.0.0.1:7448"]
+    assert edge["connect"]["endpoints"] == ["tls/10.0.0.1:7448"]
+    users = {line.split(":")[0] for line in
+             Path(robot["transport"]["auth"]["usrpwd"]["dictionary_file"]).read_text().split()}
+    assert users == {*ROBOT_ROLES, router_user("edge")}  # (no edge role may log in here)
+    assert edge["transport"]["auth"]["usrpwd"]["user"] == router_user("edge")
+    subjects = {s["id"]: s for s in robot["access_control"]["subjects"]}
+    assert subjects["edge-router"] == {"id": "edge-router", "cert_common_names": ["edge-router"],
+                                       "usernames": ["edge-router"]}  # fmt: skip
+    tls = edge["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == str(certs / "ca.pem")
+    for host in files.values():
+        for path in host.values():
+            assert path.stat().st_mode & 0o777 == 0o600
+            assert "/etc/tubempc" not in path.read_text()
+
+
+# ---------------------------------------------------------------------------- a real run
+class _Deployment:
+    """The two hosts' routers and services as processes (``wrap``: the command prefix that
+    runs a process on a host, e.g. ``ip netns exec``)."""
+
+    def __init__(self, tmp: Path, files: dict, wrap=None):
+        self.tmp, self.files = tmp, files
+        self.wrap = wrap or {"robot": [], "edge": []}
+        self.procs: dict[str, subprocess.Popen] = {}
+        (tmp / "logs").mkdir(exist_ok=True)
+
+    def start(self, name: str, host: str, *argv: str, role: str | None = None) -> None:
+        conf = ["--config", str(self.files[host][role])] if role else []
+        cmd = [*self.wrap[host], *service_argv(argv[0], *conf, *argv[1:])]
+        log = self.tmp / "logs" / f"{name}.log"
+        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log, "w"),
+                                            text=True)  # fmt: skip
+
+    def routers(self) -> None:
+        for host in ("robot", "edge"):
+            self.start(f"router-{host}", host, "router", "--config",
+                       str(self.files[host]["router"]))  # fmt: skip
+
+    def services(self, scenario: str, *plant_args: str) -> None:
+        out = self.tmp
+        self.start("design", "edge", "design", "--scenario", scenario, "--out",
+                   str(out / "design.json"), "--cache-dir", str(out / "cache"), role="designer")
+        self.start("controller", "edge", "controller", "--scenario", scenario, role="controller")
+        self.start("recorder", "robot", "recorder", "--out", str(out / "run.mcap"),
+                   "--flush-interval", "0.2", role="recorder")  # fmt: skip
+        self.start("plant", "robot", "plant", "--scenario", scenario, "--require",
+                   "controller,recorder,designer", "--wait-peers", "60", *plant_args,
+                   role="plant")  # fmt: skip
+
+    def log(self, name: str) -> str:
+        return (self.tmp / "logs" / f"{name}.log").read_text(errors="replace")[-3000:]
+
+    def stop(self) -> None:
+        for proc in reversed(list(self.procs.values())):
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(5)
+
+
+def _session_conf(files, host: str, role: str, endpoint: str | None = None):
+    doc = json.loads(files[host][role].read_text())
+    auth = doc["transport"]["auth"]["usrpwd"]
+    return bus.make_config("client", connect=[endpoint or doc["connect"]["endpoints"][0]],
+                           credentials=(auth["user"], auth["password"]),
+                           connect_timeout_ms=3000)  # fmt: skip
+
+
+def _tls_client(certs: Path, endpoint: str, name: str | None):
+    """A client of the link's TLS port: with the certificate ``name`` of ``certs`` (or none)."""
+    doc = {"mode": "client", "connect": {"endpoints": [endpoint], "timeout_ms": 3000},
+           "scouting": {"multicast": {"enabled": False}},
+           "transport": {"link": {"tls": {"root_ca_certificate": str(certs / "ca.pem")}}}}
+    if name:
+        doc["transport"]["link"]["tls"].update(
+            enable_mtls=True, connect_certificate=str(certs / f"{name}.pem"),
+            connect_private_key=str(certs / f"{name}.key"))  # fmt: skip
+    path = certs.parent / f"client-{name or 'none'}-{uuid.uuid4().hex[:6]}.json"
+    path.write_text(json.dumps(doc))
+    return bus.make_config(config_file=str(path))
+
+
+@pytest.mark.network
+def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
+    certs = _certs(tmp_path, "127.0.0.1", "localhost")
+    ports = (free_port(), free_port(), free_port())
+    files = write_hosts(tmp_path / "out", _hosts("127.0.0.1", "127.0.0.1", ports), certs)
+    dep = _Deployment(tmp_path, files)
+    seen: list[str] = []
+    try:
+        dep.routers()
+        time.sleep(1.0)
+        # the designer's credentials, on its own (edge) router: they may read no state
+        with bus.open_session(_session_conf(files, "edge", "designer")) as spy:
+            sub = bus.subscribe(spy, "tubempc/**", lambda r: seen.append(r.key))
+            dep.services("smoke")
+            plant = dep.procs["plant"]
+            assert plant.wait(timeout=120) == 0, dep.log("plant") + dep.log("controller")
+            bus.close(sub)
+        stats = json.loads(plant.stdout.read().strip().splitlines()[-1])
+        # a role of one host is no user of the other host's router
+        with pytest.raises(bus.ZenohError):
+            with bus.open_session(_session_conf(files, "edge", "designer",
+                                                f"tcp/127.0.0.1:{ports[0]}")):  # fmt: skip
+                pass
+        # a stranger on the link's port: no certificate, or one of another CA
+        link = f"tls/127.0.0.1:{ports[1]}"
+        with pytest.raises(bus.ZenohError):
+            with bus.open_session(_tls_client(certs, link, None)):
+                pass
+        other = _certs(tmp_path / "other", "127.0.0.1", routers=("edge-router",))
+        with pytest.raises(bus.ZenohError):
+            with bus.open_session(_tls_client(other, link, "edge-router")):
+                pass
+    finally:
+        dep.stop()
+    assert stats["safe_stops"] == 0 and stats["commands_applied"] == stats["steps"], stats
+    assert not [k for k in seen if k.endswith("/state") or k.endswith("/cmd")], seen[:10]
+    sc = load_scenario("smoke")
+    sim = simulate(sc, "online")
+    r0 = load(tmp_path / "run.mcap").robots["r0"]
+    assert np.array_equal(r0.V_req, sim.V_req) and np.array_equal(r0.e, sim.e)
+    robot_log = dep.log("router-robot")
+    assert "link opened   session" in robot_log and "(router)" in robot_log, robot_log
+    assert "link refused" in robot_log, robot_log  # the strangers
+
+
+# ---------------------------------------------------------------------------- namespaces
+def _sh(*args: str) -> None:
+    subprocess.run(args, check=True, capture_output=True, timeout=20)
+
+
+@contextlib.contextmanager
+def _two_hosts():
+    """Namespaces ``robot`` (10.201.0.1) and ``edge`` (10.201.0.2) on one veth pair."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        unavailable("network namespaces need root and iproute2 (`ip`)")
+    tag = uuid.uuid4().hex[:6]
+    ns = {"robot": f"tmpc{tag}r", "edge": f"tmpc{tag}e"}
+    made = []
+    try:
+        for name in ns.values():
+            try:
+                _sh("ip", "netns", "add", name)
+            except subprocess.CalledProcessError as e:
+                unavailable(f"cannot create network namespaces: {e.stderr.decode().strip()}")
+            made.append(name)
+            _sh("ip", "-n", name, "link", "set", "lo", "up")
+        a, b = f"v{tag}r", f"v{tag}e"
+        _sh("ip", "link", "add", a, "netns", ns["robot"], "type", "veth", "peer", b, "netns",
+            ns["edge"])  # fmt: skip
+        _sh("ip", "-n", ns["robot"], "addr", "add", "10.201.0.1/24", "dev", a)
+        _sh("ip", "-n", ns["edge"], "addr", "add", "10.201.0.2/24", "dev", b)
+        _sh("ip", "-n", ns["robot"], "link", "set", a, "up")
+        _sh("ip", "-n", ns["edge"], "link", "set", b, "up")
+        yield ns, a
+    finally:
+        for name in made:
+            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
+
+
+def _scenario(tmp: Path, steps: int) -> Path:
+    text = (Path(tubempc.__file__).parent / "scenarios" / "smoke.toml").read_text()
+    path = tmp / f"smoke{steps}.toml"
+    path.write_text(text.replace("steps = 20", f"steps = {steps}"))
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.parametrize("cut_s", [3.0, 15.0])
+def test_a_cut_router_link_ends_back_on_the_path(tmp_path, cut_s):
+    """The link between the robot's router and the edge router cut for ``cut_s`` (3 s: the
+    sessions hold; 15 s: past the 10 s lease, they are torn down and open again): the plant
+    holds, safe-stops, and is served again within 2 s of the link's return; 0 violations;
+    the robot-side recording vouches for the whole run."""
+    certs = _certs(tmp_path, "10.201.0.1")
+    steps = 150 if cut_s > 10 else 90
+    scenario = str(_scenario(tmp_path, steps))
+    with _two_hosts() as (ns, robot_if):
+        files = write_hosts(tmp_path / "out", [
+            Host("robot", ROBOT_ROLES, "tcp/10.201.0.1:7447", link_listen="tls/10.201.0.1:7448"),
+            Host("edge", EDGE_ROLES, "tcp/10.201.0.2:7447",
+                 connect={"robot": "tls/10.201.0.1:7448"}),
+        ], certs)  # fmt: skip
+        wrap = {h: ["ip", "netns", "exec", ns[h]] for h in ns}
+        dep = _Deployment(tmp_path, files, wrap)
+        try:
+            dep.routers()
+            time.sleep(1.0)
+            dep.services(scenario, "--clock", "realtime", "--speed", "2")
+            out = tmp_path / "run.mcap"
+            deadline = time.monotonic() + 90
+            while not (out.exists() and _commands(out) >= 8):
+                assert dep.procs["plant"].poll() is None, dep.log("plant")
+                assert time.monotonic() < deadline, dep.log("plant") + dep.log("router-edge")
+                time.sleep(0.2)
+            _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "down")
+            cut_at = time.time_ns()
+            time.sleep(cut_s)
+            _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "up")
+            back_at = time.time_ns()
+            assert dep.procs["plant"].wait(timeout=240) == 0, dep.log("plant")
+        finally:
+            dep.stop()
+    run = load(tmp_path / "run.mcap")
+    r0 = run.robots["r0"]
+    states = sorted(r0.run_states().values(), key=lambda s: s.k)
+    met = run.metrics()
+    assert met["constraint_violations"]["state"] == 0, met
+    assert states[-1].status == "done"
+    assert any(s.status == "safe_stop" for s in states if cut_at < s.stamp_ns < back_at)
+    applied_after = [s.arrival_ns for s in states if s.arrival_ns > back_at]
+    assert applied_after, "no command applied after the link came back"
+    recovery_s = (min(applied_after) - back_at) * 1e-9
+    cov = run.coverage()
+    print(f"\nrouter link cut {cut_s:g} s: commands back {recovery_s:.2f} s after its return; "
+          f"{sum(s.status == 'safe_stop' for s in states)} safe-stop steps; "
+          f"coverage: {cov['text']}")  # fmt: skip
+    assert recovery_s <= 2.0, recovery_s
+    assert cov["vouches"], cov
+
+
+def _commands(path: Path) -> int:
+    return rec.scan(path).channels.get(keys.cmd("r0"), 0)
+
