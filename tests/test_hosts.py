@@ -124,14 +124,25 @@ class _Deployment:
         self.tmp, self.files = tmp, files
         self.wrap = wrap or {"robot": [], "edge": []}
         self.procs: dict[str, subprocess.Popen] = {}
+        self.argv: dict[str, list[str]] = {}
         (tmp / "logs").mkdir(exist_ok=True)
 
     def start(self, name: str, host: str, *argv: str, role: str | None = None) -> None:
         conf = ["--config", str(self.files[host][role])] if role else []
-        cmd = [*self.wrap[host], *service_argv(argv[0], *conf, *argv[1:])]
+        self.argv[name] = [*self.wrap[host], *service_argv(argv[0], *conf, *argv[1:])]
+        self._spawn(name)
+
+    def _spawn(self, name: str) -> None:
         log = self.tmp / "logs" / f"{name}.log"
-        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log, "w"),
-                                            text=True)  # fmt: skip
+        self.procs[name] = subprocess.Popen(self.argv[name], stdout=subprocess.PIPE,
+                                            stderr=open(log, "a"), text=True)  # fmt: skip
+
+    def kill(self, name: str) -> None:
+        self.procs[name].kill()
+        self.procs[name].wait(10)
+
+    def restart(self, name: str) -> None:
+        self._spawn(name)
 
     def routers(self) -> None:
         for host in ("robot", "edge"):
@@ -271,14 +282,23 @@ def _scenario(tmp: Path, steps: int) -> Path:
     return path
 
 
+FAULTS = {
+    "link cut 3 s": ("cut", 3.0),  # the sessions hold
+    "link cut 15 s": ("cut", 15.0),  # past the 10 s lease: torn down, opened again
+    "edge router killed": ("edge-router", 2.0),  # killed, started again 2 s later
+    "controller killed": ("controller", 2.0),
+}
+
+
 @pytest.mark.slow
 @pytest.mark.network
-@pytest.mark.parametrize("cut_s", [3.0, 15.0])
-def test_a_cut_router_link_ends_back_on_the_path(tmp_path, cut_s):
-    """The link between the robot's router and the edge router cut for ``cut_s`` (3 s: the
-    sessions hold; 15 s: past the 10 s lease, they are torn down and open again): the plant
-    holds, safe-stops, and is served again within 2 s of the link's return; 0 violations;
-    the robot-side recording vouches for the whole run."""
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_a_fault_between_the_hosts_ends_back_on_the_path(tmp_path, fault):
+    """The link between the robot's router and the edge router cut (3 s; 15 s, past the
+    lease), the edge router or the controller killed and started again 2 s later: the plant
+    holds, safe-stops, and is served again within 2 s of the link's or the service's return;
+    0 violations; the robot-side recording vouches for the whole run."""
+    what, cut_s = FAULTS[fault]
     certs = _certs(tmp_path, "10.201.0.1")
     steps = 150 if cut_s > 10 else 90
     scenario = str(_scenario(tmp_path, steps))
@@ -300,10 +320,16 @@ def test_a_cut_router_link_ends_back_on_the_path(tmp_path, cut_s):
                 assert dep.procs["plant"].poll() is None, dep.log("plant")
                 assert time.monotonic() < deadline, dep.log("plant") + dep.log("router-edge")
                 time.sleep(0.2)
-            _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "down")
             cut_at = time.time_ns()
-            time.sleep(cut_s)
-            _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "up")
+            if what == "cut":
+                _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "down")
+                time.sleep(cut_s)
+                _sh("ip", "-n", ns["robot"], "link", "set", robot_if, "up")
+            else:
+                name = {"edge-router": "router-edge", "controller": "controller"}[what]
+                dep.kill(name)
+                time.sleep(cut_s)
+                dep.restart(name)
             back_at = time.time_ns()
             assert dep.procs["plant"].wait(timeout=240) == 0, dep.log("plant")
         finally:
@@ -319,7 +345,7 @@ def test_a_cut_router_link_ends_back_on_the_path(tmp_path, cut_s):
     assert applied_after, "no command applied after the link came back"
     recovery_s = (min(applied_after) - back_at) * 1e-9
     cov = run.coverage()
-    print(f"\nrouter link cut {cut_s:g} s: commands back {recovery_s:.2f} s after its return; "
+    print(f"\n{fault}: commands back {recovery_s:.2f} s after its return; "
           f"{sum(s.status == 'safe_stop' for s in states)} safe-stop steps; "
           f"coverage: {cov['text']}")  # fmt: skip
     assert recovery_s <= 2.0, recovery_s
