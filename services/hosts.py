@@ -59,23 +59,54 @@ def _tls(certs: Path, host: str) -> dict:
     }
 
 
+def _roles(h: Host) -> list[str]:
+    return [r for r in h.roles if not (h.fleet and r == "controller")]
+
+
+def _side(hosts: dict[str, Host], links: list[tuple[str, str]], start: str,
+          across: str) -> tuple[list[str], dict]:  # fmt: skip
+    """The roles (and controller identities) of every host reached from ``start`` without
+    the link to ``across``: what may come through that link from ``start``'s side."""
+    seen, todo = {start}, [start]
+    while todo:
+        here = todo.pop()
+        for a, b in links:
+            for x, y in ((a, b), (b, a)):
+                if x == here and y not in seen and {x, y} != {start, across}:
+                    seen.add(y)
+                    todo.append(y)
+    roles = sorted({r for name in seen for r in _roles(hosts[name])})
+    fleet = {k: v for name in seen for k, v in (hosts[name].fleet or {}).items()}
+    return roles, fleet
+
+
 def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str, Path]]:
     """The secrets of every host in ``out/<host>/secrets/`` (directories 0700, files 0600):
     ``credentials.txt``, ``router.json`` and ``<role>.json`` per role. Returns, per host,
-    ``{"router": path, role: path, ...}``."""
+    ``{"router": path, role: path, ...}``.
+
+    The hosts' links form a tree (each router connects to at most one other; no cycle): the
+    rules of a link let through what the roles of every host on each side may send, so a
+    host between two others forwards what crosses it, and nothing else."""
     by_name = {h.name: h for h in hosts}
+    if len(by_name) != len(hosts):
+        raise ValueError("two hosts of the same name")
     for h in hosts:
+        if len(h.connect) > 1:
+            raise ValueError(f"host {h.name}: a router connects to one other router here")
         for peer in h.connect:
             if peer not in by_name or by_name[peer].link_listen is None:
                 raise ValueError(f"host {h.name} connects to {peer!r}, which has no link_listen")
     # who connects to whom: each such link has a password of its own
     links = {(h.name, peer): access.make_password() for h in hosts for peer in h.connect}
+    if len(links) >= len(hosts) and hosts:
+        raise ValueError("the hosts' links make a cycle: they must form a tree")
     files: dict[str, dict[str, Path]] = {}
     for h in hosts:
         secrets_dir = out / h.name / "secrets"
         secrets_dir.mkdir(parents=True, mode=0o700, exist_ok=True)
         secrets_dir.chmod(0o700)
-        roles = [r for r in h.roles if not (h.fleet and r == "controller")]
+        roles = _roles(h)
         passwords = {name: access.make_password() for name in [*roles, *(h.fleet or {})]}
         dictionary = dict(passwords)
         rules = {}
@@ -89,19 +120,17 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
                            "usernames": [router_user(peer)]}  # fmt: skip
             else:  # this router connects there: the peer is who its certificate says
                 subject = {"cert_common_names": [router_user(peer)]}
-            other = by_name[peer]
+            here, here_fleet = _side(by_name, list(links), h.name, peer)
+            there, there_fleet = _side(by_name, list(links), peer, h.name)
             rules[router_user(peer)] = (subject, access.link_rules(
-                router_user(peer), roles, [r for r in other.roles
-                                           if not (other.fleet and r == "controller")],
-                here_fleet=h.fleet, there_fleet=other.fleet))  # fmt: skip
+                router_user(peer), here, there, here_fleet=here_fleet or None,
+                there_fleet=there_fleet or None))  # fmt: skip
         dict_path = secrets_dir / "credentials.txt"
         _write_private(dict_path, access.dictionary_text(dictionary))
         usrpwd: dict = {"dictionary_file": str(dict_path.resolve())}
-        if h.connect:  # (one user for every router it connects to)
-            (peer,) = list(h.connect)[:1]
+        if h.connect:  # its user on the router it connects to
+            (peer,) = h.connect
             usrpwd.update(user=router_user(h.name), password=links[(h.name, peer)])
-            if len(h.connect) > 1:
-                raise ValueError(f"host {h.name}: a router connects to one other router here")
         listen = [h.listen] + ([h.link_listen] if h.link_listen else [])
         router = {
             "mode": "router",

@@ -247,12 +247,15 @@ def _sh(*args: str) -> None:
 
 
 @contextlib.contextmanager
-def _two_hosts():
-    """Namespaces ``robot`` (10.201.0.1) and ``edge`` (10.201.0.2) on one veth pair."""
+def _hosts_ns(with_ops: bool):
+    """Namespaces ``robot`` (10.201.0.1) and ``edge`` (10.201.0.2) on one veth pair and,
+    ``with_ops``, ``ops`` (10.202.0.2) on a second one to the edge (10.202.0.1)."""
     if os.geteuid() != 0 or shutil.which("ip") is None:
         unavailable("network namespaces need root and iproute2 (`ip`)")
     tag = uuid.uuid4().hex[:6]
     ns = {"robot": f"tmpc{tag}r", "edge": f"tmpc{tag}e"}
+    if with_ops:
+        ns["ops"] = f"tmpc{tag}o"
     made = []
     try:
         for name in ns.values():
@@ -262,14 +265,17 @@ def _two_hosts():
                 unavailable(f"cannot create network namespaces: {e.stderr.decode().strip()}")
             made.append(name)
             _sh("ip", "-n", name, "link", "set", "lo", "up")
-        a, b = f"v{tag}r", f"v{tag}e"
-        _sh("ip", "link", "add", a, "netns", ns["robot"], "type", "veth", "peer", b, "netns",
-            ns["edge"])  # fmt: skip
-        _sh("ip", "-n", ns["robot"], "addr", "add", "10.201.0.1/24", "dev", a)
-        _sh("ip", "-n", ns["edge"], "addr", "add", "10.201.0.2/24", "dev", b)
-        _sh("ip", "-n", ns["robot"], "link", "set", a, "up")
-        _sh("ip", "-n", ns["edge"], "link", "set", b, "up")
-        yield ns, a
+        pairs = [("robot", "edge", 201)] + ([("ops", "edge", 202)] if with_ops else [])
+        for left, right, net in pairs:
+            a, b = f"v{tag}{left[0]}", f"v{tag}{left[0]}x"
+            _sh("ip", "link", "add", a, "netns", ns[left], "type", "veth", "peer", b, "netns",
+                ns[right])  # fmt: skip
+            mine, theirs = ("1", "2") if left == "robot" else ("2", "1")
+            _sh("ip", "-n", ns[left], "addr", "add", f"10.{net}.0.{mine}/24", "dev", a)
+            _sh("ip", "-n", ns[right], "addr", "add", f"10.{net}.0.{theirs}/24", "dev", b)
+            _sh("ip", "-n", ns[left], "link", "set", a, "up")
+            _sh("ip", "-n", ns[right], "link", "set", b, "up")
+        yield ns, f"v{tag}r"
     finally:
         for name in made:
             subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
@@ -299,19 +305,32 @@ def test_a_fault_between_the_hosts_ends_back_on_the_path(tmp_path, fault):
     holds, safe-stops, and is served again within 2 s of the link's or the service's return;
     0 violations; the robot-side recording vouches for the whole run."""
     what, cut_s = FAULTS[fault]
-    certs = _certs(tmp_path, "10.201.0.1")
+    # the long cut also has an ops host behind the edge, with a recorder of its own: it
+    # misses what the cut kept from it, and says so
+    ops = what == "cut" and cut_s > 10
+    certs = _certs(tmp_path, "10.201.0.1", "10.202.0.1",
+                   routers=("robot-router", "edge-router", "ops-router"))  # fmt: skip
     steps = 150 if cut_s > 10 else 90
     scenario = str(_scenario(tmp_path, steps))
-    with _two_hosts() as (ns, robot_if):
-        files = write_hosts(tmp_path / "out", [
+    with _hosts_ns(ops) as (ns, robot_if):
+        hosts = [
             Host("robot", ROBOT_ROLES, "tcp/10.201.0.1:7447", link_listen="tls/10.201.0.1:7448"),
             Host("edge", EDGE_ROLES, "tcp/10.201.0.2:7447",
+                 link_listen="tls/10.202.0.1:7448" if ops else None,
                  connect={"robot": "tls/10.201.0.1:7448"}),
-        ], certs)  # fmt: skip
+        ]  # fmt: skip
+        if ops:
+            hosts.append(Host("ops", ("recorder",), "tcp/10.202.0.2:7447",
+                              connect={"edge": "tls/10.202.0.1:7448"}))  # fmt: skip
+        files = write_hosts(tmp_path / "out", hosts, certs)
         wrap = {h: ["ip", "netns", "exec", ns[h]] for h in ns}
         dep = _Deployment(tmp_path, files, wrap)
         try:
             dep.routers()
+            if ops:
+                dep.start("router-ops", "ops", "router", "--config", str(files["ops"]["router"]))
+                dep.start("recorder-ops", "ops", "recorder", "--out", str(tmp_path / "ops.mcap"),
+                          "--flush-interval", "0.2", role="recorder")  # fmt: skip
             time.sleep(1.0)
             dep.services(scenario, "--clock", "realtime", "--speed", "2")
             out = tmp_path / "run.mcap"
@@ -350,6 +369,21 @@ def test_a_fault_between_the_hosts_ends_back_on_the_path(tmp_path, fault):
           f"coverage: {cov['text']}")  # fmt: skip
     assert recovery_s <= 2.0, recovery_s
     assert cov["vouches"], cov
+    if ops:  # the far recording: intact as a file, not the whole run, and says which steps
+        far = load(tmp_path / "ops.mcap")
+        far_cov = far.coverage()
+        print(f"ops recording: {far_cov['text']}")
+        assert far.report.complete and not far_cov["vouches"], far_cov
+        lost = {k for h in far_cov["missing"] for k in range(h["from_k"], h["to_k"] + 1)}
+        cut_steps = {s.k for s in states if cut_at < s.stamp_ns < back_at}
+        assert lost and lost <= {s.k for s in states} and len(lost & cut_steps) >= len(lost) // 2
+        assert far_cov["text"].startswith(f"incomplete: {len(lost)} states of r0 missing")
+        # the loop latency is the plant's, wherever recorded
+        near_k, near_ms = r0.loop_latency_by_step()
+        far_k, far_ms = far.robots["r0"].loop_latency_by_step()
+        near = dict(zip(near_k.tolist(), near_ms.tolist()))
+        both = [(near[k], v) for k, v in zip(far_k.tolist(), far_ms.tolist()) if k in near]
+        assert len(both) > steps // 2 and max(abs(a - b) for a, b in both) <= 1.0
 
 
 def _commands(path: Path) -> int:
