@@ -239,6 +239,47 @@ def add_subcommands(sub) -> None:
     _add_recorder(sub)
     _add_foxglove(sub)
     _add_demo(sub)
+    _add_hosts(sub)
+
+
+def cmd_hosts(args) -> int:
+    from pathlib import Path
+
+    from . import hosts
+
+    topology = hosts.read_topology(args.topology)
+    files = hosts.write_hosts(Path(args.out), topology, Path(args.certs),
+                              Path(args.installed) if args.installed else None)  # fmt: skip
+    summary = {h: {k: str(v) for k, v in f.items()} for h, f in files.items()}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for h in topology:
+            links = ", ".join(f"connects to {p} ({e})" for p, e in h.connect.items())
+            print(f"{h.name}: router {summary[h.name]['router']}; roles "
+                  f"{', '.join(r for r in summary[h.name] if r != 'router')}"
+                  f"{'; ' + links if links else ''}")  # fmt: skip
+    return 0
+
+
+def _add_hosts(sub) -> None:
+    """`tubempc hosts`."""
+    p = sub.add_parser(
+        "hosts",
+        help="the secrets of a deployment across hosts: a router per host, linked by mutual "
+        "TLS (docs/deployment.md)",
+    )
+    p.add_argument("topology", help="the hosts (TOML: roles, listen, link_listen, connect, "
+                   "fleet per host)")  # fmt: skip
+    p.add_argument("--certs", required=True,
+                   help="the certificates' directory (deploy/security/make-certs.sh with "
+                   "ROUTERS=\"<host>-router ...\"), as the hosts will see it")  # fmt: skip
+    p.add_argument("--out", required=True, help="where to write OUT/<host>/secrets/")
+    p.add_argument("--installed", metavar="DIR",
+                   help="where each host will keep its secrets/ (the router's dictionary "
+                   "path; default: OUT/<host>/secrets, for hosts that read it there)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the files written as JSON")
+    p.set_defaults(func=cmd_hosts)
 
 
 def _add_router(sub) -> None:

@@ -16,14 +16,20 @@ file).
 from __future__ import annotations
 
 import json
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tubempc import access
+from tubempc.errors import ScenarioError
+from tubempc.wire import keys
 
+from . import bus
 from .launcher import _write_private
 
-__all__ = ["Host", "write_hosts", "router_user"]
+__all__ = ["Host", "write_hosts", "router_user", "read_topology"]
+
+_FIELDS = {"roles", "listen", "link_listen", "connect", "fleet"}
 
 
 @dataclass(frozen=True)
@@ -80,14 +86,10 @@ def _side(hosts: dict[str, Host], links: list[tuple[str, str]], start: str,
     return roles, fleet
 
 
-def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str, Path]]:
-    """The secrets of every host in ``out/<host>/secrets/`` (directories 0700, files 0600):
-    ``credentials.txt``, ``router.json`` and ``<role>.json`` per role. Returns, per host,
-    ``{"router": path, role: path, ...}``.
-
-    The hosts' links form a tree (each router connects to at most one other; no cycle): the
-    rules of a link let through what the roles of every host on each side may send, so a
-    host between two others forwards what crosses it, and nothing else."""
+def _check(hosts: list[Host]) -> None:
+    """The links of ``hosts`` form a tree of known hosts (``ValueError`` naming what not)."""
+    if not hosts:
+        raise ValueError("no host")
     by_name = {h.name: h for h in hosts}
     if len(by_name) != len(hosts):
         raise ValueError("two hosts of the same name")
@@ -97,10 +99,37 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
         for peer in h.connect:
             if peer not in by_name or by_name[peer].link_listen is None:
                 raise ValueError(f"host {h.name} connects to {peer!r}, which has no link_listen")
+    links = [(h.name, peer) for h in hosts for peer in h.connect]
+    reached, todo = {hosts[0].name}, [hosts[0].name]
+    while todo:
+        here = todo.pop()
+        for a, b in links:
+            for x, y in ((a, b), (b, a)):
+                if x == here and y not in reached:
+                    reached.add(y)
+                    todo.append(y)
+    if len(reached) < len(hosts):
+        raise ValueError(f"no link joins {sorted(set(by_name) - reached)} to {hosts[0].name}: "
+                         "the hosts' links must form a tree")  # fmt: skip
+    if len(links) != len(hosts) - 1:
+        raise ValueError("the hosts' links make a cycle: they must form a tree")
+
+
+def write_hosts(out: Path, hosts: list[Host], certs: Path,
+                installed: Path | None = None) -> dict[str, dict[str, Path]]:  # fmt: skip
+    """The secrets of every host in ``out/<host>/secrets/`` (directories 0700, files 0600):
+    ``credentials.txt``, ``router.json`` and ``<role>.json`` per role. Returns, per host,
+    ``{"router": path, role: path, ...}``. ``certs``: the certificates' directory as the
+    hosts see it; ``installed``: where each host will keep its ``secrets/`` (the router
+    reads its dictionary there; default: where they are written).
+
+    The hosts' links form a tree (each router connects to at most one other; no cycle): the
+    rules of a link let through what the roles of every host on each side may send, so a
+    host between two others forwards what crosses it, and nothing else."""
+    _check(hosts)
+    by_name = {h.name: h for h in hosts}
     # who connects to whom: each such link has a password of its own
     links = {(h.name, peer): access.make_password() for h in hosts for peer in h.connect}
-    if len(links) >= len(hosts) and hosts:
-        raise ValueError("the hosts' links make a cycle: they must form a tree")
     files: dict[str, dict[str, Path]] = {}
     for h in hosts:
         secrets_dir = out / h.name / "secrets"
@@ -127,7 +156,8 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
                 there_fleet=there_fleet or None))  # fmt: skip
         dict_path = secrets_dir / "credentials.txt"
         _write_private(dict_path, access.dictionary_text(dictionary))
-        usrpwd: dict = {"dictionary_file": str(dict_path.resolve())}
+        where = installed if installed is not None else secrets_dir.resolve()
+        usrpwd: dict = {"dictionary_file": str(Path(where) / "credentials.txt")}
         if h.connect:  # its user on the router it connects to
             (peer,) = h.connect
             usrpwd.update(user=router_user(h.name), password=links[(h.name, peer)])
@@ -162,3 +192,62 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
             files[h.name][role] = secrets_dir / f"{role}.json"
             _write_private(files[h.name][role], json.dumps(client, indent=2))
     return files
+
+
+def read_topology(path: str | Path) -> list[Host]:
+    """The hosts of a topology file (TOML, ``docs/deployment.md``): a table per host with
+    ``roles``, ``listen``, and optionally ``link_listen``, ``connect`` (host → endpoint) and
+    ``fleet`` (controller identity → robots). Every field is checked: an unknown one, a role
+    that is none, an endpoint Zenoh would refuse or a link to no host is a
+    :class:`~tubempc.errors.ScenarioError` naming it."""
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ScenarioError(f"cannot read the topology {path}: {e}", field="topology") from e
+    hosts = []
+    for name, table in doc.items():
+        where = f"{name}"
+        if not isinstance(table, dict):
+            raise ScenarioError("a host is a table", field=where)
+        keys.events(router_user(name))  # (its router's user is a name of the bus)
+        extra = sorted(set(table) - _FIELDS)
+        if extra:
+            raise ScenarioError(f"unknown field(s) {extra}; a host has {sorted(_FIELDS)}",
+                                field=f"{where}.{extra[0]}")  # fmt: skip
+        roles = table.get("roles")
+        if not (isinstance(roles, list) and roles and all(r in access.ROLES for r in roles)):
+            raise ScenarioError(f"a list of roles among {', '.join(access.ROLES)}: {roles!r}",
+                                field=f"{where}.roles")  # fmt: skip
+        endpoints = {}
+        for key in ("listen", "link_listen"):
+            value = table.get(key)
+            if value is None and key == "link_listen":
+                continue
+            if not isinstance(value, str):
+                raise ScenarioError("an endpoint, e.g. tcp/0.0.0.0:7447", field=f"{where}.{key}")
+            try:
+                endpoints[key] = bus.check_endpoint(value, listen=True)
+            except ValueError as e:
+                raise ScenarioError(str(e), field=f"{where}.{key}") from e
+        if "link_listen" in endpoints and not endpoints["link_listen"].startswith("tls/"):
+            raise ScenarioError("the link between routers is TLS: tls/HOST:PORT",
+                                field=f"{where}.link_listen")  # fmt: skip
+        connect = table.get("connect", {})
+        if not isinstance(connect, dict) or not all(
+            isinstance(v, str) and v.startswith("tls/") for v in connect.values()
+        ):
+            raise ScenarioError("a table host = \"tls/HOST:PORT\"", field=f"{where}.connect")
+        fleet = table.get("fleet")
+        if fleet is not None and not (isinstance(fleet, dict) and all(
+            isinstance(v, list) and all(isinstance(r, str) for r in v) for v in fleet.values()
+        )):  # fmt: skip
+            raise ScenarioError("a table controller = [robot ids]", field=f"{where}.fleet")
+        hosts.append(Host(name, tuple(roles), endpoints["listen"], endpoints.get("link_listen"),
+                          dict(connect), fleet))  # fmt: skip
+    if not hosts:
+        raise ScenarioError("no host", field="topology")
+    try:
+        _check(hosts)
+    except ValueError as e:
+        raise ScenarioError(str(e), field="topology") from e
+    return hosts

@@ -26,7 +26,7 @@ from _require import unavailable
 
 import tubempc
 from services import bus
-from services.hosts import Host, router_user, write_hosts
+from services.hosts import Host, read_topology, router_user, write_hosts
 from services.launcher import free_port, service_argv
 from tubempc import access
 from tubempc.analysis.load import load
@@ -389,3 +389,51 @@ def test_a_fault_between_the_hosts_ends_back_on_the_path(tmp_path, fault):
 def _commands(path: Path) -> int:
     return rec.scan(path).channels.get(keys.cmd("r0"), 0)
 
+
+
+# ---------------------------------------------------------------------------- the file
+SHIPPED = Path(__file__).resolve().parents[1] / "deploy" / "hosts" / "robot-edge-ops.toml"
+
+
+def test_the_shipped_topology_makes_three_hosts_linked_in_a_chain(tmp_path):
+    from services.cli import main
+
+    hosts = read_topology(SHIPPED)
+    assert [(h.name, h.roles, dict(h.connect)) for h in hosts] == [
+        ("robot", ("plant", "recorder"), {}),
+        ("edge", ("designer", "controller"), {"robot": "tls/robot.example:7448"}),
+        ("ops", ("recorder", "observer"), {"edge": "tls/edge.example:7448"}),
+    ]
+    assert main(["hosts", str(SHIPPED), "--certs", "/etc/tubempc/certs", "--installed",
+                 "/etc/tubempc/secrets", "--out", str(tmp_path), "--json"]) == 0  # fmt: skip
+    edge = json.loads((tmp_path / "edge" / "secrets" / "router.json").read_text())
+    assert edge["transport"]["auth"]["usrpwd"]["dictionary_file"] == \
+        "/etc/tubempc/secrets/credentials.txt"  # fmt: skip
+    # the edge forwards to ops what the robot's roles send (a chain): the states
+    rules = {r["id"]: r for r in edge["access_control"]["rules"]}
+    assert "tubempc/*/state" in rules["ops-router_egress_put"]["key_exprs"]
+    assert "tubempc/*/state" in rules["robot-router_ingress_put"]["key_exprs"]
+    assert "tubempc/*/state" not in rules["robot-router_egress_put"]["key_exprs"]
+
+
+@pytest.mark.parametrize("text, field, match", [
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\nport = 1\n', "a.port", "unknown"),
+    ('[a]\nroles = ["pilot"]\nlisten = "tcp/0.0.0.0:7447"\n', "a.roles", "roles among"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:99999"\n', "a.listen", "port"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\nlink_listen = "tcp/0.0.0.0:7448"\n',
+     "a.link_listen", "TLS"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\nconnect = { b = "tls/b:7448" }\n',
+     "topology", "no link_listen"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\n[b]\nroles = ["designer"]\n'
+     'listen = "tcp/0.0.0.0:7447"\n', "topology", "must form a tree"),
+    ("", "topology", "no host"),
+    ("[a\n", "topology", "cannot read"),
+])  # fmt: skip
+def test_a_bad_topology_is_refused_by_field(tmp_path, text, field, match):
+    from tubempc.errors import ScenarioError
+
+    path = tmp_path / "hosts.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError, match=match) as info:
+        read_topology(path)
+    assert info.value.field == field
