@@ -33,10 +33,12 @@ from tubempc.analysis.load import load
 from tubempc.scenario import load_scenario
 from tubempc.sim import simulate
 from tubempc.wire import keys
+from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
 
 MAKE_CERTS = Path(__file__).resolve().parents[1] / "deploy" / "security" / "make-certs.sh"
 ROBOT_ROLES = ("plant", "recorder", "observer")
+MARK = [-1.25, 1.25]  # the set-points of a command that must not be applied
 EDGE_ROLES = ("designer", "controller")
 
 
@@ -207,11 +209,21 @@ def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
         dep.routers()
         time.sleep(1.0)
         # the designer's credentials, on its own (edge) router: they may read no state
-        with bus.open_session(_session_conf(files, "edge", "designer")) as spy:
+        # the designer's credentials, on its own (edge) router: they may read no state and
+        # command nothing (a command of theirs for every step, all through the run)
+        with bus.open_session(_session_conf(files, "edge", "designer")) as spy, \
+                bus.open_session(_session_conf(files, "edge", "designer")) as forger:
             sub = bus.subscribe(spy, "tubempc/**", lambda r: seen.append(r.key))
             dep.services("smoke")
             plant = dep.procs["plant"]
-            assert plant.wait(timeout=120) == 0, dep.log("plant") + dep.log("controller")
+            deadline = time.monotonic() + 120
+            while plant.poll() is None and time.monotonic() < deadline:
+                for k in range(25):
+                    forger.put(keys.cmd("r0"), m.encode(m.Command(
+                        robot="r0", seq=k, stamp_ns=time.time_ns(), k=k, V=MARK, u=[0.0, 0.0],
+                        e=[0.0, 0.0, 0.0], status="ok", step_time_ms=0.1, design_hash="x")))
+                time.sleep(0.05)
+            assert plant.wait(timeout=5) == 0, dep.log("plant") + dep.log("controller")
             bus.close(sub)
         stats = json.loads(plant.stdout.read().strip().splitlines()[-1])
         # a role of one host is no user of the other host's router
@@ -231,6 +243,9 @@ def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
     finally:
         dep.stop()
     assert stats["safe_stops"] == 0 and stats["commands_applied"] == stats["steps"], stats
+    # none of the designer's commands reached the plant (refused where its session landed)
+    assert stats["invalid_commands"] == stats["foreign_commands"] == 0, stats
+    assert stats["stale_commands"] == stats["future_commands"] == 0, stats
     assert not [k for k in seen if k.endswith("/state") or k.endswith("/cmd")], seen[:10]
     sc = load_scenario("smoke")
     sim = simulate(sc, "online")
