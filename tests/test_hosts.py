@@ -256,6 +256,58 @@ def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
     assert "link refused" in robot_log, robot_log  # the strangers
 
 
+@pytest.mark.network
+def test_a_second_controller_host_serves_its_shard_through_the_edge(tmp_path):
+    """Four hosts' worth on 127.0.0.1: the robot's (plant of 2 robots named by shard, the
+    recorder), the edge (design, controller0 bound to shard p0), a shard host behind the edge
+    (controller1 bound to shard p1). Every step of both robots is answered, each by its own
+    shard's controller, and robot p0r0 equals ``simulate`` bit for bit."""
+    certs = _certs(tmp_path, "127.0.0.1", routers=("robot-router", "edge-router",
+                                                   "shard-router"))  # fmt: skip
+    pr, pl, pe, ple, ps = (free_port() for _ in range(5))
+    hosts = [
+        Host("robot", ("plant", "recorder"), f"tcp/127.0.0.1:{pr}",
+             link_listen=f"tls/127.0.0.1:{pl}"),
+        Host("edge", ("designer", "controller"), f"tcp/127.0.0.1:{pe}",
+             link_listen=f"tls/127.0.0.1:{ple}", connect={"robot": f"tls/127.0.0.1:{pl}"},
+             fleet={"controller0": ["p0*"]}),
+        Host("shard", ("controller",), f"tcp/127.0.0.1:{ps}",
+             connect={"edge": f"tls/127.0.0.1:{ple}"}, fleet={"controller1": ["p1*"]}),
+    ]  # fmt: skip
+    files = write_hosts(tmp_path / "out", hosts, certs)
+    assert set(files["shard"]) == {"router", "controller1"}
+    dep = _Deployment(tmp_path, files, {"robot": [], "edge": [], "shard": []})
+    try:
+        dep.routers()
+        dep.start("router-shard", "shard", "router", "--config", str(files["shard"]["router"]))
+        time.sleep(1.0)
+        dep.start("design", "edge", "design", "--scenario", "smoke", "--out",
+                  str(tmp_path / "design.json"), "--cache-dir", str(tmp_path / "cache"),
+                  role="designer")  # fmt: skip
+        for i, host in ((0, "edge"), (1, "shard")):
+            dep.start(f"controller{i}", host, "controller", "--scenario", "smoke", "--name",
+                      f"controller{i}", "--fleet-prefix", f"p{i}r",
+                      role=f"controller{i}")  # fmt: skip
+        dep.start("recorder", "robot", "recorder", "--out", str(tmp_path / "run.mcap"),
+                  "--flush-interval", "0.2", role="recorder")  # fmt: skip
+        dep.start("plant", "robot", "plant", "--scenario", "smoke", "--robots", "2",
+                  "--shards", "2", "--require", "controller0,controller1,recorder,designer",
+                  "--wait-peers", "60", role="plant")  # fmt: skip
+        plant = dep.procs["plant"]
+        assert plant.wait(timeout=120) == 0, dep.log("plant") + dep.log("controller1")
+        stats = json.loads(plant.stdout.read().strip().splitlines()[-1])
+    finally:
+        dep.stop()
+    assert stats["safe_stops"] == 0 and stats["commands_applied"] == 2 * stats["steps"], stats
+    run = load(tmp_path / "run.mcap")
+    assert sorted(run.robots) == ["p0r0", "p1r1"]
+    sim = simulate(load_scenario("smoke"), "online")
+    p0 = run.robots["p0r0"]
+    assert np.array_equal(p0.V_req, sim.V_req) and np.array_equal(p0.e, sim.e)
+    served = {e.service for e in run.events if e.kind == "started"}
+    assert {"controller0", "controller1"} <= served
+
+
 # ---------------------------------------------------------------------------- namespaces
 def _sh(*args: str) -> None:
     subprocess.run(args, check=True, capture_output=True, timeout=20)
