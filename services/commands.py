@@ -165,9 +165,7 @@ def cmd_controller(args) -> int:
 
         raise TubeMPCError("--from-run takes the run from the plant's announcement: give no "
                            "--scenario, --system, --steps, --seed or --horizon with it")
-    stats = controller.main(
-        config_from_args(args),
-        None if args.from_run else run_spec(args),
+    options = controller.ControllerOptions(
         controller=args.controller,
         fleet_prefix=args.fleet_prefix,
         robots=[r for r in (args.robots or "").split(",") if r] or None,
@@ -181,6 +179,8 @@ def cmd_controller(args) -> int:
         burst_max_s=args.burst_max_ms * 1e-3,
         burst_part=args.burst_part,
     )
+    stats = controller.main(config_from_args(args), None if args.from_run else run_spec(args),
+                            options)  # fmt: skip
     print(json.dumps(stats.__dict__))
     return 0
 

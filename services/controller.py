@@ -29,6 +29,7 @@ import queue
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from tubempc import kinds
@@ -44,7 +45,7 @@ from tubempc.wire import messages as m
 from . import bus
 from .common import EventLog, Heartbeat
 
-__all__ = ["ControllerStats", "fetch_artefact", "await_run", "main"]
+__all__ = ["ControllerStats", "ControllerOptions", "fetch_artefact", "await_run", "main"]
 
 SERVICE = "controller"
 PLANT_ALIVE = f"{keys.PREFIX}/alive/plant$*"
@@ -421,150 +422,180 @@ class _Serving:
         return diags
 
 
+    def started(self, controller: str) -> None:
+        """The ``started`` Event: what this process serves with (``replay --check`` reads it)."""
+        spec, stats = self.spec, self.stats
+        self.log("started", json.dumps({
+            "controller": controller, "design_hash": stats.design_hash,
+            "design_source": stats.design_source,
+            "horizon": spec.horizon if spec.needs_design(controller) else 0, "kind": spec.kind,
+        }))  # fmt: skip
+
+    def run(self, inbox: queue.SimpleQueue, stop, heart: Heartbeat,
+            opt: ControllerOptions) -> None:  # fmt: skip
+        """The loop: beat, report, take what came (gathered as :func:`_drain` says) and serve
+        it, until ``stop``; no failure of a step ends it."""
+        while not stop.is_set():
+            heart.beat()  # from the loop itself: a stuck loop stops beating
+            try:
+                self.report_rejections()
+                self.report_lost_plants()
+                try:
+                    first = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                served = len(self.sess.controllers) + len(self.sess.ready_made)
+                wait = opt.gather_s if self.batching and served > 1 else 0.0
+                # a tick brings the robots of the last ticks' bursts (at first: all served)
+                expect = max(self.recent_bursts, default=served)
+                batch = _drain(inbox, first, wait, opt.gather_max_s,
+                               expect=expect if wait else 0,
+                               burst_max_s=opt.burst_max_s)  # fmt: skip
+                self.serve(batch)
+            except Exception as e:  # noqa: BLE001 - no step may end the loop
+                self.stats.errors += 1
+                self.log_error(f"loop: {type(e).__name__}: {e}")
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """How one controller process serves (the keyword arguments of :func:`main`; checked
+    here, so a bad value is refused before a session opens).
+
+    ``controller``: the run's controller (default: the kind's first). ``fleet_prefix``: serve
+    ``tubempc/<prefix>*/state``; ``robots``: exactly these robots (with a prefix: the ones
+    known in advance, built before the service announces itself). ``artefact_cache``: a
+    design file used when the design service is silent. ``name``: the service's name
+    (liveliness, events, its access-control identity). The rest tunes the intake:
+    ``switch_interval_s`` (the interpreter's thread switch while serving), ``min_batch``
+    (fewest robots stepped as one batch; 0: never), ``gather_s`` / ``gather_max_s`` (the quiet
+    gap that ends a gather, and its longest wait), ``burst_max_s`` (the longest wait for a
+    fleet's burst), ``burst_part`` (robots per stepped part), ``diag_every`` (diagnostics of
+    every n-th command)."""
+
+    controller: str | None = None
+    fleet_prefix: str | None = None
+    robots: list[str] | None = None
+    artefact_cache: str | Path | None = None
+    design_timeout_s: float = 60.0
+    name: str | None = None
+    switch_interval_s: float = 0.0005
+    min_batch: int = 4
+    gather_s: float = 0.0003
+    gather_max_s: float = 0.003
+    diag_every: int = 1
+    burst_max_s: float = 0.025
+    burst_part: int = 128
+
+    def __post_init__(self) -> None:
+        if self.robots and self.fleet_prefix is not None:
+            outside = [r for r in self.robots if not r.startswith(self.fleet_prefix)]
+            if outside:
+                raise ValueError(f"robots {outside[:5]} do not start with the fleet prefix "
+                                 f"{self.fleet_prefix!r}")  # fmt: skip
+        if not (isinstance(self.diag_every, int) and 1 <= self.diag_every <= 10_000):
+            raise ValueError(f"diag_every must be an integer in [1, 10000]: {self.diag_every!r}")
+        if not 0.0 <= self.burst_max_s < 1e3:
+            raise ValueError(f"burst_max_s must be in [0, 1000) s: {self.burst_max_s}")
+        if not (isinstance(self.burst_part, int) and self.burst_part >= 1):
+            raise ValueError(f"burst_part must be a positive integer: {self.burst_part!r}")
+        if not (0.0 <= self.gather_s < 1e3 and 0.0 <= self.gather_max_s < 1e3):
+            raise ValueError(f"gather_s and gather_max_s must be in [0, 1000) s: "
+                             f"{self.gather_s}, {self.gather_max_s}")  # fmt: skip
+
+    @property
+    def service(self) -> str:
+        """The service's name: ``name``, else ``controller`` (``controller-<prefix>``)."""
+        if self.name:
+            return self.name
+        return SERVICE if self.fleet_prefix is None else f"{SERVICE}-{self.fleet_prefix}"
+
+
+def _the_run(session, spec: RunSpec | None, opt: ControllerOptions, log: EventLog,
+             stop) -> tuple[RunSpec, str, bytes | None]:  # fmt: skip
+    """The run served (``spec``, or the plant's announcement when ``None``), its controller
+    (checked against the kind's) and the announcement heard (or ``None``)."""
+    announced = None
+    if spec is None:  # asked of the plant, which starts stepping once it sees this service
+        spec, announced = await_run(session, timeout_s=opt.design_timeout_s, stop=stop)
+        log("run", json.dumps({"kind": spec.kind, "name": spec.name, "steps": spec.steps}))
+    controller = opt.controller or spec.controllers[0]
+    spec.check_controller(controller)
+    return spec, controller, announced
+
+
+def _subscribe(session, opt: ControllerOptions,
+               stats: ControllerStats) -> tuple[queue.SimpleQueue, list]:  # fmt: skip
+    """The inbox and the subscriptions whose payloads go to it: the states (one per robot,
+    what an access control per robot allows, or one queued by Zenoh for a prefix), the
+    design's and the run's announcements (the run nonce the states are bound to)."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_state(r: bus.Received) -> None:  # on a Zenoh thread: never raises
+        try:
+            inbox.put((r.key, r.payload))
+        except Exception:  # noqa: BLE001 - counted; the loop goes on
+            stats.errors += 1
+
+    if opt.robots and opt.fleet_prefix is None:
+        subs = [bus.subscribe(session, keys.state(r), on_state) for r in opt.robots]
+    else:  # one subscription: its states wait in Zenoh's queue, not on the lock
+        subs = [bus.subscribe_queued(session, keys.all_states(opt.fleet_prefix), on_state)]
+    return inbox, [*subs, bus.subscribe(session, keys.DESIGN_INFO, on_state),
+                   bus.subscribe(session, keys.RUN_INFO, on_state)]  # fmt: skip
+
+
 def main(
     conf,
-    spec: RunSpec | Scenario,
+    spec: RunSpec | Scenario | None,
+    options: ControllerOptions | None = None,
     *,
-    controller: str | None = None,
-    fleet_prefix: str | None = None,
-    robots: list[str] | None = None,
-    artefact_cache: str | Path | None = None,
-    design_timeout_s: float = 60.0,
-    name: str | None = None,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
-    switch_interval_s: float = 0.0005,
-    min_batch: int = 4,
-    gather_s: float = 0.0003,
-    gather_max_s: float = 0.003,
-    diag_every: int = 1,
-    burst_max_s: float = 0.025,
-    burst_part: int = 128,
+    **kw,
 ) -> ControllerStats:
     """Serve ``tubempc/<fleet_prefix>*/state`` (or exactly ``robots``) until stopped.
 
-    Exactly ``robots``: one subscription per robot (what an access control that binds a
-    controller to its robots allows), each state handed over by a Zenoh callback. A prefix
-    (or neither: every robot): one subscription whose states wait in Zenoh's own queue and
-    are taken by a thread of ours (:func:`services.bus.subscribe_queued`), so that the
-    solver holding the interpreter lock does not stall the transport; ``robots`` with a
-    ``fleet_prefix`` are the robots known in advance (their controllers built before the
-    service announces itself; each must start with the prefix), others of the prefix are
-    served as they come.
-
-    States that arrive together are answered together: from ``min_batch`` robots on, the
-    online tube MPCs are stepped as one batch (:class:`tubempc.controllers.fleet.FleetStepper`;
-    same commands, less CPU per robot); ``min_batch=0`` steps every robot on its own. An
-    online controller that batches and serves more than one robot waits, after a state, for
-    ``gather_s`` without a new one (at most ``gather_max_s``) before it steps what it has: a
-    tick's burst is then one batch. Otherwise a state is answered at once. Every batch, of
-    one state or of a fleet's burst, goes down one path (:meth:`_Serving.serve`), in parts of
-    ``burst_part`` robots whose commands leave as soon as the part is stepped. ``diag_every``
-    = n > 1 publishes the diagnostics of every n-th command of a robot only (bulk
-    observability of a large fleet; the commands are all sent).
-
-    ``spec`` is the run (:class:`tubempc.loop.spec.RunSpec`: a robot scenario or any
-    system; a :class:`~tubempc.scenario.Scenario` is taken as the robot's). ``None``: the run
-    the plant announces (:func:`await_run`: asked of the plant, which serves its ``RunInfo``
-    from its start), so that a controller on another host needs no file of the plant's.
-    """
-    from_run = spec is None
-    if not from_run:
-        spec = kinds.as_spec(spec)
-        controller = controller or spec.controllers[0]
-        spec.check_controller(controller)
-    if robots and fleet_prefix is not None:
-        outside = [r for r in robots if not r.startswith(fleet_prefix)]
-        if outside:
-            raise ValueError(f"robots {outside[:5]} do not start with the fleet prefix "
-                             f"{fleet_prefix!r}")
-    if not (isinstance(diag_every, int) and 1 <= diag_every <= 10_000):
-        raise ValueError(f"diag_every must be an integer in [1, 10000]: {diag_every!r}")
-    if not 0.0 <= burst_max_s < 1e3:
-        raise ValueError(f"burst_max_s must be in [0, 1000) s: {burst_max_s}")
-    if not (isinstance(burst_part, int) and burst_part >= 1):
-        raise ValueError(f"burst_part must be a positive integer: {burst_part!r}")
-    if not (0.0 <= gather_s < 1e3 and 0.0 <= gather_max_s < 1e3):
-        raise ValueError(
-            f"gather_s and gather_max_s must be in [0, 1000) s: {gather_s}, {gather_max_s}"
-        )
-    service = name or (SERVICE if fleet_prefix is None else f"{SERVICE}-{fleet_prefix}")
+    ``spec``: the run (a :class:`~tubempc.loop.spec.RunSpec`; a robot
+    :class:`~tubempc.scenario.Scenario`), or ``None``: the run the plant announces
+    (:func:`await_run`). ``options`` (or its fields as keywords): :class:`ControllerOptions`.
+    The subscriptions: :func:`_subscribe`; the loop: :meth:`_Serving.run` (a tick's burst
+    gathered by :func:`_drain`, every batch down one path, :meth:`_Serving.serve`)."""
+    opt = options if options is not None else ControllerOptions(**kw)
+    spec = kinds.as_spec(spec) if spec is not None else None
+    if spec is not None:
+        spec.check_controller(opt.controller or spec.controllers[0])
     stats = ControllerStats()
     # Hand the interpreter lock over faster between Zenoh's callback thread and this loop:
     # the default 5 ms switch interval shows in the loop latency's tail.
-    with _switch_interval(switch_interval_s), bus.open_session(conf) as session:
+    with _switch_interval(opt.switch_interval_s), bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
-        log = EventLog(session, service)
-        if from_run:  # asked of the plant, which starts stepping once it sees this service
-            spec, announced = await_run(session, timeout_s=design_timeout_s, stop=stop)
-            log("run", json.dumps({"kind": spec.kind, "name": spec.name, "steps": spec.steps}))
-            controller = controller or spec.controllers[0]
-            spec.check_controller(controller)
+        log = EventLog(session, opt.service)
+        spec, controller, announced = _the_run(session, spec, opt, log, stop)
         artefact = None
         if spec.needs_design(controller):
-            artefact = fetch_artefact(session, spec, cache=artefact_cache,
-                                      timeout_s=design_timeout_s, stop=stop, log=log,
+            artefact = fetch_artefact(session, spec, cache=opt.artefact_cache,
+                                      timeout_s=opt.design_timeout_s, stop=stop, log=log,
                                       stats=stats)  # fmt: skip
             stats.design_hash = artefact.content_hash
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
-
-        def on_state(r: bus.Received) -> None:  # on a Zenoh thread: never raises
-            try:
-                inbox.put((r.key, r.payload))
-            except Exception:  # noqa: BLE001 - counted; the loop goes on
-                stats.errors += 1
-
-        if robots and fleet_prefix is None:  # (what an access control per robot allows)
-            subs = [bus.subscribe(session, keys.state(r), on_state) for r in robots]
-        else:  # one subscription: its states wait in Zenoh's queue, not on the lock
-            subs = [bus.subscribe_queued(session, keys.all_states(fleet_prefix), on_state)]
-        subs.append(bus.subscribe(session, keys.DESIGN_INFO, on_state))
-        # the plant's announcements: the run nonce its states are bound to (a restarted
-        # plant announces a new one; tubempc.loop.session)
-        subs.append(bus.subscribe(session, keys.RUN_INFO, on_state))
+        inbox, subs = _subscribe(session, opt, stats)
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
-        ready_made = {r: spec.make_controller(controller, artefact) for r in robots or ()}
-        serving = _Serving(session, service, spec, controller, artefact, stats, log,
-                           ready_made=ready_made, min_batch=min_batch, diag_every=diag_every,
-                           burst_part=burst_part)  # fmt: skip
+        ready_made = {r: spec.make_controller(controller, artefact) for r in opt.robots or ()}
+        serving = _Serving(session, opt.service, spec, controller, artefact, stats, log,
+                           ready_made=ready_made, min_batch=opt.min_batch,
+                           diag_every=opt.diag_every, burst_part=opt.burst_part)  # fmt: skip
         serving.prepare(list(ready_made.values()))
-        if from_run:
+        if announced is not None:
             serving.sess.announce(announced)
         plant_watch = bus.watch_alive(session, PLANT_ALIVE, serving.on_plant_alive,
                                       history=False)  # fmt: skip
-        token = bus.declare_alive(session, service)
-        log("started", json.dumps({
-            "controller": controller,
-            "design_hash": stats.design_hash,
-            "design_source": stats.design_source,
-            "horizon": spec.horizon if spec.needs_design(controller) else 0,
-            "kind": spec.kind,
-        }))  # fmt: skip
-        heart = Heartbeat(session, service)
+        token = bus.declare_alive(session, opt.service)
+        serving.started(controller)
         if ready_event is not None:
             ready_event.set()
         try:
-            while not stop.is_set():
-                heart.beat()  # from the loop itself: a stuck loop stops beating
-                try:
-                    serving.report_rejections()
-                    serving.report_lost_plants()
-                    try:
-                        first = inbox.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    served = len(serving.sess.controllers) + len(serving.sess.ready_made)
-                    wait = gather_s if serving.batching and served > 1 else 0.0
-                    # a tick brings the robots of the last ticks' bursts (at first: all served)
-                    expect = max(serving.recent_bursts, default=served)
-                    batch = _drain(inbox, first, wait, gather_max_s,
-                                   expect=expect if wait else 0,
-                                   burst_max_s=burst_max_s)  # fmt: skip
-                    serving.serve(batch)
-                except Exception as e:  # noqa: BLE001 - no step may end the loop
-                    stats.errors += 1
-                    serving.log_error(f"loop: {type(e).__name__}: {e}")
+            serving.run(inbox, stop, Heartbeat(session, opt.service), opt)
         finally:
             bus.close(plant_watch, *subs)
             serving.report_lost_plants()
