@@ -223,6 +223,8 @@ def _drain_burst(inbox: queue.SimpleQueue, batch: list, expect: int, deadline: f
     return batch
 
 
+ASK_RUN_S = 0.5
+"""Shortest interval between two questions for the run's announcement (:meth:`_Serving.ask_run`)."""
 BURST_MIN = 16
 """Fewest states of one gather that make it a fleet's burst (:func:`_drain`)."""
 BURST_GAP_S = 0.002
@@ -267,6 +269,7 @@ class _Serving:
         self.rejections = RejectionReport(REPORT_S)
         self.last_error_report = 0.0
         self.recent_bursts: collections.deque = collections.deque(maxlen=3)
+        self.asked_at = 0.0  # when the plant was last asked for its run (ask_run)
 
     # ------------------------------------------------------------------ reports
     def prepare(self, fleet) -> None:
@@ -422,6 +425,16 @@ class _Serving:
         return diags
 
 
+    def ask_run(self) -> None:
+        """States wait for a run's announcement that has not come (a ``RunInfo`` dropped on
+        the way): ask the plant's queryable (at most once per :data:`ASK_RUN_S`, briefly)."""
+        self.asked_at = time.monotonic()
+        replies = [(keys.RUN_INFO, r.payload)
+                   for r in bus.ask(self.session, keys.RUN_INFO, timeout_s=0.2)
+                   if r.payload is not None]  # fmt: skip
+        if replies:
+            self.serve(replies)  # (as if heard: the held states of its run answered)
+
     def started(self, controller: str) -> None:
         """The ``started`` Event: what this process serves with (``replay --check`` reads it)."""
         spec, stats = self.spec, self.stats
@@ -452,6 +465,8 @@ class _Serving:
                                expect=expect if wait else 0,
                                burst_max_s=opt.burst_max_s)  # fmt: skip
                 self.serve(batch)
+                if self.sess.waiting() and time.monotonic() - self.asked_at >= ASK_RUN_S:
+                    self.ask_run()
             except Exception as e:  # noqa: BLE001 - no step may end the loop
                 self.stats.errors += 1
                 self.log_error(f"loop: {type(e).__name__}: {e}")

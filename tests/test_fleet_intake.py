@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import subprocess
 import threading
+import time
 
+import numpy as np
 import pytest
 
 from services import bus
@@ -17,8 +19,11 @@ from services import plant as plant_service
 from services.design import compute_once
 from services.launcher import free_port, service_argv
 from services.plant import robot_names
+from tubempc import kinds
 from tubempc.errors import ScenarioError
-from tubempc.scenario import load_scenario
+from tubempc.scenario import build_reference, load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
 
@@ -119,3 +124,55 @@ def test_a_fleet_named_by_shard_is_split_exactly_by_prefix(tmp_path):
     assert stats.safe_stops == 0 and stats.commands_applied == 12 * 8, stats
     assert [results[i].robots_started for i in range(2)] == [6, 6]
     assert [results[i].commands for i in range(2)] == [6 * 8, 6 * 8]
+
+
+def test_a_restarted_plant_whose_announcement_was_lost_is_asked_for_it(tmp_path):
+    """The announcement of a restarted plant's run lost on the way (it is published once,
+    DROP): its states wait held, the controller asks the plant's queryable for the run, and
+    the new run is served — not refused, nor held, for ever."""
+    sc = load_scenario("smoke")
+    artefact = tmp_path / "design.json"
+    compute_once(sc, artefact)
+    ref = build_reference(sc)
+    port = free_port()
+    stop, ready, result = threading.Event(), threading.Event(), {}
+    thread = threading.Thread(target=lambda: result.setdefault("stats", controller_service.main(
+        bus.make_config("peer", listen=[f"tcp/127.0.0.1:{port}"]), sc, artefact_cache=artefact,
+        design_timeout_s=0.5, stop_event=stop, ready_event=ready)), daemon=True)  # fmt: skip
+    thread.start()
+    assert ready.wait(60)
+    cmds: list = []
+    run_now = {"run": "a" * 16}
+
+    def announcement() -> bytes:
+        return m.encode(m.RunInfo(seq=0, stamp_ns=time.time_ns(),
+                                  scenario=kinds.as_spec(sc).describe(), robots=("r0",),
+                                  clock="lockstep", run=run_now["run"]))  # fmt: skip
+
+    def state(k: int, seq: int) -> m.State:
+        return m.State(robot="r0", seq=seq, stamp_ns=time.time_ns(), k=k, t=0.35 * k,
+                       pose=ref.pose[k], slip_measured=[0.1, 0.1], V_applied=[0.0, 0.0],
+                       status="ok", run=run_now["run"])  # fmt: skip
+
+    try:
+        with bus.open_session(bus.make_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as s:
+            sub = bus.subscribe(s, keys.cmd("r0"),
+                                lambda r: cmds.append(m.decode(r.payload, m.Command)))
+            served = bus.serve(s, keys.RUN_INFO, announcement)  # never published, only served
+            pub = bus.state_publisher(s, "r0")
+            for run, ks in (("a" * 16, (0, 1, 2)), ("b" * 16, (0, 1))):  # b: the restart
+                run_now["run"] = run
+                for seq, k in enumerate(ks):
+                    deadline = time.monotonic() + 10
+                    while not [c for c in cmds if c.run == run and c.k == k]:
+                        bus.put_message(pub, state(k, seq))
+                        assert time.monotonic() < deadline, (run, k, cmds[-3:], result)
+                        time.sleep(0.3)
+            bus.close(sub, served)
+    finally:
+        stop.set()
+        thread.join(20)
+    st = result["stats"]
+    assert st.released_states >= 1 and st.run_announcements >= 1 and st.resets >= 1, st
+    assert {c.run for c in cmds} == {"a" * 16, "b" * 16}
+    assert np.all(np.isfinite([c.V for c in cmds]))

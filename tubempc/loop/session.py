@@ -211,6 +211,11 @@ class ControllerSession:
             return False
         return st.k == 0 and st.seq == 0 and (st.seq, st.stamp_ns) != prev
 
+    def waiting(self) -> set[str]:
+        """The runs whose states are held for their announcement (the service asks the plant
+        for it when it does not come: a ``RunInfo`` may be dropped on the way)."""
+        return {run for run, _, _ in self._held.values()}
+
     def _hold_or_refuse(self, robot: str, err: _Foreign, key: str, payload: bytes) -> None:
         """A state of a run its agent is not bound to: counted foreign; held if its run was
         never announced (its announcement may be on its way), else refused for good."""
