@@ -460,208 +460,261 @@ def run_demo(opt: DemoOptions) -> dict:
         os.umask(old)
 
 
+@dataclass
+class _Plan:
+    """Where one demo runs and with whose rights, decided before any process starts: its
+    directories, the router's endpoint and configuration, the roles' credentials (the
+    secured embedded router's run) or configuration files."""
+
+    out: Path
+    previous: Path | None
+    endpoint: str
+    secured: dict[str, Path]
+    role_configs: dict[str, str]
+    router_file: str | None = None
+    router_conf: object = None
+
+    @classmethod
+    def make(cls, opt: DemoOptions, spec) -> _Plan:
+        role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+        out = Path(opt.out)
+        previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
+        (out / "logs").mkdir(exist_ok=True)
+        plan = cls(out, previous, opt.connect or f"tcp/127.0.0.1:{free_port()}", {}, role_configs)
+        if not opt.connect:
+            if not opt.insecure:  # only this run's sessions, each with its role's rights
+                plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec)))
+                plan.router_file = str(plan.secured.pop("router"))
+            if opt.router == "embedded":
+                plan.router_conf = bus.make_config("router", listen=[plan.endpoint, *opt.listen],
+                                                   config_file=plan.router_file)  # fmt: skip
+        return plan
+
+    @property
+    def logs(self) -> Path:
+        return self.out / "logs"
+
+    @property
+    def recording(self) -> Path:
+        return self.out / "run.mcap"
+
+    @property
+    def artefact(self) -> Path:
+        return self.out / "design.json"
+
+    def role(self, name: str) -> list[str]:
+        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
+        the secured embedded router."""
+        if name in self.secured:
+            return ["--credentials", str(self.secured[name])]
+        return ["--config", self.role_configs[name]] if name in self.role_configs else []
+
+
+class _Supervisor:
+    """One demo's processes and what the launcher hears of them: the plant's events, the
+    services' liveliness and heartbeats; it starts them, restarts what exits or hangs,
+    injects the faults, and stops them (:func:`_demo` is the recipe that drives it)."""
+
+    def __init__(self, opt: DemoOptions, plan: _Plan, result: dict):
+        self.opt, self.plan, self.result = opt, plan, result
+        self.t0 = time.monotonic()
+        self.children: dict[str, _Child] = {}
+        self.stop_requested = threading.Event()
+        self.plant_started = threading.Event()
+        self.plant_ending = threading.Event()  # its token goes away on purpose from then on
+        self.plant_started_at = 0.0
+        self.invalid_events = 0
+        self.liveliness: queue.SimpleQueue = queue.SimpleQueue()  # (service, alive, monotonic)
+        self.beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
+        self._log = None
+
+    def child(self, name: str, argv: list[str], restart: bool, token: str | None = None) -> None:
+        self.children[name] = _Child(name, argv, self.plan.logs, restart,
+                                     self.opt.restart_backoff_s, token or name)  # fmt: skip
+
+    def log(self, kind: str, text: str = "") -> None:
+        self.result["events"].append(
+            {"t_s": round(time.monotonic() - self.t0, 3), "kind": kind, "text": text[:500]}
+        )
+        if self._log is not None:
+            self._log(kind, text)
+
+    def on_plant_event(self, r: bus.Received) -> None:  # a Zenoh thread: decode, note, return
+        try:
+            ev = m.decode(r.payload, m.Event)
+        except m.MessageError:
+            self.invalid_events += 1
+            return
+        if ev.kind == "started" and not self.plant_started.is_set():
+            self.plant_started_at = time.monotonic()
+            self.plant_started.set()
+        elif ev.kind in ("finished", "stopped"):
+            self.plant_ending.set()
+
+    def on_beat(self, r: bus.Received) -> None:  # a Zenoh thread: note, return
+        try:
+            self.beats.put((keys.service_of(r.key), time.monotonic()))
+        except m.MessageError:
+            pass
+
+    def connect(self, stack: contextlib.ExitStack):
+        """The launcher's session (its role's rights) and what it listens to."""
+        plan = self.plan
+        own = plan.role_configs.get("launcher")  # (a file keeps its own mode: client)
+        wait_s = min(30.0, self.opt.timeout_s)  # the router is up (or embedded) by now
+        conf = bus.make_config(
+            None if own else "client", connect=[plan.endpoint], config_file=own,
+            connect_timeout_ms=int(wait_s * 1000),
+            credentials=read_credentials(str(plan.secured["launcher"])) if plan.secured else None,
+        )  # fmt: skip
+        try:
+            session = stack.enter_context(bus.open_session(conf))
+        except bus.ZenohError as e:
+            raise ConnectionError(
+                f"the launcher could not connect to {plan.endpoint} within {wait_s:g} s (is the "
+                "router up? a secured router refuses a launcher without credentials: "
+                f"--role-config launcher=FILE): {' '.join(str(e).split())[:300]}"
+            ) from e
+        stack.callback(bus.close, bus.subscribe(session, keys.events("plant"),
+                                                self.on_plant_event))  # fmt: skip
+        self._log = EventLog(session, "launcher")
+        stack.callback(bus.close, bus.watch_alive(
+            session, None, lambda svc, alive: self.liveliness.put((svc, alive, time.monotonic()))
+        ))  # fmt: skip
+        stack.callback(bus.close, bus.subscribe(session, keys.all_beats(), self.on_beat))
+        return session
+
+    def start(self, session, services: list) -> None:
+        for name, argv, restart, token in services:  # (the plant last)
+            self.child(name, argv, restart, token)
+            if name == "design":
+                # Every other service's first events are recorded: they start once the
+                # recorder (started first, the design beside it) has subscribed.
+                _await_alive(session, self.children["recorder"], self.stop_requested, self.log)
+        self.log("started", json.dumps({k: c.argv for k, c in self.children.items()}))
+
+    def _stop_plant(self, why: str) -> None:
+        self.log("error", why)
+        self.result["error"] = why
+        self.children["plant"].stop()
+
+    def supervise(self, session, faults: list) -> None:
+        """Until the plant exits: faults due, hung and stuck services killed, exited ones
+        restarted; a signal, the timeout or a service that cannot run stops the plant."""
+        opt, children, result = self.opt, self.children, self.result
+        plant, pending = children["plant"], list(faults)
+        while plant.poll() is None:
+            now = time.monotonic()
+            if self.stop_requested.is_set():
+                self._stop_plant("stopped by signal")
+                break
+            if now - self.t0 > opt.timeout_s:
+                self._stop_plant(f"timeout after {opt.timeout_s} s")
+                break
+            if self.plant_started.is_set():
+                _inject_due_faults(pending, now - self.plant_started_at, children, self.log,
+                                   result)  # fmt: skip
+            plant.ending = self.plant_ending.is_set()
+            if opt.hung_after_s > 0:
+                _kill_hung(session, children, self.liveliness, opt.hung_after_s, now, self.log,
+                           result)  # fmt: skip
+            if opt.stuck_after_s > 0:
+                _kill_stuck(children, self.beats, opt.stuck_after_s, now, self.log, result)
+            refused = _restart_exited(children, now, self.log)
+            if refused:  # deterministic: stop now, say why (not a restart per backoff)
+                self._stop_plant(refused)
+                break
+            time.sleep(0.05)
+        if plant.poll() == EXIT_NO_RESTART and "error" not in result:
+            result["error"] = _cannot_run(plant)
+        result["services"]["plant"] = {"exit": plant.poll()}
+        for f in pending:
+            self.log("error", f"fault {f} not injected: the plant finished first")
+        result["faults_not_injected"] = [dataclasses.asdict(f) for f in pending]
+        self.log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
+
+    def stop(self, names: list[str]) -> None:
+        for name in names:
+            if name in self.children:
+                code = self.children[name].stop()
+                self.result["services"][name] = {"exit": code,
+                                                 "restarts": self.children[name].restarts}
+
+
 def _demo(opt: DemoOptions) -> dict:
-    """:func:`run_demo`, its umask set."""
+    """:func:`run_demo`, its umask set: the recipe — what the run is, where and with whose
+    rights (:class:`_Plan`), the processes started, supervised and stopped
+    (:class:`_Supervisor`), the recording read."""
     if opt.router not in ("embedded", "process"):
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
         raise ValueError(f"hung_after_s must be >= 0 (0: never), not {opt.hung_after_s!r}")
-    role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
     spec = run_spec(opt)  # what the run is (its kind's spec), read before any process starts
     if opt.ros2 and not spec.ros2:
         raise ScenarioError(f"--ros2: a {spec.noun}'s run has no ROS 2 agents")
-    secured: dict[str, Path] = {}  # role -> its credentials (the embedded router's run)
+    plan = _Plan.make(opt, spec)
+    faults = sorted((f if isinstance(f, Fault) else Fault(*f) for f in opt.faults),
+                    key=lambda f: f.after_s)  # fmt: skip
+    common = ["--connect", plan.endpoint, *_run_args(opt)]
+    result = _result(opt, spec, plan)
+    extra = {k: list(v) for k, v in (opt.extra_args or {}).items()}
+    sup = _Supervisor(opt, plan, result)
+    previous_handler = _install_stop_handler(sup.stop_requested)
+    try:
+        if opt.router == "process" and not opt.connect:
+            listen = [a for ep in [plan.endpoint, *opt.listen] for a in ("--listen", ep)]
+            listen += ["--config", plan.router_file] if plan.router_file else []
+            sup.child("router", service_argv("router", *listen, *extra.get("router", [])),
+                      opt.restart)  # fmt: skip
+        with contextlib.ExitStack() as stack:
+            if plan.router_conf is not None:
+                stack.enter_context(bus.open_session(plan.router_conf))  # the embedded router
+            session = sup.connect(stack)
+            if opt.insecure and not opt.connect:
+                sup.log("insecure", INSECURE_WARNING)
+            services, ctrl_names, viewer = _service_commands(
+                opt, spec, plan.role, common, plan.endpoint, plan.recording, plan.artefact,
+                extra, set(plan.secured))  # fmt: skip
+            sup.start(session, services)
+            sup.supervise(session, faults)
+            # the plant published "done"; give the recorder a moment to receive everything
+            time.sleep(0.3)
+            sup.stop([*ctrl_names, "design", *viewer, "recorder"])
+            if viewer:
+                result["foxglove"] = _last_json_line(sup.children["foxglove"].log_path)
+            sup.log("stopped", json.dumps(result["services"]))
+        sup.stop(["router"])
+    finally:
+        _stop_children(sup.children)
+        if previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
+    result["invalid_events"] = sup.invalid_events
+    result["wall_time_s"] = time.monotonic() - sup.t0
+    # no figures nor report of a run that did not happen (the plant never stepped)
+    result["plant_started"] = sup.plant_started.is_set()
+    _read_recording(result, plan.recording, plan.out, plan.artefact,
+                    opt.report and sup.plant_started.is_set())  # fmt: skip
+    (plan.out / "demo.json").write_text(json.dumps(result, indent=2))
+    return result
 
-    def role(name: str) -> list[str]:
-        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
-        the secured embedded router."""
-        if name in secured:
-            return ["--credentials", str(secured[name])]
-        return ["--config", role_configs[name]] if name in role_configs else []
 
-    faults = sorted(
-        (f if isinstance(f, Fault) else Fault(*f) for f in opt.faults), key=lambda f: f.after_s
-    )
-    out = Path(opt.out)
-    previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
-    recording = out / "run.mcap"
-    artefact = out / "design.json"
-    router_conf = None
-    router_file: str | None = None
-    if opt.connect:
-        endpoint = opt.connect
-    else:
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        if not opt.insecure:  # only this run's sessions, each with its role's rights
-            secured.update(run_secrets(out, endpoint, _controller_robots(opt, spec)))
-            router_file = str(secured.pop("router"))
-        if opt.router == "embedded":
-            router_conf = bus.make_config(
-                "router", listen=[endpoint, *opt.listen], config_file=router_file
-            )
-    common = ["--connect", endpoint, *_run_args(opt)]
-    layout = _write_layout(out, spec, opt) if opt.foxglove is not None else None
-    result: dict = {
+def _result(opt: DemoOptions, spec, plan: _Plan) -> dict:
+    """The result a demo fills in (``demo --json``): what it is, where its files are."""
+    layout = _write_layout(plan.out, spec, opt) if opt.foxglove is not None else None
+    return {
         "ok": False,
         "kind": spec.kind,
-        "recording": str(recording),
-        "artefact": str(artefact),
-        "endpoint": endpoint,
-        "secure": None if opt.connect else bool(secured),  # (--connect: the router's own)
-        "credentials": str(out / "secrets") if secured else None,
+        "recording": str(plan.recording),
+        "artefact": str(plan.artefact),
+        "endpoint": plan.endpoint,
+        "secure": None if opt.connect else bool(plan.secured),  # (--connect: the router's own)
+        "credentials": str(plan.out / "secrets") if plan.secured else None,
         "foxglove_layout": layout,
         "services": {},
         "faults": [],
         "events": [],
-        "previous_run": str(previous) if previous else None,
+        "previous_run": str(plan.previous) if plan.previous else None,
     }
-    extra = {k: list(v) for k, v in (opt.extra_args or {}).items()}
-    t0 = time.monotonic()
-    children: dict[str, _Child] = {}
-
-    def child(name: str, argv: list[str], restart: bool, token: str | None = None) -> _Child:
-        children[name] = _Child(name, argv, logs, restart, opt.restart_backoff_s, token or name)
-        return children[name]
-
-    stop_requested = threading.Event()
-    previous_handler = _install_stop_handler(stop_requested)
-    try:
-        if opt.router == "process" and not opt.connect:
-            listen = [a for ep in [endpoint, *opt.listen] for a in ("--listen", ep)]
-            listen += ["--config", router_file] if router_file else []
-            child("router", service_argv("router", *listen, *extra.get("router", [])), opt.restart)
-        plant_started = threading.Event()
-        plant_ending = threading.Event()  # its token goes away on purpose from then on
-        plant_started_at = [0.0]
-        invalid_events = [0]
-
-        def on_plant_event(r: bus.Received) -> None:  # a Zenoh thread: decode, note, return
-            try:
-                ev = m.decode(r.payload, m.Event)
-            except m.MessageError:
-                invalid_events[0] += 1
-                return
-            if ev.kind == "started" and not plant_started.is_set():
-                plant_started_at[0] = time.monotonic()
-                plant_started.set()
-            elif ev.kind in ("finished", "stopped"):
-                plant_ending.set()
-
-        with contextlib.ExitStack() as stack:
-            if router_conf is not None:
-                stack.enter_context(bus.open_session(router_conf))  # the embedded router
-            own = role_configs.get("launcher")  # (a file keeps its own mode: client)
-            wait_s = min(30.0, opt.timeout_s)  # the router is up (or embedded) by now
-            conf = bus.make_config(
-                None if own else "client",
-                connect=[endpoint],
-                config_file=own,
-                connect_timeout_ms=int(wait_s * 1000),
-                credentials=read_credentials(str(secured["launcher"])) if secured else None,
-            )
-            try:
-                session = stack.enter_context(bus.open_session(conf))
-            except bus.ZenohError as e:
-                raise ConnectionError(
-                    f"the launcher could not connect to {endpoint} within {wait_s:g} s (is the "
-                    "router up? a secured router refuses a launcher without credentials: "
-                    f"--role-config launcher=FILE): {' '.join(str(e).split())[:300]}"
-                ) from e
-            stack.callback(bus.close, bus.subscribe(session, keys.events("plant"),
-                                                    on_plant_event))  # fmt: skip
-            _log = EventLog(session, "launcher")
-            liveliness: queue.SimpleQueue = queue.SimpleQueue()  # (service, alive, monotonic s)
-            alive_watch = bus.watch_alive(
-                session, None, lambda svc, alive: liveliness.put((svc, alive, time.monotonic()))
-            )
-            stack.callback(bus.close, alive_watch)
-            beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
-
-            def on_beat(r: bus.Received) -> None:  # a Zenoh thread: note, return
-                try:
-                    beats.put((keys.service_of(r.key), time.monotonic()))
-                except m.MessageError:
-                    pass
-
-            stack.callback(bus.close, bus.subscribe(session, keys.all_beats(), on_beat))
-
-            def log(kind: str, text: str = "") -> None:
-                result["events"].append(
-                    {"t_s": round(time.monotonic() - t0, 3), "kind": kind, "text": text[:500]}
-                )
-                _log(kind, text)
-
-            if opt.insecure and not opt.connect:
-                log("insecure", INSECURE_WARNING)
-            services, ctrl_names, viewer = _service_commands(
-                opt, spec, role, common, endpoint, recording, artefact, extra, set(secured)
-            )
-            for name, argv, restart, token in services:  # (the plant last)
-                child(name, argv, restart, token)
-                if name == "design":
-                    # Every other service's first events are recorded: they start once the
-                    # recorder (started first, the design beside it) has subscribed.
-                    _await_alive(session, children["recorder"], stop_requested, log)
-            plant = children["plant"]
-            log("started", json.dumps({k: c.argv for k, c in children.items()}))
-            pending = list(faults)
-            while plant.poll() is None:
-                now = time.monotonic()
-                if stop_requested.is_set():
-                    log("error", "stopped by signal")
-                    result["error"] = "stopped by signal"
-                    plant.stop()
-                    break
-                if now - t0 > opt.timeout_s:
-                    log("error", f"timeout after {opt.timeout_s} s")
-                    result["error"] = f"timeout after {opt.timeout_s} s"
-                    plant.stop()
-                    break
-                if plant_started.is_set():
-                    _inject_due_faults(pending, now - plant_started_at[0], children, log, result)
-                plant.ending = plant_ending.is_set()
-                if opt.hung_after_s > 0:
-                    _kill_hung(session, children, liveliness, opt.hung_after_s, now, log, result)
-                if opt.stuck_after_s > 0:
-                    _kill_stuck(children, beats, opt.stuck_after_s, now, log, result)
-                refused = _restart_exited(children, now, log)
-                if refused:  # deterministic: stop now, say why (not a restart per backoff)
-                    log("error", refused)
-                    result["error"] = refused
-                    plant.stop()
-                    break
-                time.sleep(0.05)
-            if plant.poll() == EXIT_NO_RESTART and "error" not in result:
-                result["error"] = _cannot_run(plant)
-            result["services"]["plant"] = {"exit": plant.poll()}
-            for f in pending:
-                log("error", f"fault {f} not injected: the plant finished first")
-            result["faults_not_injected"] = [dataclasses.asdict(f) for f in pending]
-            log("plant_exited", f"plant exited with {plant.poll()}; stopping the services")
-            # the plant published "done"; give the recorder a moment to receive everything
-            time.sleep(0.3)
-            for name in [*ctrl_names, "design", *viewer, "recorder"]:
-                code = children[name].stop()
-                result["services"][name] = {"exit": code, "restarts": children[name].restarts}
-            if viewer:
-                result["foxglove"] = _last_json_line(children["foxglove"].log_path)
-            log("stopped", json.dumps(result["services"]))
-        if "router" in children:
-            code = children["router"].stop()
-            result["services"]["router"] = {"exit": code, "restarts": children["router"].restarts}
-    finally:
-        _stop_children(children)
-        if previous_handler is not None:
-            signal.signal(signal.SIGTERM, previous_handler)
-    result["invalid_events"] = invalid_events[0]
-    result["wall_time_s"] = time.monotonic() - t0
-    # no figures nor report of a run that did not happen (the plant never stepped)
-    result["plant_started"] = plant_started.is_set()
-    _read_recording(result, recording, out, artefact, opt.report and plant_started.is_set())
-    (out / "demo.json").write_text(json.dumps(result, indent=2))
-    return result
 
 
 def _write_layout(out: Path, spec, opt) -> str | None:
