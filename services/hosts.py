@@ -48,6 +48,11 @@ class Host:
     fleet: dict[str, list[str]] | None = None
 
 
+_WAIT = {"timeout_ms": -1, "exit_on_failure": False,
+         "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}}
+"""Wait for the peer forever and retry 100 ms → 1 s (as ``deploy/zenoh/client.json5``)."""
+
+
 def router_user(host: str) -> str:
     """The identity of a host's router on a link: its user name and certificate CN."""
     return f"{host}-router"
@@ -165,10 +170,7 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path,
         router = {
             "mode": "router",
             "listen": {"endpoints": listen},
-            "connect": {"endpoints": list(h.connect.values()), "timeout_ms": -1,
-                        "exit_on_failure": False,
-                        "retry": {"period_init_ms": 100, "period_max_ms": 1000,
-                                  "period_increase_factor": 2}},  # fmt: skip
+            "connect": {"endpoints": list(h.connect.values()), **_WAIT},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "timestamping": {"enabled": True},
             "transport": {
@@ -183,7 +185,10 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path,
             client = {
                 "mode": "client",
                 "scouting": {"multicast": {"enabled": False}},
-                "connect": {"endpoints": [h.listen.replace("0.0.0.0", "127.0.0.1")]},
+                # wait for the host's router, and reconnect after a loss: the services of
+                # a host start in any order and outlive a restart of its router
+                "connect": {"endpoints": [h.listen.replace("0.0.0.0", "127.0.0.1")],
+                            **_WAIT},
                 "transport": {
                     "auth": {"usrpwd": {"user": role, "password": pw}},
                     "link": {"tx": {"queue": {"size": {"real_time": 16}}}},

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from _netns import stop
 
 from services.cli import build_parser
 from services.launcher import free_port, service_argv
@@ -511,14 +512,7 @@ class _LocalCompose:
     def stop(self) -> dict[str, int | None]:
         codes = {}
         for name, proc in reversed(list(self.procs.items())):
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
-            codes[name] = proc.returncode
+            codes[name] = stop(proc)
         return codes
 
 

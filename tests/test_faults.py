@@ -5,21 +5,17 @@ summarised in ``docs/reliability.md``."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import queue
-import shutil
 import signal
 import subprocess
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _require import unavailable
+from _netns import namespaces
 
 import tubempc
 from services import bus
@@ -355,35 +351,11 @@ def _sh(*args: str) -> None:
     subprocess.run(args, check=True, capture_output=True, timeout=20)
 
 
-@contextlib.contextmanager
 def _namespaces():
     """Three namespaces: router ``R``, plant ``P``, controller ``C``; veth P<->R and C<->R
     with addresses in 10.200.0.0/16 that exist only inside them."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        unavailable("network namespaces need root and iproute2 (`ip`)")
-    tag = uuid.uuid4().hex[:6]
-    ns = {"R": f"tmpc{tag}R", "P": f"tmpc{tag}P", "C": f"tmpc{tag}C"}
-    made = []
-    try:
-        for name in ns.values():
-            try:
-                _sh("ip", "netns", "add", name)
-            except subprocess.CalledProcessError as e:
-                unavailable(f"cannot create network namespaces: {e.stderr.decode().strip()}")
-            made.append(name)
-            _sh("ip", "-n", name, "link", "set", "lo", "up")
-        for side, net in (("P", 1), ("C", 2)):
-            a, b = f"v{tag}{side}", f"v{tag}{side}r"
-            _sh("ip", "link", "add", a, "netns", ns[side], "type", "veth", "peer", b, "netns",
-                ns["R"])  # fmt: skip
-            _sh("ip", "-n", ns[side], "addr", "add", f"10.200.{net}.2/24", "dev", a)
-            _sh("ip", "-n", ns["R"], "addr", "add", f"10.200.{net}.1/24", "dev", b)
-            _sh("ip", "-n", ns[side], "link", "set", a, "up")
-            _sh("ip", "-n", ns["R"], "link", "set", b, "up")
-        yield ns, tag
-    finally:
-        for name in made:
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
+    return namespaces(["R", "P", "C"], [("P", "R", "10.200.1.2/24", "10.200.1.1/24"),
+                                        ("C", "R", "10.200.2.2/24", "10.200.2.1/24")])
 
 
 def _recorded(path: Path, topic: str) -> int:
@@ -399,7 +371,7 @@ def test_network_partition_between_plant_and_controller(tmp_path):
     scen = scenario_file(tmp_path, 70)
     out = tmp_path / "part.mcap"
     procs: list[subprocess.Popen] = []
-    with _namespaces() as (ns, tag):
+    with _namespaces() as (ns, ifaces):
 
         def start(where: str, *argv: str) -> subprocess.Popen:
             p = subprocess.Popen(
@@ -433,9 +405,9 @@ def test_network_partition_between_plant_and_controller(tmp_path):
                 assert time.monotonic() < deadline, "the run did not start"
                 time.sleep(0.1)
             cut_ns = time.time_ns()
-            _sh("ip", "-n", ns["C"], "link", "set", f"v{tag}C", "down")
+            _sh("ip", "-n", ns["C"], "link", "set", ifaces["C", "R"], "down")
             time.sleep(k_cut * period)
-            _sh("ip", "-n", ns["C"], "link", "set", f"v{tag}C", "up")
+            _sh("ip", "-n", ns["C"], "link", "set", ifaces["C", "R"], "up")
             restore_ns = time.time_ns()
             assert plant.wait(timeout=60) == 0
             plant_stats = json.loads(plant.stdout.read().strip().splitlines()[-1])

@@ -11,7 +11,6 @@ the other's router. In network namespaces (slow): the same with the link cut for
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _netns import namespaces, stop
 from _require import unavailable
 
 import tubempc
@@ -167,13 +167,7 @@ class _Deployment:
 
     def stop(self) -> None:
         for proc in reversed(list(self.procs.values())):
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
+            stop(proc)
 
 
 def _session_conf(files, host: str, role: str, endpoint: str | None = None):
@@ -313,39 +307,13 @@ def _sh(*args: str) -> None:
     subprocess.run(args, check=True, capture_output=True, timeout=20)
 
 
-@contextlib.contextmanager
 def _hosts_ns(with_ops: bool):
     """Namespaces ``robot`` (10.201.0.1) and ``edge`` (10.201.0.2) on one veth pair and,
     ``with_ops``, ``ops`` (10.202.0.2) on a second one to the edge (10.202.0.1)."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        unavailable("network namespaces need root and iproute2 (`ip`)")
-    tag = uuid.uuid4().hex[:6]
-    ns = {"robot": f"tmpc{tag}r", "edge": f"tmpc{tag}e"}
+    links = [("robot", "edge", "10.201.0.1/24", "10.201.0.2/24")]
     if with_ops:
-        ns["ops"] = f"tmpc{tag}o"
-    made = []
-    try:
-        for name in ns.values():
-            try:
-                _sh("ip", "netns", "add", name)
-            except subprocess.CalledProcessError as e:
-                unavailable(f"cannot create network namespaces: {e.stderr.decode().strip()}")
-            made.append(name)
-            _sh("ip", "-n", name, "link", "set", "lo", "up")
-        pairs = [("robot", "edge", 201)] + ([("ops", "edge", 202)] if with_ops else [])
-        for left, right, net in pairs:
-            a, b = f"v{tag}{left[0]}", f"v{tag}{left[0]}x"
-            _sh("ip", "link", "add", a, "netns", ns[left], "type", "veth", "peer", b, "netns",
-                ns[right])  # fmt: skip
-            mine, theirs = ("1", "2") if left == "robot" else ("2", "1")
-            _sh("ip", "-n", ns[left], "addr", "add", f"10.{net}.0.{mine}/24", "dev", a)
-            _sh("ip", "-n", ns[right], "addr", "add", f"10.{net}.0.{theirs}/24", "dev", b)
-            _sh("ip", "-n", ns[left], "link", "set", a, "up")
-            _sh("ip", "-n", ns[right], "link", "set", b, "up")
-        yield ns, f"v{tag}r"
-    finally:
-        for name in made:
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
+        links.append(("ops", "edge", "10.202.0.2/24", "10.202.0.1/24"))
+    return namespaces(["robot", "edge", *(["ops"] if with_ops else [])], links)
 
 
 def _scenario(tmp: Path, steps: int) -> Path:
@@ -379,7 +347,8 @@ def test_a_fault_between_the_hosts_ends_back_on_the_path(tmp_path, fault):
                    routers=("robot-router", "edge-router", "ops-router"))  # fmt: skip
     steps = 150 if cut_s > 10 else 90
     scenario = str(_scenario(tmp_path, steps))
-    with _hosts_ns(ops) as (ns, robot_if):
+    with _hosts_ns(ops) as (ns, ifaces):
+        robot_if = ifaces["robot", "edge"]
         hosts = [
             Host("robot", ROBOT_ROLES, "tcp/10.201.0.1:7447", link_listen="tls/10.201.0.1:7448"),
             Host("edge", EDGE_ROLES, "tcp/10.201.0.2:7447",
