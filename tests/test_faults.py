@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import queue
-import signal
 import subprocess
 import threading
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _netns import namespaces
+from _netns import stop as _stop
 
 import tubempc
 from services import bus
@@ -84,17 +84,6 @@ def _fault_demo(tmp_path: Path, fault: Fault, *, steps: int = 60, **options) -> 
             **options,
         )
     )
-
-
-def _stop(proc, timeout_s=15.0):
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
 
 
 # ------------------------------------------------------------------------------------ 1
