@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from tubempc.router_log import LEVELS
 
@@ -243,8 +244,6 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_hosts(args) -> int:
-    from pathlib import Path
-
     from . import hosts
 
     topology = hosts.read_topology(args.topology)

@@ -103,7 +103,7 @@ def write_bag(records: Iterable[Ros2Record], out: str | Path) -> dict[str, int]:
     """Write ``records`` (in log-time order) as a rosbag2 directory ``out`` (MCAP); returns
     the messages per topic. The directory is written beside ``out`` and renamed when
     finished, so ``out`` is never partial; an existing ``out`` is refused."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2 import StoragePlugin, Writer  # (heavy: only when a bag is written)
 
     out = Path(out)
     if out.exists():
