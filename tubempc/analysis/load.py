@@ -181,8 +181,7 @@ class RobotLog:
     def loop_latency_source(self) -> str:
         """Whose clock times the loop: ``"plant"`` when the plant stamps the arrival of the
         commands it applies (``State.applied_ns``), else ``"recorder"``."""
-        stamped = any(_arrival(s) for s in self.run_states().values())
-        return "plant" if stamped else "recorder"
+        return _latency_clock(self.run_states())
 
     def loop_latency_by_step(self) -> tuple[np.ndarray, np.ndarray]:
         """``(k, latency_ms)`` per answered step: from the plant publishing the state of step
@@ -190,7 +189,7 @@ class RobotLog:
         the recording was made (the next state's ``applied_ns``) — or, for a plant that does
         not stamp, to the recorder receiving each command answering a recorded state."""
         states = self.run_states()
-        if self.loop_latency_source == "plant":
+        if _latency_clock(states) == "plant":
             pairs = [(k, (_arrival(nxt) - s.stamp_ns) * 1e-6) for k, s in sorted(states.items())
                      if (nxt := states.get(k + 1)) is not None and nxt.applied
                      and _arrival(nxt)]  # fmt: skip
@@ -728,6 +727,7 @@ class RunLog:
     def robot_summary(self, robot: str) -> dict:
         """Latency, compute time, gaps and the steps that did not go as planned, of one robot."""
         r = self.robots[robot]
+        latency_k, latency_ms = r.loop_latency_by_step()
         return {
             "steps": int(len(r.k)),
             "states": len(r.states),
@@ -738,9 +738,9 @@ class RunLog:
             "applied_not_recorded": sum(1 for c in (r.applied() or {}).values() if c is None),
             "foreign_states": r.foreign_states(),
             "diagnostics": len(r.diags),
-            "loop_latency_ms": percentiles(r.loop_latency_ms()),
+            "loop_latency_ms": percentiles(latency_ms),
             "loop_latency_clock": r.loop_latency_source,
-            "loop_latency_max_step": _argmax_step(*r.loop_latency_by_step()),
+            "loop_latency_max_step": _argmax_step(latency_k, latency_ms),
             "compute_time_ms": {
                 "step": percentiles(r.step_time_s * 1e3),
                 "qp": percentiles(r.diag_field("qp_time_ms")),
@@ -825,6 +825,11 @@ def _arrival(state) -> int:
     """The plant's stamp of the applied command's arrival (0: none; a kind's own state type
     may not have the field)."""
     return getattr(state, "arrival_ns", 0)
+
+
+def _latency_clock(states: dict) -> str:
+    """``"plant"`` if any of the run's states stamps its applied command's arrival."""
+    return "plant" if any(_arrival(s) for s in states.values()) else "recorder"
 
 
 def _holes(have: list[int], end: int) -> list[tuple[int, int]]:
