@@ -74,10 +74,8 @@ def _roles(h: Host) -> list[str]:
     return [r for r in h.roles if not (h.fleet and r == "controller")]
 
 
-def _side(hosts: dict[str, Host], links: list[tuple[str, str]], start: str,
-          across: str) -> tuple[list[str], dict]:  # fmt: skip
-    """The roles (and controller identities) of every host reached from ``start`` without
-    the link to ``across``: what may come through that link from ``start``'s side."""
+def _reached(links: list[tuple[str, str]], start: str, across: str = "") -> set[str]:
+    """The hosts reached from ``start`` along ``links``, without the link to ``across``."""
     seen, todo = {start}, [start]
     while todo:
         here = todo.pop()
@@ -86,6 +84,14 @@ def _side(hosts: dict[str, Host], links: list[tuple[str, str]], start: str,
                 if x == here and y not in seen and {x, y} != {start, across}:
                     seen.add(y)
                     todo.append(y)
+    return seen
+
+
+def _side(hosts: dict[str, Host], links: list[tuple[str, str]], start: str,
+          across: str) -> tuple[list[str], dict]:  # fmt: skip
+    """The roles (and controller identities) of every host reached from ``start`` without
+    the link to ``across``: what may come through that link from ``start``'s side."""
+    seen = _reached(links, start, across)
     roles = sorted({r for name in seen for r in _roles(hosts[name])})
     fleet = {k: v for name in seen for k, v in (hosts[name].fleet or {}).items()}
     return roles, fleet
@@ -105,14 +111,7 @@ def _check(hosts: list[Host]) -> None:
             if peer not in by_name or by_name[peer].link_listen is None:
                 raise ValueError(f"host {h.name} connects to {peer!r}, which has no link_listen")
     links = [(h.name, peer) for h in hosts for peer in h.connect]
-    reached, todo = {hosts[0].name}, [hosts[0].name]
-    while todo:
-        here = todo.pop()
-        for a, b in links:
-            for x, y in ((a, b), (b, a)):
-                if x == here and y not in reached:
-                    reached.add(y)
-                    todo.append(y)
+    reached = _reached(links, hosts[0].name)
     if len(reached) < len(hosts):
         raise ValueError(f"no link joins {sorted(set(by_name) - reached)} to {hosts[0].name}: "
                          "the hosts' links must form a tree")  # fmt: skip
