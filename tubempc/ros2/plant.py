@@ -111,6 +111,22 @@ def _field(table: dict, name: str, kind, where: str, default):
     return value
 
 
+def _tables(doc: dict, section: str, fields: tuple[str, ...], hint: str = ""):
+    """``(name, where, table)`` of each entry of the mapping's ``section`` (robots, agents),
+    each a table of the ``fields`` only (:class:`~tubempc.errors.ScenarioError` otherwise)."""
+    table = doc.get(section, {})
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{section}: expected a table of {section}")
+    for name, t in table.items():
+        where = f"{section}.{name}"
+        if not isinstance(t, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        bad = set(t) - set(fields)
+        if bad:
+            raise ScenarioError(f"{where}: unknown field(s) {sorted(bad)}{hint}")
+        yield name, where, t
+
+
 def _topic(table: dict, name: str, where: str, default: str) -> str:
     """A topic field of a mapping's table (a string that names a ROS 2 topic, or empty)."""
     value = _field(table, name, str, where, default)
@@ -161,16 +177,8 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
     except ValueError as e:
         raise ScenarioError(f"ros2.node: {e}") from None
     robots = {}
-    table = doc.get("robots", {})
-    if not isinstance(table, dict):
-        raise ScenarioError("robots: expected a table of robots")
-    for name, t in table.items():
-        where = f"robots.{name}"
-        if not isinstance(t, dict):
-            raise ScenarioError(f"{where}: expected a table")
-        bad = set(t) - {"odom", "cmd_vel", "cmd_type", "slip", "slip_default"}
-        if bad:
-            raise ScenarioError(f"{where}: unknown field(s) {sorted(bad)}")
+    for name, where, t in _tables(doc, "robots",
+                                  ("odom", "cmd_vel", "cmd_type", "slip", "slip_default")):
         d = RobotTopics()
         cmd_type = _field(t, "cmd_type", str, where, d.cmd_type)
         if cmd_type not in COMMAND_TYPES:
@@ -190,16 +198,8 @@ def read_mapping(source: str | Path | dict | None) -> Mapping:
             slip_default=(float(slip_default[0]), float(slip_default[1])),
         )
     agents = {}
-    table = doc.get("agents", {})
-    if not isinstance(table, dict):
-        raise ScenarioError("agents: expected a table of agents")
-    for name, t in table.items():
-        where = f"agents.{name}"
-        if not isinstance(t, dict):
-            raise ScenarioError(f"{where}: expected a table")
-        bad = set(t) - {"state", "theta", "input"}
-        if bad:
-            raise ScenarioError(f"{where}: unknown field(s) {sorted(bad)} (state, theta, input)")
+    for name, where, t in _tables(doc, "agents", ("state", "theta", "input"),
+                                  hint=" (state, theta, input)"):
         d = SystemTopics(f"/{name}/state", f"/{name}/theta", f"/{name}/input")
         agents[str(name)] = SystemTopics(
             **{f: _topic(t, f, where, getattr(d, f)) for f in ("state", "theta", "input")}
