@@ -465,7 +465,7 @@ class _Serving:
                                expect=expect if wait else 0,
                                burst_max_s=opt.burst_max_s)  # fmt: skip
                 self.serve(batch)
-                if self.sess.waiting() and time.monotonic() - self.asked_at >= ASK_RUN_S:
+                if time.monotonic() - self.asked_at >= ASK_RUN_S and self.sess.waiting():
                     self.ask_run()
             except Exception as e:  # noqa: BLE001 - no step may end the loop
                 self.stats.errors += 1
