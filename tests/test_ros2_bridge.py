@@ -73,14 +73,18 @@ class _Robot:
                           session=self.node)  # fmt: skip
         self.attachments: list = []
         self.stop = threading.Event()
-        # its first measurement goes out once a reader of its odometry is on the graph (the
-        # bridge's subscription token), never while a twist may be on its way
+        # its first measurement goes out once a reader of each of its topics is on the graph
+        # (the bridge's subscription tokens: it subscribes to /odom before /slip, and a slip
+        # sent before its reader exists is lost), never while a twist may be on its way
         self.reader = threading.Event()
+        readers: set[str] = set()
 
         def on_token(sample) -> None:
             e = g.parse_entity_token(str(sample.key_expr))
-            if e is not None and e["kind"] == "MS" and e["topic"] == "/odom":
-                self.reader.set()
+            if e is not None and e["kind"] == "MS" and e["topic"] in ("/odom", "/slip"):
+                readers.add(e["topic"])
+                if len(readers) == 2:
+                    self.reader.set()
 
         self.graph = self.session.liveliness().declare_subscriber("@ros2_lv/0/**", on_token,
                                                                   history=True)  # fmt: skip
