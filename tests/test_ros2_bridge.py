@@ -109,6 +109,15 @@ class _Robot:
         while not self.reader.wait(0.1):
             if self.stop.is_set():
                 return
+        # and once its own publishers know of those readers: a client's publisher drops what
+        # it believes no one reads, and the graph's token may reach it before the
+        # subscription does (the bridge then waited out its 60 s for a slip under load)
+        pubs = (self.odom.zenoh_pub, self.slip.zenoh_pub)
+        deadline = time.monotonic() + 30
+        while not all(p.matching_status.matching for p in pubs):
+            if self.stop.is_set() or time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
         self._publish(odom, slip)
         while not self.stop.is_set() and not self.plant.done:
             try:
