@@ -27,6 +27,7 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -192,6 +193,16 @@ payloads (and the design artefact a controller asks for: ~9 KB for the robot), f
 Zenoh's 1 GiB default, which let two 100 MB samples take a controller from 121 to 383 MB."""
 
 
+FILE_KEYS = tuple(f"transport/link/tls/{k}" for k in (
+    "root_ca_certificate", "listen_certificate", "listen_private_key",
+    "connect_certificate", "connect_private_key",
+)) + ("transport/auth/usrpwd/dictionary_file",)  # fmt: skip
+"""The configuration's keys that name files. In a configuration file, a relative one is
+relative to the file's own directory (Zenoh's own rule would be the working directory): a
+host's secrets, copied as one directory or loaded as a systemd unit's credentials, keep
+working wherever they land."""
+
+
 def make_config(
     mode: str | None = None,
     connect: Sequence[str] = (),
@@ -207,7 +218,8 @@ def make_config(
     credentials: tuple[str, str] | None = None,
     max_message_bytes: int | None = MAX_MESSAGE_BYTES,
 ) -> zenoh.Config:
-    """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments.
+    """Build a ``zenoh.Config``: the file (JSON5) if given, then the explicit arguments. The
+    file's relative paths (:data:`FILE_KEYS`) are taken relative to its directory.
 
     mode : "peer" | "client" | "router"; ``None`` keeps the file's mode (else "peer").
     connect, listen : endpoints such as ``tcp/127.0.0.1:7447``.
@@ -253,6 +265,12 @@ def make_config(
 
     def put(key: str, value: object) -> None:
         conf.insert_json5(key, json.dumps(value))
+
+    if config_file:  # its files named relative to it: where it is (a systemd credential)
+        for key in FILE_KEYS:
+            value = json.loads(conf.get_json(key))
+            if isinstance(value, str) and value and not Path(value).is_absolute():
+                put(key, str(Path(config_file).resolve().parent / value))
 
     if mode is not None or not config_file:
         put("mode", mode or "peer")

@@ -9,8 +9,8 @@ configuration per role (connect the host's own router). A router that connects t
 gets a user of its own on that router (``<host>-router``) and proves itself twice: its
 certificate (the link's subject matches its common name) and its password. The certificates
 come from ``deploy/security/make-certs.sh`` with ``ROUTERS="<host>-router ..."`` (one CA);
-their paths are written into the configurations as given (nothing fixed in a committed
-file).
+each host's are copied into its secrets, named relative to its router's configuration
+(nothing fixed in a committed file, no path of the machine that made them).
 """
 
 from __future__ import annotations
@@ -58,14 +58,28 @@ def router_user(host: str) -> str:
     return f"{host}-router"
 
 
-def _tls(certs: Path, host: str) -> dict:
+TLS_FILES = ("ca.pem", "router.pem", "router.key")
+"""The certificates a host's ``secrets/`` holds: the CA's, its router's and its key."""
+
+
+def _tls(certs: Path, host: str, secrets_dir: Path) -> dict:
+    """Copy the CA's and the host's router certificate and key into its ``secrets/`` (each
+    host holds only its own key) and name them there, relative to the configuration."""
     me = router_user(host)
+    for name, source in zip(TLS_FILES, ("ca.pem", f"{me}.pem", f"{me}.key"), strict=True):
+        try:
+            data = (certs / source).read_bytes()
+        except OSError as e:
+            raise ScenarioError(f"no certificate {certs / source} ({e.strerror}): make them with "
+                                f'ROUTERS="{me} ..." deploy/security/make-certs.sh',
+                                field="certs") from e  # fmt: skip
+        _write_private(secrets_dir / name, data.decode())
     return {
-        "root_ca_certificate": str((certs / "ca.pem").resolve()),
-        "listen_certificate": str((certs / f"{me}.pem").resolve()),
-        "listen_private_key": str((certs / f"{me}.key").resolve()),
-        "connect_certificate": str((certs / f"{me}.pem").resolve()),
-        "connect_private_key": str((certs / f"{me}.key").resolve()),
+        "root_ca_certificate": "ca.pem",
+        "listen_certificate": "router.pem",
+        "listen_private_key": "router.key",
+        "connect_certificate": "router.pem",
+        "connect_private_key": "router.key",
         "enable_mtls": True,
     }
 
@@ -119,13 +133,13 @@ def _check(hosts: list[Host]) -> None:
         raise ValueError("the hosts' links make a cycle: they must form a tree")
 
 
-def write_hosts(out: Path, hosts: list[Host], certs: Path,
-                installed: Path | None = None) -> dict[str, dict[str, Path]]:  # fmt: skip
+def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str, Path]]:
     """The secrets of every host in ``out/<host>/secrets/`` (directories 0700, files 0600):
-    ``credentials.txt``, ``router.json`` and ``<role>.json`` per role. Returns, per host,
-    ``{"router": path, role: path, ...}``. ``certs``: the certificates' directory as the
-    hosts see it; ``installed``: where each host will keep its ``secrets/`` (the router
-    reads its dictionary there; default: where they are written).
+    ``credentials.txt``, ``router.json``, ``<role>.json`` per role, and the certificates of
+    its router (:data:`TLS_FILES`, copied from ``certs``, the directory ``make-certs.sh``
+    made). The router's configuration names its files relative to itself, so the directory
+    works wherever it is copied (or loaded as a systemd unit's credentials). Returns, per
+    host, ``{"router": path, role: path, ...}``.
 
     The hosts' links form a tree (each router connects to at most one other; no cycle): the
     rules of a link let through what the roles of every host on each side may send, so a
@@ -160,8 +174,7 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path,
                 there_fleet=there_fleet or None))  # fmt: skip
         dict_path = secrets_dir / "credentials.txt"
         _write_private(dict_path, access.dictionary_text(dictionary))
-        where = installed if installed is not None else secrets_dir.resolve()
-        usrpwd: dict = {"dictionary_file": str(Path(where) / "credentials.txt")}
+        usrpwd: dict = {"dictionary_file": "credentials.txt"}
         if h.connect:  # its user on the router it connects to
             (peer,) = h.connect
             usrpwd.update(user=router_user(h.name), password=links[(h.name, peer)])
@@ -174,7 +187,8 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path,
             "timestamping": {"enabled": True},
             "transport": {
                 "auth": {"usrpwd": usrpwd},
-                "link": {"tx": {"queue": {"size": {"real_time": 16}}}, "tls": _tls(certs, h.name)},
+                "link": {"tx": {"queue": {"size": {"real_time": 16}}},
+                         "tls": _tls(certs, h.name, secrets_dir)},
             },
             "access_control": access.access_control(roles, h.fleet, rules),
         }

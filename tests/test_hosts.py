@@ -30,6 +30,7 @@ from services.hosts import Host, read_topology, router_user, write_hosts
 from services.launcher import free_port, service_argv
 from tubempc import access
 from tubempc.analysis.load import load
+from tubempc.errors import ScenarioError
 from tubempc.scenario import load_scenario
 from tubempc.sim import simulate
 from tubempc.wire import keys
@@ -92,7 +93,7 @@ def _hosts(robot_ip: str, edge_ip: str, ports: tuple[int, int, int]) -> list[Hos
 
 
 def test_every_host_gets_its_own_secrets_and_no_fixed_path(tmp_path):
-    certs = tmp_path / "certs"  # (paths only: nothing opens them here)
+    certs = _certs(tmp_path, "10.0.0.1")
     files = write_hosts(tmp_path / "out", _hosts("10.0.0.1", "10.0.0.2", (7447, 7448, 7447)),
                         certs)  # fmt: skip
     assert set(files) == {"robot", "edge"}
@@ -102,19 +103,24 @@ def test_every_host_gets_its_own_secrets_and_no_fixed_path(tmp_path):
     edge = json.loads(files["edge"]["router"].read_text())
     assert robot["listen"]["endpoints"] == ["tcp/10.0.0.1:7447", "tls/10.0.0.1:7448"]
     assert edge["connect"]["endpoints"] == ["tls/10.0.0.1:7448"]
-    users = {line.split(":")[0] for line in
-             Path(robot["transport"]["auth"]["usrpwd"]["dictionary_file"]).read_text().split()}
+    dictionary = files["robot"]["router"].parent / robot["transport"]["auth"]["usrpwd"][
+        "dictionary_file"]  # (named relative to the configuration)
+    users = {line.split(":")[0] for line in dictionary.read_text().split()}
     assert users == {*ROBOT_ROLES, router_user("edge")}  # (no edge role may log in here)
     assert edge["transport"]["auth"]["usrpwd"]["user"] == router_user("edge")
     subjects = {s["id"]: s for s in robot["access_control"]["subjects"]}
     assert subjects["edge-router"] == {"id": "edge-router", "cert_common_names": ["edge-router"],
                                        "usernames": ["edge-router"]}  # fmt: skip
     tls = edge["transport"]["link"]["tls"]
-    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == str(certs / "ca.pem")
-    for host in files.values():
-        for path in host.values():
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == "ca.pem"
+    for host in files:
+        for path in (tmp_path / "out" / host / "secrets").iterdir():
             assert path.stat().st_mode & 0o777 == 0o600
-            assert "/etc/tubempc" not in path.read_text()
+            assert str(tmp_path) not in path.read_text()  # no path of the machine that made it
+    with pytest.raises(ScenarioError, match="no certificate .*make-certs") as e:
+        write_hosts(tmp_path / "again", _hosts("10.0.0.1", "10.0.0.2", (7447, 7448, 7447)),
+                    tmp_path / "nowhere")  # fmt: skip
+    assert e.value.field == "certs"
 
 
 # ---------------------------------------------------------------------------- a real run
@@ -440,11 +446,18 @@ def test_the_shipped_topology_makes_three_hosts_linked_in_a_chain(tmp_path):
         ("edge", ("designer", "controller"), {"robot": "tls/robot.example:7448"}),
         ("ops", ("recorder", "observer"), {"edge": "tls/edge.example:7448"}),
     ]
-    assert main(["hosts", str(SHIPPED), "--certs", "/etc/tubempc/certs", "--installed",
-                 "/etc/tubempc/secrets", "--out", str(tmp_path), "--json"]) == 0  # fmt: skip
-    edge = json.loads((tmp_path / "edge" / "secrets" / "router.json").read_text())
-    assert edge["transport"]["auth"]["usrpwd"]["dictionary_file"] == \
-        "/etc/tubempc/secrets/credentials.txt"  # fmt: skip
+    certs = _certs(tmp_path, "robot.example", "edge.example",
+                   routers=("robot-router", "edge-router", "ops-router"))  # fmt: skip
+    out = tmp_path / "out"
+    assert main(["hosts", str(SHIPPED), "--certs", str(certs), "--out", str(out),
+                 "--json"]) == 0  # fmt: skip
+    edge = json.loads((out / "edge" / "secrets" / "router.json").read_text())
+    # its files named relative to it, each host holding its own router's key only
+    assert edge["transport"]["auth"]["usrpwd"]["dictionary_file"] == "credentials.txt"
+    assert edge["transport"]["link"]["tls"]["listen_private_key"] == "router.key"
+    assert (out / "edge" / "secrets" / "router.key").read_bytes() == \
+        (certs / "edge-router.key").read_bytes()  # fmt: skip
+    assert (out / "edge" / "secrets" / "router.key").stat().st_mode & 0o777 == 0o600
     # the edge forwards to ops what the robot's roles send (a chain): the states
     rules = {r["id"]: r for r in edge["access_control"]["rules"]}
     assert "tubempc/*/state" in rules["ops-router_egress_put"]["key_exprs"]
