@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 from pathlib import Path
 
+from tubempc.errors import ScenarioError
 from tubempc.router_log import LEVELS
 
 from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
@@ -244,20 +247,29 @@ def add_subcommands(sub) -> None:
 
 
 def cmd_hosts(args) -> int:
-    from . import hosts
+    from . import hosts, supervisors
 
     topology = hosts.read_topology(args.topology)
-    files = hosts.write_hosts(Path(args.out), topology, Path(args.certs),
-                              Path(args.installed) if args.installed else None)  # fmt: skip
-    summary = {h: {k: str(v) for k, v in f.items()} for h, f in files.items()}
+    beside = Path(sys.executable).parent / "tubempc"  # this installation's own
+    command = args.exec or (str(beside) if beside.exists() else shutil.which("tubempc"))
+    if not command or not os.path.isabs(command):
+        raise ScenarioError("where is the tubempc command on the hosts? --exec /ABS/PATH",
+                            field="exec")  # fmt: skip
+    out = Path(args.out)
+    files = hosts.write_hosts(out, topology, Path(args.certs))
+    supervised = supervisors.write_supervision(out, topology, str(Path(command).absolute()))
+    summary = {h: {"secrets": {k: str(v) for k, v in f.items()},
+                   "supervision": [str(p) for p in supervised[h]]}
+               for h, f in files.items()}  # fmt: skip
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         for h in topology:
             links = ", ".join(f"connects to {p} ({e})" for p, e in h.connect.items())
-            print(f"{h.name}: router {summary[h.name]['router']}; roles "
-                  f"{', '.join(r for r in summary[h.name] if r != 'router')}"
-                  f"{'; ' + links if links else ''}")  # fmt: skip
+            units = [p.name for p in supervised[h.name] if p.suffix == ".service"]
+            print(f"{h.name}: {out / h.name}/ — roles "
+                  f"{', '.join(r for r in files[h.name] if r != 'router')}"
+                  f"{'; ' + links if links else ''}; units {', '.join(units)}")  # fmt: skip
     return 0
 
 
@@ -272,11 +284,14 @@ def _add_hosts(sub) -> None:
                    "fleet per host)")  # fmt: skip
     p.add_argument("--certs", required=True,
                    help="the certificates' directory (deploy/security/make-certs.sh with "
-                   "ROUTERS=\"<host>-router ...\"), as the hosts will see it")  # fmt: skip
-    p.add_argument("--out", required=True, help="where to write OUT/<host>/secrets/")
-    p.add_argument("--installed", metavar="DIR",
-                   help="where each host will keep its secrets/ (the router's dictionary "
-                   "path; default: OUT/<host>/secrets, for hosts that read it there)")  # fmt: skip
+                   "ROUTERS=\"<host>-router ...\"): each host's are copied into its "
+                   "secrets/")  # fmt: skip
+    p.add_argument("--out", required=True,
+                   help="where to write OUT/<host>/: secrets/, systemd/*.service, "
+                   "compose.yaml, tubempc.env")  # fmt: skip
+    p.add_argument("--exec", metavar="PATH",
+                   help="the tubempc command's absolute path on the hosts, for the systemd "
+                   "units (default: this one's)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the files written as JSON")
     p.set_defaults(func=cmd_hosts)
 

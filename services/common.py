@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -29,6 +30,8 @@ __all__ = [
     "EventLog",
     "Heartbeat",
     "BEAT_PERIOD_S",
+    "declare_ready",
+    "notify_systemd",
     "wait_for_services",
     "add_zenoh_arguments",
     "config_from_args",
@@ -86,11 +89,38 @@ blocks its loop for good at its next beat, while its Zenoh session lives on: wha
 looks like from outside (tests of the heartbeat supervision)."""
 
 
+def notify_systemd(state: str) -> bool:
+    """Tell systemd how the service is (``READY=1``, ``WATCHDOG=1``) when it runs the
+    service as ``Type=notify`` (its ``$NOTIFY_SOCKET``: a datagram per message, which is the
+    whole protocol, ``sd_notify(3)``). Returns whether it was sent; never raises."""
+    addr = os.environ.get("NOTIFY_SOCKET", "")
+    if not addr:
+        return False
+    if addr.startswith("@"):  # an abstract socket
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.sendto(state.encode(), addr)
+    except OSError:
+        return False
+    return True
+
+
+def declare_ready(session, service: str):
+    """The service is ready: declare its liveliness token ``tubempc/alive/<service>`` (what
+    peers, the launcher and compose's healthcheck wait for) and tell systemd (``READY=1``).
+    Returns the token."""
+    token = bus.declare_alive(session, service)
+    notify_systemd("READY=1")
+    return token
+
+
 class Heartbeat:
     """A service's application heartbeat: :meth:`beat` from the service's own loop publishes a
     :class:`~tubempc.wire.messages.Heartbeat` on ``tubempc/beat/<service>`` once per ``period_s``.
     A loop that is stuck stops beating although Zenoh's threads keep the session's lease (and
-    the liveliness token) alive: the launcher restarts such a service (``docs/reliability.md``).
+    the liveliness token) alive: the launcher restarts such a service (``docs/reliability.md``),
+    and so does systemd: each beat is also its watchdog's ping (``WATCHDOG=1``).
     """
 
     def __init__(self, session, service: str, period_s: float = BEAT_PERIOD_S):
@@ -120,6 +150,7 @@ class Heartbeat:
             bus.put_message(self._pub, msg)
         except Exception:  # noqa: BLE001 - a beat must never take the service down
             pass
+        notify_systemd("WATCHDOG=1")
 
 
 def wait_for_services(

@@ -43,7 +43,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import EventLog, Heartbeat
+from .common import EventLog, Heartbeat, declare_ready
 
 __all__ = ["ControllerStats", "ControllerOptions", "fetch_artefact", "await_run", "main"]
 
@@ -605,7 +605,7 @@ def main(
             serving.sess.announce(announced)
         plant_watch = bus.watch_alive(session, PLANT_ALIVE, serving.on_plant_alive,
                                       history=False)  # fmt: skip
-        token = bus.declare_alive(session, opt.service)
+        token = declare_ready(session, opt.service)
         serving.started(controller)
         if ready_event is not None:
             ready_event.set()

@@ -17,7 +17,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import BEAT_PERIOD_S, EventLog, Heartbeat
+from .common import BEAT_PERIOD_S, EventLog, Heartbeat, declare_ready
 
 __all__ = ["main", "compute_once"]
 
@@ -52,7 +52,7 @@ def main(
 
         queryable = bus.serve(session, keys.DESIGN, lambda: payload)
         info_pub = bus.design_info_publisher(session)
-        token = bus.declare_alive(session, SERVICE)
+        token = declare_ready(session, SERVICE)
         heart = Heartbeat(session, SERVICE)
         log(
             "started",

@@ -40,7 +40,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import EventLog
+from .common import EventLog, declare_ready
 
 __all__ = ["SERVICE", "ViewerStats", "main", "parse_host_port"]
 
@@ -192,7 +192,7 @@ def main(
                 if listener.subscribed.is_set():
                     stop.wait(0.3)  # a client subscribes to its channels in a burst
                 stats.waited_for_viewer_s = round(time.monotonic() - t0, 3)
-            token = bus.declare_alive(session, service)
+            token = declare_ready(session, service)
             url = f"ws://{host}:{stats.port}"
             log("started", f"serving Foxglove on {url} (queue {queue_max})")
             _log.info("serving Foxglove on %s", url)

@@ -43,7 +43,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 
 from . import bus
-from .common import EventLog, Heartbeat, wait_for_services
+from .common import EventLog, Heartbeat, declare_ready, wait_for_services
 
 __all__ = ["PlantStats", "main", "robot_names"]
 
@@ -271,7 +271,7 @@ def main(
                         None if plants is None else plants(names))  # fmt: skip
         log, inbox, progress = run.log, run.inbox, run.progress
         subs = [bus.subscribe(session, keys.cmd(r), run.on_command) for r in names]
-        token = bus.declare_alive(session, SERVICE)
+        token = declare_ready(session, SERVICE)
         peer_lost = threading.Event()
         watcher = bus.watch_alive(
             session,

@@ -36,7 +36,13 @@ from pathlib import Path
 from typing import Any
 
 from services import bus
-from services.common import EventLog, Heartbeat, add_zenoh_arguments, config_from_args
+from services.common import (
+    EventLog,
+    Heartbeat,
+    add_zenoh_arguments,
+    config_from_args,
+    declare_ready,
+)
 from tubempc.errors import MessageError, RecordingError
 from tubempc.loop.intake import KEY_MAX_BYTES, QUEUE_MAX_BYTES, Intake, SequenceGaps
 from tubempc.wire import keys
@@ -362,7 +368,7 @@ def _record(
 
         token = None
         try:
-            token = bus.declare_alive(session, service)
+            token = declare_ready(session, service)
             log("started", f"recording {key_expr} to {stats.paths[0]}")
             if ready_event is not None:
                 ready_event.set()

@@ -14,6 +14,7 @@ import time
 from tubempc.router_log import RouterLog, zenoh_filter
 
 from . import bus
+from .common import declare_ready
 
 __all__ = ["main", "OPEN_WARNING"]
 
@@ -46,7 +47,7 @@ def main(
         print(f"tubempc router: {OPEN_WARNING}", file=sys.stderr, flush=True)
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
-        token = bus.declare_alive(session, "router")
+        token = declare_ready(session, "router")
         if ready_event is not None:
             ready_event.set()
         try:

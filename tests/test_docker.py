@@ -156,7 +156,8 @@ def _docker_env(base: str, image: str, port: int) -> dict[str, str]:
     return env
 
 
-def _numerics_override(tmp: Path) -> list[str]:
+def _numerics_override(tmp: Path, services=("design", "controller", "plant"),
+                       name: str = "numerics") -> list[str]:  # fmt: skip
     """The in-process simulation runs with this process's OpenBLAS settings (where a machine
     sets them); the containers get the same, so both compute with the same kernels."""
     blas = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE") if k in os.environ}
@@ -164,9 +165,9 @@ def _numerics_override(tmp: Path) -> list[str]:
         return []
     env = "".join(f"      {k}: {json.dumps(v)}\n" for k, v in blas.items())
     text = "services:\n" + "".join(
-        f"  {svc}:\n    environment:\n{env}" for svc in ("design", "controller", "plant")
+        f"  {svc}:\n    environment:\n{env}" for svc in services
     )
-    path = tmp / "numerics.override.yml"
+    path = tmp / f"{name}.override.yml"
     path.write_text(text)
     return ["-f", str(path)]
 
@@ -260,3 +261,64 @@ def test_compose_demo_on_docker_gives_the_in_process_metrics(tmp_path, monkeypat
     # the controller ran on the artefact that the design container wrote
     design = json.loads((out / "design.json").read_text())
     assert design["content_hash"] == run.design_hash != ""
+
+
+def test_the_per_host_compose_files_run_the_three_hosts(tmp_path, monkeypatch):
+    """``tubempc hosts``' compose files, one project per host (robot, edge, ops), each on the
+    host's network as a host would run it (here all three on this engine's 127.0.0.1, each
+    on its own ports): the lockstep run of the robot host's recording equals ``simulate``
+    bit for bit and vouches for every step; the ops host, two router links away, recorded
+    it all too."""
+    from _topology import ENV, HOSTS, generate
+
+    monkeypatch.setenv("TUBEMPC_CACHE", str(tmp_path / "design-cache"))  # a fresh design
+    docker, _ = find_docker()
+    compose_cmd, _ = find_compose(docker)
+    base = base_image(docker)
+    wheels = _run(["bash", str(ROOT / "docker" / "build-wheelhouse"), base], T_WHEELS,
+                  env={**os.environ, "DOCKER": docker, "PYTHON": sys.executable})  # fmt: skip
+    assert wheels.returncode == 0, wheels.stdout + wheels.stderr
+    run_id = uuid.uuid4().hex[:10]
+    image = f"tubempc-test-{run_id}:latest"
+    env = _docker_env(base, image, free_port())
+    out = generate(tmp_path, "/usr/local/bin/tubempc")  # (the units are not used here)
+    projects = {}
+    for h in HOSTS:
+        (out / h / "tubempc.env").write_text(ENV)
+        subprocess.run(["chown", "-R", "10001", str(out / h / "secrets")], check=True)
+        services = {"robot": ("plant",), "edge": ("design", "controller"), "ops": ()}[h]
+        projects[h] = [*compose_cmd, "-p", f"tubempc-test-{run_id}-{h}", "--env-file",
+                       str(out / h / "tubempc.env"), "-f", str(out / h / "compose.yaml"),
+                       *(_numerics_override(tmp_path, services, h) if services else [])]
+    got = tmp_path / "got"
+    got.mkdir()
+    try:
+        built = _run([*compose_cmd, "-p", f"tubempc-test-{run_id}", "-f", str(COMPOSE), "build",
+                      "design"], T_BUILD, env=env)  # fmt: skip
+        assert built.returncode == 0, built.stdout[-3000:] + built.stderr[-3000:]
+        for h in ("ops", "edge", "robot"):
+            config = _run([*projects[h], "config", "--quiet"], T_PROBE, env=env)
+            assert config.returncode == 0, (h, config.stderr)  # compose's own reading
+            up = _run([*projects[h], "up", "-d"], T_UP, env=env)
+            assert up.returncode == 0, (h, up.stdout[-2000:] + up.stderr[-2000:])
+        plant = _run([*projects["robot"], "ps", "-a", "-q", "plant"], T_PROBE, env=env)
+        waited = _run([docker, "wait", plant.stdout.strip()], T_UP)
+        logs = _run([*projects["robot"], "logs", "plant"], T_PROBE, env=env)
+        assert waited.stdout.strip() == "0", logs.stdout[-3000:] + logs.stderr[-3000:]
+        for h in ("robot", "ops"):  # SIGTERM: the recorder finishes its file
+            assert _run([*projects[h], "stop", "recorder"], T_DOWN, env=env).returncode == 0
+            (got / h).mkdir()
+            cp = _run([*projects[h], "cp", "recorder:/data/recorder/run.mcap", str(got / h)],
+                      T_PROBE, env=env)  # fmt: skip
+            assert cp.returncode == 0, cp.stdout + cp.stderr
+    finally:
+        for h in HOSTS:
+            _run([*projects[h], "down", "-v", "--remove-orphans"], T_DOWN, env=env)
+        _run([docker, "image", "rm", "-f", image], T_PROBE)
+    sim = simulate(load_scenario(SCENARIO), "online")
+    robot = load(got / "robot" / "run.mcap")
+    assert np.array_equal(robot.robots["r0"].V_req, sim.V_req)
+    assert np.array_equal(robot.robots["r0"].e, sim.e)
+    assert robot.coverage()["vouches"], robot.coverage()
+    ops = load(got / "ops" / "run.mcap")
+    assert np.array_equal(ops.robots["r0"].e, sim.e)
