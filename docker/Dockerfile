@@ -55,11 +55,12 @@ RUN python3 -m venv /opt/tubempc \
     && /opt/tubempc/bin/pip install --no-cache-dir --no-index /wheels/*.whl \
     && rm -rf /wheels
 COPY docker/healthcheck.py /usr/local/bin/tubempc-healthcheck
-# /data/runs (recordings) and /data/design (artefact, design cache) are volume mount points;
+# /data/runs (recordings) and /data/design (artefact, design cache) are volume mount points,
+# and /data/state, a service's own state in the per-host compose files (`tubempc hosts`);
 # created here, owned by the service user, so that named volumes start writable.
 RUN chmod 755 /usr/local/bin/tubempc-healthcheck \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin tubempc \
-    && mkdir -p /data/runs /data/design \
+    && mkdir -p /data/runs /data/design /data/state \
     && chown -R tubempc:tubempc /data
 USER tubempc
 WORKDIR /data

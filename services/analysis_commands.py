@@ -21,12 +21,31 @@ def _warn(command: str, text: str) -> None:
     print(f"tubempc {command}: warning: {text}", file=sys.stderr)
 
 
+KEY_BESIDE = "secrets/recording.key"
+"""Where ``tubempc demo`` keeps the run's signing key, beside ``run.mcap``: ``analyze`` and
+``report`` check a recording's signatures with it when no ``--key`` is given."""
+
+
+def _signing_key(args) -> bytes | None:
+    from pathlib import Path
+
+    from tubempc.wire.signing import read_key
+
+    if getattr(args, "key", None):
+        return read_key(args.key)
+    beside = Path(args.recording).parent / KEY_BESIDE
+    return read_key(beside) if beside.is_file() else None
+
+
 def _load(args):
-    """Load the recording named by ``args.recording``, warning about damage and missing info."""
+    """Load the recording named by ``args.recording``, warning about damage, missing info and
+    a signature that does not verify."""
     from tubempc.analysis.load import check_recording, load
 
-    run = load(check_recording(args.recording))
+    run = load(check_recording(args.recording), _signing_key(args))
     rep = run.report
+    if rep.signature["status"] == "tampered":
+        _warn(args.command, f"{args.recording}: {rep.signature['text']}")
     if not rep.complete:
         lost = f"{rep.trailing_bytes} bytes after the last complete chunk are unreadable"
         if rep.loss_bound_s is not None:
@@ -237,6 +256,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--scenario", help="scenario to use when the recording has no run info")
     p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
                    "run info (a plant of one's own): a file, a shipped name or module:function")
+    _key_argument(p)
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("report", help="one self-contained HTML page about a recording")
@@ -245,6 +265,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--scenario", help="scenario to use when the recording has no run info")
     p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
                    "run info (a plant of one's own): a file, a shipped name or module:function")
+    _key_argument(p)
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("replay", help="publish a recording onto Zenoh, or --check it offline")
@@ -289,3 +310,10 @@ def add_subcommands(sub) -> None:
     _topics(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
+
+
+def _key_argument(p) -> None:
+    p.add_argument("--key", metavar="FILE",
+                   help="the run's signing key, to check the recording's signatures: verified, "
+                   f"or tampered at the first record that differs (default: {KEY_BESIDE} "
+                   "beside the recording, if there is one)")  # fmt: skip

@@ -34,6 +34,7 @@ from tubempc import kinds
 from tubempc.errors import ScenarioError
 from tubempc.wire import keys
 from tubempc.wire import messages as m
+from tubempc.wire.signing import make_key, read_key
 
 from . import bus
 from .common import EXIT_NO_RESTART, EventLog, ServiceProcess, read_credentials, run_spec
@@ -194,6 +195,17 @@ def _write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
+
+
+def recording_key(out: Path) -> Path:
+    """A fresh signing key for the run's recording, ``out/secrets/recording.key`` (0600): the
+    recorder signs with it, ``analyze`` / ``report`` find it beside ``run.mcap``
+    (:mod:`tubempc.wire.signing`)."""
+    secrets_dir = out / "secrets"
+    secrets_dir.mkdir(mode=0o700, exist_ok=True)
+    path = secrets_dir / "recording.key"
+    _write_private(path, make_key().hex() + "\n")
+    return path
 
 
 def run_secrets(
@@ -473,6 +485,7 @@ class _Plan:
     role_configs: dict[str, str]
     router_file: str | None = None
     router_conf: object = None
+    signing_key: Path | None = None
 
     @classmethod
     def make(cls, opt: DemoOptions, spec) -> _Plan:
@@ -481,6 +494,7 @@ class _Plan:
         previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
         (out / "logs").mkdir(exist_ok=True)
         plan = cls(out, previous, opt.connect or f"tcp/127.0.0.1:{free_port()}", {}, role_configs)
+        plan.signing_key = recording_key(out)
         if not opt.connect:
             if not opt.insecure:  # only this run's sessions, each with its role's rights
                 plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec)))
@@ -672,6 +686,7 @@ def _demo(opt: DemoOptions) -> dict:
             session = sup.connect(stack)
             if opt.insecure and not opt.connect:
                 sup.log("insecure", INSECURE_WARNING)
+            extra.setdefault("recorder", []).extend(["--signing-key", str(plan.signing_key)])
             services, ctrl_names, viewer = _service_commands(
                 opt, spec, plan.role, common, plan.endpoint, plan.recording, plan.artefact,
                 extra, set(plan.secured))  # fmt: skip
@@ -693,7 +708,8 @@ def _demo(opt: DemoOptions) -> dict:
     # no figures nor report of a run that did not happen (the plant never stepped)
     result["plant_started"] = sup.plant_started.is_set()
     _read_recording(result, plan.recording, plan.out, plan.artefact,
-                    opt.report and sup.plant_started.is_set())  # fmt: skip
+                    opt.report and sup.plant_started.is_set(),
+                    read_key(plan.signing_key))  # fmt: skip
     (plan.out / "demo.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -953,17 +969,18 @@ def _run_args(opt: DemoOptions) -> list[str]:
 
 
 def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
-                    report: bool) -> None:  # fmt: skip
+                    report: bool, key: bytes | None = None) -> None:  # fmt: skip
     """What the run's recording says, into ``result``: its parts and their completeness, the
-    recorder's statistics, the metrics (from the plant's record; ``metrics.json``), the
-    figures and report (with ``report``), and whether the run is ``ok``."""
+    recorder's statistics, the metrics (from the plant's record; ``metrics.json``), what its
+    signatures say (checked with the run's ``key``), the figures and report (with
+    ``report``), and whether the run is ``ok``."""
     parts = recording_parts(recording)
     if parts:
         from tubempc.analysis.load import load
 
         from .recorder import stats_path_for
 
-        run = load(parts)  # every part, in order: a restarted recorder continued in the next
+        run = load(parts, key)  # every part, in order: a restarted recorder continued in the next
         reports = run.report.parts
         result["recordings"] = [
             {
@@ -978,6 +995,7 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
         result["recording_parts"] = len(parts)
         result["incomplete_parts"] = run.report.incomplete_parts
         result["recording_complete"] = run.report.complete
+        result["signature"] = run.report.signature
         stats_file = stats_path_for(parts[-1])
         if stats_file.exists():
             result["recorder"] = json.loads(stats_file.read_text())
@@ -988,7 +1006,8 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
             result["report"] = _html_report(run, out / "report.html")
         plant_ok = result["services"].get("plant", {}).get("exit") == 0
         # a killed recorder leaves a part cut short; the one that finished the run is last
-        result["ok"] = bool(plant_ok and run.report.complete and "error" not in result)
+        result["ok"] = bool(plant_ok and run.report.complete and "error" not in result
+                            and run.report.signature["status"] in ("verified", "unsigned"))
     else:
         result["error"] = result.get("error", "no recording was written")
 

@@ -45,7 +45,7 @@ from services.common import (
 )
 from tubempc.errors import MessageError, RecordingError
 from tubempc.loop.intake import KEY_MAX_BYTES, QUEUE_MAX_BYTES, Intake, SequenceGaps
-from tubempc.wire import keys
+from tubempc.wire import keys, signing
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
 
@@ -273,12 +273,14 @@ def main(
     compression: str = "zstd",
     chunk_size: int = 256 * 1024,
     switch_interval_s: float | None = 0.0002,
+    signing_key: bytes | None = None,
 ) -> RecorderStats:
     """Record ``key_expr`` until ``stop_event`` is set (or SIGINT/SIGTERM if it is ``None``).
 
     Writes ``out_path`` (or, if it exists or rotation is on, ``<stem>-NNNN.mcap`` parts, never
     overwriting), then ``<stem>.stats.json`` beside the first file. ``ready_event`` is set once
-    the subscriber is declared. Returns the :class:`RecorderStats`; raises
+    the subscriber is declared. ``signing_key``: sign every part
+    (:mod:`tubempc.wire.signing`). Returns the :class:`RecorderStats`; raises
     :class:`~tubempc.errors.RecordingError` if the file cannot be written.
 
     ``switch_interval_s`` shortens the interpreter's GIL switch interval while recording
@@ -310,6 +312,7 @@ def main(
             service=service,
             compression=compression,
             chunk_size=chunk_size,
+            signing_key=signing_key,
         )
     finally:
         sys.setswitchinterval(previous_switch)
@@ -331,6 +334,7 @@ def _record(
     service: str,
     compression: str,
     chunk_size: int,
+    signing_key: bytes | None,
 ) -> RecorderStats:
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
@@ -348,6 +352,7 @@ def _record(
                 flush_interval_s=flush_interval_s,
                 compression=compression,
                 chunk_size=chunk_size,
+                signing_key=signing_key,
             )
             recorder.start()
         except BaseException:
@@ -463,6 +468,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="intake queue bound in payload bytes per key (0: none)",
     )
     parser.add_argument("--key-expr", default=keys.ALL, help="what to record")
+    parser.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="sign the recording with this key (64 hex digits; `tubempc demo` makes one per "
+        "run in OUT/secrets/recording.key): `analyze --key` then says verified or tampered",
+    )
 
 
 def from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -476,6 +487,7 @@ def from_args(args: argparse.Namespace) -> dict[str, Any]:
         "queue_max_bytes": args.queue_max_bytes,
         "key_max_bytes": args.key_max_bytes,
         "key_expr": args.key_expr,
+        "signing_key": signing.read_key(args.signing_key) if args.signing_key else None,
     }
 
 

@@ -178,7 +178,8 @@ def compose(host, image: str = "${TUBEMPC_IMAGE:-tubempc:latest}") -> str:
     services: dict = {}
     volumes: dict = {}
     for s in services_of(host):
-        words = [_place(a, "/run/secrets/tubempc", f"/data/{s.name}", f"/data/{s.name}/cache")
+        # its state in a volume of its own, at the image's /data/state (owned by its user)
+        words = [_place(a, "/run/secrets/tubempc", "/data/state", "/data/state/cache")
                  for a in s.argv]  # fmt: skip
         # compose interpolates the environment, then splits a string command like a shell
         command = " ".join(["tubempc", *(_compose_word(w) for w in words)])
@@ -192,7 +193,7 @@ def compose(host, image: str = "${TUBEMPC_IMAGE:-tubempc:latest}") -> str:
         }
         if s.name != "router":
             svc["depends_on"] = {"router": {"condition": "service_started"}}
-            svc["volumes"].append(f"{s.name}:/data/{s.name}")
+            svc["volumes"].append(f"{s.name}:/data/state")
             volumes[s.name] = {}
             svc["healthcheck"] = {
                 "test": ["CMD", "tubempc-healthcheck", s.role, "--config",

@@ -308,7 +308,7 @@ def test_the_per_host_compose_files_run_the_three_hosts(tmp_path, monkeypatch):
         for h in ("robot", "ops"):  # SIGTERM: the recorder finishes its file
             assert _run([*projects[h], "stop", "recorder"], T_DOWN, env=env).returncode == 0
             (got / h).mkdir()
-            cp = _run([*projects[h], "cp", "recorder:/data/recorder/run.mcap", str(got / h)],
+            cp = _run([*projects[h], "cp", "recorder:/data/state/run.mcap", str(got / h)],
                       T_PROBE, env=env)  # fmt: skip
             assert cp.returncode == 0, cp.stdout + cp.stderr
     finally:

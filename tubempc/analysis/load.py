@@ -30,7 +30,7 @@ from ..loop.spec import RunSpec
 from ..scenario import Scenario, build_reference
 from ..systems.description import System
 from ..systems.run import SystemRun
-from ..wire import keys
+from ..wire import keys, signing
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
 from .metrics import RunArrays
@@ -315,6 +315,34 @@ def _cut_short(rep: ReadReport) -> bool:
     return not rep.complete and any((rep.error or "").startswith(e) for e in _CUT_ERRORS)
 
 
+def _signatures(reports: Sequence[ReadReport]) -> dict:
+    """What the parts' signatures say together: verified if every part is; tampered if one
+    is, or if a part is unsigned among signed ones (a part replaced); else unchecked or
+    unsigned."""
+    sigs = [r.signature for r in reports]
+    if len(sigs) == 1:
+        return dict(sigs[0])
+    name = [Path(r.path).name for r in reports]
+    status = [s["status"] for s in sigs]
+    out = {"records": sum(s["records"] for s in sigs),
+           "uncovered": sum(s["uncovered"] for s in sigs),
+           "key_id": next((s["key_id"] for s in sigs if s["key_id"]), None),
+           "signatures": sum(s["signatures"] for s in sigs), "at": None}  # fmt: skip
+    if "tampered" in status:
+        i = status.index("tampered")
+        out.update(status="tampered", at=f"{name[i]}: {sigs[i]['at']}")
+    elif "unsigned" in status and len(set(status)) > 1:
+        i = status.index("unsigned")
+        out.update(status="tampered", at=f"{name[i]}: an unsigned part among signed ones")
+    elif set(status) == {"verified"}:
+        out["status"] = "verified"
+    else:
+        out["status"] = "unchecked" if "unchecked" in status else "unsigned"
+    v = signing.Verification(**{k: out[k] for k in ("status", "at", "records", "uncovered",
+                                                   "key_id", "signatures")})  # fmt: skip
+    return v.to_dict()
+
+
 @dataclass
 class RunReport(ReadReport):
     """The :class:`ReadReport` of a whole run, read from one or more parts (files).
@@ -369,6 +397,7 @@ class RunReport(ReadReport):
             invalid=sum(r.invalid for r in reports),
             decode_errors=sum(r.decode_errors for r in reports),
             orphans=sum(r.orphans for r in reports),
+            signature=_signatures(reports),
             parts=list(reports),
         )
 
@@ -720,6 +749,7 @@ class RunLog:
             "decode_errors": rep.decode_errors,
             "orphans": rep.orphans,
             "writer": writer or "unknown (not written by tubempc)",
+            "signature": rep.signature,
             "text": rep.summary(),
             **({"parts": [_part_summary(r) for r in rep.parts]} if len(self.paths) > 1 else {}),
         }
@@ -856,12 +886,15 @@ def _part_summary(rep: ReadReport) -> dict:
     }
 
 
-def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
+def load(path: str | os.PathLike | Sequence[str | os.PathLike],
+         key: bytes | None = None) -> RunLog:  # fmt: skip
     """Read the recording at ``path`` (finished, unfinished or truncated).
 
     ``path`` may also be a sequence of paths: the parts of one run, in order (``run.mcap``,
     ``run-0001.mcap``... of a restarted or rotating recorder). Their messages are taken in
     part order as if they were one file; ``report`` is the :class:`RunReport` of the whole.
+    ``key``: the run's signing key, to check the recording's signatures
+    (``report.signature``, :mod:`tubempc.wire.signing`).
     """
     if isinstance(path, (str, os.PathLike)):
         paths = [path]
@@ -881,7 +914,7 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike]) -> RunLog:
     kinds.load()  # every kind's messages known before any is read
     roles = {cls: role for role, classes in m.AGENT_TYPES.items() for cls in classes}
     for part in paths:
-        it = read_decoded(part)
+        it = read_decoded(part, key)
         for topic, log_ns, _pub_ns, msg in it:
             kind = type(msg).__name__
             counts[kind] = counts.get(kind, 0) + 1

@@ -792,6 +792,12 @@ def _robot_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def _signature_text(sig: dict | None) -> str:
+    if not sig:
+        return "–"
+    return sig["text"].upper() if sig["status"] == "tampered" else sig["text"]
+
+
 def _recording_rows(summary: dict) -> list[list[str]]:
     rec = summary["recording"]
     cov = summary.get("coverage") or {}
@@ -799,6 +805,7 @@ def _recording_rows(summary: dict) -> list[list[str]]:
         ["file", rec["path"]],
         ["file complete", "yes" if rec["complete"] else "NO"],
         ["the whole run", ("yes: " if cov.get("vouches") else "NO, ") + cov.get("text", "–")],
+        ["signature", _signature_text(rec.get("signature"))],
         ["messages read", str(rec["messages"])
          + (f" of {rec['expected_messages']}" if rec["expected_messages"] is not None else "")],
         ["time span read [s]", _f(rec["duration_s"], 3)],
@@ -975,6 +982,11 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
             f"({rec['duration_s']:.2f} s) up to the last complete chunk. {e(_loss_text(rec))}. "
             f"Stopped by: {e(rec['error'] or '–')}.</div>"
         )
+    sig = rec.get("signature") or {}
+    if sig.get("status") == "tampered":
+        body.append(f'<div class="warn"><b>The recording was changed after it was written.</b> '
+                    f"Its signature does not verify: {e(sig['text'])}. Nothing in this report "
+                    "can be trusted past that record.</div>")  # fmt: skip
     if summary.get("metrics") is None:
         body.append('<div class="warn">No run info in this recording: the scenario, hence the '
                     "metrics, reference and bounds, are unknown.</div>")  # fmt: skip

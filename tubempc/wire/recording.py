@@ -42,6 +42,7 @@ from .. import __version__
 from ..errors import MessageError, RecordingError
 from . import keys as k
 from . import messages as m
+from . import signing
 
 try:  # the registry's names, when this mcap version has them
     from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -181,6 +182,8 @@ class RecordingWriter:
     flush_every_messages : also flush after this many messages; ``None`` disables.
     fsync : also ``os.fsync`` on each flush (survives power loss, not just a process kill).
     metadata : extra ``str → str`` entries of the :data:`RECORDING_METADATA` record.
+    signing_key : sign the file (:mod:`tubempc.wire.signing`): a chained HMAC over every
+        record, a signature record after each flush; ``None``: unsigned.
     """
 
     def __init__(
@@ -194,6 +197,7 @@ class RecordingWriter:
         fsync: bool = False,
         metadata: Mapping[str, str] | None = None,
         overwrite: bool = False,
+        signing_key: bytes | None = None,
     ):
         if compression not in _COMPRESSION:
             raise RecordingError(f"compression must be one of {sorted(_COMPRESSION)}")
@@ -211,6 +215,8 @@ class RecordingWriter:
         self.fsync = fsync
         self.overwrite = overwrite
         self._metadata = {str(a): str(b) for a, b in (metadata or {}).items()}
+        self._signer = signing.Signer(signing_key) if signing_key is not None else None
+        self._schema_of: dict[int, str] = {}  # channel id -> schema name (what is signed)
         self._stream: Any = None
         self._writer: Writer | None = None
         self._schemas: dict[str, int] = {}
@@ -266,13 +272,16 @@ class RecordingWriter:
             "created_ns": str(time.time_ns()),
             **self._metadata,
         }
-        self._writer.add_metadata(RECORDING_METADATA, meta)
-        self.flush()
+        if self._signer is not None:
+            meta[signing.KEY_ID_FIELD] = self._signer.key_id
+        self.add_metadata(RECORDING_METADATA, meta)
 
     def finish(self) -> None:
         """Write the summary and footer and close the file. Safe to call more than once."""
         if self._finished:
             return
+        if self._writer is not None and self._signer is not None and self._signer.pending:
+            self.flush()  # the last records' signature
         self._finished = True
         if self._stream is None:
             return
@@ -338,22 +347,9 @@ class RecordingWriter:
             self._channels[resolved] = writer.register_channel(
                 topic, MSGPACK_ENCODING, schema_id, meta
             )
+            self._schema_of[self._channels[resolved]] = schema
         self._channels[key] = self._channels[resolved]
         return self._channels[key]
-        writer = self._require_open()
-        if schema is None:
-            if topic == INVALID_TOPIC:
-                schema = INVALID_SCHEMA
-            else:
-                try:
-                    cls = k.message_type_for_key(topic)
-                except MessageError:
-                    cls = None
-                schema = cls.SCHEMA if cls is not None else ""
-        schema_id = self._schema_id(schema) if schema else 0
-        meta = {str(a): str(b) for a, b in (metadata or {}).items()}
-        self._channels[topic] = writer.register_channel(topic, MSGPACK_ENCODING, schema_id, meta)
-        return self._channels[topic]
 
     def write(
         self,
@@ -377,13 +373,13 @@ class RecordingWriter:
         publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
         if log_time_ns < 0 or publish_time_ns < 0:
             raise RecordingError("times must be >= 0 ns")
-        writer.add_message(
-            channel_id=channel,
-            log_time=log_time_ns,
-            data=data if type(data) is bytes else bytes(data),
-            publish_time=publish_time_ns,
-            sequence=int(sequence) & 0xFFFFFFFF,
-        )
+        data = data if type(data) is bytes else bytes(data)
+        sequence = int(sequence) & 0xFFFFFFFF
+        writer.add_message(channel_id=channel, log_time=log_time_ns, data=data,
+                           publish_time=publish_time_ns, sequence=sequence)  # fmt: skip
+        if self._signer is not None:
+            self._signer.message(topic, self._schema_of[channel], log_time_ns, publish_time_ns,
+                                 sequence, data)  # fmt: skip
         self.messages_written += 1
         self.channel_counts[topic] += 1
         self._unflushed += 1
@@ -391,7 +387,12 @@ class RecordingWriter:
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write a metadata record (``str → str``), flushed at once."""
-        self._require_open().add_metadata(name, {str(a): str(b) for a, b in data.items()})
+        writer = self._require_open()
+        data = {str(a): str(b) for a, b in data.items()}
+        if self._signer is not None:  # in the file after the records before it, as signed
+            _flush_writer(writer, self._stream)
+            self._signer.metadata(name, data)
+        writer.add_metadata(name, data)
         self.flush()
 
     def maybe_flush(self, now: float | None = None) -> bool:
@@ -407,9 +408,13 @@ class RecordingWriter:
         return due
 
     def flush(self) -> None:
-        """Close the open chunk and write everything to the OS (``fsync`` if configured)."""
+        """Close the open chunk and write everything to the OS (``fsync`` if configured);
+        a signed file's signature of the records so far follows them."""
         writer = self._require_open()
         _flush_writer(writer, self._stream)
+        if self._signer is not None and self._signer.pending:
+            writer.add_metadata(signing.SIGNATURE, self._signer.signature())
+            self._stream.flush()
         if self.fsync:
             os.fsync(self._stream.fileno())
         self._unflushed = 0
@@ -588,6 +593,9 @@ class ReadReport:
     invalid : records on :data:`INVALID_TOPIC`. decode_errors : payloads that failed
         :func:`tubempc.wire.messages.decode` (:func:`read_decoded` only). orphans : messages on an
         unknown channel.
+    signature : what the file's signatures say (:class:`tubempc.wire.signing.Verification`
+        as a dict: ``status`` verified / tampered / unsigned / unchecked, ``text``, ...),
+        checked with the reader's ``key``.
     """
 
     path: str
@@ -605,6 +613,7 @@ class ReadReport:
     invalid: int = 0
     decode_errors: int = 0
     orphans: int = 0
+    signature: dict = dataclasses.field(default_factory=lambda: signing.Verification().to_dict())
 
     @property
     def trailing_bytes(self) -> int:
@@ -669,9 +678,11 @@ class RecordingIterator:
     recorder writes in receive order, which is log-time order). Iterating twice re-reads.
     """
 
-    def __init__(self, path: str | os.PathLike, *, decode: bool = False):
+    def __init__(self, path: str | os.PathLike, *, decode: bool = False,
+                 key: bytes | None = None):  # fmt: skip
         self.path = Path(path)
         self.decode = decode
+        self.key = key
         if not self.path.is_file():
             raise RecordingError(f"no recording at {self.path}")
         self.report = ReadReport(path=str(self.path))
@@ -693,6 +704,7 @@ class RecordingIterator:
             counts: Counter[str] = Counter()
             footer = False
             stats: Statistics | None = None
+            verifier = signing.Verifier(self.key)
             while True:
                 try:
                     record = next(records)
@@ -713,12 +725,20 @@ class RecordingIterator:
                     channels[record.id] = record
                 elif isinstance(record, Metadata):
                     self._metadata(record)
+                    if record.name == signing.SIGNATURE:
+                        verifier.signature(record.metadata)
+                    else:
+                        verifier.metadata(record.name, record.metadata)
                 elif isinstance(record, Statistics):
                     stats = record
                 elif isinstance(record, Footer):
                     footer = True
                 elif isinstance(record, Message):
                     channel = channels.get(record.channel_id)
+                    schema = schemas.get(channel.schema_id) if channel is not None else None
+                    verifier.message(channel.topic if channel else "",
+                                     schema.name if schema else "", record.log_time,
+                                     record.publish_time, record.sequence, record.data)
                     if channel is None:
                         report.orphans += 1
                         continue
@@ -731,6 +751,7 @@ class RecordingIterator:
                     report.last_log_time_ns = max(report.last_log_time_ns or 0, record.log_time)
                     if item is not None:
                         yield item
+            report.signature = verifier.result().to_dict()
             if footer and report.error is None:
                 report.good_bytes = report.file_bytes
                 if stats is not None:
@@ -768,27 +789,29 @@ class RecordingIterator:
         return DecodedMessage(channel.topic, record.log_time, record.publish_time, msg)
 
 
-def read_messages(path: str | os.PathLike) -> RecordingIterator:
+def read_messages(path: str | os.PathLike, key: bytes | None = None) -> RecordingIterator:
     """Iterate over ``(topic, log_time_ns, publish_time_ns, data)`` of a recording.
 
     Works on finished, unfinished and truncated files; the returned iterator's ``report`` is
-    final once the iteration ends. Raises :class:`RecordingError` only if there is no file.
+    final once the iteration ends (its ``signature`` checked with ``key``). Raises
+    :class:`RecordingError` only if there is no file.
     """
-    return RecordingIterator(path)
+    return RecordingIterator(path, key=key)
 
 
-def read_decoded(path: str | os.PathLike) -> RecordingIterator:
+def read_decoded(path: str | os.PathLike, key: bytes | None = None) -> RecordingIterator:
     """Like :func:`read_messages`, yielding :class:`DecodedMessage` with the payload decoded.
 
     Invalid-sample records and payloads that fail to decode are skipped and counted in the
     report (``invalid``, ``decode_errors``).
     """
-    return RecordingIterator(path, decode=True)
+    return RecordingIterator(path, decode=True, key=key)
 
 
-def scan(path: str | os.PathLike) -> ReadReport:
-    """Read a whole recording and return only its :class:`ReadReport`."""
-    it = RecordingIterator(path)
+def scan(path: str | os.PathLike, key: bytes | None = None) -> ReadReport:
+    """Read a whole recording and return only its :class:`ReadReport` (its ``signature``
+    checked with ``key``)."""
+    it = RecordingIterator(path, key=key)
     for _ in it:
         pass
     return it.report
