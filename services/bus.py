@@ -193,6 +193,18 @@ payloads (and the design artefact a controller asks for: ~9 KB for the robot), f
 Zenoh's 1 GiB default, which let two 100 MB samples take a controller from 121 to 383 MB."""
 
 
+ACCEPT_PENDING = 4096
+ACCEPT_TIMEOUT_MS = 2000
+"""A router's bounds on links that connect but do not finish Zenoh's handshake
+(``transport/unicast/accept_pending`` and ``accept_timeout``; Zenoh's defaults: 100 and
+10 s). With the defaults, 150 half-open TCP links by a stranger with no credentials kept
+every new session out for 10.6 s — a controller killed meanwhile was served again after
+11-28 s instead of 1.25 s (trust review, second round, finding 3); with these, a session with
+credentials opened in 4 ms beside them. Each pending link costs a socket; a stranger must now
+hold more than 4096 at once, each for at most 2 s, and a network-level limit (a firewall's
+connection rate per source) is still the defence beyond that (``docs/security.md``)."""
+
+
 FILE_KEYS = tuple(f"transport/link/tls/{k}" for k in (
     "root_ca_certificate", "listen_certificate", "listen_private_key",
     "connect_certificate", "connect_private_key",
@@ -238,6 +250,9 @@ def make_config(
 
     credentials : ``(user, password)`` for a router that authenticates
         (``transport/auth/usrpwd``), on top of the file's.
+
+    A router also gets :data:`ACCEPT_PENDING` and :data:`ACCEPT_TIMEOUT_MS` (half-open links
+    keep no session out).
 
     max_message_bytes : the largest message this session (or router) reassembles
         (``transport/link/rx/max_message_size``; Zenoh's default is 1 GiB): a larger one is
@@ -290,6 +305,10 @@ def make_config(
                 "period_increase_factor": 2,
             },
         )
+    router = (mode or json.loads(conf.get_json("mode") or '"peer"')) == "router"
+    if router:  # half-open links by a stranger keep no one out (ACCEPT_PENDING)
+        put("transport/unicast/accept_pending", ACCEPT_PENDING)
+        put("transport/unicast/accept_timeout", ACCEPT_TIMEOUT_MS)
     if real_time_queue is not None:
         put("transport/link/tx/queue/size/real_time", int(real_time_queue))
     if max_message_bytes is not None:

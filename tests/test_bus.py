@@ -111,3 +111,37 @@ def test_a_sample_beyond_the_message_bound_is_dropped_by_the_transport(tmp_path)
         router.stop()
     assert got == [512 << 10], got
     assert after - before < 40, (before, after)
+
+
+@pytest.mark.network
+def test_half_open_links_by_a_stranger_keep_no_session_out():
+    """Trust, second round, finding 3: 150 TCP links to the router that never start Zenoh's
+    handshake (a stranger with no credentials) filled Zenoh's 100 pending slots, and every
+    new session waited until the router gave up on them (10 s). A router made by
+    ``make_config`` lets a session in while all 150 are still pending: none of them has been
+    closed by the router when the session opens."""
+    import socket
+
+    from services.launcher import free_port
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with bus.open_session(bus.make_config("router", listen=[endpoint])):
+        time.sleep(0.3)
+        links = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(150)]
+        try:
+            time.sleep(0.2)
+            with bus.open_session(bus.make_config("client", [endpoint])) as session:
+                assert bus.zid(session)
+
+                def closed(s) -> bool:
+                    s.setblocking(False)
+                    try:
+                        return s.recv(1) == b""
+                    except BlockingIOError:
+                        return False
+
+                assert sum(closed(s) for s in links) == 0  # it got in beside them all
+        finally:
+            for s in links:
+                s.close()

@@ -29,6 +29,7 @@ import pytest
 import zenoh
 from _netns import stop
 
+from services import bus
 from services.cli import build_parser
 from services.launcher import free_port, service_argv
 
@@ -201,6 +202,11 @@ def test_router_json5_settings():
     assert get("scouting/multicast/enabled") is False
     assert get("timestamping/enabled") is True
     assert get("transport/link/tx/queue/size/real_time") == 16  # as services/bus.py sets it
+    assert get("transport/unicast/accept_pending") == bus.ACCEPT_PENDING  # and these
+    assert get("transport/unicast/accept_timeout") == bus.ACCEPT_TIMEOUT_MS
+    for name in ("router-auth.json5", "router-tls.json5", "router-mtls.json5"):
+        sec = zenoh.Config.from_file(str(DEPLOY / "security" / name))
+        assert json.loads(sec.get_json("transport/unicast/accept_pending")) == bus.ACCEPT_PENDING
 
 
 def test_client_json5_settings():
