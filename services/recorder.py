@@ -44,7 +44,7 @@ from services.common import (
     declare_ready,
 )
 from tubempc.errors import MessageError, RecordingError
-from tubempc.loop.intake import KEY_MAX_BYTES, QUEUE_MAX_BYTES, Intake, SequenceGaps
+from tubempc.loop.intake import KEY_MAX_BYTES, KEYS_MAX, QUEUE_MAX_BYTES, Intake, SequenceGaps
 from tubempc.wire import keys, signing
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
@@ -63,7 +63,9 @@ class RecorderStats:
     ``seq_regressions`` = duplicated or reordered samples; ``dropped_per_key`` = the drops of
     each key (the first :data:`DROP_KEYS_MAX` keys by name, any further ones under ``"*"``);
     ``queue_max_bytes`` / ``key_max_bytes`` = the byte bounds of the queue, in all and per
-    key; ``queued_bytes_max`` = the most bytes it held at once."""
+    key; ``queued_bytes_max`` = the most bytes it held at once; ``keys_max`` = the keys it
+    admits samples of, ``dropped_new_keys`` = the samples of keys beyond them (made-up keys
+    of a flood)."""
 
     paths: list[str]
     received: int = 0
@@ -82,6 +84,8 @@ class RecorderStats:
     queue_max_bytes: int = 0
     key_max_bytes: int = 0
     queued_bytes_max: int = 0
+    keys_max: int = 0
+    dropped_new_keys: int = 0
     dropped_per_key: dict[str, int] = dataclasses.field(default_factory=dict)
     clean: bool = False
     error: str | None = None
@@ -266,6 +270,7 @@ def main(
     queue_max: int = 100_000,
     queue_max_bytes: int = QUEUE_MAX_BYTES,
     key_max_bytes: int = KEY_MAX_BYTES,
+    keys_max: int = KEYS_MAX,
     stop_event: threading.Event | None = None,
     ready_event: threading.Event | None = None,
     key_expr: str = keys.ALL,
@@ -306,6 +311,7 @@ def main(
             queue_max=queue_max,
             queue_max_bytes=queue_max_bytes,
             key_max_bytes=key_max_bytes,
+            keys_max=keys_max,
             stop_event=stop_event,
             ready_event=ready_event,
             key_expr=key_expr,
@@ -328,6 +334,7 @@ def _record(
     queue_max: int,
     queue_max_bytes: int,
     key_max_bytes: int,
+    keys_max: int,
     stop_event: threading.Event | None,
     ready_event: threading.Event | None,
     key_expr: str,
@@ -339,7 +346,7 @@ def _record(
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
-        intake = Intake(queue_max, queue_max_bytes, key_max_bytes)
+        intake = Intake(queue_max, queue_max_bytes, key_max_bytes, keys_max)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
         subscriber = bus.subscribe(session, key_expr, intake)
@@ -365,6 +372,7 @@ def _record(
             queue_max=queue_max,
             queue_max_bytes=queue_max_bytes,
             key_max_bytes=key_max_bytes,
+            keys_max=keys_max,
         )
         heart = Heartbeat(session, service)
         writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4), beat=heart.beat)
@@ -400,6 +408,7 @@ def _record(
             with intake._lock:
                 stats.dropped_per_key = dict(intake.dropped_per_key)
                 stats.queued_bytes_max = intake.queued_bytes_max
+                stats.dropped_new_keys = intake.dropped_new_keys
             if writer.is_alive():
                 # The last record of the file: the intake counts (the subscriber is gone).
                 counts = {"received": stats.received, "dropped": stats.dropped}
@@ -467,6 +476,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=KEY_MAX_BYTES,
         help="intake queue bound in payload bytes per key (0: none)",
     )
+    parser.add_argument(
+        "--keys-max",
+        type=int,
+        default=KEYS_MAX,
+        help=f"keys recorded at most (default {KEYS_MAX}: a few per robot of a large fleet); "
+        "samples of further keys are dropped and counted (dropped_new_keys; 0: no bound)",
+    )
     parser.add_argument("--key-expr", default=keys.ALL, help="what to record")
     parser.add_argument(
         "--signing-key",
@@ -486,6 +502,7 @@ def from_args(args: argparse.Namespace) -> dict[str, Any]:
         "queue_max": args.queue_max,
         "queue_max_bytes": args.queue_max_bytes,
         "key_max_bytes": args.key_max_bytes,
+        "keys_max": args.keys_max,
         "key_expr": args.key_expr,
         "signing_key": signing.read_key(args.signing_key) if args.signing_key else None,
     }

@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from services import bus
 from services import recorder as recorder_service
 from tubempc.errors import MessageError
-from tubempc.loop.intake import Intake
+from tubempc.loop.intake import KEYS_MAX, Intake
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
@@ -546,6 +546,58 @@ def test_intake_is_bounded_in_bytes_per_key_and_counts_drops_per_key():
     intake.done(item)  # the writer took one: room again on that key
     intake(bus.Received(_Sample(keys.diag("r0"), big)))
     assert intake.dropped == 2 and intake.queued_bytes <= 10_000
+
+
+def test_intake_admits_a_bounded_number_of_keys():
+    """Trust, second round, finding 5: the recorder's keys were unbounded (each a channel, a
+    counter, a parsed key). Past ``keys_max`` a new key's samples are dropped and counted;
+    the keys already admitted go on."""
+    intake = Intake(0, queue_max_bytes=0, key_max_bytes=0, keys_max=3)
+    for i in range(10):
+        intake(bus.Received(_Sample(keys.state(f"x{i}"))))
+    intake(bus.Received(_Sample(keys.state("x0"))))  # an admitted key still gets in
+    assert intake.queue.qsize() == 4 and intake.dropped == intake.dropped_new_keys == 7
+    assert intake.dropped_per_key == {"*": 7}
+    assert Intake(0).keys_max == KEYS_MAX > 4 * 1000  # a large fleet's keys fit
+
+
+@pytest.mark.network
+def test_made_up_keys_cannot_grow_a_real_recorder(router, client, tmp_path):
+    """5000 made-up robot ids, one valid state each, into a recorder bounded at 100 keys: it
+    records 100 keys' channels, counts the rest as dropped new keys, and a key it already
+    records still gets through after the flood."""
+    out = tmp_path / "keys.mcap"
+    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
+           "--out", str(out), "--keys-max", "100"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    try:
+        _wait_alive(client, proc)
+        time.sleep(0.5)
+        first = bus.state_publisher(client, "r0")
+
+        def state(robot):
+            return m.State(robot=robot, seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
+                           pose=[0.0, 0.0, 0.0], slip_measured=[0.0, 0.0],
+                           V_applied=[0.0, 0.0], status="ok")  # fmt: skip
+
+        bus.put_message(first, state("r0"))
+        time.sleep(0.3)
+        for i in range(5000):
+            client.put(keys.state(f"made{i}"), m.encode(state(f"made{i}")),
+                       congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        time.sleep(0.5)
+        bus.put_message(first, state("r0"))  # after the flood
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    stats = json.loads(stdout)
+    states = [k for k in stats["channels"] if k.endswith("/state")]
+    assert len(stats["channels"]) <= 100 and stats["channels"][keys.state("r0")] == 2
+    assert stats["dropped_new_keys"] >= 5000 - 100 and stats["keys_max"] == 100
+    assert len(states) < 100
 
 
 @pytest.mark.network

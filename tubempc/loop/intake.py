@@ -2,8 +2,8 @@
 thread and the service's own loop, and the one counter of sequence gaps per key.
 
 The callback hands a sample over and returns: it never blocks and never raises. The queue is
-bounded in samples, in bytes and in bytes per key (each 0: no bound); what does not fit is
-dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
+bounded in samples, in bytes, in bytes per key and in keys (each 0: no bound); what does not
+fit is dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
 whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``);
 nothing here imports the bus. The recorder and the live viewer use both.
 """
@@ -16,7 +16,7 @@ import time
 from collections import Counter
 
 __all__ = ["Intake", "SequenceGaps", "QUEUE_MAX_BYTES", "KEY_MAX_BYTES", "ITEM_OVERHEAD",
-           "DROP_KEYS_MAX"]
+           "DROP_KEYS_MAX", "KEYS_MAX"]
 
 QUEUE_MAX_BYTES = 64 << 20
 """Default bound of the intake queue in payload bytes (``--queue-max-bytes``)."""
@@ -24,6 +24,13 @@ KEY_MAX_BYTES = 16 << 20
 """Default bound of the intake queue per key (``--key-max-bytes``)."""
 ITEM_OVERHEAD = 256
 """Bytes counted per queued sample besides its payload (the tuple, the key, the timestamp)."""
+KEYS_MAX = 16384
+"""Default bound of the keys an intake admits samples of (``--keys-max``): a fleet has a few
+keys per robot (4096 robots' worth), while any process may publish on any number of made-up
+keys — each would be a channel of the recording, a sequence counter and a parsed key kept
+(trust review, second round, finding 5). Samples of a key beyond the bound are dropped,
+counted in ``dropped_new_keys`` with the first :data:`DROP_KEYS_MAX` of those keys' names
+summarised under ``"*"``."""
 DROP_KEYS_MAX = 1024
 """Keys whose drops are counted by name; the drops of any further key are counted under
 ``"*"`` (any process may publish on any number of keys)."""
@@ -32,15 +39,17 @@ DROP_KEYS_MAX = 1024
 class Intake:
     """The subscriber callback: hand over and return. Never blocks, never raises.
 
-    The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``) and in
-    bytes per key (``key_max_bytes``; 0: no bound). The writer calls :meth:`done` for every
-    sample it took, which gives its bytes back."""
+    The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``), in
+    bytes per key (``key_max_bytes``) and in the keys it admits at all (``keys_max``); 0: no
+    bound. The writer calls :meth:`done` for every sample it took, which gives its bytes
+    back."""
 
     def __init__(
         self,
         queue_max: int,
         queue_max_bytes: int = QUEUE_MAX_BYTES,
         key_max_bytes: int = KEY_MAX_BYTES,
+        keys_max: int = KEYS_MAX,
     ):
         # SimpleQueue (C, unbounded, never blocks) with the bounds kept here, under the lock
         # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
@@ -56,6 +65,9 @@ class Intake:
         self.queued_bytes_max = 0
         self._key_bytes: dict[str, int] = {}  # keys with samples in the queue only
         self.dropped_per_key: Counter[str] = Counter()
+        self.keys_max = keys_max
+        self._keys: set[str] = set()  # the keys admitted (at most keys_max)
+        self.dropped_new_keys = 0  # samples of keys beyond keys_max
 
     def __call__(self, r) -> None:  # a services.bus.Received, on the bus's thread
         try:
@@ -78,6 +90,13 @@ class Intake:
         size = n_bytes + ITEM_OVERHEAD
         with self._lock:
             self.received += 1
+            if key not in self._keys:
+                if 0 < self.keys_max <= len(self._keys):
+                    self.dropped += 1
+                    self.dropped_new_keys += 1
+                    self.dropped_per_key["*"] += 1
+                    return False
+                self._keys.add(key)
             held = self._key_bytes.get(key, 0)
             if (
                 (0 < self.queue_max <= self.queue.qsize())
