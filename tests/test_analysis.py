@@ -183,6 +183,7 @@ def test_report_is_one_self_contained_page(demo, tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_analyze_report_flag_and_python_api(demo, tmp_path):
     path, result = demo
     out = _cli("analyze", str(path), "--report", str(tmp_path / "a.html"), "--json")

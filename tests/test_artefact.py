@@ -358,6 +358,7 @@ def test_the_cache_keeps_designs_of_other_solver_options_apart(tmp_path):
     assert len(list(tmp_path.glob("design-*.json"))) == 2
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_fresh_design_is_the_cached_one_bit_for_bit(tmp_path):
     """The first run of a new system (design computed in process) and every later one (read
     from the cache) give the same numbers: the shipped vehicle's simulations differed by

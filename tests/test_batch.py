@@ -241,6 +241,7 @@ def test_fleet_stepper_mixes_controllers_and_isolates_failures(robot, rng):
     assert all(not isinstance(r, Exception) for j, r in enumerate(out) if j != 1)
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_large_and_varying_batches_use_a_bounded_set_of_stacks(robot, rng):
     sc, art = robot
     cfg = tube_config(sc, art)

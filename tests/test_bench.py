@@ -36,6 +36,7 @@ def _positive_finite(x) -> bool:
     return isinstance(x, float) and math.isfinite(x) and x > 0
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_keys_and_json(result):
     for key in (
         "online_step_ms",

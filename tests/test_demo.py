@@ -150,6 +150,7 @@ def test_demo_cli_json(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["challenging", "agriculture"])
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_each_simulation_distributed_equals_in_process(name, tmp_path):
     """Issue 4: the lockstep distributed run of each simulation gives the in-process commands."""
     result = run_demo(DemoOptions(scenario=name, out=str(tmp_path), timeout_s=300, report=False))
@@ -160,6 +161,7 @@ def test_each_simulation_distributed_equals_in_process(name, tmp_path):
     assert np.array_equal(r0.V_req, sim.V_req)
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_twenty_robot_demo_loses_nothing(tmp_path):
     result = run_demo(
         DemoOptions(scenario="smoke", robots=20, controllers=2, out=str(tmp_path), timeout_s=180,

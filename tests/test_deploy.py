@@ -523,6 +523,7 @@ class _LocalCompose:
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_compose_demo_as_local_processes(tmp_path):
     from tubempc.analysis.load import load
 
@@ -562,6 +563,7 @@ def test_compose_demo_as_local_processes(tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_healthcheck_sees_a_stuck_loop_by_its_heartbeat(tmp_path):
     """``--beat-within``: a design service beating is healthy; its loop blocked (the fault
     injection of ``services.common.Heartbeat``) while its session and token live on, it is

@@ -448,6 +448,7 @@ def _lambda_15(A, B, Q, R, P, K):
     return np.linalg.eigvalsh((L + np.swapaxes(L, 1, 2)) / 2)[:, -1]
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_badly_scaled_lpv_designs_with_the_defaults():
     Q, R = np.eye(2), np.eye(1)
     res = lyapunov_lmi(A_LPV, B_LPV, Q, R)

@@ -292,6 +292,7 @@ def router():
         yield endpoint
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_design_down_cached_artefact_starts_missing_one_fails_clearly(router, tmp_path):
     smoke = load_scenario("smoke")
     cache = tmp_path / "design.json"
@@ -449,6 +450,7 @@ def _command(robot: str, seq: int, k: int, V, run: str = "") -> m.Command:
     )
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_command_faults_never_apply_a_stale_command(router, tmp_path):
     """A scripted controller answers the plant's states (lockstep) with faults by step:
     normal, duplicated, reordered (an old command re-sent), delayed past the step timeout,

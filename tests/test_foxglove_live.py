@@ -163,6 +163,7 @@ def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_pa
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_foxglove_client_watches_a_systems_demo_with_its_own_names_and_layout(tmp_path):
     """The live viewer of a 4-state system's run: its plots channels advertised before step 0
     (named after the system's states and inputs, valid against their own JSON Schemas), every
@@ -302,6 +303,7 @@ async def _stall(port: int, done: threading.Event, timeout_s: float) -> dict:
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_frozen_viewer_costs_the_loop_no_step(tmp_path):
     """A client that stops reading: the server drops its oldest messages (a small backlog), the
     run completes every step with a command answering it, and nothing waits on the viewer."""

@@ -199,6 +199,7 @@ def _tls_client(certs: Path, endpoint: str, name: str | None):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
     certs = _certs(tmp_path, "127.0.0.1", "localhost")
     ports = (free_port(), free_port(), free_port())
@@ -257,6 +258,7 @@ def test_two_routers_linked_run_the_loop_and_keep_their_rules(tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_second_controller_host_serves_its_shard_through_the_edge(tmp_path):
     """Four hosts' worth on 127.0.0.1: the robot's (plant of 2 robots named by shard, the
     recorder), the edge (design, controller0 bound to shard p0), a shard host behind the edge

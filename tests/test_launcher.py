@@ -212,6 +212,7 @@ def _alive(table, pids=None, text=None) -> list[str]:
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_sigterm_to_the_launcher_stops_every_service_and_finishes_the_recording(tmp_path):
     out = tmp_path / "sigterm-demo"
     argv = service_argv(

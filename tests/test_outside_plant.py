@@ -107,6 +107,7 @@ def test_the_example_imports_nothing_of_tubempc():
     assert len(EXAMPLE.read_text().splitlines()) <= 160  # about a page
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_loop_closed_on_every_step(outside_run):
     plant = outside_run["plant"]
     steps = plant["states"]

@@ -601,6 +601,7 @@ def test_made_up_keys_cannot_grow_a_real_recorder(router, client, tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_flood_of_large_payloads_keeps_a_real_recorder_within_its_memory_bound(
     router, client, tmp_path
 ):

@@ -507,6 +507,7 @@ def test_design_once_out_directory_is_one_line_error(tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_report_output_directory_is_one_line_error(tmp_path):
     run = tmp_path / "run"
     demo = subprocess.run(

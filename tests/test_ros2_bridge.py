@@ -140,6 +140,7 @@ class _Robot:
         self.loop.close()
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
     scenario = load_scenario("smoke")
     port = free_port()
@@ -254,6 +255,7 @@ def _flat(d: dict, prefix: str = ""):
             yield f"{prefix}{k}", v
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_ros2_demo_ends_with_the_native_demo_s_metrics(native_and_ros2_demos):
     """`demo --ros2` (secured, as every demo): the simulated robot behind rmw_zenoh topics,
     the bridge as the run's plant; its analysed metrics equal the native demo's to 1e-9 (the
@@ -275,6 +277,7 @@ def test_the_ros2_demo_ends_with_the_native_demo_s_metrics(native_and_ros2_demos
     assert '"cmd_vel": "/cmd_vel"' in (out / "ros2-mapping.json").read_text()
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_system_s_ros2_demo_ends_with_the_native_demo_s_metrics(tmp_path):
     """`demo --ros2 --system lpv2`: each agent's simulator publishes its state and
     parameters (Float64MultiArray) and steps on each input it receives; the bridge is the

@@ -56,6 +56,7 @@ def test_a_router_that_authenticates_does_not_warn(tmp_path):
     assert "warning" not in err
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_router_logs_links_refusals_and_denials(tmp_path):
     """A secured router process at the default ``--log-level info``: a wrong password is a
     refused link with its address, the controller's credentials putting a state (its role

@@ -661,7 +661,10 @@ def test_insecure_demo_warns(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert "WARNING: --insecure" in out.stderr
     result = json.loads(out.stdout)
-    assert result["secure"] is False and not (tmp_path / "demo" / "secrets").exists()
+    # no credentials: the run's secrets hold only its recording's signing key
+    secrets = tmp_path / "demo" / "secrets"
+    assert result["secure"] is False and sorted(p.name for p in secrets.iterdir()) == [
+        "recording.key"]
     assert any(e["kind"] == "insecure" for e in result["events"])
 
 

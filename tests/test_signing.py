@@ -196,7 +196,7 @@ def test_a_bad_key_file_is_refused_by_name(tmp_path):
 
 
 @pytest.mark.network
-def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path):
+def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path, capsys):
     """The demo signs its recording with a key of the run (``secrets/recording.key``);
     ``analyze`` finds the key beside the file and says verified. The same recording with the
     robot's states moved by 1 m, every other record as it was (what the second round of the
@@ -207,20 +207,22 @@ def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path):
 
     import msgpack
 
+    from services.cli import main
     from services.launcher import service_argv
 
     out = tmp_path / "demo"
     done = subprocess.run(service_argv("demo", "--scenario", "smoke", "--out", str(out),
-                                       "--json"), capture_output=True, text=True, timeout=300)
+                                       "--no-report", "--json"),
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout)
     assert result["ok"] and result["signature"]["status"] == "verified", result["signature"]
 
-    def analyze(*extra):
-        a = subprocess.run(service_argv("analyze", str(out / "run.mcap"), "--json", *extra),
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
-        assert a.returncode == 0, a.stderr
-        return json.loads(a.stdout), a.stderr
+    def analyze(*extra):  # as a user runs it (in this process: the CLI's own main)
+        capsys.readouterr()
+        assert main(["analyze", str(out / "run.mcap"), "--json", *extra]) == 0
+        got = capsys.readouterr()
+        return json.loads(got.out), got.err
 
     summary, _ = analyze()
     assert summary["recording"]["signature"]["status"] == "verified"
@@ -240,8 +242,7 @@ def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path):
     assert sig["status"] == "tampered" and "tubempc/r0/state" in sig["at"], sig
     assert "tampered" in err  # the warning on stderr
     page = tmp_path / "report.html"
-    subprocess.run(service_argv("report", str(out / "run.mcap"), "-o", str(page)),
-                   check=True, capture_output=True, timeout=120)  # fmt: skip
+    assert main(["report", str(out / "run.mcap"), "-o", str(page)]) == 0
     assert "The recording was changed after it was written" in page.read_text()
     # without the key nothing says verified either
     (out / "secrets" / "recording.key").rename(tmp_path / "elsewhere.key")

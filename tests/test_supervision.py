@@ -134,6 +134,7 @@ def _run_units(tmp: Path, env: str, during=None) -> dict:
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_three_hosts_run_by_their_units_equal_simulate(tmp_path):
     managers = _run_units(tmp_path, ENV)
     units = {u.name: u for m in managers.values() for u in m.units.values()}

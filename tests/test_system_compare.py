@@ -131,6 +131,7 @@ def test_a_comparator_that_cannot_be_built_says_why(vehicle, monkeypatch):
     assert "cannot be built" in format_comparison(out)
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_simulate_and_compare_a_system_from_the_command_line(tmp_path):
     base = [sys.executable, "-m", "services"]
     proc = subprocess.run([*base, "simulate", "--system", "lpv2", "--controller", "nominal",
@@ -237,6 +238,7 @@ def test_tightened_volumes_are_exact_for_a_box(tmp_path):
     assert out["X_volume"] == pytest.approx(60.0)
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_horizon_sweep_and_the_results_page(tmp_path, monkeypatch):
     from tubempc.systems.compare import format_sweep, horizon_sweep
 

@@ -32,6 +32,7 @@ def _comparable(metrics: dict) -> dict:
     return {k: v for k, v in metrics.items() if k not in ("step_time_ms",)}
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_system_demo_equals_the_in_process_run(lpv2_demo):
     out, result = lpv2_demo
     assert result["ok"], result
@@ -212,6 +213,7 @@ def test_a_design_that_cannot_work_stops_the_demo_and_says_why(tmp_path, make, m
 
 
 @pytest.mark.parametrize("controller", ["offline", pytest.param("nominal", marks=pytest.mark.slow)])
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controller):
     """The comparators through every service: the demo's record equals simulate bit for bit."""
     result = run_demo(DemoOptions(system="lpv2", steps=20, seed=SEED, out=str(tmp_path),
@@ -235,6 +237,7 @@ def vehicle_demo(tmp_path_factory):
     ("lpv2_demo", ["x1", "x2"], {"x1": 3.0, "x2": 5.0}),
     ("vehicle_demo", ["e_y", "de_y", "e_psi", "de_psi"], None),
 ])  # fmt: skip
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_system_s_foxglove_export_and_layout_know_its_states(request, tmp_path, demo, states,
                                                               x_max):  # fmt: skip
     """`export --layout`: plots-ready channels named after the system's states and inputs,

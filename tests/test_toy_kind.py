@@ -234,6 +234,7 @@ def _tubempc(env, *args, timeout=180):
                           text=True, timeout=timeout, env=env)  # fmt: skip
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_toy_runs_distributed_as_in_one_process(toy_demo):
     out, result, _env, spec = toy_demo
     assert result["ok"] and result["kind"] == "toy"

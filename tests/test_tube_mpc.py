@@ -75,6 +75,7 @@ def closed_loop(ctrl, rng, T, N, x0, U):
 
 
 @pytest.mark.parametrize("nominal", ["measured", "propagate"])
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_10000_steps_no_violation_and_always_feasible(design, nominal):
     rng = np.random.default_rng(2024)
     N = 5
