@@ -74,11 +74,12 @@ class Unit:
 
 
 class Manager:
-    """Starts units (their files in ``units``; ``%E`` is ``etc``) and supervises them from a
-    thread until :meth:`stop`."""
+    """Starts units (``%E`` is ``etc``; ``wrap``: the command prefix that runs a process on
+    the host, e.g. ``ip netns exec NS``) and supervises them from a thread until
+    :meth:`stop`."""
 
-    def __init__(self, root: Path, etc: Path):
-        self.root, self.etc = root, etc
+    def __init__(self, root: Path, etc: Path, wrap: tuple[str, ...] = ()):
+        self.root, self.etc, self.wrap = root, etc, list(wrap)
         self.units: dict[str, Unit] = {}
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -150,8 +151,8 @@ class Manager:
         u.starts += 1
         u.ready_at = u.last_ping = None
         with open(u.log, "ab") as log:
-            u.proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                      start_new_session=True)  # fmt: skip
+            u.proc = subprocess.Popen([*self.wrap, *argv], env=env, stdout=log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
 
     def _listen(self, u: Unit, sock: socket.socket) -> None:
         while not self._stop.is_set():

@@ -60,6 +60,7 @@ def test_analyze_json_reproduces_the_demo_metrics_exactly(demo):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_analyze_table_and_out_dir(demo, tmp_path):
     path, result = demo
     out = _cli("analyze", str(path), "--out", str(tmp_path / "a"))

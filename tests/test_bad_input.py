@@ -153,6 +153,7 @@ def _scenario_file(tmp_path: Path, steps: int) -> Path:
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_fuzz_live_services_count_refuse_and_keep_running(tmp_path, caplog):
     """Live plant (realtime, r0, no controller of its own), controller (serving r5) and
     recorder; fuzzed payloads on every key they read. Each is refused and counted, refusals

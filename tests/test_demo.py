@@ -64,6 +64,7 @@ def test_analyze_reproduces_demo_metrics(smoke_demo):
     assert load(out / "run.mcap").metrics() == result["metrics"]
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_two_robots_two_controller_processes(tmp_path):
     result = run_demo(
         DemoOptions(
@@ -81,6 +82,7 @@ def test_two_robots_two_controller_processes(tmp_path):
         assert m["steps"] == 19 and m["infeasible_steps"] == 0
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_services_start_in_any_order(tmp_path):
     """Plant first, then controller, design, recorder, and the router last of all."""
     ep = f"tcp/127.0.0.1:{free_port()}"

@@ -116,6 +116,7 @@ def _watched_demo(out, run_args: list[str], until_done: str) -> tuple[dict, dict
 
 
 @pytest.mark.network
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_foxglove_client_watches_a_demo_from_the_first_step_to_the_last(tmp_path):
     got, result = _watched_demo(tmp_path / "demo", ["--scenario", "smoke"], "tubempc/r0/state")
     assert got["subprotocol"] == SUBPROTOCOL and got["server_info"]["name"] == "tubempc"

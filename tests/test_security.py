@@ -713,6 +713,7 @@ def test_a_controller_identity_commands_only_its_own_robots(tmp_path):
         assert inbox["r1"].wait_for("controller1", n=5) == 5
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_path):
     """A controller serving ``--fleet-prefix p0r`` takes its states through one wildcard
     subscription: its identity bound to ``p0r*`` may subscribe to it, gets the states of

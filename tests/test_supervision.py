@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _require import unavailable
-from _topology import ENV, HOSTS, generate
+from _topology import ENV, HOSTS, MAKE_CERTS, generate
 from _units import Manager, read_unit
 
 from services.common import notify_systemd
@@ -108,15 +108,19 @@ def _install(out: Path, tmp: Path, host: str, env: str) -> Path:
     return etc
 
 
-def _run_units(tmp: Path, env: str, during=None) -> dict:
-    out = generate(tmp, TUBEMPC)
+def _run_units(tmp: Path, env: str, during=None, out: Path | None = None, hosts=HOSTS,
+               wrap: dict | None = None) -> dict:  # fmt: skip
+    """Every host's units of ``out`` (default: :func:`generate`'s three on 127.0.0.1), each
+    host's started as systemd would (``wrap``: host → the command prefix that puts a process
+    on it), until the robot host's plant ends."""
+    out = out if out is not None else generate(tmp, TUBEMPC)
     managers = {}
     try:
-        for host in HOSTS:
+        for host in hosts:
             etc = _install(out, tmp, host, env)
-            managers[host] = Manager(tmp / "hosts" / host, etc)
+            managers[host] = Manager(tmp / "hosts" / host, etc, (wrap or {}).get(host, ()))
             managers[host].start(out / host / "systemd" / "tubempc-router.service")
-        for host in ("ops", "edge", "robot"):
+        for host in [h for h in hosts if h != "robot"] + ["robot"]:
             for unit in sorted((out / host / "systemd").iterdir()):
                 if unit.name != "tubempc-router.service":
                     managers[host].start(unit)
@@ -189,3 +193,81 @@ def _long_smoke(tmp: Path) -> Path:
     path = tmp / "smoke120.toml"
     path.write_text(text.replace("steps = 20", "steps = 120"))
     return path
+
+
+FOUR_HOSTS = """
+[robot]
+roles = ["plant", "recorder"]
+listen = "tcp/127.0.0.1:7447"
+link_listen = "tls/10.201.0.1:7448"
+
+[edge]
+roles = ["designer", "controller"]
+listen = "tcp/127.0.0.1:7447"
+link_listen = "tls/0.0.0.0:7448"
+connect = { robot = "tls/10.201.0.1:7448" }
+fleet = { controller0 = ["p0r*"] }
+
+[ops]
+roles = ["recorder", "observer"]
+listen = "tcp/127.0.0.1:7447"
+connect = { edge = "tls/10.202.0.1:7448" }
+
+[shard]
+roles = ["controller"]
+listen = "tcp/127.0.0.1:7447"
+connect = { edge = "tls/10.203.0.1:7448" }
+fleet = { controller1 = ["p1r*"] }
+"""
+
+
+@pytest.mark.network
+@pytest.mark.slow  # network namespaces: the slow tier
+def test_four_hosts_in_namespaces_run_by_their_units(tmp_path):
+    """The robot, edge, ops and second-shard hosts, each a network namespace with its own
+    loopback (every router listens on its host's 127.0.0.1:7447, as the shipped topology), the
+    edge joined to each other host by a link of its own; each host runs the units
+    ``tubempc hosts`` made for it, secured, as systemd runs them. The plant's two robots are
+    named by shard; each is served by its shard's controller (``controller0`` on the edge,
+    ``controller1`` one more link away), both recordings hold every step, and robot p0r0
+    equals ``simulate`` bit for bit."""
+    from _netns import namespaces
+
+    from services.cli import main
+
+    if shutil.which("openssl") is None:
+        unavailable("openssl is needed to make the test's certificates")
+    certs = tmp_path / "certs"
+    subprocess.run(["sh", str(MAKE_CERTS), str(certs), "10.201.0.1", "10.202.0.1",
+                    "10.203.0.1"],
+                   env={**os.environ, "ROUTERS": "robot-router edge-router ops-router "
+                        "shard-router", "CLIENTS": "stranger"},
+                   check=True, capture_output=True, timeout=60)  # fmt: skip
+    topology = tmp_path / "four.toml"
+    topology.write_text(FOUR_HOSTS)
+    out = tmp_path / "out"
+    assert main(["hosts", str(topology), "--certs", str(certs), "--out", str(out), "--exec",
+                 TUBEMPC]) == 0  # fmt: skip
+    assert sorted(p.name for p in (out / "shard" / "systemd").iterdir()) == [
+        "tubempc-controller1.service", "tubempc-router.service"]
+    env = ("TUBEMPC_SCENARIO=smoke\nTUBEMPC_PLANT_ARGS=--clock lockstep --robots 2 --shards 2 "
+           "--require controller0,controller1,recorder --wait-peers 120\n")
+    links = [("robot", "edge", "10.201.0.1/24", "10.201.0.2/24"),
+             ("ops", "edge", "10.202.0.2/24", "10.202.0.1/24"),
+             ("shard", "edge", "10.203.0.2/24", "10.203.0.1/24")]
+    hosts = ("robot", "edge", "ops", "shard")
+    with namespaces(list(hosts), links) as (ns, _):
+        wrap = {h: ("ip", "netns", "exec", ns[h]) for h in hosts}
+        managers = _run_units(tmp_path, env, out=out, hosts=hosts, wrap=wrap)
+    for m in managers.values():
+        for u in m.units.values():
+            assert u.starts == 1 and "READY=1" in [n for _, n in u.notices], u.name
+    sim = simulate(load_scenario("smoke"), "online")
+    for where in ("robot", "ops"):
+        run = load(tmp_path / "hosts" / where / "state" / "tubempc-recorder" / "run.mcap")
+        assert sorted(run.robots) == ["p0r0", "p1r1"], where
+        assert run.coverage()["vouches"], (where, run.coverage())
+        p0 = run.robots["p0r0"]
+        assert np.array_equal(p0.V_req, sim.V_req) and np.array_equal(p0.e, sim.e), where
+    served = {e.service for e in run.events if e.kind == "started"}
+    assert {"controller0", "controller1"} <= served

@@ -316,6 +316,7 @@ def test_a_hundred_seeded_runs_the_online_tube_keeps_every_constraint(name, tmp_
             assert f"| {k} |" in (tmp_path / "cmp" / "metrics.md").read_text()
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_every_legend_entry_of_a_system_s_figures_is_visible(monkeypatch, tmp_path):
     """Reads the artists of every figure of a 3-state and a 4-state system: each labelled
     curve is drawn (visible, not transparent) and no two labelled curves of one axes are the

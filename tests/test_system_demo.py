@@ -102,6 +102,7 @@ def test_the_recording_names_the_generic_schemas(lpv2_demo):
     assert "/_invalid" not in by_topic
 
 
+@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_a_fleet_of_agents_shared_by_two_controller_processes(tmp_path):
     result = run_demo(DemoOptions(system="lpv2", robots=3, controllers=2, steps=25, seed=SEED,
                                   out=str(tmp_path), timeout_s=180, report=False))  # fmt: skip
