@@ -226,6 +226,7 @@ def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path, capsys):
 
     summary, _ = analyze()
     assert summary["recording"]["signature"]["status"] == "verified"
+    assert summary["integrity"]["agreement"]["agrees"] is True
     original = out / "original.mcap"
     (out / "run.mcap").rename(original)
 
@@ -244,9 +245,14 @@ def test_a_demo_recording_rewritten_is_reported_tampered(tmp_path, capsys):
     page = tmp_path / "report.html"
     assert main(["report", str(out / "run.mcap"), "-o", str(page)]) == 0
     assert "The recording was changed after it was written" in page.read_text()
-    # without the key nothing says verified either
+    # without the key nothing says verified either, and the record contradicts itself: the
+    # controller's own errors (in its commands) are not the plant's states' any more
     (out / "secrets" / "recording.key").rename(tmp_path / "elsewhere.key")
     summary, _ = analyze()
     assert summary["recording"]["signature"]["status"] == "unchecked"
+    agreement = summary["integrity"]["agreement"]
+    assert agreement["agrees"] is False and agreement["disagree"] == agreement["checked"] > 0
+    assert abs(agreement["max_diff"] - 1.0) < 0.05, agreement  # the 1 m moved
+    assert "disagree" in page.read_text()
     summary, _ = analyze("--key", str(tmp_path / "elsewhere.key"))
     assert summary["recording"]["signature"]["status"] == "tampered"

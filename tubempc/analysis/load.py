@@ -629,6 +629,54 @@ class RunLog:
             step_time_s=np.array(t, float),
         )
 
+    def agreement(self, robot: str) -> dict | None:
+        """Do the controller's own errors agree with the plant's states? For each step whose
+        applied command carries the error the controller saw (``e``), that error against the
+        one computed from the plant's state and the announced reference: they are the same
+        numbers in any run (the controller answers that state), so a difference beyond
+        :data:`AGREEMENT_TOL` means states or commands were changed after the fact, with or
+        without a key to tell (``docs/analysis.md``). ``None`` when there is nothing to
+        compare (no plant's record, no reference, commands without ``e``)."""
+        r = self.robots[robot]
+        if not (r.run and self.scenario is not None):
+            return None
+        states = r.run_states()
+        steps = [k for k in sorted(states) if states[k].status != "done"]
+        plant_e = self._plant_arrays(r).e
+        applied = r.applied() or {}
+        diffs = []
+        for i, k in enumerate(steps):
+            c = applied.get(k)
+            if c is None or getattr(c, "e", None) is None:
+                continue
+            d = np.asarray(c.e, float) - plant_e[i]
+            d[2] = (d[2] + np.pi) % (2 * np.pi) - np.pi  # an angle's difference
+            diffs.append((k, float(np.max(np.abs(d)))))
+        if not diffs:
+            return None
+        bad = [(k, d) for k, d in diffs if not d <= AGREEMENT_TOL]
+        return {"checked": len(diffs), "disagree": len(bad),
+                "max_diff": max(d for _, d in diffs),
+                "first_k": bad[0][0] if bad else None}  # fmt: skip
+
+    def agreement_summary(self) -> dict:
+        """:meth:`agreement` over every agent, with a line for a person."""
+        per = {r: a for r in sorted(self.robots) if (a := self.agreement(r)) is not None}
+        if not per:
+            return {"checked": 0, "disagree": 0, "max_diff": None, "agrees": None,
+                    "text": "nothing to compare"}  # fmt: skip
+        checked = sum(a["checked"] for a in per.values())
+        bad = {r: a for r, a in per.items() if a["disagree"]}
+        worst = max(a["max_diff"] for a in per.values())
+        if not bad:
+            text = f"yes: {checked} steps"
+        else:
+            r, a = next(iter(bad.items()))
+            text = (f"NO: {sum(a['disagree'] for a in bad.values())} of {checked} steps differ, "
+                    f"by up to {worst:.3g} (first: {r} at k {a['first_k']})")
+        return {"checked": checked, "disagree": sum(a["disagree"] for a in bad.values()),
+                "max_diff": worst, "agrees": not bad, "text": text}  # fmt: skip
+
     def robot_metrics(self, robot: str) -> dict:
         """The metrics of one agent, as its run's kind computes them from the plant's record
         (:meth:`~tubempc.loop.spec.RunSpec.recording_metrics`)."""
@@ -842,6 +890,7 @@ class RunLog:
                 "run_info_conflicts": len(self.run_info_conflicts()),
                 "multiple_publishers": self.multiple_publishers(),
                 "commands_not_applied": sum(len(r.not_applied()) for r in self.robots.values()),
+                "agreement": self.agreement_summary(),
                 "foreign_agents": {
                     "ids": len(self.foreign_agents),
                     "messages": sum(self.foreign_agents.values()),
@@ -980,6 +1029,11 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike],
         publishers={t: publisher_streams(v) for t, v in streams.items()},
         foreign_agents=foreign_agents,
     )
+
+
+AGREEMENT_TOL = 1e-6
+"""How far the controller's error of a step may be from the plant's (m, rad): the same
+computation on the same numbers gives the same value to ~1e-15."""
 
 
 def _bound_steps(robots: dict, spec) -> None:

@@ -806,6 +806,8 @@ def _recording_rows(summary: dict) -> list[list[str]]:
         ["file complete", "yes" if rec["complete"] else "NO"],
         ["the whole run", ("yes: " if cov.get("vouches") else "NO, ") + cov.get("text", "–")],
         ["signature", _signature_text(rec.get("signature"))],
+        ["self-consistent",
+         ((summary.get("integrity") or {}).get("agreement") or {}).get("text", "–")],
         ["messages read", str(rec["messages"])
          + (f" of {rec['expected_messages']}" if rec["expected_messages"] is not None else "")],
         ["time span read [s]", _f(rec["duration_s"], 3)],
@@ -880,6 +882,10 @@ def text_report(summary: dict) -> str:
     if integrity.get("run_info_conflicts"):
         warnings.append(f"WARNING: {integrity['run_info_conflicts']} run info(s) other than the "
                         "verified one (the run's states carry its nonce): not used")  # fmt: skip
+    agreement = integrity.get("agreement") or {}
+    if agreement.get("agrees") is False:
+        warnings.append("WARNING: the controller's errors and the plant's states disagree ("
+                        f"{agreement['text']}): the record was changed after the fact")
     if warnings:
         parts += ["", "Integrity", *warnings]
     chans = summary["channels"]
@@ -982,6 +988,11 @@ def render_html(run: RunLog, summary: dict | None = None) -> str:
             f"({rec['duration_s']:.2f} s) up to the last complete chunk. {e(_loss_text(rec))}. "
             f"Stopped by: {e(rec['error'] or '–')}.</div>"
         )
+    agreement = (summary.get("integrity") or {}).get("agreement") or {}
+    if agreement.get("agrees") is False:
+        body.append('<div class="warn"><b>The controller\'s errors and the plant\'s states '
+                    f"disagree</b> ({e(agreement['text'])}): the same numbers in any run, so "
+                    "states or commands were changed after they were recorded.</div>")
     sig = rec.get("signature") or {}
     if sig.get("status") == "tampered":
         body.append(f'<div class="warn"><b>The recording was changed after it was written.</b> '
