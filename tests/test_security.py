@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SECURITY = ROOT / "deploy" / "security"
 SECRETS_IN_CONFIGS = "/etc/tubempc/secrets"  # where the committed configs expect secrets
 ROLES = ("plant", "controller", "designer", "recorder", "launcher")
+ALL_ROLES = (*ROLES, "observer", "foxglove", "ros2")  # the committed files have every role
 WAIT_S = 0.5  # how long a message that should not arrive is waited for
 
 
@@ -247,7 +248,7 @@ def test_a_peer_without_credentials_opens_but_is_never_connected(auth_router):
 
 
 def test_every_role_authenticates(auth_router, secrets):
-    for role in ROLES:
+    for role in ALL_ROLES:
         with zenoh.open(client_config(role, "auth", auth_router, secrets)) as s:
             assert len(list(s.info.routers_zid())) == 1, role
 
@@ -314,6 +315,34 @@ def test_only_the_plant_publishes_states(auth_router, secrets):
         time.sleep(WAIT_S)
     assert inbox.count("plant") == 5
     assert inbox.count("intruder") == inbox.count("recorder") == inbox.count("controller") == 0
+
+
+def test_the_committed_ros2_and_observer_roles_do_their_job_only(auth_router, secrets):
+    """The committed configurations have the roles of the demo's per-run access control too:
+    ``ros2`` (the ROS 2 side) exchanges domain 0's data and sees its graph, and commands no
+    robot of the run; ``observer`` reads the run's states and commands nothing."""
+    port = auth_router
+    with ExitStack() as stack:
+
+        def open_role(role: str) -> zenoh.Session:
+            return stack.enter_context(zenoh.open(client_config(role, "auth", port, secrets)))
+
+        ros_a, ros_b, plant = open_role("ros2"), open_role("ros2"), open_role("plant")
+        observer = open_role("observer")
+        key = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_" + "0" * 64
+        assert _exchange(ros_a, ros_b, key, "ros2", lambda i: b"twist") > 0
+        commands = Inbox()
+        plant.declare_subscriber("tubempc/r0/cmd", commands)
+        time.sleep(0.2)
+        _publish(ros_a, "tubempc/r0/cmd", "ros2", _command)
+        _publish(observer, "tubempc/r0/cmd", "observer", _command)
+        states = Inbox()
+        observer.declare_subscriber("tubempc/*/state", states)
+        time.sleep(0.2)
+        _publish(plant, "tubempc/r0/state", "plant", _state)
+        assert states.wait_for("plant") > 0
+        time.sleep(WAIT_S)
+    assert commands.count("ros2") == commands.count("observer") == 0
 
 
 def test_an_intruder_reads_nothing_and_gets_no_design(auth_router, secrets):
@@ -530,8 +559,8 @@ def test_the_three_router_variants_share_one_access_control():
     assert acl["auth"]["policies"] == acl["mtls"]["policies"]
     for v in acl:
         assert acl[v]["enabled"] is True and acl[v]["default_permission"] == "deny"
-    assert [s["cert_common_names"] for s in acl["mtls"]["subjects"]] == [[r] for r in ROLES]
-    assert [s["usernames"] for s in acl["auth"]["subjects"]] == [[r] for r in ROLES]
+    assert [s["cert_common_names"] for s in acl["mtls"]["subjects"]] == [[r] for r in ALL_ROLES]
+    assert [s["usernames"] for s in acl["auth"]["subjects"]] == [[r] for r in ALL_ROLES]
     assert json.loads(confs["mtls"].get_json("transport/link/tls/enable_mtls")) is True
 
 
@@ -543,7 +572,7 @@ def test_no_secret_is_committed():
             assert path.suffix not in (".key", ".pem", ".txt") or path.name.endswith(
                 ".example.txt"
             ), path
-    for role in ROLES:
+    for role in ALL_ROLES:
         for variant in ("", "-tls"):
             conf = zenoh.Config.from_file(str(SECURITY / "clients" / f"{role}{variant}.json5"))
             usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
@@ -553,9 +582,9 @@ def test_no_secret_is_committed():
 def test_make_credentials_writes_fresh_passwords(secrets):
     lines = (secrets / "credentials.txt").read_text().splitlines()
     users = [line.split(":")[0] for line in lines]
-    assert users[: len(ROLES)] == list(ROLES)
-    passwords = [line.split(":")[1] for line in lines[: len(ROLES)]]
-    assert len(set(passwords)) == len(ROLES) and all(len(p) >= 32 for p in passwords)
+    assert users[: len(ALL_ROLES)] == list(ALL_ROLES)
+    passwords = [line.split(":")[1] for line in lines[: len(ALL_ROLES)]]
+    assert len(set(passwords)) == len(ALL_ROLES) and all(len(p) >= 32 for p in passwords)
     assert (secrets / "credentials.txt").stat().st_mode & 0o077 == 0
     conf = zenoh.Config.from_file(str(secrets / "clients" / "plant.json5"))
     assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == passwords[0]
@@ -573,7 +602,7 @@ def test_the_generated_access_control_is_the_committed_one():
     for subject in committed["subjects"]:  # (zenoh lists the fields not given as null)
         for key in [k for k, v in subject.items() if v is None]:
             del subject[key]
-    assert access.access_control(ROLES) == committed
+    assert access.access_control(ALL_ROLES) == committed
 
 
 def _stranger(endpoint: str, mode: str = "client", **auth) -> zenoh.Config:

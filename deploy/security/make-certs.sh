@@ -9,7 +9,7 @@
 # used). Default: router localhost 127.0.0.1.
 #
 # Environment: ROUTERS (default "router"): the router certificates to make (several hosts'
-# routers, e.g. "robot-router edge-router": CN=<name>). CLIENTS (default "plant controller designer recorder launcher"): the client
+# routers, e.g. "robot-router edge-router": CN=<name>). CLIENTS (default "plant controller designer recorder launcher observer foxglove ros2"): the client
 # certificates to make; each gets CN=<name>, which an mTLS router can match in ACL subjects
 # (`cert_common_names`). DAYS (default 365): validity.
 #
@@ -25,7 +25,7 @@ fi
 out=$1
 shift
 [ "$#" -gt 0 ] || set -- router localhost 127.0.0.1
-clients=${CLIENTS:-plant controller designer recorder launcher}
+clients=${CLIENTS:-plant controller designer recorder launcher observer foxglove ros2}
 days=${DAYS:-365}
 
 command -v openssl >/dev/null 2>&1 || { echo "$0: openssl not found" >&2; exit 1; }

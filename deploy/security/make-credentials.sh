@@ -8,7 +8,8 @@
 #   OUT_DIR/clients/<role>.json5     copies of deploy/security/clients/<role>.json5 and
 #   OUT_DIR/clients/<role>-tls.json5 <role>-tls.json5 with the placeholder password replaced
 #   OUT_DIR/clients/<role>-mtls.json5 (copied: mTLS uses certificates, not passwords)
-# Environment: ROLES (default "plant controller designer recorder launcher").
+# Environment: ROLES (default "plant controller designer recorder launcher observer
+# foxglove ros2").
 #
 # OUT_DIR is a secret: keep it out of the repository and out of images; mount it read-only
 # where the router (credentials.txt) and each service (its own clients/<role>*.json5 only)
@@ -22,7 +23,7 @@ if [ "$#" -ne 1 ]; then
 fi
 out=$1
 here=$(cd "$(dirname "$0")" && pwd)
-roles=${ROLES:-plant controller designer recorder launcher}
+roles=${ROLES:-plant controller designer recorder launcher observer foxglove ros2}
 
 umask 077
 mkdir -p "$out/clients"
