@@ -29,7 +29,7 @@ from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "outside_plant.py"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "outside_plant.py"
 STEPS = 40
 SEED = 7
 AGENT = "a0"

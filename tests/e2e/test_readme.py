@@ -9,7 +9,7 @@ from tubempc.robot.error import A_matrix, A_vertices, B_matrix
 from tubempc.robot.inputs import design_input_set
 from tubempc.sets import Polytope
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def python_blocks() -> list[str]:

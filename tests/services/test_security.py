@@ -37,7 +37,7 @@ from tubempc.wire import messages as m
 
 pytestmark = pytest.mark.network
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SECURITY = ROOT / "deploy" / "security"
 SECRETS_IN_CONFIGS = "/etc/tubempc/secrets"  # where the committed configs expect secrets
 ROLES = ("plant", "controller", "designer", "recorder", "launcher")

@@ -33,7 +33,7 @@ from services import bus
 from services.cli import build_parser
 from services.launcher import free_port, service_argv
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 DOCKER = ROOT / "docker"
 COMPOSE = DEPLOY / "docker-compose.yml"

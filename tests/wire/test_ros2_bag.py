@@ -169,7 +169,7 @@ def test_foxglove_s_own_decoders_read_the_bag(robot_recording, tmp_path):
 
     from _require import unavailable
 
-    js = Path(__file__).parent / "js"
+    js = Path(__file__).resolve().parents[1] / "js"
     node = shutil.which("node")
     if node is None:
         unavailable("node is not installed (Debian: nodejs, npm; then scripts/setup)")

@@ -12,7 +12,7 @@ import pytest
 from tubempc.systems import file as system_file
 from tubempc.systems import load_system
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 SYSTEMS_MD = (DOCS / "systems.md").read_text()
 
 

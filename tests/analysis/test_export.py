@@ -195,7 +195,7 @@ def test_foxglove_export_selects_topics_and_reads_truncated_sources(recording, t
         assert sum(1 for _ in make_reader(f).iter_messages()) == result.messages
 
 
-JS = Path(__file__).parent / "js"
+JS = Path(__file__).resolve().parents[1] / "js"
 
 
 def test_the_typescript_reader_sees_the_scene(recording, tmp_path):

@@ -49,7 +49,7 @@ from tubempc.sim import simulate
 
 pytestmark = pytest.mark.docker
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "deploy" / "docker-compose.yml"
 ROUTER_OVERRIDE = ROOT / "deploy" / "docker-compose.tubempc-router.yml"
 BASE_IMAGE = "tubempc-base:bookworm"

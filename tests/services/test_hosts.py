@@ -37,7 +37,7 @@ from tubempc.wire import keys
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
 
-MAKE_CERTS = Path(__file__).resolve().parents[1] / "deploy" / "security" / "make-certs.sh"
+MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "security" / "make-certs.sh"
 ROBOT_ROLES = ("plant", "recorder", "observer")
 MARK = [-1.25, 1.25]  # the set-points of a command that must not be applied
 EDGE_ROLES = ("designer", "controller")
@@ -436,7 +436,7 @@ def _commands(path: Path) -> int:
 
 
 # ---------------------------------------------------------------------------- the file
-SHIPPED = Path(__file__).resolve().parents[1] / "deploy" / "hosts" / "robot-edge-ops.toml"
+SHIPPED = Path(__file__).resolve().parents[2] / "deploy" / "hosts" / "robot-edge-ops.toml"
 
 
 def test_the_shipped_topology_makes_three_hosts_linked_in_a_chain(tmp_path):

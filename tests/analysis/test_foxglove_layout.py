@@ -16,7 +16,7 @@ from tubempc.scenario import load_scenario
 from tubempc.wire import messages as m
 from tubempc.wire.recording import RecordingWriter
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PATH = re.compile(r"^(?P<topic>[A-Za-z0-9_/-]+)\.(?P<field>[A-Za-z_][A-Za-z0-9_]*)"
                   r"(?:\[(?P<index>\d+)\])?$")  # fmt: skip
 

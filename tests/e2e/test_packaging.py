@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SKIP = shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "runs", "node_modules",
                               "__pycache__", ".pytest_cache", "wheelhouse")  # fmt: skip
 
