@@ -27,6 +27,8 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+from .hosts import TLS_FILES
+
 __all__ = ["Service", "services_of", "units", "compose", "environment", "write_supervision"]
 
 # The roles that are services of their own; the others (observer, foxglove, ros2, launcher)
@@ -110,8 +112,6 @@ def services_of(host) -> list[Service]:
 
 def _secret_files(service: Service) -> list[str]:
     if service.name == "router":
-        from .hosts import TLS_FILES  # (hosts imports this module)
-
         return ["router.json", "credentials.txt", *TLS_FILES]
     return [f"{service.role}.json"]
 
