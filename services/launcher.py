@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tubempc import kinds
+from tubempc import access, kinds
 from tubempc.errors import ScenarioError
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -209,7 +209,8 @@ def recording_key(out: Path) -> Path:
 
 
 def run_secrets(
-    out: Path, endpoint: str, controllers: dict[str, list[str]] | None = None
+    out: Path, endpoint: str, controllers: dict[str, list[str]] | None = None,
+    downsampling: list[dict] | None = None,
 ) -> dict[str, Path]:
     """Make the credentials of one run in ``out/secrets/`` (directory 0700, files 0600): a
     fresh random password per role (``tubempc.access.ROLES``), the router's dictionary
@@ -219,10 +220,9 @@ def run_secrets(
     each service gets as ``--credentials``, and what an operator's own tool can be given
     (``observer.json``: read-only). ``controllers`` (name → robots) gives each controller
     process an identity of its own, bound to its robots by the access control (it may command
-    no other robot); the generic ``controller`` role is then not made. Returns
+    no other robot); the generic ``controller`` role is then not made. ``downsampling``:
+    the router's rate bounds (:func:`tubempc.access.rate_limits`). Returns
     ``{"router": path, role or controller name: path, ...}``."""
-    from tubempc import access
-
     secrets_dir = out / "secrets"
     secrets_dir.mkdir(mode=0o700, exist_ok=True)
     os.chmod(secrets_dir, 0o700)
@@ -237,6 +237,7 @@ def run_secrets(
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}},
         "access_control": access.access_control(roles, controllers),
+        **({"downsampling": downsampling} if downsampling else {}),
     }
     files["router"] = secrets_dir / "router.json"
     _write_private(files["router"], json.dumps(router, indent=2))
@@ -497,7 +498,13 @@ class _Plan:
         plan.signing_key = recording_key(out)
         if not opt.connect:
             if not opt.insecure:  # only this run's sessions, each with its role's rights
-                plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec)))
+                # a realtime run: each session's puts on an agent's keys bounded to a few
+                # per period, so an authorised flood is dropped by the router
+                rates = (access.rate_limits(robot_names(opt.robots, spec.agent_prefix),
+                                            spec.Ts / opt.speed)
+                         if opt.clock == "realtime" else None)  # fmt: skip
+                plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec),
+                                                rates))  # fmt: skip
                 plan.router_file = str(plan.secured.pop("router"))
             if opt.router == "embedded":
                 plan.router_conf = bus.make_config("router", listen=[plan.endpoint, *opt.listen],

@@ -20,7 +20,7 @@ from collections.abc import Iterable
 from .wire import keys
 
 __all__ = ["ROLES", "SERVICE_ROLES", "access_control", "link_rules", "make_password",
-           "dictionary_text"]
+           "dictionary_text", "rate_limits", "RATE_PER_PERIOD"]
 
 SERVICE_ROLES = ("launcher", "plant", "controller", "designer", "recorder")
 """The roles of the services of a run."""
@@ -256,6 +256,31 @@ def _sends(roles: Iterable[str], fleet: dict[str, Iterable[str]] | None) -> dict
                 if msg in out:
                     out[msg].update(rule["key_exprs"])
     return out
+
+
+RATE_PER_PERIOD = 4
+"""How many messages per period one session may put on an agent's state, command or
+diagnostics key (:func:`rate_limits`): one is the run's rate; four leave room for a late
+one and the next arriving together."""
+
+
+def rate_limits(agents: Iterable[str], period_s: float,
+                per_period: float = RATE_PER_PERIOD) -> list[dict]:  # fmt: skip
+    """The router's ``downsampling`` section that bounds, per session, the rate of each
+    agent's ``state``, ``cmd`` and ``diag`` keys to ``per_period`` per ``period_s`` (trust
+    review, second round: an authorised flood of 160 000 states a second on one key left
+    32 of 60 realtime steps without a command). Zenoh keeps a rate per rule and per
+    transport, and drops a put that comes sooner than ``period_s / per_period`` after the
+    last it let through, before it is routed or decoded anywhere: another session's flood
+    never spends the plant's allowance. A rate per agent key, so a fleet's burst (one state
+    per agent at the tick) passes whole. Only for a realtime run: lockstep steps as fast as
+    the loop answers."""
+    freq = float(per_period) / float(period_s)
+    rules = [{"key_expr": key(a), "freq": freq} for a in agents
+             for key in (keys.state, keys.cmd, keys.diag)]  # fmt: skip
+    if not rules:
+        return []
+    return [{"id": "agent_rate", "flows": ["ingress"], "messages": ["put"], "rules": rules}]
 
 
 def link_rules(link: str, here: Iterable[str], there: Iterable[str], *,

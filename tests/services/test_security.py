@@ -774,6 +774,71 @@ def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_pat
 
 
 # --------------------------------------------------------------- a peer with the run's own rights
+@pytest.mark.slow  # a realtime run of 60 steps under a flood: the slow tier
+@pytest.mark.network
+def test_an_authorised_flood_is_dropped_by_the_router(tmp_path):
+    """The second trust round's rate bound: a raw client holding the plant's credentials puts
+    an old state of the run on `tubempc/r0/state` as fast as it can for 10 s (160 000 a
+    second reached the controller, and 32 of 60 realtime steps went without a command). The
+    demo's router bounds each session's puts on an agent's keys to a few per period
+    (`tubempc.access.rate_limits`): the real stream is answered at every step, no violation,
+    and of the flood only those few per period reach the controller (refused by its step
+    rule) or the recording."""
+    import threading
+
+    import tubempc
+    from services.launcher import DemoOptions, run_demo
+    from tubempc.analysis.load import load
+
+    out = tmp_path / "demo"
+    scenario = tmp_path / "smoke60.toml"
+    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
+    scenario.write_text(smoke.read_text().replace("steps = 20", "steps = 60"))
+    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, out=str(out),
+                      report=False, timeout_s=150)  # fmt: skip
+    result: dict = {}
+    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
+    demo.start()
+    secrets = out / "secrets"
+    deadline = time.monotonic() + 60
+    while not (secrets / "plant.json").exists():
+        assert time.monotonic() < deadline and demo.is_alive(), result
+        time.sleep(0.05)
+    time.sleep(0.2)
+    sent = 0
+    try:
+        with zenoh.open(zenoh.Config.from_file(str(secrets / "plant.json"))) as flooder:
+            heard: list[m.Command] = []
+            flooder.declare_subscriber(
+                "tubempc/r0/cmd", lambda s: heard.append(m.decode(s.payload.to_bytes())))
+            end = time.monotonic() + 60
+            while not heard and time.monotonic() < end:
+                time.sleep(0.05)
+            assert heard, "the plant's credentials receive the commands"
+            old = m.encode(m.State(robot="r0", seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
+                                   pose=np.array([50.0, -50.0, 3.0]),
+                                   slip_measured=np.zeros(2), V_applied=np.zeros(2),
+                                   status="ok", run=heard[0].run))  # fmt: skip
+            pub = flooder.declare_publisher("tubempc/r0/state")
+            stop_at = time.monotonic() + 10
+            while time.monotonic() < stop_at and demo.is_alive():
+                pub.put(old)
+                sent += 1
+    finally:
+        demo.join(timeout=200)
+    assert result.get("ok"), result.get("error")
+    assert sent > 100_000, sent
+    met = result["metrics"]
+    assert met["constraint_violations"]["any"] == 0, met
+    assert met["steps_without_command"] == 0, met
+    from tubempc.access import RATE_PER_PERIOD
+
+    run = load(out / "run.mcap")
+    through = run.report.channels.get("tubempc/r0/state", 0) - run.plant_stats()["steps"] - 1
+    # a few per period got through (and were refused by the step rule), not the flood
+    assert through <= 10 * RATE_PER_PERIOD / 0.35 + 10, (through, sent)
+
+
 @pytest.mark.slow  # a realtime run of 60 steps under attack: the slow tier
 def test_a_peer_holding_the_run_s_own_credentials_moves_nothing(tmp_path):
     """The second trust round, findings 2 and 8, from the wire: a raw Zenoh client holding
