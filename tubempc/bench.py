@@ -34,13 +34,33 @@ better than the absolute times. All times are medians over repetitions unless ma
 
 from __future__ import annotations
 
+import contextlib
+import io
+import multiprocessing
 import os
 import platform
 import time
 from collections.abc import Callable
+from importlib import metadata
 
+import numpy
 import numpy as np
+import scipy
 import scipy.sparse as sp
+from scipy.spatial import ConvexHull
+
+from .controllers.base import Observation
+from .controllers.fleet import FleetStepper
+from .controllers.robot import OnlineTubeController, tube_config
+from .design import lyapunov_lmi, maximal_rpi, terminal_cost
+from .mpc import NominalMPC
+from .robot.design import design_for, design_problem
+from .robot.error import A_matrix
+from .robot.inputs import input_set_offsets
+from .scenario import build_reference, load_scenario
+from .sets import Polytope
+from .tube import gain_operator, reachable_tube, tightened_offsets
+from .tube_mpc import OnlineTubeMPC
 
 __all__ = ["bench_scenario", "run_bench", "format_table", "machine_info"]
 
@@ -50,7 +70,6 @@ QP_AGREEMENT_TOL = 1e-4
 
 def bench_scenario():
     """The benchmark's scenario: the shipped ``challenging`` (the paper's parameters)."""
-    from .scenario import load_scenario
 
     return load_scenario("challenging")
 
@@ -58,8 +77,6 @@ def bench_scenario():
 # --------------------------------------------------------------------------- machine
 def machine_info() -> dict:
     """CPU model, cores, and the versions that matter, read now (never hard-coded)."""
-    import numpy
-    import scipy
 
     info: dict = {
         "cpu": platform.processor() or platform.machine(),
@@ -85,7 +102,6 @@ def machine_info() -> dict:
         info["load_average"] = [round(x, 2) for x in os.getloadavg()]
     except (AttributeError, OSError):  # pragma: no cover
         pass
-    from importlib import metadata
 
     for key, dist in (
         ("piqp", "piqp"),
@@ -105,7 +121,6 @@ class _Data:
     """The robot's fixed sets and a stream of realistic step inputs."""
 
     def __init__(self, scenario, artefact, rng: np.random.Generator, T: int, N_max: int):
-        from .robot.error import A_matrix
 
         self.s, self.art = scenario, artefact
         r, sets = scenario.robot, scenario.sets
@@ -133,8 +148,6 @@ class _Data:
 
     def horizon_inputs(self, N: int):
         """Per step ``k``: ``A_{k..k+N-1}`` (N, 3, 3) and the 4 input offsets (N, 4)."""
-        from .robot.error import A_matrix
-        from .robot.inputs import input_set_offsets
 
         r = self.s.robot
         theta_max = float(self.E[2])
@@ -159,8 +172,6 @@ class _Loop:
     are active, not just the origin). ``run(count)`` continues the loop and records times."""
 
     def __init__(self, data: _Data, N: int, warmup: int = 5):
-        from .controllers.robot import tube_config
-        from .tube_mpc import OnlineTubeMPC
 
         self.data, self.N = data, N
         self.cfg = tube_config(data.s, data.art, N)
@@ -196,7 +207,6 @@ class _Loop:
 
 # --------------------------------------------------------------------------- 2. our tube
 def _our_tube(cfg, L):
-    from .tube import reachable_tube, tightened_offsets
 
     H_x, h_x = np.asarray(cfg.H_x, float), np.asarray(cfg.h_x, float)
     H_u, H_f, h_f = np.asarray(cfg.H_u, float), np.asarray(cfg.H_f, float), np.asarray(cfg.h_f)
@@ -226,7 +236,6 @@ def _polytope_tube(cfg, L, A_seq, hu, budget_s: float):
 
     Returns (seconds, support values of R_N in the rows of Ω) for a cross-check.
     """
-    from .sets import Polytope
 
     t0 = time.perf_counter()
     N = A_seq.shape[0]
@@ -252,11 +261,10 @@ def _polytope_tube(cfg, L, A_seq, hu, budget_s: float):
 def _ampyc():
     """ampyc's tube routines (``compute_drs`` and its Polytope), or None if not installed.
     Its polytope backend announces a missing optional LP solver on import: kept quiet."""
-    import contextlib
-    import io
 
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            # an optional peer: measured only where it is installed
             from ampyc.utils import Polytope, compute_drs
             from ampyc.utils.polytope.polytope import _support
     except Exception:  # noqa: BLE001 - ImportError, or a broken install: no peer
@@ -311,7 +319,6 @@ class _PeerWorker:
 
     def __call__(self, *args):
         """``fn(*args)`` in the worker: its result, ``"timeout"``, or its exception raised."""
-        import multiprocessing
 
         if self._pool is None:
             self._pool = multiprocessing.get_context("spawn").Pool(1)
@@ -332,7 +339,6 @@ class _PeerWorker:
 # --------------------------------------------------------------------------- 4. qhull
 def _hull_tube(cfg, L):
     """Vertex sums pruned with qhull at every step, then support values (the fastest hull way)."""
-    from scipy.spatial import ConvexHull
 
     H_x, h_x = np.asarray(cfg.H_x, float), np.asarray(cfg.h_x, float)
     H_u, H_f, h_f = np.asarray(cfg.H_u, float), np.asarray(cfg.H_f, float), np.asarray(cfg.h_f)
@@ -434,7 +440,7 @@ class _SparseQP:
 
 
 def _osqp_runner(qp: _SparseQP):
-    import osqp
+    import osqp  # an optional peer: measured only where it is installed
 
     state: dict = {}
 
@@ -472,7 +478,7 @@ def _osqp_runner(qp: _SparseQP):
 
 
 def _clarabel_runner(qp: _SparseQP):
-    import clarabel
+    import clarabel  # an optional peer: measured only where it is installed
 
     state: dict = {}
 
@@ -500,7 +506,6 @@ def _clarabel_runner(qp: _SparseQP):
 
 
 def _piqp_runner(cfg, N: int, formulation: str):
-    from .mpc import NominalMPC
 
     mpc = NominalMPC(
         cfg.B, cfg.Phi, cfg.Lambda, cfg.P_f, cfg.H_x, cfg.H_u, cfg.H_f, N, formulation=formulation
@@ -538,8 +543,6 @@ def _time_qps(runners: dict, samples, rounds: int):
 
 # --------------------------------------------------------------------------- 6. design
 def _design_times(scenario, reps: int) -> dict:
-    from .design import lyapunov_lmi, maximal_rpi, terminal_cost
-    from .robot.design import design_problem
 
     p = design_problem(scenario)
     t_lmi, t_om = [], []
@@ -565,10 +568,6 @@ def _fleet_step_times(scenario, artefact, N: int, sizes, reps: int, rng) -> dict
     same observations (``M`` robots at random points of the reference), interleaved rep by
     rep; ``max_dV`` is the largest difference of the commands.
     """
-    from .controllers.base import Observation
-    from .controllers.fleet import FleetStepper
-    from .controllers.robot import OnlineTubeController
-    from .scenario import build_reference
 
     ref = build_reference(scenario)
     T = ref.pose.shape[0] - N - 1
@@ -624,8 +623,6 @@ def run_bench(
     polytopic time budget; the keyword arguments override single counts (the tests use tiny
     ones). ``progress(message)`` is called between the parts.
     """
-    from .robot.design import design_for
-    from .tube import gain_operator
 
     def say(msg: str) -> None:
         if progress is not None:

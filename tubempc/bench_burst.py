@@ -34,6 +34,16 @@ import time
 
 import numpy as np
 
+from . import mpc
+from .controllers import make_controller
+from .controllers.fleet import FleetStepper
+from .kinds.robot import RobotSpec
+from .loop import ControllerSession, ControllerStats
+from .robot.design import design_for
+from .scenario import build_reference, build_slip, load_scenario
+from .wire import keys
+from .wire import messages as m
+
 __all__ = ["run_burst_bench", "format_burst_table", "STAGES", "SyntheticFleet"]
 
 STAGES = ("decode", "plan", "step", "encode")
@@ -51,7 +61,6 @@ class SyntheticFleet:
     NOISE = np.array([0.01, 0.01, math.radians(0.5)])  # m, m, rad
 
     def __init__(self, scenario, seed: int = 7):
-        from .scenario import build_reference, build_slip
 
         self.ref = build_reference(scenario)
         self.slip = build_slip(scenario, len(self.ref))
@@ -67,7 +76,6 @@ class SyntheticFleet:
     def state(self, robot: str, index: int):
         """The next :class:`~tubempc.wire.messages.State` of ``robot`` (``index``: its place
         in the fleet, which sets its first step)."""
-        from .wire import messages as m
 
         k = self.k.get(robot)
         k = (index * 37) % self.spread if k is None else k + 1
@@ -99,8 +107,6 @@ class _Plant:
         self.robots = [f"r{j}" for j in range(M)]
 
     def burst(self) -> list[tuple[str, bytes]]:
-        from .wire import keys
-        from .wire import messages as m
 
         return [(keys.state(r), m.encode(self.fleet.state(r, j)))
                 for j, r in enumerate(self.robots)]  # fmt: skip
@@ -110,10 +116,6 @@ class _Path:
     """One controller process's session and stepper (its own controllers)."""
 
     def __init__(self, scenario, artefact, robots, *, batched: bool, diag_every: int = 1):
-        from .controllers import make_controller
-        from .controllers.fleet import FleetStepper
-        from .kinds.robot import RobotSpec
-        from .loop import ControllerSession, ControllerStats
 
         ready = {r: make_controller("online", scenario, artefact) for r in robots}
         self.stepper = FleetStepper(min_batch=4 if batched else 1 << 30)
@@ -131,7 +133,6 @@ class _Path:
 
     def serve(self, items) -> dict:
         """One burst down the service's path; the commands' bytes by robot."""
-        from .wire import messages as m
 
         s, clock = self.sess, time.process_time
         t0 = clock()
@@ -166,7 +167,6 @@ class _Path:
 def _piqp_solve_time():
     """A counter of the CPU time spent inside PIQP's ``solve`` (installed on the batch
     stacks' solver class for the run)."""
-    from . import mpc
 
     spent = [0.0]
     cls = mpc._piqp().SparseSolver
@@ -186,9 +186,6 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
     """Profile the controller's handling of ``bursts`` synchronous ticks of ``robots``
     robots, alone against batched (module docstring). Two warm-up bursts first
     (the solvers' first solves)."""
-    from .robot.design import design_for
-    from .scenario import load_scenario
-    from .wire import messages as m
 
     base = load_scenario("challenging")
     scenario = dataclasses.replace(
