@@ -14,6 +14,8 @@ every role sees the subscriptions on ``tubempc/**``).
 
 from __future__ import annotations
 
+import argparse
+import json
 import secrets
 from collections.abc import Iterable
 
@@ -323,9 +325,6 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m tubempc.access --controller NAME=ROBOT,ROBOT ...``: print the
     ``access_control`` section (JSON) for the service roles, each controller bound to its
     robots; paste it into a router configuration (``deploy/security/``)."""
-    import argparse
-    import json
-
     p = argparse.ArgumentParser(prog="python -m tubempc.access", description=main.__doc__)
     p.add_argument("--controller", action="append", default=[], metavar="NAME=ROBOTS",
                    help="a controller identity and the robots it serves (repeatable); a robot "

@@ -178,7 +178,7 @@ def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps
                  weight: np.ndarray | None = None):
     """The LMI (17)-(18) in the coordinates it is given; ``weight`` is the objective's
     ``tr(weight Z)`` (the identity: the paper's ``tr(P)``)."""
-    import cvxpy as cp
+    import cvxpy as cp  # (heavy: cvxpy loads its solvers (~1 s))
 
     J, n, _ = A.shape
     m = B.shape[1]
@@ -210,7 +210,7 @@ def _lmi_problem(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, eps
 def _solve_once(problem, name: str) -> str:
     """One solver call; returns the cvxpy status (any) or raises DesignError if the solver
     itself failed."""
-    import cvxpy as cp
+    import cvxpy as cp  # (heavy: cvxpy loads its solvers (~1 s))
 
     try:
         with warnings.catch_warnings():
@@ -254,7 +254,7 @@ def _unstabilisable_vertex(A: np.ndarray, B: np.ndarray, Q: np.ndarray):
 def _scaling_guess(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """A guess of ``P``'s diagonal for the state scaling: the largest diagonal of the vertex
     Riccati solutions (ones where no vertex has one)."""
-    from scipy.linalg import solve_discrete_are
+    from scipy.linalg import solve_discrete_are  # (heavy: scipy's submodules load on first use)
 
     Qr = Q + 1e-9 * max(1.0, float(np.abs(Q).max())) * np.eye(Q.shape[0])
     diags = []
@@ -433,7 +433,7 @@ def lyapunov_lmi(
         raise DimensionError("rescale: must be a non-negative integer")
     solvers = _DEFAULT_SOLVERS if solver is None else (str(solver).upper(),)
     if solver is not None:
-        import cvxpy as cp
+        import cvxpy as cp  # (heavy: cvxpy loads its solvers (~1 s))
 
         if solvers[0] not in cp.installed_solvers():
             raise DimensionError(
@@ -552,7 +552,7 @@ def _stabilisation_lmi(A, B, solvers, T, D) -> str:
     in ``(S, Y)``, so its infeasibility is a certificate that (17) is infeasible. Solved in
     the scaled coordinates; the first solver that answers decides.
     """
-    import cvxpy as cp
+    import cvxpy as cp  # (heavy: cvxpy loads its solvers (~1 s))
 
     Ti = 1.0 / T
     Az = Ti[None, :, None] * A * T[None, None, :]
@@ -642,7 +642,7 @@ def _support_lp(P: Polytope, D: np.ndarray) -> np.ndarray:
     LPs rather than :meth:`Polytope.support`, which enumerates vertices (float cdd) for a
     bounded set: the convergence test must not depend on a vertex enumeration.
     """
-    from scipy.optimize import linprog
+    from scipy.optimize import linprog  # (heavy: scipy's submodules load on first use)
 
     h = np.empty(D.shape[0])
     for i, d in enumerate(D):

@@ -88,7 +88,7 @@ def nominal_constraints(ctrl, A_seq, hu_seq):
 
 
 def _lp(c, A_ub, b_ub):
-    from scipy.optimize import linprog
+    from scipy.optimize import linprog  # (heavy: scipy's submodules load on first use)
 
     return linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=(None, None), method="highs")
 

@@ -77,7 +77,7 @@ class MPCSolution:
 
 def _piqp():
     try:
-        import piqp
+        import piqp  # (heavy: the QP solver's extension, loaded on first solve)
     except ImportError as e:  # pragma: no cover - a hard dependency
         raise SolverError("PIQP is not installed") from e
     return piqp

@@ -111,7 +111,7 @@ def _matrix(M, name: str, cols: int) -> np.ndarray:
 
 
 def _linprog(c, A_ub, b_ub, bounds=(None, None), A_eq=None, b_eq=None):
-    from scipy.optimize import linprog
+    from scipy.optimize import linprog  # (heavy: scipy's submodules load on first use)
 
     try:
         return linprog(
@@ -146,7 +146,7 @@ def _dedupe_points(V: np.ndarray, tol: float) -> np.ndarray:
     """Drop points within ``tol`` (infinity norm) of an earlier one."""
     if V.shape[0] <= 1:
         return V
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # (heavy: scipy's submodules load on first use)
 
     pairs = cKDTree(V).query_pairs(tol, p=np.inf, output_type="ndarray")
     if pairs.size == 0:
@@ -174,6 +174,7 @@ def _affine_frame(V: np.ndarray):
 def _hull_full(V: np.ndarray):
     """Facet normals of the hull of full-dimensional ``V (p, n)``, ``n >= 2``, and hull vertex
     indices. Qhull first; float cdd (generators → inequalities) if qhull fails."""
+    # (heavy: scipy's submodules load on first use)
     from scipy.spatial import ConvexHull, QhullError
 
     try:
@@ -186,7 +187,7 @@ def _hull_full(V: np.ndarray):
 
 
 def _cdd_facets(V: np.ndarray):
-    import cdd
+    import cdd  # (heavy: pycddlib, only for an exact vertex enumeration)
 
     mat = cdd.matrix_from_array(
         np.hstack([np.ones((V.shape[0], 1)), V]), rep_type=cdd.RepType.GENERATOR
@@ -686,6 +687,7 @@ class Polytope:
         V = self.vertices()
         if self.dim == 1:
             return float(V.max() - V.min())
+        # (heavy: scipy's submodules load on first use)
         from scipy.spatial import ConvexHull, QhullError
 
         # in principal axes scaled to unit width, so that thin sets do not upset qhull
@@ -802,6 +804,7 @@ def _enumerate_vertices(P: Polytope) -> np.ndarray:
             pass
     V = _dedupe_points(V, tol)
     if Vq is not None and Vq.shape[0]:  # pool both, keep the hull
+        # (heavy: scipy's submodules load on first use)
         from scipy.spatial import ConvexHull, QhullError
 
         try:
@@ -857,7 +860,7 @@ def _rounded_qhull_vertices(P: Polytope, V0: np.ndarray, tol: float):
 
 
 def _cdd_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    import cdd
+    import cdd  # (heavy: pycddlib, only for an exact vertex enumeration)
 
     mat = cdd.matrix_from_array(np.hstack([b[:, None], -A]), rep_type=cdd.RepType.INEQUALITY)
     gen = cdd.copy_generators(cdd.polyhedron_from_matrix(mat))
@@ -870,6 +873,7 @@ def _cdd_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _qhull_vertices(A: np.ndarray, b: np.ndarray, centre: np.ndarray, tol: float) -> np.ndarray:
     """Vertices of the bounded ``{A x <= b}`` by qhull's halfspace intersection from the interior
     point ``centre``; duplicates (degenerate vertices) merged. ``(0, n)`` if qhull fails."""
+    # (heavy: scipy's submodules load on first use)
     from scipy.spatial import HalfspaceIntersection, QhullError
 
     # centred and scaled so that the Chebyshev ball is the unit ball: qhull sees O(1) numbers

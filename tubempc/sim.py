@@ -26,6 +26,7 @@ import numpy as np
 from .controllers import make_controller
 from .controllers.base import Command, Controller, Observation
 from .feasibility import StartOutsideWarning
+from .robot.design import design_for
 from .robot.error import tracking_error
 from .robot.metrics import RunArrays, compute_metrics
 from .robot.model import clip_tracks, plant_step
@@ -269,8 +270,6 @@ def simulate(
     The tube MPCs need a design artefact: computed (or loaded from the cache) when not given.
     """
     if controller != "lf" and artefact is None:
-        from .robot.design import design_for
-
         artefact, _ = design_for(scenario)
     ctrl = make_controller(controller, scenario, artefact, N, **controller_kw)
     return run_loop(Plant(scenario), ctrl, progress=progress)

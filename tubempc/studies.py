@@ -37,7 +37,10 @@ import numpy as np
 from .analysis import figures
 from .controllers import make_controller
 from .controllers.base import Observation
+from .controllers.robot import OfflineTubeController, offline_bounding_set
 from .feasibility import StartOutsideWarning
+from .robot.design import design_for
+from .robot.error import tracking_error
 from .robot.inputs import input_set_normals
 from .robot.trajectories import Reference
 from .scenario import Scenario, build_reference, build_slip, load_scenario
@@ -74,7 +77,7 @@ def _tick(progress: Progress | None, done: int, total: int, label: str) -> None:
 
 def tqdm_progress():
     """A ``progress(done, total, label)`` callable drawing one tqdm bar per label (tqdm needed)."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # (optional display: the progress bar)
 
     bars: dict = {}
 
@@ -101,7 +104,6 @@ def paper_scenario(name: str | Scenario) -> Scenario:
 def _artefact(scenario: Scenario, artefact=None, cache_dir=None):
     if artefact is not None:
         return artefact
-    from .robot.design import design_for
 
     return design_for(scenario, cache_dir)[0]
 
@@ -402,8 +404,6 @@ def offline_bound_sweep(
     (``largest_feasible_N[f]``: the largest N such that every horizon up to N is feasible; 0 if
     none).
     """
-    from .controllers.robot import OfflineTubeController, offline_bounding_set
-
     fractions = [float(f) for f in fractions]
     horizons = [int(N) for N in horizons]
     art = _artefact(scenario, artefact)
@@ -554,7 +554,6 @@ def stress_case(
     s = dataclasses.replace(scenario, initial_pose=(float(x), float(y), math.radians(th)))
     art = _artefact(s, artefact)
     ref = weave_reference(s.robot.Ts, s.robot.b, steps)
-    from .robot.error import tracking_error
 
     e0 = tracking_error(np.asarray(s.initial_pose), ref.pose[0])
     jobs = [("lf", None)] + [(c, int(N)) for N in horizons for c in ("online", "offline")]

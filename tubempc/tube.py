@@ -26,6 +26,7 @@ import numpy as np
 
 from ._checks import check_array
 from .errors import DimensionError
+from .sets import Polytope
 
 __all__ = [
     "adaptive_gain",
@@ -483,8 +484,6 @@ def offline_error_bound(
     stays in ``S`` over the horizon). The gain ``K`` is fixed, ``A_c`` the centre of the
     vertices. Returns ``(half_widths, True)``, or ``(limit, False)`` when the iteration leaves
     the box ``limit`` (no self-consistent bound inside it: the offline tube does not exist)."""
-    from .sets import Polytope
-
     Av = np.asarray(A_vertices, float)
     A_c = Av.mean(axis=0)
     n = A_c.shape[0]

@@ -463,7 +463,7 @@ class OnlineTubeMPC:
 
     def _in_hull(self, A: np.ndarray) -> bool:
         """``A`` within ``hull_tol`` of the convex hull of the design's vertices (one NNLS)."""
-        from scipy.optimize import nnls
+        from scipy.optimize import nnls  # (heavy: scipy's submodules load on first use)
 
         M, tol = self._hull
         _, resid = nnls(M, np.append(A.ravel(), 1.0))
@@ -941,7 +941,7 @@ def _guarded(fn, *args):
 def _chebyshev(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of the largest ball in ``{u : H u <= h}``; a negative radius means the
     set is empty and the centre is the point of least normalised violation. One small LP."""
-    from scipy.optimize import linprog
+    from scipy.optimize import linprog  # (heavy: scipy's submodules load on first use)
 
     norms = np.linalg.norm(H, axis=1)
     m = H.shape[1]

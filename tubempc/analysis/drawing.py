@@ -23,6 +23,7 @@ __all__ = [
 
 def new_figure(figsize, dpi: int):
     """A matplotlib figure on the Agg canvas (no display, no pyplot state)."""
+    # (heavy: matplotlib, only when a figure is drawn)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -39,7 +40,7 @@ def png_bytes(fig, dpi: int) -> bytes:
 
 def save_png(fig, path, dpi: int) -> Path:
     """Write ``fig`` as a PNG with an adaptive 256-colour palette (a third of the RGBA size)."""
-    from PIL import Image
+    from PIL import Image  # (heavy: Pillow, only when an image is written)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -52,7 +53,7 @@ def save_png(fig, path, dpi: int) -> Path:
 
 def draw_box(ax, lo, hi, **kw) -> None:
     """The axis-aligned rectangle ``[lo, hi]`` (2-D)."""
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # (heavy: matplotlib, only when a figure is drawn)
 
     ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], **kw))
 
@@ -60,7 +61,7 @@ def draw_box(ax, lo, hi, **kw) -> None:
 def draw_polygon(ax, H, b, **kw):
     """The polygon ``{x : H x <= b}``; its vertices in angular order, or None (and nothing
     drawn) when it is empty or degenerate."""
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Polygon  # (heavy: matplotlib, only when a figure is drawn)
 
     try:
         V = Polytope(H, b).vertices()

@@ -101,7 +101,10 @@ def export_foxglove(
     The file is written beside ``out`` and renamed when finished, so ``out`` is never partial.
     ``ExportResult.channels`` counts the messages of every channel written.
     """
-    import foxglove
+    # (heavy: foxglove-sdk and the scene's converters, only for an export)
+    import foxglove  # (heavy: foxglove-sdk, only for an export)
+
+    # (heavy: foxglove-sdk, only for an export)
     from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
     from .scene import FoxgloveSink, SceneConverter

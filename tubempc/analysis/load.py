@@ -27,6 +27,7 @@ from .. import kinds
 from ..errors import RecordingError, TubeMPCError
 from ..loop.progress import EXTRA_STEPS_FACTOR
 from ..loop.spec import RunSpec
+from ..robot.error import tracking_error
 from ..scenario import Scenario, build_reference
 from ..systems.description import System
 from ..systems.run import SystemRun
@@ -593,8 +594,6 @@ class RunLog:
         )
 
     def _plant_arrays(self, r: RobotLog) -> RunArrays:
-        from ..robot.error import tracking_error
-
         ref = build_reference(self.scenario)
         states = r.run_states()
         steps = [k for k in sorted(states) if states[k].status != "done"]

@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import base64
 import html
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from .. import kinds
+from ..artefact import cached_design
 from ..errors import ScenarioError
 from ..loop.spec import RunSpec
 from ..robot.inputs import input_set_normals, input_set_offsets
@@ -34,6 +36,7 @@ from ..scenario import build_reference
 from ..wire.keys import robot_order
 from .drawing import draw_box, draw_polygon, new_figure, png_bytes, representative_step
 from .load import RunLog
+from .system_figures import plot_system_run
 
 __all__ = ["FIGURES", "figures", "render_figures", "render_html", "write_report", "text_report"]
 
@@ -395,7 +398,7 @@ def fig_tube(run: RunLog):
 
 def _zoom_box(ax, corner: np.ndarray, margin: np.ndarray) -> None:
     """Limit ``ax`` to the neighbourhood of ``corner`` (2,) that shows ``margin`` (2,)."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # (heavy: matplotlib, only when a figure is drawn)
 
     m = np.maximum(np.abs(margin), 1e-12)
     ax.xaxis.set_major_locator(MaxNLocator(4))
@@ -532,7 +535,7 @@ def fig_solver(run: RunLog):
             axes[1].plot(log.k[fb], log.step_time_s[fb] * 1e3, "v", color="#d62728", ms=5,
                          label=pen.mark(r, "fallback", total, labelled))  # fmt: skip
     axes[0].set_ylabel("QP iterations")
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # (heavy: matplotlib, only when a figure is drawn)
 
     axes[0].yaxis.set_major_locator(MaxNLocator(integer=True))
     lo_hi = axes[0].get_ylim()
@@ -676,11 +679,6 @@ def system_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]
     """The figures of a system's recording (of its first agent, from the plant's record):
     the same as ``simulate --system --out``; ``design`` for the sets figure (default: the
     system's design, from the cache or computed)."""
-    import tempfile
-
-    from ..artefact import cached_design
-    from .system_figures import plot_system_run
-
     agents = sorted(run.robots, key=robot_order)
     if not agents:
         return [("states", "States", "", _png(_no_data(_new_figure((9.5, 2.0)), "no agent")))]

@@ -59,6 +59,7 @@ import numpy as np
 from foxglove import channels as fch
 from foxglove import messages as fm
 
+from .. import kinds
 from ..errors import MessageError, ScenarioError
 from ..robot.error import error_box, error_to_world
 from ..scenario import Scenario, build_reference, scenario_from_dict
@@ -400,7 +401,6 @@ class SceneConverter:
         if self.plots is None and self.scenario is None:
             # the run's kind, for its own plots (imported here: the kinds import the design's
             # solvers, which a converter of the robot's scene alone does not need)
-            from .. import kinds
 
             try:
                 spec = spec if spec is not None else kinds.from_description(description)

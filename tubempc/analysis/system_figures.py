@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..feasibility import nominal_constraints
+from ..systems.run import system_controller
 from .drawing import new_figure, save_png
 
 __all__ = [
@@ -44,7 +46,7 @@ def bounds_along_axes(P) -> tuple[np.ndarray, np.ndarray]:
 def projection_points(A, b, plane=(0, 1), n_directions: int = 72) -> np.ndarray:
     """Boundary points of the projection of ``{x : A x <= b}`` onto ``plane``: one LP per
     direction (the point of the set that maximises it), in angular order."""
-    from scipy.optimize import linprog
+    from scipy.optimize import linprog  # (heavy: scipy's submodules load on first use)
 
     n = A.shape[1]
     pts = []
@@ -283,10 +285,8 @@ def state_planes(n: int) -> list[tuple[int, int]]:
 
 
 def _plot_sets(run, design, path) -> Path:
+    # (heavy: matplotlib, only when a figure is drawn)
     from matplotlib.patches import Polygon as MplPolygon
-
-    from ..feasibility import nominal_constraints
-    from ..systems.run import system_controller
 
     S = run.system
     ctrl = system_controller(S, design, run.horizon)

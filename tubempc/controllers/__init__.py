@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from .base import Command, Controller, Observation, ReferenceWindow
+from .lf import LinearFeedbackController
+from .robot import OfflineTubeController, OnlineTubeController
 
 __all__ = ["Command", "Controller", "Observation", "ReferenceWindow", "make_controller", "NAMES"]
 
@@ -15,14 +17,11 @@ def make_controller(name: str, scenario, artefact=None, N: int | None = None, **
     The tube MPCs need the design ``artefact`` (:func:`tubempc.sim.design_for`).
     """
     if name == "lf":
-        from .lf import LinearFeedbackController
-
         return LinearFeedbackController(scenario.robot, beta=scenario.lf.beta, xi=scenario.lf.xi)
     if name not in ("online", "offline"):
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(NAMES)}")
     if artefact is None:
         raise ValueError(f"the {name} tube MPC needs a design artefact")
-    from .robot import OfflineTubeController, OnlineTubeController
 
     cls = OnlineTubeController if name == "online" else OfflineTubeController
     return cls(scenario, artefact, N, **kw)

@@ -183,7 +183,7 @@ def design_input_set(
     measured slip at every step, so the constraint holds whatever the design range; only the
     terminal set's own input admissibility assumes slips within the range.
     """
-    from tubempc.sets import Polytope
+    from tubempc.sets import Polytope  # (the sets module is optional for the array API)
 
     A, offsets = design_input_set_arrays(gamma_lo, gamma_hi, slip_range, b, vmax, theta_max)
     return Polytope(A, offsets)

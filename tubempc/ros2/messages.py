@@ -58,6 +58,7 @@ package index (``ros-std-msgs`` 5.3.6, ``ros-geometry-msgs`` and ``ros-nav-msgs`
 @lru_cache(maxsize=1)
 def typestore():
     """``rosbags``' Jazzy type store (built once)."""
+    # (heavy: rosbags' type store, only for ROS 2 messages)
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_JAZZY)

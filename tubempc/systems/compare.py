@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..analysis.system_figures import plot_comparison
 from ..artefact import DesignArtefact, cached_design
 from ..controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ..errors import DesignError
@@ -108,8 +109,6 @@ def compare_system(
         (out / "metrics.json").write_text(json.dumps(result, indent=2))
         (out / "metrics.md").write_text(format_comparison(result) + "\n")
         if first_runs:
-            from ..analysis.system_figures import plot_comparison
-
             try:
                 result["figures"] = [str(plot_comparison(first_runs, out / "compare.png"))]
             except Exception as e:  # noqa: BLE001 - a figure must not lose the numbers

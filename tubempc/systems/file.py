@@ -146,6 +146,7 @@ def _set(value, field: str, dim: int, *, contains_origin: bool) -> Polytope:
 
 def formula_schedule(formulas, field: str, Ts: float, length: int) -> Schedule:
     """Values of formulas of ``k`` (and ``t = k Ts``) at ``k = 0..length-1``."""
+    # (only for a system file's expressions)
     from simpleeval import EvalWithCompoundTypes, InvalidExpression
 
     if not isinstance(formulas, list) or not formulas:

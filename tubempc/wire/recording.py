@@ -45,6 +45,7 @@ from . import messages as m
 from . import signing
 
 try:  # the registry's names, when this mcap version has them
+    # (optional: names of newer mcap versions)
     from mcap.well_known import MessageEncoding, SchemaEncoding
 
     MSGPACK_ENCODING = MessageEncoding.MessagePack
@@ -54,7 +55,7 @@ except (ImportError, AttributeError):  # pragma: no cover - older mcap
     JSONSCHEMA_ENCODING = "jsonschema"
 
 try:
-    from zstandard import ZstdError
+    from zstandard import ZstdError  # (optional: mcap's compression)
 except ImportError:  # pragma: no cover - mcap depends on zstandard
 
     class ZstdError(Exception):  # type: ignore[no-redef]

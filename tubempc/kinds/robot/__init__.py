@@ -10,6 +10,8 @@ import math
 import numpy as np
 
 from ... import kinds
+from ...analysis.layout import foxglove_layout
+from ...analysis.report import robot_figures
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
 from ...controllers.robot import RobotInputs
@@ -135,8 +137,6 @@ class RobotSpec(RunSpec):
         }
 
     def foxglove_layout(self, agents: list[str]) -> dict:
-        from ...analysis.layout import foxglove_layout
-
         return foxglove_layout(agents[0] if agents else "r0")
 
     def make_plant(self, index: int = 0) -> Plant:
@@ -212,7 +212,6 @@ class RobotSpec(RunSpec):
 
     def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
         # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked
-        from ...analysis.report import robot_figures
 
         return robot_figures(run)
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from ... import kinds
+from ...analysis.report import system_figures
+from ...analysis.system_plots import SystemPlots, system_layout
 from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ...errors import MessageError
 from ...loop.spec import RunSpec
@@ -111,13 +113,9 @@ class SystemSpec(RunSpec):
         )
 
     def foxglove_plots(self):
-        from ...analysis.system_plots import SystemPlots
-
         return SystemPlots(self.system)
 
     def foxglove_layout(self, agents: list[str]) -> dict:
-        from ...analysis.system_plots import system_layout
-
         return system_layout(self.system, agents)
 
     def ros2_records(self, run) -> list:
@@ -177,7 +175,6 @@ class SystemSpec(RunSpec):
 
     def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
         # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked
-        from ...analysis.report import system_figures
 
         return system_figures(run, design)
 
