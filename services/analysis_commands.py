@@ -4,6 +4,10 @@ only: the work is in :mod:`tubempc.analysis` and :mod:`services.replay`).
 A missing, empty or non-MCAP file is an error (exit 1, one line on stderr); a truncated or
 damaged recording is read up to its last complete chunk, with a warning on stderr saying what was
 read and what was lost, and exit 0.
+
+Each sub-command imports the modules it runs inside its own function, on purpose: the
+command line starts in ~0.1 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
+importing every service with cvxpy and matplotlib first takes ~1.3 s.
 """
 
 from __future__ import annotations

@@ -5,6 +5,10 @@ In-process jobs (``simulate``, ``compare``, ``results``, ``bench``, ``analyze``,
 ``recorder``, ``replay``, ``foxglove``) and the ``demo`` launcher use Zenoh through
 :mod:`services.bus`.
 Every sub-command has ``--help``; the ones that produce numbers have ``--json``.
+
+Each sub-command imports the modules it runs inside its own function, on purpose: the
+command line starts in ~0.1 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
+importing every service with cvxpy and matplotlib first takes ~1.3 s.
 """
 
 from __future__ import annotations
