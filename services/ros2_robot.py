@@ -22,6 +22,7 @@ from tubempc.ros2 import graph as g
 from tubempc.ros2.plant import Mapping, read_mapping
 
 from . import bus
+from .common import Heartbeat, declare_ready
 from .plant import robot_names
 
 __all__ = ["SERVICE", "main"]
@@ -69,7 +70,11 @@ def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
             handles.append(bus.watch_tokens(session, f"{g.LIVELINESS_PREFIX}/{mapping.domain}/**",
                                             on_token))  # fmt: skip
             _log.info("%d simulated robot(s) on ROS_DOMAIN_ID %d", len(sims), mapping.domain)
+            # ready, and beating from this loop: a supervisor restarts it when it hangs
+            heart = Heartbeat(session, SERVICE)
+            handles.append(declare_ready(session, SERVICE))
             while not stop.is_set() and not all(s.done for s in sims.values()):
+                heart.beat()
                 try:
                     what, r, payload, attachment = inbox.get(timeout=0.1)
                 except queue.Empty:

@@ -141,6 +141,11 @@ _ROLE_RULES: dict[str, list[dict]] = {
               ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
               [ROS2_GRAPH]),  # fmt: skip
         _rule("ros2_see_graph", "egress", ["liveliness_token"], [ROS2_GRAPH]),
+        # the simulated robots' service (tubempc ros2-robot) beats and says it is ready, so a
+        # supervisor sees it hang as it sees any service
+        _rule("ros2_publish", "ingress", ["put"],
+              [keys.events("ros2-robot"), keys.beat("ros2-robot")]),  # fmt: skip
+        _rule("ros2_alive", "ingress", ["liveliness_token"], [keys.alive("ros2-robot")]),
     ],
     "foxglove": [
         _rule("foxglove_subscribe", "ingress", ["declare_subscriber"], [keys.ALL]),

@@ -564,22 +564,28 @@ def test_compose_demo_as_local_processes(tmp_path):
 
 @pytest.mark.network
 @pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
-def test_the_healthcheck_sees_a_stuck_loop_by_its_heartbeat(tmp_path):
-    """``--beat-within``: a design service beating is healthy; its loop blocked (the fault
-    injection of ``services.common.Heartbeat``) while its session and token live on, it is
-    not, though the token alone still answers."""
+@pytest.mark.parametrize("service, alive", [("design", "designer"),
+                                            ("ros2-robot", "ros2-robot")])  # fmt: skip
+def test_the_healthcheck_sees_a_stuck_loop_by_its_heartbeat(tmp_path, service, alive):
+    """``--beat-within``: a service beating is healthy — the design service, and the ROS 2
+    robots' simulators (``ros2-robot``) —; its loop blocked (the fault injection of
+    ``services.common.Heartbeat``) while its session and token live on, it is not, though
+    the token alone still answers."""
     from services.common import BLOCK_SIGNAL
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = [subprocess.Popen(service_argv("router", "--listen", endpoint, "--log-level", "warn"),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]  # fmt: skip
+    mapping = tmp_path / "robot.toml"  # (a simulated robot publishes its slip too)
+    mapping.write_text('[robots.r0]\nodom = "/odom"\ncmd_vel = "/cmd_vel"\nslip = "/slip"\n')
+    own = (["--out", str(tmp_path / "design.json"), "--cache-dir", str(tmp_path / "cache")]
+           if service == "design" else ["--mapping", str(mapping)])  # fmt: skip
     procs.append(subprocess.Popen(
-        service_argv("design", "--connect", endpoint, "--scenario", "smoke", "--out",
-                     str(tmp_path / "design.json"), "--cache-dir", str(tmp_path / "cache")),
+        service_argv(service, "--connect", endpoint, "--scenario", "smoke", *own),
         stdout=subprocess.DEVNULL, stderr=open(tmp_path / "design.log", "w")))  # fmt: skip
 
     def check(*extra: str) -> subprocess.CompletedProcess:
-        argv = [sys.executable, str(DOCKER / "healthcheck.py"), "designer", "--connect",
+        argv = [sys.executable, str(DOCKER / "healthcheck.py"), alive, "--connect",
                 endpoint, "--timeout", "2", *extra]  # fmt: skip
         return subprocess.run(argv, capture_output=True, text=True, timeout=30)
 
