@@ -912,7 +912,10 @@ def test_a_peer_holding_the_run_s_own_credentials_moves_nothing(tmp_path):
                                      V_applied=np.zeros(2), status="ok", run=run)  # fmt: skip
                     fake_plant.put("tubempc/r0/state", m.encode(forged))
                     sent[what] += 1
-                time.sleep(3 * 0.35)
+                    # apart by more than the router's rate bound on a session's puts to a
+                    # key (4 per period): each reaches the controller, whose rules are tested
+                    time.sleep(0.15)
+                time.sleep(3 * 0.35 - 0.3)
     finally:
         demo.join(timeout=200)
     assert result.get("ok"), result.get("error")
@@ -923,7 +926,9 @@ def test_a_peer_holding_the_run_s_own_credentials_moves_nothing(tmp_path):
     assert met["max_abs_error"]["lateral_m"] < 0.05, met
     run = load(out / "run.mcap")
     plant = run.plant_stats()
-    assert plant["other_design_commands"] >= sent["other_design"] - 2, plant
+    # each real step's pre-emption reached the plant and was refused (its answers to the
+    # forged states too, but for those the router's rate bound on its session dropped first)
+    assert plant["other_design_commands"] >= plant["steps"] - 2, (plant, sent)
     assert plant["design_hash"] == result["metrics"].get("design_hash", plant["design_hash"])
     assert plant["safe_stops"] == 0 and plant["holds"] <= 1, plant
     events = [e for e in run.events if e.kind == "conflict"]
