@@ -283,7 +283,10 @@ def make_config(
 
     if config_file:  # its files named relative to it: where it is (a systemd credential)
         for key in FILE_KEYS:
-            value = json.loads(conf.get_json(key))
+            try:
+                value = json.loads(conf.get_json(key))
+            except Exception:  # noqa: BLE001 - a key this version of Zenoh does not know
+                continue
             if isinstance(value, str) and value and not Path(value).is_absolute():
                 put(key, str(Path(config_file).resolve().parent / value))
 

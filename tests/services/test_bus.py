@@ -145,3 +145,29 @@ def test_half_open_links_by_a_stranger_keep_no_session_out():
         finally:
             for s in links:
                 s.close()
+
+
+def test_a_configuration_file_names_its_files_relative_to_itself(tmp_path, monkeypatch):
+    """A router's dictionary and certificates named relative to its configuration file are
+    found beside it, whatever the working directory (a host's secrets copied anywhere, or
+    loaded as a systemd unit's credentials); absolute paths stay as they are."""
+    import json
+
+    d = tmp_path / "secrets"
+    d.mkdir()
+    (d / "router.json").write_text(json.dumps({
+        "mode": "router",
+        "transport": {"auth": {"usrpwd": {"dictionary_file": "credentials.txt"}},
+                      "link": {"tls": {"root_ca_certificate": "/abs/ca.pem",
+                                       "listen_private_key": "router.key"}}},
+    }))  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    conf = bus.make_config(config_file=str(d / "router.json"))
+
+    def get(key):
+        return json.loads(conf.get_json(key))
+
+    assert get("transport/auth/usrpwd/dictionary_file") == str(d / "credentials.txt")
+    assert get("transport/link/tls/listen_private_key") == str(d / "router.key")
+    assert get("transport/link/tls/root_ca_certificate") == "/abs/ca.pem"
+    assert get("transport/unicast/accept_pending") == bus.ACCEPT_PENDING  # a router's bound
