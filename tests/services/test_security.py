@@ -774,6 +774,32 @@ def test_a_controller_identity_bound_to_a_prefix_serves_only_that_prefix(tmp_pat
 
 
 # --------------------------------------------------------------- a peer with the run's own rights
+def _realtime_demo(tmp_path: Path, steps: int = 60):
+    """A secured realtime demo of the smoke scenario run for ``steps`` on a thread, returned
+    once its per-run credentials are written: ``(out, thread, result)`` (``result`` filled
+    when the thread ends)."""
+    import threading
+
+    import tubempc
+    from services.launcher import DemoOptions, run_demo
+
+    out = tmp_path / "demo"
+    scenario = tmp_path / f"smoke{steps}.toml"
+    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
+    scenario.write_text(smoke.read_text().replace("steps = 20", f"steps = {steps}"))
+    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, out=str(out),
+                      report=False, timeout_s=150)  # fmt: skip
+    result: dict = {}
+    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
+    demo.start()
+    deadline = time.monotonic() + 60
+    while not all((out / "secrets" / f"{r}.json").exists() for r in ("plant", "controller")):
+        assert time.monotonic() < deadline and demo.is_alive(), result
+        time.sleep(0.05)
+    time.sleep(0.2)
+    return out, demo, result
+
+
 @pytest.mark.slow  # a realtime run of 60 steps under a flood: the slow tier
 @pytest.mark.network
 def test_an_authorised_flood_is_dropped_by_the_router(tmp_path):
@@ -784,27 +810,10 @@ def test_an_authorised_flood_is_dropped_by_the_router(tmp_path):
     (`tubempc.access.rate_limits`): the real stream is answered at every step, no violation,
     and of the flood only those few per period reach the controller (refused by its step
     rule) or the recording."""
-    import threading
-
-    import tubempc
-    from services.launcher import DemoOptions, run_demo
     from tubempc.analysis.load import load
 
-    out = tmp_path / "demo"
-    scenario = tmp_path / "smoke60.toml"
-    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
-    scenario.write_text(smoke.read_text().replace("steps = 20", "steps = 60"))
-    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, out=str(out),
-                      report=False, timeout_s=150)  # fmt: skip
-    result: dict = {}
-    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
-    demo.start()
+    out, demo, result = _realtime_demo(tmp_path)
     secrets = out / "secrets"
-    deadline = time.monotonic() + 60
-    while not (secrets / "plant.json").exists():
-        assert time.monotonic() < deadline and demo.is_alive(), result
-        time.sleep(0.05)
-    time.sleep(0.2)
     sent = 0
     try:
         with zenoh.open(zenoh.Config.from_file(str(secrets / "plant.json"))) as flooder:
@@ -850,25 +859,10 @@ def test_a_peer_holding_the_run_s_own_credentials_moves_nothing(tmp_path):
     forged commands are refused and reported, and the controller counted the foreign run."""
     import threading
 
-    import tubempc
-    from services.launcher import DemoOptions, run_demo
     from tubempc.analysis.load import load
 
-    out = tmp_path / "demo"
-    scenario = tmp_path / "smoke60.toml"
-    smoke = Path(tubempc.__file__).parent / "scenarios" / "smoke.toml"
-    scenario.write_text(smoke.read_text().replace("steps = 20", "steps = 60"))
-    opt = DemoOptions(scenario=str(scenario), clock="realtime", speed=1.0, out=str(out),
-                      report=False, timeout_s=150)  # fmt: skip
-    result: dict = {}
-    demo = threading.Thread(target=lambda: result.update(run_demo(opt)), daemon=True)
-    demo.start()
+    out, demo, result = _realtime_demo(tmp_path)
     secrets = out / "secrets"
-    deadline = time.monotonic() + 60
-    while not (secrets / "controller.json").exists():
-        assert time.monotonic() < deadline and demo.is_alive(), result
-        time.sleep(0.05)
-    time.sleep(0.2)
     plant_conf = zenoh.Config.from_file(str(secrets / "plant.json"))
     ctrl_conf = zenoh.Config.from_file(str(secrets / "controller.json"))
     sent = {"forged_restart": 0, "other_run": 0, "other_design": 0}
