@@ -29,7 +29,7 @@ from .launcher import _write_private
 
 __all__ = ["Host", "write_hosts", "router_user", "read_topology"]
 
-_FIELDS = {"roles", "listen", "link_listen", "connect", "fleet"}
+_FIELDS = {"roles", "listen", "link_listen", "connect", "fleet", "rate_limit"}
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,9 @@ class Host:
     ``listen``: the endpoint its clients connect to (``tcp/…``); ``link_listen``: the TLS
     endpoint other routers connect to (``tls/…``), if any; ``connect``: the TLS endpoints of
     the routers it connects to, by host name; ``fleet``: controller identities bound to their
-    robots (as ``run_secrets``'s ``controllers``)."""
+    robots (as ``run_secrets``'s ``controllers``); ``rate_limit``: ``(agents, period_s)``, the
+    agents whose state, command and diagnostics keys the router bounds per session to a few
+    puts per period (:func:`tubempc.access.rate_limits`; a realtime run's), or ``None``."""
 
     name: str
     roles: tuple[str, ...]
@@ -46,6 +48,7 @@ class Host:
     link_listen: str | None = None
     connect: dict[str, str] = field(default_factory=dict)
     fleet: dict[str, list[str]] | None = None
+    rate_limit: tuple[tuple[str, ...], float] | None = None
 
 
 _WAIT = {"timeout_ms": -1, "exit_on_failure": False,
@@ -191,6 +194,7 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
                          "tls": _tls(certs, h.name, secrets_dir)},
             },
             "access_control": access.access_control(roles, h.fleet, rules),
+            **({"downsampling": access.rate_limits(*h.rate_limit)} if h.rate_limit else {}),
         }
         files[h.name] = {"router": secrets_dir / "router.json"}
         _write_private(files[h.name]["router"], json.dumps(router, indent=2))
@@ -214,8 +218,9 @@ def write_hosts(out: Path, hosts: list[Host], certs: Path) -> dict[str, dict[str
 
 def read_topology(path: str | Path) -> list[Host]:
     """The hosts of a topology file (TOML, ``docs/deployment.md``): a table per host with
-    ``roles``, ``listen``, and optionally ``link_listen``, ``connect`` (host → endpoint) and
-    ``fleet`` (controller identity → robots). Every field is checked: an unknown one, a role
+    ``roles``, ``listen``, and optionally ``link_listen``, ``connect`` (host → endpoint),
+    ``fleet`` (controller identity → robots) and ``rate_limit`` (``{ agents = [...], period_s
+    = ... }``). Every field is checked: an unknown one, a role
     that is none, an endpoint Zenoh would refuse or a link to no host is a
     :class:`~tubempc.errors.ScenarioError` naming it."""
     try:
@@ -260,8 +265,23 @@ def read_topology(path: str | Path) -> list[Host]:
             isinstance(v, list) and all(isinstance(r, str) for r in v) for v in fleet.values()
         )):  # fmt: skip
             raise ScenarioError("a table controller = [robot ids]", field=f"{where}.fleet")
+        rate = table.get("rate_limit")
+        if rate is not None:
+            agents, period = (rate.get("agents"), rate.get("period_s")) if isinstance(
+                rate, dict) else (None, None)  # fmt: skip
+            if not (isinstance(agents, list) and agents and all(isinstance(a, str) for a in agents)
+                    and isinstance(period, (int, float)) and period > 0
+                    and set(rate) == {"agents", "period_s"}):  # fmt: skip
+                raise ScenarioError("{ agents = [robot ids], period_s = seconds of a step "
+                                    "(realtime) }", field=f"{where}.rate_limit")  # fmt: skip
+            for a in agents:
+                try:
+                    keys.state(a)  # a name of the bus
+                except ValueError as e:
+                    raise ScenarioError(str(e), field=f"{where}.rate_limit.agents") from e
+            rate = (tuple(agents), float(period))
         hosts.append(Host(name, tuple(roles), endpoints["listen"], endpoints.get("link_listen"),
-                          dict(connect), fleet))  # fmt: skip
+                          dict(connect), fleet, rate))  # fmt: skip
     if not hosts:
         raise ScenarioError("no host", field="topology")
     try:

@@ -479,6 +479,10 @@ def test_the_shipped_topology_makes_three_hosts_linked_in_a_chain(tmp_path):
      'listen = "tcp/0.0.0.0:7447"\n', "topology", "must form a tree"),
     ("", "topology", "no host"),
     ("[a\n", "topology", "cannot read"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\nrate_limit = { agents = [] }\n',
+     "a.rate_limit", "period_s"),
+    ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\n'
+     'rate_limit = { agents = ["r/0"], period_s = 0.35 }\n', "a.rate_limit.agents", "must match"),
 ])  # fmt: skip
 def test_a_bad_topology_is_refused_by_field(tmp_path, text, field, match):
     from tubempc.errors import ScenarioError
@@ -488,3 +492,45 @@ def test_a_bad_topology_is_refused_by_field(tmp_path, text, field, match):
     with pytest.raises(ScenarioError, match=match) as info:
         read_topology(path)
     assert info.value.field == field
+
+
+@pytest.mark.network
+def test_a_host_s_rate_limit_bounds_each_session_at_its_router(tmp_path):
+    """``rate_limit = { agents, period_s }`` gives the host's router the realtime demo's rate
+    bound: a session with the plant's credentials putting 2000 states of r0 as fast as it can
+    gets a few per period through to a subscriber with the recorder's, and every state of
+    another key it may not bound passes (the router opens with the section, as Zenoh reads
+    it)."""
+    certs = _certs(tmp_path, "127.0.0.1")
+    port = free_port()
+    hosts = [Host("robot", ROBOT_ROLES, f"tcp/127.0.0.1:{port}",
+                  rate_limit=(("r0",), 0.35))]  # fmt: skip
+    files = write_hosts(tmp_path / "out", hosts, certs)
+    router_doc = json.loads(files["robot"]["router"].read_text())
+    assert [r["key_expr"] for r in router_doc["downsampling"][0]["rules"]] == [
+        "tubempc/r0/state", "tubempc/r0/cmd", "tubempc/r0/diag"]
+    router = subprocess.Popen(service_argv("router", "--config", str(files["robot"]["router"])),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    got: dict[str, int] = {}
+    try:
+        with bus.open_session(_session_conf(files, "robot", "recorder")) as rec, \
+                bus.open_session(_session_conf(files, "robot", "plant")) as plant:  # fmt: skip
+            def count(r) -> None:
+                got[r.key] = got.get(r.key, 0) + 1
+
+            sub = bus.subscribe(rec, "tubempc/*/state", count)
+            time.sleep(0.5)
+            t0 = time.monotonic()
+            for key in ("tubempc/r0/state", "tubempc/r1/state"):
+                pub = bus.open_publisher(plant, key)
+                for _ in range(2000):
+                    bus.put_bytes(pub, b"x")
+                bus.close(pub)
+            elapsed = time.monotonic() - t0
+            time.sleep(0.5)
+            bus.close(sub)
+    finally:
+        stop(router)
+    allowed = (elapsed / 0.35 + 1) * access.RATE_PER_PERIOD
+    assert 1 <= got.get("tubempc/r0/state", 0) <= allowed + 2, (got, elapsed)
+    assert got.get("tubempc/r1/state", 0) == 2000, got  # (no bound on it: all through)
