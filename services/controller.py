@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tubempc import kinds
-from tubempc.artefact import DesignArtefact, from_bytes, load
+from tubempc.artefact import DesignArtefact, from_bytes, load, save
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
@@ -106,8 +106,6 @@ def fetch_artefact(
                 mismatch = art.problem_hash
                 continue
             if cache is not None:
-                from tubempc.artefact import save
-
                 try:
                     save(art, cache)
                 except OSError:

@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tubempc import access, kinds
+from tubempc.analysis import report
+from tubempc.analysis.load import load
+from tubempc.artefact import load as load_artefact
 from tubempc.errors import ScenarioError
 from tubempc.wire import keys
 from tubempc.wire import messages as m
@@ -39,6 +42,7 @@ from tubempc.wire.signing import make_key, read_key
 from . import bus
 from .common import EXIT_NO_RESTART, EventLog, ServiceProcess, read_credentials, run_spec
 from .plant import robot_names
+from .recorder import stats_path_for
 
 __all__ = [
     "DemoOptions",
@@ -983,10 +987,6 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
     ``report``), and whether the run is ``ok``."""
     parts = recording_parts(recording)
     if parts:
-        from tubempc.analysis.load import load
-
-        from .recorder import stats_path_for
-
         run = load(parts, key)  # every part, in order: a restarted recorder continued in the next
         reports = run.report.parts
         result["recordings"] = [
@@ -1053,13 +1053,9 @@ def _last_json_line(path: Path) -> dict | None:
 
 
 def _figures(run, out: Path, artefact: Path | None = None) -> list[str]:
-    from tubempc.analysis import report
-
     try:
         design = None
         if artefact is not None and Path(artefact).exists():
-            from tubempc.artefact import load as load_artefact
-
             design = load_artefact(artefact)  # the run's own design (a system's sets figure)
         return [str(p) for p in report.figures(run, out, design)]
     except Exception as e:  # noqa: BLE001 - a figure must not lose the run's results
@@ -1068,8 +1064,6 @@ def _figures(run, out: Path, artefact: Path | None = None) -> list[str]:
 
 def _html_report(run, path: Path) -> str | None:
     """The self-contained HTML report of the run (``tubempc report``), or None if it failed."""
-    from tubempc.analysis import report
-
     try:
         return str(report.write_report(run, path))
     except Exception:  # noqa: BLE001 - a report must not lose the run's results

@@ -51,11 +51,17 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+from tubempc.analysis.load import load
+from tubempc.artefact import save, to_bytes
+from tubempc.bench import machine_info
 from tubempc.bench_burst import SyntheticFleet
+from tubempc.robot.design import design_for
+from tubempc.scenario import load_scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
@@ -562,8 +568,6 @@ def _toml_value(v) -> str:
 def _bench_scenario(opt: NetBenchOptions, work: Path):
     """The scenario with a long reference, written to TOML for the controller processes
     (the design problem, hence the artefact, does not depend on the reference's length)."""
-    from tubempc.scenario import load_scenario
-
     base = load_scenario(opt.scenario)
     scenario = dataclasses.replace(
         base, trajectory=dataclasses.replace(base.trajectory, distance_m=BENCH_DISTANCE_M)
@@ -580,10 +584,6 @@ def _bench_scenario(opt: NetBenchOptions, work: Path):
 
 def _machine() -> dict:
     """The core benchmark's machine facts plus the network stack's versions."""
-    from importlib import metadata
-
-    from tubempc.bench import machine_info
-
     info = machine_info()
     for dist in ("eclipse-zenoh", "msgpack"):
         try:
@@ -597,7 +597,6 @@ def _recorder_view(path: Path) -> dict | None:
     """State stamp → command log time at the recorder (``RobotLog.loop_latency_ms``), r0."""
     if not path.exists():
         return None
-    from tubempc.analysis.load import load
 
     try:
         run = load(path)
@@ -703,8 +702,6 @@ def run_network_bench(
         work = Path(tmp)
         (work / "logs").mkdir()
         scenario, scenario_path = _bench_scenario(opt, work)
-        from tubempc.artefact import save, to_bytes
-        from tubempc.robot.design import design_for
 
         run = _Run(opt, work, work / "logs", SyntheticFleet(scenario), t_start,
                    t_start + opt.time_budget_s + 120.0,  # hard bound of every loop

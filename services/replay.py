@@ -26,11 +26,14 @@ from pathlib import Path
 
 from tubempc import kinds
 from tubempc.analysis.load import RunLog, check_recording, load, topic_matches
+from tubempc.artefact import load as load_artefact
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError, MessageError, RecordingError
 from tubempc.loop import ControllerSession, ControllerStats
 from tubempc.wire import keys
 from tubempc.wire.recording import INVALID_TOPIC, read_messages
+
+from . import bus
 
 __all__ = ["ReplayStats", "check", "main", "select_messages"]
 
@@ -87,8 +90,6 @@ def main(
     publication with nobody listening is lost), then publishes with the recorded timing
     (``speed`` times faster) or, with ``fast``, without waiting.
     """
-    from . import bus
-
     if not fast and not speed > 0:
         raise ValueError(f"speed must be positive, got {speed!r}")
     msgs, skipped, report = select_messages(path, topics)
@@ -138,8 +139,6 @@ def main(
 def _given_artefact(artefact_path):
     """The artefact at ``artefact_path`` (given with ``--artefact``): :class:`ArtefactError`
     if it is not a readable artefact file (missing, a directory, unreadable or invalid)."""
-    from tubempc.artefact import load as load_artefact
-
     p = Path(artefact_path)
     if not p.exists():
         raise ArtefactError(f"--artefact {p}: no such file")
@@ -158,8 +157,6 @@ def _artefact_for(run: RunLog, artefact_path=None):
     artefact file); else the ``design.json`` beside the recording if its hash is the
     commands', else :func:`tubempc.robot.design.design_for`.
     """
-    from tubempc.artefact import load as load_artefact
-
     if artefact_path:
         return _given_artefact(artefact_path), str(artefact_path)
     want = run.design_hash
