@@ -452,6 +452,16 @@ class RunLog:
     foreign_agents: dict = field(default_factory=dict)
     """Ids that messages named but the run's announcement does not (id → messages): no agent
     of the run, reported in :meth:`summary`'s ``integrity``, never analysed."""
+    _reference_of: tuple = field(default=(None, None), repr=False, compare=False)
+
+    def reference(self):
+        """The scenario's reference, built once per scenario (every robot's arrays, their
+        distances and their agreement read it)."""
+        scenario, ref = self._reference_of
+        if scenario is not self.scenario:
+            scenario, ref = self.scenario, build_reference(self.scenario)
+            self._reference_of = (scenario, ref)
+        return ref
 
     @property
     def described(self) -> bool:
@@ -569,7 +579,7 @@ class RunLog:
     def distance_m(self, robot: str) -> np.ndarray:
         if self.scenario is None:
             return np.zeros(len(self.robots[robot].k))
-        ref = build_reference(self.scenario)
+        ref = self.reference()
         k = np.minimum(self.robots[robot].k, len(ref) - 1)
         return ref.distance_m[k]
 
@@ -594,7 +604,7 @@ class RunLog:
         )
 
     def _plant_arrays(self, r: RobotLog) -> RunArrays:
-        ref = build_reference(self.scenario)
+        ref = self.reference()
         states = r.run_states()
         steps = [k for k in sorted(states) if states[k].status != "done"]
         applied = r.applied() or {}

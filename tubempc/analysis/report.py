@@ -32,7 +32,6 @@ from ..artefact import cached_design
 from ..errors import ScenarioError
 from ..loop.spec import RunSpec
 from ..robot.inputs import input_set_normals, input_set_offsets
-from ..scenario import build_reference
 from ..wire.keys import robot_order
 from .drawing import draw_box, draw_polygon, new_figure, png_bytes, representative_step
 from .load import RunLog
@@ -138,7 +137,7 @@ def _reference(run: RunLog):
     if run.scenario is None:
         return None
     try:
-        return build_reference(run.scenario)
+        return run.reference()
     except ScenarioError:  # a CSV reference whose file is not on this machine
         return None
 
