@@ -56,6 +56,18 @@ _WAIT = {"timeout_ms": -1, "exit_on_failure": False,
 """Wait for the peer forever and retry 100 ms → 1 s (as ``deploy/zenoh/client.json5``)."""
 
 
+def fleet_selection(patterns: list[str]) -> list[str]:
+    """A controller identity's robots (ACL globs) as its selection: one prefix ``p0r*`` is
+    ``--fleet-prefix p0r``, exact ids are ``--robots a,b``; anything else a controller cannot
+    select is a :class:`~tubempc.errors.ScenarioError`."""
+    if len(patterns) == 1 and patterns[0].endswith("*") and "*" not in patterns[0][:-1]:
+        return ["--fleet-prefix", patterns[0][:-1]]
+    if patterns and all("*" not in p for p in patterns):
+        return ["--robots", ",".join(patterns)]
+    raise ScenarioError(f"a fleet is one prefix (p0r*) or exact robot ids, not {patterns}",
+                        field="fleet")  # fmt: skip
+
+
 def router_user(host: str) -> str:
     """The identity of a host's router on a link: its user name and certificate CN."""
     return f"{host}-router"
@@ -265,6 +277,13 @@ def read_topology(path: str | Path) -> list[Host]:
             isinstance(v, list) and all(isinstance(r, str) for r in v) for v in fleet.values()
         )):  # fmt: skip
             raise ScenarioError("a table controller = [robot ids]", field=f"{where}.fleet")
+        for ident, robots in (fleet or {}).items():
+            if not robots:
+                continue  # (an identity bound to no robot commands none)
+            try:
+                fleet_selection(robots)
+            except ScenarioError as e:
+                raise ScenarioError(str(e), field=f"{where}.fleet.{ident}") from e
         rate = table.get("rate_limit")
         if rate is not None:
             agents, period = (rate.get("agents"), rate.get("period_s")) if isinstance(

@@ -27,7 +27,7 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
-from .hosts import TLS_FILES
+from .hosts import TLS_FILES, fleet_selection
 
 __all__ = ["Service", "services_of", "units", "compose", "environment", "write_supervision"]
 
@@ -69,16 +69,6 @@ def _place(word: str, secrets: str, state: str, cache: str) -> str:
     return word.replace("{secrets}", secrets).replace("{state}", state).replace("{cache}", cache)
 
 
-def _fleet(patterns: list[str]) -> list[str]:
-    """The controller's selection for the robots an identity is bound to (ACL globs): a
-    common prefix ``p0r*`` is ``--fleet-prefix p0r``, exact ids ``--robots a,b``."""
-    if len(patterns) == 1 and patterns[0].endswith("*") and "*" not in patterns[0][:-1]:
-        return ["--fleet-prefix", patterns[0][:-1]]
-    if all("*" not in p for p in patterns):
-        return ["--robots", ",".join(patterns)]
-    raise ValueError(f"a fleet is one prefix (p0r*) or exact robot ids, not {patterns}")
-
-
 def services_of(host) -> list[Service]:
     """The services of a :class:`~services.hosts.Host`, its router first."""
     out = [Service("router", "router", ("router", "--config", "{secrets}/router.json",
@@ -88,7 +78,7 @@ def services_of(host) -> list[Service]:
             continue
         if role == "controller":
             for ident, robots in (host.fleet or {"controller": None}).items():
-                select = _fleet(robots) if robots else []
+                select = fleet_selection(robots) if robots else []
                 out.append(Service(ident, ident, (
                     "controller", "--config", f"{{secrets}}/{ident}.json", "--name", ident,
                     "--scenario", "${TUBEMPC_SCENARIO}", *select,
@@ -164,10 +154,6 @@ def environment() -> str:
              "# --env-file tubempc.env). Each *_ARGS is split into the service's arguments."]
     lines += [f"{k}={v}" for k, v in ENVIRONMENT.items()]
     return "\n".join(lines) + "\n"
-
-
-def _port(endpoint: str) -> str:
-    return endpoint.rsplit(":", 1)[1]
 
 
 def compose(host, image: str = "${TUBEMPC_IMAGE:-tubempc:latest}") -> str:

@@ -479,6 +479,8 @@ def test_the_shipped_topology_makes_three_hosts_linked_in_a_chain(tmp_path):
      'listen = "tcp/0.0.0.0:7447"\n', "topology", "must form a tree"),
     ("", "topology", "no host"),
     ("[a\n", "topology", "cannot read"),
+    ('[a]\nroles = ["controller"]\nlisten = "tcp/0.0.0.0:7447"\n'
+     'fleet = { c0 = ["p0r*", "r1"] }\n', "a.fleet.c0", "one prefix"),
     ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\nrate_limit = { agents = [] }\n',
      "a.rate_limit", "period_s"),
     ('[a]\nroles = ["plant"]\nlisten = "tcp/0.0.0.0:7447"\n'
