@@ -697,10 +697,7 @@ def _demo(opt: DemoOptions) -> dict:
             session = sup.connect(stack)
             if opt.insecure and not opt.connect:
                 sup.log("insecure", INSECURE_WARNING)
-            extra.setdefault("recorder", []).extend(["--signing-key", str(plan.signing_key)])
-            services, ctrl_names, viewer = _service_commands(
-                opt, spec, plan.role, common, plan.endpoint, plan.recording, plan.artefact,
-                extra, set(plan.secured))  # fmt: skip
+            services, ctrl_names, viewer = _service_commands(opt, spec, plan, common, extra)
             sup.start(session, services)
             sup.supervise(session, faults)
             # the plant published "done"; give the recorder a moment to receive everything
@@ -794,18 +791,20 @@ def fresh_out_dir(out: Path) -> Path | None:
     return dest
 
 
-def _service_commands(opt: DemoOptions, spec, role, common: list[str], endpoint: str,
-                      recording: Path, artefact: Path, extra: dict,
-                      secured: set[str]) -> tuple[list, list[str], list[str]]:  # fmt: skip
+def _service_commands(opt: DemoOptions, spec, plan: _Plan, common: list[str],
+                      extra: dict) -> tuple[list, list[str], list[str]]:  # fmt: skip
     """The demo's services in start order, the plant last: ``(name, argv, restart, token)``
     each (``token``: its liveliness name, ``None`` for its own), the controllers' names and
-    the viewer's (``[]`` or ``["foxglove"]``). ``role(name)`` gives a role's ``--config`` or
-    ``--credentials``; ``secured``: the roles with credentials of this run (none: not
-    secured)."""
+    the viewer's (``[]`` or ``["foxglove"]``), where and with whose rights ``plan`` says (a
+    role's ``--config`` or ``--credentials``; ``secured``: the roles with credentials of this
+    run, none when it is not secured)."""
+    role, endpoint, artefact = plan.role, plan.endpoint, plan.artefact
+    secured = set(plan.secured)
     out: list = [
         ("recorder",
          service_argv("recorder", *role("recorder"), "--connect", endpoint, "--out",
-                      str(recording), *extra.get("recorder", [])),
+                      str(plan.recording), "--signing-key", str(plan.signing_key),
+                      *extra.get("recorder", [])),
          opt.restart, None),
         ("design",
          service_argv("design", *role("designer"), *common, "--out", str(artefact),
