@@ -56,21 +56,13 @@ def _client(endpoint: str) -> zenoh.Config:
 
 class _Robot:
     """The scenario's simulator behind ROS 2 topics, as a ROS 2 robot driver would be: it
-    publishes /slip then /odom (its measurement of the step), and steps once per /cmd_vel."""
+    publishes /slip then /odom (its measurement of the step), and steps once per /cmd_vel.
+    The ROS 2 participant is a library no one here wrote (a subclass per library); a
+    session of the test's own watches the graph and the twists' attachments."""
 
     def __init__(self, endpoint: str, scenario, cmd_type=Twist):
         self.scenario, self.plant = scenario, Plant(scenario)
-        # pyzeros ties its entities' lifetimes to an asyncio loop of the thread that makes them
-        # (an earlier asyncio.run in this process leaves none current): one of its own
-        self.loop = asyncio.new_event_loop()
-        asyncio.set_event_loop(self.loop)
-        self.session = zenoh.open(_client(endpoint))
-        self.node = PzNode("robot_driver", session=self.session, domain_id=0)
-        self.odom = PzPub(Odometry, "/odom", QosProfile(depth=10), session=self.node)
-        self.slip = PzPub(_Float64MultiArray, "/slip", QosProfile(depth=10), session=self.node)
         self.twists: queue.Queue = queue.Queue()
-        self.sub = RawSub(cmd_type, "/cmd_vel", self.twists.put, QosProfile(depth=10),
-                          session=self.node)  # fmt: skip
         self.attachments: list = []
         self.stop = threading.Event()
         # its first measurement goes out once a reader of each of its topics is on the graph
@@ -86,62 +78,174 @@ class _Robot:
                 if len(readers) == 2:
                     self.reader.set()
 
-        self.graph = self.session.liveliness().declare_subscriber("@ros2_lv/0/**", on_token,
-                                                                  history=True)  # fmt: skip
+        def on_twist(sample) -> None:
+            self.attachments.append(sample.attachment.to_bytes() if sample.attachment else None)
+
+        self.watch = zenoh.open(_client(endpoint))
+        self.tokens = self.watch.liveliness().declare_subscriber("@ros2_lv/0/**", on_token,
+                                                                 history=True)  # fmt: skip
+        self.twist_watch = self.watch.declare_subscriber("0/cmd_vel/**", on_twist)
+        self._open(endpoint, cmd_type)
         self.thread = threading.Thread(target=self._run, daemon=True)
 
-    def _measurement(self):
-        pose, slip = self.plant.measure()  # once per step: the noise stream is the simulation's
-        o = Odometry()
-        o.pose.pose.position.x, o.pose.pose.position.y = float(pose[0]), float(pose[1])
-        o.pose.pose.orientation.z = float(np.sin(pose[2] / 2))
-        o.pose.pose.orientation.w = float(np.cos(pose[2] / 2))
-        o.header.frame_id, o.child_frame_id = b"odom", b"base_link"
-        return o, rm.encode(rm.vector(slip), rm.FLOAT64_ARRAY)
+    # what each library does its own way
+    def _open(self, endpoint: str, cmd_type) -> None:
+        raise NotImplementedError
 
-    def _publish(self, odom, slip) -> None:
-        self.slip.publish(slip)
-        self.odom.publish(odom)
+    def _zenoh_publishers(self) -> list:
+        raise NotImplementedError
+
+    def _publish(self, pose, slip) -> None:
+        raise NotImplementedError
+
+    def _velocities(self, twist) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        raise NotImplementedError
+
+    def graph(self) -> dict | None:
+        """The graph as the library's own discovery sees it, where it has such a view."""
+        return None
 
     def _run(self) -> None:
-        odom, slip = self._measurement()
         b = self.scenario.robot.b
+        pose, slip = self.plant.measure()  # once per step: the noise stream is the simulation's
         while not self.reader.wait(0.1):
             if self.stop.is_set():
                 return
         # and once its own publishers know of those readers: a client's publisher drops what
         # it believes no one reads, and the graph's token may reach it before the
         # subscription does (the bridge then waited out its 60 s for a slip under load)
-        pubs = (self.odom.zenoh_pub, self.slip.zenoh_pub)
+        pubs = self._zenoh_publishers()
         deadline = time.monotonic() + 30
         while not all(p.matching_status.matching for p in pubs):
             if self.stop.is_set() or time.monotonic() > deadline:
                 return
             time.sleep(0.05)
-        self._publish(odom, slip)
+        self._publish(pose, slip)
         while not self.stop.is_set() and not self.plant.done:
             try:
-                sample = self.twists.get(timeout=0.2)
+                twist = self.twists.get(timeout=0.2)
             except queue.Empty:
                 continue
-            self.attachments.append(sample.attachment.to_bytes() if sample.attachment else None)
-            t = Twist.deserialize(sample.payload.to_bytes())
-            v, w = float(t.linear.x), float(t.angular.z)
+            v, w = self._velocities(twist)
             self.plant.apply(np.array([v + w * b / 2, v - w * b / 2]))
-            odom, slip = self._measurement()
-            self._publish(odom, slip)
+            pose, slip = self.plant.measure()
+            self._publish(pose, slip)
 
     def close(self) -> None:
         self.stop.set()
         if self.thread.is_alive():
             self.thread.join(10)
+        self._close()
+        self.watch.close()
+
+
+class _PyzerosRobot(_Robot):
+    """Played by ``pyzeros``: its node, tokens, attachments and CDR (``cydr``)."""
+
+    def _open(self, endpoint: str, cmd_type) -> None:
+        # pyzeros ties its entities' lifetimes to an asyncio loop of the thread that makes them
+        # (an earlier asyncio.run in this process leaves none current): one of its own
+        self.loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(self.loop)
+        self.session = zenoh.open(_client(endpoint))
+        self.node = PzNode("robot_driver", session=self.session, domain_id=0)
+        self.odom = PzPub(Odometry, "/odom", QosProfile(depth=10), session=self.node)
+        self.slip = PzPub(_Float64MultiArray, "/slip", QosProfile(depth=10), session=self.node)
+        self.cmd_type = cmd_type
+        self.sub = RawSub(cmd_type, "/cmd_vel", self.twists.put, QosProfile(depth=10),
+                          session=self.node)  # fmt: skip
+
+    def _zenoh_publishers(self) -> list:
+        return [self.odom.zenoh_pub, self.slip.zenoh_pub]
+
+    def _publish(self, pose, slip) -> None:
+        o = Odometry()
+        o.pose.pose.position.x, o.pose.pose.position.y = float(pose[0]), float(pose[1])
+        o.pose.pose.orientation.z = float(np.sin(pose[2] / 2))
+        o.pose.pose.orientation.w = float(np.cos(pose[2] / 2))
+        o.header.frame_id, o.child_frame_id = b"odom", b"base_link"
+        self.slip.publish(rm.encode(rm.vector(slip), rm.FLOAT64_ARRAY))
+        self.odom.publish(o)
+
+    def _velocities(self, sample) -> tuple[float, float]:
+        t = self.cmd_type.deserialize(sample.payload.to_bytes())
+        return float(t.linear.x), float(t.angular.z)
+
+    def _close(self) -> None:
         self.session.close()
         asyncio.set_event_loop(None)
         self.loop.close()
 
 
-@pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
-def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
+class _SdkRobot(_Robot):
+    """Played by ``zenoh-ros2-sdk``: its own keys, tokens, attachments and type hashes
+    (computed from the message definitions, the ``.msg`` files of ROS's own packages that
+    the ros2 tier installs; it would otherwise clone them from GitHub); its CDR is rosbags'."""
+
+    def _open(self, endpoint: str, cmd_type) -> None:
+        import zenoh_ros2_sdk as sdk
+        from _ros2 import ros2_share
+        from zenoh_ros2_sdk import message_registry
+
+        message_registry._registry = None  # (a module-level registry: this test's definitions)
+        sdk.get_registry(str(ros2_share()))
+        port = int(endpoint.rsplit(":", 1)[1])
+        opts = dict(node_name="robot_driver", router_ip="127.0.0.1", router_port=port,
+                    domain_id=0)  # fmt: skip
+        self.odom = sdk.ROS2Publisher("/odom", rm.ODOMETRY, **opts)
+        self.slip = sdk.ROS2Publisher("/slip", rm.FLOAT64_ARRAY, **opts)
+        self.sub = sdk.ROS2Subscriber("/cmd_vel", rm.TWIST, self.twists.put, **opts)
+        self.sdk = sdk
+
+    def _zenoh_publishers(self) -> list:
+        return [self.odom.pub, self.slip.pub]
+
+    def _publish(self, pose, slip) -> None:
+        T = self.sdk.ZenohSession.get_instance().store.types  # the sdk's own message classes
+        time_ = T["builtin_interfaces/msg/Time"](sec=0, nanosec=0)
+        vec = T["geometry_msgs/msg/Vector3"]
+        cov = np.zeros(36)
+        self.slip.publish(layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+                          data=np.asarray(slip, dtype=np.float64))  # fmt: skip
+        self.odom.publish(
+            header=T["std_msgs/msg/Header"](stamp=time_, frame_id="odom"),
+            child_frame_id="base_link",
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](
+                    x=0.0, y=0.0, z=float(np.sin(pose[2] / 2)), w=float(np.cos(pose[2] / 2)))),
+                covariance=cov),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
+                linear=vec(x=0.0, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)),
+                covariance=cov),
+        )  # fmt: skip
+
+    def _velocities(self, t) -> tuple[float, float]:
+        return float(t.linear.x), float(t.angular.z)
+
+    def graph(self) -> dict:
+        """The graph as the sdk's own discovery sees it (``ros2 topic info -v``)."""
+        port = self.odom.session_mgr.router_port
+        return {topic: self.sdk.get_topic_info(topic, domain_id=0, router_port=port,
+                                               verbose=True, timeout=1.0)
+                for topic in ("/odom", "/slip", "/cmd_vel")}  # fmt: skip
+
+    def _close(self) -> None:
+        for entity in (self.sub, self.odom, self.slip):
+            entity.close()
+        self.sdk.ZenohSession.get_instance().close()  # (a singleton: closing it forgets it)
+
+
+@pytest.mark.parametrize("library", [
+    # long end-to-end runs: the slow tier, which CI runs after the default
+    pytest.param(_PyzerosRobot, marks=pytest.mark.slow, id="pyzeros"),
+    # the sdk reads the message definitions of ROS's own packages: the ros2 tier
+    pytest.param(_SdkRobot, marks=pytest.mark.ros2, id="zenoh-ros2-sdk"),
+])  # fmt: skip
+def test_a_ros2_robot_is_driven_through_the_scenario(tmp_path, library):
     scenario = load_scenario("smoke")
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -160,7 +264,7 @@ def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
         while children[1].alive() and time.monotonic() < deadline:
             time.sleep(0.2)
         assert children[1].poll() == 0, children[1].tail()
-        robot = _Robot(endpoint, scenario)
+        robot = library(endpoint, scenario)
         robot.thread.start()
         children.append(ServiceProcess("recorder", service_argv(
             "recorder", *conn, "--out", str(tmp_path / "run.mcap")), tmp_path))
@@ -179,6 +283,7 @@ def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
                                      watcher.liveliness().get("@ros2_lv/0/**", timeout=1.0)
                                      if r.ok is not None) if "/tubempc_bridge" in t]
                 time.sleep(0.2)
+        seen = robot.graph()  # and as the robot's own library sees it, where it has a view
         deadline = time.monotonic() + 180
         while bridge.alive() and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -193,9 +298,15 @@ def test_a_pyzeros_robot_is_driven_through_the_scenario(tmp_path):
     assert kinds == ["MP", "MS", "MS", "NN"], names
     assert any(g.parse_entity_token(t) and g.parse_entity_token(t)["topic"] == "/cmd_vel"
                for t in names)  # fmt: skip
+    if seen is not None:
+        assert [e.node_name for e in seen["/cmd_vel"].publishers] == ["tubempc_bridge"], seen
+        for topic in ("/odom", "/slip"):
+            assert "tubempc_bridge" in [e.node_name for e in seen[topic].subscribers], seen
+            assert seen[topic].topic_types == [rm.ODOMETRY if topic == "/odom"
+                                               else rm.FLOAT64_ARRAY]  # fmt: skip
     # every twist carried rmw_zenoh's attachment, numbered from 1
     atts = [g.Attachment.decode(a) for a in robot.attachments]
-    assert [a.seq for a in atts] == list(range(1, len(atts) + 1))
+    assert [a.seq for a in atts] == list(range(1, robot.plant.k + 1))
     # the controller saw what the in-process run sees, and asked the same set-points
     sim = simulate(scenario, "online")
     r0 = load(tmp_path / "run.mcap").robots["r0"]
@@ -218,7 +329,7 @@ def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_pa
     router = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
     robot = None
     try:
-        robot = _Robot(endpoint, load_scenario("smoke"), cmd_type=TwistStamped)
+        robot = _PyzerosRobot(endpoint, load_scenario("smoke"), cmd_type=TwistStamped)
         bridge = ServiceProcess("bridge", service_argv(
             "ros2-bridge", "--scenario", "smoke", "--ros-connect", endpoint, "--connect",
             endpoint, "--wait-robot", "20"), tmp_path)

@@ -203,3 +203,32 @@ class _Twist:
         ns = type("V", (), {})
         self.linear, self.angular = ns(), ns()
         self.linear.x, self.angular.z = d["linear"]["x"], d["angular"]["z"]
+
+
+@pytest.mark.ros2
+def test_rclpy_decodes_every_message_of_the_bag(robot_recording, tmp_path):
+    """ROS 2's own ``rclpy.serialization`` (the ros2 tier) decodes every message the robot's
+    bag holds, values equal to what the export wrote, and each topic's type hash in the
+    bag's metadata is the one ROS's own package ships; ``tf2_msgs`` is not among the
+    package index's Jazzy wheels, so ``/tf`` is left to the readers above."""
+    import yaml
+    from _ros2 import plain, rclpy
+
+    path, _ = robot_recording
+    out = tmp_path / "bag"
+    export_ros2(path, out)
+    with Reader(out) as reader:
+        raw = [(c.topic, c.msgtype, bytes(data)) for c, _t, data in reader.messages()]
+    checked = [(topic, t, data) for topic, t, data in raw if not t.startswith("tf2_msgs/")]
+    types = sorted({t for _topic, t, _d in checked})
+    assert types == [rm.TWIST, "nav_msgs/msg/Odometry", "nav_msgs/msg/Path",
+                     "visualization_msgs/msg/MarkerArray"]  # fmt: skip
+    answer = rclpy({"decode": [{"type": t, "cdr": d.hex()} for _topic, t, d in checked],
+                    "hashes": types})  # fmt: skip
+    assert len(answer["decoded"]) == len(checked) == 31
+    for (topic, t, data), theirs in zip(checked, answer["decoded"], strict=True):
+        assert theirs == plain(rm.decode(data, t)), topic
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    declared = {tm["topic_metadata"]["type"]: tm["topic_metadata"].get("type_description_hash")
+                for tm in meta["topics_with_message_count"]}  # fmt: skip
+    assert {t: declared[t] for t in types} == answer["hashes"]

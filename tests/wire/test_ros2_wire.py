@@ -248,3 +248,33 @@ def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
     (payload, a), = sent
     assert g.Attachment.decode(a).seq == 1 and g.Attachment.decode(a).gid == bytes(16)
     np.testing.assert_allclose(rm.tracks_of_twist(rm.decode(payload, rm.TWIST), 0.5), [0.6, 0.4])
+
+
+@pytest.mark.ros2
+def test_rclpy_reads_our_cdr_and_we_read_its_and_the_type_hashes_are_ros_s():
+    """ROS 2's own ``rclpy.serialization`` (the Jazzy wheels of the package index, the ros2
+    tier): each message type the bridge speaks decoded by rclpy from our CDR and by us from
+    rclpy's, values equal both ways; the type hashes those packages ship equal ours."""
+    from _ros2 import plain, rclpy
+
+    msgs = {
+        rm.ODOMETRY: rm.odometry([1.25, -3.5, 0.3], 1_234_567_890_123, v=0.4, omega=-0.1),
+        rm.TWIST: rm.twist(0.5, -0.25),
+        rm.TWIST_STAMPED: rm.twist_stamped(0.5, -0.25, 7_000_000_123),
+        rm.FLOAT64_ARRAY: rm.vector([0.5, -1.0, 2.0, 1e-300]),
+    }
+    answer = rclpy({
+        "decode": [{"type": t, "cdr": rm.encode(x, t).hex()} for t, x in msgs.items()],
+        "encode": [{"type": t, "fields": plain(x)} for t, x in msgs.items()],
+        "hashes": list(rm.TYPE_HASHES),
+    })  # fmt: skip
+    for (t, x), theirs in zip(msgs.items(), answer["decoded"], strict=True):
+        assert theirs == plain(x), t
+    for (t, x), data in zip(msgs.items(), answer["encoded"], strict=True):
+        data = bytes.fromhex(data)
+        assert data[:4] == b"\x00\x01\x00\x00", t
+        assert plain(rm.decode(data, t)) == plain(x), t
+    assert answer["hashes"] == rm.TYPE_HASHES
+    # and the values the bridge reads from rclpy's bytes: the pose, the tracks
+    odom = rm.decode(bytes.fromhex(answer["encoded"][0]), rm.ODOMETRY)
+    np.testing.assert_allclose(rm.pose_of_odometry(odom), [1.25, -3.5, 0.3], atol=1e-15)
