@@ -164,6 +164,39 @@ def cmd_ros2_robot(args) -> int:
     return 0
 
 
+def cmd_ros2_capture(args) -> int:
+    from tubempc.ros2.capture import check_capture
+
+    if args.check:
+        summary = check_capture(args.check)
+        if args.json:
+            print(json.dumps(summary))
+            return 0
+        print(f"{args.check}: {len(summary['nodes'])} node(s), "
+              f"{len(summary['entities'])} entit(ies), {summary['other_samples']} other sample(s)")
+        for e in summary["entities"]:
+            print(f"  {e['kind']} {e['topic']} [{e['type']}] by {e['node']}")
+        for topic, t in summary["topics"].items():
+            refused = ", ".join(f"{n} {why}" for why, n in t["refused"].items()) or "none"
+            print(f"  {topic} [{t['type']}]: {t['samples']} sample(s), {t['decoded']} "
+                  f"decoded; refused: {refused}")
+        return 0
+    from . import bus, ros2_capture
+
+    if args.out is None:
+        from tubempc.errors import TubeMPCError
+
+        raise TubeMPCError("ros2-capture needs --out FILE to record, or --check FILE to read")
+    if args.ros_config:
+        conf = bus.make_config(config_file=args.ros_config)
+    else:
+        conf = bus.make_config("client", connect=[bus.check_endpoint(args.ros_connect)])
+    result = ros2_capture.main(conf, args.out, domain=args.domain, seconds=args.seconds,
+                               max_samples=args.max_samples)  # fmt: skip
+    print(json.dumps(result))
+    return 0
+
+
 def cmd_controller(args) -> int:
     from . import controller
 
@@ -244,6 +277,7 @@ def add_subcommands(sub) -> None:
     _add_plant(sub)
     _add_ros2_bridge(sub)
     _add_ros2_robot(sub)
+    _add_ros2_capture(sub)
     _add_controller(sub)
     _add_recorder(sub)
     _add_foxglove(sub)
@@ -419,6 +453,34 @@ def _add_ros2_robot(sub) -> None:
     p.add_argument("--node", default="tubempc_robot", help="the node's name on the graph")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_ros2_robot)
+
+
+def _add_ros2_capture(sub) -> None:
+    """`tubempc ros2-capture`."""
+    p = sub.add_parser(
+        "ros2-capture",
+        help="record a ROS 2 robot's samples and graph tokens (test fixtures), or check a "
+        "capture",
+        description="Record every sample of a ROS 2 domain (with its rmw_zenoh attachment) "
+        "and every graph token as it comes and goes into an MCAP file, joining the robot's "
+        "router in client mode; --check reads a capture back through the bridge's decoders "
+        "(docs/ros2.md, \"Capturing a robot\").",
+    )
+    p.add_argument("--out", metavar="FILE", help="the capture to write (never over a file)")
+    p.add_argument("--check", metavar="FILE", help="read this capture instead: per topic its "
+                   "samples decoded and refused, the graph's nodes and entities")  # fmt: skip
+    p.add_argument("--ros-connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="the robot's Zenoh router (rmw_zenohd), joined in client mode "
+                   "(default: %(default)s)")  # fmt: skip
+    p.add_argument("--ros-config", metavar="FILE",
+                   help="a Zenoh configuration for the robot's side instead (mode client)")
+    p.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default: 0)")
+    p.add_argument("--seconds", type=_argument(_duration), default=10.0,
+                   help="record this long (default: %(default)s)")  # fmt: skip
+    p.add_argument("--max-samples", type=int, default=100_000,
+                   help="or until this many samples (default: %(default)s)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="--check: the summary as JSON")
+    p.set_defaults(func=cmd_ros2_capture)
 
 
 def _add_controller(sub) -> None:

@@ -278,3 +278,15 @@ def test_rclpy_reads_our_cdr_and_we_read_its_and_the_type_hashes_are_ros_s():
     # and the values the bridge reads from rclpy's bytes: the pose, the tracks
     odom = rm.decode(bytes.fromhex(answer["encoded"][0]), rm.ODOMETRY)
     np.testing.assert_allclose(rm.pose_of_odometry(odom), [1.25, -3.5, 0.3], atol=1e-15)
+
+
+@pytest.mark.parametrize("topic", ["/odom", "/r0/cmd_vel", "/a/b/c"])
+def test_data_keys_and_dds_types_parse_back(topic):
+    h = rm.type_hash(rm.ODOMETRY)
+    assert g.parse_data_key(g.data_key(7, topic, rm.ODOMETRY, h)) == {
+        "domain": 7, "topic": topic, "ros_type": rm.ODOMETRY, "type_hash": h}
+    assert g.ros_type_of(g.dds_type(rm.TWIST)) == rm.TWIST
+    for key in ("tubempc/r0/state", "0/odom/nav_msgs::msg::Odometry/RIHS01_x", "0/odom", "x/a/b/c"):
+        assert g.parse_data_key(key) is None, key
+    with pytest.raises(ValueError, match="DDS type"):
+        g.ros_type_of("nav_msgs/msg/Odometry")

@@ -39,7 +39,9 @@ __all__ = [
     "dds_type",
     "gid_of",
     "mangle",
+    "parse_data_key",
     "parse_entity_token",
+    "ros_type_of",
 ]
 
 LIVELINESS_PREFIX = "@ros2_lv"
@@ -56,6 +58,28 @@ def dds_type(ros_type: str) -> str:
         raise ValueError(f"expected a ROS type 'pkg/msg/Type', got {ros_type!r}")
     pkg, kind, name = parts
     return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def ros_type_of(dds: str) -> str:
+    """``pkg::msg::dds_::Type_`` → ``pkg/msg/Type`` (:func:`dds_type` undone)."""
+    parts = str(dds).split("::")
+    if len(parts) != 4 or parts[2] != "dds_" or not parts[3].endswith("_") or not all(parts):
+        raise ValueError(f"expected a DDS type 'pkg::msg::dds_::Type_', got {dds!r}")
+    return f"{parts[0]}/{parts[1]}/{parts[3][:-1]}"
+
+
+def parse_data_key(key: str) -> dict | None:
+    """The fields of a sample's key (``domain``, ``topic``, ``ros_type``, ``type_hash``), or
+    None for a key that is not a ROS 2 topic's (:func:`data_key` undone)."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or not parts[0].isdigit() or not parts[-1].startswith("RIHS01_"):
+        return None
+    try:
+        ros_type = ros_type_of(parts[-2])
+    except ValueError:
+        return None
+    return {"domain": int(parts[0]), "topic": "/" + "/".join(parts[1:-2]),
+            "ros_type": ros_type, "type_hash": parts[-1]}  # fmt: skip
 
 
 def _check_name(text: str, what: str) -> str:
