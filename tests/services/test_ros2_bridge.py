@@ -304,6 +304,9 @@ def test_a_ros2_robot_is_driven_through_the_scenario(tmp_path, library):
             assert "tubempc_bridge" in [e.node_name for e in seen[topic].subscribers], seen
             assert seen[topic].topic_types == [rm.ODOMETRY if topic == "/odom"
                                                else rm.FLOAT64_ARRAY]  # fmt: skip
+        for t in seen.values():  # every entity's QoS, theirs and ours, read as rmw_zenoh reads it
+            for e in t.publishers + t.subscribers:
+                assert g.Qos.decode(e.qos).depth >= 1, e
     # every twist carried rmw_zenoh's attachment, numbered from 1
     atts = [g.Attachment.decode(a) for a in robot.attachments]
     assert [a.seq for a in atts] == list(range(1, robot.plant.k + 1))

@@ -40,6 +40,13 @@ def test_data_keys_are_pyzeros(domain, topic, namespace):
     )  # (the example of rmw_zenoh's design notes)
 
 
+def _same_token(ours: str, theirs: str) -> bool:
+    """Equal but for the QoS field, which must say the same profile as rmw_zenoh reads it
+    (ours writes the durability always: test_qos_strings_are_pyzeros)."""
+    a, b = ours.rsplit("/", 1), theirs.rsplit("/", 1)
+    return a[0] == b[0] and g.Qos.decode(a[1]) == g.Qos.decode(b[1])
+
+
 @pytest.mark.parametrize("namespace", ["/", "/r0"])
 def test_node_and_entity_tokens_and_gids_are_pyzeros(namespace):
     node = g.Node("tubempc_bridge", ZID, domain=3, namespace=namespace, node_id=4)
@@ -52,14 +59,14 @@ def test_node_and_entity_tokens_and_gids_are_pyzeros(namespace):
                                   QosProfile(depth=10), "tubempc_bridge", _SESSION,
                                   domain_id=3, namespace=namespace, _node_id=4,
                                   _zenoh_id=ZID, _entity_id=5)  # fmt: skip
-    assert sub.token == theirs
+    assert _same_token(sub.token, theirs)
     h = rm.type_hash(rm.TWIST_STAMPED)
     pub = node.entity("MP", "cmd_vel", rm.TWIST_STAMPED, h, g.Qos(reliability=2, depth=5))
     theirs = pz_pub.token_keyexpr("cmd_vel", g.dds_type(rm.TWIST_STAMPED), h,
                                   QosProfile(depth=5, reliability="best_effort"),
                                   "tubempc_bridge", _SESSION, domain_id=3, namespace=namespace,
                                   _node_id=4, _zenoh_id=ZID, _entity_id=6)  # fmt: skip
-    assert pub.token == theirs
+    assert _same_token(pub.token, theirs)
     for e in (sub, pub):
         assert e.gid == rmw_zenoh_gid(e.token) and len(e.gid) == 16
     parsed = g.parse_entity_token(pub.token)
@@ -81,7 +88,26 @@ def test_node_and_entity_tokens_and_gids_are_pyzeros(namespace):
     ],
 )
 def test_qos_strings_are_pyzeros(ours, theirs):
-    assert ours.encode() == theirs.encode()
+    """Read as rmw_zenoh reads a token (an empty field is its default), ours and pyzeros'
+    say the same profile; ours differs only in writing the durability always (an empty
+    one meant transient local before rmw_zenoh PR #521, volatile since)."""
+    assert g.Qos.decode(ours.encode()) == g.Qos.decode(theirs.encode()) == ours
+    mine, pz = ours.encode().split(":"), theirs.encode().split(":")
+    assert mine[1] == str(ours.durability) and mine[:1] + mine[2:] == pz[:1] + pz[2:]
+    # an old robot's empty durability is its transient local
+    assert g.Qos.decode(theirs.encode(), durability_default=1).durability == (
+        1 if pz[1] == "" else int(pz[1]))
+
+
+def test_qos_keep_all_depth_and_bad_fields():
+    keep_all = g.Qos(history=2, depth=7)
+    assert keep_all.encode().split(":")[2] == "2,7"  # the depth as given, as rmw_zenoh
+    assert g.Qos.decode(keep_all.encode()) == keep_all
+    assert g.Qos(history=2, depth=42).encode().split(":")[2] == "2,"
+    with pytest.raises(ValueError, match="6 parts"):
+        g.Qos.decode("1:2:3")
+    with pytest.raises(ValueError, match="depth"):
+        g.Qos.decode(":2:,x:,:,:,,")
 
 
 def test_attachments_are_pyzeros_and_refused_when_wrong():

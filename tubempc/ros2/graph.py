@@ -137,14 +137,22 @@ class Qos:
     lease: tuple[int, int] | None = None
 
     DEFAULTS = {"reliability": 1, "durability": 2, "history": 1, "depth": 42, "liveliness": 1}
+    """rmw_zenoh's defaults (an empty field in a token means the default). Its default
+    durability was transient local (1) before March 2025 (rmw_zenoh PR #521), volatile (2)
+    since: an empty durability means one or the other by the robot's version, so
+    :meth:`encode` always writes it."""
 
     def encode(self) -> str:
         """``rel:dur:hist,depth:dl_s,dl_ns:life_s,life_ns:liv,lease_s,lease_ns``, a value
-        equal to rmw_zenoh's default left empty."""
+        equal to rmw_zenoh's default left empty as rmw_zenoh does, but the durability, written
+        always (:attr:`DEFAULTS`). A ``KEEP_ALL`` history's depth is written as given, as
+        rmw_zenoh writes it (its ``qos_to_keyexpr``)."""
 
         def v(name: str) -> str:
             value = getattr(self, name)
-            return "" if value == self.DEFAULTS[name] else str(int(value))
+            if name != "durability" and value == self.DEFAULTS[name]:
+                return ""
+            return str(int(value))
 
         def d(value) -> str:
             return "," if value is None else f"{int(value[0])},{int(value[1])}"
@@ -152,6 +160,40 @@ class Qos:
         return (f"{v('reliability')}:{v('durability')}:{v('history')},{v('depth')}:"
                 f"{d(self.deadline)}:{d(self.lifespan)}:{v('liveliness')},"
                 f"{d(self.lease)}")  # fmt: skip
+
+    @classmethod
+    def decode(cls, text: str, *, durability_default: int = 2) -> Qos:
+        """The profile of a token's QoS field, read as rmw_zenoh reads it (an empty field is
+        the default; ``durability_default`` 1 for a robot's rmw_zenoh before PR #521).
+        Raises ``ValueError`` naming the field for one that is not a number."""
+        defaults = dict(cls.DEFAULTS, durability=durability_default)
+        parts = str(text).split(":")
+        if len(parts) != 6:
+            raise ValueError(f"a QoS field has 6 parts separated by ':', not {len(parts)}")
+
+        def num(field: str, name: str, default: int | None) -> int | None:
+            if field == "":
+                return default
+            if not field.isdigit():
+                raise ValueError(f"QoS {name}: {field!r} is not a number")
+            return int(field)
+
+        def duration(field: str, name: str) -> tuple[int, int] | None:
+            sec, _, nsec = field.partition(",")
+            if sec == "" and nsec == "":
+                return None
+            return (num(sec, name, 9_223_372_036), num(nsec, name, 854_775_807))
+
+        history, _, depth = parts[2].partition(",")
+        liveliness, _, lease = parts[5].partition(",")
+        return cls(reliability=num(parts[0], "reliability", defaults["reliability"]),
+                   durability=num(parts[1], "durability", defaults["durability"]),
+                   history=num(history, "history", defaults["history"]),
+                   depth=num(depth, "depth", defaults["depth"]),
+                   deadline=duration(parts[3], "deadline"),
+                   lifespan=duration(parts[4], "lifespan"),
+                   liveliness=num(liveliness, "liveliness", defaults["liveliness"]),
+                   lease=duration(lease, "lease"))  # fmt: skip
 
 
 @dataclass(frozen=True)
