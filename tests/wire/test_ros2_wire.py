@@ -276,6 +276,44 @@ def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
     np.testing.assert_allclose(rm.tracks_of_twist(rm.decode(payload, rm.TWIST), 0.5), [0.6, 0.4])
 
 
+@pytest.mark.parametrize("skew_s", [-30.0, 0.0, 30.0])
+def test_lockstep_answers_need_no_common_clock(skew_s):
+    """A simulator whose clock is 30 s behind or ahead of the bridge's: its answer to each
+    command (sent after the command on its own clock) is taken at once, and a measurement it
+    sent before the command, arriving after it, is not an answer (the step waits, then
+    counts it late). Read on the bridge's clock by the least receive - source seen."""
+    import time
+
+    from tubempc.ros2.plant import RobotTopics, Ros2Robot
+
+    robot = Ros2Robot(RobotTopics(), 0.5, lockstep=True, answer_timeout_s=0.3)
+    robot.connect(lambda p, a: None, bytes(16))
+    gid, seq = bytes(range(16)), iter(range(1, 100))
+
+    def odom(x: float, sent_ns: int) -> None:
+        stamp = sent_ns + int(skew_s * 1e9)  # its own clock
+        robot.on_sample(0, rm.encode(rm.odometry([x, 0.0, 0.0], stamp), rm.ODOMETRY),
+                        g.Attachment(next(seq), stamp, gid).encode())  # fmt: skip
+
+    odom(0.0, time.time_ns())
+    assert robot.measure()[0][0] == 0.0
+    for k in range(1, 4):
+        robot.apply(np.array([0.1, 0.1]))
+        time.sleep(0.002)
+        odom(float(k), time.time_ns())  # its answer
+        t0 = time.monotonic()
+        assert robot.measure()[0][0] == k and time.monotonic() - t0 < 0.25
+    assert robot.stats.late == 0
+    offset = robot.clock_offset_ns(gid)
+    assert offset is not None and abs(offset + skew_s * 1e9) < 0.2e9
+    before = time.time_ns()
+    time.sleep(0.01)
+    robot.apply(np.array([0.1, 0.1]))
+    odom(9.0, before)  # sent before the command, arriving after it: not its answer
+    robot.measure()
+    assert robot.stats.late == 1
+
+
 @pytest.mark.ros2
 def test_rclpy_reads_our_cdr_and_we_read_its_and_the_type_hashes_are_ros_s():
     """ROS 2's own ``rclpy.serialization`` (the Jazzy wheels of the package index, the ros2

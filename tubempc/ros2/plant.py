@@ -15,8 +15,11 @@ In the ``lockstep`` clock the agent is expected to answer each command with its 
 the next step (a simulator stepping on each command): ``measure()`` after a command waits
 for every input sent (its attachment's source time) after the command was — they arrive in
 any order — at most ``answer_timeout_s``, then takes the newest ones (counted ``late``).
-That needs the agent's clock and the bridge's in step (one host, or synchronised). In
-``realtime`` it takes the newest ones.
+The agent's clock need not be the bridge's: each publisher's source times are read on the
+bridge's clock by the smallest ``receive - source`` seen from it (its clock's offset plus
+the shortest delivery; it only decreases as samples come), so an answer is one sent no
+earlier than the command less that shortest delivery (:meth:`Ros2Plant.clock_offset_ns`).
+In ``realtime`` it takes the newest ones.
 
 :class:`Mapping` is the mapping file (``docs/ros2.md``), checked like the system files: a
 wrong field is refused with its name.
@@ -256,6 +259,7 @@ class Ros2Plant:
         self._gid = bytes(16)
         self._seq_out = 0
         self._seq_in: dict[bytes, int] = {}
+        self._lag_ns: dict[bytes, int] = {}  # per publisher: the least receive - source
         self._sent_ns = 0
 
     @property
@@ -266,20 +270,29 @@ class Ros2Plant:
     def connect(self, send, gid: bytes) -> None:
         self._send, self._gid = send, bytes(gid)
 
-    def _attachment(self, attachment: bytes | None) -> g.Attachment:
+    def _attachment(self, attachment: bytes | None, received_ns: int) -> g.Attachment:
         a = g.Attachment.decode(attachment)
         last = self._seq_in.get(a.gid)
         if last is not None and a.seq > last + 1:
             self.stats.seq_gaps += a.seq - last - 1
         if len(self._seq_in) < 64 or a.gid in self._seq_in:
             self._seq_in[a.gid] = a.seq
+            lag = received_ns - a.stamp_ns
+            self._lag_ns[a.gid] = min(lag, self._lag_ns.get(a.gid, lag))
         return a
+
+    def clock_offset_ns(self, gid: bytes) -> int | None:
+        """How far publisher ``gid``'s source times are behind the bridge's clock, at most:
+        the least ``receive - source`` seen from it (None before its first sample)."""
+        with self._cond:
+            return self._lag_ns.get(bytes(gid))
 
     def on_sample(self, index: int, payload: bytes, attachment: bytes | None) -> None:
         inp = self._inputs[index]
+        received = time.time_ns()
         try:
             with self._cond:
-                a = self._attachment(attachment)
+                a = self._attachment(attachment, received)
             value = inp.parse(rm.decode(payload, inp.ros_type))
         except Exception as e:  # noqa: BLE001 - counted; the bridge goes on
             with self._cond:
@@ -288,7 +301,8 @@ class Ros2Plant:
             return
         with self._cond:
             inp.value = value
-            if a.stamp_ns >= self._sent_ns:  # (lockstep: sent after the last command)
+            # lockstep: sent after the last command, read on the bridge's clock
+            if a.stamp_ns + self._lag_ns.get(a.gid, received - a.stamp_ns) >= self._sent_ns:
                 inp.answers += 1
             self.stats.samples[inp.topic] += 1
             self._cond.notify_all()
