@@ -98,9 +98,11 @@ def main(conf, spec, *, ros_conf, mapping: Mapping | str | None = None, robots: 
                               pub.gid)  # fmt: skip
                 for i, (topic, typ) in enumerate(plant.subscriptions):
                     sub = node.entity("MS", topic, typ, rm.type_hash(typ))
+                    # every type of the topic: a robot publishing another is counted, named
                     handles.append(bus.subscribe(
-                        ros, sub.key,
-                        lambda rec, i=i, p=plant: p.on_sample(i, rec.payload, rec.attachment),
+                        ros, g.topic_keys(mapping.domain, topic, mapping.namespace),
+                        lambda rec, i=i, p=plant: p.on_sample(i, rec.payload, rec.attachment,
+                                                              rec.key),
                     ))  # fmt: skip
                     handles.append(bus.declare_token(ros, sub.token))
                 made[r] = plant

@@ -264,12 +264,26 @@ def test_the_bridge_s_robot_counts_bad_samples_and_goes_on():
     assert "/slip" in robot.stats.last_error
     with pytest.raises(MessageError, match="no sample from /odom"):
         robot.measure()
-    robot.on_sample(0, good, att[10])  # (sequences 7..10 lost on the way: counted as gaps)
+    # the robot publishing /odom as another type (the bridge subscribes to every type of
+    # the topic, g.topic_keys): counted and named, never used
+    wrong = g.data_key(0, "/odom", "geometry_msgs/msg/PoseStamped",
+                       rm.type_hash("geometry_msgs/msg/PoseStamped"))  # fmt: skip
+    robot.on_sample(0, good, att[6], key=wrong)
+    assert robot.stats.invalid == 9 and "published as geometry_msgs/msg/PoseStamped" in (
+        robot.stats.last_error)
+    odd_hash = g.data_key(0, "/odom", rm.ODOMETRY, "RIHS01_" + "0" * 64)
+    robot.on_sample(0, good, att[7], key=odd_hash)
+    assert robot.stats.invalid == 10 and "another type hash" in robot.stats.last_error
+    right = g.data_key(0, "/odom", rm.ODOMETRY, rm.type_hash(rm.ODOMETRY))
+    import fnmatch
+
+    assert fnmatch.fnmatch(right, g.topic_keys(0, "/odom").replace("*", "[!/]*"))
+    robot.on_sample(0, good, att[10], key=right)  # (sequences 7..10 lost on the way: gaps)
     robot.on_sample(1, rm.encode(rm.vector([0.1, 0.2]), rm.FLOAT64_ARRAY), att[11])
     pose, slip = robot.measure()
     np.testing.assert_allclose(pose, [1.0, 2.0, 0.5], atol=1e-12)
     np.testing.assert_array_equal(slip, [0.1, 0.2])
-    assert robot.stats.seq_gaps == 4
+    assert robot.stats.seq_gaps == 4 and robot.stats.invalid == 10
     robot.apply(np.array([0.6, 0.4]))
     (payload, a), = sent
     assert g.Attachment.decode(a).seq == 1 and g.Attachment.decode(a).gid == bytes(16)

@@ -42,6 +42,7 @@ __all__ = [
     "parse_data_key",
     "parse_entity_token",
     "ros_type_of",
+    "topic_keys",
 ]
 
 LIVELINESS_PREFIX = "@ros2_lv"
@@ -107,6 +108,14 @@ def data_key(domain: int, topic: str, ros_type: str, type_hash: str, namespace: 
         raise ValueError(f"expected a type hash RIHS01_<64 hex>, got {type_hash!r}")
     name = qualified(topic, namespace).strip("/")
     return f"{domain}/{name}/{dds_type(ros_type)}/{type_hash}"
+
+
+def topic_keys(domain: int, topic: str, namespace: str = "/") -> str:
+    """The key expression of a topic's samples of every type (its :func:`data_key` with the
+    type and hash as wildcards): a subscriber that sees a robot publish the wrong type."""
+    if not (isinstance(domain, int) and 0 <= domain <= 232):
+        raise ValueError(f"ROS_DOMAIN_ID must be an integer in [0, 232], got {domain!r}")
+    return f"{domain}/{qualified(topic, namespace).strip('/')}/*/*"
 
 
 def mangle(name: str) -> str:

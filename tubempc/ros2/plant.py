@@ -229,11 +229,27 @@ class _Input:
     """One input topic of a :class:`Ros2Plant`: its newest value and how many arrived sent
     after the last command (the lockstep answer)."""
 
-    __slots__ = ("topic", "ros_type", "parse", "value", "answers", "answered")
+    __slots__ = ("topic", "ros_type", "parse", "value", "answers", "answered", "_keys")
 
     def __init__(self, topic: str, ros_type: str, parse, value=None):
         self.topic, self.ros_type, self.parse = topic, ros_type, parse
         self.value, self.answers, self.answered = value, 0, 0
+        self._keys: set[str] = set()  # the keys of this type seen (checked once each)
+
+    def check_key(self, key: str) -> None:
+        """Raise :class:`MessageError` for a sample of the topic published as another type
+        (or with another type hash) than the input's."""
+        if key in self._keys:
+            return
+        fields = g.parse_data_key(key)
+        if fields is None or fields["ros_type"] != self.ros_type:
+            theirs = "another key" if fields is None else fields["ros_type"]
+            raise MessageError(f"published as {theirs}, not {self.ros_type}", "type")
+        if fields["type_hash"] != rm.type_hash(self.ros_type):
+            raise MessageError(f"{self.ros_type} of another type hash than ROS's "
+                               f"({fields['type_hash'][:20]}...)", "type")  # fmt: skip
+        if len(self._keys) < 16:
+            self._keys.add(key)
 
 
 class Ros2Plant:
@@ -287,10 +303,15 @@ class Ros2Plant:
         with self._cond:
             return self._lag_ns.get(bytes(gid))
 
-    def on_sample(self, index: int, payload: bytes, attachment: bytes | None) -> None:
+    def on_sample(self, index: int, payload: bytes, attachment: bytes | None,
+                  key: str | None = None) -> None:  # fmt: skip
+        """``key``: the sample's key, where the subscription takes every type of the topic
+        (:func:`~tubempc.ros2.graph.topic_keys`): one of another type is counted, not used."""
         inp = self._inputs[index]
         received = time.time_ns()
         try:
+            if key is not None:
+                inp.check_key(key)
             with self._cond:
                 a = self._attachment(attachment, received)
             value = inp.parse(rm.decode(payload, inp.ros_type))
