@@ -250,7 +250,8 @@ class _Writer(threading.Thread):
         info = _key_info(key)
         if not info.classes:
             raise MessageError("no message is published on this key", field="key")
-        msg = m.decode(payload, expected_type=info.classes[0] if len(info.classes) == 1 else None)
+        msg = m.decode(payload, expected_type=info.classes[0] if len(info.classes) == 1 else None,
+                       arrays=False)  # (validated, written as received: no array is read)
         if type(msg) not in info.classes:
             raise MessageError(f"{msg.SCHEMA} is not published on this key", field="_t")
         if info.kind in keys.ROBOT_KINDS and msg.robot != info.owner:

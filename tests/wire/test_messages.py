@@ -126,6 +126,12 @@ def test_round_trip(name):
     assert m.peek_type(data) is type(msg)
     # same bytes again: the codec is deterministic
     assert m.encode(back) == data
+    # validated without the arrays (the recorder's): the same values, the arrays as lists
+    lean = m.decode(data, arrays=False)
+    assert type(lean) is type(msg) and m.encode(lean) == data
+    for name in m._spec(type(msg)).arrays:
+        assert type(getattr(lean, name)) is list
+        assert getattr(lean, name) == getattr(back, name).tolist()
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLES))
@@ -205,10 +211,11 @@ BAD = [
 ]
 
 
+@pytest.mark.parametrize("arrays", [True, False])
 @pytest.mark.parametrize("data, field, match", BAD)
-def test_decode_rejects(data, field, match):
+def test_decode_rejects(data, field, match, arrays):
     with pytest.raises(MessageError, match=match) as info:
-        m.decode(data)
+        m.decode(data, arrays=arrays)  # (the recorder validates with arrays=False)
     assert info.value.field == field
 
 

@@ -871,12 +871,15 @@ def _check_payload(data: Any) -> int:
     return count
 
 
-def decode(data: Any, expected_type: type[Message] | None = None) -> Message:
+def decode(data: Any, expected_type: type[Message] | None = None, *,
+           arrays: bool = True) -> Message:  # fmt: skip
     """Decode and validate a payload; raise :class:`MessageError` naming the field on any fault.
 
     ``expected_type``, if given, is the only class accepted (``field="_t"`` otherwise).
     Any malformed input raises :class:`MessageError` only: an unexpected exception of a field
-    check is wrapped (its cause kept).
+    check is wrapped (its cause kept). ``arrays=False`` checks the same and leaves the array
+    fields the decoded lists of floats, not float64 arrays: for a reader that validates and
+    reads no array (the recorder), one conversion fewer per message.
     """
     try:
         count = _check_payload(data)
@@ -890,7 +893,7 @@ def decode(data: Any, expected_type: type[Message] | None = None) -> Message:
         cls = type(msg)
         if expected_type is not None and cls is not expected_type:
             raise MessageError(f"expected {expected_type.SCHEMA}, got {cls.SCHEMA}", field=_TAG)
-        _admit(msg, _spec(cls), count, data)
+        _admit(msg, _spec(cls), count, data, arrays)
         return msg
     except MessageError:
         raise
@@ -909,10 +912,12 @@ def _tagged_class(data: Any) -> type[Message] | None:
     return MESSAGE_TYPES.get(tag) if isinstance(tag, str) else None
 
 
-def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
+def _admit(msg: Message, spec: _Spec, count: int | None, data: Any,
+           arrays: bool = True) -> None:  # fmt: skip
     """The rules of a decoded message beyond its field types: the version's fields, no key
-    twice; then its defaults, its arrays, its own checks. ``count`` is ``None`` for a message
-    built in process (its bytes are ours)."""
+    twice; then its defaults, its arrays (``arrays``: as float64 arrays, else the lists as
+    decoded), its own checks. ``count`` is ``None`` for a message built in process (its bytes
+    are ours)."""
     set_ = msgspec.structs.force_setattr
     unset = [name for name in spec.defaulted if getattr(msg, name) is UNSET]
     missing = [name for name in unset if name not in OPTIONAL]
@@ -939,7 +944,8 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any) -> None:
         set_(msg, _VERSION, SCHEMA_VERSION)  # in memory every message is of this version
     for name in missing:
         set_(msg, name, _DEFAULTS[name])
-    _set_arrays(msg, spec, msg)
+    if arrays:
+        _set_arrays(msg, spec, msg)
     if spec.checked:
         msg._check()
 
