@@ -97,12 +97,15 @@ def test_horizon_sweep(scenario, artefact):
 
 def test_horizon_sweep_sees_an_infeasible_offline_tube(scenario, artefact):
     # S = E (bound 1.0) makes the offline terminal set empty already at N = 2 (notes §5: N <= 1)
-    s = studies._truncated(scenario, 6)
-    ctrl = studies.make_controller("offline", s, artefact, 3, bound=1.0)
-    log = studies._record_terminal_offsets(ctrl)
+    s = studies.common._truncated(scenario, 6)
+    from tubempc.controllers import make_controller
+    from tubempc.sim import Plant, run_loop
+
+    ctrl = make_controller("offline", s, artefact, 3, bound=1.0)
+    log = studies.sweeps._record_terminal_offsets(ctrl)
     with pytest.warns(StartOutsideWarning):  # the empty terminal set: nowhere to start
-        r = studies.run_loop(studies.Plant(s), ctrl)
-    sets = studies._sets_nonempty(r, artefact.Omega.A, log, s.robot.b)
+        r = run_loop(Plant(s), ctrl)
+    sets = studies.sweeps._sets_nonempty(r, artefact.Omega.A, log, s.robot.b)
     assert not sets["all"]
     assert r.metrics(s)["infeasible_steps"] == 5
 
@@ -205,3 +208,26 @@ def test_monte_carlo_in_worker_processes_matches_serial(scenario, artefact):
     for a, b in zip(serial["per_run"], parallel["per_run"], strict=True):
         a["lf"].pop("step_time_ms"), b["lf"].pop("step_time_ms")  # wall-clock: differs
         assert a == b
+
+
+def test_results_md_is_its_template_filled_from_its_numbers(tmp_path):
+    """docs/results.md is the template (studies/results.md.in) filled from the stored
+    numbers (docs/figures/results.json), byte for byte: the page says what the numbers say.
+    Every ``{{name}}`` of the template has its field, every field is used, every claim of
+    the table is one function."""
+    import re
+    import shutil
+    from pathlib import Path
+
+    from tubempc.studies import results
+
+    docs = Path(__file__).resolve().parents[2] / "docs"
+    (tmp_path / "figures").mkdir()
+    shutil.copy(docs / "figures" / "results.json", tmp_path / "figures" / "results.json")
+    assert studies.render_results_md(tmp_path) == (docs / "results.md").read_text()
+    names = re.findall(r"\{\{(\w+)\}\}", results._template())
+    assert sorted(set(names)) == sorted(results.FIELDS) and len(names) == len(set(names))
+    data = __import__("json").loads((docs / "figures" / "results.json").read_text())
+    rows = results.FIELDS["claims"](results._View(data, tmp_path)).splitlines()
+    assert [r.split(" | ")[0] for r in rows] == [f"| {i}" for i in range(1, 10)]
+    assert len(results.CLAIMS) == 9
