@@ -282,7 +282,7 @@ def cmd_bench(args) -> int:
     from tubempc import bench
 
     if args.burst:  # the controller's path alone, in process
-        from tubempc import bench_burst
+        from tubempc.bench import burst as bench_burst
 
         out = bench_burst.run_burst_bench(robots=args.burst, bursts=3 if args.quick else 10)
         if args.json:

@@ -59,7 +59,15 @@ import numpy as np
 from tubempc.analysis.load import load
 from tubempc.artefact import save, to_bytes
 from tubempc.bench import machine_info
-from tubempc.bench_burst import SyntheticFleet
+from tubempc.bench.burst import SyntheticFleet
+from tubempc.bench.network import (
+    cpu_per_state,
+    format_network_table,
+    latency_summary,
+    rank,
+    throughput,
+    toml_value,
+)
 from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 from tubempc.wire import keys
@@ -156,33 +164,6 @@ class NetBenchOptions:
         )
 
 
-# --------------------------------------------------------------------------- statistics
-def _rank(values, q: float) -> float:
-    """Nearest-rank percentile ``q`` in [0, 100] (+inf entries rank last)."""
-    a = np.sort(np.asarray(values, float))
-    if a.size == 0:
-        return math.nan
-    i = min(a.size - 1, max(0, math.ceil(q / 100.0 * a.size) - 1))
-    return float(a[i])
-
-
-def _summary(values_ms, *, lost: int = 0) -> dict:
-    """``{p50, p99, max, n, lost}`` of finite samples in ms (``None`` where not finite)."""
-    v = np.asarray(values_ms, float)
-
-    def clean(x: float) -> float | None:
-        return round(x, 4) if math.isfinite(x) else None
-
-    return {
-        "p50": clean(_rank(v, 50)),
-        "p99": clean(_rank(v, 99)),
-        "max": clean(float(v.max()) if v.size else math.nan),
-        "n": int(v.size),
-        "lost": int(lost),
-    }
-
-
-# --------------------------------------------------------------------------- processes
 class _Child(ServiceProcess):
     """A service process started by the benchmark (:class:`services.common.ServiceProcess`)."""
 
@@ -282,7 +263,7 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
             time.sleep(gap_s)
     finally:
         bus.close(sub, pub)
-    return _summary(rtt, lost=lost)
+    return latency_summary(rtt, lost=lost)
 
 
 # --------------------------------------------------------------------------- 4: the loop
@@ -335,9 +316,9 @@ def measure_loop(
         bus.close(sub, pub)
     diff = np.asarray(loop) - np.asarray(step)
     return {
-        "loop_ms": _summary(loop, lost=lost),
-        "step_ms": _summary(step),
-        "loop_minus_step_ms": _summary(diff),
+        "loop_ms": latency_summary(loop, lost=lost),
+        "step_ms": latency_summary(step),
+        "loop_minus_step_ms": latency_summary(diff),
     }
 
 
@@ -415,7 +396,7 @@ def _fleet_point(
     collect()
     cpu = {}
     if cpu0 is not None and snap is not None:
-        cpu = _cpu_diff(cpu0[1], snap(), time.monotonic() - cpu0[0], len(measured))
+        cpu = cpu_per_state(cpu0[1], snap(), time.monotonic() - cpu0[0], len(measured))
     lat, from_tick, steps = [], [], []
     missed = 0
     for key in measured:
@@ -428,14 +409,14 @@ def _fleet_point(
         lat.append((got[0] - sent[key]) * 1e-6)
         from_tick.append((got[0] - tick_of[key]) * 1e-6)
         steps.append(got[1])
-    p99 = _rank(lat, 99)
+    p99 = rank(lat, 99)
     return {
         "robots": len(robots),
         "timing": timing,
-        "latency_ms": _summary(lat),
-        "from_tick_ms": _summary(from_tick),
-        "step_ms": _summary(steps),
-        "burst_publish_ms": _summary(burst_ms),
+        "latency_ms": latency_summary(lat),
+        "from_tick_ms": latency_summary(from_tick),
+        "step_ms": latency_summary(steps),
+        "burst_publish_ms": latency_summary(burst_ms),
         "missed": missed,
         "samples": len(measured),
         "warmup_periods": warm,
@@ -462,21 +443,6 @@ def _cpu_snapshot(pids: dict[str, list[int]]) -> dict[str, float | None]:
         vals = [_cpu_s(i) for i in ids]
         out[group] = None if any(v is None for v in vals) else sum(vals)
     return out
-
-
-def _cpu_diff(c0: dict, c1: dict, wall_s: float, states: int) -> dict:
-    """CPU ms per published state of each group, and the share of all cores used."""
-    per_state: dict = {}
-    total = 0.0
-    for g in c0:
-        if c0[g] is None or c1.get(g) is None:
-            continue
-        per_state[g] = round((c1[g] - c0[g]) * 1e3 / max(1, states), 4)
-        total += c1[g] - c0[g]
-    per_state["utilisation_of_all_cores"] = round(
-        total / max(wall_s, 1e-9) / (os.cpu_count() or 1), 3
-    )
-    return per_state
 
 
 def measure_fleet(
@@ -559,12 +525,6 @@ def measure_fleet(
 
 
 # --------------------------------------------------------------------------- set-up
-def _toml_value(v) -> str:
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return json.dumps(v)  # numbers, bools and plain strings are the same in TOML
-
-
 def _bench_scenario(opt: NetBenchOptions, work: Path):
     """The scenario with a long reference, written to TOML for the controller processes
     (the design problem, hence the artefact, does not depend on the reference's length)."""
@@ -575,7 +535,7 @@ def _bench_scenario(opt: NetBenchOptions, work: Path):
     lines = []
     for section, values in scenario.to_dict().items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
     path = work / "netbench.toml"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     loaded = load_scenario(path)
@@ -605,7 +565,7 @@ def _recorder_view(path: Path) -> dict | None:
     robot = run.robots.get("r0")
     if robot is None:
         return None
-    return _summary(robot.loop_latency_ms())
+    return latency_summary(robot.loop_latency_ms())
 
 
 def _recorder_stats(path: Path) -> dict | None:
@@ -810,7 +770,7 @@ def _fleet_summary(opt: NetBenchOptions, Ts: float, fleet_out: dict, fleet_recs:
             "recorder": FLEET_CASES[name][1],
             "robots_per_process": int(by_p.get("1", {}).get("max_robots", 0)),
             "by_processes": {P: r["max_robots"] for P, r in by_p.items()},
-            "throughput_estimate": _throughput(by_p, Ts, limit),
+            "throughput_estimate": throughput(by_p, Ts, limit),
             "recorder_counts": fleet_recs.get(name),
             "details": by_p,
         }
@@ -832,111 +792,6 @@ def _fleet_summary(opt: NetBenchOptions, Ts: float, fleet_out: dict, fleet_recs:
         "cases": {n: {k: v for k, v in d.items() if k != "details"} for n, d in by_case.items()},
         "details_by_case": {n: d["details"] for n, d in by_case.items()},
     }
-
-
-def _fit(budget_ms: float, per_robot_ms: float) -> int:
-    """How many robots of ``per_robot_ms`` fit in ``budget_ms`` (a quotient that is an
-    integer up to rounding counts in full)."""
-    return int(budget_ms / per_robot_ms + 1e-9)
-
-
-def _throughput(fleet_out: dict, Ts: float, limit_ms: float, cores: int | None = None) -> dict:
-    """What bounds one process, from its largest fleet point (CPU per answered state of each
-    process group, measured):
-
-    - ``robots_in_limit_one_core``: the robots whose states one controller process can
-      answer within the latency limit if it had a core to itself (a synchronous tick is
-      served one robot after the other: the last command leaves after every robot's CPU);
-      ``robots_in_period_one_core`` the same within one period;
-    - ``robots_in_limit_all_cores``: the tick whose work in *every* process (plant and
-      router, controller, recorder: ``machine_cpu_ms_per_state``) fits in the latency limit
-      on all ``cores`` at once — the machine's own bound on a synchronous fleet, whatever
-      the controller's share.
-    """
-    one = fleet_out.get("1")
-    if not one or not one["points"]:
-        return {}
-    p = max(one["points"], key=lambda x: x["robots"])
-    out: dict = {"from_point": p["robots"]}
-    cpu = p.get("cpu_ms_per_state", {})
-    c = cpu.get("controllers")
-    if c:
-        out["controller_cpu_ms_per_state"] = c
-        out["robots_in_limit_one_core"] = _fit(limit_ms, c)
-        out["robots_in_period_one_core"] = _fit(Ts * 1e3, c)
-    for g in ("recorder", "bench"):
-        if cpu.get(g) is not None:
-            out[f"{g}_cpu_ms_per_state"] = cpu[g]
-    total = sum(cpu[g] for g in ("controllers", "recorder", "bench") if cpu.get(g))
-    if total > 0:
-        cores = cores or os.cpu_count() or 1
-        out["machine_cpu_ms_per_state"] = round(total, 4)
-        out["cores"] = cores
-        out["robots_in_limit_all_cores"] = _fit(cores * limit_ms, total)
-    last = p["from_tick_ms"]["max"]
-    if last is not None and p["missed"] == 0:
-        out["wall_ms_per_robot"] = round(last / p["robots"], 4)
-    return out
-
-
-# --------------------------------------------------------------------------- table
-def format_network_table(result: dict) -> str:
-    """A Markdown table of :func:`run_network_bench`'s result."""
-
-    def f(x) -> str:
-        return "—" if x is None else f"{x:.3f}"
-
-    lines = [
-        "| case | ping 64 B p50 / p99 [ms] | loop p50 / p99 [ms] | controller step p50 / p99 "
-        "[ms] | loop − step p50 / p99 [ms] | lost |",
-        "|---|---|---|---|---|---|",
-    ]
-    for case, r in result["loop_latency"].items():
-        pg, lp, st, df = r["ping_ms"], r["loop_ms"], r["step_ms"], r["loop_minus_step_ms"]
-        lines.append(
-            f"| {case} | {f(pg['p50'])} / {f(pg['p99'])} | {f(lp['p50'])} / {f(lp['p99'])} | "
-            f"{f(st['p50'])} / {f(st['p99'])} | {f(df['p50'])} / {f(df['p99'])} | "
-            f"{pg['lost']} / {lp['lost']} |"
-        )
-    fl = result["fleet"]
-    lines += [
-        "",
-        f"Fleet at Ts = {fl['Ts_s']} s, criterion p99 ≤ {fl['criterion_ms']} ms "
-        f"({fl['case']}): **{fl['robots_per_process']} robots per process**"
-        + "".join(
-            f"; {t['robots_per_process']} {name}"
-            for name, t in fl.get("cases", {}).items()
-            if name != fl["case"]
-        )
-        + ".",
-        "",
-        "| case | processes | max robots | first failing | robots: latency p50 / p99 [ms], "
-        "missed |",
-        "|---|---|---|---|---|",
-    ]
-    by_case = fl.get("details_by_case") or {fl["case"]: fl["details"]}
-    for name, details in by_case.items():
-        for P, r in details.items():
-            pts = ", ".join(
-                f"{p['robots']}: {f(p['latency_ms']['p50'])} / {f(p['latency_ms']['p99'])}"
-                f"{', ' + str(p['missed']) if p['missed'] else ''}"
-                for p in r["points"]
-            )
-            first = r["first_failing"] if r["first_failing"] is not None else "— (ramp end)"
-            lines.append(f"| {name} | {P} | {r['max_robots']} | {first} | {pts} |")
-    for name, t in fl.get("cases", {}).items():
-        te = t.get("throughput_estimate") or {}
-        if "controller_cpu_ms_per_state" in te:
-            lines.append(
-                f"\n{name}: CPU per answered state at {te['from_point']} robots: controller "
-                f"{te['controller_cpu_ms_per_state']:.3f} ms, recorder "
-                f"{f(te.get('recorder_cpu_ms_per_state'))} ms, plant + router "
-                f"{f(te.get('bench_cpu_ms_per_state'))} ms; in the latency limit: "
-                f"{te.get('robots_in_limit_one_core', '—')} robots on a core of its own, "
-                f"{te.get('robots_in_limit_all_cores', '—')} with every process's work on "
-                f"{te.get('cores', '—')} cores."
-            )
-    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- echo process

@@ -113,7 +113,7 @@ def test_fleet_batch_agrees_with_one_by_one(result):
 
 
 def test_peer_route_agrees_or_is_reported_missing(result):
-    if bench._ampyc() is None:  # (scripts/setup installs it; a bare `pip install .` does not)
+    if bench.peers._ampyc() is None:  # (scripts/setup installs it; a bare `pip install .` does not)
         assert result["peer_ms"] == "not installed"
         assert "not installed" in bench.format_table(result)
         return
@@ -127,7 +127,7 @@ def test_the_peer_worker_bounds_a_hanging_call_and_passes_errors_on():
     worker is killed and replaced by the next call), an exception reaches the caller."""
     import time
 
-    worker = bench._PeerWorker(timeout_s=0.5, fn=time.sleep)
+    worker = bench.peers._PeerWorker(timeout_s=0.5, fn=time.sleep)
     try:
         assert worker(30) == "timeout"  # (a 30 s sleep would have returned None)
         assert worker(0) is None  # a fresh worker after the kill

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tubempc import bench_burst
+from tubempc.bench import burst as bench_burst
 from tubempc.controllers import make_controller
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.controllers.robot import tube_config

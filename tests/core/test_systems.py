@@ -298,7 +298,7 @@ def test_lpv2_tightened_sets_match_the_peer_for_a_frozen_theta():
     # Peer: ampyc's disturbance reachable sets (compute_drs) and Pontryagin differences, for the
     # time-invariant system at theta = 5 with our gain (23); its support values in the rows of
     # X against our exact offsets (26).
-    from tubempc.bench import _ampyc
+    from tubempc.bench.peers import _ampyc
 
     peer = _ampyc()
     assert peer is not None, "ampyc is installed by scripts/setup"

@@ -14,6 +14,7 @@ import math
 import pytest
 
 from services import netbench
+from tubempc.bench import network
 
 TINY = netbench.NetBenchOptions(
     pings=100,
@@ -113,14 +114,14 @@ def test_the_capacity_estimate_is_the_cpu_budget_of_the_latency_limit():
                                              "bench": 0.36},
          "from_tick_ms": {"max": 200.0}, "missed": 0},
     ]  # fmt: skip
-    te = netbench._throughput({"1": {"points": pts}}, 0.35, 35.0, cores=2)
+    te = network.throughput({"1": {"points": pts}}, 0.35, 35.0, cores=2)
     assert te["from_point"] == 400
     assert te["robots_in_limit_one_core"] == 250
     assert te["robots_in_period_one_core"] == 2500
     assert te["machine_cpu_ms_per_state"] == pytest.approx(0.7)
     assert te["robots_in_limit_all_cores"] == 100
     assert te["wall_ms_per_robot"] == pytest.approx(0.5)
-    assert netbench._throughput({}, 0.35, 35.0) == {}
+    assert network.throughput({}, 0.35, 35.0) == {}
 
 
 def test_an_unknown_fleet_case_is_refused(tmp_path):
@@ -153,7 +154,7 @@ def test_an_unknown_timing_is_refused():
 @pytest.mark.network
 @pytest.mark.slow
 def test_table(result):
-    text = netbench.format_network_table(result)
+    text = network.format_network_table(result)
     assert "router+recorder" in text and "robots per process" in text
 
 
@@ -162,9 +163,9 @@ def test_table(result):
     [([1.0, 2.0, 3.0, 4.0], 50, 2.0), ([1.0, 2.0, 3.0, 4.0], 99, 4.0), ([5.0], 99, 5.0)],
 )
 def test_rank_is_nearest_rank(values, q, expected):
-    assert netbench._rank(values, q) == expected
+    assert network.rank(values, q) == expected
 
 
 def test_missing_ranks_last_and_is_reported_as_none():
-    s = netbench._summary([1.0] * 98 + [math.inf, math.inf])
+    s = network.latency_summary([1.0] * 98 + [math.inf, math.inf])
     assert s["p50"] == 1.0 and s["p99"] is None and s["max"] is None and s["n"] == 100
