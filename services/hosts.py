@@ -25,7 +25,7 @@ from tubempc.errors import ScenarioError
 from tubempc.wire import keys
 
 from . import bus
-from .launcher import _write_private
+from .launcher.options import _write_private
 
 __all__ = ["Host", "write_hosts", "router_user", "read_topology"]
 

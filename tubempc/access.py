@@ -4,7 +4,7 @@ Pure data (no Zenoh): :func:`access_control` returns the ``access_control`` sect
 router configuration, with a subject per role (the user name authenticated by
 ``transport/auth/usrpwd``), default deny. It is the same policy as
 ``deploy/security/router-auth.json5`` (a test compares them) and is what the demo's embedded
-router applies with the credentials it makes for each run (``services/launcher.py``).
+router applies with the credentials it makes for each run (``services/launcher/options.py``).
 
 The roles: ``plant``, ``controller``, ``designer``, ``recorder``, ``launcher`` (the services)
 and ``observer`` (an operator's own tool: reads everything, sends nothing). See

@@ -294,12 +294,12 @@ def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, pres
                                                                  a_lost, killed):  # fmt: skip
     import queue
 
-    from services import launcher
+    from services.launcher import supervision
 
-    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: set(present))
+    monkeypatch.setattr(supervision.bus, "alive_services", lambda session: set(present))
     a, b = _fake_child("a", a_since, a_lost), _fake_child("b", 0.5, 2.0)
     result, events = {}, []
-    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
                         lambda kind, text: events.append(kind), result)  # fmt: skip
     assert b.proc.killed is killed and not a.proc.killed
     assert (result.get("hung") == [{"service": "b", "pid": 1, "lost_s": 1.5}]) is killed
@@ -307,7 +307,7 @@ def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, pres
     if not killed and "b" in present:
         assert b.lost_at is None and b.alive_since == 3.5  # back: continuity unknown from now
     elif not killed:
-        assert b.lost_at == 3.5 + launcher.REJOIN_S  # time to reconnect, then look again
+        assert b.lost_at == 3.5 + supervision.REJOIN_S  # time to reconnect, then look again
     if a_lost is not None:
         assert a.lost_at is None and a.alive_since == 3.5
 
@@ -315,12 +315,12 @@ def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, pres
 def test_a_service_that_announced_its_end_is_not_killed(monkeypatch):
     import queue
 
-    from services import launcher
+    from services.launcher import supervision
 
-    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: pytest.fail("no query"))
+    monkeypatch.setattr(supervision.bus, "alive_services", lambda session: pytest.fail("no query"))
     a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
     b.ending = True  # b (the plant) said "finished": its token goes on purpose
-    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
                         lambda *_: None, {})  # fmt: skip
     assert not b.proc.killed
 
@@ -328,15 +328,15 @@ def test_a_service_that_announced_its_end_is_not_killed(monkeypatch):
 def test_a_failing_liveliness_query_is_logged_not_raised(monkeypatch):
     import queue
 
-    from services import launcher
+    from services.launcher import supervision
 
     def boom(session):
         raise RuntimeError("no router")
 
-    monkeypatch.setattr(launcher.bus, "alive_services", boom)
+    monkeypatch.setattr(supervision.bus, "alive_services", boom)
     a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
     events = []
-    launcher._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
                         lambda kind, text: events.append((kind, text)), {})  # fmt: skip
     assert not b.proc.killed and events[0][0] == "error" and "no router" in events[0][1]
 
@@ -344,15 +344,15 @@ def test_a_failing_liveliness_query_is_logged_not_raised(monkeypatch):
 def test_liveliness_events_mark_the_children(monkeypatch):
     import queue
 
-    from services import launcher
+    from services.launcher import supervision
 
-    monkeypatch.setattr(launcher.bus, "alive_services", lambda session: pytest.fail("no query"))
+    monkeypatch.setattr(supervision.bus, "alive_services", lambda session: pytest.fail("no query"))
     a = _fake_child("a", 0.0, None)
     a.seen_alive = False
     q = queue.SimpleQueue()
     for ev in [("a", False, 0.5), ("a", True, 1.0), ("x", False, 1.1), ("a", False, 2.0)]:
         q.put(ev)
-    launcher._kill_hung(None, {"a": a}, q, 5.0, 2.5, lambda *_: None, {})
+    supervision._kill_hung(None, {"a": a}, q, 5.0, 2.5, lambda *_: None, {})
     # a loss before the first sighting is ignored; the later loss is noted, not yet acted on
     assert a.seen_alive and a.alive_since == 1.0 and a.lost_at == 2.0 and not a.proc.killed
 
