@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ScenarioError, SystemFileError
-from ..scenario import _number, _Section, list_shipped, read_toml
 from ..sets import Polytope
+from ..toml_files import Section, list_shipped, number, read_toml
 from .description import Schedule, System
 
 __all__ = ["load_system", "system_from_dict", "list_systems", "formula_schedule"]
@@ -60,9 +60,9 @@ def _labels(section, key: str, count: int, what: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _section(data: dict, name: str) -> _Section:
+def _section(data: dict, name: str) -> Section:
     try:
-        return _Section(data.get(name, {}), name, _SECTIONS[name])
+        return Section(data.get(name, {}), name, _SECTIONS[name])
     except ScenarioError as e:
         raise _err(e.args[0].split(": ", 1)[1], e.field) from None
 
@@ -87,7 +87,7 @@ def _matrix(value, field: str, rows: int | None, cols: int | None, *, diag_ok=Fa
 
 def _number_(value, field: str) -> float:
     try:
-        return _number(value, field)
+        return number(value, field)
     except ScenarioError as e:
         raise _err(e.args[0].split(": ", 1)[1], field) from None
 
