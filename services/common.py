@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import os
 import signal
@@ -18,10 +17,6 @@ from pathlib import Path
 
 from tubempc import kinds
 from tubempc.errors import ScenarioError, TubeMPCError
-from tubempc.kinds.robot import RobotSpec
-from tubempc.kinds.system import SystemSpec
-from tubempc.scenario import load_scenario
-from tubempc.systems import load_system
 from tubempc.wire import messages as m
 
 from . import bus
@@ -37,7 +32,6 @@ __all__ = [
     "config_from_args",
     "read_credentials",
     "run_spec",
-    "run_scenario",
 ]
 
 
@@ -308,26 +302,12 @@ class ServiceProcess:
 
 
 def run_spec(args):
-    """The run of ``--run`` (any kind's description), ``--system`` (any system) or
-    ``--scenario`` (the robot's), with the overrides (an argparse namespace or the demo's
-    options): a :class:`tubempc.loop.spec.RunSpec` that runs the controller asked for."""
-    if getattr(args, "run", None):
-        if getattr(args, "system", None) or getattr(args, "scenario_given", False):
-            raise TubeMPCError("give one of --run, --system or --scenario")
-        spec = kinds.read_description(args.run)
-    elif getattr(args, "system", None):
-        if getattr(args, "scenario_given", False):
-            raise TubeMPCError("give either --system or --scenario, not both")
-        for name in ("seed", "steps", "horizon"):
-            value = getattr(args, name, None)
-            if value is not None and value < (0 if name == "seed" else 1):
-                raise TubeMPCError(f"--{name} must be {'>= 0' if name == 'seed' else '>= 1'}")
-        spec = SystemSpec(load_system(args.system), steps=getattr(args, "steps", None),
-                          horizon=args.horizon, seed=args.seed or 0)  # fmt: skip
-    elif getattr(args, "steps", None) is not None:
-        raise TubeMPCError("--steps is an option of --system runs (a scenario has its own length)")
-    else:
-        spec = RobotSpec(run_scenario(args))
+    """The run of ``--run`` (any kind's description), of the kind whose option is given
+    (``--system``: any system), or the fallback (``--scenario``: the robot's), with the
+    overrides (an argparse namespace or the demo's options): a
+    :class:`tubempc.loop.spec.RunSpec` that runs the controller asked for
+    (:func:`tubempc.kinds.from_options`)."""
+    spec = kinds.from_options(args)
     controller = getattr(args, "controller", None)
     if controller is not None:
         try:
@@ -342,13 +322,3 @@ def told_run(args) -> bool:
     that can learn it from the bus (the live viewer) uses the default scenario only when told."""
     return bool(getattr(args, "run", None) or getattr(args, "system", None)
                 or getattr(args, "scenario_given", False))  # fmt: skip
-
-
-def run_scenario(args):
-    """The ``--scenario`` of ``args`` with its ``--seed`` and ``--horizon``."""
-    s = load_scenario(args.scenario)
-    if getattr(args, "seed", None) is not None:
-        s = dataclasses.replace(s, seed=int(args.seed))
-    if getattr(args, "horizon", None) is not None:
-        s = dataclasses.replace(s, controller=dataclasses.replace(s.controller, N=args.horizon))
-    return s

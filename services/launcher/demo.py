@@ -383,21 +383,9 @@ def _ros2_mapping(path: Path, opt: DemoOptions, spec) -> Path:
 
 
 def _run_args(opt: DemoOptions) -> list[str]:
-    """The arguments that say what the run is, as every service of the demo takes them: the
-    system (with its steps) or the scenario, and the overrides."""
-    if opt.run:
-        args = ["--run", opt.run]
-    elif opt.system:
-        args = ["--system", opt.system]
-        if opt.steps is not None:
-            args += ["--steps", str(opt.steps)]
-    else:
-        args = ["--scenario", opt.scenario]
-    if opt.seed is not None:
-        args += ["--seed", str(opt.seed)]
-    if opt.horizon is not None:
-        args += ["--horizon", str(opt.horizon)]
-    return args
+    """The arguments that say what the run is, as every service of the demo takes them (the
+    run's kind says its own: :func:`tubempc.kinds.option_args`)."""
+    return kinds.option_args(opt)
 
 
 def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,

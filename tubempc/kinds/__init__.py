@@ -42,6 +42,8 @@ __all__ = [
     "register",
     "names",
     "named",
+    "from_options",
+    "option_args",
     "from_description",
     "from_run_info",
     "as_spec",
@@ -110,6 +112,42 @@ def _ordered() -> list[type]:
     load()
     kinds = list(_KINDS.values())
     return [k for k in kinds if not k.fallback] + [k for k in kinds if k.fallback]
+
+
+def from_options(opts) -> RunSpec:
+    """The run the command-line options ``opts`` say (an argparse namespace or the demo's
+    options): ``--run FILE`` (any kind's description), else the kind whose option is given
+    (:meth:`~tubempc.loop.spec.RunSpec.chosen_by`), else the fallback kind (the robot's
+    scenario); two kinds at once are refused, naming their options."""
+    chosen = [k for k in _ordered() if k.chosen_by(opts)]
+    if getattr(opts, "run", None):
+        if chosen:
+            raise TubeMPCError("give one of --run, " + " or ".join(
+                sorted(k.option for k in _ordered() if k.option)))
+        return read_description(opts.run)
+    if len(chosen) > 1:
+        raise TubeMPCError("give either " + " or ".join(k.option for k in chosen)
+                           + ", not both")  # fmt: skip
+    cls = chosen[0] if chosen else next((k for k in _ordered() if k.fallback), None)
+    if cls is None:
+        raise TubeMPCError("no kind of run is chosen: give --run FILE")
+    return cls.from_options(opts)
+
+
+def option_args(opts) -> list[str]:
+    """The options that say the run of ``opts``, as each service's command line takes them:
+    ``--run FILE``, or the chosen kind's own (:meth:`~tubempc.loop.spec.RunSpec.option_args`),
+    then ``--seed`` and ``--horizon``."""
+    if getattr(opts, "run", None):
+        args = ["--run", str(opts.run)]
+    else:
+        chosen = [k for k in _ordered() if k.chosen_by(opts)]
+        cls = chosen[0] if chosen else next(k for k in _ordered() if k.fallback)
+        args = cls.option_args(opts)
+    for name in ("seed", "horizon"):
+        if getattr(opts, name, None) is not None:
+            args += [f"--{name}", str(getattr(opts, name))]
+    return args
 
 
 def from_description(doc: Any):

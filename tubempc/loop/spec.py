@@ -34,7 +34,8 @@ class RunSpec:
     about, in messages: "scenario", "system"), ``agent_prefix`` (the ids of a fleet's agents:
     ``r0, r1, ...``), ``controllers`` (the controllers it can run, the first the default),
     ``state_type`` / ``command_type`` (its wire messages), ``fallback`` (it claims the
-    descriptions no other kind claims), ``foxglove_scene`` (its export and live viewer draw a
+    descriptions no other kind claims, and runs when the options choose no kind), ``option``
+    (the command-line option that chooses it), ``foxglove_scene`` (its export and live viewer draw a
     3-D scene), ``ros2`` (its agents can be ROS 2 robots). An instance knows ``name``, ``Ts``,
     ``horizon`` and ``steps``.
     """
@@ -71,6 +72,29 @@ class RunSpec:
     def of(cls, what) -> RunSpec | None:
         """The spec of an object this kind is built from (a scenario, a system), else None."""
         return None
+
+    # ------------------------------------------------------------------ chosen by options
+    option: str = ""
+    """The command-line option that chooses this kind (``--system`` a system's); empty: a
+    run of this kind is given by its description (``--run FILE``), or it is the fallback."""
+
+    @classmethod
+    def chosen_by(cls, opts) -> bool:
+        """Do the options ``opts`` (an argparse namespace or the demo's options) choose this
+        kind? By default: its :attr:`option` given."""
+        return bool(cls.option) and bool(getattr(opts, cls.option.lstrip("-"), None))
+
+    @classmethod
+    def from_options(cls, opts) -> RunSpec:
+        """The run the options say, of this kind (its own options, ``--seed``,
+        ``--horizon``); raises :class:`~tubempc.errors.TubeMPCError` naming a wrong one."""
+        raise ScenarioError(f"a {cls.noun}'s run is given by its description (--run FILE)")
+
+    @classmethod
+    def option_args(cls, opts) -> list[str]:
+        """The options that say this kind's run, as every service's command line takes them
+        (what the demo passes on to each)."""
+        return []
 
     def describe(self) -> dict:
         """The run's description, JSON-able (``RunInfo.scenario``): all another process

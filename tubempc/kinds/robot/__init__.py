@@ -5,6 +5,7 @@ linear feedback LF)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,12 +16,13 @@ from ...analysis.report import robot_figures
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
 from ...controllers.robot import RobotInputs
+from ...errors import TubeMPCError
 from ...loop.spec import RunSpec
 from ...robot.design import design_problem
 from ...robot.metrics import compute_metrics
 from ...ros2.plant import Ros2Robot
 from ...ros2.robot import SimulatedRobot
-from ...scenario import Scenario, build_reference, scenario_from_dict
+from ...scenario import Scenario, build_reference, load_scenario, scenario_from_dict
 from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
@@ -66,6 +68,32 @@ class RobotSpec(RunSpec):
     @classmethod
     def of(cls, what) -> RobotSpec | None:
         return cls(what) if isinstance(what, Scenario) else None
+
+    option = "--scenario"
+
+    @classmethod
+    def chosen_by(cls, opts) -> bool:
+        # (the scenario has a default: chosen when given, and the fallback when no kind is)
+        return bool(getattr(opts, "scenario_given", False))
+
+    @classmethod
+    def from_options(cls, opts) -> RobotSpec:
+        """``--scenario`` (a shipped name or a TOML file) with its ``--seed`` and
+        ``--horizon``."""
+        if getattr(opts, "steps", None) is not None:
+            raise TubeMPCError("--steps is an option of --system runs (a scenario has its own "
+                               "length)")  # fmt: skip
+        s = load_scenario(opts.scenario)
+        if getattr(opts, "seed", None) is not None:
+            s = dataclasses.replace(s, seed=int(opts.seed))
+        if getattr(opts, "horizon", None) is not None:
+            s = dataclasses.replace(s, controller=dataclasses.replace(s.controller,
+                                                                      N=opts.horizon))  # fmt: skip
+        return cls(s)
+
+    @classmethod
+    def option_args(cls, opts) -> list[str]:
+        return ["--scenario", str(opts.scenario)]
 
     def describe(self) -> dict:
         """The scenario's map, carrying its trajectory CSV's content (a controller or an

@@ -10,11 +10,12 @@ from ... import kinds
 from ...analysis.report import system_figures
 from ...analysis.system_plots import SystemPlots, system_layout
 from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
-from ...errors import MessageError
+from ...errors import MessageError, TubeMPCError
 from ...loop.spec import RunSpec
 from ...ros2.plant import Ros2System
 from ...ros2.robot import SimulatedSystem
 from ...systems.description import System
+from ...systems.file import load_system
 from ...systems.plant import SystemPlant
 from ...systems.portable import from_portable, to_portable
 from ...wire import messages as m
@@ -57,6 +58,26 @@ class SystemSpec(RunSpec):
     @classmethod
     def of(cls, what) -> SystemSpec | None:
         return cls(what) if isinstance(what, System) else None
+
+    option = "--system"
+
+    @classmethod
+    def from_options(cls, opts) -> SystemSpec:
+        """``--system`` (a file, a shipped name or module:function) with its ``--steps``,
+        ``--horizon`` and ``--seed`` (the disturbance's, default 0)."""
+        for name in ("seed", "steps", "horizon"):
+            value = getattr(opts, name, None)
+            if value is not None and value < (0 if name == "seed" else 1):
+                raise TubeMPCError(f"--{name} must be {'>= 0' if name == 'seed' else '>= 1'}")
+        return cls(load_system(opts.system), steps=getattr(opts, "steps", None),
+                   horizon=getattr(opts, "horizon", None), seed=getattr(opts, "seed", None) or 0)
+
+    @classmethod
+    def option_args(cls, opts) -> list[str]:
+        args = ["--system", str(opts.system)]
+        if getattr(opts, "steps", None) is not None:
+            args += ["--steps", str(opts.steps)]
+        return args
 
     def describe(self) -> dict:
         return {"system": to_portable(self.system), "seed": self.seed}
