@@ -255,3 +255,32 @@ def test_the_registry_names_the_shipped_kinds():
         kinds.named("no-such-kind")
     with pytest.raises(TypeError):
         kinds.register(object)
+
+
+def test_the_options_choose_the_kind_and_are_passed_on():
+    """`--system` chooses the system's kind, `--scenario` (given) the robot's, neither the
+    fallback (the robot's default scenario); two at once, or one with `--run`, are refused;
+    what each kind passes on to the services builds the same run again."""
+    from types import SimpleNamespace as NS
+
+    from tubempc import kinds
+    from tubempc.errors import TubeMPCError
+
+    base = dict(run=None, system=None, scenario="smoke", scenario_given=False, steps=None,
+                seed=None, horizon=None)  # fmt: skip
+    robot = kinds.from_options(NS(**base))
+    assert robot.kind == "robot" and robot.name == "smoke"
+    system = kinds.from_options(NS(**dict(base, system="lpv2", steps=12, seed=3)))
+    assert (system.kind, system.steps, system.seed) == ("system", 12, 3)
+    args = kinds.option_args(NS(**dict(base, system="lpv2", steps=12, seed=3)))
+    assert args == ["--system", "lpv2", "--steps", "12", "--seed", "3"]
+    assert kinds.option_args(NS(**dict(base, horizon=4))) == ["--scenario", "smoke",
+                                                               "--horizon", "4"]  # fmt: skip
+    with pytest.raises(TubeMPCError, match="give either --system or --scenario, not both"):
+        kinds.from_options(NS(**dict(base, system="lpv2", scenario_given=True)))
+    with pytest.raises(TubeMPCError, match="give one of --run"):
+        kinds.from_options(NS(**dict(base, run="x.json", system="lpv2")))
+    with pytest.raises(TubeMPCError, match="--steps is an option of --system"):
+        kinds.from_options(NS(**dict(base, steps=5)))
+    with pytest.raises(TubeMPCError, match="--seed must be >= 0"):
+        kinds.from_options(NS(**dict(base, system="lpv2", seed=-1)))
