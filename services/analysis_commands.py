@@ -16,7 +16,9 @@ import argparse
 import json
 import sys
 
-from .common import add_zenoh_arguments, config_from_args
+from tubempc import kinds
+
+from .common import ScenarioAction, add_zenoh_arguments, config_from_args
 
 __all__ = ["add_subcommands"]
 
@@ -60,36 +62,21 @@ def _load(args):
             f"{rep.messages} messages spanning {run.duration_s:.3f} s, up to the last complete "
             f"chunk; lost: {lost}",
         )
-    if getattr(args, "scenario", None) and getattr(args, "system", None):
+    chosen = kinds.chosen(args)  # --system FILE, --scenario NAME: what the run was
+    if len(chosen) > 1:
         from tubempc.errors import TubeMPCError
 
-        raise TubeMPCError("give either --system or --scenario, not both")
-    if getattr(args, "scenario", None) and not run.described:
-        from tubempc.scenario import load_scenario
-
-        run.scenario = load_scenario(args.scenario)
-    if getattr(args, "system", None) and not run.described:
-        _assume_system(args, run)
+        raise TubeMPCError("give either " + " or ".join(k.option for k in chosen) + ", not both")
+    if chosen and not run.described:
+        steps = max((s.k for r in run.robots.values() for s in r.states), default=0)
+        unsure = run.assume(chosen[0].assumed(args, steps))
+        if unsure:
+            _warn(args.command, f"no single run nonce in the states of {', '.join(sorted(unsure))}"
+                  ": their steps are read from the commands' own account")  # fmt: skip
     if not run.described:
         _warn(args.command, "no run info in the recording: metrics need what it ran (give "
               "--system FILE for a system's run, --scenario NAME for the robot's)")  # fmt: skip
     return run
-
-
-def _assume_system(args, run) -> None:
-    """``--system FILE``: a recording without a run announcement (a plant of one's own) read
-    as a run of that system, for as many steps as its states hold (seed 0: a plant of one's
-    own draws its disturbance itself)."""
-    from tubempc.systems import load_system
-
-    system = load_system(args.system)
-    steps = max((s.k for r in run.robots.values() for s in r.states), default=0)
-    if steps >= 1:
-        system = system.for_run(steps=steps)
-    unsure = run.assume_system(system)
-    if unsure:
-        _warn(args.command, f"no single run nonce in the states of {', '.join(sorted(unsure))}: "
-              "their steps are read from the commands' own account")  # fmt: skip
 
 
 def cmd_analyze(args) -> int:
@@ -257,7 +244,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", metavar="DIR", help="write analysis.json, metrics.json and figures")
     p.add_argument("--report", metavar="FILE", help="also write the HTML report")
-    p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.add_argument("--scenario", action=ScenarioAction,
+                   help="scenario to use when the recording has no run info")
     p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
                    "run info (a plant of one's own): a file, a shipped name or module:function")
     _key_argument(p)
@@ -266,7 +254,8 @@ def add_subcommands(sub) -> None:
     p = sub.add_parser("report", help="one self-contained HTML page about a recording")
     p.add_argument("recording", metavar="RUN.mcap")
     p.add_argument("-o", "--output", required=True, metavar="FILE.html")
-    p.add_argument("--scenario", help="scenario to use when the recording has no run info")
+    p.add_argument("--scenario", action=ScenarioAction,
+                   help="scenario to use when the recording has no run info")
     p.add_argument("--system", metavar="FILE", help="system to use when the recording has no "
                    "run info (a plant of one's own): a file, a shipped name or module:function")
     _key_argument(p)
@@ -285,7 +274,8 @@ def add_subcommands(sub) -> None:
                    "largest difference from the recorded commands")  # fmt: skip
     p.add_argument("--artefact", metavar="FILE", help="with --check: the design artefact")
     p.add_argument("--controller", help="with --check: override the recorded controller name")
-    p.add_argument("--scenario", help="with --check: scenario to use when the recording has no "
+    p.add_argument("--scenario", action=ScenarioAction,
+                   help="with --check: scenario to use when the recording has no "
                    "run info")
     p.add_argument("--system", metavar="FILE", help="with --check: system to use when the "
                    "recording has no run info (a plant of one's own)")
@@ -307,7 +297,8 @@ def add_subcommands(sub) -> None:
     p.add_argument("--layout", metavar="FILE.json",
                    help="also write a Foxglove layout made for this run (its kind, its agents, "
                    "a system's own state and input names)")
-    p.add_argument("--scenario", help="--format ros2: scenario to use when the recording has "
+    p.add_argument("--scenario", action=ScenarioAction,
+                   help="--format ros2: scenario to use when the recording has "
                    "no run info")  # fmt: skip
     p.add_argument("--system", metavar="FILE", help="--format ros2: system to use when the "
                    "recording has no run info")  # fmt: skip

@@ -17,7 +17,7 @@ from pathlib import Path
 from tubempc.errors import ScenarioError
 from tubempc.router_log import LEVELS
 
-from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
+from .common import ScenarioAction, add_zenoh_arguments, config_from_args, run_spec, told_run
 
 __all__ = ["add_subcommands"]
 
@@ -68,17 +68,8 @@ def _duration(text: str) -> float:
     return value
 
 
-class _ScenarioAction(argparse.Action):
-    """``--scenario``, remembering that it was given (it has a default; ``--system`` is the
-    other kind of run)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        setattr(namespace, self.dest, values)
-        namespace.scenario_given = True
-
-
 def _scenario_args(p, *, system: bool = True) -> None:
-    p.add_argument("--scenario", default="challenging", action=_ScenarioAction,
+    p.add_argument("--scenario", default="challenging", action=ScenarioAction,
                    help="the robot's scenario: a shipped name or a TOML file "
                    "(default: %(default)s)")  # fmt: skip
     if system:

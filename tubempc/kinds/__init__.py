@@ -42,6 +42,7 @@ __all__ = [
     "register",
     "names",
     "named",
+    "chosen",
     "from_options",
     "option_args",
     "from_description",
@@ -112,6 +113,11 @@ def _ordered() -> list[type]:
     load()
     kinds = list(_KINDS.values())
     return [k for k in kinds if not k.fallback] + [k for k in kinds if k.fallback]
+
+
+def chosen(opts) -> list[type]:
+    """The kinds whose command-line option ``opts`` give (at most one is allowed)."""
+    return [k for k in _ordered() if k.chosen_by(opts)]
 
 
 def from_options(opts) -> RunSpec:

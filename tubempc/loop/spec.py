@@ -91,6 +91,12 @@ class RunSpec:
         raise ScenarioError(f"a {cls.noun}'s run is given by its description (--run FILE)")
 
     @classmethod
+    def assumed(cls, opts, steps: int) -> RunSpec:
+        """The run the options say, for a recording without its announcement whose states
+        reach step ``steps`` (``analyze --system FILE``): by default :meth:`from_options`."""
+        return cls.from_options(opts)
+
+    @classmethod
     def option_args(cls, opts) -> list[str]:
         """The options that say this kind's run, as every service's command line takes them
         (what the demo passes on to each)."""

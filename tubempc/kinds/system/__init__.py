@@ -73,6 +73,13 @@ class SystemSpec(RunSpec):
                    horizon=getattr(opts, "horizon", None), seed=getattr(opts, "seed", None) or 0)
 
     @classmethod
+    def assumed(cls, opts, steps: int) -> SystemSpec:
+        """For as many steps as the recording's states hold (seed 0: a plant of one's own
+        draws its disturbance itself)."""
+        system = load_system(opts.system)
+        return cls(system.for_run(steps=steps) if steps >= 1 else system)
+
+    @classmethod
     def option_args(cls, opts) -> list[str]:
         args = ["--system", str(opts.system)]
         if getattr(opts, "steps", None) is not None:
