@@ -18,7 +18,8 @@ import sys
 
 from tubempc import kinds
 
-from .common import ScenarioAction, add_zenoh_arguments, config_from_args
+from .arguments import ScenarioAction
+from .common import add_zenoh_arguments, config_from_args
 
 __all__ = ["add_subcommands"]
 
@@ -62,14 +63,10 @@ def _load(args):
             f"{rep.messages} messages spanning {run.duration_s:.3f} s, up to the last complete "
             f"chunk; lost: {lost}",
         )
-    chosen = kinds.chosen(args)  # --system FILE, --scenario NAME: what the run was
-    if len(chosen) > 1:
-        from tubempc.errors import TubeMPCError
-
-        raise TubeMPCError("give either " + " or ".join(k.option for k in chosen) + ", not both")
-    if chosen and not run.described:
+    kind = kinds.chosen_one(args) if kinds.chosen(args) else None  # (two at once refused)
+    if kind is not None and not run.described:  # --system FILE, --scenario NAME: the run
         steps = max((s.k for r in run.robots.values() for s in r.states), default=0)
-        unsure = run.assume(chosen[0].assumed(args, steps))
+        unsure = run.assume(kind.assumed(args, steps))
         if unsure:
             _warn(args.command, f"no single run nonce in the states of {', '.join(sorted(unsure))}"
                   ": their steps are read from the commands' own account")  # fmt: skip

@@ -17,7 +17,8 @@ from pathlib import Path
 from tubempc.errors import ScenarioError
 from tubempc.router_log import LEVELS
 
-from .common import ScenarioAction, add_zenoh_arguments, config_from_args, run_spec, told_run
+from .arguments import ScenarioAction
+from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
 
 __all__ = ["add_subcommands"]
 

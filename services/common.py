@@ -22,7 +22,6 @@ from tubempc.wire import messages as m
 from . import bus
 
 __all__ = [
-    "ScenarioAction",
     "EventLog",
     "Heartbeat",
     "BEAT_PERIOD_S",
@@ -300,15 +299,6 @@ class ServiceProcess:
             return self.log_path.read_text(errors="replace")[-chars:]
         except OSError:
             return ""
-
-
-class ScenarioAction(argparse.Action):
-    """``--scenario``, remembering that it was given (it has a default; ``--system`` is the
-    other kind of run)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        setattr(namespace, self.dest, values)
-        namespace.scenario_given = True
 
 
 def run_spec(args):

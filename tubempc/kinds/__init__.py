@@ -43,6 +43,8 @@ __all__ = [
     "names",
     "named",
     "chosen",
+    "chosen_one",
+    "fallback",
     "from_options",
     "option_args",
     "from_description",
@@ -120,6 +122,24 @@ def chosen(opts) -> list[type]:
     return [k for k in _ordered() if k.chosen_by(opts)]
 
 
+def fallback() -> type:
+    """The kind that runs when the options choose none (the robot's scenario)."""
+    found = next((k for k in _ordered() if k.fallback), None)
+    if found is None:
+        raise TubeMPCError("no kind of run is chosen: give --run FILE")
+    return found
+
+
+def chosen_one(opts) -> type:
+    """The one kind the options choose (:func:`chosen`), else :func:`fallback`; two are
+    refused, naming their options."""
+    found = chosen(opts)
+    if len(found) > 1:
+        raise TubeMPCError("give either " + " or ".join(k.option for k in found)
+                           + ", not both")  # fmt: skip
+    return found[0] if found else fallback()
+
+
 def from_options(opts) -> RunSpec:
     """The run the command-line options ``opts`` say (an argparse namespace or the demo's
     options): ``--run FILE`` (any kind's description), else the kind whose option is given
@@ -131,13 +151,7 @@ def from_options(opts) -> RunSpec:
             raise TubeMPCError("give one of --run, " + " or ".join(
                 sorted(k.option for k in _ordered() if k.option)))
         return read_description(opts.run)
-    if len(chosen) > 1:
-        raise TubeMPCError("give either " + " or ".join(k.option for k in chosen)
-                           + ", not both")  # fmt: skip
-    cls = chosen[0] if chosen else next((k for k in _ordered() if k.fallback), None)
-    if cls is None:
-        raise TubeMPCError("no kind of run is chosen: give --run FILE")
-    return cls.from_options(opts)
+    return chosen_one(opts).from_options(opts)
 
 
 def option_args(opts) -> list[str]:
@@ -147,9 +161,7 @@ def option_args(opts) -> list[str]:
     if getattr(opts, "run", None):
         args = ["--run", str(opts.run)]
     else:
-        chosen = [k for k in _ordered() if k.chosen_by(opts)]
-        cls = chosen[0] if chosen else next(k for k in _ordered() if k.fallback)
-        args = cls.option_args(opts)
+        args = chosen_one(opts).option_args(opts)
     for name in ("seed", "horizon"):
         if getattr(opts, name, None) is not None:
             args += [f"--{name}", str(getattr(opts, name))]

@@ -90,6 +90,29 @@ class RunSpec:
         ``--horizon``); raises :class:`~tubempc.errors.TubeMPCError` naming a wrong one."""
         raise ScenarioError(f"a {cls.noun}'s run is given by its description (--run FILE)")
 
+    # ------------------------------------------------------------------ in one process
+    @classmethod
+    def simulate(cls, opts, bar) -> tuple[dict, list[str]]:
+        """``tubempc simulate``: the run the options say, in one process: its metrics (what
+        ``--json`` prints) and warnings. ``bar(total, desc)``: a progress bar."""
+        raise ScenarioError(f"simulate runs no {cls.noun}'s run in process")
+
+    @classmethod
+    def simulation_text(cls, metrics: dict) -> str:
+        """:meth:`simulate`'s metrics for a person."""
+        return "\n".join(f"{k}: {v}" for k, v in metrics.items())
+
+    @classmethod
+    def comparison(cls, opts, quiet: bool) -> tuple[dict, str]:
+        """``tubempc compare``: the online tube MPC beside its comparators: the result and
+        its table."""
+        raise ScenarioError(f"compare has no comparison of a {cls.noun}'s run")
+
+    @classmethod
+    def write_results(cls, opts, quick: bool) -> str:
+        """``tubempc results``: the results page of this kind; the directory written."""
+        raise ScenarioError(f"results has no page of a {cls.noun}'s run")
+
     @classmethod
     def assumed(cls, opts, steps: int) -> RunSpec:
         """The run the options say, for a recording without its announcement whose states

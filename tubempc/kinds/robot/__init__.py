@@ -26,6 +26,7 @@ from ...scenario import Scenario, build_reference, load_scenario, scenario_from_
 from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
+from . import inprocess
 from .ros2 import records as _ros2_records
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
@@ -90,6 +91,22 @@ class RobotSpec(RunSpec):
             s = dataclasses.replace(s, controller=dataclasses.replace(s.controller,
                                                                       N=opts.horizon))  # fmt: skip
         return cls(s)
+
+    @classmethod
+    def simulate(cls, opts, bar) -> tuple[dict, list[str]]:
+        return inprocess.simulate(opts, bar)
+
+    @classmethod
+    def simulation_text(cls, metrics: dict) -> str:
+        return inprocess.simulation_text(metrics)
+
+    @classmethod
+    def comparison(cls, opts, quiet: bool) -> tuple[dict, str]:
+        return inprocess.compare(opts, quiet)
+
+    @classmethod
+    def write_results(cls, opts, quick: bool) -> str:
+        return inprocess.write_results(opts, quick)
 
     @classmethod
     def option_args(cls, opts) -> list[str]:

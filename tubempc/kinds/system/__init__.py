@@ -19,6 +19,7 @@ from ...systems.file import load_system
 from ...systems.plant import SystemPlant
 from ...systems.portable import from_portable, to_portable
 from ...wire import messages as m
+from . import inprocess
 from .ros2 import records as _ros2_records
 
 __all__ = ["SystemSpec"]
@@ -78,6 +79,22 @@ class SystemSpec(RunSpec):
         draws its disturbance itself)."""
         system = load_system(opts.system)
         return cls(system.for_run(steps=steps) if steps >= 1 else system)
+
+    @classmethod
+    def simulate(cls, opts, bar) -> tuple[dict, list[str]]:
+        return inprocess.simulate(opts, bar)
+
+    @classmethod
+    def simulation_text(cls, metrics: dict) -> str:
+        return inprocess.simulation_text(metrics)
+
+    @classmethod
+    def comparison(cls, opts, quiet: bool) -> tuple[dict, str]:
+        return inprocess.compare(opts, quiet)
+
+    @classmethod
+    def write_results(cls, opts, quick: bool) -> str:
+        return inprocess.write_results(opts, quick)
 
     @classmethod
     def option_args(cls, opts) -> list[str]:
