@@ -190,11 +190,12 @@ def cmd_ros2_capture(args) -> int:
 
 
 def cmd_controller(args) -> int:
+    from tubempc import kinds
+
     from . import controller
 
-    if args.from_run and (getattr(args, "scenario_given", False) or args.system
-                          or args.steps is not None or args.seed is not None
-                          or args.horizon is not None):  # fmt: skip
+    if args.from_run and (kinds.chosen(args) or args.steps is not None
+                          or args.seed is not None or args.horizon is not None):  # fmt: skip
         from tubempc.errors import TubeMPCError
 
         raise TubeMPCError("--from-run takes the run from the plant's announcement: give no "
@@ -249,8 +250,7 @@ def cmd_foxglove(args) -> int:
 def cmd_demo(args) -> int:
     from . import launcher
 
-    if args.system or args.run:
-        run_spec(args)  # the run's file read (and refused with its field) before any process
+    run_spec(args)  # the run (its file read, refused with its field) before any process
     options = launcher.DemoOptions.from_args(args)
     if options.insecure and not options.connect:
         print(launcher.INSECURE_WARNING, file=sys.stderr)
