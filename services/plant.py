@@ -45,7 +45,7 @@ from tubempc.wire import messages as m
 from . import bus
 from .common import EventLog, Heartbeat, declare_ready, wait_for_services
 
-__all__ = ["PlantStats", "main", "robot_names"]
+__all__ = ["PlantOptions", "PlantStats", "main", "robot_names"]
 
 SERVICE = "plant"
 _log = logging.getLogger("tubempc.plant")
@@ -240,88 +240,111 @@ def _wait_tick(stop, heart, next_tick: float, period: float) -> float:
     return next_tick
 
 
-def main(
-    conf,
-    spec: RunSpec | Scenario,
-    *,
-    robots: int = 1,
-    shards: int = 1,
-    clock: str = "lockstep",
-    speed: float = 1.0,
-    step_timeout_s: float = 5.0,
-    watchdog_periods: int = 3,
-    require: tuple[str, ...] = ("controller",),
-    wait_peers_s: float = 60.0,
-    max_steps: int | None = None,
-    stop_event: threading.Event | None = None,
-    plants=None,
-) -> PlantStats:
-    """Run the plant of ``robots`` agents of ``spec`` (a :class:`~tubempc.loop.spec.RunSpec`,
-    or a robot scenario) on the bus; returns statistics. ``plants(names)``, if given, makes
-    the agents' plants (agent → plant) in place of the kind's simulators: the ROS 2 bridge's
-    robots (:mod:`services.ros2_bridge`)."""
-    CommandPolicy([], clock)  # (an unknown clock is refused before anything starts)
+@dataclass
+class PlantOptions:
+    """How :func:`main` runs the plant (each field as the ``tubempc plant`` option of the
+    same name says): ``robots`` agents in ``shards`` fleets, the ``clock`` (``lockstep``:
+    each step waits for every agent's command, at most ``step_timeout_s``; ``realtime``: a
+    tick every ``Ts / speed``), the watchdog's periods, the services it waits for
+    (``require``, at most ``wait_peers_s``), and ``max_steps`` (the run's own by default)."""
+
+    robots: int = 1
+    shards: int = 1
+    clock: str = "lockstep"
+    speed: float = 1.0
+    step_timeout_s: float = 5.0
+    watchdog_periods: int = 3
+    require: tuple[str, ...] = ("controller",)
+    wait_peers_s: float = 60.0
+    max_steps: int | None = None
+
+
+def main(conf, spec: RunSpec | Scenario, opts: PlantOptions | None = None, *,
+         stop_event: threading.Event | None = None, plants=None, **options) -> PlantStats:
+    """Run the plant of the agents of ``spec`` (a :class:`~tubempc.loop.spec.RunSpec`, or a
+    robot scenario) on the bus; returns statistics. ``opts`` (or its fields as keywords):
+    :class:`PlantOptions`. ``plants(names)``, if given, makes the agents' plants (agent →
+    plant) in place of the kind's simulators: the ROS 2 bridge's robots
+    (:mod:`services.ros2_bridge`).
+
+    The recipe: open a session, subscribe to each agent's commands, serve the run's
+    announcement, wait for the services it needs, announce the run, then step: publish
+    each agent's state, wait for its command (or the tick), apply it, until every agent is
+    done."""
+    opts = opts if opts is not None else PlantOptions(**options)
+    CommandPolicy([], opts.clock)  # (an unknown clock is refused before anything starts)
     spec = kinds.as_spec(spec)
-    names = robot_names(robots, spec.agent_prefix, shards)
-    steps = spec.steps if max_steps is None else min(spec.steps, int(max_steps))
+    names = robot_names(opts.robots, spec.agent_prefix, opts.shards)
+    steps = spec.steps if opts.max_steps is None else min(spec.steps, int(opts.max_steps))
     stats = PlantStats(per_robot_safe_stops={r: 0 for r in names})
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
-        run = _PlantRun(session, spec, names, steps, clock, watchdog_periods, stats,
+        run = _PlantRun(session, spec, names, steps, opts.clock, opts.watchdog_periods, stats,
                         None if plants is None else plants(names))  # fmt: skip
-        log, inbox, progress = run.log, run.inbox, run.progress
         subs = [bus.subscribe(session, keys.cmd(r), run.on_command) for r in names]
         token = declare_ready(session, SERVICE)
         peer_lost = threading.Event()
         watcher = bus.watch_alive(
-            session,
-            None,
+            session, None,
             lambda svc, alive: (not alive and svc.startswith("controller")) and peer_lost.set(),
             history=False,
-        )
+        )  # fmt: skip
         # The run's announcement: served on request from now on (a controller started with
         # --from-run asks for it before it declares itself, one that starts again asks again),
         # and published once every peer is up (the recorder keeps it).
         announced = m.encode(run.run_info)
         subs.append(bus.serve(session, keys.RUN_INFO, lambda: announced))
         try:
-            missing = wait_for_services(session, require, wait_peers_s, stop)
-            if stop.is_set():
-                log("stopped", f"stopped by signal while waiting for {sorted(require)}")
-                return stats
-            if missing:
-                log("error", f"peers not seen within {wait_peers_s} s: {sorted(missing)}")
-                raise TimeoutError(
-                    f"plant: peers not seen within {wait_peers_s} s: {sorted(missing)}"
-                )
-            bus.put_message(bus.run_info_publisher(session), run.run_info)
-            log("started", f"{spec.agents_text(robots)}, {steps} steps, clock {clock}")
-            period = spec.Ts / max(speed, 1e-9)
-            next_tick = time.monotonic()
-            while progress.running:
-                k = progress.k
-                if stop.is_set():
-                    log("stopped", f"stopped by signal at step {k}")
-                    break
-                run.heart.beat()
-                inbox.begin(k)
-                active = progress.active()
-                for r in active:
-                    run.publish(r, "safe_stop" if run.policy.stopped[r] else "ok")
-                if clock == "lockstep":
-                    deadline = time.monotonic() + step_timeout_s
-                    inbox.wait_all(active, k, deadline, stop, tick=run.heart.beat)
-                else:
-                    next_tick = _wait_tick(stop, run.heart, next_tick, period)
-                run.apply(k, active)
-                run.report_conflicts()
-                run.report_rejections()
-                if peer_lost.is_set():
-                    stats.peers_lost += 1
-                    log("peer_lost", f"a controller went away before step {k + 1}")
-                    peer_lost.clear()
-            run.finish()
+            if _peers_up(session, run, opts, stop):
+                bus.put_message(bus.run_info_publisher(session), run.run_info)
+                run.log("started", f"{spec.agents_text(opts.robots)}, {steps} steps, "
+                        f"clock {opts.clock}")  # fmt: skip
+                _steps(run, opts, stop, peer_lost, stats, spec.Ts / max(opts.speed, 1e-9))
+                run.finish()
         finally:
             bus.close(watcher, *subs, token)
             time.sleep(0.05)  # let the last messages leave before the session closes
     return stats
+
+
+def _peers_up(session, run: _PlantRun, opts: PlantOptions, stop) -> bool:
+    """Wait for the services the plant needs; False when stopped meanwhile. Raises
+    ``TimeoutError`` naming the ones not seen in time."""
+    missing = wait_for_services(session, opts.require, opts.wait_peers_s, stop)
+    if stop.is_set():
+        run.log("stopped", f"stopped by signal while waiting for {sorted(opts.require)}")
+        return False
+    if missing:
+        run.log("error", f"peers not seen within {opts.wait_peers_s} s: {sorted(missing)}")
+        raise TimeoutError(f"plant: peers not seen within {opts.wait_peers_s} s: "
+                           f"{sorted(missing)}")  # fmt: skip
+    return True
+
+
+def _steps(run: _PlantRun, opts: PlantOptions, stop, peer_lost, stats, period: float) -> None:
+    """The run's steps: each agent's state published, its command waited for (lockstep) or
+    the tick (realtime), applied; conflicts, rejections and lost controllers reported."""
+    inbox, progress = run.inbox, run.progress
+    next_tick = time.monotonic()
+    while progress.running:
+        k = progress.k
+        if stop.is_set():
+            run.log("stopped", f"stopped by signal at step {k}")
+            break
+        run.heart.beat()
+        inbox.begin(k)
+        active = progress.active()
+        for r in active:
+            run.publish(r, "safe_stop" if run.policy.stopped[r] else "ok")
+        if opts.clock == "lockstep":
+            deadline = time.monotonic() + opts.step_timeout_s
+            inbox.wait_all(active, k, deadline, stop, tick=run.heart.beat)
+        else:
+            next_tick = _wait_tick(stop, run.heart, next_tick, period)
+        run.apply(k, active)
+        run.report_conflicts()
+        run.report_rejections()
+        if peer_lost.is_set():
+            stats.peers_lost += 1
+            run.log("peer_lost", f"a controller went away before step {k + 1}")
+            peer_lost.clear()
