@@ -49,7 +49,8 @@ from tubempc.wire import keys, signing
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
 
-__all__ = ["RecorderStats", "main", "add_arguments", "from_args", "stats_path_for"]
+__all__ = ["RecorderOptions", "RecorderStats", "main", "add_arguments", "from_args",
+           "stats_path_for"]
 
 SERVICE = "recorder"
 _STOP = object()
@@ -261,188 +262,180 @@ class _Writer(threading.Thread):
         return msg
 
 
-def main(
-    conf,  # a zenoh.Config (services.bus.make_config)
-    out_path: str | os.PathLike,
-    *,
-    rotate_bytes: int | None = None,
-    rotate_seconds: float | None = None,
-    flush_interval_s: float = 0.5,
-    queue_max: int = 100_000,
-    queue_max_bytes: int = QUEUE_MAX_BYTES,
-    key_max_bytes: int = KEY_MAX_BYTES,
-    keys_max: int = KEYS_MAX,
-    stop_event: threading.Event | None = None,
-    ready_event: threading.Event | None = None,
-    key_expr: str = keys.ALL,
-    service: str = SERVICE,
-    compression: str = "zstd",
-    chunk_size: int = 256 * 1024,
-    switch_interval_s: float | None = 0.0002,
-    signing_key: bytes | None = None,
-) -> RecorderStats:
-    """Record ``key_expr`` until ``stop_event`` is set (or SIGINT/SIGTERM if it is ``None``).
-
-    Writes ``out_path`` (or, if it exists or rotation is on, ``<stem>-NNNN.mcap`` parts, never
-    overwriting), then ``<stem>.stats.json`` beside the first file. ``ready_event`` is set once
-    the subscriber is declared. ``signing_key``: sign every part
-    (:mod:`tubempc.wire.signing`). Returns the :class:`RecorderStats`; raises
-    :class:`~tubempc.errors.RecordingError` if the file cannot be written.
+@dataclasses.dataclass
+class RecorderOptions:
+    """How :func:`main` records (each field as the ``tubempc recorder`` option of the same
+    name says): the parts' rotation, the flush interval, the intake's bounds (samples,
+    bytes in all and per key, keys), what it subscribes to, its service name, the MCAP
+    compression and chunk size, the GIL switch interval while recording, the signing key.
 
     ``switch_interval_s`` shortens the interpreter's GIL switch interval while recording
     (restored on return), so the Zenoh callback thread is not kept waiting ~5 ms behind the
     writer thread; with the default, bursts into the recorder overflowed the router's queue.
+    ``signing_key``: sign every part (:mod:`tubempc.wire.signing`)."""
+
+    rotate_bytes: int | None = None
+    rotate_seconds: float | None = None
+    flush_interval_s: float = 0.5
+    queue_max: int = 100_000
+    queue_max_bytes: int = QUEUE_MAX_BYTES
+    key_max_bytes: int = KEY_MAX_BYTES
+    keys_max: int = KEYS_MAX
+    key_expr: str = keys.ALL
+    service: str = SERVICE
+    compression: str = "zstd"
+    chunk_size: int = 256 * 1024
+    switch_interval_s: float | None = 0.0002
+    signing_key: bytes | None = None
+
+
+def main(conf, out_path: str | os.PathLike, opts: RecorderOptions | None = None, *,
+         stop_event: threading.Event | None = None, ready_event: threading.Event | None = None,
+         **options) -> RecorderStats:  # fmt: skip
+    """Record ``opts.key_expr`` until ``stop_event`` is set (or SIGINT/SIGTERM if it is
+    ``None``); ``opts`` (or its fields as keywords): :class:`RecorderOptions`.
+
+    Writes ``out_path`` (or, if it exists or rotation is on, ``<stem>-NNNN.mcap`` parts, never
+    overwriting), then ``<stem>.stats.json`` beside the first file. ``ready_event`` is set once
+    the subscriber is declared. Returns the :class:`RecorderStats`; raises
+    :class:`~tubempc.errors.RecordingError` if the file cannot be written.
     """
-    service = m.check_name(service, "service", reserved=False)
+    opts = opts if opts is not None else RecorderOptions(**options)
+    opts = dataclasses.replace(opts, service=m.check_name(opts.service, "service",
+                                                          reserved=False))  # fmt: skip
     if Path(out_path).is_dir():
         raise RecordingError(
             f"--out {str(out_path)[:200]} is a directory: give the MCAP file to write, "
             "e.g. DIR/run.mcap"
         )
     previous_switch = sys.getswitchinterval()
-    if switch_interval_s is not None:
-        sys.setswitchinterval(switch_interval_s)
+    if opts.switch_interval_s is not None:
+        sys.setswitchinterval(opts.switch_interval_s)
     try:
-        return _record(
-            conf,
-            out_path,
-            rotate_bytes=rotate_bytes,
-            rotate_seconds=rotate_seconds,
-            flush_interval_s=flush_interval_s,
-            queue_max=queue_max,
-            queue_max_bytes=queue_max_bytes,
-            key_max_bytes=key_max_bytes,
-            keys_max=keys_max,
-            stop_event=stop_event,
-            ready_event=ready_event,
-            key_expr=key_expr,
-            service=service,
-            compression=compression,
-            chunk_size=chunk_size,
-            signing_key=signing_key,
-        )
+        return _record(conf, out_path, opts, stop_event, ready_event)
     finally:
         sys.setswitchinterval(previous_switch)
 
 
-def _record(
-    conf,  # a zenoh.Config (services.bus.make_config)
-    out_path: str | os.PathLike,
-    *,
-    rotate_bytes: int | None,
-    rotate_seconds: float | None,
-    flush_interval_s: float,
-    queue_max: int,
-    queue_max_bytes: int,
-    key_max_bytes: int,
-    keys_max: int,
-    stop_event: threading.Event | None,
-    ready_event: threading.Event | None,
-    key_expr: str,
-    service: str,
-    compression: str,
-    chunk_size: int,
-    signing_key: bytes | None,
-) -> RecorderStats:
+def _record(conf, out_path, opts: RecorderOptions, stop_event, ready_event) -> RecorderStats:
+    """The recipe: subscribe into the bounded intake, open the recording, run the writer
+    thread, report drops and conflicting announcements while it runs; at the end drain the
+    queue, finish the file and write the counts."""
     with bus.open_session(conf) as session:
         stop = stop_event if stop_event is not None else bus.install_stop_handler()
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)  # bind mounts start empty
-        intake = Intake(queue_max, queue_max_bytes, key_max_bytes, keys_max)
+        intake = Intake(opts.queue_max, opts.queue_max_bytes, opts.key_max_bytes, opts.keys_max)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
-        subscriber = bus.subscribe(session, key_expr, intake)
+        subscriber = bus.subscribe(session, opts.key_expr, intake)
         try:
-            recorder = rec.RotatingRecorder(
-                out_path,
-                rotate_bytes=rotate_bytes,
-                rotate_seconds=rotate_seconds,
-                metadata={"service": service, "key_expr": key_expr},
-                flush_interval_s=flush_interval_s,
-                compression=compression,
-                chunk_size=chunk_size,
-                signing_key=signing_key,
-            )
-            recorder.start()
+            recorder = _open_recording(out_path, opts)
         except BaseException:
             bus.close(subscriber)
             raise
         stats = RecorderStats(
-            paths=[str(recorder.paths[0])],
-            started_ns=time.time_ns(),
-            flush_interval_s=flush_interval_s,
-            queue_max=queue_max,
-            queue_max_bytes=queue_max_bytes,
-            key_max_bytes=key_max_bytes,
-            keys_max=keys_max,
-        )
-        heart = Heartbeat(session, service)
-        writer = _Writer(intake, recorder, tick_s=min(0.05, flush_interval_s / 4), beat=heart.beat)
+            paths=[str(recorder.paths[0])], started_ns=time.time_ns(),
+            flush_interval_s=opts.flush_interval_s, queue_max=opts.queue_max,
+            queue_max_bytes=opts.queue_max_bytes, key_max_bytes=opts.key_max_bytes,
+            keys_max=opts.keys_max,
+        )  # fmt: skip
+        heart = Heartbeat(session, opts.service)
+        writer = _Writer(intake, recorder, tick_s=min(0.05, opts.flush_interval_s / 4),
+                         beat=heart.beat)  # fmt: skip
         writer.start()
-        log = EventLog(session, service)
-
+        log = EventLog(session, opts.service)
         token = None
         try:
-            token = declare_ready(session, service)
-            log("started", f"recording {key_expr} to {stats.paths[0]}")
+            token = declare_ready(session, opts.service)
+            log("started", f"recording {opts.key_expr} to {stats.paths[0]}")
             if ready_event is not None:
                 ready_event.set()
-            threading.Thread(target=_ask_run_info, args=(session, key_expr, intake),
+            threading.Thread(target=_ask_run_info, args=(session, opts.key_expr, intake),
                              name="ask-run-info", daemon=True).start()  # fmt: skip
-            reported_drops = reported_conflicts = 0
-            while not stop.wait(0.2):
-                if not writer.is_alive():
-                    break
-                if writer.run_info_conflicts > reported_conflicts:
-                    reported_conflicts = writer.run_info_conflicts
-                    text = f"{reported_conflicts} run info(s) other than the first recorded"
-                    log("run_info_conflict", text)
-                if intake.dropped > reported_drops:
-                    n, reported_drops = intake.dropped - reported_drops, intake.dropped
-                    with intake._lock:
-                        worst = intake.dropped_per_key.most_common(3)
-                    text = json.dumps({"dropped": n, "total": reported_drops, "keys": dict(worst)})
-                    log("dropped", text)
+            reports = _Reports(log)
+            while not stop.wait(0.2) and writer.is_alive():
+                reports.check(writer, intake)
         finally:
             bus.close(subscriber)
-            stats.received, stats.dropped = intake.received, intake.dropped
-            stats.deletes = intake.deletes
-            with intake._lock:
-                stats.dropped_per_key = dict(intake.dropped_per_key)
-                stats.queued_bytes_max = intake.queued_bytes_max
-                stats.dropped_new_keys = intake.dropped_new_keys
-            if writer.is_alive():
-                # The last record of the file: the intake counts (the subscriber is gone).
-                counts = {"received": stats.received, "dropped": stats.dropped}
-                last = log.make("stopping", json.dumps(counts, sort_keys=True))
-                intake.queue.put((keys.events(service), m.encode(last), None, time.time_ns()))
-                intake.queue.put(_STOP)
-                writer.join(timeout=120.0)
+            _drain(intake, writer, log, opts.service, stats)
             try:
                 recorder.finish()
             finally:
-                stats.stopped_ns = time.time_ns()
-                stats.paths = [str(p) for p in recorder.paths]
-                stats.written = recorder.messages_written
-                stats.channels = dict(recorder.channel_counts)
-                stats.invalid = writer.invalid
-                stats.seq_gaps = dict(writer.seqs.gaps)
-                stats.seq_regressions = writer.seqs.regressions
-                stats.run_info_conflicts = writer.run_info_conflicts
-                stats.error = None if writer.error is None else str(writer.error)
-                stats.clean = (
-                    writer.error is None and writer.consumed_stop and not writer.is_alive()
-                )
-                _write_stats(stats)
-                text = json.dumps(
-                    {k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"}
-                )
-                try:
-                    log("stopped" if stats.clean else "error", text)
-                finally:
-                    bus.close(token)
+                _close(recorder, writer, stats, log, token)
     if writer.error is not None:
         raise RecordingError(f"recorder failed: {writer.error}") from writer.error
     return stats
+
+
+def _open_recording(out_path, opts: RecorderOptions) -> rec.RotatingRecorder:
+    recorder = rec.RotatingRecorder(
+        out_path, rotate_bytes=opts.rotate_bytes, rotate_seconds=opts.rotate_seconds,
+        metadata={"service": opts.service, "key_expr": opts.key_expr},
+        flush_interval_s=opts.flush_interval_s, compression=opts.compression,
+        chunk_size=opts.chunk_size, signing_key=opts.signing_key,
+    )  # fmt: skip
+    recorder.start()
+    return recorder
+
+
+class _Reports:
+    """The events of a running recorder: samples dropped (the worst keys), announcements
+    other than the first."""
+
+    def __init__(self, log: EventLog):
+        self.log, self.drops, self.conflicts = log, 0, 0
+
+    def check(self, writer: _Writer, intake: Intake) -> None:
+        if writer.run_info_conflicts > self.conflicts:
+            self.conflicts = writer.run_info_conflicts
+            self.log("run_info_conflict",
+                     f"{self.conflicts} run info(s) other than the first recorded")  # fmt: skip
+        if intake.dropped > self.drops:
+            n, self.drops = intake.dropped - self.drops, intake.dropped
+            with intake._lock:
+                worst = intake.dropped_per_key.most_common(3)
+            self.log("dropped", json.dumps({"dropped": n, "total": self.drops,
+                                            "keys": dict(worst)}))  # fmt: skip
+
+
+def _drain(intake: Intake, writer: _Writer, log: EventLog, service: str,
+           stats: RecorderStats) -> None:  # fmt: skip
+    """The intake's counts into ``stats``; the writer given the queue's last samples, then
+    the file's last record (the counts: the subscriber is gone), then stopped."""
+    stats.received, stats.dropped = intake.received, intake.dropped
+    stats.deletes = intake.deletes
+    with intake._lock:
+        stats.dropped_per_key = dict(intake.dropped_per_key)
+        stats.queued_bytes_max = intake.queued_bytes_max
+        stats.dropped_new_keys = intake.dropped_new_keys
+    if writer.is_alive():
+        counts = {"received": stats.received, "dropped": stats.dropped}
+        last = log.make("stopping", json.dumps(counts, sort_keys=True))
+        intake.queue.put((keys.events(service), m.encode(last), None, time.time_ns()))
+        intake.queue.put(_STOP)
+        writer.join(timeout=120.0)
+
+
+def _close(recorder: rec.RotatingRecorder, writer: _Writer, stats: RecorderStats,
+           log: EventLog, token) -> None:  # fmt: skip
+    """What the files hold into ``stats``, the counts beside the first file, the last event
+    published, the token withdrawn."""
+    stats.stopped_ns = time.time_ns()
+    stats.paths = [str(p) for p in recorder.paths]
+    stats.written = recorder.messages_written
+    stats.channels = dict(recorder.channel_counts)
+    stats.invalid = writer.invalid
+    stats.seq_gaps = dict(writer.seqs.gaps)
+    stats.seq_regressions = writer.seqs.regressions
+    stats.run_info_conflicts = writer.run_info_conflicts
+    stats.error = None if writer.error is None else str(writer.error)
+    stats.clean = writer.error is None and writer.consumed_stop and not writer.is_alive()
+    _write_stats(stats)
+    text = json.dumps({k: v for k, v in dataclasses.asdict(stats).items() if k != "channels"})
+    try:
+        log("stopped" if stats.clean else "error", text)
+    finally:
+        bus.close(token)
 
 
 def _write_stats(stats: RecorderStats) -> None:
