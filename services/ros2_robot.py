@@ -31,6 +31,20 @@ SERVICE = "ros2-robot"
 _log = logging.getLogger("tubempc.ros2_robot")
 
 
+def _declare(session, sim, robot: str, inbox, pubs: dict, handles: list):
+    """One simulated robot's entities on the graph: a publisher and token per output, its
+    command subscription (each twist to ``inbox``) and token; returns ``sim``."""
+    for e in sim.outputs:
+        pubs[e.key] = bus.open_publisher(session, e.key)
+        handles += [pubs[e.key], bus.declare_token(session, e.token)]
+    handles.append(bus.subscribe(
+        session, sim.cmd.key,
+        lambda rec: inbox.put(("twist", robot, rec.payload, rec.attachment)),
+    ))  # fmt: skip
+    handles.append(bus.declare_token(session, sim.cmd.token))
+    return sim
+
+
 def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
          node_name: str = "tubempc_robot", linger_s: float = 1.0,
          stop_event: threading.Event | None = None) -> dict:  # fmt: skip
@@ -49,16 +63,8 @@ def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
         sims, pubs = {}, {}
         try:
             for i, r in enumerate(names):
-                sim = spec.ros2_robot(i, node, mapping, r, len(names))
-                sims[r] = sim
-                for e in sim.outputs:
-                    pubs[e.key] = bus.open_publisher(session, e.key)
-                    handles += [pubs[e.key], bus.declare_token(session, e.token)]
-                handles.append(bus.subscribe(
-                    session, sim.cmd.key,
-                    lambda rec, r=r: inbox.put(("twist", r, rec.payload, rec.attachment)),
-                ))  # fmt: skip
-                handles.append(bus.declare_token(session, sim.cmd.token))
+                sims[r] = _declare(session, spec.ros2_robot(i, node, mapping, r, len(names)),
+                                   r, inbox, pubs, handles)  # fmt: skip
             # the subscribers of each robot's odometry: its first measurement for each new one
             odom_of = {g.qualified(s.watch_topic): r for r, s in sims.items()}
 
