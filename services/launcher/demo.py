@@ -1,16 +1,8 @@
-"""The demo launcher: every service as its own OS process, on an embedded Zenoh router.
-
-``run_demo`` opens a Zenoh session in router mode in this process (the embedded router; or
-connects to an external one). The embedded router is secured by default: it accepts only the
-sessions of this run, by user and password made afresh for each run, and applies the access
-control of ``deploy/security/`` per role (:func:`run_secrets`; ``insecure=True`` opts out).
-It starts ``tubempc recorder``, ``tubempc design``, ``tubempc controller`` (one or more),
-with ``foxglove`` set the live viewer ``tubempc foxglove``, and ``tubempc plant`` as child
-processes, supervises them
-(a service other than the plant that dies is restarted with backoff, and the restart is an
-event on the record), waits for the plant to finish the scenario, stops the others with
-SIGTERM, and analyses the recording. Everything lands in the output directory.
-"""
+"""The demo's recipe (:func:`run_demo`): the run's plan (its kind, agents, controllers,
+secrets), the services' command lines, the run itself under supervision
+(:mod:`~services.launcher.supervision`), then the recording read back, checked and
+reported (figures, the HTML report, the summary). The package's docstring says what the demo
+does."""
 
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from _zclient import client_config
 from pyzeros.node import Node as PzNode
 from pyzeros.pub import Pub as PzPub
 from pyzeros.qos import QosProfile
@@ -45,15 +46,6 @@ class _Float64MultiArray(Float64MultiArray):
         return rm.TYPE_HASHES[rm.FLOAT64_ARRAY]
 
 
-def _client(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/timeout_ms", "20000")  # (the router may still be starting)
-    return conf
-
-
 class _Robot:
     """The scenario's simulator behind ROS 2 topics, as a ROS 2 robot driver would be: it
     publishes /slip then /odom (its measurement of the step), and steps once per /cmd_vel.
@@ -81,7 +73,7 @@ class _Robot:
         def on_twist(sample) -> None:
             self.attachments.append(sample.attachment.to_bytes() if sample.attachment else None)
 
-        self.watch = zenoh.open(_client(endpoint))
+        self.watch = zenoh.open(client_config(endpoint))
         self.tokens = self.watch.liveliness().declare_subscriber("@ros2_lv/0/**", on_token,
                                                                  history=True)  # fmt: skip
         self.twist_watch = self.watch.declare_subscriber("0/cmd_vel/**", on_twist)
@@ -150,7 +142,7 @@ class _PyzerosRobot(_Robot):
         # (an earlier asyncio.run in this process leaves none current): one of its own
         self.loop = asyncio.new_event_loop()
         asyncio.set_event_loop(self.loop)
-        self.session = zenoh.open(_client(endpoint))
+        self.session = zenoh.open(client_config(endpoint))
         self.node = PzNode("robot_driver", session=self.session, domain_id=0)
         self.odom = PzPub(Odometry, "/odom", QosProfile(depth=10), session=self.node)
         self.slip = PzPub(_Float64MultiArray, "/slip", QosProfile(depth=10), session=self.node)
@@ -275,7 +267,7 @@ def test_a_ros2_robot_is_driven_through_the_scenario(tmp_path, library):
             str(mapping), "--ros-connect", endpoint, *conn, "--wait-robot", "60"), tmp_path)
         children.append(bridge)
         # the ROS 2 graph as the robot's side sees it: the bridge's node and its entities
-        with zenoh.open(_client(endpoint)) as watcher:
+        with zenoh.open(client_config(endpoint)) as watcher:
             names: list[str] = []
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and len(names) < 4:

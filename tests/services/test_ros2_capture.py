@@ -13,6 +13,7 @@ import time
 
 import pytest
 import zenoh
+from _zclient import client_config
 from pyzeros.node import Node as PzNode
 from pyzeros.pub import Pub as PzPub
 from pyzeros.qos import QosProfile
@@ -28,15 +29,6 @@ from tubempc.ros2 import messages as rm
 from tubempc.ros2.capture import CaptureWriter, check_capture, read_capture
 
 pytestmark = pytest.mark.network
-
-
-def _client(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/timeout_ms", "20000")  # (the router may still be starting)
-    return conf
 
 
 def _wait(cond, what: str, timeout_s: float = 30.0) -> None:
@@ -55,7 +47,7 @@ def test_a_robot_s_wire_is_captured_and_read_back(tmp_path):
     loop = asyncio.new_event_loop()  # (pyzeros' entities live on an asyncio loop of their own)
     asyncio.set_event_loop(loop)
     try:
-        session = zenoh.open(_client(endpoint))
+        session = zenoh.open(client_config(endpoint))
         node = PzNode("robot_driver", session=session, domain_id=0)
         capture = ServiceProcess("capture", service_argv(
             "ros2-capture", "--ros-connect", endpoint, "--out", str(out), "--seconds", "60",

@@ -91,27 +91,37 @@ class RunSpec:
         raise ScenarioError(f"a {cls.noun}'s run is given by its description (--run FILE)")
 
     # ------------------------------------------------------------------ in one process
+    inprocess = None
+    """The module of the kind's in-process commands (``simulate``, ``simulation_text``,
+    ``comparison``, ``write_results``: what the methods below call), or None (refused)."""
+
+    @classmethod
+    def _inprocess(cls, command: str):
+        if cls.inprocess is None:
+            raise ScenarioError(f"{command} runs no {cls.noun}'s run in process")
+        return cls.inprocess
+
     @classmethod
     def simulate(cls, opts, bar) -> tuple[dict, list[str]]:
         """``tubempc simulate``: the run the options say, in one process: its metrics (what
         ``--json`` prints) and warnings. ``bar(total, desc)``: a progress bar."""
-        raise ScenarioError(f"simulate runs no {cls.noun}'s run in process")
+        return cls._inprocess("simulate").simulate(opts, bar)
 
     @classmethod
     def simulation_text(cls, metrics: dict) -> str:
         """:meth:`simulate`'s metrics for a person."""
-        return "\n".join(f"{k}: {v}" for k, v in metrics.items())
+        return cls._inprocess("simulate").simulation_text(metrics)
 
     @classmethod
     def comparison(cls, opts, quiet: bool) -> tuple[dict, str]:
         """``tubempc compare``: the online tube MPC beside its comparators: the result and
         its table."""
-        raise ScenarioError(f"compare has no comparison of a {cls.noun}'s run")
+        return cls._inprocess("compare").compare(opts, quiet)
 
     @classmethod
     def write_results(cls, opts, quick: bool) -> str:
         """``tubempc results``: the results page of this kind; the directory written."""
-        raise ScenarioError(f"results has no page of a {cls.noun}'s run")
+        return cls._inprocess("results").write_results(opts, quick)
 
     @classmethod
     def assumed(cls, opts, steps: int) -> RunSpec:

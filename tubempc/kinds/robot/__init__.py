@@ -92,21 +92,7 @@ class RobotSpec(RunSpec):
                                                                       N=opts.horizon))  # fmt: skip
         return cls(s)
 
-    @classmethod
-    def simulate(cls, opts, bar) -> tuple[dict, list[str]]:
-        return inprocess.simulate(opts, bar)
-
-    @classmethod
-    def simulation_text(cls, metrics: dict) -> str:
-        return inprocess.simulation_text(metrics)
-
-    @classmethod
-    def comparison(cls, opts, quiet: bool) -> tuple[dict, str]:
-        return inprocess.compare(opts, quiet)
-
-    @classmethod
-    def write_results(cls, opts, quick: bool) -> str:
-        return inprocess.write_results(opts, quick)
+    inprocess = inprocess  # simulate, compare, results (its module of that name)
 
     @classmethod
     def option_args(cls, opts) -> list[str]:
