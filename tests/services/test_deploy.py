@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 from _netns import stop
 
@@ -59,111 +60,43 @@ HEALTHCHECK_KEYS_ENGINE_20_10 = {"test", "interval", "timeout", "retries", "star
 
 
 # --------------------------------------------------------------------------- YAML
-def _strip_comment(line: str) -> str:
-    quote = None
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == "\\" and quote == '"':
-                continue
-            if ch == quote:
-                quote = None
-        elif ch in "\"'":
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
-            return line[:i]
-    return line
+_AMBIGUOUS = {"yes", "no", "on", "off", "y", "n", "null", "~"}
+"""Plain scalars that YAML 1.1 and 1.2 readers read differently (compose's reader is YAML
+1.2, PyYAML's 1.1): the committed files quote them."""
 
 
-_KEY = re.compile(r"([A-Za-z0-9_.-]+):(?:[ ]+(.*))?")
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a mapping key given twice (it keeps the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise ValueError(f"line {key_node.start_mark.line + 1}: duplicate key {key!r}")
+            seen.add(key)
+        return super().construct_mapping(node, deep)
 
 
-def _scalar(text: str, where: str):
-    if text.startswith('"'):
-        value, end = json.JSONDecoder().raw_decode(text)
-        if text[end:].strip():
-            raise ValueError(f"{where}: text after a quoted string")
-        return value
-    if text.startswith("'"):
-        if not text.endswith("'") or len(text) < 2:
-            raise ValueError(f"{where}: unterminated single-quoted string")
-        return text[1:-1].replace("''", "'")
-    if text.startswith("["):
-        value = json.loads(text)  # flow sequences: JSON arrays of double-quoted strings only
-        if not all(isinstance(v, str) for v in value):
-            raise ValueError(f"{where}: flow sequence of non-strings")
-        return value
-    if text == "{}":
-        return {}
-    if text[0] in "&*!|>%@`{":
-        raise ValueError(f"{where}: YAML feature outside the supported subset: {text!r}")
-    if re.fullmatch(r"-?[0-9]+", text):
-        return int(text)
-    if text in ("true", "false"):
-        return text == "true"
-    if text in ("yes", "no", "on", "off", "null", "~"):
-        raise ValueError(f"{where}: ambiguous plain scalar {text!r}: quote it")
-    return text
-
-
-def parse_yaml_subset(text: str):
-    """A strict parser of the YAML the compose file uses: block mappings and sequences by
-    indentation, JSON-style flow sequences, quoted and plain scalars, comments. Anything
-    else (tabs, anchors, block scalars, duplicate keys, bad indentation) raises ValueError."""
-    lines = []
-    for n, raw in enumerate(text.splitlines(), 1):
-        if "\t" in raw:
-            raise ValueError(f"line {n}: tab character")
-        s = _strip_comment(raw).rstrip()
-        if s.strip() in ("---", "..."):
-            raise ValueError(f"line {n}: document markers are not supported")
-        if s.strip():
-            lines.append((n, len(s) - len(s.lstrip(" ")), s.strip()))
-    if not lines:
-        return None
-
-    def block(i: int, indent: int):
-        if lines[i][2].startswith("-"):
-            seq = []
-            while i < len(lines) and lines[i][1] == indent:
-                n, _, s = lines[i]
-                if not s.startswith("- "):
-                    raise ValueError(f"line {n}: expected a sequence item")
-                item = s[2:].strip()
-                if _KEY.fullmatch(item) and not item.startswith(('"', "'")):
-                    raise ValueError(f"line {n}: mappings inside sequences are not supported")
-                seq.append(_scalar(item, f"line {n}"))
-                i += 1
-            if i < len(lines) and lines[i][1] > indent:
-                raise ValueError(f"line {lines[i][0]}: bad indentation")
-            return seq, i
-        mapping: dict = {}
-        while i < len(lines) and lines[i][1] == indent:
-            n, _, s = lines[i]
-            m = _KEY.fullmatch(s)
-            if m is None:
-                raise ValueError(f"line {n}: expected 'key: value', got {s!r}")
-            key, rest = m.group(1), m.group(2)
-            if key in mapping:
-                raise ValueError(f"line {n}: duplicate key {key!r}")
-            i += 1
-            if rest:
-                mapping[key] = _scalar(rest, f"line {n}")
-            elif i < len(lines) and lines[i][1] > indent:
-                mapping[key], i = block(i, lines[i][1])
-            else:
-                mapping[key] = None
-        if i < len(lines) and lines[i][1] > indent:
-            raise ValueError(f"line {lines[i][0]}: bad indentation")
-        return mapping, i
-
-    value, i = block(0, lines[0][1])
-    if i != len(lines):
-        raise ValueError(f"line {lines[i][0]}: unexpected dedent")
-    return value
+def parse_yaml_strict(text: str):
+    """A committed YAML file read by PyYAML (``yaml.safe_load``), with the rules the files
+    keep on top: no anchors or aliases, no ambiguous plain scalars, no key twice; any fault
+    (a tab, bad indentation, ...) a ValueError naming its line."""
+    try:
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            line = event.start_mark.line + 1
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None):
+                raise ValueError(f"line {line}: anchors and aliases are not used here")
+            if (isinstance(event, yaml.ScalarEvent) and event.style is None
+                    and event.value.lower() in _AMBIGUOUS):  # fmt: skip
+                raise ValueError(f"line {line}: ambiguous plain scalar {event.value!r}: quote it")
+        return yaml.load(text, Loader=_StrictLoader)
+    except yaml.YAMLError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def load_compose(path: Path = COMPOSE) -> dict:
-    return parse_yaml_subset(path.read_text())
+    return parse_yaml_strict(path.read_text())
 
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(:?-)?([^}]*)\}")
@@ -241,23 +174,23 @@ def test_a_router_opens_with_router_json5_and_routes():
 
 
 # --------------------------------------------------------------------------- compose file
-def test_yaml_subset_parser_is_strict():
-    assert parse_yaml_subset('a:\n  b: ["x", "y"]\n  c: 3 # note\n') == {
-        "a": {"b": ["x", "y"], "c": 3}
+@pytest.mark.parametrize("bad, why", [
+    ("a: &x 1\nb: *x\n", "anchors"),
+    ("a:\n\tb: 1\n", "cannot start any token"),  # a tab
+    ("a: 1\na: 2\n", "duplicate key 'a'"),
+    ("a:\n  b: 1\n c: 2\n", "line 3"),
+    ("a: no\n", "ambiguous plain scalar 'no'"),
+])  # fmt: skip
+def test_the_yaml_reader_keeps_the_files_rules(bad, why):
+    assert parse_yaml_strict('a:\n  b: ["x", "y"]\n  c: 3 # note\n  d: "no"\n') == {
+        "a": {"b": ["x", "y"], "c": 3, "d": "no"}
     }
-    for bad in ("a: &x 1\n", "a:\n\tb: 1\n", "a: 1\na: 2\n", "a:\n  b: 1\n c: 2\n", "a: no\n"):
-        with pytest.raises(ValueError):
-            parse_yaml_subset(bad)
+    with pytest.raises(ValueError, match=why):
+        parse_yaml_strict(bad)
 
 
 def test_compose_file_is_well_formed_yaml():
     compose = load_compose()
-    try:
-        import yaml
-    except ImportError:
-        yaml = None
-    if yaml is not None:  # the real parser agrees with the subset parser
-        assert yaml.safe_load(COMPOSE.read_text()) == compose
     assert set(compose["services"]) == {"router", *TUBEMPC_SERVICES}
     assert set(compose["volumes"]) == {"recordings", "design"}
 
@@ -405,7 +338,7 @@ def test_compose_files_need_no_engine_newer_than_20_10():
 def test_router_override_runs_tubempc_router_on_router_json5():
     base = load_compose()
     text = ROUTER_OVERRIDE.read_text()
-    override = parse_yaml_subset(text)
+    override = parse_yaml_strict(text)
     try:
         import yaml
     except ImportError:
