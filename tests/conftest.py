@@ -20,3 +20,18 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("network") is not None:
             item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))
+
+
+@pytest.fixture
+def router(tmp_path):
+    """A `tubempc router` process listening on 127.0.0.1 (a free port): its endpoint; the
+    router stopped after the test (clients: ``_zclient.client_config``)."""
+    from services.common import ServiceProcess
+    from services.launcher import free_port, service_argv
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
+    try:
+        yield endpoint
+    finally:
+        proc.stop()

@@ -6,19 +6,11 @@ import threading
 import time
 
 import pytest
+from _waiting import wait_until
 
 from services import bus
 
 pytestmark = pytest.mark.network
-
-
-def _wait(cond, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 def test_a_queued_subscriber_hands_over_every_sample_in_order_on_its_own_thread():
@@ -35,11 +27,11 @@ def test_a_queued_subscriber_hands_over_every_sample_in_order_on_its_own_thread(
         for i in range(500):
             pub.put(i.to_bytes(2, "little"))
             other.put(b"not mine")
-        assert _wait(lambda: len(got) == 500), len(got)
+        assert wait_until(lambda: len(got) == 500), len(got)
         assert got == [("tubempc/r1/state", i.to_bytes(2, "little")) for i in range(500)]
         assert threads == {"test-intake"}
         sub.undeclare()  # ends the thread
-        assert _wait(lambda: "test-intake" not in {t.name for t in threading.enumerate()})
+        assert wait_until(lambda: "test-intake" not in {t.name for t in threading.enumerate()})
 
 
 def test_a_queued_subscriber_keeps_the_newest_samples_while_its_taker_is_busy():
@@ -55,11 +47,11 @@ def test_a_queued_subscriber_keeps_the_newest_samples_while_its_taker_is_busy():
         sub = bus.subscribe_queued(session, "tubempc/*/state", on_sample, capacity=4)
         pub = session.declare_publisher("tubempc/r1/state")
         pub.put((0).to_bytes(2, "little"))
-        assert _wait(lambda: got == [0])
+        assert wait_until(lambda: got == [0])
         for i in range(1, 11):  # (a put that waited for the taker would never end: it is
             pub.put(i.to_bytes(2, "little"))  # released only after this loop)
         release.set()
-        assert _wait(lambda: len(got) == 5), got
+        assert wait_until(lambda: len(got) == 5), got
         assert got == [0, 7, 8, 9, 10]
         sub.undeclare()
 

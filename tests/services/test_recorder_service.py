@@ -16,6 +16,7 @@ from collections import Counter
 import msgpack
 import pytest
 import zenoh
+from _waiting import wait_until
 from mcap.stream_reader import StreamReader
 
 from services import bus
@@ -46,14 +47,6 @@ def client(router):
         yield session
 
 
-def _wait(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.01)
-
-
 def _start_recorder(endpoint, out, flush_interval_s, tmp_path):
     cmd = [
         sys.executable,
@@ -79,7 +72,7 @@ def _wait_alive(session, proc, timeout_s=30.0):
         session, keys.alive("recorder"), lambda name, up: alive.set() if up else None
     )
     try:
-        _wait(lambda: alive.is_set() or proc.poll() is not None, timeout_s, "the recorder")
+        wait_until(lambda: alive.is_set() or proc.poll() is not None, "the recorder", timeout_s)
     finally:
         watcher.undeclare()
     if proc.poll() is not None:
@@ -134,7 +127,7 @@ def _publishers(session):
         keys.cmd("r2"): (bus.command_publisher(session, "r2"), lambda i: _cmd("r2", i)),
     }
     for pub, _ in pubs.values():
-        _wait(lambda p=pub: p.matching_status.matching, 10, "the recorder's subscription")
+        wait_until(lambda p=pub: p.matching_status.matching, "the recorder's subscription", 10)
     return pubs
 
 
@@ -258,11 +251,11 @@ def test_drops_are_counted_and_reported(router, client, tmp_path, monkeypatch):
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     try:
-        _wait(ready.is_set, 20, "the recorder")
+        wait_until(ready.is_set, "the recorder", 20)
         pub, make = _publishers(client)[keys.state("r1")]
         for i in range(500):
             bus.put_message(pub, make(i))
-        _wait(lambda: any(e.kind == "dropped" for e in events), 10, "a drop event")
+        wait_until(lambda: any(e.kind == "dropped" for e in events), "a drop event", 10)
     finally:
         stop.set()
         thread.join(timeout=30)
@@ -643,7 +636,7 @@ def test_flood_of_large_payloads_keeps_a_real_recorder_within_its_memory_bound(
                                tightened_x_b=[0.1], tightened_u_b=[0.1],
                                nominal_state=[0, 0, 0])  # fmt: skip
         bus.put_message(bus.diagnostics_publisher(client, "r1"), marker)  # after the flood
-        _wait(lambda: drops, 30, "a dropped event")
+        wait_until(lambda: drops, "a dropped event", 30)
         for _ in range(60):  # until the drops stop growing (the flood is through)
             seen = len(drops)
             time.sleep(0.5)
@@ -702,7 +695,7 @@ def test_a_recorder_started_after_the_plant_records_the_run_s_announcement(route
     proc = _start_recorder(router, out, 0.2, tmp_path)
     try:
         _wait_alive(client, proc)
-        _wait(lambda: rec.scan(out).channels.get(keys.RUN_INFO), 10.0, "the run info recorded")
+        wait_until(lambda: rec.scan(out).channels.get(keys.RUN_INFO), "the run info recorded", 10.0)
         _stop(proc)
     finally:
         bus.close(answering)

@@ -13,6 +13,7 @@ import time
 
 import msgpack
 import pytest
+from _waiting import wait_until
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -360,17 +361,8 @@ class _Controller:
         return self.result["stats"]
 
 
-def _wait(cond, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
-
-
 def _wait_matching(pub) -> None:
-    assert _wait(lambda: pub.matching_status.matching), "no subscriber matched"
+    assert wait_until(lambda: pub.matching_status.matching), "no subscriber matched"
 
 
 @pytest.mark.network
@@ -393,7 +385,7 @@ def test_controller_counts_any_state_exception_as_invalid(monkeypatch):
         bus.put_message(bad, _state("r9"))
         time.sleep(0.3)
         bus.put_message(good, _state("r0"))
-        assert _wait(lambda: bool(cmds)), "the controller stopped answering"
+        assert wait_until(lambda: bool(cmds)), "the controller stopped answering"
         sub.undeclare()
     assert ctl.stats.invalid_states == 1 and ctl.stats.commands >= 1
 
@@ -415,7 +407,7 @@ def test_controller_serves_a_new_plant_run():
             for k in range(4):
                 n = len(cmds)
                 bus.put_message(pub, _state("r0", seq=k, k=k))
-                assert _wait(lambda n=n: len(cmds) > n), (run, k, [c.k for c in cmds])
+                assert wait_until(lambda n=n: len(cmds) > n), (run, k, [c.k for c in cmds])
         time.sleep(0.2)
         sub.undeclare()
         ev.undeclare()
@@ -435,7 +427,7 @@ def test_controller_reports_a_lost_plant():
             token = bus.declare_alive(fake_plant, "plant")
             time.sleep(0.5)
             token.undeclare()
-        assert _wait(lambda: any(e.kind == "peer_lost" for e in events), 15.0), [
+        assert wait_until(lambda: any(e.kind == "peer_lost" for e in events), timeout_s=15.0), [
             e.kind for e in events
         ]
         ev.undeclare()

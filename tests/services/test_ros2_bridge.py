@@ -313,15 +313,13 @@ def test_a_ros2_robot_is_driven_through_the_scenario(tmp_path, library):
     assert met["constraint_violations"]["any"] == 0 and met["steps_without_command"] == 0
 
 
-def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_path):
+def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_path, router):
     """A robot subscribing /cmd_vel as TwistStamped, a mapping that says Twist: the keys of
     the two never meet, so the bridge refuses at once, naming both types (exit 3: no
     restart cures it)."""
     from ros2_pyterfaces.cydr.geometry_msgs.msg import TwistStamped
 
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
+    endpoint = router
     robot = None
     try:
         robot = _PyzerosRobot(endpoint, load_scenario("smoke"), cmd_type=TwistStamped)
@@ -335,7 +333,6 @@ def test_a_robot_that_takes_another_command_type_is_refused_with_its_type(tmp_pa
     finally:
         if robot is not None:
             robot.close()
-        router.stop()
     log = bridge.tail(3000)
     assert code == 3, log
     assert "TwistStamped_" in log and "geometry_msgs::msg::dds_::Twist_" in log, log

@@ -9,10 +9,10 @@ from __future__ import annotations
 import asyncio
 import json
 import subprocess
-import time
 
 import pytest
 import zenoh
+from _waiting import wait_until
 from _zclient import client_config
 from pyzeros.node import Node as PzNode
 from pyzeros.pub import Pub as PzPub
@@ -22,7 +22,7 @@ from ros2_pyterfaces.cydr.geometry_msgs.msg import Twist
 from ros2_pyterfaces.cydr.nav_msgs.msg import Odometry
 
 from services.common import ServiceProcess
-from services.launcher import free_port, service_argv
+from services.launcher import service_argv
 from tubempc.errors import RecordingError
 from tubempc.ros2 import graph as g
 from tubempc.ros2 import messages as rm
@@ -31,18 +31,9 @@ from tubempc.ros2.capture import CaptureWriter, check_capture, read_capture
 pytestmark = pytest.mark.network
 
 
-def _wait(cond, what: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, f"no {what} within {timeout_s} s"
-        time.sleep(0.05)
-
-
-def test_a_robot_s_wire_is_captured_and_read_back(tmp_path):
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+def test_a_robot_s_wire_is_captured_and_read_back(tmp_path, router):
+    endpoint = router
     out = tmp_path / "robot.capture.mcap"
-    router = ServiceProcess("router", service_argv("router", "--listen", endpoint), tmp_path)
     capture = None
     loop = asyncio.new_event_loop()  # (pyzeros' entities live on an asyncio loop of their own)
     asyncio.set_event_loop(loop)
@@ -54,7 +45,7 @@ def test_a_robot_s_wire_is_captured_and_read_back(tmp_path):
             "--max-samples", "7"), tmp_path)  # fmt: skip
         odom = PzPub(Odometry, "/odom", QosProfile(depth=10), session=node)
         _cmd = RawSub(Twist, "/cmd_vel", lambda s: None, QosProfile(depth=10), session=node)
-        _wait(lambda: odom.zenoh_pub.matching_status.matching, "capture subscribed")
+        wait_until(lambda: odom.zenoh_pub.matching_status.matching, "capture subscribed")
         for k in range(5):
             o = Odometry()
             o.pose.pose.position.x, o.pose.pose.orientation.w = float(k), 1.0
@@ -62,16 +53,15 @@ def test_a_robot_s_wire_is_captured_and_read_back(tmp_path):
         # a stranger on the same key: one sample without an attachment, one that is not CDR
         key = g.data_key(0, "/odom", rm.ODOMETRY, rm.type_hash(rm.ODOMETRY))
         raw = session.declare_publisher(key)
-        _wait(lambda: raw.matching_status.matching, "capture subscribed (raw)")
+        wait_until(lambda: raw.matching_status.matching, "capture subscribed (raw)")
         raw.put(b"\x00\x01\x00\x00" + bytes(12))
         raw.put(b"\x00\x01", attachment=g.Attachment(1, 0, b"\x07" * 16).encode())
-        _wait(lambda: not capture.alive(), "capture ended at 7 samples")
+        wait_until(lambda: not capture.alive(), "capture ended at 7 samples")
         assert capture.poll() == 0, capture.tail()
         session.close()
     finally:
         if capture is not None:
             capture.stop()
-        router.stop()
         asyncio.set_event_loop(None)
         loop.close()
     records = list(read_capture(out))
