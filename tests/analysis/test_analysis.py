@@ -164,6 +164,7 @@ def test_a_file_from_another_mcap_writer_is_read(tmp_path):
 
 
 @pytest.mark.network
+@pytest.mark.slow  # every figure of a demo's report drawn (~4.5 s): the slow tier
 def test_report_is_one_self_contained_page(demo, tmp_path):
     path, _ = demo
     out = _cli("report", str(path), "-o", str(tmp_path / "r.html"))

@@ -126,6 +126,7 @@ def test_services_start_in_any_order(tmp_path):
     assert len(run.robots["r0"].commands) == 19
 
 
+@pytest.mark.slow  # a whole demo over ~4 s: the slow tier, which CI runs after the default
 def test_demo_cli_json(tmp_path):
     out = subprocess.run(
         [

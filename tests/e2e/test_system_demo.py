@@ -181,8 +181,9 @@ def _inaccurate() -> str:
 
 
 @pytest.mark.parametrize("make, message", [
-    (_inaccurate, "solved only inaccurately"),
-    # (its solvers' tries take ~10 s: 12 s for the whole demo, measured)
+    # (each demo over ~4 s: the slow tier, which CI runs after the default; the certified
+    # one's solvers' tries take ~10 s: 12 s for the whole demo, measured)
+    pytest.param(_inaccurate, "solved only inaccurately", marks=pytest.mark.slow),
     pytest.param(_certified_infeasible, "no common quadratic Lyapunov function",
                  marks=pytest.mark.slow),
 ])  # fmt: skip

@@ -78,6 +78,7 @@ def test_simulate_out_writes_data_and_figures(tmp_path, capsys):
     assert len(m["figures"]) == len(pngs)
 
 
+@pytest.mark.slow  # three closed-loop runs and their figures (~5 s): the slow tier
 def test_compare_writes_a_table_of_three_controllers(tmp_path):
     out = run_cli("compare", "--scenario", "smoke", "--out", str(tmp_path))
     assert out.returncode == 0, out.stderr
