@@ -132,6 +132,7 @@ def test_the_loop_closed_on_every_step(outside_run):
         assert states[k].applied == m.command_digest(cmds[k - 1])
 
 
+@pytest.mark.slow  # on the outside plant's run (a module fixture, ~7 s): the slow tier
 def test_no_state_or_input_violation(outside_run):
     system = load_system("lpv2")
     steps = outside_run["plant"]["states"]
@@ -142,6 +143,7 @@ def test_no_state_or_input_violation(outside_run):
     assert outside_run["plant"]["violations"] == {"state": 0, "input": 0}
 
 
+@pytest.mark.slow  # on the outside plant's run (a module fixture, ~7 s): the slow tier
 def test_the_inputs_are_the_in_process_controller_s(outside_run):
     """The controller service computed exactly what SystemController computes here from the
     same states (msgpack carries float64 exactly)."""
@@ -154,6 +156,7 @@ def test_the_inputs_are_the_in_process_controller_s(outside_run):
     assert max(du) <= 1e-9, max(du)
 
 
+@pytest.mark.slow  # on the outside plant's run (a module fixture, ~7 s): the slow tier
 def test_without_credentials_the_plant_does_not_reach_the_secured_router(outside_run, tmp_path):
     """Nothing of the run is up any more; a fresh router with the same secrets: the plant
     without its credentials gives up (exit != 0) within its --wait, publishing nothing."""
@@ -172,6 +175,7 @@ def test_without_credentials_the_plant_does_not_reach_the_secured_router(outside
     assert plant.returncode != 0
 
 
+@pytest.mark.slow  # on the outside plant's run (a module fixture, ~7 s): the slow tier
 def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
     """A plant of one's own announces no run: ``analyze --system`` reads it as lpv2's, from
     the plant's own record (its states, the commands its ``applied`` digests name)."""
@@ -197,6 +201,7 @@ def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
     assert list(rec.status) == ["ok"] * STEPS
 
 
+@pytest.mark.slow  # on the outside plant's run (a module fixture, ~7 s): the slow tier
 def test_replay_check_reruns_an_outside_plant_s_recording_with_the_system_given(outside_run):
     """``replay --check --system``: the recording announces no run, so it is told what ran
     (as ``analyze --system``), and the controller rerun on the plant's recorded states gives

@@ -259,6 +259,7 @@ def test_the_toy_runs_distributed_as_in_one_process(toy_demo):
     assert met["constraint_violations"]["any"] == 0
 
 
+@pytest.mark.slow  # on the toy's demo (a module fixture, ~6.5 s): the slow tier
 def test_analyze_and_report_of_the_toy_ask_its_kind(toy_demo, tmp_path):
     out, result, env, _spec = toy_demo
     proc = _tubempc(env, "analyze", str(out / "run.mcap"), "--json")
@@ -275,6 +276,7 @@ def test_analyze_and_report_of_the_toy_ask_its_kind(toy_demo, tmp_path):
     assert (out / "report_toy_state.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # on the toy's demo (a module fixture, ~6.5 s): the slow tier
 def test_replay_check_of_the_toy_is_exact(toy_demo):
     out, _result, env, spec = toy_demo
     proc = _tubempc(env, "replay", str(out / "run.mcap"), "--check", "--json")
@@ -285,6 +287,7 @@ def test_replay_check_of_the_toy_is_exact(toy_demo):
     assert got["max_abs_diff"] == 0.0 and got["robots"]["t0"]["max_abs_diff_u"] == 0.0
 
 
+@pytest.mark.slow  # on the toy's demo (a module fixture, ~6.5 s): the slow tier
 def test_export_of_the_toy_keeps_its_messages(toy_demo, tmp_path):
     out, _result, env, spec = toy_demo
     dst = tmp_path / "toy.foxglove.mcap"
