@@ -6,8 +6,9 @@ damaged recording is read up to its last complete chunk, with a warning on stder
 read and what was lost, and exit 0.
 
 Each sub-command imports the modules it runs inside its own function, on purpose: the
-command line starts in ~0.1 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
-importing every service with cvxpy and matplotlib first takes ~1.3 s.
+command line starts in ~0.1-0.3 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
+importing every service with cvxpy and matplotlib first takes ~1.3-2.1 s (measured on two
+machines).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Command-line wiring of the services: argument parsing here, the work in each ``main``.
 
 Each sub-command imports the modules it runs inside its own function, on purpose: the
-command line starts in ~0.1 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
-importing every service with cvxpy and matplotlib first takes ~1.3 s.
+command line starts in ~0.1-0.3 s (``tubempc --help``, a healthcheck's ``tubempc`` call), where
+importing every service with cvxpy and matplotlib first takes ~1.3-2.1 s (measured on two
+machines).
 """
 
 from __future__ import annotations
