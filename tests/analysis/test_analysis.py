@@ -296,15 +296,16 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
     and the worst-tracking robot in colour; the tables get one row per robot; robots are in
     natural order (r2 before r10)."""
     from tubempc.analysis import report
+    from tubempc.kinds.robot import figures as rf
 
     robots = [f"r{j}" for j in range(12)]
     run = _fleet_recording(tmp_path / "fleet.mcap", robots, worst="r10")
-    pen = report._Pens(run)
+    pen = rf._Pens(run)
     assert pen.fleet and pen.worst == "r10"
     assert pen.robots == robots  # natural order
-    legend = [t.get_text() for t in report.fig_errors(run).axes[0].get_legend().get_texts()]
+    legend = [t.get_text() for t in rf.fig_errors(run).axes[0].get_legend().get_texts()]
     assert legend == ["other robots (11)", "r10 (largest error)"]
-    lat = report.fig_latency(run).axes[0].get_legend().get_texts()
+    lat = rf.fig_latency(run).axes[0].get_legend().get_texts()
     assert [t.get_text().split(":")[0] for t in lat] == ["12 robots", "worst robot r11"]
     head, rows = report._fleet_table(*report._metric_rows(run.summary()))
     assert head[0] == "robot" and [r[0] for r in rows] == robots
@@ -315,13 +316,13 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
     # a small fleet keeps one colour and one legend entry per robot (and per kind of mark)
     few = _fleet_recording(tmp_path / "few.mcap", ["b", "a"], worst="b", steps=8,
                            unanswered=(2, 3, 5))  # fmt: skip
-    assert not report._Pens(few).fleet
-    legend = [t.get_text() for t in report.fig_errors(few).axes[0].get_legend().get_texts()]
+    assert not rf._Pens(few).fleet
+    legend = [t.get_text() for t in rf.fig_errors(few).axes[0].get_legend().get_texts()]
     assert legend == ["a", "b"]
-    tracks = [t.get_text() for t in report.fig_tracks(few).axes[0].get_legend().get_texts()]
+    tracks = [t.get_text() for t in rf.fig_tracks(few).axes[0].get_legend().get_texts()]
     assert [t for t in tracks if "no command" in t] == ["a: no command (3)", "b: no command (3)"]
     many = _fleet_recording(tmp_path / "many.mcap", robots, worst="r3", unanswered=(2,))
-    tracks = [t.get_text() for t in report.fig_tracks(many).axes[0].get_legend().get_texts()]
+    tracks = [t.get_text() for t in rf.fig_tracks(many).axes[0].get_legend().get_texts()]
     assert [t for t in tracks if "no command" in t] == ["no command (12 robot-steps)"]
 
 

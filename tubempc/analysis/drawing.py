@@ -11,6 +11,7 @@ import numpy as np
 from ..sets import Polytope
 
 __all__ = [
+    "COLOURS",
     "new_figure",
     "png_bytes",
     "save_png",
@@ -20,6 +21,10 @@ __all__ = [
     "representative_step",
 ]
 
+
+COLOURS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+"""The agents' colours of the figures, in the run's agent order (a fleet larger than this is
+drawn grey, its worst agent in the first colour)."""
 
 def new_figure(figsize, dpi: int):
     """A matplotlib figure on the Agg canvas (no display, no pyplot state)."""

@@ -241,6 +241,12 @@ class RunSpec:
         :class:`tubempc.analysis.load.RunLog`), from the plant's own record."""
         raise NotImplementedError
 
+    @classmethod
+    def unannounced_figures(cls, run) -> list[tuple[str, str, str, bytes]]:
+        """The figures of a recording that does not say what it ran, as the fallback kind
+        draws them (those it cannot draw replaced by a note); none by default."""
+        return []
+
     def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
         """The report's figures of a recorded run: ``(stem, title, caption, PNG bytes)``
         each (``design``: the run's artefact, if at hand). None by default."""

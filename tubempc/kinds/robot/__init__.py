@@ -12,7 +12,6 @@ import numpy as np
 
 from ... import kinds
 from ...analysis.layout import foxglove_layout
-from ...analysis.report import robot_figures
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
 from ...controllers.robot import RobotInputs
@@ -27,6 +26,7 @@ from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
 from . import inprocess
+from .figures import robot_figures
 from .ros2 import records as _ros2_records
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
@@ -240,6 +240,10 @@ class RobotSpec(RunSpec):
         )  # fmt: skip
         met["scenario"] = self.name
         return met
+
+    @classmethod
+    def unannounced_figures(cls, run) -> list[tuple[str, str, str, bytes]]:
+        return robot_figures(run)  # (each one that cannot be drawn: a note)
 
     def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
         # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked

@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from ... import kinds
-from ...analysis.report import system_figures
 from ...analysis.system_plots import SystemPlots, system_layout
 from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ...errors import MessageError, TubeMPCError
@@ -20,6 +19,7 @@ from ...systems.plant import SystemPlant
 from ...systems.portable import from_portable, to_portable
 from ...wire import messages as m
 from . import inprocess
+from .figures import system_figures
 from .ros2 import records as _ros2_records
 
 __all__ = ["SystemSpec"]
