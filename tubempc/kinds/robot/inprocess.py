@@ -8,15 +8,17 @@ import dataclasses
 import json
 from pathlib import Path
 
+from ...analysis.figures import plot_run
+from ...controllers import NAMES, make_controller
 from ...errors import TubeMPCError
+from ...robot.design import design_for
+from ...scenario import load_scenario
+from ...sim import Plant, run_loop
 
 __all__ = ["simulate", "simulation_text", "compare", "write_results"]
 
 
 def _scenario(opts):
-    # (imported here: the CLI starts before any heavy module, ``services/cli.py``)
-    from ...scenario import load_scenario
-
     s = load_scenario(getattr(opts, "scenario", None) or "challenging")
     if getattr(opts, "seed", None) is not None:
         s = dataclasses.replace(s, seed=int(opts.seed))
@@ -30,10 +32,6 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
     """``opts.controller`` on the scenario's plant: its metrics (``--out``: the run's data,
     metrics and figures written there) and no warnings. ``bar(total, desc)`` is a progress
     bar (a context manager with ``update``)."""
-    from ...controllers import NAMES, make_controller
-    from ...robot.design import design_for
-    from ...sim import Plant, run_loop
-
     if getattr(opts, "steps", None) is not None or getattr(opts, "runs", 1) != 1:
         raise TubeMPCError("--steps and --runs are options of --system runs")
     if opts.controller not in NAMES:
@@ -51,12 +49,7 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
         out.mkdir(parents=True, exist_ok=True)
         result.save(out / f"{scenario.name}-{opts.controller}.npz")
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        try:
-            from ...analysis.figures import plot_run
-        except ImportError:  # figures are optional for a headless minimal install
-            plot_run = None
-        if plot_run is not None:
-            metrics["figures"] = [str(p) for p in plot_run(result, scenario, out)]
+        metrics["figures"] = [str(p) for p in plot_run(result, scenario, out)]
     return metrics, []
 
 
@@ -79,7 +72,7 @@ def simulation_text(m: dict) -> str:
 def compare(opts, quiet: bool) -> tuple[dict, str]:
     """Online, offline and LF on the scenario (:func:`tubempc.studies.compare`): the result
     and its table (``metrics.md``)."""
-    from ... import studies
+    from ... import studies  # (imported when asked: ~50 ms the services need not pay)
 
     if getattr(opts, "runs", 1) != 1 or getattr(opts, "steps", None) is not None:
         raise TubeMPCError("--runs and --steps are options of --system comparisons")
@@ -90,7 +83,7 @@ def compare(opts, quiet: bool) -> tuple[dict, str]:
 
 def write_results(opts, quick: bool) -> str:
     """``docs/results.md`` (or ``--out``'s): every study of the paper."""
-    from ... import studies
+    from ... import studies  # (imported when asked: ~50 ms the services need not pay)
 
     out = getattr(opts, "out", None) or "docs"
     studies.write_results_md(out, quick=quick, progress=studies.tqdm_progress())

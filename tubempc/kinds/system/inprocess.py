@@ -12,7 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ...analysis.system_figures import plot_system_run
+from ...artefact import cached_design
+from ...controllers.system import SYSTEM_CONTROLLERS
 from ...errors import TubeMPCError
+from ...systems import StartOutsideWarning, load_system, simulate_system
+from ...systems.compare import compare_system, format_comparison
+from ...systems.compare import write_results as write_system_results
 
 __all__ = ["simulate", "simulation_text", "compare", "write_results"]
 
@@ -30,11 +36,6 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
     """``opts.controller`` on the system's plant, ``opts.runs`` seeded runs from ``--seed``
     (the first run's metrics, the runs' aggregate; ``--out``: its data, design, metrics and
     figures), and the warnings of infeasible starts."""
-    # (imported here: the CLI starts before any heavy module, ``services/cli.py``)
-    from ...artefact import cached_design
-    from ...controllers.system import SYSTEM_CONTROLLERS
-    from ...systems import StartOutsideWarning, load_system, simulate_system
-
     if opts.controller not in SYSTEM_CONTROLLERS:
         raise TubeMPCError(f"--controller {opts.controller} is the robot's; a system runs "
                            f"{', '.join(SYSTEM_CONTROLLERS)}")  # fmt: skip
@@ -70,8 +71,6 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
                             theta=runs[0].theta, status=runs[0].status)  # fmt: skip
         design.save(out / "design.json")
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))  # before the figures
-        from ...analysis.system_figures import plot_system_run
-
         metrics["figures"] = [str(p) for p in plot_system_run(runs[0], design, out)]
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics, list(dict.fromkeys(warned))
@@ -116,9 +115,6 @@ def simulation_text(m: dict) -> str:
 def compare(opts, quiet: bool) -> tuple[dict, str]:
     """The online tube MPC and its comparators on the system, over ``--runs`` seeded runs
     (:func:`tubempc.systems.compare.compare_system`): the result and its table."""
-    from ...systems import load_system
-    from ...systems.compare import compare_system, format_comparison
-
     _check_counts(opts)
     result = compare_system(load_system(opts.system), opts.out, runs=opts.runs,
                             seed=int(opts.seed or 0), steps=opts.steps, horizon=opts.horizon,
@@ -128,9 +124,6 @@ def compare(opts, quiet: bool) -> tuple[dict, str]:
 
 def write_results(opts, quick: bool) -> str:
     """The system's results page (its comparison, horizon sweep, tightened-set volumes)."""
-    from ...systems import load_system
-    from ...systems.compare import write_results as write
-
     out = getattr(opts, "out", None) or f"runs/{Path(opts.system).stem}-results"
-    return str(write(load_system(opts.system), out, runs=2 if quick else 5,
+    return str(write_system_results(load_system(opts.system), out, runs=2 if quick else 5,
                      steps=60 if quick else None, progress=_say(False)))  # fmt: skip
