@@ -29,6 +29,7 @@ import numpy as np
 
 from tubempc.errors import DimensionError
 from tubempc.robot.error import reference_velocity
+from tubempc.sets import Polytope
 
 __all__ = [
     "input_set_normals",
@@ -129,8 +130,6 @@ def input_set(
     ----------
     v_r_ref, v_l_ref : scalar reference track velocities [m/s]. slip_est : (2,) slip estimate.
     """
-    from tubempc.sets import Polytope  # the sets module is optional for the array API
-
     if np.ndim(v_r_ref) != 0 or np.ndim(v_l_ref) != 0:
         raise DimensionError("input_set takes scalar v_r_ref, v_l_ref; use input_set_arrays")
     return Polytope(
@@ -183,7 +182,5 @@ def design_input_set(
     measured slip at every step, so the constraint holds whatever the design range; only the
     terminal set's own input admissibility assumes slips within the range.
     """
-    from tubempc.sets import Polytope  # (the sets module is optional for the array API)
-
     A, offsets = design_input_set_arrays(gamma_lo, gamma_hi, slip_range, b, vmax, theta_max)
     return Polytope(A, offsets)

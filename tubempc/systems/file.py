@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from simpleeval import EvalWithCompoundTypes, InvalidExpression
 
 from ..errors import ScenarioError, SystemFileError
 from ..sets import Polytope
@@ -146,9 +147,6 @@ def _set(value, field: str, dim: int, *, contains_origin: bool) -> Polytope:
 
 def formula_schedule(formulas, field: str, Ts: float, length: int) -> Schedule:
     """Values of formulas of ``k`` (and ``t = k Ts``) at ``k = 0..length-1``."""
-    # (only for a system file's expressions)
-    from simpleeval import EvalWithCompoundTypes, InvalidExpression
-
     if not isinstance(formulas, list) or not formulas:
         raise _err("must be a list of formulas (strings or numbers)", field)
     values = np.empty((length, len(formulas)))
