@@ -73,6 +73,9 @@ def test_node_and_entity_tokens_and_gids_are_pyzeros(namespace):
     assert parsed["kind"] == "MP" and parsed["type_hash"] == h
     assert parsed["topic"] == ("/cmd_vel" if namespace == "/" else "/r0/cmd_vel")
     assert g.parse_entity_token(node.token) is None
+    assert g.parse_node_token(node.token) == {"domain": "3", "zid": ZID, "node": "tubempc_bridge",
+                                              "namespace": namespace}  # fmt: skip
+    assert g.parse_node_token(pub.token) is None and g.parse_node_token("tubempc/x") is None
 
 
 @pytest.mark.parametrize(

@@ -145,9 +145,8 @@ def from_options(opts) -> RunSpec:
     options): ``--run FILE`` (any kind's description), else the kind whose option is given
     (:meth:`~tubempc.loop.spec.RunSpec.chosen_by`), else the fallback kind (the robot's
     scenario); two kinds at once are refused, naming their options."""
-    chosen = [k for k in _ordered() if k.chosen_by(opts)]
     if getattr(opts, "run", None):
-        if chosen:
+        if chosen(opts):
             raise TubeMPCError("give one of --run, " + " or ".join(
                 sorted(k.option for k in _ordered() if k.option)))
         return read_description(opts.run)

@@ -113,13 +113,11 @@ def check_capture(path: str | Path) -> dict:
     entities, nodes, other = set(), set(), 0
     for rec in read_capture(path):
         if rec.kind == "token":
-            e = g.parse_entity_token(rec.key)
-            parts = rec.key.split("/")
+            e, n = g.parse_entity_token(rec.key), g.parse_node_token(rec.key)
             if e is not None:
-                entities.add((e["kind"], e["node"].replace("%", "/"), e["topic"],
-                              g.ros_type_of(e["dds_type"])))  # fmt: skip
-            elif len(parts) >= 9 and parts[5] == "NN":
-                nodes.add(parts[8].replace("%", "/"))
+                entities.add((e["kind"], e["node"], e["topic"], g.ros_type_of(e["dds_type"])))
+            elif n is not None:
+                nodes.add(n["node"])
             continue
         fields = g.parse_data_key(rec.key)
         if fields is None or not rec.put:

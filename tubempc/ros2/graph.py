@@ -41,6 +41,7 @@ __all__ = [
     "mangle",
     "parse_data_key",
     "parse_entity_token",
+    "parse_node_token",
     "ros_type_of",
     "topic_keys",
 ]
@@ -83,6 +84,11 @@ def parse_data_key(key: str) -> dict | None:
             "ros_type": ros_type, "type_hash": parts[-1]}  # fmt: skip
 
 
+def _check_domain(domain) -> None:
+    if not (isinstance(domain, int) and 0 <= domain <= 232):
+        raise ValueError(f"ROS_DOMAIN_ID must be an integer in [0, 232], got {domain!r}")
+
+
 def _check_name(text: str, what: str) -> str:
     text = str(text)
     if not text or any(c in text for c in "*$?#") or " " in text:
@@ -102,8 +108,7 @@ def qualified(topic: str, namespace: str = "/") -> str:
 
 def data_key(domain: int, topic: str, ros_type: str, type_hash: str, namespace: str = "/") -> str:
     """The Zenoh key of a ROS 2 topic's samples (module docstring)."""
-    if not (isinstance(domain, int) and 0 <= domain <= 232):
-        raise ValueError(f"ROS_DOMAIN_ID must be an integer in [0, 232], got {domain!r}")
+    _check_domain(domain)
     if not type_hash.startswith("RIHS01_") or len(type_hash) != 7 + 64:
         raise ValueError(f"expected a type hash RIHS01_<64 hex>, got {type_hash!r}")
     name = qualified(topic, namespace).strip("/")
@@ -113,8 +118,7 @@ def data_key(domain: int, topic: str, ros_type: str, type_hash: str, namespace: 
 def topic_keys(domain: int, topic: str, namespace: str = "/") -> str:
     """The key expression of a topic's samples of every type (its :func:`data_key` with the
     type and hash as wildcards): a subscriber that sees a robot publish the wrong type."""
-    if not (isinstance(domain, int) and 0 <= domain <= 232):
-        raise ValueError(f"ROS_DOMAIN_ID must be an integer in [0, 232], got {domain!r}")
+    _check_domain(domain)
     return f"{domain}/{qualified(topic, namespace).strip('/')}/*/*"
 
 
@@ -286,6 +290,16 @@ def parse_entity_token(token: str) -> dict | None:
         "type_hash": parts[11],
         "qos": parts[12],
     }
+
+
+def parse_node_token(token: str) -> dict | None:
+    """The fields of a node's token (``domain``, ``zid``, ``namespace``, ``node``), or None for
+    a token that is not one (an entity's, or not rmw_zenoh's)."""
+    parts = str(token).split("/")
+    if len(parts) != 9 or parts[0] != LIVELINESS_PREFIX or parts[5] != "NN":
+        return None
+    return {"domain": parts[1], "zid": parts[2], "namespace": parts[7].replace("%", "/"),
+            "node": parts[8]}  # fmt: skip
 
 
 @dataclass(frozen=True)
