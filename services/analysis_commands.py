@@ -16,8 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from tubempc import kinds
+from tubempc.errors import TubeMPCError
+from tubempc.wire import keys
+from tubempc.wire.signing import read_key
 
 from .arguments import ScenarioAction
 from .common import add_zenoh_arguments, config_from_args
@@ -35,10 +39,6 @@ KEY_BESIDE = "secrets/recording.key"
 
 
 def _signing_key(args) -> bytes | None:
-    from pathlib import Path
-
-    from tubempc.wire.signing import read_key
-
     if getattr(args, "key", None):
         return read_key(args.key)
     beside = Path(args.recording).parent / KEY_BESIDE
@@ -78,8 +78,6 @@ def _load(args):
 
 
 def cmd_analyze(args) -> int:
-    from pathlib import Path
-
     run = _load(args)
     summary = run.summary()
     if args.out:
@@ -212,11 +210,6 @@ def cmd_export(args) -> int:
 
 def _write_layout(args) -> str:
     """``export --layout``: the run's kind's layout for its agents."""
-    from pathlib import Path
-
-    from tubempc.errors import TubeMPCError
-    from tubempc.wire import keys
-
     run = _load(args)
     if not run.described:
         raise TubeMPCError(f"{args.recording}: no run info, so no layout of its kind")

@@ -15,9 +15,11 @@ import shutil
 import sys
 from pathlib import Path
 
-from tubempc.errors import ScenarioError
+from tubempc import kinds
+from tubempc.errors import ScenarioError, TubeMPCError
 from tubempc.router_log import LEVELS
 
+from . import bus
 from .arguments import ScenarioAction
 from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
 
@@ -128,17 +130,20 @@ def cmd_plant(args) -> int:
     return 0
 
 
-def cmd_ros2_bridge(args) -> int:
-    from . import bus, ros2_bridge
-
+def _ros_config(args):
+    """The robot's side: ``--ros-config FILE``, or a client of ``--ros-connect``."""
     if args.ros_config:
-        ros_conf = bus.make_config(config_file=args.ros_config)
-    else:
-        ros_conf = bus.make_config("client", connect=[bus.check_endpoint(args.ros_connect)])
+        return bus.make_config(config_file=args.ros_config)
+    return bus.make_config("client", connect=[bus.check_endpoint(args.ros_connect)])
+
+
+def cmd_ros2_bridge(args) -> int:
+    from . import ros2_bridge
+
     result = ros2_bridge.main(
         config_from_args(args),
         run_spec(args),
-        ros_conf=ros_conf,
+        ros_conf=_ros_config(args),
         mapping=args.mapping,
         wait_robot_s=args.wait_robot,
         answer_timeout_s=args.answer_timeout,
@@ -174,31 +179,21 @@ def cmd_ros2_capture(args) -> int:
             print(f"  {topic} [{t['type']}]: {t['samples']} sample(s), {t['decoded']} "
                   f"decoded; refused: {refused}")
         return 0
-    from . import bus, ros2_capture
+    from . import ros2_capture
 
     if args.out is None:
-        from tubempc.errors import TubeMPCError
-
         raise TubeMPCError("ros2-capture needs --out FILE to record, or --check FILE to read")
-    if args.ros_config:
-        conf = bus.make_config(config_file=args.ros_config)
-    else:
-        conf = bus.make_config("client", connect=[bus.check_endpoint(args.ros_connect)])
-    result = ros2_capture.main(conf, args.out, domain=args.domain, seconds=args.seconds,
-                               max_samples=args.max_samples)  # fmt: skip
+    result = ros2_capture.main(_ros_config(args), args.out, domain=args.domain,
+                               seconds=args.seconds, max_samples=args.max_samples)
     print(json.dumps(result))
     return 0
 
 
 def cmd_controller(args) -> int:
-    from tubempc import kinds
-
     from . import controller
 
     if args.from_run and (kinds.chosen(args) or args.steps is not None
                           or args.seed is not None or args.horizon is not None):  # fmt: skip
-        from tubempc.errors import TubeMPCError
-
         raise TubeMPCError("--from-run takes the run from the plant's announcement: give no "
                            "--scenario, --system, --steps, --seed or --horizon with it")
     options = controller.ControllerOptions(
