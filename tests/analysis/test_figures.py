@@ -116,3 +116,16 @@ def test_representative_step_is_the_median_volume():
     b = np.array([[v, 1, 1, v, 1, 1] for v in (0.1, 0.5, 0.3, 0.2, 0.4)], float)
     k = figures.representative_step(b)
     assert k == 2  # volumes ∝ 0.2, 1.0, 0.6, 0.4, 0.8 → median 0.6 at step 2
+
+
+def test_a_figure_that_cannot_be_drawn_is_a_note():
+    """One note helper for every kind's figures: the text, grey, centred, and no axes."""
+    from tubempc.analysis.drawing import new_figure, note, png_bytes
+
+    fig = note(new_figure((9.5, 2.0), 80), "tube: not drawn (no diagnostics)")
+    (ax,) = fig.axes
+    assert not ax.axison
+    (text,) = ax.texts
+    assert text.get_text() == "tube: not drawn (no diagnostics)"
+    assert text.get_position() == (0.5, 0.5) and text.get_color() == "0.3"
+    assert png_bytes(fig, 80)[:8] == b"\x89PNG\r\n\x1a\n"

@@ -15,6 +15,7 @@ __all__ = [
     "new_figure",
     "png_bytes",
     "save_png",
+    "note",
     "draw_box",
     "draw_polygon",
     "box_volumes",
@@ -54,6 +55,15 @@ def save_png(fig, path, dpi: int) -> Path:
             path, format="PNG", optimize=True
         )
     return path
+
+
+def note(fig, text: str):
+    """``fig`` with ``text`` in grey in its middle and no axes: what a figure that cannot be
+    drawn from a run shows instead (one bad figure must not cost the rest of a report)."""
+    ax = fig.add_subplot(1, 1, 1)
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.3")
+    ax.set_axis_off()
+    return fig
 
 
 def draw_box(ax, lo, hi, **kw) -> None:

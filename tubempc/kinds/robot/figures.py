@@ -21,6 +21,7 @@ from ...analysis.drawing import (
     draw_box,
     draw_polygon,
     new_figure,
+    note,
     png_bytes,
     representative_step,
 )
@@ -155,13 +156,6 @@ def _distance(run: RunLog, robot: str) -> np.ndarray:
 
 def _tube_robots(run: RunLog) -> list[str]:
     return [r for r in _robots(run) if run.robots[r].diag_field("tightened_x_b").shape[1] >= 6]
-
-
-def _no_data(fig, text: str):
-    ax = fig.add_subplot(1, 1, 1)
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.3")
-    ax.set_axis_off()
-    return fig
 
 
 # ---------------------------------------------------------------------------------------------
@@ -334,7 +328,7 @@ def fig_tube(run: RunLog):
     robots = _tube_robots(run)
     fig = _new_figure((9.5, 7.4))
     if not robots:
-        return _no_data(fig, "no tube diagnostics in this recording (not a tube MPC?)")
+        return note(fig, "no tube diagnostics in this recording (not a tube MPC?)")
     axes = fig.subplots(4, 1, sharex=True)
     names = ("e_x [m]", "e_y [m]", "e_θ [deg]")
     scale = (1.0, 1.0, _DEG)
@@ -405,7 +399,7 @@ def fig_sets(run: RunLog):
     robots = _tube_robots(run)
     fig = _new_figure((13.0, 8.6))
     if not robots or run.scenario is None:
-        return _no_data(fig, "no tightened sets in this recording (no tube MPC or no run info)")
+        return note(fig, "no tightened sets in this recording (no tube MPC or no run info)")
     pen = _Pens(run)
     r = pen.worst if pen.worst in robots else robots[0]  # a fleet's: the one that tracked worst
     log = run.robots[r]
@@ -576,7 +570,7 @@ def fig_latency(run: RunLog):
     allv = np.concatenate([v for v in data.values() if v.size] or [np.zeros(0)])
     allv = allv[np.isfinite(allv) & (allv > 0)]
     if allv.size == 0:
-        return _no_data(fig, "no state → command pairs in this recording")
+        return note(fig, "no state → command pairs in this recording")
     bins = np.geomspace(max(allv.min() * 0.9, 1e-3), allv.max() * 1.1, 50)
     if pen.fleet:  # one histogram of the whole fleet, and the robot with the worst p99
         _fleet_latency(ax, run, data, allv, bins)
@@ -641,6 +635,6 @@ def robot_figures(run: RunLog) -> list[tuple[str, str, str, bytes]]:
             png = _png(func(run))
         except Exception as e:  # noqa: BLE001 - one bad figure must not lose the report
             note = f"{title}: not drawn ({type(e).__name__}: {e})"[:300]
-            png = _png(_no_data(_new_figure((9.5, 2.0)), note))
+            png = _png(note(_new_figure((9.5, 2.0)), note))
         out.append((stem, title, caption, png))
     return out

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import tempfile
 
-from ...analysis.drawing import new_figure, png_bytes
+from ...analysis.drawing import new_figure, note, png_bytes
 from ...analysis.load import RunLog
 from ...analysis.system_figures import plot_system_run
 from ...artefact import cached_design
@@ -15,14 +15,6 @@ from ...wire.keys import robot_order
 __all__ = ["SYSTEM_FIGURES", "system_figures"]
 
 DPI = 110
-
-
-def _note(text: str) -> bytes:
-    fig = new_figure((9.5, 2.0), DPI)
-    ax = fig.add_subplot(1, 1, 1)
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.3")
-    ax.set_axis_off()
-    return png_bytes(fig, DPI)
 
 
 SYSTEM_FIGURES = {
@@ -41,7 +33,8 @@ def system_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]
     system's design, from the cache or computed)."""
     agents = sorted(run.robots, key=robot_order)
     if not agents:
-        return [("states", "States", "", _note("no agent"))]
+        fig = note(new_figure((9.5, 2.0), DPI), "no agent")
+        return [("states", "States", "", png_bytes(fig, DPI))]
     if design is None:
         design, _ = cached_design(run.system.design_problem())
     captions = dict(SYSTEM_FIGURES)
