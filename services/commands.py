@@ -72,6 +72,14 @@ def _duration(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    """A count, at least 1."""
+    value = int(text)
+    if value < 1:
+        raise ValueError(f"{text!r} is not a count of at least 1")
+    return value
+
+
 def _scenario_args(p, *, system: bool = True) -> None:
     p.add_argument("--scenario", default="challenging", action=ScenarioAction,
                    help="the robot's scenario: a shipped name or a TOML file "
@@ -184,7 +192,8 @@ def cmd_ros2_capture(args) -> int:
     if args.out is None:
         raise TubeMPCError("ros2-capture needs --out FILE to record, or --check FILE to read")
     result = ros2_capture.main(_ros_config(args), args.out, domain=args.domain,
-                               seconds=args.seconds, max_samples=args.max_samples)
+                               seconds=args.seconds, max_samples=args.max_samples,
+                               queue_max=args.queue_max)
     print(json.dumps(result))
     return 0
 
@@ -467,6 +476,9 @@ def _add_ros2_capture(sub) -> None:
                    help="record this long (default: %(default)s)")  # fmt: skip
     p.add_argument("--max-samples", type=int, default=100_000,
                    help="or until this many samples (default: %(default)s)")  # fmt: skip
+    p.add_argument("--queue-max", type=_argument(_count), default=10_000, metavar="N",
+                   help="samples and token changes waiting to be written, at most; beyond "
+                   "them what comes is dropped and counted (default: %(default)s)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="--check: the summary as JSON")
     p.set_defaults(func=cmd_ros2_capture)
 

@@ -22,7 +22,7 @@ from mcap.stream_reader import StreamReader
 from services import bus
 from services import recorder as recorder_service
 from tubempc.errors import MessageError
-from tubempc.loop.intake import KEYS_MAX, Intake
+from tubempc.loop.intake import ITEM_OVERHEAD, KEYS_MAX, Intake
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 from tubempc.wire import recording as rec
@@ -471,11 +471,12 @@ def test_writer_records_exactly_what_full_validation_alone_records(tmp_path, rng
 
 
 class _Sample:
-    def __init__(self, key, payload=b"x", kind=None):
+    def __init__(self, key, payload=b"x", kind=None, attachment=None):
         self.kind = zenoh.SampleKind.PUT if kind is None else kind
         self.key_expr = key
         self.payload = zenoh.ZBytes(payload)
         self.timestamp = None
+        self.attachment = None if attachment is None else zenoh.ZBytes(attachment)
 
 
 def test_intake_bounds_counts_and_keeps_order():
@@ -495,6 +496,35 @@ def test_intake_bounds_counts_and_keeps_order():
     for i in range(1000):
         unbounded(bus.Received(_Sample(keys.state("r1"), bytes([i % 256]))))
     assert unbounded.dropped == 0 and unbounded.queue.qsize() == 1000
+
+
+def test_an_intake_with_extras_keeps_attachments_and_deletions_within_its_bounds():
+    """What the ROS 2 capture records (every sample with its attachment, and a token or a
+    sample going away), through the same bounded intake: each item carries its attachment
+    and kind, the attachment's bytes are counted, and a flood past the bound is dropped."""
+    intake = Intake(4, extras=True)
+    key = "0/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_x"
+    intake(bus.Received(_Sample(key, b"\x00\x01\x00\x00", attachment=b"a" * 33)))
+    intake(bus.Received(_Sample(key, b"\x00\x01")))  # no attachment
+    intake(bus.Received(_Sample(key, kind=zenoh.SampleKind.DELETE)))
+    intake.offer("@ros2_lv/0/x", 0, bytes, None, 7, (None, False))  # a token gone
+    for _ in range(10):  # the flood: past the bound of 4 items
+        intake(bus.Received(_Sample(key, b"y" * 100, attachment=b"b" * 33)))
+    assert (intake.received, intake.dropped, intake.deletes) == (14, 10, 1)
+    items = [intake.queue.get_nowait() for _ in range(4)]
+    assert [(i[1], i[5], i[6]) for i in items] == [
+        (b"\x00\x01\x00\x00", b"a" * 33, True), (b"\x00\x01", None, True), (b"", None, False),
+        (b"", None, False)]  # fmt: skip
+    assert items[0][4] == 4 + 33 + ITEM_OVERHEAD and items[3][3] == 7
+    assert intake.queued_bytes == sum(i[4] for i in items)
+    for i in items:
+        intake.done(i)
+    assert intake.queued_bytes == 0
+    plain = Intake(4)  # without extras: as the recorder's, deletions only counted
+    plain(bus.Received(_Sample(key, kind=zenoh.SampleKind.DELETE)))
+    plain(bus.Received(_Sample(key, b"z", attachment=b"a")))
+    assert plain.deletes == 1 and [len(plain.queue.get_nowait())] == [5]
+    assert plain.queue.empty()
 
 
 def test_key_cache_is_bounded(monkeypatch):

@@ -4,8 +4,9 @@ thread and the service's own loop, and the one counter of sequence gaps per key.
 The callback hands a sample over and returns: it never blocks and never raises. The queue is
 bounded in samples, in bytes, in bytes per key and in keys (each 0: no bound); what does not
 fit is dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
-whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``);
-nothing here imports the bus. The recorder and the live viewer use both.
+whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``;
+``attachment`` too for an intake that keeps it); nothing here imports the bus. The recorder and
+the live viewer use both, the ROS 2 capture the intake with attachments and deletions kept.
 """
 
 from __future__ import annotations
@@ -42,7 +43,13 @@ class Intake:
     The queue is bounded in samples (``queue_max``), in bytes (``queue_max_bytes``), in
     bytes per key (``key_max_bytes``) and in the keys it admits at all (``keys_max``); 0: no
     bound. The writer calls :meth:`done` for every sample it took, which gives its bytes
-    back."""
+    back.
+
+    An item on :attr:`queue` is ``(key, payload, ts_ns, recv_ns, size)``; an intake made with
+    ``extras=True`` keeps a sample's attachment and kind as well, ``(key, payload, ts_ns,
+    recv_ns, size, attachment, put)``, and queues deletions (an empty payload, ``put`` False)
+    instead of only counting them: what a capture of someone else's wire needs (rmw_zenoh
+    carries an attachment on every sample, and a token going away is a deletion)."""
 
     def __init__(
         self,
@@ -50,6 +57,8 @@ class Intake:
         queue_max_bytes: int = QUEUE_MAX_BYTES,
         key_max_bytes: int = KEY_MAX_BYTES,
         keys_max: int = KEYS_MAX,
+        *,
+        extras: bool = False,
     ):
         # SimpleQueue (C, unbounded, never blocks) with the bounds kept here, under the lock
         # that also keeps the counts: cheaper per item than queue.Queue(maxsize).
@@ -68,6 +77,7 @@ class Intake:
         self.keys_max = keys_max
         self._keys: set[str] = set()  # the keys admitted (at most keys_max)
         self.dropped_new_keys = 0  # samples of keys beyond keys_max
+        self.extras = extras
 
     def __call__(self, r) -> None:  # a services.bus.Received, on the bus's thread
         try:
@@ -75,18 +85,27 @@ class Intake:
             if not r.put:
                 with self._lock:
                     self.deletes += 1
+                if self.extras:
+                    self.offer(r.key, 0, bytes, r.time_ns, recv_ns, (None, False))
                 return
             # sized before it is copied: a dropped sample costs no copy of its payload
-            self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns)
+            if self.extras:
+                self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns,
+                           lambda: (r.attachment, True))  # fmt: skip
+            else:
+                self.offer(r.key, r.size, lambda: r.payload, r.time_ns, recv_ns)
         except Exception:  # noqa: BLE001 - a Zenoh callback must never raise: a drop
             with self._lock:
                 self.received += 1
                 self.dropped += 1
                 self.dropped_per_key["*"] += 1
 
-    def offer(self, key: str, n_bytes: int, payload, ts_ns: int | None, recv_ns: int) -> bool:
-        """Queue ``(key, payload(), ts_ns, recv_ns)`` unless a bound is reached
-        (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``)."""
+    def offer(self, key: str, n_bytes: int, payload, ts_ns: int | None, recv_ns: int,
+              extra=()) -> bool:  # fmt: skip
+        """Queue ``(key, payload(), ts_ns, recv_ns, size, *extra)`` unless a bound is reached
+        (then count the drop); True if queued. ``payload`` makes the bytes (``n_bytes``);
+        ``extra`` is a tuple, or what makes one when the sample is queued (an attachment is
+        copied only then, and its bytes are counted with the payload's)."""
         size = n_bytes + ITEM_OVERHEAD
         with self._lock:
             self.received += 1
@@ -113,11 +132,15 @@ class Intake:
             self.queued_bytes += size
             self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
             data = payload()
-            # (5 items: counted; the writer gives their bytes back)
-            self.queue.put((key, data, ts_ns, recv_ns, len(data) + ITEM_OVERHEAD))
-            if len(data) != n_bytes:  # (cannot happen; keep the count exact anyway)
-                self.queued_bytes += len(data) - n_bytes
-                self._key_bytes[key] += len(data) - n_bytes
+            if callable(extra):
+                extra = extra()
+            more = len(data) - n_bytes + sum(len(x) for x in extra if type(x) is bytes)
+            # (counted; the writer gives their bytes back with done())
+            self.queue.put((key, data, ts_ns, recv_ns, size + more, *extra))
+            if more:  # an attachment's bytes (a payload's own size cannot change)
+                self.queued_bytes += more
+                self._key_bytes[key] += more
+                self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
             return True
 
     def done(self, item: tuple) -> None:
