@@ -8,14 +8,17 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from services import analysis_commands
 from services.launcher import DemoOptions, run_demo
 from tubempc.analysis import load
 from tubempc.analysis.load import check_recording, topic_matches
+from tubempc.analysis.metrics import RunArrays
 from tubempc.analysis.report import render_html, text_report, write_report
 from tubempc.errors import RecordingError
+from tubempc.robot.metrics import compute_metrics
 from tubempc.wire import messages as m
 
 
@@ -195,6 +198,28 @@ def test_analyze_report_flag_and_python_api(demo, tmp_path):
     assert run.metrics() == result["metrics"]
     assert render_html(run).startswith("<!DOCTYPE html>")
     assert write_report(run, tmp_path / "b.html").exists()
+
+
+def test_a_recorded_run_is_the_kind_s_own_view_of_it(demo):
+    """The robot's run from the plant's record is the RunArrays an in-process run gives (the
+    kind reads its reference and tracking error, not RunLog); the old names still work for a
+    release, with a warning; a record that does not say what it ran has no such view."""
+    path, result = demo
+    run = load(path)
+    arrays = run.recorded_run("r0")
+    assert isinstance(arrays, RunArrays) and arrays.e.shape == (19, 3)
+    metrics = compute_metrics(arrays, e_max=run.scenario.E_half,
+                              v_max=run.scenario.robot.v_track_max)  # fmt: skip
+    assert {**metrics, "scenario": run.spec.name} == result["metrics"]
+    assert run.agreement("r0") == {"checked": 19, "disagree": 0, "first_k": None,
+                                   "max_diff": run.agreement("r0")["max_diff"]}  # fmt: skip
+    with pytest.deprecated_call(match="recorded_run"):
+        old = run.run_arrays("r0")
+    assert np.array_equal(old.e, arrays.e) and np.array_equal(old.V_req, arrays.V_req)
+    run.spec = None  # as a recording without its announcement reads
+    with pytest.raises(RecordingError, match="what it ran is unknown"):
+        run.recorded_run("r0")
+    assert run.agreement("r0") is None
 
 
 def test_multi_robot_summary_and_figures_from_a_synthetic_recording(tmp_path):

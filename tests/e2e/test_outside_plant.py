@@ -194,7 +194,7 @@ def test_analyze_reads_the_recording_as_a_run_of_the_system_given(outside_run):
     # the same arrays as the plant's own account
     run = load_recording(path)
     assert run.assume_system(load_system("lpv2").for_run(steps=STEPS)) == []
-    rec = run.system_run(AGENT)
+    rec = run.recorded_run(AGENT)
     steps = outside_run["plant"]["states"]
     assert np.array_equal(rec.x, np.array([s["x"] for s in steps]))
     assert np.array_equal(rec.u, np.array([s["u"] for s in steps[:-1]]))

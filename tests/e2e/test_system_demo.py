@@ -43,10 +43,12 @@ def test_system_demo_equals_the_in_process_run(lpv2_demo):
     assert all(isinstance(s, m.SystemState) for s in a0.states)
     assert all(isinstance(c, m.SystemCommand) for c in a0.commands)
     # msgpack carries float64 exactly and both runs execute the same code on the same numbers
-    rec = run.system_run("a0")
+    rec = run.recorded_run("a0")
     assert np.array_equal(rec.x, sim.x)
     assert np.array_equal(rec.u, sim.u)
     assert np.array_equal(rec.x_nominal, sim.x_nominal)  # the diagnostics' nominal states
+    with pytest.deprecated_call(match="recorded_run"):  # the old name, for a release
+        assert np.array_equal(run.system_run("a0").x, sim.x)
     assert _comparable(result["metrics"]) == _comparable(sim.metrics())
     assert result["metrics"]["constraint_violations"]["any"] == 0
     assert a0.seq_gaps() == {"state": 0, "cmd": 0, "diag": 0}
@@ -222,7 +224,7 @@ def test_a_system_s_comparators_run_distributed_as_in_process(tmp_path, controll
                                   controller=controller, timeout_s=180))  # fmt: skip
     assert result["ok"], result
     sim = simulate_system(load_system("lpv2"), steps=20, seed=SEED, controller=controller)
-    rec = load(tmp_path / "run.mcap").system_run("a0")
+    rec = load(tmp_path / "run.mcap").recorded_run("a0")
     assert np.array_equal(rec.x, sim.x) and np.array_equal(rec.u, sim.u)
     assert result["metrics"]["controller"] == controller
 

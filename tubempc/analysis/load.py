@@ -17,6 +17,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,8 +28,7 @@ from .. import kinds
 from ..errors import RecordingError, TubeMPCError
 from ..loop.progress import EXTRA_STEPS_FACTOR
 from ..loop.spec import RunSpec
-from ..robot.error import tracking_error
-from ..scenario import Scenario, build_reference
+from ..scenario import Scenario
 from ..systems.description import System
 from ..systems.run import SystemRun
 from ..wire import keys, signing
@@ -153,7 +153,7 @@ class RobotLog:
         by_k = {}
         for d in self.diags:
             by_k.setdefault(d.k, d.qp_status)
-        return np.array([_qp_name(by_k.get(k, "none")) for k in self.k], dtype=str)
+        return np.array([qp_name(by_k.get(k, "none")) for k in self.k], dtype=str)
 
     @property
     def pose(self) -> np.ndarray:
@@ -302,7 +302,8 @@ def topic_matches(topic: str, patterns) -> bool:
     return any(keys.matches(topic, p) for p in patterns)
 
 
-def _qp_name(status: str) -> str:
+def qp_name(status: str) -> str:
+    """A diagnostics' QP status as the metrics name it (``""`` for none)."""
     return "" if status in ("none", "") else status
 
 
@@ -452,17 +453,6 @@ class RunLog:
     foreign_agents: dict = field(default_factory=dict)
     """Ids that messages named but the run's announcement does not (id → messages): no agent
     of the run, reported in :meth:`summary`'s ``integrity``, never analysed."""
-    _reference_of: tuple = field(default=(None, None), repr=False, compare=False)
-
-    def reference(self):
-        """The scenario's reference, built once per scenario (every robot's arrays, their
-        distances and their agreement read it)."""
-        scenario, ref = self._reference_of
-        if scenario is not self.scenario:
-            scenario, ref = self.scenario, build_reference(self.scenario)
-            self._reference_of = (scenario, ref)
-        return ref
-
     @property
     def described(self) -> bool:
         """Does the record say what the run was? Metrics need it."""
@@ -511,60 +501,22 @@ class RunLog:
                 unsure.append(name)
         return unsure
 
+    def recorded_run(self, agent: str):
+        """One agent's run from the plant's record, as the run's kind gives it in process
+        too (:meth:`~tubempc.loop.spec.RunSpec.recorded_run`: a robot's
+        :class:`~tubempc.analysis.metrics.RunArrays`, a system's
+        :class:`~tubempc.systems.SystemRun`)."""
+        if self.spec is None:
+            raise RecordingError("the recording has no run info: what it ran is unknown")
+        return self.spec.recorded_run(self, agent)
+
     def system_run(self, agent: str) -> SystemRun:
-        """The plant's record of one agent of a system as a
-        :class:`~tubempc.systems.SystemRun` (what ``simulate --system`` returns): ``x`` the
-        states the plant published (its final one included), ``u`` the inputs it says it
-        applied (the next state's ``u_applied``), each step's status that of the command it
-        applied (``"no_command"`` when none was), the QP status and the tightening from that
-        command's diagnostics. ``flags`` are not on the wire (empty), ``feasible_start`` is
-        whether the first step needed no fallback."""
-        S = self.system
-        if S is None:
+        """Deprecated: :meth:`recorded_run` (a system's run)."""
+        warnings.warn("RunLog.system_run is deprecated: use RunLog.recorded_run",
+                      DeprecationWarning, stacklevel=2)  # fmt: skip
+        if self.system is None:
             raise RecordingError("not a system's recording (no system in its run info)")
-        r = self.robots[agent]
-        states = r.run_states()
-        steps = [k for k in sorted(states) if states[k].status != "done"]
-        T = len(steps)
-        applied = r.applied() or {}
-        diags = {(d.k, d.seq): d for d in r.diags}
-        last = states.get(steps[-1] + 1) if steps else None
-        x = [states[k].x for k in steps] + ([last.x] if last is not None else [])
-        u, status, qp, t, tight, nominal = [], [], [], [], [], []
-        for k in steps:
-            nxt = states.get(k + 1)
-            u.append(nxt.u_applied if nxt is not None and nxt.u_applied.size == S.m
-                     else np.full(S.m, np.nan))  # fmt: skip
-            c = applied.get(k)
-            d = diags.get((c.k, c.seq)) if c is not None else None
-            status.append(c.status if c is not None else "no_command")
-            qp.append(_qp_name(d.qp_status) if d is not None else "")
-            t.append(c.step_time_ms * 1e-3 if c is not None else np.nan)
-            hx = d.tightened_x_b if d is not None else np.empty(0)
-            tight.append(S.X.b - hx if hx.size == S.X.b.size else np.full(S.X.b.size, np.nan))
-            xn = d.nominal_state if d is not None else np.empty(0)
-            nominal.append(xn if xn.size == S.n else np.full(S.n, np.nan))
-        j = np.array([states[k].ref_index for k in steps] + ([last.ref_index] if last else []))
-        x_ref, u_ref = S.reference(j.astype(int))
-        return SystemRun(
-            system=S,
-            horizon=self.horizon or S.horizon,
-            seed=self.seed,
-            x=np.array(x, float).reshape(-1, S.n),
-            u=np.array(u, float).reshape(T, S.m),
-            theta=np.array([states[k].theta for k in steps], float).reshape(T, S.p),
-            x_ref=x_ref.reshape(-1, S.n),
-            u_ref=u_ref[:T].reshape(T, S.m),
-            status=np.array(status, dtype=str),
-            qp_status=np.array(qp, dtype=str),
-            flags=np.array([""] * T, dtype=str),
-            step_time_s=np.array(t, float),
-            tightening=np.array(tight, float).reshape(T, S.X.b.size),
-            feasible_start=bool(T and status[0] == "ok"),
-            # (the controller's own 'started' event names it; a recording without one: online)
-            controller=self.controller if self.controller != "unknown" else "online",
-            x_nominal=np.array(nominal, float).reshape(T, S.n),
-        )
+        return self.recorded_run(agent)
 
     def run_info_conflicts(self) -> list[m.RunInfo]:
         """Every recorded RunInfo that differs from the verified one (a second announcement
@@ -576,97 +528,20 @@ class RunLog:
         (overlapping sequence streams, :func:`publisher_streams`): topic → how many."""
         return {t: n for t, n in sorted(self.publishers.items()) if n > 1}
 
-    def distance_m(self, robot: str) -> np.ndarray:
-        if self.scenario is None:
-            return np.zeros(len(self.robots[robot].k))
-        ref = self.reference()
-        k = np.minimum(self.robots[robot].k, len(ref) - 1)
-        return ref.distance_m[k]
-
     def run_arrays(self, robot: str) -> RunArrays:
-        """The metrics' arrays of one robot. With the plant's record (a version 2 recording and
-        its scenario): one row per step the plant ran, the error from the plant's own state
-        against the reference of the verified announcement (the sample the state names), and
-        the command the plant applied (``status`` ``"no_command"``, the set-points it applied
-        instead, when none was). Otherwise the commands' own account."""
-        r = self.robots[robot]
-        if r.run and self.scenario is not None:
-            return self._plant_arrays(r)
-        return RunArrays(
-            controller=self.controller,
-            horizon=self.horizon,
-            e=r.e,
-            V_req=r.V_req,
-            distance_m=self.distance_m(robot),
-            status=r.status,
-            qp_status=r.qp_status,
-            step_time_s=r.step_time_s,
-        )
+        """Deprecated: :meth:`recorded_run` (a robot's run, or the commands' own account of a
+        recording that does not say what it ran)."""
+        from ..kinds.robot.recording import run_arrays  # (the robot's: a kind's package)
 
-    def _plant_arrays(self, r: RobotLog) -> RunArrays:
-        ref = self.reference()
-        states = r.run_states()
-        steps = [k for k in sorted(states) if states[k].status != "done"]
-        applied = r.applied() or {}
-        diags = {(d.k, d.seq): d for d in r.diags}
-        j = np.array([min(states[k].ref_index, len(ref) - 1) for k in steps], int)
-        poses = np.array([states[k].pose for k in steps], float).reshape(-1, 3)
-        e = tracking_error(poses, ref.pose[j]) if steps else np.zeros((0, 3))
-        V, status, qp, t = [], [], [], []
-        for k in steps:
-            c = applied.get(k)
-            if c is None:
-                nxt = states.get(k + 1)
-                V.append(nxt.V_applied if nxt is not None else np.zeros(2))
-                status.append("no_command")
-                qp.append("")
-                t.append(np.nan)
-                continue
-            V.append(c.V)
-            status.append(c.status)
-            d = diags.get((c.k, c.seq))
-            qp.append(_qp_name(d.qp_status) if d is not None else "")
-            t.append(c.step_time_ms * 1e-3)
-        return RunArrays(
-            controller=self.controller,
-            horizon=self.horizon,
-            e=np.asarray(e, float).reshape(-1, 3),
-            V_req=np.array(V, float).reshape(-1, 2),
-            distance_m=ref.distance_m[j] if steps else np.zeros(0),
-            status=np.array(status, dtype=str),
-            qp_status=np.array(qp, dtype=str),
-            step_time_s=np.array(t, float),
-        )
+        warnings.warn("RunLog.run_arrays is deprecated: use RunLog.recorded_run",
+                      DeprecationWarning, stacklevel=2)  # fmt: skip
+        return run_arrays(self, robot)
 
-    def agreement(self, robot: str) -> dict | None:
-        """Do the controller's own errors agree with the plant's states? For each step whose
-        applied command carries the error the controller saw (``e``), that error against the
-        one computed from the plant's state and the announced reference: they are the same
-        numbers in any run (the controller answers that state), so a difference beyond
-        :data:`AGREEMENT_TOL` means states or commands were changed after the fact, with or
-        without a key to tell (``docs/analysis.md``). ``None`` when there is nothing to
-        compare (no plant's record, no reference, commands without ``e``)."""
-        r = self.robots[robot]
-        if not (r.run and self.scenario is not None):
-            return None
-        states = r.run_states()
-        steps = [k for k in sorted(states) if states[k].status != "done"]
-        plant_e = self._plant_arrays(r).e
-        applied = r.applied() or {}
-        diffs = []
-        for i, k in enumerate(steps):
-            c = applied.get(k)
-            if c is None or getattr(c, "e", None) is None:
-                continue
-            d = np.asarray(c.e, float) - plant_e[i]
-            d[2] = (d[2] + np.pi) % (2 * np.pi) - np.pi  # an angle's difference
-            diffs.append((k, float(np.max(np.abs(d)))))
-        if not diffs:
-            return None
-        bad = [(k, d) for k, d in diffs if not d <= AGREEMENT_TOL]
-        return {"checked": len(diffs), "disagree": len(bad),
-                "max_diff": max(d for _, d in diffs),
-                "first_k": bad[0][0] if bad else None}  # fmt: skip
+    def agreement(self, agent: str) -> dict | None:
+        """Do the controller's own account and the plant's states agree, for one agent
+        (:meth:`~tubempc.loop.spec.RunSpec.agreement`, ``docs/analysis.md``)? ``None`` when
+        there is nothing to compare."""
+        return None if self.spec is None else self.spec.agreement(self, agent)
 
     def agreement_summary(self) -> dict:
         """:meth:`agreement` over every agent, with a line for a person."""

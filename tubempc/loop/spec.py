@@ -241,6 +241,18 @@ class RunSpec:
         :class:`tubempc.analysis.load.RunLog`), from the plant's own record."""
         raise NotImplementedError
 
+    def recorded_run(self, run, agent: str):
+        """One agent's run from the plant's record in ``run`` (a
+        :class:`tubempc.analysis.load.RunLog`), as the kind's in-process run gives it: what
+        its metrics and figures are computed from either way."""
+        raise NotImplementedError(f"a {self.noun}'s run has no recorded-run view")
+
+    def agreement(self, run, agent: str) -> dict | None:
+        """Whether the controller's own account of each step agrees with the plant's states
+        in ``run`` (``{"checked", "disagree", "max_diff", "first_k"}``), or ``None``: nothing
+        to compare (the default)."""
+        return None
+
     @classmethod
     def unannounced_figures(cls, run) -> list[tuple[str, str, str, bytes]]:
         """The figures of a recording that does not say what it ran, as the fallback kind

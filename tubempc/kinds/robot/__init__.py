@@ -12,6 +12,7 @@ import numpy as np
 
 from ... import kinds
 from ...analysis.layout import foxglove_layout
+from ...analysis.metrics import RunArrays
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
 from ...controllers.robot import RobotInputs
@@ -25,7 +26,7 @@ from ...scenario import Scenario, build_reference, load_scenario, scenario_from_
 from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
-from . import inprocess
+from . import inprocess, recording
 from .figures import robot_figures
 from .ros2 import records as _ros2_records
 
@@ -232,14 +233,23 @@ class RobotSpec(RunSpec):
 
     # ------------------------------------------------------------------ the analysis
     def recording_metrics(self, run, agent: str) -> dict:
-        """The keys of ``simulate --json``, from the plant's record
-        (:meth:`tubempc.analysis.load.RunLog.run_arrays`)."""
+        """The keys of ``simulate --json``, from the plant's record (:meth:`recorded_run`)."""
         met = compute_metrics(
-            run.run_arrays(agent), e_max=self.scenario.E_half,
+            self.recorded_run(run, agent), e_max=self.scenario.E_half,
             v_max=self.scenario.robot.v_track_max,
         )  # fmt: skip
         met["scenario"] = self.name
         return met
+
+    def recorded_run(self, run, agent: str) -> RunArrays:
+        """The metrics' arrays of one robot, from the plant's record
+        (:func:`tubempc.kinds.robot.recording.run_arrays`), as a simulation's ``run_arrays``."""
+        return recording.run_arrays(run, agent)
+
+    def agreement(self, run, agent: str) -> dict | None:
+        """The controller's tracking errors against the plant's states
+        (:func:`tubempc.kinds.robot.recording.agreement`)."""
+        return recording.agreement(run, agent)
 
     @classmethod
     def unannounced_figures(cls, run) -> list[tuple[str, str, str, bytes]]:

@@ -26,9 +26,9 @@ from ...analysis.drawing import (
     representative_step,
 )
 from ...analysis.load import RunLog
-from ...errors import ScenarioError
 from ...robot.inputs import input_set_normals, input_set_offsets
 from ...wire.keys import robot_order
+from . import recording
 
 __all__ = ["FIGURES", "robot_figures"]
 
@@ -126,15 +126,6 @@ def _worst_robot(run: RunLog, robots: list[str]) -> str | None:
     return max(robots, key=peak) if robots else None
 
 
-def _reference(run: RunLog):
-    if run.scenario is None:
-        return None
-    try:
-        return run.reference()
-    except ScenarioError:  # a CSV reference whose file is not on this machine
-        return None
-
-
 def _title(run: RunLog, what: str) -> str:
     name = run.spec.name if run.spec is not None else "unknown run"
     n = f", N = {run.horizon}" if run.horizon else ""
@@ -145,13 +136,6 @@ def _robots(run: RunLog) -> list[str]:
     """The robots with data, in natural order."""
     return [r for r in sorted(run.robots, key=robot_order)
             if len(run.robots[r].k) or len(run.robots[r].states)]  # fmt: skip
-
-
-def _distance(run: RunLog, robot: str) -> np.ndarray:
-    try:
-        return run.distance_m(robot)
-    except ScenarioError:
-        return np.zeros(len(run.robots[robot].k))
 
 
 def _tube_robots(run: RunLog) -> list[str]:
@@ -166,7 +150,7 @@ def fig_trajectory(run: RunLog):
     """Measured path(s) (x, y) against the reference, equal axes, start and end marked."""
     fig = _new_figure((7.5, 6.0))
     ax = fig.add_subplot(1, 1, 1)
-    ref = _reference(run)
+    ref = recording.reference(run)
     if ref is not None:
         ax.plot(ref.pose[:, 0], ref.pose[:, 1], **_REF, zorder=3)
         ax.plot(*ref.pose[0, :2], "o", ms=8, mfc="w", mec="k", label="start", zorder=4)
@@ -199,7 +183,7 @@ def fig_errors(run: RunLog):
             log = run.robots[r]
             y = log.e[:, i] * scale[i]
             peak = max(peak, float(np.max(np.abs(y), initial=0.0)))
-            ax.plot(_distance(run, r), y, **pen(r))
+            ax.plot(recording.distance_m(run, r), y, **pen(r))
         ax.axhline(0.0, color="k", lw=0.6)
         if E is not None:
             bound = float(E[i]) * scale[i]
@@ -230,7 +214,7 @@ def fig_tracks(run: RunLog):
     fig = _new_figure((9.5, 5.8))
     axes = fig.subplots(2, 1, sharex=True)
     v_max = run.scenario.robot.v_track_max if run.scenario is not None else None
-    ref = _reference(run)
+    ref = recording.reference(run)
     lo, hi = 0.0, 0.0
     pen = _Pens(run)
     missed = {r: run.robots[r].unanswered_steps() for r in pen.robots}
@@ -332,7 +316,7 @@ def fig_tube(run: RunLog):
     axes = fig.subplots(4, 1, sharex=True)
     names = ("e_x [m]", "e_y [m]", "e_θ [deg]")
     scale = (1.0, 1.0, _DEG)
-    ref = _reference(run)
+    ref = recording.reference(run)
     pen = _Pens(run)
     for r in robots:
         log = run.robots[r]
@@ -445,7 +429,7 @@ def fig_sets(run: RunLog):
                 ax.set_title(f"zoom on the corner: E ⊖ R_N is {w[0] * sc[0]:.3g} / "
                              f"{w[1] * sc[1]:.3g} inside E at step {k}", fontsize=8)  # fmt: skip
     H_u = input_set_normals(run.scenario.robot.b)[:4]
-    U_b = _input_offsets(run, r, k, _reference(run))
+    U_b = _input_offsets(run, r, k, recording.reference(run))
     hu = log.diag_field("tightened_u_b")
     u = log.u
     for row in (0, 1):

@@ -17,9 +17,11 @@ from ...systems.description import System
 from ...systems.file import load_system
 from ...systems.plant import SystemPlant
 from ...systems.portable import from_portable, to_portable
+from ...systems.run import SystemRun
 from ...wire import messages as m
 from . import inprocess
 from .figures import system_figures
+from .recording import system_run
 from .ros2 import records as _ros2_records
 
 __all__ = ["SystemSpec"]
@@ -201,8 +203,13 @@ class SystemSpec(RunSpec):
     # ------------------------------------------------------------------ the analysis
     def recording_metrics(self, run, agent: str) -> dict:
         """The keys of ``simulate --system --json``, from the plant's record
-        (:meth:`tubempc.analysis.load.RunLog.system_run`)."""
-        return run.system_run(agent).metrics()
+        (:meth:`recorded_run`)."""
+        return self.recorded_run(run, agent).metrics()
+
+    def recorded_run(self, run, agent: str) -> SystemRun:
+        """The plant's record of one agent as the :class:`~tubempc.systems.SystemRun` that
+        ``simulate --system`` returns (:func:`tubempc.kinds.system.recording.system_run`)."""
+        return system_run(run, agent)
 
     def figures(self, run, design=None) -> list[tuple[str, str, str, bytes]]:
         # the analysis floor draws them (heavy: matplotlib), imported when a figure is asked

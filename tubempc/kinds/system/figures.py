@@ -41,5 +41,5 @@ def system_figures(run: RunLog, design=None) -> list[tuple[str, str, str, bytes]
     if run.system.x_ref is None:  # no reference: the states themselves, not deviations
         captions["states"] = ("States", "Each state against the bounds of X.")
     with tempfile.TemporaryDirectory() as tmp:
-        paths = plot_system_run(run.system_run(agents[0]), design, tmp)
+        paths = plot_system_run(run.recorded_run(agents[0]), design, tmp)
         return [(p.stem, *captions.get(p.stem, (p.stem, "")), p.read_bytes()) for p in paths]
