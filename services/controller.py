@@ -10,13 +10,17 @@ The states come through a subscription per robot (a Zenoh callback each, what an
 control binding a controller to its robot ids allows) or, serving a prefix, through one
 subscription whose states wait in Zenoh's own queue (:func:`services.bus.subscribe_queued`:
 the solver holding the interpreter lock no longer stalls the transport; measured faster for
-a fleet's burst, ``docs/performance-network.md``). Either only enqueues; the loop takes, per
-robot, the newest state it has not answered yet (older, duplicated or reordered states are
-skipped and counted). Payloads that fail validation (states, design info) are counted in
-:class:`ControllerStats`, logged, and reported in a ``rejected`` Event (at most one per
-:data:`REPORT_S`); nothing is answered for them. The per-robot controllers of a known fleet
-(``robots``), and the batch solvers they will use, are built before the service announces
-itself; a new process starts every robot with a fresh nominal state.
+a fleet's burst, ``docs/performance-network.md``). Either only hands the sample to the
+one bounded intake (:class:`tubempc.loop.intake.Intake`: at most :data:`INBOX_MAX` samples,
+:data:`INBOX_KEY_MAX_BYTES` of one key; a flood on one robot's key, even from a peer with the
+run's credentials, is dropped and counted in ``dropped_samples`` while every other robot is
+answered); the loop takes, per robot, the newest state it has not answered yet (older,
+duplicated or reordered states are skipped and counted). Payloads that fail validation
+(states, design info) are counted in :class:`ControllerStats`, logged, and reported in a
+``rejected`` Event (at most one per :data:`REPORT_S`); nothing is answered for them. The
+per-robot controllers of a known fleet (``robots``), and the batch solvers they will use, are
+built before the service announces itself; a new process starts every robot with a fresh
+nominal state.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from tubempc.artefact import DesignArtefact, from_bytes, load, save
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.errors import ArtefactError
 from tubempc.loop import ControllerSession, ControllerStats, RejectionReport
+from tubempc.loop.intake import Intake
 from tubempc.loop.spec import RunSpec
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
@@ -163,7 +168,7 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
 
 
 def _drain(
-    inbox: queue.SimpleQueue,
+    inbox,
     first,
     wait_s: float,
     gather_max_s: float,
@@ -199,7 +204,7 @@ def _drain(
     return batch
 
 
-def _drain_burst(inbox: queue.SimpleQueue, batch: list, expect: int, deadline: float) -> list:
+def _drain_burst(inbox, batch: list, expect: int, deadline: float) -> list:
     """The rest of a fleet's burst (:func:`_drain`), taken in slices: a short sleep, then
     everything queued, until ``expect`` states, a quiet ``BURST_GAP_S`` or ``deadline`` (so
     the loop is not woken once per state while the burst comes in)."""
@@ -221,6 +226,11 @@ def _drain_burst(inbox: queue.SimpleQueue, batch: list, expect: int, deadline: f
     return batch
 
 
+INBOX_MAX = 65_536
+"""Samples waiting for the controller's loop, at most (a tick of a 4096-robot fleet is 4096)."""
+INBOX_KEY_MAX_BYTES = 2 * m.MAX_PAYLOAD_BYTES
+"""Bytes of one key waiting, at most: a few thousand states of one robot (only its newest is
+answered), or the largest announcement twice."""
 ASK_RUN_S = 0.5
 """Shortest interval between two questions for the run's announcement (:meth:`_Serving.ask_run`)."""
 BURST_MIN = 16
@@ -347,15 +357,17 @@ class _Serving:
 
     # ------------------------------------------------------------------ serving
     def serve(self, batch: list) -> None:
-        """Answer a batch of ``(key, payload)`` — one path for any kind and any number of
-        agents (``ControllerSession.take``, ``plan``, ``Batch.step``, ``answer``): in parts
-        of ``burst_part`` agents, each part's commands put as soon as it is stepped (they
-        travel while the next part is stepped); the diagnostics after every command."""
+        """Answer a batch of ``(key, payload, ...)`` (the intake's items, or replies) — one
+        path for any kind and any number of agents (``ControllerSession.take``, ``plan``,
+        ``Batch.step``, ``answer``): in parts of ``burst_part`` agents, each part's commands
+        put as soon as it is stepped (they travel while the next part is stepped); the
+        diagnostics after every command."""
         if len(batch) >= BURST_MIN:
             self.recent_bursts.append(len(batch))
         stats, sess = self.stats, self.sess
         newest: dict[str, m.Message] = {}
-        for key, payload in batch:
+        for item in batch:
+            key, payload = item[0], item[1]
             try:
                 if key == keys.DESIGN_INFO:
                     self.on_design_info(payload)
@@ -442,10 +454,11 @@ class _Serving:
             "horizon": spec.horizon if spec.needs_design(controller) else 0, "kind": spec.kind,
         }))  # fmt: skip
 
-    def run(self, inbox: queue.SimpleQueue, stop, heart: Heartbeat,
+    def run(self, intake: Intake, stop, heart: Heartbeat,
             opt: ControllerOptions) -> None:  # fmt: skip
         """The loop: beat, report, take what came (gathered as :func:`_drain` says) and serve
         it, until ``stop``; no failure of a step ends it."""
+        inbox = intake.queue
         while not stop.is_set():
             heart.beat()  # from the loop itself: a stuck loop stops beating
             try:
@@ -462,6 +475,9 @@ class _Serving:
                 batch = _drain(inbox, first, wait, opt.gather_max_s,
                                expect=expect if wait else 0,
                                burst_max_s=opt.burst_max_s)  # fmt: skip
+                for item in batch:
+                    intake.done(item)  # (taken: its bytes count no more)
+                self.stats.dropped_samples = intake.dropped
                 self.serve(batch)
                 if time.monotonic() - self.asked_at >= ASK_RUN_S and self.sess.waiting():
                     self.ask_run()
@@ -537,24 +553,16 @@ def _the_run(session, spec: RunSpec | None, opt: ControllerOptions, log: EventLo
     return spec, controller, announced
 
 
-def _subscribe(session, opt: ControllerOptions,
-               stats: ControllerStats) -> tuple[queue.SimpleQueue, list]:  # fmt: skip
-    """The inbox and the subscriptions whose payloads go to it: the states (one per robot,
+def _subscribe(session, opt: ControllerOptions) -> tuple[Intake, list]:
+    """The intake and the subscriptions whose samples go to it: the states (one per robot,
     what an access control per robot allows, or one queued by Zenoh for a prefix), the
     design's and the run's announcements (the run nonce the states are bound to)."""
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-
-    def on_state(r: bus.Received) -> None:  # on a Zenoh thread: never raises
-        try:
-            inbox.put((r.key, r.payload))
-        except Exception:  # noqa: BLE001 - counted; the loop goes on
-            stats.errors += 1
-
+    on_state = Intake(INBOX_MAX, key_max_bytes=INBOX_KEY_MAX_BYTES)  # (never raises)
     if opt.robots and opt.fleet_prefix is None:
         subs = [bus.subscribe(session, keys.state(r), on_state) for r in opt.robots]
     else:  # one subscription: its states wait in Zenoh's queue, not on the lock
         subs = [bus.subscribe_queued(session, keys.all_states(opt.fleet_prefix), on_state)]
-    return inbox, [*subs, bus.subscribe(session, keys.DESIGN_INFO, on_state),
+    return on_state, [*subs, bus.subscribe(session, keys.DESIGN_INFO, on_state),
                    bus.subscribe(session, keys.RUN_INFO, on_state)]  # fmt: skip
 
 
@@ -591,7 +599,7 @@ def main(
                                       timeout_s=opt.design_timeout_s, stop=stop, log=log,
                                       stats=stats)  # fmt: skip
             stats.design_hash = artefact.content_hash
-        inbox, subs = _subscribe(session, opt, stats)
+        intake, subs = _subscribe(session, opt)
         # A known fleet gets its per-robot controllers before the plant can see this service
         # (building one takes ~25 ms: 100 of them at the first state would miss periods).
         ready_made = {r: spec.make_controller(controller, artefact) for r in opt.robots or ()}
@@ -608,9 +616,10 @@ def main(
         if ready_event is not None:
             ready_event.set()
         try:
-            serving.run(inbox, stop, Heartbeat(session, opt.service), opt)
+            serving.run(intake, stop, Heartbeat(session, opt.service), opt)
         finally:
             bus.close(plant_watch, *subs)
+            stats.dropped_samples = intake.dropped
             serving.report_lost_plants()
             serving.report_rejections(force=True)
             log("stopped", json.dumps(stats.__dict__))

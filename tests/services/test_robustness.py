@@ -391,6 +391,41 @@ def test_controller_counts_any_state_exception_as_invalid(monkeypatch):
 
 
 @pytest.mark.network
+def test_a_flood_on_one_robot_s_key_is_dropped_and_the_others_are_answered(monkeypatch):
+    """The controller's intake is bounded per key: a peer that floods one robot's key (it may
+    hold the run's credentials) while the loop is busy costs that key its samples beyond
+    the bound, counted, and neither the controller's memory nor the other robots."""
+    monkeypatch.setattr(controller_service, "INBOX_KEY_MAX_BYTES", 4096)
+    real, slow = controller_service._Serving.serve, threading.Event()
+
+    def serve(self, batch):  # the first batch takes 0.5 s: the flood comes meanwhile
+        if not slow.is_set():
+            slow.set()
+            time.sleep(0.5)
+        return real(self, batch)
+
+    monkeypatch.setattr(controller_service._Serving, "serve", serve)
+    cmds: list[m.Command] = []
+    with _Controller() as ctl, bus.open_session(ctl.connect()) as session:
+        sub = session.declare_subscriber(
+            keys.cmd("r0"), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
+        )
+        flood, good = bus.state_publisher(session, "r9"), bus.state_publisher(session, "r0")
+        _wait_matching(good)
+        bus.put_message(good, _state("r0", seq=0, k=0))
+        assert wait_until(slow.is_set), "the controller took nothing"
+        payload = m.encode(_state("r9"))
+        for _ in range(2000):
+            bus.put_bytes(flood, payload)
+        bus.put_message(good, _state("r0", seq=1, k=1))
+        assert wait_until(lambda: [c.k for c in cmds] == [0, 1]), [c.k for c in cmds]
+        sub.undeclare()
+    stats = ctl.stats
+    assert stats.dropped_samples >= 1900, stats  # ~4096 / (state + overhead) kept, the rest not
+    assert stats.errors == 0
+
+
+@pytest.mark.network
 def test_controller_serves_a_new_plant_run():
     cmds: list[m.Command] = []
     events: list[m.Event] = []

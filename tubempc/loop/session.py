@@ -89,7 +89,9 @@ class ControllerStats:
     other than the one their agent is bound to (refused); ``run_announcements`` /
     ``refused_announcements``: RunInfo taken (a run this controller may serve) or refused (it
     describes another run, or carries no nonce); ``released_states``: foreign states held
-    for a run not yet announced, taken when it was (a restarted plant's first states)."""
+    for a run not yet announced, taken when it was (a restarted plant's first states);
+    ``dropped_samples``: samples the service's bounded intake dropped (a flood past its
+    bounds, :class:`tubempc.loop.intake.Intake`)."""
 
     commands: int = 0
     invalid_states: int = 0
@@ -108,6 +110,7 @@ class ControllerStats:
     run_announcements: int = 0
     refused_announcements: int = 0
     released_states: int = 0
+    dropped_samples: int = 0
     design_hash: str = ""
     design_source: str = ""
 
