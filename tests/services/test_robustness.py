@@ -361,6 +361,15 @@ class _Controller:
         return self.result["stats"]
 
 
+def _commands_of(session, robot: str) -> tuple[list, object]:
+    """The commands for ``robot`` as they come (a list), and the subscriber that fills it."""
+    cmds: list[m.Command] = []
+    sub = session.declare_subscriber(
+        keys.cmd(robot), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
+    )
+    return cmds, sub
+
+
 def _wait_matching(pub) -> None:
     assert wait_until(lambda: pub.matching_status.matching), "no subscriber matched"
 
@@ -375,11 +384,8 @@ def test_controller_counts_any_state_exception_as_invalid(monkeypatch):
         return real(key)
 
     monkeypatch.setattr(controller_service.keys, "robot_of", robot_of)
-    cmds: list[m.Command] = []
     with _Controller() as ctl, bus.open_session(ctl.connect()) as session:
-        sub = session.declare_subscriber(
-            keys.cmd("r0"), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
-        )
+        cmds, sub = _commands_of(session, "r0")
         bad, good = bus.state_publisher(session, "r9"), bus.state_publisher(session, "r0")
         _wait_matching(good)
         bus.put_message(bad, _state("r9"))
@@ -405,11 +411,8 @@ def test_a_flood_on_one_robot_s_key_is_dropped_and_the_others_are_answered(monke
         return real(self, batch)
 
     monkeypatch.setattr(controller_service._Serving, "serve", serve)
-    cmds: list[m.Command] = []
     with _Controller() as ctl, bus.open_session(ctl.connect()) as session:
-        sub = session.declare_subscriber(
-            keys.cmd("r0"), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
-        )
+        cmds, sub = _commands_of(session, "r0")
         flood, good = bus.state_publisher(session, "r9"), bus.state_publisher(session, "r0")
         _wait_matching(good)
         bus.put_message(good, _state("r0", seq=0, k=0))
@@ -427,12 +430,9 @@ def test_a_flood_on_one_robot_s_key_is_dropped_and_the_others_are_answered(monke
 
 @pytest.mark.network
 def test_controller_serves_a_new_plant_run():
-    cmds: list[m.Command] = []
     events: list[m.Event] = []
     with _Controller(robots=["r0"]) as ctl, bus.open_session(ctl.connect()) as session:
-        sub = session.declare_subscriber(
-            keys.cmd("r0"), lambda s: cmds.append(m.decode(bytes(s.payload), m.Command))
-        )
+        cmds, sub = _commands_of(session, "r0")
         ev = session.declare_subscriber(
             "tubempc/events/**", lambda s: events.append(m.decode(bytes(s.payload), m.Event))
         )
