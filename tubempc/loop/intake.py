@@ -128,19 +128,19 @@ class Intake:
                     name = key
                 self.dropped_per_key[name or "*"] += 1
                 return False
-            self._key_bytes[key] = held + size
-            self.queued_bytes += size
-            self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
             data = payload()
-            if callable(extra):
-                extra = extra()
-            more = len(data) - n_bytes + sum(len(x) for x in extra if type(x) is bytes)
+            if extra:
+                if callable(extra):
+                    extra = extra()
+                size += sum(len(x) for x in extra if type(x) is bytes)  # an attachment's
+            size += len(data) - n_bytes  # (0: a payload's size cannot change; kept exact)
+            self._key_bytes[key] = held + size
+            queued = self.queued_bytes = self.queued_bytes + size
+            if queued > self.queued_bytes_max:
+                self.queued_bytes_max = queued
             # (counted; the writer gives their bytes back with done())
-            self.queue.put((key, data, ts_ns, recv_ns, size + more, *extra))
-            if more:  # an attachment's bytes (a payload's own size cannot change)
-                self.queued_bytes += more
-                self._key_bytes[key] += more
-                self.queued_bytes_max = max(self.queued_bytes_max, self.queued_bytes)
+            self.queue.put((key, data, ts_ns, recv_ns, size, *extra) if extra
+                           else (key, data, ts_ns, recv_ns, size))  # fmt: skip
             return True
 
     def done(self, item: tuple) -> None:
