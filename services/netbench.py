@@ -48,7 +48,6 @@ import math
 import os
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator
 from importlib import metadata
@@ -68,6 +67,7 @@ from tubempc.bench.network import (
     throughput,
     toml_value,
 )
+from tubempc.loop.intake import QUEUE_MAX_BYTES, Intake
 from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 from tubempc.wire import keys
@@ -202,34 +202,19 @@ class _Topology:
 
 
 # --------------------------------------------------------------------------- the plant's inbox
-class _Inbox:
-    """Zenoh callback target: the arrival time and the raw bytes, nothing else (decoded later,
-    outside the measured path)."""
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._items: list[tuple[int, str, bytes]] = []
-        self.event = threading.Event()
-
-    def __call__(self, r: bus.Received) -> None:
-        t = time.perf_counter_ns()
-        item = (t, r.key, r.payload)
-        with self._lock:
-            self._items.append(item)
-        self.event.set()
-
-    def take(self) -> list[tuple[int, str, bytes]]:
-        with self._lock:
-            items, self._items = self._items, []
-            self.event.clear()
-        return items
+def _inbox() -> Intake:
+    """Where the benchmark's plant receives: the one intake, each sample with its arrival
+    time (``time.time_ns``, the clock every send below is stamped with) and its raw bytes,
+    decoded later, outside the measured path; bounded in bytes only (the commands of a
+    measured period must all be kept)."""
+    return Intake(0, queue_max_bytes=QUEUE_MAX_BYTES, key_max_bytes=0)
 
 
 # --------------------------------------------------------------------------- 4: ping-pong
 def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
     """64 B round trips to the echo process: ``{p50, p99, max, n, lost}`` [ms]."""
     pub = bus.declare_publisher(session, PING_KEY, qos="state")
-    inbox = _Inbox()
+    inbox = _inbox()
     sub = bus.subscribe(session, PONG_KEY, inbox)
     rtt: list[float] = []
     lost = 0
@@ -237,7 +222,7 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
         # warm up until the echo answers (subscriptions propagate asynchronously)
         for i in range(200):
             bus.put_bytes(pub, i.to_bytes(8, "little") + bytes(PING_BYTES - 8))
-            if inbox.event.wait(0.05):
+            if inbox.take(0.05):
                 break
         time.sleep(0.05)
         inbox.take()
@@ -246,14 +231,12 @@ def measure_ping(session, n: int, gap_s: float, deadline: float) -> dict:
                 break
             seq = (1 << 32) + i
             payload = seq.to_bytes(8, "little") + bytes(PING_BYTES - 8)
-            t0 = time.perf_counter_ns()
+            t0 = time.time_ns()
             bus.put_bytes(pub, payload)
             got = None
             wait_until = time.monotonic() + 0.5
             while got is None and time.monotonic() < wait_until:
-                if not inbox.event.wait(0.05):
-                    continue
-                for t, _, data in inbox.take():
+                for _, data, _, t, _ in inbox.take(0.05):
                     if int.from_bytes(data[:8], "little") == seq:
                         got = t
             if got is None:
@@ -275,7 +258,7 @@ def measure_loop(
     Returns ``{"loop_ms", "step_ms", "loop_minus_step_ms"}`` summaries.
     """
     pub = bus.state_publisher(session, robot)
-    inbox = _Inbox()
+    inbox = _inbox()
     sub = bus.subscribe(session, keys.cmd(robot), inbox)
     loop: list[float] = []
     step: list[float] = []
@@ -284,13 +267,11 @@ def measure_loop(
     def exchange(timeout_s: float) -> tuple[float, float] | None:
         st = fleet.state(robot, 0)
         payload = m.encode(st)
-        t0 = time.perf_counter_ns()
+        t0 = time.time_ns()
         bus.put_bytes(pub, payload)
         wait_until = time.monotonic() + timeout_s
         while time.monotonic() < wait_until:
-            if not inbox.event.wait(0.05):
-                continue
-            for t, _, data in inbox.take():
+            for _, data, _, t, _ in inbox.take(0.05):
                 cmd = m.decode(data, m.Command)
                 if cmd.k == st.k:
                     return (t - t0) * 1e-6, float(cmd.step_time_ms)
@@ -327,7 +308,7 @@ def _fleet_point(
     session,
     fleet: SyntheticFleet,
     pubs: dict,
-    inbox: _Inbox,
+    inbox: Intake,
     robots: list[str],
     opt: NetBenchOptions,
     snap: Callable[[], dict] | None = None,
@@ -350,7 +331,7 @@ def _fleet_point(
     measured: list[tuple[str, int]] = []
 
     def collect() -> None:
-        for t, _key, data in inbox.take():
+        for _key, data, _, t, _ in inbox.take():
             try:
                 cmd = m.decode(data, m.Command)
             except m.MessageError:
@@ -366,19 +347,19 @@ def _fleet_point(
         time.sleep(max(0.0, next_tick - time.monotonic()))
         if measuring and cpu0 is None and snap is not None:
             cpu0 = (time.monotonic(), snap())
-        t_tick = time.perf_counter_ns()
+        t_tick = time.time_ns()
         batch = []
         slot = Ts / len(robots)
         for j, (r, st) in enumerate(payloads):
             if phased:
                 time.sleep(max(0.0, next_tick + j * slot - time.monotonic()))
             data = m.encode(st)
-            t = time.perf_counter_ns()
+            t = time.time_ns()
             bus.put_bytes(pubs[r], data)
             batch.append((r, st.k))
             sent[(r, st.k)] = t
             tick_of[(r, st.k)] = t if phased else t_tick
-        burst_ms.append((time.perf_counter_ns() - t_tick) * 1e-6)
+        burst_ms.append((time.time_ns() - t_tick) * 1e-6)
         # the plant's own work (next states) after the latency window, like the plant service
         if not phased:
             time.sleep(max(0.0, next_tick + 0.5 * Ts - time.monotonic()))
@@ -463,7 +444,7 @@ def measure_fleet(
     names = [f"p{j % processes}r{j}" if by_prefix else f"r{j}" for j in range(max(sizes))]
     fleet.restart()
     children: list[_Child] = []
-    inbox = _Inbox()
+    inbox = _inbox()
     session = topo.session
     sub = bus.subscribe(session, keys.all_cmds(), inbox)
     pubs = {r: bus.state_publisher(session, r) for r in names}

@@ -527,6 +527,21 @@ def test_an_intake_with_extras_keeps_attachments_and_deletions_within_its_bounds
     assert plain.queue.empty()
 
 
+def test_an_intake_gives_everything_queued_at_once_and_waits_for_the_first():
+    intake = Intake(0)
+    assert intake.take() == [] and intake.take(0.05) == []  # nothing came: empty, bounded
+    later = threading.Timer(0.05, lambda: intake(bus.Received(_Sample(keys.cmd("r0"), b"a"))))
+    later.start()
+    got = intake.take(10.0)  # (returns as soon as the first comes)
+    later.join()
+    for b in (b"b", b"c"):
+        intake(bus.Received(_Sample(keys.cmd("r1"), b)))
+    got += intake.take()
+    assert [(g[0], g[1]) for g in got] == [(keys.cmd("r0"), b"a"), (keys.cmd("r1"), b"b"),
+                                          (keys.cmd("r1"), b"c")]  # fmt: skip
+    assert all(g[3] > 0 for g in got) and intake.queued_bytes == 0  # stamped, given back
+
+
 def test_key_cache_is_bounded(monkeypatch):
     monkeypatch.setattr(recorder_service, "_KEYS", {})
     monkeypatch.setattr(recorder_service, "_KEY_CACHE_MAX", 5)

@@ -6,7 +6,8 @@ bounded in samples, in bytes, in bytes per key and in keys (each 0: no bound); w
 fit is dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
 whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``;
 ``attachment`` too for an intake that keeps it); nothing here imports the bus. The recorder and
-the live viewer use both, the ROS 2 capture the intake with attachments and deletions kept.
+the live viewer use both; the controller, the ROS 2 capture (attachments and deletions kept)
+and the network benchmark's plant the intake.
 """
 
 from __future__ import annotations
@@ -142,6 +143,24 @@ class Intake:
             self.queue.put((key, data, ts_ns, recv_ns, size, *extra) if extra
                            else (key, data, ts_ns, recv_ns, size))  # fmt: skip
             return True
+
+    def take(self, timeout_s: float = 0.0) -> list[tuple]:
+        """Everything queued, after waiting up to ``timeout_s`` for the first item (``[]`` if
+        none came), each given back (:meth:`done`): for a reader that takes all at once."""
+        q = self.queue
+        try:
+            first = q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait()
+        except queue.Empty:
+            return []
+        items = [first]
+        try:
+            while True:
+                items.append(q.get_nowait())
+        except queue.Empty:
+            pass
+        for item in items:
+            self.done(item)
+        return items
 
     def done(self, item: tuple) -> None:
         """The writer has taken ``item`` (offered) off the queue: its bytes are free again."""
