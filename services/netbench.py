@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tubempc import kinds
 from tubempc.analysis.load import load
 from tubempc.artefact import save, to_bytes
 from tubempc.bench import machine_info
@@ -201,6 +202,11 @@ class _Topology:
             raise TimeoutError(f"netbench: {sorted(missing)} not seen within {timeout_s} s {dead}")
 
 
+PACE_S = 0.004
+"""The idle time between two steps of the paced in-process step: about what the service sits
+idle between two states of the loop (the loop's latency, ~2 ms, and its gap)."""
+
+
 # --------------------------------------------------------------------------- the plant's inbox
 def _inbox() -> Intake:
     """Where the benchmark's plant receives: the one intake, each sample with its arrival
@@ -301,6 +307,35 @@ def measure_loop(
         "step_ms": latency_summary(step),
         "loop_minus_step_ms": latency_summary(diff),
     }
+
+
+def measure_step_in_process(scenario, artefact, fleet: SyntheticFleet, n: int,
+                            pause_s: float) -> dict:  # fmt: skip
+    """The step the service reports (``Command.step_time_ms``: the robot's controller, its
+    error and input sets around the core's tube and QP) of the same controller in this
+    process, on the same kind of states: ``tight`` (step after step, as ``tubempc bench``
+    times the core) and ``paced`` (``pause_s`` idle between two steps, as the service sits
+    between two states of the loop). Their ratio is what pacing alone costs a step (caches
+    and the CPU's clock gone cold); the service's step against ``paced`` is what the service
+    adds. ``{"tight": summary, "paced": summary}`` [ms]."""
+    spec = kinds.as_spec(scenario)
+    ctrl = spec.make_controller("online", artefact)
+    fleet.restart()
+
+    def step() -> float:
+        obs = spec.observation(fleet.state("inproc", 0), ctrl.horizon)
+        return ctrl.step(obs).step_time_s * 1e3
+
+    for _ in range(20):  # the first solves set the solver up
+        step()
+    out = {"tight": [], "paced": []}
+    for _ in range(n):  # alternated, so that a burst of load spoils neither alone
+        out["tight"].append(step())
+        time.sleep(pause_s)
+        out["paced"].append(step())
+        step()  # (so that the next tight step follows a step)
+    fleet.restart()
+    return {k: latency_summary(v) for k, v in out.items()}
 
 
 # --------------------------------------------------------------------------- 5: the fleet
@@ -655,6 +690,9 @@ def run_network_bench(
         out["scenario"] = (
             f"{opt.scenario} (reference {BENCH_DISTANCE_M:g} m), N = {scenario.horizon}"
         )
+        run.say(f"one robot's step in this process, tight and paced x{opt.loops // 2}")
+        out["step_in_process_ms"] = measure_step_in_process(
+            scenario, artefact, run.fleet, max(10, opt.loops // 2), PACE_S)
         cases: dict = {}
         fleet_out: dict = {}
         fleet_recs: dict = {}

@@ -49,6 +49,13 @@ def test_headline_keys(result):
     assert isinstance(fleet["robots_per_process"], int) and fleet["robots_per_process"] >= 0
     assert fleet["criterion_ms"] == pytest.approx(0.1 * fleet["Ts_s"] * 1e3)
     json.dumps(result, allow_nan=False)  # the --json output is strict JSON
+    # the same controller's step in the benchmark's own process, step after step and paced
+    ip = result["step_in_process_ms"]
+    assert set(ip) == {"tight", "paced"}
+    for summary in ip.values():
+        assert summary["n"] == 30 and _positive_finite(summary["p50"])
+        assert summary["p50"] <= summary["p99"] <= summary["max"]
+    assert "paced as the loop paces the service" in network.format_network_table(result)
 
 
 @pytest.mark.network

@@ -125,6 +125,16 @@ def format_network_table(result: dict) -> str:
             f"{f(st['p50'])} / {f(st['p99'])} | {f(df['p50'])} / {f(df['p99'])} | "
             f"{pg['lost']} / {lp['lost']} |"
         )
+    ip = result.get("step_in_process_ms")
+    if ip:
+        t, pc = ip["tight"], ip["paced"]
+        lines += [
+            "",
+            f"The same controller's step in the benchmark's process: {f(t['p50'])} / "
+            f"{f(t['p99'])} ms step after step, {f(pc['p50'])} / {f(pc['p99'])} ms paced as "
+            "the loop paces the service (p50 / p99): the service's step above against the "
+            "paced one is what the service adds.",
+        ]
     fl = result["fleet"]
     lines += [
         "",
