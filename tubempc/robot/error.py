@@ -53,7 +53,7 @@ import math
 import numpy as np
 
 from tubempc.errors import DimensionError
-from tubempc.robot.model import _last_axis
+from tubempc.robot.model import _columns, _last_axis
 
 __all__ = [
     "wrap_angle",
@@ -95,7 +95,7 @@ def tracking_error(pose, ref_pose) -> np.ndarray:
     c = np.cos(pose[..., 2])
     s = np.sin(pose[..., 2])
     e_th = wrap_angle(ref_pose[..., 2] - pose[..., 2])
-    return np.stack(np.broadcast_arrays(c * dx + s * dy, -s * dx + c * dy, e_th), axis=-1)
+    return _columns(c * dx + s * dy, -s * dx + c * dy, e_th)
 
 
 def error_box(lo, hi) -> np.ndarray:
@@ -185,8 +185,7 @@ def A_matrix(v_r_ref, v_l_ref, slip_est, Ts: float, b: float) -> np.ndarray:
         raise DimensionError(f"slip_est must be (2,) or ({v_r_ref.size}, 2), got {slip_est.shape}")
     eps = Ts * ((1.0 - slip_est[..., 0]) * v_r_ref - (1.0 - slip_est[..., 1]) * v_l_ref) / b
     rho = Ts * 0.5 * (v_r_ref + v_l_ref)
-    eps, rho = np.broadcast_arrays(eps, rho)
-    A = np.zeros(eps.shape + (3, 3))
+    A = np.zeros(np.broadcast(eps, rho).shape + (3, 3))  # (each entry below broadcast)
     A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = 1.0
     A[..., 0, 1] = eps
     A[..., 1, 0] = -eps
@@ -249,7 +248,7 @@ def tracks_from_u(u, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarra
     omega = omega_ref - u[..., 1]
     V_R = (v + 0.5 * b * omega) / (1.0 - slip_est[..., 0])
     V_L = (v - 0.5 * b * omega) / (1.0 - slip_est[..., 1])
-    return np.stack(np.broadcast_arrays(V_R, V_L), axis=-1)
+    return _columns(V_R, V_L)
 
 
 def u_from_tracks(V, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarray:
@@ -266,4 +265,4 @@ def u_from_tracks(V, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarra
     v_ref, omega_ref = reference_velocity(v_r_ref, v_l_ref, b)
     u1 = v_ref * np.cos(np.asarray(e_theta, dtype=float)) - v
     u2 = omega_ref - omega
-    return np.stack(np.broadcast_arrays(u1, u2), axis=-1)
+    return _columns(u1, u2)

@@ -29,6 +29,7 @@ import numpy as np
 
 from tubempc.errors import DimensionError
 from tubempc.robot.error import reference_velocity
+from tubempc.robot.model import _columns
 from tubempc.sets import Polytope
 
 __all__ = [
@@ -77,7 +78,7 @@ def input_set_offsets(v_r_ref, v_l_ref, slip_est, b: float, vmax: float, theta_m
         raise DimensionError(f"slip_est must be (2,) or ({v_r_ref.size}, 2), got {slip_est.shape}")
     if not 0.0 <= theta_max < 0.5 * np.pi:
         raise ValueError(f"theta_max must be in [0, π/2), got {theta_max!r}")
-    if np.any(slip_est >= 1.0):
+    if (slip_est >= 1.0).any():
         raise ValueError("slip_est must be < 1")
     v_ref, omega_ref = reference_velocity(v_r_ref, v_l_ref, b)
     s_R = vmax * (1.0 - slip_est[..., 0])
@@ -87,7 +88,7 @@ def input_set_offsets(v_r_ref, v_l_ref, slip_est, b: float, vmax: float, theta_m
         p_R = v_ref * c + 0.5 * b * omega_ref
         p_L = v_ref * c - 0.5 * b * omega_ref
         blocks += [s_R + p_R, s_R - p_R, s_L + p_L, s_L - p_L]
-    return np.stack(np.broadcast_arrays(*blocks), axis=-1)
+    return _columns(*blocks)
 
 
 def input_set_arrays(
