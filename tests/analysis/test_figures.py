@@ -1,4 +1,5 @@
-"""Figures of runs (tubempc.analysis.figures): files, sizes, content, and the set measures."""
+"""The robot's figures of in-process runs (tubempc.kinds.robot.paper_figures): files, sizes,
+content, and the set measures."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tubempc.analysis import figures
+from tubempc.kinds.robot import paper_figures as figures
 from tubempc.robot.inputs import input_set_normals
 from tubempc.sets import Polytope
 from tubempc.studies import paper_scenario, run_controllers

@@ -99,6 +99,8 @@ KINDS = ("tubempc.kinds.robot", "tubempc.kinds.system")
 KIND_NAMES = {"RobotSpec", "SystemSpec"}
 # (module, what it imports, why) — each an exception with its reason
 ALLOWED = {
+    ("tubempc.analysis.figures", "tubempc.kinds.robot.paper_figures"):
+        "the module's old name, deprecated for a release",
     ("tubempc.analysis.load", "tubempc.kinds.robot.recording"):
         "RunLog.run_arrays, deprecated for a release: the robot's view, imported when called",
 }

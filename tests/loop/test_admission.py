@@ -75,7 +75,9 @@ def test_robots_are_independent_and_forget_starts_afresh():
 
 @pytest.mark.parametrize("old, new", [("tubempc.admission", "tubempc.loop.admission"),
                                       ("tubempc.progress", "tubempc.loop.progress"),
-                                      ("tubempc.bench_burst", "tubempc.bench.burst")])
+                                      ("tubempc.bench_burst", "tubempc.bench.burst"),
+                                      ("tubempc.analysis.figures",
+                                       "tubempc.kinds.robot.paper_figures")])
 def test_the_moved_modules_still_import_with_a_warning(old, new):
     import importlib
     import sys

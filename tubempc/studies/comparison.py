@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis import figures
+from ..kinds.robot import paper_figures as figures
 from ..scenario import Scenario
 from ..sim import SimResult
 from .common import CONTROLLERS, Progress, run_controllers

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis import figures
+from ..kinds.robot import paper_figures as figures
 from ..robot.error import tracking_error
 from ..robot.trajectories import Reference
 from ..scenario import Scenario, build_reference

@@ -7,10 +7,10 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..analysis import figures
 from ..controllers import make_controller
 from ..controllers.base import Observation
 from ..controllers.robot import OfflineTubeController, offline_bounding_set
+from ..kinds.robot import paper_figures as figures
 from ..robot.inputs import input_set_normals
 from ..scenario import Scenario, build_reference
 from ..sets import Polytope

@@ -8,12 +8,12 @@ import dataclasses
 import json
 from pathlib import Path
 
-from ...analysis.figures import plot_run
 from ...controllers import NAMES, make_controller
 from ...errors import TubeMPCError
 from ...robot.design import design_for
 from ...scenario import load_scenario
 from ...sim import Plant, run_loop
+from .paper_figures import plot_run
 
 __all__ = ["simulate", "simulation_text", "compare", "write_results"]
 
