@@ -15,8 +15,8 @@ from tubempc.artefact import cached_design
 from tubempc.controllers import system as sysctl
 from tubempc.controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from tubempc.errors import DesignError
+from tubempc.kinds.system.compare import compare_system, format_comparison
 from tubempc.systems import load_system, simulate_system
-from tubempc.systems.compare import compare_system, format_comparison
 from tubempc.tube import offline_error_bound
 
 STEPS = 60
@@ -150,7 +150,7 @@ def test_simulate_and_compare_a_system_from_the_command_line(tmp_path):
 
 
 def test_constraints_are_labelled_as_a_person_writes_them():
-    from tubempc.analysis.system_figures import constraint_labels
+    from tubempc.kinds.system.paper_figures import constraint_labels
 
     A = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, -0.5], [0, 2]], float)
     b = np.array([3, 3, 5, 1, 1, 4], float)
@@ -161,7 +161,7 @@ def test_constraints_are_labelled_as_a_person_writes_them():
 
 
 def test_the_tube_s_share_of_x_along_each_axis():
-    from tubempc.analysis.system_figures import _tightened_bounds
+    from tubempc.kinds.system.paper_figures import _tightened_bounds
     from tubempc.sets import Polytope
 
     X = Polytope.from_box([-3.0, -5.0], [3.0, 5.0])
@@ -179,8 +179,8 @@ def test_the_feasible_set_s_projection_is_the_exact_one():
     its lifted constraints on a plane of states; for a 2-state system that is the feasible set
     itself (tubempc.feasibility.feasible_set, from the exact supporting lines): the same
     support in every direction."""
-    from tubempc.analysis.system_figures import projection_points, state_planes
     from tubempc.feasibility import feasible_set, nominal_constraints
+    from tubempc.kinds.system.paper_figures import projection_points, state_planes
 
     assert state_planes(2) == [(0, 1)] and state_planes(4) == [(0, 1), (2, 3)]
     assert state_planes(3) == [(0, 1), (1, 2)] and len(state_planes(7)) == 3
@@ -198,7 +198,7 @@ def test_the_feasible_set_s_projection_is_the_exact_one():
 
 
 def test_a_system_s_plots_are_named_after_its_states():
-    from tubempc.analysis.system_plots import SystemPlots, identifiers
+    from tubempc.kinds.system.foxglove import SystemPlots, identifiers
     from tubempc.wire import messages as m
 
     assert identifiers(["e_y", "2nd", "a b", "a b"]) == ["e_y", "_2nd", "a_b", "a_b_2"]
@@ -217,7 +217,7 @@ def test_a_system_s_plots_are_named_after_its_states():
 def test_tightened_volumes_are_exact_for_a_box(tmp_path):
     """lpv2's X is a box: X ⊖ R_N is the box shrunk by what the tube takes from each face, so
     its share of X is the product of the shrunk widths over the product of the widths."""
-    from tubempc.systems.compare import tightened_volumes
+    from tubempc.kinds.system.compare import tightened_volumes
 
     S = load_system("lpv2").for_run(steps=20)
     design, _ = cached_design(S.design_problem())
@@ -240,7 +240,7 @@ def test_tightened_volumes_are_exact_for_a_box(tmp_path):
 
 @pytest.mark.slow  # a long end-to-end run: the slow tier, which CI runs after the default
 def test_the_horizon_sweep_and_the_results_page(tmp_path, monkeypatch):
-    from tubempc.systems.compare import format_sweep, horizon_sweep
+    from tubempc.kinds.system.compare import format_sweep, horizon_sweep
 
     S = load_system("lpv2")
     sweep = horizon_sweep(S, (2, 5), steps=20)
@@ -321,7 +321,7 @@ def test_every_legend_entry_of_a_system_s_figures_is_visible(monkeypatch, tmp_pa
     """Reads the artists of every figure of a 3-state and a 4-state system: each labelled
     curve is drawn (visible, not transparent) and no two labelled curves of one axes are the
     same line (one hidden under the other, as the symmetric rows of X were)."""
-    from tubempc.analysis import system_figures as sf
+    from tubempc.kinds.system import paper_figures as sf
 
     figures = []
     monkeypatch.setattr(sf, "save_png", lambda fig, path, dpi: figures.append(fig) or path)

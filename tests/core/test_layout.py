@@ -101,6 +101,10 @@ KIND_NAMES = {"RobotSpec", "SystemSpec"}
 ALLOWED = {
     ("tubempc.analysis.figures", "tubempc.kinds.robot.paper_figures"):
         "the module's old name, deprecated for a release",
+    ("tubempc.analysis.system_figures", "tubempc.kinds.system.paper_figures"):
+        "the module's old name, deprecated for a release",
+    ("tubempc.analysis.system_plots", "tubempc.kinds.system.foxglove"):
+        "the module's old name, deprecated for a release",
     ("tubempc.analysis.load", "tubempc.kinds.robot.recording"):
         "RunLog.run_arrays, deprecated for a release: the robot's view, imported when called",
 }

@@ -77,7 +77,12 @@ def test_robots_are_independent_and_forget_starts_afresh():
                                       ("tubempc.progress", "tubempc.loop.progress"),
                                       ("tubempc.bench_burst", "tubempc.bench.burst"),
                                       ("tubempc.analysis.figures",
-                                       "tubempc.kinds.robot.paper_figures")])
+                                       "tubempc.kinds.robot.paper_figures"),
+                                      ("tubempc.analysis.system_figures",
+                                       "tubempc.kinds.system.paper_figures"),
+                                      ("tubempc.analysis.system_plots",
+                                       "tubempc.kinds.system.foxglove"),
+                                      ("tubempc.systems.compare", "tubempc.kinds.system.compare")])
 def test_the_moved_modules_still_import_with_a_warning(old, new):
     import importlib
     import sys

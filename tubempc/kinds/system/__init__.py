@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from ... import kinds
-from ...analysis.system_plots import SystemPlots, system_layout
 from ...controllers.system import SYSTEM_CONTROLLERS, SystemObservation, system_controller
 from ...errors import MessageError, TubeMPCError
 from ...loop.spec import RunSpec
@@ -21,6 +20,7 @@ from ...systems.run import SystemRun
 from ...wire import messages as m
 from . import inprocess
 from .figures import system_figures
+from .foxglove import SystemPlots, system_layout
 from .recording import system_run
 from .ros2 import records as _ros2_records
 

@@ -1,6 +1,6 @@
 """A system's figures of a recorded run, what :meth:`~tubempc.kinds.system.SystemSpec.figures`
 draws for the report: the same as ``simulate --system --out``
-(:mod:`tubempc.analysis.system_figures`), from the plant's record of its first agent."""
+(:mod:`tubempc.kinds.system.paper_figures`), from the plant's record of its first agent."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import tempfile
 
 from ...analysis.drawing import new_figure, note, png_bytes
 from ...analysis.load import RunLog
-from ...analysis.system_figures import plot_system_run
 from ...artefact import cached_design
 from ...wire.keys import robot_order
+from .paper_figures import plot_system_run
 
 __all__ = ["SYSTEM_FIGURES", "system_figures"]
 

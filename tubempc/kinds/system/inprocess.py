@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ...analysis.system_figures import plot_system_run
 from ...artefact import cached_design
 from ...controllers.system import SYSTEM_CONTROLLERS
 from ...errors import TubeMPCError
 from ...systems import StartOutsideWarning, load_system, simulate_system
-from ...systems.compare import compare_system, format_comparison
-from ...systems.compare import write_results as write_system_results
+from .compare import compare_system, format_comparison
+from .compare import write_results as write_system_results
+from .paper_figures import plot_system_run
 
 __all__ = ["simulate", "simulation_text", "compare", "write_results"]
 
@@ -114,7 +114,7 @@ def simulation_text(m: dict) -> str:
 
 def compare(opts, quiet: bool) -> tuple[dict, str]:
     """The online tube MPC and its comparators on the system, over ``--runs`` seeded runs
-    (:func:`tubempc.systems.compare.compare_system`): the result and its table."""
+    (:func:`tubempc.kinds.system.compare.compare_system`): the result and its table."""
     _check_counts(opts)
     result = compare_system(load_system(opts.system), opts.out, runs=opts.runs,
                             seed=int(opts.seed or 0), steps=opts.steps, horizon=opts.horizon,
