@@ -55,11 +55,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc import kinds
 from tubempc.analysis.load import load
 from tubempc.artefact import save, to_bytes
 from tubempc.bench import machine_info
 from tubempc.bench.burst import SyntheticFleet
+from tubempc.bench.core import step_in_process
 from tubempc.bench.network import (
     cpu_per_state,
     format_network_table,
@@ -311,31 +311,12 @@ def measure_loop(
 
 def measure_step_in_process(scenario, artefact, fleet: SyntheticFleet, n: int,
                             pause_s: float) -> dict:  # fmt: skip
-    """The step the service reports (``Command.step_time_ms``: the robot's controller, its
-    error and input sets around the core's tube and QP) of the same controller in this
-    process, on the same kind of states: ``tight`` (step after step, as ``tubempc bench``
-    times the core) and ``paced`` (``pause_s`` idle between two steps, as the service sits
-    between two states of the loop). Their ratio is what pacing alone costs a step (caches
-    and the CPU's clock gone cold); the service's step against ``paced`` is what the service
-    adds. ``{"tight": summary, "paced": summary}`` [ms]."""
-    spec = kinds.as_spec(scenario)
-    ctrl = spec.make_controller("online", artefact)
+    """The step the service reports, of the same controller in this process
+    (:func:`tubempc.bench.core.step_in_process`: ``tight``, ``paced`` and the ``core``'s on the
+    same states), as ``{name: summary}`` [ms]."""
+    times = step_in_process(scenario, artefact, fleet, n, pause_s)
     fleet.restart()
-
-    def step() -> float:
-        obs = spec.observation(fleet.state("inproc", 0), ctrl.horizon)
-        return ctrl.step(obs).step_time_s * 1e3
-
-    for _ in range(20):  # the first solves set the solver up
-        step()
-    out = {"tight": [], "paced": []}
-    for _ in range(n):  # alternated, so that a burst of load spoils neither alone
-        out["tight"].append(step())
-        time.sleep(pause_s)
-        out["paced"].append(step())
-        step()  # (so that the next tight step follows a step)
-    fleet.restart()
-    return {k: latency_summary(v) for k, v in out.items()}
+    return {k: latency_summary(v) for k, v in times.items()}
 
 
 # --------------------------------------------------------------------------- 5: the fleet

@@ -137,3 +137,15 @@ def test_the_peer_worker_bounds_a_hanging_call_and_passes_errors_on():
             worker(-1.0)
     finally:
         worker.close()
+
+
+def test_the_service_s_step_is_timed_in_process_tight_paced_and_by_its_core():
+    from tubempc.bench.burst import SyntheticFleet
+    from tubempc.bench.core import bench_scenario, step_in_process
+    from tubempc.robot.design import design_for
+
+    scenario = bench_scenario()
+    artefact, _ = design_for(scenario)
+    times = step_in_process(scenario, artefact, SyntheticFleet(scenario), 6, 0.001)
+    assert set(times) == {"tight", "paced", "core"}
+    assert all(len(v) == 6 and all(_positive_finite(x) for x in v) for v in times.values())

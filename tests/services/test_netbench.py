@@ -51,7 +51,7 @@ def test_headline_keys(result):
     json.dumps(result, allow_nan=False)  # the --json output is strict JSON
     # the same controller's step in the benchmark's own process, step after step and paced
     ip = result["step_in_process_ms"]
-    assert set(ip) == {"tight", "paced"}
+    assert set(ip) == {"tight", "paced", "core"}
     for summary in ip.values():
         assert summary["n"] == 30 and _positive_finite(summary["p50"])
         assert summary["p50"] <= summary["p99"] <= summary["max"]

@@ -14,10 +14,12 @@ import numpy
 import numpy as np
 import scipy
 
+from ..controllers import make_controller
 from ..controllers.base import Observation
 from ..controllers.fleet import FleetStepper
 from ..controllers.robot import OnlineTubeController, tube_config
 from ..design import lyapunov_lmi, maximal_rpi, terminal_cost
+from ..kinds.robot import RobotSpec
 from ..robot.design import design_for, design_problem
 from ..robot.error import A_matrix
 from ..robot.inputs import input_set_offsets
@@ -163,6 +165,47 @@ class _Loop:
             w = self.rng.uniform(-1.0, 1.0, 3) * data.W
             self.x = data.A_true[k] @ self.x + B @ res.u + w
             self.t += 1
+
+
+def step_in_process(scenario, artefact, fleet, n: int, pause_s: float) -> dict[str, list]:
+    """The step a controller service reports (``Command.step_time_ms``: the robot's
+    controller, its error, ``A`` and input sets around the core's tube and QP), in this
+    process on a synthetic fleet's states (``fleet``: a
+    :class:`~tubempc.bench.burst.SyntheticFleet`, one robot), ``n`` times each [ms]:
+
+    - ``tight``: step after step, as ``tubempc bench`` times the core;
+    - ``paced``: after ``pause_s`` idle, as the service sits between two states of the loop
+      (``paced / tight``: what pacing alone costs a step — caches and the CPU's clock gone
+      cold; the service's step against ``paced``: what the service adds);
+    - ``core``: the core's step (tube and QP) of a twin controller given the same states, its
+      error, ``A`` and input sets made untimed (``tight / core``: what the robot's wrapper
+      costs, on the same problems — the core of ``tubempc bench`` solves others).
+
+    Alternated step by step, so that a burst of load on the machine spoils none alone."""
+    ctrl = make_controller("online", scenario, artefact)
+    twin = make_controller("online", scenario, artefact)
+    spec_obs = RobotSpec(scenario).observation
+    fleet.restart()
+
+    def step(core: list | None = None) -> float:
+        obs = spec_obs(fleet.state("inproc", 0), ctrl.horizon)
+        ms = ctrl.step(obs).step_time_s * 1e3
+        e, A_seq, hu, _ = twin._step_data(obs)
+        t0 = time.perf_counter()
+        twin.core.step(e, A_seq, hu)
+        if core is not None:
+            core.append((time.perf_counter() - t0) * 1e3)
+        return ms
+
+    for _ in range(20):  # the first solves set the solvers up
+        step()
+    out: dict[str, list] = {"tight": [], "paced": [], "core": []}
+    for _ in range(n):
+        out["tight"].append(step(out["core"]))
+        time.sleep(pause_s)
+        out["paced"].append(step())
+        step()  # (so that the next tight step follows a step)
+    return out
 
 
 def _our_tube(cfg, L):

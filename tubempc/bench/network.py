@@ -127,13 +127,14 @@ def format_network_table(result: dict) -> str:
         )
     ip = result.get("step_in_process_ms")
     if ip:
-        t, pc = ip["tight"], ip["paced"]
+        t, pc, c = ip["tight"], ip["paced"], ip["core"]
         lines += [
             "",
-            f"The same controller's step in the benchmark's process: {f(t['p50'])} / "
-            f"{f(t['p99'])} ms step after step, {f(pc['p50'])} / {f(pc['p99'])} ms paced as "
-            "the loop paces the service (p50 / p99): the service's step above against the "
-            "paced one is what the service adds.",
+            f"The same controller's step in the benchmark's process (p50 / p99): "
+            f"{f(t['p50'])} / {f(t['p99'])} ms step after step, {f(pc['p50'])} / "
+            f"{f(pc['p99'])} ms paced as the loop paces the service; its core's step (tube "
+            f"and QP) on the same states {f(c['p50'])} / {f(c['p99'])} ms. The service's step "
+            "above against the paced one is what the service adds.",
         ]
     fl = result["fleet"]
     lines += [
