@@ -36,6 +36,8 @@ def _imports(name: str, path: Path, *, top_only: bool) -> list[tuple[str, int]]:
     """``(module, line)`` of every import of ``name`` (at its top level only: ``top_only``),
     relative imports resolved; ``from P import m`` of a module ``P.m`` counts as ``P.m``."""
     tree = ast.parse(path.read_text(), filename=str(path))
+    tree.body = [n for n in tree.body  # (an annotation's import is no dependency)
+                 if not (isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")]
     package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
     if top_only:
         nodes = []
@@ -93,6 +95,30 @@ def test_the_general_system_stands_on_no_robot_floor():
              for mod, line in _imports(n, p, top_only=False)
              if _within(mod, ROBOT_FLOORS)]  # fmt: skip
     assert found == []
+
+
+# What of the analysis still reads the robot, each with its reason (to move into the robot's
+# package); nothing else of it may.
+ANALYSIS_ON_THE_ROBOT = {
+    "tubempc.analysis.scene": "the robot's Foxglove scene: to move behind the kind's "
+                              "foxglove_plots(), which a system's plots answer already",
+    "tubempc.analysis.metrics": "the robot's metrics under their name of before",
+    "tubempc.analysis.figures": "the robot's paper figures' old module name, deprecated",
+    "tubempc.analysis.load": "RunLog.run_arrays, deprecated: the robot's view when called",
+}
+
+
+def _robot_floors_read(module: str) -> list[tuple[str, int]]:
+    return [(mod, line) for mod, line in _imports(module, MODULES[module], top_only=False)
+            if _within(mod, ROBOT_FLOORS)]  # fmt: skip
+
+
+def test_the_analysis_reads_no_robot_floor_but_where_it_says_why():
+    found = [(n, _robot_floors_read(n)) for n in MODULES
+             if _within(n, ["tubempc.analysis"]) and n not in ANALYSIS_ON_THE_ROBOT]  # fmt: skip
+    assert [f for f in found if f[1]] == []
+    for module, why in ANALYSIS_ON_THE_ROBOT.items():
+        assert why and _robot_floors_read(module), f"{module} reads no robot floor: drop it"
 
 
 KINDS = ("tubempc.kinds.robot", "tubempc.kinds.system")

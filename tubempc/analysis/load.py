@@ -21,6 +21,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,13 +29,15 @@ from .. import kinds
 from ..errors import RecordingError, TubeMPCError
 from ..loop.progress import EXTRA_STEPS_FACTOR
 from ..loop.spec import RunSpec
-from ..scenario import Scenario
 from ..systems.description import System
 from ..systems.run import SystemRun
 from ..wire import keys, signing
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
 from .metrics import RunArrays
+
+if TYPE_CHECKING:  # (a robot's scenario, for the annotations of RunLog.scenario only)
+    from ..scenario import Scenario
 
 __all__ = [
     "RobotLog",
