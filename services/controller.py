@@ -144,8 +144,9 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
     announcement's payload (its nonce binds the states served). Raises
     :class:`TimeoutError` if none comes within ``timeout_s``; an announcement that does not
     decode or describe a run is skipped (any process may answer)."""
-    heard: queue.SimpleQueue = queue.SimpleQueue()
-    sub = bus.subscribe(session, keys.RUN_INFO, lambda r: heard.put(r.payload))
+    # (bounded: any process may flood the key while this waits; what does not fit is dropped)
+    heard = Intake(ANNOUNCEMENTS_MAX, key_max_bytes=INBOX_KEY_MAX_BYTES)
+    sub = bus.subscribe(session, keys.RUN_INFO, heard)
     deadline = time.monotonic() + timeout_s
     last = "no announcement"
     try:
@@ -154,8 +155,7 @@ def await_run(session, *, timeout_s: float = 60.0, stop: threading.Event | None 
             for reply in bus.ask(session, keys.RUN_INFO, timeout_s=min(poll_s * 2, 2.0)):
                 if reply.payload is not None:
                     payloads.append(reply.payload)
-            while not heard.empty():
-                payloads.append(heard.get_nowait())
+            payloads += [item[1] for item in heard.take()]
             for payload in payloads:
                 try:
                     return kinds.from_run_info(m.decode(payload, m.RunInfo)), payload
@@ -231,6 +231,9 @@ INBOX_MAX = 65_536
 INBOX_KEY_MAX_BYTES = 2 * m.MAX_PAYLOAD_BYTES
 """Bytes of one key waiting, at most: a few thousand states of one robot (only its newest is
 answered), or the largest announcement twice."""
+ANNOUNCEMENTS_MAX = 64
+"""Announcements heard while a controller waits for its run, kept at most until it reads them
+(every ``poll_s``): a flood on the key is dropped beyond them."""
 ASK_RUN_S = 0.5
 """Shortest interval between two questions for the run's announcement (:meth:`_Serving.ask_run`)."""
 BURST_MIN = 16

@@ -429,6 +429,46 @@ def test_a_flood_on_one_robot_s_key_is_dropped_and_the_others_are_answered(monke
 
 
 @pytest.mark.network
+def test_a_controller_waiting_for_its_run_keeps_a_bounded_number_of_announcements(monkeypatch):
+    """While a controller waits for the plant's announcement, any process may flood the key:
+    what waits to be read is bounded (dropped beyond it), and the real announcement, when it
+    comes, is taken."""
+    made: list = []
+
+    class Counted(Intake):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(controller_service, "Intake", Counted)
+    monkeypatch.setattr(controller_service, "ANNOUNCEMENTS_MAX", 4)
+    port = free_port()
+    scenario = load_scenario("smoke")
+    real = m.encode(m.RunInfo(seq=0, stamp_ns=time.time_ns(), scenario=scenario.to_dict(),
+                              robots=("r0",), clock="lockstep", run="a" * 16))  # fmt: skip
+    with bus.open_session(_local_peer(port)) as waiting, bus.open_session(
+            bus.make_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as flooder:  # fmt: skip
+        got: dict = {}
+        thread = threading.Thread(target=lambda: got.setdefault("run", controller_service.
+                                  await_run(waiting, timeout_s=30, poll_s=0.5)), daemon=True)
+        thread.start()
+        assert wait_until(lambda: bool(made)), "await_run subscribed to nothing"
+        pub = bus.run_info_publisher(flooder)
+        _wait_matching(pub)
+        for _ in range(500):
+            bus.put_bytes(pub, b"\x81\xa2_t\xa3bad")  # no RunInfo: refused when read
+        assert wait_until(lambda: made[0].dropped > 0), "the flood was all kept"
+        deadline = time.monotonic() + 20
+        while thread.is_alive() and time.monotonic() < deadline:
+            bus.put_bytes(pub, real)  # (the plant announces again until it is heard)
+            thread.join(0.2)
+    assert not thread.is_alive() and "run" in got
+    spec, payload = got["run"]
+    assert spec.name == "smoke" and payload == real
+    assert made[0].dropped >= 400 and made[0].queue_max == 4
+
+
+@pytest.mark.network
 def test_controller_serves_a_new_plant_run():
     events: list[m.Event] = []
     with _Controller(robots=["r0"]) as ctl, bus.open_session(ctl.connect()) as session:
