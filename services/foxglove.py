@@ -23,7 +23,6 @@ import dataclasses
 import json
 import logging
 import os
-import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -185,12 +184,8 @@ def main(conf: Any, opts: ViewerOptions | None = None, *,
                 ready_event.set()
             reported, last_report = 0, 0.0
             while not stop.is_set():
-                try:
-                    item = intake.queue.get(timeout=0.1)
-                except queue.Empty:
-                    item = None
+                item = intake.get(0.1)
                 if item is not None:
-                    intake.done(item)
                     pump.convert(item, stop)
                 now = time.monotonic()
                 if intake.dropped > reported and now - last_report >= REPORT_S:

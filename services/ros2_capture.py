@@ -11,7 +11,6 @@ time or the count is reached (or a stop signal); the file is finished whatever e
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -50,11 +49,9 @@ def main(conf, out: str, *, domain: int = 0, seconds: float = 10.0, max_samples:
             try:
                 while not stop.is_set() and time.monotonic() < deadline \
                         and writer.counts["ros2/sample"] < max_samples:  # fmt: skip
-                    try:
-                        item = intake.queue.get(timeout=0.1)
-                    except queue.Empty:
+                    item = intake.get(0.1)
+                    if item is None:
                         continue
-                    intake.done(item)
                     key, payload, _, log_ns, _, attachment, put = item
                     if key.startswith(tokens):
                         writer.token(key, put, log_ns)

@@ -15,7 +15,6 @@ repeated measurement for the answer to its command.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -86,11 +85,9 @@ def main(conf, spec, *, mapping: Mapping | str | None = None, robots: int = 1,
             handles.append(declare_ready(session, SERVICE))
             while not stop.is_set() and not all(s.done for s in sims.values()):
                 heart.beat()
-                try:
-                    item = intake.queue.get(timeout=0.1)
-                except queue.Empty:
+                item = intake.get(0.1)
+                if item is None:
                     continue
-                intake.done(item)
                 key, payload, _, _, _, extra, put = item
                 if key.startswith(tokens):  # a new reader of robot ``extra``'s odometry
                     sim = sims[extra]  # (a stepping robot answers its twists only)

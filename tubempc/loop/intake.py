@@ -144,22 +144,24 @@ class Intake:
                            else (key, data, ts_ns, recv_ns, size))  # fmt: skip
             return True
 
+    def get(self, timeout_s: float = 0.0) -> tuple | None:
+        """The next item, after waiting up to ``timeout_s`` for it (``None`` if none came),
+        given back (:meth:`done`): for a reader that takes one at a time."""
+        try:
+            item = self.queue.get(timeout=timeout_s) if timeout_s > 0 else self.queue.get_nowait()
+        except queue.Empty:
+            return None
+        self.done(item)
+        return item
+
     def take(self, timeout_s: float = 0.0) -> list[tuple]:
         """Everything queued, after waiting up to ``timeout_s`` for the first item (``[]`` if
         none came), each given back (:meth:`done`): for a reader that takes all at once."""
-        q = self.queue
-        try:
-            first = q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait()
-        except queue.Empty:
-            return []
-        items = [first]
-        try:
-            while True:
-                items.append(q.get_nowait())
-        except queue.Empty:
-            pass
-        for item in items:
-            self.done(item)
+        items = []
+        item = self.get(timeout_s)
+        while item is not None:
+            items.append(item)
+            item = self.get()
         return items
 
     def done(self, item: tuple) -> None:
