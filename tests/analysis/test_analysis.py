@@ -15,10 +15,9 @@ from services import analysis_commands
 from services.launcher import DemoOptions, run_demo
 from tubempc.analysis import load
 from tubempc.analysis.load import check_recording, topic_matches
-from tubempc.analysis.metrics import RunArrays
 from tubempc.analysis.report import render_html, text_report, write_report
 from tubempc.errors import RecordingError
-from tubempc.robot.metrics import compute_metrics
+from tubempc.robot.metrics import RunArrays, compute_metrics
 from tubempc.wire import messages as m
 
 

@@ -11,7 +11,8 @@ from foxglove_proto import decode
 from mcap.reader import make_reader
 
 from tubempc.analysis.export import export_foxglove
-from tubempc.analysis.layout import SHIPPED, foxglove_layout, placed_panels, plot_paths
+from tubempc.analysis.layout import placed_panels, plot_paths
+from tubempc.kinds.robot.foxglove import SHIPPED, foxglove_layout
 from tubempc.scenario import load_scenario
 from tubempc.wire import messages as m
 from tubempc.wire.recording import RecordingWriter

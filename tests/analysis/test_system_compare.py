@@ -206,12 +206,15 @@ def test_a_system_s_plots_are_named_after_its_states():
     plots = SystemPlots(V)
     st = m.SystemState(robot="a0", seq=0, stamp_ns=1, k=3, t=0.06,
                        x=np.array([0.1, 0.0, 0.02, -0.1]), theta=np.array([0.05]))  # fmt: skip
-    [(topic, schema, obj)] = plots.convert(st)
-    assert topic == "/foxglove/a0/states" and set(obj["x"]) == {"e_y", "de_y", "e_psi", "de_psi"}
+    [out] = plots.convert(st, 7)
+    obj = json.loads(out.message)
+    assert out.topic == "/foxglove/a0/states" and out.is_json and out.log_time_ns == 7
+    assert set(obj["x"]) == {"e_y", "de_y", "e_psi", "de_psi"}
     assert obj["theta"] == {"inv_speed": 0.05} and obj["dx"]["e_y"] == pytest.approx(0.1)
     import jsonschema
 
-    jsonschema.validate(obj, json.loads(plots.schema_bytes(schema)))
+    jsonschema.validate(obj, json.loads(out.json_schema))
+    assert (out.topic, out.schema, out.json_schema) in plots.channels("a0")
 
 
 def test_tightened_volumes_are_exact_for_a_box(tmp_path):

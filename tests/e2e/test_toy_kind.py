@@ -24,6 +24,7 @@ import pytest
 from msgspec import Meta
 
 from tubempc import kinds
+from tubempc.analysis.scene import FoxgloveOut, json_bytes
 from tubempc.artefact import DesignProblem
 from tubempc.loop.spec import RunSpec
 from tubempc.sets import Polytope
@@ -114,6 +115,29 @@ class ToyPlant:
         self.k += 1
 
 
+class ToyPlots:
+    """The toy's own Foxglove channel (:class:`tubempc.analysis.scene.FoxglovePlots`): its
+    state beside its bound, per state."""
+
+    scene = False
+    SCHEMA = "toy.foxglove.X"
+    JSON_SCHEMA = json.dumps({"type": "object", "required": ["x", "x_max"], "properties": {
+        "x": {"type": "number"}, "x_max": {"type": "number"}}}).encode()
+
+    def shared_channels(self):
+        return []
+
+    def channels(self, agent):
+        return [(f"/foxglove/{agent}/x", self.SCHEMA, self.JSON_SCHEMA)]
+
+    def convert(self, msg, log_ns):
+        if not isinstance(msg, ToyState):
+            return []
+        obj = {"x": float(msg.x[0]), "x_max": 5.0}
+        return [FoxgloveOut(f"/foxglove/{msg.robot}/x", self.SCHEMA, json_bytes(obj), log_ns,
+                            self.JSON_SCHEMA)]  # fmt: skip
+
+
 @kinds.register
 class ToySpec(RunSpec):
     kind = "toy"
@@ -157,6 +181,9 @@ class ToySpec(RunSpec):
 
     def make_plant(self, index=0):
         return ToyPlant(self.x0, self.a)
+
+    def foxglove_plots(self):
+        return ToyPlots()
 
     def state_message(self, plant, robot, seq, stamp_ns, status, run, applied, ref_k):
         return ToyState(robot=robot, seq=seq, stamp_ns=stamp_ns, k=plant.k, t=plant.k * self.Ts,
@@ -301,7 +328,16 @@ def test_export_of_the_toy_keeps_its_messages(toy_demo, tmp_path):
 
     with dst.open("rb") as f:
         schemas = {s.name for s in make_reader(f).get_summary().schemas.values()}
-    assert {"toy.State", "toy.Command"} <= schemas
+    assert {"toy.State", "toy.Command", ToyPlots.SCHEMA} <= schemas
+    # its own plot channel, one message per state (the state's x), by asking the kind
+    with dst.open("rb") as f:
+        xs = [json.loads(msg.data)["x"] for _s, ch, msg in make_reader(f).iter_messages()
+              if ch.topic == "/foxglove/t0/x"]  # fmt: skip
+    from tubempc.analysis.load import load
+
+    states = load(out / "run.mcap").robots["t0"].states
+    assert xs == [float(st.x[0]) for st in states] and len(xs) >= spec.steps
+    assert got["channels"]["/foxglove/t0/x"] == len(xs)
 
 
 def test_the_toy_messages_refuse_what_their_types_refuse():

@@ -82,7 +82,8 @@ def test_robots_are_independent_and_forget_starts_afresh():
                                        "tubempc.kinds.system.paper_figures"),
                                       ("tubempc.analysis.system_plots",
                                        "tubempc.kinds.system.foxglove"),
-                                      ("tubempc.systems.compare", "tubempc.kinds.system.compare")])
+                                      ("tubempc.systems.compare", "tubempc.kinds.system.compare"),
+                                      ("tubempc.analysis.metrics", "tubempc.robot.metrics")])
 def test_the_moved_modules_still_import_with_a_warning(old, new):
     import importlib
     import sys
@@ -92,3 +93,19 @@ def test_the_moved_modules_still_import_with_a_warning(old, new):
         moved = importlib.import_module(old)
     fresh = importlib.import_module(new)
     assert all(getattr(moved, name) is getattr(fresh, name) for name in fresh.__all__)
+
+
+@pytest.mark.parametrize("old, name", [("tubempc.analysis.scene", n) for n in (
+    "WORLD", "TF_TOPIC", "PATH_TOPIC", "BOUNDS_SCHEMA", "BOUNDS_JSON_SCHEMA", "scene_topic",
+    "poses_topic", "reference_topic", "bounds_topic", "robot_topics")] + [
+    ("tubempc.analysis.layout", n) for n in ("foxglove_layout", "write_layout", "SHIPPED")] + [
+    ("tubempc.analysis", n) for n in ("RunArrays", "compute_metrics")])
+def test_the_robot_s_moved_names_still_work_with_a_warning(old, name):
+    import importlib
+
+    new = "tubempc.robot.metrics" if old == "tubempc.analysis" else "tubempc.kinds.robot.foxglove"
+    module, fresh = importlib.import_module(old), importlib.import_module(new)
+    with pytest.warns(DeprecationWarning, match=f"{old}.{name} is {new}"):
+        assert getattr(module, name) is getattr(fresh, name)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        module.nope  # noqa: B018 - the attribute's look-up is what is tested

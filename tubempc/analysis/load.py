@@ -34,9 +34,9 @@ from ..systems.run import SystemRun
 from ..wire import keys, signing
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
-from .metrics import RunArrays
 
-if TYPE_CHECKING:  # (a robot's scenario, for the annotations of RunLog.scenario only)
+if TYPE_CHECKING:  # (the robot's, for the annotations of RunLog.scenario and .run_arrays only)
+    from ..robot.metrics import RunArrays
     from ..scenario import Scenario
 
 __all__ = [
@@ -507,7 +507,7 @@ class RunLog:
     def recorded_run(self, agent: str):
         """One agent's run from the plant's record, as the run's kind gives it in process
         too (:meth:`~tubempc.loop.spec.RunSpec.recorded_run`: a robot's
-        :class:`~tubempc.analysis.metrics.RunArrays`, a system's
+        :class:`~tubempc.robot.metrics.RunArrays`, a system's
         :class:`~tubempc.systems.SystemRun`)."""
         if self.spec is None:
             raise RecordingError("the recording has no run info: what it ran is unknown")

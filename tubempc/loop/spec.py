@@ -35,9 +35,8 @@ class RunSpec:
     ``r0, r1, ...``), ``controllers`` (the controllers it can run, the first the default),
     ``state_type`` / ``command_type`` (its wire messages), ``fallback`` (it claims the
     descriptions no other kind claims, and runs when the options choose no kind), ``option``
-    (the command-line option that chooses it), ``foxglove_scene`` (its export and live viewer draw a
-    3-D scene), ``ros2`` (its agents can be ROS 2 robots). An instance knows ``name``, ``Ts``,
-    ``horizon`` and ``steps``.
+    (the command-line option that chooses it), ``ros2`` (its agents can be ROS 2 robots). An
+    instance knows ``name``, ``Ts``, ``horizon`` and ``steps``.
     """
 
     kind: str = ""
@@ -45,7 +44,6 @@ class RunSpec:
     agent_prefix: str = "a"
     controllers: tuple[str, ...] = ("online",)
     fallback: bool = False
-    foxglove_scene: bool = False
     ros2: bool = False
     """Its agents can be ROS 2 robots (:meth:`ros2_plant`, :meth:`ros2_robot`)."""
     state_type: type[m.Message]
@@ -199,10 +197,16 @@ class RunSpec:
         raise NotImplementedError
 
     def foxglove_plots(self):
-        """The run's own plot channels for Foxglove (an object with ``convert(msg)`` →
-        ``[(topic, schema, JSON object)]``, ``schema_bytes(schema)`` and ``topics(agent)`` →
-        ``{topic: schema}``, the channels of one agent), or None (the
-        default: the robot draws its scene, :mod:`tubempc.analysis.scene`)."""
+        """What the run draws in Foxglove of its own, beside the JSON of its messages and the
+        event log: an object of the :class:`tubempc.analysis.scene.FoxglovePlots` protocol
+        (the robot's 3-D scene, a system's named plots), or None (the default: nothing more).
+        A new one per call: it keeps the state of one stream of messages."""
+        return None
+
+    @classmethod
+    def unannounced_plots(cls):
+        """What the fallback kind draws of a recording that does not say what it ran (as
+        :meth:`foxglove_plots`, from the messages alone), or None (the default)."""
         return None
 
     def foxglove_layout(self, agents: list[str]) -> dict | None:

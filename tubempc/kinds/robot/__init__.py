@@ -11,15 +11,13 @@ import math
 import numpy as np
 
 from ... import kinds
-from ...analysis.layout import foxglove_layout
-from ...analysis.metrics import RunArrays
 from ...controllers import NAMES, make_controller
 from ...controllers.base import Observation
 from ...controllers.robot import RobotInputs
 from ...errors import TubeMPCError
 from ...loop.spec import RunSpec
 from ...robot.design import design_problem
-from ...robot.metrics import compute_metrics
+from ...robot.metrics import RunArrays, compute_metrics
 from ...ros2.plant import Ros2Robot
 from ...ros2.robot import SimulatedRobot
 from ...scenario import Scenario, build_reference, load_scenario, scenario_from_dict
@@ -28,6 +26,7 @@ from ...wire import messages as m
 from ...wire.messages import floats as _floats
 from . import inprocess, recording
 from .figures import robot_figures
+from .foxglove import RobotScene, foxglove_layout
 from .ros2 import records as _ros2_records
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
@@ -45,7 +44,6 @@ class RobotSpec(RunSpec):
     agent_prefix = "r"
     controllers = NAMES
     fallback = True  # a scenario's map has no marker of its own (recordings of version 1)
-    foxglove_scene = True
     ros2 = True
     state_type = m.State
     command_type = m.Command
@@ -167,6 +165,16 @@ class RobotSpec(RunSpec):
             "u": float(np.max(np.abs(np.asarray(answer.u, float) - recorded.u))),
             "e": float(np.max(np.abs(np.asarray(answer.e, float) - recorded.e))),
         }
+
+    def foxglove_plots(self) -> RobotScene:
+        """The robot's 3-D scene and the bounds beside its plots
+        (:mod:`tubempc.kinds.robot.foxglove`)."""
+        return RobotScene(self.scenario)
+
+    @classmethod
+    def unannounced_plots(cls) -> RobotScene:
+        """Without the scenario: the bounds each Diagnostics carries (no scene)."""
+        return RobotScene(None)
 
     def foxglove_layout(self, agents: list[str]) -> dict:
         return foxglove_layout(agents[0] if agents else "r0")

@@ -1,5 +1,5 @@
 """A robot's run read back from a recording: the arrays of its metrics (a
-:class:`~tubempc.analysis.metrics.RunArrays`, what an in-process run gives too), the distance
+:class:`~tubempc.robot.metrics.RunArrays`, what an in-process run gives too), the distance
 along the reference at each step, and whether the controller's own errors agree with the
 plant's states. :class:`~tubempc.analysis.load.RunLog` holds the messages; the reference and
 the tracking error are the robot's, so they are read here (``RobotSpec.recorded_run``,
@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from ...analysis.load import AGREEMENT_TOL, RobotLog, RunLog, qp_name
-from ...analysis.metrics import RunArrays
 from ...robot.error import tracking_error
+from ...robot.metrics import RunArrays
 
 __all__ = ["reference", "distance_m", "run_arrays", "agreement"]
 

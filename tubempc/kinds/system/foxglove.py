@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from ...analysis.layout import _column  # (the mosaic of the robot's layout)
+from ...analysis.layout import column, plot
+from ...analysis.scene import FoxgloveOut, json_bytes
 from ...wire import messages as m
 
 __all__ = ["SystemPlots", "system_layout", "identifiers", "STATES_SCHEMA", "INPUTS_SCHEMA",
@@ -133,7 +134,23 @@ class SystemPlots:
                 f"/foxglove/{agent}/inputs": INPUTS_SCHEMA,
                 f"/foxglove/{agent}/bounds": SYSTEM_BOUNDS_SCHEMA}  # fmt: skip
 
-    def convert(self, msg: m.Message) -> list[tuple[str, str, dict]]:
+    scene = False
+    """(plots only: no 3-D scene)"""
+
+    @staticmethod
+    def shared_channels() -> list[tuple[str, str, bytes | None]]:
+        return []
+
+    def channels(self, agent: str) -> list[tuple[str, str, bytes | None]]:
+        """One agent's channels, ``(topic, schema, JSON Schema)``."""
+        return [(t, s, self.schema_bytes(s)) for t, s in self.topics(agent).items()]
+
+    def convert(self, msg: m.Message, log_ns: int) -> list[FoxgloveOut]:
+        """The plots' messages of one decoded message (none for others)."""
+        return [FoxgloveOut(topic, schema, json_bytes(obj), log_ns, self.schema_bytes(schema))
+                for topic, schema, obj in self.objects(msg)]  # fmt: skip
+
+    def objects(self, msg: m.Message) -> list[tuple[str, str, dict]]:
         """``(topic, schema, JSON object)`` of one decoded message (none for others)."""
         S = self.system
         if isinstance(msg, m.SystemState) and msg.x.size == S.n:
@@ -159,17 +176,12 @@ class SystemPlots:
         return []
 
 
-def _series(value: str, label: str, i: int) -> dict:
-    colors = ["#1f77b4", "#d62728", "#d62728", "#ff7f0e", "#ff7f0e", "#2ca02c"]
-    return {"value": value, "enabled": True, "timestampMethod": "receiveTime", "label": label,
-            "color": colors[i % len(colors)], **({"lineSize": 1} if i else {})}  # fmt: skip
+_COLORS = ("#1f77b4", "#d62728", "#d62728", "#ff7f0e", "#ff7f0e", "#2ca02c")
+"""A state's series, then its bounds in pairs (X, then the tightened X)."""
 
 
 def _plot(title: str, series: list[tuple[str, str]], unit: str) -> dict:
-    return {"title": title, "paths": [_series(v, lab, i) for i, (v, lab) in enumerate(series)],
-            "showXAxisLabels": True, "showYAxisLabels": True, "showLegend": True,
-            "legendDisplay": "floating", "showPlotValuesInLegend": True, "isSynced": True,
-            "xAxisVal": "timestamp", "yAxisLabel": unit, "sidebarDimension": 240}  # fmt: skip
+    return plot(title, series, unit, _COLORS)
 
 
 def system_layout(system, agents: list[str], log_topic: str = "/foxglove/log") -> dict:
@@ -207,8 +219,8 @@ def system_layout(system, agents: list[str], log_topic: str = "/foxglove/log") -
         "globalVariables": {},
         "userNodes": {},
         "playbackConfig": {"speed": 1},
-        "layout": {"direction": "row", "first": _column(xs),
-                   "second": {"direction": "column", "first": _column(rest),
+        "layout": {"direction": "row", "first": column(xs),
+                   "second": {"direction": "column", "first": column(rest),
                               "second": "RosOut!events", "splitPercentage": 80},
                    "splitPercentage": 55},
     }  # fmt: skip
