@@ -234,6 +234,9 @@ answered), or the largest announcement twice."""
 ANNOUNCEMENTS_MAX = 64
 """Announcements heard while a controller waits for its run, kept at most until it reads them
 (every ``poll_s``): a flood on the key is dropped beyond them."""
+LOST_PLANTS_MAX = 256
+"""Plants' tokens gone, kept until the loop reports them (every 0.1 s at most): any peer with
+the run's credentials may declare and drop tokens on made-up names, never queued without end."""
 ASK_RUN_S = 0.5
 """Shortest interval between two questions for the run's announcement (:meth:`_Serving.ask_run`)."""
 BURST_MIN = 16
@@ -275,7 +278,7 @@ class _Serving:
                                       stats, ready_made=ready_made)  # fmt: skip
         self.batching = controller == "online" and min_batch > 0  # only then: a burst gathered
         self.pubs: dict = {}
-        self.lost_plants: queue.SimpleQueue = queue.SimpleQueue()
+        self.lost_plants = Intake(LOST_PLANTS_MAX, 0, 0)
         self.foreign_designs: set[str] = set()
         self.rejections = RejectionReport(REPORT_S)
         self.last_error_report = 0.0
@@ -294,14 +297,10 @@ class _Serving:
 
     def on_plant_alive(self, svc: str, alive: bool) -> None:  # a Zenoh thread: only enqueue
         if not alive:
-            self.lost_plants.put(svc)
+            self.lost_plants.note(svc)
 
     def report_lost_plants(self) -> None:
-        while True:
-            try:
-                svc = self.lost_plants.get_nowait()
-            except queue.Empty:
-                return
+        for svc, *_ in self.lost_plants.take():
             self.stats.plant_lost += 1
             _log.warning("%s: plant %s went away", self.service, svc)
             self.log("peer_lost", json.dumps({"peer": svc}))

@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import queue
 import shutil
 import signal
 import socket
@@ -18,6 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tubempc.loop.intake import ITEM_OVERHEAD, Intake
 from tubempc.wire import keys
 from tubempc.wire import messages as m
 
@@ -108,6 +108,21 @@ def _stop_children(children: dict[str, _Child], timeout_s: float = 10.0) -> None
             pass  # unkillable (uninterruptible sleep): nothing more a launcher can do
 
 
+HEARD_MAX = 4096
+"""Liveliness changes and heartbeats the launcher keeps until its loop reads them (every
+50 ms); a flood beyond is dropped and counted, never queued without end: any peer with the
+run's credentials may declare tokens and publish beats on made-up names."""
+HEARD_KEYS_MAX = 256
+"""Service names heard at all (a demo has a dozen); the first ones are its own services."""
+HEARD_KEY_MAX_BYTES = 64 * (ITEM_OVERHEAD + 1)
+"""At most 64 items of one name queued: a flood on one name leaves room for the others."""
+
+
+def _heard() -> Intake:
+    """The launcher's bounded intake of what it hears of its services."""
+    return Intake(HEARD_MAX, 0, HEARD_KEY_MAX_BYTES, HEARD_KEYS_MAX)
+
+
 #: After every service's token went away together (a router restart), how much longer each
 #: one has to come back before it may count as hung (on top of ``hung_after_s``).
 REJOIN_S = 5.0
@@ -123,15 +138,11 @@ def _kill_hung(session, children, liveliness, hung_after_s, now, log, result) ->
     each service gets ``REJOIN_S`` more from then to be back. A service that announced its end
     (the plant's ``finished``) is left to exit."""
     by_token = {c.token: c for c in children.values()}
-    while True:
-        try:
-            svc, alive, t = liveliness.get_nowait()
-        except queue.Empty:
-            break
-        c = by_token.get(svc)
+    for svc, flag, _ts, t_ns, _size in liveliness.take():
+        c, t = by_token.get(svc), t_ns / 1e9
         if c is None:
             continue
-        if alive:
+        if flag:  # (b"\x01": declared, b"": gone)
             c.seen_alive, c.alive_since, c.lost_at = True, t, None
         elif c.seen_alive and c.lost_at is None:
             c.lost_at = t
@@ -185,14 +196,10 @@ def _kill_stuck(children, beats, stuck_after_s, now, log, result) -> None:
     every beat stops together the launcher is cut off, not the service); the restart rules
     then apply as to any exit."""
     by_token = {c.token: c for c in children.values()}
-    while True:
-        try:
-            svc, t = beats.get_nowait()
-        except queue.Empty:
-            break
+    for svc, _data, _ts, t_ns, _size in beats.take():
         c = by_token.get(svc)
         if c is not None and c.poll() is None:
-            c.last_beat = t
+            c.last_beat = t_ns / 1e9
     heard = [c for c in children.values() if c.last_beat is not None]
     for c in heard:
         if now - c.last_beat < stuck_after_s or c.ending or c.poll() is not None:
@@ -226,8 +233,8 @@ class _Supervisor:
         self.plant_ending = threading.Event()  # its token goes away on purpose from then on
         self.plant_started_at = 0.0
         self.invalid_events = 0
-        self.liveliness: queue.SimpleQueue = queue.SimpleQueue()  # (service, alive, monotonic)
-        self.beats: queue.SimpleQueue = queue.SimpleQueue()  # (service, monotonic s)
+        self.liveliness = _heard()  # (service, b"\x01" declared / b"" gone, monotonic ns)
+        self.beats = _heard()  # (service, b"", monotonic ns)
         self._log = None
 
     def child(self, name: str, argv: list[str], restart: bool, token: str | None = None) -> None:
@@ -255,7 +262,7 @@ class _Supervisor:
 
     def on_beat(self, r: bus.Received) -> None:  # a Zenoh thread: note, return
         try:
-            self.beats.put((keys.service_of(r.key), time.monotonic()))
+            self.beats.note(keys.service_of(r.key), b"", time.monotonic_ns())
         except m.MessageError:
             pass
 
@@ -281,7 +288,9 @@ class _Supervisor:
                                                 self.on_plant_event))  # fmt: skip
         self._log = EventLog(session, "launcher")
         stack.callback(bus.close, bus.watch_alive(
-            session, None, lambda svc, alive: self.liveliness.put((svc, alive, time.monotonic()))
+            session, None,
+            lambda svc, alive: self.liveliness.note(svc, b"\x01" if alive else b"",
+                                                    time.monotonic_ns()),
         ))  # fmt: skip
         stack.callback(bus.close, bus.subscribe(session, keys.all_beats(), self.on_beat))
         return session

@@ -292,14 +292,13 @@ def _fake_child(name, alive_since, lost_at):
 )
 def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, present, a_since,
                                                                  a_lost, killed):  # fmt: skip
-    import queue
 
     from services.launcher import supervision
 
     monkeypatch.setattr(supervision.bus, "alive_services", lambda session: set(present))
     a, b = _fake_child("a", a_since, a_lost), _fake_child("b", 0.5, 2.0)
     result, events = {}, []
-    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, supervision._heard(), 1.0, 3.5,
                         lambda kind, text: events.append(kind), result)  # fmt: skip
     assert b.proc.killed is killed and not a.proc.killed
     assert (result.get("hung") == [{"service": "b", "pid": 1, "lost_s": 1.5}]) is killed
@@ -313,20 +312,18 @@ def test_hung_service_is_killed_only_when_another_stayed_alive(monkeypatch, pres
 
 
 def test_a_service_that_announced_its_end_is_not_killed(monkeypatch):
-    import queue
 
     from services.launcher import supervision
 
     monkeypatch.setattr(supervision.bus, "alive_services", lambda session: pytest.fail("no query"))
     a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
     b.ending = True  # b (the plant) said "finished": its token goes on purpose
-    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, supervision._heard(), 1.0, 3.5,
                         lambda *_: None, {})  # fmt: skip
     assert not b.proc.killed
 
 
 def test_a_failing_liveliness_query_is_logged_not_raised(monkeypatch):
-    import queue
 
     from services.launcher import supervision
 
@@ -336,25 +333,53 @@ def test_a_failing_liveliness_query_is_logged_not_raised(monkeypatch):
     monkeypatch.setattr(supervision.bus, "alive_services", boom)
     a, b = _fake_child("a", 1.0, None), _fake_child("b", 0.5, 2.0)
     events = []
-    supervision._kill_hung(None, {"a": a, "b": b}, queue.SimpleQueue(), 1.0, 3.5,
+    supervision._kill_hung(None, {"a": a, "b": b}, supervision._heard(), 1.0, 3.5,
                         lambda kind, text: events.append((kind, text)), {})  # fmt: skip
     assert not b.proc.killed and events[0][0] == "error" and "no router" in events[0][1]
 
 
 def test_liveliness_events_mark_the_children(monkeypatch):
-    import queue
 
     from services.launcher import supervision
 
     monkeypatch.setattr(supervision.bus, "alive_services", lambda session: pytest.fail("no query"))
     a = _fake_child("a", 0.0, None)
     a.seen_alive = False
-    q = queue.SimpleQueue()
-    for ev in [("a", False, 0.5), ("a", True, 1.0), ("x", False, 1.1), ("a", False, 2.0)]:
-        q.put(ev)
+    q = supervision._heard()
+    for svc, alive, t in [("a", False, 0.5), ("a", True, 1.0), ("x", False, 1.1),
+                          ("a", False, 2.0)]:  # fmt: skip
+        q.note(svc, b"\x01" if alive else b"", int(t * 1e9))
     supervision._kill_hung(None, {"a": a}, q, 5.0, 2.5, lambda *_: None, {})
     # a loss before the first sighting is ignored; the later loss is noted, not yet acted on
     assert a.seen_alive and a.alive_since == 1.0 and a.lost_at == 2.0 and not a.proc.killed
+
+
+def test_a_flood_of_tokens_and_beats_is_bounded_and_the_services_still_heard(monkeypatch):
+    """Any peer with the run's credentials may declare tokens and publish heartbeats on
+    made-up names, or on a service's own: the launcher keeps a bounded number of them, and
+    what its own services say between two looks still arrives."""
+    from services.launcher import supervision
+
+    monkeypatch.setattr(supervision.bus, "alive_services", lambda session: pytest.fail("no query"))
+    a = _fake_child("a", 0.0, None)
+    a.seen_alive, a.last_beat = False, None
+    tokens, beats = supervision._heard(), supervision._heard()
+    tokens.note("a", b"\x01", 1_000_000_000)
+    beats.note("a", b"", 1_000_000_000)
+    for i in range(20_000):  # made-up names, then one name of its own, flooded
+        tokens.note(f"x{i}", b"", 1_100_000_000)
+        beats.note(f"x{i}", b"", 1_100_000_000)
+    for _ in range(20_000):
+        tokens.note("x0", b"\x01", 1_200_000_000)
+        beats.note("a", b"", 1_200_000_000)
+    for q in (tokens, beats):
+        assert q.queue.qsize() <= supervision.HEARD_MAX
+        assert q.dropped >= 40_000 - supervision.HEARD_MAX
+    tokens.note("a", b"", 2_000_000_000)  # its token goes away: heard despite the flood
+    supervision._kill_hung(None, {"a": a}, tokens, 5.0, 2.5, lambda *_: None, {})
+    assert a.seen_alive and a.alive_since == 1.0 and a.lost_at == 2.0
+    supervision._kill_stuck({"a": a}, beats, 5.0, 2.5, lambda *_: None, {})
+    assert a.last_beat == 1.2 and tokens.queue.qsize() == beats.queue.qsize() == 0
 
 
 def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():

@@ -5,9 +5,11 @@ The callback hands a sample over and returns: it never blocks and never raises. 
 bounded in samples, in bytes, in bytes per key and in keys (each 0: no bound); what does not
 fit is dropped and counted (per key, the first :data:`DROP_KEYS_MAX` keys by name). A sample is
 whatever has ``key``, ``put``, ``size``, ``payload`` and ``time_ns`` (``services.bus.Received``;
-``attachment`` too for an intake that keeps it); nothing here imports the bus. The recorder and
-the live viewer use both; the controller, the ROS 2 capture (attachments and deletions kept)
-and the network benchmark's plant the intake.
+``attachment`` too for an intake that keeps it), or what a service notes itself
+(:meth:`Intake.note`: a liveliness token's change, a heartbeat); nothing here imports the bus.
+The recorder and the live viewer use both; the controller (states, announcements, its plants'
+tokens), the launcher (its services' tokens and heartbeats), the ROS 2 capture (attachments and
+deletions kept) and the network benchmark's plant the intake.
 """
 
 from __future__ import annotations
@@ -143,6 +145,13 @@ class Intake:
             self.queue.put((key, data, ts_ns, recv_ns, size, *extra) if extra
                            else (key, data, ts_ns, recv_ns, size))  # fmt: skip
             return True
+
+    def note(self, key: str, data: bytes = b"", at_ns: int | None = None) -> bool:
+        """Queue a small item of the service's own making under the same bounds (a liveliness
+        token's change, a heartbeat heard): ``(key, data, None, at_ns, size)``, ``at_ns`` now
+        (``time.time_ns()``) unless given; True if queued."""
+        return self.offer(key, len(data), lambda: data, None,
+                          time.time_ns() if at_ns is None else int(at_ns))  # fmt: skip
 
     def get(self, timeout_s: float = 0.0) -> tuple | None:
         """The next item, after waiting up to ``timeout_s`` for it (``None`` if none came),
