@@ -202,3 +202,33 @@ def test_input_maps_round_trip(rng):
 def test_zero_input_reproduces_reference_with_slip_compensation():
     V = tracks_from_u([0.0, 0.0], 0.0, 1.2, 0.4, [0.2, 0.0], B)
     np.testing.assert_allclose(V, [1.2 / 0.8, 0.4])
+
+
+def test_one_robot_s_formulas_on_floats_give_the_array_path_s_bits(rng):
+    """One robot's step runs the formulas on plain floats (``tubempc.robot.error.SMALL``); a
+    batch of one (a 2-D argument, a slip per step) runs them on arrays: the same bits."""
+    from tubempc.robot import error
+    from tubempc.robot.inputs import input_set_offsets
+
+    for _ in range(300):
+        N = int(rng.integers(1, error.SMALL + 1))
+        pose, ref = rng.uniform(-9, 9, 3), rng.uniform(-9, 9, 3)
+        vr, vl = rng.uniform(-2, 2, N), rng.uniform(-2, 2, N)
+        slip, u = rng.uniform(0, 0.9, 2), rng.uniform(-1, 1, 2)
+        per_step = np.tile(slip, (N, 1))
+        assert error._floats_of(pose, 3) is not None and error._small_vector(vr) is not None
+        assert np.array_equal(tracking_error(pose, ref), tracking_error(pose[None], ref[None])[0])
+        assert np.array_equal(A_matrix(vr, vl, slip, TS, B), A_matrix(vr, vl, per_step, TS, B))
+        assert np.array_equal(input_set_offsets(vr, vl, slip, B, 2.0, 0.35),
+                              input_set_offsets(vr, vl, per_step, B, 2.0, 0.35))  # fmt: skip
+        e_th = np.float64(rng.uniform(-1, 1))
+        one = tracks_from_u(u, e_th, vr[0], vl[0], slip, B)
+        assert np.array_equal(one, tracks_from_u(u[None], [e_th], vr[:1], vl[:1], slip[None],
+                                                 B)[0])  # fmt: skip
+    # beyond SMALL values, or another dtype: the array path, the same answers
+    vr = rng.uniform(-2, 2, error.SMALL + 1)
+    assert error._small_vector(vr) is None and A_matrix(vr, vr, slip, TS, B).shape == (17, 3, 3)
+    assert np.array_equal(tracking_error(pose.astype(np.float32), ref),
+                          tracking_error(pose.astype(np.float32)[None], ref[None])[0])  # fmt: skip
+    with pytest.raises(ValueError, match="slip_est must be < 1"):
+        input_set_offsets(vr[:3], vr[:3], np.array([0.2, 1.0]), B, 2.0, 0.35)

@@ -70,10 +70,42 @@ __all__ = [
 ]
 
 
+SMALL = 16
+"""Up to this many values, the robot's formulas run on plain floats (one robot's step: a
+numpy operation on a few numbers costs ~1 µs, the same arithmetic on floats ~0.05); beyond,
+on arrays. Each formula is written once (``_error``, ``_eps_rho``, ``_planes``, ``_tracks``,
+on floats or arrays alike) and gives the same bits either way (tested)."""
+
+
+def _floats_of(x, n: int) -> list[float] | None:
+    """``x``'s values as floats when it is a float64 array of shape ``(n,)``, else None (the
+    array path then checks and converts it)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,):
+        return x.tolist()
+    return None
+
+
+def _small_vector(x) -> list[float] | None:
+    """``x``'s values as floats when it is a float64 vector of 1..:data:`SMALL` values."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.ndim == 1 and 0 < x.size <= SMALL:
+        return x.tolist()
+    return None
+
+
+def _wrap(a):
+    # floats or arrays: ``%`` is numpy's ``mod`` on an array, with the same rounding
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
 def wrap_angle(a):
     """Wrap angles [rad] to (-π, π]."""
-    a = np.asarray(a, dtype=float)
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return _wrap(np.asarray(a, dtype=float))
+
+
+def _error(dx, dy, theta, d_theta, cos, sin):
+    """(e_x, e_y, e_θ) of the differences to the reference (floats or arrays)."""
+    c, s = cos(theta), sin(theta)
+    return c * dx + s * dy, -s * dx + c * dy, _wrap(d_theta)
 
 
 def tracking_error(pose, ref_pose) -> np.ndarray:
@@ -88,14 +120,14 @@ def tracking_error(pose, ref_pose) -> np.ndarray:
     -------
     (..., 3) error (e_x, e_y, e_θ) [m, m, rad], e_θ wrapped to (-π, π].
     """
+    one, ref_one = _floats_of(pose, 3), _floats_of(ref_pose, 3)
+    if one is not None and ref_one is not None:  # one pose: plain floats
+        (x, y, th), (xr, yr, thr) = one, ref_one
+        return np.array(_error(xr - x, yr - y, th, thr - th, math.cos, math.sin))
     pose = _last_axis(pose, 3, "pose")
     ref_pose = _last_axis(ref_pose, 3, "ref_pose")
-    dx = ref_pose[..., 0] - pose[..., 0]
-    dy = ref_pose[..., 1] - pose[..., 1]
-    c = np.cos(pose[..., 2])
-    s = np.sin(pose[..., 2])
-    e_th = wrap_angle(ref_pose[..., 2] - pose[..., 2])
-    return _columns(c * dx + s * dy, -s * dx + c * dy, e_th)
+    return _columns(*_error(ref_pose[..., 0] - pose[..., 0], ref_pose[..., 1] - pose[..., 1],
+                            pose[..., 2], ref_pose[..., 2] - pose[..., 2], np.cos, np.sin))
 
 
 def error_box(lo, hi) -> np.ndarray:
@@ -144,11 +176,18 @@ def error_dynamics(e, u, v_ref, omega_ref, Ts: float | None = None) -> np.ndarra
     return de if Ts is None else e + Ts * de
 
 
+def _unicycle(v_r, v_l, b: float):
+    return 0.5 * (v_r + v_l), (v_r - v_l) / b
+
+
 def reference_velocity(v_r_ref, v_l_ref, b: float) -> tuple[np.ndarray, np.ndarray]:
     """Reference unicycle velocities ``v_ref = (v_r + v_l)/2``, ``ω_ref = (v_r - v_l)/b``."""
-    v_r_ref = np.asarray(v_r_ref, dtype=float)
-    v_l_ref = np.asarray(v_l_ref, dtype=float)
-    return 0.5 * (v_r_ref + v_l_ref), (v_r_ref - v_l_ref) / b
+    return _unicycle(np.asarray(v_r_ref, dtype=float), np.asarray(v_l_ref, dtype=float), b)
+
+
+def _eps_rho(v_r, v_l, s_r, s_l, Ts: float, b: float):
+    """ε and ρ of eq. (33) (floats or arrays)."""
+    return Ts * ((1.0 - s_r) * v_r - (1.0 - s_l) * v_l) / b, Ts * 0.5 * (v_r + v_l)
 
 
 def A_matrix(v_r_ref, v_l_ref, slip_est, Ts: float, b: float) -> np.ndarray:
@@ -173,6 +212,13 @@ def A_matrix(v_r_ref, v_l_ref, slip_est, Ts: float, b: float) -> np.ndarray:
     -------
     (N, 3, 3), or (3, 3) for scalar velocities.
     """
+    vr, vl, slip = _small_vector(v_r_ref), _small_vector(v_l_ref), _floats_of(slip_est, 2)
+    if vr is not None and vl is not None and slip is not None and len(vr) == len(vl):
+        rows = []  # a horizon of one robot: plain floats
+        for a, c in zip(vr, vl):
+            eps, rho = _eps_rho(a, c, slip[0], slip[1], Ts, b)
+            rows.append(((1.0, eps, 0.0), (-eps, 1.0, rho), (0.0, 0.0, 1.0)))
+        return np.array(rows)
     v_r_ref = np.asarray(v_r_ref, dtype=float)
     v_l_ref = np.asarray(v_l_ref, dtype=float)
     if v_r_ref.shape != v_l_ref.shape or v_r_ref.ndim > 1:
@@ -183,8 +229,7 @@ def A_matrix(v_r_ref, v_l_ref, slip_est, Ts: float, b: float) -> np.ndarray:
     slip_est = _last_axis(slip_est, 2, "slip_est")
     if slip_est.ndim > 1 and slip_est.shape[:-1] != v_r_ref.shape:
         raise DimensionError(f"slip_est must be (2,) or ({v_r_ref.size}, 2), got {slip_est.shape}")
-    eps = Ts * ((1.0 - slip_est[..., 0]) * v_r_ref - (1.0 - slip_est[..., 1]) * v_l_ref) / b
-    rho = Ts * 0.5 * (v_r_ref + v_l_ref)
+    eps, rho = _eps_rho(v_r_ref, v_l_ref, slip_est[..., 0], slip_est[..., 1], Ts, b)
     A = np.zeros(np.broadcast(eps, rho).shape + (3, 3))  # (each entry below broadcast)
     A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = 1.0
     A[..., 0, 1] = eps
@@ -241,14 +286,27 @@ def tracks_from_u(u, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarra
     -------
     (..., 2) set-points (V_R, V_L) [m/s] (not clipped).
     """
+    one, slip = _floats_of(u, 2), _floats_of(slip_est, 2)
+    scalars = [e_theta, v_r_ref, v_l_ref]
+    if one is not None and slip is not None and all(type(x) in _SCALARS for x in scalars):
+        e_th, vr, vl = map(float, scalars)  # one robot's step: plain floats
+        return np.array(_tracks(one[0], one[1], e_th, vr, vl, slip[0], slip[1], b, math.cos))
     u = _last_axis(u, 2, "u")
     slip_est = _last_axis(slip_est, 2, "slip_est")
-    v_ref, omega_ref = reference_velocity(v_r_ref, v_l_ref, b)
-    v = v_ref * np.cos(np.asarray(e_theta, dtype=float)) - u[..., 0]
-    omega = omega_ref - u[..., 1]
-    V_R = (v + 0.5 * b * omega) / (1.0 - slip_est[..., 0])
-    V_L = (v - 0.5 * b * omega) / (1.0 - slip_est[..., 1])
-    return _columns(V_R, V_L)
+    return _columns(*_tracks(u[..., 0], u[..., 1], np.asarray(e_theta, dtype=float),
+                             np.asarray(v_r_ref, dtype=float), np.asarray(v_l_ref, dtype=float),
+                             slip_est[..., 0], slip_est[..., 1], b, np.cos))
+
+
+_SCALARS = (float, np.float64)
+
+
+def _tracks(u1, u2, e_theta, v_r, v_l, s_r, s_l, b: float, cos):
+    """(V_R, V_L) of :func:`tracks_from_u` (floats or arrays)."""
+    v_ref, omega_ref = _unicycle(v_r, v_l, b)
+    v = v_ref * cos(e_theta) - u1
+    omega = omega_ref - u2
+    return (v + 0.5 * b * omega) / (1.0 - s_r), (v - 0.5 * b * omega) / (1.0 - s_l)
 
 
 def u_from_tracks(V, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarray:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from tubempc.errors import DimensionError
-from tubempc.robot.error import reference_velocity
+from tubempc.robot.error import _floats_of, _small_vector, _unicycle, reference_velocity
 from tubempc.robot.model import _columns
 from tubempc.sets import Polytope
 
@@ -64,6 +64,21 @@ def input_set_offsets(v_r_ref, v_l_ref, slip_est, b: float, vmax: float, theta_m
     -------
     (N, 8), or (8,) for scalar velocities.
     """
+    if not 0.0 <= theta_max < 0.5 * np.pi:
+        raise ValueError(f"theta_max must be in [0, π/2), got {theta_max!r}")
+    vr, vl, slip = _small_vector(v_r_ref), _small_vector(v_l_ref), _floats_of(slip_est, 2)
+    if vr is not None and vl is not None and slip is not None and len(vr) == len(vl):
+        if slip[0] >= 1.0 or slip[1] >= 1.0:  # (NaN passes, as in the array path)
+            raise ValueError("slip_est must be < 1")
+        s_R, s_L = vmax * (1.0 - slip[0]), vmax * (1.0 - slip[1])
+        c = float(np.cos(theta_max))
+        rows = []  # a horizon of one robot: plain floats
+        for a, d in zip(vr, vl):
+            v_ref, omega_ref = _unicycle(a, d, b)
+            half = 0.5 * b * omega_ref
+            rows.append((*_planes(v_ref, half, s_R, s_L, 1.0),
+                         *_planes(v_ref, half, s_R, s_L, c)))  # fmt: skip
+        return np.array(rows)
     v_r_ref = np.asarray(v_r_ref, dtype=float)
     v_l_ref = np.asarray(v_l_ref, dtype=float)
     if v_r_ref.shape != v_l_ref.shape or v_r_ref.ndim > 1:
@@ -76,19 +91,20 @@ def input_set_offsets(v_r_ref, v_l_ref, slip_est, b: float, vmax: float, theta_m
         raise DimensionError(f"slip_est must be (2,) or (N, 2), got {slip_est.shape}")
     if slip_est.ndim == 2 and slip_est.shape[0] != v_r_ref.size:
         raise DimensionError(f"slip_est must be (2,) or ({v_r_ref.size}, 2), got {slip_est.shape}")
-    if not 0.0 <= theta_max < 0.5 * np.pi:
-        raise ValueError(f"theta_max must be in [0, π/2), got {theta_max!r}")
     if (slip_est >= 1.0).any():
         raise ValueError("slip_est must be < 1")
     v_ref, omega_ref = reference_velocity(v_r_ref, v_l_ref, b)
+    half = 0.5 * b * omega_ref
     s_R = vmax * (1.0 - slip_est[..., 0])
     s_L = vmax * (1.0 - slip_est[..., 1])
-    blocks = []
-    for c in (1.0, np.cos(theta_max)):
-        p_R = v_ref * c + 0.5 * b * omega_ref
-        p_L = v_ref * c - 0.5 * b * omega_ref
-        blocks += [s_R + p_R, s_R - p_R, s_L + p_L, s_L - p_L]
-    return _columns(*blocks)
+    return _columns(*_planes(v_ref, half, s_R, s_L, 1.0),
+                    *_planes(v_ref, half, s_R, s_L, np.cos(theta_max)))
+
+
+def _planes(v_ref, half, s_R, s_L, c):
+    """The 4 offsets at ``c`` (floats or arrays): ``p = v_ref c ± b ω_ref / 2``."""
+    p_R, p_L = v_ref * c + half, v_ref * c - half
+    return s_R + p_R, s_R - p_R, s_L + p_L, s_L - p_L
 
 
 def input_set_arrays(
