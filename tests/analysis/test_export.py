@@ -271,3 +271,22 @@ def test_export_cli(recording, tmp_path):
                  str(tmp_path / "x")]) == 1  # fmt: skip
     assert main(["export", str(recording), "--format", "foxglove", "--out",
                  str(recording)]) == 1  # never over the source  # fmt: skip
+
+
+def test_an_announcement_of_a_reference_beyond_its_bound_draws_nothing_and_stops_nothing():
+    """A run's announcement whose reference would exceed the bound (here ~4 million samples)
+    is refused by the converter as by every reader: the JSON channels only, no exception;
+    the run's real announcement after it is taken."""
+    from tubempc.analysis.scene import SceneConverter
+    from tubempc.scenario import load_scenario
+
+    scenario = load_scenario("smoke")
+    huge = scenario.to_dict()
+    huge["trajectory"]["distance_m"] = 1e6
+    conv = SceneConverter()
+    for n, desc in enumerate((huge, scenario.to_dict())):
+        info = m.RunInfo(seq=n, stamp_ns=1, scenario=desc, robots=("r0",), clock="lockstep")
+        outs = conv.convert("tubempc/run/info", m.encode(info), 10 + n)
+        if n == 0:
+            assert [o.topic for o in outs] == ["tubempc/run/info"] and conv.plots is None
+    assert conv.has_scene and any(o.topic == "/foxglove/path" for o in outs)

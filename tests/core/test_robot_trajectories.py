@@ -158,3 +158,33 @@ def test_missing_csv(tmp_path):
 def test_reference_shape_checks():
     with pytest.raises(ValueError, match="pose"):
         Reference(np.zeros(3), np.zeros((3, 2)), np.zeros(3), np.zeros(3), np.zeros(3))
+
+
+def _far_waypoints(n: int, gap_m: float) -> str:
+    return "x,y\n" + "".join(f"{i * gap_m},{(i % 2) * gap_m}\n" for i in range(n))
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: challenging(0, TS, B, distance_m=1e6), "shorter distance_m or a longer Ts"),
+    (lambda: challenging(0, 1e-6, B), "longer Ts"),
+    (lambda: agriculture(0, TS, B, distance_m=1e6), "shorter distance_m or a longer Ts"),
+    (lambda: agriculture(0, 1e-6, B), "longer Ts"),
+    (lambda: from_csv("t.csv", TS, B, text="t,v_r,v_l\n0,1,1\n1e9,1,1\n"), "times of t.csv"),
+    (lambda: from_csv("w.csv", TS, B, text="x,y\n0,0\n1e7,0\n"), "waypoints of w.csv"),
+    (lambda: from_csv("w.csv", TS, B, text=_far_waypoints(2001, 3.0)), "segments"),
+])  # fmt: skip
+def test_a_reference_beyond_its_bound_is_refused_before_it_is_made(make, match):
+    """A run's announcement is built by every process that reads it: one describing a
+    reference of more than MAX_SAMPLES samples (or a pursuit too long to follow) is refused,
+    naming what makes it so, before its arrays exist (a 1e6 m reference at 0.35 s would be
+    ~4 million samples, at Ts = 1e-6 s of the default 70 m ~1e8)."""
+    with pytest.raises(ScenarioError, match=match) as info:
+        make()
+    assert info.value.field == "trajectory" and "more than" in str(info.value)
+
+
+def test_the_largest_reference_allowed_is_made():
+    from tubempc.robot.trajectories import MAX_SAMPLES
+
+    ref = challenging(0, TS, B, distance_m=0.7 * MAX_SAMPLES * TS * 0.5 * (V_MIN + V_MAX))
+    assert 0.5 * MAX_SAMPLES < len(ref) <= MAX_SAMPLES

@@ -35,6 +35,7 @@ from tubempc.robot.model import unicycle_arc
 __all__ = [
     "V_MIN",
     "V_MAX",
+    "MAX_SAMPLES",
     "Reference",
     "ReferenceWindow",
     "integrate_unicycle",
@@ -45,6 +46,23 @@ __all__ = [
 
 V_MIN = 0.1
 V_MAX = 1.4
+
+MAX_SAMPLES = 1_000_000
+"""The most samples a reference may have (~97 h of a 0.35 s loop, ~200 MB while it is built; a
+system's run has the same bound on its steps). Every process that reads a run's announcement
+builds its reference, so a description of a longer one — a long ``distance_m``, a tiny ``Ts``,
+a CSV of far-apart times or waypoints — is refused before anything is allocated."""
+PURSUIT_WORK_MAX = 50_000_000
+"""The most (samples × waypoint segments) a pure pursuit of CSV waypoints may cost (each
+sample looks along the path's segments: a few seconds at this bound)."""
+
+
+def _check_samples(n: float, what: str) -> None:
+    """Refuse a reference of more than :data:`MAX_SAMPLES` samples (``what`` makes it so)."""
+    if not n <= MAX_SAMPLES:  # (NaN refused too)
+        raise ScenarioError(f"the reference would have {n:.4g} samples, more than "
+                            f"{MAX_SAMPLES}: {what}", field="trajectory")  # fmt: skip
+
 
 _TAG_CHALLENGING = 0xC4A1
 _TAG_AGRICULTURE = 0xA6C1
@@ -214,6 +232,7 @@ def challenging(
         params.append((periods, phases, amps))
     duration = distance_m / (0.5 * (V_MIN + V_MAX))
     for _ in range(8):
+        _check_samples(duration / Ts + 1, "a shorter distance_m or a longer Ts")
         t = np.arange(int(round(duration / Ts)) + 1) * Ts
         v_r = _rescale(_sum_of_sines(t, *params[0]), V_MIN, V_MAX)
         v_l = _rescale(_sum_of_sines(t, *params[1]), V_MIN, V_MAX)
@@ -254,6 +273,10 @@ def agriculture(
     v_row = float(rng.uniform(0.9, 1.1))
     v_turn = float(rng.uniform(0.5, 0.6))
     radius = float(rng.uniform(2.5, 3.0))
+    # (the ramps and turns alone, then the rows: each counted before it is made)
+    _check_samples((5.0 + (n_rows - 1) * (6.0 + np.pi * radius / v_turn + 2.0)) / Ts,
+                   "a longer Ts")  # fmt: skip
+    _check_samples(distance_m / (v_row * Ts), "a shorter distance_m or a longer Ts")
     n_speed = max(2, int(round(3.0 / Ts)))
     n_rate = max(2, int(round(2.0 / Ts)))
     omega_turn = v_turn / radius
@@ -381,6 +404,8 @@ def from_csv(
                     f"[{V_MIN}, {V_MAX}] m/s",
                     field=c,
                 )
+        _check_samples((t[-1] - t[0]) / Ts + 1, f"the times of {path} span "
+                       f"{t[-1] - t[0]:.4g} s at Ts = {Ts}")  # fmt: skip
         n = int(math.floor((t[-1] - t[0]) / Ts + 1e-9)) + 1
         grid = t[0] + np.arange(n) * Ts
         if t.size == n and np.allclose(t, grid, rtol=0.0, atol=1e-9 * max(1.0, abs(t[-1]))):
@@ -405,6 +430,13 @@ def _pure_pursuit(
         raise ScenarioError(f"line {line} of {path}: repeated waypoint", field="x")
     s_start = np.concatenate([[0.0], np.cumsum(seg_len)])
     total = float(s_start[-1])
+    samples = total / (speed * Ts)
+    _check_samples(samples, f"the waypoints of {path} span {total:.4g} m at {speed} m/s and "
+                   f"Ts = {Ts}")  # fmt: skip
+    if not samples * seg.shape[0] <= PURSUIT_WORK_MAX:
+        raise ScenarioError(f"{path}: {seg.shape[0]} segments over {samples:.4g} samples cost "
+                            f"more than {PURSUIT_WORK_MAX:.3g} steps to follow: fewer "
+                            "waypoints or a longer Ts", field="trajectory")  # fmt: skip
 
     def point_at(s: float) -> np.ndarray:
         if s >= total:  # extend the last segment beyond the end
