@@ -74,7 +74,9 @@ SMALL = 16
 """Up to this many values, the robot's formulas run on plain floats (one robot's step: a
 numpy operation on a few numbers costs ~1 µs, the same arithmetic on floats ~0.05); beyond,
 on arrays. Each formula is written once (``_error``, ``_eps_rho``, ``_planes``, ``_tracks``,
-on floats or arrays alike) and gives the same bits either way (tested)."""
+on floats or arrays alike) and gives the same bits either way (tested): its sines and cosines
+are numpy's on either (on a machine with AVX-512 they may differ from the C library's by an
+ulp, numpy/numpy#23523, and the two paths would then)."""
 
 
 def _floats_of(x, n: int) -> list[float] | None:
@@ -123,7 +125,7 @@ def tracking_error(pose, ref_pose) -> np.ndarray:
     one, ref_one = _floats_of(pose, 3), _floats_of(ref_pose, 3)
     if one is not None and ref_one is not None:  # one pose: plain floats
         (x, y, th), (xr, yr, thr) = one, ref_one
-        return np.array(_error(xr - x, yr - y, th, thr - th, math.cos, math.sin))
+        return np.array(_error(xr - x, yr - y, th, thr - th, np.cos, np.sin))
     pose = _last_axis(pose, 3, "pose")
     ref_pose = _last_axis(ref_pose, 3, "ref_pose")
     return _columns(*_error(ref_pose[..., 0] - pose[..., 0], ref_pose[..., 1] - pose[..., 1],
@@ -290,7 +292,7 @@ def tracks_from_u(u, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarra
     scalars = [e_theta, v_r_ref, v_l_ref]
     if one is not None and slip is not None and all(type(x) in _SCALARS for x in scalars):
         e_th, vr, vl = map(float, scalars)  # one robot's step: plain floats
-        return np.array(_tracks(one[0], one[1], e_th, vr, vl, slip[0], slip[1], b, math.cos))
+        return np.array(_tracks(one[0], one[1], e_th, vr, vl, slip[0], slip[1], b, np.cos))
     u = _last_axis(u, 2, "u")
     slip_est = _last_axis(slip_est, 2, "slip_est")
     return _columns(*_tracks(u[..., 0], u[..., 1], np.asarray(e_theta, dtype=float),
