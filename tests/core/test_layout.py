@@ -100,10 +100,7 @@ def test_the_general_system_stands_on_no_robot_floor():
 # What of the analysis still reads the robot, each with its reason (to move into the robot's
 # package); nothing else of it may.
 ANALYSIS_ON_THE_ROBOT = {
-    "tubempc.analysis.scene": "the robot's channels' old names, deprecated",
-    "tubempc.analysis.layout": "the robot's layout's old names, deprecated",
     "tubempc.analysis.metrics": "the robot's metrics' old module name, deprecated",
-    "tubempc.analysis": "the robot's metrics' old names, deprecated",
     "tubempc.analysis.figures": "the robot's paper figures' old module name, deprecated",
     "tubempc.analysis.load": "RunLog.run_arrays, deprecated: the robot's view when called",
 }
@@ -132,10 +129,6 @@ ALLOWED = {
         "the module's old name, deprecated for a release",
     ("tubempc.analysis.system_plots", "tubempc.kinds.system.foxglove"):
         "the module's old name, deprecated for a release",
-    ("tubempc.analysis.scene", "tubempc.kinds.robot.foxglove"):
-        "the robot's channels' old names, deprecated for a release: imported when asked",
-    ("tubempc.analysis.layout", "tubempc.kinds.robot.foxglove"):
-        "the robot's layout's old names, deprecated for a release: imported when asked",
     ("tubempc.analysis.load", "tubempc.kinds.robot.recording"):
         "RunLog.run_arrays, deprecated for a release: the robot's view, imported when called",
 }

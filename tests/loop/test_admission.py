@@ -105,7 +105,7 @@ def test_the_robot_s_moved_names_still_work_with_a_warning(old, name):
 
     new = "tubempc.robot.metrics" if old == "tubempc.analysis" else "tubempc.kinds.robot.foxglove"
     module, fresh = importlib.import_module(old), importlib.import_module(new)
-    with pytest.warns(DeprecationWarning, match=f"{old}.{name} is {new}"):
+    with pytest.warns(DeprecationWarning, match=f"{old}.{name} moved to {new}.{name}"):
         assert getattr(module, name) is getattr(fresh, name)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         module.nope  # noqa: B018 - the attribute's look-up is what is tested

@@ -11,19 +11,12 @@ Nothing here imports Zenoh: a recording is a file, and reading it is analysis. F
 :mod:`tubempc.analysis.report`, exports in :mod:`tubempc.analysis.export`.
 """
 
-import warnings
-
+from .._moved import moved_names
 from .load import RobotLog, RunLog, load
 
 __all__ = ["RobotLog", "RunLog", "load"]
 
 
-def __getattr__(name: str):
-    # the robot's metrics, offered here before a run's metrics were its kind's: for a release
-    if name in ("RunArrays", "compute_metrics"):
-        warnings.warn(f"tubempc.analysis.{name} is tubempc.robot.metrics.{name}",
-                      DeprecationWarning, stacklevel=2)  # fmt: skip
-        from ..robot import metrics  # (the robot's: only for the old name)
-
-        return getattr(metrics, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# the robot's metrics, offered here before a run's metrics were its kind's
+__getattr__ = moved_names(__name__, dict.fromkeys(("RunArrays", "compute_metrics"),
+                                                  "tubempc.robot.metrics"))  # fmt: skip

@@ -8,7 +8,7 @@ plots read.
 
 from __future__ import annotations
 
-import warnings
+from .._moved import moved_names
 
 __all__ = ["COLORS", "series", "plot", "column", "placed_panels", "plot_paths"]
 
@@ -73,15 +73,6 @@ def plot_paths(layout: dict) -> list[str]:
             for p in c["paths"]]  # fmt: skip
 
 
-_MOVED = {"foxglove_layout", "write_layout", "SHIPPED"}
-
-
-def __getattr__(name: str):
-    # the robot's layout, here before its kind's package had it: for a release, with a warning
-    if name in _MOVED:
-        warnings.warn(f"tubempc.analysis.layout.{name} is tubempc.kinds.robot.foxglove.{name}",
-                      DeprecationWarning, stacklevel=2)  # fmt: skip
-        from ..kinds.robot import foxglove  # (the robot's kind: only for the old name)
-
-        return getattr(foxglove, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# the robot's layout, here before its kind's package had it
+__getattr__ = moved_names(__name__, dict.fromkeys(("foxglove_layout", "write_layout", "SHIPPED"),
+                                                  "tubempc.kinds.robot.foxglove"))  # fmt: skip

@@ -30,7 +30,6 @@ and nothing here knows a kind.
 from __future__ import annotations
 
 import json
-import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -40,6 +39,7 @@ from foxglove import channels as fch
 from foxglove import messages as fm
 
 from .. import kinds
+from .._moved import moved_names
 from ..errors import MessageError, ScenarioError
 from ..wire import keys
 from ..wire import messages as m
@@ -325,16 +325,8 @@ class FoxgloveSink:
         self.channels.clear()
 
 
-_MOVED = {"WORLD", "TF_TOPIC", "PATH_TOPIC", "BOUNDS_SCHEMA", "BOUNDS_JSON_SCHEMA", "scene_topic",
-          "poses_topic", "reference_topic", "bounds_topic", "robot_topics"}  # fmt: skip
-
-
-def __getattr__(name: str):
-    # the robot's channels, here before its kind's package had them: for a release, warned
-    if name in _MOVED:
-        warnings.warn(f"tubempc.analysis.scene.{name} is tubempc.kinds.robot.foxglove.{name}",
-                      DeprecationWarning, stacklevel=2)  # fmt: skip
-        from ..kinds.robot import foxglove  # (the robot's kind: only for the old name)
-
-        return getattr(foxglove, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# the robot's channels, here before its kind's package had them
+__getattr__ = moved_names(__name__, dict.fromkeys(
+    ("WORLD", "TF_TOPIC", "PATH_TOPIC", "BOUNDS_SCHEMA", "BOUNDS_JSON_SCHEMA", "scene_topic",
+     "poses_topic", "reference_topic", "bounds_topic", "robot_topics"),
+    "tubempc.kinds.robot.foxglove"))  # fmt: skip

@@ -15,11 +15,9 @@ The kinds are plug-ins (:mod:`tubempc.kinds`): the paper's robot
 
 from __future__ import annotations
 
-import importlib
-import warnings
-
 import numpy as np
 
+from .._moved import moved_names
 from ..artefact import cached_design
 from ..errors import MessageError, ScenarioError
 from ..wire import messages as m
@@ -309,13 +307,4 @@ _MOVED = {
 }
 
 
-def __getattr__(name: str):
-    """The names that moved to :mod:`tubempc.kinds`, for a release, with a warning."""
-    where = _MOVED.get(name)
-    if where is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    module, attr = where if isinstance(where, tuple) else (where, name)
-    warnings.warn(
-        f"tubempc.loop.spec.{name} moved to {module}.{attr}", DeprecationWarning, stacklevel=2
-    )
-    return getattr(importlib.import_module(module), attr)
+__getattr__ = moved_names(__name__, _MOVED)  # (the names that moved to tubempc.kinds)
