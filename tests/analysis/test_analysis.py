@@ -629,3 +629,31 @@ def test_the_loop_latency_is_the_plant_s_own_wherever_the_recording_was_made(tmp
     far = write(tmp_path / "far.mcap", stamped=False)
     assert far.loop_latency_source == "recorder"
     assert np.allclose(far.loop_latency_ms(), 21.0)
+
+
+def test_what_the_plant_applied_is_found_again_when_the_record_changes():
+    """``RobotLog.applied`` keeps what it found (every array of a robot asks it, and it
+    digests every command) for as long as the run, the bound and the lists are the same."""
+    from tubempc.analysis.load import RobotLog
+
+    def state(k, applied):
+        return m.State(robot="r0", seq=k, stamp_ns=1, k=k, t=0.35 * k, pose=[0, 0, 0],
+                       slip_measured=[0, 0], V_applied=[0, 0], status="ok", run="n1",
+                       applied=applied, ref_k=k)  # fmt: skip
+
+    def cmd(k, V):
+        return m.Command(robot="r0", seq=k, stamp_ns=1, k=k, V=[V, V], u=[0, 0], e=[0, 0, 0],
+                         status="ok", step_time_ms=1.0, design_hash="d", run="n1")  # fmt: skip
+
+    c0, c1, other = cmd(0, 0.1), cmd(1, 0.2), cmd(0, 0.9)
+    r = RobotLog("r0", states=[state(0, ""), state(1, m.command_digest(c0))], commands=[c0],
+                 run="n1")  # fmt: skip
+    first = r.applied()
+    assert first == {0: c0} and r.applied() is first  # kept
+    r.commands += [other, c1]
+    r.states.append(state(2, m.command_digest(c1)))
+    assert r.applied() == {0: c0, 1: c1} and [c.V[0] for c in r.not_applied()] == [0.9]
+    r.max_k = 1  # the bound leaves step 2's state out
+    assert r.applied() == {0: c0}
+    r.run = "n2"  # another run: none of these states
+    assert r.applied() == {}
