@@ -290,3 +290,12 @@ def test_an_announcement_of_a_reference_beyond_its_bound_draws_nothing_and_stops
         if n == 0:
             assert [o.topic for o in outs] == ["tubempc/run/info"] and conv.plots is None
     assert conv.has_scene and any(o.topic == "/foxglove/path" for o in outs)
+
+
+def test_a_converter_still_takes_a_scenario_by_its_old_name():
+    from tubempc.analysis.scene import SceneConverter
+    from tubempc.scenario import load_scenario
+
+    with pytest.warns(DeprecationWarning, match="SceneConverter\\(run=...\\)"):
+        conv = SceneConverter(scenario=load_scenario("smoke"))
+    assert conv.has_scene and conv.spec.kind == "robot"

@@ -30,6 +30,7 @@ and nothing here knows a kind.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -163,13 +164,19 @@ class SceneConverter:
 
     run : the run, if known before its ``RunInfo`` arrives (a spec, or what a kind is built
         of: a scenario, a system; a RunInfo that describes another run replaces it). json :
-        also return each message as JSON on its own topic.
+        also return each message as JSON on its own topic. (``scenario=``, its name when only
+        the robot's was known, works for a release with a warning; the robot's ``trail`` and
+        ``path_period_s`` are :class:`tubempc.kinds.robot.foxglove.RobotScene`'s.)
 
     Stateful (what the kind's plots keep: the robot's last state and trail), not thread-safe:
     one converter per stream of messages, in log-time order.
     """
 
-    def __init__(self, run: Any = None, *, json: bool = True):
+    def __init__(self, run: Any = None, *, json: bool = True, scenario: Any = None):
+        if scenario is not None:
+            warnings.warn("SceneConverter(scenario=...) is SceneConverter(run=...)",
+                          DeprecationWarning, stacklevel=2)  # fmt: skip
+            run = scenario if run is None else run
         self.json = json
         self.spec = None
         """The run's kind (a :class:`~tubempc.loop.spec.RunSpec`), once known."""
