@@ -375,7 +375,7 @@ class OnlineTubeMPC:
             )
         K0 = self._gain(A_seq)
         if not (
-            np.all(np.isfinite(x)) and np.all(np.isfinite(A_seq)) and np.all(np.isfinite(hu_seq))
+            np.isfinite(x).all() and np.isfinite(A_seq).all() and np.isfinite(hu_seq).all()
         ):
             return self._fallback_zero(x, A_seq, hu_seq, K0, t_start)
 
