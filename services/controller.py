@@ -278,7 +278,7 @@ class _Serving:
                                       stats, ready_made=ready_made)  # fmt: skip
         self.batching = controller == "online" and min_batch > 0  # only then: a burst gathered
         self.pubs: dict = {}
-        self.lost_plants = Intake(LOST_PLANTS_MAX, 0, 0)
+        self.lost_plants = Intake(LOST_PLANTS_MAX, queue_max_bytes=0, key_max_bytes=0)
         self.foreign_designs: set[str] = set()
         self.rejections = RejectionReport(REPORT_S)
         self.last_error_report = 0.0

@@ -79,9 +79,9 @@ class RobotLog:
     max_k: int | None = None
     """The last step the run can be at (the controller's own bound, when the run is known):
     a state beyond it is no step of the run."""
-    _memo: dict = field(default_factory=dict, repr=False, compare=False)
-    """What :meth:`applied` found, with what it was found of (its run, bound and lists):
-    every array of the robot asks it, and it digests every command."""
+    _applied: tuple | None = field(default=None, repr=False, compare=False)
+    """``(what it was found of, what it found)`` of :meth:`applied` (its run, bound and
+    lists): every array of the robot asks it, and it digests every command."""
 
     def run_states(self) -> dict[int, m.State]:
         """The states of this run by step (the first of each step; with ``run`` known, only
@@ -105,9 +105,8 @@ class RobotLog:
         # (the same answer while the run, its bound and the lists are the same: read only)
         of = (self.run, self.max_k, id(self.states), len(self.states), id(self.commands),
               len(self.commands))  # fmt: skip
-        hit = self._memo.get("applied")
-        if hit is not None and hit[0] == of:
-            return hit[1]
+        if self._applied is not None and self._applied[0] == of:
+            return self._applied[1]
         by_digest: dict[str, m.Command] = {}
         for c in self.commands:
             by_digest.setdefault(m.command_digest(c), c)
@@ -115,7 +114,7 @@ class RobotLog:
         for k, s in self.run_states().items():
             if s.applied and k >= 1:
                 out[k - 1] = by_digest.get(s.applied)
-        self._memo["applied"] = (of, out)
+        self._applied = (of, out)
         return out
 
     def not_applied(self) -> list[m.Command]:

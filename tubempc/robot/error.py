@@ -94,6 +94,10 @@ def _small_vector(x) -> list[float] | None:
     return None
 
 
+_SCALARS = (float, np.float64)
+"""The scalar types a one-robot call of :func:`tracks_from_u` takes as floats."""
+
+
 def _wrap(a):
     # floats or arrays: ``%`` is numpy's ``mod`` on an array, with the same rounding
     return math.pi - (math.pi - a) % (2.0 * math.pi)
@@ -298,9 +302,6 @@ def tracks_from_u(u, e_theta, v_r_ref, v_l_ref, slip_est, b: float) -> np.ndarra
     return _columns(*_tracks(u[..., 0], u[..., 1], np.asarray(e_theta, dtype=float),
                              np.asarray(v_r_ref, dtype=float), np.asarray(v_l_ref, dtype=float),
                              slip_est[..., 0], slip_est[..., 1], b, np.cos))
-
-
-_SCALARS = (float, np.float64)
 
 
 def _tracks(u1, u2, e_theta, v_r, v_l, s_r, s_l, b: float, cos):
