@@ -100,14 +100,21 @@ class Plant:
 
 @dataclass(frozen=True)
 class SimResult:
-    """Everything recorded of one in-process run (T = number of control steps).
+    """Everything recorded of one robot's run (T = number of control steps): what an
+    in-process run gives, and what a recording gives of each robot
+    (:func:`tubempc.kinds.robot.recording.robot_run`) — the one run view the robot's figures
+    draw (:mod:`tubempc.kinds.robot.figures`).
 
     pose : (T+1, 3) true poses; pose_measured : (T, 3); ref_pose : (T+1, 3);
     e : (T, 3) errors seen by the controller; e_true : (T+1, 3) true errors;
     V_req, V_applied : (T, 2); slip_true, slip_measured : (T, 2); distance_m : (T,);
     status, qp_status : (T,) strings; step_time_s, qp_iterations : (T,);
     tightened_x_b : (T, r) offsets of E ⊖ R_N per step (tube controllers only, else (T, 0));
-    tightened_u_b : (T, r_u) offsets of the last tightened input set.
+    tightened_u_b : (T, r_u) offsets of the last tightened input set;
+    qp_time_s, tube_time_s : (T,) the QP's and the tube's share of each step (NaN where
+    unknown); source : ``"simulation"``, or ``"recording"`` for a run read back from one —
+    its ``pose`` is then the plant's published (measured) pose, and what is not on the wire
+    (the true slip and errors) is NaN.
     """
 
     scenario: str
@@ -133,6 +140,9 @@ class SimResult:
     qp_iterations: np.ndarray
     tightened_x_b: np.ndarray
     tightened_u_b: np.ndarray
+    qp_time_s: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    tube_time_s: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    source: str = "simulation"
 
     def run_arrays(self) -> RunArrays:
         return RunArrays(
@@ -167,6 +177,7 @@ class SimResult:
             "controller": self.controller,
             "horizon": self.horizon,
             "Ts": self.Ts,
+            "source": self.source,
         }
         np.savez_compressed(path, meta=json.dumps(meta), **arrays)
         return path
@@ -190,6 +201,8 @@ def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResul
             "qp",
             "time",
             "iters",
+            "qp_time",
+            "tube_time",
             "hx",
             "hu",
         )
@@ -222,6 +235,8 @@ def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResul
         rec["qp"].append(cmd.diag.qp_status)
         rec["time"].append(cmd.step_time_s)
         rec["iters"].append(cmd.diag.qp_iterations)
+        rec["qp_time"].append(cmd.diag.qp_time_ms * 1e-3)
+        rec["tube_time"].append(cmd.diag.tube_time_ms * 1e-3)
         rec["hx"].append(np.asarray(cmd.diag.tightened_x_b, float))
         rec["hu"].append(np.asarray(cmd.diag.tightened_u_b, float))
         if progress is not None:
@@ -253,6 +268,8 @@ def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResul
         qp_iterations=np.array(rec["iters"], int),
         tightened_x_b=np.array(rec["hx"]) if rec["hx"] and rec["hx"][0].size else np.zeros((T, 0)),
         tightened_u_b=np.array(rec["hu"]) if rec["hu"] and rec["hu"][0].size else np.zeros((T, 0)),
+        qp_time_s=np.array(rec["qp_time"], float),
+        tube_time_s=np.array(rec["tube_time"], float),
     )
 
 

@@ -255,7 +255,7 @@ def test_multi_robot_summary_and_figures_from_a_synthetic_recording(tmp_path):
     assert s["per_robot"]["a"]["loop_latency_ms"]["p50"] == pytest.approx(3.0)
     html = render_html(run)  # no diagnostics: those figures say so instead of failing
     assert "not drawn" not in html  # figures without diagnostics say so instead
-    assert html.count("data:image/png;base64,") == 8
+    assert html.count("data:image/png;base64,") == 7
 
 
 @pytest.mark.parametrize(
@@ -324,11 +324,16 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
 
     robots = [f"r{j}" for j in range(12)]
     run = _fleet_recording(tmp_path / "fleet.mcap", robots, worst="r10")
-    pen = rf._Pens(run)
+    rec = rf.recorded_runs(run)
+    pen = rf.Pens(rec.runs, rec.frame.E_half)
     assert pen.fleet and pen.worst == "r10"
-    assert pen.robots == robots  # natural order
-    legend = [t.get_text() for t in rf.fig_errors(run).axes[0].get_legend().get_texts()]
-    assert legend == ["other robots (11)", "r10 (largest error)"]
+    assert pen.names == robots  # natural order
+
+    def legend(fig, name):
+        return [t.get_text() for t in getattr(rf, name)(fig.runs, fig.frame).axes[0]
+                .get_legend().get_texts()]  # fmt: skip
+
+    assert legend(rec, "fig_errors") == ["other robots (11)", "r10 (largest error)"]
     lat = rf.fig_latency(run).axes[0].get_legend().get_texts()
     assert [t.get_text().split(":")[0] for t in lat] == ["12 robots", "worst robot r11"]
     head, rows = report._fleet_table(*report._metric_rows(run.summary()))
@@ -336,17 +341,17 @@ def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path)
     text = text_report(run.summary())
     assert "r10 " in text and "robot  steps" in text
     html = render_html(run)
-    assert "not drawn" not in html and html.count("data:image/png;base64,") == 8
+    assert "not drawn" not in html and html.count("data:image/png;base64,") == 7
     # a small fleet keeps one colour and one legend entry per robot (and per kind of mark)
     few = _fleet_recording(tmp_path / "few.mcap", ["b", "a"], worst="b", steps=8,
                            unanswered=(2, 3, 5))  # fmt: skip
-    assert not rf._Pens(few).fleet
-    legend = [t.get_text() for t in rf.fig_errors(few).axes[0].get_legend().get_texts()]
-    assert legend == ["a", "b"]
-    tracks = [t.get_text() for t in rf.fig_tracks(few).axes[0].get_legend().get_texts()]
+    few = rf.recorded_runs(few)
+    assert not rf.Pens(few.runs, few.frame.E_half).fleet
+    assert legend(few, "fig_errors") == ["a", "b"]
+    tracks = legend(few, "fig_tracks")
     assert [t for t in tracks if "no command" in t] == ["a: no command (3)", "b: no command (3)"]
     many = _fleet_recording(tmp_path / "many.mcap", robots, worst="r3", unanswered=(2,))
-    tracks = [t.get_text() for t in rf.fig_tracks(many).axes[0].get_legend().get_texts()]
+    tracks = legend(rf.recorded_runs(many), "fig_tracks")
     assert [t for t in tracks if "no command" in t] == ["no command (12 robot-steps)"]
 
 

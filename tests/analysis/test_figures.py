@@ -67,12 +67,16 @@ def test_plot_run(runs, scenario, tmp_path):
         "online_trajectory.png",
         "online_errors.png",
         "online_tracks.png",
+        "online_tube.png",
         "online_tightened_sets.png",
+        "online_solver.png",
     ]
     for p in paths:
         _check_png(p)
     lf_paths = figures.plot_run(runs["lf"], scenario, tmp_path / "run")
-    assert len(lf_paths) == 3  # no tightened sets for the LF controller
+    # no tube and no tightened sets for the LF controller
+    assert [p.name for p in lf_paths] == [
+        "lf_trajectory.png", "lf_errors.png", "lf_tracks.png", "lf_solver.png"]
 
 
 @pytest.mark.parametrize(

@@ -59,6 +59,44 @@ def test_lockstep_demo_gives_the_in_process_commands_bit_for_bit(smoke_demo):
         assert m_demo[key] == m_sim[key], key
 
 
+def test_the_recording_s_run_view_is_the_in_process_run(smoke_demo):
+    """One run view for the robot's figures: what a recording gives of a robot
+    (``robot_run``) is what ``simulate`` returns, bit for bit, in every field the wire
+    carries; what it does not carry (the true slip and errors) is NaN, not made up."""
+    from tubempc.kinds.robot.recording import robot_run
+
+    out, _ = smoke_demo
+    sim = simulate(load_scenario("smoke"), "online")
+    view = robot_run(load(out / "run.mcap"), "r0")
+    assert view.source == "recording" and sim.source == "simulation"
+    for name in ("t", "pose_measured", "e", "V_req", "V_applied", "u", "slip_measured", "v_ref",
+                 "distance_m", "status", "qp_status", "qp_iterations", "tightened_x_b",
+                 "tightened_u_b"):  # fmt: skip
+        a, b = getattr(view, name), getattr(sim, name)
+        assert a.shape == b.shape and np.array_equal(a, b), name
+    T = len(sim.t)
+    assert np.array_equal(view.ref_pose, sim.ref_pose)
+    assert np.array_equal(view.pose[:T], sim.pose_measured)  # the plant's published poses
+    assert np.isnan(view.slip_true).all() and np.isnan(view.e_true).all()
+    va, sa = view.run_arrays(), sim.run_arrays()  # the metrics' arrays of the same view
+    for name in ("e", "V_req", "distance_m", "status", "qp_status"):
+        assert np.array_equal(getattr(va, name), getattr(sa, name)), name
+
+
+def test_the_figures_example_of_the_analysis_docs_runs(smoke_demo, monkeypatch):
+    import re
+    from pathlib import Path
+
+    out, _ = smoke_demo
+    text = (Path(__file__).resolve().parents[2] / "docs" / "analysis.md").read_text()
+    (block,) = [b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S)
+                if "recorded_runs" in b]  # fmt: skip
+    ns: dict = {}
+    exec(compile(block.replace("runs/demo/run.mcap", str(out / "run.mcap")), "analysis.md",
+                 "exec"), ns)  # fmt: skip
+    assert list(ns["rec"].runs) == ["online"] and len(ns["fig"].axes) == 3
+
+
 def test_analyze_reproduces_demo_metrics(smoke_demo):
     out, result = smoke_demo
     assert load(out / "run.mcap").metrics() == result["metrics"]
