@@ -46,6 +46,7 @@ __all__ = [
     "load",
     "topic_matches",
     "percentiles",
+    "padded_rows",
     "check_recording",
     "publisher_streams",
     "MCAP_MAGIC",
@@ -258,12 +259,7 @@ class RobotLog:
         if name in ("qp_status", "fallback"):
             return np.array(["" if r is None else r for r in rows], dtype=str)
         if name in _DIAG_ARRAYS:
-            width = max((np.size(r) for r in rows if r is not None), default=0)
-            out = np.full((len(rows), width), np.nan)
-            for i, r in enumerate(rows):
-                if r is not None:
-                    out[i, : np.size(r)] = r
-            return out
+            return padded_rows(rows)
         return np.array([np.nan if r is None else float(r) for r in rows], float)
 
     def unanswered_steps(self) -> list[int]:
@@ -283,6 +279,17 @@ class RobotLog:
     def safe_stop_steps(self) -> list[int]:
         """Steps at whose start the plant reported ``safe_stop`` in its state."""
         return [k for k, s in sorted(self._state_by_k().items()) if s.status == "safe_stop"]
+
+
+def padded_rows(values: list) -> np.ndarray:
+    """``(T, width)`` of per-step arrays, as wide as the widest (``None`` or shorter: padded
+    with NaN; none at all: width 0)."""
+    width = max((np.size(v) for v in values if v is not None), default=0)
+    out = np.full((len(values), width), np.nan)
+    for i, v in enumerate(values):
+        if v is not None:
+            out[i, : np.size(v)] = v
+    return out
 
 
 def percentiles(x) -> dict:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...analysis.load import AGREEMENT_TOL, RobotLog, RunLog, qp_name
+from ...analysis.load import AGREEMENT_TOL, RobotLog, RunLog, padded_rows, qp_name
 from ...robot.error import tracking_error
 from ...robot.metrics import RunArrays
 from ...sim import SimResult
@@ -154,22 +154,12 @@ def robot_run(run: RunLog, robot: str) -> SimResult:
         qp_status=np.array(rows["qp"], dtype=str),
         step_time_s=np.array(rows["time"], float),
         qp_iterations=np.array(rows["iters"], float),
-        tightened_x_b=_rows(rows["hx"]),
-        tightened_u_b=_rows(rows["hu"]),
+        tightened_x_b=padded_rows(rows["hx"]),
+        tightened_u_b=padded_rows(rows["hu"]),
         qp_time_s=np.array(rows["qp_time"], float),
         tube_time_s=np.array(rows["tube_time"], float),
         source="recording",
     )  # fmt: skip
-
-
-def _rows(values: list) -> np.ndarray:
-    """``(T, width)`` of per-step arrays (``None`` or shorter: NaN-padded; none: width 0)."""
-    width = max((np.size(v) for v in values if v is not None), default=0)
-    out = np.full((len(values), width), np.nan)
-    for i, v in enumerate(values):
-        if v is not None:
-            out[i, : np.size(v)] = v
-    return out
 
 
 def agreement(run: RunLog, robot: str) -> dict | None:
