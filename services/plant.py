@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import logging
-import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,8 +34,7 @@ from dataclasses import dataclass, field
 from tubempc import kinds
 from tubempc.errors import ScenarioError
 from tubempc.loop import RejectionReport
-from tubempc.loop.plant import CommandInbox, CommandPolicy
-from tubempc.loop.progress import PathProgress
+from tubempc.loop.plant import CommandPolicy, PlantSteps
 from tubempc.loop.spec import RunSpec
 from tubempc.scenario import Scenario
 from tubempc.wire import keys
@@ -110,32 +108,20 @@ class _PlantRun:
     def __init__(self, session, spec: RunSpec, names: list[str], steps: int, clock: str,
                  watchdog_periods: int, stats: PlantStats, plants=None):  # fmt: skip
         self.session, self.spec, self.names, self.stats = session, spec, names, stats
-        self.plants = plants or {r: spec.make_plant(i) for i, r in enumerate(names)}
         self.log = EventLog(session, SERVICE)
         self.heart = Heartbeat(session, SERVICE)
-        # This run's nonce: in the RunInfo, every state, and every command answering one (so
-        # that a recording, and the plant, tell this run's commands from any other's).
-        self.run_nonce = secrets.token_hex(8)
-        # Which command applies to which step, and what happens without one, are the core's
-        # rules (tubempc.loop.plant); the callback only hands the bytes over.
-        self.inbox = CommandInbox(names, self.run_nonce, spec.command_type)
-        self.policy = CommandPolicy(names, clock, watchdog_periods)
-        # Each agent's place along its reference: it pauses while the plant stops it, and
-        # the run lasts until every agent reached its end (tubempc.loop.progress).
-        self.progress = PathProgress(names, steps)
-        self.seqs = {r: 0 for r in names}
-        self.applied = {r: "" for r in names}  # digest of the command applied in the last step
-        self.arrival = {r: 0 for r in names}  # and when it came, by this plant's clock [ns]
+        # The plant's rules, without the bus (tubempc.loop.plant.PlantSteps): this run's
+        # nonce (in the RunInfo, every state, and every command answering one), the inbox the
+        # commands arrive in (the callback only hands the bytes over), which command applies
+        # to which step and what happens without one, each agent's place along its reference
+        # (it pauses while the plant stops it: tubempc.loop.progress).
+        self.steps = PlantSteps(spec, names, steps, clock, watchdog_periods, plants=plants)
+        self.plants, self.run_nonce = self.steps.plants, self.steps.run
+        self.inbox, self.policy = self.steps.inbox, self.steps.policy
+        self.progress = self.steps.progress
         self.pubs = {r: bus.state_publisher(session, r) for r in names}
         self.rejections = RejectionReport(REPORT_S)
-        self.run_info = m.RunInfo(
-            seq=0,
-            stamp_ns=time.time_ns(),
-            scenario=spec.describe(),
-            robots=tuple(names),
-            clock=clock,
-            run=self.run_nonce,
-        )
+        self.run_info = self.steps.run_info(time.time_ns())
 
     def on_command(self, r: bus.Received) -> None:  # on a Zenoh thread: never raises
         try:
@@ -143,26 +129,16 @@ class _PlantRun:
         except Exception:  # noqa: BLE001 - counted; the plant goes on
             self.inbox.invalid += 1
 
-    def publish(self, r: str, status: str = "ok") -> None:
-        msg = self.spec.state_message(self.plants[r], r, self.seqs[r], time.time_ns(), status,
-                                      self.run_nonce, self.applied[r],
-                                      self.progress.ref_k[r])  # fmt: skip
-        msg = m.with_arrival(msg, self.arrival[r])
-        self.seqs[r] += 1
-        bus.put_message(self.pubs[r], msg)
+    def publish(self, r: str, status: str | None = None) -> None:
+        """``r``'s state now (``status``: by the policy, or ``"done"``), on the bus."""
+        bus.put_message(self.pubs[r], self.steps.state(r, time.time_ns(), status))
         self.stats.states_published += 1
 
     def apply(self, k: int, active: list[str]) -> None:
         """Step ``k`` of every active agent: its command, or hold, or a safe stop."""
-        stats, spec = self.stats, self.spec
-        for r in active:
-            cmd = self.inbox.take(r, k)
-            p = self.plants[r]
-            d = self.policy.decide(r, cmd, spec.held_input(p),
-                                   spec.safe_input(p, self.progress.ref_k[r]))  # fmt: skip
-            p.apply(d.V)
-            self.applied[r] = m.command_digest(cmd) if d.action == "apply" else ""
-            self.arrival[r] = self.inbox.taken_arrival.get(r, 0) if d.action == "apply" else 0
+        stats = self.stats
+        decided, done = self.steps.apply(k, active)
+        for r, (_cmd, d) in decided.items():
             if d.action == "apply":
                 stats.commands_applied += 1
             elif d.action == "hold":
@@ -172,10 +148,8 @@ class _PlantRun:
                 stats.per_robot_safe_stops[r] += 1
                 if d.first_stop:
                     self.log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
-        self.progress.step({r: self.policy.stopped[r] for r in active})  # a stopped path waits
-        for r in active:
-            if r not in self.progress.active():  # at the end of its path: its last state
-                self.publish(r, "done")
+        for r in done:  # at the end of its path: its last state
+            self.publish(r, "done")
         stats.steps = k + 1
 
     def report_conflicts(self) -> None:
@@ -335,7 +309,7 @@ def _steps(run: _PlantRun, opts: PlantOptions, stop, peer_lost, stats, period: f
         inbox.begin(k)
         active = progress.active()
         for r in active:
-            run.publish(r, "safe_stop" if run.policy.stopped[r] else "ok")
+            run.publish(r)  # ("safe_stop" while the plant stops it)
         if opts.clock == "lockstep":
             deadline = time.monotonic() + opts.step_timeout_s
             inbox.wait_all(active, k, deadline, stop, tick=run.heart.beat)

@@ -18,12 +18,19 @@ and what it does when none came.
   robot on stale set-points for long); otherwise (and always in lockstep) a safe stop (the
   robot's ``V = 0``; a system's safe input, its reference input) until a command returns.
 
-Both serve any run: the robot's :class:`~tubempc.wire.messages.Command` or a system's
+- :class:`PlantSteps` is one run of the plant with both: its agents' simulators, the states it
+  publishes (the run's nonce, the digest and arrival of the command applied last, the
+  reference sample each agent is at: :class:`~tubempc.loop.progress.PathProgress`) and each
+  step decided and applied. The plant service drives it on the bus (``services/plant.py``),
+  the in-process loop in one process (:mod:`tubempc.loop.lockstep`).
+
+All serve any run: the robot's :class:`~tubempc.wire.messages.Command` or a system's
 :class:`~tubempc.wire.messages.SystemCommand` (``command_type``).
 """
 
 from __future__ import annotations
 
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -32,8 +39,9 @@ import numpy as np
 
 from ..wire import keys
 from ..wire import messages as m
+from .progress import PathProgress
 
-__all__ = ["CommandInbox", "CommandPolicy", "Decision"]
+__all__ = ["CommandInbox", "CommandPolicy", "Decision", "PlantSteps"]
 
 
 class CommandInbox:
@@ -232,3 +240,61 @@ class CommandPolicy:
         self.stopped[robot] = True
         stop = np.zeros(2) if safe is None else np.asarray(safe, float)
         return Decision("stop", stop, n, first)
+
+
+class PlantSteps:
+    """One run of the plant, without a network (the module docstring): ``spec`` the run's
+    :class:`~tubempc.loop.spec.RunSpec`, ``names`` its agents, ``steps`` the reference's
+    steps, the ``clock`` and watchdog of its :class:`CommandPolicy`; ``plants`` (agent →
+    simulator) in place of the kind's (``spec.make_plant``); ``run`` its nonce (a fresh one
+    by default), which every state carries and every command must."""
+
+    def __init__(self, spec, names, steps: int, clock: str, watchdog_periods: int = 3, *,
+                 plants=None, run: str | None = None):  # fmt: skip
+        self.spec, self.names = spec, list(names)
+        self.plants = plants or {r: spec.make_plant(i) for i, r in enumerate(self.names)}
+        self.run = run if run is not None else secrets.token_hex(8)
+        self.inbox = CommandInbox(self.names, self.run, spec.command_type)
+        self.policy = CommandPolicy(self.names, clock, watchdog_periods)
+        self.progress = PathProgress(self.names, steps)
+        self.seqs = dict.fromkeys(self.names, 0)
+        self.applied = dict.fromkeys(self.names, "")  # digest of the command applied last
+        self.arrival = dict.fromkeys(self.names, 0)  # and when it came, by the plant's clock
+
+    def run_info(self, stamp_ns: int) -> m.RunInfo:
+        """The run's announcement: what it runs, its agents, clock and nonce."""
+        return m.RunInfo(seq=0, stamp_ns=stamp_ns, scenario=self.spec.describe(),
+                         robots=tuple(self.names), clock=self.policy.clock,
+                         run=self.run)  # fmt: skip
+
+    def state(self, agent: str, stamp_ns: int, status: str | None = None) -> m.Message:
+        """The state ``agent`` publishes now (its next sequence number): ``status`` ``"ok"``,
+        ``"safe_stop"`` while the plant stops it (the default says which), or ``"done"``."""
+        if status is None:
+            status = "safe_stop" if self.policy.stopped[agent] else "ok"
+        msg = self.spec.state_message(self.plants[agent], agent, self.seqs[agent], stamp_ns,
+                                      status, self.run, self.applied[agent],
+                                      self.progress.ref_k[agent])  # fmt: skip
+        self.seqs[agent] += 1
+        return m.with_arrival(msg, self.arrival[agent])
+
+    def apply(self, k: int, active) -> tuple[dict, list[str]]:
+        """Step ``k`` of every ``active`` agent: the command the inbox holds for it applied,
+        or held, or a safe stop (:class:`CommandPolicy`); then the references advance
+        (a stopped agent's waits). Returns each agent's ``(command or None, Decision)`` and
+        the agents that reached the end of their reference (each then publishes its last
+        state, ``"done"``)."""
+        spec, decided = self.spec, {}
+        for r in active:
+            cmd = self.inbox.take(r, k)
+            p = self.plants[r]
+            d = self.policy.decide(r, cmd, spec.held_input(p),
+                                   spec.safe_input(p, self.progress.ref_k[r]))  # fmt: skip
+            p.apply(d.V)
+            applied = d.action == "apply"
+            self.applied[r] = m.command_digest(cmd) if applied else ""
+            self.arrival[r] = self.inbox.taken_arrival.get(r, 0) if applied else 0
+            decided[r] = (cmd, d)
+        self.progress.step({r: self.policy.stopped[r] for r in active})
+        still = set(self.progress.active())
+        return decided, [r for r in active if r not in still]

@@ -21,12 +21,12 @@ from ...robot.metrics import RunArrays, compute_metrics
 from ...ros2.plant import Ros2Robot
 from ...ros2.robot import SimulatedRobot
 from ...scenario import Scenario, build_reference, load_scenario, scenario_from_dict
-from ...sim import Plant
 from ...wire import messages as m
 from ...wire.messages import floats as _floats
 from . import inprocess, recording
 from .figures import robot_figures
 from .foxglove import RobotScene, foxglove_layout
+from .plant import Plant
 from .ros2 import records as _ros2_records
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
@@ -48,12 +48,14 @@ class RobotSpec(RunSpec):
     state_type = m.State
     command_type = m.Command
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, *, reference=None):
         self.scenario = scenario
         self.name = scenario.name
         self.Ts = scenario.robot.Ts
         self.horizon = scenario.horizon
-        self.ref = build_reference(scenario)
+        # (a study's plant may follow a reference of its own: in process only, it is not
+        # what the scenario's description says)
+        self.ref = build_reference(scenario) if reference is None else reference
         self.steps = len(self.ref) - 1
 
     # ------------------------------------------------------------------ what it is built of
@@ -67,6 +69,10 @@ class RobotSpec(RunSpec):
 
     @classmethod
     def of(cls, what) -> RobotSpec | None:
+        """The spec of a scenario, or of a :class:`~tubempc.kinds.robot.plant.Plant` (its
+        scenario and the reference it follows)."""
+        if isinstance(what, Plant):
+            return cls(what.scenario, reference=what.ref)
         return cls(what) if isinstance(what, Scenario) else None
 
     option = "--scenario"

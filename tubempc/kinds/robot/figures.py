@@ -45,9 +45,9 @@ from ...analysis.drawing import (
 )
 from ...analysis.load import RunLog
 from ...robot.inputs import input_set_normals, input_set_offsets
-from ...sim import SimResult
 from ...wire.keys import robot_order
 from . import recording
+from .run import SimResult
 
 __all__ = [
     "STYLE",

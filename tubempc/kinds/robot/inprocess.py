@@ -12,8 +12,9 @@ from ...controllers import NAMES, make_controller
 from ...errors import TubeMPCError
 from ...robot.design import design_for
 from ...scenario import load_scenario
-from ...sim import Plant, run_loop
 from .paper_figures import plot_run
+from .plant import Plant
+from .run import run_loop
 
 __all__ = ["simulate", "simulation_text", "compare", "write_results"]
 

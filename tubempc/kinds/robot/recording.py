@@ -12,7 +12,7 @@ import numpy as np
 from ...analysis.load import AGREEMENT_TOL, RobotLog, RunLog, padded_rows, qp_name
 from ...robot.error import tracking_error
 from ...robot.metrics import RunArrays
-from ...sim import SimResult
+from .run import SimResult
 
 __all__ = ["reference", "distance_m", "run_arrays", "robot_run", "agreement"]
 
