@@ -14,10 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import kinds
 from ..artefact import DesignArtefact, cached_design
-from ..controllers.system import SystemController, SystemObservation
+from ..controllers.system import SystemController
 from ..controllers.system import system_controller as make_system_controller
 from ..feasibility import StartOutsideWarning, is_feasible
+from ..loop.lockstep import Lockstep
 from .description import System
 from .plant import SystemPlant
 
@@ -123,9 +125,12 @@ def simulate_system(
     """Run a controller of the system (``online``, the paper's, or a comparator:
     :data:`tubempc.controllers.system.SYSTEM_CONTROLLERS`) on its plant for ``steps`` steps.
 
-    The loop of the plant service and the controller service, in one process: the plant
-    (:class:`~tubempc.systems.plant.SystemPlant`) measures, the controller
-    (:class:`~tubempc.controllers.system.SystemController`) answers, the plant applies.
+    The loop of the plant service and the controller service, in one process, by their own
+    rules with the wire's bytes between them (:class:`~tubempc.loop.lockstep.Lockstep`): the
+    plant (:class:`~tubempc.systems.plant.SystemPlant`) publishes its state, the
+    controller (:class:`~tubempc.controllers.system.SystemController`) answers, the plant
+    applies the command its policy takes (one the wire refuses, a non-finite input: a safe
+    stop, the reference input, while the reference waits).
     Warns :class:`StartOutsideWarning` at step 0 when ``x_0`` lies outside the nominal MPC's
     feasible set (the controller then starts on its fallbacks).
     """
@@ -135,55 +140,67 @@ def simulate_system(
     N, T = S.horizon, S.steps
     ctrl = make_system_controller(controller, S, design, N)
     plant = SystemPlant(S, seed=seed)
-    x = np.empty((T + 1, S.n))
-    x[0] = plant.x
-    u = np.empty((T, S.m))
-    status, qp_status, flags = [], [], []
-    times = np.empty(T)
-    tight = np.empty((T, S.X.A.shape[0]))
-    nominal = np.full((T, S.n), np.nan)
-    x_ref, u_ref = S.reference(np.arange(T + 1))
+    spec = kinds.as_spec(S)
+    agent = f"{spec.agent_prefix}0"
+    # (the run is the controller's own answers: no diagnostics messages needed)
+    loop = Lockstep(spec, {agent: plant}, {agent: ctrl}, steps=T, diagnostics=False)
     feasible_start = True
-    for k in range(T):
-        x_m, theta_m = plant.measure()
-        obs = SystemObservation(k=k, x=x_m, theta=theta_m)
-        if k == 0 and hasattr(ctrl, "core"):  # (a tube MPC: the linear feedback has no QP)
-            dx, A_seq, hu_seq, _ = ctrl.step_data(obs)
-            feasible_start = is_feasible(ctrl.core, dx, A_seq, hu_seq)
-            if not feasible_start:
-                warnings.warn(
-                    f"{S.name}: the initial state {np.round(S.x0, 6).tolist()} lies outside the "
-                    f"feasible set of the nominal MPC (N = {N}); the controller starts on its "
-                    "fallbacks",
-                    StartOutsideWarning,
-                    stacklevel=2,
-                )
-        ans = ctrl.step(obs)
-        u[k] = plant.apply(ans.u)
-        x[k + 1] = plant.x
-        status.append(ans.status)
-        qp_status.append("" if ans.diag.qp_status == "none" else ans.diag.qp_status)
-        flags.append(",".join(ans.flags))
-        times[k] = ans.step_time_s
+
+    def check_start(k: int, batch) -> None:
+        nonlocal feasible_start
+        if k != 0 or not hasattr(ctrl, "core"):  # (a tube MPC: the linear feedback has no QP)
+            return
+        dx, A_seq, hu_seq, _ = ctrl.step_data(batch.observations[0])
+        feasible_start = is_feasible(ctrl.core, dx, A_seq, hu_seq)
+        if not feasible_start:
+            warnings.warn(
+                f"{S.name}: the initial state {np.round(S.x0, 6).tolist()} lies outside the "
+                f"feasible set of the nominal MPC (N = {N}); the controller starts on its "
+                "fallbacks",
+                StartOutsideWarning,
+                stacklevel=4,  # (simulate_system's caller: through Lockstep.step and this hook)
+            )
+
+    x, u, answers, ref_k = [plant.x.copy()], [], [], []
+    while loop.running:
+        (step,) = loop.step(check_start)
+        answers.append(step.answer)
+        ref_k.append(step.state.ref_index)
+        u.append(plant.u_applied.copy())
+        x.append(plant.x.copy())
+        if progress is not None:
+            progress(len(answers), T)
+    ref_k.append(loop.plant.progress.ref_k[agent])
+    return _run(S, N, seed, ctrl, plant, answers, np.array(ref_k, int), x, u, feasible_start)
+
+
+def _run(S, N, seed, ctrl, plant, answers, ref_k, x, u, feasible_start) -> SystemRun:
+    """The :class:`SystemRun` of the loop's answers, the reference sample of each step (and
+    the last) and the plant's states and inputs."""
+    T = len(answers)
+    x_ref, u_ref = S.reference(ref_k)
+    tight = np.full((T, S.X.A.shape[0]), np.nan)
+    nominal = np.full((T, S.n), np.nan)
+    for k, ans in enumerate(answers):
         hx = ans.diag.tightened_x_b
-        tight[k] = S.X.b - hx if hx.size else np.nan
+        if hx.size:
+            tight[k] = S.X.b - hx
         if hasattr(ctrl, "core") and ans.diag.nominal_state.size == S.n:
             nominal[k] = ans.diag.nominal_state
-        if progress is not None:
-            progress(k + 1, T)
     return SystemRun(
         system=S,
         horizon=N,
         seed=int(seed),
-        x=x,
-        u=u,
+        x=np.array(x, float).reshape(T + 1, S.n),
+        u=np.array(u, float).reshape(T, S.m),
         theta=plant._theta.copy(),
         x_ref=x_ref,
         u_ref=u_ref[:T],
-        status=np.array(status, dtype=str),
-        qp_status=np.array(qp_status, dtype=str),
-        flags=np.array(flags, dtype=str),
-        step_time_s=times,
+        status=np.array([a.status for a in answers], dtype=str),
+        qp_status=np.array(["" if a.diag.qp_status == "none" else a.diag.qp_status
+                            for a in answers], dtype=str),  # fmt: skip
+        flags=np.array([",".join(a.flags) for a in answers], dtype=str),
+        step_time_s=np.array([a.step_time_s for a in answers], float),
         tightening=tight,
         feasible_start=feasible_start,
         controller=ctrl.name,
