@@ -173,9 +173,9 @@ def test_report_is_one_self_contained_page(demo, tmp_path):
     assert out.returncode == 0, out.stderr
     text = (tmp_path / "r.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
-    assert len(images) >= 8
+    assert len(images) >= 7
     assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
-    for heading in ("Trajectory", "Tracking errors", "Track commands", "Slip", "Tube size",
+    for heading in ("Trajectory and slip", "Tracking errors", "Track commands", "Tube size",
                     "Tightened sets", "Solver", "Loop latency", "Messages per channel",
                     "Events", "Recording"):  # fmt: skip
         assert f">{heading}</h2>" in text, heading

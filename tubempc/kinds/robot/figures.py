@@ -707,7 +707,7 @@ def fig_solver(runs: dict, frame: Frame = Frame()):
 
 #: the figures of a run view: (file stem, section title, figure function, caption)
 RUN_FIGURES = (
-    ("trajectory", "Trajectory", fig_trajectory,
+    ("trajectory", "Trajectory and slip", fig_trajectory,
      "The path of each run (a recording's: the plant's measured poses) against the reference; "
      "beside it the slip of both tracks (a recording's: as the plant measured it)."),
     ("errors", "Tracking errors", fig_errors,
