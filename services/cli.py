@@ -152,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", type=int, default=1,
                    help="seeded runs from --seed on, aggregated in the output (system)")
     s.add_argument("--out", help="directory for the run's data file, metrics and figures")
+    s.add_argument("--record", metavar="FILE",
+                   help="also write every message of the run into a new MCAP file, as the "
+                   "recorder service would (analyze, report, export and replay read it; one "
+                   "run: not with --runs)")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
 

@@ -103,3 +103,91 @@ def test_a_state_the_controller_refuses_is_raised_not_skipped(scenario):
     with pytest.raises(TubeMPCError, match="refused the state of r0"):
         while loop.running:
             loop.step()
+
+
+# ----------------------------------------------------------------- an in-process run recorded
+ON_THE_WIRE = ("t", "pose_measured", "e", "V_req", "V_applied", "u", "slip_measured", "v_ref",
+               "distance_m", "status", "qp_status", "qp_iterations", "tightened_x_b",
+               "tightened_u_b")
+
+
+@pytest.mark.parametrize("controller", ["online", "lf"])
+def test_a_recorded_in_process_run_reads_back_as_the_run(scenario, tmp_path, controller):
+    """`simulate --record`: the messages of an in-process run, written as the recorder
+    writes them, are the run — the analysis's run view equals the simulation's in every field
+    the wire carries, its metrics are simulate's (but the step times), the record vouches
+    for the whole run, and its commands name the design."""
+    from tubempc.analysis.load import load
+    from tubempc.kinds.robot.recording import robot_run
+    from tubempc.loop.lockstep import recorded
+    from tubempc.robot.design import design_for
+    from tubempc.sim import simulate
+
+    art = design_for(scenario)[0] if controller != "lf" else None
+    path = tmp_path / "run.mcap"
+    with recorded(path) as record:
+        sim = simulate(scenario, controller, artefact=art, record=record)
+    run = load(path)
+    view = robot_run(run, "r0")
+    for name in ON_THE_WIRE:
+        a, b = getattr(view, name), getattr(sim, name)
+        assert a.shape == b.shape and np.array_equal(a, b), name
+    got, want = run.metrics(), sim.metrics(scenario)
+    assert {k: got[k] for k in want if k != "step_time_ms"} == {
+        k: v for k, v in want.items() if k != "step_time_ms"}
+    assert run.coverage()["vouches"], run.coverage()
+    hashes = {c.design_hash for c in run.robots["r0"].commands}
+    assert hashes == {art.content_hash if art is not None else ""}
+
+
+def test_a_recorded_system_run_reads_back_as_the_run(tmp_path):
+    from tubempc.analysis.load import load
+    from tubempc.loop.lockstep import recorded
+    from tubempc.systems import load_system, simulate_system
+
+    path = tmp_path / "run.mcap"
+    with recorded(path) as record:
+        sim = simulate_system(load_system("lpv2"), steps=40, seed=2, record=record)
+    run = load(path)
+    again = run.recorded_run("a0")
+    for name in ("x", "u", "theta", "x_ref", "u_ref", "status", "qp_status", "tightening",
+                 "x_nominal"):  # fmt: skip
+        a, b = getattr(again, name), getattr(sim, name)
+        assert a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), name
+    got, want = run.metrics(), sim.metrics()
+    assert {k: got[k] for k in want if k != "step_time_ms"} == {
+        k: v for k, v in want.items() if k != "step_time_ms"}
+    assert run.coverage()["vouches"], run.coverage()
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--scenario", "smoke", "--record", "{existing}"], "File exists"),
+    (["--system", "lpv2", "--runs", "2", "--record", "{new}"], "--record writes one run"),
+])  # fmt: skip
+def test_simulate_record_refuses_what_it_cannot_write(tmp_path, capsys, args, says):
+    from services.cli import main
+
+    existing = tmp_path / "old.mcap"
+    existing.write_bytes(b"an earlier recording")
+    args = [a.format(existing=existing, new=tmp_path / "new.mcap") for a in args]
+    assert main(["simulate", *args]) != 0
+    assert says in capsys.readouterr().err
+    assert existing.read_bytes() == b"an earlier recording"  # never overwritten
+    assert not (tmp_path / "new.mcap").exists()
+
+
+def test_a_plant_of_its_own_is_not_recorded_as_its_scenario(scenario, tmp_path):
+    """A study's plant (its own slip, seed, disturbances) or another seed than its
+    scenario's: a record would announce the scenario, which is not what ran — refused
+    before a message is written."""
+    from tubempc.loop.lockstep import recorded
+    from tubempc.studies import DisturbedPlant
+
+    for plant in (DisturbedPlant(scenario, 3, disturbance=True), Plant(scenario, seed=99)):
+        path = tmp_path / f"{type(plant).__name__}.mcap"
+        with pytest.raises(TubeMPCError, match="cannot be recorded"):
+            with recorded(path) as record:
+                run_loop(plant, _lf(scenario), record=record)
+        from tubempc.analysis.load import load
+
+        assert load(path).report.complete and not load(path).robots  # finished, empty

@@ -37,6 +37,7 @@ class SystemPlant:
 
     def __init__(self, system: System, *, seed: int = 0, index: int = 0):
         self.system = S = system
+        self.seed, self.index = int(seed), int(index)
         self.steps = S.steps
         rng = np.random.default_rng(int(seed) if index == 0 else [int(seed), int(index)])
         self._draw_w = disturbance_sampler(S.W, rng)

@@ -19,7 +19,7 @@ from ..artefact import DesignArtefact, cached_design
 from ..controllers.system import SystemController
 from ..controllers.system import system_controller as make_system_controller
 from ..feasibility import StartOutsideWarning, is_feasible
-from ..loop.lockstep import Lockstep
+from ..loop.lockstep import Lockstep, Record
 from .description import System
 from .plant import SystemPlant
 
@@ -121,6 +121,7 @@ def simulate_system(
     cache_dir=None,
     progress=None,
     controller: str = "online",
+    record: Record | None = None,
 ) -> SystemRun:
     """Run a controller of the system (``online``, the paper's, or a comparator:
     :data:`tubempc.controllers.system.SYSTEM_CONTROLLERS`) on its plant for ``steps`` steps.
@@ -132,7 +133,8 @@ def simulate_system(
     applies the command its policy takes (one the wire refuses, a non-finite input: a safe
     stop, the reference input, while the reference waits).
     Warns :class:`StartOutsideWarning` at step 0 when ``x_0`` lies outside the nominal MPC's
-    feasible set (the controller then starts on its fallbacks).
+    feasible set (the controller then starts on its fallbacks). ``record`` receives every
+    message of the run (:func:`tubempc.loop.lockstep.recorded`: an MCAP file).
     """
     S = system.for_run(steps, horizon)  # schedules evaluated and checked over the whole run
     if design is None:
@@ -140,10 +142,12 @@ def simulate_system(
     N, T = S.horizon, S.steps
     ctrl = make_system_controller(controller, S, design, N)
     plant = SystemPlant(S, seed=seed)
-    spec = kinds.as_spec(S)
+    spec = kinds.as_spec(plant)  # (its system and seed: what a record announces)
     agent = f"{spec.agent_prefix}0"
-    # (the run is the controller's own answers: no diagnostics messages needed)
-    loop = Lockstep(spec, {agent: plant}, {agent: ctrl}, steps=T, diagnostics=False)
+    # (the run is the controller's own answers: no diagnostics messages needed but for a
+    # record)
+    loop = Lockstep(spec, {agent: plant}, {agent: ctrl}, steps=T, diagnostics=False,
+                    record=record, design_hash=design.content_hash)  # fmt: skip
     feasible_start = True
 
     def check_start(k: int, batch) -> None:

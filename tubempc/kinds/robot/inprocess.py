@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ...controllers import NAMES, make_controller
 from ...errors import TubeMPCError
+from ...loop.lockstep import recorded
 from ...robot.design import design_for
 from ...scenario import load_scenario
 from .paper_figures import plot_run
@@ -42,8 +43,10 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
     artefact = design_for(scenario)[0] if opts.controller != "lf" else None
     ctrl = make_controller(opts.controller, scenario, artefact)
     plant = Plant(scenario)
-    with bar(plant.steps, f"{scenario.name}/{opts.controller}") as b:
-        result = run_loop(plant, ctrl, progress=b.update)
+    with recorded(getattr(opts, "record", None)) as record, \
+            bar(plant.steps, f"{scenario.name}/{opts.controller}") as b:  # fmt: skip
+        result = run_loop(plant, ctrl, progress=b.update, record=record,
+                          design_hash=artefact.content_hash if artefact is not None else "")
     metrics = result.metrics(scenario)
     if getattr(opts, "out", None):
         out = Path(opts.out)

@@ -30,6 +30,7 @@ class Plant:
         self.T = len(self.ref)
         self.slip = build_slip(scenario, self.T)
         seed = scenario.seed if seed is None else seed
+        self.seed = int(seed)
         self._rng = np.random.default_rng([int(seed), int(robot_index), _NOISE_TAG])
         self.pose = np.asarray(scenario.initial_pose, float).copy()
         self.k = 0

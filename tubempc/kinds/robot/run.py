@@ -19,8 +19,9 @@ import numpy as np
 from ... import kinds
 from ...controllers import make_controller
 from ...controllers.base import Controller
+from ...errors import TubeMPCError
 from ...feasibility import StartOutsideWarning
-from ...loop.lockstep import Lockstep
+from ...loop.lockstep import Lockstep, Record
 from ...robot.design import design_for
 from ...robot.metrics import RunArrays, compute_metrics
 from ...scenario import Scenario
@@ -114,17 +115,24 @@ class SimResult:
         return path
 
 
-def run_loop(plant: Plant, controller: Controller, *, progress=None) -> SimResult:
+def run_loop(plant: Plant, controller: Controller, *, progress=None,
+             record: Record | None = None, design_hash: str = "") -> SimResult:  # fmt: skip
     """Run ``controller`` against ``plant`` to the end of the reference, in lockstep: each
     step the plant publishes its measured state, the controller's session answers it, the
     plant applies the command its policy takes (:class:`~tubempc.loop.lockstep.Lockstep`,
     the services' rules; a command the wire refuses stops the robot, whose reference then
-    waits, as over the bus). ``progress(1)`` is called after each step."""
+    waits, as over the bus). ``progress(1)`` is called after each step; ``record`` receives
+    every message of the run (:func:`tubempc.loop.lockstep.recorded`: an MCAP file), whose
+    commands name ``design_hash`` (the controller's design artefact's)."""
+    if record is not None and (type(plant) is not Plant or plant.seed != plant.scenario.seed):
+        raise TubeMPCError("a plant of its own (a study's, another seed) cannot be recorded: "
+                           "the run's announcement would describe another run (its scenario)")
     spec = kinds.as_spec(plant)  # (the robot's kind: its scenario and the plant's reference)
     agent = f"{spec.agent_prefix}0"
-    # (the result is the controller's own answers: no diagnostics messages needed)
+    # (the result is the controller's own answers: no diagnostics messages needed but for
+    # a record)
     loop = Lockstep(spec, {agent: plant}, {agent: controller}, steps=plant.steps,
-                    diagnostics=False)  # fmt: skip
+                    diagnostics=False, record=record, design_hash=design_hash)  # fmt: skip
 
     def feasible_start(k: int, batch) -> None:
         if k == 0 and hasattr(controller, "feasible") and not controller.feasible(
@@ -203,13 +211,16 @@ def simulate(
     N: int | None = None,
     artefact=None,
     progress=None,
+    record: Record | None = None,
     **controller_kw,
 ) -> SimResult:
-    """Simulate ``controller`` ("online", "offline", "lf") on ``scenario`` in one process.
+    """Simulate ``controller`` ("online", "offline", "lf") on ``scenario`` in one process
+    (``record``: every message of the run, :func:`run_loop`).
 
     The tube MPCs need a design artefact: computed (or loaded from the cache) when not given.
     """
     if controller != "lf" and artefact is None:
         artefact, _ = design_for(scenario)
     ctrl = make_controller(controller, scenario, artefact, N, **controller_kw)
-    return run_loop(Plant(scenario), ctrl, progress=progress)
+    return run_loop(Plant(scenario), ctrl, progress=progress, record=record,
+                    design_hash=artefact.content_hash if artefact is not None else "")

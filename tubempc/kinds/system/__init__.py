@@ -60,6 +60,10 @@ class SystemSpec(RunSpec):
 
     @classmethod
     def of(cls, what) -> SystemSpec | None:
+        """The spec of a system, or of a :class:`~tubempc.systems.plant.SystemPlant` (its
+        system and the seed of its disturbance)."""
+        if isinstance(what, SystemPlant):
+            return cls(what.system, seed=what.seed)
         return cls(what) if isinstance(what, System) else None
 
     option = "--system"

@@ -15,6 +15,7 @@ import numpy as np
 from ...artefact import cached_design
 from ...controllers.system import SYSTEM_CONTROLLERS
 from ...errors import TubeMPCError
+from ...loop.lockstep import recorded
 from ...systems import StartOutsideWarning, load_system, simulate_system
 from .compare import compare_system, format_comparison
 from .compare import write_results as write_system_results
@@ -42,18 +43,21 @@ def simulate(opts, bar) -> tuple[dict, list[str]]:
     _check_counts(opts)
     if opts.seed is not None and opts.seed < 0:
         raise TubeMPCError(f"--seed must be >= 0, got {opts.seed}")
+    if getattr(opts, "record", None) and opts.runs != 1:
+        raise TubeMPCError(f"--record writes one run, not --runs {opts.runs}")
     system = load_system(opts.system)
     design, cached = cached_design(system.design_problem())
     seed0 = int(opts.seed or 0)
     runs, warned = [], []
-    with bar(opts.runs * (opts.steps or system.steps), system.name) as b:
+    with recorded(getattr(opts, "record", None)) as record, \
+            bar(opts.runs * (opts.steps or system.steps), system.name) as b:  # fmt: skip
         for r in range(opts.runs):
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", StartOutsideWarning)
                 run = simulate_system(system, design=design, horizon=opts.horizon,
                                       steps=opts.steps, seed=seed0 + r,
                                       progress=lambda k, T: b.update(1),
-                                      controller=opts.controller)  # fmt: skip
+                                      controller=opts.controller, record=record)  # fmt: skip
             warned += [str(w.message) for w in caught if w.category is StartOutsideWarning]
             runs.append(run)
     metrics = runs[0].metrics()
