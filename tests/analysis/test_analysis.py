@@ -200,12 +200,17 @@ def test_analyze_report_flag_and_python_api(demo, tmp_path):
 
 
 def test_a_recorded_run_is_the_kind_s_own_view_of_it(demo):
-    """The robot's run from the plant's record is the RunArrays an in-process run gives (the
-    kind reads its reference and tracking error, not RunLog); the old names still work for a
-    release, with a warning; a record that does not say what it ran has no such view."""
+    """The robot's run from the plant's record is the SimResult an in-process run gives, and
+    its RunArrays the metrics' (the kind reads its reference and tracking error, not RunLog);
+    the old names still work for a release, with a warning; a record that does not say what
+    it ran has no such view."""
+    from tubempc.sim import SimResult
+
     path, result = demo
     run = load(path)
-    arrays = run.recorded_run("r0")
+    view = run.recorded_run("r0")
+    assert isinstance(view, SimResult) and view.source == "recording"
+    arrays = view.run_arrays()
     assert isinstance(arrays, RunArrays) and arrays.e.shape == (19, 3)
     metrics = compute_metrics(arrays, e_max=run.scenario.E_half,
                               v_max=run.scenario.robot.v_track_max)  # fmt: skip

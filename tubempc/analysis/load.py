@@ -523,8 +523,7 @@ class RunLog:
     def recorded_run(self, agent: str):
         """One agent's run from the plant's record, as the run's kind gives it in process
         too (:meth:`~tubempc.loop.spec.RunSpec.recorded_run`: a robot's
-        :class:`~tubempc.robot.metrics.RunArrays`, a system's
-        :class:`~tubempc.systems.SystemRun`)."""
+        :class:`~tubempc.sim.SimResult`, a system's :class:`~tubempc.systems.SystemRun`)."""
         if self.spec is None:
             raise RecordingError("the recording has no run info: what it ran is unknown")
         return self.spec.recorded_run(self, agent)
@@ -552,7 +551,8 @@ class RunLog:
         recording that does not say what it ran)."""
         from ..kinds.robot.recording import run_arrays  # (the robot's: a kind's package)
 
-        warnings.warn("RunLog.run_arrays is deprecated: use RunLog.recorded_run",
+        warnings.warn("RunLog.run_arrays is deprecated: use RunLog.recorded_run(robot)"
+                      ".run_arrays()",
                       DeprecationWarning, stacklevel=2)  # fmt: skip
         return run_arrays(self, robot)
 

@@ -17,7 +17,7 @@ from ...controllers.robot import RobotInputs
 from ...errors import TubeMPCError
 from ...loop.spec import RunSpec
 from ...robot.design import design_problem
-from ...robot.metrics import RunArrays, compute_metrics
+from ...robot.metrics import compute_metrics
 from ...ros2.plant import Ros2Robot
 from ...ros2.robot import SimulatedRobot
 from ...scenario import Scenario, build_reference, load_scenario, scenario_from_dict
@@ -28,6 +28,7 @@ from .figures import robot_figures
 from .foxglove import RobotScene, foxglove_layout
 from .plant import Plant
 from .ros2 import records as _ros2_records
+from .run import SimResult
 
 __all__ = ["RobotSpec", "SUMMARY_ROBOTS"]
 
@@ -247,18 +248,21 @@ class RobotSpec(RunSpec):
 
     # ------------------------------------------------------------------ the analysis
     def recording_metrics(self, run, agent: str) -> dict:
-        """The keys of ``simulate --json``, from the plant's record (:meth:`recorded_run`)."""
+        """The keys of ``simulate --json``, from the plant's record (the arrays of
+        :meth:`recorded_run`; of a recording without it, the commands' own account:
+        :func:`tubempc.kinds.robot.recording.run_arrays`)."""
         met = compute_metrics(
-            self.recorded_run(run, agent), e_max=self.scenario.E_half,
+            recording.run_arrays(run, agent), e_max=self.scenario.E_half,
             v_max=self.scenario.robot.v_track_max,
         )  # fmt: skip
         met["scenario"] = self.name
         return met
 
-    def recorded_run(self, run, agent: str) -> RunArrays:
-        """The metrics' arrays of one robot, from the plant's record
-        (:func:`tubempc.kinds.robot.recording.run_arrays`), as a simulation's ``run_arrays``."""
-        return recording.run_arrays(run, agent)
+    def recorded_run(self, run, agent: str) -> SimResult:
+        """One robot's run from the plant's record as a :class:`~tubempc.sim.SimResult`,
+        what ``simulate`` returns (:func:`tubempc.kinds.robot.recording.robot_run`: the view
+        the robot's figures draw; its ``run_arrays()`` what the metrics count)."""
+        return recording.robot_run(run, agent)
 
     def agreement(self, run, agent: str) -> dict | None:
         """The controller's tracking errors against the plant's states
