@@ -667,3 +667,33 @@ def test_what_the_plant_applied_is_found_again_when_the_record_changes():
     assert r.applied() == {0: c0}
     r.run = "n2"  # another run: none of these states
     assert r.applied() == {}
+
+
+@pytest.mark.parametrize("steps", [0, 1])
+def test_the_run_view_of_a_robot_with_hardly_any_record(tmp_path, steps):
+    """A robot whose record holds no step at all (its last state only) or one: its run view
+    is empty (or one row) with consistent shapes, and every figure of the report is still
+    drawn or says why."""
+    from tubempc.kinds.robot import figures as rf
+    from tubempc.kinds.robot.recording import robot_run
+    from tubempc.wire.recording import RecordingWriter
+
+    path = tmp_path / "few.mcap"
+    if steps:
+        run = _fleet_recording(path, ["r0"], worst="r0", steps=steps)
+    else:
+        from tubempc.scenario import load_scenario
+
+        with RecordingWriter(path) as w:
+            info = m.RunInfo(seq=0, stamp_ns=1, scenario=load_scenario("smoke").to_dict(),
+                             robots=("r0",), clock="lockstep")  # fmt: skip
+            w.write("tubempc/run/info", m.encode(info), 1)
+            st = m.State(robot="r0", seq=0, stamp_ns=1, k=0, t=0.0, pose=[0.0, 0.0, 0.0],
+                         slip_measured=[0.1, 0.1], V_applied=[0.0, 0.0], status="done")
+            w.write("tubempc/r0/state", m.encode(st), 2)  # fmt: skip
+        run = load(path)
+    view = robot_run(run, "r0")
+    T = len(view.t)
+    assert T == steps and view.pose.shape == (T + 1, 3) and view.ref_pose.shape == (T + 1, 3)
+    assert view.V_req.shape == (T, 2) and view.tightened_x_b.shape[0] == T
+    assert len(rf.robot_figures(run)) == len(rf.FIGURES)

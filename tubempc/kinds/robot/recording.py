@@ -121,7 +121,7 @@ def robot_run(run: RunLog, robot: str) -> SimResult:
     j_end = np.append(j, min(final.ref_index, last) if final is not None else
                       (min(j[-1] + 1, last) if T else 0))  # fmt: skip
     if ref is not None:
-        ref_pose = ref.pose[j_end] if T else np.zeros((0, 3))
+        ref_pose = ref.pose[j_end]
         v_ref = np.stack([ref.v_r[j], ref.v_l[j]], axis=1)
         distance = ref.distance_m[j] if T else np.zeros(0)
     else:
