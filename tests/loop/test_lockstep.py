@@ -191,3 +191,24 @@ def test_a_plant_of_its_own_is_not_recorded_as_its_scenario(scenario, tmp_path):
         from tubempc.analysis.load import load
 
         assert load(path).report.complete and not load(path).robots  # finished, empty
+
+
+@pytest.mark.parametrize("what", [["--scenario", "smoke"], ["--system", "lpv2", "--steps", "30"]])
+def test_simulate_record_then_analyze_from_the_command_line(tmp_path, capsys, what):
+    """The command line's way: `simulate --record` then `analyze --json` of the file gives
+    the metrics `simulate --json` printed (but the step times)."""
+    import json
+
+    from services.cli import main
+
+    path = tmp_path / "run.mcap"
+    assert main(["simulate", *what, "--record", str(path), "--json"]) == 0
+    simulated = json.loads(capsys.readouterr().out)
+    assert main(["analyze", str(path), "--json"]) == 0
+    analysed = json.loads(capsys.readouterr().out)["metrics"]
+    keys = [k for k in ("steps", "max_abs_error", "max_abs_state", "rms_error",
+                        "constraint_violations", "infeasible_steps", "fallback_steps")
+            if k in simulated]  # fmt: skip
+    assert len(keys) >= 5 and simulated["steps"] > 0
+    for key in keys:
+        assert analysed[key] == simulated[key], key
