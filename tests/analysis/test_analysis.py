@@ -224,6 +224,9 @@ def test_a_recorded_run_is_the_kind_s_own_view_of_it(demo):
     with pytest.raises(RecordingError, match="what it ran is unknown"):
         run.recorded_run("r0")
     assert run.agreement("r0") is None
+    with pytest.deprecated_call(match="recorded_run"):  # the fallback kind's: the commands'
+        unannounced = run.run_arrays("r0")
+    assert np.array_equal(unannounced.e, run.robots["r0"].e) and unannounced.e.shape == (19, 3)
 
 
 def test_multi_robot_summary_and_figures_from_a_synthetic_recording(tmp_path):

@@ -102,7 +102,6 @@ def test_the_general_system_stands_on_no_robot_floor():
 ANALYSIS_ON_THE_ROBOT = {
     "tubempc.analysis.metrics": "the robot's metrics' old module name, deprecated",
     "tubempc.analysis.figures": "the robot's paper figures' old module name, deprecated",
-    "tubempc.analysis.load": "RunLog.run_arrays, deprecated: the robot's view when called",
 }
 
 
@@ -129,8 +128,6 @@ ALLOWED = {
         "the module's old name, deprecated for a release",
     ("tubempc.analysis.system_plots", "tubempc.kinds.system.foxglove"):
         "the module's old name, deprecated for a release",
-    ("tubempc.analysis.load", "tubempc.kinds.robot.recording"):
-        "RunLog.run_arrays, deprecated for a release: the robot's view, imported when called",
 }
 
 

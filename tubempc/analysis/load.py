@@ -548,13 +548,17 @@ class RunLog:
 
     def run_arrays(self, robot: str) -> RunArrays:
         """Deprecated: :meth:`recorded_run` (a robot's run, or the commands' own account of a
-        recording that does not say what it ran)."""
-        from ..kinds.robot.recording import run_arrays  # (the robot's: a kind's package)
-
+        recording that does not say what it ran: the kind's, or the fallback kind's,
+        ``metric_arrays``)."""
         warnings.warn("RunLog.run_arrays is deprecated: use RunLog.recorded_run(robot)"
                       ".run_arrays()",
                       DeprecationWarning, stacklevel=2)  # fmt: skip
-        return run_arrays(self, robot)
+        spec = self.spec if self.spec is not None else kinds.fallback()
+        arrays = getattr(spec, "metric_arrays", None)
+        if arrays is None:
+            raise RecordingError(f"a {spec.noun}'s run has no metrics' arrays: use "
+                                 "RunLog.recorded_run")  # fmt: skip
+        return arrays(self, robot)
 
     def agreement(self, agent: str) -> dict | None:
         """Do the controller's own account and the plant's states agree, for one agent

@@ -252,11 +252,19 @@ class RobotSpec(RunSpec):
         :meth:`recorded_run`; of a recording without it, the commands' own account:
         :func:`tubempc.kinds.robot.recording.run_arrays`)."""
         met = compute_metrics(
-            recording.run_arrays(run, agent), e_max=self.scenario.E_half,
+            self.metric_arrays(run, agent), e_max=self.scenario.E_half,
             v_max=self.scenario.robot.v_track_max,
         )  # fmt: skip
         met["scenario"] = self.name
         return met
+
+    @staticmethod
+    def metric_arrays(run, agent: str):
+        """The metrics' arrays of one robot of ``run`` (a
+        :class:`~tubempc.robot.metrics.RunArrays`): the plant's record, or the commands' own
+        account of a recording without it (:func:`tubempc.kinds.robot.recording.run_arrays`;
+        what the deprecated ``RunLog.run_arrays`` returns)."""
+        return recording.run_arrays(run, agent)
 
     def recorded_run(self, run, agent: str) -> SimResult:
         """One robot's run from the plant's record as a :class:`~tubempc.sim.SimResult`,
