@@ -132,25 +132,22 @@ class _PlantRun:
     def publish(self, r: str, status: str | None = None) -> None:
         """``r``'s state now (``status``: by the policy, or ``"done"``), on the bus."""
         bus.put_message(self.pubs[r], self.steps.state(r, time.time_ns(), status))
-        self.stats.states_published += 1
 
     def apply(self, k: int, active: list[str]) -> None:
         """Step ``k`` of every active agent: its command, or hold, or a safe stop."""
-        stats = self.stats
         decided, done = self.steps.apply(k, active)
         for r, (_cmd, d) in decided.items():
-            if d.action == "apply":
-                stats.commands_applied += 1
-            elif d.action == "hold":
-                stats.holds += 1
-            else:
-                stats.safe_stops += 1
-                stats.per_robot_safe_stops[r] += 1
-                if d.first_stop:
-                    self.log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
+            if d.first_stop:
+                self.log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
         for r in done:  # at the end of its path: its last state
             self.publish(r, "done")
-        stats.steps = k + 1
+        self._count()
+
+    def _count(self) -> None:
+        """The stats of what the plant's steps counted (:meth:`PlantSteps.counts`), once a
+        step and at the end."""
+        for name, value in self.steps.counts().items():
+            setattr(self.stats, name, value)
 
     def report_conflicts(self) -> None:
         for design in self.inbox.take_designs():
@@ -188,7 +185,7 @@ class _PlantRun:
         stats = self.stats
         for r in self.progress.active():  # (stopped early, or out of steps: the last state)
             self.publish(r, "done")
-        stats.paused_steps = dict(self.progress.paused)
+        self._count()
         time.sleep(0.05)
         self.report_rejections(force=True)
         stats.invalid_commands, stats.stale_commands, stats.future_commands, _ = (

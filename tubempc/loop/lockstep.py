@@ -89,10 +89,7 @@ class Lockstep:
         self.stepper = stepper if stepper is not None else FleetStepper()
         info = self.plant.run_info(time.time_ns())
         self.session.announce(self._published(keys.RUN_INFO, info))
-        self.counts = {"steps": 0, "states_published": 0, "commands_applied": 0,
-                       "safe_stops": 0, "holds": 0}  # (the plant service's closing statistics)
         self._seq: dict[str, int] = {}
-        self._stops: dict[str, int] = dict.fromkeys(plants, 0)
         if record is not None:  # what runs, as the plant service says
             self._event("plant", "started", f"{spec.agents_text(len(plants))}, "
                         f"{self.plant.progress.steps} steps, clock lockstep")  # fmt: skip
@@ -121,19 +118,6 @@ class Lockstep:
     @property
     def running(self) -> bool:
         return self.plant.progress.running
-
-    def _count(self, k: int, decided: dict, published: int) -> None:
-        c = self.counts
-        c["steps"] = k + 1
-        c["states_published"] += published
-        for r, (_cmd, d) in decided.items():
-            if d.action == "apply":
-                c["commands_applied"] += 1
-            elif d.action == "hold":
-                c["holds"] += 1
-            else:
-                c["safe_stops"] += 1
-                self._stops[r] = self._stops.get(r, 0) + 1
 
     def step(self, before=None) -> list[LoopStep]:
         """One step of every agent still on its way; ``before(k, batch)`` is called with the
@@ -174,14 +158,11 @@ class Lockstep:
         decided, done = plant.apply(k, active)
         diag_of = dict(diags)
         finals = {r: plant.state(r, time.time_ns(), "done") for r in done}
-        self._count(k, decided, len(active) + len(finals))
         if self.record is not None:
             for r, final in finals.items():
                 self._published(keys.state(r), final)
             if not self.running:  # the run's end, as the plant service closes it
-                self._event("plant", "finished", json.dumps({
-                    **self.counts, "per_robot_safe_stops": dict(self._stops),
-                    "paused_steps": dict(plant.progress.paused)}))  # fmt: skip
+                self._event("plant", "finished", json.dumps(plant.counts()))
         return [LoopStep(agent=r, k=k, state=newest[r], answer=by_agent.get(r),
                          command=decided[r][0], diagnostics=diag_of.get(r),
                          decision=decided[r][1], final=finals.get(r))

@@ -260,6 +260,18 @@ class PlantSteps:
         self.seqs = dict.fromkeys(self.names, 0)
         self.applied = dict.fromkeys(self.names, "")  # digest of the command applied last
         self.arrival = dict.fromkeys(self.names, 0)  # and when it came, by the plant's clock
+        # what the run did (the plant's closing statistics): steps decided, states made,
+        # agent-steps applied, held and stopped, and each agent's stops
+        self.steps = self.states_published = 0
+        self.commands_applied = self.holds = self.safe_stops = 0
+        self.safe_stops_of = dict.fromkeys(self.names, 0)
+
+    def counts(self) -> dict:
+        """What the run did so far, as the plant's closing statistics name it."""
+        return {"steps": self.steps, "states_published": self.states_published,
+                "commands_applied": self.commands_applied, "safe_stops": self.safe_stops,
+                "holds": self.holds, "per_robot_safe_stops": dict(self.safe_stops_of),
+                "paused_steps": dict(self.progress.paused)}  # fmt: skip
 
     def run_info(self, stamp_ns: int) -> m.RunInfo:
         """The run's announcement: what it runs, its agents, clock and nonce."""
@@ -276,6 +288,7 @@ class PlantSteps:
                                       status, self.run, self.applied[agent],
                                       self.progress.ref_k[agent])  # fmt: skip
         self.seqs[agent] += 1
+        self.states_published += 1
         return m.with_arrival(msg, self.arrival[agent])
 
     def apply(self, k: int, active) -> tuple[dict, list[str]]:
@@ -295,6 +308,14 @@ class PlantSteps:
             self.applied[r] = m.command_digest(cmd) if applied else ""
             self.arrival[r] = self.inbox.taken_arrival.get(r, 0) if applied else 0
             decided[r] = (cmd, d)
+            if applied:
+                self.commands_applied += 1
+            elif d.action == "hold":
+                self.holds += 1
+            else:
+                self.safe_stops += 1
+                self.safe_stops_of[r] += 1
+        self.steps = k + 1
         self.progress.step({r: self.policy.stopped[r] for r in active})
         still = set(self.progress.active())
         return decided, [r for r in active if r not in still]
