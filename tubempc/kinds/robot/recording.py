@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...analysis.load import AGREEMENT_TOL, RobotLog, RunLog, padded_rows, qp_name
+from ...analysis.load import AGREEMENT_TOL, RunLog, padded_rows, qp_name
 from ...robot.error import tracking_error
 from ...robot.metrics import RunArrays
 from .run import SimResult
@@ -41,7 +41,7 @@ def run_arrays(run: RunLog, robot: str) -> RunArrays:
     instead, when none was). Otherwise the commands' own account."""
     r = run.robots[robot]
     if r.run and reference(run) is not None:
-        return _plant_arrays(run, r)
+        return robot_run(run, robot).run_arrays()
     return RunArrays(
         controller=run.controller,
         horizon=run.horizon,
@@ -54,8 +54,14 @@ def run_arrays(run: RunLog, robot: str) -> RunArrays:
     )
 
 
-def _plant_arrays(run: RunLog, r: RobotLog) -> RunArrays:
-    return robot_run(run, r.robot).run_arrays()
+def _plant_errors(ref, states: dict, steps: list) -> np.ndarray:
+    """``(T, 3)``: the tracking error of each step's state (the plant's published pose)
+    against the reference sample it names."""
+    if not steps:
+        return np.zeros((0, 3))
+    pose = np.array([states[k].pose for k in steps], float).reshape(-1, 3)
+    j = np.array([min(states[k].ref_index, len(ref) - 1) for k in steps], int)
+    return tracking_error(pose, ref.pose[j])
 
 
 def robot_run(run: RunLog, robot: str) -> SimResult:
@@ -127,9 +133,7 @@ def robot_run(run: RunLog, robot: str) -> SimResult:
     else:
         ref_pose, v_ref = np.full((T + 1, 3), np.nan), np.full((T, 2), np.nan)
         distance = np.zeros(T)
-    e = np.array(rows["e"], float).reshape(T, 3)
-    if plant and T:
-        e = tracking_error(pose, ref.pose[j])
+    e = _plant_errors(ref, states, steps) if plant else np.array(rows["e"], float).reshape(T, 3)
     end_pose = final.pose if final is not None else np.full(3, np.nan)
     return SimResult(
         scenario=run.spec.name if run.spec is not None else "unknown run",
@@ -175,7 +179,7 @@ def agreement(run: RunLog, robot: str) -> dict | None:
         return None
     states = r.run_states()
     steps = [k for k in sorted(states) if states[k].status != "done"]
-    plant_e = _plant_arrays(run, r).e
+    plant_e = _plant_errors(reference(run), states, steps)
     applied = r.applied() or {}
     diffs = []
     for i, k in enumerate(steps):
