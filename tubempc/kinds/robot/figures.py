@@ -520,14 +520,14 @@ def _zoom_box(ax, corner: np.ndarray, margin: np.ndarray) -> None:
     ax.set_ylim(corner[1] - 2.5 * m[1], corner[1] + 0.8 * m[1])
 
 
-def tube_names(runs: dict, frame: Frame = Frame()) -> tuple[list[str], str | None]:
-    """The runs a sets figure draws (every tube run; of a fleet, the worst, or the first tube
-    run) and the one whose median-volume step it shows (the online MPC's in a comparison)."""
+def tube_names(runs: dict, pen: Pens | None = None) -> tuple[list[str], str | None]:
+    """The runs a sets figure draws (every tube run; of a fleet — ``pen``'s, the figure's
+    :class:`Pens` — the worst, or the first tube run) and the one whose median-volume step it
+    shows (the online MPC's in a comparison)."""
     names = [n for n, r in runs.items() if _has_tube(r)]
     if not names:
         return [], None
-    pen = Pens(runs, frame.E_half)
-    if pen.fleet:
+    if pen is not None and pen.fleet:
         names = [pen.worst if pen.worst in names else names[0]]
     return names, "online" if "online" in names else names[0]
 
@@ -540,11 +540,11 @@ def fig_sets(runs: dict, frame: Frame = Frame()):
     the second row zooms on a corner, where the tightening (a tube's width) becomes
     visible."""
     _check_runs(runs)
-    names, main = tube_names(runs, frame)
+    pen = Pens(runs, frame.E_half)
+    names, main = tube_names(runs, pen)
     fig = _new_figure((13.0, 8.6))
     if main is None or frame.E_half is None or frame.b is None:
         return note(fig, "no tightened sets in these runs (no tube MPC, or E unknown)")
-    pen = Pens(runs, frame.E_half)
     R = runs[main]
     E = frame.E_half
     sc3 = np.array([1.0, 1.0, _DEG])
