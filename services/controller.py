@@ -449,12 +449,7 @@ class _Serving:
 
     def started(self, controller: str) -> None:
         """The ``started`` Event: what this process serves with (``replay --check`` reads it)."""
-        spec, stats = self.spec, self.stats
-        self.log("started", json.dumps({
-            "controller": controller, "design_hash": stats.design_hash,
-            "design_source": stats.design_source,
-            "horizon": spec.horizon if spec.needs_design(controller) else 0, "kind": spec.kind,
-        }))  # fmt: skip
+        self.log("started", self.sess.started_text(controller))
 
     def run(self, intake: Intake, stop, heart: Heartbeat,
             opt: ControllerOptions) -> None:  # fmt: skip

@@ -95,11 +95,8 @@ class Lockstep:
                         f"{self.plant.progress.steps} steps, clock lockstep")  # fmt: skip
         if record is not None and controllers:  # who answers, as a controller service says
             ctrl = next(iter(controllers.values()))
-            horizon = int(getattr(ctrl, "horizon", spec.horizon))  # (its own: N may be given)
-            self._event("controller", "started", json.dumps({
-                "controller": ctrl.name, "design_hash": self.stats.design_hash,
-                "horizon": horizon if spec.needs_design(ctrl.name) else 0,
-                "kind": spec.kind}))  # fmt: skip
+            self._event("controller", "started", self.session.started_text(
+                ctrl.name, getattr(ctrl, "horizon", None)))  # (its own: N may be given)
 
     def _event(self, service: str, kind: str, text: str) -> None:
         """A service's :class:`~tubempc.wire.messages.Event`, recorded (its own sequence)."""

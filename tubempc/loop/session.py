@@ -145,6 +145,18 @@ class ControllerSession:
         self._events: list[tuple[str, str]] = []
 
     # ----------------------------------------------------------------------- events
+    def started_text(self, controller: str, horizon: int | None = None) -> str:
+        """The text of the controller's ``started`` Event: what it serves with (the analysis
+        and ``replay --check`` read it); ``horizon`` its controllers' own (the run's by
+        default), 0 for a controller without a design."""
+        spec, stats = self.spec, self.stats
+        horizon = spec.horizon if horizon is None else int(horizon)
+        return json.dumps({
+            "controller": controller, "design_hash": stats.design_hash,
+            "design_source": stats.design_source,
+            "horizon": horizon if spec.needs_design(controller) else 0, "kind": spec.kind,
+        })  # fmt: skip
+
     def drain_events(self) -> list[tuple[str, str]]:
         """``(kind, text)`` of the events since the last call (``new_run``, ``serving``)."""
         out, self._events = self._events, []
