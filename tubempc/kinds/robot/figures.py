@@ -47,6 +47,7 @@ from ...analysis.load import RunLog
 from ...robot.inputs import input_set_normals, input_set_offsets
 from ...wire.keys import robot_order
 from . import recording
+from .recording import UNKNOWN_RUN
 from .run import SimResult
 
 __all__ = [
@@ -88,7 +89,6 @@ _TRACK_COLOURS = ("#d62728", "#9467bd")
 _GREY = "0.62"
 _DEG = 180.0 / np.pi
 _AXES = ("e_x", "e_y", "e_θ")
-_UNKNOWN = "unknown run"
 
 
 @dataclass(frozen=True)
@@ -229,7 +229,7 @@ class Pens:
 
 def _title(runs: dict, what: str) -> str:
     first = next(iter(runs.values()))
-    where = f"scenario '{first.scenario}'" if first.scenario != _UNKNOWN else _UNKNOWN
+    where = f"scenario '{first.scenario}'" if first.scenario != UNKNOWN_RUN else UNKNOWN_RUN
     controllers = sorted({r.controller for r in runs.values()})
     who = f", {controllers[0]}" if len(controllers) == 1 and controllers[0] not in runs else ""
     horizons = sorted({r.horizon for r in runs.values() if r.controller != "lf" and r.horizon})

@@ -17,6 +17,10 @@ from .run import SimResult
 __all__ = ["reference", "distance_m", "run_arrays", "robot_run", "agreement"]
 
 
+UNKNOWN_RUN = "unknown run"
+"""The scenario name of a robot's view of a recording that does not say what it ran."""
+
+
 def reference(run: RunLog):
     """The announced (or assumed) scenario's reference, or ``None`` for a recording that does
     not say what it ran (built once per run description: :class:`RobotSpec` holds it)."""
@@ -136,7 +140,7 @@ def robot_run(run: RunLog, robot: str) -> SimResult:
     e = _plant_errors(ref, states, steps) if plant else np.array(rows["e"], float).reshape(T, 3)
     end_pose = final.pose if final is not None else np.full(3, np.nan)
     return SimResult(
-        scenario=run.spec.name if run.spec is not None else "unknown run",
+        scenario=run.spec.name if run.spec is not None else UNKNOWN_RUN,
         controller=run.controller,
         horizon=run.horizon,
         Ts=float(Ts),
