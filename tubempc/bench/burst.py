@@ -43,8 +43,9 @@ from ..robot.design import design_for
 from ..scenario import build_reference, build_slip, load_scenario
 from ..wire import keys
 from ..wire import messages as m
+from .floors import format_floors, measure_floors
 
-__all__ = ["run_burst_bench", "format_burst_table", "STAGES", "SyntheticFleet"]
+__all__ = ["run_burst_bench", "format_burst_table", "fleet_ticks", "STAGES", "SyntheticFleet"]
 
 STAGES = ("decode", "plan", "step", "encode")
 
@@ -130,6 +131,9 @@ class _Path:
         )
         self.t = dict.fromkeys(STAGES, 0.0)
         self.states = 0
+        self.last_tick: list[tuple[str, bytes]] = []
+        """The last burst's messages as they travel, ``(key, bytes)``: its states, then its
+        commands and diagnostics."""
 
     def serve(self, items) -> dict:
         """One burst down the service's path; the commands' bytes by robot."""
@@ -146,10 +150,11 @@ class _Path:
         t3 = clock()
         cmds, diags, _ = s.answer(batch, answers, time.time_ns(), diag_every=self.diag_every)
         out = {r: m.encode(c) for r, c in cmds}
-        for _, d in diags:
-            m.encode(d)
+        diag_bytes = [(r, m.encode(d)) for r, d in diags]
         t4 = clock()
         self._add((t1 - t0, t2 - t1, t3 - t2, t4 - t3), len(items))
+        self.last_tick = [*items, *((keys.cmd(r), b) for r, b in out.items()),
+                          *((keys.diag(r), b) for r, b in diag_bytes)]  # fmt: skip
         return out
 
     def _add(self, dts, n: int) -> None:
@@ -162,6 +167,19 @@ class _Path:
         out = {k: round(v * 1e3 / n, 4) for k, v in self.t.items()}
         out["total"] = round(sum(self.t.values()) * 1e3 / n, 4)
         return out
+
+
+def fleet_ticks(scenario, artefact, robots: int, ticks: int, seed: int = 7) -> list[list]:
+    """``ticks`` synchronous ticks of ``robots`` robots as they travel: each a list of ``(key,
+    bytes)``, the states as the plant encodes them, then the batched controller's commands
+    and diagnostics (the traffic a recorder of a fleet takes in)."""
+    plant = _Plant(scenario, robots, seed)
+    path = _Path(scenario, artefact, plant.robots, batched=True)
+    out = []
+    for _ in range(ticks):
+        path.serve(plant.burst())
+        out.append(path.last_tick)
+    return out
 
 
 def _piqp_solve_time():
@@ -241,6 +259,7 @@ def run_burst_bench(robots: int = 500, bursts: int = 10, seed: int = 7) -> dict:
     }
     out["max_dV"] = max_dV
     out["same_commands"] = f"{same}/{compared}"
+    out["floors"] = measure_floors(paths["batched"].last_tick)
     return out
 
 
@@ -264,4 +283,6 @@ def format_burst_table(result: dict) -> str:
     )
     lines.append("")
     lines.append(f"max |ΔV| {result['max_dV']:.3g}; same commands {result['same_commands']}")
+    if "floors" in result:
+        lines += ["", format_floors(result["floors"])]
     return "\n".join(lines)
