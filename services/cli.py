@@ -98,8 +98,8 @@ def cmd_bench(args) -> int:
         result["loop_latency_ms"] = net["loop_latency_ms"]
         result["fleet"] = net["fleet"]
         result["network"] = {
-            k: net[k] for k in ("loop_latency", "step_in_process_ms", "machine", "options",
-                                "scenario", "wall_time_s")
+            k: net[k] for k in ("loop_latency", "step_in_process_ms", "recorder_floor", "machine",
+                                "options", "scenario", "wall_time_s") if k in net
         }
     if args.json:
         _print_json(result)

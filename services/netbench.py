@@ -58,7 +58,7 @@ import numpy as np
 from tubempc.analysis.load import load
 from tubempc.artefact import save, to_bytes
 from tubempc.bench import machine_info
-from tubempc.bench.burst import SyntheticFleet
+from tubempc.bench.burst import SyntheticFleet, fleet_ticks
 from tubempc.bench.core import step_in_process
 from tubempc.bench.network import (
     cpu_per_state,
@@ -73,6 +73,7 @@ from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
 from tubempc.wire import keys
 from tubempc.wire import messages as m
+from tubempc.wire import recording as rec
 
 from . import bus
 from .common import ServiceProcess, wait_for_services
@@ -91,6 +92,7 @@ PING_KEY = "tubempc/netbench/ping"
 PONG_KEY = "tubempc/netbench/pong"
 PING_BYTES = 64
 ECHO_SERVICE = "netbench-echo"
+SINK_SERVICE = "netbench-sink"
 BENCH_DISTANCE_M = 700.0
 """Length of the benchmark's reference (the shipped 70 m run has only 276 steps)."""
 
@@ -121,6 +123,9 @@ class NetBenchOptions:
     time_budget_s : a ramp stops starting new points once the run is this old.
     fleet_controller_args : more arguments of the fleet's controller processes (e.g.
         ``("--diag-every", "10")``).
+    floor_robots, floor_ticks, floor_rounds : the recorder against its floor
+        (:func:`measure_recorder_floor`): ticks of that many robots, the recorder and the sink
+        alternated that many rounds (0: not measured).
     fleet_intake : how a fleet's controller process subscribes to its robots: ``robots`` (one
         subscription per robot, a Zenoh callback per state: what an access control binding
         a controller to its robots allows) or ``prefix`` (robot ``j`` of ``P`` processes is
@@ -144,6 +149,9 @@ class NetBenchOptions:
     start_timeout_s: float = 60.0
     fleet_controller_args: tuple[str, ...] = ()
     fleet_intake: str = "prefix"
+    floor_robots: int = 100
+    floor_ticks: int = 20
+    floor_rounds: int = 2
 
     def __post_init__(self):
         if self.fleet_intake not in ("robots", "prefix"):
@@ -686,6 +694,12 @@ def run_network_bench(
                 cases.update(_loop_cases(run, topo, ctrl_argv))
                 if kind == "router":
                     fleet_out, fleet_recs = _fleet_cases(run, topo, ctrl_argv)
+                    if opt.floor_rounds > 0:
+                        run.say(f"the recorder against a bare subscriber, {opt.floor_ticks} "
+                                f"ticks of {opt.floor_robots} robots x{opt.floor_rounds}")
+                        ticks = fleet_ticks(scenario, artefact, opt.floor_robots,
+                                            opt.floor_ticks)  # fmt: skip
+                        out["recorder_floor"] = measure_recorder_floor(run, topo, ticks)
     head = cases["router+recorder"]["loop_ms"]
     out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
     out["loop_latency"] = cases
@@ -794,17 +808,110 @@ def _fleet_summary(opt: NetBenchOptions, Ts: float, fleet_out: dict, fleet_recs:
     }
 
 
-# --------------------------------------------------------------------------- echo process
+# --------------------------------------------------------------------------- the floor
+FLOOR_GAP_S = 0.1
+"""The pause between two ticks of :func:`measure_recorder_floor` [s]."""
+FLOOR_IDLE_S = 1.0
+"""How long a subscriber's idle CPU is read before the ticks [s] (taken off its figure)."""
+
+
+def measure_recorder_floor(run: _Run, topo: _Topology, ticks: list[list[tuple[str, bytes]]],
+                           gap_s: float = FLOOR_GAP_S) -> dict:  # fmt: skip
+    """The recorder's CPU per message against its floor, on the same fleet ticks through
+    the same router: ``tubempc recorder`` and a bare subscriber (``python -m services.netbench
+    sink``: every sample of ``tubempc/**`` delivered into Python, its key, bytes and time
+    read, nothing else: Zenoh's part, which no recorder in Python avoids), alternated
+    ``floor_rounds`` times, each a process of its own. A subscriber's CPU while idle (read for
+    :data:`FLOOR_IDLE_S` first: heartbeats, flushes) is taken off. Also this process's CPU per
+    put (the publishing thread only). Returns per message [µs] each round's figure, what each
+    subscriber received, and the ratio of the medians ``recorder / sink``."""
+    names = sorted({k for tick in ticks for k, _ in tick})
+    pubs = {k: bus.declare_publisher(topo.session, k) for k in names}
+    n = sum(len(t) for t in ticks)
+    per: dict[str, list[float]] = {"recorder": [], "sink": [], "put": []}
+    received: dict[str, list[int | None]] = {"recorder": [], "sink": []}
+    try:
+        for i in range(run.opt.floor_rounds):
+            for who in ("recorder", "sink"):
+                path = run.work / f"rec-floor-{i}.mcap"
+                if who == "recorder":
+                    child = run.recorder(topo, f"recorder-floor-{i}", path)
+                else:
+                    argv = [sys.executable, "-m", "services.netbench", "sink", *topo.child_args()]
+                    child = _Child(f"sink-floor-{i}", argv, run.logs)
+                with _started([child]):
+                    topo.wait_for([who if who == "recorder" else SINK_SERVICE],
+                                  run.opt.start_timeout_s, [child])  # fmt: skip
+                    time.sleep(0.3)  # its subscription reaches the router
+                    pid = child.proc.pid
+                    idle0 = _cpu_s(pid)
+                    time.sleep(FLOOR_IDLE_S)
+                    c0, t0 = _cpu_s(pid), time.monotonic()
+                    put = 0.0
+                    for tick in ticks:
+                        p0 = time.thread_time()
+                        for key, data in tick:
+                            bus.put_bytes(pubs[key], data)
+                        put += time.thread_time() - p0
+                        time.sleep(gap_s)
+                    time.sleep(0.5)  # the last tick taken in
+                    c1, t1 = _cpu_s(pid), time.monotonic()
+                if None in (idle0, c0, c1):
+                    continue
+                idle_rate = (c0 - idle0) / FLOOR_IDLE_S
+                busy = max(0.0, (c1 - c0) - idle_rate * (t1 - t0))
+                per[who].append(round(busy / n * 1e6, 2))
+                if who == "recorder":
+                    per["put"].append(round(put / n * 1e6, 2))
+                    received["recorder"].append(_floor_count(path, pubs))
+                else:
+                    received["sink"].append(_sink_count(child.tail()))
+    finally:
+        bus.close(*pubs.values())
+    rec_us, sink_us = per["recorder"], per["sink"]
+    return {
+        "messages": n,
+        "ticks": len(ticks),
+        "per_message_us": per,
+        "received": received,
+        "recorder_over_sink": (round(float(np.median(rec_us)) / float(np.median(sink_us)), 2)
+                               if rec_us and sink_us and np.median(sink_us) > 0 else None),
+    }  # fmt: skip
+
+
+def _floor_count(path: Path, pubs: dict) -> int | None:
+    """The messages of the ticks' keys in the floor's recording."""
+    try:
+        return sum(1 for x in rec.read_messages(path) if x.topic in pubs)
+    except Exception:  # noqa: BLE001 - a count for the record only
+        return None
+
+
+def _sink_count(log: str) -> int | None:
+    """The count the sink printed on its way out (``received N``)."""
+    for line in reversed(log.splitlines()):
+        if line.startswith("received "):
+            with contextlib.suppress(ValueError):
+                return int(line.split()[1])
+    return None
+
+
+# --------------------------------------------------------------------------- child processes
 def _echo(argv: list[str] | None = None) -> int:
-    """``python -m services.netbench echo --connect EP``: answer every ping with a pong."""
-    p = argparse.ArgumentParser(prog="python -m services.netbench echo")
-    p.add_argument("role", choices=("echo",))
+    """``python -m services.netbench echo --connect EP``: answer every ping with a pong;
+    ``python -m services.netbench sink --connect EP``: take in every sample of ``tubempc/**``
+    (its key, bytes and time read), doing nothing else, and print ``received N`` on the way
+    out."""
+    p = argparse.ArgumentParser(prog="python -m services.netbench")
+    p.add_argument("role", choices=("echo", "sink"))
     p.add_argument("--mode", choices=("peer", "client"), default="client")
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--listen", action="append", default=[])
     p.add_argument("--max-life", type=float, default=1800.0, help="exit after this many s")
     a = p.parse_args(argv)
     conf = bus.make_config(a.mode, a.connect, a.listen)
+    if a.role == "sink":
+        return _sink(conf, a.max_life)
     with bus.open_session(conf) as session:
         stop = bus.install_stop_handler()
         pong = bus.declare_publisher(session, PONG_KEY, qos="state")
@@ -814,6 +921,27 @@ def _echo(argv: list[str] | None = None) -> int:
             stop.wait(a.max_life)
         finally:
             bus.close(sub, token, pong)
+    return 0
+
+
+
+def _sink(conf, max_life_s: float) -> int:
+    """The bare subscriber of :func:`measure_recorder_floor`."""
+    count, last = [0], [None]
+
+    def take(r) -> None:
+        last[0] = (r.key, r.payload, r.time_ns)  # what any subscriber reads of a sample
+        count[0] += 1
+
+    with bus.open_session(conf) as session:
+        stop = bus.install_stop_handler()
+        sub = bus.subscribe(session, keys.ALL, take)
+        token = bus.declare_alive(session, SINK_SERVICE)
+        try:
+            stop.wait(max_life_s)
+        finally:
+            bus.close(sub, token)
+    print(f"received {count[0]}", flush=True)
     return 0
 
 

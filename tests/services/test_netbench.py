@@ -26,6 +26,9 @@ TINY = netbench.NetBenchOptions(
     refine=0,
     time_budget_s=40.0,
     start_timeout_s=30.0,
+    floor_robots=4,
+    floor_ticks=3,
+    floor_rounds=1,
 )
 
 
@@ -160,9 +163,23 @@ def test_an_unknown_timing_is_refused():
 
 @pytest.mark.network
 @pytest.mark.slow
+def test_the_recorder_is_measured_against_a_bare_subscriber_on_the_same_messages(result):
+    fo = result["recorder_floor"]
+    n = TINY.floor_robots * TINY.floor_ticks * 3  # a state, a command, diagnostics a robot
+    assert fo["messages"] == n and fo["ticks"] == TINY.floor_ticks
+    per = fo["per_message_us"]
+    assert len(per["recorder"]) == len(per["sink"]) == len(per["put"]) == TINY.floor_rounds
+    assert all(math.isfinite(x) and x >= 0 for xs in per.values() for x in xs)
+    # both took in every message of the ticks (DROP, but 36 messages fit any queue)
+    assert fo["received"] == {"recorder": [n], "sink": [n]}
+
+
+@pytest.mark.network
+@pytest.mark.slow
 def test_table(result):
     text = network.format_network_table(result)
     assert "router+recorder" in text and "robots per process" in text
+    assert "bare subscriber" in text
 
 
 @pytest.mark.parametrize(

@@ -136,6 +136,19 @@ def format_network_table(result: dict) -> str:
             f"and QP) on the same states {f(c['p50'])} / {f(c['p99'])} ms. The service's step "
             "above against the paced one is what the service adds.",
         ]
+    fo = result.get("recorder_floor")
+    if fo and fo["per_message_us"]["recorder"]:
+        per = fo["per_message_us"]
+        lines += [
+            "",
+            f"The recorder against a bare subscriber on the same {fo['ticks']} fleet ticks "
+            f"({fo['messages']} messages, through the router), CPU per message [µs], by round: "
+            f"recorder {', '.join(f'{x:.1f}' for x in per['recorder'])}; the bare subscriber "
+            f"(Zenoh's delivery into Python: the recorder's floor) "
+            f"{', '.join(f'{x:.1f}' for x in per['sink'])}; one put "
+            f"{', '.join(f'{x:.1f}' for x in per['put'])}. Recorder / bare subscriber "
+            f"{f(fo['recorder_over_sink'])}.",
+        ]
     fl = result["fleet"]
     lines += [
         "",
