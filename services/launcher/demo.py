@@ -12,7 +12,6 @@ import os
 import signal
 import stat
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from tubempc import access, kinds
@@ -31,6 +30,7 @@ from .options import (
     INSECURE_WARNING,
     DemoOptions,
     Fault,
+    Plan,
     parse_role_config,
     recording_key,
     run_secrets,
@@ -86,68 +86,34 @@ def run_demo(opt: DemoOptions) -> dict:
         os.umask(old)
 
 
-@dataclass
-class _Plan:
-    """Where one demo runs and with whose rights, decided before any process starts: its
-    directories, the router's endpoint and configuration, the roles' credentials (the
-    secured embedded router's run) or configuration files."""
-
-    out: Path
-    previous: Path | None
-    endpoint: str
-    secured: dict[str, Path]
-    role_configs: dict[str, str]
-    router_file: str | None = None
-    router_conf: object = None
-    signing_key: Path | None = None
-
-    @classmethod
-    def make(cls, opt: DemoOptions, spec) -> _Plan:
-        role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
-        out = Path(opt.out)
-        previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
-        (out / "logs").mkdir(exist_ok=True)
-        plan = cls(out, previous, opt.connect or f"tcp/127.0.0.1:{free_port()}", {}, role_configs)
-        plan.signing_key = recording_key(out)
-        if not opt.connect:
-            if not opt.insecure:  # only this run's sessions, each with its role's rights
-                # a realtime run: each session's puts on an agent's keys bounded to a few
-                # per period, so an authorised flood is dropped by the router
-                rates = (access.rate_limits(robot_names(opt.robots, spec.agent_prefix),
-                                            spec.Ts / opt.speed)
-                         if opt.clock == "realtime" else None)  # fmt: skip
-                plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec),
-                                                rates))  # fmt: skip
-                plan.router_file = str(plan.secured.pop("router"))
-            if opt.router == "embedded":
-                plan.router_conf = bus.make_config("router", listen=[plan.endpoint, *opt.listen],
-                                                   config_file=plan.router_file)  # fmt: skip
-        return plan
-
-    @property
-    def logs(self) -> Path:
-        return self.out / "logs"
-
-    @property
-    def recording(self) -> Path:
-        return self.out / "run.mcap"
-
-    @property
-    def artefact(self) -> Path:
-        return self.out / "design.json"
-
-    def role(self, name: str) -> list[str]:
-        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
-        the secured embedded router."""
-        if name in self.secured:
-            return ["--credentials", str(self.secured[name])]
-        return ["--config", self.role_configs[name]] if name in self.role_configs else []
+def _make_plan(opt: DemoOptions, spec) -> Plan:
+    """Decide where the demo runs and with whose rights, before any process starts."""
+    role_configs = dict(parse_role_config(f"{r}={p}") for r, p in opt.role_configs.items())
+    out = Path(opt.out)
+    previous = fresh_out_dir(out)  # this run's own (a previous run's moved aside, not lost)
+    (out / "logs").mkdir(exist_ok=True)
+    plan = Plan(out, previous, opt.connect or f"tcp/127.0.0.1:{free_port()}", {}, role_configs)
+    plan.signing_key = recording_key(out)
+    if not opt.connect:
+        if not opt.insecure:  # only this run's sessions, each with its role's rights
+            # a realtime run: each session's puts on an agent's keys bounded to a few
+            # per period, so an authorised flood is dropped by the router
+            rates = (access.rate_limits(robot_names(opt.robots, spec.agent_prefix),
+                                        spec.Ts / opt.speed)
+                     if opt.clock == "realtime" else None)  # fmt: skip
+            plan.secured.update(run_secrets(out, plan.endpoint, _controller_robots(opt, spec),
+                                            rates))  # fmt: skip
+            plan.router_file = str(plan.secured.pop("router"))
+        if opt.router == "embedded":
+            plan.router_conf = bus.make_config("router", listen=[plan.endpoint, *opt.listen],
+                                               config_file=plan.router_file)  # fmt: skip
+    return plan
 
 
 def _demo(opt: DemoOptions) -> dict:
     """:func:`run_demo`, its umask set: the recipe — what the run is, where and with whose
-    rights (:class:`_Plan`), the processes started, supervised and stopped
-    (:class:`_Supervisor`), the recording read."""
+    rights (:class:`~services.launcher.options.Plan`), the processes started, supervised
+    and stopped (:class:`_Supervisor`), the recording read."""
     if opt.router not in ("embedded", "process"):
         raise ValueError(f"router must be embedded or process, not {opt.router!r}")
     if not opt.hung_after_s >= 0:  # (also refuses NaN)
@@ -155,7 +121,7 @@ def _demo(opt: DemoOptions) -> dict:
     spec = run_spec(opt)  # what the run is (its kind's spec), read before any process starts
     if opt.ros2 and not spec.ros2:
         raise ScenarioError(f"--ros2: a {spec.noun}'s run has no ROS 2 agents")
-    plan = _Plan.make(opt, spec)
+    plan = _make_plan(opt, spec)
     faults = sorted((f if isinstance(f, Fault) else Fault(*f) for f in opt.faults),
                     key=lambda f: f.after_s)  # fmt: skip
     common = ["--connect", plan.endpoint, *_run_args(opt)]
@@ -200,7 +166,7 @@ def _demo(opt: DemoOptions) -> dict:
     return result
 
 
-def _result(opt: DemoOptions, spec, plan: _Plan) -> dict:
+def _result(opt: DemoOptions, spec, plan: Plan) -> dict:
     """The result a demo fills in (``demo --json``): what it is, where its files are."""
     layout = _write_layout(plan.out, spec, opt) if opt.foxglove is not None else None
     return {
@@ -269,7 +235,7 @@ def fresh_out_dir(out: Path) -> Path | None:
     return dest
 
 
-def _service_commands(opt: DemoOptions, spec, plan: _Plan, common: list[str],
+def _service_commands(opt: DemoOptions, spec, plan: Plan, common: list[str],
                       extra: dict) -> tuple[list, list[str], list[str]]:  # fmt: skip
     """The demo's services in start order, the plant last: ``(name, argv, restart, token)``
     each (``token``: its liveliness name, ``None`` for its own), the controllers' names and

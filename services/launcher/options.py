@@ -126,6 +126,42 @@ class DemoOptions:
 ROLES = ("launcher", "plant", "controller", "designer", "recorder")
 
 
+@dataclass
+class Plan:
+    """Where one demo runs and with whose rights, decided by the recipe before any process
+    starts (:mod:`~services.launcher.demo`) and read by its supervision: its directories, the
+    router's endpoint and configuration, the roles' credentials (the secured embedded
+    router's run) or configuration files."""
+
+    out: Path
+    previous: Path | None
+    endpoint: str
+    secured: dict[str, Path]
+    role_configs: dict[str, str]
+    router_file: str | None = None
+    router_conf: object = None
+    signing_key: Path | None = None
+
+    @property
+    def logs(self) -> Path:
+        return self.out / "logs"
+
+    @property
+    def recording(self) -> Path:
+        return self.out / "run.mcap"
+
+    @property
+    def artefact(self) -> Path:
+        return self.out / "design.json"
+
+    def role(self, name: str) -> list[str]:
+        """A service's ``--config`` for its role, if one was given; its ``--credentials`` on
+        the secured embedded router."""
+        if name in self.secured:
+            return ["--credentials", str(self.secured[name])]
+        return ["--config", self.role_configs[name]] if name in self.role_configs else []
+
+
 def parse_role_config(text: str) -> tuple[str, str]:
     """``"ROLE=FILE"`` → ``(role, file)``: the Zenoh configuration file of one role (its
     credentials for a secured router)."""

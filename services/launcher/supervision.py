@@ -15,7 +15,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from tubempc.loop.intake import ITEM_OVERHEAD, Intake
 from tubempc.wire import keys
@@ -23,10 +22,7 @@ from tubempc.wire import messages as m
 
 from .. import bus
 from ..common import EXIT_NO_RESTART, EventLog, ServiceProcess, read_credentials
-from .options import DemoOptions
-
-if TYPE_CHECKING:  # (annotations only: the recipe imports this module)
-    from .demo import _Plan
+from .options import DemoOptions, Plan
 
 
 def free_port() -> int:
@@ -224,7 +220,7 @@ class _Supervisor:
     services' liveliness and heartbeats; it starts them, restarts what exits or hangs,
     injects the faults, and stops them (:func:`_demo` is the recipe that drives it)."""
 
-    def __init__(self, opt: DemoOptions, plan: _Plan, result: dict):
+    def __init__(self, opt: DemoOptions, plan: Plan, result: dict):
         self.opt, self.plan, self.result = opt, plan, result
         self.t0 = time.monotonic()
         self.children: dict[str, _Child] = {}
