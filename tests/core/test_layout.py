@@ -4,7 +4,8 @@
 - the general case stands on no robot floor: ``tubempc/systems/`` imports nothing of the
   robot, its scenario or its controllers;
 - ``services/`` and ``tubempc/analysis/`` name no kind: they ask the run's kind;
-- the modules' top-level imports (what loading a module loads) have no circle.
+- the modules' imports have no circle: neither at the top level (what loading a module
+  loads) nor counting the imports inside functions.
 """
 
 from __future__ import annotations
@@ -155,10 +156,13 @@ def test_the_exceptions_are_still_needed():
             f"{module} no longer imports {target}: drop it from ALLOWED"
 
 
-def test_no_import_circle():
-    """Tarjan's strongly connected components of the top-level import graph: every one of a
-    single module (a circle loads half-initialised modules, and hides which floor is which)."""
-    graph = {n: {m for m, _ in _imports(n, p, top_only=True) if m in MODULES} - {n}
+@pytest.mark.parametrize("top_only", [True, False], ids=["top-level", "with-lazy-imports"])
+def test_no_import_circle(top_only):
+    """Tarjan's strongly connected components of the import graph: every one of a single
+    module (a circle loads half-initialised modules, and hides which floor is which). Also
+    with the imports inside functions (an import made lazy for its cost hides a circle, it
+    does not remove it)."""
+    graph = {n: {m for m, _ in _imports(n, p, top_only=top_only) if m in MODULES} - {n}
              for n, p in MODULES.items()}  # fmt: skip
     index: dict[str, int] = {}
     low: dict[str, int] = {}
