@@ -28,6 +28,7 @@ numbers are judged in ``docs/performance-network.md``.
 
 from __future__ import annotations
 
+import functools
 import gc
 import io
 import tempfile
@@ -35,6 +36,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import msgspec
 from mcap.writer import CompressionType, Writer
@@ -83,35 +85,22 @@ def measure_floors(payloads: Sequence[tuple[str, bytes]], repeat: int = 5,
     n = len(items)
     parse, decode, clock = msgspec.msgpack.decode, m.decode, time.process_time
 
-    def parsing() -> float:
-        t0 = clock()
-        for _, p in items:
-            parse(p)
-        return clock() - t0
+    def each(f: Callable[[Any], Any], xs: list) -> Callable[[], float]:
+        """A timed pass of ``f`` over ``xs``."""
 
-    def validating() -> float:
-        t0 = clock()
-        for _, p in items:
-            decode(p, arrays=False)
-        return clock() - t0
+        def run() -> float:
+            t0 = clock()
+            for x in xs:
+                f(x)
+            return clock() - t0
 
-    def decoding() -> float:
-        t0 = clock()
-        for _, p in items:
-            decode(p)
-        return clock() - t0
+        return run
 
-    def encoding() -> float:
-        t0 = clock()
-        for x in msgs:
-            m.encode(x)
-        return clock() - t0
-
-    def constructing() -> float:
-        t0 = clock()
-        for cls, kw in kwargs:
-            cls(**kw)
-        return clock() - t0
+    raw = [p for _, p in items]
+    parsing, encoding = each(parse, raw), each(m.encode, msgs)
+    validating = each(functools.partial(decode, arrays=False), raw)
+    decoding = each(decode, raw)
+    constructing = each(lambda ck: ck[0](**ck[1]), kwargs)
 
     topics = sorted({k for k, _ in items})
 
