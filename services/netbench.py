@@ -897,7 +897,7 @@ def _sink_count(log: str) -> int | None:
 
 
 # --------------------------------------------------------------------------- child processes
-def _echo(argv: list[str] | None = None) -> int:
+def _child(argv: list[str] | None = None) -> int:
     """``python -m services.netbench echo --connect EP``: answer every ping with a pong;
     ``python -m services.netbench sink --connect EP``: take in every sample of ``tubempc/**``
     (its key, bytes and time read), doing nothing else, and print ``received N`` on the way
@@ -924,7 +924,6 @@ def _echo(argv: list[str] | None = None) -> int:
     return 0
 
 
-
 def _sink(conf, max_life_s: float) -> int:
     """The bare subscriber of :func:`measure_recorder_floor`."""
     count, last = [0], [None]
@@ -946,4 +945,4 @@ def _sink(conf, max_life_s: float) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_echo())
+    sys.exit(_child())

@@ -3,9 +3,10 @@
 A package by job: :mod:`~tubempc.bench.core` (the scenario, its data, the online step, our
 tube, the design, the fleet, :func:`run_bench`), :mod:`~tubempc.bench.peers` (polytopes,
 ampyc, qhull), :mod:`~tubempc.bench.qp` (the QP solvers), :mod:`~tubempc.bench.table`,
-:mod:`~tubempc.bench.burst` (a controller serving a synchronous burst, ``--burst M``) and
-:mod:`~tubempc.bench.network` (the network benchmark's arithmetic: percentiles, CPU per
-state, the fleet that fits; ``services/netbench.py`` measures).
+:mod:`~tubempc.bench.burst` (a controller serving a synchronous burst, ``--burst M``),
+:mod:`~tubempc.bench.floors` (what the libraries under the wire cost per message, beside our
+stages) and :mod:`~tubempc.bench.network` (the network benchmark's arithmetic: percentiles,
+CPU per state, the fleet that fits; ``services/netbench.py`` measures).
 
 Everything is measured in one process and one run, on the robot's matrices (``A_k`` over 𝒜 from
 random reference velocities in Γ and slip estimates in the design range, the box ``W``, the state

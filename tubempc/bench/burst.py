@@ -21,7 +21,9 @@ path, so that none pays for the garbage of the one before. The largest differenc
 set-points alone and batched is ``max_dV`` (one QP against a stacked one: the solver's
 tolerance, ~1e-9), and ``same_commands`` counts the commands of the two batched ways whose
 bytes agree outside the two fields that are times (``stamp_ns``, ``step_time_ms``: the same
-stacked solutions, all expected). No threshold is asserted: the numbers are judged in
+stacked solutions, all expected). On the batched path's last tick (its states, commands and
+diagnostics), ``floors`` sets each of our stages beside the libraries' own cost per message
+(:func:`tubempc.bench.floors.measure_floors`). No threshold is asserted: the numbers are judged in
 ``docs/performance-network.md``.
 """
 
