@@ -191,15 +191,17 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--network",
         action="store_true",
-        help="also measure the Zenoh loop latency and the fleet size "
-        "(starts processes on 127.0.0.1; about 12 min, --quick about 4 min)",
+        help="also measure the Zenoh loop latency, the fleet size "
+        "and the recorder against a bare subscriber (starts processes on 127.0.0.1; about "
+        "12 min, --quick about 4 min)",
     )
     b.add_argument(
         "--burst",
         type=int,
         metavar="M",
         help="only profile a controller serving a synchronous burst of M robots, stage by "
-        "stage, the robots batched against each alone (in process, about 20 s for 500)",
+        "stage, the robots batched against each alone, and the libraries' own cost per "
+        "message beside ours on its messages (in process, about 30 s for 500)",
     )
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
