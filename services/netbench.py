@@ -440,6 +440,24 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def _cpu_exact_s(pid: int) -> float | None:
+    """CPU time of process ``pid`` so far [s] to the ns: the sum of its threads' time on a
+    CPU (``/proc/<pid>/task/*/schedstat``, Linux; a thread that ended no longer counts), or
+    :func:`_cpu_s` (10 ms ticks) where that cannot be read."""
+    total, found = 0, False
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return _cpu_s(pid)
+    for task in tasks:
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+            found = True
+        except (OSError, ValueError, IndexError):
+            continue  # (a thread that just ended)
+    return total * 1e-9 if found else _cpu_s(pid)
+
+
 def _cpu_snapshot(pids: dict[str, list[int]]) -> dict[str, float | None]:
     """CPU seconds of each group of processes; ``bench`` is this process (the plant, the
     embedded router and the measurement)."""
@@ -699,7 +717,10 @@ def run_network_bench(
                                 f"ticks of {opt.floor_robots} robots x{opt.floor_rounds}")
                         ticks = fleet_ticks(scenario, artefact, opt.floor_robots,
                                             opt.floor_ticks)  # fmt: skip
-                        out["recorder_floor"] = measure_recorder_floor(run, topo, ticks)
+                        try:
+                            out["recorder_floor"] = measure_recorder_floor(run, topo, ticks)
+                        except (TimeoutError, OSError, RuntimeError) as exc:  # the rest stands
+                            out["recorder_floor"] = {"error": f"{type(exc).__name__}: {exc}"}
     head = cases["router+recorder"]["loop_ms"]
     out["loop_latency_ms"] = {"p50": head["p50"], "p99": head["p99"]}
     out["loop_latency"] = cases
@@ -811,7 +832,7 @@ def _fleet_summary(opt: NetBenchOptions, Ts: float, fleet_out: dict, fleet_recs:
 # --------------------------------------------------------------------------- the floor
 FLOOR_GAP_S = 0.1
 """The pause between two ticks of :func:`measure_recorder_floor` [s]."""
-FLOOR_IDLE_S = 1.0
+FLOOR_IDLE_S = 2.0
 """How long a subscriber's idle CPU is read before the ticks [s] (taken off its figure)."""
 
 
@@ -822,7 +843,9 @@ def measure_recorder_floor(run: _Run, topo: _Topology, ticks: list[list[tuple[st
     sink``: every sample of ``tubempc/**`` delivered into Python, its key, bytes and time
     read, nothing else: Zenoh's part, which no recorder in Python avoids), alternated
     ``floor_rounds`` times, each a process of its own. A subscriber's CPU while idle (read for
-    :data:`FLOOR_IDLE_S` first: heartbeats, flushes) is taken off. Also this process's CPU per
+    :data:`FLOOR_IDLE_S` first: heartbeats, flushes) is taken off; CPU times to the ns
+    (:func:`_cpu_exact_s`: at 6000 messages a 10 ms tick of ``/proc/<pid>/stat`` would be 1.7 µs
+    a message). Also this process's CPU per
     put (the publishing thread only). Returns per message [µs] each round's figure, what each
     subscriber received, and the ratio of the medians ``recorder / sink``."""
     names = sorted({k for tick in ticks for k, _ in tick})
@@ -844,9 +867,9 @@ def measure_recorder_floor(run: _Run, topo: _Topology, ticks: list[list[tuple[st
                                   run.opt.start_timeout_s, [child])  # fmt: skip
                     time.sleep(0.3)  # its subscription reaches the router
                     pid = child.proc.pid
-                    idle0 = _cpu_s(pid)
+                    idle0, i0 = _cpu_exact_s(pid), time.monotonic()
                     time.sleep(FLOOR_IDLE_S)
-                    c0, t0 = _cpu_s(pid), time.monotonic()
+                    c0, t0 = _cpu_exact_s(pid), time.monotonic()
                     put = 0.0
                     for tick in ticks:
                         p0 = time.thread_time()
@@ -855,10 +878,10 @@ def measure_recorder_floor(run: _Run, topo: _Topology, ticks: list[list[tuple[st
                         put += time.thread_time() - p0
                         time.sleep(gap_s)
                     time.sleep(0.5)  # the last tick taken in
-                    c1, t1 = _cpu_s(pid), time.monotonic()
+                    c1, t1 = _cpu_exact_s(pid), time.monotonic()
                 if None in (idle0, c0, c1):
                     continue
-                idle_rate = (c0 - idle0) / FLOOR_IDLE_S
+                idle_rate = (c0 - idle0) / (t0 - i0)
                 busy = max(0.0, (c1 - c0) - idle_rate * (t1 - t0))
                 per[who].append(round(busy / n * 1e6, 2))
                 if who == "recorder":

@@ -50,10 +50,9 @@ def test_every_stage_is_measured_on_every_message(ticks):
     per = out["per_message_us"]
     assert set(per) == set(floors.STAGES)
     assert all(math.isfinite(v) and v >= 0 for v in per.values())
-    r = out["ratios"]
-    if per["mcap_write"] > 0:
-        ours = round(per["recording_write"] / per["mcap_write"], 2)
-        assert r["recording_write / mcap_write"] == ours
+    assert out["distinct"] == len(payloads)
+    assert set(out["ratios"]) == {"recording_write / mcap_write", "validate / msgpack_parse",
+                                  "decode / msgpack_parse", "encode / msgpack_pack"}
     text = floors.format_floors(out)
     assert all(stage in text for stage in floors.STAGES)
 

@@ -137,7 +137,9 @@ def format_network_table(result: dict) -> str:
             "above against the paced one is what the service adds.",
         ]
     fo = result.get("recorder_floor")
-    if fo and fo["per_message_us"]["recorder"]:
+    if fo and "error" in fo:
+        lines += ["", f"The recorder against a bare subscriber: not measured ({fo['error']})."]
+    elif fo and fo["per_message_us"]["recorder"]:
         per = fo["per_message_us"]
         lines += [
             "",
