@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from tubempc.bench import burst as bench_burst
+from tubempc.bench import floors
 from tubempc.controllers import make_controller
 from tubempc.controllers.fleet import FleetStepper
 from tubempc.controllers.robot import tube_config
@@ -219,3 +220,10 @@ def test_the_burst_profile_runs(robot):
     same, compared = out["same_commands"].split("/")
     assert out["max_dV"] < 1e-6 and same == compared and int(compared) >= 8
     assert "| batched |" in bench_burst.format_burst_table(out)
+    # the floors of the batched path's last tick: its 8 states, 8 commands, 8 diagnostics
+    fl = out["floors"]
+    assert fl["distinct"] == 24 and fl["messages"] >= floors.MIN_MESSAGES
+    assert fl["by_type"] == dict.fromkeys(
+        ("tubempc.Command", "tubempc.Diagnostics", "tubempc.State"), fl["messages"] // 3)
+    assert fl["written_back"] == fl["messages"]
+    assert "mcap_write" in bench_burst.format_burst_table(out)

@@ -66,12 +66,3 @@ def test_bad_input_is_refused(payloads, error):
     with pytest.raises(error):
         floors.measure_floors(payloads, repeat=1, at_least=1)
 
-
-def test_the_burst_bench_reports_the_floors_of_its_last_tick():
-    out = burst.run_burst_bench(robots=4, bursts=1)
-    fl = out["floors"]
-    assert fl["by_type"] == {"tubempc.Command": fl["messages"] // 3,
-                             "tubempc.Diagnostics": fl["messages"] // 3,
-                             "tubempc.State": fl["messages"] // 3}  # fmt: skip
-    assert fl["written_back"] == fl["messages"] >= floors.MIN_MESSAGES
-    assert "mcap_write" in burst.format_burst_table(out)

@@ -23,8 +23,8 @@ recording_write   :meth:`tubempc.wire.recording.RotatingRecorder.write` (the rec
                   the same library under it), into a file
 ================  ============================================================================
 
-CPU time (``time.process_time``), best of ``repeat`` passes over all the messages; the
-garbage collector runs (untimed) before each pass. No threshold is asserted anywhere: the
+CPU time (``time.process_time``), best of ``repeat`` passes over all the messages, the
+garbage collector off during a pass (as :mod:`timeit` does). No threshold is asserted anywhere: the
 numbers are judged in ``docs/performance-network.md``.
 """
 
@@ -60,8 +60,13 @@ def _best(run: Callable[[], float], n: int, repeat: int) -> float:
     ``n`` messages) per message [µs]."""
     best = float("inf")
     for _ in range(repeat):
-        gc.collect()
-        best = min(best, run())
+        was = gc.isenabled()
+        gc.disable()  # (as timeit does: no pass pays for a collection of another's garbage)
+        try:
+            best = min(best, run())
+        finally:
+            if was:
+                gc.enable()
     return best / n * 1e6
 
 
