@@ -4,16 +4,23 @@ bytes between them — the loop of every in-process run (no network)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
+from services.cli import main
 from tubempc import kinds
+from tubempc.analysis.load import load
 from tubempc.controllers import make_controller
 from tubempc.errors import TubeMPCError
-from tubempc.loop.lockstep import Lockstep
+from tubempc.kinds.robot.recording import robot_run
+from tubempc.loop.lockstep import Lockstep, recorded
+from tubempc.robot.design import design_for
 from tubempc.scenario import load_scenario
-from tubempc.sim import Plant, run_loop
+from tubempc.sim import Plant, run_loop, simulate
+from tubempc.studies import DisturbedPlant
+from tubempc.systems import load_system, simulate_system
 from tubempc.wire import messages as m
 
 
@@ -117,12 +124,6 @@ def test_a_recorded_in_process_run_reads_back_as_the_run(scenario, tmp_path, con
     writes them, are the run — the analysis's run view equals the simulation's in every field
     the wire carries, its metrics are simulate's (but the step times), the record vouches
     for the whole run, and its commands name the design."""
-    from tubempc.analysis.load import load
-    from tubempc.kinds.robot.recording import robot_run
-    from tubempc.loop.lockstep import recorded
-    from tubempc.robot.design import design_for
-    from tubempc.sim import simulate
-
     art = design_for(scenario)[0] if controller != "lf" else None
     path = tmp_path / "run.mcap"
     with recorded(path) as record:
@@ -141,10 +142,6 @@ def test_a_recorded_in_process_run_reads_back_as_the_run(scenario, tmp_path, con
 
 
 def test_a_recorded_system_run_reads_back_as_the_run(tmp_path):
-    from tubempc.analysis.load import load
-    from tubempc.loop.lockstep import recorded
-    from tubempc.systems import load_system, simulate_system
-
     path = tmp_path / "run.mcap"
     with recorded(path) as record:
         sim = simulate_system(load_system("lpv2"), steps=40, seed=2, record=record)
@@ -165,8 +162,6 @@ def test_a_recorded_system_run_reads_back_as_the_run(tmp_path):
     (["--system", "lpv2", "--runs", "2", "--record", "{new}"], "--record writes one run"),
 ])  # fmt: skip
 def test_simulate_record_refuses_what_it_cannot_write(tmp_path, capsys, args, says):
-    from services.cli import main
-
     existing = tmp_path / "old.mcap"
     existing.write_bytes(b"an earlier recording")
     args = [a.format(existing=existing, new=tmp_path / "new.mcap") for a in args]
@@ -180,16 +175,11 @@ def test_a_plant_of_its_own_is_not_recorded_as_its_scenario(scenario, tmp_path):
     """A study's plant (its own slip, seed, disturbances) or another seed than its
     scenario's: a record would announce the scenario, which is not what ran — refused
     before a message is written."""
-    from tubempc.loop.lockstep import recorded
-    from tubempc.studies import DisturbedPlant
-
     for plant in (DisturbedPlant(scenario, 3, disturbance=True), Plant(scenario, seed=99)):
         path = tmp_path / f"{type(plant).__name__}.mcap"
         with pytest.raises(TubeMPCError, match="cannot be recorded"):
             with recorded(path) as record:
                 run_loop(plant, _lf(scenario), record=record)
-        from tubempc.analysis.load import load
-
         assert load(path).report.complete and not load(path).robots  # finished, empty
 
 
@@ -197,10 +187,6 @@ def test_a_plant_of_its_own_is_not_recorded_as_its_scenario(scenario, tmp_path):
 def test_simulate_record_then_analyze_from_the_command_line(tmp_path, capsys, what):
     """The command line's way: `simulate --record` then `analyze --json` of the file gives
     the metrics `simulate --json` printed (but the step times)."""
-    import json
-
-    from services.cli import main
-
     path = tmp_path / "run.mcap"
     assert main(["simulate", *what, "--record", str(path), "--json"]) == 0
     simulated = json.loads(capsys.readouterr().out)
