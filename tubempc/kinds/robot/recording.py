@@ -58,13 +58,11 @@ def run_arrays(run: RunLog, robot: str) -> RunArrays:
     )
 
 
-def _plant_errors(ref, states: dict, steps: list) -> np.ndarray:
-    """``(T, 3)``: the tracking error of each step's state (the plant's published pose)
-    against the reference sample it names."""
-    if not steps:
+def _plant_errors(ref, pose: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """``(T, 3)``: the tracking error of each step's published pose ``(T, 3)`` against the
+    reference sample ``j`` it names."""
+    if not len(j):
         return np.zeros((0, 3))
-    pose = np.array([states[k].pose for k in steps], float).reshape(-1, 3)
-    j = np.array([min(states[k].ref_index, len(ref) - 1) for k in steps], int)
     return tracking_error(pose, ref.pose[j])
 
 
@@ -137,7 +135,7 @@ def robot_run(run: RunLog, robot: str) -> SimResult:
     else:
         ref_pose, v_ref = np.full((T + 1, 3), np.nan), np.full((T, 2), np.nan)
         distance = np.zeros(T)
-    e = _plant_errors(ref, states, steps) if plant else np.array(rows["e"], float).reshape(T, 3)
+    e = _plant_errors(ref, pose, j) if plant else np.array(rows["e"], float).reshape(T, 3)
     end_pose = final.pose if final is not None else np.full(3, np.nan)
     return SimResult(
         scenario=run.spec.name if run.spec is not None else UNKNOWN_RUN,
@@ -179,11 +177,14 @@ def agreement(run: RunLog, robot: str) -> dict | None:
     the fact, with or without a key to tell (``docs/analysis.md``). ``None`` when there is
     nothing to compare (no plant's record, no reference, commands without ``e``)."""
     r = run.robots[robot]
-    if not (r.run and reference(run) is not None):
+    ref = reference(run)
+    if not (r.run and ref is not None):
         return None
     states = r.run_states()
     steps = [k for k in sorted(states) if states[k].status != "done"]
-    plant_e = _plant_errors(reference(run), states, steps)
+    pose = np.array([states[k].pose for k in steps], float).reshape(-1, 3)
+    j = np.array([min(states[k].ref_index, len(ref) - 1) for k in steps], int)
+    plant_e = _plant_errors(ref, pose, j)
     applied = r.applied() or {}
     diffs = []
     for i, k in enumerate(steps):
