@@ -141,11 +141,10 @@ class _PlantRun:
                 self.log("safe_stop", f"{r}: no command for step {k} ({d.missed} missed)")
         for r in done:  # at the end of its path: its last state
             self.publish(r, "done")
-        self._count()
 
     def _count(self) -> None:
-        """The stats of what the plant's steps counted (:meth:`PlantSteps.counts`), once a
-        step and at the end."""
+        """The stats of what the plant's steps counted (:meth:`PlantSteps.counts`), at the
+        end (the stats are read only then: no step copies every agent's counts)."""
         for name, value in self.steps.counts().items():
             setattr(self.stats, name, value)
 
