@@ -12,10 +12,10 @@ event on the record), waits for the plant to finish the scenario, stops the othe
 SIGTERM, and analyses the recording. Everything lands in the output directory.
 
 A package in three rooms: :mod:`~services.launcher.options` (the demo's options, faults,
-roles, and the per-run secrets), :mod:`~services.launcher.supervision` (the children: their
-command lines, start, stop, restart, the hung and stuck ones killed, faults injected) and
-:mod:`~services.launcher.demo` (the recipe: the run's plan, the services' commands, the
-run, the recording read back and reported). Every public name is here too.
+roles, its plan as data, and the per-run secrets), :mod:`~services.launcher.supervision`
+(the children: their command lines, start, stop, restart, the hung and stuck ones killed,
+faults injected) and :mod:`~services.launcher.demo` (the recipe: the run's plan made, the
+services' commands, the run, the recording read back and reported). Every public name is here too.
 """
 
 from .demo import fresh_out_dir, recording_parts, run_demo, summary

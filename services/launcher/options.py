@@ -1,6 +1,6 @@
-"""The demo's options (:class:`DemoOptions`, faults, role configurations) and the per-run
-secrets it makes: the users, passwords and access control of its secured router, the
-recording's signing key (:func:`run_secrets`)."""
+"""The demo's options (:class:`DemoOptions`, faults, role configurations), its plan (:class:`Plan`:
+where it runs and with whose rights) and the per-run secrets it makes: the users, passwords
+and access control of its secured router, the recording's signing key (:func:`run_secrets`)."""
 
 from __future__ import annotations
 
