@@ -367,6 +367,7 @@ def _fleet_point(
     next_tick = time.monotonic() + 0.05
     warm, period, measuring = 0, 0, False
     cpu0 = None
+    last_put = next_tick
     while period < opt.fleet_periods:
         time.sleep(max(0.0, next_tick - time.monotonic()))
         if measuring and cpu0 is None and snap is not None:
@@ -384,6 +385,7 @@ def _fleet_point(
             sent[(r, st.k)] = t
             tick_of[(r, st.k)] = t if phased else t_tick
         burst_ms.append((time.time_ns() - t_tick) * 1e-6)
+        last_put = time.monotonic()
         # the plant's own work (next states) after the latency window, like the plant service
         if not phased:
             time.sleep(max(0.0, next_tick + 0.5 * Ts - time.monotonic()))
@@ -397,7 +399,11 @@ def _fleet_point(
         if period < opt.fleet_periods:  # (a state made and never sent is a seq gap)
             payloads = [(r, fleet.state(r, i)) for i, r in enumerate(robots)]
         next_tick += Ts
-    time.sleep(max(0.0, next_tick - time.monotonic()))
+    # The last answers: until the next tick, and at least twice the limit after the last
+    # state (phased, the last robot's state leaves Ts/M before the next tick: its command
+    # would be counted missed while still on its way).
+    time.sleep(max(0.0, next_tick - time.monotonic(), last_put + 2e-3 * limit_ms
+                   - time.monotonic()))  # fmt: skip
     collect()
     cpu = {}
     if cpu0 is not None and snap is not None:

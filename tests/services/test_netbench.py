@@ -10,11 +10,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import threading
+import time
 
 import pytest
 
 from services import netbench
 from tubempc.bench import network
+from tubempc.bench.burst import SyntheticFleet
+from tubempc.scenario import load_scenario
+from tubempc.wire import keys
+from tubempc.wire import messages as m
 
 TINY = netbench.NetBenchOptions(
     pings=100,
@@ -112,6 +118,46 @@ def test_every_fleet_case_is_measured(result):
             assert all(p["samples"] == p["robots"] * TINY.fleet_periods for p in detail["points"])
             for p in detail["points"]:
                 assert ("recorder" in p["cpu_ms_per_state"]) == with_rec
+
+
+class _LateController:
+    """A publisher standing in for the bus and a controller: each state put is answered by
+    its command into ``inbox`` ``delay_s`` later (on a timer thread)."""
+
+    def __init__(self, inbox, delay_s: float):
+        self.inbox, self.delay_s, self.timers = inbox, delay_s, []
+
+    def put(self, data: bytes) -> None:
+        st = m.decode(data, m.State)
+        cmd = m.encode(m.Command(
+            robot=st.robot, seq=st.seq, stamp_ns=st.stamp_ns, k=st.k, V=[0.0, 0.0],
+            u=[0.0, 0.0], e=[0.0, 0.0, 0.0], status="ok", step_time_ms=0.1,
+            design_hash="0" * 16, run=st.run,
+        ))  # fmt: skip
+        key = keys.cmd(st.robot)
+        t = threading.Timer(self.delay_s, lambda: self.inbox.offer(
+            key, len(cmd), lambda: cmd, None, time.time_ns()))  # fmt: skip
+        self.timers.append(t)
+        t.start()
+
+
+def test_a_phased_fleet_waits_for_the_last_robots_answer():
+    """Phased, the last robot's state leaves Ts/M before the next tick (7 ms with 50 robots
+    at 0.35 s): an answer 20 ms later is late for that tick, not lost — every command of the
+    measured period counted, none missed (each measured with its own latency)."""
+    fleet = SyntheticFleet(load_scenario("challenging"))
+    fleet.restart()
+    inbox = netbench._inbox()
+    pub = _LateController(inbox, 0.02)
+    robots = [f"r{j}" for j in range(50)]
+    opt = dataclasses.replace(TINY, fleet_periods=1, fleet_warmup=1)
+    point = netbench._fleet_point(None, fleet, dict.fromkeys(robots, pub), inbox, robots, opt,
+                                  timing="phased")  # fmt: skip
+    for t in pub.timers:
+        t.join(1.0)
+    assert point["samples"] == 50
+    assert point["missed"] == 0
+    assert 15.0 <= point["latency_ms"]["max"] < math.inf
 
 
 def test_the_capacity_estimate_is_the_cpu_budget_of_the_latency_limit():
