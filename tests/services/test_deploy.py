@@ -137,9 +137,12 @@ def test_router_json5_settings():
     assert get("transport/link/tx/queue/size/real_time") == 16  # as services/bus.py sets it
     assert get("transport/unicast/accept_pending") == bus.ACCEPT_PENDING  # and these
     assert get("transport/unicast/accept_timeout") == bus.ACCEPT_TIMEOUT_MS
+    assert get("transport/link/rx/max_message_size") == bus.MAX_MESSAGE_BYTES
     for name in ("router-auth.json5", "router-tls.json5", "router-mtls.json5"):
         sec = zenoh.Config.from_file(str(DEPLOY / "security" / name))
         assert json.loads(sec.get_json("transport/unicast/accept_pending")) == bus.ACCEPT_PENDING
+        assert json.loads(sec.get_json("transport/link/rx/max_message_size")) == \
+            bus.MAX_MESSAGE_BYTES
 
 
 def test_client_json5_settings():
