@@ -26,7 +26,8 @@ from .common import add_zenoh_arguments, config_from_args, run_spec, told_run
 __all__ = ["add_subcommands"]
 
 CONTROLLER_HELP = ("the controller: the robot's online, offline or lf, a system's online, "
-                   "or another kind's own (default: the kind's first, online)")
+                   "offline, lf or nominal, or another kind's own (default: the kind's "
+                   "first, online)")
 
 
 def _argument(parse):
