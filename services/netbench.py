@@ -447,29 +447,22 @@ def _cpu_s(pid: int) -> float | None:
 
 
 def _cpu_exact_s(pid: int) -> float | None:
-    """CPU time of process ``pid`` so far [s] to the ns: the sum of its threads' time on a
-    CPU (``/proc/<pid>/task/*/schedstat``, Linux; a thread that ended no longer counts), or
-    :func:`_cpu_s` (10 ms ticks) where that cannot be read."""
-    total, found = 0, False
+    """CPU time of process ``pid`` so far [s] to the ns, every thread's (those that ended
+    too): its process CPU-time clock, the clock ``clock_getcpuclockid(3)`` names (Linux:
+    ``((~pid) << 3) | 2``, the scheduler's account of the whole thread group), or
+    :func:`_cpu_s` (10 ms ticks) where it cannot be read."""
     try:
-        tasks = list(Path(f"/proc/{pid}/task").iterdir())
-    except OSError:
+        return time.clock_gettime(((~pid) << 3) | 2)
+    except (OSError, OverflowError, ValueError):  # (gone, or no such clock here)
         return _cpu_s(pid)
-    for task in tasks:
-        try:
-            total += int((task / "schedstat").read_text().split()[0])
-            found = True
-        except (OSError, ValueError, IndexError):
-            continue  # (a thread that just ended)
-    return total * 1e-9 if found else _cpu_s(pid)
 
 
 def _cpu_snapshot(pids: dict[str, list[int]]) -> dict[str, float | None]:
-    """CPU seconds of each group of processes; ``bench`` is this process (the plant, the
-    embedded router and the measurement)."""
+    """CPU seconds of each group of processes, to the ns (:func:`_cpu_exact_s`); ``bench``
+    is this process (the plant, the embedded router and the measurement)."""
     out: dict[str, float | None] = {"bench": time.process_time()}
     for group, ids in pids.items():
-        vals = [_cpu_s(i) for i in ids]
+        vals = [_cpu_exact_s(i) for i in ids]
         out[group] = None if any(v is None for v in vals) else sum(vals)
     return out
 

@@ -10,8 +10,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -158,6 +161,40 @@ def test_a_phased_fleet_waits_for_the_last_robots_answer():
     assert point["samples"] == 50
     assert point["missed"] == 0
     assert 15.0 <= point["latency_ms"]["max"] < math.inf
+
+
+_BURN_IN_A_THREAD = """
+import sys, threading, time
+def burn():
+    while time.thread_time() < 0.2:  # 0.2 s of this thread's own CPU, then it ends
+        pass
+t = threading.Thread(target=burn)
+t.start()
+t.join()
+print("done", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_process_cpu_counts_its_ended_threads_to_the_ns():
+    """The fleet's and the floor's CPU readings: a child whose thread spent 0.2 s of CPU and
+    ended still shows it (its threads' schedstat alone would not), with no 10 ms tick's
+    rounding; a process that is gone reads as None."""
+    child = subprocess.Popen([sys.executable, "-c", _BURN_IN_A_THREAD], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert child.stdout.readline().strip() == "done"
+        exact, ticks = netbench._cpu_exact_s(child.pid), netbench._cpu_s(child.pid)
+        assert exact >= 0.2
+        assert abs(exact - ticks) <= 0.02  # the same account, ticks rounded
+        live = sum(int(t.joinpath("schedstat").read_text().split()[0]) for t in
+                   Path(f"/proc/{child.pid}/task").iterdir()) * 1e-9  # fmt: skip
+        assert live < 0.2 <= exact  # (what the sum over the live threads misses)
+    finally:
+        child.communicate("", timeout=10)
+    assert netbench._cpu_exact_s(child.pid) is None
+    snap = netbench._cpu_snapshot({"gone": [child.pid]})
+    assert snap["gone"] is None and snap["bench"] > 0
 
 
 def test_the_capacity_estimate_is_the_cpu_budget_of_the_latency_limit():
