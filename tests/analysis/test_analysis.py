@@ -295,9 +295,10 @@ def test_cli_wiring_is_present():
         p.parse_args(["replay", "x.mcap", "--fast", "--speed", "2"])
 
 
-def _fleet_recording(path, robots, worst, steps=6, unanswered=()):
+def _fleet_recording(path, robots, worst, steps=6, unanswered=(), events=()):
     """A synthetic recording of ``robots`` (no diagnostics); ``worst`` tracks 20x worse; the
-    steps ``unanswered`` of every robot get no command."""
+    steps ``unanswered`` of every robot get no command; ``events``: ``(service, kind, text)``
+    recorded after the run."""
     from tubempc.scenario import load_scenario
     from tubempc.wire.recording import RecordingWriter
 
@@ -320,7 +321,55 @@ def _fleet_recording(path, robots, worst, steps=6, unanswered=()):
                                 u=[0.0, 0.0], e=[e, -e, 0.0], status="ok", step_time_ms=0.5,
                                 design_hash="")  # fmt: skip
                 w.write(f"tubempc/{r}/cmd", m.encode(cmd), st.stamp_ns + (2 + j) * 10**6)
+        for i, (service, kind, text) in enumerate(events):
+            ev = m.Event(seq=i, stamp_ns=t0 + 10**9 + i, service=service, kind=kind, text=text)
+            w.write(f"tubempc/events/{service}", m.encode(ev), ev.stamp_ns)
     return load(path)
+
+
+_DEEP = "[" * 3000
+BAD_EVENT_TEXTS = [
+    ("controller", "started", '{"controller": "online", "horizon": Infinity}'),
+    ("controller", "started", '{"controller": "online", "horizon": 1e400}'),
+    ("controller", "started", '{"controller": "online", "horizon": -3}'),
+    ("controller", "started", '{"controller": "online", "horizon": true}'),
+    ("controller", "started", '{"controller": ["x"], "horizon": "7"}'),
+    ("controller", "started", '{"controller": "' + "x" * 300 + '", "horizon": 3}'),
+    ("controller", "started", _DEEP),
+    ("controller", "started", '{"horizon": ' + _DEEP + "}"),
+    ("controller", "started", "[3]"),
+    ("plant", "finished", '{"steps": 5, "safe_stops": Infinity}'),
+    ("plant", "finished", '{"steps": 5, "safe_stops": "x"}'),
+    ("plant", "finished", '{"steps": 5.5, "safe_stops": -1}'),
+    ("plant", "finished", '{"steps": NaN}'),
+    ("plant", "finished", _DEEP),
+    ("plant", "finished", "{'steps': " + _DEEP + "}"),
+]
+
+
+@pytest.mark.parametrize("service,kind,text", BAD_EVENT_TEXTS,
+                         ids=[f"{s}-{t[:24]}" for s, _, t in BAD_EVENT_TEXTS])  # fmt: skip
+def test_one_bad_event_of_a_service_costs_the_analysis_nothing(tmp_path, service, kind, text):
+    """A service's event text is what it published: a text that is no JSON object of finite
+    values, nested past the parser or of the wrong types is no information — the run is
+    analysed, reported and summarised as without it (the controller and horizon unknown, the
+    safe stops counted from the events), and ``--json`` stays strict JSON."""
+    good = ("controller", "started", '{"controller": "online", "horizon": 4}')
+    run = _fleet_recording(tmp_path / "run.mcap", ["r0"], "r0", events=[good, (service, kind,
+                                                                              text)])  # fmt: skip
+    summary = run.summary()
+    json.dumps(summary, allow_nan=False)
+    assert (run.controller, run.horizon) == ("online", 4)  # (the good event's; none taken)
+    assert summary["events"]["safe_stops"] == 0
+    assert summary["coverage"]["last_k"] in (None, 5)  # (a count of steps where one is)
+    assert "r0" in text_report(summary)
+
+
+def test_a_report_is_drawn_past_every_bad_event_at_once(tmp_path):
+    run = _fleet_recording(tmp_path / "run.mcap", ["r0"], "r0", events=BAD_EVENT_TEXTS)
+    assert (run.controller, run.horizon) == ("unknown", 0)
+    page = render_html(run)
+    assert page.startswith("<!DOCTYPE html>") and "<img" in page
 
 
 def test_a_fleet_report_draws_the_fleet_grey_and_names_the_worst_robot(tmp_path):

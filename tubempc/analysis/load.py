@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import ast
 import json
+import math
 import os
+import re
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,6 +36,39 @@ from ..systems.run import SystemRun
 from ..wire import keys, signing
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
+
+_TOKEN = re.compile(r"[A-Za-z0-9_.+-]{1,64}")
+"""A controller's name as its ``started`` event may give it."""
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number of a service's event")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # (1e400)
+        raise ValueError(f"{text} is not a finite number")
+    return value
+
+
+def event_json(text: str) -> dict | None:
+    """The JSON object a service wrote in an Event's text (the controller's ``started``, the
+    plant's ``finished``), or ``None`` for anything else: not JSON, not an object, a number
+    that is not finite (``Infinity``, ``1e400``), nested deeper than the parser goes. A
+    recording holds whatever was published on a service's key: one event must not cost the
+    analysis of the run."""
+    try:
+        value = json.loads(text, parse_constant=_no_constant, parse_float=_finite)
+    except (ValueError, TypeError, RecursionError, MemoryError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _count(value, default=None):
+    """``value`` if it is a count (an int, not a bool, 0 to 2**63 - 1), else ``default``."""
+    ok = isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= m.INT64_MAX
+    return value if ok else default
 
 if TYPE_CHECKING:  # (the robot's, for the annotations of RunLog.scenario and .run_arrays only)
     from ..robot.metrics import RunArrays
@@ -632,9 +667,8 @@ class RunLog:
         """The plant's closing statistics (its "finished" event), if recorded."""
         for e in reversed(self.events):
             if e.service.startswith("plant") and e.kind == "finished":
-                try:
-                    value = json.loads(e.text)  # (the plant writes JSON)
-                except ValueError:
+                value = event_json(e.text)  # (the plant writes JSON)
+                if value is None:
                     try:  # (a Python literal: what older plants wrote)
                         value = ast.literal_eval(e.text)
                     except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
@@ -652,8 +686,7 @@ class RunLog:
         ``missing``: ``{"agent", "states", "from_k", "to_k"}`` per hole; ``reasons``: why
         the record cannot vouch for the run besides its holes."""
         plant = self.plant_stats() or {}
-        last = plant.get("steps")
-        last = last if isinstance(last, int) and not isinstance(last, bool) and last >= 0 else None
+        last = _count(plant.get("steps"))
         reasons = []
         if not self.report.complete:
             reasons.append("the file is damaged or cut short")
@@ -755,7 +788,7 @@ class RunLog:
             "counts": dict(sorted(kinds.items())),
             "restarts": kinds.get("restart", 0),
             "services_died": kinds.get("service_died", 0),
-            "safe_stops": int(plant.get("safe_stops", kinds.get("safe_stop", 0)) or 0),
+            "safe_stops": _count(plant.get("safe_stops"), kinds.get("safe_stop", 0)),
             "errors": kinds.get("error", 0),
             "peers_lost": during,
             "peers_left_after_end": len(lost) - during,
@@ -894,12 +927,12 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike],
                 events.append(msg)
                 event_log_ns.append(log_ns)
                 if msg.kind == "started" and msg.service.startswith("controller"):
-                    try:
-                        info = json.loads(msg.text)
-                        controller = str(info.get("controller", controller))
-                        horizon = int(info.get("horizon", horizon))
-                    except (ValueError, TypeError, AttributeError):
-                        pass
+                    # (one statement: taken whole or not at all)
+                    info = event_json(msg.text) or {}
+                    name = info.get("controller", controller)
+                    N = _count(info.get("horizon", horizon))
+                    if info and isinstance(name, str) and _TOKEN.fullmatch(name) and N is not None:
+                        controller, horizon = name, N
         reports.append(it.report)
     run_info = _verified_run_info(run_infos, robots)
     foreign_agents: dict[str, int] = {}
