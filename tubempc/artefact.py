@@ -521,11 +521,21 @@ def from_bytes(data: bytes, *, expected_hash: str | None = None) -> DesignArtefa
     Raises
     ------
     ArtefactError
-        On any failure, with a message saying which check failed.
+        On any failure, with a message saying which check failed (any process may answer a
+        query for an artefact: whatever its bytes, nothing else is raised).
     """
     try:
+        return _from_bytes(data, expected_hash)
+    except ArtefactError:
+        raise
+    except Exception as e:  # noqa: BLE001 - e.g. RecursionError of a nesting past the parser
+        raise ArtefactError(f"malformed artefact: {type(e).__name__}: {e}"[:300]) from e
+
+
+def _from_bytes(data: bytes, expected_hash: str | None) -> DesignArtefact:
+    try:
         doc = json.loads(data.decode("utf-8"), parse_constant=_finite_only)
-    except (UnicodeDecodeError, ValueError, AttributeError) as e:
+    except (UnicodeDecodeError, ValueError, AttributeError, RecursionError) as e:
         raise ArtefactError(f"not a valid artefact JSON document: {e}") from e
     if not isinstance(doc, dict) or doc.get("kind") != _KIND:
         raise ArtefactError(f"not a design artefact (kind is not {_KIND!r})")

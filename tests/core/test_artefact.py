@@ -239,7 +239,8 @@ def test_expected_hash_mismatch_refused(artefact):
 
 @pytest.mark.parametrize(
     "data",
-    [b"", b"{not json", b"\xff\xfe\x00garbage", b"[1, 2, 3]", b'{"kind": 3}', b"NaN"],
+    [b"", b"{not json", b"\xff\xfe\x00garbage", b"[1, 2, 3]", b'{"kind": 3}', b"NaN",
+     b"[" * 3000, b'{"kind": ' + b"[" * 3000, b"1" * 5000],
 )
 def test_garbage_refused(data, tmp_path):
     with pytest.raises(ArtefactError):
