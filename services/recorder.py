@@ -32,6 +32,7 @@ import queue
 import sys
 import threading
 import time
+from contextlib import suppress
 from pathlib import Path
 from typing import Any
 
@@ -317,6 +318,22 @@ def main(conf, out_path: str | os.PathLike, opts: RecorderOptions | None = None,
         sys.setswitchinterval(previous_switch)
 
 
+def _the_run_s_keys_kept(intake: Intake):
+    """The subscriber's callback: ``intake``, with the run's own keys reserved
+    (:func:`tubempc.wire.keys.run_keys`): its announcement's, the design's and the services'
+    events from the start, and its agents' as soon as an announcement passes, before their
+    first state — a flood of made-up keys heard first cannot keep the run out of its record."""
+    intake.reserve(keys.run_keys())
+
+    def on_sample(r: bus.Received) -> None:  # a Zenoh thread: never raises
+        if r.key == keys.RUN_INFO:
+            with suppress(MessageError):
+                intake.reserve(keys.run_keys(m.decode(r.payload, m.RunInfo).robots, ()))
+        intake(r)
+
+    return on_sample
+
+
 def _record(conf, out_path, opts: RecorderOptions, stop_event, ready_event) -> RecorderStats:
     """The recipe: subscribe into the bounded intake, open the recording, run the writer
     thread, report drops and conflicting announcements while it runs; at the end drain the
@@ -327,7 +344,7 @@ def _record(conf, out_path, opts: RecorderOptions, stop_event, ready_event) -> R
         intake = Intake(opts.queue_max, opts.queue_max_bytes, opts.key_max_bytes, opts.keys_max)
         # Declared before the file is started: a key expression Zenoh refuses leaves no
         # unfinished MCAP behind. Samples wait in the queue until the writer runs.
-        subscriber = bus.subscribe(session, opts.key_expr, intake)
+        subscriber = bus.subscribe(session, opts.key_expr, _the_run_s_keys_kept(intake))
         try:
             recorder = _open_recording(out_path, opts)
         except BaseException:

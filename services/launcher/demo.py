@@ -354,36 +354,49 @@ def _read_recording(result: dict, recording: Path, out: Path, artefact: Path,
     ``report``), and whether the run is ``ok``."""
     parts = recording_parts(recording)
     if parts:
-        run = load(parts, key)  # every part, in order: a restarted recorder continued in the next
-        reports = run.report.parts
-        result["recordings"] = [
-            {
-                "path": str(pt),
-                "complete": r.complete,
-                "messages": r.messages,
-                "loss_bound_s": r.loss_bound_s,
-                "error": r.error,
-            }
-            for pt, r in zip(parts, reports)
-        ]
-        result["recording_parts"] = len(parts)
-        result["incomplete_parts"] = run.report.incomplete_parts
-        result["recording_complete"] = run.report.complete
-        result["signature"] = run.report.signature
-        stats_file = stats_path_for(parts[-1])
-        if stats_file.exists():
-            result["recorder"] = json.loads(stats_file.read_text())
-        result["metrics"] = run.metrics() if run.described else {}
-        (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
-        if report:
-            result["figures"] = _figures(run, out, artefact)
-            result["report"] = _html_report(run, out / "report.html")
-        plant_ok = result["services"].get("plant", {}).get("exit") == 0
-        # a killed recorder leaves a part cut short; the one that finished the run is last
-        result["ok"] = bool(plant_ok and run.report.complete and "error" not in result
-                            and run.report.signature["status"] in ("verified", "unsigned"))
+        try:
+            _analyse(result, parts, out, artefact, report, key)
+        except Exception as e:  # noqa: BLE001 - the run's files and results stay
+            result["error"] = f"the recording could not be analysed: {type(e).__name__}: {e}"
+            result["ok"] = False
     else:
         result["error"] = result.get("error", "no recording was written")
+
+
+def _analyse(result: dict, parts: list[Path], out: Path, artefact: Path, report: bool,
+             key: bytes | None) -> None:  # fmt: skip
+    """:func:`_read_recording` of a run with a recording."""
+    run = load(parts, key)  # every part, in order: a restarted recorder continued in the next
+    reports = run.report.parts
+    result["recordings"] = [
+        {
+            "path": str(pt),
+            "complete": r.complete,
+            "messages": r.messages,
+            "loss_bound_s": r.loss_bound_s,
+            "error": r.error,
+        }
+        for pt, r in zip(parts, reports)
+    ]
+    result["recording_parts"] = len(parts)
+    result["incomplete_parts"] = run.report.incomplete_parts
+    result["recording_complete"] = run.report.complete
+    result["signature"] = run.report.signature
+    stats_file = stats_path_for(parts[-1])
+    if stats_file.exists():
+        result["recorder"] = json.loads(stats_file.read_text())
+    result["metrics"] = run.metrics() if run.described else {}
+    (out / "metrics.json").write_text(json.dumps(result["metrics"], indent=2))
+    if report:
+        result["figures"] = _figures(run, out, artefact)
+        result["report"] = _html_report(run, out / "report.html")
+    plant_ok = result["services"].get("plant", {}).get("exit") == 0
+    result["coverage"] = run.coverage()
+    # a killed recorder leaves a part cut short; the one that finished the run is last.
+    # A record without the run's announcement has no metrics: no run was recorded.
+    result["ok"] = bool(plant_ok and run.report.complete and "error" not in result
+                        and run.described
+                        and run.report.signature["status"] in ("verified", "unsigned"))
 
 
 def _last_json_line(path: Path) -> dict | None:

@@ -109,7 +109,8 @@ HEARD_MAX = 4096
 50 ms); a flood beyond is dropped and counted, never queued without end: any peer with the
 run's credentials may declare tokens and publish beats on made-up names."""
 HEARD_KEYS_MAX = 256
-"""Service names heard at all (a demo has a dozen); the first ones are its own services."""
+"""Service names heard at all (a demo has a dozen) beyond the launcher's own services, which
+are heard whatever came first (``Intake.reserve``)."""
 HEARD_KEY_MAX_BYTES = 64 * (ITEM_OVERHEAD + 1)
 """At most 64 items of one name queued: a flood on one name leaves room for the others."""
 
@@ -236,6 +237,8 @@ class _Supervisor:
     def child(self, name: str, argv: list[str], restart: bool, token: str | None = None) -> None:
         self.children[name] = _Child(name, argv, self.plan.logs, restart,
                                      self.opt.restart_backoff_s, token or name)  # fmt: skip
+        for heard in (self.liveliness, self.beats):  # its own, whatever else is heard first
+            heard.reserve([token or name])
 
     def log(self, kind: str, text: str = "") -> None:
         self.result["events"].append(

@@ -382,6 +382,25 @@ def test_a_flood_of_tokens_and_beats_is_bounded_and_the_services_still_heard(mon
     assert a.last_beat == 1.2 and tokens.queue.qsize() == beats.queue.qsize() == 0
 
 
+def test_its_own_services_are_heard_after_a_flood_of_made_up_names(tmp_path):
+    """Found by an adversarial run: 300 beats on made-up names before the services spoke
+    filled the names the launcher keeps, and a stuck controller went unnoticed. The names
+    of its own children are kept whatever came first."""
+    from types import SimpleNamespace
+
+    from services.launcher import supervision
+
+    sup = supervision._Supervisor(SimpleNamespace(restart_backoff_s=0.1),
+                                  SimpleNamespace(logs=tmp_path), {})  # fmt: skip
+    for i in range(2 * supervision.HEARD_KEYS_MAX):
+        sup.beats.note(f"zz{i}", b"", 1)
+        sup.liveliness.note(f"zz{i}", b"\x01", 1)
+    assert not sup.beats.note("controller", b"", 2)  # a name it does not know: out
+    sup.child("controller", ["true"], restart=True)
+    assert sup.beats.note("controller", b"", 3) and sup.liveliness.note("controller", b"", 3)
+    assert sup.beats.dropped_new_keys == supervision.HEARD_KEYS_MAX + 1
+
+
 def test_the_summary_of_a_fleet_is_one_line_naming_the_worst_robots():
     from services.launcher import summary
     from tubempc.kinds.robot import SUMMARY_ROBOTS

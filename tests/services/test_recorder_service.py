@@ -599,6 +599,62 @@ def test_intake_admits_a_bounded_number_of_keys():
     assert Intake(0).keys_max == KEYS_MAX > 4 * 1000  # a large fleet's keys fit
 
 
+def test_reserved_keys_get_in_past_a_flood_and_reservations_are_bounded():
+    intake = Intake(0, queue_max_bytes=0, key_max_bytes=0, keys_max=3)
+    for i in range(10):
+        intake(bus.Received(_Sample(keys.state(f"x{i}"))))
+    intake.reserve([keys.state("r0"), keys.RUN_INFO])
+    intake(bus.Received(_Sample(keys.state("r0"))))
+    intake(bus.Received(_Sample(keys.state("r1"))))  # not reserved: out
+    assert [item[0] for item in intake.take()][-1] == keys.state("r0")
+    assert intake.dropped_new_keys == 8
+    intake.reserve([keys.state(f"y{i}") for i in range(10)])  # at most keys_max in all
+    intake(bus.Received(_Sample(keys.state("y0"))))
+    intake(bus.Received(_Sample(keys.state("y1"))))
+    assert intake.dropped_new_keys == 9
+
+
+@pytest.mark.network
+def test_made_up_keys_heard_first_cannot_keep_the_run_out_of_its_record(router, client,
+                                                                        tmp_path):  # fmt: skip
+    """Found by an adversarial run: made-up keys filled a recorder's keys before the plant
+    started, and the run's announcement, states and events were dropped as new keys (the
+    demo still said ok). The run's own keys are kept: the announcement's and the services'
+    events from the start, its agents' once the announcement passed."""
+    out = tmp_path / "keys.mcap"
+    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
+           "--out", str(out), "--keys-max", "100"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    try:
+        _wait_alive(client, proc)
+        time.sleep(0.5)
+        junk = m.encode(m.Event(seq=0, stamp_ns=time.time_ns(), service="x", kind="x", text=""))
+        for i in range(500):
+            client.put(f"tubempc/x{i}/state", junk,
+                       congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        time.sleep(0.5)
+        info = m.RunInfo(seq=0, stamp_ns=time.time_ns(), scenario={}, robots=("r0",),
+                         clock="realtime")  # fmt: skip
+        client.put(keys.RUN_INFO, m.encode(info))
+        time.sleep(0.3)
+        st = m.State(robot="r0", seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
+                     pose=[0.0, 0.0, 0.0], slip_measured=[0.0, 0.0], V_applied=[0.0, 0.0],
+                     status="ok")  # fmt: skip
+        client.put(keys.state("r0"), m.encode(st))
+        ev = m.Event(seq=0, stamp_ns=time.time_ns(), service="plant", kind="finished", text="{}")
+        client.put(keys.events("plant"), m.encode(ev))
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    stats = json.loads(stdout)
+    assert stats["dropped_new_keys"] >= 400
+    for key in (keys.RUN_INFO, keys.state("r0"), keys.events("plant")):
+        assert stats["channels"].get(key) == 1, key
+
+
 @pytest.mark.network
 def test_made_up_keys_cannot_grow_a_real_recorder(router, client, tmp_path):
     """5000 made-up robot ids, one valid state each, into a recorder bounded at 100 keys: it

@@ -80,7 +80,19 @@ class Intake:
         self.keys_max = keys_max
         self._keys: set[str] = set()  # the keys admitted (at most keys_max)
         self.dropped_new_keys = 0  # samples of keys beyond keys_max
+        self._reserved: set[str] = set()  # keys admitted beyond keys_max (reserve())
         self.extras = extras
+
+    def reserve(self, keys) -> None:
+        """Admit ``keys`` whatever ``keys_max`` says: the keys a service knows to be its own
+        (the launcher's services, the run's agents once the recorder knows them), so that a
+        flood of made-up keys that came first cannot keep them out. Their bytes are bounded
+        as any key's, and at most ``keys_max`` keys are reserved."""
+        with self._lock:
+            for key in keys:
+                if 0 < self.keys_max <= len(self._reserved):
+                    return  # (reservations are bounded as the keys heard are)
+                self._reserved.add(key)
 
     def __call__(self, r) -> None:  # a services.bus.Received, on the bus's thread
         try:
@@ -113,7 +125,7 @@ class Intake:
         with self._lock:
             self.received += 1
             if key not in self._keys:
-                if 0 < self.keys_max <= len(self._keys):
+                if 0 < self.keys_max <= len(self._keys) and key not in self._reserved:
                     self.dropped += 1
                     self.dropped_new_keys += 1
                     self.dropped_per_key["*"] += 1

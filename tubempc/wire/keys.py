@@ -116,6 +116,17 @@ def events(service: str) -> str:
     return f"{PREFIX}/events/{m.check_name(service, 'service', reserved=False)}"
 
 
+def run_keys(robots=(), services=("plant", "launcher", "design", "recorder")) -> list[str]:
+    """The keys a run is made of: its announcement, the design's, the events of its
+    ``services``, and every one of its agents' ``robots`` (``RunInfo.robots``) three keys —
+    what a recorder reserves (``Intake.reserve``) so that made-up keys cannot crowd them
+    out."""
+    out = [RUN_INFO, DESIGN_INFO, *(events(s) for s in services)]
+    for r in robots:
+        out += [state(r), cmd(r), diag(r)]
+    return out
+
+
 def alive(service: str) -> str:
     """``tubempc/alive/<service>``: the liveliness token of a service instance."""
     return f"{PREFIX}/alive/{m.check_name(service, 'service', reserved=False)}"
