@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import fnmatch
+import random
+
 import pytest
 
 from tubempc.errors import MessageError
@@ -147,3 +150,37 @@ def test_heartbeat_keys():
     assert keys.all_beats() == "tubempc/beat/*"
     with pytest.raises(m.MessageError):
         keys.state("beat")  # a reserved chunk: no robot may be called so
+
+
+def _matches_by_recursion(chunks, pattern):
+    """The matcher as first written (exponential in the number of ``**``): the oracle."""
+    if not pattern:
+        return not chunks
+    head, rest = pattern[0], pattern[1:]
+    if head == "**":
+        return any(_matches_by_recursion(chunks[i:], rest) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    glob = head.replace("$*", "*")
+    ok = chunks[0] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[0], glob))
+    return ok and _matches_by_recursion(chunks[1:], rest)
+
+
+def test_matches_agrees_with_the_recursive_matcher_and_many_double_stars_are_cheap():
+    """Found by a fuzzer: the recursive matcher was exponential in the number of ``**`` (a
+    40-chunk key against six of them ran for seconds): the table of ``key × pattern`` gives
+    the same answers on 20 000 random pairs, and eight ``**`` against 30 chunks at once."""
+    rnd = random.Random(3)
+    atoms = ["a", "b", "ab", "tubempc", "r1", "state"]
+    pats = [*atoms, "*", "**", "a$*", "r*", "$*b"]
+    for _ in range(20_000):
+        key = "/".join(rnd.choice(atoms) for _ in range(rnd.randint(1, 6)))
+        pat = "/".join(rnd.choice(pats) for _ in range(rnd.randint(1, 6)))
+        assert keys.matches(key, pat) == _matches_by_recursion(key.split("/"), pat.split("/"))
+    assert not keys.matches("/".join(["a"] * 30), "/".join(["**"] * 8 + ["b"]))
+    assert keys.matches("/".join(["a"] * 30 + ["b"]), "/".join(["**"] * 8 + ["b"]))
+
+
+def test_robot_order_of_digits_that_are_not_ascii():
+    """Found by a fuzzer: ``'²'.isdigit()`` but ``int('²')`` raises."""
+    assert sorted(["r10", "r2", "r1²"], key=keys.robot_order) == ["r1²", "r2", "r10"]

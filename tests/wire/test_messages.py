@@ -208,7 +208,46 @@ BAD = [
     (_payload(robot="design"), "robot", "reserved"),
     (_payload(robot=7), "robot", "Expected `str`, got `int`"),
     (b"\x00" * (m.MAX_PAYLOAD_BYTES + 1), "payload", "larger than"),
+    # found by a fuzzer: without `_v`, its default left room for a key given twice
+    (_payload(_v=_DELETE), "_v", "missing"),
+    (b"\x85\xa2_t\xb1tubempc.Heartbeat\xa3seq\x01\xa8stamp_ns\x07\xa7service\xa5plant"
+     b"\xa3seq\x63", "_v", "missing"),
+    # ... and a pattern's `$` took a final newline: "plant\n" passed as a name
+    (_payload(robot="r0\n"), "robot", "must match"),
+    (_payload(robot="x" * 64 + "\n"), "robot", "must match"),
+    (_payload(run="ab\n"), "run", r"must match \[A-Za-z0-9:._-\]\{0,128\}, got"),
+    (_payload(applied="\n"), "applied", "must match"),
+    (b"\x81\xa1a" * 1000 + b"\xc0", "payload", "malformed|msgpack"),
 ]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: m.Command(**{**_fields(SAMPLES["Command"]), "status": "ok\n"}),
+    lambda: m.Command(**{**_fields(SAMPLES["Command"]), "design_hash": "h\n"}),
+    lambda: m.Heartbeat(seq=1, stamp_ns=7, service="plant\n"),
+])  # fmt: skip
+def test_a_final_newline_is_no_part_of_a_name_token_or_hash(make):
+    with pytest.raises(MessageError):
+        make()
+
+
+def test_peek_type_of_a_nesting_past_the_parser_is_a_refusal():
+    with pytest.raises(MessageError) as info:
+        m.peek_type(b"\x81\xa1a" * 1000 + b"\xc0")
+    assert info.value.field == "payload"
+
+
+def test_left_out_arrays_read_without_arrays_round_trip_and_compare():
+    """Found by a fuzzer: a defaulted array left out of a payload read with ``arrays=False``
+    was the tuple ``()`` where the same message read again had ``[]``; and a message read
+    without arrays compared with one read with them raised (a list against an array)."""
+    st = m.SystemState(robot="a0", seq=2, stamp_ns=3, k=2, t=0.2, x=[1.0], theta=[0.3])
+    data = msgpack.packb({"_t": "tubempc.SystemState", "_v": 2, "robot": "a0", "seq": 2,
+                          "stamp_ns": 3, "k": 2, "t": 0.2, "x": [1.0], "theta": [0.3]})  # fmt: skip
+    a = m.decode(data, arrays=False)
+    assert a.theta_preview == [] and a.u_applied == []
+    assert m.decode(m.encode(a), arrays=False) == a
+    assert a == m.decode(data) == st and m.decode(data) == a
 
 
 @pytest.mark.parametrize("arrays", [True, False])

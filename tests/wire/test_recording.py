@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -167,6 +168,24 @@ def test_truncated_at_random_offsets(tmp_path, rng):
         if cut > 300:
             assert report.loss_bound_s == 0.25
     assert previous == 600  # cut only in the summary: every message is there
+
+
+def test_a_chunk_length_past_any_read_is_damage_not_a_raise(tmp_path):
+    """Found by a fuzzer: a Chunk record declaring 2**64 - 1 bytes of records made the
+    readers raise OverflowError (read() cannot take the length)."""
+    def s(t: bytes) -> bytes:
+        return struct.pack("<I", len(t)) + t
+
+    header = s(b"") + s(b"x")
+    chunk = struct.pack("<QQQI", 0, 0, 0, 0) + s(b"") + struct.pack("<Q", 2**64 - 1)
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + b"\x01" + struct.pack("<Q", len(header)) + header
+                     + b"\x06" + struct.pack("<Q", len(chunk)) + chunk + b"\x00" * 16)
+    report = rec.scan(path)
+    assert not report.complete and report.messages == 0 and report.error
+    for read in (rec.read_messages, rec.read_decoded):
+        it = read(path)
+        assert list(it) == [] and not it.report.complete
 
 
 def test_corrupted_bytes_never_raise(tmp_path, rng):

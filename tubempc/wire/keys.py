@@ -88,7 +88,8 @@ def check_robot(robot: str) -> str:
 def robot_order(robot: str) -> list:
     """Sort key of robot ids in natural order (``r2`` before ``r10``):
     ``sorted(robots, key=robot_order)``."""
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", robot)]
+    return [int(t) if t.isascii() and t.isdigit() else t
+            for t in re.split(r"([0-9]+)", robot)]  # fmt: skip
 
 
 def _robot_key(robot: str, kind: str) -> str:
@@ -250,18 +251,22 @@ def message_types_for_key(key: str) -> tuple[type[m.Message], ...]:
 def matches(key: str, pattern: str) -> bool:
     """Whether ``key`` matches the key expression ``pattern``: ``*`` one chunk
     (``tubempc/*/state``), ``**`` any number of chunks (``tubempc/**``), ``$*`` or ``*``
-    inside a chunk any characters of that chunk (``tubempc/r$*/cmd``)."""
-    return _ke_match(key.split("/"), pattern.split("/"))
-
-
-def _ke_match(chunks: list[str], pattern: list[str]) -> bool:
-    if not pattern:
-        return not chunks
-    head, rest = pattern[0], pattern[1:]
-    if head == "**":
-        return any(_ke_match(chunks[i:], rest) for i in range(len(chunks) + 1))
-    if not chunks:
-        return False
-    glob = head.replace("$*", "*")
-    ok = chunks[0] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[0], glob))
-    return ok and _ke_match(chunks[1:], rest)
+    inside a chunk any characters of that chunk (``tubempc/r$*/cmd``). In time
+    ``len(key chunks) × len(pattern chunks)``, however many ``**`` the pattern has."""
+    chunks, pat = key.split("/"), pattern.split("/")
+    # match[j]: whether chunks[i:] match pat[j:], for the current i (from the end back)
+    match = [False] * len(pat) + [True]  # i = len(chunks): only a tail of "**" matches
+    for j in range(len(pat) - 1, -1, -1):
+        match[j] = pat[j] == "**" and match[j + 1]
+    for i in range(len(chunks) - 1, -1, -1):
+        nxt = match  # (chunks[i + 1:])
+        match = [False] * len(pat) + [False]
+        for j in range(len(pat) - 1, -1, -1):
+            head = pat[j]
+            if head == "**":  # none of the chunks from i, or chunk i and more
+                match[j] = match[j + 1] or nxt[j]
+            else:
+                glob = head.replace("$*", "*")
+                ok = chunks[i] == head or ("*" in glob and fnmatch.fnmatchcase(chunks[i], glob))
+                match[j] = ok and nxt[j + 1]
+    return match[0]

@@ -166,19 +166,25 @@ def _array(doc: str, length: int | None = None, lo: float = -MAX_ABS_VALUE,
     return Annotated[list[item], size]
 
 
+_END = r"(?!\n)$"
+"""The end of a checked string: ``$`` alone also matches before a final newline (msgspec
+searches with Python's ``re``), which let ``"plant\n"`` pass as a service name; the
+look-ahead is read the same by JSON Schema's (ECMA-262) patterns."""
+
+
 def _name(doc: str) -> Any:
     reserved = "|".join(sorted(RESERVED_NAMES))
-    return Annotated[str, Meta(pattern=f"^(?!(?:{reserved})$){ROBOT_ID_PATTERN}$",
+    return Annotated[str, Meta(pattern=f"^(?!(?:{reserved})$){ROBOT_ID_PATTERN}{_END}",
                                description=doc)]
 
 
 def _token(doc: str) -> Any:
-    return Annotated[str, Meta(pattern=f"^{_TOKEN_PATTERN}$", max_length=MAX_TOKEN_LEN,
+    return Annotated[str, Meta(pattern=f"^{_TOKEN_PATTERN}{_END}", max_length=MAX_TOKEN_LEN,
                                description=doc)]
 
 
 def _hash(doc: str) -> Any:
-    return Annotated[str, Meta(pattern=f"^{_HASH_PATTERN}$", max_length=MAX_HASH_LEN,
+    return Annotated[str, Meta(pattern=f"^{_HASH_PATTERN}{_END}", max_length=MAX_HASH_LEN,
                                description=doc)]
 
 
@@ -232,7 +238,8 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, eq=False, tag_field=_TA
 
     SCHEMA: ClassVar[str] = ""
 
-    _v: _Version = SCHEMA_VERSION
+    _v: _Version | UnsetType = UNSET  # (every message built or read sets it; a payload
+    # without it is refused: its absence must be seen to count the keys)
 
     def __post_init__(self) -> None:
         if not _TRUST.on:
@@ -246,7 +253,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, eq=False, tag_field=_TA
             return NotImplemented
         for name in _spec(type(self)).names:
             a, b = getattr(self, name), getattr(other, name)
-            if isinstance(a, np.ndarray):
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):  # (or a list: arrays=False)
                 if not np.array_equal(a, b):
                     return False
             elif a != b:
@@ -814,7 +821,7 @@ def _refusal(
             f"unsupported schema version: {what} (expected {SCHEMA_VERSION})", field=_VERSION
         )
     if "matching regex" in what:  # the rule in words, not the regex that encodes it
-        rule = re.search(r"regex '\^(.*)\$'", what)
+        rule = re.search(r"regex '\^(.*?)(?:\(\?!\\\\n\))?\$'", what)  # (_END)
         what = (
             _NAME_RULE if name in ("robot", "service", "robots")
             else f"must match {rule.group(1) if rule else what}"
@@ -845,7 +852,7 @@ def peek_type(data: Any) -> type[Message]:
     _check_payload(data)
     try:
         obj = msgspec.msgpack.decode(data)
-    except msgspec.DecodeError as exc:
+    except (msgspec.DecodeError, RecursionError) as exc:  # (a nesting past the parser)
         raise MessageError(f"not a msgpack document: {exc}", field="payload") from exc
     if not isinstance(obj, dict):
         raise MessageError(f"must be a msgpack map, got {type(obj).__name__}", field="payload")
@@ -923,6 +930,8 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any,
     missing = [name for name in unset if name not in OPTIONAL]
     if count is not None:
         cls = type(msg)
+        if msg._v is UNSET:  # (a default would leave room for a key given twice)
+            raise MessageError("missing", field=_VERSION)
         if msg._v != SCHEMA_VERSION:
             if cls in _GENERIC:
                 raise MessageError(f"{cls.SCHEMA} exists since version 2", field=_VERSION)
@@ -943,7 +952,8 @@ def _admit(msg: Message, spec: _Spec, count: int | None, data: Any,
             _no_nested_duplicates(data)
         set_(msg, _VERSION, SCHEMA_VERSION)  # in memory every message is of this version
     for name in missing:
-        set_(msg, name, _DEFAULTS[name])
+        default = _DEFAULTS[name]  # (an array's: a list of its own, as a decoded one is)
+        set_(msg, name, [] if type(default) is tuple else default)
     if arrays:
         _set_arrays(msg, spec, msg)
     if spec.checked:

@@ -657,6 +657,7 @@ _READ_ERRORS = (
     IndexError,
     KeyError,
     MemoryError,  # a damaged length inside a record (a chunk's data length): read() refuses it
+    OverflowError,  # a damaged length of 2**63 or more: read() cannot even take it
     ZstdError,
 )
 
