@@ -3,6 +3,7 @@ writer path in process (key cache, intake queue, records against plain validatio
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import signal
@@ -614,6 +615,32 @@ def test_reserved_keys_get_in_past_a_flood_and_reservations_are_bounded():
     assert intake.dropped_new_keys == 9
 
 
+@contextlib.contextmanager
+def _recorder_of_keys(router, client, tmp_path, keys_max: int = 100):
+    """A recorder process bounded at ``keys_max`` keys, alive; the dict it yields holds its
+    closing statistics once it stopped (SIGTERM, exit 0)."""
+    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
+           "--out", str(tmp_path / "keys.mcap"), "--keys-max", str(keys_max)]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    stats: dict = {}
+    try:
+        _wait_alive(client, proc)
+        time.sleep(0.5)
+        yield stats
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    stats.update(json.loads(stdout))
+
+
+def _state_of(robot: str) -> m.State:
+    return m.State(robot=robot, seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
+                   pose=[0.0, 0.0, 0.0], slip_measured=[0.0, 0.0], V_applied=[0.0, 0.0],
+                   status="ok")  # fmt: skip
+
+
 @pytest.mark.network
 def test_made_up_keys_heard_first_cannot_keep_the_run_out_of_its_record(router, client,
                                                                         tmp_path):  # fmt: skip
@@ -621,14 +648,7 @@ def test_made_up_keys_heard_first_cannot_keep_the_run_out_of_its_record(router, 
     started, and the run's announcement, states and events were dropped as new keys (the
     demo still said ok). The run's own keys are kept: the announcement's and the services'
     events from the start, its agents' once the announcement passed."""
-    out = tmp_path / "keys.mcap"
-    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
-           "--out", str(out), "--keys-max", "100"]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
-    try:
-        _wait_alive(client, proc)
-        time.sleep(0.5)
+    with _recorder_of_keys(router, client, tmp_path) as stats:
         junk = m.encode(m.Event(seq=0, stamp_ns=time.time_ns(), service="x", kind="x", text=""))
         for i in range(500):
             client.put(f"tubempc/x{i}/state", junk,
@@ -638,18 +658,10 @@ def test_made_up_keys_heard_first_cannot_keep_the_run_out_of_its_record(router, 
                          clock="realtime")  # fmt: skip
         client.put(keys.RUN_INFO, m.encode(info))
         time.sleep(0.3)
-        st = m.State(robot="r0", seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
-                     pose=[0.0, 0.0, 0.0], slip_measured=[0.0, 0.0], V_applied=[0.0, 0.0],
-                     status="ok")  # fmt: skip
-        client.put(keys.state("r0"), m.encode(st))
+        client.put(keys.state("r0"), m.encode(_state_of("r0")))
         ev = m.Event(seq=0, stamp_ns=time.time_ns(), service="plant", kind="finished", text="{}")
         client.put(keys.events("plant"), m.encode(ev))
         time.sleep(1.0)
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr[-2000:]
-    stats = json.loads(stdout)
     assert stats["dropped_new_keys"] >= 400
     for key in (keys.RUN_INFO, keys.state("r0"), keys.events("plant")):
         assert stats["channels"].get(key) == 1, key
@@ -660,34 +672,16 @@ def test_made_up_keys_cannot_grow_a_real_recorder(router, client, tmp_path):
     """5000 made-up robot ids, one valid state each, into a recorder bounded at 100 keys: it
     records 100 keys' channels, counts the rest as dropped new keys, and a key it already
     records still gets through after the flood."""
-    out = tmp_path / "keys.mcap"
-    cmd = [sys.executable, "-m", "services.recorder", "--mode", "client", "--connect", router,
-           "--out", str(out), "--keys-max", "100"]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
-    try:
-        _wait_alive(client, proc)
-        time.sleep(0.5)
+    with _recorder_of_keys(router, client, tmp_path) as stats:
         first = bus.state_publisher(client, "r0")
-
-        def state(robot):
-            return m.State(robot=robot, seq=0, stamp_ns=time.time_ns(), k=0, t=0.0,
-                           pose=[0.0, 0.0, 0.0], slip_measured=[0.0, 0.0],
-                           V_applied=[0.0, 0.0], status="ok")  # fmt: skip
-
-        bus.put_message(first, state("r0"))
+        bus.put_message(first, _state_of("r0"))
         time.sleep(0.3)
         for i in range(5000):
-            client.put(keys.state(f"made{i}"), m.encode(state(f"made{i}")),
+            client.put(keys.state(f"made{i}"), m.encode(_state_of(f"made{i}")),
                        congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         time.sleep(0.5)
-        bus.put_message(first, state("r0"))  # after the flood
+        bus.put_message(first, _state_of("r0"))  # after the flood
         time.sleep(1.0)
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr[-2000:]
-    stats = json.loads(stdout)
     states = [k for k in stats["channels"] if k.endswith("/state")]
     assert len(stats["channels"]) <= 100 and stats["channels"][keys.state("r0")] == 2
     assert stats["dropped_new_keys"] >= 5000 - 100 and stats["keys_max"] == 100
