@@ -6,11 +6,32 @@ Every error names the argument (``"h_x: expected shape (4,), got (3,)"``) and is
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 
 from .errors import DimensionError
 
-__all__ = ["check_array"]
+__all__ = ["check_array", "loads_finite"]
+
+
+def _non_finite(token: str):
+    raise ValueError(f"non-finite number {token!r}")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # (a literal past float: 1e400)
+        _non_finite(text)
+    return value
+
+
+def loads_finite(text: str | bytes):
+    """``json.loads`` of a document whose numbers must all be finite: ``NaN``,
+    ``Infinity`` and a literal past float (``1e400``) raise ``ValueError`` ("non-finite
+    number ..."), as any malformed JSON does."""
+    return json.loads(text, parse_constant=_non_finite, parse_float=_finite_float)
 
 
 def _shape_text(shape: tuple) -> str:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc._checks import check_array
+from tubempc._checks import check_array, loads_finite
 from tubempc.design import explicit_vertex_gains, lyapunov_lmi, maximal_rpi, terminal_cost
 from tubempc.errors import ArtefactError, DesignError, DimensionError
 from tubempc.sets import Polytope
@@ -506,10 +506,6 @@ def to_bytes(artefact: DesignArtefact) -> bytes:
         raise ArtefactError(f"artefact not serialisable: {e}") from e
 
 
-def _finite_only(token: str):
-    raise ValueError(f"non-finite number {token!r}")
-
-
 def from_bytes(data: bytes, *, expected_hash: str | None = None) -> DesignArtefact:
     """Parse and verify artefact bytes.
 
@@ -534,7 +530,7 @@ def from_bytes(data: bytes, *, expected_hash: str | None = None) -> DesignArtefa
 
 def _from_bytes(data: bytes, expected_hash: str | None) -> DesignArtefact:
     try:
-        doc = json.loads(data.decode("utf-8"), parse_constant=_finite_only)
+        doc = loads_finite(data.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, AttributeError, RecursionError) as e:
         raise ArtefactError(f"not a valid artefact JSON document: {e}") from e
     if not isinstance(doc, dict) or doc.get("kind") != _KIND:

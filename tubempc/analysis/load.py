@@ -15,10 +15,7 @@ gaps, infeasible and fallback steps, events and the completeness of the file.
 from __future__ import annotations
 
 import ast
-import json
-import math
 import os
-import re
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -28,7 +25,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import kinds
-from ..errors import RecordingError, TubeMPCError
+from .._checks import loads_finite
+from ..errors import MessageError, RecordingError, TubeMPCError
 from ..loop.progress import EXTRA_STEPS_FACTOR
 from ..loop.spec import RunSpec
 from ..systems.description import System
@@ -36,20 +34,6 @@ from ..systems.run import SystemRun
 from ..wire import keys, signing
 from ..wire import messages as m
 from ..wire.recording import ReadReport, read_decoded
-
-_TOKEN = re.compile(r"[A-Za-z0-9_.+-]{1,64}")
-"""A controller's name as its ``started`` event may give it."""
-
-
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not a number of a service's event")
-
-
-def _finite(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):  # (1e400)
-        raise ValueError(f"{text} is not a finite number")
-    return value
 
 
 def event_json(text: str) -> dict | None:
@@ -59,7 +43,7 @@ def event_json(text: str) -> dict | None:
     recording holds whatever was published on a service's key: one event must not cost the
     analysis of the run."""
     try:
-        value = json.loads(text, parse_constant=_no_constant, parse_float=_finite)
+        value = loads_finite(text)
     except (ValueError, TypeError, RecursionError, MemoryError):
         return None
     return value if isinstance(value, dict) else None
@@ -69,6 +53,14 @@ def _count(value, default=None):
     """``value`` if it is a count (an int, not a bool, 0 to 2**63 - 1), else ``default``."""
     ok = isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= m.INT64_MAX
     return value if ok else default
+
+
+def _name_of(value) -> str | None:
+    """``value`` if it is a name as the wire's are (:func:`tubempc.wire.messages.check_name`)."""
+    try:
+        return m.check_name(value, "name", reserved=False)
+    except MessageError:
+        return None
 
 if TYPE_CHECKING:  # (the robot's, for the annotations of RunLog.scenario and .run_arrays only)
     from ..robot.metrics import RunArrays
@@ -929,9 +921,9 @@ def load(path: str | os.PathLike | Sequence[str | os.PathLike],
                 if msg.kind == "started" and msg.service.startswith("controller"):
                     # (one statement: taken whole or not at all)
                     info = event_json(msg.text) or {}
-                    name = info.get("controller", controller)
+                    name = _name_of(info.get("controller", controller))
                     N = _count(info.get("horizon", horizon))
-                    if info and isinstance(name, str) and _TOKEN.fullmatch(name) and N is not None:
+                    if info and name is not None and N is not None:
                         controller, horizon = name, N
         reports.append(it.report)
     run_info = _verified_run_info(run_infos, robots)

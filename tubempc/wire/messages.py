@@ -238,8 +238,9 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, eq=False, tag_field=_TA
 
     SCHEMA: ClassVar[str] = ""
 
-    _v: _Version | UnsetType = UNSET  # (every message built or read sets it; a payload
-    # without it is refused: its absence must be seen to count the keys)
+    # Set by every message built or read; a payload without it is refused (its absence
+    # must be seen: a default would leave room for a key given twice).
+    _v: _Version | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         if not _TRUST.on:
